@@ -1,0 +1,71 @@
+//! What a step reports: the metrics of the current state and the events
+//! that happened during the step.
+
+use super::geometry::Vec2;
+use super::obstacles::ObstacleId;
+
+/// Who touched whom.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ContactKind {
+    VehicleObstacle { vehicle: usize, obstacle: ObstacleId },
+    VehicleVehicle { a: usize, b: usize },
+}
+
+/// A contact that began in a step: the body discs started touching.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContactEvent {
+    pub tick: u64,
+    pub time: f64,
+    pub kind: ContactKind,
+}
+
+/// Why a vehicle was flagged and held.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FaultReason {
+    /// Its state would have become NaN or infinite.
+    NonFinite,
+    /// Its speed or distance would have exceeded the runaway limits.
+    Runaway,
+}
+
+impl FaultReason {
+    pub fn name(&self) -> &'static str {
+        match self {
+            FaultReason::NonFinite => "non_finite",
+            FaultReason::Runaway => "runaway",
+        }
+    }
+}
+
+/// Something that happened in a step.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SimEvent {
+    Contact(ContactEvent),
+    VehicleFaulted { tick: u64, time: f64, vehicle: usize, reason: FaultReason },
+    LeaderArrived { tick: u64, time: f64, at: Vec2 },
+    TeleopTimedOut { tick: u64, time: f64 },
+}
+
+/// Metrics of the world's current state.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Metrics {
+    /// Steps taken so far.
+    pub tick: u64,
+    /// Simulated time, seconds.
+    pub time: f64,
+    /// Largest distance of a handle point from where the formation puts it.
+    pub formation_error_max: f64,
+    /// Root mean square of those distances.
+    pub formation_error_rms: f64,
+    /// Smallest distance from a body disc's edge to an obstacle, when one is
+    /// within the sensing range of some axle centre. Negative when overlapping.
+    pub min_clearance: Option<f64>,
+    /// Contact events so far, of both kinds.
+    pub contacts: u64,
+    pub vehicle_obstacle_contacts: u64,
+    pub vehicle_vehicle_contacts: u64,
+    /// Pairs in contact right now.
+    pub active_contacts: usize,
+    /// Vehicles flagged and held.
+    pub faulted: usize,
+}

@@ -1,0 +1,208 @@
+//! Named scenarios: the paper's simulations, built as world specs. Each has
+//! a seed for its random parts and a recommended duration.
+
+use super::formation::{FormationSpec, NeighbourLink, VehicleLinks};
+use super::geometry::Vec2;
+use super::leader::LeaderMode;
+use super::obstacles::{ObstacleId, ObstacleShape};
+use super::params::{Gains, SimParameters};
+use super::rng::SplitMix64;
+use super::vehicle::VehicleState;
+use super::world::WorldSpec;
+
+/// A preset's name, what it shows, and how long to run it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PresetInfo {
+    pub name: &'static str,
+    pub description: &'static str,
+    /// Simulated seconds after which the paper's claim can be checked.
+    pub duration: f64,
+}
+
+pub const PRESETS: &[PresetInfo] = &[
+    PresetInfo {
+        name: "paper-fig6-diamond",
+        description: "Fig. 6-7: four vehicles from random starts form a diamond around a fixed leader \
+                      (k_VL 0.01, k_IV 0.005, k_f 0.2).",
+        duration: 150.0,
+    },
+    PresetInfo {
+        name: "paper-fig8a-line",
+        description: "Fig. 8a: three vehicles form a line; the leader holds (54, 19) and only vehicle 2 \
+                      sees it, with d_2VL0 = (15, 0), d_21 = (10, 0), d_23 = (-10, 0).",
+        duration: 300.0,
+    },
+    PresetInfo {
+        name: "paper-fig8b-triangle",
+        description: "Fig. 8b: six vehicles form the paper's triangle (eq. 23-24) around a fixed leader.",
+        duration: 200.0,
+    },
+    PresetInfo {
+        name: "paper-fig9-corner",
+        description: "Fig. 9b: a column turns a sharp corner around a block behind its leader, with the \
+                      obstacle force rotated towards the leader.",
+        duration: 700.0,
+    },
+    PresetInfo {
+        name: "paper-fig9-corner-no-rotation",
+        description: "Fig. 9a: the same corner with the rotation off; the rear vehicles cannot follow.",
+        duration: 700.0,
+    },
+    PresetInfo {
+        name: "paper-fig10-passage",
+        description: "Fig. 10: a circle of 12 vehicles passes between obstacles through a passage with \
+                      sharp corners and re-forms after the exit.",
+        duration: 1100.0,
+    },
+];
+
+/// The preset's metadata, by name.
+pub fn info(name: &str) -> Option<&'static PresetInfo> {
+    PRESETS.iter().find(|p| p.name == name)
+}
+
+/// Builds a preset's spec. `None` for an unknown name.
+pub fn spec(name: &str, seed: u64) -> Option<WorldSpec> {
+    let mut rng = SplitMix64::new(seed);
+    Some(match name {
+        "paper-fig6-diamond" => fig6_diamond(&mut rng),
+        "paper-fig8a-line" => fig8a_line(&mut rng),
+        "paper-fig8b-triangle" => fig8b_triangle(&mut rng),
+        "paper-fig9-corner" => fig9_corner(true),
+        "paper-fig9-corner-no-rotation" => fig9_corner(false),
+        "paper-fig10-passage" => fig10_passage(false),
+        _ => return None,
+    })
+}
+
+/// The demo variant of Fig. 10 with its leader path looping for ever.
+pub fn fig10_passage_looping() -> WorldSpec {
+    fig10_passage(true)
+}
+
+fn paper_params() -> SimParameters {
+    SimParameters { gains: Gains { k_vl: 0.01, k_iv: 0.005, k_f: 0.2, ..Gains::default() }, ..SimParameters::default() }
+}
+
+/// Vehicles at rest with random handle points in the square of side `side`
+/// whose lower-left corner is `corner`, facing random directions.
+fn random_starts(rng: &mut SplitMix64, n: usize, corner: Vec2, side: f64, l: f64) -> Vec<VehicleState> {
+    (0..n)
+        .map(|_| {
+            let h = corner + Vec2::new(rng.uniform(0.0, side), rng.uniform(0.0, side));
+            VehicleState::at_rest_with_handle(h, rng.uniform(-std::f64::consts::PI, std::f64::consts::PI), l)
+        })
+        .collect()
+}
+
+/// Vehicles at rest exactly at their formation places.
+fn in_place(formation: &FormationSpec, leader: Vec2, theta: f64, l: f64) -> Vec<VehicleState> {
+    let f = super::formation::Formation::new(formation.clone()).expect("preset formations are valid");
+    f.shape().iter().map(|s| VehicleState::at_rest_with_handle(leader + s, theta, l)).collect()
+}
+
+fn fig6_diamond(rng: &mut SplitMix64) -> WorldSpec {
+    let params = paper_params();
+    let leader = Vec2::new(15.0, 15.0);
+    WorldSpec {
+        vehicles: random_starts(rng, 4, Vec2::zeros(), 30.0, params.vehicle.handle_distance),
+        formation: FormationSpec::diamond(4, 10.0 * std::f64::consts::SQRT_2, 0.0),
+        params,
+        obstacles: vec![],
+        leader_position: leader,
+        leader_mode: LeaderMode::Hold,
+    }
+}
+
+fn fig8a_line(rng: &mut SplitMix64) -> WorldSpec {
+    let params = paper_params();
+    let link = |index, x| NeighbourLink { index, offset: Vec2::new(x, 0.0) };
+    let formation = FormationSpec {
+        vehicles: vec![
+            VehicleLinks { leader_offset: None, neighbours: vec![link(1, -10.0)] },
+            VehicleLinks { leader_offset: Some(Vec2::new(15.0, 0.0)), neighbours: vec![link(0, 10.0), link(2, -10.0)] },
+            VehicleLinks { leader_offset: None, neighbours: vec![link(1, 10.0)] },
+        ],
+        allow_inconsistent: false,
+    };
+    WorldSpec {
+        vehicles: random_starts(rng, 3, Vec2::new(20.0, 4.0), 30.0, params.vehicle.handle_distance),
+        formation,
+        params,
+        obstacles: vec![],
+        leader_position: Vec2::new(54.0, 19.0),
+        leader_mode: LeaderMode::Hold,
+    }
+}
+
+fn fig8b_triangle(rng: &mut SplitMix64) -> WorldSpec {
+    let params = paper_params();
+    WorldSpec {
+        vehicles: random_starts(rng, 6, Vec2::zeros(), 40.0, params.vehicle.handle_distance),
+        formation: FormationSpec::paper_triangle(8.0, 6.0),
+        params,
+        obstacles: vec![],
+        leader_position: Vec2::new(20.0, 20.0),
+        leader_mode: LeaderMode::Hold,
+    }
+}
+
+fn rect(id: u64, min: (f64, f64), max: (f64, f64)) -> (ObstacleId, ObstacleShape) {
+    let (min, max) = (Vec2::new(min.0, min.1), Vec2::new(max.0, max.1));
+    (ObstacleId(id), ObstacleShape::Rectangle { center: (min + max) / 2.0, half_extents: (max - min) / 2.0, angle: 0.0 })
+}
+
+/// A column of five heading east behind its leader; the leader turns north
+/// around the corner of a block, so the places of the rear vehicles swing
+/// behind the block.
+fn fig9_corner(rotation: bool) -> WorldSpec {
+    let mut params = paper_params();
+    params.gains.rotation = rotation;
+    let formation = FormationSpec::column(5, 6.0, 0.0);
+    let start = Vec2::new(0.0, 0.0);
+    let vehicles = in_place(&formation, start, 0.0, params.vehicle.handle_distance);
+    WorldSpec {
+        vehicles,
+        formation,
+        params,
+        obstacles: vec![rect(1, (-10.0, 5.0), (40.0, 60.0))],
+        leader_position: start,
+        leader_mode: LeaderMode::Path {
+            waypoints: vec![start, Vec2::new(47.0, 0.0), Vec2::new(47.0, 90.0)],
+            speed: 0.25,
+            looping: false,
+        },
+    }
+}
+
+/// A circle of twelve through a passage between blocks: in from the west,
+/// a sharp turn north, a sharp turn east, and out into the open.
+fn fig10_passage(looping: bool) -> WorldSpec {
+    let params = paper_params();
+    let formation = FormationSpec::circle(12, 8.0, 1, 0.0);
+    let start = Vec2::new(-40.0, 0.0);
+    let vehicles = in_place(&formation, start, 0.0, params.vehicle.handle_distance);
+    let obstacles = vec![
+        // The passage's south wall, then its east wall after the turn north.
+        rect(1, (0.0, -30.0), (60.0, -9.0)),
+        rect(2, (20.0, -9.0), (60.0, 30.0)),
+        // The passage's north-west block: the inside of both corners.
+        rect(3, (0.0, 9.0), (2.0, 50.0)),
+        (ObstacleId(4), ObstacleShape::Circle { center: Vec2::new(-5.0, 20.0), radius: 4.0 }),
+        (ObstacleId(5), ObstacleShape::Polygon {
+            vertices: vec![Vec2::new(20.0, 48.0), Vec2::new(60.0, 48.0), Vec2::new(60.0, 70.0), Vec2::new(30.0, 60.0)],
+        }),
+    ];
+    let mut waypoints = vec![start, Vec2::new(11.0, 0.0), Vec2::new(11.0, 39.0), Vec2::new(80.0, 39.0)];
+    if looping {
+        waypoints.extend([Vec2::new(80.0, -50.0), Vec2::new(-40.0, -50.0)]);
+    }
+    WorldSpec {
+        vehicles,
+        formation,
+        params,
+        obstacles,
+        leader_position: start,
+        leader_mode: LeaderMode::Path { waypoints, speed: 0.25, looping },
+    }
+}

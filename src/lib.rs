@@ -1,0 +1,2 @@
+//! Decentralized formation control of differential-drive vehicles.
+pub mod core;
