@@ -160,7 +160,7 @@ impl Formation {
     }
 
     #[inline]
-    pub(crate) fn links(&self, i: usize) -> std::ops::Range<usize> {
+    pub fn links(&self, i: usize) -> std::ops::Range<usize> {
         self.start[i] as usize..self.start[i + 1] as usize
     }
 

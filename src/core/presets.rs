@@ -41,18 +41,18 @@ pub const PRESETS: &[PresetInfo] = &[
         name: "paper-fig9-corner",
         description: "Fig. 9b: a column turns a sharp corner around a block behind its leader, with the \
                       obstacle force rotated towards the leader.",
-        duration: 700.0,
+        duration: 1100.0,
     },
     PresetInfo {
         name: "paper-fig9-corner-no-rotation",
         description: "Fig. 9a: the same corner with the rotation off; the rear vehicles cannot follow.",
-        duration: 700.0,
+        duration: 1100.0,
     },
     PresetInfo {
         name: "paper-fig10-passage",
         description: "Fig. 10: a circle of 12 vehicles passes between obstacles through a passage with \
                       sharp corners and re-forms after the exit.",
-        duration: 1100.0,
+        duration: 1200.0,
     },
 ];
 
@@ -152,50 +152,61 @@ fn rect(id: u64, min: (f64, f64), max: (f64, f64)) -> (ObstacleId, ObstacleShape
     (ObstacleId(id), ObstacleShape::Rectangle { center: (min + max) / 2.0, half_extents: (max - min) / 2.0, angle: 0.0 })
 }
 
-/// A column of five heading east behind its leader; the leader turns north
-/// around the corner of a block, so the places of the rear vehicles swing
-/// behind the block.
+/// A column of five heading east behind its leader. The leader turns north
+/// around the corner of a block; the column's places, fixed in the world
+/// frame, then swing behind the block, so the rear vehicles see the leader
+/// through it.
 fn fig9_corner(rotation: bool) -> WorldSpec {
     let mut params = paper_params();
     params.gains.rotation = rotation;
-    let formation = FormationSpec::column(5, 6.0, 0.0);
+    let formation = FormationSpec::column(5, 8.0, 0.0);
     let start = Vec2::new(0.0, 0.0);
     let vehicles = in_place(&formation, start, 0.0, params.vehicle.handle_distance);
     WorldSpec {
         vehicles,
         formation,
         params,
-        obstacles: vec![rect(1, (-10.0, 5.0), (40.0, 60.0))],
+        obstacles: vec![rect(1, (0.0, 10.0), (40.0, 60.0))],
         leader_position: start,
         leader_mode: LeaderMode::Path {
-            waypoints: vec![start, Vec2::new(47.0, 0.0), Vec2::new(47.0, 90.0)],
-            speed: 0.25,
+            waypoints: vec![start, Vec2::new(50.0, 0.0), Vec2::new(50.0, 100.0)],
+            speed: 0.2,
             looping: false,
         },
     }
 }
 
-/// A circle of twelve through a passage between blocks: in from the west,
-/// a sharp turn north, a sharp turn east, and out into the open.
+/// Half the width of the Fig. 10 passage. Vehicles keep about the sensing
+/// range (8) from walls, so the circle of radius 10 must squeeze to about 4.
+const PASSAGE_HALF_WIDTH: f64 = 12.0;
+
+/// A circle of twelve through a passage between obstacles: in from the
+/// west, a sharp turn north, a sharp turn east, and out into the open, where
+/// the leader stops (or, looping, goes round the block and back in).
 fn fig10_passage(looping: bool) -> WorldSpec {
     let params = paper_params();
-    let formation = FormationSpec::circle(12, 8.0, 1, 0.0);
-    let start = Vec2::new(-40.0, 0.0);
+    let formation = FormationSpec::circle(12, 10.0, 2, 0.0);
+    let start = Vec2::new(-50.0, 0.0);
     let vehicles = in_place(&formation, start, 0.0, params.vehicle.handle_distance);
+    let (w, x1, y1) = (PASSAGE_HALF_WIDTH, 40.0, 60.0);
+    let x2 = x1 + 50.0;
+    let v = Vec2::new;
     let obstacles = vec![
-        // The passage's south wall, then its east wall after the turn north.
-        rect(1, (0.0, -30.0), (60.0, -9.0)),
-        rect(2, (20.0, -9.0), (60.0, 30.0)),
-        // The passage's north-west block: the inside of both corners.
-        rect(3, (0.0, 9.0), (2.0, 50.0)),
-        (ObstacleId(4), ObstacleShape::Circle { center: Vec2::new(-5.0, 20.0), radius: 4.0 }),
-        (ObstacleId(5), ObstacleShape::Polygon {
-            vertices: vec![Vec2::new(20.0, 48.0), Vec2::new(60.0, 48.0), Vec2::new(60.0, 70.0), Vec2::new(30.0, 60.0)],
+        // South wall of the first leg, east wall of the second, south wall of the third.
+        rect(1, (0.0, -w - 15.0), (x1 + w + 15.0, -w)),
+        rect(2, (x1 + w, -w), (x1 + w + 15.0, y1 - w)),
+        (ObstacleId(3), ObstacleShape::Rectangle { center: v(x1 + w + 20.0, y1 - w - 4.0), half_extents: v(20.0, 4.0), angle: 0.0 }),
+        // The inside of both corners: one non-convex polygon.
+        (ObstacleId(4), ObstacleShape::Polygon {
+            vertices: vec![v(0.0, w), v(x1 - w, w), v(x1 - w, y1 + w), v(x2, y1 + w), v(x2, y1 + w + 15.0), v(0.0, y1 + w + 15.0)],
         }),
+        // A pillar and a fence beside the entrance.
+        (ObstacleId(5), ObstacleShape::Circle { center: v(-20.0, 26.0), radius: 4.0 }),
+        (ObstacleId(6), ObstacleShape::Polyline { vertices: vec![v(-30.0, -28.0), v(-10.0, -24.0), v(0.0, -w - 15.0)] }),
     ];
-    let mut waypoints = vec![start, Vec2::new(11.0, 0.0), Vec2::new(11.0, 39.0), Vec2::new(80.0, 39.0)];
+    let mut waypoints = vec![start, v(x1, 0.0), v(x1, y1), v(x2 + 40.0, y1)];
     if looping {
-        waypoints.extend([Vec2::new(80.0, -50.0), Vec2::new(-40.0, -50.0)]);
+        waypoints.extend([v(x2 + 40.0, -60.0), v(-50.0, -60.0)]);
     }
     WorldSpec {
         vehicles,
