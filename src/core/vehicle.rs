@@ -83,16 +83,13 @@ pub fn rk4_step(x: &VehicleState, c0: f64, s0: f64, u: Vec2, l: f64, dt: f64) ->
     let h2 = 0.5 * dt;
     let k1 = derivative(x.speed, x.omega, c0, s0, u, l);
 
-    let th = x.theta + h2 * k1[2];
-    let (s, c) = th.sin_cos();
+    let (s, c) = turned(x.theta, c0, s0, h2 * k1[2]);
     let k2 = derivative(x.speed + h2 * k1[3], x.omega + h2 * k1[4], c, s, u, l);
 
-    let th = x.theta + h2 * k2[2];
-    let (s, c) = th.sin_cos();
+    let (s, c) = turned(x.theta, c0, s0, h2 * k2[2]);
     let k3 = derivative(x.speed + h2 * k2[3], x.omega + h2 * k2[4], c, s, u, l);
 
-    let th = x.theta + dt * k3[2];
-    let (s, c) = th.sin_cos();
+    let (s, c) = turned(x.theta, c0, s0, dt * k3[2]);
     let k4 = derivative(x.speed + dt * k3[3], x.omega + dt * k3[4], c, s, u, l);
 
     let w = dt / 6.0;
@@ -103,6 +100,22 @@ pub fn rk4_step(x: &VehicleState, c0: f64, s0: f64, u: Vec2, l: f64, dt: f64) ->
         theta: wrap_angle_fast(x.theta + comb(2)),
         speed: x.speed + comb(3),
         omega: x.omega + comb(4),
+    }
+}
+
+/// `(sin, cos)` of `theta + d`, given `cos θ, sin θ`. Small turns, the usual
+/// case within one step, use the angle-addition formulas with a short
+/// series for `d`, which is exact to rounding and much cheaper than libm.
+#[inline(always)]
+fn turned(theta: f64, c0: f64, s0: f64, d: f64) -> (f64, f64) {
+    if d.abs() < 0.125 {
+        let d2 = d * d;
+        // Taylor series to d^11 and d^10: truncation below 1e-17 for |d| < 1/8.
+        let sd = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0 * (1.0 - d2 / 110.0)))));
+        let cd = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))));
+        (s0 * cd + c0 * sd, c0 * cd - s0 * sd)
+    } else {
+        (theta + d).sin_cos()
     }
 }
 
@@ -119,6 +132,19 @@ fn wrap_angle_fast(a: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn small_turns_match_libm() {
+        for &theta in &[0.0, 0.7, -2.9, 3.1] {
+            let (s0, c0) = f64::sin_cos(theta);
+            for i in -100..=100 {
+                let d = i as f64 * 0.00125;
+                let (s, c) = turned(theta, c0, s0, d);
+                let (ws, wc) = (theta + d).sin_cos();
+                assert!((s - ws).abs() < 4e-16 && (c - wc).abs() < 4e-16, "θ {theta} d {d}");
+            }
+        }
+    }
 
     #[test]
     fn handle_point_is_ahead_of_axle() {

@@ -5,7 +5,7 @@
 use rustc_hash::FxHashSet;
 use thiserror::Error;
 
-use super::contacts::ContactGrid;
+use super::contacts::ContactTracker;
 use super::forces::{clip, damping, obstacle_repulsion, rotate_halfway, ForceBreakdown};
 use super::formation::{Formation, FormationError, FormationSpec};
 use super::geometry::Vec2;
@@ -99,7 +99,7 @@ pub struct World {
     next_handle: Vec<Vec2>,
     next_handle_vel: Vec<Vec2>,
 
-    contact_grid: ContactGrid,
+    contact_tracker: ContactTracker,
     centres: Vec<Vec2>,
     vv_active: FxHashSet<(u32, u32)>,
     vv_next: FxHashSet<(u32, u32)>,
@@ -161,7 +161,7 @@ impl World {
             next_cos_sin: Vec::with_capacity(n),
             next_handle: Vec::with_capacity(n),
             next_handle_vel: Vec::with_capacity(n),
-            contact_grid: ContactGrid::default(),
+            contact_tracker: ContactTracker::default(),
             centres: Vec::with_capacity(n),
             vv_active: FxHashSet::default(),
             vv_next: FxHashSet::default(),
@@ -461,7 +461,7 @@ impl World {
         self.centres.extend(self.states.iter().map(|v| v.position()));
         self.vv_next.clear();
         let vv_next = &mut self.vv_next;
-        self.contact_grid.overlapping_pairs(&self.centres, r, |a, b| {
+        self.contact_tracker.overlapping_pairs(&self.centres, r, |a, b| {
             vv_next.insert((a as u32, b as u32));
         });
         let mut vv_new: Vec<(u32, u32)> = self.vv_next.difference(&self.vv_active).copied().collect();
