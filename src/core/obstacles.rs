@@ -80,7 +80,31 @@ enum Geometry {
     /// A non-convex polygon: its closed boundary for the closest point, and
     /// its vertices for the even-odd inside test.
     Concave { boundary: Polyline, vertices: Vec<Vec2> },
-    Wall(Polyline),
+    Wall { line: Polyline, vertices: Vec<Vec2> },
+}
+
+/// Polylines with at most this many vertices are scanned segment by segment,
+/// which beats a tree traversal at that size; larger ones use parry's BVH.
+const SMALL_POLYLINE: usize = 24;
+
+/// The closest point to `p` on the segments through `v` (closed: back to the start).
+fn closest_on_segments(v: &[Vec2], closed: bool, p: Vec2) -> Vec2 {
+    let n = v.len();
+    let segments = if closed { n } else { n - 1 };
+    let mut best = v[0];
+    let mut best_d2 = f64::INFINITY;
+    for i in 0..segments {
+        let (a, b) = (v[i], v[(i + 1) % n]);
+        let ab = b - a;
+        let t = ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0);
+        let c = a + ab * t;
+        let d2 = (p - c).norm_squared();
+        if d2 < best_d2 {
+            best_d2 = d2;
+            best = c;
+        }
+    }
+    best
 }
 
 /// A validated shape with its query geometry and bounds.
@@ -143,7 +167,7 @@ impl Compiled {
                 let (min, max) = bounds(vertices);
                 let pts = vertices.iter().map(|v| to_parry(*v)).collect();
                 Ok(Self {
-                    geometry: Geometry::Wall(Polyline::new(pts, None)),
+                    geometry: Geometry::Wall { line: Polyline::new(pts, None), vertices: vertices.clone() },
                     min,
                     max,
                     centroid: (min + max) * 0.5,
@@ -207,13 +231,20 @@ impl Compiled {
                 (from_parry(proj.point), proj.is_inside)
             }
             Geometry::Concave { boundary, vertices } => {
-                let proj = boundary.project_local_point(to_parry(p), false);
-                let inside = self.in_bounds(p) && contains_even_odd(vertices, p);
-                (from_parry(proj.point), inside)
+                let c = if vertices.len() <= SMALL_POLYLINE {
+                    closest_on_segments(vertices, true, p)
+                } else {
+                    from_parry(boundary.project_local_point(to_parry(p), false).point)
+                };
+                (c, self.in_bounds(p) && contains_even_odd(vertices, p))
             }
-            Geometry::Wall(line) => {
-                let proj = line.project_local_point(to_parry(p), false);
-                (from_parry(proj.point), false)
+            Geometry::Wall { line, vertices } => {
+                let c = if vertices.len() <= SMALL_POLYLINE {
+                    closest_on_segments(vertices, false, p)
+                } else {
+                    from_parry(line.project_local_point(to_parry(p), false).point)
+                };
+                (c, false)
             }
         }
     }
@@ -226,6 +257,15 @@ impl Compiled {
         } else {
             (p - c).norm()
         }
+    }
+
+    /// Squared distance from `p` to the bounding box; a lower bound on the
+    /// squared distance to the shape.
+    #[inline]
+    pub(crate) fn bounds_distance2(&self, p: Vec2) -> f64 {
+        let dx = (self.min.x - p.x).max(p.x - self.max.x).max(0.0);
+        let dy = (self.min.y - p.y).max(p.y - self.max.y).max(0.0);
+        dx * dx + dy * dy
     }
 
     fn in_bounds(&self, p: Vec2) -> bool {
@@ -617,8 +657,8 @@ mod tests {
         })
         .unwrap();
         assert!(matches!(l.geometry, Geometry::Concave { .. }));
-        let (c, inside) = l.closest(v(2.0, 2.0));
-        assert!(!inside && (c - v(1.0, 2.0)).norm() < 1e-12, "{c:?}");
+        let (c, inside) = l.closest(v(1.5, 3.0));
+        assert!(!inside && (c - v(1.0, 3.0)).norm() < 1e-12, "{c:?}");
         let (c, inside) = l.closest(v(3.0, 0.8));
         assert!(inside && (c - v(3.0, 1.0)).norm() < 1e-12, "{c:?}");
 
@@ -628,6 +668,20 @@ mod tests {
         assert!(!inside && ((c - v(9.0, 0.0)).norm() < 1e-12 || (c - v(10.0, 1.0)).norm() < 1e-12));
         let (c, _) = wall.closest(v(5.0, -3.0));
         assert!((c - v(5.0, 0.0)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn the_segment_scan_agrees_with_parry() {
+        let mut rng = crate::core::rng::SplitMix64::new(11);
+        let wall: Vec<Vec2> = (0..10).map(|i| v(i as f64 * 3.0, rng.uniform(-4.0, 4.0))).collect();
+        let pts: Vec<_> = wall.iter().map(|p| to_parry(*p)).collect();
+        let line = Polyline::new(pts, None);
+        for _ in 0..2000 {
+            let p = v(rng.uniform(-5.0, 35.0), rng.uniform(-10.0, 10.0));
+            let ours = closest_on_segments(&wall, false, p);
+            let theirs = from_parry(line.project_local_point(to_parry(p), false).point);
+            assert!(((p - ours).norm() - (p - theirs).norm()).abs() < 1e-9);
+        }
     }
 
     #[test]

@@ -508,7 +508,12 @@ impl World {
             let mut force = Vec2::zeros();
             let mut sensed = 0u32;
             let mut nearest = f64::INFINITY;
+            let far2 = (rs + l) * (rs + l);
             self.obstacles.for_each_near(h, |_, c| {
+                // Neither the handle point nor the axle can be in range.
+                if c.bounds_distance2(h) > far2 {
+                    return;
+                }
                 let (cp, inside) = c.closest(h);
                 let dh = (h - cp).norm();
                 if inside || dh <= rs {
