@@ -2,7 +2,7 @@
 //! of handle points and velocities, and the per-vehicle breakdown that the
 //! edges show.
 
-use super::geometry::{wrap_angle, Vec2};
+use super::geometry::Vec2;
 
 /// What acted on one vehicle during the last step, all at its handle point.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -41,19 +41,24 @@ pub fn clip(u: Vec2, lambda: f64) -> Vec2 {
 }
 
 /// Turns `f` halfway towards the direction of `towards`, along the shorter
-/// arc, keeping `|f|` (eq. 17-21, resolved). A zero `f` or a zero `towards`
-/// leaves `f` as it is.
+/// arc, keeping `|f|` (eq. 17-21, resolved: `θ_new = θ_OB + wrap(θ_VL - θ_OB) / 2`).
+/// A zero `f` or a zero `towards` leaves `f` as it is.
+///
+/// The halfway direction on the shorter arc is the bisector of the two unit
+/// vectors, so no angles are needed; exactly opposite directions (a wrap of
+/// +π) turn `f` a quarter counter-clockwise.
 #[inline]
 pub fn rotate_halfway(f: Vec2, towards: Vec2) -> Vec2 {
     let magnitude = f.norm();
-    if magnitude == 0.0 || towards.x == 0.0 && towards.y == 0.0 {
+    let t = towards.norm();
+    if magnitude == 0.0 || t == 0.0 {
         return f;
     }
-    let theta_ob = f.y.atan2(f.x);
-    let theta_vl = towards.y.atan2(towards.x);
-    let theta_new = theta_ob + 0.5 * wrap_angle(theta_vl - theta_ob);
-    let (s, c) = theta_new.sin_cos();
-    Vec2::new(magnitude * c, magnitude * s)
+    let a = f / magnitude;
+    let sum = a + towards / t;
+    let n2 = sum.norm_squared();
+    let dir = if n2 > 1e-24 { sum / n2.sqrt() } else { Vec2::new(-a.y, a.x) };
+    dir * magnitude
 }
 
 /// Distances below this are treated as this, so that a handle point lying
@@ -79,6 +84,7 @@ pub fn obstacle_repulsion(k_ob: f64, h: Vec2, c: Vec2, inside: bool, fallback: V
 #[cfg(test)]
 mod tests {
     use super::*;
+    use super::super::geometry::wrap_angle;
     use proptest::prelude::*;
     use std::f64::consts::PI;
 
