@@ -64,7 +64,7 @@ pub fn run(world: &mut World, duration: f64, every: u64, mut progress: impl FnMu
     for _ in 0..steps {
         world.step();
         note(&mut t, world);
-        if world.tick() % every == 0 {
+        if world.tick().is_multiple_of(every) {
             let s = sample(world);
             progress(&s);
             t.samples.push(s);

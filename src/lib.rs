@@ -4,5 +4,8 @@
 //! [`core`] is the model of `model.md`, pure and deterministic. [`headless`]
 //! runs a scenario to CSV and SVG without a server.
 
+// `!(x > 0.0)` is used on purpose: it rejects NaN along with the small values.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod core;
 pub mod headless;

@@ -130,8 +130,7 @@ fn the_same_spec_and_commands_give_bit_identical_states() {
 
 #[test]
 fn a_runaway_vehicle_is_flagged_held_and_reported_while_the_rest_run_on() {
-    let mut params = SimParameters::default();
-    params.runaway_speed = 50.0;
+    let params = SimParameters { runaway_speed: 50.0, ..SimParameters::default() };
     let mut spec = world_in_place(FormationSpec::line(4, 5.0, 0.0), Vec2::zeros(), params);
     spec.vehicles[2].speed = 49.9;
     spec.vehicles[2].omega = 0.0;

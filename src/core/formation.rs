@@ -371,7 +371,7 @@ impl FormationSpec {
         let mut positions = vec![Vec2::zeros()];
         let mut neighbours = vec![Vec::new()];
         for i in 1..n {
-            let rank = (i + 1) / 2;
+            let rank = i.div_ceil(2);
             let side = if i % 2 == 1 { 1.0 } else { -1.0 };
             let d = rank as f64 * spacing * FRAC_1_SQRT_2;
             positions.push(Vec2::new(-d, side * d));

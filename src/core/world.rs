@@ -421,9 +421,9 @@ impl World {
         let shape = self.formation.shape();
         let mut sum2 = 0.0;
         let mut max = 0.0f64;
-        for i in 0..n {
-            let e = (self.handle[i] - (q_vl + shape[i])).norm();
-            self.error[i] = e;
+        for ((e_out, h), s) in self.error.iter_mut().zip(&self.handle).zip(shape) {
+            let e = (h - (q_vl + s)).norm();
+            *e_out = e;
             sum2 += e * e;
             max = max.max(e);
         }
