@@ -301,3 +301,22 @@ fn the_force_breakdown_adds_up_to_the_control() {
     }
     assert!(saw_obstacle);
 }
+
+#[test]
+fn a_body_larger_than_the_sensing_range_still_reports_its_contact() {
+    let mut params = SimParameters::default();
+    params.vehicle.body_radius = 10.0;
+    params.gains.sensing_range = 8.0;
+    let mut spec = world_in_place(FormationSpec::line(1, 1.0, 0.0), Vec2::zeros(), params);
+    // The obstacle is 9 from the axle: beyond sensing, inside the body.
+    let q = spec.vehicles[0].position();
+    spec.obstacles = vec![(ObstacleId(3), ObstacleShape::Circle { center: q + Vec2::new(0.0, 10.0), radius: 1.0 })];
+    let mut world = World::new(spec).unwrap();
+    let c = world.clearance(0).expect("clearance reported");
+    assert!((c + 1.0).abs() < 1e-9, "clearance {c}");
+    assert_eq!(world.metrics().vehicle_obstacle_contacts, 1);
+    // The handle point is 9 from the obstacle, beyond the sensing range.
+    world.step();
+    assert_eq!(world.forces()[0].obstacles_sensed, 0);
+    assert_eq!(world.metrics().vehicle_obstacle_contacts, 1, "an ongoing contact is one event");
+}

@@ -508,7 +508,10 @@ impl World {
             let mut force = Vec2::zeros();
             let mut sensed = 0u32;
             let mut nearest = f64::INFINITY;
-            let far2 = (rs + l) * (rs + l);
+            // Clearance is reported within the sensing range, and always
+            // when the body touches, however large the body is.
+            let seen = rs.max(r);
+            let far2 = (seen + l) * (seen + l);
             self.obstacles.for_each_near(h, |_, c| {
                 // Neither the handle point nor the axle can be in range.
                 if c.bounds_distance2(h) > far2 {
@@ -522,9 +525,9 @@ impl World {
                 }
                 // The axle is within L of the handle point: skip obstacles
                 // that cannot be within the sensing range of it.
-                if inside || dh - l <= rs {
+                if inside || dh - l <= seen {
                     let dq = c.distance(q);
-                    if dq <= rs {
+                    if dq <= seen {
                         nearest = nearest.min(dq - r);
                     }
                 }
