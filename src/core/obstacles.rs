@@ -514,18 +514,6 @@ impl ObstacleSet {
         }
     }
 
-    /// The distance from `p` to the nearest obstacle, if one is within `reach`.
-    pub fn nearest_distance(&self, p: Vec2) -> Option<f64> {
-        let mut best: Option<f64> = None;
-        self.for_each_near(p, |_, c| {
-            let d = c.distance(p);
-            if d <= self.reach && best.is_none_or(|b| d < b) {
-                best = Some(d);
-            }
-        });
-        best
-    }
-
     fn entry(&self, slot: u32) -> &Entry {
         self.slots[slot as usize].as_ref().expect("indexed slot is live")
     }

@@ -178,8 +178,8 @@ impl World {
             world.handle[i] = Vec2::new(v.x + l * c, v.y + l * s);
             world.handle_vel[i] = handle_velocity(v.speed, v.omega, c, s, l);
         }
+        // Contacts present at the start become events of tick 0.
         world.derive();
-        // Contacts present at the start are events of tick 0.
         Ok(world)
     }
 
@@ -430,20 +430,7 @@ impl World {
 
         let r = self.params.vehicle.body_radius;
         let (tick, time) = (self.tick, self.time);
-        // Vehicle-obstacle contacts, from the clearances.
-        self.vo_next.clear();
-        if !self.obstacles.is_empty() {
-            for i in 0..n {
-                if self.clearance[i] <= 0.0 {
-                    let q = self.states[i].position();
-                    self.obstacles.for_each_near(self.handle[i], |id, c| {
-                        if c.distance(q) <= r {
-                            self.vo_next.insert((i as u32, id));
-                        }
-                    });
-                }
-            }
-        }
+        // Vehicle-obstacle contacts: `sense_obstacles` collected the pairs.
         let mut vo_new: Vec<(u32, ObstacleId)> = self.vo_next.difference(&self.vo_active).copied().collect();
         vo_new.sort_unstable();
         for (v, id) in vo_new {
@@ -488,10 +475,12 @@ impl World {
         m.faulted = self.status.iter().filter(|s| **s != VehicleStatus::Ok).count();
     }
 
-    /// The raw obstacle force at each handle point and each body's clearance,
-    /// from one pass over the obstacles near each vehicle.
+    /// The raw obstacle force at each handle point, each body's clearance and
+    /// the bodies touching an obstacle, from one pass over the obstacles near
+    /// each vehicle.
     fn sense_obstacles(&mut self) {
         self.obstacles_dirty = false;
+        self.vo_next.clear();
         let n = self.states.len();
         if self.obstacles.is_empty() {
             self.obstacle_force.iter_mut().for_each(|f| *f = (Vec2::zeros(), 0));
@@ -512,7 +501,8 @@ impl World {
             // when the body touches, however large the body is.
             let seen = rs.max(r);
             let far2 = (seen + l) * (seen + l);
-            self.obstacles.for_each_near(h, |_, c| {
+            let touching = &mut self.vo_next;
+            self.obstacles.for_each_near(h, |id, c| {
                 // Neither the handle point nor the axle can be in range.
                 if c.bounds_distance2(h) > far2 {
                     return;
@@ -529,6 +519,9 @@ impl World {
                     let dq = c.distance(q);
                     if dq <= seen {
                         nearest = nearest.min(dq - r);
+                    }
+                    if dq <= r {
+                        touching.insert((i as u32, id));
                     }
                 }
             });
