@@ -1,73 +1,87 @@
-//! `formation-server`: for now, runs the paper's scenarios headless.
+//! `formation-server`: parses the command line, binds, and hands over to
+//! the library. With no command it serves the API with a demo session.
 //!
-//!     formation-server                      run paper-fig10-passage, write out/
-//!     formation-server run PRESET [opts]    run any preset
-//!     formation-server presets              list the presets
-//!
-//! Options: --seed N, --duration SECONDS, --every TICKS, --out DIR.
+//!     formation-server [SETTINGS]             serve (see --help for every setting)
+//!     formation-server run PRESET [opts]      run a preset headless to CSV and SVG
+//!     formation-server presets                list the presets
+//!     formation-server healthcheck [--url]    exit 0 when /healthz answers 200
+//!     formation-server write-api [--dir api]  regenerate the API contracts
 
+use std::io::{Read, Write};
+use std::net::{TcpStream, ToSocketAddrs};
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Duration;
 
+use clap::{Parser, Subcommand};
 use formation::core::presets;
 use formation::core::World;
 use formation::headless;
+use formation::server::config::ServeArgs;
+use formation::server::{self, AppState};
 
-fn usage() -> String {
-    let names: Vec<&str> = presets::PRESETS.iter().map(|p| p.name).collect();
-    format!(
-        "usage: formation-server [run PRESET [--seed N] [--duration SECONDS] [--every TICKS] [--out DIR]] | presets\n\
-         presets: {}",
-        names.join(", ")
-    )
+#[derive(Parser)]
+#[command(name = "formation-server", version, about = "Formation control sessions over HTTP and WebSocket", args_conflicts_with_subcommands = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Cmd>,
+    #[command(flatten)]
+    serve: ServeArgs,
 }
 
-struct RunArgs {
-    preset: String,
-    seed: u64,
-    duration: Option<f64>,
-    every: u64,
-    out: PathBuf,
+#[derive(Subcommand)]
+enum Cmd {
+    /// Serve the API (the default).
+    Serve(ServeArgs),
+    /// Run a preset headless and write trajectory CSV, metrics CSV and an SVG plot.
+    Run {
+        preset: String,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Simulated seconds [default: the preset's].
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Write every N-th tick.
+        #[arg(long, default_value_t = 10)]
+        every: u64,
+        #[arg(long, default_value = "out")]
+        out: PathBuf,
+    },
+    /// List the presets.
+    Presets,
+    /// Exit 0 when the server's /healthz answers 200 (for container health checks).
+    Healthcheck {
+        #[arg(long, env = "FORMATION_LISTEN", default_value = "127.0.0.1:8080")]
+        url: String,
+    },
+    /// Write the OpenAPI document and the WebSocket schemas.
+    WriteApi {
+        #[arg(long, default_value = "api")]
+        dir: PathBuf,
+    },
 }
 
-fn parse_run(args: &[String]) -> Result<RunArgs, String> {
-    let mut it = args.iter();
-    let preset = it.next().ok_or("run: missing PRESET")?.clone();
-    let mut r = RunArgs { preset, seed: 1, duration: None, every: 10, out: PathBuf::from("out") };
-    while let Some(flag) = it.next() {
-        let value = it.next().ok_or_else(|| format!("{flag}: missing value"))?;
-        match flag.as_str() {
-            "--seed" => r.seed = value.parse().map_err(|_| format!("--seed: not a whole number: {value}"))?,
-            "--duration" => {
-                let d: f64 = value.parse().map_err(|_| format!("--duration: not a number: {value}"))?;
-                if !(d.is_finite() && d > 0.0 && d <= 1.0e7) {
-                    return Err(format!("--duration: must be between 0 and 1e7 seconds, got {value}"));
-                }
-                r.duration = Some(d);
-            }
-            "--every" => {
-                r.every = value.parse().map_err(|_| format!("--every: not a whole number: {value}"))?;
-                if r.every == 0 {
-                    return Err("--every: must be at least 1".into());
-                }
-            }
-            "--out" => r.out = PathBuf::from(value),
-            _ => return Err(format!("unknown option {flag}")),
+fn run_headless(preset: &str, seed: u64, duration: Option<f64>, every: u64, out: PathBuf) -> Result<(), String> {
+    let info = presets::info(preset).ok_or_else(|| {
+        let names: Vec<&str> = presets::PRESETS.iter().map(|p| p.name).collect();
+        format!("unknown preset {preset:?}; presets: {}", names.join(", "))
+    })?;
+    if let Some(d) = duration {
+        if !(d.is_finite() && d > 0.0 && d <= 1.0e7) {
+            return Err(format!("--duration: must be between 0 and 1e7 seconds, got {d}"));
         }
     }
-    Ok(r)
-}
-
-fn run(args: RunArgs) -> Result<(), String> {
-    let info = presets::info(&args.preset).ok_or_else(|| format!("unknown preset {:?}\n{}", args.preset, usage()))?;
-    let spec = presets::spec(info.name, args.seed).expect("listed presets build");
+    if every == 0 {
+        return Err("--every: must be at least 1".into());
+    }
+    let spec = presets::spec(info.name, seed).expect("listed presets build");
     let mut world = World::new(spec).map_err(|e| format!("{}: {e}", info.name))?;
-    let duration = args.duration.unwrap_or(info.duration);
+    let duration = duration.unwrap_or(info.duration);
     println!("{}: {}", info.name, info.description);
     println!("{} vehicles, {} obstacles, {duration} s of simulated time at dt = {} s", world.len(), world.obstacles().len(), world.params().dt);
     let report_every = ((duration / 10.0) / world.params().dt).max(1.0) as u64;
-    let t = headless::run_and_write(&mut world, info.name, duration, args.every, &args.out, |s| {
-        if s.tick % report_every < args.every {
+    let t = headless::run_and_write(&mut world, info.name, duration, every, &out, |s| {
+        if s.tick % report_every < every {
             let c = s.metrics.min_clearance.map_or("-".into(), |c| format!("{c:.2}"));
             println!(
                 "  t = {:7.1} s  error max {:7.3}  rms {:7.3}  clearance {:>6}  contacts {}",
@@ -75,7 +89,7 @@ fn run(args: RunArgs) -> Result<(), String> {
             );
         }
     })
-    .map_err(|e| format!("writing to {}: {e}", args.out.display()))?;
+    .map_err(|e| format!("writing to {}: {e}", out.display()))?;
     let m = world.metrics();
     println!("final: formation error max {:.4}, rms {:.4}", m.formation_error_max, m.formation_error_rms);
     println!(
@@ -84,27 +98,107 @@ fn run(args: RunArgs) -> Result<(), String> {
         m.contacts, m.vehicle_obstacle_contacts, m.vehicle_vehicle_contacts, m.faulted
     );
     for name in [format!("{}.csv", info.name), format!("{}-metrics.csv", info.name), format!("{}.svg", info.name)] {
-        println!("wrote {}", args.out.join(name).display());
+        println!("wrote {}", out.join(name).display());
     }
     Ok(())
 }
 
+fn healthcheck(url: &str) -> Result<(), String> {
+    let addr = url.trim_start_matches("http://").trim_end_matches('/');
+    let sock = addr.to_socket_addrs().map_err(|e| format!("{addr}: {e}"))?.next().ok_or("no address")?;
+    let mut s = TcpStream::connect_timeout(&sock, Duration::from_secs(2)).map_err(|e| format!("{addr}: {e}"))?;
+    s.set_read_timeout(Some(Duration::from_secs(2))).map_err(|e| e.to_string())?;
+    s.write_all(format!("GET /healthz HTTP/1.0\r\nHost: {addr}\r\n\r\n").as_bytes()).map_err(|e| e.to_string())?;
+    let mut reply = String::new();
+    s.read_to_string(&mut reply).map_err(|e| e.to_string())?;
+    let status = reply.lines().next().unwrap_or("");
+    if status.split_whitespace().nth(1) == Some("200") {
+        Ok(())
+    } else {
+        Err(format!("/healthz answered {status:?}"))
+    }
+}
+
+fn write_api(dir: &std::path::Path) -> Result<(), String> {
+    for (name, text) in server::apidoc::files() {
+        let path = dir.join(&name);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| format!("{}: {e}", parent.display()))?;
+        }
+        std::fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}
+
+fn serve(args: ServeArgs) -> Result<(), String> {
+    let config = args.into_config()?;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=warn"));
+    if config.log_json {
+        tracing_subscriber::fmt().json().with_env_filter(filter).init();
+    } else {
+        tracing_subscriber::fmt().with_env_filter(filter).init();
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| e.to_string())?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(config.listen).await.map_err(|e| format!("--listen {}: {e}", config.listen))?;
+        let addr = listener.local_addr().map_err(|e| e.to_string())?;
+        let demo = config.demo;
+        let state = AppState::new(config);
+        println!("formation-server {} listening on http://{addr}", env!("CARGO_PKG_VERSION"));
+        println!("  API document     http://{addr}/openapi.json");
+        println!("  sessions         http://{addr}/v1/sessions");
+        println!("  health, metrics  http://{addr}/healthz  http://{addr}/metrics");
+        if demo {
+            match state.create_demo() {
+                Ok(s) => {
+                    println!("  demo session     http://{addr}/v1/sessions/{}", s.id);
+                    println!("  watch it live    ws://{addr}/v1/sessions/{}/ws", s.id);
+                    println!("  its state        http://{addr}/v1/sessions/{}/state", s.id);
+                }
+                Err(e) => eprintln!("the demo session could not start: {}", e.describe()),
+            }
+        }
+        server::serve(listener, state, shutdown_signal()).await.map_err(|e| e.to_string())
+    })
+}
+
 fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let result = match args.first().map(String::as_str) {
-        None => run(RunArgs { preset: "paper-fig10-passage".into(), seed: 1, duration: None, every: 10, out: PathBuf::from("out") }),
-        Some("run") => parse_run(&args[1..]).and_then(run),
-        Some("presets") => {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        None => serve(cli.serve),
+        Some(Cmd::Serve(args)) => serve(args),
+        Some(Cmd::Run { preset, seed, duration, every, out }) => run_headless(&preset, seed, duration, every, out),
+        Some(Cmd::Presets) => {
             for p in presets::PRESETS {
                 println!("{:32} {:6.0} s  {}", p.name, p.duration, p.description);
             }
             Ok(())
         }
-        Some("-h" | "--help" | "help") => {
-            println!("{}", usage());
-            Ok(())
-        }
-        Some(other) => Err(format!("unknown command {other:?}\n{}", usage())),
+        Some(Cmd::Healthcheck { url }) => healthcheck(&url),
+        Some(Cmd::WriteApi { dir }) => write_api(&dir),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

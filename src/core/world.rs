@@ -78,6 +78,9 @@ pub struct World {
     leader: VirtualLeader,
     tick: u64,
     time: f64,
+    /// Tick and time at the last change of `dt`; time is counted from them
+    /// as a product, not a running sum, so that it does not drift.
+    epoch: (u64, f64),
 
     // The current state and what is derived from it, per vehicle.
     states: Vec<VehicleState>,
@@ -147,6 +150,7 @@ impl World {
             leader,
             tick: 0,
             time: 0.0,
+            epoch: (0, 0.0),
             states: vehicles.iter().map(|v| VehicleState { theta: super::geometry::wrap_angle(v.theta), ..*v }).collect(),
             cos_sin: vec![(1.0, 0.0); n],
             handle: vec![Vec2::zeros(); n],
@@ -276,6 +280,14 @@ impl World {
         Ok(())
     }
 
+    /// Changes the integration step from the next step on.
+    pub fn set_dt(&mut self, dt: f64) -> Result<(), ParameterError> {
+        SimParameters { dt, ..self.params }.validate()?;
+        self.params.dt = dt;
+        self.epoch = (self.tick, self.time);
+        Ok(())
+    }
+
     pub fn add_obstacle(&mut self, id: ObstacleId, shape: ObstacleShape) -> Result<(), ObstacleError> {
         self.obstacles.insert(id, shape)?;
         self.obstacles_dirty = true;
@@ -315,7 +327,7 @@ impl World {
         let dt = self.params.dt;
         let q_vl = self.leader.position();
         let next_tick = self.tick + 1;
-        let next_time = next_tick as f64 * dt;
+        let next_time = self.epoch.1 + (next_tick - self.epoch.0) as f64 * dt;
 
         self.next_states.clear();
         self.next_cos_sin.clear();
