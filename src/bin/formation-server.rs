@@ -32,7 +32,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Serve the API (the default).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Run a preset headless and write trajectory CSV, metrics CSV and an SVG plot.
     Run {
         preset: String,
@@ -189,7 +189,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         None => serve(cli.serve),
-        Some(Cmd::Serve(args)) => serve(args),
+        Some(Cmd::Serve(args)) => serve(*args),
         Some(Cmd::Run { preset, seed, duration, every, out }) => run_headless(&preset, seed, duration, every, out),
         Some(Cmd::Presets) => {
             for p in presets::PRESETS {

@@ -318,7 +318,7 @@ async fn client(socket: WebSocket, state: AppState, session: Arc<SessionShared>,
                     _ => {}
                 }
                 let p = snap.pacing;
-                let tick_rate = (!p.paused && !p.unthrottled).then(|| p.rate_hz * p.real_time_factor);
+                let tick_rate = (!p.paused && !p.unthrottled).then_some(p.rate_hz * p.real_time_factor);
                 let (send, dropped) = dec.due(snap.frame.tick, snap.frame.command_seq, tick_rate, Instant::now());
                 telemetry.frames_dropped.add(dropped);
                 if send {

@@ -1,0 +1,438 @@
+//! The session service over real sockets: many sessions, commands seen in
+//! the next tick, pacing, advancing, failure isolation, slow clients, limits
+//! and shutdown.
+
+mod common;
+
+use std::time::Duration;
+
+use common::{diamond, rss_bytes, test_config, TestServer};
+use formation::server::Config;
+use serde_json::{json, Value};
+
+const SEC: Duration = Duration::from_secs(1);
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_hundred_sessions_run_at_once() {
+    let srv = TestServer::start(test_config()).await;
+    let mut ids = Vec::new();
+    for i in 0..100 {
+        let spec = json!({ "preset": "paper-fig6-diamond", "seed": i + 1, "rate_hz": 50, "name": format!("s{i}") });
+        ids.push(srv.create(spec).await);
+    }
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let list = srv.get("/v1/sessions").await;
+    let list = list.as_array().unwrap();
+    assert_eq!(list.len(), 100);
+    for s in list {
+        assert_eq!(s["status"], "running", "{s}");
+        // At 50 Hz for well over a second, every session has ticked many times.
+        assert!(s["tick"].as_u64().unwrap() >= 40, "{s}");
+        assert_eq!(s["vehicles"], 4);
+    }
+    // Each keeps its own world: different seeds, different states.
+    let a = srv.get(&format!("/v1/sessions/{}/state", ids[0])).await;
+    let b = srv.get(&format!("/v1/sessions/{}/state", ids[1])).await;
+    assert_ne!(a["vehicles"][0]["x"], b["vehicles"][0]["x"]);
+    for id in ids {
+        let (status, _) = srv.call("DELETE", &format!("/v1/sessions/{id}"), None).await;
+        assert_eq!(status, 204);
+    }
+    assert_eq!(srv.get("/v1/sessions").await.as_array().unwrap().len(), 0);
+    let metrics = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("formation_sessions_created_total 100"), "{metrics}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_websocket_command_is_reflected_in_the_next_tick() {
+    let srv = TestServer::start(test_config()).await;
+    let id = srv.create(diamond(20.0)).await;
+    let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws?frame_rate_hz=2")).await;
+    let d = ws.next_json(5 * SEC).await.unwrap();
+    assert_eq!(d["type"], "description");
+    assert_eq!(d["session"]["id"], id);
+    assert_eq!(d["spec"]["formation"]["vehicles"].as_array().unwrap().len(), 4);
+    ws.next_of("state", 5 * SEC).await.unwrap();
+
+    ws.send(json!({ "type": "set_leader", "request_id": "go-1", "leader": { "mode": "go_to", "target": { "x": 40, "y": 5 } } })).await;
+    let ack = ws.reply_to(&json!("go-1"), 5 * SEC).await;
+    assert_eq!(ack["type"], "ack", "{ack}");
+    let tick = ack["tick"].as_u64().unwrap();
+    let seq = ack["command_seq"].as_u64().unwrap();
+    // At 2 frames/s the client would normally wait ten ticks; the frame of
+    // the command's tick is sent at once instead.
+    let started = std::time::Instant::now();
+    let frame = loop {
+        let f = ws.next_of("state", 5 * SEC).await.unwrap();
+        if f["tick"].as_u64().unwrap() >= tick {
+            break f;
+        }
+    };
+    assert!(started.elapsed() < Duration::from_millis(400), "took {:?}", started.elapsed());
+    assert_eq!(frame["tick"].as_u64().unwrap(), tick, "the first frame at or after the ack's tick is that tick");
+    assert_eq!(frame["leader"]["mode"]["mode"], "go_to");
+    assert!(frame["command_seq"].as_u64().unwrap() >= seq);
+    assert!(frame["leader"]["velocity"]["x"].as_f64().unwrap() > 0.0, "the leader started moving: {}", frame["leader"]);
+
+    // Over HTTP too: the command answers with its tick, and the state at
+    // that tick shows it.
+    let (status, r) = srv
+        .call("POST", &format!("/v1/sessions/{id}/obstacles"), Some(json!({ "type": "circle", "center": { "x": 5, "y": 5 }, "radius": 1 })))
+        .await;
+    assert_eq!(status, 201, "{r}");
+    let oid = r["obstacle"]["id"].as_u64().unwrap();
+    let ev = ws.next_of("event", 5 * SEC).await.unwrap();
+    assert_eq!(ev["event"]["kind"], "obstacle_added", "{ev}");
+    assert_eq!(ev["source"], "http");
+    assert_eq!(ev["event"]["obstacle"]["id"], oid);
+    let list = srv.get(&format!("/v1/sessions/{id}/obstacles")).await;
+    assert_eq!(list.as_array().unwrap().len(), 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn many_clients_watch_and_command_one_session() {
+    let srv = TestServer::start(test_config()).await;
+    let id = srv.create(diamond(20.0)).await;
+    let mut a = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
+    let mut b = srv.ws(&format!("/v1/sessions/{id}/ws?forces=true")).await;
+    a.next_of("description", 5 * SEC).await.unwrap();
+    b.next_of("description", 5 * SEC).await.unwrap();
+    a.send(json!({ "type": "add_obstacle", "request_id": 7, "obstacle": { "type": "rectangle", "center": { "x": 0, "y": 30 }, "half_extents": { "x": 2, "y": 1 } } })).await;
+    let ack = a.reply_to(&json!(7), 5 * SEC).await;
+    assert_eq!(ack["type"], "ack");
+    let oid = ack["result"]["id"].as_u64().unwrap();
+    let ev = b.next_of("event", 5 * SEC).await.unwrap();
+    assert_eq!(ev["event"]["kind"], "obstacle_added");
+    assert_eq!(ev["source"], "ws");
+    b.send(json!({ "type": "move_obstacle", "request_id": "m", "id": oid, "by": { "x": 3, "y": 0 } })).await;
+    assert_eq!(b.reply_to(&json!("m"), 5 * SEC).await["type"], "ack");
+    let ev = loop {
+        let e = a.next_of("event", 5 * SEC).await.unwrap();
+        if e["event"]["kind"] == "obstacle_moved" {
+            break e;
+        }
+    };
+    assert_eq!(ev["event"]["obstacle"]["center"]["x"], 3.0);
+    // Only the client that asked gets forces.
+    let fb = b.next_of("state", 5 * SEC).await.unwrap();
+    assert_eq!(fb["forces"].as_array().unwrap().len(), 4);
+    let fa = a.next_of("state", 5 * SEC).await.unwrap();
+    assert!(fa.get("forces").is_none());
+    // Pause from one client: everyone sees the event and the frames stop.
+    a.send(json!({ "type": "pause", "request_id": 1 })).await;
+    assert_eq!(a.reply_to(&json!(1), 5 * SEC).await["type"], "ack");
+    loop {
+        let e = b.next_of("event", 5 * SEC).await.unwrap();
+        if e["event"]["kind"] == "paused" {
+            break;
+        }
+    }
+    let info = srv.get(&format!("/v1/sessions/{id}")).await;
+    assert_eq!(info["status"], "paused");
+    assert_eq!(info["clients"], 2);
+    let t0 = info["tick"].as_u64().unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(srv.get(&format!("/v1/sessions/{id}")).await["tick"].as_u64().unwrap(), t0);
+    b.send(json!({ "type": "resume", "request_id": 2 })).await;
+    assert_eq!(b.reply_to(&json!(2), 5 * SEC).await["type"], "ack");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(srv.get(&format!("/v1/sessions/{id}")).await["tick"].as_u64().unwrap() > t0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_keep_their_rates_and_advance_when_paused() {
+    let srv = TestServer::start(test_config()).await;
+    let slow = srv.create(json!({ "preset": "paper-fig6-diamond", "rate_hz": 10 })).await;
+    let fast = srv.create(json!({ "preset": "paper-fig6-diamond", "rate_hz": 10, "real_time_factor": 10 })).await;
+    let batch = srv.create(json!({ "preset": "paper-fig6-diamond", "unthrottled": true })).await;
+    let t = std::time::Instant::now();
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let el = t.elapsed().as_secs_f64();
+    let slow_ticks = srv.get(&format!("/v1/sessions/{slow}")).await["tick"].as_f64().unwrap();
+    let fast_ticks = srv.get(&format!("/v1/sessions/{fast}")).await["tick"].as_f64().unwrap();
+    let batch_ticks = srv.get(&format!("/v1/sessions/{batch}")).await["tick"].as_f64().unwrap();
+    // Absolute deadlines: the count matches the elapsed time to a tick or two.
+    assert!((slow_ticks - 10.0 * el).abs() <= 2.0, "slow {slow_ticks} in {el}s");
+    assert!((fast_ticks - 100.0 * el).abs() <= 5.0, "fast {fast_ticks} in {el}s");
+    assert!(batch_ticks > 10.0 * fast_ticks, "unthrottled {batch_ticks} vs {fast_ticks}");
+
+    // Advancing a paused session: by steps, then up to a time.
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(json!({ "steps": 5 }))).await;
+    assert_eq!((s, v["code"].as_str()), (409, Some("not_paused")), "{v}");
+    let (s, _) = srv.call("PATCH", &format!("/v1/sessions/{slow}"), Some(json!({ "paused": true }))).await;
+    assert_eq!(s, 200);
+    let t0 = srv.get(&format!("/v1/sessions/{slow}")).await["tick"].as_u64().unwrap();
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(json!({ "steps": 500 }))).await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["tick"].as_u64().unwrap(), t0 + 500);
+    let target = v["sim_time"].as_f64().unwrap() + 20.0;
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(json!({ "until": target }))).await;
+    assert_eq!(s, 200, "{v}");
+    assert!((v["sim_time"].as_f64().unwrap() - target).abs() < 1e-6, "{v}");
+    assert_eq!(v["steps"], 200);
+    // Changing the rate changes dt from the next step, and time goes on from where it was.
+    let (s, _) = srv.call("PATCH", &format!("/v1/sessions/{slow}"), Some(json!({ "rate_hz": 100 }))).await;
+    assert_eq!(s, 200);
+    let (_, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(json!({ "steps": 100 }))).await;
+    assert!((v["sim_time"].as_f64().unwrap() - (target + 1.0)).abs() < 1e-6, "{v}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failing_session_ends_alone() {
+    let srv = TestServer::start(Config { fault_injection: true, ..test_config() }).await;
+    let a = srv.create(diamond(50.0)).await;
+    let b = srv.create(diamond(50.0)).await;
+    let c = srv.create(diamond(50.0)).await;
+    let mut watcher = srv.ws(&format!("/v1/sessions/{b}/ws")).await;
+    watcher.next_of("description", 5 * SEC).await.unwrap();
+    let (s, _) = srv.call("POST", &format!("/v1/sessions/{b}/fault"), None).await;
+    assert_eq!(s, 202);
+    let ev = watcher.next_of("event", 5 * SEC).await.unwrap();
+    assert_eq!(ev["event"]["kind"], "session_failed", "{ev}");
+    assert!(ev["event"]["message"].as_str().unwrap().contains("fault injected"));
+    assert_eq!(watcher.close_code(5 * SEC).await, Some(1011));
+    let info = srv.get(&format!("/v1/sessions/{b}")).await;
+    assert_eq!(info["status"], "failed");
+    assert!(info["error"].as_str().unwrap().contains("fault injected"));
+    let (s, v) = srv.call("PUT", &format!("/v1/sessions/{b}/leader"), Some(json!({ "mode": "hold" }))).await;
+    assert_eq!((s, v["code"].as_str()), (409, Some("session_not_running")), "{v}");
+    // The others run on.
+    let ta = srv.get(&format!("/v1/sessions/{a}")).await["tick"].as_u64().unwrap();
+    let tc = srv.get(&format!("/v1/sessions/{c}")).await["tick"].as_u64().unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    for (id, t) in [(a, ta), (c, tc)] {
+        let info = srv.get(&format!("/v1/sessions/{id}")).await;
+        assert_eq!(info["status"], "running");
+        assert!(info["tick"].as_u64().unwrap() >= t + 15, "{info}");
+    }
+    let metrics = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("formation_sessions_failed_total 1"), "{metrics}");
+    assert!(metrics.contains("formation_sessions{status=\"failed\"} 1"), "{metrics}");
+    // A failed session is deleted like any other.
+    assert_eq!(srv.call("DELETE", &format!("/v1/sessions/{b}"), None).await.0, 204);
+    // Without the setting, faults cannot be injected.
+    let srv2 = TestServer::start(test_config()).await;
+    let id = srv2.create(diamond(10.0)).await;
+    let (s, v) = srv2.call("POST", &format!("/v1/sessions/{id}/fault"), None).await;
+    assert_eq!((s, v["code"].as_str()), (403, Some("fault_injection_disabled")));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_never_reads_slows_nothing_and_is_closed() {
+    let cfg = Config { ws_stall_timeout: Duration::from_secs(3), ..test_config() };
+    let srv = TestServer::start(cfg).await;
+    // A big session, so that each frame is large (about 400 kB with forces)
+    // and the socket buffers fill within a second.
+    let spec = json!({
+        "rate_hz": 50,
+        "vehicles": (0..2000).map(|i| json!({ "x": (i % 50) as f64 * 3.0, "y": (i / 50) as f64 * 3.0 })).collect::<Vec<_>>(),
+        "formation": { "vehicles": (0..2000).map(|i| json!({ "leader_offset": { "x": -((i % 50) as f64) * 3.0, "y": -((i / 50) as f64) * 3.0 } })).collect::<Vec<_>>() },
+    });
+    let id = srv.create(spec).await;
+    let small = srv.create(diamond(50.0)).await;
+    // Connect and never read again.
+    let stalled = srv.ws(&format!("/v1/sessions/{id}/ws?frame_rate_hz=50&forces=true")).await;
+    let mut reader = srv.ws(&format!("/v1/sessions/{small}/ws?frame_rate_hz=50")).await;
+    reader.next_of("description", 5 * SEC).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    let rss0 = rss_bytes();
+    let t0 = srv.get(&format!("/v1/sessions/{id}")).await["tick"].as_u64().unwrap();
+    let start = std::time::Instant::now();
+    // Meanwhile a reading client of another session gets all its frames.
+    let mut frames = 0;
+    while start.elapsed() < Duration::from_millis(2000) {
+        if reader.next_of("state", 5 * SEC).await.is_some() {
+            frames += 1;
+        }
+    }
+    let el = start.elapsed().as_secs_f64();
+    let info = srv.get(&format!("/v1/sessions/{id}")).await;
+    let ticks = info["tick"].as_u64().unwrap() - t0;
+    let rss1 = rss_bytes();
+    assert!((ticks as f64 - 50.0 * el).abs() <= 0.1 * 50.0 * el, "{ticks} ticks in {el} s: {info}");
+    assert!(frames as f64 >= 0.9 * 50.0 * el, "{frames} frames in {el} s");
+    let grown = rss1 as i64 - rss0 as i64;
+    assert!(grown < 32 << 20, "memory grew by {} MB while a client did not read", grown >> 20);
+    // After the stall timeout the server gives up on the client.
+    let mut closed = false;
+    for _ in 0..100 {
+        let m = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
+        if m.contains("formation_ws_closed_stalled_total 1") {
+            closed = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(closed, "the stalled client was not closed");
+    let m = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
+    let dropped: u64 = m.lines().find_map(|l| l.strip_prefix("formation_frames_dropped_total ")).unwrap().parse().unwrap();
+    assert!(dropped > 0, "frames the stalled client was due are counted as dropped");
+    assert_eq!(srv.get(&format!("/v1/sessions/{id}")).await["clients"], 0);
+    drop(stalled);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_closes_clients_with_1001_and_ends_sessions() {
+    let mut srv = TestServer::start(Config { demo: true, ..test_config() }).await;
+    let sessions = srv.get("/v1/sessions").await;
+    assert_eq!(sessions.as_array().unwrap().len(), 1, "the demo session runs");
+    let demo = sessions[0]["id"].as_u64().unwrap();
+    let other = srv.create(diamond(50.0)).await;
+    let mut clients = Vec::new();
+    for id in [demo, demo, other] {
+        let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
+        ws.next_of("description", 5 * SEC).await.unwrap();
+        clients.push(ws);
+    }
+    let took = srv.stop().await;
+    assert!(took < Duration::from_secs(10), "shutdown took {took:?}");
+    for mut ws in clients {
+        assert_eq!(ws.close_code(5 * SEC).await, Some(1001));
+    }
+    assert!(reqwest::get(srv.url("/healthz")).await.is_err(), "the listener is closed");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn limits_are_enforced_with_clear_errors() {
+    let cfg = Config {
+        limits: formation::server::Limits {
+            max_sessions: 2,
+            max_vehicles: 5,
+            max_obstacles: 1,
+            max_vertices: 4,
+            max_body_bytes: 2000,
+            max_ws_message_bytes: 500,
+            commands_per_second: 5.0,
+            max_clients_per_session: 1,
+            ..Default::default()
+        },
+        ..test_config()
+    };
+    let srv = TestServer::start(cfg).await;
+    let a = srv.create(diamond(10.0)).await;
+    srv.create(diamond(10.0)).await;
+    let (s, v) = srv.call("POST", "/v1/sessions", Some(diamond(10.0))).await;
+    assert_eq!((s, v["code"].as_str()), (503, Some("too_many_sessions")), "{v}");
+    srv.call("DELETE", "/v1/sessions/2", None).await;
+    let (s, v) = srv.call("POST", "/v1/sessions", Some(json!({ "preset": "paper-fig8b-triangle" }))).await;
+    assert_eq!((s, v["code"].as_str(), v["field"].as_str()), (422, Some("limit_exceeded"), Some("vehicles")), "{v}");
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{a}/obstacles"), Some(json!({ "type": "polygon", "vertices": [{"x":0,"y":0},{"x":1,"y":0},{"x":1,"y":1},{"x":0,"y":1},{"x":-1,"y":0.5}] }))).await;
+    assert_eq!((s, v["code"].as_str(), v["field"].as_str()), (422, Some("limit_exceeded"), Some("obstacle.vertices")), "{v}");
+    // The rate limit refills at 5 per second, so pace these.
+    tokio::time::sleep(SEC).await;
+    let (s, _) = srv.call("POST", &format!("/v1/sessions/{a}/obstacles"), Some(json!({ "type": "circle", "center": {"x":0,"y":40}, "radius": 1 }))).await;
+    assert_eq!(s, 201);
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{a}/obstacles"), Some(json!({ "type": "circle", "center": {"x":0,"y":50}, "radius": 1 }))).await;
+    assert_eq!((s, v["code"].as_str()), (422, Some("limit_exceeded")), "{v}");
+    let big = json!({ "preset": "paper-fig6-diamond", "name": "x".repeat(3000) });
+    let (s, v) = srv.call("POST", "/v1/sessions", Some(big)).await;
+    assert_eq!((s, v["code"].as_str()), (413, Some("payload_too_large")), "{v}");
+    tokio::time::sleep(2 * SEC).await;
+    // HTTP commands: a burst of 10, then refusals.
+    let mut limited = 0;
+    for _ in 0..20 {
+        let (s, v) = srv.call("PUT", &format!("/v1/sessions/{a}/leader"), Some(json!({ "mode": "hold" }))).await;
+        if s == 429 {
+            assert_eq!(v["code"], "rate_limited");
+            limited += 1;
+        }
+    }
+    assert!((8..=12).contains(&limited), "{limited} of 20 refused");
+    // One client per session.
+    let mut ws = srv.ws(&format!("/v1/sessions/{a}/ws")).await;
+    ws.next_of("description", 5 * SEC).await.unwrap();
+    let second = tokio_tungstenite::connect_async(srv.ws_url(&format!("/v1/sessions/{a}/ws"))).await;
+    match second {
+        Err(tokio_tungstenite::tungstenite::Error::Http(r)) => assert_eq!(r.status().as_u16(), 503),
+        other => panic!("a second client was let in: {other:?}"),
+    }
+    // WebSocket commands are rate limited per client.
+    for i in 0..30 {
+        ws.send(json!({ "type": "set_leader", "request_id": i, "leader": { "mode": "hold" } })).await;
+    }
+    let mut refused = 0;
+    for i in 0..30 {
+        let r = ws.reply_to(&json!(i), 5 * SEC).await;
+        if r["type"] == "error" {
+            assert_eq!(r["code"], "rate_limited");
+            refused += 1;
+        }
+    }
+    assert!(refused >= 15, "{refused} of 30 refused");
+    // A message over the size limit closes the socket with 1009.
+    ws.send(json!({ "type": "update", "request_id": 1, "patch": { "name": "y".repeat(600) } })).await;
+    assert_eq!(ws.close_code(5 * SEC).await, Some(1009));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn keepalive_pings_and_health() {
+    let cfg = Config { ws_ping_interval: Duration::from_millis(200), ..test_config() };
+    let srv = TestServer::start(cfg).await;
+    let id = srv.create(diamond(10.0)).await;
+    let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws?frame_rate_hz=1")).await;
+    let mut pings = 0;
+    let start = std::time::Instant::now();
+    while start.elapsed() < Duration::from_millis(1500) {
+        use futures_util::StreamExt;
+        if let Ok(Some(Ok(tokio_tungstenite::tungstenite::Message::Ping(_)))) =
+            tokio::time::timeout(Duration::from_millis(500), ws.stream.next()).await
+        {
+            pings += 1;
+        }
+    }
+    assert!(pings >= 4, "{pings} pings in 1.5 s at 200 ms");
+    // The client library answers pings, so the connection lives on.
+    assert_eq!(srv.get(&format!("/v1/sessions/{id}")).await["clients"], 1);
+    let h = srv.get("/healthz").await;
+    assert_eq!(h["status"], "ok");
+    assert_eq!(h["sessions"], 1);
+    let m = reqwest::get(srv.url("/metrics")).await.unwrap();
+    assert!(m.headers()["content-type"].to_str().unwrap().starts_with("text/plain"));
+    let text = m.text().await.unwrap();
+    for name in [
+        "formation_sessions{status=\"running\"} 1",
+        "formation_ticks_total",
+        "formation_late_ticks_total",
+        "formation_step_seconds_bucket",
+        "formation_tick_lateness_seconds_count",
+        "formation_ws_clients 1",
+        "formation_frames_sent_total",
+        "formation_frames_dropped_total",
+        "formation_commands_ws_total",
+        "formation_http_errors_total",
+    ] {
+        assert!(text.contains(name), "/metrics lacks {name}");
+    }
+}
+
+/// Presets come with full specs that can be sent back as they are.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn preset_specs_round_trip() {
+    let srv = TestServer::start(test_config()).await;
+    let list = srv.get("/v1/presets").await;
+    assert_eq!(list.as_array().unwrap().len(), formation::core::presets::PRESETS.len());
+    for p in list.as_array().unwrap() {
+        let name = p["name"].as_str().unwrap();
+        let detail = srv.get(&format!("/v1/presets/{name}?seed=2")).await;
+        let spec = detail["spec"].clone();
+        let mut paused = spec.clone();
+        paused["paused"] = json!(true);
+        let id = srv.create(paused).await;
+        let state = srv.get(&format!("/v1/sessions/{id}/state")).await;
+        let from_preset = srv.create(json!({ "preset": name, "seed": 2, "paused": true })).await;
+        let state2 = srv.get(&format!("/v1/sessions/{from_preset}/state")).await;
+        assert_eq!(state["vehicles"], state2["vehicles"], "{name}");
+        // Stepping both gives the same states: the spec is complete.
+        for s in [id, from_preset] {
+            let (st, _) = srv.call("POST", &format!("/v1/sessions/{s}/advance"), Some(json!({ "steps": 50 }))).await;
+            assert_eq!(st, 200);
+        }
+        let a = srv.get(&format!("/v1/sessions/{id}/state")).await;
+        let b = srv.get(&format!("/v1/sessions/{from_preset}/state")).await;
+        assert_eq!(a["vehicles"], b["vehicles"], "{name}");
+        let desc: Value = srv.get(&format!("/v1/sessions/{id}")).await;
+        assert_eq!(desc["status"], "paused");
+        srv.call("DELETE", &format!("/v1/sessions/{id}"), None).await;
+        srv.call("DELETE", &format!("/v1/sessions/{from_preset}"), None).await;
+    }
+}
