@@ -160,16 +160,17 @@ impl<S: Send + Sync, T: DeserializeOwned + Send> FromRequestParts<S> for ApiPath
 }
 
 fn path_error(e: PathRejection) -> ApiError {
-    let text = e.body_text();
-    // Our path parameters are all ids; name the one at fault when axum does.
-    let field = if text.contains("obstacle_id") {
-        "obstacle_id"
-    } else if text.contains("name") {
-        "name"
-    } else {
-        "id"
+    use axum::extract::path::ErrorKind;
+    // Our routes name their parameters `id`, then `obstacle_id` or `name`.
+    let field = match &e {
+        PathRejection::FailedToDeserializePathParams(d) => match d.kind() {
+            ErrorKind::ParseErrorAtKey { key, .. } | ErrorKind::InvalidUtf8InPathParam { key } => key.clone(),
+            ErrorKind::ParseErrorAtIndex { index, .. } => ["id", "obstacle_id"].get(*index).unwrap_or(&"id").to_string(),
+            _ => "id".to_string(),
+        },
+        _ => "id".to_string(),
     };
-    ApiError::new(StatusCode::BAD_REQUEST, "invalid_field", Some(field.into()), format!("bad path parameter: {text}"))
+    ApiError::new(StatusCode::BAD_REQUEST, "invalid_field", Some(field), format!("bad path parameter: {}", e.body_text()))
 }
 
 /// A query string whose rejections are [`ApiError`]s.
