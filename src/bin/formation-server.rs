@@ -161,6 +161,7 @@ fn serve(args: ServeArgs) -> Result<(), String> {
     } else {
         tracing_subscriber::fmt().with_env_filter(filter).init();
     }
+    server::raise_fd_limit();
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| e.to_string())?;
     runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(config.listen).await.map_err(|e| format!("--listen {}: {e}", config.listen))?;

@@ -290,6 +290,11 @@ pub async fn serve(listener: TcpListener, state: AppState, shutdown: impl Future
         }
     };
     let app = router(state.clone()).into_make_service_with_connect_info::<SocketAddr>();
+    // Frames and acks are small writes that must go out at once; Nagle's
+    // algorithm with delayed ACKs would hold them for 40 ms.
+    let listener = axum::serve::ListenerExt::tap_io(listener, |tcp| {
+        let _ = tcp.set_nodelay(true);
+    });
     let mut served = tokio::spawn(axum::serve(listener, app).with_graceful_shutdown(signal).into_future());
     let early = tokio::select! {
         r = &mut served => Some(r),
@@ -321,4 +326,30 @@ pub async fn serve(listener: TcpListener, state: AppState, shutdown: impl Future
     };
     tracing::info!("server stopped");
     result
+}
+
+/// Raises the soft limit on open files to the hard limit, so that a server
+/// with thousands of sockets does not run out. Returns the limit in force.
+pub fn raise_fd_limit() -> u64 {
+    #[cfg(unix)]
+    {
+        let mut lim = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+        // SAFETY: getrlimit and setrlimit only read and write the struct we pass.
+        unsafe {
+            if libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) == 0 {
+                if lim.rlim_cur < lim.rlim_max {
+                    let raised = libc::rlimit { rlim_cur: lim.rlim_max, rlim_max: lim.rlim_max };
+                    if libc::setrlimit(libc::RLIMIT_NOFILE, &raised) == 0 {
+                        return raised.rlim_cur as u64;
+                    }
+                }
+                return lim.rlim_cur as u64;
+            }
+        }
+        0
+    }
+    #[cfg(not(unix))]
+    {
+        0
+    }
 }

@@ -77,7 +77,7 @@ impl TestServer {
     }
 
     pub async fn ws(&self, path: &str) -> Ws {
-        let (stream, _) = tokio_tungstenite::connect_async(self.ws_url(path)).await.unwrap();
+        let (stream, _) = tokio_tungstenite::connect_async_with_config(self.ws_url(path), None, true).await.unwrap();
         Ws { stream }
     }
 
