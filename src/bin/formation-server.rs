@@ -7,6 +7,11 @@
 //!     formation-server healthcheck [--url]    exit 0 when /healthz answers 200
 //!     formation-server write-api [--dir api]  regenerate the API contracts
 
+// Sessions allocate on one thread and their readers free on another;
+// mimalloc handles that without the arena lock contention of glibc's malloc.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::io::{Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
 use std::path::PathBuf;

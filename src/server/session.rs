@@ -3,7 +3,7 @@
 //! readers take the newest value. A slow reader never slows the world, and
 //! nothing it publishes grows: one snapshot, and a ring of recent events.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -95,7 +95,11 @@ impl Snapshot {
         let slot = &self.encoded[forces.is_some() as usize];
         slot.get_or_init(|| {
             let view = StateView { kind: "state", frame: &self.frame, forces };
-            serde_json::to_string(&view).expect("state frames serialise").into()
+            // Sized for the frame up front: growing the buffer showed in profiles.
+            let per_vehicle = if forces.is_some() { 640 } else { 256 };
+            let mut buf = Vec::with_capacity(640 + per_vehicle * self.frame.vehicles.len());
+            serde_json::to_writer(&mut buf, &view).expect("state frames serialise");
+            String::from_utf8(buf).expect("serde_json writes UTF-8").into()
         })
         .clone()
     }
@@ -119,13 +123,15 @@ pub enum Command {
     Describe,
     /// Panic inside the session task (fault injection, for tests).
     Fault,
+    /// End the session (sent when its cancellation token fires).
+    Stop,
 }
 
 impl Command {
     /// Whether the command changes the session (and so needs a running or
     /// paused session and counts as a command).
     pub fn mutates(&self) -> bool {
-        !matches!(self, Command::State | Command::Obstacles | Command::Leader | Command::Describe)
+        !matches!(self, Command::State | Command::Obstacles | Command::Leader | Command::Describe | Command::Stop)
     }
 }
 
@@ -175,6 +181,9 @@ pub struct SessionShared {
     /// WebSocket clients that want forces in their frames.
     pub force_watchers: AtomicUsize,
     pub cancel: CancellationToken,
+    /// Set once the token fires; the session checks it between steps, so
+    /// that a tick costs no lock on the token.
+    stopping: AtomicBool,
 }
 
 impl SessionShared {
@@ -263,7 +272,24 @@ pub fn spawn(
         clients: AtomicUsize::new(0),
         force_watchers: AtomicUsize::new(0),
         cancel: cancel.clone(),
+        stopping: AtomicBool::new(false),
     });
+    // Turns the token into a flag and a wake-up for the session; ends with
+    // the session if that ends first.
+    {
+        let shared = shared.clone();
+        let tx = shared.commands.clone();
+        tokio::spawn(async move {
+            tokio::select! {
+                _ = cancel.cancelled() => {
+                    shared.stopping.store(true, Ordering::Release);
+                    let (reply, _) = oneshot::channel();
+                    let _ = tx.send(Request { command: Command::Stop, source: "sim", reply }).await;
+                }
+                _ = tx.closed() => {}
+            }
+        });
+    }
     let actor = Actor {
         shared: shared.clone(),
         world,
@@ -278,7 +304,7 @@ pub fn spawn(
         steps_timed: 0,
         deadline: Instant::now(),
     };
-    let task = tokio::spawn(actor.run(rx, cancel));
+    let task = tokio::spawn(actor.run(rx));
     let supervised = shared.clone();
     tracker.spawn(async move {
         if let Err(e) = task.await {
@@ -342,17 +368,21 @@ struct Actor {
 }
 
 impl Actor {
-    async fn run(mut self, mut rx: mpsc::Receiver<Request>, cancel: CancellationToken) {
+    async fn run(mut self, mut rx: mpsc::Receiver<Request>) {
         self.deadline = Instant::now() + self.pacing.period();
+        // One timer for the session's life: a tick costs a reset, not a
+        // registration.
+        let sleep = tokio::time::sleep_until(self.deadline);
+        tokio::pin!(sleep);
         let reason = loop {
+            if self.stopping() {
+                break "stopped";
+            }
             if self.pacing.paused {
-                tokio::select! {
-                    biased;
-                    _ = cancel.cancelled() => break "stopped",
-                    r = rx.recv() => match r {
-                        Some(r) => self.handle(r, &cancel).await,
-                        None => break "dropped",
-                    },
+                match rx.recv().await {
+                    Some(r) if matches!(r.command, Command::Stop) => break "stopped",
+                    Some(r) => self.handle(r).await,
+                    None => break "dropped",
                 }
             } else if self.pacing.unthrottled {
                 // Step for a slice, then take every waiting command, then
@@ -363,25 +393,29 @@ impl Actor {
                 }
                 self.publish();
                 while let Ok(r) = rx.try_recv() {
-                    self.handle(r, &cancel).await;
-                }
-                if cancel.is_cancelled() {
-                    break "stopped";
+                    self.handle(r).await;
                 }
                 tokio::task::yield_now().await;
             } else {
+                if sleep.deadline() != self.deadline {
+                    sleep.as_mut().reset(self.deadline);
+                }
                 tokio::select! {
                     biased;
-                    _ = cancel.cancelled() => break "stopped",
                     r = rx.recv() => match r {
-                        Some(r) => self.handle(r, &cancel).await,
+                        Some(r) if matches!(r.command, Command::Stop) => break "stopped",
+                        Some(r) => self.handle(r).await,
                         None => break "dropped",
                     },
-                    _ = tokio::time::sleep_until(self.deadline) => self.tick(),
+                    _ = &mut sleep => self.tick(),
                 }
             }
         };
         self.end(reason);
+    }
+
+    fn stopping(&self) -> bool {
+        self.shared.stopping.load(Ordering::Acquire)
     }
 
     /// One paced tick: account for lateness, step, publish.
@@ -502,7 +536,7 @@ impl Actor {
         Reply::Applied { tick: self.world.tick() + 1, command_seq: self.command_seq, result }
     }
 
-    async fn handle(&mut self, r: Request, cancel: &CancellationToken) {
+    async fn handle(&mut self, r: Request) {
         let Request { command, source, reply } = r;
         if command.mutates() {
             match source {
@@ -510,7 +544,7 @@ impl Actor {
                 _ => self.telemetry.commands_http.inc(),
             }
         }
-        let out = self.apply(command, source, cancel).await;
+        let out = self.apply(command, source).await;
         if let Err(e) = &out {
             self.telemetry.command_errors.inc();
             tracing::info!(session = self.shared.id, source, error = %e.describe(), "command rejected");
@@ -518,7 +552,7 @@ impl Actor {
         let _ = reply.send(out);
     }
 
-    async fn apply(&mut self, command: Command, source: &'static str, cancel: &CancellationToken) -> Result<Reply, ApiError> {
+    async fn apply(&mut self, command: Command, source: &'static str) -> Result<Reply, ApiError> {
         let reply = match command {
             Command::SetLeader(mode) => {
                 if mode.waypoint_count() > self.limits.max_waypoints {
@@ -578,7 +612,7 @@ impl Actor {
                 r
             }
             Command::Patch(patch) => self.patch(patch, source)?,
-            Command::Advance(req) => return self.advance(req, source, cancel).await,
+            Command::Advance(req) => return self.advance(req, source).await,
             Command::State => Reply::State(Box::new(StateFrame::capture(
                 self.shared.id,
                 &self.world,
@@ -598,6 +632,8 @@ impl Actor {
                 event_seq: self.event_seq,
             })),
             Command::Fault => panic!("fault injected into session {}", self.shared.id),
+            // Stop is taken by the loop; one that arrives mid-advance ends it there.
+            Command::Stop => return Err(ApiError::unavailable("shutting_down", "the session is ending")),
         };
         Ok(reply)
     }
@@ -666,7 +702,7 @@ impl Actor {
         Ok(r)
     }
 
-    async fn advance(&mut self, req: AdvanceRequest, source: &'static str, cancel: &CancellationToken) -> Result<Reply, ApiError> {
+    async fn advance(&mut self, req: AdvanceRequest, source: &'static str) -> Result<Reply, ApiError> {
         if !self.pacing.paused {
             return Err(ApiError::conflict("not_paused", None, "pause the session first (PATCH {\"paused\": true})"));
         }
@@ -701,7 +737,7 @@ impl Actor {
                 done += 1;
             }
             self.publish();
-            if cancel.is_cancelled() {
+            if self.stopping() {
                 break;
             }
             tokio::task::yield_now().await;

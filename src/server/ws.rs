@@ -264,11 +264,13 @@ async fn client(socket: WebSocket, state: AppState, session: Arc<SessionShared>,
     ping.tick().await;
     let mut dec = Decimator { frame_rate_hz: rate, last_tick: None, last_seq: 0, last_sent_at: None, force_from: None };
     let shutdown = state.shutdown_token().clone();
+    let going_away = shutdown.clone().cancelled_owned();
+    tokio::pin!(going_away);
 
     let (code, reason): (u16, &'static str) = loop {
         tokio::select! {
             biased;
-            _ = shutdown.cancelled() => break (CLOSE_GOING_AWAY, "server shutting down"),
+            _ = &mut going_away => break (CLOSE_GOING_AWAY, "server shutting down"),
             c = control.recv() => match c {
                 Some(Control::Send(text)) => {
                     if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
