@@ -153,6 +153,7 @@ async fn get_preset(ApiPath(name): ApiPath<String>, ApiQuery(q): ApiQuery<SeedQu
 /// The status, settings and metrics of a session, from its latest snapshot.
 pub fn session_info(s: &SessionShared) -> SessionInfo {
     let snap = s.snapshot();
+    let (tick, sim_time) = s.clock();
     SessionInfo {
         id: s.id,
         name: s.name.lock().expect("name lock").clone(),
@@ -162,8 +163,8 @@ pub fn session_info(s: &SessionShared) -> SessionInfo {
         rate_hz: snap.pacing.rate_hz,
         real_time_factor: snap.pacing.real_time_factor,
         unthrottled: snap.pacing.unthrottled,
-        tick: snap.frame.tick,
-        sim_time: snap.frame.sim_time,
+        tick,
+        sim_time,
         vehicles: s.vehicles,
         obstacles: snap.obstacles,
         clients: s.clients.load(std::sync::atomic::Ordering::Relaxed),
@@ -228,10 +229,11 @@ async fn get_state(
 ) -> Result<Response, ApiError> {
     let s = state.session(id)?;
     let snap = s.snapshot();
-    if !q.forces || matches!(snap.status, super::wire::SessionStatus::Failed | super::wire::SessionStatus::Ended) {
+    if matches!(snap.status, super::wire::SessionStatus::Failed | super::wire::SessionStatus::Ended) {
         return Ok(Json(&snap.frame).into_response());
     }
-    match s.request(Command::State, "http").await? {
+    // Asked of the session, so that it is the state of the latest tick.
+    match s.request(Command::State { forces: q.forces }, "http").await? {
         Reply::State(f) => Ok(Json(f).into_response()),
         other => Err(unexpected(other)),
     }

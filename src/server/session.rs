@@ -3,7 +3,7 @@
 //! readers take the newest value. A slow reader never slows the world, and
 //! nothing it publishes grows: one snapshot, and a ring of recent events.
 
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -115,8 +115,8 @@ pub enum Command {
     RemoveObstacle(u64),
     Patch(SessionPatch),
     Advance(AdvanceRequest),
-    /// The state with forces, now.
-    State,
+    /// The state now, with forces when asked.
+    State { forces: bool },
     Obstacles,
     Leader,
     /// Current settings, obstacles and leader, for a WebSocket description.
@@ -131,7 +131,7 @@ impl Command {
     /// Whether the command changes the session (and so needs a running or
     /// paused session and counts as a command).
     pub fn mutates(&self) -> bool {
-        !matches!(self, Command::State | Command::Obstacles | Command::Leader | Command::Describe | Command::Stop)
+        !matches!(self, Command::State { .. } | Command::Obstacles | Command::Leader | Command::Describe | Command::Stop)
     }
 }
 
@@ -180,6 +180,14 @@ pub struct SessionShared {
     pub clients: AtomicUsize,
     /// WebSocket clients that want forces in their frames.
     pub force_watchers: AtomicUsize,
+    /// The frame rate of each WebSocket client, by client number: the
+    /// session publishes a tick's state only when some client is due it.
+    viewers: Mutex<Vec<(u64, f64)>>,
+    viewers_version: AtomicU64,
+    next_viewer: AtomicU64,
+    /// The latest tick and sim time (f64 bits), updated every tick.
+    tick: AtomicU64,
+    sim_time_bits: AtomicU64,
     pub cancel: CancellationToken,
     /// Set once the token fires; the session checks it between steps, so
     /// that a tick costs no lock on the token.
@@ -189,6 +197,31 @@ pub struct SessionShared {
 impl SessionShared {
     pub fn snapshot(&self) -> Arc<Snapshot> {
         self.state.borrow().clone()
+    }
+
+    /// The latest tick and its sim time, fresher than the snapshot.
+    pub fn clock(&self) -> (u64, f64) {
+        (self.tick.load(Ordering::Acquire), f64::from_bits(self.sim_time_bits.load(Ordering::Acquire)))
+    }
+
+    /// Registers a WebSocket client's frame rate; returns its number.
+    pub fn add_viewer(&self, frame_rate_hz: f64) -> u64 {
+        let id = self.next_viewer.fetch_add(1, Ordering::Relaxed);
+        self.viewers.lock().expect("viewers lock").push((id, frame_rate_hz));
+        self.viewers_version.fetch_add(1, Ordering::Release);
+        id
+    }
+
+    pub fn set_viewer_rate(&self, id: u64, frame_rate_hz: f64) {
+        for v in self.viewers.lock().expect("viewers lock").iter_mut().filter(|v| v.0 == id) {
+            v.1 = frame_rate_hz;
+        }
+        self.viewers_version.fetch_add(1, Ordering::Release);
+    }
+
+    pub fn remove_viewer(&self, id: u64) {
+        self.viewers.lock().expect("viewers lock").retain(|v| v.0 != id);
+        self.viewers_version.fetch_add(1, Ordering::Release);
     }
 
     /// Sends a command and waits for its answer.
@@ -271,6 +304,11 @@ pub fn spawn(
         events,
         clients: AtomicUsize::new(0),
         force_watchers: AtomicUsize::new(0),
+        viewers: Mutex::new(Vec::new()),
+        viewers_version: AtomicU64::new(0),
+        next_viewer: AtomicU64::new(1),
+        tick: AtomicU64::new(0),
+        sim_time_bits: AtomicU64::new(0),
         cancel: cancel.clone(),
         stopping: AtomicBool::new(false),
     });
@@ -303,6 +341,7 @@ pub fn spawn(
         step_nanos: 0,
         steps_timed: 0,
         deadline: Instant::now(),
+        demand: Demand { version: u64::MAX, ..Demand::default() },
     };
     let task = tokio::spawn(actor.run(rx));
     let supervised = shared.clone();
@@ -365,6 +404,20 @@ struct Actor {
     steps_timed: u64,
     /// When the next tick is due.
     deadline: Instant,
+    demand: Demand,
+}
+
+/// Which ticks some WebSocket client is due: every `k`-th for each client's
+/// `k`, and at least ten a second for everyone else.
+#[derive(Default)]
+struct Demand {
+    version: u64,
+    tick_rate: f64,
+    every: Vec<u64>,
+    floor: u64,
+    last_published: u64,
+    /// A command was applied: publish the next tick whatever the clients' rates.
+    force: bool,
 }
 
 impl Actor {
@@ -440,8 +493,32 @@ impl Actor {
             self.deadline = now;
         }
         self.step_once();
-        self.publish();
+        if self.due() {
+            self.publish();
+        }
         self.deadline += period;
+    }
+
+    /// Whether anyone needs the state of this tick.
+    fn due(&mut self) -> bool {
+        let version = self.shared.viewers_version.load(Ordering::Acquire);
+        let tick_rate = self.pacing.rate_hz * self.pacing.real_time_factor;
+        let d = &mut self.demand;
+        if version != d.version || tick_rate != d.tick_rate {
+            let viewers = self.shared.viewers.lock().expect("viewers lock");
+            d.every = viewers.iter().map(|&(_, r)| ((tick_rate / r).round() as u64).max(1)).collect();
+            d.every.sort_unstable();
+            d.every.dedup();
+            d.floor = ((tick_rate / 10.0).round() as u64).max(1);
+            d.version = version;
+            d.tick_rate = tick_rate;
+        }
+        let t = self.world.tick();
+        let due = d.force || t.saturating_sub(d.last_published) >= d.floor || d.every.iter().any(|k| t % k == 0);
+        if due {
+            d.force = false;
+        }
+        due
     }
 
     fn step_once(&mut self) {
@@ -450,6 +527,8 @@ impl Actor {
         let e = t.elapsed();
         self.telemetry.step_time.observe(e.as_secs_f64());
         self.telemetry.ticks.inc();
+        self.shared.tick.store(self.world.tick(), Ordering::Release);
+        self.shared.sim_time_bits.store(self.world.time().to_bits(), Ordering::Release);
         self.step_nanos += e.as_nanos();
         self.steps_timed += 1;
         if !self.world.events().is_empty() {
@@ -522,6 +601,7 @@ impl Actor {
             encoded: Arc::default(),
         };
         self.shared.state.send_replace(Arc::new(snap));
+        self.demand.last_published = self.world.tick();
     }
 
     fn end(&mut self, reason: &str) {
@@ -533,6 +613,7 @@ impl Actor {
 
     fn applied(&mut self, result: Option<serde_json::Value>) -> Reply {
         self.command_seq += 1;
+        self.demand.force = true;
         Reply::Applied { tick: self.world.tick() + 1, command_seq: self.command_seq, result }
     }
 
@@ -613,12 +694,12 @@ impl Actor {
             }
             Command::Patch(patch) => self.patch(patch, source)?,
             Command::Advance(req) => return self.advance(req, source).await,
-            Command::State => Reply::State(Box::new(StateFrame::capture(
+            Command::State { forces } => Reply::State(Box::new(StateFrame::capture(
                 self.shared.id,
                 &self.world,
                 self.command_seq,
                 self.pacing.paused,
-                true,
+                forces,
             ))),
             Command::Obstacles => Reply::Obstacles(
                 self.world.obstacles().iter().map(|(id, s)| ObstacleWire::from_shape(id, s)).collect(),

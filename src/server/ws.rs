@@ -102,6 +102,18 @@ impl Drop for ForceWatch<'_> {
     }
 }
 
+/// This client's frame rate, registered with the session while it is connected.
+struct Viewer<'a> {
+    session: &'a SessionShared,
+    id: u64,
+}
+
+impl Drop for Viewer<'_> {
+    fn drop(&mut self) {
+        self.session.remove_viewer(self.id);
+    }
+}
+
 pub async fn upgrade(
     State(state): State<AppState>,
     ApiPath(id): ApiPath<u64>,
@@ -242,6 +254,7 @@ async fn client(socket: WebSocket, state: AppState, session: Arc<SessionShared>,
     let mut states = session.state.subscribe();
     let mut force_watch = ForceWatch { session: &session, on: false };
     force_watch.set(forces);
+    let viewer = Viewer { session: &session, id: session.add_viewer(rate) };
     let mut with_forces = forces;
 
     let (mut event_floor, first) = match describe(&session, rate, forces).await {
@@ -280,7 +293,10 @@ async fn client(socket: WebSocket, state: AppState, session: Arc<SessionShared>,
                     if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
                 }
                 Some(Control::Subscribe { frame_rate_hz, forces, ack }) => {
-                    if let Some(r) = frame_rate_hz { dec.frame_rate_hz = r; }
+                    if let Some(r) = frame_rate_hz {
+                        dec.frame_rate_hz = r;
+                        session.set_viewer_rate(viewer.id, r);
+                    }
                     if let Some(f) = forces { with_forces = f; force_watch.set(f); }
                     if let Err(why) = writer.send(Message::Text(ack)).await { break stalled(&telemetry, why); }
                 }
