@@ -241,7 +241,14 @@ async fn get_state(
 
 async fn get_leader(State(state): State<AppState>, ApiPath(id): ApiPath<u64>) -> Result<Response, ApiError> {
     let s = state.session(id)?;
-    Ok(Json(&s.snapshot().frame.leader).into_response())
+    let snap = s.snapshot();
+    if matches!(snap.status, super::wire::SessionStatus::Failed | super::wire::SessionStatus::Ended) {
+        return Ok(Json(&snap.frame.leader).into_response());
+    }
+    match s.request(Command::Leader, "http").await? {
+        Reply::Leader(l) => Ok(Json(l).into_response()),
+        other => Err(unexpected(other)),
+    }
 }
 
 async fn applied(s: &Arc<SessionShared>, command: Command) -> Result<Response, ApiError> {

@@ -1,0 +1,23 @@
+# The service with its port and a volume for its data (recordings live here).
+#   docker compose -f docker/compose.yaml up --build
+services:
+  formation:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    image: formation-server:latest
+    ports:
+      - "8080:8080"
+    volumes:
+      - formation-data:/var/lib/formation
+    environment:
+      FORMATION_LISTEN: "0.0.0.0:8080"
+      RUST_LOG: "info"
+      # Any setting of `formation-server --help` can be given the same way:
+      # FORMATION_MAX_SESSIONS: "500"
+    # Shutdown takes at most 10 s; give it a little more before SIGKILL.
+    stop_grace_period: 15s
+    restart: unless-stopped
+
+volumes:
+  formation-data: {}
