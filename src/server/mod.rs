@@ -340,9 +340,11 @@ pub fn raise_fd_limit() -> u64 {
                 if lim.rlim_cur < lim.rlim_max {
                     let raised = libc::rlimit { rlim_cur: lim.rlim_max, rlim_max: lim.rlim_max };
                     if libc::setrlimit(libc::RLIMIT_NOFILE, &raised) == 0 {
+                        #[allow(clippy::unnecessary_cast)] // rlim_t is not u64 everywhere
                         return raised.rlim_cur as u64;
                     }
                 }
+                #[allow(clippy::unnecessary_cast)]
                 return lim.rlim_cur as u64;
             }
         }

@@ -514,7 +514,7 @@ impl Actor {
             d.tick_rate = tick_rate;
         }
         let t = self.world.tick();
-        let due = d.force || t.saturating_sub(d.last_published) >= d.floor || d.every.iter().any(|k| t % k == 0);
+        let due = d.force || t.saturating_sub(d.last_published) >= d.floor || d.every.iter().any(|&k| t.is_multiple_of(k));
         if due {
             d.force = false;
         }
