@@ -14,9 +14,28 @@ fn api_dir() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("api")
 }
 
+fn files_under(dir: &std::path::Path, prefix: &str, out: &mut Vec<String>) {
+    for e in std::fs::read_dir(dir).unwrap() {
+        let e = e.unwrap();
+        let name = format!("{prefix}{}", e.file_name().to_string_lossy());
+        if e.file_type().unwrap().is_dir() {
+            files_under(&e.path(), &format!("{name}/"), out);
+        } else {
+            out.push(name);
+        }
+    }
+}
+
 #[test]
 fn checked_in_contracts_match_the_code() {
-    for (name, text) in apidoc::files() {
+    let generated = apidoc::files();
+    let mut on_disk = Vec::new();
+    files_under(&api_dir(), "", &mut on_disk);
+    on_disk.sort();
+    let mut names: Vec<String> = generated.iter().map(|(n, _)| n.clone()).collect();
+    names.sort();
+    assert_eq!(on_disk, names, "api/ holds files the code does not generate, or lacks some; run `cargo run -- write-api`");
+    for (name, text) in generated {
         let path = api_dir().join(&name);
         let on_disk = std::fs::read_to_string(&path).unwrap_or_default();
         assert!(
@@ -132,6 +151,11 @@ async fn websocket_messages_match_their_schemas() {
     for c in &commands {
         let errors: Vec<String> = client_schema.iter_errors(c).map(|e| e.to_string()).collect();
         assert!(errors.is_empty(), "{c}: {errors:?}");
+        let own = jsonschema::validator_for(&read(&format!("client/{}.schema.json", c["type"].as_str().unwrap()))).unwrap();
+        assert!(own.is_valid(c), "{c} fails its own type's schema");
+        let other = if c["type"] == "pause" { "resume" } else { "pause" };
+        let wrong = jsonschema::validator_for(&read(&format!("client/{other}.schema.json"))).unwrap();
+        assert!(!wrong.is_valid(c), "{c} passes the {other} schema");
         ws.send(c.clone()).await;
     }
     let mut seen = std::collections::BTreeSet::new();
@@ -140,6 +164,9 @@ async fn websocket_messages_match_their_schemas() {
         let Some(m) = ws.next_json(Duration::from_secs(5)).await else { break };
         let errors: Vec<String> = server_schema.iter_errors(&m).map(|e| format!("{e} at {}", e.instance_path)).collect();
         assert!(errors.is_empty(), "{m}: {errors:?}");
+        // And against the schema of its own type alone.
+        let own = jsonschema::validator_for(&read(&format!("server/{}.schema.json", m["type"].as_str().unwrap()))).unwrap();
+        assert!(own.is_valid(&m), "{m} fails its own type's schema");
         seen.insert(m["type"].as_str().unwrap().to_string());
     }
     assert_eq!(seen.into_iter().collect::<Vec<_>>(), ["ack", "description", "error", "event", "state"]);

@@ -341,12 +341,27 @@ fn root<T: JsonSchema>(title: &str) -> Value {
     v
 }
 
-/// `(file name under api/ws/, schema)` for each direction.
-pub fn ws_schemas() -> Vec<(&'static str, Value)> {
-    vec![
-        ("server-message.schema.json", root::<ServerMessage>("A message the server sends on /v1/sessions/{id}/ws")),
-        ("client-message.schema.json", root::<ClientMessage>("A message a client sends on /v1/sessions/{id}/ws")),
-    ]
+/// `(file name under api/ws/, schema)`: one for each direction (any
+/// message), and one for each message type under `server/` and `client/`.
+pub fn ws_schemas() -> Vec<(String, Value)> {
+    let mut out = Vec::new();
+    for (dir, union) in [
+        ("server", root::<ServerMessage>("A message the server sends on /v1/sessions/{id}/ws")),
+        ("client", root::<ClientMessage>("A message a client sends on /v1/sessions/{id}/ws")),
+    ] {
+        for variant in union["oneOf"].as_array().expect("tagged enums give oneOf") {
+            let kind = variant["properties"]["type"]["const"].as_str().expect("every message has a type");
+            let mut one = variant.clone();
+            one["$schema"] = union["$schema"].clone();
+            one["title"] = json!(format!("The `{kind}` message ({dir} to {})", if dir == "server" { "client" } else { "server" }));
+            if let Some(defs) = union.get("$defs") {
+                one["$defs"] = defs.clone();
+            }
+            out.push((format!("{dir}/{kind}.schema.json"), one));
+        }
+        out.push((format!("{dir}-message.schema.json"), union));
+    }
+    out
 }
 
 /// Every contract file under `api/`, as pretty JSON text.
