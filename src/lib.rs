@@ -11,3 +11,4 @@
 pub mod core;
 pub mod headless;
 pub mod server;
+pub mod recorder;

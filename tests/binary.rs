@@ -20,7 +20,8 @@ fn help_documents_every_setting() {
         "--max-waypoints", "--min-rate-hz", "--max-rate-hz", "--max-real-time-factor", "--max-body-bytes",
         "--max-ws-message-bytes", "--commands-per-second", "--max-clients-per-session", "--max-advance-steps",
         "--max-frame-rate-hz", "--ws-stall-timeout", "--ws-ping-interval", "--ws-default-frame-rate-hz",
-        "--late-tick-threshold-ms", "--fault-injection", "--log-json",
+        "--late-tick-threshold-ms", "--fault-injection", "--log-json", "--recordings-dir", "--no-record",
+        "--record-rate-hz", "--scene-forces",
     ] {
         assert!(help.contains(setting), "--help lacks {setting}");
         let env = format!("FORMATION_{}", setting.trim_start_matches("--").replace('-', "_").to_uppercase());
@@ -35,7 +36,8 @@ fn help_documents_every_setting() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn starts_with_the_demo_and_stops_on_sigterm() {
     let mut child = Command::new(BIN)
-        .args(["--listen", "127.0.0.1:0"])
+        .args(["--listen", "127.0.0.1:0", "--recordings-dir"])
+        .arg(common::temp_dir("binary-recordings"))
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()

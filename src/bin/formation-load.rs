@@ -61,6 +61,9 @@ struct Args {
     /// Also write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Record every session to MCAP (in a temporary folder) while measuring.
+    #[arg(long)]
+    record: bool,
 }
 
 /// What the viewers count, shared.
@@ -187,6 +190,12 @@ fn start_server(args: &Args) -> Result<(Child, String), String> {
         .args(["--listen", "127.0.0.1:0", "--no-demo", "true"])
         .args(["--max-sessions", &(args.sessions + 16).to_string()])
         .args(["--max-vehicles", &args.vehicles.max(1).to_string()])
+        .args(if args.record {
+            let dir = std::env::temp_dir().join(format!("formation-load-{}", std::process::id()));
+            vec!["--recordings-dir".to_string(), dir.display().to_string()]
+        } else {
+            vec!["--no-record".to_string(), "true".to_string()]
+        })
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())

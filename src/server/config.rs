@@ -88,6 +88,8 @@ pub struct Config {
     pub fault_injection: bool,
     /// Log as JSON lines instead of text. Default off.
     pub log_json: bool,
+    /// How sessions are recorded to MCAP; `None` records nothing.
+    pub recorder: Option<crate::recorder::RecorderConfig>,
 }
 
 impl Default for Config {
@@ -102,6 +104,7 @@ impl Default for Config {
             late_tick_threshold: Duration::from_millis(5),
             fault_injection: false,
             log_json: false,
+            recorder: Some(crate::recorder::RecorderConfig::default()),
         }
     }
 }
@@ -182,6 +185,18 @@ pub struct ServeArgs {
     /// Log JSON lines instead of text.
     #[arg(long, env = "FORMATION_LOG_JSON")]
     pub log_json: Option<bool>,
+    /// Folder for MCAP recordings [default: recordings].
+    #[arg(long, env = "FORMATION_RECORDINGS_DIR")]
+    pub recordings_dir: Option<PathBuf>,
+    /// Record no session.
+    #[arg(long, env = "FORMATION_NO_RECORD")]
+    pub no_record: Option<bool>,
+    /// Recorded states per simulated second [default: 10].
+    #[arg(long, env = "FORMATION_RECORD_RATE_HZ")]
+    pub record_rate_hz: Option<f64>,
+    /// Draw each vehicle's control as an arrow in the recorded /scene.
+    #[arg(long, env = "FORMATION_SCENE_FORCES")]
+    pub scene_forces: Option<bool>,
 }
 
 /// The same settings as read from a TOML file. Unknown keys are an error,
@@ -211,6 +226,10 @@ struct FileSettings {
     late_tick_threshold_ms: Option<f64>,
     fault_injection: Option<bool>,
     log_json: Option<bool>,
+    recordings_dir: Option<PathBuf>,
+    no_record: Option<bool>,
+    record_rate_hz: Option<f64>,
+    scene_forces: Option<bool>,
 }
 
 fn seconds(name: &str, s: f64) -> Result<Duration, String> {
@@ -287,6 +306,17 @@ impl ServeArgs {
             return Err(format!("ws_default_frame_rate_hz ({ws_default_frame_rate_hz}) is above max_frame_rate_hz"));
         }
         let late_ms = pick!(late_tick_threshold_ms, d.late_tick_threshold.as_secs_f64() * 1e3);
+        let rd = crate::recorder::RecorderConfig::default();
+        let recorder = if pick!(no_record, false) {
+            None
+        } else {
+            Some(crate::recorder::RecorderConfig {
+                dir: self.recordings_dir.clone().or(file.recordings_dir.clone()).unwrap_or(rd.dir.clone()),
+                rate_hz: positive("record_rate_hz", pick!(record_rate_hz, rd.rate_hz))?,
+                scene_forces: pick!(scene_forces, rd.scene_forces),
+                ..rd
+            })
+        };
         Ok(Config {
             listen: pick!(listen, d.listen),
             limits,
@@ -297,6 +327,7 @@ impl ServeArgs {
             late_tick_threshold: seconds("late_tick_threshold_ms", late_ms / 1e3)?,
             fault_injection: pick!(fault_injection, d.fault_injection),
             log_json: pick!(log_json, d.log_json),
+            recorder,
         })
     }
 }

@@ -171,6 +171,7 @@ pub fn session_info(s: &SessionShared) -> SessionInfo {
         metrics: snap.frame.metrics,
         timing: snap.timing,
         error: snap.error.clone(),
+        recording: s.recording.as_ref().map(|r| r.lock().expect("recording status lock").clone()),
     }
 }
 

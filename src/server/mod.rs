@@ -190,10 +190,31 @@ impl AppState {
             ));
         }
         let id = self.inner.next_id.fetch_add(1, Ordering::Relaxed);
+        full.record = Some(self.inner.config.recorder.is_some() && spec.record != Some(false));
+        let recorder = match &self.inner.config.recorder {
+            Some(rc) if full.record == Some(true) => {
+                let links = (0..world.len())
+                    .flat_map(|i| world.formation().spec().vehicles[i].neighbours.iter().map(move |n| (i, n.index)))
+                    .collect();
+                let start = crate::recorder::StartInfo {
+                    session: id,
+                    name: name.clone(),
+                    spec_json: serde_json::to_string(&full).expect("specs serialise"),
+                    start_ns: std::time::SystemTime::now()
+                        .duration_since(std::time::UNIX_EPOCH)
+                        .map_or(0, |d| d.as_nanos() as u64),
+                    obstacles: world.obstacles().iter().map(|(id, s)| wire::ObstacleWire::from_shape(id, s)).collect(),
+                    links,
+                    body_radius: world.params().vehicle.body_radius,
+                };
+                Some(crate::recorder::Recorder::start(rc, start, rate_hz))
+            }
+            _ => None,
+        };
         let vehicles = world.len();
         let obstacles = world.obstacles().len();
         let shared = session::spawn(
-            NewSession { id, name, preset: spec.preset.clone(), spec: full, world, pacing },
+            NewSession { id, name, preset: spec.preset.clone(), spec: full, world, pacing, recorder },
             limits.clone(),
             self.inner.config.late_tick_threshold,
             self.inner.telemetry.clone(),

@@ -23,6 +23,7 @@ use super::wire::{
 };
 use crate::core::metrics::SimEvent;
 use crate::core::{ObstacleError, ObstacleId, World};
+use crate::recorder::{EventRecord, Record, Recorder, RecordingStatus, TickRecord};
 
 /// How a session is paced. `dt = 1 / rate_hz`; the session ticks
 /// `rate_hz * real_time_factor` times per wall second unless unthrottled.
@@ -185,6 +186,8 @@ pub struct SessionShared {
     viewers: Mutex<Vec<(u64, f64)>>,
     viewers_version: AtomicU64,
     next_viewer: AtomicU64,
+    /// How the recording is doing; `None` when the session is not recorded.
+    pub recording: Option<Arc<Mutex<RecordingStatus>>>,
     /// The latest tick and sim time (f64 bits), updated every tick.
     tick: AtomicU64,
     sim_time_bits: AtomicU64,
@@ -266,6 +269,8 @@ pub struct NewSession {
     pub spec: SessionSpec,
     pub world: World,
     pub pacing: Pacing,
+    /// The session's recording, when it is recorded.
+    pub recorder: Option<Recorder>,
 }
 
 /// Starts the session's task and returns its shared half. The task ends
@@ -278,7 +283,7 @@ pub fn spawn(
     cancel: CancellationToken,
     tracker: &tokio_util::task::TaskTracker,
 ) -> Arc<SessionShared> {
-    let NewSession { id, name, preset, spec, world, pacing } = new;
+    let NewSession { id, name, preset, spec, world, pacing, recorder } = new;
     let (tx, rx) = mpsc::channel(COMMAND_QUEUE);
     let (events, _) = broadcast::channel(EVENT_RING);
     let first = Snapshot {
@@ -309,6 +314,7 @@ pub fn spawn(
         next_viewer: AtomicU64::new(1),
         tick: AtomicU64::new(0),
         sim_time_bits: AtomicU64::new(0),
+        recording: recorder.as_ref().map(|r| r.status.clone()),
         cancel: cancel.clone(),
         stopping: AtomicBool::new(false),
     });
@@ -342,6 +348,8 @@ pub fn spawn(
         steps_timed: 0,
         deadline: Instant::now(),
         demand: Demand { version: u64::MAX, ..Demand::default() },
+        recorder,
+        tracker: tracker.clone(),
     };
     let task = tokio::spawn(actor.run(rx));
     let supervised = shared.clone();
@@ -405,6 +413,10 @@ struct Actor {
     /// When the next tick is due.
     deadline: Instant,
     demand: Demand,
+    recorder: Option<Recorder>,
+    /// Where finished recordings are joined, off the runtime, so that
+    /// shutdown waits for their files.
+    tracker: tokio_util::task::TaskTracker,
 }
 
 /// Which ticks some WebSocket client is due: every `k`-th for each client's
@@ -534,10 +546,23 @@ impl Actor {
         if !self.world.events().is_empty() {
             self.sim_events();
         }
+        if let Some(rec) = &mut self.recorder {
+            if rec.is_active() && self.world.tick().is_multiple_of(rec.every) {
+                let frame = StateFrame::capture(self.shared.id, &self.world, self.command_seq, self.pacing.paused, true);
+                rec.send(Record::Tick(Box::new(TickRecord {
+                    tick: frame.tick,
+                    sim_time: frame.sim_time,
+                    vehicles: frame.vehicles,
+                    forces: frame.forces.unwrap_or_default(),
+                    leader: frame.leader,
+                    metrics: frame.metrics,
+                })));
+            }
+        }
     }
 
     fn sim_events(&mut self) {
-        if self.shared.events.receiver_count() == 0 {
+        if self.shared.events.receiver_count() == 0 && !self.recording() {
             return;
         }
         let events: Vec<EventWire> = self
@@ -558,9 +583,14 @@ impl Actor {
         }
     }
 
+    fn recording(&self) -> bool {
+        self.recorder.as_ref().is_some_and(Recorder::is_active)
+    }
+
     fn emit(&mut self, source: &'static str, event: EventWire) {
         self.event_seq += 1;
-        if self.shared.events.receiver_count() == 0 {
+        let watched = self.shared.events.receiver_count() > 0;
+        if !watched && !self.recording() {
             return;
         }
         let tick = if matches!(event, EventWire::Contact { .. } | EventWire::VehicleFaulted { .. } | EventWire::LeaderArrived { .. } | EventWire::TeleopTimedOut) {
@@ -568,8 +598,28 @@ impl Actor {
         } else {
             self.world.tick() + 1
         };
+        let obstacles_changed = matches!(
+            event,
+            EventWire::ObstacleAdded { .. } | EventWire::ObstacleReplaced { .. } | EventWire::ObstacleMoved { .. } | EventWire::ObstacleRemoved { .. }
+        );
         let msg = EventMessage { seq: self.event_seq, tick, sim_time: self.world.time(), source, event };
-        let _ = self.shared.events.send((msg.seq, encode_event(&msg)));
+        if let Some(rec) = self.recorder.as_mut().filter(|r| r.is_active()) {
+            let json = serde_json::to_value(&msg.event).expect("events serialise");
+            let level = match msg.event {
+                EventWire::SessionFailed { .. } | EventWire::VehicleFaulted { .. } => crate::recorder::foxglove::ERROR,
+                EventWire::Contact { .. } | EventWire::TeleopTimedOut => crate::recorder::foxglove::WARNING,
+                _ => crate::recorder::foxglove::INFO,
+            };
+            let text = format!("tick {} ({}): {}", tick, source, json);
+            rec.send(Record::Event(Box::new(EventRecord { tick, sim_time: msg.sim_time, source, event: json, text, level })));
+            if obstacles_changed {
+                let list = self.world.obstacles().iter().map(|(id, s)| ObstacleWire::from_shape(id, s)).collect();
+                rec.send(Record::Obstacles(list));
+            }
+        }
+        if watched {
+            let _ = self.shared.events.send((msg.seq, encode_event(&msg)));
+        }
     }
 
     fn status(&self) -> SessionStatus {
@@ -607,6 +657,11 @@ impl Actor {
     fn end(&mut self, reason: &str) {
         self.publish_as(SessionStatus::Ended);
         self.emit("sim", EventWire::SessionEnded { reason: reason.into() });
+        if let Some(thread) = self.recorder.take().and_then(Recorder::finish) {
+            self.tracker.spawn_blocking(move || {
+                let _ = thread.join();
+            });
+        }
         self.telemetry.sessions_ended.inc();
         tracing::info!(session = self.shared.id, tick = self.world.tick(), sim_time = self.world.time(), reason, "session ended");
     }

@@ -65,6 +65,9 @@ pub struct SessionSpec {
     /// Create the session paused. Default false.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub paused: Option<bool>,
+    /// Record the session to MCAP. Default true (when the server records).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record: Option<bool>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub params: Option<ParamsPatch>,
     /// Initial state of each vehicle, one per formation vehicle.
@@ -486,6 +489,8 @@ pub struct SessionInfo {
     pub timing: TimingWire,
     /// Why the session failed, when it did.
     pub error: Option<String>,
+    /// The session's recording; null when it is not recorded.
+    pub recording: Option<crate::recorder::RecordingStatus>,
 }
 
 /// The formation's metrics at the current tick.
@@ -919,6 +924,7 @@ pub fn spec_to_wire(spec: &WorldSpec) -> SessionSpec {
         real_time_factor: Some(1.0),
         unthrottled: Some(false),
         paused: Some(false),
+        record: None,
         params: Some(ParamsPatch {
             gains: Some(GainsPatch::full(&p.gains)),
             vehicle: Some(VehiclePatch {

@@ -356,6 +356,15 @@ async fn client(socket: WebSocket, state: AppState, session: Arc<SessionShared>,
         }
     };
     reader.abort();
+    if reason == "stalled" {
+        // The frames published while the writer was stuck were due too.
+        let snap = states.borrow().clone();
+        let p = snap.pacing;
+        if let (Some(last), false) = (dec.last_tick, p.paused || p.unthrottled) {
+            let k = ((p.rate_hz * p.real_time_factor / dec.frame_rate_hz).round() as u64).max(1);
+            telemetry.frames_dropped.add((snap.frame.tick / k).saturating_sub(last / k));
+        }
+    }
     if reason != "stalled" && reason != "gone" {
         writer.close(code, reason).await;
     }

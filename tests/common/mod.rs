@@ -23,9 +23,21 @@ pub struct TestServer {
     pub handle: Option<JoinHandle<std::io::Result<()>>>,
 }
 
-/// A config for tests: no demo session unless asked, quick timeouts.
+/// A config for tests: no demo session unless asked; recordings in a
+/// folder of the test's own.
 pub fn test_config() -> Config {
-    Config { demo: false, ..Config::default() }
+    let recorder = formation::recorder::RecorderConfig { dir: temp_dir("recordings"), ..Default::default() };
+    Config { demo: false, recorder: Some(recorder), ..Config::default() }
+}
+
+/// A new, empty folder under the system's temporary folder.
+pub fn temp_dir(what: &str) -> std::path::PathBuf {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static N: AtomicU64 = AtomicU64::new(0);
+    let d = std::env::temp_dir().join(format!("formation-test-{}-{}-{what}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
 }
 
 impl TestServer {

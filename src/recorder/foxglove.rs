@@ -1,0 +1,243 @@
+//! The Foxglove message types the recorder writes, as JSON: every field the
+//! format defines for them, so that Foxglove's own schemas accept them. Our
+//! embedded schemas are generated from these types.
+
+use schemars::JsonSchema;
+use serde::Serialize;
+
+/// `time`: seconds and nanoseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+pub struct Time {
+    pub sec: u32,
+    pub nsec: u32,
+}
+
+impl Time {
+    pub fn from_nanos(ns: u64) -> Self {
+        Time { sec: (ns / 1_000_000_000) as u32, nsec: (ns % 1_000_000_000) as u32 }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+pub struct Duration {
+    pub sec: i32,
+    pub nsec: u32,
+}
+
+pub const FOREVER: Duration = Duration { sec: 0, nsec: 0 };
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+pub struct Vector3 {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+pub struct Point3 {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+pub struct Quaternion {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub w: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+pub struct Pose {
+    pub position: Vector3,
+    pub orientation: Quaternion,
+}
+
+impl Pose {
+    /// At `(x, y)` on the ground plane, turned by `yaw` about the vertical.
+    pub fn planar(x: f64, y: f64, z: f64, yaw: f64) -> Self {
+        let (s, c) = (yaw / 2.0).sin_cos();
+        Pose { position: Vector3 { x, y, z }, orientation: Quaternion { x: 0.0, y: 0.0, z: s, w: c } }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+pub struct Color {
+    pub r: f64,
+    pub g: f64,
+    pub b: f64,
+    pub a: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct KeyValuePair {
+    pub key: String,
+    pub value: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct ArrowPrimitive {
+    pub pose: Pose,
+    pub shaft_length: f64,
+    pub shaft_diameter: f64,
+    pub head_length: f64,
+    pub head_diameter: f64,
+    pub color: Color,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct CubePrimitive {
+    pub pose: Pose,
+    pub size: Vector3,
+    pub color: Color,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct SpherePrimitive {
+    pub pose: Pose,
+    pub size: Vector3,
+    pub color: Color,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct CylinderPrimitive {
+    pub pose: Pose,
+    pub size: Vector3,
+    pub bottom_scale: f64,
+    pub top_scale: f64,
+    pub color: Color,
+}
+
+/// `type`: 0 line strip, 1 line loop, 2 line list.
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct LinePrimitive {
+    #[serde(rename = "type")]
+    pub kind: u8,
+    pub pose: Pose,
+    pub thickness: f64,
+    pub scale_invariant: bool,
+    pub points: Vec<Point3>,
+    pub color: Color,
+    pub colors: Vec<Color>,
+    pub indices: Vec<u32>,
+}
+
+pub const LINE_STRIP: u8 = 0;
+pub const LINE_LOOP: u8 = 1;
+pub const LINE_LIST: u8 = 2;
+
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct TriangleListPrimitive {
+    pub pose: Pose,
+    pub points: Vec<Point3>,
+    pub color: Color,
+    pub colors: Vec<Color>,
+    pub indices: Vec<u32>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct TextPrimitive {
+    pub pose: Pose,
+    pub billboard: bool,
+    pub font_size: f64,
+    pub scale_invariant: bool,
+    pub color: Color,
+    pub text: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct ModelPrimitive {
+    pub pose: Pose,
+    pub scale: Vector3,
+    pub color: Color,
+    pub override_color: bool,
+    pub url: String,
+    pub media_type: String,
+    pub data: String,
+}
+
+/// One thing in the 3D scene, made of primitives.
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct SceneEntity {
+    pub timestamp: Time,
+    pub frame_id: String,
+    pub id: String,
+    pub lifetime: Duration,
+    pub frame_locked: bool,
+    pub metadata: Vec<KeyValuePair>,
+    pub arrows: Vec<ArrowPrimitive>,
+    pub cubes: Vec<CubePrimitive>,
+    pub spheres: Vec<SpherePrimitive>,
+    pub cylinders: Vec<CylinderPrimitive>,
+    pub lines: Vec<LinePrimitive>,
+    pub triangles: Vec<TriangleListPrimitive>,
+    pub texts: Vec<TextPrimitive>,
+    pub models: Vec<ModelPrimitive>,
+}
+
+impl SceneEntity {
+    pub fn new(timestamp: Time, id: String) -> Self {
+        SceneEntity {
+            timestamp,
+            frame_id: FRAME.into(),
+            id,
+            lifetime: FOREVER,
+            frame_locked: false,
+            metadata: Vec::new(),
+            arrows: Vec::new(),
+            cubes: Vec::new(),
+            spheres: Vec::new(),
+            cylinders: Vec::new(),
+            lines: Vec::new(),
+            triangles: Vec::new(),
+            texts: Vec::new(),
+            models: Vec::new(),
+        }
+    }
+}
+
+/// `type`: 0 matching id, 1 all.
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct SceneEntityDeletion {
+    pub timestamp: Time,
+    #[serde(rename = "type")]
+    pub kind: u8,
+    pub id: String,
+}
+
+/// `foxglove.SceneUpdate`.
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[schemars(rename = "foxglove.SceneUpdate")]
+pub struct SceneUpdate {
+    pub deletions: Vec<SceneEntityDeletion>,
+    pub entities: Vec<SceneEntity>,
+}
+
+/// `foxglove.PoseInFrame`.
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[schemars(rename = "foxglove.PoseInFrame")]
+pub struct PoseInFrame {
+    pub timestamp: Time,
+    pub frame_id: String,
+    pub pose: Pose,
+}
+
+/// `foxglove.Log`. `level`: 1 debug, 2 info, 3 warning, 4 error, 5 fatal.
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[schemars(rename = "foxglove.Log")]
+pub struct Log {
+    pub timestamp: Time,
+    pub level: u8,
+    pub message: String,
+    pub name: String,
+    pub file: String,
+    pub line: u32,
+}
+
+pub const INFO: u8 = 2;
+pub const WARNING: u8 = 3;
+pub const ERROR: u8 = 4;
+
+/// Everything is drawn in one fixed frame: the world's plane.
+pub const FRAME: &str = "world";

@@ -1,0 +1,560 @@
+//! Recording a session to MCAP, as a sink at the edge. The session hands
+//! plain records to a bounded queue and never waits; a thread of the
+//! recording's own encodes them as JSON and writes the file, closing a
+//! zstd chunk at least every second so that a crash loses about a second.
+//! The simulation does not know this exists.
+
+pub mod foxglove;
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use schemars::{JsonSchema, SchemaGenerator};
+use serde::Serialize;
+
+use crate::server::wire::{ForcesOut, LeaderOut, LeaderModeWire, MetricsWire, ObstacleWire, VehicleOut, V2};
+use foxglove::{
+    ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive, Log, Point3, Pose, PoseInFrame,
+    SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive, Time, Vector3, FRAME, LINE_LIST, LINE_LOOP, LINE_STRIP,
+};
+
+/// How recordings are written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecorderConfig {
+    /// Where recordings go. Default `recordings` in the working directory.
+    pub dir: PathBuf,
+    /// States recorded per simulated second (decimated from the tick rate). Default 10.
+    pub rate_hz: f64,
+    /// A chunk is closed at least this often. Default 1 s.
+    pub chunk_interval: Duration,
+    /// Obstacles are re-sent this often, so that a viewer that seeks sees them. Default 5 s.
+    pub scene_refresh: Duration,
+    /// Records waiting for the writer; a recording that falls this far
+    /// behind stops with an error instead of slowing its session. Default 4,096.
+    pub queue: usize,
+    /// Draw each vehicle's control as an arrow in `/scene`. Default off.
+    pub scene_forces: bool,
+}
+
+impl Default for RecorderConfig {
+    fn default() -> Self {
+        RecorderConfig {
+            dir: PathBuf::from("recordings"),
+            rate_hz: 10.0,
+            chunk_interval: Duration::from_secs(1),
+            scene_refresh: Duration::from_secs(5),
+            queue: 4096,
+            scene_forces: false,
+        }
+    }
+}
+
+/// One recorded state.
+#[derive(Debug, Clone, Serialize, JsonSchema)]
+#[schemars(rename = "formation.Vehicles")]
+pub struct VehiclesMessage {
+    pub tick: u64,
+    pub sim_time: f64,
+    pub vehicles: Vec<VehicleOut>,
+    pub forces: Vec<ForcesOut>,
+}
+
+#[derive(Debug, Clone, Serialize, JsonSchema)]
+#[schemars(rename = "formation.Metrics")]
+pub struct MetricsMessage {
+    pub tick: u64,
+    pub sim_time: f64,
+    #[serde(flatten)]
+    pub metrics: MetricsWire,
+}
+
+/// A command applied or something that happened, for machines.
+#[derive(Debug, Clone, Serialize, JsonSchema)]
+#[schemars(rename = "formation.Event")]
+pub struct EventRecordMessage {
+    /// The tick at which it takes or took effect.
+    pub tick: u64,
+    pub sim_time: f64,
+    /// `http`, `ws` or `sim`.
+    pub source: String,
+    /// The event, as on the WebSocket (`kind` and its fields).
+    pub event: serde_json::Value,
+}
+
+/// What a session hands to its recording.
+#[derive(Debug)]
+pub enum Record {
+    Tick(Box<TickRecord>),
+    /// The full obstacle set after a change.
+    Obstacles(Vec<ObstacleWire>),
+    Event(Box<EventRecord>),
+}
+
+#[derive(Debug)]
+pub struct TickRecord {
+    pub tick: u64,
+    pub sim_time: f64,
+    pub vehicles: Vec<VehicleOut>,
+    pub forces: Vec<ForcesOut>,
+    pub leader: LeaderOut,
+    pub metrics: MetricsWire,
+}
+
+#[derive(Debug)]
+pub struct EventRecord {
+    pub tick: u64,
+    pub sim_time: f64,
+    pub source: &'static str,
+    pub event: serde_json::Value,
+    /// For people, in `/events/log`.
+    pub text: String,
+    pub level: u8,
+}
+
+/// What the recording needs to know from the start.
+#[derive(Debug, Clone)]
+pub struct StartInfo {
+    pub session: u64,
+    pub name: Option<String>,
+    /// The session's complete spec, as JSON, stored as metadata.
+    pub spec_json: String,
+    /// Wall-clock start, nanoseconds since the Unix epoch.
+    pub start_ns: u64,
+    pub obstacles: Vec<ObstacleWire>,
+    /// `(from, to)` pairs of the formation's neighbour links.
+    pub links: Vec<(usize, usize)>,
+    pub body_radius: f64,
+}
+
+/// How a recording is doing, for the session's status.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, JsonSchema)]
+pub struct RecordingStatus {
+    /// `recording`, `finished`, `failed` or `off`.
+    pub state: &'static str,
+    /// The file, relative to the recordings folder.
+    pub file: Option<String>,
+    pub messages: u64,
+    pub error: Option<String>,
+}
+
+/// The session's end of a recording.
+pub struct Recorder {
+    tx: Option<SyncSender<Record>>,
+    pub status: Arc<Mutex<RecordingStatus>>,
+    thread: Option<JoinHandle<()>>,
+    /// Ticks between recorded states.
+    pub every: u64,
+}
+
+impl Recorder {
+    /// Starts the writer thread and creates the file. A file that cannot be
+    /// created is a failed recording, not a failed session.
+    pub fn start(config: &RecorderConfig, start: StartInfo, session_rate_hz: f64) -> Recorder {
+        let every = ((session_rate_hz / config.rate_hz).round() as u64).max(1);
+        let status = Arc::new(Mutex::new(RecordingStatus { state: "recording", ..Default::default() }));
+        let (tx, rx) = sync_channel(config.queue);
+        let cfg = config.clone();
+        let st = status.clone();
+        let thread = std::thread::Builder::new()
+            .name(format!("record-{}", start.session))
+            .spawn(move || write_session(cfg, start, rx, st))
+            .ok();
+        if thread.is_none() {
+            let mut s = status.lock().expect("status lock");
+            s.state = "failed";
+            s.error = Some("could not start the writer thread".into());
+        }
+        Recorder { tx: thread.as_ref().map(|_| tx), status, thread, every }
+    }
+
+    /// Hands a record over without waiting. When the writer has fallen a
+    /// whole queue behind, the recording stops with an error.
+    pub fn send(&mut self, r: Record) {
+        let Some(tx) = &self.tx else { return };
+        match tx.try_send(r) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => {
+                let mut s = self.status.lock().expect("status lock");
+                s.state = "failed";
+                s.error = Some("the recording fell behind the session (disk too slow?) and was stopped".into());
+                tracing::error!(file = ?s.file, "recording stopped: the writer fell behind");
+                self.tx = None;
+            }
+            Err(TrySendError::Disconnected(_)) => self.tx = None,
+        }
+    }
+
+    pub fn is_active(&self) -> bool {
+        self.tx.is_some()
+    }
+
+    /// Ends the recording: the writer finishes the file. Returns the thread
+    /// to join, which the caller does off the async runtime.
+    pub fn finish(mut self) -> Option<JoinHandle<()>> {
+        self.tx = None;
+        self.thread.take()
+    }
+}
+
+struct Channels {
+    scene: u16,
+    vehicles: u16,
+    leader: u16,
+    metrics: u16,
+    events: u16,
+    log: u16,
+}
+
+fn schema_of<T: JsonSchema>() -> Vec<u8> {
+    let mut g = SchemaGenerator::new(schemars::generate::SchemaSettings::draft2020_12());
+    let s = g.root_schema_for::<T>();
+    serde_json::to_vec(&s).expect("schemas serialise")
+}
+
+fn channels<W: std::io::Write + std::io::Seek>(w: &mut mcap::Writer<W>) -> mcap::McapResult<Channels> {
+    let none = BTreeMap::new();
+    let mut add = |schema: &str, data: Vec<u8>, topic: &str| -> mcap::McapResult<u16> {
+        let id = w.add_schema(schema, "jsonschema", &data)?;
+        w.add_channel(id, topic, "json", &none)
+    };
+    Ok(Channels {
+        scene: add("foxglove.SceneUpdate", schema_of::<SceneUpdate>(), "/scene")?,
+        vehicles: add("formation.Vehicles", schema_of::<VehiclesMessage>(), "/vehicles")?,
+        leader: add("foxglove.PoseInFrame", schema_of::<PoseInFrame>(), "/leader")?,
+        metrics: add("formation.Metrics", schema_of::<MetricsMessage>(), "/metrics")?,
+        events: add("formation.Event", schema_of::<EventRecordMessage>(), "/events")?,
+        log: add("foxglove.Log", schema_of::<Log>(), "/events/log")?,
+    })
+}
+
+/// The name of a session's recording; `.partial` until it is finished.
+pub fn file_name(session: u64, start_ns: u64) -> String {
+    format!("session-{session}-{start_ns}.mcap")
+}
+
+pub const PARTIAL: &str = ".partial";
+
+struct SessionWriter {
+    w: mcap::Writer<BufWriter<File>>,
+    ch: Channels,
+    start: StartInfo,
+    seq: u32,
+    last_log_time: u64,
+    messages: u64,
+    obstacles: Vec<ObstacleWire>,
+    obstacles_sent: Option<Instant>,
+    path_sent: Option<LeaderModeWire>,
+    scene_refresh: Duration,
+    scene_forces: bool,
+}
+
+impl SessionWriter {
+    /// `log_time`: the session's wall-clock start plus its sim time; never
+    /// earlier than the last message, so the file is in time order.
+    fn log_time(&mut self, sim_time: f64) -> u64 {
+        let t = self.start.start_ns.saturating_add((sim_time.max(0.0) * 1e9) as u64).max(self.last_log_time);
+        self.last_log_time = t;
+        t
+    }
+
+    fn put<T: Serialize>(&mut self, channel: u16, log_time: u64, msg: &T) -> mcap::McapResult<()> {
+        let data = serde_json::to_vec(msg).expect("records serialise");
+        self.seq = self.seq.wrapping_add(1);
+        self.messages += 1;
+        let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.seq, log_time, publish_time: log_time };
+        self.w.write_to_known_channel(&header, &data)
+    }
+
+    fn write(&mut self, r: Record) -> mcap::McapResult<()> {
+        match r {
+            Record::Tick(t) => self.tick(*t),
+            Record::Obstacles(o) => {
+                self.obstacles = o;
+                self.obstacles_sent = None;
+                Ok(())
+            }
+            Record::Event(e) => {
+                let log_time = self.log_time(e.sim_time);
+                let msg = EventRecordMessage { tick: e.tick, sim_time: e.sim_time, source: e.source.into(), event: e.event };
+                self.put(self.ch.events, log_time, &msg)?;
+                let log = Log {
+                    timestamp: Time::from_nanos(log_time),
+                    level: e.level,
+                    message: e.text,
+                    name: format!("session {}", self.start.session),
+                    file: String::new(),
+                    line: 0,
+                };
+                self.put(self.ch.log, log_time, &log)
+            }
+        }
+    }
+
+    fn tick(&mut self, t: TickRecord) -> mcap::McapResult<()> {
+        let log_time = self.log_time(t.sim_time);
+        let stamp = Time::from_nanos(log_time);
+        let mut scene = SceneUpdate { deletions: Vec::new(), entities: Vec::new() };
+        if self.obstacles_sent.is_none_or(|at| at.elapsed() >= self.scene_refresh) {
+            scene.entities.extend(self.obstacles.iter().map(|o| obstacle_entity(stamp, o)));
+            self.obstacles_sent = Some(Instant::now());
+        }
+        if self.path_sent.as_ref() != Some(&t.leader.mode) {
+            scene.entities.push(path_entity(stamp, &t.leader.mode));
+            self.path_sent = Some(t.leader.mode.clone());
+        }
+        let r = self.start.body_radius.max(0.05);
+        for (i, v) in t.vehicles.iter().enumerate() {
+            let mut e = SceneEntity::new(stamp, format!("vehicle-{i}"));
+            let colour = if v.status == "ok" { BLUE } else { RED };
+            e.cylinders.push(CylinderPrimitive {
+                pose: Pose::planar(v.x, v.y, 0.1, v.theta),
+                size: Vector3 { x: 2.0 * r, y: 2.0 * r, z: 0.2 },
+                bottom_scale: 1.0,
+                top_scale: 1.0,
+                color: colour,
+            });
+            e.arrows.push(ArrowPrimitive {
+                pose: Pose::planar(v.x, v.y, 0.25, v.theta),
+                shaft_length: 1.5 * r,
+                shaft_diameter: 0.15 * r,
+                head_length: 0.6 * r,
+                head_diameter: 0.4 * r,
+                color: WHITE,
+            });
+            e.spheres.push(SpherePrimitive {
+                pose: Pose::planar(v.handle.x, v.handle.y, 0.25, 0.0),
+                size: Vector3 { x: 0.3 * r, y: 0.3 * r, z: 0.3 * r },
+                color: YELLOW,
+            });
+            e.texts.push(TextPrimitive {
+                pose: Pose::planar(v.x, v.y + 1.5 * r, 0.5, 0.0),
+                billboard: true,
+                font_size: 12.0,
+                scale_invariant: true,
+                color: WHITE,
+                text: format!("{i}"),
+            });
+            if self.scene_forces {
+                if let Some(f) = t.forces.get(i) {
+                    let (len, yaw) = (f.control.x.hypot(f.control.y), f.control.y.atan2(f.control.x));
+                    if len > 0.0 {
+                        e.arrows.push(ArrowPrimitive {
+                            pose: Pose::planar(v.handle.x, v.handle.y, 0.3, yaw),
+                            shaft_length: 4.0 * len,
+                            shaft_diameter: 0.08,
+                            head_length: 0.3,
+                            head_diameter: 0.25,
+                            color: GREEN,
+                        });
+                    }
+                }
+            }
+            scene.entities.push(e);
+        }
+        let mut leader = SceneEntity::new(stamp, "leader".into());
+        let l = t.leader.position;
+        leader.cubes.push(CubePrimitive {
+            pose: Pose::planar(l.x, l.y, 0.2, std::f64::consts::FRAC_PI_4),
+            size: Vector3 { x: 1.2 * r.max(0.5), y: 1.2 * r.max(0.5), z: 0.4 },
+            color: ORANGE,
+        });
+        scene.entities.push(leader);
+        if !self.start.links.is_empty() {
+            let mut links = SceneEntity::new(stamp, "links".into());
+            let mut points = Vec::with_capacity(2 * self.start.links.len());
+            for &(a, b) in &self.start.links {
+                if let (Some(p), Some(q)) = (t.vehicles.get(a), t.vehicles.get(b)) {
+                    points.push(point(p.handle, 0.05));
+                    points.push(point(q.handle, 0.05));
+                }
+            }
+            links.lines.push(line(LINE_LIST, points, 0.05, GREY));
+            scene.entities.push(links);
+        }
+        self.put(self.ch.scene, log_time, &scene)?;
+
+        let pose = PoseInFrame {
+            timestamp: stamp,
+            frame_id: FRAME.into(),
+            pose: Pose::planar(l.x, l.y, 0.0, t.leader.velocity.y.atan2(t.leader.velocity.x)),
+        };
+        self.put(self.ch.leader, log_time, &pose)?;
+        let metrics = MetricsMessage { tick: t.tick, sim_time: t.sim_time, metrics: t.metrics };
+        self.put(self.ch.metrics, log_time, &metrics)?;
+        let vehicles = VehiclesMessage { tick: t.tick, sim_time: t.sim_time, vehicles: t.vehicles, forces: t.forces };
+        self.put(self.ch.vehicles, log_time, &vehicles)
+    }
+}
+
+const BLUE: Color = Color { r: 0.2, g: 0.5, b: 0.95, a: 1.0 };
+const RED: Color = Color { r: 0.9, g: 0.2, b: 0.2, a: 1.0 };
+const WHITE: Color = Color { r: 1.0, g: 1.0, b: 1.0, a: 1.0 };
+const YELLOW: Color = Color { r: 1.0, g: 0.85, b: 0.2, a: 1.0 };
+const GREEN: Color = Color { r: 0.3, g: 0.85, b: 0.4, a: 1.0 };
+const ORANGE: Color = Color { r: 1.0, g: 0.55, b: 0.1, a: 1.0 };
+const GREY: Color = Color { r: 0.6, g: 0.6, b: 0.6, a: 0.8 };
+const OBSTACLE: Color = Color { r: 0.55, g: 0.45, b: 0.4, a: 1.0 };
+
+fn point(p: V2, z: f64) -> Point3 {
+    Point3 { x: p.x, y: p.y, z }
+}
+
+fn line(kind: u8, points: Vec<Point3>, thickness: f64, color: Color) -> LinePrimitive {
+    LinePrimitive {
+        kind,
+        pose: Pose::planar(0.0, 0.0, 0.0, 0.0),
+        thickness,
+        scale_invariant: false,
+        points,
+        color,
+        colors: Vec::new(),
+        indices: Vec::new(),
+    }
+}
+
+/// An obstacle in its real shape: a disc, a turned box, a polygon's
+/// outline or a wall.
+fn obstacle_entity(stamp: Time, o: &ObstacleWire) -> SceneEntity {
+    let mut e = SceneEntity::new(stamp, format!("obstacle-{}", o.id().unwrap_or(0)));
+    match o {
+        ObstacleWire::Circle { center, radius, .. } => e.cylinders.push(CylinderPrimitive {
+            pose: Pose::planar(center.x, center.y, 0.5, 0.0),
+            size: Vector3 { x: 2.0 * radius, y: 2.0 * radius, z: 1.0 },
+            bottom_scale: 1.0,
+            top_scale: 1.0,
+            color: OBSTACLE,
+        }),
+        ObstacleWire::Rectangle { center, half_extents, angle, .. } => e.cubes.push(CubePrimitive {
+            pose: Pose::planar(center.x, center.y, 0.5, *angle),
+            size: Vector3 { x: 2.0 * half_extents.x, y: 2.0 * half_extents.y, z: 1.0 },
+            color: OBSTACLE,
+        }),
+        ObstacleWire::Polygon { vertices, .. } => {
+            e.lines.push(line(LINE_LOOP, vertices.iter().map(|&v| point(v, 0.5)).collect(), 0.3, OBSTACLE))
+        }
+        ObstacleWire::Polyline { vertices, .. } => {
+            e.lines.push(line(LINE_STRIP, vertices.iter().map(|&v| point(v, 0.5)).collect(), 0.3, OBSTACLE))
+        }
+    }
+    e
+}
+
+/// The leader's path (or go-to target) as a line; empty for hold and teleop.
+fn path_entity(stamp: Time, mode: &LeaderModeWire) -> SceneEntity {
+    let mut e = SceneEntity::new(stamp, "leader-path".into());
+    match mode {
+        LeaderModeWire::Path { waypoints, looping, .. } => {
+            let kind = if *looping { LINE_LOOP } else { LINE_STRIP };
+            e.lines.push(line(kind, waypoints.iter().map(|&v| point(v, 0.02)).collect(), 0.1, ORANGE));
+        }
+        LeaderModeWire::GoTo { target, .. } => e.spheres.push(SpherePrimitive {
+            pose: Pose::planar(target.x, target.y, 0.1, 0.0),
+            size: Vector3 { x: 0.6, y: 0.6, z: 0.6 },
+            color: ORANGE,
+        }),
+        _ => {}
+    }
+    e
+}
+
+fn open(dir: &Path, name: &str) -> std::io::Result<File> {
+    std::fs::create_dir_all(dir)?;
+    File::create_new(dir.join(format!("{name}{PARTIAL}")))
+}
+
+/// The writer thread: creates the file, writes until the session hangs
+/// up, then finishes the file and renames it into place.
+fn write_session(cfg: RecorderConfig, start: StartInfo, rx: Receiver<Record>, status: Arc<Mutex<RecordingStatus>>) {
+    let name = file_name(start.session, start.start_ns);
+    let session = start.session;
+    let fail = |e: String| {
+        let mut s = status.lock().expect("status lock");
+        s.state = "failed";
+        tracing::error!(session, file = %name, error = %e, "recording failed; the session runs on");
+        s.error = Some(e);
+    };
+    status.lock().expect("status lock").file = Some(name.clone());
+    let file = match open(&cfg.dir, &name) {
+        Ok(f) => f,
+        Err(e) => return fail(format!("creating {}: {e}", cfg.dir.join(&name).display())),
+    };
+    let options = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_threads(0)
+        .chunk_size(Some(4 << 20))
+        .library(format!("formation {}", env!("CARGO_PKG_VERSION")));
+    let mut w = match options.create(BufWriter::with_capacity(256 << 10, file)) {
+        Ok(w) => w,
+        Err(e) => return fail(format!("starting the MCAP file: {e}")),
+    };
+    let ch = match channels(&mut w) {
+        Ok(c) => c,
+        Err(e) => return fail(format!("writing the MCAP header: {e}")),
+    };
+    let mut meta = BTreeMap::new();
+    meta.insert("spec".to_string(), start.spec_json.clone());
+    meta.insert("session".to_string(), start.session.to_string());
+    meta.insert("start_ns".to_string(), start.start_ns.to_string());
+    if let Some(n) = &start.name {
+        meta.insert("name".to_string(), n.clone());
+    }
+    if let Err(e) = w.write_metadata(&mcap::records::Metadata { name: "session".into(), metadata: meta }) {
+        return fail(format!("writing the metadata: {e}"));
+    }
+    let mut sw = SessionWriter {
+        w,
+        ch,
+        obstacles: start.obstacles.clone(),
+        start,
+        seq: 0,
+        last_log_time: 0,
+        messages: 0,
+        obstacles_sent: None,
+        path_sent: None,
+        scene_refresh: cfg.scene_refresh,
+        scene_forces: cfg.scene_forces,
+    };
+    let mut next_flush = Instant::now() + cfg.chunk_interval;
+    let mut dirty = false;
+    loop {
+        let wait = next_flush.saturating_duration_since(Instant::now());
+        match rx.recv_timeout(wait) {
+            Ok(r) => {
+                if let Err(e) = sw.write(r) {
+                    return fail(format!("writing: {e}"));
+                }
+                dirty = true;
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        if Instant::now() >= next_flush {
+            if dirty {
+                // Closing the chunk puts everything so far on disk, whole.
+                if let Err(e) = sw.w.flush() {
+                    return fail(format!("writing: {e}"));
+                }
+                dirty = false;
+                status.lock().expect("status lock").messages = sw.messages;
+            }
+            next_flush = Instant::now() + cfg.chunk_interval;
+        }
+    }
+    if let Err(e) = sw.w.finish() {
+        return fail(format!("finishing: {e}"));
+    }
+    drop(sw.w);
+    let partial = cfg.dir.join(format!("{name}{PARTIAL}"));
+    if let Err(e) = std::fs::rename(&partial, cfg.dir.join(&name)) {
+        return fail(format!("renaming {}: {e}", partial.display()));
+    }
+    let mut s = status.lock().expect("status lock");
+    s.state = "finished";
+    s.messages = sw.messages;
+}

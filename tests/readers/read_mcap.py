@@ -1,0 +1,61 @@
+"""Reads an MCAP file with the PyPI `mcap` package (a reader no one here
+wrote) and prints a JSON summary: per topic the message count, schema name,
+schema and message encodings; whether log times are in order; the metadata;
+and the last /vehicles message, decoded."""
+
+import json
+import sys
+
+from mcap.reader import make_reader
+
+
+def main(path):
+    topics = {}
+    last_time = 0
+    in_order = True
+    last_vehicles = None
+    bad_json = 0
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            t = topics.setdefault(
+                channel.topic,
+                {
+                    "count": 0,
+                    "schema": schema.name if schema else None,
+                    "schema_encoding": schema.encoding if schema else None,
+                    "message_encoding": channel.message_encoding,
+                },
+            )
+            t["count"] += 1
+            if message.log_time < last_time:
+                in_order = False
+            last_time = message.log_time
+            try:
+                decoded = json.loads(message.data)
+            except ValueError:
+                bad_json += 1
+                continue
+            if channel.topic == "/vehicles":
+                last_vehicles = decoded
+        f.seek(0)
+        reader = make_reader(f)
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        summary = reader.get_summary()
+        stats = summary.statistics if summary else None
+    print(
+        json.dumps(
+            {
+                "topics": topics,
+                "in_order": in_order,
+                "bad_json": bad_json,
+                "metadata": metadata,
+                "message_count": stats.message_count if stats else None,
+                "last_vehicles": last_vehicles,
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
