@@ -61,8 +61,25 @@ fn check(v: &jsonschema::Validator, instance: &Value, what: &str) {
     assert!(errors.is_empty(), "{what} does not match its schema:\n{}\n{instance}", errors.join("\n"));
 }
 
-fn concrete(path: &str, id: u64) -> String {
-    path.replace("{id}", &id.to_string()).replace("{obstacle_id}", "1").replace("{name}", "paper-fig6-diamond")
+fn concrete(path: &str, id: u64, recording: &str) -> String {
+    let name = if path.starts_with("/v1/recordings/") { recording } else { "paper-fig6-diamond" };
+    path.replace("{id}", &id.to_string()).replace("{obstacle_id}", "1").replace("{name}", name)
+}
+
+/// Ends a session and waits for its recording to be finished; its name.
+async fn finished_recording(srv: &TestServer) -> String {
+    let id = srv.create(json!({ "preset": "paper-fig6-diamond" })).await;
+    let info = srv.get(&format!("/v1/sessions/{id}")).await;
+    let file = info["recording"]["file"].as_str().unwrap().to_string();
+    srv.call("DELETE", &format!("/v1/sessions/{id}"), None).await;
+    for _ in 0..200 {
+        let list = srv.get("/v1/recordings").await;
+        if list.as_array().unwrap().iter().any(|r| r["name"] == file.as_str() && r["state"] == "finished") {
+            return file;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("{file} was not finished");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -85,7 +102,8 @@ async fn every_documented_route_is_served_as_documented() {
                 .call("POST", &format!("/v1/sessions/{id}/obstacles"), Some(json!({ "id": 1, "type": "circle", "center": { "x": 60, "y": 60 }, "radius": 1 })))
                 .await;
             assert_eq!(s, 201);
-            let url = concrete(path, id);
+            let recording = if path.starts_with("/v1/recordings/") { finished_recording(&srv).await } else { String::new() };
+            let url = concrete(path, id, &recording);
             let body = op["requestBody"]["content"]["application/json"]["example"].clone();
             let body = (!body.is_null()).then_some(body);
             let ok: u16 = op["responses"].as_object().unwrap().keys().map(|k| k.parse::<u16>().unwrap()).min().unwrap();
@@ -101,6 +119,14 @@ async fn every_documented_route_is_served_as_documented() {
                 let (s, v) = srv.call(method, &url, None).await;
                 assert_eq!(s, 403);
                 check(&error_schema, &v, "fault error");
+                continue;
+            }
+            if path == "/v1/recordings/{name}" && method == "GET" {
+                let r = srv.http.get(srv.url(&url)).send().await.unwrap();
+                assert_eq!(r.status().as_u16(), ok);
+                assert_eq!(r.headers()["content-type"], "application/octet-stream");
+                let bytes = r.bytes().await.unwrap();
+                assert!(bytes.starts_with(b"\x89MCAP0\r\n"), "a download is the MCAP file");
                 continue;
             }
             let (status, value) = srv.call(method, &url, body.clone()).await;

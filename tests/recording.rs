@@ -149,3 +149,142 @@ async fn a_recording_that_cannot_be_written_fails_alone() {
     assert_eq!(later["status"], "running");
     assert!(later["tick"].as_u64().unwrap() > info["tick"].as_u64().unwrap());
 }
+
+/// Ends a session and waits until its recording is listed as finished.
+async fn finish(srv: &TestServer, id: u64) -> Value {
+    let file = srv.get(&format!("/v1/sessions/{id}")).await["recording"]["file"].as_str().unwrap().to_string();
+    assert_eq!(srv.call("DELETE", &format!("/v1/sessions/{id}"), None).await.0, 204);
+    for _ in 0..250 {
+        let list = srv.get("/v1/recordings").await;
+        if let Some(r) = list.as_array().unwrap().iter().find(|r| r["name"] == file.as_str() && r["state"] == "finished") {
+            return r.clone();
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("{file} was not finished");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn recordings_are_listed_downloaded_by_range_and_deleted() {
+    let dir = temp_dir("listed");
+    let cfg = Config { demo: false, recorder: Some(RecorderConfig { dir: dir.clone(), ..Default::default() }), ..Config::default() };
+    let srv = TestServer::start(cfg).await;
+    let id = srv.create(json!({ "preset": "paper-fig6-diamond", "rate_hz": 10, "real_time_factor": 20 })).await;
+    let live = srv.create(json!({ "preset": "paper-fig6-diamond" })).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let entry = finish(&srv, id).await;
+    let name = entry["name"].as_str().unwrap().to_string();
+    let on_disk = std::fs::read(dir.join(&name)).unwrap();
+    assert_eq!(entry["session"], id);
+    assert_eq!(entry["size"].as_u64().unwrap(), on_disk.len() as u64);
+    assert!(entry["message_count"].as_u64().unwrap() > 0);
+    assert!(entry["start_ns"].as_u64().unwrap() <= entry["end_ns"].as_u64().unwrap());
+    let live_entry = srv.get("/v1/recordings").await.as_array().unwrap().iter().find(|r| r["session"] == live).cloned().unwrap();
+    assert_eq!(live_entry["state"], "recording");
+
+    // The whole file, then ranges.
+    let url = srv.url(&format!("/v1/recordings/{name}"));
+    let r = srv.http.get(&url).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert_eq!(r.headers()["content-length"].to_str().unwrap(), on_disk.len().to_string());
+    assert_eq!(r.headers()["accept-ranges"], "bytes");
+    assert_eq!(r.bytes().await.unwrap().as_ref(), on_disk.as_slice());
+    let n = on_disk.len();
+    for (range, from, to) in [("bytes=0-99", 0, 99), ("bytes=-50", n - 50, n - 1), ("bytes=10-", 10, n - 1), ("bytes=5-999999999", 5, n - 1)] {
+        let r = srv.http.get(&url).header("range", range).send().await.unwrap();
+        assert_eq!(r.status().as_u16(), 206, "{range}");
+        assert_eq!(r.headers()["content-range"].to_str().unwrap(), format!("bytes {from}-{to}/{n}"), "{range}");
+        assert_eq!(r.bytes().await.unwrap().as_ref(), &on_disk[from..=to], "{range}");
+    }
+    for range in [format!("bytes={n}-"), "bytes=9-3".to_string(), "bytes=-0".to_string()] {
+        let r = srv.http.get(&url).header("range", &range).send().await.unwrap();
+        assert_eq!(r.status().as_u16(), 416, "{range}");
+        assert_eq!(r.json::<Value>().await.unwrap()["code"], "range_not_satisfiable");
+    }
+
+    // No name, encoded or not, reaches outside the folder.
+    std::fs::write(dir.parent().unwrap().join("secret.mcap"), b"secret").unwrap();
+    for bad in ["..%2Fsecret.mcap", "%2e%2e%2fsecret.mcap", "..%5Csecret.mcap", ".hidden.mcap", "secret.txt", "%00.mcap"] {
+        let (s, v) = srv.call("GET", &format!("/v1/recordings/{bad}"), None).await;
+        assert_eq!((s, v["code"].as_str()), (400, Some("invalid_field")), "{bad}: {v}");
+        let (s, _) = srv.call("DELETE", &format!("/v1/recordings/{bad}"), None).await;
+        assert_eq!(s, 400, "{bad}");
+    }
+    assert!(dir.parent().unwrap().join("secret.mcap").exists());
+    let (s, v) = srv.call("GET", "/v1/recordings/session-999-1.mcap", None).await;
+    assert_eq!((s, v["code"].as_str()), (404, Some("recording_not_found")));
+
+    // A recording being written cannot be deleted; a finished one can.
+    let (s, v) = srv.call("DELETE", &format!("/v1/recordings/{}", live_entry["name"].as_str().unwrap()), None).await;
+    assert_eq!((s, v["code"].as_str()), (409, Some("recording_in_progress")));
+    assert_eq!(srv.call("DELETE", &format!("/v1/recordings/{name}"), None).await.0, 204);
+    assert!(!dir.join(&name).exists());
+    assert_eq!(srv.call("GET", &format!("/v1/recordings/{name}"), None).await.0, 404);
+}
+
+/// A child server that is killed if the test fails before it does.
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn a_kill_9_loses_at_most_about_a_second() {
+    let dir = temp_dir("killed");
+    let bin = env!("CARGO_BIN_EXE_formation-server");
+    let start = |dir: &Path| {
+        use std::io::BufRead;
+        let mut child = std::process::Command::new(bin)
+            .args(["--listen", "127.0.0.1:0", "--no-demo", "true", "--recordings-dir"])
+            .arg(dir)
+            .env("RUST_LOG", "warn")
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+        let first = lines.next().unwrap().unwrap();
+        std::thread::spawn(move || for _ in lines {});
+        let base = first.rsplit_once("listening on ").unwrap_or_else(|| panic!("unexpected first line {first:?}")).1.to_string();
+        (KillOnDrop(child), base)
+    };
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (mut child, base) = start(&dir);
+    let http = reqwest::Client::new();
+    let (tick, spec) = rt.block_on(async {
+        let spec = json!({ "preset": "paper-fig10-passage", "rate_hz": 10, "real_time_factor": 50 });
+        let r: Value = http.post(format!("{base}/v1/sessions")).json(&spec).send().await.unwrap().json().await.unwrap();
+        let id = r["id"].as_u64().unwrap();
+        tokio::time::sleep(Duration::from_millis(3000)).await;
+        let info: Value = http.get(format!("{base}/v1/sessions/{id}")).send().await.unwrap().json().await.unwrap();
+        (info["tick"].as_u64().unwrap(), spec)
+    });
+    child.0.kill().unwrap(); // SIGKILL
+    child.0.wait().unwrap();
+    let left = recordings(&dir);
+    assert_eq!(left.len(), 1);
+    assert!(left[0].to_string_lossy().ends_with(".mcap.partial"), "{left:?}");
+
+    // On restart the server rewrites it as a valid, indexed file.
+    let (child, base) = start(&dir);
+    let list: Value = rt.block_on(async { http.get(format!("{base}/v1/recordings")).send().await.unwrap().json().await.unwrap() });
+    drop(child);
+    let list = list.as_array().unwrap();
+    assert_eq!(list.len(), 1, "{list:?}");
+    assert_eq!(list[0]["state"], "recovered");
+    assert!(list[0]["message_count"].as_u64().unwrap() > 0);
+    let files = recordings(&dir);
+    assert_eq!(files.len(), 1, "the partial file is gone: {files:?}");
+    let py = python_summary(&files[0]);
+    assert_eq!(py["in_order"], true);
+    let last = py["last_vehicles"]["tick"].as_u64().unwrap();
+    // 500 ticks a second; chunks close every second. Allow for the tick
+    // read just before the kill being a little older than the kill.
+    assert!(last + 700 >= tick, "recovered up to tick {last}; the session was at {tick} before the kill");
+    let recorded: Value = serde_json::from_str(py["metadata"]["session"]["spec"].as_str().unwrap()).unwrap();
+    assert_eq!(recorded["real_time_factor"].as_f64(), spec["real_time_factor"].as_f64());
+    println!("kill -9 at tick >= {tick}: recovered {} messages, states up to tick {last}", list[0]["message_count"]);
+}

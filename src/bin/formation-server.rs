@@ -162,9 +162,10 @@ fn serve(args: ServeArgs) -> Result<(), String> {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=warn"));
     if config.log_json {
-        tracing_subscriber::fmt().json().with_env_filter(filter).init();
+        tracing_subscriber::fmt().json().with_env_filter(filter).with_writer(std::io::stderr).init();
     } else {
-        tracing_subscriber::fmt().with_env_filter(filter).init();
+        // Logs go to stderr; stdout carries only the URLs to open.
+        tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     }
     server::raise_fd_limit();
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| e.to_string())?;
@@ -173,6 +174,8 @@ fn serve(args: ServeArgs) -> Result<(), String> {
         let addr = listener.local_addr().map_err(|e| e.to_string())?;
         let demo = config.demo;
         let state = AppState::new(config);
+        // Before any session starts: files a crash left unfinished.
+        state.recover_recordings().await;
         println!("formation-server {} listening on http://{addr}", env!("CARGO_PKG_VERSION"));
         println!("  API document     http://{addr}/openapi.json");
         println!("  sessions         http://{addr}/v1/sessions");

@@ -4,6 +4,7 @@
 //! zstd chunk at least every second so that a crash loses about a second.
 //! The simulation does not know this exists.
 
+pub mod files;
 pub mod foxglove;
 
 use std::collections::BTreeMap;

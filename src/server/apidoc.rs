@@ -150,6 +150,17 @@ pub const ROUTES: &[Route] = &[
         example: None,
         query: &[],
     },
+    Route { method: "get", path: "/v1/recordings", summary: "List the MCAP recordings: name, session, size, time span, message count, state", ok: 200, errors: &[], example: None, query: &[] },
+    Route {
+        method: "get",
+        path: "/v1/recordings/{name}",
+        summary: "Download a recording (streamed; Content-Length; a Range header gives 206 with Content-Range)",
+        ok: 200,
+        errors: &[404, 416],
+        example: None,
+        query: &[],
+    },
+    Route { method: "delete", path: "/v1/recordings/{name}", summary: "Delete a finished recording", ok: 204, errors: &[404, 409], example: None, query: &[] },
     Route {
         method: "get",
         path: "/v1/sessions/{id}/ws",
@@ -209,6 +220,7 @@ fn response_schema(g: &mut SchemaGenerator, method: &str, path: &str) -> Option<
         ("get", "/metrics") => return None,
         ("get", "/v1/presets") => schema::<Vec<PresetSummary>>(g),
         ("get", "/v1/presets/{name}") => schema::<PresetDetail>(g),
+        ("get", "/v1/recordings") => schema::<Vec<crate::recorder::files::RecordingInfo>>(g),
         ("get", "/v1/sessions") => schema::<Vec<SessionInfo>>(g),
         ("post", "/v1/sessions") | ("get" | "patch", "/v1/sessions/{id}") => schema::<SessionInfo>(g),
         ("post", "/v1/sessions/{id}/advance") => schema::<AdvanceResult>(g),
@@ -235,10 +247,11 @@ fn status_text(code: u16) -> &'static str {
         204 => "No content",
         400 => "Malformed JSON, unknown field or bad path parameter",
         403 => "Forbidden by the server's configuration",
-        404 => "No such session, obstacle, preset or route",
+        404 => "No such session, obstacle, preset, recording or route",
         409 => "The session is not in a state that allows this (failed, ended, not paused) or the obstacle id is taken",
         413 => "Body larger than max_body_bytes",
         415 => "Body not sent as application/json",
+        416 => "The Range cannot be satisfied",
         422 => "A value breaks a rule or a limit; `field` names it",
         426 => "Not a WebSocket upgrade request",
         429 => "Too many commands from this client",
@@ -257,7 +270,7 @@ pub fn openapi() -> Value {
         for (name, desc) in [
             ("id", "Session id"),
             ("obstacle_id", "Obstacle id"),
-            ("name", "Preset name"),
+            ("name", "Preset or recording name"),
         ] {
             if r.path.contains(&format!("{{{name}}}")) {
                 let ty = if name == "name" { json!({ "type": "string" }) } else { json!({ "type": "integer", "minimum": 0 }) };
@@ -274,6 +287,12 @@ pub fn openapi() -> Value {
             ok["content"] = json!({ "application/json": { "schema": s } });
         } else if r.path == "/metrics" {
             ok["content"] = json!({ "text/plain": { "schema": { "type": "string" } } });
+        } else if r.path == "/v1/recordings/{name}" && r.method == "get" {
+            ok["content"] = json!({ "application/octet-stream": { "schema": { "type": "string", "contentMediaType": "application/octet-stream" } } });
+            responses.insert(
+                "206".into(),
+                json!({ "description": "The requested byte range", "content": { "application/octet-stream": { "schema": { "type": "string" } } } }),
+            );
         }
         responses.insert(r.ok.to_string(), ok);
         let body = request_schema(&mut g, r.method, r.path);

@@ -115,6 +115,23 @@ impl AppState {
         c
     }
 
+    /// The recordings folder, when the server records.
+    pub fn recordings_dir(&self) -> Option<std::path::PathBuf> {
+        self.inner.config.recorder.as_ref().map(|r| r.dir.clone())
+    }
+
+    /// Rewrites the files a crash left unfinished; called before serving.
+    pub async fn recover_recordings(&self) {
+        let Some(dir) = self.recordings_dir() else { return };
+        let results = tokio::task::spawn_blocking(move || crate::recorder::files::recover(&dir)).await.unwrap_or_default();
+        for r in results {
+            match r {
+                Ok(r) => tracing::warn!(from = %r.from, to = %r.to, messages = r.messages, "recovered an unfinished recording"),
+                Err(e) => tracing::error!(error = %e, "could not recover an unfinished recording"),
+            }
+        }
+    }
+
     pub fn uptime(&self) -> Duration {
         self.inner.started.elapsed()
     }
@@ -287,6 +304,7 @@ fn check_spec_limits(limits: &Limits, spec: &SessionSpec) -> Result<(), ApiError
 /// WebSocket with 1001, ends every session and returns within about 10 s.
 pub async fn run(listener: TcpListener, config: Config, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
     let state = AppState::new(config);
+    state.recover_recordings().await;
     if state.config().demo {
         match state.create_demo() {
             Ok(s) => tracing::info!(session = s.id, "demo session running"),
