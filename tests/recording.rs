@@ -288,3 +288,62 @@ fn a_kill_9_loses_at_most_about_a_second() {
     assert_eq!(recorded["real_time_factor"].as_f64(), spec["real_time_factor"].as_f64());
     println!("kill -9 at tick >= {tick}: recovered {} messages, states up to tick {last}", list[0]["message_count"]);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replay_reproduces_the_recorded_states_exactly() {
+    let dir = temp_dir("replayed");
+    let cfg = Config { demo: false, recorder: Some(RecorderConfig { dir: dir.clone(), rate_hz: 10.0, ..Default::default() }), ..Config::default() };
+    let srv = TestServer::start(cfg).await;
+    let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 10, "real_time_factor": 40 })).await;
+    let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
+    ws.next_of("description", Duration::from_secs(5)).await.unwrap();
+    let pause = || tokio::time::sleep(Duration::from_millis(150));
+    let commands = [
+        json!({ "type": "add_obstacle", "request_id": 1, "obstacle": { "type": "circle", "center": { "x": -30.5, "y": 3.25 }, "radius": 2.5 } }),
+        json!({ "type": "move_obstacle", "request_id": 2, "id": 100, "by": { "x": 0.1, "y": -0.3 } }),
+        json!({ "type": "set_leader", "request_id": 3, "leader": { "mode": "velocity", "velocity": { "x": 0.7, "y": 0.2 } } }),
+        json!({ "type": "update", "request_id": 4, "patch": { "gains": { "k_vl": 0.013, "rotation": false }, "leader_limits": { "max_speed": 1.5 } } }),
+        json!({ "type": "replace_obstacle", "request_id": 5, "id": 100, "obstacle": { "type": "polygon", "vertices": [{ "x": -30, "y": 0 }, { "x": -26, "y": 0 }, { "x": -28, "y": 4 }] } }),
+        json!({ "type": "update", "request_id": 6, "patch": { "rate_hz": 25 } }),
+        json!({ "type": "set_leader", "request_id": 7, "leader": { "mode": "go_to", "target": { "x": 5, "y": -3 }, "speed": 0.9 } }),
+        json!({ "type": "remove_obstacle", "request_id": 8, "id": 100 }),
+        json!({ "type": "pause", "request_id": 9 }),
+        json!({ "type": "resume", "request_id": 10 }),
+    ];
+    for (i, c) in commands.iter().enumerate() {
+        let mut c = c.clone();
+        if i == 1 || i == 4 || i == 7 {
+            // The id the server gave the new obstacle.
+            c["id"] = json!(srv.get(&format!("/v1/sessions/{id}/obstacles")).await.as_array().unwrap().iter().map(|o| o["id"].as_u64().unwrap()).max().unwrap());
+        }
+        ws.send(c.clone()).await;
+        let r = ws.reply_to(&c["request_id"], Duration::from_secs(5)).await;
+        assert_eq!(r["type"], "ack", "{c}: {r}");
+        pause().await;
+    }
+    let (s, _) = srv.call("PATCH", &format!("/v1/sessions/{id}"), Some(json!({ "paused": true }))).await;
+    assert_eq!(s, 200);
+    let (s, _) = srv.call("POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": 37 }))).await;
+    assert_eq!(s, 200);
+    let entry = finish(&srv, id).await;
+    let bytes = std::fs::read(dir.join(entry["name"].as_str().unwrap())).unwrap();
+
+    let rec = formation::recorder::replay::Recording::read(&bytes).unwrap();
+    assert!(rec.commands.len() >= commands.len(), "{} commands logged", rec.commands.len());
+    let out = rec.replay().unwrap();
+    assert_eq!(out.first_mismatch, None, "{out:?}");
+    assert_eq!(out.states_compared, rec.states.len());
+    assert!(out.states_compared > 100, "{out:?}");
+
+    // The comparison can fail: without the gains change the states differ.
+    let mut tampered = rec.clone();
+    tampered.commands.retain(|c| !(c.event["kind"] == "settings" && c.event["patch"]["gains"].is_object()));
+    let bad = tampered.replay().unwrap();
+    assert!(bad.first_mismatch.is_some(), "{bad:?}");
+
+    // And from the command line.
+    let file = dir.join(entry["name"].as_str().unwrap());
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server")).arg("replay").arg(&file).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("every recorded state matches"));
+}

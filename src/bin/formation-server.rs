@@ -59,6 +59,9 @@ enum Cmd {
         #[arg(long, env = "FORMATION_LISTEN", default_value = "127.0.0.1:8080")]
         url: String,
     },
+    /// Run a recording again from its spec and command log, and check that
+    /// every recorded /vehicles state comes out the same, bit for bit.
+    Replay { file: PathBuf },
     /// Write the OpenAPI document and the WebSocket schemas.
     WriteApi {
         #[arg(long, default_value = "api")]
@@ -136,6 +139,25 @@ fn write_api(dir: &std::path::Path) -> Result<(), String> {
     Ok(())
 }
 
+fn replay(file: &std::path::Path) -> Result<(), String> {
+    let bytes = std::fs::read(file).map_err(|e| format!("{}: {e}", file.display()))?;
+    let rec = formation::recorder::replay::Recording::read(&bytes).map_err(|e| format!("{}: {e}", file.display()))?;
+    let out = rec.replay()?;
+    println!(
+        "replayed {} ticks with {} commands; compared {} recorded states",
+        out.ticks,
+        rec.commands.len(),
+        out.states_compared
+    );
+    match out.first_mismatch {
+        None => {
+            println!("every recorded state matches, bit for bit");
+            Ok(())
+        }
+        Some(t) => Err(format!("the replayed state differs from the recording at tick {t}")),
+    }
+}
+
 async fn shutdown_signal() {
     let ctrl_c = async {
         let _ = tokio::signal::ctrl_c().await;
@@ -208,6 +230,7 @@ fn main() -> ExitCode {
         }
         Some(Cmd::Healthcheck { url }) => healthcheck(&url),
         Some(Cmd::WriteApi { dir }) => write_api(&dir),
+        Some(Cmd::Replay { file }) => replay(&file),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,6 +6,7 @@
 
 pub mod files;
 pub mod foxglove;
+pub mod replay;
 
 use std::collections::BTreeMap;
 use std::fs::File;
