@@ -30,6 +30,21 @@ fn python_summary(file: &Path) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// The summary printed by `tests/readers/read_mcap.cjs` (@mcap/core, and
+/// Foxglove's JSON Schemas from @foxglove/schemas).
+fn node_summary(file: &Path) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/read_mcap.cjs");
+    let out = std::process::Command::new("node")
+        .arg(script)
+        .arg(file)
+        .output()
+        .expect("node runs (.ci/run installs it and tests/readers' npm packages)");
+    assert!(out.status.success(), "the @mcap/core reader failed: {}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["self_check"], true, "the schema validator accepted a broken message");
+    v
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_session_is_recorded_and_read_back() {
     let dir = temp_dir("recorded");
@@ -88,6 +103,15 @@ async fn a_session_is_recorded_and_read_back() {
     }
     let total: u64 = topics.as_object().unwrap().values().map(|t| t["count"].as_u64().unwrap()).sum();
     assert_eq!(py["message_count"].as_u64().unwrap(), total, "the summary's statistics match the messages");
+    // The same from @mcap/core, with every foxglove.* message valid under
+    // Foxglove's own schemas and every other one under its embedded schema.
+    let js = node_summary(file);
+    assert_eq!(js["topics"], py["topics"]);
+    assert_eq!(js["in_order"], true);
+    assert_eq!(js["invalid"], 0, "{}", js["first_invalid"]);
+    assert_eq!(js["message_count"].as_u64().unwrap(), total);
+    assert!(js["chunks"].as_u64().unwrap() >= 1);
+    assert_eq!(js["metadata_indexes"], 1);
     // The commands are in the event log, and the spec in the metadata.
     assert!(topics["/events"]["count"].as_u64().unwrap() >= 3, "obstacle, leader, end");
     let spec: Value = serde_json::from_str(py["metadata"]["session"]["spec"].as_str().unwrap()).unwrap();
@@ -280,6 +304,9 @@ fn a_kill_9_loses_at_most_about_a_second() {
     assert_eq!(files.len(), 1, "the partial file is gone: {files:?}");
     let py = python_summary(&files[0]);
     assert_eq!(py["in_order"], true);
+    let js = node_summary(&files[0]);
+    assert_eq!(js["invalid"], 0, "{}", js["first_invalid"]);
+    assert_eq!(js["message_count"], list[0]["message_count"], "the recovered file is indexed");
     let last = py["last_vehicles"]["tick"].as_u64().unwrap();
     // 500 ticks a second; chunks close every second. Allow for the tick
     // read just before the kill being a little older than the kill.
