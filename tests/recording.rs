@@ -374,3 +374,61 @@ async fn a_replay_reproduces_the_recorded_states_exactly() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("every recorded state matches"));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn recordings_rotate_by_size_and_by_duration_into_valid_parts() {
+    for (what, max_bytes, max_duration) in [("size", 30_000, Duration::from_secs(3600)), ("duration", 1 << 30, Duration::from_millis(400))] {
+        let dir = temp_dir("rotated");
+        let rc = RecorderConfig { dir: dir.clone(), chunk_interval: Duration::from_millis(100), max_bytes, max_duration, ..Default::default() };
+        let srv = TestServer::start(Config { demo: false, recorder: Some(rc), ..Config::default() }).await;
+        let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 10, "real_time_factor": 30 })).await;
+        tokio::time::sleep(Duration::from_millis(1600)).await;
+        finish(&srv, id).await;
+        let mut files = recordings(&dir);
+        let part = |f: &PathBuf| -> u32 {
+            let n = f.file_name().unwrap().to_string_lossy().into_owned();
+            n.split(".part").nth(1).and_then(|r| r.trim_end_matches(".mcap").parse().ok()).unwrap_or(1)
+        };
+        files.sort_by_key(part);
+        assert!(files.len() >= 3, "{what}: {files:?}");
+        let mut total = 0;
+        let mut last_tick = 0;
+        for f in &files {
+            assert!(f.to_string_lossy().ends_with(".mcap"), "{f:?}");
+            // Every part stands on its own: readable, with the spec, and the
+            // obstacles drawn in its own /scene.
+            let py = python_summary(f);
+            assert_eq!(py["in_order"], true);
+            assert!(py["metadata"]["session"]["spec"].is_string(), "{f:?}");
+            total += py["message_count"].as_u64().unwrap();
+            let bytes = std::fs::read(f).unwrap();
+            let mut first_scene = None;
+            let mut ticks = Vec::new();
+            for m in mcap::MessageStream::new(&bytes).unwrap() {
+                let m = m.unwrap();
+                let v: Value = serde_json::from_slice(&m.data).unwrap();
+                if m.channel.topic == "/scene" && first_scene.is_none() {
+                    first_scene = Some(v.clone());
+                }
+                if m.channel.topic == "/vehicles" {
+                    ticks.push(v["tick"].as_u64().unwrap());
+                }
+            }
+            let scene = first_scene.unwrap();
+            let obstacles = scene["entities"].as_array().unwrap().iter().filter(|e| e["id"].as_str().unwrap().starts_with("obstacle-")).count();
+            assert_eq!(obstacles, 6, "{f:?}");
+            // The parts follow each other without a gap.
+            if last_tick > 0 {
+                assert_eq!(ticks[0], last_tick + 1, "{f:?}");
+            }
+            last_tick = *ticks.last().unwrap();
+            if what == "size" {
+                // A part ends at the first chunk boundary past the limit.
+                assert!(std::fs::metadata(f).unwrap().len() < max_bytes + 200_000);
+            }
+        }
+        let listed = srv.get("/v1/recordings").await;
+        let sum: u64 = listed.as_array().unwrap().iter().map(|r| r["message_count"].as_u64().unwrap()).sum();
+        assert_eq!(sum, total, "{what}");
+    }
+}

@@ -14,7 +14,9 @@ const SEC: Duration = Duration::from_secs(1);
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_hundred_sessions_run_at_once() {
-    let srv = TestServer::start(test_config()).await;
+    // Recording is tested on its own (tests/recording.rs); here it would only
+    // add a hundred writer threads to the memory the slow-client test watches.
+    let srv = TestServer::start(Config { recorder: None, ..test_config() }).await;
     let mut ids = Vec::new();
     for i in 0..100 {
         let spec = json!({ "preset": "paper-fig6-diamond", "seed": i + 1, "rate_hz": 50, "name": format!("s{i}") });
@@ -219,7 +221,7 @@ async fn a_failing_session_ends_alone() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_client_that_never_reads_slows_nothing_and_is_closed() {
-    let cfg = Config { ws_stall_timeout: Duration::from_secs(3), ..test_config() };
+    let cfg = Config { ws_stall_timeout: Duration::from_secs(3), recorder: None, ..test_config() };
     let srv = TestServer::start(cfg).await;
     // A big session, so that each frame is large (about 400 kB with forces)
     // and the socket buffers fill within a second.

@@ -11,7 +11,7 @@ pub mod replay;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -42,6 +42,10 @@ pub struct RecorderConfig {
     pub queue: usize,
     /// Draw each vehicle's control as an arrow in `/scene`. Default off.
     pub scene_forces: bool,
+    /// A part is finished and the next begun past this many bytes. Default 1 GiB.
+    pub max_bytes: u64,
+    /// … or after this much wall time. Default 1 h.
+    pub max_duration: Duration,
 }
 
 impl Default for RecorderConfig {
@@ -53,6 +57,8 @@ impl Default for RecorderConfig {
             scene_refresh: Duration::from_secs(5),
             queue: 4096,
             scene_forces: false,
+            max_bytes: 1 << 30,
+            max_duration: Duration::from_secs(3600),
         }
     }
 }
@@ -159,7 +165,11 @@ impl Recorder {
     /// created is a failed recording, not a failed session.
     pub fn start(config: &RecorderConfig, start: StartInfo, session_rate_hz: f64) -> Recorder {
         let every = ((session_rate_hz / config.rate_hz).round() as u64).max(1);
-        let status = Arc::new(Mutex::new(RecordingStatus { state: "recording", ..Default::default() }));
+        let status = Arc::new(Mutex::new(RecordingStatus {
+            state: "recording",
+            file: Some(part_name(start.session, start.start_ns, 1)),
+            ..Default::default()
+        }));
         let (tx, rx) = sync_channel(config.queue);
         let cfg = config.clone();
         let st = status.clone();
@@ -243,7 +253,7 @@ pub fn file_name(session: u64, start_ns: u64) -> String {
 pub const PARTIAL: &str = ".partial";
 
 struct SessionWriter {
-    w: mcap::Writer<BufWriter<File>>,
+    w: mcap::Writer<Counted>,
     ch: Channels,
     start: StartInfo,
     seq: u32,
@@ -465,50 +475,99 @@ fn path_entity(stamp: Time, mode: &LeaderModeWire) -> SceneEntity {
     e
 }
 
-fn open(dir: &Path, name: &str) -> std::io::Result<File> {
-    std::fs::create_dir_all(dir)?;
-    File::create_new(dir.join(format!("{name}{PARTIAL}")))
+/// A file that keeps its length where the writer thread can read it, for
+/// rotation by size (the MCAP writer owns the file while it writes).
+struct Counted {
+    inner: BufWriter<File>,
+    cur: u64,
+    len: Arc<std::sync::atomic::AtomicU64>,
 }
 
-/// The writer thread: creates the file, writes until the session hangs
-/// up, then finishes the file and renames it into place.
-fn write_session(cfg: RecorderConfig, start: StartInfo, rx: Receiver<Record>, status: Arc<Mutex<RecordingStatus>>) {
-    let name = file_name(start.session, start.start_ns);
-    let session = start.session;
-    let fail = |e: String| {
-        let mut s = status.lock().expect("status lock");
-        s.state = "failed";
-        tracing::error!(session, file = %name, error = %e, "recording failed; the session runs on");
-        s.error = Some(e);
-    };
-    status.lock().expect("status lock").file = Some(name.clone());
-    let file = match open(&cfg.dir, &name) {
-        Ok(f) => f,
-        Err(e) => return fail(format!("creating {}: {e}", cfg.dir.join(&name).display())),
-    };
+impl std::io::Write for Counted {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.cur += n as u64;
+        self.len.fetch_max(self.cur, std::sync::atomic::Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+impl std::io::Seek for Counted {
+    fn seek(&mut self, to: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.cur = self.inner.seek(to)?;
+        self.len.fetch_max(self.cur, std::sync::atomic::Ordering::Relaxed);
+        Ok(self.cur)
+    }
+}
+
+/// The name of part `part` (from 1) of a session's recording.
+pub fn part_name(session: u64, start_ns: u64, part: u32) -> String {
+    if part <= 1 {
+        file_name(session, start_ns)
+    } else {
+        format!("session-{session}-{start_ns}.part{part}.mcap")
+    }
+}
+
+/// Creates part `part`: the file, its schemas and channels, and the
+/// session's metadata, so that every part stands on its own.
+type Part = (mcap::Writer<Counted>, Channels, String, Arc<std::sync::atomic::AtomicU64>);
+
+fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> Result<Part, String> {
+    let name = part_name(start.session, start.start_ns, part);
+    std::fs::create_dir_all(&cfg.dir).map_err(|e| format!("creating {}: {e}", cfg.dir.display()))?;
+    let path = cfg.dir.join(format!("{name}{PARTIAL}"));
+    let file = File::create_new(&path).map_err(|e| format!("creating {}: {e}", path.display()))?;
     let options = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .compression_threads(0)
         .chunk_size(Some(4 << 20))
         .library(format!("formation {}", env!("CARGO_PKG_VERSION")));
-    let mut w = match options.create(BufWriter::with_capacity(256 << 10, file)) {
-        Ok(w) => w,
-        Err(e) => return fail(format!("starting the MCAP file: {e}")),
-    };
-    let ch = match channels(&mut w) {
-        Ok(c) => c,
-        Err(e) => return fail(format!("writing the MCAP header: {e}")),
-    };
+    let len = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let mut w = options
+        .create(Counted { inner: BufWriter::with_capacity(256 << 10, file), cur: 0, len: len.clone() })
+        .map_err(|e| format!("starting {name}: {e}"))?;
+    let ch = channels(&mut w).map_err(|e| format!("writing the header of {name}: {e}"))?;
     let mut meta = BTreeMap::new();
     meta.insert("spec".to_string(), start.spec_json.clone());
     meta.insert("session".to_string(), start.session.to_string());
     meta.insert("start_ns".to_string(), start.start_ns.to_string());
+    meta.insert("part".to_string(), part.to_string());
     if let Some(n) = &start.name {
         meta.insert("name".to_string(), n.clone());
     }
-    if let Err(e) = w.write_metadata(&mcap::records::Metadata { name: "session".into(), metadata: meta }) {
-        return fail(format!("writing the metadata: {e}"));
-    }
+    w.write_metadata(&mcap::records::Metadata { name: "session".into(), metadata: meta })
+        .map_err(|e| format!("writing the metadata of {name}: {e}"))?;
+    Ok((w, ch, name, len))
+}
+
+/// Finishes a part and gives it its final name.
+fn close_part(cfg: &RecorderConfig, mut w: mcap::Writer<Counted>, name: &str) -> Result<(), String> {
+    w.finish().map_err(|e| format!("finishing {name}: {e}"))?;
+    drop(w);
+    let partial = cfg.dir.join(format!("{name}{PARTIAL}"));
+    std::fs::rename(&partial, cfg.dir.join(name)).map_err(|e| format!("renaming {}: {e}", partial.display()))
+}
+
+/// The writer thread: writes parts until the session hangs up, rotating by
+/// size and by duration, then finishes the last part.
+fn write_session(cfg: RecorderConfig, start: StartInfo, rx: Receiver<Record>, status: Arc<Mutex<RecordingStatus>>) {
+    let session = start.session;
+    let fail = |e: String| {
+        let mut s = status.lock().expect("status lock");
+        s.state = "failed";
+        tracing::error!(session, file = ?s.file, error = %e, "recording failed; the session runs on");
+        s.error = Some(e);
+    };
+    let mut part = 1;
+    let (w, ch, mut name, mut size) = match open_part(&cfg, &start, part) {
+        Ok(x) => x,
+        Err(e) => return fail(e),
+    };
+    status.lock().expect("status lock").file = Some(name.clone());
     let mut sw = SessionWriter {
         w,
         ch,
@@ -522,6 +581,7 @@ fn write_session(cfg: RecorderConfig, start: StartInfo, rx: Receiver<Record>, st
         scene_refresh: cfg.scene_refresh,
         scene_forces: cfg.scene_forces,
     };
+    let mut part_started = Instant::now();
     let mut next_flush = Instant::now() + cfg.chunk_interval;
     let mut dirty = false;
     loop {
@@ -529,7 +589,7 @@ fn write_session(cfg: RecorderConfig, start: StartInfo, rx: Receiver<Record>, st
         match rx.recv_timeout(wait) {
             Ok(r) => {
                 if let Err(e) = sw.write(r) {
-                    return fail(format!("writing: {e}"));
+                    return fail(format!("writing {name}: {e}"));
                 }
                 dirty = true;
             }
@@ -540,23 +600,41 @@ fn write_session(cfg: RecorderConfig, start: StartInfo, rx: Receiver<Record>, st
             if dirty {
                 // Closing the chunk puts everything so far on disk, whole.
                 if let Err(e) = sw.w.flush() {
-                    return fail(format!("writing: {e}"));
+                    return fail(format!("writing {name}: {e}"));
                 }
                 dirty = false;
                 status.lock().expect("status lock").messages = sw.messages;
             }
             next_flush = Instant::now() + cfg.chunk_interval;
+            let full = size.load(std::sync::atomic::Ordering::Relaxed) >= cfg.max_bytes
+                || part_started.elapsed() >= cfg.max_duration;
+            if full {
+                part += 1;
+                let (w, ch, next, next_size) = match open_part(&cfg, &sw.start, part) {
+                    Ok(x) => x,
+                    Err(e) => return fail(e),
+                };
+                let old = std::mem::replace(&mut sw.w, w);
+                sw.ch = ch;
+                // The new part draws the whole scene again.
+                sw.obstacles_sent = None;
+                sw.path_sent = None;
+                if let Err(e) = close_part(&cfg, old, &name) {
+                    return fail(e);
+                }
+                tracing::info!(session, from = %name, to = %next, "recording rotated");
+                name = next;
+                size = next_size;
+                status.lock().expect("status lock").file = Some(name.clone());
+                part_started = Instant::now();
+            }
         }
     }
-    if let Err(e) = sw.w.finish() {
-        return fail(format!("finishing: {e}"));
-    }
-    drop(sw.w);
-    let partial = cfg.dir.join(format!("{name}{PARTIAL}"));
-    if let Err(e) = std::fs::rename(&partial, cfg.dir.join(&name)) {
-        return fail(format!("renaming {}: {e}", partial.display()));
+    let messages = sw.messages;
+    if let Err(e) = close_part(&cfg, sw.w, &name) {
+        return fail(e);
     }
     let mut s = status.lock().expect("status lock");
     s.state = "finished";
-    s.messages = sw.messages;
+    s.messages = messages;
 }

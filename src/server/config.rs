@@ -197,6 +197,12 @@ pub struct ServeArgs {
     /// Draw each vehicle's control as an arrow in the recorded /scene.
     #[arg(long, env = "FORMATION_SCENE_FORCES")]
     pub scene_forces: Option<bool>,
+    /// Start a new recording part past this many bytes [default: 1073741824].
+    #[arg(long, env = "FORMATION_RECORDING_MAX_BYTES")]
+    pub recording_max_bytes: Option<u64>,
+    /// Start a new recording part after this many wall seconds [default: 3600].
+    #[arg(long, env = "FORMATION_RECORDING_MAX_SECONDS")]
+    pub recording_max_seconds: Option<f64>,
 }
 
 /// The same settings as read from a TOML file. Unknown keys are an error,
@@ -230,6 +236,8 @@ struct FileSettings {
     no_record: Option<bool>,
     record_rate_hz: Option<f64>,
     scene_forces: Option<bool>,
+    recording_max_bytes: Option<u64>,
+    recording_max_seconds: Option<f64>,
 }
 
 fn seconds(name: &str, s: f64) -> Result<Duration, String> {
@@ -314,6 +322,8 @@ impl ServeArgs {
                 dir: self.recordings_dir.clone().or(file.recordings_dir.clone()).unwrap_or(rd.dir.clone()),
                 rate_hz: positive("record_rate_hz", pick!(record_rate_hz, rd.rate_hz))?,
                 scene_forces: pick!(scene_forces, rd.scene_forces),
+                max_bytes: at_least_one("recording_max_bytes", pick!(recording_max_bytes, rd.max_bytes))?,
+                max_duration: seconds("recording_max_seconds", pick!(recording_max_seconds, rd.max_duration.as_secs_f64()))?,
                 ..rd
             })
         };
