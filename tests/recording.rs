@@ -67,6 +67,7 @@ async fn a_session_is_recorded_and_read_back() {
     assert_eq!(info["recording"]["state"], "recording", "{info}");
     assert!(srv.get(&format!("/v1/sessions/{quiet}")).await["recording"].is_null());
     let ticks = info["tick"].as_u64().unwrap();
+    let dropped = info["recording"]["dropped_states"].as_u64().unwrap();
     // While it runs, the file is a partial one.
     let files = recordings(&dir);
     assert_eq!(files.len(), 1, "{files:?}");
@@ -95,9 +96,10 @@ async fn a_session_is_recorded_and_read_back() {
     }
     assert_eq!(py["in_order"], true);
     assert_eq!(py["bad_json"], 0);
-    // One state per tick (10 Hz session, 10 Hz recording), within the ticks taken.
+    // One state per tick (10 Hz session, 10 Hz recording), but for those
+    // the writer dropped while it was behind (counted).
     let states = topics["/vehicles"]["count"].as_u64().unwrap();
-    assert!(states >= ticks && states <= ticks + 400, "{states} states for {ticks} ticks at the last look");
+    assert!(states + dropped >= ticks && states <= ticks + 400, "{states} states (+{dropped} dropped) for {ticks} ticks at the last look");
     for t in ["/scene", "/leader", "/metrics"] {
         assert_eq!(topics[t]["count"].as_u64().unwrap(), states, "{t}");
     }

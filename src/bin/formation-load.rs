@@ -338,6 +338,14 @@ async fn run(args: Args) -> Result<Value, String> {
     let s1 = server_pid.as_deref().and_then(proc_usage);
     let o1 = proc_usage(&own);
     stop.store(true, Ordering::Relaxed);
+    // What the recordings kept and what they had to drop, over the whole run.
+    let sessions: Value = http.get(format!("{base}/v1/sessions")).send().await.map_err(|e| e.to_string())?.json().await.map_err(|e| e.to_string())?;
+    let (mut rec_messages, mut rec_dropped, mut rec_failed) = (0u64, 0u64, 0u64);
+    for s in sessions.as_array().into_iter().flatten() {
+        rec_messages += s["recording"]["messages"].as_u64().unwrap_or(0);
+        rec_dropped += s["recording"]["dropped_states"].as_u64().unwrap_or(0);
+        rec_failed += u64::from(s["recording"]["state"] == "failed");
+    }
 
     let lat0 = histogram(&m0, "formation_tick_lateness_seconds");
     let lat1 = histogram(&m1, "formation_tick_lateness_seconds");
@@ -378,6 +386,7 @@ async fn run(args: Args) -> Result<Value, String> {
         "command_errors": counts.errors.load(Ordering::Relaxed),
         "command_to_state_ms": { "samples": lat.len(), "p50": percentile(&lat, 0.5), "p99": cmd_p99, "max": lat.last().copied().unwrap_or(f64::NAN) },
         "disconnects": counts.disconnects.load(Ordering::Relaxed),
+        "recording": if args.record { json!({ "messages_written": rec_messages, "states_dropped": rec_dropped, "failed": rec_failed }) } else { Value::Null },
         "server": cpu(s0, s1),
         "load_tool": cpu(o0, o1),
         "targets_met": {

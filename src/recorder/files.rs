@@ -81,10 +81,15 @@ pub fn list(dir: &Path) -> std::io::Result<Vec<RecordingInfo>> {
     for e in entries {
         let e = e?;
         let name = e.file_name().to_string_lossy().into_owned();
-        if !valid_name(&name) || !e.file_type()?.is_file() {
+        if !valid_name(&name) || !e.file_type().is_ok_and(|t| t.is_file()) {
             continue;
         }
-        let size = e.metadata()?.len();
+        // A part may be renamed between the listing and this look at it.
+        let size = match e.metadata() {
+            Ok(m) => m.len(),
+            Err(err) if err.kind() == std::io::ErrorKind::NotFound => continue,
+            Err(err) => return Err(err),
+        };
         let (state, stats) = if name.ends_with(PARTIAL) {
             ("recording", None)
         } else if name.contains(".recovered.") {

@@ -54,11 +54,21 @@ pub struct Pose {
     pub orientation: Quaternion,
 }
 
+/// Drawing needs no more than a tenth of a millimetre per unit, and short
+/// numbers make the scene a fraction of the size. (`/vehicles` is exact.)
+pub fn short(x: f64) -> f64 {
+    (x * 1e4).round() / 1e4
+}
+
 impl Pose {
     /// At `(x, y)` on the ground plane, turned by `yaw` about the vertical.
     pub fn planar(x: f64, y: f64, z: f64, yaw: f64) -> Self {
         let (s, c) = (yaw / 2.0).sin_cos();
-        Pose { position: Vector3 { x, y, z }, orientation: Quaternion { x: 0.0, y: 0.0, z: s, w: c } }
+        let q = |v: f64| (v * 1e6).round() / 1e6;
+        Pose {
+            position: Vector3 { x: short(x), y: short(y), z: short(z) },
+            orientation: Quaternion { x: 0.0, y: 0.0, z: q(s), w: q(c) },
+        }
     }
 }
 

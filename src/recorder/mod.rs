@@ -14,7 +14,6 @@ use std::io::BufWriter;
 use std::path::PathBuf;
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use schemars::{JsonSchema, SchemaGenerator};
@@ -37,8 +36,9 @@ pub struct RecorderConfig {
     pub chunk_interval: Duration,
     /// Obstacles are re-sent this often, so that a viewer that seeks sees them. Default 5 s.
     pub scene_refresh: Duration,
-    /// Records waiting for the writer; a recording that falls this far
-    /// behind stops with an error instead of slowing its session. Default 4,096.
+    /// Records waiting for the writer (states are capped far lower, see
+    /// [`MAX_STATES_IN_FLIGHT`]); a recording that falls this far behind on
+    /// commands and events stops with an error. Default 1,024.
     pub queue: usize,
     /// Draw each vehicle's control as an arrow in `/scene`. Default off.
     pub scene_forces: bool,
@@ -55,7 +55,7 @@ impl Default for RecorderConfig {
             rate_hz: 10.0,
             chunk_interval: Duration::from_secs(1),
             scene_refresh: Duration::from_secs(5),
-            queue: 4096,
+            queue: 1024,
             scene_forces: false,
             max_bytes: 1 << 30,
             max_duration: Duration::from_secs(3600),
@@ -148,54 +148,130 @@ pub struct RecordingStatus {
     /// The file, relative to the recordings folder.
     pub file: Option<String>,
     pub messages: u64,
+    /// States not recorded because the writer was behind.
+    pub dropped_states: u64,
     pub error: Option<String>,
 }
 
-/// The session's end of a recording.
-pub struct Recorder {
-    tx: Option<SyncSender<Record>>,
-    pub status: Arc<Mutex<RecordingStatus>>,
-    thread: Option<JoinHandle<()>>,
-    /// Ticks between recorded states.
-    pub every: u64,
+/// The writers: a few threads, each owning many recordings, so that a
+/// thousand sessions do not mean a thousand threads with their own heaps.
+/// Cheap to clone.
+#[derive(Clone)]
+pub struct RecorderPool {
+    workers: Arc<Vec<(SyncSender<Job>, Arc<std::sync::atomic::AtomicUsize>)>>,
+    config: RecorderConfig,
 }
 
-impl Recorder {
-    /// Starts the writer thread and creates the file. A file that cannot be
-    /// created is a failed recording, not a failed session.
-    pub fn start(config: &RecorderConfig, start: StartInfo, session_rate_hz: f64) -> Recorder {
-        let every = ((session_rate_hz / config.rate_hz).round() as u64).max(1);
+enum Job {
+    Start(Box<StartJob>),
+    Record(u64, Record),
+    /// Finish the recording and say so on the channel.
+    Finish(u64, Option<std::sync::mpsc::Sender<()>>),
+}
+
+struct StartJob {
+    start: StartInfo,
+    status: Arc<Mutex<RecordingStatus>>,
+    in_flight: Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl RecorderPool {
+    /// Starts `threads` writer threads.
+    pub fn new(config: RecorderConfig, threads: usize) -> std::io::Result<Self> {
+        let mut workers = Vec::new();
+        for i in 0..threads.max(1) {
+            let (tx, rx) = sync_channel(config.queue);
+            let cfg = config.clone();
+            let queued = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+            let q = queued.clone();
+            std::thread::Builder::new().name(format!("recorder-{i}")).spawn(move || {
+                lower_priority();
+                worker(cfg, rx, q)
+            })?;
+            workers.push((tx, queued));
+        }
+        Ok(RecorderPool { workers: Arc::new(workers), config })
+    }
+
+    pub fn config(&self) -> &RecorderConfig {
+        &self.config
+    }
+
+    /// Starts recording a session. A file that cannot be created is a
+    /// failed recording, not a failed session.
+    pub fn start(&self, start: StartInfo, session_rate_hz: f64) -> Recorder {
+        let every = ((session_rate_hz / self.config.rate_hz).round() as u64).max(1);
         let status = Arc::new(Mutex::new(RecordingStatus {
             state: "recording",
             file: Some(part_name(start.session, start.start_ns, 1)),
             ..Default::default()
         }));
-        let (tx, rx) = sync_channel(config.queue);
-        let cfg = config.clone();
-        let st = status.clone();
-        let thread = std::thread::Builder::new()
-            .name(format!("record-{}", start.session))
-            .spawn(move || write_session(cfg, start, rx, st))
-            .ok();
-        if thread.is_none() {
-            let mut s = status.lock().expect("status lock");
-            s.state = "failed";
-            s.error = Some("could not start the writer thread".into());
-        }
-        Recorder { tx: thread.as_ref().map(|_| tx), status, thread, every }
+        let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let session = start.session;
+        let (tx, worker_states) = self.workers[(session as usize) % self.workers.len()].clone();
+        // States may fill half of the worker's queue; the rest is kept for
+        // commands and events, which are never dropped.
+        let worker_limit = (self.config.queue / 2).max(1);
+        let job = Job::Start(Box::new(StartJob { start, status: status.clone(), in_flight: in_flight.clone() }));
+        let tx = match tx.try_send(job) {
+            Ok(()) => Some(tx),
+            Err(_) => {
+                let mut s = status.lock().expect("status lock");
+                s.state = "failed";
+                s.error = Some("the recorder is too busy to start another recording".into());
+                None
+            }
+        };
+        Recorder { tx, session, status, every, states_in_flight: in_flight, worker_states, worker_limit }
     }
+}
 
-    /// Hands a record over without waiting. When the writer has fallen a
-    /// whole queue behind, the recording stops with an error.
+/// The session's end of a recording.
+pub struct Recorder {
+    tx: Option<SyncSender<Job>>,
+    session: u64,
+    pub status: Arc<Mutex<RecordingStatus>>,
+    /// Ticks between recorded states.
+    pub every: u64,
+    /// States handed over and not yet taken by the writer.
+    states_in_flight: Arc<std::sync::atomic::AtomicUsize>,
+    /// The same for all the recordings of this one's worker, and its cap.
+    worker_states: Arc<std::sync::atomic::AtomicUsize>,
+    worker_limit: usize,
+}
+
+/// States that may wait for a recording's writer; see [`Recorder::send`].
+pub const MAX_STATES_IN_FLIGHT: usize = 32;
+
+impl Recorder {
+    /// Hands a record over without waiting. States are dropped (and
+    /// counted) while the writer has `MAX_STATES_IN_FLIGHT` of them waiting:
+    /// a recording under pressure thins out instead of growing. Commands and
+    /// events are never dropped; if the writer falls a whole queue behind on
+    /// those, the recording stops with an error.
     pub fn send(&mut self, r: Record) {
         let Some(tx) = &self.tx else { return };
-        match tx.try_send(r) {
+        if matches!(r, Record::Tick(_)) {
+            use std::sync::atomic::Ordering::{AcqRel, Acquire};
+            if self.states_in_flight.load(Acquire) >= MAX_STATES_IN_FLIGHT
+                || self.worker_states.load(Acquire) >= self.worker_limit
+            {
+                self.status.lock().expect("status lock").dropped_states += 1;
+                return;
+            }
+            self.states_in_flight.fetch_add(1, AcqRel);
+            self.worker_states.fetch_add(1, AcqRel);
+        }
+        match tx.try_send(Job::Record(self.session, r)) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
                 let mut s = self.status.lock().expect("status lock");
                 s.state = "failed";
                 s.error = Some("the recording fell behind the session (disk too slow?) and was stopped".into());
                 tracing::error!(file = ?s.file, "recording stopped: the writer fell behind");
+                drop(s);
+                // Whatever reached the file is kept and finished.
+                let _ = tx.try_send(Job::Finish(self.session, None));
                 self.tx = None;
             }
             Err(TrySendError::Disconnected(_)) => self.tx = None,
@@ -206,11 +282,29 @@ impl Recorder {
         self.tx.is_some()
     }
 
-    /// Ends the recording: the writer finishes the file. Returns the thread
-    /// to join, which the caller does off the async runtime.
-    pub fn finish(mut self) -> Option<JoinHandle<()>> {
-        self.tx = None;
-        self.thread.take()
+    /// Ends the recording. The returned function blocks until the file is
+    /// finished; the caller runs it off the async runtime.
+    pub fn finish(mut self) -> impl FnOnce() + Send + 'static {
+        let tx = self.tx.take();
+        let session = self.session;
+        move || {
+            if let Some(tx) = tx {
+                let (done, wait) = std::sync::mpsc::channel();
+                if tx.send(Job::Finish(session, Some(done))).is_ok() {
+                    let _ = wait.recv();
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Recorder {
+    /// A session that ends without `finish` (its task panicked) still gets
+    /// its file finished.
+    fn drop(&mut self) {
+        if let Some(tx) = self.tx.take() {
+            let _ = tx.try_send(Job::Finish(self.session, None));
+        }
     }
 }
 
@@ -321,12 +415,14 @@ impl SessionWriter {
             self.path_sent = Some(t.leader.mode.clone());
         }
         let r = self.start.body_radius.max(0.05);
+        // All vehicles in one entity: a scene of many small entities is
+        // mostly their empty fields.
+        let mut e = SceneEntity::new(stamp, "vehicles".into());
         for (i, v) in t.vehicles.iter().enumerate() {
-            let mut e = SceneEntity::new(stamp, format!("vehicle-{i}"));
             let colour = if v.status == "ok" { BLUE } else { RED };
             e.cylinders.push(CylinderPrimitive {
                 pose: Pose::planar(v.x, v.y, 0.1, v.theta),
-                size: Vector3 { x: 2.0 * r, y: 2.0 * r, z: 0.2 },
+                size: Vector3 { x: foxglove::short(2.0 * r), y: foxglove::short(2.0 * r), z: 0.2 },
                 bottom_scale: 1.0,
                 top_scale: 1.0,
                 color: colour,
@@ -358,7 +454,7 @@ impl SessionWriter {
                     if len > 0.0 {
                         e.arrows.push(ArrowPrimitive {
                             pose: Pose::planar(v.handle.x, v.handle.y, 0.3, yaw),
-                            shaft_length: 4.0 * len,
+                            shaft_length: foxglove::short(4.0 * len),
                             shaft_diameter: 0.08,
                             head_length: 0.3,
                             head_diameter: 0.25,
@@ -367,8 +463,8 @@ impl SessionWriter {
                     }
                 }
             }
-            scene.entities.push(e);
         }
+        scene.entities.push(e);
         let mut leader = SceneEntity::new(stamp, "leader".into());
         let l = t.leader.position;
         leader.cubes.push(CubePrimitive {
@@ -414,7 +510,7 @@ const GREY: Color = Color { r: 0.6, g: 0.6, b: 0.6, a: 0.8 };
 const OBSTACLE: Color = Color { r: 0.55, g: 0.45, b: 0.4, a: 1.0 };
 
 fn point(p: V2, z: f64) -> Point3 {
-    Point3 { x: p.x, y: p.y, z }
+    Point3 { x: foxglove::short(p.x), y: foxglove::short(p.y), z }
 }
 
 fn line(kind: u8, points: Vec<Point3>, thickness: f64, color: Color) -> LinePrimitive {
@@ -524,6 +620,7 @@ fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> Result<Part,
     let options = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .compression_threads(0)
+        .compression_level(1)
         .chunk_size(Some(4 << 20))
         .library(format!("formation {}", env!("CARGO_PKG_VERSION")));
     let len = Arc::new(std::sync::atomic::AtomicU64::new(0));
@@ -554,87 +651,175 @@ fn close_part(cfg: &RecorderConfig, mut w: mcap::Writer<Counted>, name: &str) ->
 
 /// The writer thread: writes parts until the session hangs up, rotating by
 /// size and by duration, then finishes the last part.
-fn write_session(cfg: RecorderConfig, start: StartInfo, rx: Receiver<Record>, status: Arc<Mutex<RecordingStatus>>) {
-    let session = start.session;
-    let fail = |e: String| {
-        let mut s = status.lock().expect("status lock");
-        s.state = "failed";
-        tracing::error!(session, file = ?s.file, error = %e, "recording failed; the session runs on");
-        s.error = Some(e);
-    };
-    let mut part = 1;
-    let (w, ch, mut name, mut size) = match open_part(&cfg, &start, part) {
-        Ok(x) => x,
-        Err(e) => return fail(e),
-    };
-    status.lock().expect("status lock").file = Some(name.clone());
-    let mut sw = SessionWriter {
-        w,
-        ch,
-        obstacles: start.obstacles.clone(),
-        start,
-        seq: 0,
-        last_log_time: 0,
-        messages: 0,
-        obstacles_sent: None,
-        path_sent: None,
-        scene_refresh: cfg.scene_refresh,
-        scene_forces: cfg.scene_forces,
-    };
-    let mut part_started = Instant::now();
-    let mut next_flush = Instant::now() + cfg.chunk_interval;
-    let mut dirty = false;
-    loop {
-        let wait = next_flush.saturating_duration_since(Instant::now());
-        match rx.recv_timeout(wait) {
-            Ok(r) => {
-                if let Err(e) = sw.write(r) {
-                    return fail(format!("writing {name}: {e}"));
+/// Writers yield the CPU to the sessions: on Linux a thread's nice value
+/// is its own, so this lowers only the writer thread.
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid and setpriority only act on the calling thread.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, 10);
+    }
+}
+
+/// One recording as a worker holds it.
+struct Active {
+    sw: SessionWriter,
+    name: String,
+    part: u32,
+    size: Arc<std::sync::atomic::AtomicU64>,
+    part_started: Instant,
+    next_flush: Instant,
+    dirty: bool,
+    status: Arc<Mutex<RecordingStatus>>,
+    in_flight: Arc<std::sync::atomic::AtomicUsize>,
+}
+
+fn fail(status: &Mutex<RecordingStatus>, session: u64, e: String) {
+    let mut s = status.lock().expect("status lock");
+    s.state = "failed";
+    tracing::error!(session, file = ?s.file, error = %e, "recording failed; the session runs on");
+    s.error = Some(e);
+}
+
+impl Active {
+    fn open(cfg: &RecorderConfig, job: StartJob) -> Result<Active, (Arc<Mutex<RecordingStatus>>, String)> {
+        let StartJob { start, status, in_flight } = job;
+        let (w, ch, name, size) = match open_part(cfg, &start, 1) {
+            Ok(x) => x,
+            Err(e) => return Err((status, e)),
+        };
+        let sw = SessionWriter {
+            w,
+            ch,
+            obstacles: start.obstacles.clone(),
+            start,
+            seq: 0,
+            last_log_time: 0,
+            messages: 0,
+            obstacles_sent: None,
+            path_sent: None,
+            scene_refresh: cfg.scene_refresh,
+            scene_forces: cfg.scene_forces,
+        };
+        let now = Instant::now();
+        Ok(Active { sw, name, part: 1, size, part_started: now, next_flush: now + cfg.chunk_interval, dirty: false, status, in_flight })
+    }
+
+    /// Closes the chunk when its second is up, and starts the next part
+    /// when this one is full or old enough.
+    fn tick(&mut self, cfg: &RecorderConfig, now: Instant) -> Result<(), String> {
+        if now < self.next_flush {
+            return Ok(());
+        }
+        self.next_flush = now + cfg.chunk_interval;
+        if !self.dirty {
+            return Ok(());
+        }
+        // Closing the chunk puts everything so far on disk, whole.
+        self.sw.w.flush().map_err(|e| format!("writing {}: {e}", self.name))?;
+        self.dirty = false;
+        self.status.lock().expect("status lock").messages = self.sw.messages;
+        let full = self.size.load(std::sync::atomic::Ordering::Relaxed) >= cfg.max_bytes
+            || self.part_started.elapsed() >= cfg.max_duration;
+        if full {
+            self.part += 1;
+            let (w, ch, next, size) = open_part(cfg, &self.sw.start, self.part)?;
+            let old = std::mem::replace(&mut self.sw.w, w);
+            self.sw.ch = ch;
+            // The new part draws the whole scene again.
+            self.sw.obstacles_sent = None;
+            self.sw.path_sent = None;
+            close_part(cfg, old, &self.name)?;
+            tracing::info!(session = self.sw.start.session, from = %self.name, to = %next, "recording rotated");
+            self.name = next;
+            self.size = size;
+            self.status.lock().expect("status lock").file = Some(self.name.clone());
+            self.part_started = Instant::now();
+        }
+        Ok(())
+    }
+
+    fn close(self, cfg: &RecorderConfig) {
+        let session = self.sw.start.session;
+        let messages = self.sw.messages;
+        match close_part(cfg, self.sw.w, &self.name) {
+            Ok(()) => {
+                let mut s = self.status.lock().expect("status lock");
+                if s.state == "recording" {
+                    s.state = "finished";
                 }
-                dirty = true;
+                s.messages = messages;
+            }
+            Err(e) => fail(&self.status, session, e),
+        }
+    }
+}
+
+/// How often a worker looks for chunks to close, at the least.
+const SWEEP: Duration = Duration::from_millis(50);
+
+/// A writer thread: owns its recordings, writes what they are sent, closes
+/// each one's chunk every second and finishes it when asked.
+fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<std::sync::atomic::AtomicUsize>) {
+    let mut active: std::collections::HashMap<u64, Active> = std::collections::HashMap::new();
+    let mut last_sweep = Instant::now();
+    loop {
+        match rx.recv_timeout(SWEEP) {
+            Ok(Job::Start(job)) => {
+                let session = job.start.session;
+                match Active::open(&cfg, *job) {
+                    Ok(a) => {
+                        active.insert(session, a);
+                    }
+                    Err((status, e)) => fail(&status, session, e),
+                }
+            }
+            Ok(Job::Record(session, r)) => {
+                if matches!(r, Record::Tick(_)) {
+                    queued_states.fetch_sub(1, std::sync::atomic::Ordering::AcqRel);
+                }
+                if let Some(a) = active.get_mut(&session) {
+                    if matches!(r, Record::Tick(_)) {
+                        a.in_flight.fetch_sub(1, std::sync::atomic::Ordering::AcqRel);
+                    }
+                    match a.sw.write(r) {
+                        Ok(()) => a.dirty = true,
+                        Err(e) => {
+                            let a = active.remove(&session).expect("present");
+                            fail(&a.status, session, format!("writing {}: {e}", a.name));
+                        }
+                    }
+                }
+            }
+            Ok(Job::Finish(session, done)) => {
+                if let Some(a) = active.remove(&session) {
+                    a.close(&cfg);
+                }
+                if let Some(d) = done {
+                    let _ = d.send(());
+                }
             }
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
         }
-        if Instant::now() >= next_flush {
-            if dirty {
-                // Closing the chunk puts everything so far on disk, whole.
-                if let Err(e) = sw.w.flush() {
-                    return fail(format!("writing {name}: {e}"));
+        let now = Instant::now();
+        if now.duration_since(last_sweep) >= SWEEP {
+            last_sweep = now;
+            let mut failed = Vec::new();
+            for (&session, a) in active.iter_mut() {
+                if let Err(e) = a.tick(&cfg, now) {
+                    failed.push((session, e));
                 }
-                dirty = false;
-                status.lock().expect("status lock").messages = sw.messages;
             }
-            next_flush = Instant::now() + cfg.chunk_interval;
-            let full = size.load(std::sync::atomic::Ordering::Relaxed) >= cfg.max_bytes
-                || part_started.elapsed() >= cfg.max_duration;
-            if full {
-                part += 1;
-                let (w, ch, next, next_size) = match open_part(&cfg, &sw.start, part) {
-                    Ok(x) => x,
-                    Err(e) => return fail(e),
-                };
-                let old = std::mem::replace(&mut sw.w, w);
-                sw.ch = ch;
-                // The new part draws the whole scene again.
-                sw.obstacles_sent = None;
-                sw.path_sent = None;
-                if let Err(e) = close_part(&cfg, old, &name) {
-                    return fail(e);
+            for (session, e) in failed {
+                if let Some(a) = active.remove(&session) {
+                    fail(&a.status, session, e);
                 }
-                tracing::info!(session, from = %name, to = %next, "recording rotated");
-                name = next;
-                size = next_size;
-                status.lock().expect("status lock").file = Some(name.clone());
-                part_started = Instant::now();
             }
         }
     }
-    let messages = sw.messages;
-    if let Err(e) = close_part(&cfg, sw.w, &name) {
-        return fail(e);
+    for (_, a) in active.drain() {
+        a.close(&cfg);
     }
-    let mut s = status.lock().expect("status lock");
-    s.state = "finished";
-    s.messages = messages;
 }

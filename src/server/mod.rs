@@ -55,11 +55,21 @@ struct Shared {
     tracker: TaskTracker,
     started: Instant,
     http_limits: RateLimiter<IpAddr>,
+    /// The recording writers, when the server records.
+    recorders: Option<crate::recorder::RecorderPool>,
 }
 
 impl AppState {
     pub fn new(config: Config) -> Self {
         let http_limits = RateLimiter::new(config.limits.commands_per_second);
+        // Two writer threads, at a lower priority than the sessions.
+        let recorders = config.recorder.clone().and_then(|rc| match crate::recorder::RecorderPool::new(rc, 2) {
+            Ok(p) => Some(p),
+            Err(e) => {
+                tracing::error!(error = %e, "could not start the recording writers; nothing will be recorded");
+                None
+            }
+        });
         AppState {
             inner: Arc::new(Shared {
                 config,
@@ -70,6 +80,7 @@ impl AppState {
                 tracker: TaskTracker::new(),
                 started: Instant::now(),
                 http_limits,
+                recorders,
             }),
         }
     }
@@ -207,9 +218,9 @@ impl AppState {
             ));
         }
         let id = self.inner.next_id.fetch_add(1, Ordering::Relaxed);
-        full.record = Some(self.inner.config.recorder.is_some() && spec.record != Some(false));
-        let recorder = match &self.inner.config.recorder {
-            Some(rc) if full.record == Some(true) => {
+        full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
+        let recorder = match &self.inner.recorders {
+            Some(pool) if full.record == Some(true) => {
                 let links = (0..world.len())
                     .flat_map(|i| world.formation().spec().vehicles[i].neighbours.iter().map(move |n| (i, n.index)))
                     .collect();
@@ -224,7 +235,7 @@ impl AppState {
                     links,
                     body_radius: world.params().vehicle.body_radius,
                 };
-                Some(crate::recorder::Recorder::start(rc, start, rate_hz))
+                Some(pool.start(start, rate_hz))
             }
             _ => None,
         };

@@ -657,10 +657,8 @@ impl Actor {
     fn end(&mut self, reason: &str) {
         self.publish_as(SessionStatus::Ended);
         self.emit("sim", EventWire::SessionEnded { reason: reason.into() });
-        if let Some(thread) = self.recorder.take().and_then(Recorder::finish) {
-            self.tracker.spawn_blocking(move || {
-                let _ = thread.join();
-            });
+        if let Some(r) = self.recorder.take() {
+            self.tracker.spawn_blocking(r.finish());
         }
         self.telemetry.sessions_ended.inc();
         tracing::info!(session = self.shared.id, tick = self.world.tick(), sim_time = self.world.time(), reason, "session ended");
