@@ -153,6 +153,51 @@ pub struct RecordingStatus {
     pub error: Option<String>,
 }
 
+/// The state of a world as a record: what `/scene`, `/vehicles`, `/leader`
+/// and `/metrics` are made from.
+pub fn tick_record(world: &crate::core::World) -> TickRecord {
+    let frame = crate::server::wire::StateFrame::capture(0, world, 0, false, true);
+    TickRecord {
+        tick: frame.tick,
+        sim_time: frame.sim_time,
+        vehicles: frame.vehicles,
+        forces: frame.forces.unwrap_or_default(),
+        leader: frame.leader,
+        metrics: frame.metrics,
+    }
+}
+
+/// Writes a whole recording from records at hand, on the calling thread:
+/// for headless runs and benchmarks. Returns the file and its size.
+pub fn write_recording(
+    cfg: &RecorderConfig,
+    start: StartInfo,
+    records: impl IntoIterator<Item = Record>,
+) -> Result<(PathBuf, u64), String> {
+    let (w, ch, name, size) = open_part(cfg, &start, 1)?;
+    let mut sw = SessionWriter {
+        w,
+        ch,
+        obstacles: start.obstacles.clone(),
+        start,
+        seq: 0,
+        last_log_time: 0,
+        messages: 0,
+        obstacles_sent: None,
+        path_sent: None,
+        scene_refresh: cfg.scene_refresh,
+        scene_forces: cfg.scene_forces,
+    };
+    for r in records {
+        sw.write(r).map_err(|e| format!("writing {name}: {e}"))?;
+    }
+    close_part(cfg, sw.w, &name)?;
+    let path = cfg.dir.join(&name);
+    let bytes = std::fs::metadata(&path).map_err(|e| format!("{name}: {e}"))?.len();
+    let _ = size;
+    Ok((path, bytes))
+}
+
 /// The writers: a few threads, each owning many recordings, so that a
 /// thousand sessions do not mean a thousand threads with their own heaps.
 /// Cheap to clone.

@@ -23,7 +23,7 @@ use super::wire::{
 };
 use crate::core::metrics::SimEvent;
 use crate::core::{ObstacleError, ObstacleId, World};
-use crate::recorder::{EventRecord, Record, Recorder, RecordingStatus, TickRecord};
+use crate::recorder::{EventRecord, Record, Recorder, RecordingStatus};
 
 /// How a session is paced. `dt = 1 / rate_hz`; the session ticks
 /// `rate_hz * real_time_factor` times per wall second unless unthrottled.
@@ -548,15 +548,7 @@ impl Actor {
         }
         if let Some(rec) = &mut self.recorder {
             if rec.is_active() && self.world.tick().is_multiple_of(rec.every) {
-                let frame = StateFrame::capture(self.shared.id, &self.world, self.command_seq, self.pacing.paused, true);
-                rec.send(Record::Tick(Box::new(TickRecord {
-                    tick: frame.tick,
-                    sim_time: frame.sim_time,
-                    vehicles: frame.vehicles,
-                    forces: frame.forces.unwrap_or_default(),
-                    leader: frame.leader,
-                    metrics: frame.metrics,
-                })));
+                rec.send(Record::Tick(Box::new(crate::recorder::tick_record(&self.world))));
             }
         }
     }

@@ -1,0 +1,86 @@
+//! Recording cost: encoding and writing one recorded state (all four
+//! per-state topics, zstd chunks) against the number of vehicles, and the
+//! bytes on disk per vehicle-second, printed once per size.
+
+use std::time::{Duration, Instant};
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use formation::core::formation::FormationSpec;
+use formation::core::rng::SplitMix64;
+use formation::core::{presets, LeaderMode, SimParameters, Vec2, VehicleState, World, WorldSpec};
+use formation::recorder::{tick_record, write_recording, Record, RecorderConfig, StartInfo};
+
+fn world(n: usize) -> World {
+    if n == 12 {
+        return World::new(presets::fig10_passage_looping()).unwrap();
+    }
+    let mut rng = SplitMix64::new(7);
+    let formation = FormationSpec::circle(n, (3.0 * n as f64 / std::f64::consts::TAU).max(6.0), 2, 0.0);
+    let vehicles = (0..n).map(|_| VehicleState::at_rest(rng.uniform(-30.0, 30.0), rng.uniform(-30.0, 30.0), 0.0)).collect();
+    World::new(WorldSpec {
+        params: SimParameters::default(),
+        vehicles,
+        formation,
+        obstacles: Vec::new(),
+        leader_position: Vec2::zeros(),
+        leader_mode: LeaderMode::Path { waypoints: vec![Vec2::new(50.0, 0.0), Vec2::new(0.0, 50.0)], speed: 1.0, looping: true },
+    })
+    .unwrap()
+}
+
+fn start(w: &World, session: u64) -> StartInfo {
+    StartInfo {
+        session,
+        name: None,
+        spec_json: "{}".into(),
+        start_ns: 1_700_000_000_000_000_000 + session,
+        obstacles: w.obstacles().iter().map(|(id, s)| formation::server::wire::ObstacleWire::from_shape(id, s)).collect(),
+        links: (0..w.len()).flat_map(|i| w.formation().spec().vehicles[i].neighbours.iter().map(move |l| (i, l.index))).collect(),
+        body_radius: w.params().vehicle.body_radius,
+    }
+}
+
+/// States of a running world, one per step.
+fn states(n: usize, count: u64) -> (Vec<Record>, World) {
+    let mut w = world(n);
+    let records = (0..count)
+        .map(|_| {
+            w.step();
+            Record::Tick(Box::new(tick_record(&w)))
+        })
+        .collect();
+    (records, w)
+}
+
+fn bench(c: &mut Criterion) {
+    let dir = std::env::temp_dir().join(format!("formation-bench-record-{}", std::process::id()));
+    let cfg = RecorderConfig { dir: dir.clone(), ..Default::default() };
+    let mut group = c.benchmark_group("record_state");
+    group.measurement_time(Duration::from_secs(5)).sample_size(10);
+    let mut session = 0;
+    for n in [12usize, 100, 1000] {
+        // Bytes per vehicle-second, from 60 s of sim time recorded at 10 Hz.
+        let (records, w) = states(n, 600);
+        session += 1;
+        let (path, bytes) = write_recording(&cfg, start(&w, session), records).unwrap();
+        std::fs::remove_file(path).unwrap();
+        println!("record_state/{n}: {:.0} bytes on disk per vehicle-second at 10 states/s", bytes as f64 / (n as f64 * 60.0));
+        group.throughput(Throughput::Elements(1));
+        group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, &n| {
+            b.iter_custom(|iters| {
+                let (records, w) = states(n, iters);
+                session += 1;
+                let t = Instant::now();
+                let (path, _) = write_recording(&cfg, start(&w, session), records).unwrap();
+                let elapsed = t.elapsed();
+                std::fs::remove_file(path).unwrap();
+                elapsed
+            })
+        });
+    }
+    group.finish();
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
