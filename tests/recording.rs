@@ -2,6 +2,10 @@
 //! PyPI `mcap` package (run with `python3`) and, for the details, the `mcap`
 //! crate's reader.
 
+// The serialising lock is held across awaits on purpose: it is what makes
+// these tests take turns.
+#![allow(clippy::await_holding_lock)]
+
 mod common;
 
 use std::path::{Path, PathBuf};
