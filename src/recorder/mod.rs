@@ -174,27 +174,14 @@ pub fn write_recording(
     start: StartInfo,
     records: impl IntoIterator<Item = Record>,
 ) -> Result<(PathBuf, u64), String> {
-    let (w, ch, name, size) = open_part(cfg, &start, 1)?;
-    let mut sw = SessionWriter {
-        w,
-        ch,
-        obstacles: start.obstacles.clone(),
-        start,
-        seq: 0,
-        last_log_time: 0,
-        messages: 0,
-        obstacles_sent: None,
-        path_sent: None,
-        scene_refresh: cfg.scene_refresh,
-        scene_forces: cfg.scene_forces,
-    };
+    let (w, ch, name, _) = open_part(cfg, &start, 1)?;
+    let mut sw = SessionWriter::new(w, ch, start, cfg);
     for r in records {
         sw.write(r).map_err(|e| format!("writing {name}: {e}"))?;
     }
     close_part(cfg, sw.w, &name)?;
     let path = cfg.dir.join(&name);
     let bytes = std::fs::metadata(&path).map_err(|e| format!("{name}: {e}"))?.len();
-    let _ = size;
     Ok((path, bytes))
 }
 
@@ -406,6 +393,22 @@ struct SessionWriter {
 }
 
 impl SessionWriter {
+    fn new(w: mcap::Writer<Counted>, ch: Channels, start: StartInfo, cfg: &RecorderConfig) -> Self {
+        SessionWriter {
+            w,
+            ch,
+            obstacles: start.obstacles.clone(),
+            start,
+            seq: 0,
+            last_log_time: 0,
+            messages: 0,
+            obstacles_sent: None,
+            path_sent: None,
+            scene_refresh: cfg.scene_refresh,
+            scene_forces: cfg.scene_forces,
+        }
+    }
+
     /// `log_time`: the session's wall-clock start plus its sim time; never
     /// earlier than the last message, so the file is in time order.
     fn log_time(&mut self, sim_time: f64) -> u64 {
@@ -734,19 +737,7 @@ impl Active {
             Ok(x) => x,
             Err(e) => return Err((status, e)),
         };
-        let sw = SessionWriter {
-            w,
-            ch,
-            obstacles: start.obstacles.clone(),
-            start,
-            seq: 0,
-            last_log_time: 0,
-            messages: 0,
-            obstacles_sent: None,
-            path_sent: None,
-            scene_refresh: cfg.scene_refresh,
-            scene_forces: cfg.scene_forces,
-        };
+        let sw = SessionWriter::new(w, ch, start, cfg);
         let now = Instant::now();
         Ok(Active { sw, name, part: 1, size, part_started: now, next_flush: now + cfg.chunk_interval, dirty: false, status, in_flight })
     }
