@@ -29,15 +29,7 @@ fn world(n: usize) -> World {
 }
 
 fn start(w: &World, session: u64) -> StartInfo {
-    StartInfo {
-        session,
-        name: None,
-        spec_json: "{}".into(),
-        start_ns: 1_700_000_000_000_000_000 + session,
-        obstacles: w.obstacles().iter().map(|(id, s)| formation::server::wire::ObstacleWire::from_shape(id, s)).collect(),
-        links: (0..w.len()).flat_map(|i| w.formation().spec().vehicles[i].neighbours.iter().map(move |l| (i, l.index))).collect(),
-        body_radius: w.params().vehicle.body_radius,
-    }
+    StartInfo::for_world(w, session, None, "{}".into(), 1_700_000_000_000_000_000 + session)
 }
 
 /// States of a running world, one per step.

@@ -140,6 +140,24 @@ pub struct StartInfo {
     pub body_radius: f64,
 }
 
+impl StartInfo {
+    /// What a recording of `world` starts from.
+    pub fn for_world(world: &crate::core::World, session: u64, name: Option<String>, spec_json: String, start_ns: u64) -> Self {
+        let links = (0..world.len())
+            .flat_map(|i| world.formation().spec().vehicles[i].neighbours.iter().map(move |n| (i, n.index)))
+            .collect();
+        StartInfo {
+            session,
+            name,
+            spec_json,
+            start_ns,
+            obstacles: crate::server::wire::obstacle_list(world.obstacles()),
+            links,
+            body_radius: world.params().vehicle.body_radius,
+        }
+    }
+}
+
 /// How a recording is doing, for the session's status.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, JsonSchema)]
 pub struct RecordingStatus {

@@ -221,20 +221,11 @@ impl AppState {
         full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
         let recorder = match &self.inner.recorders {
             Some(pool) if full.record == Some(true) => {
-                let links = (0..world.len())
-                    .flat_map(|i| world.formation().spec().vehicles[i].neighbours.iter().map(move |n| (i, n.index)))
-                    .collect();
-                let start = crate::recorder::StartInfo {
-                    session: id,
-                    name: name.clone(),
-                    spec_json: serde_json::to_string(&full).expect("specs serialise"),
-                    start_ns: std::time::SystemTime::now()
-                        .duration_since(std::time::UNIX_EPOCH)
-                        .map_or(0, |d| d.as_nanos() as u64),
-                    obstacles: world.obstacles().iter().map(|(id, s)| wire::ObstacleWire::from_shape(id, s)).collect(),
-                    links,
-                    body_radius: world.params().vehicle.body_radius,
-                };
+                let start_ns = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_nanos() as u64);
+                let spec_json = serde_json::to_string(&full).expect("specs serialise");
+                let start = crate::recorder::StartInfo::for_world(&world, id, name.clone(), spec_json, start_ns);
                 Some(pool.start(start, rate_hz))
             }
             _ => None,

@@ -605,7 +605,7 @@ impl Actor {
             let text = format!("tick {} ({}): {}", tick, source, json);
             rec.send(Record::Event(Box::new(EventRecord { tick, sim_time: msg.sim_time, source, event: json, text, level })));
             if obstacles_changed {
-                let list = self.world.obstacles().iter().map(|(id, s)| ObstacleWire::from_shape(id, s)).collect();
+                let list = super::wire::obstacle_list(self.world.obstacles());
                 rec.send(Record::Obstacles(list));
             }
         }
@@ -747,13 +747,13 @@ impl Actor {
                 forces,
             ))),
             Command::Obstacles => Reply::Obstacles(
-                self.world.obstacles().iter().map(|(id, s)| ObstacleWire::from_shape(id, s)).collect(),
+                super::wire::obstacle_list(self.world.obstacles()),
             ),
             Command::Leader => Reply::Leader((&self.world.leader()).into()),
             Command::Describe => Reply::Described(Box::new(Described {
                 gains: GainsPatch::full(&self.world.params().gains),
                 leader_limits: LeaderLimitsPatch::full(&self.world.params().leader),
-                obstacles: self.world.obstacles().iter().map(|(id, s)| ObstacleWire::from_shape(id, s)).collect(),
+                obstacles: super::wire::obstacle_list(self.world.obstacles()),
                 leader: (&self.world.leader()).into(),
                 event_seq: self.event_seq,
             })),

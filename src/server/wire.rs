@@ -335,6 +335,11 @@ impl ObstacleWire {
     }
 }
 
+/// Every obstacle of a set, in the set's order.
+pub fn obstacle_list(set: &crate::core::ObstacleSet) -> Vec<ObstacleWire> {
+    set.iter().map(|(id, s)| ObstacleWire::from_shape(id, s)).collect()
+}
+
 /// Where the leader starts and what it does.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
