@@ -737,6 +737,8 @@ struct Active {
     part_started: Instant,
     next_flush: Instant,
     dirty: bool,
+    /// This part is full or old enough; the next state starts a new one.
+    rotate: bool,
     status: Arc<Mutex<RecordingStatus>>,
     in_flight: Arc<std::sync::atomic::AtomicUsize>,
 }
@@ -757,11 +759,11 @@ impl Active {
         };
         let sw = SessionWriter::new(w, ch, start, cfg);
         let now = Instant::now();
-        Ok(Active { sw, name, part: 1, size, part_started: now, next_flush: now + cfg.chunk_interval, dirty: false, status, in_flight })
+        Ok(Active { sw, name, part: 1, size, part_started: now, next_flush: now + cfg.chunk_interval, dirty: false, rotate: false, status, in_flight })
     }
 
-    /// Closes the chunk when its second is up, and starts the next part
-    /// when this one is full or old enough.
+    /// Closes the chunk when its second is up, and marks the part for
+    /// rotation when it is full or old enough.
     fn tick(&mut self, cfg: &RecorderConfig, now: Instant) -> Result<(), String> {
         if now < self.next_flush {
             return Ok(());
@@ -776,21 +778,38 @@ impl Active {
         self.status.lock().expect("status lock").messages = self.sw.messages;
         let full = self.size.load(std::sync::atomic::Ordering::Relaxed) >= cfg.max_bytes
             || self.part_started.elapsed() >= cfg.max_duration;
-        if full {
-            self.part += 1;
-            let (w, ch, next, size) = open_part(cfg, &self.sw.start, self.part)?;
-            let old = std::mem::replace(&mut self.sw.w, w);
-            self.sw.ch = ch;
-            // The new part draws the whole scene again.
-            self.sw.obstacles_sent = None;
-            self.sw.path_sent = None;
-            close_part(cfg, old, &self.name)?;
-            tracing::info!(session = self.sw.start.session, from = %self.name, to = %next, "recording rotated");
-            self.name = next;
-            self.size = size;
-            self.status.lock().expect("status lock").file = Some(self.name.clone());
-            self.part_started = Instant::now();
+        // The next part starts with the next state, so that every part holds
+        // states (a session that ends now leaves no empty last part).
+        self.rotate |= full;
+        Ok(())
+    }
+
+    /// Finishes this part and opens the next, which draws the whole scene
+    /// again.
+    fn rotate(&mut self, cfg: &RecorderConfig) -> Result<(), String> {
+        self.rotate = false;
+        self.part += 1;
+        let (w, ch, next, size) = open_part(cfg, &self.sw.start, self.part)?;
+        let old = std::mem::replace(&mut self.sw.w, w);
+        self.sw.ch = ch;
+        self.sw.obstacles_sent = None;
+        self.sw.path_sent = None;
+        close_part(cfg, old, &self.name)?;
+        tracing::info!(session = self.sw.start.session, from = %self.name, to = %next, "recording rotated");
+        self.name = next;
+        self.size = size;
+        self.status.lock().expect("status lock").file = Some(self.name.clone());
+        self.part_started = Instant::now();
+        Ok(())
+    }
+
+    /// Writes one record, starting the next part first when it is due.
+    fn write(&mut self, cfg: &RecorderConfig, r: Record) -> Result<(), String> {
+        if self.rotate && matches!(r, Record::Tick(_)) {
+            self.rotate(cfg)?;
         }
+        self.sw.write(r).map_err(|e| format!("writing {}: {e}", self.name))?;
+        self.dirty = true;
         Ok(())
     }
 
@@ -837,12 +856,9 @@ fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<std::sync::
                     if matches!(r, Record::Tick(_)) {
                         a.in_flight.fetch_sub(1, std::sync::atomic::Ordering::AcqRel);
                     }
-                    match a.sw.write(r) {
-                        Ok(()) => a.dirty = true,
-                        Err(e) => {
-                            let a = active.remove(&session).expect("present");
-                            fail(&a.status, session, format!("writing {}: {e}", a.name));
-                        }
+                    if let Err(e) = a.write(&cfg, r) {
+                        let a = active.remove(&session).expect("present");
+                        fail(&a.status, session, e);
                     }
                 }
             }
