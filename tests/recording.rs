@@ -139,13 +139,33 @@ async fn a_session_is_recorded_and_read_back() {
     let mut events = Vec::new();
     let mut log_times = Vec::new();
     let mut start_ns = None;
+    let mut last_scene = None;
+    let mut scenes_checked = 0;
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         let v: Value = serde_json::from_slice(&m.data).unwrap();
         if m.channel.topic == "/events" {
             events.push(v["event"]["kind"].as_str().unwrap().to_string());
         }
+        if m.channel.topic == "/scene" {
+            let drawn = v["entities"].as_array().unwrap().iter().find(|e| e["id"] == "vehicles").cloned();
+            last_scene = Some((m.log_time, drawn.expect("every scene draws the vehicles")));
+        }
         if m.channel.topic == "/vehicles" {
+            // Each state's scene draws the vehicles where /vehicles has them.
+            let (at, drawn) = last_scene.take().expect("a scene before each state");
+            assert_eq!(at, m.log_time);
+            let bodies = drawn["cylinders"].as_array().unwrap();
+            let states = v["vehicles"].as_array().unwrap();
+            assert_eq!(bodies.len(), states.len());
+            for (body, state) in bodies.iter().zip(states) {
+                for axis in ["x", "y"] {
+                    let want = state[axis].as_f64().unwrap();
+                    let got = body["pose"]["position"][axis].as_f64().unwrap();
+                    assert!((got - want).abs() <= 0.5e-4, "{axis}: drawn at {got}, is at {want}");
+                }
+            }
+            scenes_checked += 1;
             // log_time is the start plus the sim time.
             let sim_ns = (v["sim_time"].as_f64().unwrap() * 1e9) as u64;
             let start = *start_ns.get_or_insert(m.log_time - sim_ns);
@@ -153,6 +173,7 @@ async fn a_session_is_recorded_and_read_back() {
             log_times.push(m.log_time);
         }
     }
+    assert_eq!(scenes_checked, states);
     assert!(events.iter().any(|e| e == "obstacle_added"), "{events:?}");
     assert!(events.iter().any(|e| e == "leader_mode"), "{events:?}");
     assert_eq!(events.last().map(String::as_str), Some("session_ended"), "{events:?}");

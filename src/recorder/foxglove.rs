@@ -1,12 +1,14 @@
 //! The Foxglove message types the recorder writes, as JSON: every field the
 //! format defines for them, so that Foxglove's own schemas accept them. Our
-//! embedded schemas are generated from these types.
+//! embedded schemas are generated from these types, and tests read what
+//! the recorder writes back into them (unknown fields refused).
 
 use schemars::JsonSchema;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// `time`: seconds and nanoseconds.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct Time {
     pub sec: u32,
     pub nsec: u32,
@@ -18,7 +20,8 @@ impl Time {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct Duration {
     pub sec: i32,
     pub nsec: u32,
@@ -26,21 +29,24 @@ pub struct Duration {
 
 pub const FOREVER: Duration = Duration { sec: 0, nsec: 0 };
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct Vector3 {
     pub x: f64,
     pub y: f64,
     pub z: f64,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct Point3 {
     pub x: f64,
     pub y: f64,
     pub z: f64,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct Quaternion {
     pub x: f64,
     pub y: f64,
@@ -48,7 +54,8 @@ pub struct Quaternion {
     pub w: f64,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct Pose {
     pub position: Vector3,
     pub orientation: Quaternion,
@@ -72,7 +79,8 @@ impl Pose {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct Color {
     pub r: f64,
     pub g: f64,
@@ -80,13 +88,15 @@ pub struct Color {
     pub a: f64,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct KeyValuePair {
     pub key: String,
     pub value: String,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct ArrowPrimitive {
     pub pose: Pose,
     pub shaft_length: f64,
@@ -96,21 +106,24 @@ pub struct ArrowPrimitive {
     pub color: Color,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct CubePrimitive {
     pub pose: Pose,
     pub size: Vector3,
     pub color: Color,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct SpherePrimitive {
     pub pose: Pose,
     pub size: Vector3,
     pub color: Color,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct CylinderPrimitive {
     pub pose: Pose,
     pub size: Vector3,
@@ -120,7 +133,8 @@ pub struct CylinderPrimitive {
 }
 
 /// `type`: 0 line strip, 1 line loop, 2 line list.
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct LinePrimitive {
     #[serde(rename = "type")]
     pub kind: u8,
@@ -137,7 +151,8 @@ pub const LINE_STRIP: u8 = 0;
 pub const LINE_LOOP: u8 = 1;
 pub const LINE_LIST: u8 = 2;
 
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct TriangleListPrimitive {
     pub pose: Pose,
     pub points: Vec<Point3>,
@@ -146,7 +161,8 @@ pub struct TriangleListPrimitive {
     pub indices: Vec<u32>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct TextPrimitive {
     pub pose: Pose,
     pub billboard: bool,
@@ -156,7 +172,8 @@ pub struct TextPrimitive {
     pub text: String,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct ModelPrimitive {
     pub pose: Pose,
     pub scale: Vector3,
@@ -168,7 +185,8 @@ pub struct ModelPrimitive {
 }
 
 /// One thing in the 3D scene, made of primitives.
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct SceneEntity {
     pub timestamp: Time,
     pub frame_id: String,
@@ -208,7 +226,8 @@ impl SceneEntity {
 }
 
 /// `type`: 0 matching id, 1 all.
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 pub struct SceneEntityDeletion {
     pub timestamp: Time,
     #[serde(rename = "type")]
@@ -217,7 +236,8 @@ pub struct SceneEntityDeletion {
 }
 
 /// `foxglove.SceneUpdate`.
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 #[schemars(rename = "foxglove.SceneUpdate")]
 pub struct SceneUpdate {
     pub deletions: Vec<SceneEntityDeletion>,
@@ -225,7 +245,8 @@ pub struct SceneUpdate {
 }
 
 /// `foxglove.PoseInFrame`.
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 #[schemars(rename = "foxglove.PoseInFrame")]
 pub struct PoseInFrame {
     pub timestamp: Time,
@@ -234,7 +255,8 @@ pub struct PoseInFrame {
 }
 
 /// `foxglove.Log`. `level`: 1 debug, 2 info, 3 warning, 4 error, 5 fatal.
-#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
 #[schemars(rename = "foxglove.Log")]
 pub struct Log {
     pub timestamp: Time,

@@ -6,7 +6,9 @@
 
 pub mod files;
 pub mod foxglove;
+mod json;
 pub mod replay;
+mod scene;
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -19,11 +21,8 @@ use std::time::{Duration, Instant};
 use schemars::{JsonSchema, SchemaGenerator};
 use serde::Serialize;
 
-use crate::server::wire::{ForcesOut, LeaderOut, LeaderModeWire, MetricsWire, ObstacleWire, VehicleOut, V2};
-use foxglove::{
-    ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive, Log, Point3, Pose, PoseInFrame,
-    SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive, Time, Vector3, FRAME, LINE_LIST, LINE_LOOP, LINE_STRIP,
-};
+use crate::server::wire::{ForcesOut, LeaderOut, LeaderModeWire, MetricsWire, ObstacleWire, VehicleOut};
+use foxglove::{Log, Pose, PoseInFrame, SceneUpdate, Time, FRAME};
 
 /// How recordings are written.
 #[derive(Debug, Clone, PartialEq)]
@@ -38,7 +37,7 @@ pub struct RecorderConfig {
     pub scene_refresh: Duration,
     /// Records waiting for the writer (states are capped far lower, see
     /// [`MAX_STATES_IN_FLIGHT`]); a recording that falls this far behind on
-    /// commands and events stops with an error. Default 1,024.
+    /// commands and events stops with an error. Default 4,096 per writer thread.
     pub queue: usize,
     /// Draw each vehicle's control as an arrow in `/scene`. Default off.
     pub scene_forces: bool,
@@ -55,7 +54,7 @@ impl Default for RecorderConfig {
             rate_hz: 10.0,
             chunk_interval: Duration::from_secs(1),
             scene_refresh: Duration::from_secs(5),
-            queue: 1024,
+            queue: 4096,
             scene_forces: false,
             max_bytes: 1 << 30,
             max_duration: Duration::from_secs(3600),
@@ -138,6 +137,7 @@ pub struct StartInfo {
     /// `(from, to)` pairs of the formation's neighbour links.
     pub links: Vec<(usize, usize)>,
     pub body_radius: f64,
+    pub vehicles: usize,
 }
 
 impl StartInfo {
@@ -154,6 +154,7 @@ impl StartInfo {
             obstacles: crate::server::wire::obstacle_list(world.obstacles()),
             links,
             body_radius: world.params().vehicle.body_radius,
+            vehicles: world.len(),
         }
     }
 }
@@ -407,7 +408,9 @@ struct SessionWriter {
     obstacles_sent: Option<Instant>,
     path_sent: Option<LeaderModeWire>,
     scene_refresh: Duration,
-    scene_forces: bool,
+    drawing: scene::Drawing,
+    /// Reused for each state's messages.
+    buf: Vec<u8>,
 }
 
 impl SessionWriter {
@@ -415,6 +418,7 @@ impl SessionWriter {
         SessionWriter {
             w,
             ch,
+            drawing: scene::Drawing::new(start.body_radius, start.vehicles, start.links.clone(), cfg.scene_forces),
             obstacles: start.obstacles.clone(),
             start,
             seq: 0,
@@ -423,7 +427,7 @@ impl SessionWriter {
             obstacles_sent: None,
             path_sent: None,
             scene_refresh: cfg.scene_refresh,
-            scene_forces: cfg.scene_forces,
+            buf: Vec::with_capacity(16 << 10),
         }
     }
 
@@ -437,10 +441,14 @@ impl SessionWriter {
 
     fn put<T: Serialize>(&mut self, channel: u16, log_time: u64, msg: &T) -> mcap::McapResult<()> {
         let data = serde_json::to_vec(msg).expect("records serialise");
+        self.put_raw(channel, log_time, &data)
+    }
+
+    fn put_raw(&mut self, channel: u16, log_time: u64, data: &[u8]) -> mcap::McapResult<()> {
         self.seq = self.seq.wrapping_add(1);
         self.messages += 1;
         let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.seq, log_time, publish_time: log_time };
-        self.w.write_to_known_channel(&header, &data)
+        self.w.write_to_known_channel(&header, data)
     }
 
     fn write(&mut self, r: Record) -> mcap::McapResult<()> {
@@ -471,88 +479,33 @@ impl SessionWriter {
     fn tick(&mut self, t: TickRecord) -> mcap::McapResult<()> {
         let log_time = self.log_time(t.sim_time);
         let stamp = Time::from_nanos(log_time);
-        let mut scene = SceneUpdate { deletions: Vec::new(), entities: Vec::new() };
-        if self.obstacles_sent.is_none_or(|at| at.elapsed() >= self.scene_refresh) {
-            scene.entities.extend(self.obstacles.iter().map(|o| obstacle_entity(stamp, o)));
+        let obstacles_due = self.obstacles_sent.is_none_or(|at| at.elapsed() >= self.scene_refresh);
+        if obstacles_due {
             self.obstacles_sent = Some(Instant::now());
         }
-        if self.path_sent.as_ref() != Some(&t.leader.mode) {
-            scene.entities.push(path_entity(stamp, &t.leader.mode));
-            self.path_sent = Some(t.leader.mode.clone());
+        let path_changed = self.path_sent.as_ref() != Some(&t.leader.mode);
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        let state = scene::SceneState {
+            stamp,
+            vehicles: &t.vehicles,
+            forces: &t.forces,
+            leader: t.leader.position,
+            obstacles: obstacles_due.then_some(&self.obstacles[..]),
+            path: path_changed.then_some(&t.leader.mode),
+        };
+        scene::write_scene(&mut buf, &self.drawing, &state);
+        let result = self.put_raw(self.ch.scene, log_time, &buf);
+        buf.clear();
+        scene::write_vehicles(&mut buf, t.tick, t.sim_time, &t.vehicles, &t.forces);
+        let result = result.and_then(|()| self.put_raw(self.ch.vehicles, log_time, &buf));
+        self.buf = buf;
+        result?;
+        if path_changed {
+            self.path_sent = Some(t.leader.mode);
         }
-        let r = self.start.body_radius.max(0.05);
-        // All vehicles in one entity: a scene of many small entities is
-        // mostly their empty fields.
-        let mut e = SceneEntity::new(stamp, "vehicles".into());
-        for (i, v) in t.vehicles.iter().enumerate() {
-            let colour = if v.status == "ok" { BLUE } else { RED };
-            e.cylinders.push(CylinderPrimitive {
-                pose: Pose::planar(v.x, v.y, 0.1, v.theta),
-                size: Vector3 { x: foxglove::short(2.0 * r), y: foxglove::short(2.0 * r), z: 0.2 },
-                bottom_scale: 1.0,
-                top_scale: 1.0,
-                color: colour,
-            });
-            e.arrows.push(ArrowPrimitive {
-                pose: Pose::planar(v.x, v.y, 0.25, v.theta),
-                shaft_length: 1.5 * r,
-                shaft_diameter: 0.15 * r,
-                head_length: 0.6 * r,
-                head_diameter: 0.4 * r,
-                color: WHITE,
-            });
-            e.spheres.push(SpherePrimitive {
-                pose: Pose::planar(v.handle.x, v.handle.y, 0.25, 0.0),
-                size: Vector3 { x: 0.3 * r, y: 0.3 * r, z: 0.3 * r },
-                color: YELLOW,
-            });
-            e.texts.push(TextPrimitive {
-                pose: Pose::planar(v.x, v.y + 1.5 * r, 0.5, 0.0),
-                billboard: true,
-                font_size: 12.0,
-                scale_invariant: true,
-                color: WHITE,
-                text: format!("{i}"),
-            });
-            if self.scene_forces {
-                if let Some(f) = t.forces.get(i) {
-                    let (len, yaw) = (f.control.x.hypot(f.control.y), f.control.y.atan2(f.control.x));
-                    if len > 0.0 {
-                        e.arrows.push(ArrowPrimitive {
-                            pose: Pose::planar(v.handle.x, v.handle.y, 0.3, yaw),
-                            shaft_length: foxglove::short(4.0 * len),
-                            shaft_diameter: 0.08,
-                            head_length: 0.3,
-                            head_diameter: 0.25,
-                            color: GREEN,
-                        });
-                    }
-                }
-            }
-        }
-        scene.entities.push(e);
-        let mut leader = SceneEntity::new(stamp, "leader".into());
-        let l = t.leader.position;
-        leader.cubes.push(CubePrimitive {
-            pose: Pose::planar(l.x, l.y, 0.2, std::f64::consts::FRAC_PI_4),
-            size: Vector3 { x: 1.2 * r.max(0.5), y: 1.2 * r.max(0.5), z: 0.4 },
-            color: ORANGE,
-        });
-        scene.entities.push(leader);
-        if !self.start.links.is_empty() {
-            let mut links = SceneEntity::new(stamp, "links".into());
-            let mut points = Vec::with_capacity(2 * self.start.links.len());
-            for &(a, b) in &self.start.links {
-                if let (Some(p), Some(q)) = (t.vehicles.get(a), t.vehicles.get(b)) {
-                    points.push(point(p.handle, 0.05));
-                    points.push(point(q.handle, 0.05));
-                }
-            }
-            links.lines.push(line(LINE_LIST, points, 0.05, GREY));
-            scene.entities.push(links);
-        }
-        self.put(self.ch.scene, log_time, &scene)?;
 
+        let l = t.leader.position;
         let pose = PoseInFrame {
             timestamp: stamp,
             frame_id: FRAME.into(),
@@ -560,81 +513,8 @@ impl SessionWriter {
         };
         self.put(self.ch.leader, log_time, &pose)?;
         let metrics = MetricsMessage { tick: t.tick, sim_time: t.sim_time, metrics: t.metrics };
-        self.put(self.ch.metrics, log_time, &metrics)?;
-        let vehicles = VehiclesMessage { tick: t.tick, sim_time: t.sim_time, vehicles: t.vehicles, forces: t.forces };
-        self.put(self.ch.vehicles, log_time, &vehicles)
+        self.put(self.ch.metrics, log_time, &metrics)
     }
-}
-
-const BLUE: Color = Color { r: 0.2, g: 0.5, b: 0.95, a: 1.0 };
-const RED: Color = Color { r: 0.9, g: 0.2, b: 0.2, a: 1.0 };
-const WHITE: Color = Color { r: 1.0, g: 1.0, b: 1.0, a: 1.0 };
-const YELLOW: Color = Color { r: 1.0, g: 0.85, b: 0.2, a: 1.0 };
-const GREEN: Color = Color { r: 0.3, g: 0.85, b: 0.4, a: 1.0 };
-const ORANGE: Color = Color { r: 1.0, g: 0.55, b: 0.1, a: 1.0 };
-const GREY: Color = Color { r: 0.6, g: 0.6, b: 0.6, a: 0.8 };
-const OBSTACLE: Color = Color { r: 0.55, g: 0.45, b: 0.4, a: 1.0 };
-
-fn point(p: V2, z: f64) -> Point3 {
-    Point3 { x: foxglove::short(p.x), y: foxglove::short(p.y), z }
-}
-
-fn line(kind: u8, points: Vec<Point3>, thickness: f64, color: Color) -> LinePrimitive {
-    LinePrimitive {
-        kind,
-        pose: Pose::planar(0.0, 0.0, 0.0, 0.0),
-        thickness,
-        scale_invariant: false,
-        points,
-        color,
-        colors: Vec::new(),
-        indices: Vec::new(),
-    }
-}
-
-/// An obstacle in its real shape: a disc, a turned box, a polygon's
-/// outline or a wall.
-fn obstacle_entity(stamp: Time, o: &ObstacleWire) -> SceneEntity {
-    let mut e = SceneEntity::new(stamp, format!("obstacle-{}", o.id().unwrap_or(0)));
-    match o {
-        ObstacleWire::Circle { center, radius, .. } => e.cylinders.push(CylinderPrimitive {
-            pose: Pose::planar(center.x, center.y, 0.5, 0.0),
-            size: Vector3 { x: 2.0 * radius, y: 2.0 * radius, z: 1.0 },
-            bottom_scale: 1.0,
-            top_scale: 1.0,
-            color: OBSTACLE,
-        }),
-        ObstacleWire::Rectangle { center, half_extents, angle, .. } => e.cubes.push(CubePrimitive {
-            pose: Pose::planar(center.x, center.y, 0.5, *angle),
-            size: Vector3 { x: 2.0 * half_extents.x, y: 2.0 * half_extents.y, z: 1.0 },
-            color: OBSTACLE,
-        }),
-        ObstacleWire::Polygon { vertices, .. } => {
-            e.lines.push(line(LINE_LOOP, vertices.iter().map(|&v| point(v, 0.5)).collect(), 0.3, OBSTACLE))
-        }
-        ObstacleWire::Polyline { vertices, .. } => {
-            e.lines.push(line(LINE_STRIP, vertices.iter().map(|&v| point(v, 0.5)).collect(), 0.3, OBSTACLE))
-        }
-    }
-    e
-}
-
-/// The leader's path (or go-to target) as a line; empty for hold and teleop.
-fn path_entity(stamp: Time, mode: &LeaderModeWire) -> SceneEntity {
-    let mut e = SceneEntity::new(stamp, "leader-path".into());
-    match mode {
-        LeaderModeWire::Path { waypoints, looping, .. } => {
-            let kind = if *looping { LINE_LOOP } else { LINE_STRIP };
-            e.lines.push(line(kind, waypoints.iter().map(|&v| point(v, 0.02)).collect(), 0.1, ORANGE));
-        }
-        LeaderModeWire::GoTo { target, .. } => e.spheres.push(SpherePrimitive {
-            pose: Pose::planar(target.x, target.y, 0.1, 0.0),
-            size: Vector3 { x: 0.6, y: 0.6, z: 0.6 },
-            color: ORANGE,
-        }),
-        _ => {}
-    }
-    e
 }
 
 /// A file that keeps its length where the writer thread can read it, for
@@ -691,7 +571,7 @@ fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> Result<Part,
         .library(format!("formation {}", env!("CARGO_PKG_VERSION")));
     let len = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let mut w = options
-        .create(Counted { inner: BufWriter::with_capacity(256 << 10, file), cur: 0, len: len.clone() })
+        .create(Counted { inner: BufWriter::with_capacity(64 << 10, file), cur: 0, len: len.clone() })
         .map_err(|e| format!("starting {name}: {e}"))?;
     let ch = channels(&mut w).map_err(|e| format!("writing the header of {name}: {e}"))?;
     let mut meta = BTreeMap::new();
