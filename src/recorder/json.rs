@@ -53,7 +53,7 @@ pub fn fixed(out: &mut Vec<u8>, x: f64, digits: u32) {
         return raw(out, ".0");
     }
     let mut width = digits;
-    while frac % 10 == 0 {
+    while frac.is_multiple_of(10) {
         frac /= 10;
         width -= 1;
     }
