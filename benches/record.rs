@@ -1,6 +1,10 @@
 //! Recording cost: encoding and writing one recorded state (all four
-//! per-state topics, zstd chunks) against the number of vehicles, and the
-//! bytes on disk per vehicle-second, printed once per size.
+//! per-state topics, zstd chunks closed every second of states at 10 Hz)
+//! against the number of vehicles, and the bytes on disk per
+//! vehicle-second, printed once per size. Then the same with many
+//! recordings written side by side by one thread, one state of each in
+//! turn, as a recorder thread writes them when a server runs a thousand
+//! sessions: each state then finds its recording's compressor cold.
 
 use std::time::{Duration, Instant};
 
@@ -8,7 +12,7 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Through
 use formation::core::formation::FormationSpec;
 use formation::core::rng::SplitMix64;
 use formation::core::{presets, LeaderMode, SimParameters, Vec2, VehicleState, World, WorldSpec};
-use formation::recorder::{tick_record, write_recording, Record, RecorderConfig, StartInfo};
+use formation::recorder::{tick_record, write_recording, LocalRecordings, Record, RecorderConfig, StartInfo};
 
 fn world(n: usize) -> World {
     if n == 12 {
@@ -32,12 +36,19 @@ fn start(w: &World, session: u64) -> StartInfo {
     StartInfo::for_world(w, session, None, "{}".into(), 1_700_000_000_000_000_000 + session)
 }
 
-/// States of a running world, one per step.
+/// States as a server records them: a world stepping at 50 Hz, warmed up
+/// for 30 s so that everything moves, recorded every fifth step (10 Hz).
 fn states(n: usize, count: u64) -> (Vec<Record>, World) {
     let mut w = world(n);
+    w.set_dt(0.02).unwrap();
+    for _ in 0..1500 {
+        w.step();
+    }
     let records = (0..count)
         .map(|_| {
-            w.step();
+            for _ in 0..5 {
+                w.step();
+            }
             Record::Tick(Box::new(tick_record(&w)))
         })
         .collect();
@@ -66,6 +77,35 @@ fn bench(c: &mut Criterion) {
                 let (path, _) = write_recording(&cfg, start(&w, session), records).unwrap();
                 let elapsed = t.elapsed();
                 std::fs::remove_file(path).unwrap();
+                elapsed
+            })
+        });
+    }
+    group.finish();
+
+    // States of 12 vehicles, recording after recording.
+    let mut group = c.benchmark_group("record_state_side_by_side");
+    group.measurement_time(Duration::from_secs(10)).sample_size(10);
+    let (states12, w) = states(12, 200);
+    for recordings in [1usize, 100, 500] {
+        group.throughput(Throughput::Elements(recordings as u64));
+        group.bench_with_input(BenchmarkId::new("recordings", recordings), &recordings, |b, &k| {
+            b.iter_custom(|rounds| {
+                let starts = (0..k).map(|i| start(&w, 1_000_000 * (session + 1) + i as u64)).collect();
+                session += 1;
+                let mut rec = LocalRecordings::create(&cfg, starts).unwrap();
+                let t = Instant::now();
+                for round in 0..rounds {
+                    let state = &states12[round as usize % states12.len()];
+                    for i in 0..k {
+                        rec.write(i, state.clone()).unwrap();
+                    }
+                }
+                let files = rec.finish().unwrap();
+                let elapsed = t.elapsed();
+                for (path, _) in files {
+                    std::fs::remove_file(path).unwrap();
+                }
                 elapsed
             })
         });

@@ -116,6 +116,9 @@ async fn a_session_is_recorded_and_read_back() {
     for t in ["/scene", "/leader", "/metrics"] {
         assert_eq!(topics[t]["count"].as_u64().unwrap(), states, "{t}");
     }
+    // The status counted the states that had reached the file by then.
+    let reported = info["recording"]["states"].as_u64().unwrap();
+    assert!(reported > 0 && reported <= states, "{reported} reported, {states} in the file");
     let total: u64 = topics.as_object().unwrap().values().map(|t| t["count"].as_u64().unwrap()).sum();
     assert_eq!(py["message_count"].as_u64().unwrap(), total, "the summary's statistics match the messages");
     // The same from @mcap/core, with every foxglove.* message valid under

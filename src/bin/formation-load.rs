@@ -64,6 +64,13 @@ struct Args {
     /// Record every session to MCAP (in a temporary folder) while measuring.
     #[arg(long)]
     record: bool,
+    /// Keep the recordings (with `--record`) instead of removing them at the end.
+    #[arg(long)]
+    keep_recordings: bool,
+    /// Run the sessions without viewers (and so without commands): the cost
+    /// of ticking, and of recording with `--record`, alone.
+    #[arg(long)]
+    no_viewers: bool,
 }
 
 /// What the viewers count, shared.
@@ -101,6 +108,52 @@ fn session_spec(vehicles: usize, rate_hz: f64, seed: u64) -> Value {
     let mut wire = serde_json::to_value(spec_to_wire(&spec)).expect("specs serialise");
     wire["name"] = json!(format!("load {seed}"));
     wire
+}
+
+/// What the recordings kept and what they had to drop, summed over the
+/// sessions.
+#[derive(Default)]
+struct RecordingTotals {
+    messages: u64,
+    states: u64,
+    dropped: u64,
+    failed: u64,
+}
+
+impl RecordingTotals {
+    fn since(&self, before: &RecordingTotals) -> RecordingTotals {
+        RecordingTotals {
+            messages: self.messages - before.messages.min(self.messages),
+            states: self.states - before.states.min(self.states),
+            dropped: self.dropped - before.dropped.min(self.dropped),
+            failed: self.failed - before.failed.min(self.failed),
+        }
+    }
+
+    fn report(&self) -> Value {
+        json!({
+            "messages_written": self.messages,
+            "states_written": self.states,
+            "states_dropped": self.dropped,
+            "states_dropped_percent": 100.0 * self.dropped as f64 / (self.states + self.dropped).max(1) as f64,
+            "recordings_failed": self.failed,
+        })
+    }
+}
+
+/// The writers report what reached the file once a second, when they close
+/// a chunk; the counts lag by up to that.
+async fn recording_totals(http: &reqwest::Client, base: &str) -> Result<RecordingTotals, String> {
+    let sessions: Value = http.get(format!("{base}/v1/sessions")).send().await.map_err(|e| e.to_string())?.json().await.map_err(|e| e.to_string())?;
+    let mut t = RecordingTotals::default();
+    for s in sessions.as_array().into_iter().flatten() {
+        let r = &s["recording"];
+        t.messages += r["messages"].as_u64().unwrap_or(0);
+        t.states += r["states"].as_u64().unwrap_or(0);
+        t.dropped += r["dropped_states"].as_u64().unwrap_or(0);
+        t.failed += u64::from(r["state"] == "failed");
+    }
+    Ok(t)
 }
 
 /// `(upper bound, cumulative count)` of a histogram in Prometheus text.
@@ -182,6 +235,11 @@ fn proc_usage(pid: &str) -> Option<(f64, u64)> {
     Some((ticks / hz, rss_kb * 1024))
 }
 
+/// Where a started server records, with `--record`.
+fn recordings_dir() -> PathBuf {
+    std::env::temp_dir().join(format!("formation-load-{}", std::process::id()))
+}
+
 fn start_server(args: &Args) -> Result<(Child, String), String> {
     let bin = args.server_bin.clone().unwrap_or_else(|| {
         std::env::current_exe().expect("own path").with_file_name("formation-server")
@@ -191,8 +249,7 @@ fn start_server(args: &Args) -> Result<(Child, String), String> {
         .args(["--max-sessions", &(args.sessions + 16).to_string()])
         .args(["--max-vehicles", &args.vehicles.max(1).to_string()])
         .args(if args.record {
-            let dir = std::env::temp_dir().join(format!("formation-load-{}", std::process::id()));
-            vec!["--recordings-dir".to_string(), dir.display().to_string()]
+            vec!["--recordings-dir".to_string(), recordings_dir().display().to_string()]
         } else {
             vec!["--no-record".to_string(), "true".to_string()]
         })
@@ -311,12 +368,16 @@ async fn run(args: Args) -> Result<Value, String> {
             ids.push(r?);
         }
     }
-    eprintln!("created in {:.1} s; connecting viewers at {} Hz", t.elapsed().as_secs_f64(), args.viewer_hz);
+    if args.no_viewers {
+        eprintln!("created in {:.1} s; no viewers", t.elapsed().as_secs_f64());
+    } else {
+        eprintln!("created in {:.1} s; connecting viewers at {} Hz", t.elapsed().as_secs_f64(), args.viewer_hz);
+    }
     let counts = Arc::new(Counts::default());
     let stop = Arc::new(AtomicBool::new(false));
     let ws_base = base.replacen("http://", "ws://", 1);
     let mut tasks = Vec::new();
-    for (i, id) in ids.iter().enumerate() {
+    for (i, id) in ids.iter().enumerate().filter(|_| !args.no_viewers) {
         let url = format!("{ws_base}/v1/sessions/{id}/ws?frame_rate_hz={}", args.viewer_hz);
         tasks.push(tokio::spawn(viewer(url, args.clone(), counts.clone(), stop.clone(), i as u64 + 7)));
     }
@@ -326,6 +387,7 @@ async fn run(args: Args) -> Result<Value, String> {
         http.get(format!("{base}/metrics")).send().await.map_err(|e| e.to_string())?.text().await.map_err(|e| e.to_string())
     };
     let m0 = scrape().await?;
+    let rec0 = recording_totals(&http, &base).await?;
     let own = std::process::id().to_string();
     let s0 = server_pid.as_deref().and_then(proc_usage);
     let o0 = proc_usage(&own);
@@ -338,15 +400,7 @@ async fn run(args: Args) -> Result<Value, String> {
     let s1 = server_pid.as_deref().and_then(proc_usage);
     let o1 = proc_usage(&own);
     stop.store(true, Ordering::Relaxed);
-    // What the recordings kept and what they had to drop, over the whole run.
-    let sessions: Value = http.get(format!("{base}/v1/sessions")).send().await.map_err(|e| e.to_string())?.json().await.map_err(|e| e.to_string())?;
-    let (mut rec_messages, mut rec_dropped, mut rec_failed) = (0u64, 0u64, 0u64);
-    for s in sessions.as_array().into_iter().flatten() {
-        rec_messages += s["recording"]["messages"].as_u64().unwrap_or(0);
-        rec_dropped += s["recording"]["dropped_states"].as_u64().unwrap_or(0);
-        rec_failed += u64::from(s["recording"]["state"] == "failed");
-    }
-
+    let rec1 = recording_totals(&http, &base).await?;
     let lat0 = histogram(&m0, "formation_tick_lateness_seconds");
     let lat1 = histogram(&m1, "formation_tick_lateness_seconds");
     let ticks = counter(&m1, "formation_ticks_total") - counter(&m0, "formation_ticks_total");
@@ -355,7 +409,8 @@ async fn run(args: Args) -> Result<Value, String> {
     let step0 = counter(&m0, "formation_step_seconds_sum");
     let step1 = counter(&m1, "formation_step_seconds_sum");
     let frames = counts.frames.load(Ordering::Relaxed) as f64;
-    let expected_frames = args.sessions as f64 * args.viewer_hz * window;
+    let viewer_hz = if args.no_viewers { 0.0 } else { args.viewer_hz };
+    let expected_frames = args.sessions as f64 * viewer_hz * window;
     let expected_ticks = args.sessions as f64 * args.rate_hz * window;
     let mut lat = counts.latencies_ms.lock().unwrap().clone();
     lat.sort_by(f64::total_cmp);
@@ -367,26 +422,30 @@ async fn run(args: Args) -> Result<Value, String> {
     let p50 = quantile(&lat0, &lat1, 0.50) * 1e3;
     let p99 = quantile(&lat0, &lat1, 0.99) * 1e3;
     let cmd_p99 = percentile(&lat, 0.99);
-    let report = json!({
+    let mut report = json!({
         "sessions": args.sessions,
         "vehicles": args.vehicles,
         "rate_hz": args.rate_hz,
-        "viewer_hz": args.viewer_hz,
+        "viewer_hz": viewer_hz,
         "window_s": window,
         "ticks": ticks,
         "ticks_expected": expected_ticks,
         "late_ticks": late,
+        "late_ticks_percent": if ticks > 0.0 { 100.0 * late / ticks } else { 0.0 },
         "tick_lateness_ms": { "p50": p50, "p99": p99, "max_bucket": max_bucket(&lat0, &lat1) * 1e3, "max_since_start": counter(&m1, "formation_tick_lateness_max_seconds") * 1e3 },
         "step_time_mean_us": if ticks > 0.0 { (step1 - step0) / ticks * 1e6 } else { 0.0 },
         "frames": frames,
         "frames_expected": expected_frames,
-        "frames_delivered_percent": 100.0 * frames / expected_frames,
+        "frames_delivered_percent": if expected_frames > 0.0 { json!(100.0 * frames / expected_frames) } else { Value::Null },
         "frames_dropped_by_server": dropped,
         "commands_acked": counts.acks.load(Ordering::Relaxed),
         "command_errors": counts.errors.load(Ordering::Relaxed),
         "command_to_state_ms": { "samples": lat.len(), "p50": percentile(&lat, 0.5), "p99": cmd_p99, "max": lat.last().copied().unwrap_or(f64::NAN) },
         "disconnects": counts.disconnects.load(Ordering::Relaxed),
-        "recording": if args.record { json!({ "messages_written": rec_messages, "states_dropped": rec_dropped, "failed": rec_failed }) } else { Value::Null },
+        "recording": if args.record { json!({
+            "window": rec1.since(&rec0).report(),
+            "whole_run": rec1.report(),
+        }) } else { Value::Null },
         "server": cpu(s0, s1),
         "load_tool": cpu(o0, o1),
         "targets_met": {
@@ -406,6 +465,24 @@ async fn run(args: Args) -> Result<Value, String> {
         let t = Instant::now();
         let _ = c.wait();
         eprintln!("server stopped {:.2} s after SIGTERM", t.elapsed().as_secs_f64());
+        if args.record {
+            // What the whole run put on disk, then the files go unless kept.
+            let dir = recordings_dir();
+            let bytes: u64 = std::fs::read_dir(&dir)
+                .map(|d| d.flatten().filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum())
+                .unwrap_or(0);
+            // States per simulated second: the server's default, which this
+            // tool does not change.
+            let rate = formation::recorder::RecorderConfig::default().rate_hz;
+            let vehicle_seconds = rec1.states as f64 * args.vehicles as f64 / rate;
+            report["recording"]["bytes_on_disk"] = json!(bytes);
+            report["recording"]["bytes_per_vehicle_second"] = json!(bytes as f64 / vehicle_seconds.max(1.0));
+            if args.keep_recordings {
+                eprintln!("recordings kept in {}", dir.display());
+            } else if let Err(e) = std::fs::remove_dir_all(&dir) {
+                eprintln!("removing {}: {e}", dir.display());
+            }
+        }
     }
     Ok(report)
 }

@@ -95,7 +95,7 @@ pub struct EventRecordMessage {
 }
 
 /// What a session hands to its recording.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub enum Record {
     Tick(Box<TickRecord>),
     /// The full obstacle set after a change.
@@ -103,7 +103,7 @@ pub enum Record {
     Event(Box<EventRecord>),
 }
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct TickRecord {
     pub tick: u64,
     pub sim_time: f64,
@@ -113,7 +113,7 @@ pub struct TickRecord {
     pub metrics: MetricsWire,
 }
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct EventRecord {
     pub tick: u64,
     pub sim_time: f64,
@@ -167,6 +167,9 @@ pub struct RecordingStatus {
     /// The file, relative to the recordings folder.
     pub file: Option<String>,
     pub messages: u64,
+    /// States recorded (each is a message on each of `/scene`,
+    /// `/vehicles`, `/leader` and `/metrics`).
+    pub states: u64,
     /// States not recorded because the writer was behind.
     pub dropped_states: u64,
     pub error: Option<String>,
@@ -186,22 +189,63 @@ pub fn tick_record(world: &crate::core::World) -> TickRecord {
     }
 }
 
-/// Writes a whole recording from records at hand, on the calling thread:
-/// for headless runs and benchmarks. Returns the file and its size.
+/// Recordings written on the calling thread, from records at hand: for
+/// headless runs and benchmarks. Chunks are closed as the live writer
+/// closes them at real time: every `chunk_interval` of states at `rate_hz`.
+pub struct LocalRecordings {
+    cfg: RecorderConfig,
+    per_chunk: u64,
+    open: Vec<(SessionWriter, String)>,
+}
+
+impl LocalRecordings {
+    /// Creates the files, one per start.
+    pub fn create(cfg: &RecorderConfig, starts: Vec<StartInfo>) -> Result<Self, String> {
+        let per_chunk = ((cfg.rate_hz * cfg.chunk_interval.as_secs_f64()).round() as u64).max(1);
+        let mut open = Vec::with_capacity(starts.len());
+        for start in starts {
+            let (w, ch, name, _) = open_part(cfg, &start, 1)?;
+            open.push((SessionWriter::new(w, ch, start, cfg), name));
+        }
+        Ok(LocalRecordings { cfg: cfg.clone(), per_chunk, open })
+    }
+
+    /// Writes a record to recording `i` (in the order of the starts).
+    pub fn write(&mut self, i: usize, r: Record) -> Result<(), String> {
+        let (sw, name) = self.open.get_mut(i).ok_or_else(|| format!("no recording {i}"))?;
+        let closes_chunk = matches!(r, Record::Tick(_)) && (sw.states + 1).is_multiple_of(self.per_chunk);
+        sw.write(r).map_err(|e| format!("writing {name}: {e}"))?;
+        if closes_chunk {
+            sw.w.flush().map_err(|e| format!("writing {name}: {e}"))?;
+        }
+        Ok(())
+    }
+
+    /// Finishes every file. Returns each file and its size.
+    pub fn finish(self) -> Result<Vec<(PathBuf, u64)>, String> {
+        let mut files = Vec::with_capacity(self.open.len());
+        for (sw, name) in self.open {
+            close_part(&self.cfg, sw.w, &name)?;
+            let path = self.cfg.dir.join(&name);
+            let bytes = std::fs::metadata(&path).map_err(|e| format!("{name}: {e}"))?.len();
+            files.push((path, bytes));
+        }
+        Ok(files)
+    }
+}
+
+/// Writes one whole recording on the calling thread (see
+/// [`LocalRecordings`]). Returns the file and its size.
 pub fn write_recording(
     cfg: &RecorderConfig,
     start: StartInfo,
     records: impl IntoIterator<Item = Record>,
 ) -> Result<(PathBuf, u64), String> {
-    let (w, ch, name, _) = open_part(cfg, &start, 1)?;
-    let mut sw = SessionWriter::new(w, ch, start, cfg);
+    let mut rec = LocalRecordings::create(cfg, vec![start])?;
     for r in records {
-        sw.write(r).map_err(|e| format!("writing {name}: {e}"))?;
+        rec.write(0, r)?;
     }
-    close_part(cfg, sw.w, &name)?;
-    let path = cfg.dir.join(&name);
-    let bytes = std::fs::metadata(&path).map_err(|e| format!("{name}: {e}"))?.len();
-    Ok((path, bytes))
+    Ok(rec.finish()?.remove(0))
 }
 
 /// The writers: a few threads, each owning many recordings, so that a
@@ -374,20 +418,31 @@ fn schema_of<T: JsonSchema>() -> Vec<u8> {
     serde_json::to_vec(&s).expect("schemas serialise")
 }
 
+/// The embedded schemas, generated once: `(name, schema)` in the order of
+/// [`Channels`].
+fn schemas() -> &'static [(&'static str, Vec<u8>); 6] {
+    static SCHEMAS: std::sync::OnceLock<[(&'static str, Vec<u8>); 6]> = std::sync::OnceLock::new();
+    SCHEMAS.get_or_init(|| {
+        [
+            ("foxglove.SceneUpdate", schema_of::<SceneUpdate>()),
+            ("formation.Vehicles", schema_of::<VehiclesMessage>()),
+            ("foxglove.PoseInFrame", schema_of::<PoseInFrame>()),
+            ("formation.Metrics", schema_of::<MetricsMessage>()),
+            ("formation.Event", schema_of::<EventRecordMessage>()),
+            ("foxglove.Log", schema_of::<Log>()),
+        ]
+    })
+}
+
 fn channels<W: std::io::Write + std::io::Seek>(w: &mut mcap::Writer<W>) -> mcap::McapResult<Channels> {
     let none = BTreeMap::new();
-    let mut add = |schema: &str, data: Vec<u8>, topic: &str| -> mcap::McapResult<u16> {
-        let id = w.add_schema(schema, "jsonschema", &data)?;
-        w.add_channel(id, topic, "json", &none)
-    };
-    Ok(Channels {
-        scene: add("foxglove.SceneUpdate", schema_of::<SceneUpdate>(), "/scene")?,
-        vehicles: add("formation.Vehicles", schema_of::<VehiclesMessage>(), "/vehicles")?,
-        leader: add("foxglove.PoseInFrame", schema_of::<PoseInFrame>(), "/leader")?,
-        metrics: add("formation.Metrics", schema_of::<MetricsMessage>(), "/metrics")?,
-        events: add("formation.Event", schema_of::<EventRecordMessage>(), "/events")?,
-        log: add("foxglove.Log", schema_of::<Log>(), "/events/log")?,
-    })
+    let mut ids = [0u16; 6];
+    for ((id, (schema, data)), topic) in ids.iter_mut().zip(schemas()).zip(["/scene", "/vehicles", "/leader", "/metrics", "/events", "/events/log"]) {
+        let schema_id = w.add_schema(schema, "jsonschema", data)?;
+        *id = w.add_channel(schema_id, topic, "json", &none)?;
+    }
+    let [scene, vehicles, leader, metrics, events, log] = ids;
+    Ok(Channels { scene, vehicles, leader, metrics, events, log })
 }
 
 /// The name of a session's recording; `.partial` until it is finished.
@@ -404,6 +459,7 @@ struct SessionWriter {
     seq: u32,
     last_log_time: u64,
     messages: u64,
+    states: u64,
     obstacles: Vec<ObstacleWire>,
     obstacles_sent: Option<Instant>,
     path_sent: Option<LeaderModeWire>,
@@ -424,6 +480,7 @@ impl SessionWriter {
             seq: 0,
             last_log_time: 0,
             messages: 0,
+            states: 0,
             obstacles_sent: None,
             path_sent: None,
             scene_refresh: cfg.scene_refresh,
@@ -513,12 +570,17 @@ impl SessionWriter {
         };
         self.put(self.ch.leader, log_time, &pose)?;
         let metrics = MetricsMessage { tick: t.tick, sim_time: t.sim_time, metrics: t.metrics };
-        self.put(self.ch.metrics, log_time, &metrics)
+        self.put(self.ch.metrics, log_time, &metrics)?;
+        self.states += 1;
+        Ok(())
     }
 }
 
-/// A file that keeps its length where the writer thread can read it, for
-/// rotation by size (the MCAP writer owns the file while it writes).
+/// The file as the MCAP writer sees it: buffered, written strictly in
+/// order (the writer is told not to seek, so that each chunk is compressed
+/// into memory and then written whole, with no patching of its header
+/// afterwards and no system call to ask where the file is), and keeping
+/// its length where the writer thread can read it for rotation by size.
 struct Counted {
     inner: BufWriter<File>,
     cur: u64,
@@ -529,7 +591,7 @@ impl std::io::Write for Counted {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
         let n = self.inner.write(buf)?;
         self.cur += n as u64;
-        self.len.fetch_max(self.cur, std::sync::atomic::Ordering::Relaxed);
+        self.len.store(self.cur, std::sync::atomic::Ordering::Relaxed);
         Ok(n)
     }
     fn flush(&mut self) -> std::io::Result<()> {
@@ -538,10 +600,14 @@ impl std::io::Write for Counted {
 }
 
 impl std::io::Seek for Counted {
+    /// Only says where the file is: with seeking disabled, the MCAP writer
+    /// asks no more.
     fn seek(&mut self, to: std::io::SeekFrom) -> std::io::Result<u64> {
-        self.cur = self.inner.seek(to)?;
-        self.len.fetch_max(self.cur, std::sync::atomic::Ordering::Relaxed);
-        Ok(self.cur)
+        match to {
+            std::io::SeekFrom::Current(0) => Ok(self.cur),
+            std::io::SeekFrom::Start(n) if n == self.cur => Ok(n),
+            _ => Err(std::io::Error::other("recordings are written in order")),
+        }
     }
 }
 
@@ -567,7 +633,10 @@ fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> Result<Part,
         .compression(Some(mcap::Compression::Zstd))
         .compression_threads(0)
         .compression_level(1)
-        .chunk_size(Some(4 << 20))
+        // A chunk is compressed into memory and written whole; it is closed
+        // every second, or sooner past this many bytes.
+        .disable_seeking(true)
+        .chunk_size(Some(256 << 10))
         .library(format!("formation {}", env!("CARGO_PKG_VERSION")));
     let len = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let mut w = options
@@ -595,16 +664,14 @@ fn close_part(cfg: &RecorderConfig, mut w: mcap::Writer<Counted>, name: &str) ->
     std::fs::rename(&partial, cfg.dir.join(name)).map_err(|e| format!("renaming {}: {e}", partial.display()))
 }
 
-/// The writer thread: writes parts until the session hangs up, rotating by
-/// size and by duration, then finishes the last part.
-/// Writers yield the CPU to the sessions: on Linux a thread's nice value
-/// is its own, so this lowers only the writer thread.
+/// Writers yield the CPU to the sessions: on Linux a thread's scheduling
+/// policy is its own, so this lowers only the writer thread.
 fn lower_priority() {
     #[cfg(target_os = "linux")]
-    // SAFETY: gettid and setpriority only act on the calling thread.
+    // SAFETY: sched_setscheduler with pid 0 acts on the calling thread only.
     unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::setpriority(libc::PRIO_PROCESS, tid, 10);
+        let param = libc::sched_param { sched_priority: 0 };
+        libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
     }
 }
 
@@ -655,7 +722,10 @@ impl Active {
         // Closing the chunk puts everything so far on disk, whole.
         self.sw.w.flush().map_err(|e| format!("writing {}: {e}", self.name))?;
         self.dirty = false;
-        self.status.lock().expect("status lock").messages = self.sw.messages;
+        let mut status = self.status.lock().expect("status lock");
+        status.messages = self.sw.messages;
+        status.states = self.sw.states;
+        drop(status);
         let full = self.size.load(std::sync::atomic::Ordering::Relaxed) >= cfg.max_bytes
             || self.part_started.elapsed() >= cfg.max_duration;
         // The next part starts with the next state, so that every part holds
@@ -695,7 +765,7 @@ impl Active {
 
     fn close(self, cfg: &RecorderConfig) {
         let session = self.sw.start.session;
-        let messages = self.sw.messages;
+        let (messages, states) = (self.sw.messages, self.sw.states);
         match close_part(cfg, self.sw.w, &self.name) {
             Ok(()) => {
                 let mut s = self.status.lock().expect("status lock");
@@ -703,6 +773,7 @@ impl Active {
                     s.state = "finished";
                 }
                 s.messages = messages;
+                s.states = states;
             }
             Err(e) => fail(&self.status, session, e),
         }
