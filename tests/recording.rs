@@ -212,6 +212,8 @@ async fn a_recording_that_cannot_be_written_fails_alone() {
     let later = srv.get(&format!("/v1/sessions/{id}")).await;
     assert_eq!(later["status"], "running");
     assert!(later["tick"].as_u64().unwrap() > info["tick"].as_u64().unwrap());
+    // And in the metrics.
+    assert_eq!(metric(&srv, "formation_recordings_failed_total").await, 1);
 }
 
 /// Ends a session and waits until its recording is listed as finished.
@@ -486,4 +488,64 @@ async fn recordings_rotate_by_size_and_by_duration_into_valid_parts() {
         let sum: u64 = listed.as_array().unwrap().iter().map(|r| r["message_count"].as_u64().unwrap()).sum();
         assert_eq!(sum, total, "{what}");
     }
+}
+
+/// A counter's value in the server's `/metrics`.
+async fn metric(srv: &TestServer, name: &str) -> u64 {
+    let text = srv.http.get(srv.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let line = text.lines().find_map(|l| l.strip_prefix(name).and_then(|r| r.strip_prefix(' '))).unwrap_or_else(|| panic!("{name} not in /metrics"));
+    line.trim().parse().unwrap()
+}
+
+/// Waits until `done` holds, for up to 10 s.
+async fn eventually(what: &str, mut done: impl FnMut() -> bool) {
+    for _ in 0..200 {
+        if done() {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("{what}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_folder_keeps_to_its_budget_oldest_recordings_first() {
+    let _serial = serial();
+    let dir = temp_dir("budget");
+    // Three finished recordings from earlier runs, an hour apart.
+    let now = std::time::SystemTime::now();
+    let old: Vec<PathBuf> = (1..=3).map(|i| dir.join(format!("session-{}-{i}.mcap", 900 + i))).collect();
+    for (i, path) in old.iter().enumerate() {
+        std::fs::write(path, vec![0u8; 40_000]).unwrap();
+        let f = std::fs::File::options().write(true).open(path).unwrap();
+        f.set_modified(now - Duration::from_secs(3600 * (3 - i as u64))).unwrap();
+    }
+    let rc = RecorderConfig {
+        dir: dir.clone(),
+        retention: formation::recorder::files::Retention { max_total_bytes: 100_000, max_age: None },
+        prune_interval: Duration::from_millis(100),
+        ..Default::default()
+    };
+    let srv = TestServer::start(Config { demo: false, recorder: Some(rc), ..Config::default() }).await;
+    // At start 120 kB is over the budget: the oldest goes, the rest fits.
+    eventually("the oldest recording was not deleted", || !old[0].exists()).await;
+    assert!(old[1].exists() && old[2].exists());
+    assert_eq!(metric(&srv, "formation_recordings_pruned_total").await, 1);
+    assert_eq!(metric(&srv, "formation_recordings_pruned_bytes_total").await, 40_000);
+
+    // A recording that grows takes the room of the next oldest, and is
+    // itself never deleted while it is written.
+    let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 50, "real_time_factor": 10 })).await;
+    eventually("the next oldest recording was not deleted", || !old[1].exists()).await;
+    let info = srv.get(&format!("/v1/sessions/{id}")).await;
+    assert_eq!(info["recording"]["state"], "recording", "{info}");
+    assert!(dir.join(format!("{}.partial", info["recording"]["file"].as_str().unwrap())).exists());
+    eventually("the last old recording was not deleted", || !old[2].exists()).await;
+    let info = srv.get(&format!("/v1/sessions/{id}")).await;
+    assert_eq!(info["recording"]["state"], "recording", "{info}");
+    assert_eq!(metric(&srv, "formation_recordings_pruned_total").await, 3);
+    assert!(metric(&srv, "formation_recordings_bytes").await > 0);
+    assert!(metric(&srv, "formation_recorded_states_total").await > 0);
+    assert_eq!(metric(&srv, "formation_recordings_failed_total").await, 0);
+    assert_eq!(metric(&srv, "formation_recordings_started_total").await, 1);
 }

@@ -1,5 +1,6 @@
 //! The recordings folder: names that cannot escape it, listing with each
-//! file's summary, and the recovery of files a crash left unfinished.
+//! file's summary, the recovery of files a crash left unfinished, and the
+//! retention budget that keeps the folder from growing without bound.
 //! Everything here is blocking file work; the server calls it off the
 //! async runtime.
 
@@ -176,9 +177,169 @@ fn recover_file(partial: &Path) -> Result<Recovered, String> {
     Ok(Recovered { from, to, messages })
 }
 
+/// How much the recordings folder may keep.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Retention {
+    /// All recordings together, in bytes, the ones being written included.
+    pub max_total_bytes: u64,
+    /// Finished recordings older than this (since they were last written)
+    /// are deleted. `None`: kept until the size budget needs the room.
+    pub max_age: Option<std::time::Duration>,
+}
+
+/// A recording that [`prune`] deleted, and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pruned {
+    pub name: String,
+    pub size: u64,
+    /// `age` or `size`.
+    pub reason: &'static str,
+}
+
+/// What [`prune`] found and did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PruneOutcome {
+    pub deleted: Vec<Pruned>,
+    /// Bytes of recordings in the folder afterwards.
+    pub total_bytes: u64,
+    /// Bytes of recordings still being written, which are never deleted.
+    pub active_bytes: u64,
+}
+
+/// Deletes finished recordings (ours only: valid names, `.mcap`, never
+/// `.partial`) older than the age limit, then the oldest ones until the
+/// folder fits its size budget. Recordings being written are counted but
+/// never deleted, so a folder can stay above budget while they run.
+pub fn prune(dir: &Path, retention: Retention, now: std::time::SystemTime) -> std::io::Result<PruneOutcome> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(PruneOutcome::default()),
+        Err(e) => return Err(e),
+    };
+    let mut finished = Vec::new();
+    let mut out = PruneOutcome::default();
+    for e in entries {
+        let e = e?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        if !valid_name(&name) || !e.file_type().is_ok_and(|t| t.is_file()) {
+            continue;
+        }
+        let Ok(meta) = e.metadata() else { continue };
+        out.total_bytes += meta.len();
+        if name.ends_with(PARTIAL) {
+            out.active_bytes += meta.len();
+        } else {
+            let modified = meta.modified().unwrap_or(now);
+            finished.push((modified, name, meta.len()));
+        }
+    }
+    // Oldest first; the name breaks ties so that the order is stable.
+    finished.sort();
+    let mut keep = Vec::with_capacity(finished.len());
+    for (modified, name, size) in finished {
+        let age = now.duration_since(modified).unwrap_or_default();
+        if retention.max_age.is_some_and(|max| age > max) {
+            delete(dir, name, size, "age", &mut out)?;
+        } else {
+            keep.push((name, size));
+        }
+    }
+    for (name, size) in keep {
+        if out.total_bytes <= retention.max_total_bytes {
+            break;
+        }
+        delete(dir, name, size, "size", &mut out)?;
+    }
+    Ok(out)
+}
+
+fn delete(dir: &Path, name: String, size: u64, reason: &'static str, out: &mut PruneOutcome) -> std::io::Result<()> {
+    match std::fs::remove_file(dir.join(&name)) {
+        Ok(()) => {}
+        // Deleted over HTTP in the meantime.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(e),
+    }
+    out.total_bytes -= size.min(out.total_bytes);
+    out.deleted.push(Pruned { name, size, reason });
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::time::{Duration, SystemTime};
+
+    fn folder(files: &[(&str, usize, u64)]) -> PathBuf {
+        static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let dir = std::env::temp_dir().join(format!(
+            "formation-prune-{}-{}",
+            std::process::id(),
+            N.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let now = SystemTime::now();
+        for &(name, size, age_s) in files {
+            let path = dir.join(name);
+            std::fs::write(&path, vec![0u8; size]).unwrap();
+            let f = File::options().write(true).open(&path).unwrap();
+            f.set_modified(now - Duration::from_secs(age_s)).unwrap();
+        }
+        dir
+    }
+
+    fn names(dir: &Path) -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        v.sort();
+        v
+    }
+
+    #[test]
+    fn the_oldest_finished_recordings_go_first_until_the_folder_fits() {
+        let dir = folder(&[
+            ("session-1-1.mcap", 400, 300),
+            ("session-2-2.recovered.mcap", 300, 200),
+            ("session-3-3.mcap", 200, 100),
+            ("session-4-4.mcap.partial", 500, 400),
+            ("notes.txt", 10_000, 1000),
+        ]);
+        let r = Retention { max_total_bytes: 900, max_age: None };
+        let out = prune(&dir, r, SystemTime::now()).unwrap();
+        let deleted: Vec<&str> = out.deleted.iter().map(|p| p.name.as_str()).collect();
+        assert_eq!(deleted, ["session-1-1.mcap", "session-2-2.recovered.mcap"]);
+        assert!(out.deleted.iter().all(|p| p.reason == "size"));
+        assert_eq!(out.total_bytes, 700);
+        assert_eq!(out.active_bytes, 500);
+        // Not ours, and being written: left alone.
+        assert_eq!(names(&dir), ["notes.txt", "session-3-3.mcap", "session-4-4.mcap.partial"]);
+        // Within budget now: nothing more goes.
+        assert!(prune(&dir, r, SystemTime::now()).unwrap().deleted.is_empty());
+    }
+
+    #[test]
+    fn recordings_being_written_are_never_deleted_even_over_budget() {
+        let dir = folder(&[("session-1-1.mcap.partial", 800, 10), ("session-2-2.mcap", 100, 5)]);
+        let out = prune(&dir, Retention { max_total_bytes: 100, max_age: None }, SystemTime::now()).unwrap();
+        assert_eq!(out.deleted.len(), 1);
+        assert_eq!(out.total_bytes, 800);
+        assert_eq!(names(&dir), ["session-1-1.mcap.partial"]);
+    }
+
+    #[test]
+    fn old_recordings_go_whatever_the_size() {
+        let dir = folder(&[("session-1-1.mcap", 10, 7200), ("session-2-2.mcap", 10, 60), ("session-3-3.mcap.partial", 10, 9000)]);
+        let r = Retention { max_total_bytes: u64::MAX, max_age: Some(Duration::from_secs(3600)) };
+        let out = prune(&dir, r, SystemTime::now()).unwrap();
+        assert_eq!(out.deleted, [Pruned { name: "session-1-1.mcap".into(), size: 10, reason: "age" }]);
+        assert_eq!(names(&dir), ["session-2-2.mcap", "session-3-3.mcap.partial"]);
+    }
+
+    #[test]
+    fn a_missing_folder_is_empty() {
+        let out = prune(Path::new("/nonexistent/formation"), Retention { max_total_bytes: 0, max_age: None }, SystemTime::now()).unwrap();
+        assert_eq!(out, PruneOutcome::default());
+    }
 
     #[test]
     fn names_cannot_leave_the_folder() {

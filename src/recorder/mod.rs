@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 use schemars::{JsonSchema, SchemaGenerator};
 use serde::Serialize;
 
+use crate::server::telemetry::{Counter, Gauge};
 use crate::server::wire::{ForcesOut, LeaderOut, LeaderModeWire, MetricsWire, ObstacleWire, VehicleOut};
 use foxglove::{Log, Pose, PoseInFrame, SceneUpdate, Time, FRAME};
 
@@ -45,6 +46,11 @@ pub struct RecorderConfig {
     pub max_bytes: u64,
     /// … or after this much wall time. Default 1 h.
     pub max_duration: Duration,
+    /// What the folder keeps: 10 GiB in all by default, the oldest finished
+    /// recordings deleted first; no age limit.
+    pub retention: files::Retention,
+    /// How often the folder is checked against `retention`. Default 1 min.
+    pub prune_interval: Duration,
 }
 
 impl Default for RecorderConfig {
@@ -58,6 +64,8 @@ impl Default for RecorderConfig {
             scene_forces: false,
             max_bytes: 1 << 30,
             max_duration: Duration::from_secs(3600),
+            retention: files::Retention { max_total_bytes: 10 << 30, max_age: None },
+            prune_interval: Duration::from_secs(60),
         }
     }
 }
@@ -255,6 +263,23 @@ pub fn write_recording(
 pub struct RecorderPool {
     workers: Arc<Vec<(SyncSender<Job>, Arc<std::sync::atomic::AtomicUsize>)>>,
     config: RecorderConfig,
+    stats: Arc<RecorderStats>,
+}
+
+/// Counts over every recording of a pool, for `/metrics`.
+#[derive(Debug, Default)]
+pub struct RecorderStats {
+    pub started: Counter,
+    /// Recordings stopped by an error (the sessions ran on).
+    pub failed: Counter,
+    pub states: Counter,
+    /// States not recorded because a writer was behind.
+    pub states_dropped: Counter,
+    /// Finished recordings deleted to keep the folder within its budget.
+    pub pruned: Counter,
+    pub pruned_bytes: Counter,
+    /// The folder's size at the last look.
+    pub folder_bytes: Gauge,
 }
 
 enum Job {
@@ -274,22 +299,28 @@ impl RecorderPool {
     /// Starts `threads` writer threads.
     pub fn new(config: RecorderConfig, threads: usize) -> std::io::Result<Self> {
         let mut workers = Vec::new();
+        let stats = Arc::new(RecorderStats::default());
         for i in 0..threads.max(1) {
             let (tx, rx) = sync_channel(config.queue);
             let cfg = config.clone();
             let queued = Arc::new(std::sync::atomic::AtomicUsize::new(0));
             let q = queued.clone();
+            let st = stats.clone();
             std::thread::Builder::new().name(format!("recorder-{i}")).spawn(move || {
                 lower_priority();
-                worker(cfg, rx, q)
+                worker(cfg, rx, q, st)
             })?;
             workers.push((tx, queued));
         }
-        Ok(RecorderPool { workers: Arc::new(workers), config })
+        Ok(RecorderPool { workers: Arc::new(workers), config, stats })
     }
 
     pub fn config(&self) -> &RecorderConfig {
         &self.config
+    }
+
+    pub fn stats(&self) -> &RecorderStats {
+        &self.stats
     }
 
     /// Starts recording a session. A file that cannot be created is a
@@ -308,16 +339,18 @@ impl RecorderPool {
         // commands and events, which are never dropped.
         let worker_limit = (self.config.queue / 2).max(1);
         let job = Job::Start(Box::new(StartJob { start, status: status.clone(), in_flight: in_flight.clone() }));
+        self.stats.started.inc();
         let tx = match tx.try_send(job) {
             Ok(()) => Some(tx),
             Err(_) => {
+                self.stats.failed.inc();
                 let mut s = status.lock().expect("status lock");
                 s.state = "failed";
                 s.error = Some("the recorder is too busy to start another recording".into());
                 None
             }
         };
-        Recorder { tx, session, status, every, states_in_flight: in_flight, worker_states, worker_limit }
+        Recorder { tx, session, status, every, states_in_flight: in_flight, worker_states, worker_limit, stats: self.stats.clone() }
     }
 }
 
@@ -333,6 +366,7 @@ pub struct Recorder {
     /// The same for all the recordings of this one's worker, and its cap.
     worker_states: Arc<std::sync::atomic::AtomicUsize>,
     worker_limit: usize,
+    stats: Arc<RecorderStats>,
 }
 
 /// States that may wait for a recording's writer; see [`Recorder::send`].
@@ -352,6 +386,7 @@ impl Recorder {
                 || self.worker_states.load(Acquire) >= self.worker_limit
             {
                 self.status.lock().expect("status lock").dropped_states += 1;
+                self.stats.states_dropped.inc();
                 return;
             }
             self.states_in_flight.fetch_add(1, AcqRel);
@@ -360,6 +395,7 @@ impl Recorder {
         match tx.try_send(Job::Record(self.session, r)) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
+                self.stats.failed.inc();
                 let mut s = self.status.lock().expect("status lock");
                 s.state = "failed";
                 s.error = Some("the recording fell behind the session (disk too slow?) and was stopped".into());
@@ -690,7 +726,8 @@ struct Active {
     in_flight: Arc<std::sync::atomic::AtomicUsize>,
 }
 
-fn fail(status: &Mutex<RecordingStatus>, session: u64, e: String) {
+fn fail(stats: &RecorderStats, status: &Mutex<RecordingStatus>, session: u64, e: String) {
+    stats.failed.inc();
     let mut s = status.lock().expect("status lock");
     s.state = "failed";
     tracing::error!(session, file = ?s.file, error = %e, "recording failed; the session runs on");
@@ -763,7 +800,7 @@ impl Active {
         Ok(())
     }
 
-    fn close(self, cfg: &RecorderConfig) {
+    fn close(self, cfg: &RecorderConfig, stats: &RecorderStats) {
         let session = self.sw.start.session;
         let (messages, states) = (self.sw.messages, self.sw.states);
         match close_part(cfg, self.sw.w, &self.name) {
@@ -775,7 +812,7 @@ impl Active {
                 s.messages = messages;
                 s.states = states;
             }
-            Err(e) => fail(&self.status, session, e),
+            Err(e) => fail(stats, &self.status, session, e),
         }
     }
 }
@@ -785,7 +822,7 @@ const SWEEP: Duration = Duration::from_millis(50);
 
 /// A writer thread: owns its recordings, writes what they are sent, closes
 /// each one's chunk every second and finishes it when asked.
-fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<std::sync::atomic::AtomicUsize>) {
+fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<std::sync::atomic::AtomicUsize>, stats: Arc<RecorderStats>) {
     let mut active: std::collections::HashMap<u64, Active> = std::collections::HashMap::new();
     let mut last_sweep = Instant::now();
     loop {
@@ -796,7 +833,7 @@ fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<std::sync::
                     Ok(a) => {
                         active.insert(session, a);
                     }
-                    Err((status, e)) => fail(&status, session, e),
+                    Err((status, e)) => fail(&stats, &status, session, e),
                 }
             }
             Ok(Job::Record(session, r)) => {
@@ -804,18 +841,23 @@ fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<std::sync::
                     queued_states.fetch_sub(1, std::sync::atomic::Ordering::AcqRel);
                 }
                 if let Some(a) = active.get_mut(&session) {
-                    if matches!(r, Record::Tick(_)) {
+                    let state = matches!(r, Record::Tick(_));
+                    if state {
                         a.in_flight.fetch_sub(1, std::sync::atomic::Ordering::AcqRel);
                     }
-                    if let Err(e) = a.write(&cfg, r) {
-                        let a = active.remove(&session).expect("present");
-                        fail(&a.status, session, e);
+                    match a.write(&cfg, r) {
+                        Ok(()) if state => stats.states.inc(),
+                        Ok(()) => {}
+                        Err(e) => {
+                            let a = active.remove(&session).expect("present");
+                            fail(&stats, &a.status, session, e);
+                        }
                     }
                 }
             }
             Ok(Job::Finish(session, done)) => {
                 if let Some(a) = active.remove(&session) {
-                    a.close(&cfg);
+                    a.close(&cfg, &stats);
                 }
                 if let Some(d) = done {
                     let _ = d.send(());
@@ -835,12 +877,12 @@ fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<std::sync::
             }
             for (session, e) in failed {
                 if let Some(a) = active.remove(&session) {
-                    fail(&a.status, session, e);
+                    fail(&stats, &a.status, session, e);
                 }
             }
         }
     }
     for (_, a) in active.drain() {
-        a.close(&cfg);
+        a.close(&cfg, &stats);
     }
 }

@@ -203,6 +203,12 @@ pub struct ServeArgs {
     /// Start a new recording part after this many wall seconds [default: 3600].
     #[arg(long, env = "FORMATION_RECORDING_MAX_SECONDS")]
     pub recording_max_seconds: Option<f64>,
+    /// Keep the recordings folder under this many bytes, deleting the oldest finished recordings first [default: 10737418240].
+    #[arg(long, env = "FORMATION_RECORDINGS_MAX_TOTAL_BYTES")]
+    pub recordings_max_total_bytes: Option<u64>,
+    /// Delete finished recordings this many seconds after they were written [default: never].
+    #[arg(long, env = "FORMATION_RECORDINGS_MAX_AGE_SECONDS")]
+    pub recordings_max_age_seconds: Option<f64>,
 }
 
 /// The same settings as read from a TOML file. Unknown keys are an error,
@@ -238,6 +244,16 @@ struct FileSettings {
     scene_forces: Option<bool>,
     recording_max_bytes: Option<u64>,
     recording_max_seconds: Option<f64>,
+    recordings_max_total_bytes: Option<u64>,
+    recordings_max_age_seconds: Option<f64>,
+}
+
+/// An age limit: any positive number of seconds up to about 30 years.
+fn age(name: &str, s: f64) -> Result<Duration, String> {
+    if !(s.is_finite() && s > 0.0 && s <= 1.0e9) {
+        return Err(format!("{name}: must be between 0 and 1e9 seconds, got {s}"));
+    }
+    Ok(Duration::from_secs_f64(s))
 }
 
 fn seconds(name: &str, s: f64) -> Result<Duration, String> {
@@ -324,6 +340,13 @@ impl ServeArgs {
                 scene_forces: pick!(scene_forces, rd.scene_forces),
                 max_bytes: at_least_one("recording_max_bytes", pick!(recording_max_bytes, rd.max_bytes))?,
                 max_duration: seconds("recording_max_seconds", pick!(recording_max_seconds, rd.max_duration.as_secs_f64()))?,
+                retention: crate::recorder::files::Retention {
+                    max_total_bytes: pick!(recordings_max_total_bytes, rd.retention.max_total_bytes),
+                    max_age: match self.recordings_max_age_seconds.or(file.recordings_max_age_seconds) {
+                        Some(s) => Some(age("recordings_max_age_seconds", s)?),
+                        None => rd.retention.max_age,
+                    },
+                },
                 ..rd
             })
         };

@@ -131,6 +131,56 @@ impl AppState {
         self.inner.config.recorder.as_ref().map(|r| r.dir.clone())
     }
 
+    pub fn recorder_stats(&self) -> Option<&crate::recorder::RecorderStats> {
+        self.inner.recorders.as_ref().map(|r| r.stats())
+    }
+
+    /// Keeps the recordings folder within its budget (one pass).
+    pub async fn prune_recordings(&self) {
+        let (Some(pool), Some(dir)) = (self.inner.recorders.clone(), self.recordings_dir()) else { return };
+        let retention = pool.config().retention;
+        let outcome = tokio::task::spawn_blocking(move || crate::recorder::files::prune(&dir, retention, std::time::SystemTime::now())).await;
+        let outcome = match outcome {
+            Ok(Ok(o)) => o,
+            Ok(Err(e)) => return tracing::error!(error = %e, "could not prune the recordings folder"),
+            Err(e) => return tracing::error!(error = %e, "pruning the recordings folder panicked"),
+        };
+        let stats = pool.stats();
+        for p in &outcome.deleted {
+            tracing::info!(name = %p.name, bytes = p.size, reason = p.reason, "deleted a recording to keep the folder within its budget");
+            stats.pruned.inc();
+            stats.pruned_bytes.add(p.size);
+        }
+        stats.folder_bytes.set(outcome.total_bytes);
+        if outcome.total_bytes > retention.max_total_bytes {
+            tracing::warn!(
+                bytes = outcome.total_bytes,
+                budget = retention.max_total_bytes,
+                being_written = outcome.active_bytes,
+                "the recordings folder is over its budget with recordings still being written"
+            );
+        }
+    }
+
+    /// Runs [`Self::prune_recordings`] at once and then every
+    /// `prune_interval` until shutdown.
+    fn spawn_pruner(&self) {
+        let Some(pool) = &self.inner.recorders else { return };
+        let period = pool.config().prune_interval;
+        let state = self.clone();
+        let token = self.shutdown_token().clone();
+        self.tracker().spawn(async move {
+            let mut every = tokio::time::interval(period);
+            every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tokio::select! {
+                    _ = every.tick() => state.prune_recordings().await,
+                    _ = token.cancelled() => break,
+                }
+            }
+        });
+    }
+
     /// Rewrites the files a crash left unfinished; called before serving.
     pub async fn recover_recordings(&self) {
         let Some(dir) = self.recordings_dir() else { return };
@@ -307,6 +357,7 @@ fn check_spec_limits(limits: &Limits, spec: &SessionSpec) -> Result<(), ApiError
 pub async fn run(listener: TcpListener, config: Config, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
     let state = AppState::new(config);
     state.recover_recordings().await;
+    state.spawn_pruner();
     if state.config().demo {
         match state.create_demo() {
             Ok(s) => tracing::info!(session = s.id, "demo session running"),

@@ -32,6 +32,9 @@ impl Gauge {
     pub fn dec(&self) {
         self.0.fetch_sub(1, Ordering::Relaxed);
     }
+    pub fn set(&self, v: u64) {
+        self.0.store(v, Ordering::Relaxed);
+    }
     pub fn get(&self) -> u64 {
         self.0.load(Ordering::Relaxed)
     }
@@ -166,7 +169,7 @@ pub struct SessionCounts {
 
 impl Telemetry {
     /// The Prometheus text exposition (format 0.0.4).
-    pub fn render(&self, sessions: SessionCounts) -> String {
+    pub fn render(&self, sessions: SessionCounts, recordings: Option<&crate::recorder::RecorderStats>) -> String {
         let mut out = String::with_capacity(8 << 10);
         let _ = writeln!(out, "# HELP formation_sessions Sessions that exist, by status.\n# TYPE formation_sessions gauge");
         for (status, n) in [
@@ -212,6 +215,24 @@ impl Telemetry {
             self.tick_lateness.max()
         );
         self.step_time.render(&mut out, "formation_step_seconds", "Wall time of one simulation step.");
+        if let Some(r) = recordings {
+            let counters: [(&str, &str, &Counter); 6] = [
+                ("formation_recordings_started_total", "Recordings started.", &r.started),
+                ("formation_recordings_failed_total", "Recordings stopped by an error (their sessions ran on).", &r.failed),
+                ("formation_recorded_states_total", "States written to recordings.", &r.states),
+                ("formation_recorded_states_dropped_total", "States not recorded because a writer was behind.", &r.states_dropped),
+                ("formation_recordings_pruned_total", "Finished recordings deleted to keep the folder within its budget.", &r.pruned),
+                ("formation_recordings_pruned_bytes_total", "Bytes of the recordings deleted for the budget.", &r.pruned_bytes),
+            ];
+            for (name, help, c) in counters {
+                let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {}", c.get());
+            }
+            let _ = writeln!(
+                out,
+                "# HELP formation_recordings_bytes Bytes in the recordings folder at the last look.\n# TYPE formation_recordings_bytes gauge\nformation_recordings_bytes {}",
+                r.folder_bytes.get()
+            );
+        }
         out
     }
 }
