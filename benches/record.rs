@@ -11,23 +11,27 @@ use std::time::{Duration, Instant};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use formation::core::formation::FormationSpec;
 use formation::core::rng::SplitMix64;
-use formation::core::{presets, LeaderMode, SimParameters, Vec2, VehicleState, World, WorldSpec};
+use formation::core::{LeaderMode, ObstacleId, ObstacleShape, SimParameters, Vec2, VehicleState, World, WorldSpec};
 use formation::recorder::{tick_record, write_recording, LocalRecordings, Record, RecorderConfig, StartInfo};
 
+/// The load tool's kind of session: a circle formation started at random,
+/// following a leader round a square with an obstacle near each side.
 fn world(n: usize) -> World {
-    if n == 12 {
-        return World::new(presets::fig10_passage_looping()).unwrap();
-    }
     let mut rng = SplitMix64::new(7);
-    let formation = FormationSpec::circle(n, (3.0 * n as f64 / std::f64::consts::TAU).max(6.0), 2, 0.0);
-    let vehicles = (0..n).map(|_| VehicleState::at_rest(rng.uniform(-30.0, 30.0), rng.uniform(-30.0, 30.0), 0.0)).collect();
+    let radius = (3.0 * n as f64 / std::f64::consts::TAU).max(10.0);
+    let formation = FormationSpec::circle(n, radius, 2, 0.0);
+    let spread = 2.0 * radius;
+    let vehicles = (0..n).map(|_| VehicleState::at_rest(rng.uniform(-spread, spread), rng.uniform(-spread, spread), rng.uniform(-3.0, 3.0))).collect();
+    let side = 6.0 * radius;
+    let square = [Vec2::new(-side, -side), Vec2::new(side, -side), Vec2::new(side, side), Vec2::new(-side, side)];
+    let obstacles = square.iter().enumerate().map(|(i, &c)| (ObstacleId(i as u64 + 1), ObstacleShape::Circle { center: c * 0.5, radius: 4.0 })).collect();
     World::new(WorldSpec {
         params: SimParameters::default(),
         vehicles,
         formation,
-        obstacles: Vec::new(),
+        obstacles,
         leader_position: Vec2::zeros(),
-        leader_mode: LeaderMode::Path { waypoints: vec![Vec2::new(50.0, 0.0), Vec2::new(0.0, 50.0)], speed: 1.0, looping: true },
+        leader_mode: LeaderMode::Path { waypoints: square.to_vec(), speed: 1.0, looping: true },
     })
     .unwrap()
 }
@@ -86,7 +90,7 @@ fn bench(c: &mut Criterion) {
     // States of 12 vehicles, recording after recording.
     let mut group = c.benchmark_group("record_state_side_by_side");
     group.measurement_time(Duration::from_secs(10)).sample_size(10);
-    let (states12, w) = states(12, 200);
+    let (states12, w) = states(12, 1000);
     for recordings in [1usize, 100, 500] {
         group.throughput(Throughput::Elements(recordings as u64));
         group.bench_with_input(BenchmarkId::new("recordings", recordings), &recordings, |b, &k| {

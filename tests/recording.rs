@@ -497,6 +497,20 @@ async fn metric(srv: &TestServer, name: &str) -> u64 {
     line.trim().parse().unwrap()
 }
 
+/// Waits until a counter in `/metrics` reaches `want`, for up to 10 s (the
+/// pruner counts a deletion just after it makes it).
+async fn metric_reaches(srv: &TestServer, name: &str, want: u64) {
+    let mut got = 0;
+    for _ in 0..200 {
+        got = metric(srv, name).await;
+        if got >= want {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(got, want, "{name}");
+}
+
 /// Waits until `done` holds, for up to 10 s.
 async fn eventually(what: &str, mut done: impl FnMut() -> bool) {
     for _ in 0..200 {
@@ -529,9 +543,9 @@ async fn the_folder_keeps_to_its_budget_oldest_recordings_first() {
     let srv = TestServer::start(Config { demo: false, recorder: Some(rc), ..Config::default() }).await;
     // At start 120 kB is over the budget: the oldest goes, the rest fits.
     eventually("the oldest recording was not deleted", || !old[0].exists()).await;
+    metric_reaches(&srv, "formation_recordings_pruned_total", 1).await;
     assert!(old[1].exists() && old[2].exists());
-    assert_eq!(metric(&srv, "formation_recordings_pruned_total").await, 1);
-    assert_eq!(metric(&srv, "formation_recordings_pruned_bytes_total").await, 40_000);
+    metric_reaches(&srv, "formation_recordings_pruned_bytes_total", 40_000).await;
 
     // A recording that grows takes the room of the next oldest, and is
     // itself never deleted while it is written.
@@ -543,7 +557,7 @@ async fn the_folder_keeps_to_its_budget_oldest_recordings_first() {
     eventually("the last old recording was not deleted", || !old[2].exists()).await;
     let info = srv.get(&format!("/v1/sessions/{id}")).await;
     assert_eq!(info["recording"]["state"], "recording", "{info}");
-    assert_eq!(metric(&srv, "formation_recordings_pruned_total").await, 3);
+    metric_reaches(&srv, "formation_recordings_pruned_total", 3).await;
     assert!(metric(&srv, "formation_recordings_bytes").await > 0);
     assert!(metric(&srv, "formation_recorded_states_total").await > 0);
     assert_eq!(metric(&srv, "formation_recordings_failed_total").await, 0);

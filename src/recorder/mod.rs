@@ -1,8 +1,8 @@
 //! Recording a session to MCAP, as a sink at the edge. The session hands
-//! plain records to a bounded queue and never waits; a thread of the
-//! recording's own encodes them as JSON and writes the file, closing a
-//! zstd chunk at least every second so that a crash loses about a second.
-//! The simulation does not know this exists.
+//! plain records to a bounded queue and never waits; one of the pool's
+//! writer threads, which owns the recording, encodes them as JSON and writes
+//! the file, closing a zstd chunk at least every second so that a crash
+//! loses about a second. The simulation does not know this exists.
 
 pub mod files;
 pub mod foxglove;

@@ -148,8 +148,8 @@ impl AppState {
         let stats = pool.stats();
         for p in &outcome.deleted {
             tracing::info!(name = %p.name, bytes = p.size, reason = p.reason, "deleted a recording to keep the folder within its budget");
-            stats.pruned.inc();
             stats.pruned_bytes.add(p.size);
+            stats.pruned.inc();
         }
         stats.folder_bytes.set(outcome.total_bytes);
         if outcome.total_bytes > retention.max_total_bytes {
