@@ -563,3 +563,35 @@ async fn the_folder_keeps_to_its_budget_oldest_recordings_first() {
     assert_eq!(metric(&srv, "formation_recordings_failed_total").await, 0);
     assert_eq!(metric(&srv, "formation_recordings_started_total").await, 1);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recording_that_fails_midway_stops_alone_and_says_why() {
+    let _serial = serial();
+    let dir = temp_dir("midway");
+    // Small parts, so that the writer soon needs a new file.
+    let rc = RecorderConfig { dir: dir.clone(), max_bytes: 50_000, chunk_interval: Duration::from_millis(100), ..Default::default() };
+    let srv = TestServer::start(Config { demo: false, recorder: Some(rc), ..Config::default() }).await;
+    let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 50, "real_time_factor": 10 })).await;
+    let other = srv.create(json!({ "preset": "paper-fig6-diamond", "record": false })).await;
+    eventually("the recording never wrote a chunk", || recordings(&dir).iter().any(|f| std::fs::metadata(f).is_ok_and(|m| m.len() > 0))).await;
+    // The folder goes away under the running recording: its next part
+    // cannot be created.
+    std::fs::remove_dir_all(&dir).unwrap();
+    let mut info = Value::Null;
+    for _ in 0..200 {
+        info = srv.get(&format!("/v1/sessions/{id}")).await;
+        if info["recording"]["state"] == "failed" {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(info["recording"]["state"], "failed", "{info}");
+    assert!(info["recording"]["error"].as_str().unwrap().contains("No such file"), "{info}");
+    metric_reaches(&srv, "formation_recordings_failed_total", 1).await;
+    // The session, and the other one, run on.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let later = srv.get(&format!("/v1/sessions/{id}")).await;
+    assert_eq!(later["status"], "running");
+    assert!(later["tick"].as_u64().unwrap() > info["tick"].as_u64().unwrap());
+    assert_eq!(srv.get(&format!("/v1/sessions/{other}")).await["status"], "running");
+}
