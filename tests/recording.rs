@@ -198,15 +198,7 @@ async fn a_recording_that_cannot_be_written_fails_alone() {
     };
     let srv = TestServer::start(cfg).await;
     let id = srv.create(json!({ "preset": "paper-fig6-diamond", "rate_hz": 50 })).await;
-    let mut info = Value::Null;
-    for _ in 0..50 {
-        info = srv.get(&format!("/v1/sessions/{id}")).await;
-        if info["recording"]["state"] == "failed" {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    assert_eq!(info["recording"]["state"], "failed", "{info}");
+    let info = recording_failed(&srv, id).await;
     assert!(info["recording"]["error"].as_str().unwrap().contains("creating"), "{info}");
     tokio::time::sleep(Duration::from_millis(300)).await;
     let later = srv.get(&format!("/v1/sessions/{id}")).await;
@@ -214,6 +206,21 @@ async fn a_recording_that_cannot_be_written_fails_alone() {
     assert!(later["tick"].as_u64().unwrap() > info["tick"].as_u64().unwrap());
     // And in the metrics.
     assert_eq!(metric(&srv, "formation_recordings_failed_total").await, 1);
+}
+
+/// Waits (up to 10 s) until the session's recording has failed; returns the
+/// session's status.
+async fn recording_failed(srv: &TestServer, id: u64) -> Value {
+    let mut info = Value::Null;
+    for _ in 0..200 {
+        info = srv.get(&format!("/v1/sessions/{id}")).await;
+        if info["recording"]["state"] == "failed" {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(info["recording"]["state"], "failed", "{info}");
+    info
 }
 
 /// Ends a session and waits until its recording is listed as finished.
@@ -577,15 +584,7 @@ async fn a_recording_that_fails_midway_stops_alone_and_says_why() {
     // The folder goes away under the running recording: its next part
     // cannot be created.
     std::fs::remove_dir_all(&dir).unwrap();
-    let mut info = Value::Null;
-    for _ in 0..200 {
-        info = srv.get(&format!("/v1/sessions/{id}")).await;
-        if info["recording"]["state"] == "failed" {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    assert_eq!(info["recording"]["state"], "failed", "{info}");
+    let info = recording_failed(&srv, id).await;
     assert!(info["recording"]["error"].as_str().unwrap().contains("No such file"), "{info}");
     metric_reaches(&srv, "formation_recordings_failed_total", 1).await;
     // The session, and the other one, run on.

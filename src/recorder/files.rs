@@ -71,8 +71,9 @@ pub fn summary(path: &Path) -> Option<(u64, u64, u64)> {
     Some((stats.message_count, stats.message_start_time, stats.message_end_time))
 }
 
-/// Every recording in `dir`, by name.
-pub fn list(dir: &Path) -> std::io::Result<Vec<RecordingInfo>> {
+/// Our files in `dir` (valid names, plain files) with their metadata; none
+/// when there is no folder yet.
+fn ours(dir: &Path) -> std::io::Result<Vec<(String, std::fs::Metadata)>> {
     let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
@@ -86,17 +87,27 @@ pub fn list(dir: &Path) -> std::io::Result<Vec<RecordingInfo>> {
             continue;
         }
         // A part may be renamed between the listing and this look at it.
-        let size = match e.metadata() {
-            Ok(m) => m.len(),
-            Err(err) if err.kind() == std::io::ErrorKind::NotFound => continue,
+        match e.metadata() {
+            Ok(m) => out.push((name, m)),
+            Err(err) if err.kind() == std::io::ErrorKind::NotFound => {}
             Err(err) => return Err(err),
-        };
+        }
+    }
+    Ok(out)
+}
+
+/// Every recording in `dir`, by name.
+pub fn list(dir: &Path) -> std::io::Result<Vec<RecordingInfo>> {
+    let mut out = Vec::new();
+    for (name, meta) in ours(dir)? {
+        let size = meta.len();
+        let path = dir.join(&name);
         let (state, stats) = if name.ends_with(PARTIAL) {
             ("recording", None)
         } else if name.contains(".recovered.") {
-            ("recovered", summary(&e.path()))
+            ("recovered", summary(&path))
         } else {
-            ("finished", summary(&e.path()))
+            ("finished", summary(&path))
         };
         out.push(RecordingInfo {
             session: session_of(&name),
@@ -211,20 +222,9 @@ pub struct PruneOutcome {
 /// folder fits its size budget. Recordings being written are counted but
 /// never deleted, so a folder can stay above budget while they run.
 pub fn prune(dir: &Path, retention: Retention, now: std::time::SystemTime) -> std::io::Result<PruneOutcome> {
-    let entries = match std::fs::read_dir(dir) {
-        Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(PruneOutcome::default()),
-        Err(e) => return Err(e),
-    };
     let mut finished = Vec::new();
     let mut out = PruneOutcome::default();
-    for e in entries {
-        let e = e?;
-        let name = e.file_name().to_string_lossy().into_owned();
-        if !valid_name(&name) || !e.file_type().is_ok_and(|t| t.is_file()) {
-            continue;
-        }
-        let Ok(meta) = e.metadata() else { continue };
+    for (name, meta) in ours(dir)? {
         out.total_bytes += meta.len();
         if name.ends_with(PARTIAL) {
             out.active_bytes += meta.len();

@@ -200,20 +200,10 @@ impl Telemetry {
             ("formation_http_errors_total", "HTTP responses with a 4xx or 5xx status.", &self.http_errors),
             ("formation_rate_limited_total", "Commands refused by the per-client rate limit.", &self.rate_limited),
         ];
-        for (name, help, c) in counters {
-            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {}", c.get());
-        }
-        let _ = writeln!(
-            out,
-            "# HELP formation_ws_clients WebSocket clients connected.\n# TYPE formation_ws_clients gauge\nformation_ws_clients {}",
-            self.ws_clients.get()
-        );
+        render_counters(&mut out, &counters);
+        gauge(&mut out, "formation_ws_clients", "WebSocket clients connected.", self.ws_clients.get());
         self.tick_lateness.render(&mut out, "formation_tick_lateness_seconds", "How long after its deadline each tick started.");
-        let _ = writeln!(
-            out,
-            "# HELP formation_tick_lateness_max_seconds Largest tick lateness since start.\n# TYPE formation_tick_lateness_max_seconds gauge\nformation_tick_lateness_max_seconds {}",
-            self.tick_lateness.max()
-        );
+        gauge(&mut out, "formation_tick_lateness_max_seconds", "Largest tick lateness since start.", self.tick_lateness.max());
         self.step_time.render(&mut out, "formation_step_seconds", "Wall time of one simulation step.");
         if let Some(r) = recordings {
             let counters: [(&str, &str, &Counter); 6] = [
@@ -224,17 +214,21 @@ impl Telemetry {
                 ("formation_recordings_pruned_total", "Finished recordings deleted to keep the folder within its budget.", &r.pruned),
                 ("formation_recordings_pruned_bytes_total", "Bytes of the recordings deleted for the budget.", &r.pruned_bytes),
             ];
-            for (name, help, c) in counters {
-                let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {}", c.get());
-            }
-            let _ = writeln!(
-                out,
-                "# HELP formation_recordings_bytes Bytes in the recordings folder at the last look.\n# TYPE formation_recordings_bytes gauge\nformation_recordings_bytes {}",
-                r.folder_bytes.get()
-            );
+            render_counters(&mut out, &counters);
+            gauge(&mut out, "formation_recordings_bytes", "Bytes in the recordings folder at the last look.", r.folder_bytes.get());
         }
         out
     }
+}
+
+fn render_counters(out: &mut String, counters: &[(&str, &str, &Counter)]) {
+    for (name, help, c) in counters {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {}", c.get());
+    }
+}
+
+fn gauge(out: &mut String, name: &str, help: &str, value: impl std::fmt::Display) {
+    let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {value}");
 }
 
 #[cfg(test)]
