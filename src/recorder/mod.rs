@@ -700,14 +700,17 @@ fn close_part(cfg: &RecorderConfig, mut w: mcap::Writer<Counted>, name: &str) ->
     std::fs::rename(&partial, cfg.dir.join(name)).map_err(|e| format!("renaming {}: {e}", partial.display()))
 }
 
-/// Writers yield the CPU to the sessions: on Linux a thread's scheduling
-/// policy is its own, so this lowers only the writer thread.
+/// Writers yield the CPU to the sessions: at nice 10 a writer gets about a
+/// tenth of a core that a session thread also wants, and a waking session
+/// thread preempts it. (`SCHED_IDLE` would starve recordings outright
+/// whenever anything else keeps the cores busy.) On Linux a thread's nice
+/// value is its own, so this lowers only the writer thread.
 fn lower_priority() {
     #[cfg(target_os = "linux")]
-    // SAFETY: sched_setscheduler with pid 0 acts on the calling thread only.
+    // SAFETY: gettid and setpriority only act on the calling thread.
     unsafe {
-        let param = libc::sched_param { sched_priority: 0 };
-        libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, 10);
     }
 }
 
