@@ -24,6 +24,13 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// The recorder's defaults, but with writers that keep a share of a busy
+/// machine (`low`, not `idle`): these tests count what was recorded, and the
+/// machine that runs them may be busy with other things.
+fn writers_that_keep_up() -> RecorderConfig {
+    RecorderConfig { priority: formation::recorder::WriterPriority::Low, ..Default::default() }
+}
+
 fn recordings(dir: &Path) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
     v.sort();
@@ -63,7 +70,7 @@ async fn a_session_is_recorded_and_read_back() {
     let dir = temp_dir("recorded");
     let cfg = Config {
         demo: false,
-        recorder: Some(RecorderConfig { dir: dir.clone(), rate_hz: 10.0, ..Default::default() }),
+        recorder: Some(RecorderConfig { dir: dir.clone(), rate_hz: 10.0, ..writers_that_keep_up() }),
         ..Config::default()
     };
     let mut srv = TestServer::start(cfg).await;
@@ -193,7 +200,7 @@ async fn a_recording_that_cannot_be_written_fails_alone() {
     std::fs::write(&blocker, b"x").unwrap();
     let cfg = Config {
         demo: false,
-        recorder: Some(RecorderConfig { dir: blocker.clone(), ..Default::default() }),
+        recorder: Some(RecorderConfig { dir: blocker.clone(), ..writers_that_keep_up() }),
         ..Config::default()
     };
     let srv = TestServer::start(cfg).await;
@@ -241,7 +248,7 @@ async fn finish(srv: &TestServer, id: u64) -> Value {
 async fn recordings_are_listed_downloaded_by_range_and_deleted() {
     let _serial = serial();
     let dir = temp_dir("listed");
-    let cfg = Config { demo: false, recorder: Some(RecorderConfig { dir: dir.clone(), ..Default::default() }), ..Config::default() };
+    let cfg = Config { demo: false, recorder: Some(RecorderConfig { dir: dir.clone(), ..writers_that_keep_up() }), ..Config::default() };
     let srv = TestServer::start(cfg).await;
     let id = srv.create(json!({ "preset": "paper-fig6-diamond", "rate_hz": 10, "real_time_factor": 20 })).await;
     let live = srv.create(json!({ "preset": "paper-fig6-diamond" })).await;
@@ -314,7 +321,7 @@ fn a_kill_9_loses_at_most_about_a_second() {
     let start = |dir: &Path| {
         use std::io::BufRead;
         let mut child = std::process::Command::new(bin)
-            .args(["--listen", "127.0.0.1:0", "--no-demo", "true", "--recordings-dir"])
+            .args(["--listen", "127.0.0.1:0", "--no-demo", "true", "--recorder-priority", "low", "--recordings-dir"])
             .arg(dir)
             .env("RUST_LOG", "warn")
             .stdout(std::process::Stdio::piped())
@@ -372,7 +379,7 @@ fn a_kill_9_loses_at_most_about_a_second() {
 async fn a_replay_reproduces_the_recorded_states_exactly() {
     let _serial = serial();
     let dir = temp_dir("replayed");
-    let cfg = Config { demo: false, recorder: Some(RecorderConfig { dir: dir.clone(), rate_hz: 10.0, ..Default::default() }), ..Config::default() };
+    let cfg = Config { demo: false, recorder: Some(RecorderConfig { dir: dir.clone(), rate_hz: 10.0, ..writers_that_keep_up() }), ..Config::default() };
     let srv = TestServer::start(cfg).await;
     let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 10, "real_time_factor": 40 })).await;
     let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
@@ -433,13 +440,16 @@ async fn recordings_rotate_by_size_and_by_duration_into_valid_parts() {
     let _serial = serial();
     for (what, max_bytes, max_duration) in [("size", 30_000, Duration::from_secs(3600)), ("duration", 1 << 30, Duration::from_millis(400))] {
         let dir = temp_dir("rotated");
-        let rc = RecorderConfig { dir: dir.clone(), chunk_interval: Duration::from_millis(100), max_bytes, max_duration, ..Default::default() };
+        let rc = RecorderConfig { dir: dir.clone(), chunk_interval: Duration::from_millis(100), max_bytes, max_duration, ..writers_that_keep_up() };
         let srv = TestServer::start(Config { demo: false, recorder: Some(rc), ..Config::default() }).await;
         let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 10, "real_time_factor": 10 })).await;
         tokio::time::sleep(Duration::from_millis(1600)).await;
         // On a busy machine the writer may drop states; gaps are allowed then.
         let dropped = srv.get(&format!("/v1/sessions/{id}")).await["recording"]["dropped_states"].as_u64().unwrap();
         finish(&srv, id).await;
+        // A writer that was behind may still be rotating through the
+        // states it had queued: every part is finished in the end.
+        eventually("a part was left unfinished", || recordings(&dir).iter().all(|f| !f.to_string_lossy().ends_with(".partial"))).await;
         let mut files = recordings(&dir);
         let part = |f: &PathBuf| -> u32 {
             let n = f.file_name().unwrap().to_string_lossy().into_owned();
@@ -545,7 +555,7 @@ async fn the_folder_keeps_to_its_budget_oldest_recordings_first() {
         dir: dir.clone(),
         retention: formation::recorder::files::Retention { max_total_bytes: 100_000, max_age: None },
         prune_interval: Duration::from_millis(100),
-        ..Default::default()
+        ..writers_that_keep_up()
     };
     let srv = TestServer::start(Config { demo: false, recorder: Some(rc), ..Config::default() }).await;
     // At start 120 kB is over the budget: the oldest goes, the rest fits.
@@ -576,7 +586,7 @@ async fn a_recording_that_fails_midway_stops_alone_and_says_why() {
     let _serial = serial();
     let dir = temp_dir("midway");
     // Small parts, so that the writer soon needs a new file.
-    let rc = RecorderConfig { dir: dir.clone(), max_bytes: 50_000, chunk_interval: Duration::from_millis(100), ..Default::default() };
+    let rc = RecorderConfig { dir: dir.clone(), max_bytes: 50_000, chunk_interval: Duration::from_millis(100), ..writers_that_keep_up() };
     let srv = TestServer::start(Config { demo: false, recorder: Some(rc), ..Config::default() }).await;
     let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 50, "real_time_factor": 10 })).await;
     let other = srv.create(json!({ "preset": "paper-fig6-diamond", "record": false })).await;

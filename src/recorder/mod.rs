@@ -42,6 +42,9 @@ pub struct RecorderConfig {
     pub queue: usize,
     /// Draw each vehicle's control as an arrow in `/scene`. Default off.
     pub scene_forces: bool,
+    /// How the writer threads share the CPU with the sessions. Default
+    /// [`WriterPriority::Idle`].
+    pub priority: WriterPriority,
     /// A part is finished and the next begun past this many bytes. Default 1 GiB.
     pub max_bytes: u64,
     /// … or after this much wall time. Default 1 h.
@@ -65,7 +68,31 @@ impl Default for RecorderConfig {
             max_bytes: 1 << 30,
             max_duration: Duration::from_secs(3600),
             retention: files::Retention { max_total_bytes: 10 << 30, max_age: None },
+            priority: WriterPriority::Idle,
             prune_interval: Duration::from_secs(60),
+        }
+    }
+}
+
+/// How the writer threads share the CPU with the sessions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WriterPriority {
+    /// `SCHED_IDLE`: the writers run only on a core nothing else wants, so a
+    /// tick never waits for them; when something keeps every core busy,
+    /// recordings thin out (states dropped, counted) and may stop.
+    Idle,
+    /// Nice 10: the writers keep a share of a busy machine, and ticks pay
+    /// for it in lateness when the cores are full.
+    Low,
+}
+
+impl std::str::FromStr for WriterPriority {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "idle" => Ok(WriterPriority::Idle),
+            "low" => Ok(WriterPriority::Low),
+            _ => Err(format!("must be idle or low, got {s:?}")),
         }
     }
 }
@@ -307,7 +334,7 @@ impl RecorderPool {
             let q = queued.clone();
             let st = stats.clone();
             std::thread::Builder::new().name(format!("recorder-{i}")).spawn(move || {
-                lower_priority();
+                lower_priority(cfg.priority);
                 worker(cfg, rx, q, st)
             })?;
             workers.push((tx, queued));
@@ -700,18 +727,29 @@ fn close_part(cfg: &RecorderConfig, mut w: mcap::Writer<Counted>, name: &str) ->
     std::fs::rename(&partial, cfg.dir.join(name)).map_err(|e| format!("renaming {}: {e}", partial.display()))
 }
 
-/// Writers yield the CPU to the sessions: at nice 10 a writer gets about a
-/// tenth of a core that a session thread also wants, and a waking session
-/// thread preempts it. (`SCHED_IDLE` would starve recordings outright
-/// whenever anything else keeps the cores busy.) On Linux a thread's nice
-/// value is its own, so this lowers only the writer thread.
-fn lower_priority() {
+/// Writers yield the CPU to the sessions (see [`WriterPriority`]; nice 10
+/// and even nice 19 let a writer hold a core for its whole slice against a
+/// waking session thread, which showed as tick lateness under load). On
+/// Linux a thread's policy and nice value are its own, so this lowers only
+/// the writer thread.
+fn lower_priority(priority: WriterPriority) {
     #[cfg(target_os = "linux")]
-    // SAFETY: gettid and setpriority only act on the calling thread.
+    // SAFETY: sched_setscheduler with pid 0, and setpriority with the
+    // thread's own id, act on the calling thread only.
     unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::setpriority(libc::PRIO_PROCESS, tid, 10);
+        match priority {
+            WriterPriority::Idle => {
+                let param = libc::sched_param { sched_priority: 0 };
+                libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
+            }
+            WriterPriority::Low => {
+                let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+                libc::setpriority(libc::PRIO_PROCESS, tid, 10);
+            }
+        }
     }
+    #[cfg(not(target_os = "linux"))]
+    let _ = priority;
 }
 
 /// One recording as a worker holds it.

@@ -197,6 +197,9 @@ pub struct ServeArgs {
     /// Draw each vehicle's control as an arrow in the recorded /scene.
     #[arg(long, env = "FORMATION_SCENE_FORCES")]
     pub scene_forces: Option<bool>,
+    /// Recording writers' CPU share: idle (only idle cores; ticks never wait) or low (nice 10; recordings keep a share of a busy machine) [default: idle].
+    #[arg(long, env = "FORMATION_RECORDER_PRIORITY")]
+    pub recorder_priority: Option<String>,
     /// Start a new recording part past this many bytes [default: 1073741824].
     #[arg(long, env = "FORMATION_RECORDING_MAX_BYTES")]
     pub recording_max_bytes: Option<u64>,
@@ -242,6 +245,7 @@ struct FileSettings {
     no_record: Option<bool>,
     record_rate_hz: Option<f64>,
     scene_forces: Option<bool>,
+    recorder_priority: Option<String>,
     recording_max_bytes: Option<u64>,
     recording_max_seconds: Option<f64>,
     recordings_max_total_bytes: Option<u64>,
@@ -338,6 +342,10 @@ impl ServeArgs {
                 dir: self.recordings_dir.clone().or(file.recordings_dir.clone()).unwrap_or(rd.dir.clone()),
                 rate_hz: positive("record_rate_hz", pick!(record_rate_hz, rd.rate_hz))?,
                 scene_forces: pick!(scene_forces, rd.scene_forces),
+                priority: match self.recorder_priority.clone().or(file.recorder_priority.clone()) {
+                    Some(p) => p.parse().map_err(|e| format!("recorder_priority: {e}"))?,
+                    None => rd.priority,
+                },
                 max_bytes: at_least_one("recording_max_bytes", pick!(recording_max_bytes, rd.max_bytes))?,
                 max_duration: seconds("recording_max_seconds", pick!(recording_max_seconds, rd.max_duration.as_secs_f64()))?,
                 retention: crate::recorder::files::Retention {
@@ -393,5 +401,27 @@ mod tests {
         let e = ServeArgs { max_vertices: Some(1 << 20), ..Default::default() }.into_config().unwrap_err();
         assert!(e.contains("max_vertices"), "{e}");
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn recording_settings_reach_the_recorder() {
+        let args = ServeArgs {
+            recorder_priority: Some("low".into()),
+            recordings_max_total_bytes: Some(1234),
+            recordings_max_age_seconds: Some(60.0),
+            ..Default::default()
+        };
+        let r = args.into_config().unwrap().recorder.unwrap();
+        assert_eq!(r.priority, crate::recorder::WriterPriority::Low);
+        assert_eq!(r.retention.max_total_bytes, 1234);
+        assert_eq!(r.retention.max_age, Some(Duration::from_secs(60)));
+        for bad in [
+            ServeArgs { recorder_priority: Some("high".into()), ..Default::default() },
+            ServeArgs { recordings_max_age_seconds: Some(-1.0), ..Default::default() },
+        ] {
+            let e = bad.into_config().unwrap_err();
+            assert!(e.contains("recorder_priority") || e.contains("recordings_max_age_seconds"), "{e}");
+        }
+        assert!(ServeArgs { no_record: Some(true), ..Default::default() }.into_config().unwrap().recorder.is_none());
     }
 }
