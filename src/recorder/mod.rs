@@ -225,7 +225,7 @@ pub fn tick_record(world: &crate::core::World) -> TickRecord {
 }
 
 /// Recordings written on the calling thread, from records at hand: for
-/// headless runs and benchmarks. Chunks are closed as the live writer
+/// benchmarks and tools that record without a server. Chunks are closed as the live writer
 /// closes them at real time: every `chunk_interval` of states at `rate_hz`.
 pub struct LocalRecordings {
     cfg: RecorderConfig,
@@ -537,7 +537,7 @@ impl SessionWriter {
         SessionWriter {
             w,
             ch,
-            drawing: scene::Drawing::new(start.body_radius, start.vehicles, start.links.clone(), cfg.scene_forces),
+            drawing: scene::Drawing::new(start.body_radius, start.vehicles, &start.links, cfg.scene_forces),
             obstacles: start.obstacles.clone(),
             start,
             seq: 0,

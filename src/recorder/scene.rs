@@ -40,9 +40,9 @@ pub struct Drawing {
     /// One per vehicle: its number.
     labels: Vec<String>,
     leader: String,
-    /// `(from, to)` vehicle pairs, for the links' indices.
-    links: Vec<(usize, usize)>,
-    /// The links' line around its points.
+    /// Whether the formation has links to draw.
+    has_links: bool,
+    /// The links' line around its points (the indices are in the tail).
     links_head: String,
     links_tail: String,
     forces: bool,
@@ -53,7 +53,7 @@ fn planar0() -> Pose {
 }
 
 impl Drawing {
-    pub fn new(body_radius: f64, vehicles: usize, links: Vec<(usize, usize)>, forces: bool) -> Self {
+    pub fn new(body_radius: f64, vehicles: usize, links: &[(usize, usize)], forces: bool) -> Self {
         let r = body_radius.max(0.05);
         let pose = planar0();
         let body = |color| CylinderPrimitive {
@@ -109,7 +109,7 @@ impl Drawing {
             handle: tail_after_pose(&handle, &pose),
             labels: (0..vehicles).map(|i| tail_after_pose(&label(i), &pose)).collect(),
             leader: tail_after_pose(&leader, &pose),
-            links,
+            has_links: !links.is_empty(),
             links_head,
             links_tail: links_tail.to_string(),
             forces,
@@ -129,7 +129,7 @@ fn entity_head(out: &mut Vec<u8>, stamp: Time, id: &str) {
 }
 
 /// Writes the primitive arrays of an entity in their schema order; `fill`
-/// writes the items of one array (by name) and says whether it wrote any.
+/// writes the items of one array, given its name.
 fn entity_arrays(out: &mut Vec<u8>, mut fill: impl FnMut(&mut Vec<u8>, &str)) {
     for name in ["arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"] {
         raw(out, ",\"");
@@ -185,7 +185,7 @@ pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
             raw(out, &d.leader);
         }
     });
-    if !d.links.is_empty() {
+    if d.has_links {
         out.push(b',');
         entity_head(out, s.stamp, "links");
         entity_arrays(out, |out, name| {
@@ -431,7 +431,7 @@ mod tests {
         let mut t = tick_record(&w);
         t.vehicles[1].status = "runaway";
         t.vehicles[2].x = f64::NAN;
-        let d = Drawing::new(start.body_radius, start.vehicles, start.links.clone(), true);
+        let d = Drawing::new(start.body_radius, start.vehicles, &start.links, true);
         let stamp = Time { sec: 12, nsec: 345 };
         let mut out = Vec::new();
         let state = SceneState {
@@ -488,7 +488,7 @@ mod tests {
     fn without_obstacles_or_path_or_links_the_scene_is_just_vehicles_and_leader() {
         let w = running_world();
         let t = tick_record(&w);
-        let d = Drawing::new(0.5, t.vehicles.len(), Vec::new(), false);
+        let d = Drawing::new(0.5, t.vehicles.len(), &[], false);
         let mut out = Vec::new();
         let state = SceneState { stamp: Time { sec: 1, nsec: 2 }, vehicles: &t.vehicles, forces: &t.forces, leader: t.leader.position, obstacles: None, path: None };
         write_scene(&mut out, &d, &state);
