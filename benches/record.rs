@@ -9,10 +9,10 @@
 use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use formation::core::formation::FormationSpec;
-use formation::core::rng::SplitMix64;
-use formation::core::{LeaderMode, ObstacleId, ObstacleShape, SimParameters, Vec2, VehicleState, World, WorldSpec};
-use formation::recorder::{tick_record, write_recording, LocalRecordings, Record, RecorderConfig, StartInfo};
+use formation_core::formation::FormationSpec;
+use formation_core::rng::SplitMix64;
+use formation_core::{LeaderMode, ObstacleId, ObstacleShape, SimParameters, Vec2, VehicleState, World, WorldSpec};
+use formation_server::sinks::recorder::{state_record, write_recording, LocalRecordings, Record, RecorderConfig, StartInfo};
 
 /// The load tool's kind of session: a circle formation started at random,
 /// following a leader round a square with an obstacle near each side.
@@ -53,7 +53,7 @@ fn states(n: usize, count: u64) -> (Vec<Record>, World) {
             for _ in 0..5 {
                 w.step();
             }
-            Record::Tick(Box::new(tick_record(&w)))
+            state_record(&w)
         })
         .collect();
     (records, w)

@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 use std::io::{self, Write};
 use std::path::Path;
 
-use crate::core::{LeaderMode, Metrics, ObstacleShape, SimEvent, Vec2, World};
+use formation_core::{LeaderMode, Metrics, ObstacleShape, SimEvent, Vec2, World};
 
 /// One sample of the world.
 #[derive(Debug, Clone)]
@@ -13,7 +13,7 @@ pub struct Sample {
     pub tick: u64,
     pub time: f64,
     pub leader: Vec2,
-    pub vehicles: Vec<crate::core::VehicleState>,
+    pub vehicles: Vec<formation_core::VehicleState>,
     pub handles: Vec<Vec2>,
     pub errors: Vec<f64>,
     pub metrics: Metrics,
@@ -176,8 +176,7 @@ pub fn svg(t: &Trajectory, world: &World, title: &str) -> String {
     if let (Some(first), Some(last)) = (t.samples.first(), t.samples.last()) {
         let f = world.formation();
         for i in (0..n).step_by(stride) {
-            for k in f.links(i) {
-                let j = f.neighbour[k] as usize;
+            for j in f.spec().vehicles[i].neighbours.iter().map(|l| l.index) {
                 let (a, b) = px(last.handles[i]);
                 let (c, d) = px(last.handles[j]);
                 let _ = writeln!(o, r##"<line x1="{a:.1}" y1="{b:.1}" x2="{c:.1}" y2="{d:.1}" stroke="#888" stroke-width="0.8"/>"##);

@@ -1,14 +1,150 @@
-//! Decentralized formation control of differential-drive vehicles: the
-//! simulation core and the edges that drive it.
+//! The formation session service: many sessions of the `formation_core`
+//! model at once behind HTTP and WebSocket, each recorded to MCAP.
 //!
-//! [`core`] is the model of `model.md`, pure and deterministic. [`headless`]
-//! runs a scenario to CSV and SVG without a server. [`server`] hosts many
-//! sessions behind HTTP and WebSocket.
+//! Data flows one way, and the modules say so:
+//!
+//! ```text
+//! formation_core ──▶ session ──▶ sinks ──▶ http
+//!  (the model)      (actor,     (hub,      (routes, our WebSocket)
+//!                    commands)   recorder)
+//! ```
+//!
+//! [`wire`] (the JSON types) and [`telemetry`] (counters) sit below all of
+//! them; [`config`] declares every setting; [`registry`] creates sessions and
+//! attaches their sinks; [`run`] is the one entry point. [`headless`] runs a
+//! scenario to CSV and SVG without a server.
 
 // `!(x > 0.0)` is used on purpose: it rejects NaN along with the small values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-pub mod core;
+pub mod config;
 pub mod headless;
-pub mod server;
-pub mod recorder;
+pub mod http;
+pub mod registry;
+pub mod session;
+pub mod sinks;
+pub mod telemetry;
+pub mod wire;
+
+pub use config::{Config, Limits};
+pub use registry::raise_fd_limit;
+
+use std::future::{Future, IntoFuture};
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+
+use registry::Registry;
+
+/// How long shutdown may take before the remaining tasks are abandoned.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(8);
+
+/// Does everything a server does before it serves: recovers recordings a
+/// crash left unfinished, starts keeping the recordings folder within its
+/// budget, starts the demo session, and serves `listener` until `shutdown`
+/// completes; then closes every WebSocket with 1001, ends every session,
+/// finishes every recording and returns within about 10 s.
+pub async fn run(listener: TcpListener, config: Config, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
+    start(listener, config).await?.serve(shutdown).await
+}
+
+/// [`run`] in two halves, for a caller that wants to say where the server
+/// is (the binary prints its URLs) before serving.
+pub async fn start(listener: TcpListener, config: Config) -> std::io::Result<Started> {
+    let addr = listener.local_addr()?;
+    let registry = Registry::new(config);
+    // Before any session starts: files a crash left unfinished.
+    registry.recover_recordings().await;
+    registry.spawn_pruner();
+    let demo = if registry.config().demo {
+        match registry.create_demo() {
+            Ok(e) => {
+                tracing::info!(session = e.session.id(), "demo session running");
+                Some(e.session.id())
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "the demo session could not start");
+                None
+            }
+        }
+    } else {
+        None
+    };
+    Ok(Started { listener, addr, registry, demo })
+}
+
+/// A server that has done its start-up work; [`Started::serve`] serves it.
+pub struct Started {
+    listener: TcpListener,
+    addr: SocketAddr,
+    registry: Registry,
+    demo: Option<u64>,
+}
+
+impl Started {
+    pub fn local_addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The demo session's id, when it runs.
+    pub fn demo_session(&self) -> Option<u64> {
+        self.demo
+    }
+
+    /// Serves until `shutdown` completes (see [`run`]).
+    pub async fn serve(self, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
+        let Started { listener, registry, .. } = self;
+        let token = registry.shutdown_token().clone();
+        let signal = {
+            let token = token.clone();
+            async move {
+                tokio::select! {
+                    _ = shutdown => {}
+                    _ = token.cancelled() => {}
+                }
+                tracing::info!("shutting down: no new connections; closing sockets and ending sessions");
+                token.cancel();
+            }
+        };
+        let app = http::router(registry.clone()).into_make_service_with_connect_info::<SocketAddr>();
+        // Frames and acks are small writes that must go out at once; Nagle's
+        // algorithm with delayed ACKs would hold them for 40 ms.
+        let listener = axum::serve::ListenerExt::tap_io(listener, |tcp| {
+            let _ = tcp.set_nodelay(true);
+        });
+        let mut served = tokio::spawn(axum::serve(listener, app).with_graceful_shutdown(signal).into_future());
+        let early = tokio::select! {
+            r = &mut served => Some(r),
+            _ = token.cancelled() => None,
+        };
+        token.cancel();
+        // Plain requests in flight get until the deadline; upgraded sockets,
+        // sessions and finishing recordings are the tracker's, and watch the
+        // token themselves.
+        let deadline = tokio::time::Instant::now() + SHUTDOWN_GRACE;
+        let joined = match early {
+            Some(r) => Some(r),
+            None => match tokio::time::timeout_at(deadline, &mut served).await {
+                Ok(r) => Some(r),
+                Err(_) => {
+                    served.abort();
+                    tracing::warn!("requests still in flight at the deadline were dropped");
+                    None
+                }
+            },
+        };
+        let tracker = registry.tracker();
+        tracker.close();
+        if tokio::time::timeout_at(deadline, tracker.wait()).await.is_err() {
+            tracing::warn!(remaining = tracker.len(), "shutdown grace period over; abandoning the remaining tasks");
+        }
+        let result = match joined {
+            Some(Ok(r)) => r,
+            Some(Err(e)) => Err(std::io::Error::other(e)),
+            None => Ok(()),
+        };
+        tracing::info!("server stopped");
+        result
+    }
+}

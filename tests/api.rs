@@ -7,7 +7,7 @@ mod common;
 use std::time::Duration;
 
 use common::{test_config, TestServer};
-use formation::server::apidoc;
+use formation_server::http::apidoc;
 use serde_json::{json, Value};
 
 fn api_dir() -> std::path::PathBuf {

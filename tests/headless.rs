@@ -1,8 +1,8 @@
 //! The headless runner: a preset run to CSV and SVG, read back as a person
 //! or a script would.
 
-use formation::core::{presets, World};
-use formation::headless;
+use formation_core::{presets, World};
+use formation_server::headless;
 
 #[test]
 fn a_preset_run_writes_its_csv_and_plot() {

@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::{temp_dir, TestServer};
-use formation::recorder::RecorderConfig;
-use formation::server::Config;
+use formation_server::sinks::recorder::RecorderConfig;
+use formation_server::Config;
 use serde_json::{json, Value};
 
 /// The tests here each run a busy server; one at a time, so that their
@@ -28,7 +28,7 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 /// machine (`low`, not `idle`): these tests count what was recorded, and the
 /// machine that runs them may be busy with other things.
 fn writers_that_keep_up() -> RecorderConfig {
-    RecorderConfig { priority: formation::recorder::WriterPriority::Low, ..Default::default() }
+    RecorderConfig { priority: formation_server::sinks::recorder::WriterPriority::Low, ..Default::default() }
 }
 
 fn recordings(dir: &Path) -> Vec<PathBuf> {
@@ -415,7 +415,7 @@ async fn a_replay_reproduces_the_recorded_states_exactly() {
     let entry = finish(&srv, id).await;
     let bytes = std::fs::read(dir.join(entry["name"].as_str().unwrap())).unwrap();
 
-    let rec = formation::recorder::replay::Recording::read(&bytes).unwrap();
+    let rec = formation_server::sinks::recorder::replay::Recording::read(&bytes).unwrap();
     assert!(rec.commands.len() >= commands.len(), "{} commands logged", rec.commands.len());
     let out = rec.replay().unwrap();
     assert_eq!(out.first_mismatch, None, "{out:?}");
@@ -553,7 +553,7 @@ async fn the_folder_keeps_to_its_budget_oldest_recordings_first() {
     }
     let rc = RecorderConfig {
         dir: dir.clone(),
-        retention: formation::recorder::files::Retention { max_total_bytes: 100_000, max_age: None },
+        retention: formation_server::sinks::recorder::files::Retention { max_total_bytes: 100_000, max_age: None },
         prune_interval: Duration::from_millis(100),
         ..writers_that_keep_up()
     };

@@ -7,7 +7,7 @@ mod common;
 use std::time::Duration;
 
 use common::{diamond, rss_bytes, test_config, TestServer};
-use formation::server::Config;
+use formation_server::Config;
 use serde_json::{json, Value};
 
 const SEC: Duration = Duration::from_secs(1);
@@ -297,7 +297,7 @@ async fn shutdown_closes_clients_with_1001_and_ends_sessions() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn limits_are_enforced_with_clear_errors() {
     let cfg = Config {
-        limits: formation::server::Limits {
+        limits: formation_server::Limits {
             max_sessions: 2,
             max_vehicles: 5,
             max_obstacles: 1,
@@ -412,7 +412,7 @@ async fn keepalive_pings_and_health() {
 async fn preset_specs_round_trip() {
     let srv = TestServer::start(test_config()).await;
     let list = srv.get("/v1/presets").await;
-    assert_eq!(list.as_array().unwrap().len(), formation::core::presets::PRESETS.len());
+    assert_eq!(list.as_array().unwrap().len(), formation_core::presets::PRESETS.len());
     for p in list.as_array().unwrap() {
         let name = p["name"].as_str().unwrap();
         let detail = srv.get(&format!("/v1/presets/{name}?seed=2")).await;

@@ -19,11 +19,11 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
-use formation::core::presets;
-use formation::core::World;
-use formation::headless;
-use formation::server::config::ServeArgs;
-use formation::server::{self, AppState};
+use formation_core::presets;
+use formation_core::World;
+use formation_server::headless;
+use formation_server::config::ServeArgs;
+use formation_server::http::apidoc;
 
 #[derive(Parser)]
 #[command(name = "formation-server", version, about = "Formation control sessions over HTTP and WebSocket", args_conflicts_with_subcommands = true)]
@@ -128,7 +128,7 @@ fn healthcheck(url: &str) -> Result<(), String> {
 }
 
 fn write_api(dir: &std::path::Path) -> Result<(), String> {
-    for (name, text) in server::apidoc::files() {
+    for (name, text) in apidoc::files() {
         let path = dir.join(&name);
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent).map_err(|e| format!("{}: {e}", parent.display()))?;
@@ -141,7 +141,7 @@ fn write_api(dir: &std::path::Path) -> Result<(), String> {
 
 fn replay(file: &std::path::Path) -> Result<(), String> {
     let bytes = std::fs::read(file).map_err(|e| format!("{}: {e}", file.display()))?;
-    let rec = formation::recorder::replay::Recording::read(&bytes).map_err(|e| format!("{}: {e}", file.display()))?;
+    let rec = formation_server::sinks::recorder::replay::Recording::read(&bytes).map_err(|e| format!("{}: {e}", file.display()))?;
     let out = rec.replay()?;
     println!(
         "replayed {} ticks with {} commands; compared {} recorded states",
@@ -180,7 +180,7 @@ async fn shutdown_signal() {
 }
 
 fn serve(args: ServeArgs) -> Result<(), String> {
-    let config = args.into_config()?;
+    let config = args.into_config().map_err(|e| e.to_string())?;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=warn"));
     if config.log_json {
@@ -189,30 +189,22 @@ fn serve(args: ServeArgs) -> Result<(), String> {
         // Logs go to stderr; stdout carries only the URLs to open.
         tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
     }
-    server::raise_fd_limit();
+    formation_server::raise_fd_limit();
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| e.to_string())?;
     runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(config.listen).await.map_err(|e| format!("--listen {}: {e}", config.listen))?;
-        let addr = listener.local_addr().map_err(|e| e.to_string())?;
-        let demo = config.demo;
-        let state = AppState::new(config);
-        // Before any session starts: files a crash left unfinished.
-        state.recover_recordings().await;
+        let server = formation_server::start(listener, config).await.map_err(|e| e.to_string())?;
+        let addr = server.local_addr();
         println!("formation-server {} listening on http://{addr}", env!("CARGO_PKG_VERSION"));
         println!("  API document     http://{addr}/openapi.json");
         println!("  sessions         http://{addr}/v1/sessions");
         println!("  health, metrics  http://{addr}/healthz  http://{addr}/metrics");
-        if demo {
-            match state.create_demo() {
-                Ok(s) => {
-                    println!("  demo session     http://{addr}/v1/sessions/{}", s.id);
-                    println!("  watch it live    ws://{addr}/v1/sessions/{}/ws", s.id);
-                    println!("  its state        http://{addr}/v1/sessions/{}/state", s.id);
-                }
-                Err(e) => eprintln!("the demo session could not start: {}", e.describe()),
-            }
+        if let Some(id) = server.demo_session() {
+            println!("  demo session     http://{addr}/v1/sessions/{id}");
+            println!("  watch it live    ws://{addr}/v1/sessions/{id}/ws");
+            println!("  its state        http://{addr}/v1/sessions/{id}/state");
         }
-        server::serve(listener, state, shutdown_signal()).await.map_err(|e| e.to_string())
+        server.serve(shutdown_signal()).await.map_err(|e| e.to_string())
     })
 }
 

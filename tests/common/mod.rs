@@ -1,13 +1,13 @@
 //! A real server on an ephemeral port for the integration tests, with an
 //! HTTP client and a WebSocket client. Nothing here is a mock: the tests
-//! talk to `formation::server::run` over loopback sockets.
+//! talk to `formation_server::run` over loopback sockets.
 
 #![allow(dead_code)]
 
 use std::net::SocketAddr;
 use std::time::Duration;
 
-use formation::server::{self, Config};
+use formation_server::{self as server, Config};
 use futures_util::{SinkExt, StreamExt};
 use serde_json::{json, Value};
 use tokio::net::TcpStream;
@@ -26,7 +26,7 @@ pub struct TestServer {
 /// A config for tests: no demo session unless asked; recordings in a
 /// folder of the test's own.
 pub fn test_config() -> Config {
-    let recorder = formation::recorder::RecorderConfig { dir: temp_dir("recordings"), ..Default::default() };
+    let recorder = formation_server::sinks::recorder::RecorderConfig { dir: temp_dir("recordings"), ..Default::default() };
     Config { demo: false, recorder: Some(recorder), ..Config::default() }
 }
 

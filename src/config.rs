@@ -1,0 +1,479 @@
+//! The server's settings: limits, timings and the listen address, from
+//! flags, environment variables and an optional TOML file, in that order of
+//! precedence, over documented defaults; and the checks of the limits that
+//! every edge applies to what it receives.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Parser;
+
+use crate::session::{SessionError, SessionLimits};
+use serde::{Deserialize, Serialize};
+
+/// Limits on what clients may ask for. Each has a clear error when hit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Limits {
+    /// Sessions that may exist at once (running, paused, failed or ended but
+    /// not yet deleted). Default 2,000.
+    pub max_sessions: usize,
+    /// Vehicles in one session. Default 10,000.
+    pub max_vehicles: usize,
+    /// Obstacles in one session. Default 10,000.
+    pub max_obstacles: usize,
+    /// Vertices in one polygon or polyline. Default 4,096 (the core's own cap).
+    pub max_vertices: usize,
+    /// Waypoints in one leader path. Default 10,000 (the core's own cap).
+    pub max_waypoints: usize,
+    /// Slowest step rate, Hz. Default 1.
+    pub min_rate_hz: f64,
+    /// Fastest step rate, Hz. Default 1,000.
+    pub max_rate_hz: f64,
+    /// Largest real-time factor. Default 100.
+    pub max_real_time_factor: f64,
+    /// Largest HTTP request body, bytes. Default 4 MiB.
+    pub max_body_bytes: usize,
+    /// Largest WebSocket message from a client, bytes. Default 1 MiB.
+    pub max_ws_message_bytes: usize,
+    /// Commands per second one client may send (token bucket, with a burst
+    /// of twice this). Default 200.
+    pub commands_per_second: f64,
+    /// WebSocket clients watching one session. Default 64.
+    pub max_clients_per_session: usize,
+    /// Steps one `advance` request may ask for. Default 1,000,000.
+    pub max_advance_steps: u64,
+    /// Fastest state frame rate a WebSocket client may ask for, Hz. Default 1,000.
+    pub max_frame_rate_hz: f64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_sessions: 2_000,
+            max_vehicles: 10_000,
+            max_obstacles: 10_000,
+            max_vertices: formation_core::obstacles::MAX_VERTICES,
+            max_waypoints: formation_core::leader::MAX_WAYPOINTS,
+            min_rate_hz: 1.0,
+            max_rate_hz: 1_000.0,
+            max_real_time_factor: 100.0,
+            max_body_bytes: 4 << 20,
+            max_ws_message_bytes: 1 << 20,
+            commands_per_second: 200.0,
+            max_clients_per_session: 64,
+            max_advance_steps: 1_000_000,
+            max_frame_rate_hz: 1_000.0,
+        }
+    }
+}
+
+impl Limits {
+    /// The limits a session enforces itself.
+    pub fn session(&self) -> SessionLimits {
+        SessionLimits { max_obstacles: self.max_obstacles, max_advance_steps: self.max_advance_steps }
+    }
+
+    pub fn check_rate(&self, field: &str, rate_hz: f64) -> Result<f64, SessionError> {
+        if !(rate_hz >= self.min_rate_hz && rate_hz <= self.max_rate_hz) {
+            return Err(SessionError::limit(field, format!("must be between {} and {} Hz, got {rate_hz}", self.min_rate_hz, self.max_rate_hz)));
+        }
+        Ok(rate_hz)
+    }
+
+    pub fn check_real_time_factor(&self, field: &str, rtf: f64) -> Result<f64, SessionError> {
+        if !(rtf > 0.0 && rtf <= self.max_real_time_factor) {
+            return Err(SessionError::limit(field, format!("must be above 0 and at most {}, got {rtf}", self.max_real_time_factor)));
+        }
+        Ok(rtf)
+    }
+
+    pub fn check_frame_rate(&self, field: &str, rate: f64) -> Result<f64, SessionError> {
+        if !(rate > 0.0 && rate <= self.max_frame_rate_hz) {
+            return Err(SessionError::limit(field, format!("must be above 0 and at most {}, got {rate}", self.max_frame_rate_hz)));
+        }
+        Ok(rate)
+    }
+
+    pub fn check_waypoints(&self, field: &str, n: usize) -> Result<(), SessionError> {
+        if n > self.max_waypoints {
+            return Err(SessionError::limit(field, format!("at most {} waypoints, got {n}", self.max_waypoints)));
+        }
+        Ok(())
+    }
+
+    pub fn check_vertices(&self, field: &str, n: usize) -> Result<(), SessionError> {
+        if n > self.max_vertices {
+            return Err(SessionError::limit(field, format!("at most {} vertices, got {n}", self.max_vertices)));
+        }
+        Ok(())
+    }
+}
+
+/// Names are for people: short and printable.
+pub fn check_name(n: &str) -> Result<String, SessionError> {
+    if n.chars().count() > 200 || n.chars().any(char::is_control) {
+        return Err(SessionError::invalid("name", "at most 200 characters, none of them control characters"));
+    }
+    Ok(n.to_string())
+}
+
+/// Everything the server needs to run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    /// Where to listen. Default 127.0.0.1:8080.
+    pub listen: SocketAddr,
+    pub limits: Limits,
+    /// Start the demo session (Fig. 10, looping). Default on.
+    pub demo: bool,
+    /// A WebSocket client whose socket has accepted nothing for this long is
+    /// closed. Default 10 s.
+    pub ws_stall_timeout: Duration,
+    /// Interval between keepalive pings. Default 15 s. A client that answers
+    /// nothing for three intervals is closed.
+    pub ws_ping_interval: Duration,
+    /// Default frame rate of a WebSocket client that does not choose one, Hz. Default 25.
+    pub ws_default_frame_rate_hz: f64,
+    /// A tick that starts this long after its deadline is counted late. Default 5 ms.
+    pub late_tick_threshold: Duration,
+    /// Allow `POST /v1/sessions/{id}/fault`, which makes a session's task
+    /// panic, to show that the rest of the server survives. Default off.
+    pub fault_injection: bool,
+    /// Log as JSON lines instead of text. Default off.
+    pub log_json: bool,
+    /// How sessions are recorded to MCAP; `None` records nothing.
+    pub recorder: Option<crate::sinks::recorder::RecorderConfig>,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            limits: Limits::default(),
+            demo: true,
+            ws_stall_timeout: Duration::from_secs(10),
+            ws_ping_interval: Duration::from_secs(15),
+            ws_default_frame_rate_hz: 25.0,
+            late_tick_threshold: Duration::from_millis(5),
+            fault_injection: false,
+            log_json: false,
+            recorder: Some(crate::sinks::recorder::RecorderConfig::default()),
+        }
+    }
+}
+
+/// Every setting of `formation-server serve` (the default command), declared
+/// once: each field is a flag (`--max-sessions`), an environment variable
+/// (`FORMATION_MAX_SESSIONS`) and a key of the TOML file (`max_sessions`).
+/// Flags win over the environment (clap), which wins over the file
+/// ([`ServeArgs::over`]); unknown keys in the file are an error, so that a
+/// misspelt setting is not silently ignored.
+#[derive(Debug, Parser, Default, Serialize, Deserialize)]
+#[command(about = "Run the formation session server")]
+#[serde(deny_unknown_fields)]
+pub struct ServeArgs {
+    /// TOML file with settings (keys as the flags below, with `_`). Flags and
+    /// environment variables override it.
+    #[arg(long, env = "FORMATION_CONFIG")]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Address to listen on [default: 127.0.0.1:8080].
+    #[arg(long, env = "FORMATION_LISTEN")]
+    pub listen: Option<SocketAddr>,
+    /// Do not start the demo session.
+    #[arg(long, env = "FORMATION_NO_DEMO")]
+    pub no_demo: Option<bool>,
+    /// Most sessions at once [default: 2000].
+    #[arg(long, env = "FORMATION_MAX_SESSIONS")]
+    pub max_sessions: Option<usize>,
+    /// Most vehicles per session [default: 10000].
+    #[arg(long, env = "FORMATION_MAX_VEHICLES")]
+    pub max_vehicles: Option<usize>,
+    /// Most obstacles per session [default: 10000].
+    #[arg(long, env = "FORMATION_MAX_OBSTACLES")]
+    pub max_obstacles: Option<usize>,
+    /// Most vertices per polygon or polyline [default: 4096, also the most allowed].
+    #[arg(long, env = "FORMATION_MAX_VERTICES")]
+    pub max_vertices: Option<usize>,
+    /// Most waypoints per leader path [default: 10000, also the most allowed].
+    #[arg(long, env = "FORMATION_MAX_WAYPOINTS")]
+    pub max_waypoints: Option<usize>,
+    /// Slowest step rate, Hz [default: 1].
+    #[arg(long, env = "FORMATION_MIN_RATE_HZ")]
+    pub min_rate_hz: Option<f64>,
+    /// Fastest step rate, Hz [default: 1000].
+    #[arg(long, env = "FORMATION_MAX_RATE_HZ")]
+    pub max_rate_hz: Option<f64>,
+    /// Largest real-time factor [default: 100].
+    #[arg(long, env = "FORMATION_MAX_REAL_TIME_FACTOR")]
+    pub max_real_time_factor: Option<f64>,
+    /// Largest HTTP request body, bytes [default: 4194304].
+    #[arg(long, env = "FORMATION_MAX_BODY_BYTES")]
+    pub max_body_bytes: Option<usize>,
+    /// Largest WebSocket message from a client, bytes [default: 1048576].
+    #[arg(long, env = "FORMATION_MAX_WS_MESSAGE_BYTES")]
+    pub max_ws_message_bytes: Option<usize>,
+    /// Commands per second per client, burst twice this [default: 200].
+    #[arg(long, env = "FORMATION_COMMANDS_PER_SECOND")]
+    pub commands_per_second: Option<f64>,
+    /// Most WebSocket clients per session [default: 64].
+    #[arg(long, env = "FORMATION_MAX_CLIENTS_PER_SESSION")]
+    pub max_clients_per_session: Option<usize>,
+    /// Most steps per advance request [default: 1000000].
+    #[arg(long, env = "FORMATION_MAX_ADVANCE_STEPS")]
+    pub max_advance_steps: Option<u64>,
+    /// Fastest WebSocket frame rate a client may ask for, Hz [default: 1000].
+    #[arg(long, env = "FORMATION_MAX_FRAME_RATE_HZ")]
+    pub max_frame_rate_hz: Option<f64>,
+    /// Close a WebSocket client that has read nothing for this long, seconds [default: 10].
+    #[arg(long, env = "FORMATION_WS_STALL_TIMEOUT")]
+    pub ws_stall_timeout: Option<f64>,
+    /// Keepalive ping interval, seconds [default: 15].
+    #[arg(long, env = "FORMATION_WS_PING_INTERVAL")]
+    pub ws_ping_interval: Option<f64>,
+    /// Frame rate of a WebSocket client that does not choose one, Hz [default: 25].
+    #[arg(long, env = "FORMATION_WS_DEFAULT_FRAME_RATE_HZ")]
+    pub ws_default_frame_rate_hz: Option<f64>,
+    /// Count a tick late when it starts this long after its deadline, milliseconds [default: 5].
+    #[arg(long, env = "FORMATION_LATE_TICK_THRESHOLD_MS")]
+    pub late_tick_threshold_ms: Option<f64>,
+    /// Allow POST /v1/sessions/{id}/fault (makes that session panic; for tests).
+    #[arg(long, env = "FORMATION_FAULT_INJECTION")]
+    pub fault_injection: Option<bool>,
+    /// Log JSON lines instead of text.
+    #[arg(long, env = "FORMATION_LOG_JSON")]
+    pub log_json: Option<bool>,
+    /// Folder for MCAP recordings [default: recordings].
+    #[arg(long, env = "FORMATION_RECORDINGS_DIR")]
+    pub recordings_dir: Option<PathBuf>,
+    /// Record no session.
+    #[arg(long, env = "FORMATION_NO_RECORD")]
+    pub no_record: Option<bool>,
+    /// Recorded states per simulated second [default: 10].
+    #[arg(long, env = "FORMATION_RECORD_RATE_HZ")]
+    pub record_rate_hz: Option<f64>,
+    /// Draw each vehicle's control as an arrow in the recorded /scene.
+    #[arg(long, env = "FORMATION_SCENE_FORCES")]
+    pub scene_forces: Option<bool>,
+    /// Recording writers' CPU share: idle (only idle cores; ticks never wait) or low (nice 10; recordings keep a share of a busy machine) [default: idle].
+    #[arg(long, env = "FORMATION_RECORDER_PRIORITY")]
+    pub recorder_priority: Option<String>,
+    /// Start a new recording part past this many bytes [default: 1073741824].
+    #[arg(long, env = "FORMATION_RECORDING_MAX_BYTES")]
+    pub recording_max_bytes: Option<u64>,
+    /// Start a new recording part after this many wall seconds [default: 3600].
+    #[arg(long, env = "FORMATION_RECORDING_MAX_SECONDS")]
+    pub recording_max_seconds: Option<f64>,
+    /// Keep the recordings folder under this many bytes, deleting the oldest finished recordings first [default: 10737418240].
+    #[arg(long, env = "FORMATION_RECORDINGS_MAX_TOTAL_BYTES")]
+    pub recordings_max_total_bytes: Option<u64>,
+    /// Delete finished recordings this many seconds after they were written [default: never].
+    #[arg(long, env = "FORMATION_RECORDINGS_MAX_AGE_SECONDS")]
+    pub recordings_max_age_seconds: Option<f64>,
+}
+
+/// A setting with a value it cannot have.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{setting}: {message}")]
+pub struct ConfigError {
+    /// The setting, as the file spells it (`max_sessions`), or the flag.
+    pub setting: String,
+    pub message: String,
+}
+
+fn bad(setting: &str, message: impl Into<String>) -> ConfigError {
+    ConfigError { setting: setting.into(), message: message.into() }
+}
+
+/// An age limit: any positive number of seconds up to about 30 years.
+fn age(name: &str, s: f64) -> Result<Duration, ConfigError> {
+    if !(s.is_finite() && s > 0.0 && s <= 1.0e9) {
+        return Err(bad(name, format!("must be between 0 and 1e9 seconds, got {s}")));
+    }
+    Ok(Duration::from_secs_f64(s))
+}
+
+fn seconds(name: &str, s: f64) -> Result<Duration, ConfigError> {
+    if !(s.is_finite() && s > 0.0 && s <= 1.0e6) {
+        return Err(bad(name, format!("must be between 0 and 1e6 seconds, got {s}")));
+    }
+    Ok(Duration::from_secs_f64(s))
+}
+
+fn positive(name: &str, v: f64) -> Result<f64, ConfigError> {
+    if !(v.is_finite() && v > 0.0) {
+        return Err(bad(name, format!("must be a positive number, got {v}")));
+    }
+    Ok(v)
+}
+
+fn at_least_one<T: PartialOrd + From<u8> + std::fmt::Display>(name: &str, v: T) -> Result<T, ConfigError> {
+    if v < T::from(1) {
+        return Err(bad(name, format!("must be at least 1, got {v}")));
+    }
+    Ok(v)
+}
+
+impl ServeArgs {
+    /// These settings over `base`: every setting given here wins, every
+    /// other comes from `base`.
+    pub fn over(self, base: ServeArgs) -> Result<ServeArgs, ConfigError> {
+        let (serde_json::Value::Object(mut merged), serde_json::Value::Object(mine)) =
+            (serde_json::to_value(base).expect("settings serialise"), serde_json::to_value(&self).expect("settings serialise"))
+        else {
+            unreachable!("settings serialise as objects")
+        };
+        merged.extend(mine.into_iter().filter(|(_, v)| !v.is_null()));
+        let mut out: ServeArgs = serde_json::from_value(serde_json::Value::Object(merged)).map_err(|e| bad("settings", e.to_string()))?;
+        out.config = self.config;
+        Ok(out)
+    }
+
+    /// Merges flags and environment over the file over the defaults, and
+    /// checks every value.
+    pub fn into_config(self) -> Result<Config, ConfigError> {
+        let args = match &self.config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|e| bad("--config", format!("{}: {e}", path.display())))?;
+                let file = toml::from_str::<ServeArgs>(&text).map_err(|e| bad("--config", format!("{}: {e}", path.display())))?;
+                self.over(file)?
+            }
+            None => self,
+        };
+        args.checked()
+    }
+
+    fn checked(self) -> Result<Config, ConfigError> {
+        let d = Config::default();
+        let dl = &d.limits;
+        macro_rules! pick {
+            ($name:ident, $default:expr) => {
+                self.$name.unwrap_or($default)
+            };
+        }
+        let max_rate_hz = positive("max_rate_hz", pick!(max_rate_hz, dl.max_rate_hz))?;
+        let min_rate_hz = positive("min_rate_hz", pick!(min_rate_hz, dl.min_rate_hz))?;
+        if min_rate_hz > max_rate_hz {
+            return Err(bad("min_rate_hz", format!("{min_rate_hz} is above max_rate_hz ({max_rate_hz})")));
+        }
+        let max_vertices = at_least_one("max_vertices", pick!(max_vertices, dl.max_vertices))?;
+        if max_vertices > dl.max_vertices {
+            return Err(bad("max_vertices", format!("at most {} (the core's own limit), got {max_vertices}", dl.max_vertices)));
+        }
+        let max_waypoints = at_least_one("max_waypoints", pick!(max_waypoints, dl.max_waypoints))?;
+        if max_waypoints > dl.max_waypoints {
+            return Err(bad("max_waypoints", format!("at most {} (the core's own limit), got {max_waypoints}", dl.max_waypoints)));
+        }
+        let limits = Limits {
+            max_sessions: at_least_one("max_sessions", pick!(max_sessions, dl.max_sessions))?,
+            max_vehicles: at_least_one("max_vehicles", pick!(max_vehicles, dl.max_vehicles))?,
+            max_obstacles: pick!(max_obstacles, dl.max_obstacles),
+            max_vertices,
+            max_waypoints,
+            min_rate_hz,
+            max_rate_hz,
+            max_real_time_factor: positive("max_real_time_factor", pick!(max_real_time_factor, dl.max_real_time_factor))?,
+            max_body_bytes: at_least_one("max_body_bytes", pick!(max_body_bytes, dl.max_body_bytes))?,
+            max_ws_message_bytes: at_least_one("max_ws_message_bytes", pick!(max_ws_message_bytes, dl.max_ws_message_bytes))?,
+            commands_per_second: positive("commands_per_second", pick!(commands_per_second, dl.commands_per_second))?,
+            max_clients_per_session: pick!(max_clients_per_session, dl.max_clients_per_session),
+            max_advance_steps: at_least_one("max_advance_steps", pick!(max_advance_steps, dl.max_advance_steps))?,
+            max_frame_rate_hz: positive("max_frame_rate_hz", pick!(max_frame_rate_hz, dl.max_frame_rate_hz))?,
+        };
+        let ws_default_frame_rate_hz =
+            positive("ws_default_frame_rate_hz", pick!(ws_default_frame_rate_hz, d.ws_default_frame_rate_hz))?;
+        if ws_default_frame_rate_hz > limits.max_frame_rate_hz {
+            return Err(bad("ws_default_frame_rate_hz", format!("{ws_default_frame_rate_hz} is above max_frame_rate_hz")));
+        }
+        let late_ms = pick!(late_tick_threshold_ms, d.late_tick_threshold.as_secs_f64() * 1e3);
+        let rd = crate::sinks::recorder::RecorderConfig::default();
+        let recorder = if pick!(no_record, false) {
+            None
+        } else {
+            Some(crate::sinks::recorder::RecorderConfig {
+                dir: self.recordings_dir.clone().unwrap_or(rd.dir.clone()),
+                rate_hz: positive("record_rate_hz", pick!(record_rate_hz, rd.rate_hz))?,
+                scene_forces: pick!(scene_forces, rd.scene_forces),
+                priority: match self.recorder_priority.clone() {
+                    Some(p) => p.parse().map_err(|e: String| bad("recorder_priority", e))?,
+                    None => rd.priority,
+                },
+                max_bytes: at_least_one("recording_max_bytes", pick!(recording_max_bytes, rd.max_bytes))?,
+                max_duration: seconds("recording_max_seconds", pick!(recording_max_seconds, rd.max_duration.as_secs_f64()))?,
+                retention: crate::sinks::recorder::files::Retention {
+                    max_total_bytes: pick!(recordings_max_total_bytes, rd.retention.max_total_bytes),
+                    max_age: match self.recordings_max_age_seconds {
+                        Some(s) => Some(age("recordings_max_age_seconds", s)?),
+                        None => rd.retention.max_age,
+                    },
+                },
+                ..rd
+            })
+        };
+        Ok(Config {
+            listen: pick!(listen, d.listen),
+            limits,
+            demo: !pick!(no_demo, !d.demo),
+            ws_stall_timeout: seconds("ws_stall_timeout", pick!(ws_stall_timeout, d.ws_stall_timeout.as_secs_f64()))?,
+            ws_ping_interval: seconds("ws_ping_interval", pick!(ws_ping_interval, d.ws_ping_interval.as_secs_f64()))?,
+            ws_default_frame_rate_hz,
+            late_tick_threshold: seconds("late_tick_threshold_ms", late_ms / 1e3)?,
+            fault_injection: pick!(fault_injection, d.fault_injection),
+            log_json: pick!(log_json, d.log_json),
+            recorder,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip_through_empty_arguments() {
+        assert_eq!(ServeArgs::default().into_config().unwrap(), Config::default());
+    }
+
+    #[test]
+    fn flags_override_the_file_and_bad_values_name_the_setting() {
+        let dir = std::env::temp_dir().join(format!("formation-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("server.toml");
+        std::fs::write(&path, "max_sessions = 5\nmax_vehicles = 7\n").unwrap();
+        let args = ServeArgs { config: Some(path.clone()), max_sessions: Some(9), ..Default::default() };
+        let c = args.into_config().unwrap();
+        assert_eq!((c.limits.max_sessions, c.limits.max_vehicles), (9, 7));
+
+        std::fs::write(&path, "max_sesions = 5\n").unwrap();
+        let e = ServeArgs { config: Some(path.clone()), ..Default::default() }.into_config().unwrap_err();
+        assert!(e.to_string().contains("max_sesions"), "{e}");
+
+        let e = ServeArgs { min_rate_hz: Some(10.0), max_rate_hz: Some(5.0), ..Default::default() }.into_config().unwrap_err();
+        assert_eq!(e.setting, "min_rate_hz", "{e}");
+        let e = ServeArgs { max_vertices: Some(1 << 20), ..Default::default() }.into_config().unwrap_err();
+        assert_eq!(e.setting, "max_vertices", "{e}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn recording_settings_reach_the_recorder() {
+        let args = ServeArgs {
+            recorder_priority: Some("low".into()),
+            recordings_max_total_bytes: Some(1234),
+            recordings_max_age_seconds: Some(60.0),
+            ..Default::default()
+        };
+        let r = args.into_config().unwrap().recorder.unwrap();
+        assert_eq!(r.priority, crate::sinks::recorder::WriterPriority::Low);
+        assert_eq!(r.retention.max_total_bytes, 1234);
+        assert_eq!(r.retention.max_age, Some(Duration::from_secs(60)));
+        for bad in [
+            ServeArgs { recorder_priority: Some("high".into()), ..Default::default() },
+            ServeArgs { recordings_max_age_seconds: Some(-1.0), ..Default::default() },
+        ] {
+            let e = bad.into_config().unwrap_err();
+            assert!(e.setting == "recorder_priority" || e.setting == "recordings_max_age_seconds", "{e}");
+        }
+        assert!(ServeArgs { no_record: Some(true), ..Default::default() }.into_config().unwrap().recorder.is_none());
+    }
+}

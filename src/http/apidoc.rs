@@ -1,0 +1,394 @@
+//! The API contracts, generated from the wire types: an OpenAPI 3.1
+//! document for HTTP and a JSON Schema for each direction of the WebSocket.
+//! `api/` holds the checked-in copies; a test fails when they drift.
+
+use schemars::generate::SchemaSettings;
+use schemars::{JsonSchema, SchemaGenerator};
+use serde_json::{json, Map, Value};
+
+use super::error::ErrorBody;
+use crate::wire::{
+    AdvanceRequest, AdvanceResult, ClientMessage, CommandResult, Health, LeaderModeWire, LeaderOut, MoveObstacle,
+    ObstacleWire, PresetDetail, PresetSummary, ServerMessage, SessionInfo, SessionPatch, SessionSpec, StateFrame,
+};
+
+/// One documented operation.
+pub struct Route {
+    pub method: &'static str,
+    /// With `{id}`, `{obstacle_id}` or `{name}` parameters.
+    pub path: &'static str,
+    pub summary: &'static str,
+    /// The success status and its body.
+    pub ok: u16,
+    /// Error statuses the operation can answer with, besides 400, 413,
+    /// 415, 429 and 500 which any operation with a body can.
+    pub errors: &'static [u16],
+    /// An example request body.
+    pub example: Option<fn() -> Value>,
+    /// `(name, type, description)` of query parameters.
+    pub query: &'static [(&'static str, &'static str, &'static str)],
+}
+
+fn example_session() -> Value {
+    json!({ "preset": "paper-fig6-diamond", "seed": 3, "rate_hz": 20, "real_time_factor": 5 })
+}
+fn example_patch() -> Value {
+    json!({ "paused": true, "gains": { "k_vl": 0.02 } })
+}
+fn example_advance() -> Value {
+    json!({ "steps": 10 })
+}
+fn example_leader() -> Value {
+    json!({ "mode": "go_to", "target": { "x": 30.0, "y": 10.0 }, "speed": 0.8 })
+}
+fn example_obstacle() -> Value {
+    json!({ "type": "circle", "center": { "x": 20.0, "y": 5.0 }, "radius": 2.0 })
+}
+fn example_move() -> Value {
+    json!({ "by": { "x": 1.0, "y": -0.5 } })
+}
+
+/// Every HTTP operation, in the order the document lists them.
+pub const ROUTES: &[Route] = &[
+    Route { method: "get", path: "/healthz", summary: "Liveness: 200 while serving, 503 while shutting down", ok: 200, errors: &[503], example: None, query: &[] },
+    Route { method: "get", path: "/metrics", summary: "Prometheus text exposition", ok: 200, errors: &[], example: None, query: &[] },
+    Route { method: "get", path: "/v1/presets", summary: "List the scenario presets", ok: 200, errors: &[], example: None, query: &[] },
+    Route {
+        method: "get",
+        path: "/v1/presets/{name}",
+        summary: "A preset with its full spec, ready to POST to /v1/sessions",
+        ok: 200,
+        errors: &[404],
+        example: None,
+        query: &[("seed", "integer", "Seed for the preset's random parts (default 1)")],
+    },
+    Route { method: "get", path: "/v1/sessions", summary: "List the sessions", ok: 200, errors: &[], example: None, query: &[] },
+    Route {
+        method: "post",
+        path: "/v1/sessions",
+        summary: "Create a session from a preset with overrides, or from a full spec",
+        ok: 201,
+        errors: &[422, 503],
+        example: Some(example_session),
+        query: &[],
+    },
+    Route { method: "get", path: "/v1/sessions/{id}", summary: "A session's status, settings and metrics", ok: 200, errors: &[404], example: None, query: &[] },
+    Route {
+        method: "patch",
+        path: "/v1/sessions/{id}",
+        summary: "Change rate, real-time factor, gains, leader limits, name; pause or resume",
+        ok: 200,
+        errors: &[404, 409, 422, 503],
+        example: Some(example_patch),
+        query: &[],
+    },
+    Route { method: "delete", path: "/v1/sessions/{id}", summary: "End and remove a session", ok: 204, errors: &[404], example: None, query: &[] },
+    Route {
+        method: "post",
+        path: "/v1/sessions/{id}/advance",
+        summary: "Step a paused session by N steps or up to a sim time; answers when done",
+        ok: 200,
+        errors: &[404, 409, 422, 503],
+        example: Some(example_advance),
+        query: &[],
+    },
+    Route {
+        method: "get",
+        path: "/v1/sessions/{id}/state",
+        summary: "The state of every vehicle, the leader and the metrics",
+        ok: 200,
+        errors: &[404, 409, 503],
+        example: None,
+        query: &[("forces", "boolean", "Include each vehicle's force breakdown (default false)")],
+    },
+    Route { method: "get", path: "/v1/sessions/{id}/leader", summary: "The virtual leader now", ok: 200, errors: &[404], example: None, query: &[] },
+    Route {
+        method: "put",
+        path: "/v1/sessions/{id}/leader",
+        summary: "Hold, go to, follow a path, or teleoperate by velocity",
+        ok: 200,
+        errors: &[404, 409, 422, 503],
+        example: Some(example_leader),
+        query: &[],
+    },
+    Route { method: "get", path: "/v1/sessions/{id}/obstacles", summary: "List the obstacles", ok: 200, errors: &[404, 409, 503], example: None, query: &[] },
+    Route {
+        method: "post",
+        path: "/v1/sessions/{id}/obstacles",
+        summary: "Add an obstacle (the next free id when none is given)",
+        ok: 201,
+        errors: &[404, 409, 422, 503],
+        example: Some(example_obstacle),
+        query: &[],
+    },
+    Route { method: "get", path: "/v1/sessions/{id}/obstacles/{obstacle_id}", summary: "One obstacle", ok: 200, errors: &[404, 409, 503], example: None, query: &[] },
+    Route {
+        method: "put",
+        path: "/v1/sessions/{id}/obstacles/{obstacle_id}",
+        summary: "Replace an obstacle's shape",
+        ok: 200,
+        errors: &[404, 409, 422, 503],
+        example: Some(example_obstacle),
+        query: &[],
+    },
+    Route { method: "delete", path: "/v1/sessions/{id}/obstacles/{obstacle_id}", summary: "Remove an obstacle", ok: 200, errors: &[404, 409, 503], example: None, query: &[] },
+    Route {
+        method: "post",
+        path: "/v1/sessions/{id}/obstacles/{obstacle_id}/move",
+        summary: "Move an obstacle by a displacement",
+        ok: 200,
+        errors: &[404, 409, 422, 503],
+        example: Some(example_move),
+        query: &[],
+    },
+    Route {
+        method: "post",
+        path: "/v1/sessions/{id}/fault",
+        summary: "Make the session's task panic (only with --fault-injection); the server and other sessions run on",
+        ok: 202,
+        errors: &[403, 404],
+        example: None,
+        query: &[],
+    },
+    Route { method: "get", path: "/v1/recordings", summary: "List the MCAP recordings: name, session, size, time span, message count, state", ok: 200, errors: &[], example: None, query: &[] },
+    Route {
+        method: "get",
+        path: "/v1/recordings/{name}",
+        summary: "Download a recording (streamed; Content-Length; a Range header gives 206 with Content-Range)",
+        ok: 200,
+        errors: &[404, 416],
+        example: None,
+        query: &[],
+    },
+    Route { method: "delete", path: "/v1/recordings/{name}", summary: "Delete a finished recording", ok: 204, errors: &[404, 409], example: None, query: &[] },
+    Route {
+        method: "get",
+        path: "/v1/sessions/{id}/ws",
+        summary: "WebSocket: description, state frames, events; takes commands. Messages: api/ws/*.schema.json",
+        ok: 101,
+        errors: &[404, 409, 422, 426, 503],
+        example: None,
+        query: &[
+            ("frame_rate_hz", "number", "State frames per second (default 25), decimated from the tick rate"),
+            ("forces", "boolean", "Include the force breakdown in frames (default false)"),
+        ],
+    },
+];
+
+fn generator() -> SchemaGenerator {
+    SchemaSettings::draft2020_12()
+        .with(|s| {
+            s.definitions_path = "/components/schemas/".into();
+        })
+        .into_generator()
+}
+
+fn schema<T: JsonSchema + ?Sized>(g: &mut SchemaGenerator) -> Value {
+    g.subschema_for::<T>().to_value()
+}
+
+/// The request body schema of an operation.
+fn request_schema(g: &mut SchemaGenerator, method: &str, path: &str) -> Option<Value> {
+    Some(match (method, path) {
+        ("post", "/v1/sessions") => schema::<SessionSpec>(g),
+        ("patch", "/v1/sessions/{id}") => schema::<SessionPatch>(g),
+        ("post", "/v1/sessions/{id}/advance") => schema::<AdvanceRequest>(g),
+        ("put", "/v1/sessions/{id}/leader") => schema::<LeaderModeWire>(g),
+        ("post", "/v1/sessions/{id}/obstacles") | ("put", "/v1/sessions/{id}/obstacles/{obstacle_id}") => {
+            schema::<ObstacleWire>(g)
+        }
+        ("post", "/v1/sessions/{id}/obstacles/{obstacle_id}/move") => schema::<MoveObstacle>(g),
+        _ => return None,
+    })
+}
+
+/// The success body schema of an operation.
+fn response_schema(g: &mut SchemaGenerator, method: &str, path: &str) -> Option<Value> {
+    let applied_with_obstacle = |g: &mut SchemaGenerator| {
+        json!({
+            "type": "object",
+            "required": ["tick", "command_seq", "obstacle"],
+            "properties": {
+                "tick": { "type": "integer", "minimum": 0, "description": "The first tick whose state reflects the command." },
+                "command_seq": { "type": "integer", "minimum": 0 },
+                "obstacle": schema::<ObstacleWire>(g),
+            }
+        })
+    };
+    Some(match (method, path) {
+        ("get", "/healthz") => schema::<Health>(g),
+        ("get", "/metrics") => return None,
+        ("get", "/v1/presets") => schema::<Vec<PresetSummary>>(g),
+        ("get", "/v1/presets/{name}") => schema::<PresetDetail>(g),
+        ("get", "/v1/recordings") => schema::<Vec<crate::wire::RecordingInfo>>(g),
+        ("get", "/v1/sessions") => schema::<Vec<SessionInfo>>(g),
+        ("post", "/v1/sessions") | ("get" | "patch", "/v1/sessions/{id}") => schema::<SessionInfo>(g),
+        ("post", "/v1/sessions/{id}/advance") => schema::<AdvanceResult>(g),
+        ("get", "/v1/sessions/{id}/state") => schema::<StateFrame>(g),
+        ("get", "/v1/sessions/{id}/leader") => schema::<LeaderOut>(g),
+        ("get", "/v1/sessions/{id}/obstacles") => schema::<Vec<ObstacleWire>>(g),
+        ("get", "/v1/sessions/{id}/obstacles/{obstacle_id}") => schema::<ObstacleWire>(g),
+        ("post", "/v1/sessions/{id}/obstacles")
+        | ("put", "/v1/sessions/{id}/obstacles/{obstacle_id}")
+        | ("post", "/v1/sessions/{id}/obstacles/{obstacle_id}/move") => applied_with_obstacle(g),
+        ("put", "/v1/sessions/{id}/leader") | ("delete", "/v1/sessions/{id}/obstacles/{obstacle_id}") => {
+            schema::<CommandResult>(g)
+        }
+        _ => return None,
+    })
+}
+
+fn status_text(code: u16) -> &'static str {
+    match code {
+        101 => "Switching to the WebSocket protocol",
+        200 => "OK",
+        201 => "Created",
+        202 => "Accepted",
+        204 => "No content",
+        400 => "Malformed JSON, unknown field or bad path parameter",
+        403 => "Forbidden by the server's configuration",
+        404 => "No such session, obstacle, preset, recording or route",
+        409 => "The session is not in a state that allows this (failed, ended, not paused) or the obstacle id is taken",
+        413 => "Body larger than max_body_bytes",
+        415 => "Body not sent as application/json",
+        416 => "The Range cannot be satisfied",
+        422 => "A value breaks a rule or a limit; `field` names it",
+        426 => "Not a WebSocket upgrade request",
+        429 => "Too many commands from this client",
+        503 => "Too many sessions or clients, the session is busy, or the server is shutting down",
+        _ => "Internal error",
+    }
+}
+
+/// The OpenAPI 3.1 document of the HTTP API.
+pub fn openapi() -> Value {
+    let mut g = generator();
+    let error = schema::<ErrorBody>(&mut g);
+    let mut paths = Map::new();
+    for r in ROUTES {
+        let mut parameters = Vec::new();
+        for (name, desc) in [
+            ("id", "Session id"),
+            ("obstacle_id", "Obstacle id"),
+            ("name", "Preset or recording name"),
+        ] {
+            if r.path.contains(&format!("{{{name}}}")) {
+                let ty = if name == "name" { json!({ "type": "string" }) } else { json!({ "type": "integer", "minimum": 0 }) };
+                parameters.push(json!({ "name": name, "in": "path", "required": true, "description": desc, "schema": ty }));
+            }
+        }
+        for (name, ty, desc) in r.query {
+            parameters.push(json!({ "name": name, "in": "query", "required": false, "description": desc, "schema": { "type": ty } }));
+        }
+        let mut responses = Map::new();
+        let ok_body = response_schema(&mut g, r.method, r.path);
+        let mut ok = json!({ "description": status_text(r.ok) });
+        if let Some(s) = ok_body {
+            ok["content"] = json!({ "application/json": { "schema": s } });
+        } else if r.path == "/metrics" {
+            ok["content"] = json!({ "text/plain": { "schema": { "type": "string" } } });
+        } else if r.path == "/v1/recordings/{name}" && r.method == "get" {
+            ok["content"] = json!({ "application/octet-stream": { "schema": { "type": "string", "contentMediaType": "application/octet-stream" } } });
+            responses.insert(
+                "206".into(),
+                json!({ "description": "The requested byte range", "content": { "application/octet-stream": { "schema": { "type": "string" } } } }),
+            );
+        }
+        responses.insert(r.ok.to_string(), ok);
+        let body = request_schema(&mut g, r.method, r.path);
+        let mut errors: Vec<u16> = r.errors.to_vec();
+        errors.extend([429, 500]);
+        if body.is_some() || !parameters.is_empty() {
+            errors.push(400);
+        }
+        if body.is_some() {
+            errors.extend([413, 415]);
+        }
+        errors.sort_unstable();
+        errors.dedup();
+        for code in errors {
+            responses.insert(
+                code.to_string(),
+                json!({ "description": status_text(code), "content": { "application/json": { "schema": error.clone() } } }),
+            );
+        }
+        let mut op = json!({
+            "summary": r.summary,
+            "operationId": operation_id(r.method, r.path),
+            "responses": responses,
+        });
+        if !parameters.is_empty() {
+            op["parameters"] = Value::Array(parameters);
+        }
+        if let Some(s) = body {
+            let mut content = json!({ "schema": s });
+            if let Some(example) = r.example {
+                content["example"] = example();
+            }
+            op["requestBody"] = json!({ "required": true, "content": { "application/json": content } });
+        }
+        let entry = paths.entry(r.path.to_string()).or_insert_with(|| json!({}));
+        entry[r.method] = op;
+    }
+    json!({
+        "openapi": "3.1.0",
+        "info": {
+            "title": "formation-server",
+            "version": env!("CARGO_PKG_VERSION"),
+            "description": "Decentralized formation control sessions: create, watch, steer. Errors share one body: {code, field, message}. WebSocket messages are described by api/ws/client-message.schema.json and api/ws/server-message.schema.json.",
+        },
+        "servers": [{ "url": "http://127.0.0.1:8080" }],
+        "paths": paths,
+        "components": { "schemas": g.take_definitions(true) },
+    })
+}
+
+fn operation_id(method: &str, path: &str) -> String {
+    let mut id = method.to_string();
+    for part in path.trim_start_matches('/').split('/') {
+        let part = part.trim_start_matches('{').trim_end_matches('}');
+        id.push('_');
+        id.push_str(&part.replace(['-', '.'], "_"));
+    }
+    id
+}
+
+/// The root JSON Schema of one WebSocket direction.
+fn root<T: JsonSchema>(title: &str) -> Value {
+    let mut v = SchemaSettings::draft2020_12().into_generator().into_root_schema_for::<T>().to_value();
+    v["title"] = json!(title);
+    v
+}
+
+/// `(file name under api/ws/, schema)`: one for each direction (any
+/// message), and one for each message type under `server/` and `client/`.
+pub fn ws_schemas() -> Vec<(String, Value)> {
+    let mut out = Vec::new();
+    for (dir, union) in [
+        ("server", root::<ServerMessage>("A message the server sends on /v1/sessions/{id}/ws")),
+        ("client", root::<ClientMessage>("A message a client sends on /v1/sessions/{id}/ws")),
+    ] {
+        for variant in union["oneOf"].as_array().expect("tagged enums give oneOf") {
+            let kind = variant["properties"]["type"]["const"].as_str().expect("every message has a type");
+            let mut one = variant.clone();
+            one["$schema"] = union["$schema"].clone();
+            one["title"] = json!(format!("The `{kind}` message ({dir} to {})", if dir == "server" { "client" } else { "server" }));
+            if let Some(defs) = union.get("$defs") {
+                one["$defs"] = defs.clone();
+            }
+            out.push((format!("{dir}/{kind}.schema.json"), one));
+        }
+        out.push((format!("{dir}-message.schema.json"), union));
+    }
+    out
+}
+
+/// Every contract file under `api/`, as pretty JSON text.
+pub fn files() -> Vec<(String, String)> {
+    let pretty = |v: &Value| serde_json::to_string_pretty(v).expect("schemas serialise") + "\n";
+    let mut out = vec![("openapi.json".to_string(), pretty(&openapi()))];
+    for (name, v) in ws_schemas() {
+        out.push((format!("ws/{name}"), pretty(&v)));
+    }
+    out
+}

@@ -1,0 +1,223 @@
+//! The one error type of the API: a stable code, the field at fault and a
+//! message a person can act on, as the same JSON body on HTTP and WebSocket.
+
+use axum::extract::rejection::{PathRejection, QueryRejection};
+use axum::extract::{FromRequest, FromRequestParts, Request};
+use axum::http::request::Parts;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use schemars::JsonSchema;
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+use crate::registry::RegistryError;
+use crate::session::SessionError;
+
+/// The body of every error response.
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct ErrorBody {
+    /// Stable, machine-readable: `invalid_json`, `invalid_field`,
+    /// `limit_exceeded`, `not_found`, `session_not_found`,
+    /// `obstacle_not_found`, `preset_not_found`, `obstacle_exists`,
+    /// `session_not_running`, `not_paused`, `rate_limited`,
+    /// `payload_too_large`, `too_many_sessions`, `too_many_clients`,
+    /// `session_busy`, `shutting_down`, `method_not_allowed`,
+    /// `unsupported_media_type`, `fault_injection_disabled`, `internal`.
+    pub code: &'static str,
+    /// The dotted path of the field at fault (`obstacles[2].radius`), or
+    /// null when no one field is.
+    pub field: Option<String>,
+    pub message: String,
+}
+
+/// An error with its HTTP status.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ApiError {
+    pub status: StatusCode,
+    pub body: ErrorBody,
+}
+
+impl ApiError {
+    pub fn new(status: StatusCode, code: &'static str, field: Option<String>, message: impl Into<String>) -> Self {
+        Self { status, body: ErrorBody { code, field, message: message.into() } }
+    }
+
+    /// A value that breaks a rule, named by its field.
+    pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_field", Some(field.into()), message)
+    }
+
+    /// A size limit of the server's configuration.
+    pub fn limit(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::new(StatusCode::UNPROCESSABLE_ENTITY, "limit_exceeded", Some(field.into()), message)
+    }
+
+    pub fn session_not_found(id: u64) -> Self {
+        Self::new(StatusCode::NOT_FOUND, "session_not_found", Some("id".into()), format!("no session with id {id}"))
+    }
+
+    pub fn not_found(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::NOT_FOUND, "not_found", None, message)
+    }
+
+    pub fn conflict(code: &'static str, field: Option<String>, message: impl Into<String>) -> Self {
+        Self::new(StatusCode::CONFLICT, code, field, message)
+    }
+
+    pub fn unavailable(code: &'static str, message: impl Into<String>) -> Self {
+        Self::new(StatusCode::SERVICE_UNAVAILABLE, code, None, message)
+    }
+
+    pub fn rate_limited() -> Self {
+        Self::new(StatusCode::TOO_MANY_REQUESTS, "rate_limited", None, "too many commands; slow down and retry")
+    }
+
+    pub fn internal(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", None, message)
+    }
+
+    /// The message, prefixed with the field, for logs.
+    pub fn describe(&self) -> String {
+        match &self.body.field {
+            Some(f) => format!("{} {f}: {}", self.body.code, self.body.message),
+            None => format!("{}: {}", self.body.code, self.body.message),
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        if self.status.is_server_error() && self.body.code == "internal" {
+            tracing::error!(code = self.body.code, message = %self.body.message, "request failed");
+        } else {
+            tracing::info!(status = self.status.as_u16(), code = self.body.code, field = ?self.body.field, message = %self.body.message, "request rejected");
+        }
+        (self.status, axum::Json(self.body)).into_response()
+    }
+}
+
+impl From<SessionError> for ApiError {
+    fn from(e: SessionError) -> Self {
+        let message = e.to_string();
+        match e {
+            SessionError::Invalid { field, message } => ApiError::invalid(field, message),
+            SessionError::Limit { field, message } => ApiError::limit(field, message),
+            SessionError::ObstacleExists { field, .. } => ApiError::conflict("obstacle_exists", Some(field), message),
+            SessionError::ObstacleNotFound(_) => ApiError::new(StatusCode::NOT_FOUND, "obstacle_not_found", Some("obstacle_id".into()), message),
+            SessionError::NotPaused => ApiError::conflict("not_paused", None, message),
+            SessionError::NotRunning(_) => ApiError::conflict("session_not_running", None, message),
+            SessionError::Busy => ApiError::unavailable("session_busy", message),
+            SessionError::Ending => ApiError::unavailable("shutting_down", message),
+        }
+    }
+}
+
+impl From<RegistryError> for ApiError {
+    fn from(e: RegistryError) -> Self {
+        let message = e.to_string();
+        match e {
+            RegistryError::Session(e) => e.into(),
+            RegistryError::NotFound(id) => ApiError::session_not_found(id),
+            RegistryError::Full(_) => ApiError::unavailable("too_many_sessions", message),
+            RegistryError::ShuttingDown => ApiError::unavailable("shutting_down", message),
+        }
+    }
+}
+
+/// Turns a serde error into the field path and message. serde_json reports
+/// `at line L column C`; serde_path_to_error (inside axum's `Json`) gives
+/// the path, which we keep as the field.
+fn json_error(path: String, inner: String) -> ApiError {
+    let field = if path.is_empty() || path == "." { None } else { Some(path) };
+    ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", field, inner)
+}
+
+/// Parses a body with the path of the bad field on failure.
+pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    match serde_path_to_error::deserialize(de) {
+        Ok(v) => Ok(v),
+        Err(e) => {
+            let path = e.path().to_string();
+            let inner = e.into_inner().to_string();
+            Err(json_error(path, inner))
+        }
+    }
+}
+
+/// A JSON body whose rejections are [`ApiError`]s.
+pub struct ApiJson<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        let content_type = req.headers().get(axum::http::header::CONTENT_TYPE).and_then(|v| v.to_str().ok());
+        let is_json = content_type.is_some_and(|ct| {
+            let ct = ct.split(';').next().unwrap_or("").trim();
+            ct.eq_ignore_ascii_case("application/json") || ct.ends_with("+json")
+        });
+        if !is_json {
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_media_type",
+                None,
+                "send the body as JSON with Content-Type: application/json",
+            ));
+        }
+        let bytes = axum::body::Bytes::from_request(req, state).await.map_err(|e| {
+            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", None, "the request body is larger than the server's limit (max_body_bytes)")
+            } else {
+                ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, e.body_text())
+            }
+        })?;
+        parse_json(&bytes).map(ApiJson)
+    }
+}
+
+/// A path whose rejections are [`ApiError`]s.
+pub struct ApiPath<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned + Send> FromRequestParts<S> for ApiPath<T> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        match axum::extract::Path::<T>::from_request_parts(parts, state).await {
+            Ok(axum::extract::Path(v)) => Ok(ApiPath(v)),
+            Err(e) => Err(path_error(e)),
+        }
+    }
+}
+
+fn path_error(e: PathRejection) -> ApiError {
+    use axum::extract::path::ErrorKind;
+    // Our routes name their parameters `id`, then `obstacle_id` or `name`.
+    let field = match &e {
+        PathRejection::FailedToDeserializePathParams(d) => match d.kind() {
+            ErrorKind::ParseErrorAtKey { key, .. } | ErrorKind::InvalidUtf8InPathParam { key } => key.clone(),
+            ErrorKind::ParseErrorAtIndex { index, .. } => ["id", "obstacle_id"].get(*index).unwrap_or(&"id").to_string(),
+            _ => "id".to_string(),
+        },
+        _ => "id".to_string(),
+    };
+    ApiError::new(StatusCode::BAD_REQUEST, "invalid_field", Some(field), format!("bad path parameter: {}", e.body_text()))
+}
+
+/// A query string whose rejections are [`ApiError`]s.
+pub struct ApiQuery<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned> FromRequestParts<S> for ApiQuery<T> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        match axum::extract::Query::<T>::from_request_parts(parts, state).await {
+            Ok(axum::extract::Query(v)) => Ok(ApiQuery(v)),
+            Err(e) => Err(query_error(e)),
+        }
+    }
+}
+
+fn query_error(e: QueryRejection) -> ApiError {
+    ApiError::new(StatusCode::BAD_REQUEST, "invalid_field", Some("query".into()), e.body_text())
+}

@@ -1,0 +1,192 @@
+//! The HTTP edge: the routes under `/v1`, `/healthz` and `/metrics`, our
+//! WebSocket (upgraded here), the one error body, and the middleware every
+//! request passes: body limit, request counting, the per-client command
+//! rate limit, and JSON errors for unknown routes.
+//!
+//! - `sessions`, `recordings`: the routes. `ws`: the WebSocket protocol.
+//! - `convert`: wire to session commands and limit checks, for both.
+//! - `error`: [`ApiError`], the extractors whose rejections are errors.
+//! - `apidoc`: the OpenAPI document and WebSocket schemas.
+
+pub mod apidoc;
+mod convert;
+mod error;
+mod ratelimit;
+mod recordings;
+mod sessions;
+mod ws;
+
+pub use error::{ApiError, ErrorBody};
+
+use std::net::{IpAddr, SocketAddr};
+use std::sync::Arc;
+
+use axum::extract::{ConnectInfo, DefaultBodyLimit, Request, State};
+use axum::http::{header, Method, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::Deserialize;
+use tower_http::trace::TraceLayer;
+
+use formation_core::presets;
+
+use crate::registry::Registry;
+use crate::wire::{Health, PresetDetail, PresetSummary};
+use error::{ApiPath, ApiQuery};
+use ratelimit::RateLimiter;
+use recordings::{delete_recording, download_recording, list_recordings};
+use sessions::*;
+
+/// What every handler gets: the registry, and the per-address command rate
+/// limit of HTTP clients.
+#[derive(Clone)]
+pub struct App {
+    registry: Registry,
+    http_limits: Arc<RateLimiter<IpAddr>>,
+}
+
+impl std::ops::Deref for App {
+    type Target = Registry;
+    fn deref(&self) -> &Registry {
+        &self.registry
+    }
+}
+
+impl App {
+    /// Whether an HTTP client may send one more command now.
+    fn allow_command(&self, peer: Option<IpAddr>) -> bool {
+        peer.is_none_or(|ip| self.http_limits.allow(ip))
+    }
+}
+
+/// Every route of the service.
+pub fn router(registry: Registry) -> Router {
+    let body_limit = registry.limits().max_body_bytes;
+    let state = App { http_limits: Arc::new(RateLimiter::new(registry.limits().commands_per_second)), registry };
+    Router::new()
+        .route("/", get(index))
+        .route("/healthz", get(healthz))
+        .route("/metrics", get(metrics))
+        .route("/openapi.json", get(openapi))
+        .route("/v1/presets", get(list_presets))
+        .route("/v1/presets/{name}", get(get_preset))
+        .route("/v1/sessions", get(list_sessions).post(create_session))
+        .route("/v1/sessions/{id}", get(get_session).patch(patch_session).delete(delete_session))
+        .route("/v1/sessions/{id}/advance", post(advance))
+        .route("/v1/sessions/{id}/state", get(get_state))
+        .route("/v1/sessions/{id}/leader", get(get_leader).put(set_leader))
+        .route("/v1/sessions/{id}/obstacles", get(list_obstacles).post(add_obstacle))
+        .route(
+            "/v1/sessions/{id}/obstacles/{obstacle_id}",
+            get(get_obstacle).put(replace_obstacle).delete(remove_obstacle),
+        )
+        .route("/v1/sessions/{id}/obstacles/{obstacle_id}/move", post(move_obstacle))
+        .route("/v1/sessions/{id}/fault", post(fault))
+        .route("/v1/sessions/{id}/ws", get(ws::upgrade))
+        .route("/v1/recordings", get(list_recordings))
+        .route("/v1/recordings/{name}", get(download_recording).delete(delete_recording))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(middleware::from_fn_with_state(state.clone(), edge))
+        .layer(DefaultBodyLimit::max(body_limit))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// Counts requests and error responses, and applies the command rate limit
+/// to every request that changes a session.
+async fn edge(State(state): State<App>, req: Request, next: Next) -> Response {
+    let t = state.telemetry().clone();
+    t.http_requests.inc();
+    let changes = matches!(*req.method(), Method::POST | Method::PUT | Method::PATCH | Method::DELETE)
+        && req.uri().path().starts_with("/v1/sessions/");
+    if changes {
+        let peer = req.extensions().get::<ConnectInfo<SocketAddr>>().map(|c| c.0.ip());
+        if !state.allow_command(peer) {
+            t.rate_limited.inc();
+            t.http_errors.inc();
+            return ApiError::rate_limited().into_response();
+        }
+    }
+    let response = next.run(req).await;
+    if response.status().is_client_error() || response.status().is_server_error() {
+        t.http_errors.inc();
+    }
+    response
+}
+
+async fn not_found(req: Request) -> ApiError {
+    ApiError::not_found(format!("no route {} {}; see /openapi.json", req.method(), req.uri().path()))
+}
+
+async fn method_not_allowed(req: Request) -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        None,
+        format!("{} is not allowed on {}; see /openapi.json", req.method(), req.uri().path()),
+    )
+}
+
+async fn index() -> Json<serde_json::Value> {
+    Json(serde_json::json!({
+        "service": "formation-server",
+        "version": env!("CARGO_PKG_VERSION"),
+        "links": {
+            "openapi": "/openapi.json",
+            "presets": "/v1/presets",
+            "sessions": "/v1/sessions",
+            "health": "/healthz",
+            "metrics": "/metrics",
+        }
+    }))
+}
+
+async fn healthz(State(state): State<App>) -> Response {
+    let shutting_down = state.shutdown_token().is_cancelled();
+    let body = Health {
+        status: if shutting_down { "shutting_down" } else { "ok" },
+        sessions: state.list().len(),
+        uptime_s: state.uptime().as_secs_f64(),
+        version: env!("CARGO_PKG_VERSION"),
+    };
+    let status = if shutting_down { StatusCode::SERVICE_UNAVAILABLE } else { StatusCode::OK };
+    (status, Json(body)).into_response()
+}
+
+async fn metrics(State(state): State<App>) -> Response {
+    let text = state.telemetry().render(state.session_counts(), state.recorder_stats());
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
+}
+
+async fn openapi() -> Json<serde_json::Value> {
+    Json(apidoc::openapi())
+}
+
+async fn list_presets() -> Json<Vec<PresetSummary>> {
+    Json(
+        presets::PRESETS
+            .iter()
+            .map(|p| PresetSummary { name: p.name, description: p.description, duration: p.duration })
+            .collect(),
+    )
+}
+
+#[derive(Deserialize)]
+struct SeedQuery {
+    seed: Option<u64>,
+}
+
+async fn get_preset(ApiPath(name): ApiPath<String>, ApiQuery(q): ApiQuery<SeedQuery>) -> Result<Json<PresetDetail>, ApiError> {
+    let info = presets::info(&name).ok_or_else(|| {
+        ApiError::new(StatusCode::NOT_FOUND, "preset_not_found", Some("name".into()), format!("no preset named {name:?}"))
+    })?;
+    let seed = q.seed.unwrap_or(1);
+    let spec = presets::spec(info.name, seed).expect("listed presets build");
+    let mut wire = crate::wire::spec_to_wire(&spec);
+    wire.preset = None;
+    wire.seed = None;
+    Ok(Json(PresetDetail { name: info.name, description: info.description, duration: info.duration, spec: wire }))
+}

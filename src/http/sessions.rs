@@ -1,0 +1,167 @@
+//! `/v1/sessions`: create, list, read, change and delete sessions; their
+//! state, leader, obstacles, advance and fault injection. Every command is
+//! converted and checked here, then sent to the session through its handle.
+
+use axum::extract::State;
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+
+use formation_core::ObstacleId;
+
+use super::convert::{self, session_info};
+use super::error::{ApiError, ApiJson, ApiPath, ApiQuery};
+use super::App;
+use crate::session::{Applied, Source};
+use crate::wire::{
+    AdvanceRequest, AdvanceResult, CommandResult, LeaderModeWire, LeaderOut, MoveObstacle, ObstacleWire, SessionInfo, SessionPatch,
+    SessionSpec, SessionStatus, StateFrame,
+};
+
+pub(super) async fn create_session(State(app): State<App>, ApiJson(spec): ApiJson<SessionSpec>) -> Result<Response, ApiError> {
+    let e = app.create_session(spec)?;
+    let location = format!("/v1/sessions/{}", e.session.id());
+    Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(session_info(&e))).into_response())
+}
+
+pub(super) async fn list_sessions(State(app): State<App>) -> Json<Vec<SessionInfo>> {
+    Json(app.list().iter().map(session_info).collect())
+}
+
+pub(super) async fn get_session(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<Json<SessionInfo>, ApiError> {
+    Ok(Json(session_info(&app.get(id)?)))
+}
+
+pub(super) async fn patch_session(
+    State(app): State<App>,
+    ApiPath(id): ApiPath<u64>,
+    ApiJson(patch): ApiJson<SessionPatch>,
+) -> Result<Json<SessionInfo>, ApiError> {
+    let e = app.get(id)?;
+    e.session.update(convert::update(app.limits(), patch)?, Source::Http).await?;
+    Ok(Json(session_info(&e)))
+}
+
+pub(super) async fn delete_session(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<StatusCode, ApiError> {
+    app.delete_session(id)?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+pub(super) async fn advance(
+    State(app): State<App>,
+    ApiPath(id): ApiPath<u64>,
+    ApiJson(req): ApiJson<AdvanceRequest>,
+) -> Result<Json<AdvanceResult>, ApiError> {
+    let advance = convert::advance(req)?;
+    Ok(Json(app.get(id)?.session.advance(advance, Source::Http).await?))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct StateQuery {
+    #[serde(default)]
+    forces: bool,
+}
+
+fn over(status: SessionStatus) -> bool {
+    matches!(status, SessionStatus::Failed | SessionStatus::Ended)
+}
+
+pub(super) async fn get_state(
+    State(app): State<App>,
+    ApiPath(id): ApiPath<u64>,
+    ApiQuery(q): ApiQuery<StateQuery>,
+) -> Result<Response, ApiError> {
+    let e = app.get(id)?;
+    let snap = e.hub.snapshot();
+    if over(snap.status) {
+        return Ok(Json(&*snap.frame).into_response());
+    }
+    // Asked of the session, so that it is the state of the latest tick.
+    let frame: Box<StateFrame> = e.session.state(q.forces).await?;
+    Ok(Json(frame).into_response())
+}
+
+pub(super) async fn get_leader(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<Json<LeaderOut>, ApiError> {
+    let e = app.get(id)?;
+    let snap = e.hub.snapshot();
+    if over(snap.status) {
+        return Ok(Json(snap.frame.leader.clone()));
+    }
+    Ok(Json(e.session.leader().await?))
+}
+
+fn applied(a: Applied) -> Json<CommandResult> {
+    Json(CommandResult { tick: a.tick, command_seq: a.command_seq })
+}
+
+fn applied_with(a: Applied, obstacle: ObstacleWire) -> Json<serde_json::Value> {
+    Json(serde_json::json!({ "tick": a.tick, "command_seq": a.command_seq, "obstacle": obstacle }))
+}
+
+pub(super) async fn set_leader(
+    State(app): State<App>,
+    ApiPath(id): ApiPath<u64>,
+    ApiJson(mode): ApiJson<LeaderModeWire>,
+) -> Result<Json<CommandResult>, ApiError> {
+    let mode = convert::leader_mode(app.limits(), &mode)?;
+    Ok(applied(app.get(id)?.session.set_leader(mode, Source::Http).await?))
+}
+
+pub(super) async fn list_obstacles(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<Json<Vec<ObstacleWire>>, ApiError> {
+    Ok(Json(app.get(id)?.session.obstacles().await?))
+}
+
+pub(super) async fn get_obstacle(State(app): State<App>, ApiPath((id, oid)): ApiPath<(u64, u64)>) -> Result<Json<ObstacleWire>, ApiError> {
+    let list = app.get(id)?.session.obstacles().await?;
+    list.into_iter().find(|o| o.id() == Some(oid)).map(Json).ok_or_else(|| {
+        ApiError::new(StatusCode::NOT_FOUND, "obstacle_not_found", Some("obstacle_id".into()), format!("no obstacle with id {oid}"))
+    })
+}
+
+pub(super) async fn add_obstacle(
+    State(app): State<App>,
+    ApiPath(id): ApiPath<u64>,
+    ApiJson(o): ApiJson<ObstacleWire>,
+) -> Result<Response, ApiError> {
+    let (oid, shape) = convert::obstacle(app.limits(), &o)?;
+    let (a, obstacle) = app.get(id)?.session.add_obstacle(oid, shape, Source::Http).await?;
+    Ok((StatusCode::CREATED, applied_with(a, obstacle)).into_response())
+}
+
+pub(super) async fn replace_obstacle(
+    State(app): State<App>,
+    ApiPath((id, oid)): ApiPath<(u64, u64)>,
+    ApiJson(o): ApiJson<ObstacleWire>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let shape = convert::replacement(app.limits(), oid, &o)?;
+    let (a, obstacle) = app.get(id)?.session.replace_obstacle(ObstacleId(oid), shape, Source::Http).await?;
+    Ok(applied_with(a, obstacle))
+}
+
+pub(super) async fn move_obstacle(
+    State(app): State<App>,
+    ApiPath((id, oid)): ApiPath<(u64, u64)>,
+    ApiJson(m): ApiJson<MoveObstacle>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let (a, obstacle) = app.get(id)?.session.move_obstacle(ObstacleId(oid), m.by.into(), Source::Http).await?;
+    Ok(applied_with(a, obstacle))
+}
+
+pub(super) async fn remove_obstacle(State(app): State<App>, ApiPath((id, oid)): ApiPath<(u64, u64)>) -> Result<Json<CommandResult>, ApiError> {
+    Ok(applied(app.get(id)?.session.remove_obstacle(ObstacleId(oid), Source::Http).await?))
+}
+
+pub(super) async fn fault(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<StatusCode, ApiError> {
+    if !app.config().fault_injection {
+        return Err(ApiError::new(
+            StatusCode::FORBIDDEN,
+            "fault_injection_disabled",
+            None,
+            "fault injection is off; start the server with --fault-injection true",
+        ));
+    }
+    app.get(id)?.session.fault().await;
+    Ok(StatusCode::ACCEPTED)
+}

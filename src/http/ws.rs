@@ -1,0 +1,459 @@
+//! `/v1/sessions/{id}/ws`: a description first, then state frames at the
+//! client's rate and events as they happen; commands in, each answered with
+//! an ack or an error carrying its request id.
+//!
+//! The socket is split: a reader task parses commands and hands acks to the
+//! writer over a small bounded queue; the writer takes only the newest state
+//! (a `watch`), so a slow client skips frames instead of queueing them, and
+//! a client that accepts nothing for the stall timeout is closed.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
+use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::response::Response;
+use futures_util::stream::{SplitSink, SplitStream};
+use futures_util::{SinkExt, StreamExt};
+use serde::Deserialize;
+use tokio::sync::{broadcast, mpsc};
+
+use formation_core::ObstacleId;
+
+use super::convert::{self, session_info};
+use super::error::{ApiError, ApiPath, ApiQuery};
+use super::ratelimit::TokenBucket;
+use super::App;
+use crate::registry::Entry;
+use crate::session::{Applied, Decimation, SessionError, Source, Update};
+use crate::wire::{Ack, ClientMessage, Description, RequestId, ServerMessage, SessionStatus, WsError};
+
+/// Close codes (RFC 6455).
+const CLOSE_NORMAL: u16 = 1000;
+const CLOSE_GOING_AWAY: u16 = 1001;
+const CLOSE_POLICY: u16 = 1008;
+const CLOSE_TOO_BIG: u16 = 1009;
+const CLOSE_ERROR: u16 = 1011;
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WsQuery {
+    frame_rate_hz: Option<f64>,
+    forces: Option<bool>,
+}
+
+fn check_frame_rate(app: &App, rate: f64) -> Result<f64, ApiError> {
+    Ok(app.limits().check_frame_rate("frame_rate_hz", rate)?)
+}
+
+/// Holds one of the session's client places until dropped.
+struct ClientSlot {
+    entry: Entry,
+    app: App,
+}
+
+impl ClientSlot {
+    fn take(app: &App, entry: &Entry) -> Result<Self, ApiError> {
+        let max = app.limits().max_clients_per_session;
+        entry
+            .hub
+            .clients
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < max).then_some(n + 1))
+            .map_err(|_| ApiError::unavailable("too_many_clients", format!("the session has the most clients allowed ({max})")))?;
+        app.telemetry().ws_clients.inc();
+        app.telemetry().ws_connections.inc();
+        Ok(ClientSlot { entry: entry.clone(), app: app.clone() })
+    }
+}
+
+impl Drop for ClientSlot {
+    fn drop(&mut self) {
+        self.entry.hub.clients.fetch_sub(1, Ordering::AcqRel);
+        self.app.telemetry().ws_clients.dec();
+    }
+}
+
+pub async fn upgrade(
+    State(state): State<App>,
+    ApiPath(id): ApiPath<u64>,
+    ApiQuery(q): ApiQuery<WsQuery>,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> Result<Response, ApiError> {
+    let session = state.get(id)?;
+    let ws = ws.map_err(|e| {
+        ApiError::new(StatusCode::UPGRADE_REQUIRED, "websocket_required", None, format!("this route is a WebSocket: {e}"))
+    })?;
+    let rate = check_frame_rate(&state, q.frame_rate_hz.unwrap_or(state.config().ws_default_frame_rate_hz))?;
+    let forces = q.forces.unwrap_or(false);
+    if matches!(session.hub.snapshot().status, SessionStatus::Failed | SessionStatus::Ended) {
+        return Err(ApiError::conflict("session_not_running", None, "the session is no longer running"));
+    }
+    let slot = ClientSlot::take(&state, &session)?;
+    let guard = state.tracker().token();
+    let max = state.limits().max_ws_message_bytes;
+    Ok(ws.max_message_size(max).max_frame_size(max).on_upgrade(move |socket| async move {
+        let _guard = guard;
+        let _slot = slot;
+        client(socket, state, session, rate, forces).await;
+    }))
+}
+
+/// What the reader hands to the writer.
+enum Control {
+    /// Send as is.
+    Send(Utf8Bytes),
+    /// An ack: send it, then the first frame at or after `tick` whatever
+    /// the decimation, so the client sees its command take effect.
+    Ack(Utf8Bytes, u64),
+    Subscribe { frame_rate_hz: Option<f64>, forces: Option<bool>, ack: Utf8Bytes },
+    Close(u16, &'static str),
+}
+
+fn encode(m: &ServerMessage) -> Utf8Bytes {
+    serde_json::to_string(m).expect("server messages serialise").into()
+}
+
+fn error_message(request_id: Option<RequestId>, e: ApiError) -> Utf8Bytes {
+    encode(&ServerMessage::Error(WsError { request_id, code: e.body.code, field: e.body.field, message: e.body.message }))
+}
+
+async fn describe(entry: &Entry, rate: f64, forces: bool) -> Result<(Utf8Bytes, u64), SessionError> {
+    let d = entry.session.describe().await?;
+    let seq = d.event_seq;
+    let msg = ServerMessage::Description(Box::new(Description {
+        session: session_info(entry),
+        spec: entry.session.spec().clone(),
+        gains: d.gains,
+        leader_limits: d.leader_limits,
+        obstacles: d.obstacles,
+        leader: d.leader,
+        event_seq: seq,
+        frame_rate_hz: rate,
+        forces,
+    }));
+    Ok((encode(&msg), seq))
+}
+
+struct Writer {
+    sink: SplitSink<WebSocket, Message>,
+    stall: Duration,
+}
+
+impl Writer {
+    /// Sends, or gives up after the stall timeout.
+    async fn send(&mut self, m: Message) -> Result<(), &'static str> {
+        match tokio::time::timeout(self.stall, self.sink.send(m)).await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(_)) => Err("gone"),
+            Err(_) => Err("stalled"),
+        }
+    }
+
+    async fn close(&mut self, code: u16, reason: &'static str) {
+        let frame = CloseFrame { code, reason: reason.into() };
+        let _ = tokio::time::timeout(Duration::from_secs(1), self.sink.send(Message::Close(Some(frame)))).await;
+    }
+}
+
+/// Which state frames this client is due.
+struct Decimator {
+    frame_rate_hz: f64,
+    last_tick: Option<u64>,
+    last_seq: u64,
+    last_sent_at: Option<Instant>,
+    force_from: Option<u64>,
+}
+
+impl Decimator {
+    /// Whether to send a frame; and how many due frames were skipped.
+    fn due(&mut self, tick: u64, command_seq: u64, tick_rate: Option<f64>, now: Instant) -> (bool, u64) {
+        if self.last_tick == Some(tick) && self.last_seq == command_seq {
+            return (false, 0);
+        }
+        let forced = self.force_from.is_some_and(|t| tick >= t);
+        let (due, dropped) = match (tick_rate, self.last_tick) {
+            (_, None) => (true, 0),
+            // Paced: every k-th tick, so that frames are evenly spaced in sim time.
+            (Some(rate), Some(last)) => Decimation::new(rate, self.frame_rate_hz).due_since(last, tick),
+            // Unthrottled or paused: by wall time.
+            (None, Some(_)) => {
+                let gap = Duration::from_secs_f64(1.0 / self.frame_rate_hz);
+                (self.last_sent_at.is_none_or(|t| now.duration_since(t) >= gap) || self.last_seq != command_seq, 0)
+            }
+        };
+        if due || forced {
+            self.last_tick = Some(tick);
+            self.last_seq = command_seq;
+            self.last_sent_at = Some(now);
+            if forced {
+                self.force_from = None;
+            }
+            (true, dropped)
+        } else {
+            (false, 0)
+        }
+    }
+}
+
+async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces: bool) {
+    let (sink, stream) = socket.split();
+    let cfg = state.config().clone();
+    let mut writer = Writer { sink, stall: cfg.ws_stall_timeout };
+    let telemetry = state.telemetry().clone();
+    let mut events = session.hub.events();
+    let mut states = session.hub.states();
+    let mut viewer = session.hub.viewer(rate, forces);
+    let mut with_forces = forces;
+
+    let (mut event_floor, first) = match describe(&session, rate, forces).await {
+        Ok((text, seq)) => (seq, text),
+        Err(e) => {
+            let _ = writer.send(Message::Text(error_message(None, e.into()))).await;
+            writer.close(CLOSE_ERROR, "session unavailable").await;
+            return;
+        }
+    };
+    if writer.send(Message::Text(first)).await.is_err() {
+        return;
+    }
+
+    let last_seen = Arc::new(AtomicU64::new(0));
+    let started = Instant::now();
+    let (control_tx, mut control) = mpsc::channel::<Control>(64);
+    let reader = tokio::spawn(read(stream, state.clone(), session.clone(), control_tx, last_seen.clone(), started));
+    let mut ping = tokio::time::interval(cfg.ws_ping_interval);
+    ping.tick().await;
+    let mut dec = Decimator { frame_rate_hz: rate, last_tick: None, last_seq: 0, last_sent_at: None, force_from: None };
+    let shutdown = state.shutdown_token().clone();
+    let going_away = shutdown.clone().cancelled_owned();
+    tokio::pin!(going_away);
+
+    let (code, reason): (u16, &'static str) = loop {
+        tokio::select! {
+            biased;
+            _ = &mut going_away => break (CLOSE_GOING_AWAY, "server shutting down"),
+            c = control.recv() => match c {
+                Some(Control::Send(text)) => {
+                    if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
+                }
+                Some(Control::Ack(text, tick)) => {
+                    dec.force_from = Some(dec.force_from.map_or(tick, |t| t.min(tick)));
+                    if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
+                }
+                Some(Control::Subscribe { frame_rate_hz, forces, ack }) => {
+                    if let Some(r) = frame_rate_hz {
+                        dec.frame_rate_hz = r;
+                        viewer.set_rate(r);
+                    }
+                    if let Some(f) = forces { with_forces = f; viewer.set_forces(f); }
+                    if let Err(why) = writer.send(Message::Text(ack)).await { break stalled(&telemetry, why); }
+                }
+                Some(Control::Close(code, reason)) => break (code, reason),
+                None => break (CLOSE_NORMAL, ""),
+            },
+            e = events.recv() => match e {
+                Ok((seq, text)) => {
+                    if seq <= event_floor { continue; }
+                    if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
+                }
+                Err(broadcast::error::RecvError::Lagged(n)) => {
+                    // Too far behind the events: start again from a fresh description.
+                    telemetry.events_dropped.add(n);
+                    match describe(&session, dec.frame_rate_hz, with_forces).await {
+                        Ok((text, seq)) => {
+                            event_floor = seq;
+                            if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
+                        }
+                        Err(_) => break (CLOSE_NORMAL, "session ended"),
+                    }
+                }
+                Err(broadcast::error::RecvError::Closed) => break (CLOSE_NORMAL, "session ended"),
+            },
+            changed = states.changed() => {
+                if changed.is_err() { break (CLOSE_NORMAL, "session ended"); }
+                let snap = states.borrow_and_update().clone();
+                match snap.status {
+                    SessionStatus::Failed | SessionStatus::Ended => {
+                        // Pass on the last events (the end, the failure), then close.
+                        while let Ok((seq, text)) = events.try_recv() {
+                            if seq > event_floor && writer.send(Message::Text(text)).await.is_err() { break; }
+                        }
+                        if shutdown.is_cancelled() { break (CLOSE_GOING_AWAY, "server shutting down"); }
+                        break if snap.status == SessionStatus::Failed { (CLOSE_ERROR, "session failed") } else { (CLOSE_NORMAL, "session ended") };
+                    }
+                    _ => {}
+                }
+                let p = snap.pacing;
+                let tick_rate = p.paced().then_some(p.tick_rate_hz());
+                let (send, dropped) = dec.due(snap.frame.tick, snap.frame.command_seq, tick_rate, Instant::now());
+                telemetry.frames_dropped.add(dropped);
+                if send {
+                    let text = snap.encoded(with_forces);
+                    if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
+                    telemetry.frames_sent.inc();
+                }
+            }
+            _ = ping.tick() => {
+                let seen = Duration::from_millis(last_seen.load(Ordering::Relaxed));
+                if started.elapsed().saturating_sub(seen) > 3 * cfg.ws_ping_interval {
+                    telemetry.ws_closed_unresponsive.inc();
+                    break (CLOSE_POLICY, "no answer to pings");
+                }
+                if let Err(why) = writer.send(Message::Ping(Default::default())).await { break stalled(&telemetry, why); }
+            }
+        }
+    };
+    reader.abort();
+    if reason == "stalled" {
+        // The frames published while the writer was stuck were due too.
+        let snap = states.borrow().clone();
+        let p = snap.pacing;
+        if let (Some(last), false) = (dec.last_tick, p.paused || p.unthrottled) {
+            if let (true, missed) = Decimation::new(p.tick_rate_hz(), dec.frame_rate_hz).due_since(last, snap.frame.tick) {
+                if snap.frame.tick > last {
+                    telemetry.frames_dropped.add(missed + 1);
+                }
+            }
+        }
+    }
+    if reason != "stalled" && reason != "gone" {
+        writer.close(code, reason).await;
+    }
+    tracing::debug!(session = session.session.id(), code, reason, "websocket closed");
+}
+
+fn stalled(telemetry: &crate::telemetry::Telemetry, why: &'static str) -> (u16, &'static str) {
+    if why == "stalled" {
+        telemetry.ws_closed_stalled.inc();
+        tracing::info!("closing a websocket client that stopped reading");
+    }
+    (CLOSE_POLICY, why)
+}
+
+async fn read(
+    mut stream: SplitStream<WebSocket>,
+    state: App,
+    session: Entry,
+    control: mpsc::Sender<Control>,
+    last_seen: Arc<AtomicU64>,
+    started: Instant,
+) {
+    let mut bucket = TokenBucket::new(state.limits().commands_per_second);
+    while let Some(msg) = stream.next().await {
+        last_seen.store(started.elapsed().as_millis() as u64, Ordering::Relaxed);
+        let text = match msg {
+            Ok(Message::Text(t)) => t,
+            Ok(Message::Binary(_)) => {
+                let e = ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, "send commands as JSON text messages");
+                if control.send(Control::Send(error_message(None, e))).await.is_err() {
+                    return;
+                }
+                continue;
+            }
+            Ok(Message::Ping(_) | Message::Pong(_)) => continue,
+            Ok(Message::Close(_)) => break,
+            Err(e) => {
+                let too_big = matches!(
+                    e.into_inner().downcast_ref::<tungstenite::Error>(),
+                    Some(tungstenite::Error::Capacity(_))
+                );
+                if too_big {
+                    let _ = control.send(Control::Close(CLOSE_TOO_BIG, "message larger than max_ws_message_bytes")).await;
+                }
+                return;
+            }
+        };
+        if !bucket.allow() {
+            state.telemetry().rate_limited.inc();
+            let id = peek_request_id(&text);
+            if control.send(Control::Send(error_message(id, ApiError::rate_limited()))).await.is_err() {
+                return;
+            }
+            continue;
+        }
+        let out = command(&state, &session, &text).await;
+        if control.send(out).await.is_err() {
+            return;
+        }
+    }
+    let _ = control.send(Control::Close(CLOSE_NORMAL, "")).await;
+}
+
+/// The request id of a message, if it has a usable one, for errors about
+/// a message that did not parse.
+fn peek_request_id(text: &str) -> Option<RequestId> {
+    let v: serde_json::Value = serde_json::from_str(text).ok()?;
+    serde_json::from_value(v.get("request_id")?.clone()).ok()
+}
+
+/// Parses and carries out one client message.
+async fn command(state: &App, session: &Entry, text: &str) -> Control {
+    let value: serde_json::Value = match serde_json::from_str(text) {
+        Ok(v) => v,
+        Err(e) => {
+            let e = ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, format!("not JSON: {e}"));
+            return Control::Send(error_message(None, e));
+        }
+    };
+    let request_id = value.get("request_id").and_then(|v| serde_json::from_value::<RequestId>(v.clone()).ok());
+    if let Some(RequestId::Text(t)) = &request_id {
+        if t.len() > 256 {
+            let e = ApiError::invalid("request_id", "at most 256 bytes");
+            return Control::Send(error_message(None, e));
+        }
+    }
+    let msg: ClientMessage = match serde_path_to_error::deserialize(value) {
+        Ok(m) => m,
+        Err(e) => {
+            let path = e.path().to_string();
+            let field = (!path.is_empty() && path != ".").then_some(path);
+            let e = ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", field, e.into_inner().to_string());
+            return Control::Send(error_message(request_id, e));
+        }
+    };
+    let command = match msg {
+        ClientMessage::Subscribe { frame_rate_hz, forces, .. } => {
+            if let Some(r) = frame_rate_hz {
+                if let Err(e) = check_frame_rate(state, r) {
+                    return Control::Send(error_message(request_id, e));
+                }
+            }
+            let tick = session.hub.snapshot().frame.tick;
+            let ack = encode(&ServerMessage::Ack(Ack { request_id, tick, command_seq: 0, result: None }));
+            return Control::Subscribe { frame_rate_hz, forces, ack };
+        }
+        other => other,
+    };
+    let s = &session.session;
+    let limits = state.limits();
+    let out: Result<(Applied, Option<serde_json::Value>), SessionError> = async {
+        let with = |(a, o): (Applied, crate::wire::ObstacleWire)| (a, Some(serde_json::to_value(o).expect("obstacles serialise")));
+        Ok(match command {
+            ClientMessage::SetLeader { leader, .. } => (s.set_leader(convert::leader_mode(limits, &leader)?, Source::Ws).await?, None),
+            ClientMessage::AddObstacle { obstacle, .. } => {
+                let (id, shape) = convert::obstacle(limits, &obstacle)?;
+                with(s.add_obstacle(id, shape, Source::Ws).await?)
+            }
+            ClientMessage::ReplaceObstacle { id, obstacle, .. } => {
+                let shape = convert::replacement(limits, id, &obstacle)?;
+                with(s.replace_obstacle(ObstacleId(id), shape, Source::Ws).await?)
+            }
+            ClientMessage::MoveObstacle { id, by, .. } => with(s.move_obstacle(ObstacleId(id), by.into(), Source::Ws).await?),
+            ClientMessage::RemoveObstacle { id, .. } => (s.remove_obstacle(ObstacleId(id), Source::Ws).await?, None),
+            ClientMessage::Pause { .. } => (s.update(Update::pause(true), Source::Ws).await?, None),
+            ClientMessage::Resume { .. } => (s.update(Update::pause(false), Source::Ws).await?, None),
+            ClientMessage::Update { patch, .. } => (s.update(convert::update(limits, patch)?, Source::Ws).await?, None),
+            ClientMessage::Subscribe { .. } => unreachable!("taken above"),
+        })
+    }
+    .await;
+    match out {
+        Ok((a, result)) => {
+            Control::Ack(encode(&ServerMessage::Ack(Ack { request_id, tick: a.tick, command_seq: a.command_seq, result })), a.tick)
+        }
+        Err(e) => Control::Send(error_message(request_id, e.into())),
+    }
+}

@@ -1,0 +1,382 @@
+//! The sessions of one server: creating them from a spec (checked against
+//! the limits, then by the core), attaching their sinks, finding and ending
+//! them; and the recordings folder's upkeep (crash recovery at start, the
+//! retention budget every minute). This is where sinks are attached: a new
+//! consumer of states is one more line in [`Registry::create_session`].
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+
+use formation_core::{presets, World};
+
+use crate::config::{check_name, Config, Limits};
+use crate::session::{self, NewSession, Pacing, Published, SessionError, SessionHandle, Sink};
+use crate::sinks::hub::Hub;
+use crate::sinks::recorder::{files, RecorderPool, StartInfo};
+use crate::telemetry::{RecorderStats, SessionCounts, Telemetry};
+use crate::wire::{self, RecordingStatus, SessionSpec, SessionStatus, StateFrame, TimingWire};
+
+/// Why the registry refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RegistryError {
+    #[error(transparent)]
+    Session(#[from] SessionError),
+    #[error("no session with id {0}")]
+    NotFound(u64),
+    #[error("the server holds the most sessions allowed ({0}); delete one first")]
+    Full(usize),
+    #[error("the server is shutting down")]
+    ShuttingDown,
+}
+
+/// One session as the server holds it: the handle to its actor and the
+/// parts of its sinks that readers use.
+#[derive(Clone)]
+pub struct Entry {
+    pub session: SessionHandle,
+    pub hub: Arc<Hub>,
+    /// How the recording is doing; `None` when the session is not recorded.
+    pub recording: Option<Arc<Mutex<RecordingStatus>>>,
+}
+
+/// A cheap handle to the server's shared state.
+#[derive(Clone)]
+pub struct Registry {
+    inner: Arc<Shared>,
+}
+
+struct Shared {
+    config: Config,
+    /// A std mutex: it is held only to look up, insert or remove, never
+    /// across an `.await`.
+    sessions: Mutex<BTreeMap<u64, Entry>>,
+    next_id: AtomicU64,
+    telemetry: Arc<Telemetry>,
+    /// Fires once, at shutdown; every session's token is a child of it.
+    shutdown: CancellationToken,
+    /// Session tasks, finishing sinks and WebSocket connections, waited for
+    /// at shutdown.
+    tracker: TaskTracker,
+    started: Instant,
+    /// The recording writers, when the server records.
+    recorders: Option<RecorderPool>,
+}
+
+impl Registry {
+    pub fn new(config: Config) -> Self {
+        // Two writer threads, at a lower priority than the sessions.
+        let recorders = config.recorder.clone().and_then(|rc| match RecorderPool::new(rc, 2) {
+            Ok(p) => Some(p),
+            Err(e) => {
+                tracing::error!(error = %e, "could not start the recording writers; nothing will be recorded");
+                None
+            }
+        });
+        Registry {
+            inner: Arc::new(Shared {
+                config,
+                sessions: Mutex::new(BTreeMap::new()),
+                next_id: AtomicU64::new(1),
+                telemetry: Arc::new(Telemetry::default()),
+                shutdown: CancellationToken::new(),
+                tracker: TaskTracker::new(),
+                started: Instant::now(),
+                recorders,
+            }),
+        }
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.inner.config
+    }
+
+    pub fn limits(&self) -> &Limits {
+        &self.inner.config.limits
+    }
+
+    pub fn telemetry(&self) -> &Arc<Telemetry> {
+        &self.inner.telemetry
+    }
+
+    pub fn shutdown_token(&self) -> &CancellationToken {
+        &self.inner.shutdown
+    }
+
+    pub fn tracker(&self) -> &TaskTracker {
+        &self.inner.tracker
+    }
+
+    fn sessions(&self) -> std::sync::MutexGuard<'_, BTreeMap<u64, Entry>> {
+        self.inner.sessions.lock().expect("the session map is never poisoned: no code panics while holding it")
+    }
+
+    pub fn get(&self, id: u64) -> Result<Entry, RegistryError> {
+        self.sessions().get(&id).cloned().ok_or(RegistryError::NotFound(id))
+    }
+
+    pub fn list(&self) -> Vec<Entry> {
+        self.sessions().values().cloned().collect()
+    }
+
+    pub fn session_counts(&self) -> SessionCounts {
+        let mut c = SessionCounts::default();
+        for e in self.list() {
+            match e.hub.snapshot().status {
+                SessionStatus::Running => c.running += 1,
+                SessionStatus::Paused => c.paused += 1,
+                SessionStatus::Failed => c.failed += 1,
+                SessionStatus::Ended => c.ended += 1,
+            }
+        }
+        c
+    }
+
+    /// The recordings folder, when the server records.
+    pub fn recordings_dir(&self) -> Option<PathBuf> {
+        self.inner.config.recorder.as_ref().map(|r| r.dir.clone())
+    }
+
+    pub fn recorder_stats(&self) -> Option<&RecorderStats> {
+        self.inner.recorders.as_ref().map(|r| r.stats())
+    }
+
+    pub fn uptime(&self) -> Duration {
+        self.inner.started.elapsed()
+    }
+
+    /// Validates a spec against the limits and the core, and starts its
+    /// session with its sinks. Nothing is created when it fails.
+    pub fn create_session(&self, spec: SessionSpec) -> Result<Entry, RegistryError> {
+        if self.inner.shutdown.is_cancelled() {
+            return Err(RegistryError::ShuttingDown);
+        }
+        let limits = &self.inner.config.limits;
+        check_spec_limits(limits, &spec)?;
+        let name = spec.name.as_deref().map(check_name).transpose()?;
+        let seed = spec.seed.unwrap_or(1);
+        let base = match &spec.preset {
+            Some(p) => presets::spec(p, seed)
+                .ok_or_else(|| SessionError::invalid("preset", format!("no preset named {p:?}; GET /v1/presets lists them")))?,
+            None => {
+                if spec.vehicles.is_none() {
+                    return Err(SessionError::invalid("vehicles", "required when no preset is given").into());
+                }
+                if spec.formation.is_none() {
+                    return Err(SessionError::invalid("formation", "required when no preset is given").into());
+                }
+                wire::empty_spec()
+            }
+        };
+        let rate_hz = limits.check_rate("rate_hz", spec.rate_hz.unwrap_or(1.0 / base.params.dt))?;
+        let real_time_factor = limits.check_real_time_factor("real_time_factor", spec.real_time_factor.unwrap_or(1.0))?;
+        let pacing = Pacing {
+            rate_hz,
+            real_time_factor,
+            unthrottled: spec.unthrottled.unwrap_or(false),
+            paused: spec.paused.unwrap_or(false),
+        };
+        let mut world_spec = wire::spec_from_wire(&spec, base);
+        world_spec.params.dt = 1.0 / rate_hz;
+        let mut full = wire::spec_to_wire(&world_spec);
+        let world = World::new(world_spec).map_err(|e| {
+            let field = e.field();
+            let text = e.to_string();
+            // The core's messages start with the field; do not say it twice.
+            let message = text.strip_prefix(&format!("{field}: ")).map(str::to_string).unwrap_or(text);
+            SessionError::invalid(field, message)
+        })?;
+        if world.len() > limits.max_vehicles {
+            return Err(SessionError::limit("vehicles", format!("at most {} vehicles, got {}", limits.max_vehicles, world.len())).into());
+        }
+        full.preset = spec.preset.clone();
+        full.seed = spec.preset.as_ref().map(|_| seed);
+        full.name = name.clone();
+        full.rate_hz = Some(rate_hz);
+        full.real_time_factor = Some(real_time_factor);
+        full.unthrottled = Some(pacing.unthrottled);
+        full.paused = Some(pacing.paused);
+
+        let mut sessions = self.sessions();
+        if sessions.len() >= limits.max_sessions {
+            return Err(RegistryError::Full(limits.max_sessions));
+        }
+        let id = self.inner.next_id.fetch_add(1, Ordering::Relaxed);
+        full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
+
+        // The sinks: the hub for viewers and HTTP readers, and the recording.
+        let status = if pacing.paused { SessionStatus::Paused } else { SessionStatus::Running };
+        let first = Published {
+            status,
+            pacing,
+            frame: Arc::new(StateFrame::capture(id, &world, 0, pacing.paused, false)),
+            obstacles: world.obstacles().len(),
+            timing: TimingWire::default(),
+        };
+        let hub = Hub::new(first);
+        let mut sinks: Vec<Box<dyn Sink>> = vec![hub.sink()];
+        let mut recording = None;
+        if let (Some(pool), Some(true)) = (&self.inner.recorders, full.record) {
+            let start_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+            let spec_json = serde_json::to_string(&full).expect("specs serialise");
+            let recorder = pool.start(StartInfo::for_world(&world, id, name.clone(), spec_json, start_ns));
+            recording = Some(recorder.status.clone());
+            sinks.push(Box::new(recorder));
+        }
+
+        let (vehicles, obstacles) = (world.len(), world.obstacles().len());
+        let new = NewSession {
+            id,
+            name,
+            preset: spec.preset.clone(),
+            spec: full,
+            world,
+            pacing,
+            limits: limits.session(),
+            late_threshold: self.inner.config.late_tick_threshold,
+        };
+        let handle = session::spawn(new, sinks, self.inner.telemetry.clone(), self.inner.shutdown.child_token(), &self.inner.tracker);
+        let entry = Entry { session: handle, hub, recording };
+        sessions.insert(id, entry.clone());
+        drop(sessions);
+        self.inner.telemetry.sessions_created.inc();
+        tracing::info!(session = id, preset = ?spec.preset, vehicles, obstacles, rate_hz, real_time_factor, unthrottled = pacing.unthrottled, "session created");
+        Ok(entry)
+    }
+
+    /// Ends a session and forgets it.
+    pub fn delete_session(&self, id: u64) -> Result<(), RegistryError> {
+        let e = self.sessions().remove(&id).ok_or(RegistryError::NotFound(id))?;
+        e.session.stop();
+        Ok(())
+    }
+
+    /// The demo: the Fig. 10 passage with its leader path looping, at ten
+    /// times real time.
+    pub fn create_demo(&self) -> Result<Entry, RegistryError> {
+        let mut spec = wire::spec_to_wire(&presets::fig10_passage_looping());
+        spec.name = Some("demo: paper Fig. 10 passage, looping".into());
+        spec.real_time_factor = Some(10.0);
+        self.create_session(spec)
+    }
+
+    /// Rewrites the files a crash left unfinished; called before serving.
+    pub async fn recover_recordings(&self) {
+        let Some(dir) = self.recordings_dir() else { return };
+        let results = tokio::task::spawn_blocking(move || files::recover(&dir)).await.unwrap_or_default();
+        for r in results {
+            match r {
+                Ok(r) => tracing::warn!(from = %r.from, to = %r.to, messages = r.messages, "recovered an unfinished recording"),
+                Err(e) => tracing::error!(error = %e, "could not recover an unfinished recording"),
+            }
+        }
+    }
+
+    /// Keeps the recordings folder within its budget (one pass).
+    pub async fn prune_recordings(&self) {
+        let (Some(pool), Some(dir)) = (self.inner.recorders.clone(), self.recordings_dir()) else { return };
+        let retention = pool.config().retention;
+        let outcome = tokio::task::spawn_blocking(move || files::prune(&dir, retention, SystemTime::now())).await;
+        let outcome = match outcome {
+            Ok(Ok(o)) => o,
+            Ok(Err(e)) => return tracing::error!(error = %e, "could not prune the recordings folder"),
+            Err(e) => return tracing::error!(error = %e, "pruning the recordings folder panicked"),
+        };
+        let stats = pool.stats();
+        for p in &outcome.deleted {
+            tracing::info!(name = %p.name, bytes = p.size, reason = p.reason, "deleted a recording to keep the folder within its budget");
+            stats.pruned_bytes.add(p.size);
+            stats.pruned.inc();
+        }
+        stats.folder_bytes.set(outcome.total_bytes);
+        if outcome.total_bytes > retention.max_total_bytes {
+            tracing::warn!(
+                bytes = outcome.total_bytes,
+                budget = retention.max_total_bytes,
+                being_written = outcome.active_bytes,
+                "the recordings folder is over its budget with recordings still being written"
+            );
+        }
+    }
+
+    /// Runs [`Self::prune_recordings`] at once and then every
+    /// `prune_interval` until shutdown.
+    pub fn spawn_pruner(&self) {
+        let Some(pool) = &self.inner.recorders else { return };
+        let period = pool.config().prune_interval;
+        let registry = self.clone();
+        let token = self.shutdown_token().clone();
+        self.tracker().spawn(async move {
+            let mut every = tokio::time::interval(period);
+            every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tokio::select! {
+                    _ = every.tick() => registry.prune_recordings().await,
+                    _ = token.cancelled() => break,
+                }
+            }
+        });
+    }
+}
+
+/// Size limits that are cheaper to check before building anything.
+fn check_spec_limits(limits: &Limits, spec: &SessionSpec) -> Result<(), SessionError> {
+    if let Some(v) = &spec.vehicles {
+        if v.len() > limits.max_vehicles {
+            return Err(SessionError::limit("vehicles", format!("at most {} vehicles, got {}", limits.max_vehicles, v.len())));
+        }
+    }
+    if let Some(f) = &spec.formation {
+        if f.vehicles.len() > limits.max_vehicles {
+            return Err(SessionError::limit(
+                "formation.vehicles",
+                format!("at most {} vehicles, got {}", limits.max_vehicles, f.vehicles.len()),
+            ));
+        }
+    }
+    if let Some(os) = &spec.obstacles {
+        if os.len() > limits.max_obstacles {
+            return Err(SessionError::limit("obstacles", format!("at most {} obstacles, got {}", limits.max_obstacles, os.len())));
+        }
+        for (i, o) in os.iter().enumerate() {
+            limits.check_vertices(&format!("obstacles[{i}].vertices"), o.vertex_count())?;
+        }
+    }
+    if let Some(l) = &spec.leader {
+        limits.check_waypoints("leader.mode.waypoints", l.mode.waypoint_count())?;
+    }
+    Ok(())
+}
+
+/// Raises the soft limit on open files to the hard limit, so that a server
+/// with thousands of sockets does not run out. Returns the limit in force.
+pub fn raise_fd_limit() -> u64 {
+    #[cfg(unix)]
+    {
+        let mut lim = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+        // SAFETY: getrlimit and setrlimit only read and write the struct we pass.
+        unsafe {
+            if libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) == 0 {
+                if lim.rlim_cur < lim.rlim_max {
+                    let raised = libc::rlimit { rlim_cur: lim.rlim_max, rlim_max: lim.rlim_max };
+                    if libc::setrlimit(libc::RLIMIT_NOFILE, &raised) == 0 {
+                        #[allow(clippy::unnecessary_cast)] // rlim_t is not u64 everywhere
+                        return raised.rlim_cur as u64;
+                    }
+                }
+                #[allow(clippy::unnecessary_cast)]
+                return lim.rlim_cur as u64;
+            }
+        }
+        0
+    }
+    #[cfg(not(unix))]
+    {
+        0
+    }
+}

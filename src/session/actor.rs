@@ -1,0 +1,491 @@
+//! The session's task: it owns the world, sleeps until each tick's absolute
+//! deadline, takes commands between ticks, and offers every state and event
+//! to its sinks. Late and skipped ticks are counted; a session that falls
+//! more than a second behind gives up the missed deadlines.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio::time::Instant;
+use tokio_util::task::TaskTracker;
+
+use formation_core::metrics::SimEvent;
+use formation_core::{ObstacleError, ObstacleId, World};
+
+use super::command::{Command, Reply, Request};
+use super::handle::Inner;
+use super::{Advance, Applied, Described, Moment, Offer, Pacing, Published, SessionError, SessionLimits, Sink, Source, Update, Want};
+use crate::telemetry::Telemetry;
+use crate::wire::{
+    AdvanceResult, EventMessage, EventWire, GainsPatch, LeaderLimitsPatch, LeaderModeWire, MetricsWire, ObstacleWire,
+    SessionPatch, SessionStatus, StateFrame, TimingWire,
+};
+
+/// A session this far behind its schedule gives up the missed deadlines.
+const MAX_BEHIND: Duration = Duration::from_secs(1);
+/// Unthrottled and advancing sessions step in slices of about this much
+/// wall time, then yield so that other sessions keep their rates.
+const SLICE: Duration = Duration::from_millis(2);
+
+pub(super) struct Actor {
+    shared: Arc<Inner>,
+    world: World,
+    pacing: Pacing,
+    limits: SessionLimits,
+    late_threshold: Duration,
+    telemetry: Arc<Telemetry>,
+    command_seq: u64,
+    event_seq: u64,
+    timing: TimingWire,
+    step_nanos: u128,
+    steps_timed: u64,
+    /// When the next tick is due.
+    deadline: Instant,
+    sinks: Vec<Box<dyn Sink>>,
+    /// What each sink said to the last offer (reused).
+    wants: Vec<Option<Want>>,
+    /// Where finishing sinks are run off the runtime, so that shutdown
+    /// waits for their files.
+    tracker: TaskTracker,
+}
+
+impl Actor {
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn new(
+        shared: Arc<Inner>,
+        world: World,
+        pacing: Pacing,
+        limits: SessionLimits,
+        late_threshold: Duration,
+        telemetry: Arc<Telemetry>,
+        sinks: Vec<Box<dyn Sink>>,
+        tracker: TaskTracker,
+    ) -> Self {
+        Actor {
+            shared,
+            world,
+            pacing,
+            limits,
+            late_threshold,
+            telemetry,
+            command_seq: 0,
+            event_seq: 0,
+            timing: TimingWire::default(),
+            step_nanos: 0,
+            steps_timed: 0,
+            deadline: Instant::now(),
+            wants: vec![None; sinks.len()],
+            sinks,
+            tracker,
+        }
+    }
+
+    pub(super) async fn run(mut self, mut rx: mpsc::Receiver<Request>) {
+        self.deadline = Instant::now() + self.pacing.period();
+        // One timer for the session's life: a tick costs a reset, not a
+        // registration.
+        let sleep = tokio::time::sleep_until(self.deadline);
+        tokio::pin!(sleep);
+        let reason = loop {
+            if self.shared.stopping() {
+                break "stopped";
+            }
+            if self.pacing.paused {
+                match rx.recv().await {
+                    Some(Request { command: Command::Stop, .. }) => break "stopped",
+                    Some(r) => self.handle(r).await,
+                    None => break "dropped",
+                }
+            } else if self.pacing.unthrottled {
+                // Step for a slice, then take every waiting command, then
+                // let the other tasks run.
+                let start = std::time::Instant::now();
+                while start.elapsed() < SLICE {
+                    self.step_once();
+                }
+                self.offer(Moment::Slice);
+                while let Ok(r) = rx.try_recv() {
+                    self.handle(r).await;
+                }
+                tokio::task::yield_now().await;
+            } else {
+                if sleep.deadline() != self.deadline {
+                    sleep.as_mut().reset(self.deadline);
+                }
+                tokio::select! {
+                    biased;
+                    r = rx.recv() => match r {
+                        Some(Request { command: Command::Stop, .. }) => break "stopped",
+                        Some(r) => self.handle(r).await,
+                        None => break "dropped",
+                    },
+                    _ = &mut sleep => self.tick(),
+                }
+            }
+        };
+        self.end(reason);
+    }
+
+    /// One paced tick: account for lateness, step (which offers the state).
+    fn tick(&mut self) {
+        let now = Instant::now();
+        let late = now.saturating_duration_since(self.deadline);
+        self.telemetry.tick_lateness.observe(late.as_secs_f64());
+        let late_ms = late.as_secs_f64() * 1e3;
+        if late_ms > self.timing.lateness_max_ms {
+            self.timing.lateness_max_ms = late_ms;
+        }
+        if late > self.late_threshold {
+            self.timing.late_ticks += 1;
+            self.telemetry.late_ticks.inc();
+        }
+        let period = self.pacing.period();
+        if late > MAX_BEHIND {
+            // Give up the missed deadlines rather than race to catch up.
+            let missed = (late.as_secs_f64() / period.as_secs_f64()) as u64;
+            self.timing.skipped_ticks += missed;
+            self.telemetry.skipped_ticks.add(missed);
+            self.deadline = now;
+        }
+        self.step_once();
+        self.deadline += period;
+    }
+
+    fn step_once(&mut self) {
+        let t = std::time::Instant::now();
+        self.world.step();
+        let e = t.elapsed();
+        self.telemetry.step_time.observe(e.as_secs_f64());
+        self.telemetry.ticks.inc();
+        self.shared.set_clock(self.world.tick(), self.world.time());
+        self.step_nanos += e.as_nanos();
+        self.steps_timed += 1;
+        if !self.world.events().is_empty() {
+            self.sim_events();
+        }
+        self.offer(Moment::Step);
+    }
+
+    fn status(&self) -> SessionStatus {
+        if self.pacing.paused {
+            SessionStatus::Paused
+        } else {
+            SessionStatus::Running
+        }
+    }
+
+    fn offer(&mut self, moment: Moment) {
+        self.offer_as(moment, self.status());
+    }
+
+    /// Asks every sink whether it wants this state; captures the world once
+    /// for all that do (with forces if any wants them) and hands it over.
+    fn offer_as(&mut self, moment: Moment, status: SessionStatus) {
+        let offer = Offer { tick: self.world.tick(), command_seq: self.command_seq, pacing: self.pacing, moment };
+        let mut taken = None;
+        for (sink, want) in self.sinks.iter_mut().zip(self.wants.iter_mut()) {
+            *want = sink.wants(&offer);
+            if let Some(w) = want {
+                *taken.get_or_insert(false) |= w.forces;
+            }
+        }
+        let Some(forces) = taken else { return };
+        if self.steps_timed > 0 {
+            self.timing.step_time_mean_us = self.step_nanos as f64 / self.steps_timed as f64 / 1e3;
+        }
+        let published = Published {
+            status,
+            pacing: self.pacing,
+            frame: Arc::new(StateFrame::capture(self.shared.id, &self.world, self.command_seq, self.pacing.paused, forces)),
+            obstacles: self.world.obstacles().len(),
+            timing: self.timing,
+        };
+        for (sink, want) in self.sinks.iter_mut().zip(&self.wants) {
+            if want.is_some() {
+                sink.state(&published);
+            }
+        }
+    }
+
+    fn sim_events(&mut self) {
+        if !self.sinks.iter().any(|s| s.wants_events()) {
+            self.event_seq += self.world.events().len() as u64;
+            return;
+        }
+        let events: Vec<EventWire> = self
+            .world
+            .events()
+            .iter()
+            .map(|e| match e {
+                SimEvent::Contact(c) => EventWire::contact(&c.kind),
+                SimEvent::VehicleFaulted { vehicle, reason, .. } => EventWire::VehicleFaulted { vehicle: *vehicle, reason: reason.name() },
+                SimEvent::LeaderArrived { at, .. } => EventWire::LeaderArrived { at: (*at).into() },
+                SimEvent::TeleopTimedOut { .. } => EventWire::TeleopTimedOut,
+            })
+            .collect();
+        for e in events {
+            self.emit(Source::Sim, e);
+        }
+    }
+
+    fn emit(&mut self, source: Source, event: EventWire) {
+        self.event_seq += 1;
+        if !self.sinks.iter().any(|s| s.wants_events()) {
+            return;
+        }
+        // What happened in the last step took effect at its tick; commands
+        // take effect at the next.
+        let tick = match event {
+            EventWire::Contact { .. } | EventWire::VehicleFaulted { .. } | EventWire::LeaderArrived { .. } | EventWire::TeleopTimedOut => {
+                self.world.tick()
+            }
+            _ => self.world.tick() + 1,
+        };
+        let msg = Arc::new(EventMessage { seq: self.event_seq, tick, sim_time: self.world.time(), source: source.name(), event });
+        for sink in self.sinks.iter_mut().filter(|s| s.wants_events()) {
+            sink.event(&msg);
+        }
+    }
+
+    fn end(&mut self, reason: &str) {
+        self.offer_as(Moment::Change, SessionStatus::Ended);
+        self.emit(Source::Sim, EventWire::SessionEnded { reason: reason.into() });
+        for sink in self.sinks.drain(..) {
+            if let Some(finish) = sink.finish() {
+                self.tracker.spawn_blocking(finish);
+            }
+        }
+        self.telemetry.sessions_ended.inc();
+        tracing::info!(session = self.shared.id, tick = self.world.tick(), sim_time = self.world.time(), reason, "session ended");
+    }
+
+    fn applied(&mut self) -> Applied {
+        self.command_seq += 1;
+        Applied { tick: self.world.tick() + 1, command_seq: self.command_seq }
+    }
+
+    fn answer<T>(&self, reply: Reply<T>, out: Result<T, SessionError>, source: Source) {
+        if let Err(e) = &out {
+            self.telemetry.command_errors.inc();
+            tracing::info!(session = self.shared.id, source = source.name(), error = %e, "command rejected");
+        }
+        let _ = reply.send(out);
+    }
+
+    async fn handle(&mut self, r: Request) {
+        let Request { command, source } = r;
+        if command.mutates() {
+            match source {
+                Source::Ws => self.telemetry.commands_ws.inc(),
+                _ => self.telemetry.commands_http.inc(),
+            }
+        }
+        match command {
+            Command::SetLeader(mode, reply) => {
+                let wire = LeaderModeWire::from_core(&mode);
+                let out = self
+                    .world
+                    .set_leader_mode(mode)
+                    .map_err(|e| SessionError::invalid(format!("leader.{}", e.field), e.message))
+                    .map(|()| {
+                        let a = self.applied();
+                        self.emit(source, EventWire::LeaderMode { mode: wire });
+                        a
+                    });
+                self.answer(reply, out, source);
+            }
+            Command::AddObstacle(id, shape, reply) => {
+                let out = self.add_obstacle(id, shape, source);
+                self.answer(reply, out, source);
+            }
+            Command::ReplaceObstacle(id, shape, reply) => {
+                let out = self.world.replace_obstacle(id, shape).map_err(|e| obstacle_error("obstacle", e)).map(|()| {
+                    let obstacle = self.obstacle(id);
+                    let a = self.applied();
+                    self.emit(source, EventWire::ObstacleReplaced { obstacle: obstacle.clone() });
+                    (a, obstacle)
+                });
+                self.answer(reply, out, source);
+            }
+            Command::MoveObstacle(id, by, reply) => {
+                let out = self.world.translate_obstacle(id, by).map_err(|e| obstacle_error("by", e)).map(|()| {
+                    let obstacle = self.obstacle(id);
+                    let a = self.applied();
+                    self.emit(source, EventWire::ObstacleMoved { obstacle: obstacle.clone() });
+                    (a, obstacle)
+                });
+                self.answer(reply, out, source);
+            }
+            Command::RemoveObstacle(id, reply) => {
+                let out = self.world.remove_obstacle(id).map_err(|e| obstacle_error("id", e)).map(|_| {
+                    let a = self.applied();
+                    self.emit(source, EventWire::ObstacleRemoved { id: id.0 });
+                    a
+                });
+                self.answer(reply, out, source);
+            }
+            Command::Update(update, reply) => {
+                let out = self.update(*update, source);
+                self.answer(reply, out, source);
+            }
+            Command::Advance(advance, reply) => {
+                let out = self.advance(advance, source).await;
+                self.answer(reply, out, source);
+            }
+            Command::State(forces, reply) => {
+                let frame = StateFrame::capture(self.shared.id, &self.world, self.command_seq, self.pacing.paused, forces);
+                let _ = reply.send(Ok(Box::new(frame)));
+            }
+            Command::Obstacles(reply) => {
+                let _ = reply.send(Ok(crate::wire::obstacle_list(self.world.obstacles())));
+            }
+            Command::Leader(reply) => {
+                let _ = reply.send(Ok((&self.world.leader()).into()));
+            }
+            Command::Describe(reply) => {
+                let d = Described {
+                    gains: GainsPatch::full(&self.world.params().gains),
+                    leader_limits: LeaderLimitsPatch::full(&self.world.params().leader),
+                    obstacles: crate::wire::obstacle_list(self.world.obstacles()),
+                    leader: (&self.world.leader()).into(),
+                    event_seq: self.event_seq,
+                };
+                let _ = reply.send(Ok(Box::new(d)));
+            }
+            Command::Fault => panic!("fault injected into session {}", self.shared.id),
+            // The loop takes Stop; one that arrives in the middle of other
+            // work has already set the stopping flag.
+            Command::Stop => {}
+        }
+    }
+
+    fn obstacle(&self, id: ObstacleId) -> ObstacleWire {
+        ObstacleWire::from_shape(id, self.world.obstacles().get(id).expect("the obstacle was just changed"))
+    }
+
+    fn add_obstacle(&mut self, id: Option<ObstacleId>, shape: formation_core::ObstacleShape, source: Source) -> Result<(Applied, ObstacleWire), SessionError> {
+        if self.world.obstacles().len() >= self.limits.max_obstacles {
+            return Err(SessionError::limit(
+                "obstacle",
+                format!("the session already has the most obstacles allowed ({})", self.limits.max_obstacles),
+            ));
+        }
+        let id = id.unwrap_or_else(|| self.world.obstacles().next_free_id());
+        self.world.add_obstacle(id, shape).map_err(|e| obstacle_error("obstacle", e))?;
+        let obstacle = self.obstacle(id);
+        let a = self.applied();
+        self.emit(source, EventWire::ObstacleAdded { obstacle: obstacle.clone() });
+        Ok((a, obstacle))
+    }
+
+    /// Validates every part of an update, then applies them all.
+    fn update(&mut self, u: Update, source: Source) -> Result<Applied, SessionError> {
+        let mut pacing = self.pacing;
+        pacing.rate_hz = u.rate_hz.unwrap_or(pacing.rate_hz);
+        pacing.real_time_factor = u.real_time_factor.unwrap_or(pacing.real_time_factor);
+        pacing.unthrottled = u.unthrottled.unwrap_or(pacing.unthrottled);
+        pacing.paused = u.paused.unwrap_or(pacing.paused);
+        let gains = u.gains.map(|g| g.apply(self.world.params().gains));
+        if let Some(g) = &gains {
+            g.validate().map_err(|e| SessionError::invalid(e.field, e.message))?;
+        }
+        let limits = u.leader_limits.map(|l| l.apply(self.world.params().leader));
+        if let Some(l) = &limits {
+            l.validate().map_err(|e| SessionError::invalid(e.field, e.message))?;
+        }
+        if pacing.rate_hz != self.pacing.rate_hz {
+            let dt = 1.0 / pacing.rate_hz;
+            if !(dt.is_finite() && dt > 0.0 && dt <= 10.0) {
+                return Err(SessionError::invalid("rate_hz", format!("gives a step of {dt} s; it must be above 0 and at most 10 s")));
+            }
+        }
+        // Everything is valid; nothing below can fail.
+        if let Some(g) = gains {
+            self.world.set_gains(g).expect("validated");
+        }
+        if let Some(l) = limits {
+            self.world.set_leader_limits(l).expect("validated");
+        }
+        if pacing.rate_hz != self.pacing.rate_hz {
+            self.world.set_dt(1.0 / pacing.rate_hz).expect("validated");
+        }
+        if let Some(n) = &u.name {
+            self.shared.set_name(n.clone());
+        }
+        let was_paused = self.pacing.paused;
+        if pacing != self.pacing {
+            self.pacing = pacing;
+            self.deadline = Instant::now() + pacing.period();
+        }
+        let a = self.applied();
+        let patch = SessionPatch {
+            name: u.name,
+            rate_hz: u.rate_hz,
+            real_time_factor: u.real_time_factor,
+            unthrottled: u.unthrottled,
+            paused: u.paused,
+            gains: u.gains.map(GainsPatch::from),
+            leader_limits: u.leader_limits.map(LeaderLimitsPatch::from),
+        };
+        self.emit(source, EventWire::Settings { patch });
+        match (was_paused, self.pacing.paused) {
+            (false, true) => self.emit(source, EventWire::Paused),
+            (true, false) => self.emit(source, EventWire::Resumed),
+            _ => {}
+        }
+        self.offer(Moment::Change);
+        Ok(a)
+    }
+
+    async fn advance(&mut self, advance: Advance, source: Source) -> Result<AdvanceResult, SessionError> {
+        if !self.pacing.paused {
+            return Err(SessionError::NotPaused);
+        }
+        let max = self.limits.max_advance_steps;
+        let steps = match advance {
+            Advance::Steps(n) => {
+                if n == 0 || n > max {
+                    return Err(SessionError::limit("steps", format!("must be between 1 and {max}, got {n}")));
+                }
+                n
+            }
+            Advance::Until(t) => {
+                let now = self.world.time();
+                if !t.is_finite() || t <= now {
+                    return Err(SessionError::invalid("until", format!("must be after the current sim time {now}, got {t}")));
+                }
+                let n = ((t - now) / self.world.params().dt - 1e-9).ceil();
+                if n > max as f64 {
+                    return Err(SessionError::limit("until", format!("{t} is {n} steps away; at most {max} per request")));
+                }
+                n.max(1.0) as u64
+            }
+        };
+        let mut done = 0;
+        while done < steps {
+            let start = std::time::Instant::now();
+            while done < steps && start.elapsed() < SLICE {
+                self.step_once();
+                done += 1;
+            }
+            self.offer(Moment::Slice);
+            if self.shared.stopping() {
+                break;
+            }
+            tokio::task::yield_now().await;
+        }
+        self.command_seq += 1;
+        self.emit(source, EventWire::Advanced { steps: done });
+        self.offer(Moment::Change);
+        Ok(AdvanceResult { steps: done, tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()) })
+    }
+}
+
+fn obstacle_error(field: &str, e: ObstacleError) -> SessionError {
+    match e {
+        ObstacleError::Invalid { field: f, message } => SessionError::invalid(format!("{field}.{f}"), message),
+        ObstacleError::DuplicateId(id) => SessionError::ObstacleExists { field: format!("{field}.id"), id: id.0 },
+        ObstacleError::UnknownId(id) => SessionError::ObstacleNotFound(id.0),
+    }
+}

@@ -1,0 +1,110 @@
+//! What a session can be asked. Payloads are core types: the edge that
+//! received a command has converted it and checked it against its limits.
+//! Each command carries the sender of its own typed answer.
+
+use tokio::sync::oneshot;
+
+use formation_core::{GainsChange, LeaderMode, LeaderParametersChange, ObstacleId, ObstacleShape, Vec2};
+
+use super::SessionError;
+use crate::wire::{AdvanceResult, GainsPatch, LeaderLimitsPatch, LeaderOut, ObstacleWire, StateFrame};
+
+/// Where a command came from, for the event log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    Http,
+    Ws,
+    /// The session itself.
+    Sim,
+}
+
+impl Source {
+    pub fn name(self) -> &'static str {
+        match self {
+            Source::Http => "http",
+            Source::Ws => "ws",
+            Source::Sim => "sim",
+        }
+    }
+}
+
+/// A command was applied.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Applied {
+    /// The first tick whose state reflects it.
+    pub tick: u64,
+    /// Its sequence number; every state frame with `command_seq >= this`
+    /// reflects it.
+    pub command_seq: u64,
+}
+
+/// Changes to a running session, applied together or not at all.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Update {
+    pub name: Option<String>,
+    pub rate_hz: Option<f64>,
+    pub real_time_factor: Option<f64>,
+    pub unthrottled: Option<bool>,
+    pub paused: Option<bool>,
+    pub gains: Option<GainsChange>,
+    pub leader_limits: Option<LeaderParametersChange>,
+}
+
+impl Update {
+    pub fn pause(paused: bool) -> Self {
+        Update { paused: Some(paused), ..Update::default() }
+    }
+}
+
+/// How far a paused session should step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Advance {
+    Steps(u64),
+    /// Until this sim time, seconds.
+    Until(f64),
+}
+
+/// The current settings, obstacles and leader, for a description.
+#[derive(Debug, Clone)]
+pub struct Described {
+    pub gains: GainsPatch,
+    pub leader_limits: LeaderLimitsPatch,
+    pub obstacles: Vec<ObstacleWire>,
+    pub leader: LeaderOut,
+    /// The last event this description includes.
+    pub event_seq: u64,
+}
+
+pub(super) type Reply<T> = oneshot::Sender<Result<T, SessionError>>;
+
+pub(super) enum Command {
+    SetLeader(LeaderMode, Reply<Applied>),
+    /// `None` takes the next free id.
+    AddObstacle(Option<ObstacleId>, ObstacleShape, Reply<(Applied, ObstacleWire)>),
+    ReplaceObstacle(ObstacleId, ObstacleShape, Reply<(Applied, ObstacleWire)>),
+    MoveObstacle(ObstacleId, Vec2, Reply<(Applied, ObstacleWire)>),
+    RemoveObstacle(ObstacleId, Reply<Applied>),
+    Update(Box<Update>, Reply<Applied>),
+    Advance(Advance, Reply<AdvanceResult>),
+    /// The state now, with forces when asked.
+    State(bool, Reply<Box<StateFrame>>),
+    Obstacles(Reply<Vec<ObstacleWire>>),
+    Leader(Reply<LeaderOut>),
+    Describe(Reply<Box<Described>>),
+    /// Panic inside the session task (fault injection, for tests).
+    Fault,
+    /// End the session (sent when its cancellation token fires).
+    Stop,
+}
+
+impl Command {
+    /// Whether the command changes the session (and so counts as a command).
+    pub(super) fn mutates(&self) -> bool {
+        !matches!(self, Command::State(..) | Command::Obstacles(_) | Command::Leader(_) | Command::Describe(_) | Command::Stop)
+    }
+}
+
+pub(super) struct Request {
+    pub command: Command,
+    pub source: Source,
+}

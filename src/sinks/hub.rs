@@ -1,0 +1,297 @@
+//! The hub: a session's newest state and its recent events, for our
+//! WebSocket viewers and the HTTP routes. The session publishes into a
+//! `watch` (one value) and a bounded `broadcast` ring; readers take the
+//! newest and never block it. A tick's state is published only when some
+//! viewer is due it by [`Decimation`], after a command, or at least ten
+//! times a second.
+
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+
+use axum::extract::ws::Utf8Bytes;
+use serde::Serialize;
+use tokio::sync::{broadcast, watch};
+
+use crate::session::{Decimation, Failure, FailureHook, Moment, Offer, Pacing, Published, Sink, Want};
+use crate::wire::{EventMessage, EventWire, ForcesOut, LeaderOut, MetricsWire, SessionStatus, StateFrame, TimingWire, VehicleOut};
+
+/// Events kept for clients that fall behind; one that falls further gets
+/// a fresh description instead.
+const EVENT_RING: usize = 512;
+/// States are published at least this often (per wall second) even with
+/// no viewer, so that HTTP readers see a recent one.
+const FLOOR_HZ: f64 = 10.0;
+
+/// What the hub holds of a session now.
+#[derive(Debug, Clone)]
+pub struct Snapshot {
+    pub status: SessionStatus,
+    pub pacing: Pacing,
+    /// The force breakdown is there only while some viewer wants it.
+    pub frame: Arc<StateFrame>,
+    pub obstacles: usize,
+    pub timing: TimingWire,
+    pub error: Option<String>,
+    /// The frame as a WebSocket text message, without and with forces,
+    /// encoded by the first viewer that needs it and shared by the rest.
+    encoded: Arc<[OnceLock<Utf8Bytes>; 2]>,
+}
+
+/// A `state` message, with forces only when asked and captured.
+#[derive(Serialize)]
+struct StateView<'a> {
+    #[serde(rename = "type")]
+    kind: &'static str,
+    session: u64,
+    tick: u64,
+    sim_time: f64,
+    command_seq: u64,
+    paused: bool,
+    vehicles: &'a [VehicleOut],
+    leader: &'a LeaderOut,
+    metrics: &'a MetricsWire,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    forces: Option<&'a [ForcesOut]>,
+}
+
+impl Snapshot {
+    fn of(p: &Published) -> Self {
+        Snapshot {
+            status: p.status,
+            pacing: p.pacing,
+            frame: p.frame.clone(),
+            obstacles: p.obstacles,
+            timing: p.timing,
+            error: None,
+            encoded: Arc::default(),
+        }
+    }
+
+    /// The frame as a `state` message, with forces when asked and captured.
+    pub fn encoded(&self, with_forces: bool) -> Utf8Bytes {
+        let f = &self.frame;
+        let forces = if with_forces { f.forces.as_deref() } else { None };
+        let slot = &self.encoded[forces.is_some() as usize];
+        slot.get_or_init(|| {
+            let view = StateView {
+                kind: "state",
+                session: f.session,
+                tick: f.tick,
+                sim_time: f.sim_time,
+                command_seq: f.command_seq,
+                paused: f.paused,
+                vehicles: &f.vehicles,
+                leader: &f.leader,
+                metrics: &f.metrics,
+                forces,
+            };
+            // Sized for the frame up front: growing the buffer showed in profiles.
+            let per_vehicle = if forces.is_some() { 640 } else { 256 };
+            let mut buf = Vec::with_capacity(640 + per_vehicle * f.vehicles.len());
+            serde_json::to_writer(&mut buf, &view).expect("state frames serialise");
+            String::from_utf8(buf).expect("serde_json writes UTF-8").into()
+        })
+        .clone()
+    }
+}
+
+/// A session's hub, shared by its sink half (on the session's task), the
+/// WebSocket clients and the HTTP routes.
+pub struct Hub {
+    state: watch::Sender<Arc<Snapshot>>,
+    /// Encoded events with their sequence numbers.
+    events: broadcast::Sender<(u64, Utf8Bytes)>,
+    /// WebSocket clients attached.
+    pub clients: AtomicUsize,
+    /// Viewers that want forces in their frames.
+    force_watchers: AtomicUsize,
+    /// The frame rate of each viewer, by viewer number. A std mutex, held
+    /// only to read or change the list, never across an `.await`.
+    viewers: Mutex<Vec<(u64, f64)>>,
+    viewers_version: AtomicU64,
+    next_viewer: AtomicU64,
+}
+
+impl Hub {
+    /// A hub whose first state is `first`.
+    pub fn new(first: Published) -> Arc<Self> {
+        let (state, _) = watch::channel(Arc::new(Snapshot::of(&first)));
+        let (events, _) = broadcast::channel(EVENT_RING);
+        Arc::new(Hub {
+            state,
+            events,
+            clients: AtomicUsize::new(0),
+            force_watchers: AtomicUsize::new(0),
+            viewers: Mutex::new(Vec::new()),
+            viewers_version: AtomicU64::new(0),
+            next_viewer: AtomicU64::new(1),
+        })
+    }
+
+    /// The half the session feeds.
+    pub fn sink(self: &Arc<Self>) -> Box<dyn Sink> {
+        Box::new(HubSink { hub: self.clone(), version: u64::MAX, tick_rate: 0.0, every: Vec::new(), floor: 1, last_published: 0, last_seq: 0, moment: Moment::Change })
+    }
+
+    pub fn snapshot(&self) -> Arc<Snapshot> {
+        self.state.borrow().clone()
+    }
+
+    pub fn states(&self) -> watch::Receiver<Arc<Snapshot>> {
+        self.state.subscribe()
+    }
+
+    pub fn events(&self) -> broadcast::Receiver<(u64, Utf8Bytes)> {
+        self.events.subscribe()
+    }
+
+    fn viewers(&self) -> std::sync::MutexGuard<'_, Vec<(u64, f64)>> {
+        self.viewers.lock().expect("the viewer list is never poisoned: nothing panics while holding it")
+    }
+
+    /// Registers a viewer's frame rate until the returned guard is dropped.
+    pub fn viewer(self: &Arc<Self>, frame_rate_hz: f64, forces: bool) -> Viewer {
+        let id = self.next_viewer.fetch_add(1, Ordering::Relaxed);
+        self.viewers().push((id, frame_rate_hz));
+        self.viewers_version.fetch_add(1, Ordering::Release);
+        let mut v = Viewer { hub: self.clone(), id, forces: false };
+        v.set_forces(forces);
+        v
+    }
+}
+
+/// A viewer's registration: its frame rate, and whether it wants forces.
+pub struct Viewer {
+    hub: Arc<Hub>,
+    id: u64,
+    forces: bool,
+}
+
+impl Viewer {
+    pub fn set_rate(&self, frame_rate_hz: f64) {
+        for v in self.hub.viewers().iter_mut().filter(|v| v.0 == self.id) {
+            v.1 = frame_rate_hz;
+        }
+        self.hub.viewers_version.fetch_add(1, Ordering::Release);
+    }
+
+    pub fn set_forces(&mut self, on: bool) {
+        if on != self.forces {
+            if on {
+                self.hub.force_watchers.fetch_add(1, Ordering::AcqRel);
+            } else {
+                self.hub.force_watchers.fetch_sub(1, Ordering::AcqRel);
+            }
+            self.forces = on;
+        }
+    }
+}
+
+impl Drop for Viewer {
+    fn drop(&mut self) {
+        self.set_forces(false);
+        self.hub.viewers().retain(|v| v.0 != self.id);
+        self.hub.viewers_version.fetch_add(1, Ordering::Release);
+    }
+}
+
+/// The session's half of the hub: decides which ticks some viewer is due.
+struct HubSink {
+    hub: Arc<Hub>,
+    /// The viewer list and tick rate `every` was computed for.
+    version: u64,
+    tick_rate: f64,
+    /// Each viewer's decimation, without repeats.
+    every: Vec<Decimation>,
+    /// Ticks between states at the floor rate.
+    floor: u64,
+    last_published: u64,
+    /// The command sequence of the last state published after a step.
+    last_seq: u64,
+    /// The moment of the last offer this sink took.
+    moment: Moment,
+}
+
+impl HubSink {
+    /// Whether some viewer is due this step's state: every `k`-th tick for
+    /// each viewer's `k`, at least ten a second, and the first step after
+    /// a command whatever the rates.
+    fn due(&mut self, offer: &Offer) -> bool {
+        let version = self.hub.viewers_version.load(Ordering::Acquire);
+        let tick_rate = offer.pacing.tick_rate_hz();
+        if version != self.version || tick_rate != self.tick_rate {
+            self.every = self.hub.viewers().iter().map(|&(_, r)| Decimation::new(tick_rate, r)).collect();
+            self.every.sort_unstable_by_key(Decimation::every);
+            self.every.dedup();
+            self.floor = Decimation::new(tick_rate, FLOOR_HZ).every();
+            self.version = version;
+            self.tick_rate = tick_rate;
+        }
+        let t = offer.tick;
+        offer.command_seq != self.last_seq || t.saturating_sub(self.last_published) >= self.floor || self.every.iter().any(|d| d.takes(t))
+    }
+}
+
+impl Sink for HubSink {
+    fn wants(&mut self, offer: &Offer) -> Option<Want> {
+        let want = Want { forces: self.hub.force_watchers.load(Ordering::Relaxed) > 0 };
+        self.moment = offer.moment;
+        match offer.moment {
+            Moment::Change | Moment::Slice => Some(want),
+            // Unthrottled or advancing: once a slice, not once a step.
+            Moment::Step if !offer.pacing.paced() => None,
+            Moment::Step => self.due(offer).then_some(want),
+        }
+    }
+
+    fn state(&mut self, state: &Published) {
+        self.last_published = state.frame.tick;
+        // A state published for a change leaves the next step due, so that
+        // the tick a command's ack names is published whatever the rates.
+        if self.moment == Moment::Step {
+            self.last_seq = state.frame.command_seq;
+        }
+        self.hub.state.send_replace(Arc::new(Snapshot::of(state)));
+    }
+
+    fn wants_events(&self) -> bool {
+        self.hub.events.receiver_count() > 0
+    }
+
+    fn event(&mut self, event: &Arc<EventMessage>) {
+        let _ = self.hub.events.send((event.seq, encode_event(event)));
+    }
+
+    fn on_failure(&self) -> Option<FailureHook> {
+        let hub = self.hub.clone();
+        Some(Box::new(move |f: &Failure| {
+            hub.state.send_modify(|s| {
+                let mut failed = (**s).clone();
+                failed.status = SessionStatus::Failed;
+                failed.error = Some(f.message.clone());
+                failed.encoded = Arc::default();
+                *s = Arc::new(failed);
+            });
+            let msg = EventMessage {
+                seq: u64::MAX,
+                tick: f.tick,
+                sim_time: f.sim_time,
+                source: "sim",
+                event: EventWire::SessionFailed { message: f.message.clone() },
+            };
+            let _ = hub.events.send((msg.seq, encode_event(&msg)));
+        }))
+    }
+}
+
+/// An event as a WebSocket `event` message.
+fn encode_event(e: &EventMessage) -> Utf8Bytes {
+    #[derive(Serialize)]
+    struct View<'a> {
+        #[serde(rename = "type")]
+        kind: &'static str,
+        #[serde(flatten)]
+        event: &'a EventMessage,
+    }
+    serde_json::to_string(&View { kind: "event", event: e }).expect("events serialise").into()
+}

@@ -1,0 +1,158 @@
+//! Recording a session to MCAP, as a sink. The session hands the frames and
+//! events it captured for every sink to a bounded queue and never waits;
+//! one of the pool's writer threads, which owns the recording, encodes them
+//! as JSON and writes the file, closing a zstd chunk at least every second
+//! so that a crash loses about a second. The simulation does not know this
+//! exists.
+//!
+//! - `pool`: the writer threads, and [`Recorder`], the session's end (the sink).
+//! - `writer`: one recording's file: parts, chunks, rotation, the messages.
+//! - `schemas`: the topics, their message types and embedded schemas.
+//! - `scene`, `json`: the hand-written per-state `/scene` and `/vehicles`.
+//! - `foxglove`: the Foxglove message types we write.
+//! - `files`: names, listing, crash recovery, retention.
+//! - `replay`: a recording's spec and command log back through the core.
+
+pub mod files;
+pub mod foxglove;
+mod json;
+mod pool;
+pub mod replay;
+mod scene;
+pub(crate) mod schemas;
+mod writer;
+
+pub use pool::{Recorder, RecorderPool, MAX_STATES_IN_FLIGHT};
+pub use writer::{file_name, part_name, write_recording, LocalRecordings, PARTIAL};
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use crate::wire::{EventMessage, ObstacleWire, StateFrame};
+
+/// How recordings are written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecorderConfig {
+    /// Where recordings go. Default `recordings` in the working directory.
+    pub dir: PathBuf,
+    /// States recorded per simulated second (decimated from the tick rate). Default 10.
+    pub rate_hz: f64,
+    /// A chunk is closed at least this often. Default 1 s.
+    pub chunk_interval: Duration,
+    /// Obstacles are re-sent this often, so that a viewer that seeks sees them. Default 5 s.
+    pub scene_refresh: Duration,
+    /// Records waiting for the writer (states are capped far lower, see
+    /// [`MAX_STATES_IN_FLIGHT`]); a recording that falls this far behind on
+    /// commands and events stops with an error. Default 4,096 per writer thread.
+    pub queue: usize,
+    /// Draw each vehicle's control as an arrow in `/scene`. Default off.
+    pub scene_forces: bool,
+    /// How the writer threads share the CPU with the sessions. Default
+    /// [`WriterPriority::Idle`].
+    pub priority: WriterPriority,
+    /// A part is finished and the next begun past this many bytes. Default 1 GiB.
+    pub max_bytes: u64,
+    /// … or after this much wall time. Default 1 h.
+    pub max_duration: Duration,
+    /// What the folder keeps: 10 GiB in all by default, the oldest finished
+    /// recordings deleted first; no age limit.
+    pub retention: files::Retention,
+    /// How often the folder is checked against `retention`. Default 1 min.
+    pub prune_interval: Duration,
+}
+
+impl Default for RecorderConfig {
+    fn default() -> Self {
+        RecorderConfig {
+            dir: PathBuf::from("recordings"),
+            rate_hz: 10.0,
+            chunk_interval: Duration::from_secs(1),
+            scene_refresh: Duration::from_secs(5),
+            queue: 4096,
+            scene_forces: false,
+            max_bytes: 1 << 30,
+            max_duration: Duration::from_secs(3600),
+            retention: files::Retention { max_total_bytes: 10 << 30, max_age: None },
+            priority: WriterPriority::Idle,
+            prune_interval: Duration::from_secs(60),
+        }
+    }
+}
+
+/// How the writer threads share the CPU with the sessions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WriterPriority {
+    /// `SCHED_IDLE`: the writers run only on a core nothing else wants, so a
+    /// tick never waits for them; when something keeps every core busy,
+    /// recordings thin out (states dropped, counted) and may stop.
+    Idle,
+    /// Nice 10: the writers keep a share of a busy machine, and ticks pay
+    /// for it in lateness when the cores are full.
+    Low,
+}
+
+impl std::str::FromStr for WriterPriority {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "idle" => Ok(WriterPriority::Idle),
+            "low" => Ok(WriterPriority::Low),
+            _ => Err(format!("must be idle or low, got {s:?}")),
+        }
+    }
+}
+
+
+/// What a session hands to its recording: shared with the other sinks,
+/// encoded on the writer thread.
+#[derive(Debug, Clone)]
+pub enum Record {
+    /// A state, with its force breakdown.
+    State(Arc<StateFrame>),
+    /// A command applied or something that happened. Obstacle events also
+    /// keep the recording's picture of the obstacles up to date.
+    Event(Arc<EventMessage>),
+}
+
+/// What the recording needs to know from the start.
+#[derive(Debug, Clone)]
+pub struct StartInfo {
+    pub session: u64,
+    pub name: Option<String>,
+    /// The session's complete spec, as JSON, stored as metadata.
+    pub spec_json: String,
+    /// Wall-clock start, nanoseconds since the Unix epoch.
+    pub start_ns: u64,
+    pub obstacles: Vec<ObstacleWire>,
+    /// `(from, to)` pairs of the formation's neighbour links.
+    pub links: Vec<(usize, usize)>,
+    pub body_radius: f64,
+    pub vehicles: usize,
+}
+
+impl StartInfo {
+    /// What a recording of `world` starts from.
+    pub fn for_world(world: &formation_core::World, session: u64, name: Option<String>, spec_json: String, start_ns: u64) -> Self {
+        let links = (0..world.len())
+            .flat_map(|i| world.formation().spec().vehicles[i].neighbours.iter().map(move |n| (i, n.index)))
+            .collect();
+        StartInfo {
+            session,
+            name,
+            spec_json,
+            start_ns,
+            obstacles: crate::wire::obstacle_list(world.obstacles()),
+            links,
+            body_radius: world.params().vehicle.body_radius,
+            vehicles: world.len(),
+        }
+    }
+}
+
+
+/// The state of a world as a record: what `/scene`, `/vehicles`, `/leader`
+/// and `/metrics` are made from.
+pub fn state_record(world: &formation_core::World) -> Record {
+    Record::State(Arc::new(StateFrame::capture(0, world, 0, false, true)))
+}

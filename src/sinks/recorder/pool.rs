@@ -1,0 +1,413 @@
+//! The writer threads and the session's end of a recording. A few threads
+//! each own many recordings, so that a thousand sessions do not mean a
+//! thousand threads with their own heaps; the session hands records over
+//! without waiting, and states (never commands or events) are dropped and
+//! counted when a writer is behind.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use super::writer::{close_part, open_part, part_name, SessionWriter};
+use super::{Record, RecorderConfig, StartInfo, WriterPriority};
+use crate::session::{Decimation, Moment, Offer, Published, Sink, Want};
+use crate::telemetry::RecorderStats;
+use crate::wire::{EventMessage, RecordingStatus};
+
+/// The writers: a few threads, each owning many recordings, so that a
+/// thousand sessions do not mean a thousand threads with their own heaps.
+/// Cheap to clone.
+#[derive(Clone)]
+pub struct RecorderPool {
+    workers: Arc<Vec<(SyncSender<Job>, Arc<AtomicUsize>)>>,
+    config: RecorderConfig,
+    stats: Arc<RecorderStats>,
+}
+
+
+enum Job {
+    Start(Box<StartJob>),
+    Record(u64, Record),
+    /// Finish the recording and say so on the channel.
+    Finish(u64, Option<std::sync::mpsc::Sender<()>>),
+}
+
+struct StartJob {
+    start: StartInfo,
+    status: Arc<Mutex<RecordingStatus>>,
+    in_flight: Arc<AtomicUsize>,
+}
+
+impl RecorderPool {
+    /// Starts `threads` writer threads.
+    pub fn new(config: RecorderConfig, threads: usize) -> std::io::Result<Self> {
+        let mut workers = Vec::new();
+        let stats = Arc::new(RecorderStats::default());
+        for i in 0..threads.max(1) {
+            let (tx, rx) = sync_channel(config.queue);
+            let cfg = config.clone();
+            let queued = Arc::new(AtomicUsize::new(0));
+            let q = queued.clone();
+            let st = stats.clone();
+            std::thread::Builder::new().name(format!("recorder-{i}")).spawn(move || {
+                lower_priority(cfg.priority);
+                worker(cfg, rx, q, st)
+            })?;
+            workers.push((tx, queued));
+        }
+        Ok(RecorderPool { workers: Arc::new(workers), config, stats })
+    }
+
+    pub fn config(&self) -> &RecorderConfig {
+        &self.config
+    }
+
+    pub fn stats(&self) -> &RecorderStats {
+        &self.stats
+    }
+
+    /// Starts recording a session. A file that cannot be created is a
+    /// failed recording, not a failed session.
+    pub fn start(&self, start: StartInfo) -> Recorder {
+        let status = Arc::new(Mutex::new(RecordingStatus {
+            state: "recording",
+            file: Some(part_name(start.session, start.start_ns, 1)),
+            ..Default::default()
+        }));
+        let in_flight = Arc::new(AtomicUsize::new(0));
+        let session = start.session;
+        let (tx, worker_states) = self.workers[(session as usize) % self.workers.len()].clone();
+        // States may fill half of the worker's queue; the rest is kept for
+        // commands and events, which are never dropped.
+        let worker_limit = (self.config.queue / 2).max(1);
+        let job = Job::Start(Box::new(StartJob { start, status: status.clone(), in_flight: in_flight.clone() }));
+        self.stats.started.inc();
+        let tx = match tx.try_send(job) {
+            Ok(()) => Some(tx),
+            Err(_) => {
+                self.stats.failed.inc();
+                let mut s = status.lock().expect("status lock");
+                s.state = "failed";
+                s.error = Some("the recorder is too busy to start another recording".into());
+                None
+            }
+        };
+        Recorder { tx, session, status, rate_hz: self.config.rate_hz, states_in_flight: in_flight, worker_states, worker_limit, stats: self.stats.clone() }
+    }
+}
+
+/// The session's end of a recording.
+pub struct Recorder {
+    tx: Option<SyncSender<Job>>,
+    session: u64,
+    pub status: Arc<Mutex<RecordingStatus>>,
+    /// States recorded per simulated second.
+    rate_hz: f64,
+    /// States handed over and not yet taken by the writer.
+    states_in_flight: Arc<AtomicUsize>,
+    /// The same for all the recordings of this one's worker, and its cap.
+    worker_states: Arc<AtomicUsize>,
+    worker_limit: usize,
+    stats: Arc<RecorderStats>,
+}
+
+/// States that may wait for a recording's writer; see [`Recorder::send`].
+pub const MAX_STATES_IN_FLIGHT: usize = 32;
+
+impl Recorder {
+    /// Hands a record over without waiting. States are dropped (and
+    /// counted) while the writer has `MAX_STATES_IN_FLIGHT` of them waiting:
+    /// a recording under pressure thins out instead of growing. Commands and
+    /// events are never dropped; if the writer falls a whole queue behind on
+    /// those, the recording stops with an error.
+    pub fn send(&mut self, r: Record) {
+        let Some(tx) = &self.tx else { return };
+        if matches!(r, Record::State(_)) {
+            use Ordering::{AcqRel, Acquire};
+            if self.states_in_flight.load(Acquire) >= MAX_STATES_IN_FLIGHT
+                || self.worker_states.load(Acquire) >= self.worker_limit
+            {
+                self.status.lock().expect("status lock").dropped_states += 1;
+                self.stats.states_dropped.inc();
+                return;
+            }
+            self.states_in_flight.fetch_add(1, AcqRel);
+            self.worker_states.fetch_add(1, AcqRel);
+        }
+        match tx.try_send(Job::Record(self.session, r)) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => {
+                self.stats.failed.inc();
+                let mut s = self.status.lock().expect("status lock");
+                s.state = "failed";
+                s.error = Some("the recording fell behind the session (disk too slow?) and was stopped".into());
+                tracing::error!(file = ?s.file, "recording stopped: the writer fell behind");
+                drop(s);
+                // Whatever reached the file is kept and finished.
+                let _ = tx.try_send(Job::Finish(self.session, None));
+                self.tx = None;
+            }
+            Err(TrySendError::Disconnected(_)) => self.tx = None,
+        }
+    }
+
+    pub fn is_active(&self) -> bool {
+        self.tx.is_some()
+    }
+
+    /// Ends the recording. The returned function blocks until the file is
+    /// finished; the caller runs it off the async runtime.
+    pub fn finish(mut self) -> impl FnOnce() + Send + 'static {
+        let tx = self.tx.take();
+        let session = self.session;
+        move || {
+            if let Some(tx) = tx {
+                let (done, wait) = std::sync::mpsc::channel();
+                if tx.send(Job::Finish(session, Some(done))).is_ok() {
+                    let _ = wait.recv();
+                }
+            }
+        }
+    }
+}
+
+/// The recorder as a sink: it takes a state (with forces) every
+/// [`Decimation`] of the session's rate to `rate_hz`, counted in sim time,
+/// and every event.
+impl Sink for Recorder {
+    fn wants(&mut self, offer: &Offer) -> Option<Want> {
+        let due = offer.moment == Moment::Step && Decimation::new(offer.pacing.rate_hz, self.rate_hz).takes(offer.tick);
+        (due && self.is_active()).then_some(Want { forces: true })
+    }
+
+    fn state(&mut self, state: &Published) {
+        self.send(Record::State(state.frame.clone()));
+    }
+
+    fn wants_events(&self) -> bool {
+        self.is_active()
+    }
+
+    fn event(&mut self, event: &Arc<EventMessage>) {
+        self.send(Record::Event(event.clone()));
+    }
+
+    fn finish(self: Box<Self>) -> Option<Box<dyn FnOnce() + Send>> {
+        Some(Box::new((*self).finish()))
+    }
+}
+
+impl Drop for Recorder {
+    /// A session that ends without `finish` (its task panicked) still gets
+    /// its file finished.
+    fn drop(&mut self) {
+        if let Some(tx) = self.tx.take() {
+            let _ = tx.try_send(Job::Finish(self.session, None));
+        }
+    }
+}
+
+
+/// Writers yield the CPU to the sessions (see [`WriterPriority`]; nice 10
+/// and even nice 19 let a writer hold a core for its whole slice against a
+/// waking session thread, which showed as tick lateness under load). On
+/// Linux a thread's policy and nice value are its own, so this lowers only
+/// the writer thread.
+fn lower_priority(priority: WriterPriority) {
+    #[cfg(target_os = "linux")]
+    // SAFETY: sched_setscheduler with pid 0, and setpriority with the
+    // thread's own id, act on the calling thread only.
+    unsafe {
+        match priority {
+            WriterPriority::Idle => {
+                let param = libc::sched_param { sched_priority: 0 };
+                libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
+            }
+            WriterPriority::Low => {
+                let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+                libc::setpriority(libc::PRIO_PROCESS, tid, 10);
+            }
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = priority;
+}
+
+/// One recording as a worker holds it.
+struct Active {
+    sw: SessionWriter,
+    name: String,
+    part: u32,
+    size: Arc<std::sync::atomic::AtomicU64>,
+    part_started: Instant,
+    next_flush: Instant,
+    dirty: bool,
+    /// This part is full or old enough; the next state starts a new one.
+    rotate: bool,
+    status: Arc<Mutex<RecordingStatus>>,
+    in_flight: Arc<AtomicUsize>,
+}
+
+fn fail(stats: &RecorderStats, status: &Mutex<RecordingStatus>, session: u64, e: String) {
+    stats.failed.inc();
+    let mut s = status.lock().expect("status lock");
+    s.state = "failed";
+    tracing::error!(session, file = ?s.file, error = %e, "recording failed; the session runs on");
+    s.error = Some(e);
+}
+
+impl Active {
+    fn open(cfg: &RecorderConfig, job: StartJob) -> Result<Active, (Arc<Mutex<RecordingStatus>>, String)> {
+        let StartJob { start, status, in_flight } = job;
+        let (w, ch, name, size) = match open_part(cfg, &start, 1) {
+            Ok(x) => x,
+            Err(e) => return Err((status, e)),
+        };
+        let sw = SessionWriter::new(w, ch, start, cfg);
+        let now = Instant::now();
+        Ok(Active { sw, name, part: 1, size, part_started: now, next_flush: now + cfg.chunk_interval, dirty: false, rotate: false, status, in_flight })
+    }
+
+    /// Closes the chunk when its second is up, and marks the part for
+    /// rotation when it is full or old enough.
+    fn tick(&mut self, cfg: &RecorderConfig, now: Instant) -> Result<(), String> {
+        if now < self.next_flush {
+            return Ok(());
+        }
+        self.next_flush = now + cfg.chunk_interval;
+        if !self.dirty {
+            return Ok(());
+        }
+        // Closing the chunk puts everything so far on disk, whole.
+        self.sw.w.flush().map_err(|e| format!("writing {}: {e}", self.name))?;
+        self.dirty = false;
+        let mut status = self.status.lock().expect("status lock");
+        status.messages = self.sw.messages;
+        status.states = self.sw.states;
+        drop(status);
+        let full = self.size.load(Ordering::Relaxed) >= cfg.max_bytes
+            || self.part_started.elapsed() >= cfg.max_duration;
+        // The next part starts with the next state, so that every part holds
+        // states (a session that ends now leaves no empty last part).
+        self.rotate |= full;
+        Ok(())
+    }
+
+    /// Finishes this part and opens the next, which draws the whole scene
+    /// again.
+    fn rotate(&mut self, cfg: &RecorderConfig) -> Result<(), String> {
+        self.rotate = false;
+        self.part += 1;
+        let (w, ch, next, size) = open_part(cfg, &self.sw.start, self.part)?;
+        let old = std::mem::replace(&mut self.sw.w, w);
+        self.sw.ch = ch;
+        self.sw.obstacles_sent = None;
+        self.sw.path_sent = None;
+        close_part(cfg, old, &self.name)?;
+        tracing::info!(session = self.sw.start.session, from = %self.name, to = %next, "recording rotated");
+        self.name = next;
+        self.size = size;
+        self.status.lock().expect("status lock").file = Some(self.name.clone());
+        self.part_started = Instant::now();
+        Ok(())
+    }
+
+    /// Writes one record, starting the next part first when it is due.
+    fn write(&mut self, cfg: &RecorderConfig, r: Record) -> Result<(), String> {
+        if self.rotate && matches!(r, Record::State(_)) {
+            self.rotate(cfg)?;
+        }
+        self.sw.write(r).map_err(|e| format!("writing {}: {e}", self.name))?;
+        self.dirty = true;
+        Ok(())
+    }
+
+    fn close(self, cfg: &RecorderConfig, stats: &RecorderStats) {
+        let session = self.sw.start.session;
+        let (messages, states) = (self.sw.messages, self.sw.states);
+        match close_part(cfg, self.sw.w, &self.name) {
+            Ok(()) => {
+                let mut s = self.status.lock().expect("status lock");
+                if s.state == "recording" {
+                    s.state = "finished";
+                }
+                s.messages = messages;
+                s.states = states;
+            }
+            Err(e) => fail(stats, &self.status, session, e),
+        }
+    }
+}
+
+/// How often a worker looks for chunks to close, at the least.
+const SWEEP: Duration = Duration::from_millis(50);
+
+/// A writer thread: owns its recordings, writes what they are sent, closes
+/// each one's chunk every second and finishes it when asked.
+fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<AtomicUsize>, stats: Arc<RecorderStats>) {
+    let mut active: HashMap<u64, Active> = HashMap::new();
+    let mut last_sweep = Instant::now();
+    loop {
+        match rx.recv_timeout(SWEEP) {
+            Ok(Job::Start(job)) => {
+                let session = job.start.session;
+                match Active::open(&cfg, *job) {
+                    Ok(a) => {
+                        active.insert(session, a);
+                    }
+                    Err((status, e)) => fail(&stats, &status, session, e),
+                }
+            }
+            Ok(Job::Record(session, r)) => {
+                if matches!(r, Record::State(_)) {
+                    queued_states.fetch_sub(1, Ordering::AcqRel);
+                }
+                if let Some(a) = active.get_mut(&session) {
+                    let state = matches!(r, Record::State(_));
+                    if state {
+                        a.in_flight.fetch_sub(1, Ordering::AcqRel);
+                    }
+                    match a.write(&cfg, r) {
+                        Ok(()) if state => stats.states.inc(),
+                        Ok(()) => {}
+                        Err(e) => {
+                            let a = active.remove(&session).expect("present");
+                            fail(&stats, &a.status, session, e);
+                        }
+                    }
+                }
+            }
+            Ok(Job::Finish(session, done)) => {
+                if let Some(a) = active.remove(&session) {
+                    a.close(&cfg, &stats);
+                }
+                if let Some(d) = done {
+                    let _ = d.send(());
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        let now = Instant::now();
+        if now.duration_since(last_sweep) >= SWEEP {
+            last_sweep = now;
+            let mut failed = Vec::new();
+            for (&session, a) in active.iter_mut() {
+                if let Err(e) = a.tick(&cfg, now) {
+                    failed.push((session, e));
+                }
+            }
+            for (session, e) in failed {
+                if let Some(a) = active.remove(&session) {
+                    fail(&stats, &a.status, session, e);
+                }
+            }
+        }
+    }
+    for (_, a) in active.drain() {
+        a.close(&cfg, &stats);
+    }
+}
+

@@ -1,0 +1,532 @@
+//! What a recorded state looks like: `/scene` (`foxglove.SceneUpdate`) and
+//! `/vehicles`, written as JSON into a buffer. The parts that change with
+//! every state (positions, headings) are written number by number; the
+//! parts that do not (sizes, colours, keys) are cut from the typed structs'
+//! serde output once per recording. Obstacles and the leader's path change
+//! rarely and go through serde whole.
+
+use super::foxglove::{
+    self, ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive, Point3, Pose, SceneEntity,
+    SpherePrimitive, TextPrimitive, Time, Vector3, LINE_LIST, LINE_LOOP, LINE_STRIP,
+};
+use super::json::{exact, fixed, planar_pose, raw, tail_after_pose, time, uint};
+use crate::wire::{ForcesOut, LeaderModeWire, ObstacleWire, VehicleOut, V2};
+
+const BLUE: Color = Color { r: 0.2, g: 0.5, b: 0.95, a: 1.0 };
+const RED: Color = Color { r: 0.9, g: 0.2, b: 0.2, a: 1.0 };
+const WHITE: Color = Color { r: 1.0, g: 1.0, b: 1.0, a: 1.0 };
+const YELLOW: Color = Color { r: 1.0, g: 0.85, b: 0.2, a: 1.0 };
+const GREEN: Color = Color { r: 0.3, g: 0.85, b: 0.4, a: 1.0 };
+const ORANGE: Color = Color { r: 1.0, g: 0.55, b: 0.1, a: 1.0 };
+const GREY: Color = Color { r: 0.6, g: 0.6, b: 0.6, a: 0.8 };
+const OBSTACLE: Color = Color { r: 0.55, g: 0.45, b: 0.4, a: 1.0 };
+
+/// Heights above the ground plane, as written.
+const Z_BODY: &str = "0.1";
+const Z_ARROW: &str = "0.25";
+const Z_HANDLE: &str = "0.25";
+const Z_LABEL: &str = "0.5";
+const Z_FORCE: &str = "0.3";
+const Z_LEADER: &str = "0.2";
+const Z_LINK: f64 = 0.05;
+
+/// The constant parts of one recording's per-state entities.
+pub struct Drawing {
+    radius: f64,
+    body_ok: String,
+    body_faulted: String,
+    heading: String,
+    handle: String,
+    /// One per vehicle: its number.
+    labels: Vec<String>,
+    leader: String,
+    /// Whether the formation has links to draw.
+    has_links: bool,
+    /// The links' line around its points (the indices are in the tail).
+    links_head: String,
+    links_tail: String,
+    forces: bool,
+}
+
+fn planar0() -> Pose {
+    Pose::planar(0.0, 0.0, 0.0, 0.0)
+}
+
+impl Drawing {
+    pub fn new(body_radius: f64, vehicles: usize, links: &[(usize, usize)], forces: bool) -> Self {
+        let r = body_radius.max(0.05);
+        let pose = planar0();
+        let body = |color| CylinderPrimitive {
+            pose,
+            size: Vector3 { x: foxglove::short(2.0 * r), y: foxglove::short(2.0 * r), z: 0.2 },
+            bottom_scale: 1.0,
+            top_scale: 1.0,
+            color,
+        };
+        let heading = ArrowPrimitive {
+            pose,
+            shaft_length: 1.5 * r,
+            shaft_diameter: 0.15 * r,
+            head_length: 0.6 * r,
+            head_diameter: 0.4 * r,
+            color: WHITE,
+        };
+        let handle = SpherePrimitive { pose, size: Vector3 { x: 0.3 * r, y: 0.3 * r, z: 0.3 * r }, color: YELLOW };
+        let label = |i: usize| TextPrimitive {
+            pose,
+            billboard: true,
+            font_size: 12.0,
+            scale_invariant: true,
+            color: WHITE,
+            text: format!("{i}"),
+        };
+        let leader = CubePrimitive {
+            pose,
+            size: Vector3 { x: 1.2 * r.max(0.5), y: 1.2 * r.max(0.5), z: 0.4 },
+            color: ORANGE,
+        };
+        // The links' line: the points are the handles, written per state,
+        // and the pairs are indices into them.
+        let indices = links.iter().flat_map(|&(a, b)| [a as u32, b as u32]).collect();
+        let links_line = LinePrimitive {
+            kind: LINE_LIST,
+            pose,
+            thickness: 0.05,
+            scale_invariant: false,
+            points: Vec::new(),
+            color: GREY,
+            colors: Vec::new(),
+            indices,
+        };
+        let line_json = serde_json::to_string(&links_line).expect("lines serialise");
+        let (head, links_tail) = line_json.split_once("\"points\":[]").expect("an empty points array");
+        let links_head = format!("{head}\"points\":");
+        Drawing {
+            radius: r,
+            body_ok: tail_after_pose(&body(BLUE), &pose),
+            body_faulted: tail_after_pose(&body(RED), &pose),
+            heading: tail_after_pose(&heading, &pose),
+            handle: tail_after_pose(&handle, &pose),
+            labels: (0..vehicles).map(|i| tail_after_pose(&label(i), &pose)).collect(),
+            leader: tail_after_pose(&leader, &pose),
+            has_links: !links.is_empty(),
+            links_head,
+            links_tail: links_tail.to_string(),
+            forces,
+        }
+    }
+}
+
+/// The start of an entity, up to and without its primitive arrays.
+fn entity_head(out: &mut Vec<u8>, stamp: Time, id: &str) {
+    raw(out, "{\"timestamp\":");
+    time(out, stamp);
+    raw(out, ",\"frame_id\":\"");
+    raw(out, foxglove::FRAME);
+    raw(out, "\",\"id\":\"");
+    raw(out, id);
+    raw(out, "\",\"lifetime\":{\"sec\":0,\"nsec\":0},\"frame_locked\":false,\"metadata\":[]");
+}
+
+/// Writes the primitive arrays of an entity in their schema order; `fill`
+/// writes the items of one array, given its name.
+fn entity_arrays(out: &mut Vec<u8>, mut fill: impl FnMut(&mut Vec<u8>, &str)) {
+    for name in ["arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"] {
+        raw(out, ",\"");
+        raw(out, name);
+        raw(out, "\":[");
+        fill(out, name);
+        out.push(b']');
+    }
+    out.push(b'}');
+}
+
+/// The start of a primitive: its pose, which comes first.
+fn primitive(out: &mut Vec<u8>, x: f64, y: f64, z: &str, yaw: f64) {
+    raw(out, "{\"pose\":");
+    planar_pose(out, x, y, z, yaw);
+}
+
+fn comma(out: &mut Vec<u8>, first: &mut bool) {
+    if !std::mem::take(first) {
+        out.push(b',');
+    }
+}
+
+/// One recorded state's `/scene`: the vehicles, the leader, the links and,
+/// when due, the obstacles and the leader's path.
+pub struct SceneState<'a> {
+    pub stamp: Time,
+    pub vehicles: &'a [VehicleOut],
+    pub forces: &'a [ForcesOut],
+    pub leader: V2,
+    /// Obstacles to draw again, if it is time.
+    pub obstacles: Option<&'a [ObstacleWire]>,
+    /// The leader's mode, if it changed.
+    pub path: Option<&'a LeaderModeWire>,
+}
+
+pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
+    raw(out, "{\"deletions\":[],\"entities\":[");
+    for o in s.obstacles.unwrap_or_default() {
+        serde_json::to_writer(&mut *out, &obstacle_entity(s.stamp, o)).expect("entities serialise");
+        out.push(b',');
+    }
+    if let Some(mode) = s.path {
+        serde_json::to_writer(&mut *out, &path_entity(s.stamp, mode)).expect("entities serialise");
+        out.push(b',');
+    }
+    vehicles_entity(out, d, s);
+    out.push(b',');
+    entity_head(out, s.stamp, "leader");
+    entity_arrays(out, |out, name| {
+        if name == "cubes" {
+            primitive(out, s.leader.x, s.leader.y, Z_LEADER, std::f64::consts::FRAC_PI_4);
+            raw(out, &d.leader);
+        }
+    });
+    if d.has_links {
+        out.push(b',');
+        entity_head(out, s.stamp, "links");
+        entity_arrays(out, |out, name| {
+            if name == "lines" {
+                raw(out, &d.links_head);
+                out.push(b'[');
+                let mut first = true;
+                for v in s.vehicles {
+                    comma(out, &mut first);
+                    point(out, v.handle, Z_LINK);
+                }
+                out.push(b']');
+                raw(out, &d.links_tail);
+            }
+        });
+    }
+    raw(out, "]}");
+}
+
+fn point(out: &mut Vec<u8>, p: V2, z: f64) {
+    raw(out, "{\"x\":");
+    fixed(out, p.x, 4);
+    raw(out, ",\"y\":");
+    fixed(out, p.y, 4);
+    raw(out, ",\"z\":");
+    fixed(out, z, 4);
+    out.push(b'}');
+}
+
+/// Every vehicle in one entity (a scene of many small entities is mostly
+/// their empty arrays): body, heading arrow, handle point, label and, if
+/// asked for, the control as an arrow. A vehicle whose state is not finite
+/// is not drawn.
+fn vehicles_entity(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
+    let r = d.radius;
+    let drawn = |v: &VehicleOut| [v.x, v.y, v.theta, v.handle.x, v.handle.y].iter().all(|c| c.is_finite());
+    entity_head(out, s.stamp, "vehicles");
+    entity_arrays(out, |out, name| {
+        let mut first = true;
+        for (i, v) in s.vehicles.iter().enumerate().filter(|(_, v)| drawn(v)) {
+            match name {
+                "arrows" => {
+                    comma(out, &mut first);
+                    primitive(out, v.x, v.y, Z_ARROW, v.theta);
+                    raw(out, &d.heading);
+                    if let Some(f) = s.forces.get(i).filter(|_| d.forces) {
+                        control_arrow(out, v.handle, f.control);
+                    }
+                }
+                "spheres" => {
+                    comma(out, &mut first);
+                    primitive(out, v.handle.x, v.handle.y, Z_HANDLE, 0.0);
+                    raw(out, &d.handle);
+                }
+                "cylinders" => {
+                    comma(out, &mut first);
+                    primitive(out, v.x, v.y, Z_BODY, v.theta);
+                    raw(out, if v.status == "ok" { &d.body_ok } else { &d.body_faulted });
+                }
+                "texts" => {
+                    if let Some(label) = d.labels.get(i) {
+                        comma(out, &mut first);
+                        primitive(out, v.x, v.y + 1.5 * r, Z_LABEL, 0.0);
+                        raw(out, label);
+                    }
+                }
+                _ => {}
+            }
+        }
+    });
+}
+
+/// The control `u` at the handle, four units long per unit of `u`.
+fn control_arrow(out: &mut Vec<u8>, at: V2, u: V2) {
+    let len = u.x.hypot(u.y);
+    if !(len > 0.0 && len.is_finite()) {
+        return;
+    }
+    out.push(b',');
+    primitive(out, at.x, at.y, Z_FORCE, u.y.atan2(u.x));
+    raw(out, ",\"shaft_length\":");
+    fixed(out, 4.0 * len, 4);
+    raw(out, ",\"shaft_diameter\":0.08,\"head_length\":0.3,\"head_diameter\":0.25,\"color\":");
+    serde_json::to_writer(&mut *out, &GREEN).expect("colours serialise");
+    out.push(b'}');
+}
+
+fn line(kind: u8, points: Vec<Point3>, thickness: f64, color: Color) -> LinePrimitive {
+    LinePrimitive {
+        kind,
+        pose: planar0(),
+        thickness,
+        scale_invariant: false,
+        points,
+        color,
+        colors: Vec::new(),
+        indices: Vec::new(),
+    }
+}
+
+fn point3(p: V2, z: f64) -> Point3 {
+    Point3 { x: foxglove::short(p.x), y: foxglove::short(p.y), z }
+}
+
+/// An obstacle in its real shape: a disc, a turned box, a polygon's
+/// outline or a wall.
+pub fn obstacle_entity(stamp: Time, o: &ObstacleWire) -> SceneEntity {
+    let mut e = SceneEntity::new(stamp, format!("obstacle-{}", o.id().unwrap_or(0)));
+    match o {
+        ObstacleWire::Circle { center, radius, .. } => e.cylinders.push(CylinderPrimitive {
+            pose: Pose::planar(center.x, center.y, 0.5, 0.0),
+            size: Vector3 { x: 2.0 * radius, y: 2.0 * radius, z: 1.0 },
+            bottom_scale: 1.0,
+            top_scale: 1.0,
+            color: OBSTACLE,
+        }),
+        ObstacleWire::Rectangle { center, half_extents, angle, .. } => e.cubes.push(CubePrimitive {
+            pose: Pose::planar(center.x, center.y, 0.5, *angle),
+            size: Vector3 { x: 2.0 * half_extents.x, y: 2.0 * half_extents.y, z: 1.0 },
+            color: OBSTACLE,
+        }),
+        ObstacleWire::Polygon { vertices, .. } => {
+            e.lines.push(line(LINE_LOOP, vertices.iter().map(|&v| point3(v, 0.5)).collect(), 0.3, OBSTACLE))
+        }
+        ObstacleWire::Polyline { vertices, .. } => {
+            e.lines.push(line(LINE_STRIP, vertices.iter().map(|&v| point3(v, 0.5)).collect(), 0.3, OBSTACLE))
+        }
+    }
+    e
+}
+
+/// The leader's path (or go-to target) as a line; empty for hold and teleop.
+pub fn path_entity(stamp: Time, mode: &LeaderModeWire) -> SceneEntity {
+    let mut e = SceneEntity::new(stamp, "leader-path".into());
+    match mode {
+        LeaderModeWire::Path { waypoints, looping, .. } => {
+            let kind = if *looping { LINE_LOOP } else { LINE_STRIP };
+            e.lines.push(line(kind, waypoints.iter().map(|&v| point3(v, 0.02)).collect(), 0.1, ORANGE));
+        }
+        LeaderModeWire::GoTo { target, .. } => e.spheres.push(SpherePrimitive {
+            pose: Pose::planar(target.x, target.y, 0.1, 0.0),
+            size: Vector3 { x: 0.6, y: 0.6, z: 0.6 },
+            color: ORANGE,
+        }),
+        _ => {}
+    }
+    e
+}
+
+/// `/vehicles`: the state exactly, as serde writes
+/// [`super::VehiclesMessage`].
+pub fn write_vehicles(out: &mut Vec<u8>, tick: u64, sim_time: f64, vehicles: &[VehicleOut], forces: &[ForcesOut]) {
+    raw(out, "{\"tick\":");
+    uint(out, tick);
+    raw(out, ",\"sim_time\":");
+    exact(out, sim_time);
+    raw(out, ",\"vehicles\":[");
+    let mut first = true;
+    for v in vehicles {
+        comma(out, &mut first);
+        raw(out, "{\"x\":");
+        exact(out, v.x);
+        raw(out, ",\"y\":");
+        exact(out, v.y);
+        raw(out, ",\"theta\":");
+        exact(out, v.theta);
+        raw(out, ",\"speed\":");
+        exact(out, v.speed);
+        raw(out, ",\"omega\":");
+        exact(out, v.omega);
+        raw(out, ",\"handle\":");
+        v2(out, v.handle);
+        raw(out, ",\"error\":");
+        exact(out, v.error);
+        raw(out, ",\"clearance\":");
+        match v.clearance {
+            Some(c) => exact(out, c),
+            None => raw(out, "null"),
+        }
+        raw(out, ",\"status\":\"");
+        // Status names are fixed identifiers, nothing to escape.
+        raw(out, v.status);
+        raw(out, "\"}");
+    }
+    raw(out, "],\"forces\":[");
+    let mut first = true;
+    for f in forces {
+        comma(out, &mut first);
+        raw(out, "{\"leader\":");
+        v2(out, f.leader);
+        raw(out, ",\"neighbours\":");
+        v2(out, f.neighbours);
+        raw(out, ",\"obstacles\":");
+        v2(out, f.obstacles);
+        raw(out, ",\"obstacles_rotated\":");
+        v2(out, f.obstacles_rotated);
+        raw(out, ",\"damping\":");
+        v2(out, f.damping);
+        raw(out, ",\"control\":");
+        v2(out, f.control);
+        raw(out, ",\"force\":");
+        exact(out, f.force);
+        raw(out, ",\"torque\":");
+        exact(out, f.torque);
+        raw(out, ",\"obstacles_sensed\":");
+        uint(out, f.obstacles_sensed.into());
+        out.push(b'}');
+    }
+    raw(out, "]}");
+}
+
+fn v2(out: &mut Vec<u8>, p: V2) {
+    raw(out, "{\"x\":");
+    exact(out, p.x);
+    raw(out, ",\"y\":");
+    exact(out, p.y);
+    out.push(b'}');
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use formation_core::{presets, World};
+    use crate::sinks::recorder::foxglove::SceneUpdate;
+    use crate::sinks::recorder::schemas::VehiclesMessage;
+    use crate::sinks::recorder::StartInfo;
+    use crate::wire::{LeaderOut, StateFrame};
+
+    /// A recorded state's parts, owned, so that a test can spoil them.
+    struct Parts {
+        tick: u64,
+        sim_time: f64,
+        vehicles: Vec<VehicleOut>,
+        forces: Vec<ForcesOut>,
+        leader: LeaderOut,
+    }
+
+    fn tick_record(w: &World) -> Parts {
+        let f = StateFrame::capture(0, w, 0, false, true);
+        Parts { tick: f.tick, sim_time: f.sim_time, vehicles: f.vehicles, forces: f.forces.unwrap(), leader: f.leader }
+    }
+
+    fn running_world() -> World {
+        let mut w = World::new(presets::fig10_passage_looping()).unwrap();
+        for _ in 0..300 {
+            w.step();
+        }
+        w
+    }
+
+    fn pose_value(x: f64, y: f64, z: f64, yaw: f64) -> serde_json::Value {
+        serde_json::to_value(Pose::planar(x, y, z, yaw)).unwrap()
+    }
+
+    #[test]
+    fn the_scene_reads_back_as_a_scene_update_with_every_vehicle_where_it_is() {
+        let w = running_world();
+        let start = StartInfo::for_world(&w, 1, None, "{}".into(), 0);
+        let mut t = tick_record(&w);
+        t.vehicles[1].status = "runaway";
+        t.vehicles[2].x = f64::NAN;
+        let d = Drawing::new(start.body_radius, start.vehicles, &start.links, true);
+        let stamp = Time { sec: 12, nsec: 345 };
+        let mut out = Vec::new();
+        let state = SceneState {
+            stamp,
+            vehicles: &t.vehicles,
+            forces: &t.forces,
+            leader: t.leader.position,
+            obstacles: Some(&start.obstacles),
+            path: Some(&t.leader.mode),
+        };
+        write_scene(&mut out, &d, &state);
+        // Every field of the format, and no other.
+        let scene: SceneUpdate = serde_json::from_slice(&out).unwrap();
+        let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();
+        assert_eq!(ids.iter().filter(|i| i.starts_with("obstacle-")).count(), start.obstacles.len());
+        assert!(ids.ends_with(&["leader-path", "vehicles", "leader", "links"]), "{ids:?}");
+        assert!(scene.entities.iter().all(|e| e.timestamp == stamp && e.frame_id == "world"));
+
+        let v = &scene.entities[ids.len() - 3];
+        let n = t.vehicles.len();
+        // The vehicle that is not finite is left out.
+        assert_eq!(v.cylinders.len(), n - 1);
+        assert_eq!(v.spheres.len(), n - 1);
+        assert_eq!(v.texts.len(), n - 1);
+        let drawn: Vec<(usize, &VehicleOut)> = t.vehicles.iter().enumerate().filter(|(i, _)| *i != 2).collect();
+        for (k, &(i, o)) in drawn.iter().enumerate() {
+            let body = &v.cylinders[k];
+            assert_eq!(serde_json::to_value(body.pose).unwrap(), pose_value(o.x, o.y, 0.1, o.theta), "vehicle {i}");
+            assert_eq!(body.color, if i == 1 { RED } else { BLUE });
+            assert_eq!(serde_json::to_value(v.spheres[k].pose).unwrap(), pose_value(o.handle.x, o.handle.y, 0.25, 0.0));
+            assert_eq!(v.texts[k].text, i.to_string());
+        }
+        // A heading arrow each, and the control of those that have one.
+        let controls = drawn.iter().filter(|(i, _)| t.forces[*i].control.x.hypot(t.forces[*i].control.y) > 0.0).count();
+        assert!(controls > 0);
+        assert_eq!(v.arrows.len(), n - 1 + controls);
+
+        let leader = &scene.entities[ids.len() - 2];
+        assert_eq!(leader.cubes.len(), 1);
+        let l = t.leader.position;
+        assert_eq!(serde_json::to_value(leader.cubes[0].pose).unwrap(), pose_value(l.x, l.y, 0.2, std::f64::consts::FRAC_PI_4));
+
+        // The links: one point per handle, and a pair of indices per link.
+        let links = &scene.entities[ids.len() - 1].lines[0];
+        assert_eq!(links.kind, LINE_LIST);
+        assert_eq!(links.points.len(), n);
+        assert_eq!(links.points[3], Point3 { x: foxglove::short(t.vehicles[3].handle.x), y: foxglove::short(t.vehicles[3].handle.y), z: 0.05 });
+        let pairs: Vec<(usize, usize)> = links.indices.chunks(2).map(|p| (p[0] as usize, p[1] as usize)).collect();
+        assert_eq!(pairs, start.links);
+        assert!(!pairs.is_empty());
+    }
+
+    #[test]
+    fn without_obstacles_or_path_or_links_the_scene_is_just_vehicles_and_leader() {
+        let w = running_world();
+        let t = tick_record(&w);
+        let d = Drawing::new(0.5, t.vehicles.len(), &[], false);
+        let mut out = Vec::new();
+        let state = SceneState { stamp: Time { sec: 1, nsec: 2 }, vehicles: &t.vehicles, forces: &t.forces, leader: t.leader.position, obstacles: None, path: None };
+        write_scene(&mut out, &d, &state);
+        let scene: SceneUpdate = serde_json::from_slice(&out).unwrap();
+        let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();
+        assert_eq!(ids, ["vehicles", "leader"]);
+        assert_eq!(scene.entities[0].arrows.len(), t.vehicles.len(), "no control arrows unless asked for");
+    }
+
+    #[test]
+    fn vehicles_are_written_exactly_as_serde_writes_them() {
+        let w = running_world();
+        let mut t = tick_record(&w);
+        t.vehicles[0].clearance = None;
+        t.vehicles[1].clearance = Some(1.0 / 3.0);
+        t.vehicles[2].speed = f64::NAN;
+        t.vehicles[3].status = "non_finite";
+        let mut out = Vec::new();
+        write_vehicles(&mut out, t.tick, t.sim_time, &t.vehicles, &t.forces);
+        let ours: serde_json::Value = serde_json::from_slice(&out).unwrap();
+        let msg = VehiclesMessage { tick: t.tick, sim_time: t.sim_time, vehicles: t.vehicles, forces: t.forces };
+        assert_eq!(ours, serde_json::to_value(&msg).unwrap());
+        assert_eq!(String::from_utf8(out).unwrap(), serde_json::to_string(&msg).unwrap(), "byte for byte");
+    }
+}

@@ -1,0 +1,58 @@
+//! What happened in a session, as WebSocket clients and recordings see it.
+
+use schemars::JsonSchema;
+use serde::Serialize;
+
+use super::*;
+use formation_core::metrics::ContactKind;
+
+/// What happened, pushed to every WebSocket client of the session.
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct EventMessage {
+    /// Numbers the session's events in increasing order, from 1.
+    pub seq: u64,
+    /// The tick at which it takes or took effect.
+    pub tick: u64,
+    pub sim_time: f64,
+    /// `http`, `ws` or `sim`.
+    pub source: &'static str,
+    pub event: EventWire,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum EventWire {
+    ObstacleAdded { obstacle: ObstacleWire },
+    ObstacleReplaced { obstacle: ObstacleWire },
+    ObstacleMoved { obstacle: ObstacleWire },
+    ObstacleRemoved { id: u64 },
+    LeaderMode { mode: LeaderModeWire },
+    Settings { patch: SessionPatch },
+    Paused,
+    Resumed,
+    Advanced { steps: u64 },
+    /// A body disc began touching an obstacle or another vehicle.
+    Contact {
+        vehicle: usize,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        obstacle: Option<u64>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        other_vehicle: Option<usize>,
+    },
+    VehicleFaulted { vehicle: usize, reason: &'static str },
+    LeaderArrived { at: V2 },
+    TeleopTimedOut,
+    SessionEnded { reason: String },
+    SessionFailed { message: String },
+}
+
+impl EventWire {
+    pub fn contact(kind: &ContactKind) -> Self {
+        match *kind {
+            ContactKind::VehicleObstacle { vehicle, obstacle } => {
+                EventWire::Contact { vehicle, obstacle: Some(obstacle.0), other_vehicle: None }
+            }
+            ContactKind::VehicleVehicle { a, b } => EventWire::Contact { vehicle: a, obstacle: None, other_vehicle: Some(b) },
+        }
+    }
+}

@@ -1,0 +1,540 @@
+//! What a session is made from: the spec of `POST /v1/sessions` and of
+//! every preset, its parts, and its conversion to and from the core's
+//! `WorldSpec`.
+
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use super::*;
+use formation_core::{
+    FormationSpec, Gains, GainsChange, LeaderMode, LeaderParameters, LeaderParametersChange, NeighbourLink, ObstacleId, ObstacleShape,
+    SimParameters, VehicleLinks, VehicleParameters, VehicleState, WorldSpec,
+};
+
+/// A session to create, or the full description of a preset or a running
+/// session (which can be sent back as is). With `preset`, every other field
+/// is an override of the preset's own; without, `vehicles` and `formation`
+/// are required.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SessionSpec {
+    /// Start from this preset (see `GET /v1/presets`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub preset: Option<String>,
+    /// Seed for the preset's random parts. Default 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// A label for people; at most 200 characters.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    /// Steps per simulated second, Hz: the step is `dt = 1 / rate_hz`.
+    /// Default 10 (the paper's dt of 0.1 s), within the server's limits (1 to 1,000).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rate_hz: Option<f64>,
+    /// Simulated seconds per wall-clock second. Default 1. The session
+    /// ticks `rate_hz * real_time_factor` times per wall second.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub real_time_factor: Option<f64>,
+    /// Step as fast as possible, ignoring `real_time_factor`. Default false.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unthrottled: Option<bool>,
+    /// Create the session paused. Default false.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub paused: Option<bool>,
+    /// Record the session to MCAP. Default true (when the server records).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub params: Option<ParamsPatch>,
+    /// Initial state of each vehicle, one per formation vehicle.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicles: Option<Vec<VehicleInit>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub formation: Option<FormationWire>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obstacles: Option<Vec<ObstacleWire>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub leader: Option<LeaderInit>,
+}
+
+/// Model parameters; every field is optional and defaults to the preset's
+/// value or the paper's.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ParamsPatch {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gains: Option<GainsPatch>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle: Option<VehiclePatch>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub leader_limits: Option<LeaderLimitsPatch>,
+    /// A vehicle faster than this is flagged and held, units/s. Default 1,000.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub runaway_speed: Option<f64>,
+    /// A vehicle farther than this from the origin is flagged and held, units. Default 1e8.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub runaway_distance: Option<f64>,
+}
+
+/// The potential-field gains (model.md). Omitted fields keep their value.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct GainsPatch {
+    /// `k_VL`, pull towards the place around the leader, 1/s². Default 0.01.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub k_vl: Option<f64>,
+    /// `k_IV`, pull towards the places relative to neighbours, 1/s². Default 0.005.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub k_iv: Option<f64>,
+    /// `k_OB`, obstacle repulsion, units²/s². Default 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub k_ob: Option<f64>,
+    /// `k_f`, damping. Default 0.2.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub k_f: Option<f64>,
+    /// `λ`, component-wise clip of the control, units/s². Default 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip: Option<f64>,
+    /// `R_s`, obstacle sensing range, units. Default 8.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensing_range: Option<f64>,
+    /// Turn the obstacle force halfway towards the leader. Default true.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotation: Option<bool>,
+}
+
+impl GainsPatch {
+    pub fn apply(&self, g: Gains) -> Gains {
+        GainsChange::from(*self).apply(g)
+    }
+
+    pub fn full(g: &Gains) -> Self {
+        GainsPatch {
+            k_vl: Some(g.k_vl),
+            k_iv: Some(g.k_iv),
+            k_ob: Some(g.k_ob),
+            k_f: Some(g.k_f),
+            clip: Some(g.clip),
+            sensing_range: Some(g.sensing_range),
+            rotation: Some(g.rotation),
+        }
+    }
+}
+
+impl From<GainsPatch> for GainsChange {
+    fn from(p: GainsPatch) -> Self {
+        GainsChange {
+            k_vl: p.k_vl,
+            k_iv: p.k_iv,
+            k_ob: p.k_ob,
+            k_f: p.k_f,
+            clip: p.clip,
+            sensing_range: p.sensing_range,
+            rotation: p.rotation,
+        }
+    }
+}
+
+impl From<GainsChange> for GainsPatch {
+    fn from(c: GainsChange) -> Self {
+        GainsPatch {
+            k_vl: c.k_vl,
+            k_iv: c.k_iv,
+            k_ob: c.k_ob,
+            k_f: c.k_f,
+            clip: c.clip,
+            sensing_range: c.sensing_range,
+            rotation: c.rotation,
+        }
+    }
+}
+
+/// The physical vehicle. Omitted fields keep their value.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct VehiclePatch {
+    /// `L`, handle point ahead of the axle, units. Default 0.5.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub handle_distance: Option<f64>,
+    /// `m`. Default 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mass: Option<f64>,
+    /// `J`. Default 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inertia: Option<f64>,
+    /// Body disc radius, for contacts, units. Default 0.5.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub body_radius: Option<f64>,
+}
+
+impl VehiclePatch {
+    fn apply(&self, v: VehicleParameters) -> VehicleParameters {
+        VehicleParameters {
+            handle_distance: self.handle_distance.unwrap_or(v.handle_distance),
+            mass: self.mass.unwrap_or(v.mass),
+            inertia: self.inertia.unwrap_or(v.inertia),
+            body_radius: self.body_radius.unwrap_or(v.body_radius),
+        }
+    }
+}
+
+/// Bounds on the leader's motion. Omitted fields keep their value.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LeaderLimitsPatch {
+    /// Units/s. Default 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_speed: Option<f64>,
+    /// Units/s². Default 0.5.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_accel: Option<f64>,
+    /// Velocity teleop dead-man timeout, simulated seconds. Default 0.5.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teleop_timeout: Option<f64>,
+}
+
+impl LeaderLimitsPatch {
+    pub fn apply(&self, l: LeaderParameters) -> LeaderParameters {
+        LeaderParametersChange::from(*self).apply(l)
+    }
+
+    pub fn full(l: &LeaderParameters) -> Self {
+        LeaderLimitsPatch {
+            max_speed: Some(l.max_speed),
+            max_accel: Some(l.max_accel),
+            teleop_timeout: Some(l.teleop_timeout),
+        }
+    }
+}
+
+impl From<LeaderLimitsPatch> for LeaderParametersChange {
+    fn from(p: LeaderLimitsPatch) -> Self {
+        LeaderParametersChange { max_speed: p.max_speed, max_accel: p.max_accel, teleop_timeout: p.teleop_timeout }
+    }
+}
+
+impl From<LeaderParametersChange> for LeaderLimitsPatch {
+    fn from(c: LeaderParametersChange) -> Self {
+        LeaderLimitsPatch { max_speed: c.max_speed, max_accel: c.max_accel, teleop_timeout: c.teleop_timeout }
+    }
+}
+
+/// A vehicle's initial state: axle centre, heading (rad), speed (units/s)
+/// and turn rate (rad/s).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct VehicleInit {
+    pub x: f64,
+    pub y: f64,
+    #[serde(default)]
+    pub theta: f64,
+    #[serde(default)]
+    pub speed: f64,
+    #[serde(default)]
+    pub omega: f64,
+}
+
+/// Who follows whom at which offset (model.md, `d_iVL0` and `d_ij0`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FormationWire {
+    pub vehicles: Vec<VehicleLinksWire>,
+    /// Accept offsets that do not describe one shape. Default false.
+    #[serde(default)]
+    pub allow_inconsistent: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct VehicleLinksWire {
+    /// The desired `q_VL - h_i`; null for a vehicle that does not see the leader.
+    #[serde(default)]
+    pub leader_offset: Option<V2>,
+    /// The desired `h_j - h_i` for each neighbour `j`.
+    #[serde(default)]
+    pub neighbours: Vec<NeighbourWire>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NeighbourWire {
+    pub index: usize,
+    pub offset: V2,
+}
+
+/// An obstacle. `id` is optional when adding (the next free one is used)
+/// and always present in what the server sends.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ObstacleWire {
+    Circle {
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        id: Option<u64>,
+        center: V2,
+        radius: f64,
+    },
+    /// A rectangle of half side lengths `half_extents`, turned by `angle` rad.
+    Rectangle {
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        id: Option<u64>,
+        center: V2,
+        half_extents: V2,
+        #[serde(default)]
+        angle: f64,
+    },
+    /// A closed simple polygon, convex or not.
+    Polygon {
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        id: Option<u64>,
+        vertices: Vec<V2>,
+    },
+    /// An open chain of segments: a wall of no thickness.
+    Polyline {
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        id: Option<u64>,
+        vertices: Vec<V2>,
+    },
+}
+
+impl ObstacleWire {
+    pub fn id(&self) -> Option<u64> {
+        match self {
+            ObstacleWire::Circle { id, .. }
+            | ObstacleWire::Rectangle { id, .. }
+            | ObstacleWire::Polygon { id, .. }
+            | ObstacleWire::Polyline { id, .. } => *id,
+        }
+    }
+
+    pub fn vertex_count(&self) -> usize {
+        match self {
+            ObstacleWire::Polygon { vertices, .. } | ObstacleWire::Polyline { vertices, .. } => vertices.len(),
+            _ => 0,
+        }
+    }
+
+    pub fn to_shape(&self) -> ObstacleShape {
+        let pts = |v: &[V2]| v.iter().map(|&p| p.into()).collect();
+        match self {
+            ObstacleWire::Circle { center, radius, .. } => ObstacleShape::Circle { center: (*center).into(), radius: *radius },
+            ObstacleWire::Rectangle { center, half_extents, angle, .. } => {
+                ObstacleShape::Rectangle { center: (*center).into(), half_extents: (*half_extents).into(), angle: *angle }
+            }
+            ObstacleWire::Polygon { vertices, .. } => ObstacleShape::Polygon { vertices: pts(vertices) },
+            ObstacleWire::Polyline { vertices, .. } => ObstacleShape::Polyline { vertices: pts(vertices) },
+        }
+    }
+
+    pub fn from_shape(id: ObstacleId, shape: &ObstacleShape) -> Self {
+        let id = Some(id.0);
+        let pts = |v: &[Vec2]| v.iter().map(|&p| p.into()).collect();
+        match shape {
+            ObstacleShape::Circle { center, radius } => ObstacleWire::Circle { id, center: (*center).into(), radius: *radius },
+            ObstacleShape::Rectangle { center, half_extents, angle } => {
+                ObstacleWire::Rectangle { id, center: (*center).into(), half_extents: (*half_extents).into(), angle: *angle }
+            }
+            ObstacleShape::Polygon { vertices } => ObstacleWire::Polygon { id, vertices: pts(vertices) },
+            ObstacleShape::Polyline { vertices } => ObstacleWire::Polyline { id, vertices: pts(vertices) },
+        }
+    }
+}
+
+/// Every obstacle of a set, in the set's order.
+pub fn obstacle_list(set: &formation_core::ObstacleSet) -> Vec<ObstacleWire> {
+    set.iter().map(|(id, s)| ObstacleWire::from_shape(id, s)).collect()
+}
+
+/// Where the leader starts and what it does.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LeaderInit {
+    /// Default (0, 0).
+    #[serde(default = "origin")]
+    pub position: V2,
+    /// Default hold.
+    #[serde(default = "hold")]
+    pub mode: LeaderModeWire,
+}
+
+fn origin() -> V2 {
+    V2 { x: 0.0, y: 0.0 }
+}
+fn hold() -> LeaderModeWire {
+    LeaderModeWire::Hold
+}
+
+/// What the virtual leader does. Speeds are bounded by the leader limits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
+pub enum LeaderModeWire {
+    /// Brake to a stop and stay.
+    Hold,
+    /// Travel to `target` at `speed` (default the maximum) and stay.
+    GoTo {
+        target: V2,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        speed: Option<f64>,
+    },
+    /// Visit the waypoints in order at `speed`; with `looping`, for ever.
+    Path {
+        waypoints: Vec<V2>,
+        speed: f64,
+        #[serde(default)]
+        looping: bool,
+    },
+    /// Teleoperation: move at `velocity` until the dead-man timeout
+    /// (`leader_limits.teleop_timeout`) passes without a fresh command.
+    Velocity { velocity: V2 },
+}
+
+impl LeaderModeWire {
+    pub fn to_core(&self) -> LeaderMode {
+        match self {
+            LeaderModeWire::Hold => LeaderMode::Hold,
+            LeaderModeWire::GoTo { target, speed } => LeaderMode::GoTo { target: (*target).into(), speed: *speed },
+            LeaderModeWire::Path { waypoints, speed, looping } => LeaderMode::Path {
+                waypoints: waypoints.iter().map(|&p| p.into()).collect(),
+                speed: *speed,
+                looping: *looping,
+            },
+            LeaderModeWire::Velocity { velocity } => LeaderMode::Velocity { velocity: (*velocity).into() },
+        }
+    }
+
+    pub fn from_core(m: &LeaderMode) -> Self {
+        match m {
+            LeaderMode::Hold => LeaderModeWire::Hold,
+            LeaderMode::GoTo { target, speed } => LeaderModeWire::GoTo { target: (*target).into(), speed: *speed },
+            LeaderMode::Path { waypoints, speed, looping } => LeaderModeWire::Path {
+                waypoints: waypoints.iter().map(|&p| p.into()).collect(),
+                speed: *speed,
+                looping: *looping,
+            },
+            LeaderMode::Velocity { velocity } => LeaderModeWire::Velocity { velocity: (*velocity).into() },
+        }
+    }
+
+    pub fn waypoint_count(&self) -> usize {
+        match self {
+            LeaderModeWire::Path { waypoints, .. } => waypoints.len(),
+            _ => 0,
+        }
+    }
+}
+
+
+/// Builds the complete spec a world came from, for descriptions and presets.
+pub fn spec_to_wire(spec: &WorldSpec) -> SessionSpec {
+    let p = &spec.params;
+    SessionSpec {
+        preset: None,
+        seed: None,
+        name: None,
+        rate_hz: Some(1.0 / p.dt),
+        real_time_factor: Some(1.0),
+        unthrottled: Some(false),
+        paused: Some(false),
+        record: None,
+        params: Some(ParamsPatch {
+            gains: Some(GainsPatch::full(&p.gains)),
+            vehicle: Some(VehiclePatch {
+                handle_distance: Some(p.vehicle.handle_distance),
+                mass: Some(p.vehicle.mass),
+                inertia: Some(p.vehicle.inertia),
+                body_radius: Some(p.vehicle.body_radius),
+            }),
+            leader_limits: Some(LeaderLimitsPatch::full(&p.leader)),
+            runaway_speed: Some(p.runaway_speed),
+            runaway_distance: Some(p.runaway_distance),
+        }),
+        vehicles: Some(
+            spec.vehicles
+                .iter()
+                .map(|v| VehicleInit { x: v.x, y: v.y, theta: v.theta, speed: v.speed, omega: v.omega })
+                .collect(),
+        ),
+        formation: Some(FormationWire {
+            vehicles: spec
+                .formation
+                .vehicles
+                .iter()
+                .map(|v| VehicleLinksWire {
+                    leader_offset: v.leader_offset.map(V2::from),
+                    neighbours: v.neighbours.iter().map(|n| NeighbourWire { index: n.index, offset: n.offset.into() }).collect(),
+                })
+                .collect(),
+            allow_inconsistent: spec.formation.allow_inconsistent,
+        }),
+        obstacles: Some(spec.obstacles.iter().map(|(id, s)| ObstacleWire::from_shape(*id, s)).collect()),
+        leader: Some(LeaderInit { position: spec.leader_position.into(), mode: LeaderModeWire::from_core(&spec.leader_mode) }),
+    }
+}
+
+/// Applies the wire's model fields over a base spec (a preset's, or the
+/// defaults). Rate and session settings are the caller's.
+pub fn spec_from_wire(wire: &SessionSpec, mut base: WorldSpec) -> WorldSpec {
+    if let Some(p) = &wire.params {
+        let bp = &mut base.params;
+        if let Some(g) = &p.gains {
+            bp.gains = g.apply(bp.gains);
+        }
+        if let Some(v) = &p.vehicle {
+            bp.vehicle = v.apply(bp.vehicle);
+        }
+        if let Some(l) = &p.leader_limits {
+            bp.leader = l.apply(bp.leader);
+        }
+        bp.runaway_speed = p.runaway_speed.unwrap_or(bp.runaway_speed);
+        bp.runaway_distance = p.runaway_distance.unwrap_or(bp.runaway_distance);
+    }
+    if let Some(vs) = &wire.vehicles {
+        base.vehicles =
+            vs.iter().map(|v| VehicleState { x: v.x, y: v.y, theta: v.theta, speed: v.speed, omega: v.omega }).collect();
+    }
+    if let Some(f) = &wire.formation {
+        base.formation = FormationSpec {
+            vehicles: f
+                .vehicles
+                .iter()
+                .map(|v| VehicleLinks {
+                    leader_offset: v.leader_offset.map(Vec2::from),
+                    neighbours: v.neighbours.iter().map(|n| NeighbourLink { index: n.index, offset: n.offset.into() }).collect(),
+                })
+                .collect(),
+            allow_inconsistent: f.allow_inconsistent,
+        };
+    }
+    if let Some(os) = &wire.obstacles {
+        // Obstacles without an id are numbered after the largest given one.
+        let mut next = os.iter().filter_map(ObstacleWire::id).max().map_or(1, |m| m.saturating_add(1));
+        base.obstacles = os
+            .iter()
+            .map(|o| {
+                let id = o.id().unwrap_or_else(|| {
+                    let id = next;
+                    next = next.saturating_add(1);
+                    id
+                });
+                (ObstacleId(id), o.to_shape())
+            })
+            .collect();
+    }
+    if let Some(l) = &wire.leader {
+        base.leader_position = l.position.into();
+        base.leader_mode = l.mode.to_core();
+    }
+    base
+}
+
+/// The spec a session without a preset starts from: the paper's parameters
+/// and nothing else.
+pub fn empty_spec() -> WorldSpec {
+    WorldSpec {
+        params: SimParameters::default(),
+        vehicles: Vec::new(),
+        formation: FormationSpec::default(),
+        obstacles: Vec::new(),
+        leader_position: Vec2::zeros(),
+        leader_mode: LeaderMode::Hold,
+    }
+}

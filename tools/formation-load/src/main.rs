@@ -1,0 +1,509 @@
+//! `formation-load`: the service under load. N sessions of M vehicles at R
+//! Hz, one WebSocket viewer each at V Hz that also steers its leader now and
+//! then; reports tick lateness (from the server's histogram), frames
+//! delivered against expected, command-to-state latency, and the CPU and
+//! memory of the server and of itself.
+//!
+//!     formation-load --sessions 1000 --vehicles 12 --rate-hz 50 --viewer-hz 25
+//!
+//! Without `--url` it starts `formation-server` (beside its own binary) on
+//! an ephemeral port and stops it at the end.
+
+use std::io::BufRead;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use clap::Parser;
+use formation_core::formation::FormationSpec;
+use formation_core::rng::SplitMix64;
+use formation_core::{LeaderMode, ObstacleId, ObstacleShape, SimParameters, Vec2, VehicleState, WorldSpec};
+use formation_server::wire::spec_to_wire;
+use futures_util::{SinkExt, StreamExt};
+use serde_json::{json, Value};
+use tokio_tungstenite::tungstenite::Message;
+
+#[derive(Parser, Debug, Clone)]
+#[command(name = "formation-load", about = "Load the formation server and measure it")]
+struct Args {
+    /// Sessions to run.
+    #[arg(long, default_value_t = 1000)]
+    sessions: usize,
+    /// Vehicles per session (a circle formation).
+    #[arg(long, default_value_t = 12)]
+    vehicles: usize,
+    /// Step rate of each session, Hz (real time).
+    #[arg(long, default_value_t = 50.0)]
+    rate_hz: f64,
+    /// Frame rate of each session's viewer, Hz.
+    #[arg(long, default_value_t = 25.0)]
+    viewer_hz: f64,
+    /// Seconds measured.
+    #[arg(long, default_value_t = 30.0)]
+    duration: f64,
+    /// Seconds run before measuring.
+    #[arg(long, default_value_t = 5.0)]
+    warmup: f64,
+    /// Seconds between leader commands of each viewer.
+    #[arg(long, default_value_t = 2.0)]
+    command_interval: f64,
+    /// An already running server (http://host:port); otherwise one is started.
+    #[arg(long)]
+    url: Option<String>,
+    /// The server binary to start [default: formation-server beside this one].
+    #[arg(long)]
+    server_bin: Option<PathBuf>,
+    /// Worker threads of this tool's runtime.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Record every session to MCAP (in a temporary folder) while measuring.
+    #[arg(long)]
+    record: bool,
+    /// Keep the recordings (with `--record`) instead of removing them at the end.
+    #[arg(long)]
+    keep_recordings: bool,
+    /// Run the sessions without viewers (and so without commands): the cost
+    /// of ticking, and of recording with `--record`, alone.
+    #[arg(long)]
+    no_viewers: bool,
+}
+
+/// What the viewers count, shared.
+#[derive(Default)]
+struct Counts {
+    measuring: AtomicBool,
+    frames: AtomicU64,
+    acks: AtomicU64,
+    errors: AtomicU64,
+    disconnects: AtomicU64,
+    latencies_ms: Mutex<Vec<f64>>,
+}
+
+fn session_spec(vehicles: usize, rate_hz: f64, seed: u64) -> Value {
+    let mut rng = SplitMix64::new(seed);
+    let formation = FormationSpec::circle(vehicles, 10.0, 2, 0.0);
+    let states = (0..vehicles)
+        .map(|_| VehicleState::at_rest(rng.uniform(-20.0, 20.0), rng.uniform(-20.0, 20.0), rng.uniform(-3.0, 3.0)))
+        .collect();
+    let square = [Vec2::new(-60.0, -60.0), Vec2::new(60.0, -60.0), Vec2::new(60.0, 60.0), Vec2::new(-60.0, 60.0)];
+    let obstacles = (0..4)
+        .map(|i| {
+            let c = square[i] * 0.5;
+            (ObstacleId(i as u64 + 1), ObstacleShape::Circle { center: c, radius: 4.0 })
+        })
+        .collect();
+    let spec = WorldSpec {
+        params: SimParameters { dt: 1.0 / rate_hz, ..SimParameters::default() },
+        vehicles: states,
+        formation,
+        obstacles,
+        leader_position: Vec2::zeros(),
+        leader_mode: LeaderMode::Path { waypoints: square.to_vec(), speed: 1.0, looping: true },
+    };
+    let mut wire = serde_json::to_value(spec_to_wire(&spec)).expect("specs serialise");
+    wire["name"] = json!(format!("load {seed}"));
+    wire
+}
+
+/// What the recordings kept and what they had to drop, summed over the
+/// sessions.
+#[derive(Default)]
+struct RecordingTotals {
+    messages: u64,
+    states: u64,
+    dropped: u64,
+    failed: u64,
+}
+
+impl RecordingTotals {
+    fn since(&self, before: &RecordingTotals) -> RecordingTotals {
+        RecordingTotals {
+            messages: self.messages - before.messages.min(self.messages),
+            states: self.states - before.states.min(self.states),
+            dropped: self.dropped - before.dropped.min(self.dropped),
+            failed: self.failed - before.failed.min(self.failed),
+        }
+    }
+
+    fn report(&self) -> Value {
+        json!({
+            "messages_written": self.messages,
+            "states_written": self.states,
+            "states_dropped": self.dropped,
+            "states_dropped_percent": 100.0 * self.dropped as f64 / (self.states + self.dropped).max(1) as f64,
+            "recordings_failed": self.failed,
+        })
+    }
+}
+
+/// The writers report what reached the file once a second, when they close
+/// a chunk; the counts lag by up to that.
+async fn recording_totals(http: &reqwest::Client, base: &str) -> Result<RecordingTotals, String> {
+    let sessions: Value = http.get(format!("{base}/v1/sessions")).send().await.map_err(|e| e.to_string())?.json().await.map_err(|e| e.to_string())?;
+    let mut t = RecordingTotals::default();
+    for s in sessions.as_array().into_iter().flatten() {
+        let r = &s["recording"];
+        t.messages += r["messages"].as_u64().unwrap_or(0);
+        t.states += r["states"].as_u64().unwrap_or(0);
+        t.dropped += r["dropped_states"].as_u64().unwrap_or(0);
+        t.failed += u64::from(r["state"] == "failed");
+    }
+    Ok(t)
+}
+
+/// `(upper bound, cumulative count)` of a histogram in Prometheus text.
+fn histogram(text: &str, name: &str) -> Vec<(f64, u64)> {
+    let prefix = format!("{name}_bucket{{le=\"");
+    text.lines()
+        .filter_map(|l| {
+            let rest = l.strip_prefix(&prefix)?;
+            let (le, count) = rest.split_once("\"} ")?;
+            let le = if le == "+Inf" { f64::INFINITY } else { le.parse().ok()? };
+            Some((le, count.trim().parse().ok()?))
+        })
+        .collect()
+}
+
+fn counter(text: &str, name: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name).and_then(|r| r.strip_prefix(' ')).and_then(|v| v.trim().parse().ok()))
+        .unwrap_or(0.0)
+}
+
+/// A quantile from the difference of two cumulative histograms, linear
+/// within the bucket.
+fn quantile(before: &[(f64, u64)], after: &[(f64, u64)], q: f64) -> f64 {
+    let delta: Vec<(f64, u64)> = after.iter().zip(before).map(|(a, b)| (a.0, a.1 - b.1)).collect();
+    let total = delta.last().map_or(0, |d| d.1);
+    if total == 0 {
+        return 0.0;
+    }
+    let rank = q * total as f64;
+    let mut lower = (0.0, 0u64);
+    for &(le, cum) in &delta {
+        if cum as f64 >= rank {
+            if le.is_infinite() {
+                return lower.0;
+            }
+            let span = (cum - lower.1) as f64;
+            let frac = if span > 0.0 { (rank - lower.1 as f64) / span } else { 1.0 };
+            return lower.0 + frac * (le - lower.0);
+        }
+        lower = (le, cum);
+    }
+    lower.0
+}
+
+/// The upper bound of the highest bucket that gained a count.
+fn max_bucket(before: &[(f64, u64)], after: &[(f64, u64)]) -> f64 {
+    let mut prev_a = 0;
+    let mut prev_b = 0;
+    let mut top = 0.0;
+    for (a, b) in after.iter().zip(before) {
+        if (a.1 - prev_a) > (b.1 - prev_b) {
+            top = a.0;
+        }
+        prev_a = a.1;
+        prev_b = b.1;
+    }
+    top
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1;
+    sorted[i]
+}
+
+/// CPU seconds (user + system) and resident bytes of a process.
+fn proc_usage(pid: &str) -> Option<(f64, u64)> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let after = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let rss_kb: u64 = status.lines().find_map(|l| l.strip_prefix("VmRSS:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some((ticks / hz, rss_kb * 1024))
+}
+
+/// Where a started server records, with `--record`.
+fn recordings_dir() -> PathBuf {
+    std::env::temp_dir().join(format!("formation-load-{}", std::process::id()))
+}
+
+fn start_server(args: &Args) -> Result<(Child, String), String> {
+    let bin = args.server_bin.clone().unwrap_or_else(|| {
+        std::env::current_exe().expect("own path").with_file_name("formation-server")
+    });
+    let mut child = Command::new(&bin)
+        .args(["--listen", "127.0.0.1:0", "--no-demo", "true"])
+        .args(["--max-sessions", &(args.sessions + 16).to_string()])
+        .args(["--max-vehicles", &args.vehicles.max(1).to_string()])
+        .args(if args.record {
+            vec!["--recordings-dir".to_string(), recordings_dir().display().to_string()]
+        } else {
+            vec!["--no-record".to_string(), "true".to_string()]
+        })
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .map_err(|e| format!("{}: {e}", bin.display()))?;
+    let stdout = child.stdout.take().expect("piped");
+    let mut lines = std::io::BufReader::new(stdout).lines();
+    let first = lines.next().ok_or("the server printed nothing")?.map_err(|e| e.to_string())?;
+    let url = first.rsplit_once("listening on ").ok_or_else(|| format!("unexpected first line {first:?}"))?.1.to_string();
+    // Keep draining its output so that it never blocks on a full pipe.
+    std::thread::spawn(move || for _ in lines {});
+    Ok((child, url))
+}
+
+async fn viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: Arc<AtomicBool>, seed: u64) {
+    let Ok((mut ws, _)) = tokio_tungstenite::connect_async_with_config(&ws_url, None, true).await else {
+        counts.disconnects.fetch_add(1, Ordering::Relaxed);
+        return;
+    };
+    let mut rng = SplitMix64::new(seed);
+    // Spread the commands of all viewers evenly over the interval.
+    let first = Duration::from_secs_f64(rng.uniform(0.0, args.command_interval));
+    let mut next_command = tokio::time::Instant::now() + first;
+    let mut request = 0u64;
+    // (request id, sent at) awaiting its ack; then (tick, sent at) awaiting its frame.
+    let mut awaiting_ack: Option<(u64, Instant)> = None;
+    let mut awaiting_frame: Option<(u64, Instant)> = None;
+    while !stop.load(Ordering::Relaxed) {
+        tokio::select! {
+            m = ws.next() => {
+                let text = match m {
+                    Some(Ok(Message::Text(t))) => t,
+                    Some(Ok(_)) => continue,
+                    _ => { counts.disconnects.fetch_add(1, Ordering::Relaxed); return; }
+                };
+                if text.starts_with("{\"type\":\"state\"") {
+                    if counts.measuring.load(Ordering::Relaxed) {
+                        counts.frames.fetch_add(1, Ordering::Relaxed);
+                    }
+                    if let Some((tick, sent)) = awaiting_frame {
+                        let t = text.find("\"tick\":").and_then(|i| {
+                            let rest = &text[i + 7..];
+                            rest[..rest.find(',').unwrap_or(rest.len())].parse::<u64>().ok()
+                        });
+                        if t.is_some_and(|t| t >= tick) {
+                            if counts.measuring.load(Ordering::Relaxed) {
+                                counts.latencies_ms.lock().unwrap().push(sent.elapsed().as_secs_f64() * 1e3);
+                            }
+                            awaiting_frame = None;
+                        }
+                    }
+                } else if text.starts_with("{\"type\":\"ack\"") || text.starts_with("{\"type\":\"error\"") {
+                    let v: Value = serde_json::from_str(&text).unwrap_or(Value::Null);
+                    if let Some((id, sent)) = awaiting_ack {
+                        if v["request_id"].as_u64() == Some(id) {
+                            awaiting_ack = None;
+                            if v["type"] == "ack" {
+                                counts.acks.fetch_add(1, Ordering::Relaxed);
+                                awaiting_frame = v["tick"].as_u64().map(|t| (t, sent));
+                            } else {
+                                counts.errors.fetch_add(1, Ordering::Relaxed);
+                            }
+                        }
+                    }
+                }
+            }
+            _ = tokio::time::sleep_until(next_command) => {
+                next_command += Duration::from_secs_f64(args.command_interval);
+                if awaiting_ack.is_some() || awaiting_frame.is_some() { continue; }
+                request += 1;
+                let target = json!({ "x": rng.uniform(-50.0, 50.0), "y": rng.uniform(-50.0, 50.0) });
+                let cmd = json!({ "type": "set_leader", "request_id": request, "leader": { "mode": "go_to", "target": target } });
+                awaiting_ack = Some((request, Instant::now()));
+                if ws.send(Message::Text(cmd.to_string().into())).await.is_err() {
+                    counts.disconnects.fetch_add(1, Ordering::Relaxed);
+                    return;
+                }
+            }
+        }
+    }
+    let _ = ws.close(None).await;
+}
+
+async fn run(args: Args) -> Result<Value, String> {
+    let (mut child, base) = match &args.url {
+        Some(u) => (None, u.trim_end_matches('/').to_string()),
+        None => {
+            let (c, u) = start_server(&args)?;
+            (Some(c), u)
+        }
+    };
+    let server_pid = child.as_ref().map(|c| c.id().to_string());
+    let http = reqwest::Client::new();
+    eprintln!("server {base}; creating {} sessions of {} vehicles at {} Hz", args.sessions, args.vehicles, args.rate_hz);
+    let t = Instant::now();
+    let mut ids = Vec::with_capacity(args.sessions);
+    for chunk in (0..args.sessions).collect::<Vec<_>>().chunks(32) {
+        let futs = chunk.iter().map(|&i| {
+            let http = http.clone();
+            let url = format!("{base}/v1/sessions");
+            let spec = session_spec(args.vehicles, args.rate_hz, i as u64 + 1);
+            async move {
+                let r = http.post(url).json(&spec).send().await.map_err(|e| e.to_string())?;
+                let status = r.status();
+                let v: Value = r.json().await.map_err(|e| e.to_string())?;
+                if status.as_u16() != 201 {
+                    return Err(format!("create: {status} {v}"));
+                }
+                Ok::<u64, String>(v["id"].as_u64().unwrap_or(0))
+            }
+        });
+        for r in futures_util::future::join_all(futs).await {
+            ids.push(r?);
+        }
+    }
+    if args.no_viewers {
+        eprintln!("created in {:.1} s; no viewers", t.elapsed().as_secs_f64());
+    } else {
+        eprintln!("created in {:.1} s; connecting viewers at {} Hz", t.elapsed().as_secs_f64(), args.viewer_hz);
+    }
+    let counts = Arc::new(Counts::default());
+    let stop = Arc::new(AtomicBool::new(false));
+    let ws_base = base.replacen("http://", "ws://", 1);
+    let mut tasks = Vec::new();
+    for (i, id) in ids.iter().enumerate().filter(|_| !args.no_viewers) {
+        let url = format!("{ws_base}/v1/sessions/{id}/ws?frame_rate_hz={}", args.viewer_hz);
+        tasks.push(tokio::spawn(viewer(url, args.clone(), counts.clone(), stop.clone(), i as u64 + 7)));
+    }
+    tokio::time::sleep(Duration::from_secs_f64(args.warmup)).await;
+
+    let scrape = || async {
+        http.get(format!("{base}/metrics")).send().await.map_err(|e| e.to_string())?.text().await.map_err(|e| e.to_string())
+    };
+    let m0 = scrape().await?;
+    let rec0 = recording_totals(&http, &base).await?;
+    let own = std::process::id().to_string();
+    let s0 = server_pid.as_deref().and_then(proc_usage);
+    let o0 = proc_usage(&own);
+    let t0 = Instant::now();
+    counts.measuring.store(true, Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_secs_f64(args.duration)).await;
+    counts.measuring.store(false, Ordering::Relaxed);
+    let window = t0.elapsed().as_secs_f64();
+    let m1 = scrape().await?;
+    let s1 = server_pid.as_deref().and_then(proc_usage);
+    let o1 = proc_usage(&own);
+    stop.store(true, Ordering::Relaxed);
+    let rec1 = recording_totals(&http, &base).await?;
+    let lat0 = histogram(&m0, "formation_tick_lateness_seconds");
+    let lat1 = histogram(&m1, "formation_tick_lateness_seconds");
+    let ticks = counter(&m1, "formation_ticks_total") - counter(&m0, "formation_ticks_total");
+    let late = counter(&m1, "formation_late_ticks_total") - counter(&m0, "formation_late_ticks_total");
+    let dropped = counter(&m1, "formation_frames_dropped_total") - counter(&m0, "formation_frames_dropped_total");
+    let step0 = counter(&m0, "formation_step_seconds_sum");
+    let step1 = counter(&m1, "formation_step_seconds_sum");
+    let frames = counts.frames.load(Ordering::Relaxed) as f64;
+    let viewer_hz = if args.no_viewers { 0.0 } else { args.viewer_hz };
+    let expected_frames = args.sessions as f64 * viewer_hz * window;
+    let expected_ticks = args.sessions as f64 * args.rate_hz * window;
+    let mut lat = counts.latencies_ms.lock().unwrap().clone();
+    lat.sort_by(f64::total_cmp);
+    let tick_ms = 1e3 / args.rate_hz;
+    let cpu = |a: Option<(f64, u64)>, b: Option<(f64, u64)>| match (a, b) {
+        (Some(a), Some(b)) => json!({ "cpu_percent_of_one_core": 100.0 * (b.0 - a.0) / window, "rss_mb": b.1 as f64 / 1048576.0 }),
+        _ => Value::Null,
+    };
+    let p50 = quantile(&lat0, &lat1, 0.50) * 1e3;
+    let p99 = quantile(&lat0, &lat1, 0.99) * 1e3;
+    let cmd_p99 = percentile(&lat, 0.99);
+    let mut report = json!({
+        "sessions": args.sessions,
+        "vehicles": args.vehicles,
+        "rate_hz": args.rate_hz,
+        "viewer_hz": viewer_hz,
+        "window_s": window,
+        "ticks": ticks,
+        "ticks_expected": expected_ticks,
+        "late_ticks": late,
+        "late_ticks_percent": if ticks > 0.0 { 100.0 * late / ticks } else { 0.0 },
+        "tick_lateness_ms": { "p50": p50, "p99": p99, "max_bucket": max_bucket(&lat0, &lat1) * 1e3, "max_since_start": counter(&m1, "formation_tick_lateness_max_seconds") * 1e3 },
+        "step_time_mean_us": if ticks > 0.0 { (step1 - step0) / ticks * 1e6 } else { 0.0 },
+        "frames": frames,
+        "frames_expected": expected_frames,
+        "frames_delivered_percent": if expected_frames > 0.0 { json!(100.0 * frames / expected_frames) } else { Value::Null },
+        "frames_dropped_by_server": dropped,
+        "commands_acked": counts.acks.load(Ordering::Relaxed),
+        "command_errors": counts.errors.load(Ordering::Relaxed),
+        "command_to_state_ms": { "samples": lat.len(), "p50": percentile(&lat, 0.5), "p99": cmd_p99, "max": lat.last().copied().unwrap_or(f64::NAN) },
+        "disconnects": counts.disconnects.load(Ordering::Relaxed),
+        "recording": if args.record { json!({
+            "window": rec1.since(&rec0).report(),
+            "whole_run": rec1.report(),
+        }) } else { Value::Null },
+        "server": cpu(s0, s1),
+        "load_tool": cpu(o0, o1),
+        "targets_met": {
+            "tick_lateness_p99_under_5ms": p99 < 5.0,
+            "frames_delivered_99_percent": frames >= 0.99 * expected_frames,
+            "command_to_state_p99_under_tick_plus_5ms": cmd_p99 < tick_ms + 5.0,
+        },
+    });
+    for t in tasks {
+        let _ = tokio::time::timeout(Duration::from_secs(2), t).await;
+    }
+    if let Some(c) = child.as_mut() {
+        // SAFETY: kill with a pid we own.
+        unsafe {
+            libc::kill(c.id() as i32, libc::SIGTERM);
+        }
+        let t = Instant::now();
+        let _ = c.wait();
+        eprintln!("server stopped {:.2} s after SIGTERM", t.elapsed().as_secs_f64());
+        if args.record {
+            // What the whole run put on disk, then the files go unless kept.
+            let dir = recordings_dir();
+            let bytes: u64 = std::fs::read_dir(&dir)
+                .map(|d| d.flatten().filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum())
+                .unwrap_or(0);
+            // States per simulated second: the server's default, which this
+            // tool does not change.
+            let rate = formation_server::sinks::recorder::RecorderConfig::default().rate_hz;
+            let vehicle_seconds = rec1.states as f64 * args.vehicles as f64 / rate;
+            report["recording"]["bytes_on_disk"] = json!(bytes);
+            report["recording"]["bytes_per_vehicle_second"] = json!(bytes as f64 / vehicle_seconds.max(1.0));
+            if args.keep_recordings {
+                eprintln!("recordings kept in {}", dir.display());
+            } else if let Err(e) = std::fs::remove_dir_all(&dir) {
+                eprintln!("removing {}: {e}", dir.display());
+            }
+        }
+    }
+    Ok(report)
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    formation_server::raise_fd_limit();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(args.threads.max(1)).enable_all().build().expect("runtime");
+    match rt.block_on(run(args.clone())) {
+        Ok(report) => {
+            println!("{}", serde_json::to_string_pretty(&report).expect("json"));
+            if let Some(p) = &args.json {
+                if let Err(e) = std::fs::write(p, serde_json::to_string_pretty(&report).expect("json")) {
+                    eprintln!("{}: {e}", p.display());
+                }
+            }
+            std::process::ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
