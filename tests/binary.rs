@@ -76,3 +76,41 @@ async fn starts_with_the_demo_and_stops_on_sigterm() {
     let down = Command::new(BIN).args(["healthcheck", "--url", &addr]).status().unwrap();
     assert!(!down.success());
 }
+
+#[test]
+fn the_binary_prunes_a_recordings_folder_that_starts_over_budget() {
+    // Five finished recordings of 100 kB, oldest first, in a folder whose
+    // budget is 250 kB: the binary deletes the three oldest at start-up,
+    // before any session of its own has written a byte.
+    let dir = common::temp_dir("over-budget");
+    let names: Vec<String> = (0..5).map(|i| format!("session-{}-{}.mcap", 90 + i, 1_000 + i)).collect();
+    for n in &names {
+        std::fs::write(dir.join(n), vec![0u8; 100_000]).unwrap();
+        // Distinct modification times, so that "oldest" is well defined.
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mine = dir.join("notes.txt");
+    std::fs::write(&mine, vec![0u8; 500_000]).unwrap();
+    let mut child = Command::new(BIN)
+        .args(["--listen", "127.0.0.1:0", "--no-demo", "true", "--recordings-max-total-bytes", "250000", "--recordings-dir"])
+        .arg(&dir)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    let left = loop {
+        let left: Vec<String> = names.iter().filter(|n| dir.join(n).exists()).cloned().collect();
+        if left.len() <= 2 || t.elapsed() > Duration::from_secs(20) {
+            break left;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    // SAFETY: signalling our own child.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGTERM);
+    }
+    assert!(child.wait().unwrap().success());
+    assert_eq!(left, names[3..].to_vec(), "the newest two are kept, the oldest three deleted");
+    assert!(mine.exists(), "a file that is not one of ours is never touched");
+}

@@ -56,6 +56,9 @@ pub struct MetricsWire {
     /// Smallest clearance between a body and an obstacle in sensing range,
     /// units; negative when overlapping; null when none is in range.
     pub min_clearance: Option<f64>,
+    /// The smallest `min_clearance` over the whole run so far, units; null
+    /// while no obstacle has been in range.
+    pub min_clearance_run: Option<f64>,
     /// Contacts that began so far, both kinds.
     pub contacts: u64,
     pub vehicle_obstacle_contacts: u64,
@@ -72,6 +75,7 @@ impl From<&Metrics> for MetricsWire {
             formation_error_max: m.formation_error_max,
             formation_error_rms: m.formation_error_rms,
             min_clearance: m.min_clearance,
+            min_clearance_run: m.min_clearance_run,
             contacts: m.contacts,
             vehicle_obstacle_contacts: m.vehicle_obstacle_contacts,
             vehicle_vehicle_contacts: m.vehicle_vehicle_contacts,

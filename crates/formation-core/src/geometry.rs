@@ -22,6 +22,11 @@ pub(crate) fn from_parry(v: PVec2) -> Vec2 {
 /// Wraps an angle into `(-π, π]`.
 #[inline]
 pub fn wrap_angle(a: f64) -> f64 {
+    // In range already: unchanged, to the bit (the remainder below would
+    // move a negative angle by an ulp).
+    if a > -PI && a <= PI {
+        return a;
+    }
     let w = a.rem_euclid(TAU);
     if w > PI {
         w - TAU

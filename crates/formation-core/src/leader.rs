@@ -266,7 +266,10 @@ impl VirtualLeader {
         self.position += self.velocity * dt;
 
         // Snap onto a target once it is as good as reached, so arriving ends
-        // in an exact rest rather than a creep.
+        // in an exact rest rather than a creep: within what braking at the
+        // acceleration bound covers in a step, and never farther than the
+        // speed bound allows in a step (a large `max_accel` must not make
+        // the leader jump).
         let target = match &self.mode {
             LeaderMode::GoTo { target, .. } => Some(*target),
             LeaderMode::Path { waypoints, looping: false, .. } if self.waypoint == waypoints.len() - 1 => {
@@ -275,7 +278,8 @@ impl VirtualLeader {
             _ => None,
         };
         if let Some(t) = target {
-            if !self.arrived && (t - self.position).norm() <= 0.5 * a_max * dt * dt && self.velocity.norm() <= dv_max {
+            let snap = (0.5 * a_max * dt * dt).min(self.limits.max_speed * dt);
+            if !self.arrived && (t - self.position).norm() <= snap && self.velocity.norm() <= dv_max {
                 self.position = t;
                 self.velocity = Vec2::zeros();
                 self.arrived = true;

@@ -60,6 +60,10 @@ pub struct Metrics {
     /// Smallest distance from a body disc's edge to an obstacle, when one is
     /// within the sensing range of some axle centre. Negative when overlapping.
     pub min_clearance: Option<f64>,
+    /// The smallest `min_clearance` of any state so far, the initial one
+    /// included: what "without collision" is about. `None` while no
+    /// obstacle has been in range.
+    pub min_clearance_run: Option<f64>,
     /// Contact events so far, of both kinds.
     pub contacts: u64,
     pub vehicle_obstacle_contacts: u64,

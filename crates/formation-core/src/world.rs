@@ -482,6 +482,9 @@ impl World {
         m.formation_error_max = max;
         m.formation_error_rms = (sum2 / n as f64).sqrt();
         m.min_clearance = min_clearance.is_finite().then_some(min_clearance);
+        if let Some(c) = m.min_clearance {
+            m.min_clearance_run = Some(m.min_clearance_run.map_or(c, |r| r.min(c)));
+        }
         m.contacts = m.vehicle_obstacle_contacts + m.vehicle_vehicle_contacts;
         m.active_contacts = self.vo_active.len() + self.vv_active.len();
         m.faulted = self.status.iter().filter(|s| **s != VehicleStatus::Ok).count();

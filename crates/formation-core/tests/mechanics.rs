@@ -320,3 +320,63 @@ fn a_body_larger_than_the_sensing_range_still_reports_its_contact() {
     assert_eq!(world.forces()[0].obstacles_sensed, 0);
     assert_eq!(world.metrics().vehicle_obstacle_contacts, 1, "an ongoing contact is one event");
 }
+
+// Regressions of bugs found by trying the service.
+
+#[test]
+fn a_large_acceleration_bound_does_not_make_the_leader_jump_onto_its_target() {
+    use formation_core::{LeaderParameters, VirtualLeader};
+    // With max_accel 1e4 the braking snap radius 0.5·a·dt² is 50 units; the
+    // leader used to jump from x = 49.9 to 100 in one step.
+    let limits = LeaderParameters { max_speed: 1.0, max_accel: 1.0e4, teleop_timeout: 0.5 };
+    let mut l = VirtualLeader::new(Vec2::new(49.9, 0.0), limits);
+    l.set_mode(LeaderMode::GoTo { target: Vec2::new(100.0, 0.0), speed: None }, 0.0).unwrap();
+    let dt = 0.1;
+    let mut steps = 0;
+    while !l.state().arrived {
+        let before = l.position();
+        l.step(dt, steps as f64 * dt);
+        let moved = (l.position() - before).norm();
+        assert!(moved <= 1.0 * dt + 1e-9, "step {steps}: moved {moved} with max_speed 1 and dt {dt}");
+        steps += 1;
+        assert!(steps < 10_000, "never arrived");
+    }
+    assert_eq!(l.position(), Vec2::new(100.0, 0.0));
+    assert!(steps >= 501, "50.1 units at 1 unit/s take at least 501 steps of 0.1 s, took {steps}");
+}
+
+#[test]
+fn wrapping_an_angle_already_in_range_changes_nothing() {
+    use formation_core::geometry::wrap_angle;
+    use std::f64::consts::PI;
+    let mut rng = formation_core::rng::SplitMix64::new(3);
+    for _ in 0..100_000 {
+        let a = rng.uniform(-PI, PI);
+        if a > -PI {
+            assert_eq!(wrap_angle(a).to_bits(), a.to_bits(), "{a}");
+        }
+    }
+    for a in [PI, -1.0, -1e-300, -0.0, 0.0, 3.0, -3.14159] {
+        assert_eq!(wrap_angle(a).to_bits(), a.to_bits(), "{a}");
+    }
+    // Out of range still wraps into (-π, π].
+    assert_eq!(wrap_angle(-PI), PI);
+    assert!((wrap_angle(3.0 * PI + 0.5) - (-PI + 0.5)).abs() < 1e-12);
+}
+
+#[test]
+fn the_smallest_clearance_over_the_run_is_kept_beside_the_current_one() {
+    // Fig. 9a (rotation off) comes within 0.39 of the block and then leaves it.
+    let mut world = World::new(presets::spec("paper-fig9-corner-no-rotation", 1).unwrap()).unwrap();
+    let mut seen: Option<f64> = world.metrics().min_clearance;
+    for _ in 0..8000 {
+        world.step();
+        if let Some(c) = world.metrics().min_clearance {
+            seen = Some(seen.map_or(c, |s: f64| s.min(c)));
+        }
+        assert_eq!(world.metrics().min_clearance_run, seen);
+    }
+    let run = world.metrics().min_clearance_run.unwrap();
+    assert!(run < 1.0, "{run}");
+    assert!(world.metrics().min_clearance.is_none_or(|now| now > run), "the current clearance is not the run's smallest");
+}
