@@ -142,7 +142,7 @@ fn write_api(dir: &std::path::Path) -> Result<(), String> {
 fn replay(file: &std::path::Path) -> Result<(), String> {
     let bytes = std::fs::read(file).map_err(|e| format!("{}: {e}", file.display()))?;
     let rec = formation_server::sinks::recorder::replay::Recording::read(&bytes).map_err(|e| format!("{}: {e}", file.display()))?;
-    let out = rec.replay()?;
+    let out = rec.replay().map_err(|e| format!("{}: {e}", file.display()))?;
     println!(
         "replayed {} ticks with {} commands; compared {} recorded states",
         out.ticks,

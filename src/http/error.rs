@@ -1,13 +1,11 @@
 //! The one error type of the API: a stable code, the field at fault and a
 //! message a person can act on, as the same JSON body on HTTP and WebSocket.
 
-use axum::extract::rejection::{PathRejection, QueryRejection};
-use axum::extract::{FromRequest, FromRequestParts, Request};
-use axum::http::request::Parts;
+use axum::extract::rejection::{JsonRejection, PathRejection, QueryRejection};
+use axum::extract::{FromRequest, FromRequestParts};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use schemars::JsonSchema;
-use serde::de::DeserializeOwned;
 use serde::Serialize;
 
 use crate::registry::RegistryError;
@@ -124,69 +122,62 @@ impl From<RegistryError> for ApiError {
     }
 }
 
-/// Turns a serde error into the field path and message. serde_json reports
-/// `at line L column C`; serde_path_to_error (inside axum's `Json`) gives
-/// the path, which we keep as the field.
-fn json_error(path: String, inner: String) -> ApiError {
-    let field = if path.is_empty() || path == "." { None } else { Some(path) };
-    ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", field, inner)
+/// The serde error with the path of the field at fault, somewhere in a
+/// rejection's chain of sources.
+fn path_error_in<'a>(e: &'a (dyn std::error::Error + 'static)) -> Option<&'a serde_path_to_error::Error<serde_json::Error>> {
+    let mut cur = Some(e);
+    while let Some(c) = cur {
+        if let Some(p) = c.downcast_ref() {
+            return Some(p);
+        }
+        cur = c.source();
+    }
+    None
 }
 
-/// Parses a body with the path of the bad field on failure.
-pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
-    let de = &mut serde_json::Deserializer::from_slice(bytes);
-    match serde_path_to_error::deserialize(de) {
-        Ok(v) => Ok(v),
-        Err(e) => {
-            let path = e.path().to_string();
-            let inner = e.into_inner().to_string();
-            Err(json_error(path, inner))
+impl From<JsonRejection> for ApiError {
+    fn from(r: JsonRejection) -> Self {
+        match &r {
+            JsonRejection::MissingJsonContentType(_) => ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_media_type",
+                None,
+                "send the body as JSON with Content-Type: application/json",
+            ),
+            _ if r.status() == StatusCode::PAYLOAD_TOO_LARGE => ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "payload_too_large",
+                None,
+                "the request body is larger than the server's limit (max_body_bytes)",
+            ),
+            // serde_path_to_error (inside axum's `Json`) gives the path,
+            // which we keep as the field; serde_json says what is wrong
+            // and where (`at line L column C`).
+            _ => match path_error_in(&r) {
+                Some(e) => {
+                    let path = e.path().to_string();
+                    let field = (!path.is_empty() && path != ".").then_some(path);
+                    ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", field, e.inner().to_string())
+                }
+                None => ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, r.body_text()),
+            },
         }
     }
 }
 
 /// A JSON body whose rejections are [`ApiError`]s.
+#[derive(FromRequest)]
+#[from_request(via(axum::Json), rejection(ApiError))]
 pub struct ApiJson<T>(pub T);
 
-impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
-    type Rejection = ApiError;
-
-    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
-        let content_type = req.headers().get(axum::http::header::CONTENT_TYPE).and_then(|v| v.to_str().ok());
-        let is_json = content_type.is_some_and(|ct| {
-            let ct = ct.split(';').next().unwrap_or("").trim();
-            ct.eq_ignore_ascii_case("application/json") || ct.ends_with("+json")
-        });
-        if !is_json {
-            return Err(ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_media_type",
-                None,
-                "send the body as JSON with Content-Type: application/json",
-            ));
-        }
-        let bytes = axum::body::Bytes::from_request(req, state).await.map_err(|e| {
-            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", None, "the request body is larger than the server's limit (max_body_bytes)")
-            } else {
-                ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, e.body_text())
-            }
-        })?;
-        parse_json(&bytes).map(ApiJson)
-    }
-}
-
 /// A path whose rejections are [`ApiError`]s.
+#[derive(FromRequestParts)]
+#[from_request(via(axum::extract::Path), rejection(ApiError))]
 pub struct ApiPath<T>(pub T);
 
-impl<S: Send + Sync, T: DeserializeOwned + Send> FromRequestParts<S> for ApiPath<T> {
-    type Rejection = ApiError;
-
-    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
-        match axum::extract::Path::<T>::from_request_parts(parts, state).await {
-            Ok(axum::extract::Path(v)) => Ok(ApiPath(v)),
-            Err(e) => Err(path_error(e)),
-        }
+impl From<PathRejection> for ApiError {
+    fn from(e: PathRejection) -> Self {
+        path_error(e)
     }
 }
 
@@ -205,16 +196,13 @@ fn path_error(e: PathRejection) -> ApiError {
 }
 
 /// A query string whose rejections are [`ApiError`]s.
+#[derive(FromRequestParts)]
+#[from_request(via(axum::extract::Query), rejection(ApiError))]
 pub struct ApiQuery<T>(pub T);
 
-impl<S: Send + Sync, T: DeserializeOwned> FromRequestParts<S> for ApiQuery<T> {
-    type Rejection = ApiError;
-
-    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
-        match axum::extract::Query::<T>::from_request_parts(parts, state).await {
-            Ok(axum::extract::Query(v)) => Ok(ApiQuery(v)),
-            Err(e) => Err(query_error(e)),
-        }
+impl From<QueryRejection> for ApiError {
+    fn from(e: QueryRejection) -> Self {
+        query_error(e)
     }
 }
 

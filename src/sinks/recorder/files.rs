@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use enumset::enum_set;
 
-use super::PARTIAL;
+use super::{RecordingError, PARTIAL};
 use crate::wire::RecordingInfo;
 
 
@@ -117,7 +117,7 @@ pub struct Recovered {
 /// Rewrites every `.partial` file in `dir` (left by a crash: the server
 /// calls this before it starts sessions) as a valid, indexed file holding
 /// everything up to the last complete chunk, and removes the partial one.
-pub fn recover(dir: &Path) -> Vec<Result<Recovered, String>> {
+pub fn recover(dir: &Path) -> Vec<Result<Recovered, RecordingError>> {
     let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
     let mut partials: Vec<PathBuf> = entries
         .filter_map(|e| e.ok())
@@ -128,27 +128,27 @@ pub fn recover(dir: &Path) -> Vec<Result<Recovered, String>> {
     partials.into_iter().map(|p| recover_file(&p)).collect()
 }
 
-fn recover_file(partial: &Path) -> Result<Recovered, String> {
+fn recover_file(partial: &Path) -> Result<Recovered, RecordingError> {
     let from = partial.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let base = from.trim_end_matches(PARTIAL).trim_end_matches(".mcap");
     let to = format!("{base}.recovered.mcap");
     let target = partial.with_file_name(&to);
-    let bytes = std::fs::read(partial).map_err(|e| format!("{from}: {e}"))?;
+    let bytes = std::fs::read(partial).map_err(|e| RecordingError::new(from.to_string(), e))?;
     let options = enum_set!(mcap::read::Options::IgnoreEndMagic);
 
-    let out = File::create(&target).map_err(|e| format!("{to}: {e}"))?;
+    let out = File::create(&target).map_err(|e| RecordingError::new(to.to_string(), e))?;
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .compression_threads(0)
         .library(format!("formation {} (recovered)", env!("CARGO_PKG_VERSION")))
         .create(BufWriter::new(out))
-        .map_err(|e| format!("{to}: {e}"))?;
+        .map_err(|e| RecordingError::new(to.to_string(), e))?;
     // Metadata first: it sits between chunks, and a truncated tail ends the scan.
     if let Ok(reader) = mcap::read::LinearReader::new_with_options(&bytes, options) {
         for record in reader {
             match record {
                 Ok(mcap::records::Record::Metadata(m)) => {
-                    w.write_metadata(&m).map_err(|e| format!("{to}: {e}"))?;
+                    w.write_metadata(&m).map_err(|e| RecordingError::new(to.to_string(), e))?;
                 }
                 Ok(_) => {}
                 Err(_) => break,
@@ -161,13 +161,13 @@ fn recover_file(partial: &Path) -> Result<Recovered, String> {
             // The first error is where the crash cut the file: a chunk that
             // was not closed. Everything before it is whole.
             let Ok(m) = m else { break };
-            w.write(&m).map_err(|e| format!("{to}: {e}"))?;
+            w.write(&m).map_err(|e| RecordingError::new(to.to_string(), e))?;
             messages += 1;
         }
     }
-    w.finish().map_err(|e| format!("{to}: {e}"))?;
+    w.finish().map_err(|e| RecordingError::new(to.to_string(), e))?;
     drop(w);
-    std::fs::remove_file(partial).map_err(|e| format!("{from}: {e}"))?;
+    std::fs::remove_file(partial).map_err(|e| RecordingError::new(from.to_string(), e))?;
     Ok(Recovered { from, to, messages })
 }
 

@@ -104,6 +104,22 @@ impl std::str::FromStr for WriterPriority {
 }
 
 
+/// Why a recording could not be written: what was being done to which
+/// file, and the error that stopped it.
+#[derive(Debug, thiserror::Error)]
+#[error("{doing}: {source}")]
+pub struct RecordingError {
+    pub doing: String,
+    #[source]
+    pub source: Box<dyn std::error::Error + Send + Sync>,
+}
+
+impl RecordingError {
+    pub fn new(doing: impl Into<String>, source: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> Self {
+        RecordingError { doing: doing.into(), source: source.into() }
+    }
+}
+
 /// What a session hands to its recording: shared with the other sinks,
 /// encoded on the writer thread.
 #[derive(Debug, Clone)]

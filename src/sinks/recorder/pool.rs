@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use super::writer::{close_part, open_part, part_name, SessionWriter};
-use super::{Record, RecorderConfig, StartInfo, WriterPriority};
+use super::{Record, RecorderConfig, RecordingError, StartInfo, WriterPriority};
 use crate::session::{Decimation, Moment, Offer, Published, Sink, Want};
 use crate::telemetry::RecorderStats;
 use crate::wire::{EventMessage, RecordingStatus};
@@ -250,16 +250,16 @@ struct Active {
     in_flight: Arc<AtomicUsize>,
 }
 
-fn fail(stats: &RecorderStats, status: &Mutex<RecordingStatus>, session: u64, e: String) {
+fn fail(stats: &RecorderStats, status: &Mutex<RecordingStatus>, session: u64, e: RecordingError) {
     stats.failed.inc();
     let mut s = status.lock().expect("status lock");
     s.state = "failed";
     tracing::error!(session, file = ?s.file, error = %e, "recording failed; the session runs on");
-    s.error = Some(e);
+    s.error = Some(e.to_string());
 }
 
 impl Active {
-    fn open(cfg: &RecorderConfig, job: StartJob) -> Result<Active, (Arc<Mutex<RecordingStatus>>, String)> {
+    fn open(cfg: &RecorderConfig, job: StartJob) -> Result<Active, (Arc<Mutex<RecordingStatus>>, RecordingError)> {
         let StartJob { start, status, in_flight } = job;
         let (w, ch, name, size) = match open_part(cfg, &start, 1) {
             Ok(x) => x,
@@ -272,7 +272,7 @@ impl Active {
 
     /// Closes the chunk when its second is up, and marks the part for
     /// rotation when it is full or old enough.
-    fn tick(&mut self, cfg: &RecorderConfig, now: Instant) -> Result<(), String> {
+    fn tick(&mut self, cfg: &RecorderConfig, now: Instant) -> Result<(), RecordingError> {
         if now < self.next_flush {
             return Ok(());
         }
@@ -281,7 +281,7 @@ impl Active {
             return Ok(());
         }
         // Closing the chunk puts everything so far on disk, whole.
-        self.sw.w.flush().map_err(|e| format!("writing {}: {e}", self.name))?;
+        self.sw.w.flush().map_err(|e| RecordingError::new(format!("writing {}", self.name), e))?;
         self.dirty = false;
         let mut status = self.status.lock().expect("status lock");
         status.messages = self.sw.messages;
@@ -297,7 +297,7 @@ impl Active {
 
     /// Finishes this part and opens the next, which draws the whole scene
     /// again.
-    fn rotate(&mut self, cfg: &RecorderConfig) -> Result<(), String> {
+    fn rotate(&mut self, cfg: &RecorderConfig) -> Result<(), RecordingError> {
         self.rotate = false;
         self.part += 1;
         let (w, ch, next, size) = open_part(cfg, &self.sw.start, self.part)?;
@@ -315,11 +315,11 @@ impl Active {
     }
 
     /// Writes one record, starting the next part first when it is due.
-    fn write(&mut self, cfg: &RecorderConfig, r: Record) -> Result<(), String> {
+    fn write(&mut self, cfg: &RecorderConfig, r: Record) -> Result<(), RecordingError> {
         if self.rotate && matches!(r, Record::State(_)) {
             self.rotate(cfg)?;
         }
-        self.sw.write(r).map_err(|e| format!("writing {}: {e}", self.name))?;
+        self.sw.write(r).map_err(|e| RecordingError::new(format!("writing {}", self.name), e))?;
         self.dirty = true;
         Ok(())
     }

@@ -36,38 +36,58 @@ pub struct Outcome {
     pub first_mismatch: Option<u64>,
 }
 
+/// Why a recording could not be replayed.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("not a readable MCAP file: {0}")]
+    Mcap(#[from] mcap::McapError),
+    #[error("{what} is not what we write: {source}")]
+    Json { what: &'static str, source: serde_json::Error },
+    #[error("{0}")]
+    Missing(&'static str),
+    #[error("the recorded spec does not build: {0}")]
+    Spec(String),
+    #[error("the command logged at tick {tick} does not apply: {message}")]
+    Command { tick: u64, message: String },
+}
+
+fn json(what: &'static str) -> impl Fn(serde_json::Error) -> ReplayError {
+    move |source| ReplayError::Json { what, source }
+}
+
 fn err(e: impl std::fmt::Display) -> String {
     e.to_string()
 }
 
 impl Recording {
     /// Reads the spec, the commands and the states of an MCAP file.
-    pub fn read(bytes: &[u8]) -> Result<Recording, String> {
+    pub fn read(bytes: &[u8]) -> Result<Recording, ReplayError> {
         let options = enum_set!(mcap::read::Options::IgnoreEndMagic);
         let mut spec = None;
-        for record in mcap::read::LinearReader::new_with_options(bytes, options).map_err(err)? {
-            if let mcap::records::Record::Metadata(m) = record.map_err(err)? {
+        for record in mcap::read::LinearReader::new_with_options(bytes, options)? {
+            if let mcap::records::Record::Metadata(m) = record? {
                 if m.name == "session" {
-                    let text = m.metadata.get("spec").ok_or("the session metadata has no spec")?;
-                    spec = Some(serde_json::from_str::<SessionSpec>(text).map_err(|e| format!("the recorded spec: {e}"))?);
+                    let text = m.metadata.get("spec").ok_or(ReplayError::Missing("the session metadata has no spec"))?;
+                    spec = Some(serde_json::from_str::<SessionSpec>(text).map_err(json("the recorded spec"))?);
                 }
             }
         }
-        let spec = spec.ok_or("the recording has no session metadata")?;
+        let spec = spec.ok_or(ReplayError::Missing("the recording has no session metadata"))?;
         let mut commands = Vec::new();
         let mut states = BTreeMap::new();
-        for m in mcap::MessageStream::new_with_options(bytes, options).map_err(err)? {
-            let m = m.map_err(err)?;
+        for m in mcap::MessageStream::new_with_options(bytes, options)? {
+            let m = m?;
             match m.channel.topic.as_str() {
                 "/events" => {
-                    let v: Value = serde_json::from_slice(&m.data).map_err(err)?;
+                    let v: Value = serde_json::from_slice(&m.data).map_err(json("an /events message"))?;
                     if v["source"] != "sim" {
-                        commands.push(LoggedCommand { tick: v["tick"].as_u64().ok_or("an event without a tick")?, event: v["event"].clone() });
+                        let tick = v["tick"].as_u64().ok_or(ReplayError::Missing("an event without a tick"))?;
+                        commands.push(LoggedCommand { tick, event: v["event"].clone() });
                     }
                 }
                 "/vehicles" => {
-                    let v: Value = serde_json::from_slice(&m.data).map_err(err)?;
-                    let tick = v["tick"].as_u64().ok_or("a state without a tick")?;
+                    let v: Value = serde_json::from_slice(&m.data).map_err(json("a /vehicles message"))?;
+                    let tick = v["tick"].as_u64().ok_or(ReplayError::Missing("a state without a tick"))?;
                     states.insert(tick, v["vehicles"].clone());
                 }
                 _ => {}
@@ -78,27 +98,27 @@ impl Recording {
 
     /// Runs the spec and the commands through the core up to the last
     /// recorded state, comparing every recorded state on the way.
-    pub fn replay(&self) -> Result<Outcome, String> {
+    pub fn replay(&self) -> Result<Outcome, ReplayError> {
         let mut spec = self.spec.clone();
         // The recorded spec is complete; the preset it came from is not needed.
         spec.preset = None;
-        let mut rate = spec.rate_hz.ok_or("the recorded spec has no rate")?;
+        let mut rate = spec.rate_hz.ok_or(ReplayError::Missing("the recorded spec has no rate"))?;
         let mut ws = wire::spec_from_wire(&spec, wire::empty_spec());
         ws.params.dt = 1.0 / rate;
-        let mut world = World::new(ws).map_err(|e| format!("the recorded spec does not build: {e}"))?;
+        let mut world = World::new(ws).map_err(|e| ReplayError::Spec(e.to_string()))?;
         let last = self.states.keys().next_back().copied().unwrap_or(0);
         let mut commands = self.commands.iter().peekable();
         let mut outcome = Outcome { ticks: 0, states_compared: 0, first_mismatch: None };
         while world.tick() < last {
             let next = world.tick() + 1;
             while let Some(c) = commands.next_if(|c| c.tick <= next) {
-                apply(&mut world, &mut rate, &c.event)?;
+                apply(&mut world, &mut rate, &c.event).map_err(|message| ReplayError::Command { tick: c.tick, message })?;
             }
             world.step();
             outcome.ticks += 1;
             if let Some(recorded) = self.states.get(&world.tick()) {
                 outcome.states_compared += 1;
-                let replayed = serde_json::to_value(StateFrame::capture(0, &world, 0, false, false).vehicles).map_err(err)?;
+                let replayed = serde_json::to_value(StateFrame::capture(0, &world, 0, false, false).vehicles).expect("states serialise");
                 if &replayed != recorded && outcome.first_mismatch.is_none() {
                     outcome.first_mismatch = Some(world.tick());
                 }

@@ -15,7 +15,7 @@ use serde::Serialize;
 
 use super::foxglove::{self, Log, Pose, PoseInFrame, Time, FRAME};
 use super::schemas::{channels, Channels, EventRecordMessage, MetricsMessage};
-use super::{scene, Record, RecorderConfig, StartInfo};
+use super::{scene, Record, RecorderConfig, RecordingError, StartInfo};
 use crate::wire::{EventMessage, EventWire, LeaderModeWire, ObstacleWire, StateFrame};
 
 /// Recordings written on the calling thread, from records at hand: for
@@ -29,7 +29,7 @@ pub struct LocalRecordings {
 
 impl LocalRecordings {
     /// Creates the files, one per start.
-    pub fn create(cfg: &RecorderConfig, starts: Vec<StartInfo>) -> Result<Self, String> {
+    pub fn create(cfg: &RecorderConfig, starts: Vec<StartInfo>) -> Result<Self, RecordingError> {
         let per_chunk = ((cfg.rate_hz * cfg.chunk_interval.as_secs_f64()).round() as u64).max(1);
         let mut open = Vec::with_capacity(starts.len());
         for start in starts {
@@ -40,23 +40,23 @@ impl LocalRecordings {
     }
 
     /// Writes a record to recording `i` (in the order of the starts).
-    pub fn write(&mut self, i: usize, r: Record) -> Result<(), String> {
-        let (sw, name) = self.open.get_mut(i).ok_or_else(|| format!("no recording {i}"))?;
+    pub fn write(&mut self, i: usize, r: Record) -> Result<(), RecordingError> {
+        let (sw, name) = self.open.get_mut(i).ok_or_else(|| RecordingError::new(format!("recording {i}"), "no such recording"))?;
         let closes_chunk = matches!(r, Record::State(_)) && (sw.states + 1).is_multiple_of(self.per_chunk);
-        sw.write(r).map_err(|e| format!("writing {name}: {e}"))?;
+        sw.write(r).map_err(|e| RecordingError::new(format!("writing {name}"), e))?;
         if closes_chunk {
-            sw.w.flush().map_err(|e| format!("writing {name}: {e}"))?;
+            sw.w.flush().map_err(|e| RecordingError::new(format!("writing {name}"), e))?;
         }
         Ok(())
     }
 
     /// Finishes every file. Returns each file and its size.
-    pub fn finish(self) -> Result<Vec<(PathBuf, u64)>, String> {
+    pub fn finish(self) -> Result<Vec<(PathBuf, u64)>, RecordingError> {
         let mut files = Vec::with_capacity(self.open.len());
         for (sw, name) in self.open {
             close_part(&self.cfg, sw.w, &name)?;
             let path = self.cfg.dir.join(&name);
-            let bytes = std::fs::metadata(&path).map_err(|e| format!("{name}: {e}"))?.len();
+            let bytes = std::fs::metadata(&path).map_err(|e| RecordingError::new(name.to_string(), e))?.len();
             files.push((path, bytes));
         }
         Ok(files)
@@ -69,7 +69,7 @@ pub fn write_recording(
     cfg: &RecorderConfig,
     start: StartInfo,
     records: impl IntoIterator<Item = Record>,
-) -> Result<(PathBuf, u64), String> {
+) -> Result<(PathBuf, u64), RecordingError> {
     let mut rec = LocalRecordings::create(cfg, vec![start])?;
     for r in records {
         rec.write(0, r)?;
@@ -280,11 +280,11 @@ pub fn part_name(session: u64, start_ns: u64, part: u32) -> String {
 /// session's metadata, so that every part stands on its own.
 pub(super) type Part = (mcap::Writer<Counted>, Channels, String, Arc<AtomicU64>);
 
-pub(super) fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> Result<Part, String> {
+pub(super) fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> Result<Part, RecordingError> {
     let name = part_name(start.session, start.start_ns, part);
-    std::fs::create_dir_all(&cfg.dir).map_err(|e| format!("creating {}: {e}", cfg.dir.display()))?;
+    std::fs::create_dir_all(&cfg.dir).map_err(|e| RecordingError::new(format!("creating {}", cfg.dir.display()), e))?;
     let path = cfg.dir.join(format!("{name}{PARTIAL}"));
-    let file = File::create_new(&path).map_err(|e| format!("creating {}: {e}", path.display()))?;
+    let file = File::create_new(&path).map_err(|e| RecordingError::new(format!("creating {}", path.display()), e))?;
     let options = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .compression_threads(0)
@@ -297,8 +297,8 @@ pub(super) fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> R
     let len = Arc::new(AtomicU64::new(0));
     let mut w = options
         .create(Counted { inner: BufWriter::with_capacity(64 << 10, file), cur: 0, len: len.clone() })
-        .map_err(|e| format!("starting {name}: {e}"))?;
-    let ch = channels(&mut w).map_err(|e| format!("writing the header of {name}: {e}"))?;
+        .map_err(|e| RecordingError::new(format!("starting {name}"), e))?;
+    let ch = channels(&mut w).map_err(|e| RecordingError::new(format!("writing the header of {name}"), e))?;
     let mut meta = BTreeMap::new();
     meta.insert("spec".to_string(), start.spec_json.clone());
     meta.insert("session".to_string(), start.session.to_string());
@@ -308,15 +308,15 @@ pub(super) fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> R
         meta.insert("name".to_string(), n.clone());
     }
     w.write_metadata(&mcap::records::Metadata { name: "session".into(), metadata: meta })
-        .map_err(|e| format!("writing the metadata of {name}: {e}"))?;
+        .map_err(|e| RecordingError::new(format!("writing the metadata of {name}"), e))?;
     Ok((w, ch, name, len))
 }
 
 /// Finishes a part and gives it its final name.
-pub(super) fn close_part(cfg: &RecorderConfig, mut w: mcap::Writer<Counted>, name: &str) -> Result<(), String> {
-    w.finish().map_err(|e| format!("finishing {name}: {e}"))?;
+pub(super) fn close_part(cfg: &RecorderConfig, mut w: mcap::Writer<Counted>, name: &str) -> Result<(), RecordingError> {
+    w.finish().map_err(|e| RecordingError::new(format!("finishing {name}"), e))?;
     drop(w);
     let partial = cfg.dir.join(format!("{name}{PARTIAL}"));
-    std::fs::rename(&partial, cfg.dir.join(name)).map_err(|e| format!("renaming {}: {e}", partial.display()))
+    std::fs::rename(&partial, cfg.dir.join(name)).map_err(|e| RecordingError::new(format!("renaming {}", partial.display()), e))
 }
 
