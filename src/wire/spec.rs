@@ -15,91 +15,94 @@ use formation_core::{
 /// session (which can be sent back as is). With `preset`, every other field
 /// is an override of the preset's own; without, `vehicles` and `formation`
 /// are required.
+#[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SessionSpec {
     /// Start from this preset (see `GET /v1/presets`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub preset: Option<String>,
     /// Seed for the preset's random parts. Default 1.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub seed: Option<u64>,
     /// A label for people; at most 200 characters.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub name: Option<String>,
     /// Steps per simulated second, Hz: the step is `dt = 1 / rate_hz`.
     /// Default 10 (the paper's dt of 0.1 s), within the server's limits (1 to 1,000).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub rate_hz: Option<f64>,
     /// Simulated seconds per wall-clock second. Default 1. The session
     /// ticks `rate_hz * real_time_factor` times per wall second.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub real_time_factor: Option<f64>,
     /// Step as fast as possible, ignoring `real_time_factor`. Default false.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub unthrottled: Option<bool>,
     /// Create the session paused. Default false.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub paused: Option<bool>,
     /// Record the session to MCAP. Default true (when the server records).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub record: Option<bool>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub params: Option<ParamsPatch>,
     /// Initial state of each vehicle, one per formation vehicle.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub vehicles: Option<Vec<VehicleInit>>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub formation: Option<FormationWire>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub obstacles: Option<Vec<ObstacleWire>>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub leader: Option<LeaderInit>,
 }
 
 /// Model parameters; every field is optional and defaults to the preset's
 /// value or the paper's.
+#[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ParamsPatch {
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub gains: Option<GainsPatch>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub vehicle: Option<VehiclePatch>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub leader_limits: Option<LeaderLimitsPatch>,
     /// A vehicle faster than this is flagged and held, units/s. Default 1,000.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub runaway_speed: Option<f64>,
     /// A vehicle farther than this from the origin is flagged and held, units. Default 1e8.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub runaway_distance: Option<f64>,
 }
 
 /// The potential-field gains (model.md). Omitted fields keep their value.
+#[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct GainsPatch {
     /// `k_VL`, pull towards the place around the leader, 1/s². Default 0.01.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub k_vl: Option<f64>,
     /// `k_IV`, pull towards the places relative to neighbours, 1/s². Default 0.005.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub k_iv: Option<f64>,
     /// `k_OB`, obstacle repulsion, units²/s². Default 1.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub k_ob: Option<f64>,
     /// `k_f`, damping. Default 0.2.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub k_f: Option<f64>,
     /// `λ`, component-wise clip of the control, units/s². Default 1.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub clip: Option<f64>,
     /// `R_s`, obstacle sensing range, units. Default 8.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub sensing_range: Option<f64>,
     /// Turn the obstacle force halfway towards the leader. Default true.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub rotation: Option<bool>,
 }
 
@@ -150,20 +153,21 @@ impl From<GainsChange> for GainsPatch {
 }
 
 /// The physical vehicle. Omitted fields keep their value.
+#[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VehiclePatch {
     /// `L`, handle point ahead of the axle, units. Default 0.5.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub handle_distance: Option<f64>,
     /// `m`. Default 1.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub mass: Option<f64>,
     /// `J`. Default 1.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub inertia: Option<f64>,
     /// Body disc radius, for contacts, units. Default 0.5.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub body_radius: Option<f64>,
 }
 
@@ -179,17 +183,18 @@ impl VehiclePatch {
 }
 
 /// Bounds on the leader's motion. Omitted fields keep their value.
+#[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LeaderLimitsPatch {
     /// Units/s. Default 1.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub max_speed: Option<f64>,
     /// Units/s². Default 0.5.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub max_accel: Option<f64>,
     /// Velocity teleop dead-man timeout, simulated seconds. Default 0.5.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default)]
     pub teleop_timeout: Option<f64>,
 }
 
@@ -264,18 +269,19 @@ pub struct NeighbourWire {
 
 /// An obstacle. `id` is optional when adding (the next free one is used)
 /// and always present in what the server sends.
+#[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ObstacleWire {
     Circle {
-        #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[serde(default)]
         id: Option<u64>,
         center: V2,
         radius: f64,
     },
     /// A rectangle of half side lengths `half_extents`, turned by `angle` rad.
     Rectangle {
-        #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[serde(default)]
         id: Option<u64>,
         center: V2,
         half_extents: V2,
@@ -284,13 +290,13 @@ pub enum ObstacleWire {
     },
     /// A closed simple polygon, convex or not.
     Polygon {
-        #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[serde(default)]
         id: Option<u64>,
         vertices: Vec<V2>,
     },
     /// An open chain of segments: a wall of no thickness.
     Polyline {
-        #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[serde(default)]
         id: Option<u64>,
         vertices: Vec<V2>,
     },
@@ -364,6 +370,7 @@ fn hold() -> LeaderModeWire {
 }
 
 /// What the virtual leader does. Speeds are bounded by the leader limits.
+#[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
 pub enum LeaderModeWire {
@@ -372,7 +379,7 @@ pub enum LeaderModeWire {
     /// Travel to `target` at `speed` (default the maximum) and stay.
     GoTo {
         target: V2,
-        #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[serde(default)]
         speed: Option<f64>,
     },
     /// Visit the waypoints in order at `speed`; with `looping`, for ever.
