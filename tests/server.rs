@@ -438,3 +438,29 @@ async fn preset_specs_round_trip() {
         srv.call("DELETE", &format!("/v1/sessions/{from_preset}"), None).await;
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_keep_the_smallest_clearance_of_the_run() {
+    // Fig. 9a without the rotation: the rear vehicle is caught on the block
+    // (clearance 0.39 in the core's test) and the formation moves on.
+    let srv = TestServer::start(test_config()).await;
+    let id = srv.create(json!({ "preset": "paper-fig9-corner-no-rotation", "paused": true })).await;
+    let mut smallest = f64::INFINITY;
+    for _ in 0..40 {
+        let (s, v) = srv.call("POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": 200 }))).await;
+        assert_eq!(s, 200, "{v}");
+        let m = &v["metrics"];
+        if let Some(c) = m["min_clearance"].as_f64() {
+            smallest = smallest.min(c);
+        }
+        let run = m["min_clearance_run"].as_f64();
+        // Sampled every 200 steps, the current values can only be at or above it.
+        if let Some(run) = run {
+            assert!(run <= smallest, "{m}");
+        }
+    }
+    let info = srv.get(&format!("/v1/sessions/{id}")).await;
+    let run = info["metrics"]["min_clearance_run"].as_f64().unwrap();
+    assert!(run < 1.0, "{info}");
+    assert!(info["metrics"]["min_clearance"].as_f64().is_none_or(|now| now > run), "{info}");
+}

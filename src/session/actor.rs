@@ -300,21 +300,13 @@ impl Actor {
                 self.answer(reply, out, source);
             }
             Command::ReplaceObstacle(id, shape, reply) => {
-                let out = self.world.replace_obstacle(id, shape).map_err(|e| obstacle_error("obstacle", e)).map(|()| {
-                    let obstacle = self.obstacle(id);
-                    let a = self.applied();
-                    self.emit(source, EventWire::ObstacleReplaced { obstacle: obstacle.clone() });
-                    (a, obstacle)
-                });
+                let out = self.world.replace_obstacle(id, shape).map_err(|e| obstacle_error("obstacle", e));
+                let out = out.map(|()| self.obstacle_changed(id, source, |obstacle| EventWire::ObstacleReplaced { obstacle }));
                 self.answer(reply, out, source);
             }
             Command::MoveObstacle(id, by, reply) => {
-                let out = self.world.translate_obstacle(id, by).map_err(|e| obstacle_error("by", e)).map(|()| {
-                    let obstacle = self.obstacle(id);
-                    let a = self.applied();
-                    self.emit(source, EventWire::ObstacleMoved { obstacle: obstacle.clone() });
-                    (a, obstacle)
-                });
+                let out = self.world.translate_obstacle(id, by).map_err(|e| obstacle_error("by", e));
+                let out = out.map(|()| self.obstacle_changed(id, source, |obstacle| EventWire::ObstacleMoved { obstacle }));
                 self.answer(reply, out, source);
             }
             Command::RemoveObstacle(id, reply) => {
@@ -360,8 +352,13 @@ impl Actor {
         }
     }
 
-    fn obstacle(&self, id: ObstacleId) -> ObstacleWire {
-        ObstacleWire::from_shape(id, self.world.obstacles().get(id).expect("the obstacle was just changed"))
+    /// After a change to obstacle `id`: the obstacle as it now is, in the
+    /// answer and in the event.
+    fn obstacle_changed(&mut self, id: ObstacleId, source: Source, event: fn(ObstacleWire) -> EventWire) -> (Applied, ObstacleWire) {
+        let obstacle = ObstacleWire::from_shape(id, self.world.obstacles().get(id).expect("the obstacle was just changed"));
+        let a = self.applied();
+        self.emit(source, event(obstacle.clone()));
+        (a, obstacle)
     }
 
     fn add_obstacle(&mut self, id: Option<ObstacleId>, shape: formation_core::ObstacleShape, source: Source) -> Result<(Applied, ObstacleWire), SessionError> {
@@ -373,10 +370,7 @@ impl Actor {
         }
         let id = id.unwrap_or_else(|| self.world.obstacles().next_free_id());
         self.world.add_obstacle(id, shape).map_err(|e| obstacle_error("obstacle", e))?;
-        let obstacle = self.obstacle(id);
-        let a = self.applied();
-        self.emit(source, EventWire::ObstacleAdded { obstacle: obstacle.clone() });
-        Ok((a, obstacle))
+        Ok(self.obstacle_changed(id, source, |obstacle| EventWire::ObstacleAdded { obstacle }))
     }
 
     /// Validates every part of an update, then applies them all.
