@@ -356,7 +356,7 @@ fn wrapping_an_angle_already_in_range_changes_nothing() {
             assert_eq!(wrap_angle(a).to_bits(), a.to_bits(), "{a}");
         }
     }
-    for a in [PI, -1.0, -1e-300, -0.0, 0.0, 3.0, -3.14159] {
+    for a in [PI, -1.0, -1e-300, -0.0, 0.0, 3.0, -PI + 1e-9] {
         assert_eq!(wrap_angle(a).to_bits(), a.to_bits(), "{a}");
     }
     // Out of range still wraps into (-π, π].
