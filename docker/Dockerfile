@@ -6,10 +6,13 @@
 
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
+# The workspace: the service at the root, the core and the load tool beside it.
 COPY Cargo.toml Cargo.lock ./
 COPY src src
 COPY benches benches
-RUN cargo build --release --locked --bin formation-server \
+COPY crates crates
+COPY tools tools
+RUN cargo build --release --locked -p formation-server --bin formation-server \
  && strip target/release/formation-server
 
 FROM debian:bookworm-slim

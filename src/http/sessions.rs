@@ -76,7 +76,13 @@ pub(super) async fn get_state(
     let e = app.get(id)?;
     let snap = e.hub.snapshot();
     if over(snap.status) {
-        return Ok(Json(&*snap.frame).into_response());
+        // The last state the hub holds; its forces are there only if some
+        // sink wanted them, so they are given only when asked for.
+        let mut frame = (*snap.frame).clone();
+        if !q.forces {
+            frame.forces = None;
+        }
+        return Ok(Json(frame).into_response());
     }
     // Asked of the session, so that it is the state of the latest tick.
     let frame: Box<StateFrame> = e.session.state(q.forces).await?;
