@@ -128,6 +128,13 @@ async fn a_session_is_recorded_and_read_back() {
     assert!(reported > 0 && reported <= states, "{reported} reported, {states} in the file");
     let total: u64 = topics.as_object().unwrap().values().map(|t| t["count"].as_u64().unwrap()).sum();
     assert_eq!(py["message_count"].as_u64().unwrap(), total, "the summary's statistics match the messages");
+    // Every chunk holds messages and their indexes (players refuse chunks
+    // without), so the first chunk starts where the data does, not in 1970.
+    let chunks = serde_json::json!([py["chunks"], py["chunks_without_message_indexes"], py["first_chunk_start_ns"], py["start_ns"]]);
+    assert!(py["chunks"].as_u64().unwrap() > 1, "chunks, without indexes, first start, start: {chunks}");
+    assert_eq!(py["chunks_without_message_indexes"], 0, "chunks, without indexes, first start, start: {chunks}");
+    assert_eq!(py["first_chunk_start_ns"], py["start_ns"], "chunks, without indexes, first start, start: {chunks}");
+    assert!(py["start_ns"].as_u64().unwrap() > 1_000_000_000_000_000_000, "the data starts after 2001: {chunks}");
     // The same from @mcap/core, with every foxglove.* message valid under
     // Foxglove's own schemas and every other one under its embedded schema.
     let js = node_summary(file);

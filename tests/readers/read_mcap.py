@@ -43,6 +43,11 @@ def main(path):
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
         summary = reader.get_summary()
         stats = summary.statistics if summary else None
+        chunks = summary.chunk_indexes if summary else []
+        # What a player needs to seek: every chunk holds messages, with a
+        # message index per channel in it, and true start and end times.
+        empty_chunks = sum(1 for c in chunks if not c.message_index_offsets)
+        first_time = min((c.message_start_time for c in chunks), default=None)
     print(
         json.dumps(
             {
@@ -51,6 +56,10 @@ def main(path):
                 "bad_json": bad_json,
                 "metadata": metadata,
                 "message_count": stats.message_count if stats else None,
+                "chunks": len(chunks),
+                "chunks_without_message_indexes": empty_chunks,
+                "first_chunk_start_ns": first_time,
+                "start_ns": stats.message_start_time if stats else None,
                 "last_vehicles": last_vehicles,
             }
         )

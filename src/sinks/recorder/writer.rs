@@ -298,7 +298,6 @@ pub(super) fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> R
     let mut w = options
         .create(Counted { inner: BufWriter::with_capacity(64 << 10, file), cur: 0, len: len.clone() })
         .map_err(|e| RecordingError::new(format!("starting {name}"), e))?;
-    let ch = channels(&mut w).map_err(|e| RecordingError::new(format!("writing the header of {name}"), e))?;
     let mut meta = BTreeMap::new();
     meta.insert("spec".to_string(), start.spec_json.clone());
     meta.insert("session".to_string(), start.session.to_string());
@@ -307,8 +306,12 @@ pub(super) fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> R
     if let Some(n) = &start.name {
         meta.insert("name".to_string(), n.clone());
     }
+    // The metadata first: written after the schemas and channels, it would
+    // close a chunk holding only those, a chunk without messages or message
+    // indexes, which players refuse.
     w.write_metadata(&mcap::records::Metadata { name: "session".into(), metadata: meta })
         .map_err(|e| RecordingError::new(format!("writing the metadata of {name}"), e))?;
+    let ch = channels(&mut w).map_err(|e| RecordingError::new(format!("writing the header of {name}"), e))?;
     Ok((w, ch, name, len))
 }
 
