@@ -118,6 +118,48 @@ pub fn check_name(n: &str) -> Result<String, SessionError> {
     Ok(n.to_string())
 }
 
+/// The origins allowed to read recordings by default: Foxglove's web apps,
+/// and pages served from this machine.
+pub const DEFAULT_RECORDING_ORIGINS: &[&str] = &[
+    "https://app.foxglove.dev",
+    "https://studio.foxglove.dev",
+    "https://embed.foxglove.dev",
+    "http://localhost:*",
+    "http://127.0.0.1:*",
+    "http://[::1]:*",
+];
+
+/// Checks one allowed origin: `http(s)://host` with an optional port or `*`,
+/// and nothing else (no path, no wildcard host).
+fn check_origin(o: &str) -> Result<String, ConfigError> {
+    let rest = o.strip_prefix("https://").or_else(|| o.strip_prefix("http://"));
+    let ok = rest.is_some_and(|r| {
+        // `[v6 address]` or a name, then an optional `:port` or `:*`.
+        let (host, port) = if let Some(inner) = r.strip_prefix('[') {
+            match inner.split_once(']') {
+                Some((h, "")) => (h, None),
+                Some((h, p)) => match p.strip_prefix(':') {
+                    Some(p) => (h, Some(p)),
+                    None => return false,
+                },
+                None => return false,
+            }
+        } else {
+            match r.split_once(':') {
+                Some((h, p)) => (h, Some(p)),
+                None => (r, None),
+            }
+        };
+        !host.is_empty()
+            && !host.contains(['/', '*', '?', '#', '@', ' ', '[', ']'])
+            && port.is_none_or(|p| p == "*" || (!p.is_empty() && p.len() <= 5 && p.bytes().all(|b| b.is_ascii_digit())))
+    });
+    if !ok {
+        return Err(bad("recording_origins", format!("{o:?} is not an origin like https://app.foxglove.dev or http://localhost:*")));
+    }
+    Ok(o.to_string())
+}
+
 /// Everything the server needs to run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Config {
@@ -141,6 +183,11 @@ pub struct Config {
     pub fault_injection: bool,
     /// Log as JSON lines instead of text. Default off.
     pub log_json: bool,
+    /// Browser origins that may read recordings (`GET`, `HEAD`, `Range`
+    /// across origins): exact origins, or `scheme://host:*` for any port.
+    /// Default: Foxglove's web apps and this machine (`localhost`,
+    /// `127.0.0.1`, `[::1]`, any port).
+    pub recording_origins: Vec<String>,
     /// How sessions are recorded to MCAP; `None` records nothing.
     pub recorder: Option<crate::sinks::recorder::RecorderConfig>,
 }
@@ -157,6 +204,7 @@ impl Default for Config {
             late_tick_threshold: Duration::from_millis(5),
             fault_injection: false,
             log_json: false,
+            recording_origins: DEFAULT_RECORDING_ORIGINS.iter().map(|s| s.to_string()).collect(),
             recorder: Some(crate::sinks::recorder::RecorderConfig::default()),
         }
     }
@@ -249,6 +297,9 @@ pub struct ServeArgs {
     /// Record no session.
     #[arg(long, env = "FORMATION_NO_RECORD")]
     pub no_record: Option<bool>,
+    /// Browser origins allowed to read recordings, comma-separated; `scheme://host:*` allows any port [default: https://app.foxglove.dev, https://studio.foxglove.dev, https://embed.foxglove.dev, http://localhost:*, http://127.0.0.1:*, http://[::1]:*].
+    #[arg(long, env = "FORMATION_RECORDING_ORIGINS")]
+    pub recording_origins: Option<String>,
     /// Recorded states per simulated second [default: 10].
     #[arg(long, env = "FORMATION_RECORD_RATE_HZ")]
     pub record_rate_hz: Option<f64>,
@@ -410,7 +461,12 @@ impl ServeArgs {
                 ..rd
             })
         };
+        let recording_origins = match &self.recording_origins {
+            Some(list) => list.split(',').map(str::trim).filter(|o| !o.is_empty()).map(check_origin).collect::<Result<_, _>>()?,
+            None => d.recording_origins.clone(),
+        };
         Ok(Config {
+            recording_origins,
             listen: pick!(listen, d.listen),
             limits,
             demo: !pick!(no_demo, !d.demo),
@@ -453,6 +509,16 @@ mod tests {
         let e = ServeArgs { max_vertices: Some(1 << 20), ..Default::default() }.into_config().unwrap_err();
         assert_eq!(e.setting, "max_vertices", "{e}");
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn recording_origins_are_checked() {
+        let c = ServeArgs { recording_origins: Some("https://a.example, http://[::1]:*,http://localhost:8080".into()), ..Default::default() };
+        assert_eq!(c.into_config().unwrap().recording_origins, ["https://a.example", "http://[::1]:*", "http://localhost:8080"]);
+        for bad in ["a.example", "https://a.example/x", "https://*.example", "http://localhost:80a", "http://[::1", "ftp://a"] {
+            let e = ServeArgs { recording_origins: Some(bad.into()), ..Default::default() }.into_config().unwrap_err();
+            assert_eq!(e.setting, "recording_origins", "{bad}: {e}");
+        }
     }
 
     #[test]

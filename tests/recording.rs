@@ -290,6 +290,36 @@ async fn recordings_are_listed_downloaded_by_range_and_deleted() {
         assert_eq!(r.json::<Value>().await.unwrap()["code"], "range_not_satisfiable");
     }
 
+    // Browsers on the allowed origins (Foxglove's apps, localhost) may read
+    // it, by range; other origins, and anything but reading, are not let in.
+    let r = srv.http.get(&url).header("origin", "http://localhost:5173").header("range", "bytes=0-9").send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 206);
+    assert_eq!(r.headers()["access-control-allow-origin"], "http://localhost:5173");
+    let exposed = r.headers()["access-control-expose-headers"].to_str().unwrap().to_ascii_lowercase();
+    for h in ["content-range", "content-length", "accept-ranges"] {
+        assert!(exposed.contains(h), "{exposed}");
+    }
+    let preflight = srv
+        .http
+        .request(reqwest::Method::OPTIONS, &url)
+        .header("origin", "https://app.foxglove.dev")
+        .header("access-control-request-method", "GET")
+        .header("access-control-request-headers", "range")
+        .header("access-control-request-private-network", "true")
+        .send()
+        .await
+        .unwrap();
+    assert!(preflight.status().is_success(), "{}", preflight.status());
+    let h = preflight.headers();
+    assert_eq!(h["access-control-allow-origin"], "https://app.foxglove.dev");
+    assert!(h["access-control-allow-headers"].to_str().unwrap().to_ascii_lowercase().contains("range"));
+    assert!(!h["access-control-allow-methods"].to_str().unwrap().contains("DELETE"));
+    assert_eq!(h["access-control-allow-private-network"], "true");
+    let r = srv.http.get(&url).header("origin", "http://evil.example").send().await.unwrap();
+    assert!(r.headers().get("access-control-allow-origin").is_none());
+    let r = srv.http.get(srv.url("/v1/sessions")).header("origin", "http://localhost:5173").send().await.unwrap();
+    assert!(r.headers().get("access-control-allow-origin").is_none(), "only recordings are readable across origins");
+
     // No name, encoded or not, reaches outside the folder.
     std::fs::write(dir.parent().unwrap().join("secret.mcap"), b"secret").unwrap();
     for bad in ["..%2Fsecret.mcap", "%2e%2e%2fsecret.mcap", "..%5Csecret.mcap", ".hidden.mcap", "secret.txt", "%00.mcap"] {

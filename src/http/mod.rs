@@ -10,6 +10,7 @@
 
 pub mod apidoc;
 mod convert;
+mod cors;
 mod error;
 mod ratelimit;
 mod recordings;
@@ -85,8 +86,17 @@ pub fn router(registry: Registry) -> Router {
         .route("/v1/sessions/{id}/obstacles/{obstacle_id}/move", post(move_obstacle))
         .route("/v1/sessions/{id}/fault", post(fault))
         .route("/v1/sessions/{id}/ws", get(ws::upgrade))
-        .route("/v1/recordings", get(list_recordings))
-        .route("/v1/recordings/{name}", get(download_recording).delete(delete_recording))
+        .merge(
+            // Readable from the browser origins allowed (Foxglove's apps and
+            // localhost by default), so that Studio opens a recording by URL.
+            Router::new()
+                .route("/v1/recordings", get(list_recordings))
+                .route("/v1/recordings/{name}", get(download_recording).delete(delete_recording))
+                // Set before the layer, so that the layer sees an OPTIONS
+                // preflight before the 405 does.
+                .method_not_allowed_fallback(method_not_allowed)
+                .layer(cors::recordings(state.config().recording_origins.clone())),
+        )
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), edge))
