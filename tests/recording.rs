@@ -49,6 +49,70 @@ fn python_summary(file: &Path) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// The rules by which Foxglove's JSON-schema reader (`parseJsonSchema` in
+/// the `mcap-support` package of Foxglove Studio and Lichtblick) takes a
+/// schema, as its source states them: every object has `"type": "object"`
+/// and `properties`; every field has one type, `boolean`, `string` (plain
+/// or base64), `number`, `integer`, `object` or `array` (of booleans,
+/// plain strings, numbers, integers or objects), or is an enumeration
+/// (`oneOf` of numeric `const`s). `$ref`, type lists, `null` and untyped
+/// fields are refused, and with them the whole channel.
+fn player_schema_problems(schema: &Value, path: &str, out: &mut Vec<String>) {
+    if schema["type"] != "object" {
+        return out.push(format!("{path}: expected \"type\": \"object\", got {}", schema["type"]));
+    }
+    let Some(props) = schema["properties"].as_object() else { return out.push(format!("{path}: an object without properties")) };
+    for (name, field) in props {
+        let at = format!("{path}.{name}");
+        if let Some(alts) = field["oneOf"].as_array() {
+            if !alts.iter().all(|a| a["const"].is_number()) {
+                out.push(format!("{at}: oneOf alternatives must have number values"));
+            }
+            continue;
+        }
+        match field["type"].as_str() {
+            Some("boolean" | "number" | "integer") => {}
+            Some("string") => {
+                if !(field["contentEncoding"].is_null() || field["contentEncoding"] == "base64") {
+                    out.push(format!("{at}: contentEncoding {}", field["contentEncoding"]));
+                }
+            }
+            Some("object") => player_schema_problems(field, &at, out),
+            Some("array") => match field["items"]["type"].as_str() {
+                Some("boolean" | "number" | "integer") => {}
+                Some("string") if field["items"]["contentEncoding"].is_null() => {}
+                Some("object") => player_schema_problems(&field["items"], &at, out),
+                _ => out.push(format!("{at}: unsupported type {} for array items", field["items"]["type"])),
+            },
+            _ => out.push(format!("{at}: unsupported type {}", field["type"])),
+        }
+    }
+}
+
+#[test]
+fn the_rules_of_the_players_schema_reader_refuse_what_it_refuses() {
+    // The checker itself: what Foxglove Studio 1.48 reported on our earlier
+    // files is refused, and a schema of the allowed forms passes.
+    let refused = [
+        serde_json::json!({"type": "object", "properties": {"min_clearance": {"type": ["number", "null"]}}}),
+        serde_json::json!({"type": "object", "properties": {"pose": {"$ref": "#/$defs/Pose"}}}),
+        serde_json::json!({"type": "object", "properties": {"event": true}}),
+        serde_json::json!({"type": "object", "properties": {"deletions": {"type": "array", "items": {"$ref": "#/$defs/D"}}}}),
+    ];
+    for s in refused {
+        let mut problems = Vec::new();
+        player_schema_problems(&s, "t", &mut problems);
+        assert!(!problems.is_empty(), "{s}");
+    }
+    let fine = serde_json::json!({"type": "object", "properties": {
+        "a": {"type": "number"}, "b": {"type": "array", "items": {"type": "object", "properties": {"c": {"type": "string"}}}},
+        "level": {"oneOf": [{"const": 1, "title": "ONE"}]}, "data": {"type": "string", "contentEncoding": "base64"},
+    }});
+    let mut problems = Vec::new();
+    player_schema_problems(&fine, "t", &mut problems);
+    assert!(problems.is_empty(), "{problems:?}");
+}
+
 /// The summary printed by `tests/readers/read_mcap.cjs` (@mcap/core, and
 /// Foxglove's JSON Schemas from @foxglove/schemas).
 fn node_summary(file: &Path) -> Value {
@@ -116,6 +180,14 @@ async fn a_session_is_recorded_and_read_back() {
     }
     assert_eq!(py["in_order"], true);
     assert_eq!(py["bad_json"], 0);
+    // Every channel's schema is one that players read.
+    let schemas = py["schemas"].as_object().unwrap();
+    assert_eq!(schemas.len(), 6, "{:?}", schemas.keys());
+    for (topic, schema) in schemas {
+        let mut problems = Vec::new();
+        player_schema_problems(schema, topic, &mut problems);
+        assert!(problems.is_empty(), "{topic}: {problems:?}");
+    }
     // One state per tick (10 Hz session, 10 Hz recording), but for those
     // the writer dropped while it was behind (counted).
     let states = topics["/vehicles"]["count"].as_u64().unwrap();
@@ -144,6 +216,11 @@ async fn a_session_is_recorded_and_read_back() {
     assert_eq!(js["message_count"].as_u64().unwrap(), total);
     assert!(js["chunks"].as_u64().unwrap() >= 1);
     assert_eq!(js["metadata_indexes"], 1);
+    assert_eq!(
+        js["official_schemas_embedded"],
+        serde_json::json!({"/scene": true, "/leader": true, "/events/log": true}),
+        "Foxglove's types carry Foxglove's official schemas, as published"
+    );
     // The commands are in the event log, and the spec in the metadata.
     assert!(topics["/events"]["count"].as_u64().unwrap() >= 3, "obstacle, leader, end");
     let spec: Value = serde_json::from_str(py["metadata"]["session"]["spec"].as_str().unwrap()).unwrap();
@@ -162,7 +239,10 @@ async fn a_session_is_recorded_and_read_back() {
         let m = m.unwrap();
         let v: Value = serde_json::from_slice(&m.data).unwrap();
         if m.channel.topic == "/events" {
-            events.push(v["event"]["kind"].as_str().unwrap().to_string());
+            let kind = v["kind"].as_str().unwrap().to_string();
+            let detail: Value = serde_json::from_str(v["detail"].as_str().unwrap()).unwrap();
+            assert_eq!(detail["kind"], kind.as_str(), "the detail is the event, as on the WebSocket");
+            events.push(kind);
         }
         if m.channel.topic == "/scene" {
             let drawn = v["entities"].as_array().unwrap().iter().find(|e| e["id"] == "vehicles").cloned();

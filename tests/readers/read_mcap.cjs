@@ -34,12 +34,17 @@ async function main(path) {
   const broken = { deletions: [], entities: [{ id: "x" }] };
   const selfCheck = !official.validate(foxglove.SceneUpdate, broken);
   const validators = new Map();
+  // Whether each foxglove.* channel carries Foxglove's official schema, as
+  // @foxglove/schemas publishes it.
+  const officialEmbedded = {};
   for (const channel of reader.channelsById.values()) {
     const schema = reader.schemasById.get(channel.schemaId);
     let validate;
     if (schema.name.startsWith("foxglove.")) {
       const key = schema.name.slice("foxglove.".length);
       if (!foxglove[key]) throw new Error(`no official schema for ${schema.name}`);
+      const embedded = JSON.parse(new TextDecoder().decode(schema.data));
+      officialEmbedded[channel.topic] = require("node:util").isDeepStrictEqual(embedded, foxglove[key]);
       validate = official.compile(foxglove[key]);
     } else {
       validate = own.compile(JSON.parse(new TextDecoder().decode(schema.data)));
@@ -82,6 +87,7 @@ async function main(path) {
       message_count: stats ? Number(stats.messageCount) : null,
       chunks: reader.chunkIndexes.length,
       metadata_indexes: reader.metadataIndexes.length,
+      official_schemas_embedded: officialEmbedded,
     }),
   );
 }

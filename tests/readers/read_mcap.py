@@ -11,6 +11,7 @@ from mcap.reader import make_reader
 
 def main(path):
     topics = {}
+    schemas = {}
     last_time = 0
     in_order = True
     last_vehicles = None
@@ -28,6 +29,8 @@ def main(path):
                 },
             )
             t["count"] += 1
+            if schema:
+                schemas[channel.topic] = json.loads(schema.data)
             if message.log_time < last_time:
                 in_order = False
             last_time = message.log_time
@@ -52,6 +55,7 @@ def main(path):
         json.dumps(
             {
                 "topics": topics,
+                "schemas": schemas,
                 "in_order": in_order,
                 "bad_json": bad_json,
                 "metadata": metadata,

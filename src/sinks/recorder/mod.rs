@@ -20,7 +20,7 @@ mod pool;
 pub mod replay;
 mod scene;
 pub(crate) mod schemas;
-mod writer;
+pub(crate) mod writer;
 
 pub use pool::{Recorder, RecorderPool, MAX_STATES_IN_FLIGHT};
 pub use writer::{file_name, part_name, write_recording, LocalRecordings, PARTIAL};

@@ -82,7 +82,13 @@ impl Recording {
                     let v: Value = serde_json::from_slice(&m.data).map_err(json("an /events message"))?;
                     if v["source"] != "sim" {
                         let tick = v["tick"].as_u64().ok_or(ReplayError::Missing("an event without a tick"))?;
-                        commands.push(LoggedCommand { tick, event: v["event"].clone() });
+                        // The event as JSON text in `detail`; recordings
+                        // made before that carry it as an object in `event`.
+                        let event = match v["detail"].as_str() {
+                            Some(text) => serde_json::from_str(text).map_err(json("an event's detail"))?,
+                            None => v["event"].clone(),
+                        };
+                        commands.push(LoggedCommand { tick, event });
                     }
                 }
                 "/vehicles" => {
@@ -118,8 +124,12 @@ impl Recording {
             outcome.ticks += 1;
             if let Some(recorded) = self.states.get(&world.tick()) {
                 outcome.states_compared += 1;
-                let replayed = serde_json::to_value(StateFrame::capture(0, &world, 0, false, false).vehicles).expect("states serialise");
-                if &replayed != recorded && outcome.first_mismatch.is_none() {
+                let mut replayed = serde_json::to_value(StateFrame::capture(0, &world, 0, false, false).vehicles).expect("states serialise");
+                // Recorded without the fields that had no value.
+                super::writer::strip_nulls(&mut replayed);
+                let mut recorded = recorded.clone();
+                super::writer::strip_nulls(&mut recorded);
+                if replayed != recorded && outcome.first_mismatch.is_none() {
                     outcome.first_mismatch = Some(world.tick());
                 }
             }

@@ -360,10 +360,10 @@ pub fn write_vehicles(out: &mut Vec<u8>, tick: u64, sim_time: f64, vehicles: &[V
         v2(out, v.handle);
         raw(out, ",\"error\":");
         exact(out, v.error);
-        raw(out, ",\"clearance\":");
-        match v.clearance {
-            Some(c) => exact(out, c),
-            None => raw(out, "null"),
+        // Left out when there is none: players read the field as a number.
+        if let Some(c) = v.clearance {
+            raw(out, ",\"clearance\":");
+            exact(out, c);
         }
         raw(out, ",\"status\":\"");
         // Status names are fixed identifiers, nothing to escape.
@@ -518,15 +518,26 @@ mod tests {
     fn vehicles_are_written_exactly_as_serde_writes_them() {
         let w = running_world();
         let mut t = tick_record(&w);
-        t.vehicles[0].clearance = None;
+        for v in &mut t.vehicles {
+            v.clearance = Some(2.5);
+        }
         t.vehicles[1].clearance = Some(1.0 / 3.0);
         t.vehicles[2].speed = f64::NAN;
         t.vehicles[3].status = "non_finite";
         let mut out = Vec::new();
         write_vehicles(&mut out, t.tick, t.sim_time, &t.vehicles, &t.forces);
-        let ours: serde_json::Value = serde_json::from_slice(&out).unwrap();
-        let msg = VehiclesMessage { tick: t.tick, sim_time: t.sim_time, vehicles: t.vehicles, forces: t.forces };
-        assert_eq!(ours, serde_json::to_value(&msg).unwrap());
+        let msg = VehiclesMessage { tick: t.tick, sim_time: t.sim_time, vehicles: t.vehicles.clone(), forces: t.forces.clone() };
         assert_eq!(String::from_utf8(out).unwrap(), serde_json::to_string(&msg).unwrap(), "byte for byte");
+
+        // A vehicle with no obstacle in range has no clearance field at all.
+        t.vehicles[0].clearance = None;
+        t.vehicles[2].speed = 1.0;
+        let mut out = Vec::new();
+        write_vehicles(&mut out, t.tick, t.sim_time, &t.vehicles, &t.forces);
+        let ours: serde_json::Value = serde_json::from_slice(&out).unwrap();
+        assert!(ours["vehicles"][0].get("clearance").is_none(), "{}", ours["vehicles"][0]);
+        let mut theirs = serde_json::to_value(VehiclesMessage { tick: t.tick, sim_time: t.sim_time, vehicles: t.vehicles, forces: t.forces }).unwrap();
+        crate::sinks::recorder::writer::strip_nulls(&mut theirs);
+        assert_eq!(ours, theirs);
     }
 }

@@ -1,12 +1,12 @@
 //! The recording's topics: the message types of our own schemas, and the
-//! schema embedded for each channel, generated once from the types.
+//! schema embedded for each channel: Foxglove's official ones for its
+//! types, ours generated once from the types in the form players read.
 
 use std::collections::BTreeMap;
 
 use schemars::{JsonSchema, SchemaGenerator};
 use serde::Serialize;
 
-use super::foxglove::{Log, PoseInFrame, SceneUpdate};
 use crate::wire::{ForcesOut, MetricsWire, VehicleOut};
 
 /// One recorded state.
@@ -37,10 +37,13 @@ pub struct EventRecordMessage {
     pub sim_time: f64,
     /// `http`, `ws` or `sim`.
     pub source: String,
-    /// The event, as on the WebSocket (`kind` and its fields).
-    pub event: serde_json::Value,
+    /// What happened: `obstacle_added`, `leader_mode`, `settings`, `contact`, …
+    pub kind: String,
+    /// The event as on the WebSocket (`kind` and its fields), as JSON text:
+    /// its fields differ by kind, and a schema that a player can read gives
+    /// each field one type.
+    pub detail: String,
 }
-
 
 pub(super) struct Channels {
     pub scene: u16,
@@ -51,24 +54,82 @@ pub(super) struct Channels {
     pub log: u16,
 }
 
+/// Our own schema of `T`, in the form Foxglove's JSON-schema reader takes
+/// (see [`for_players`]).
 fn schema_of<T: JsonSchema>() -> Vec<u8> {
     let mut g = SchemaGenerator::new(schemars::generate::SchemaSettings::draft2020_12());
-    let s = g.root_schema_for::<T>();
-    serde_json::to_vec(&s).expect("schemas serialise")
+    let s = serde_json::to_value(g.root_schema_for::<T>()).expect("schemas serialise");
+    serde_json::to_vec(&for_players(s)).expect("schemas serialise")
 }
 
-/// The embedded schemas, generated once: `(name, schema)` in the order of
-/// [`Channels`].
+/// A schema as players read it (Foxglove's `parseJsonSchema`): every
+/// subschema inline (no `$ref`), one type per field (an optional field is
+/// its type, and is left out of a message when it has no value), and no
+/// `$defs`.
+pub fn for_players(mut root: serde_json::Value) -> serde_json::Value {
+    use serde_json::Value;
+    let defs = root.as_object_mut().and_then(|o| o.remove("$defs")).unwrap_or(Value::Null);
+    fn walk(v: &mut Value, defs: &Value) {
+        match v {
+            Value::Object(o) => {
+                if let Some(Value::String(r)) = o.get("$ref").cloned() {
+                    let name = r.trim_start_matches("#/$defs/");
+                    let mut target = defs.get(name).cloned().unwrap_or(Value::Null);
+                    walk(&mut target, defs);
+                    o.remove("$ref");
+                    if let Value::Object(t) = target {
+                        for (k, x) in t {
+                            o.entry(k).or_insert(x);
+                        }
+                    }
+                }
+                // `Option<Struct>`: anyOf [the struct, null].
+                if let Some(Value::Array(alts)) = o.get("anyOf").cloned() {
+                    let non_null: Vec<Value> = alts.into_iter().filter(|a| a.get("type") != Some(&Value::String("null".into()))).collect();
+                    if non_null.len() == 1 {
+                        o.remove("anyOf");
+                        let mut only = non_null.into_iter().next().expect("one");
+                        walk(&mut only, defs);
+                        if let Value::Object(t) = only {
+                            for (k, x) in t {
+                                o.entry(k).or_insert(x);
+                            }
+                        }
+                    }
+                }
+                // `Option<number>`: type [number, null].
+                if let Some(Value::Array(types)) = o.get("type").cloned() {
+                    let rest: Vec<Value> = types.into_iter().filter(|t| t != "null").collect();
+                    if rest.len() == 1 {
+                        o.insert("type".into(), rest.into_iter().next().expect("one"));
+                    }
+                }
+                o.remove("$schema");
+                for x in o.values_mut() {
+                    walk(x, defs);
+                }
+            }
+            Value::Array(a) => a.iter_mut().for_each(|x| walk(x, defs)),
+            _ => {}
+        }
+    }
+    walk(&mut root, &defs);
+    root
+}
+
+/// The embedded schemas, made once: `(name, schema)` in the order of
+/// [`Channels`]. Foxglove's own types carry Foxglove's official schemas
+/// (from `@foxglove/schemas`, as published; a test compares them).
 fn schemas() -> &'static [(&'static str, Vec<u8>); 6] {
     static SCHEMAS: std::sync::OnceLock<[(&'static str, Vec<u8>); 6]> = std::sync::OnceLock::new();
     SCHEMAS.get_or_init(|| {
         [
-            ("foxglove.SceneUpdate", schema_of::<SceneUpdate>()),
+            ("foxglove.SceneUpdate", include_bytes!("foxglove_schemas/SceneUpdate.json").to_vec()),
             ("formation.Vehicles", schema_of::<VehiclesMessage>()),
-            ("foxglove.PoseInFrame", schema_of::<PoseInFrame>()),
+            ("foxglove.PoseInFrame", include_bytes!("foxglove_schemas/PoseInFrame.json").to_vec()),
             ("formation.Metrics", schema_of::<MetricsMessage>()),
             ("formation.Event", schema_of::<EventRecordMessage>()),
-            ("foxglove.Log", schema_of::<Log>()),
+            ("foxglove.Log", include_bytes!("foxglove_schemas/Log.json").to_vec()),
         ]
     })
 }

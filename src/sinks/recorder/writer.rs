@@ -158,7 +158,8 @@ impl SessionWriter {
             EventWire::Contact { .. } | EventWire::TeleopTimedOut => foxglove::WARNING,
             _ => foxglove::INFO,
         };
-        let msg = EventRecordMessage { tick: e.tick, sim_time: e.sim_time, source: e.source.into(), event };
+        let kind = event.get("kind").and_then(|k| k.as_str()).unwrap_or_default().to_string();
+        let msg = EventRecordMessage { tick: e.tick, sim_time: e.sim_time, source: e.source.into(), kind, detail: event.to_string() };
         self.put(self.ch.events, log_time, &msg)?;
         let log = Log {
             timestamp: Time::from_nanos(log_time),
@@ -226,9 +227,24 @@ impl SessionWriter {
         };
         self.put(self.ch.leader, log_time, &pose)?;
         let metrics = MetricsMessage { tick: t.tick, sim_time: t.sim_time, metrics: t.metrics };
+        let mut metrics = serde_json::to_value(&metrics).expect("metrics serialise");
+        strip_nulls(&mut metrics);
         self.put(self.ch.metrics, log_time, &metrics)?;
         self.states += 1;
         Ok(())
+    }
+}
+
+/// Leaves out the fields that have no value: players read a field's one
+/// type from the schema, and a `null` is not of it.
+pub fn strip_nulls(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::Object(o) => {
+            o.retain(|_, x| !x.is_null());
+            o.values_mut().for_each(strip_nulls);
+        }
+        serde_json::Value::Array(a) => a.iter_mut().for_each(strip_nulls),
+        _ => {}
     }
 }
 
