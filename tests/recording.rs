@@ -172,6 +172,7 @@ async fn a_session_is_recorded_and_read_back() {
         ("/metrics", "formation.Metrics"),
         ("/events", "formation.Event"),
         ("/events/log", "foxglove.Log"),
+        ("/tf", "foxglove.FrameTransforms"),
     ] {
         let t = &topics[topic];
         assert_eq!(t["schema"], schema, "{topic}: {t}");
@@ -182,7 +183,7 @@ async fn a_session_is_recorded_and_read_back() {
     assert_eq!(py["bad_json"], 0);
     // Every channel's schema is one that players read.
     let schemas = py["schemas"].as_object().unwrap();
-    assert_eq!(schemas.len(), 6, "{:?}", schemas.keys());
+    assert_eq!(schemas.len(), 7, "{:?}", schemas.keys());
     for (topic, schema) in schemas {
         let mut problems = Vec::new();
         player_schema_problems(schema, topic, &mut problems);
@@ -192,7 +193,7 @@ async fn a_session_is_recorded_and_read_back() {
     // the writer dropped while it was behind (counted).
     let states = topics["/vehicles"]["count"].as_u64().unwrap();
     assert!(states + dropped >= ticks && states <= ticks + 400, "{states} states (+{dropped} dropped) for {ticks} ticks at the last look");
-    for t in ["/scene", "/leader", "/metrics"] {
+    for t in ["/scene", "/leader", "/metrics", "/tf"] {
         assert_eq!(topics[t]["count"].as_u64().unwrap(), states, "{t}");
     }
     // The status counted the states that had reached the file by then.
@@ -218,7 +219,7 @@ async fn a_session_is_recorded_and_read_back() {
     assert_eq!(js["metadata_indexes"], 1);
     assert_eq!(
         js["official_schemas_embedded"],
-        serde_json::json!({"/scene": true, "/leader": true, "/events/log": true}),
+        serde_json::json!({"/scene": true, "/leader": true, "/events/log": true, "/tf": true}),
         "Foxglove's types carry Foxglove's official schemas, as published"
     );
     // The commands are in the event log, and the spec in the metadata.
@@ -243,6 +244,13 @@ async fn a_session_is_recorded_and_read_back() {
             let detail: Value = serde_json::from_str(v["detail"].as_str().unwrap()).unwrap();
             assert_eq!(detail["kind"], kind.as_str(), "the detail is the event, as on the WebSocket");
             events.push(kind);
+        }
+        if m.channel.topic == "/tf" {
+            // A frame for the leader and for each vehicle, in the world.
+            let frames: Vec<&str> = v["transforms"].as_array().unwrap().iter().map(|t| t["child_frame_id"].as_str().unwrap()).collect();
+            assert_eq!(frames.len(), 13, "{frames:?}");
+            assert_eq!((frames[0], frames[12]), ("leader", "vehicle-11"));
+            assert!(v["transforms"].as_array().unwrap().iter().all(|t| t["parent_frame_id"] == "world"));
         }
         if m.channel.topic == "/scene" {
             let drawn = v["entities"].as_array().unwrap().iter().find(|e| e["id"] == "vehicles").cloned();

@@ -254,6 +254,32 @@ pub struct PoseInFrame {
     pub pose: Pose,
 }
 
+/// `foxglove.FrameTransform`: where a child frame is in its parent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FrameTransform {
+    pub timestamp: Time,
+    pub parent_frame_id: String,
+    pub child_frame_id: String,
+    pub translation: Vector3,
+    pub rotation: Quaternion,
+}
+
+/// `foxglove.FrameTransforms`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FrameTransforms {
+    pub transforms: Vec<FrameTransform>,
+}
+
+impl FrameTransform {
+    /// `child` at `(x, y)` on the ground plane of [`FRAME`], turned by `yaw`.
+    pub fn planar(timestamp: Time, child: String, x: f64, y: f64, yaw: f64) -> Self {
+        let p = Pose::planar(x, y, 0.0, yaw);
+        FrameTransform { timestamp, parent_frame_id: FRAME.into(), child_frame_id: child, translation: p.position, rotation: p.orientation }
+    }
+}
+
 /// `foxglove.Log`. `level`: 1 debug, 2 info, 3 warning, 4 error, 5 fatal.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]

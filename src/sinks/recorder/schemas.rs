@@ -45,6 +45,9 @@ pub struct EventRecordMessage {
     pub detail: String,
 }
 
+/// The topics, in the order of [`Channels`].
+pub const TOPICS: [&str; 7] = ["/scene", "/vehicles", "/leader", "/metrics", "/events", "/events/log", "/tf"];
+
 pub(super) struct Channels {
     pub scene: u16,
     pub vehicles: u16,
@@ -52,6 +55,7 @@ pub(super) struct Channels {
     pub metrics: u16,
     pub events: u16,
     pub log: u16,
+    pub tf: u16,
 }
 
 /// Our own schema of `T`, in the form Foxglove's JSON-schema reader takes
@@ -120,8 +124,8 @@ pub fn for_players(mut root: serde_json::Value) -> serde_json::Value {
 /// The embedded schemas, made once: `(name, schema)` in the order of
 /// [`Channels`]. Foxglove's own types carry Foxglove's official schemas
 /// (from `@foxglove/schemas`, as published; a test compares them).
-fn schemas() -> &'static [(&'static str, Vec<u8>); 6] {
-    static SCHEMAS: std::sync::OnceLock<[(&'static str, Vec<u8>); 6]> = std::sync::OnceLock::new();
+fn schemas() -> &'static [(&'static str, Vec<u8>); 7] {
+    static SCHEMAS: std::sync::OnceLock<[(&'static str, Vec<u8>); 7]> = std::sync::OnceLock::new();
     SCHEMAS.get_or_init(|| {
         [
             ("foxglove.SceneUpdate", include_bytes!("foxglove_schemas/SceneUpdate.json").to_vec()),
@@ -130,18 +134,19 @@ fn schemas() -> &'static [(&'static str, Vec<u8>); 6] {
             ("formation.Metrics", schema_of::<MetricsMessage>()),
             ("formation.Event", schema_of::<EventRecordMessage>()),
             ("foxglove.Log", include_bytes!("foxglove_schemas/Log.json").to_vec()),
+            ("foxglove.FrameTransforms", include_bytes!("foxglove_schemas/FrameTransforms.json").to_vec()),
         ]
     })
 }
 
 pub(super) fn channels<W: std::io::Write + std::io::Seek>(w: &mut mcap::Writer<W>) -> mcap::McapResult<Channels> {
     let none = BTreeMap::new();
-    let mut ids = [0u16; 6];
-    for ((id, (schema, data)), topic) in ids.iter_mut().zip(schemas()).zip(["/scene", "/vehicles", "/leader", "/metrics", "/events", "/events/log"]) {
+    let mut ids = [0u16; 7];
+    for ((id, (schema, data)), topic) in ids.iter_mut().zip(schemas()).zip(TOPICS) {
         let schema_id = w.add_schema(schema, "jsonschema", data)?;
         *id = w.add_channel(schema_id, topic, "json", &none)?;
     }
-    let [scene, vehicles, leader, metrics, events, log] = ids;
-    Ok(Channels { scene, vehicles, leader, metrics, events, log })
+    let [scene, vehicles, leader, metrics, events, log, tf] = ids;
+    Ok(Channels { scene, vehicles, leader, metrics, events, log, tf })
 }
 
