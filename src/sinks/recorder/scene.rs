@@ -46,6 +46,8 @@ pub struct Drawing {
     links_head: String,
     links_tail: String,
     forces: bool,
+    /// One per vehicle: its frame's name in `/tf`.
+    frames: Vec<String>,
 }
 
 fn planar0() -> Pose {
@@ -113,6 +115,7 @@ impl Drawing {
             links_head,
             links_tail: links_tail.to_string(),
             forces,
+            frames: (0..vehicles).map(vehicle_frame).collect(),
         }
     }
 }
@@ -337,6 +340,41 @@ pub fn path_entity(stamp: Time, mode: &LeaderModeWire) -> SceneEntity {
 
 /// `/vehicles`: the state exactly, as serde writes
 /// [`super::VehiclesMessage`].
+/// The name of vehicle `i`'s frame in `/tf`.
+pub fn vehicle_frame(i: usize) -> String {
+    format!("vehicle-{i}")
+}
+
+/// `/tf` (`foxglove.FrameTransforms`): the leader's frame and each finite
+/// vehicle's, in the world, as [`foxglove::FrameTransform::planar`] makes
+/// them.
+pub fn write_tf(out: &mut Vec<u8>, d: &Drawing, stamp: Time, leader: V2, leader_yaw: f64, vehicles: &[VehicleOut]) {
+    fn one(out: &mut Vec<u8>, stamp: Time, child: &str, x: f64, y: f64, yaw: f64) {
+        raw(out, "{\"timestamp\":");
+        time(out, stamp);
+        raw(out, ",\"parent_frame_id\":\"world\",\"child_frame_id\":\"");
+        // Frame names are ours: `leader` and `vehicle-N`, nothing to escape.
+        raw(out, child);
+        raw(out, "\",\"translation\":{\"x\":");
+        fixed(out, x, 4);
+        raw(out, ",\"y\":");
+        fixed(out, y, 4);
+        raw(out, ",\"z\":0.0},\"rotation\":{\"x\":0.0,\"y\":0.0,\"z\":");
+        let (s, c) = (yaw / 2.0).sin_cos();
+        fixed(out, s, 6);
+        raw(out, ",\"w\":");
+        fixed(out, c, 6);
+        raw(out, "}}");
+    }
+    raw(out, "{\"transforms\":[");
+    one(out, stamp, "leader", leader.x, leader.y, leader_yaw);
+    for (v, frame) in vehicles.iter().zip(&d.frames).filter(|(v, _)| v.x.is_finite() && v.y.is_finite()) {
+        out.push(b',');
+        one(out, stamp, frame, v.x, v.y, v.theta);
+    }
+    raw(out, "]}");
+}
+
 pub fn write_vehicles(out: &mut Vec<u8>, tick: u64, sim_time: f64, vehicles: &[VehicleOut], forces: &[ForcesOut]) {
     raw(out, "{\"tick\":");
     uint(out, tick);
@@ -512,6 +550,24 @@ mod tests {
         let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();
         assert_eq!(ids, ["vehicles", "leader"]);
         assert_eq!(scene.entities[0].arrows.len(), t.vehicles.len(), "no control arrows unless asked for");
+    }
+
+    #[test]
+    fn frames_read_back_as_frame_transforms_where_the_vehicles_are() {
+        use crate::sinks::recorder::foxglove::{FrameTransform, FrameTransforms};
+        let w = running_world();
+        let mut t = tick_record(&w);
+        t.vehicles[4].x = f64::NAN;
+        let d = Drawing::new(0.5, t.vehicles.len(), &[], false);
+        let stamp = Time { sec: 3, nsec: 4 };
+        let mut out = Vec::new();
+        write_tf(&mut out, &d, stamp, t.leader.position, 0.7, &t.vehicles);
+        let ours: FrameTransforms = serde_json::from_slice(&out).unwrap();
+        let mut want = vec![FrameTransform::planar(stamp, "leader".into(), t.leader.position.x, t.leader.position.y, 0.7)];
+        for (i, v) in t.vehicles.iter().enumerate().filter(|(i, _)| *i != 4) {
+            want.push(FrameTransform::planar(stamp, vehicle_frame(i), v.x, v.y, v.theta));
+        }
+        assert_eq!(ours, FrameTransforms { transforms: want });
     }
 
     #[test]

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::foxglove::{self, FrameTransform, FrameTransforms, Log, Pose, PoseInFrame, Time, FRAME};
+use super::foxglove::{self, Log, Pose, PoseInFrame, Time, FRAME};
 use super::schemas::{channels, Channels, EventRecordMessage, MetricsMessage};
 use super::{scene, Record, RecorderConfig, RecordingError, StartInfo};
 use crate::wire::{EventMessage, EventWire, LeaderModeWire, ObstacleWire, StateFrame};
@@ -229,12 +229,12 @@ impl SessionWriter {
         // Frames for the leader and each vehicle, so that a 3D view can
         // follow any of them.
         let yaw = t.leader.velocity.y.atan2(t.leader.velocity.x);
-        let mut transforms = Vec::with_capacity(t.vehicles.len() + 1);
-        transforms.push(FrameTransform::planar(stamp, "leader".into(), l.x, l.y, yaw));
-        for (i, v) in t.vehicles.iter().enumerate().filter(|(_, v)| v.x.is_finite() && v.y.is_finite()) {
-            transforms.push(FrameTransform::planar(stamp, format!("vehicle-{i}"), v.x, v.y, v.theta));
-        }
-        self.put(self.ch.tf, log_time, &FrameTransforms { transforms })?;
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        scene::write_tf(&mut buf, &self.drawing, stamp, l, yaw, &t.vehicles);
+        let result = self.put_raw(self.ch.tf, log_time, &buf);
+        self.buf = buf;
+        result?;
         let metrics = MetricsMessage { tick: t.tick, sim_time: t.sim_time, metrics: t.metrics };
         let mut metrics = serde_json::to_value(&metrics).expect("metrics serialise");
         strip_nulls(&mut metrics);
