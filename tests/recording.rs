@@ -143,10 +143,15 @@ async fn a_session_is_recorded_and_read_back() {
     let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
     ws.next_of("description", Duration::from_secs(5)).await.unwrap();
     ws.send(json!({ "type": "add_obstacle", "request_id": 1, "obstacle": { "type": "circle", "center": { "x": 0, "y": 80 }, "radius": 3 } })).await;
-    assert_eq!(ws.reply_to(&json!(1), Duration::from_secs(5)).await["type"], "ack");
+    let ack = ws.reply_to(&json!(1), Duration::from_secs(5)).await;
+    assert_eq!(ack["type"], "ack");
+    let added = ack["result"]["id"].as_u64().unwrap();
     let (s, _) = srv.call("PUT", &format!("/v1/sessions/{id}/leader"), Some(json!({ "mode": "go_to", "target": { "x": 10, "y": 10 } }))).await;
     assert_eq!(s, 200);
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    tokio::time::sleep(Duration::from_millis(700)).await;
+    let (s, _) = srv.call("DELETE", &format!("/v1/sessions/{id}/obstacles/{added}"), None).await;
+    assert_eq!(s, 200);
+    tokio::time::sleep(Duration::from_millis(800)).await;
     let info = srv.get(&format!("/v1/sessions/{id}")).await;
     assert_eq!(info["recording"]["state"], "recording", "{info}");
     assert!(srv.get(&format!("/v1/sessions/{quiet}")).await["recording"].is_null());
@@ -236,6 +241,7 @@ async fn a_session_is_recorded_and_read_back() {
     let mut start_ns = None;
     let mut last_scene = None;
     let mut scenes_checked = 0;
+    let (mut deleted, mut drawn_added) = (false, false);
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         let v: Value = serde_json::from_slice(&m.data).unwrap();
@@ -253,6 +259,16 @@ async fn a_session_is_recorded_and_read_back() {
             assert!(v["transforms"].as_array().unwrap().iter().all(|t| t["parent_frame_id"] == "world"));
         }
         if m.channel.topic == "/scene" {
+            // The removed obstacle is deleted from the scene once, and not
+            // drawn after that; before, it is drawn.
+            let entity = format!("obstacle-{added}");
+            let drawn_now = v["entities"].as_array().unwrap().iter().any(|e| e["id"] == entity.as_str());
+            if v["deletions"].as_array().unwrap().iter().any(|d| d["id"] == entity.as_str() && d["type"] == 0) {
+                assert!(!deleted, "deleted twice");
+                deleted = true;
+            }
+            assert!(!(deleted && drawn_now), "drawn after its deletion");
+            drawn_added |= drawn_now;
             let drawn = v["entities"].as_array().unwrap().iter().find(|e| e["id"] == "vehicles").cloned();
             last_scene = Some((m.log_time, drawn.expect("every scene draws the vehicles")));
         }
@@ -279,7 +295,9 @@ async fn a_session_is_recorded_and_read_back() {
         }
     }
     assert_eq!(scenes_checked, states);
+    assert!(drawn_added && deleted, "the added obstacle was drawn ({drawn_added}) and then deleted ({deleted})");
     assert!(events.iter().any(|e| e == "obstacle_added"), "{events:?}");
+    assert!(events.iter().any(|e| e == "obstacle_removed"), "{events:?}");
     assert!(events.iter().any(|e| e == "leader_mode"), "{events:?}");
     assert_eq!(events.last().map(String::as_str), Some("session_ended"), "{events:?}");
     assert!(log_times.windows(2).all(|w| w[0] < w[1]));

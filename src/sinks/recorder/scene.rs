@@ -6,7 +6,7 @@
 //! rarely and go through serde whole.
 
 use super::foxglove::{
-    self, ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive, Point3, Pose, SceneEntity,
+    self, SceneEntityDeletion, ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive, Point3, Pose, SceneEntity,
     SpherePrimitive, TextPrimitive, Time, Vector3, LINE_LIST, LINE_LOOP, LINE_STRIP,
 };
 use super::json::{exact, fixed, planar_pose, raw, tail_after_pose, time, uint};
@@ -29,6 +29,8 @@ const Z_LABEL: &str = "0.5";
 const Z_FORCE: &str = "0.3";
 const Z_LEADER: &str = "0.2";
 const Z_LINK: f64 = 0.05;
+/// `foxglove.SceneEntityDeletion.type`: delete the entity with this id.
+const DELETE_MATCHING_ID: u8 = 0;
 
 /// The constant parts of one recording's per-state entities.
 pub struct Drawing {
@@ -160,6 +162,8 @@ fn comma(out: &mut Vec<u8>, first: &mut bool) {
 /// when due, the obstacles and the leader's path.
 pub struct SceneState<'a> {
     pub stamp: Time,
+    /// Entities to take out of the scene (removed obstacles), by id.
+    pub deletions: &'a [String],
     pub vehicles: &'a [VehicleOut],
     pub forces: &'a [ForcesOut],
     pub leader: V2,
@@ -170,7 +174,14 @@ pub struct SceneState<'a> {
 }
 
 pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
-    raw(out, "{\"deletions\":[],\"entities\":[");
+    raw(out, "{\"deletions\":[");
+    let mut first = true;
+    for id in s.deletions {
+        comma(out, &mut first);
+        let d = SceneEntityDeletion { timestamp: s.stamp, kind: DELETE_MATCHING_ID, id: id.clone() };
+        serde_json::to_writer(&mut *out, &d).expect("deletions serialise");
+    }
+    raw(out, "],\"entities\":[");
     for o in s.obstacles.unwrap_or_default() {
         serde_json::to_writer(&mut *out, &obstacle_entity(s.stamp, o)).expect("entities serialise");
         out.push(b',');
@@ -295,8 +306,13 @@ fn point3(p: V2, z: f64) -> Point3 {
 
 /// An obstacle in its real shape: a disc, a turned box, a polygon's
 /// outline or a wall.
+/// The scene entity of obstacle `id`.
+pub fn obstacle_entity_id(id: u64) -> String {
+    format!("obstacle-{id}")
+}
+
 pub fn obstacle_entity(stamp: Time, o: &ObstacleWire) -> SceneEntity {
-    let mut e = SceneEntity::new(stamp, format!("obstacle-{}", o.id().unwrap_or(0)));
+    let mut e = SceneEntity::new(stamp, obstacle_entity_id(o.id().unwrap_or(0)));
     match o {
         ObstacleWire::Circle { center, radius, .. } => e.cylinders.push(CylinderPrimitive {
             pose: Pose::planar(center.x, center.y, 0.5, 0.0),
@@ -488,8 +504,10 @@ mod tests {
         let d = Drawing::new(start.body_radius, start.vehicles, &start.links, true);
         let stamp = Time { sec: 12, nsec: 345 };
         let mut out = Vec::new();
+        let gone = vec![obstacle_entity_id(99)];
         let state = SceneState {
             stamp,
+            deletions: &gone,
             vehicles: &t.vehicles,
             forces: &t.forces,
             leader: t.leader.position,
@@ -499,6 +517,7 @@ mod tests {
         write_scene(&mut out, &d, &state);
         // Every field of the format, and no other.
         let scene: SceneUpdate = serde_json::from_slice(&out).unwrap();
+        assert_eq!(scene.deletions, [SceneEntityDeletion { timestamp: stamp, kind: DELETE_MATCHING_ID, id: "obstacle-99".into() }]);
         let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();
         assert_eq!(ids.iter().filter(|i| i.starts_with("obstacle-")).count(), start.obstacles.len());
         assert!(ids.ends_with(&["leader-path", "vehicles", "leader", "links"]), "{ids:?}");
@@ -544,7 +563,7 @@ mod tests {
         let t = tick_record(&w);
         let d = Drawing::new(0.5, t.vehicles.len(), &[], false);
         let mut out = Vec::new();
-        let state = SceneState { stamp: Time { sec: 1, nsec: 2 }, vehicles: &t.vehicles, forces: &t.forces, leader: t.leader.position, obstacles: None, path: None };
+        let state = SceneState { stamp: Time { sec: 1, nsec: 2 }, deletions: &[], vehicles: &t.vehicles, forces: &t.forces, leader: t.leader.position, obstacles: None, path: None };
         write_scene(&mut out, &d, &state);
         let scene: SceneUpdate = serde_json::from_slice(&out).unwrap();
         let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();

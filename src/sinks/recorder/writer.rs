@@ -95,6 +95,8 @@ pub(super) struct SessionWriter {
     pub(super) states: u64,
     pub(super) obstacles: Vec<ObstacleWire>,
     pub(super) obstacles_sent: Option<Instant>,
+    /// Scene entities to delete with the next state (removed obstacles).
+    pub(super) deletions: Vec<String>,
     pub(super) path_sent: Option<LeaderModeWire>,
     pub(super) scene_refresh: Duration,
     pub(super) drawing: scene::Drawing,
@@ -115,6 +117,7 @@ impl SessionWriter {
             messages: 0,
             states: 0,
             obstacles_sent: None,
+            deletions: Vec::new(),
             path_sent: None,
             scene_refresh: cfg.scene_refresh,
             buf: Vec::with_capacity(16 << 10),
@@ -183,7 +186,10 @@ impl SessionWriter {
                     *o = obstacle.clone();
                 }
             }
-            EventWire::ObstacleRemoved { id } => self.obstacles.retain(|o| o.id() != Some(*id)),
+            EventWire::ObstacleRemoved { id } => {
+                self.obstacles.retain(|o| o.id() != Some(*id));
+                self.deletions.push(scene::obstacle_entity_id(*id));
+            }
             _ => return,
         }
         self.obstacles_sent = None;
@@ -202,6 +208,7 @@ impl SessionWriter {
         buf.clear();
         let state = scene::SceneState {
             stamp,
+            deletions: &self.deletions,
             vehicles: &t.vehicles,
             forces,
             leader: t.leader.position,
@@ -210,6 +217,7 @@ impl SessionWriter {
         };
         scene::write_scene(&mut buf, &self.drawing, &state);
         let result = self.put_raw(self.ch.scene, log_time, &buf);
+        self.deletions.clear();
         buf.clear();
         scene::write_vehicles(&mut buf, t.tick, t.sim_time, &t.vehicles, forces);
         let result = result.and_then(|()| self.put_raw(self.ch.vehicles, log_time, &buf));
