@@ -242,6 +242,7 @@ async fn a_session_is_recorded_and_read_back() {
     let mut last_scene = None;
     let mut scenes_checked = 0;
     let (mut deleted, mut drawn_added) = (false, false);
+    let (mut last_full, mut fulls) = (None, 0);
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         let v: Value = serde_json::from_slice(&m.data).unwrap();
@@ -269,6 +270,16 @@ async fn a_session_is_recorded_and_read_back() {
             }
             assert!(!(deleted && drawn_now), "drawn after its deletion");
             drawn_added |= drawn_now;
+            // The whole scene (obstacles and path) at least every 5 s of
+            // sim time (log times are sim time from the start).
+            let full = v["entities"].as_array().unwrap().iter().any(|e| e["id"] == "obstacle-1")
+                && v["entities"].as_array().unwrap().iter().any(|e| e["id"] == "leader-path");
+            if full {
+                last_full = Some(m.log_time);
+            }
+            let since = m.log_time - last_full.expect("the first scene is whole");
+            assert!(since <= 5_000_000_000, "{since} ns of sim time since the whole scene was written");
+            fulls += full as u32;
             let drawn = v["entities"].as_array().unwrap().iter().find(|e| e["id"] == "vehicles").cloned();
             last_scene = Some((m.log_time, drawn.expect("every scene draws the vehicles")));
         }
@@ -296,6 +307,7 @@ async fn a_session_is_recorded_and_read_back() {
     }
     assert_eq!(scenes_checked, states);
     assert!(drawn_added && deleted, "the added obstacle was drawn ({drawn_added}) and then deleted ({deleted})");
+    assert!(fulls >= 5, "{fulls} whole scenes in {states} states");
     assert!(events.iter().any(|e| e == "obstacle_added"), "{events:?}");
     assert!(events.iter().any(|e| e == "obstacle_removed"), "{events:?}");
     assert!(events.iter().any(|e| e == "leader_mode"), "{events:?}");

@@ -40,7 +40,9 @@ pub struct RecorderConfig {
     pub rate_hz: f64,
     /// A chunk is closed at least this often. Default 1 s.
     pub chunk_interval: Duration,
-    /// Obstacles are re-sent this often, so that a viewer that seeks sees them. Default 5 s.
+    /// The whole scene (obstacles, the leader's path) is written again
+    /// this often in *sim* time, so that a player that seeks sees it.
+    /// Default 5 s.
     pub scene_refresh: Duration,
     /// Records waiting for the writer (states are capped far lower, see
     /// [`MAX_STATES_IN_FLIGHT`]); a recording that falls this far behind on

@@ -9,7 +9,7 @@ use std::io::BufWriter;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde::Serialize;
 
@@ -94,7 +94,8 @@ pub(super) struct SessionWriter {
     pub(super) messages: u64,
     pub(super) states: u64,
     pub(super) obstacles: Vec<ObstacleWire>,
-    pub(super) obstacles_sent: Option<Instant>,
+    /// The sim time at which the whole scene was last written.
+    pub(super) obstacles_sent: Option<f64>,
     /// Scene entities to delete with the next state (removed obstacles).
     pub(super) deletions: Vec<String>,
     pub(super) path_sent: Option<LeaderModeWire>,
@@ -198,12 +199,16 @@ impl SessionWriter {
     fn state(&mut self, t: &StateFrame) -> mcap::McapResult<()> {
         let log_time = self.log_time(t.sim_time);
         let stamp = Time::from_nanos(log_time);
-        let obstacles_due = self.obstacles_sent.is_none_or(|at| at.elapsed() >= self.scene_refresh);
+        // The whole scene (obstacles, path) again every `scene_refresh` of
+        // sim time, so that a player seeking anywhere finds all of it
+        // within that much of the recording before.
+        let refresh = self.scene_refresh.as_secs_f64();
+        let obstacles_due = self.obstacles_sent.is_none_or(|at| t.sim_time - at >= refresh || t.sim_time < at);
         if obstacles_due {
-            self.obstacles_sent = Some(Instant::now());
+            self.obstacles_sent = Some(t.sim_time);
         }
         let forces = t.forces.as_deref().unwrap_or_default();
-        let path_changed = self.path_sent.as_ref() != Some(&t.leader.mode);
+        let path_changed = obstacles_due || self.path_sent.as_ref() != Some(&t.leader.mode);
         let mut buf = std::mem::take(&mut self.buf);
         buf.clear();
         let state = scene::SceneState {
