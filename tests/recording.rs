@@ -280,14 +280,21 @@ async fn a_session_is_recorded_and_read_back() {
             let since = m.log_time - last_full.expect("the first scene is whole");
             assert!(since <= 5_000_000_000, "{since} ns of sim time since the whole scene was written");
             fulls += full as u32;
-            let drawn = v["entities"].as_array().unwrap().iter().find(|e| e["id"] == "vehicles").cloned();
-            last_scene = Some((m.log_time, drawn.expect("every scene draws the vehicles")));
+            // One entity per vehicle, `vehicle-N`, each with its body.
+            let drawn: Vec<Value> = v["entities"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|e| e["id"].as_str().unwrap().starts_with("vehicle-"))
+                .map(|e| e["cylinders"][0].clone())
+                .collect();
+            last_scene = Some((m.log_time, drawn));
         }
         if m.channel.topic == "/vehicles" {
             // Each state's scene draws the vehicles where /vehicles has them.
             let (at, drawn) = last_scene.take().expect("a scene before each state");
             assert_eq!(at, m.log_time);
-            let bodies = drawn["cylinders"].as_array().unwrap();
+            let bodies = &drawn;
             let states = v["vehicles"].as_array().unwrap();
             assert_eq!(bodies.len(), states.len());
             for (body, state) in bodies.iter().zip(states) {

@@ -191,7 +191,6 @@ pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
         out.push(b',');
     }
     vehicles_entity(out, d, s);
-    out.push(b',');
     entity_head(out, s.stamp, "leader");
     entity_arrays(out, |out, name| {
         if name == "cubes" {
@@ -233,43 +232,39 @@ fn point(out: &mut Vec<u8>, p: V2, z: f64) {
 /// their empty arrays): body, heading arrow, handle point, label and, if
 /// asked for, the control as an arrow. A vehicle whose state is not finite
 /// is not drawn.
+/// One entity per vehicle, `vehicle-N` (stable, and the name of its frame
+/// in `/tf`): body, heading arrow (and control), handle point, number. A
+/// vehicle whose state is not finite is left out.
 fn vehicles_entity(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
     let r = d.radius;
     let drawn = |v: &VehicleOut| [v.x, v.y, v.theta, v.handle.x, v.handle.y].iter().all(|c| c.is_finite());
-    entity_head(out, s.stamp, "vehicles");
-    entity_arrays(out, |out, name| {
-        let mut first = true;
-        for (i, v) in s.vehicles.iter().enumerate().filter(|(_, v)| drawn(v)) {
-            match name {
-                "arrows" => {
-                    comma(out, &mut first);
-                    primitive(out, v.x, v.y, Z_ARROW, v.theta);
-                    raw(out, &d.heading);
-                    if let Some(f) = s.forces.get(i).filter(|_| d.forces) {
-                        control_arrow(out, v.handle, f.control);
-                    }
+    for (i, v) in s.vehicles.iter().enumerate().filter(|(_, v)| drawn(v)) {
+        entity_head(out, s.stamp, &d.frames[i]);
+        entity_arrays(out, |out, name| match name {
+            "arrows" => {
+                primitive(out, v.x, v.y, Z_ARROW, v.theta);
+                raw(out, &d.heading);
+                if let Some(f) = s.forces.get(i).filter(|_| d.forces) {
+                    control_arrow(out, v.handle, f.control);
                 }
-                "spheres" => {
-                    comma(out, &mut first);
-                    primitive(out, v.handle.x, v.handle.y, Z_HANDLE, 0.0);
-                    raw(out, &d.handle);
-                }
-                "cylinders" => {
-                    comma(out, &mut first);
-                    primitive(out, v.x, v.y, Z_BODY, v.theta);
-                    raw(out, if v.status == "ok" { &d.body_ok } else { &d.body_faulted });
-                }
-                "texts" => {
-                    if let Some(label) = d.labels.get(i) {
-                        comma(out, &mut first);
-                        primitive(out, v.x, v.y + 1.5 * r, Z_LABEL, 0.0);
-                        raw(out, label);
-                    }
-                }
-                _ => {}
             }
-        }
-    });
+            "spheres" => {
+                primitive(out, v.handle.x, v.handle.y, Z_HANDLE, 0.0);
+                raw(out, &d.handle);
+            }
+            "cylinders" => {
+                primitive(out, v.x, v.y, Z_BODY, v.theta);
+                raw(out, if v.status == "ok" { &d.body_ok } else { &d.body_faulted });
+            }
+            "texts" => {
+                primitive(out, v.x, v.y + 1.5 * r, Z_LABEL, 0.0);
+                raw(out, &d.labels[i]);
+            }
+            _ => {}
+        });
+        // The leader's entity always follows.
+        out.push(b',');
+    }
 }
 
 /// The control `u` at the handle, four units long per unit of `u`.
@@ -520,27 +515,32 @@ mod tests {
         assert_eq!(scene.deletions, [SceneEntityDeletion { timestamp: stamp, kind: DELETE_MATCHING_ID, id: "obstacle-99".into() }]);
         let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();
         assert_eq!(ids.iter().filter(|i| i.starts_with("obstacle-")).count(), start.obstacles.len());
-        assert!(ids.ends_with(&["leader-path", "vehicles", "leader", "links"]), "{ids:?}");
+        let n = t.vehicles.len();
+        // One entity per vehicle, by its stable id; the one that is not
+        // finite is left out.
+        let drawn: Vec<(usize, &VehicleOut)> = t.vehicles.iter().enumerate().filter(|(i, _)| *i != 2).collect();
+        let mut want: Vec<String> = vec!["leader-path".into()];
+        want.extend(drawn.iter().map(|(i, _)| format!("vehicle-{i}")));
+        want.extend(["leader".into(), "links".into()]);
+        assert!(ids.ends_with(&want.iter().map(String::as_str).collect::<Vec<_>>()), "{ids:?}");
         assert!(scene.entities.iter().all(|e| e.timestamp == stamp && e.frame_id == "world"));
 
-        let v = &scene.entities[ids.len() - 3];
-        let n = t.vehicles.len();
-        // The vehicle that is not finite is left out.
-        assert_eq!(v.cylinders.len(), n - 1);
-        assert_eq!(v.spheres.len(), n - 1);
-        assert_eq!(v.texts.len(), n - 1);
-        let drawn: Vec<(usize, &VehicleOut)> = t.vehicles.iter().enumerate().filter(|(i, _)| *i != 2).collect();
+        let first = ids.len() - 2 - drawn.len();
+        let mut controls = 0;
         for (k, &(i, o)) in drawn.iter().enumerate() {
-            let body = &v.cylinders[k];
+            let v = &scene.entities[first + k];
+            assert_eq!((v.cylinders.len(), v.spheres.len(), v.texts.len()), (1, 1, 1), "vehicle {i}");
+            let body = &v.cylinders[0];
             assert_eq!(serde_json::to_value(body.pose).unwrap(), pose_value(o.x, o.y, 0.1, o.theta), "vehicle {i}");
             assert_eq!(body.color, if i == 1 { RED } else { BLUE });
-            assert_eq!(serde_json::to_value(v.spheres[k].pose).unwrap(), pose_value(o.handle.x, o.handle.y, 0.25, 0.0));
-            assert_eq!(v.texts[k].text, i.to_string());
+            assert_eq!(serde_json::to_value(v.spheres[0].pose).unwrap(), pose_value(o.handle.x, o.handle.y, 0.25, 0.0));
+            assert_eq!(v.texts[0].text, i.to_string());
+            // A heading arrow, and the control when it has one.
+            let control = t.forces[i].control.x.hypot(t.forces[i].control.y) > 0.0;
+            controls += control as usize;
+            assert_eq!(v.arrows.len(), 1 + control as usize, "vehicle {i}");
         }
-        // A heading arrow each, and the control of those that have one.
-        let controls = drawn.iter().filter(|(i, _)| t.forces[*i].control.x.hypot(t.forces[*i].control.y) > 0.0).count();
-        assert!(controls > 0);
-        assert_eq!(v.arrows.len(), n - 1 + controls);
+        assert!(controls > 0 && n > drawn.len());
 
         let leader = &scene.entities[ids.len() - 2];
         assert_eq!(leader.cubes.len(), 1);
@@ -567,8 +567,10 @@ mod tests {
         write_scene(&mut out, &d, &state);
         let scene: SceneUpdate = serde_json::from_slice(&out).unwrap();
         let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();
-        assert_eq!(ids, ["vehicles", "leader"]);
-        assert_eq!(scene.entities[0].arrows.len(), t.vehicles.len(), "no control arrows unless asked for");
+        let mut want: Vec<String> = (0..t.vehicles.len()).map(|i| format!("vehicle-{i}")).collect();
+        want.push("leader".into());
+        assert_eq!(ids, want);
+        assert!(scene.entities[..t.vehicles.len()].iter().all(|e| e.arrows.len() == 1), "no control arrows unless asked for");
     }
 
     #[test]
