@@ -457,6 +457,40 @@ async fn recordings_are_listed_downloaded_by_range_and_deleted() {
     let (s, v) = srv.call("GET", "/v1/recordings/session-999-1.mcap", None).await;
     assert_eq!((s, v["code"].as_str()), (404, Some("recording_not_found")));
 
+    // A recording being written is served, by its final name (as the
+    // session's status gives it) or its partial one, as a valid, indexed
+    // file up to its last closed chunk; a player's range requests see one
+    // and the same file while it reads.
+    let live_name = live_entry["name"].as_str().unwrap().to_string();
+    let final_name = live_name.strip_suffix(".partial").unwrap().to_string();
+    let status_file = srv.get(&format!("/v1/sessions/{live}")).await["recording"]["file"].as_str().unwrap().to_string();
+    assert_eq!(status_file, final_name);
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let url = srv.url(&format!("/v1/recordings/{final_name}"));
+    let r = srv.http.get(&url).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert!(r.headers()["content-disposition"].to_str().unwrap().contains(&format!("\"{final_name}\"")));
+    let snapshot = r.bytes().await.unwrap().to_vec();
+    let n = snapshot.len();
+    let copy = dir.parent().unwrap().join(format!("{final_name}.copy.mcap"));
+    std::fs::write(&copy, &snapshot).unwrap();
+    let py = python_summary(&copy);
+    assert!(py["topics"]["/vehicles"]["count"].as_u64().unwrap() > 0, "{}", py["topics"]);
+    assert_eq!(py["chunks_without_message_indexes"], 0);
+    let js = node_summary(&copy);
+    assert_eq!(js["invalid"], 0, "{}", js["first_invalid"]);
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let r = srv.http.get(&url).header("range", "bytes=10-").send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 206);
+    assert_eq!(r.headers()["content-range"].to_str().unwrap(), format!("bytes 10-{}/{n}", n - 1), "the same snapshot");
+    assert_eq!(r.bytes().await.unwrap().as_ref(), &snapshot[10..]);
+    let by_partial = srv.http.get(srv.url(&format!("/v1/recordings/{live_name}"))).send().await.unwrap();
+    assert_eq!(by_partial.status().as_u16(), 200);
+    assert_eq!(by_partial.bytes().await.unwrap().len(), n);
+    // Snapshots are not recordings: the listing does not show them.
+    let listed: Vec<String> = srv.get("/v1/recordings").await.as_array().unwrap().iter().map(|r| r["name"].as_str().unwrap().to_string()).collect();
+    assert!(listed.iter().all(|l| !l.contains("snapshot") && !l.starts_with('.')), "{listed:?}");
+
     // A recording being written cannot be deleted; a finished one can.
     let (s, v) = srv.call("DELETE", &format!("/v1/recordings/{}", live_entry["name"].as_str().unwrap()), None).await;
     assert_eq!((s, v["code"].as_str()), (409, Some("recording_in_progress")));

@@ -46,6 +46,8 @@ use sessions::*;
 pub struct App {
     registry: Registry,
     http_limits: Arc<RateLimiter<IpAddr>>,
+    /// Snapshots of recordings being written, while they are downloaded.
+    snapshots: Arc<recordings::Snapshots>,
 }
 
 impl std::ops::Deref for App {
@@ -65,7 +67,11 @@ impl App {
 /// Every route of the service.
 pub fn router(registry: Registry) -> Router {
     let body_limit = registry.limits().max_body_bytes;
-    let state = App { http_limits: Arc::new(RateLimiter::new(registry.limits().commands_per_second)), registry };
+    let state = App {
+        http_limits: Arc::new(RateLimiter::new(registry.limits().commands_per_second)),
+        snapshots: Arc::new(recordings::Snapshots::new(registry.recordings_dir().as_deref())),
+        registry,
+    };
     Router::new()
         .route("/", get(index))
         .route("/healthz", get(healthz))

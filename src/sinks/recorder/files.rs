@@ -134,41 +134,54 @@ fn recover_file(partial: &Path) -> Result<Recovered, RecordingError> {
     let to = format!("{base}.recovered.mcap");
     let target = partial.with_file_name(&to);
     let bytes = std::fs::read(partial).map_err(|e| RecordingError::new(from.to_string(), e))?;
-    let options = enum_set!(mcap::read::Options::IgnoreEndMagic);
-
     let out = File::create(&target).map_err(|e| RecordingError::new(to.to_string(), e))?;
+    let messages = rewrite(&bytes, out, "recovered").map_err(|e| RecordingError::new(to.to_string(), e))?;
+    std::fs::remove_file(partial).map_err(|e| RecordingError::new(from.to_string(), e))?;
+    Ok(Recovered { from, to, messages })
+}
+
+/// Writes a recording that is still being written (or was cut by a crash)
+/// to `target` as a valid, indexed file holding everything up to its last
+/// complete chunk: what a player can open while the session runs. Returns
+/// the messages it holds.
+pub fn snapshot(partial: &Path, target: &Path) -> Result<u64, RecordingError> {
+    let what = || target.display().to_string();
+    let bytes = std::fs::read(partial).map_err(|e| RecordingError::new(partial.display().to_string(), e))?;
+    let out = File::create_new(target).map_err(|e| RecordingError::new(what(), e))?;
+    rewrite(&bytes, out, "snapshot").map_err(|e| RecordingError::new(what(), e))
+}
+
+/// The records of a (possibly unfinished) file, up to the first that does
+/// not read whole, written again as a finished, indexed file.
+fn rewrite(bytes: &[u8], out: File, how: &str) -> mcap::McapResult<u64> {
+    let options = enum_set!(mcap::read::Options::IgnoreEndMagic);
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .compression_threads(0)
-        .library(format!("formation {} (recovered)", env!("CARGO_PKG_VERSION")))
-        .create(BufWriter::new(out))
-        .map_err(|e| RecordingError::new(to.to_string(), e))?;
+        .library(format!("formation {} ({how})", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::new(out))?;
     // Metadata first: it sits between chunks, and a truncated tail ends the scan.
-    if let Ok(reader) = mcap::read::LinearReader::new_with_options(&bytes, options) {
+    if let Ok(reader) = mcap::read::LinearReader::new_with_options(bytes, options) {
         for record in reader {
             match record {
-                Ok(mcap::records::Record::Metadata(m)) => {
-                    w.write_metadata(&m).map_err(|e| RecordingError::new(to.to_string(), e))?;
-                }
+                Ok(mcap::records::Record::Metadata(m)) => w.write_metadata(&m)?,
                 Ok(_) => {}
                 Err(_) => break,
             }
         }
     }
     let mut messages = 0;
-    if let Ok(stream) = mcap::MessageStream::new_with_options(&bytes, options) {
+    if let Ok(stream) = mcap::MessageStream::new_with_options(bytes, options) {
         for m in stream {
-            // The first error is where the crash cut the file: a chunk that
-            // was not closed. Everything before it is whole.
+            // The first error is where the file was cut: a chunk that was
+            // not closed (yet). Everything before it is whole.
             let Ok(m) = m else { break };
-            w.write(&m).map_err(|e| RecordingError::new(to.to_string(), e))?;
+            w.write(&m)?;
             messages += 1;
         }
     }
-    w.finish().map_err(|e| RecordingError::new(to.to_string(), e))?;
-    drop(w);
-    std::fs::remove_file(partial).map_err(|e| RecordingError::new(from.to_string(), e))?;
-    Ok(Recovered { from, to, messages })
+    w.finish()?;
+    Ok(messages)
 }
 
 /// How much the recordings folder may keep.
