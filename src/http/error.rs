@@ -105,7 +105,6 @@ impl From<SessionError> for ApiError {
             SessionError::NotPaused => ApiError::conflict("not_paused", None, message),
             SessionError::NotRunning(_) => ApiError::conflict("session_not_running", None, message),
             SessionError::Busy => ApiError::unavailable("session_busy", message),
-            SessionError::Ending => ApiError::unavailable("shutting_down", message),
         }
     }
 }

@@ -82,8 +82,6 @@ pub enum SessionError {
     NotRunning(String),
     #[error("the session's command queue is full; retry shortly")]
     Busy,
-    #[error("the session is ending")]
-    Ending,
 }
 
 impl SessionError {

@@ -84,16 +84,23 @@ pub fn planar_pose(out: &mut Vec<u8>, x: f64, y: f64, z: &str, yaw: f64) {
     fixed(out, y, 4);
     raw(out, ",\"z\":");
     raw(out, z);
+    raw(out, "},\"orientation\":");
+    yaw_quaternion(out, yaw);
+    out.push(b'}');
+}
+
+/// The rotation by `yaw` about the vertical, as [`Pose::planar`] makes it:
+/// `{"x":0.0,"y":0.0,"z":…,"w":…}` to 1e-6.
+pub fn yaw_quaternion(out: &mut Vec<u8>, yaw: f64) {
     if yaw == 0.0 {
-        raw(out, "},\"orientation\":{\"x\":0.0,\"y\":0.0,\"z\":0.0,\"w\":1.0}}");
-        return;
+        return raw(out, "{\"x\":0.0,\"y\":0.0,\"z\":0.0,\"w\":1.0}");
     }
     let (s, c) = (yaw / 2.0).sin_cos();
-    raw(out, "},\"orientation\":{\"x\":0.0,\"y\":0.0,\"z\":");
+    raw(out, "{\"x\":0.0,\"y\":0.0,\"z\":");
     fixed(out, s, 6);
     raw(out, ",\"w\":");
     fixed(out, c, 6);
-    raw(out, "}}");
+    out.push(b'}');
 }
 
 /// What follows the pose in `primitive`'s JSON, cut from its serde output:

@@ -9,7 +9,7 @@ use super::foxglove::{
     self, SceneEntityDeletion, ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive, Point3, Pose, SceneEntity,
     SpherePrimitive, TextPrimitive, Time, Vector3, LINE_LIST, LINE_LOOP, LINE_STRIP,
 };
-use super::json::{exact, fixed, planar_pose, raw, tail_after_pose, time, uint};
+use super::json::{exact, fixed, planar_pose, raw, tail_after_pose, time, uint, yaw_quaternion};
 use crate::wire::{ForcesOut, LeaderModeWire, ObstacleWire, VehicleOut, V2};
 
 const BLUE: Color = Color { r: 0.2, g: 0.5, b: 0.95, a: 1.0 };
@@ -370,12 +370,9 @@ pub fn write_tf(out: &mut Vec<u8>, d: &Drawing, stamp: Time, leader: V2, leader_
         fixed(out, x, 4);
         raw(out, ",\"y\":");
         fixed(out, y, 4);
-        raw(out, ",\"z\":0.0},\"rotation\":{\"x\":0.0,\"y\":0.0,\"z\":");
-        let (s, c) = (yaw / 2.0).sin_cos();
-        fixed(out, s, 6);
-        raw(out, ",\"w\":");
-        fixed(out, c, 6);
-        raw(out, "}}");
+        raw(out, ",\"z\":0.0},\"rotation\":");
+        yaw_quaternion(out, yaw);
+        out.push(b'}');
     }
     raw(out, "{\"transforms\":[");
     one(out, stamp, "leader", leader.x, leader.y, leader_yaw);
