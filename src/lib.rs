@@ -17,6 +17,7 @@
 // `!(x > 0.0)` is used on purpose: it rejects NaN along with the small values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod channels;
 pub mod config;
 pub mod headless;
 pub mod http;

@@ -89,6 +89,7 @@ fn rank(room: &str) -> u32 {
     match room {
         "wire" | "telemetry" => 0,
         "session" => 1,
+        "channels" => 1,
         "sinks::hub" | "sinks::recorder" | "sinks" => 2,
         "config" => 3,
         "registry" => 4,

@@ -196,6 +196,9 @@ pub struct LeaderLimitsPatch {
     /// Velocity teleop dead-man timeout, simulated seconds. Default 0.5.
     #[serde(default)]
     pub teleop_timeout: Option<f64>,
+    /// Largest turn rate in twist mode, rad/s. Default 1.
+    #[serde(default)]
+    pub max_turn_rate: Option<f64>,
 }
 
 impl LeaderLimitsPatch {
@@ -208,19 +211,20 @@ impl LeaderLimitsPatch {
             max_speed: Some(l.max_speed),
             max_accel: Some(l.max_accel),
             teleop_timeout: Some(l.teleop_timeout),
+            max_turn_rate: Some(l.max_turn_rate),
         }
     }
 }
 
 impl From<LeaderLimitsPatch> for LeaderParametersChange {
     fn from(p: LeaderLimitsPatch) -> Self {
-        LeaderParametersChange { max_speed: p.max_speed, max_accel: p.max_accel, teleop_timeout: p.teleop_timeout }
+        LeaderParametersChange { max_speed: p.max_speed, max_accel: p.max_accel, teleop_timeout: p.teleop_timeout, max_turn_rate: p.max_turn_rate }
     }
 }
 
 impl From<LeaderParametersChange> for LeaderLimitsPatch {
     fn from(c: LeaderParametersChange) -> Self {
-        LeaderLimitsPatch { max_speed: c.max_speed, max_accel: c.max_accel, teleop_timeout: c.teleop_timeout }
+        LeaderLimitsPatch { max_speed: c.max_speed, max_accel: c.max_accel, teleop_timeout: c.teleop_timeout, max_turn_rate: c.max_turn_rate }
     }
 }
 
@@ -392,6 +396,16 @@ pub enum LeaderModeWire {
     /// Teleoperation: move at `velocity` until the dead-man timeout
     /// (`leader_limits.teleop_timeout`) passes without a fresh command.
     Velocity { velocity: V2 },
+    /// Drive the leader like a vehicle: `linear` in its own frame (`x`
+    /// forward along its heading, `y` to its left, units/s) while its
+    /// heading turns at `angular` rad/s (counter-clockwise), within
+    /// `max_speed` and `max_turn_rate`. Held until changed; Foxglove's
+    /// Teleop panel drives this mode with a wall-time dead-man.
+    Twist {
+        linear: V2,
+        #[serde(default)]
+        angular: f64,
+    },
 }
 
 impl LeaderModeWire {
@@ -405,6 +419,7 @@ impl LeaderModeWire {
                 looping: *looping,
             },
             LeaderModeWire::Velocity { velocity } => LeaderMode::Velocity { velocity: (*velocity).into() },
+            LeaderModeWire::Twist { linear, angular } => LeaderMode::Twist { linear: (*linear).into(), angular: *angular },
         }
     }
 
@@ -418,6 +433,7 @@ impl LeaderModeWire {
                 looping: *looping,
             },
             LeaderMode::Velocity { velocity } => LeaderModeWire::Velocity { velocity: (*velocity).into() },
+            LeaderMode::Twist { linear, angular } => LeaderModeWire::Twist { linear: (*linear).into(), angular: *angular },
         }
     }
 

@@ -158,6 +158,9 @@ impl From<&ForceBreakdown> for ForcesOut {
 pub struct LeaderOut {
     pub position: V2,
     pub velocity: V2,
+    /// Where the leader faces, rad from +x: turned in twist mode, along
+    /// its velocity while it moves in the others.
+    pub heading: f64,
     pub mode: LeaderModeWire,
     /// The waypoint headed for, in path mode.
     pub waypoint: Option<usize>,
@@ -170,6 +173,7 @@ impl From<&LeaderState> for LeaderOut {
         LeaderOut {
             position: l.position.into(),
             velocity: l.velocity.into(),
+            heading: l.heading,
             mode: LeaderModeWire::from_core(&l.mode),
             waypoint: l.waypoint,
             arrived: l.arrived,

@@ -23,6 +23,12 @@ pub enum LeaderMode {
     /// Teleoperation: move at `velocity` until the dead-man timeout passes
     /// without a fresh command, then brake to a stop.
     Velocity { velocity: Vec2 },
+    /// Drive like a vehicle: `linear` in the leader's own frame (`x`
+    /// forward along its heading, `y` to its left) while the heading turns
+    /// at `angular` (rad/s, counter-clockwise). Held until changed: the
+    /// edge that streams it owns the dead-man (see the server's Foxglove
+    /// teleop), since only it knows how often its client publishes.
+    Twist { linear: Vec2, angular: f64 },
 }
 
 impl LeaderMode {
@@ -33,6 +39,7 @@ impl LeaderMode {
             LeaderMode::GoTo { .. } => "go_to",
             LeaderMode::Path { .. } => "path",
             LeaderMode::Velocity { .. } => "velocity",
+            LeaderMode::Twist { .. } => "twist",
         }
     }
 }
@@ -103,6 +110,29 @@ pub fn validate_mode(mode: &LeaderMode, limits: &LeaderParameters) -> Result<(),
             }
             Ok(())
         }
+        LeaderMode::Twist { linear, angular } => {
+            check_vec("linear", *linear)?;
+            if linear.norm() > limits.max_speed {
+                return Err(err("linear", format!("speed {} exceeds leader_limits.max_speed = {}", linear.norm(), limits.max_speed)));
+            }
+            if !angular.is_finite() {
+                return Err(err("angular", "must be finite"));
+            }
+            if angular.abs() > limits.max_turn_rate {
+                return Err(err("angular", format!("turn rate {angular} exceeds leader_limits.max_turn_rate = {}", limits.max_turn_rate)));
+            }
+            Ok(())
+        }
+    }
+}
+
+/// `a` in (-π, π].
+fn wrap_angle(a: f64) -> f64 {
+    let w = a.rem_euclid(std::f64::consts::TAU);
+    if w > std::f64::consts::PI {
+        w - std::f64::consts::TAU
+    } else {
+        w
     }
 }
 
@@ -120,6 +150,9 @@ pub enum LeaderEvent {
 pub struct LeaderState {
     pub position: Vec2,
     pub velocity: Vec2,
+    /// Where the leader faces, rad from +x: turned by twist commands, and
+    /// along its velocity whenever it moves in the other modes.
+    pub heading: f64,
     pub mode: LeaderMode,
     /// The waypoint being headed for, in path mode.
     pub waypoint: Option<usize>,
@@ -132,6 +165,7 @@ pub struct LeaderState {
 pub struct VirtualLeader {
     position: Vec2,
     velocity: Vec2,
+    heading: f64,
     mode: LeaderMode,
     limits: LeaderParameters,
     waypoint: usize,
@@ -146,6 +180,7 @@ impl VirtualLeader {
         Self {
             position,
             velocity: Vec2::zeros(),
+            heading: 0.0,
             mode: LeaderMode::Hold,
             limits,
             waypoint: 0,
@@ -175,6 +210,7 @@ impl VirtualLeader {
         LeaderState {
             position: self.position,
             velocity: self.velocity,
+            heading: self.heading,
             mode: self.mode.clone(),
             waypoint: matches!(self.mode, LeaderMode::Path { .. }).then_some(self.waypoint),
             arrived: self.arrived,
@@ -250,6 +286,11 @@ impl VirtualLeader {
                     *velocity
                 }
             }
+            LeaderMode::Twist { linear, angular } => {
+                self.heading = wrap_angle(self.heading + angular * dt);
+                let (s, c) = self.heading.sin_cos();
+                Vec2::new(c * linear.x - s * linear.y, s * linear.x + c * linear.y)
+            }
         };
 
         let mut dv = desired - self.velocity;
@@ -264,6 +305,11 @@ impl VirtualLeader {
             self.velocity *= self.limits.max_speed / speed;
         }
         self.position += self.velocity * dt;
+        // Twist turns the heading itself; otherwise the leader faces where
+        // it goes, and keeps its heading while it stands.
+        if !matches!(self.mode, LeaderMode::Twist { .. }) && self.velocity.norm() > 1e-9 {
+            self.heading = self.velocity.y.atan2(self.velocity.x);
+        }
 
         // Snap onto a target once it is as good as reached, so arriving ends
         // in an exact rest rather than a creep: within what braking at the
@@ -308,7 +354,7 @@ mod tests {
     use super::*;
 
     fn limits() -> LeaderParameters {
-        LeaderParameters { max_speed: 1.0, max_accel: 0.5, teleop_timeout: 0.5 }
+        LeaderParameters { max_speed: 1.0, max_accel: 0.5, teleop_timeout: 0.5, max_turn_rate: 1.0 }
     }
 
     fn run(leader: &mut VirtualLeader, steps: usize, dt: f64, t0: f64) -> (f64, f64, f64) {
@@ -360,6 +406,51 @@ mod tests {
         run(&mut l, 500, 0.1, 0.0);
         assert_eq!(l.position(), Vec2::new(5.0, 5.0));
         assert!(l.state().arrived);
+    }
+
+    #[test]
+    fn twist_drives_along_the_heading_and_turns_it() {
+        let mut l = VirtualLeader::new(Vec2::zeros(), limits());
+        // Forward at 0.5 while turning at 0.25 rad/s: a circle of radius 2.
+        l.set_mode(LeaderMode::Twist { linear: Vec2::new(0.5, 0.0), angular: 0.25 }, 0.0).unwrap();
+        let dt = 0.01;
+        let steps = (std::f64::consts::TAU / 0.25 / dt).round() as usize;
+        let mut far = 0.0f64;
+        for k in 0..steps {
+            l.step(dt, k as f64 * dt);
+            far = far.max(l.position().norm());
+        }
+        // The heading went once round, and so did the leader (the
+        // acceleration bound makes its start a little late).
+        assert!(l.state().heading.abs() < 0.25 * dt, "heading {}", l.state().heading);
+        assert!(l.position().norm() < 0.5, "back near the start: {:?}", l.position());
+        assert!((far - 4.0).abs() < 0.3, "a circle of diameter 4, reached {far}");
+        // Sideways is to the left of the heading.
+        l.set_mode(LeaderMode::Twist { linear: Vec2::new(0.0, 0.5), angular: 0.0 }, 0.0).unwrap();
+        let start = l.position();
+        for k in 0..2000 {
+            l.step(dt, k as f64 * dt);
+        }
+        let moved = l.position() - start;
+        let h = l.state().heading;
+        let left = Vec2::new(-h.sin(), h.cos());
+        assert!(moved.dot(&left) > 0.9 * moved.norm() && moved.norm() > 5.0, "{moved:?}");
+    }
+
+    #[test]
+    fn twist_is_held_within_the_limits_and_the_heading_follows_motion_otherwise() {
+        let lim = limits();
+        assert_eq!(validate_mode(&LeaderMode::Twist { linear: Vec2::new(1.5, 0.0), angular: 0.0 }, &lim).unwrap_err().field, "linear");
+        assert_eq!(validate_mode(&LeaderMode::Twist { linear: Vec2::zeros(), angular: -1.5 }, &lim).unwrap_err().field, "angular");
+        assert_eq!(validate_mode(&LeaderMode::Twist { linear: Vec2::zeros(), angular: f64::NAN }, &lim).unwrap_err().field, "angular");
+        let mut l = VirtualLeader::new(Vec2::zeros(), lim);
+        l.set_mode(LeaderMode::GoTo { target: Vec2::new(0.0, -10.0), speed: None }, 0.0).unwrap();
+        run(&mut l, 20, 0.1, 0.0);
+        assert!((l.state().heading + std::f64::consts::FRAC_PI_2).abs() < 1e-9, "faces south: {}", l.state().heading);
+        // No dead-man in sim time: a twist runs until it is changed.
+        l.set_mode(LeaderMode::Twist { linear: Vec2::new(0.3, 0.0), angular: 0.0 }, 0.0).unwrap();
+        run(&mut l, 1000, 0.1, 0.0);
+        assert!((l.velocity().norm() - 0.3).abs() < 1e-9);
     }
 
     #[test]

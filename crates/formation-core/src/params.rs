@@ -157,11 +157,13 @@ pub struct LeaderParameters {
     /// Teleop dead-man timeout: a velocity command older than this (sim
     /// seconds) is dropped and the leader brakes to a stop. Default 0.5.
     pub teleop_timeout: f64,
+    /// Largest turn rate of the leader's heading in twist mode, rad/s. Default 1.
+    pub max_turn_rate: f64,
 }
 
 impl Default for LeaderParameters {
     fn default() -> Self {
-        Self { max_speed: 1.0, max_accel: 0.5, teleop_timeout: 0.5 }
+        Self { max_speed: 1.0, max_accel: 0.5, teleop_timeout: 0.5, max_turn_rate: 1.0 }
     }
 }
 
@@ -170,6 +172,7 @@ impl LeaderParameters {
         check_positive("leader_limits.max_speed", self.max_speed)?;
         check_positive("leader_limits.max_accel", self.max_accel)?;
         check_positive("leader_limits.teleop_timeout", self.teleop_timeout)?;
+        check_positive("leader_limits.max_turn_rate", self.max_turn_rate)?;
         Ok(())
     }
 }
@@ -180,6 +183,7 @@ pub struct LeaderParametersChange {
     pub max_speed: Option<f64>,
     pub max_accel: Option<f64>,
     pub teleop_timeout: Option<f64>,
+    pub max_turn_rate: Option<f64>,
 }
 
 impl LeaderParametersChange {
@@ -189,6 +193,7 @@ impl LeaderParametersChange {
             max_speed: self.max_speed.unwrap_or(l.max_speed),
             max_accel: self.max_accel.unwrap_or(l.max_accel),
             teleop_timeout: self.teleop_timeout.unwrap_or(l.teleop_timeout),
+            max_turn_rate: self.max_turn_rate.unwrap_or(l.max_turn_rate),
         }
     }
 }

@@ -328,7 +328,7 @@ fn a_large_acceleration_bound_does_not_make_the_leader_jump_onto_its_target() {
     use formation_core::{LeaderParameters, VirtualLeader};
     // With max_accel 1e4 the braking snap radius 0.5·a·dt² is 50 units; the
     // leader used to jump from x = 49.9 to 100 in one step.
-    let limits = LeaderParameters { max_speed: 1.0, max_accel: 1.0e4, teleop_timeout: 0.5 };
+    let limits = LeaderParameters { max_speed: 1.0, max_accel: 1.0e4, teleop_timeout: 0.5, max_turn_rate: 1.0 };
     let mut l = VirtualLeader::new(Vec2::new(49.9, 0.0), limits);
     l.set_mode(LeaderMode::GoTo { target: Vec2::new(100.0, 0.0), speed: None }, 0.0).unwrap();
     let dt = 0.1;

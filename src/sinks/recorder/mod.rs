@@ -7,29 +7,26 @@
 //!
 //! - `pool`: the writer threads, and [`Recorder`], the session's end (the sink).
 //! - `writer`: one recording's file: parts, chunks, rotation, the messages.
-//! - `schemas`: the topics, their message types and embedded schemas.
-//! - `scene`, `json`: the hand-written per-state `/scene` and `/vehicles`.
-//! - `foxglove`: the Foxglove message types we write.
+//!
+//! What each state and event becomes on each channel is
+//! [`crate::channels`], shared with the live Foxglove WebSocket.
 //! - `files`: names, listing, crash recovery, retention.
 //! - `replay`: a recording's spec and command log back through the core.
 
 pub mod files;
-pub mod foxglove;
-mod json;
 mod pool;
 pub mod replay;
-mod scene;
-pub(crate) mod schemas;
 pub(crate) mod writer;
 
 pub use pool::{Recorder, RecorderPool, MAX_STATES_IN_FLIGHT};
+pub use crate::channels::StartInfo;
 pub use writer::{file_name, part_name, write_recording, LocalRecordings, PARTIAL};
 
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use crate::wire::{EventMessage, ObstacleWire, StateFrame};
+use crate::wire::{EventMessage, StateFrame};
 
 /// How recordings are written.
 #[derive(Debug, Clone, PartialEq)]
@@ -132,42 +129,6 @@ pub enum Record {
     /// keep the recording's picture of the obstacles up to date.
     Event(Arc<EventMessage>),
 }
-
-/// What the recording needs to know from the start.
-#[derive(Debug, Clone)]
-pub struct StartInfo {
-    pub session: u64,
-    pub name: Option<String>,
-    /// The session's complete spec, as JSON, stored as metadata.
-    pub spec_json: String,
-    /// Wall-clock start, nanoseconds since the Unix epoch.
-    pub start_ns: u64,
-    pub obstacles: Vec<ObstacleWire>,
-    /// `(from, to)` pairs of the formation's neighbour links.
-    pub links: Vec<(usize, usize)>,
-    pub body_radius: f64,
-    pub vehicles: usize,
-}
-
-impl StartInfo {
-    /// What a recording of `world` starts from.
-    pub fn for_world(world: &formation_core::World, session: u64, name: Option<String>, spec_json: String, start_ns: u64) -> Self {
-        let links = (0..world.len())
-            .flat_map(|i| world.formation().spec().vehicles[i].neighbours.iter().map(move |n| (i, n.index)))
-            .collect();
-        StartInfo {
-            session,
-            name,
-            spec_json,
-            start_ns,
-            obstacles: crate::wire::obstacle_list(world.obstacles()),
-            links,
-            body_radius: world.params().vehicle.body_radius,
-            vehicles: world.len(),
-        }
-    }
-}
-
 
 /// The state of a world as a record: what `/scene`, `/vehicles`, `/leader`
 /// and `/metrics` are made from.

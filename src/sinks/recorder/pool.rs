@@ -11,7 +11,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use super::writer::{close_part, open_part, part_name, SessionWriter};
-use super::{Record, RecorderConfig, RecordingError, StartInfo, WriterPriority};
+use super::{Record, RecorderConfig, RecordingError, WriterPriority};
+use crate::channels::StartInfo;
 use crate::session::{Decimation, Moment, Offer, Published, Sink, Want};
 use crate::telemetry::RecorderStats;
 use crate::wire::{EventMessage, RecordingStatus};
@@ -301,10 +302,7 @@ impl Active {
         self.rotate = false;
         self.part += 1;
         let (w, ch, next, size) = open_part(cfg, &self.sw.start, self.part)?;
-        let old = std::mem::replace(&mut self.sw.w, w);
-        self.sw.ch = ch;
-        self.sw.obstacles_sent = None;
-        self.sw.path_sent = None;
+        let old = self.sw.continue_in(w, ch);
         close_part(cfg, old, &self.name)?;
         tracing::info!(session = self.sw.start.session, from = %self.name, to = %next, "recording rotated");
         self.name = next;

@@ -126,9 +126,9 @@ impl Recording {
                 outcome.states_compared += 1;
                 let mut replayed = serde_json::to_value(StateFrame::capture(0, &world, 0, false, false).vehicles).expect("states serialise");
                 // Recorded without the fields that had no value.
-                super::writer::strip_nulls(&mut replayed);
+                crate::channels::strip_nulls(&mut replayed);
                 let mut recorded = recorded.clone();
-                super::writer::strip_nulls(&mut recorded);
+                crate::channels::strip_nulls(&mut recorded);
                 if replayed != recorded && outcome.first_mismatch.is_none() {
                     outcome.first_mismatch = Some(world.tick());
                 }

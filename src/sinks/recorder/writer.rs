@@ -9,14 +9,9 @@ use std::io::BufWriter;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
-use std::time::Duration;
 
-use serde::Serialize;
-
-use super::foxglove::{self, Log, Pose, PoseInFrame, Time, FRAME};
-use super::schemas::{channels, Channels, EventRecordMessage, MetricsMessage};
-use super::{scene, Record, RecorderConfig, RecordingError, StartInfo};
-use crate::wire::{EventMessage, EventWire, LeaderModeWire, ObstacleWire, StateFrame};
+use super::{Record, RecorderConfig, RecordingError};
+use crate::channels::{Channel, Encoder, StartInfo, TOPICS};
 
 /// Recordings written on the calling thread, from records at hand: for
 /// benchmarks and tools that record without a server. Chunks are closed as the live writer
@@ -87,187 +82,60 @@ pub const PARTIAL: &str = ".partial";
 
 pub(super) struct SessionWriter {
     pub(super) w: mcap::Writer<Counted>,
+    /// The MCAP channel id of each [`Channel`].
     pub(super) ch: Channels,
     pub(super) start: StartInfo,
     pub(super) seq: u32,
-    pub(super) last_log_time: u64,
     pub(super) messages: u64,
     pub(super) states: u64,
-    pub(super) obstacles: Vec<ObstacleWire>,
-    /// The sim time at which the whole scene was last written.
-    pub(super) obstacles_sent: Option<f64>,
-    /// Scene entities to delete with the next state (removed obstacles).
-    pub(super) deletions: Vec<String>,
-    pub(super) path_sent: Option<LeaderModeWire>,
-    pub(super) scene_refresh: Duration,
-    pub(super) drawing: scene::Drawing,
-    /// Reused for each state's messages.
-    pub(super) buf: Vec<u8>,
+    pub(super) encoder: Encoder,
 }
+
+/// The MCAP channel id of each [`Channel`], by its number.
+pub(super) type Channels = [u16; TOPICS.len()];
 
 impl SessionWriter {
     pub(super) fn new(w: mcap::Writer<Counted>, ch: Channels, start: StartInfo, cfg: &RecorderConfig) -> Self {
-        SessionWriter {
-            w,
-            ch,
-            drawing: scene::Drawing::new(start.body_radius, start.vehicles, &start.links, cfg.scene_forces),
-            obstacles: start.obstacles.clone(),
-            start,
-            seq: 0,
-            last_log_time: 0,
-            messages: 0,
-            states: 0,
-            obstacles_sent: None,
-            deletions: Vec::new(),
-            path_sent: None,
-            scene_refresh: cfg.scene_refresh,
-            buf: Vec::with_capacity(16 << 10),
-        }
-    }
-
-    /// `log_time`: the session's wall-clock start plus its sim time; never
-    /// earlier than the last message, so the file is in time order.
-    fn log_time(&mut self, sim_time: f64) -> u64 {
-        let t = self.start.start_ns.saturating_add((sim_time.max(0.0) * 1e9) as u64).max(self.last_log_time);
-        self.last_log_time = t;
-        t
-    }
-
-    fn put<T: Serialize>(&mut self, channel: u16, log_time: u64, msg: &T) -> mcap::McapResult<()> {
-        let data = serde_json::to_vec(msg).expect("records serialise");
-        self.put_raw(channel, log_time, &data)
-    }
-
-    fn put_raw(&mut self, channel: u16, log_time: u64, data: &[u8]) -> mcap::McapResult<()> {
-        self.seq = self.seq.wrapping_add(1);
-        self.messages += 1;
-        let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.seq, log_time, publish_time: log_time };
-        self.w.write_to_known_channel(&header, data)
+        SessionWriter { w, ch, encoder: Encoder::new(&start, cfg.scene_refresh, cfg.scene_forces), start, seq: 0, messages: 0, states: 0 }
     }
 
     pub(super) fn write(&mut self, r: Record) -> mcap::McapResult<()> {
+        let SessionWriter { w, ch, seq, messages, encoder, .. } = self;
+        let mut put = |channel: Channel, log_time: u64, data: &[u8]| {
+            *seq = seq.wrapping_add(1);
+            *messages += 1;
+            let header = mcap::records::MessageHeader { channel_id: ch[channel as usize], sequence: *seq, log_time, publish_time: log_time };
+            w.write_to_known_channel(&header, data)
+        };
         match r {
-            Record::State(frame) => self.state(&frame),
-            Record::Event(e) => self.event(&e),
-        }
-    }
-
-    fn event(&mut self, e: &EventMessage) -> mcap::McapResult<()> {
-        self.track_obstacles(&e.event);
-        let log_time = self.log_time(e.sim_time);
-        let event = serde_json::to_value(&e.event).expect("events serialise");
-        let text = format!("tick {} ({}): {}", e.tick, e.source, event);
-        let level = match e.event {
-            EventWire::SessionFailed { .. } | EventWire::VehicleFaulted { .. } => foxglove::ERROR,
-            EventWire::Contact { .. } | EventWire::TeleopTimedOut => foxglove::WARNING,
-            _ => foxglove::INFO,
-        };
-        let kind = event.get("kind").and_then(|k| k.as_str()).unwrap_or_default().to_string();
-        let msg = EventRecordMessage { tick: e.tick, sim_time: e.sim_time, source: e.source.into(), kind, detail: event.to_string() };
-        self.put(self.ch.events, log_time, &msg)?;
-        let log = Log {
-            timestamp: Time::from_nanos(log_time),
-            level,
-            message: text,
-            name: format!("session {}", self.start.session),
-            file: String::new(),
-            line: 0,
-        };
-        self.put(self.ch.log, log_time, &log)
-    }
-
-    /// Keeps the obstacles drawn in `/scene` as the session has them: each
-    /// obstacle event carries the obstacle as it now is. A change is drawn
-    /// with the next state.
-    fn track_obstacles(&mut self, event: &EventWire) {
-        match event {
-            EventWire::ObstacleAdded { obstacle } => self.obstacles.push(obstacle.clone()),
-            EventWire::ObstacleReplaced { obstacle } | EventWire::ObstacleMoved { obstacle } => {
-                if let Some(o) = self.obstacles.iter_mut().find(|o| o.id() == obstacle.id()) {
-                    *o = obstacle.clone();
-                }
+            Record::State(frame) => {
+                encoder.state(&frame, &mut put)?;
+                self.states += 1;
+                Ok(())
             }
-            EventWire::ObstacleRemoved { id } => {
-                self.obstacles.retain(|o| o.id() != Some(*id));
-                self.deletions.push(scene::obstacle_entity_id(*id));
-            }
-            _ => return,
+            Record::Event(e) => encoder.event(&e, &mut put),
         }
-        self.obstacles_sent = None;
     }
 
-    fn state(&mut self, t: &StateFrame) -> mcap::McapResult<()> {
-        let log_time = self.log_time(t.sim_time);
-        let stamp = Time::from_nanos(log_time);
-        // The whole scene (obstacles, path) again every `scene_refresh` of
-        // sim time, so that a player seeking anywhere finds all of it
-        // within that much of the recording before.
-        let refresh = self.scene_refresh.as_secs_f64();
-        let obstacles_due = self.obstacles_sent.is_none_or(|at| t.sim_time - at >= refresh || t.sim_time < at);
-        if obstacles_due {
-            self.obstacles_sent = Some(t.sim_time);
-        }
-        let forces = t.forces.as_deref().unwrap_or_default();
-        let path_changed = obstacles_due || self.path_sent.as_ref() != Some(&t.leader.mode);
-        let mut buf = std::mem::take(&mut self.buf);
-        buf.clear();
-        let state = scene::SceneState {
-            stamp,
-            deletions: &self.deletions,
-            vehicles: &t.vehicles,
-            forces,
-            leader: t.leader.position,
-            obstacles: obstacles_due.then_some(&self.obstacles[..]),
-            path: path_changed.then_some(&t.leader.mode),
-        };
-        scene::write_scene(&mut buf, &self.drawing, &state);
-        let result = self.put_raw(self.ch.scene, log_time, &buf);
-        self.deletions.clear();
-        buf.clear();
-        scene::write_vehicles(&mut buf, t.tick, t.sim_time, &t.vehicles, forces);
-        let result = result.and_then(|()| self.put_raw(self.ch.vehicles, log_time, &buf));
-        self.buf = buf;
-        result?;
-        if path_changed {
-            self.path_sent = Some(t.leader.mode.clone());
-        }
-
-        let l = t.leader.position;
-        let pose = PoseInFrame {
-            timestamp: stamp,
-            frame_id: FRAME.into(),
-            pose: Pose::planar(l.x, l.y, 0.0, t.leader.velocity.y.atan2(t.leader.velocity.x)),
-        };
-        self.put(self.ch.leader, log_time, &pose)?;
-        // Frames for the leader and each vehicle, so that a 3D view can
-        // follow any of them.
-        let yaw = t.leader.velocity.y.atan2(t.leader.velocity.x);
-        let mut buf = std::mem::take(&mut self.buf);
-        buf.clear();
-        scene::write_tf(&mut buf, &self.drawing, stamp, l, yaw, &t.vehicles);
-        let result = self.put_raw(self.ch.tf, log_time, &buf);
-        self.buf = buf;
-        result?;
-        let metrics = MetricsMessage { tick: t.tick, sim_time: t.sim_time, metrics: t.metrics };
-        let mut metrics = serde_json::to_value(&metrics).expect("metrics serialise");
-        strip_nulls(&mut metrics);
-        self.put(self.ch.metrics, log_time, &metrics)?;
-        self.states += 1;
-        Ok(())
+    /// Goes on in the next part, whose scene is drawn whole with its first
+    /// state. Returns the part before.
+    pub(super) fn continue_in(&mut self, w: mcap::Writer<Counted>, ch: Channels) -> mcap::Writer<Counted> {
+        self.ch = ch;
+        self.encoder.redraw();
+        std::mem::replace(&mut self.w, w)
     }
 }
 
-/// Leaves out the fields that have no value: players read a field's one
-/// type from the schema, and a `null` is not of it.
-pub fn strip_nulls(v: &mut serde_json::Value) {
-    match v {
-        serde_json::Value::Object(o) => {
-            o.retain(|_, x| !x.is_null());
-            o.values_mut().for_each(strip_nulls);
-        }
-        serde_json::Value::Array(a) => a.iter_mut().for_each(strip_nulls),
-        _ => {}
+/// Adds the schema and channel of every topic.
+fn channels<W: std::io::Write + std::io::Seek>(w: &mut mcap::Writer<W>) -> mcap::McapResult<Channels> {
+    let none = BTreeMap::new();
+    let mut ids = [0u16; TOPICS.len()];
+    for (id, c) in ids.iter_mut().zip(Channel::ALL) {
+        let (schema, data) = c.schema();
+        let schema_id = w.add_schema(schema, "jsonschema", data)?;
+        *id = w.add_channel(schema_id, c.topic(), "json", &none)?;
     }
+    Ok(ids)
 }
 
 /// The file as the MCAP writer sees it: buffered, written strictly in

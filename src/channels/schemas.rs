@@ -2,8 +2,6 @@
 //! schema embedded for each channel: Foxglove's official ones for its
 //! types, ours generated once from the types in the form players read.
 
-use std::collections::BTreeMap;
-
 use schemars::{JsonSchema, SchemaGenerator};
 use serde::Serialize;
 
@@ -45,17 +43,34 @@ pub struct EventRecordMessage {
     pub detail: String,
 }
 
-/// The topics, in the order of [`Channels`].
+/// The topics, in the order of [`Channel`].
 pub const TOPICS: [&str; 7] = ["/scene", "/vehicles", "/leader", "/metrics", "/events", "/events/log", "/tf"];
 
-pub(super) struct Channels {
-    pub scene: u16,
-    pub vehicles: u16,
-    pub leader: u16,
-    pub metrics: u16,
-    pub events: u16,
-    pub log: u16,
-    pub tf: u16,
+/// A session's channels, numbered as [`TOPICS`] and [`schemas`] list them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Channel {
+    Scene = 0,
+    Vehicles,
+    Leader,
+    Metrics,
+    Events,
+    Log,
+    Tf,
+}
+
+impl Channel {
+    pub const ALL: [Channel; 7] =
+        [Channel::Scene, Channel::Vehicles, Channel::Leader, Channel::Metrics, Channel::Events, Channel::Log, Channel::Tf];
+
+    pub fn topic(self) -> &'static str {
+        TOPICS[self as usize]
+    }
+
+    /// The schema's name and text.
+    pub fn schema(self) -> (&'static str, &'static [u8]) {
+        let (name, data) = &schemas()[self as usize];
+        (name, data)
+    }
 }
 
 /// Our own schema of `T`, in the form Foxglove's JSON-schema reader takes
@@ -121,10 +136,10 @@ pub fn for_players(mut root: serde_json::Value) -> serde_json::Value {
     root
 }
 
-/// The embedded schemas, made once: `(name, schema)` in the order of
-/// [`Channels`]. Foxglove's own types carry Foxglove's official schemas
+/// The embedded schemas (`jsonschema`), made once: `(name, schema)` in
+/// the order of [`Channel`]. Foxglove's own types carry Foxglove's official schemas
 /// (from `@foxglove/schemas`, as published; a test compares them).
-fn schemas() -> &'static [(&'static str, Vec<u8>); 7] {
+pub fn schemas() -> &'static [(&'static str, Vec<u8>); 7] {
     static SCHEMAS: std::sync::OnceLock<[(&'static str, Vec<u8>); 7]> = std::sync::OnceLock::new();
     SCHEMAS.get_or_init(|| {
         [
@@ -138,15 +153,3 @@ fn schemas() -> &'static [(&'static str, Vec<u8>); 7] {
         ]
     })
 }
-
-pub(super) fn channels<W: std::io::Write + std::io::Seek>(w: &mut mcap::Writer<W>) -> mcap::McapResult<Channels> {
-    let none = BTreeMap::new();
-    let mut ids = [0u16; 7];
-    for ((id, (schema, data)), topic) in ids.iter_mut().zip(schemas()).zip(TOPICS) {
-        let schema_id = w.add_schema(schema, "jsonschema", data)?;
-        *id = w.add_channel(schema_id, topic, "json", &none)?;
-    }
-    let [scene, vehicles, leader, metrics, events, log, tf] = ids;
-    Ok(Channels { scene, vehicles, leader, metrics, events, log, tf })
-}
-

@@ -455,9 +455,9 @@ fn v2(out: &mut Vec<u8>, p: V2) {
 mod tests {
     use super::*;
     use formation_core::{presets, World};
-    use crate::sinks::recorder::foxglove::SceneUpdate;
-    use crate::sinks::recorder::schemas::VehiclesMessage;
-    use crate::sinks::recorder::StartInfo;
+    use crate::channels::foxglove::SceneUpdate;
+    use crate::channels::schemas::VehiclesMessage;
+    use crate::channels::StartInfo;
     use crate::wire::{LeaderOut, StateFrame};
 
     /// A recorded state's parts, owned, so that a test can spoil them.
@@ -572,7 +572,7 @@ mod tests {
 
     #[test]
     fn frames_read_back_as_frame_transforms_where_the_vehicles_are() {
-        use crate::sinks::recorder::foxglove::{FrameTransform, FrameTransforms};
+        use crate::channels::foxglove::{FrameTransform, FrameTransforms};
         let w = running_world();
         let mut t = tick_record(&w);
         t.vehicles[4].x = f64::NAN;
@@ -611,7 +611,7 @@ mod tests {
         let ours: serde_json::Value = serde_json::from_slice(&out).unwrap();
         assert!(ours["vehicles"][0].get("clearance").is_none(), "{}", ours["vehicles"][0]);
         let mut theirs = serde_json::to_value(VehiclesMessage { tick: t.tick, sim_time: t.sim_time, vehicles: t.vehicles, forces: t.forces }).unwrap();
-        crate::sinks::recorder::writer::strip_nulls(&mut theirs);
+        crate::channels::strip_nulls(&mut theirs);
         assert_eq!(ours, theirs);
     }
 }
