@@ -43,6 +43,9 @@ pub struct Entry {
     pub hub: Arc<Hub>,
     /// How the recording is doing; `None` when the session is not recorded.
     pub recording: Option<Arc<Mutex<RecordingStatus>>>,
+    /// What a stream of the session's Foxglove channels starts from (its
+    /// recording's and the live Foxglove WebSocket's).
+    pub start: Arc<StartInfo>,
 }
 
 /// A cheap handle to the server's shared state.
@@ -221,10 +224,11 @@ impl Registry {
         let hub = Hub::new(first);
         let mut sinks: Vec<Box<dyn Sink>> = vec![hub.sink()];
         let mut recording = None;
+        let start_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+        let spec_json = serde_json::to_string(&full).expect("specs serialise");
+        let start = Arc::new(StartInfo::for_world(&world, id, name.clone(), spec_json, start_ns));
         if let (Some(pool), Some(true)) = (&self.inner.recorders, full.record) {
-            let start_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
-            let spec_json = serde_json::to_string(&full).expect("specs serialise");
-            let recorder = pool.start(StartInfo::for_world(&world, id, name.clone(), spec_json, start_ns));
+            let recorder = pool.start((*start).clone());
             recording = Some(recorder.status.clone());
             sinks.push(Box::new(recorder));
         }
@@ -241,7 +245,7 @@ impl Registry {
             late_threshold: self.inner.config.late_tick_threshold,
         };
         let handle = session::spawn(new, sinks, self.inner.telemetry.clone(), self.inner.shutdown.child_token(), &self.inner.tracker);
-        let entry = Entry { session: handle, hub, recording };
+        let entry = Entry { session: handle, hub, recording, start };
         sessions.insert(id, entry.clone());
         drop(sessions);
         self.inner.telemetry.sessions_created.inc();

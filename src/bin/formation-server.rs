@@ -203,6 +203,9 @@ fn serve(args: ServeArgs) -> Result<(), String> {
             println!("  demo session     http://{addr}/v1/sessions/{id}");
             println!("  watch it live    ws://{addr}/v1/sessions/{id}/ws");
             println!("  its state        http://{addr}/v1/sessions/{id}/state");
+            println!("  in Foxglove      ws://{addr}/v1/sessions/{id}/foxglove");
+            println!("    (Studio: Open connection > Foxglove WebSocket, or open");
+            println!("     https://app.foxglove.dev/~/view?ds=foxglove-websocket&ds.url=ws://{addr}/v1/sessions/{id}/foxglove)");
         }
         server.serve(shutdown_signal()).await.map_err(|e| e.to_string())
     })

@@ -33,7 +33,7 @@ pub struct EventRecordMessage {
     /// The tick at which it takes or took effect.
     pub tick: u64,
     pub sim_time: f64,
-    /// `http`, `ws` or `sim`.
+    /// `http`, `ws`, `foxglove` or `sim`.
     pub source: String,
     /// What happened: `obstacle_added`, `leader_mode`, `settings`, `contact`, …
     pub kind: String,

@@ -34,6 +34,7 @@ pub fn session_info(e: &Entry) -> SessionInfo {
         timing: snap.timing,
         error: snap.error.clone(),
         recording: e.recording.as_ref().map(|r| r.lock().expect("the recording status is never poisoned").clone()),
+        links: crate::wire::SessionLinks::of(s.id()),
     }
 }
 

@@ -3,7 +3,8 @@
 //! request passes: body limit, request counting, the per-client command
 //! rate limit, and JSON errors for unknown routes.
 //!
-//! - `sessions`, `recordings`: the routes. `ws`: the WebSocket protocol.
+//! - `sessions`, `recordings`: the routes. `ws`: our WebSocket protocol;
+//!   `foxglove`: the Foxglove WebSocket protocol; `stream`: what both share.
 //! - `convert`: wire to session commands and limit checks, for both.
 //! - `error`: [`ApiError`], the extractors whose rejections are errors.
 //! - `apidoc`: the OpenAPI document and WebSocket schemas.
@@ -12,9 +13,11 @@ pub mod apidoc;
 mod convert;
 mod cors;
 mod error;
+mod foxglove;
 mod ratelimit;
 mod recordings;
 mod sessions;
+mod stream;
 mod ws;
 
 pub use error::{ApiError, ErrorBody};
@@ -92,6 +95,7 @@ pub fn router(registry: Registry) -> Router {
         .route("/v1/sessions/{id}/obstacles/{obstacle_id}/move", post(move_obstacle))
         .route("/v1/sessions/{id}/fault", post(fault))
         .route("/v1/sessions/{id}/ws", get(ws::upgrade))
+        .route("/v1/sessions/{id}/foxglove", get(foxglove::upgrade))
         .merge(
             // Readable from the browser origins allowed (Foxglove's apps and
             // localhost by default), so that Studio opens a recording by URL.

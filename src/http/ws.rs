@@ -12,12 +12,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
-use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
+use axum::extract::ws::{Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::response::Response;
-use futures_util::stream::{SplitSink, SplitStream};
-use futures_util::{SinkExt, StreamExt};
+use futures_util::stream::SplitStream;
+use futures_util::StreamExt;
 use serde::Deserialize;
 use tokio::sync::{broadcast, mpsc};
 
@@ -26,17 +26,11 @@ use formation_core::ObstacleId;
 use super::convert::{self, session_info};
 use super::error::{ApiError, ApiPath, ApiQuery};
 use super::ratelimit::TokenBucket;
+use super::stream::{stalled, ClientSlot, Decimator, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
 use super::App;
 use crate::registry::Entry;
 use crate::session::{Applied, Decimation, SessionError, Source, Update};
 use crate::wire::{Ack, ClientMessage, Description, RequestId, ServerMessage, SessionStatus, WsError};
-
-/// Close codes (RFC 6455).
-const CLOSE_NORMAL: u16 = 1000;
-const CLOSE_GOING_AWAY: u16 = 1001;
-const CLOSE_POLICY: u16 = 1008;
-const CLOSE_TOO_BIG: u16 = 1009;
-const CLOSE_ERROR: u16 = 1011;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -47,33 +41,6 @@ pub struct WsQuery {
 
 fn check_frame_rate(app: &App, rate: f64) -> Result<f64, ApiError> {
     Ok(app.limits().check_frame_rate("frame_rate_hz", rate)?)
-}
-
-/// Holds one of the session's client places until dropped.
-struct ClientSlot {
-    entry: Entry,
-    app: App,
-}
-
-impl ClientSlot {
-    fn take(app: &App, entry: &Entry) -> Result<Self, ApiError> {
-        let max = app.limits().max_clients_per_session;
-        entry
-            .hub
-            .clients
-            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < max).then_some(n + 1))
-            .map_err(|_| ApiError::unavailable("too_many_clients", format!("the session has the most clients allowed ({max})")))?;
-        app.telemetry().ws_clients.inc();
-        app.telemetry().ws_connections.inc();
-        Ok(ClientSlot { entry: entry.clone(), app: app.clone() })
-    }
-}
-
-impl Drop for ClientSlot {
-    fn drop(&mut self) {
-        self.entry.hub.clients.fetch_sub(1, Ordering::AcqRel);
-        self.app.telemetry().ws_clients.dec();
-    }
 }
 
 pub async fn upgrade(
@@ -137,67 +104,6 @@ async fn describe(entry: &Entry, rate: f64, forces: bool) -> Result<(Utf8Bytes, 
     Ok((encode(&msg), seq))
 }
 
-struct Writer {
-    sink: SplitSink<WebSocket, Message>,
-    stall: Duration,
-}
-
-impl Writer {
-    /// Sends, or gives up after the stall timeout.
-    async fn send(&mut self, m: Message) -> Result<(), &'static str> {
-        match tokio::time::timeout(self.stall, self.sink.send(m)).await {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(_)) => Err("gone"),
-            Err(_) => Err("stalled"),
-        }
-    }
-
-    async fn close(&mut self, code: u16, reason: &'static str) {
-        let frame = CloseFrame { code, reason: reason.into() };
-        let _ = tokio::time::timeout(Duration::from_secs(1), self.sink.send(Message::Close(Some(frame)))).await;
-    }
-}
-
-/// Which state frames this client is due.
-struct Decimator {
-    frame_rate_hz: f64,
-    last_tick: Option<u64>,
-    last_seq: u64,
-    last_sent_at: Option<Instant>,
-    force_from: Option<u64>,
-}
-
-impl Decimator {
-    /// Whether to send a frame; and how many due frames were skipped.
-    fn due(&mut self, tick: u64, command_seq: u64, tick_rate: Option<f64>, now: Instant) -> (bool, u64) {
-        if self.last_tick == Some(tick) && self.last_seq == command_seq {
-            return (false, 0);
-        }
-        let forced = self.force_from.is_some_and(|t| tick >= t);
-        let (due, dropped) = match (tick_rate, self.last_tick) {
-            (_, None) => (true, 0),
-            // Paced: every k-th tick, so that frames are evenly spaced in sim time.
-            (Some(rate), Some(last)) => Decimation::new(rate, self.frame_rate_hz).due_since(last, tick),
-            // Unthrottled or paused: by wall time.
-            (None, Some(_)) => {
-                let gap = Duration::from_secs_f64(1.0 / self.frame_rate_hz);
-                (self.last_sent_at.is_none_or(|t| now.duration_since(t) >= gap) || self.last_seq != command_seq, 0)
-            }
-        };
-        if due || forced {
-            self.last_tick = Some(tick);
-            self.last_seq = command_seq;
-            self.last_sent_at = Some(now);
-            if forced {
-                self.force_from = None;
-            }
-            (true, dropped)
-        } else {
-            (false, 0)
-        }
-    }
-}
-
 async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces: bool) {
     let (sink, stream) = socket.split();
     let cfg = state.config().clone();
@@ -226,7 +132,7 @@ async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces
     let reader = tokio::spawn(read(stream, state.clone(), session.clone(), control_tx, last_seen.clone(), started));
     let mut ping = tokio::time::interval(cfg.ws_ping_interval);
     ping.tick().await;
-    let mut dec = Decimator { frame_rate_hz: rate, last_tick: None, last_seq: 0, last_sent_at: None, force_from: None };
+    let mut dec = Decimator::new(rate);
     let shutdown = state.shutdown_token().clone();
     let going_away = shutdown.clone().cancelled_owned();
     tokio::pin!(going_away);
@@ -255,7 +161,7 @@ async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces
                 None => break (CLOSE_NORMAL, ""),
             },
             e = events.recv() => match e {
-                Ok((seq, text)) => {
+                Ok(crate::sinks::hub::HubEvent { seq, text, .. }) => {
                     if seq <= event_floor { continue; }
                     if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
                 }
@@ -278,7 +184,7 @@ async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces
                 match snap.status {
                     SessionStatus::Failed | SessionStatus::Ended => {
                         // Pass on the last events (the end, the failure), then close.
-                        while let Ok((seq, text)) = events.try_recv() {
+                        while let Ok(crate::sinks::hub::HubEvent { seq, text, .. }) = events.try_recv() {
                             if seq > event_floor && writer.send(Message::Text(text)).await.is_err() { break; }
                         }
                         if shutdown.is_cancelled() { break (CLOSE_GOING_AWAY, "server shutting down"); }
@@ -323,14 +229,6 @@ async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces
         writer.close(code, reason).await;
     }
     tracing::debug!(session = session.session.id(), code, reason, "websocket closed");
-}
-
-fn stalled(telemetry: &crate::telemetry::Telemetry, why: &'static str) -> (u16, &'static str) {
-    if why == "stalled" {
-        telemetry.ws_closed_stalled.inc();
-        tracing::info!("closing a websocket client that stopped reading");
-    }
-    (CLOSE_POLICY, why)
 }
 
 async fn read(

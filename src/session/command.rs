@@ -14,6 +14,8 @@ use crate::wire::{AdvanceResult, GainsPatch, LeaderLimitsPatch, LeaderOut, Obsta
 pub enum Source {
     Http,
     Ws,
+    /// The Foxglove WebSocket.
+    Foxglove,
     /// The session itself.
     Sim,
 }
@@ -23,6 +25,7 @@ impl Source {
         match self {
             Source::Http => "http",
             Source::Ws => "ws",
+            Source::Foxglove => "foxglove",
             Source::Sim => "sim",
         }
     }

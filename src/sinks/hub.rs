@@ -95,12 +95,21 @@ impl Snapshot {
     }
 }
 
+/// An event as the hub passes it on: as a WebSocket `event` message, and
+/// as the session made it (for the Foxglove channels).
+#[derive(Debug, Clone)]
+pub struct HubEvent {
+    /// The session's numbering of its events, from 1 (the failure is `u64::MAX`).
+    pub seq: u64,
+    pub text: Utf8Bytes,
+    pub event: Arc<EventMessage>,
+}
+
 /// A session's hub, shared by its sink half (on the session's task), the
 /// WebSocket clients and the HTTP routes.
 pub struct Hub {
     state: watch::Sender<Arc<Snapshot>>,
-    /// Encoded events with their sequence numbers.
-    events: broadcast::Sender<(u64, Utf8Bytes)>,
+    events: broadcast::Sender<HubEvent>,
     /// WebSocket clients attached.
     pub clients: AtomicUsize,
     /// Viewers that want forces in their frames.
@@ -141,7 +150,7 @@ impl Hub {
         self.state.subscribe()
     }
 
-    pub fn events(&self) -> broadcast::Receiver<(u64, Utf8Bytes)> {
+    pub fn events(&self) -> broadcast::Receiver<HubEvent> {
         self.events.subscribe()
     }
 
@@ -259,7 +268,7 @@ impl Sink for HubSink {
     }
 
     fn event(&mut self, event: &Arc<EventMessage>) {
-        let _ = self.hub.events.send((event.seq, encode_event(event)));
+        let _ = self.hub.events.send(HubEvent { seq: event.seq, text: encode_event(event), event: event.clone() });
     }
 
     fn on_failure(&self) -> Option<FailureHook> {
@@ -279,7 +288,7 @@ impl Sink for HubSink {
                 source: "sim",
                 event: EventWire::SessionFailed { message: f.message.clone() },
             };
-            let _ = hub.events.send((msg.seq, encode_event(&msg)));
+            let _ = hub.events.send(HubEvent { seq: msg.seq, text: encode_event(&msg), event: Arc::new(msg) });
         }))
     }
 }

@@ -14,7 +14,7 @@ pub struct EventMessage {
     /// The tick at which it takes or took effect.
     pub tick: u64,
     pub sim_time: f64,
-    /// `http`, `ws` or `sim`.
+    /// `http`, `ws`, `foxglove` or `sim`.
     pub source: &'static str,
     pub event: EventWire,
 }

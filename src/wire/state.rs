@@ -44,6 +44,24 @@ pub struct SessionInfo {
     pub error: Option<String>,
     /// The session's recording; null when it is not recorded.
     pub recording: Option<RecordingStatus>,
+    /// Where to stream it from, as paths on this server.
+    pub links: SessionLinks,
+}
+
+/// A session's streams, as paths on this server (`ws://HOST` + path).
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct SessionLinks {
+    /// Our WebSocket (see the WebSocket reference).
+    pub ws: String,
+    /// The Foxglove WebSocket protocol, for Foxglove Studio's "Open
+    /// connection" (subprotocol `foxglove.websocket.v1`).
+    pub foxglove: String,
+}
+
+impl SessionLinks {
+    pub fn of(id: u64) -> Self {
+        SessionLinks { ws: format!("/v1/sessions/{id}/ws"), foxglove: format!("/v1/sessions/{id}/foxglove") }
+    }
 }
 
 /// The formation's metrics at the current tick.

@@ -1,0 +1,147 @@
+//! A session's settings as Foxglove parameters: each field of a PATCH body
+//! (`SessionPatch`) but the name, as a path (`/gains/k_vl`, `/paused`).
+//! Setting parameters builds that PATCH body and goes the same way, so it
+//! is checked the same way and applies all or nothing.
+
+use serde_json::{Map, Value};
+
+use super::protocol::Parameter;
+use crate::session::{Described, Pacing};
+use crate::wire::SessionPatch;
+
+/// Every parameter, in the order the Parameters panel lists them.
+pub const NAMES: [&str; 15] = [
+    "/gains/k_vl",
+    "/gains/k_iv",
+    "/gains/k_ob",
+    "/gains/k_f",
+    "/gains/clip",
+    "/gains/sensing_range",
+    "/gains/rotation",
+    "/leader_limits/max_speed",
+    "/leader_limits/max_accel",
+    "/leader_limits/teleop_timeout",
+    "/leader_limits/max_turn_rate",
+    "/rate_hz",
+    "/real_time_factor",
+    "/paused",
+    "/unthrottled",
+];
+
+/// The values now: the gains and limits as described, the pacing as the
+/// hub last saw it.
+pub fn current(d: &Described, pacing: Pacing) -> Vec<Parameter> {
+    let patch = SessionPatch {
+        name: None,
+        rate_hz: Some(pacing.rate_hz),
+        real_time_factor: Some(pacing.real_time_factor),
+        unthrottled: Some(pacing.unthrottled),
+        paused: Some(pacing.paused),
+        gains: Some(d.gains),
+        leader_limits: Some(d.leader_limits),
+    };
+    let mut out = of_patch(&patch);
+    out.sort_by_key(|p| NAMES.iter().position(|n| *n == p.name));
+    out
+}
+
+/// The parameters a change changed.
+pub fn of_patch(patch: &SessionPatch) -> Vec<Parameter> {
+    fn walk(prefix: &str, v: &Value, out: &mut Vec<Parameter>) {
+        match v {
+            Value::Object(o) => o.iter().for_each(|(k, x)| walk(&format!("{prefix}/{k}"), x, out)),
+            Value::Null => {}
+            x => {
+                if NAMES.contains(&prefix) {
+                    out.push(Parameter { name: prefix.to_string(), value: Some(x.clone()) })
+                }
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk("", &serde_json::to_value(patch).expect("patches serialise"), &mut out);
+    out
+}
+
+/// Why a set was refused: the parameter and what is wrong with it.
+#[derive(Debug, PartialEq)]
+pub struct Refused {
+    pub parameter: String,
+    pub message: String,
+}
+
+/// The PATCH body that sets `params`.
+pub fn to_patch(params: &[Parameter]) -> Result<SessionPatch, Refused> {
+    let refuse = |p: &str, m: String| Refused { parameter: p.to_string(), message: m };
+    if params.is_empty() {
+        return Err(refuse("parameters", "no parameters given".into()));
+    }
+    let mut root = Map::new();
+    for p in params {
+        if !NAMES.contains(&p.name.as_str()) {
+            return Err(refuse(&p.name, format!("no such parameter; the parameters are {}", NAMES.join(", "))));
+        }
+        let Some(value) = &p.value else {
+            return Err(refuse(&p.name, "a setting cannot be unset; give it a value".into()));
+        };
+        let mut parts = p.name.trim_start_matches('/').split('/').peekable();
+        let mut at = &mut root;
+        while let Some(part) = parts.next() {
+            if parts.peek().is_none() {
+                at.insert(part.to_string(), value.clone());
+            } else {
+                at = at.entry(part).or_insert_with(|| Value::Object(Map::new())).as_object_mut().expect("parameter groups are objects");
+            }
+        }
+    }
+    serde_path_to_error::deserialize(Value::Object(root)).map_err(|e| {
+        let name = format!("/{}", e.path().to_string().replace('.', "/"));
+        refuse(&name, e.into_inner().to_string())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::{GainsPatch, LeaderLimitsPatch};
+
+    fn p(name: &str, value: Value) -> Parameter {
+        Parameter { name: name.into(), value: Some(value) }
+    }
+
+    #[test]
+    fn every_setting_is_a_parameter_and_back() {
+        let d = Described {
+            gains: GainsPatch::full(&Default::default()),
+            leader_limits: LeaderLimitsPatch::full(&Default::default()),
+            obstacles: Vec::new(),
+            leader: (&formation_core::VirtualLeader::new(Default::default(), Default::default()).state()).into(),
+            event_seq: 0,
+        };
+        let pacing = Pacing { rate_hz: 10.0, real_time_factor: 2.0, unthrottled: false, paused: true };
+        let all = current(&d, pacing);
+        let names: Vec<&str> = all.iter().map(|p| p.name.as_str()).collect();
+        assert_eq!(names, NAMES);
+        assert_eq!(all[0].value, Some(serde_json::json!(0.01)));
+        assert_eq!(all[13].value, Some(Value::Bool(true)));
+        // Setting every parameter to its value is a PATCH of all of them.
+        let patch = to_patch(&all).unwrap();
+        assert_eq!(patch.gains, Some(d.gains));
+        assert_eq!(patch.leader_limits, Some(d.leader_limits));
+        assert_eq!((patch.rate_hz, patch.real_time_factor, patch.paused, patch.unthrottled), (Some(10.0), Some(2.0), Some(true), Some(false)));
+    }
+
+    #[test]
+    fn a_bad_set_names_the_parameter() {
+        let e = to_patch(&[p("/gains/k_vl", serde_json::json!("fast"))]).unwrap_err();
+        assert_eq!(e.parameter, "/gains/k_vl");
+        assert!(e.message.contains("expected f64"), "{}", e.message);
+        let e = to_patch(&[p("/gains/rotation", serde_json::json!(1))]).unwrap_err();
+        assert_eq!(e.parameter, "/gains/rotation");
+        let e = to_patch(&[p("/gains/k_zz", serde_json::json!(1))]).unwrap_err();
+        assert_eq!(e.parameter, "/gains/k_zz");
+        let e = to_patch(&[Parameter { name: "/paused".into(), value: None }]).unwrap_err();
+        assert_eq!(e.parameter, "/paused");
+        assert!(to_patch(&[]).is_err());
+    }
+}

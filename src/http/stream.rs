@@ -1,0 +1,141 @@
+//! What both WebSockets (ours and Foxglove's) share: a place among the
+//! session's clients, a writer that gives up on a client that stops
+//! reading, and which states a client is due.
+
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use axum::extract::ws::{CloseFrame, Message, WebSocket};
+use futures_util::stream::SplitSink;
+use futures_util::SinkExt;
+
+use super::error::ApiError;
+use super::App;
+use crate::registry::Entry;
+use crate::session::Decimation;
+
+/// Close codes (RFC 6455).
+pub const CLOSE_NORMAL: u16 = 1000;
+pub const CLOSE_GOING_AWAY: u16 = 1001;
+pub const CLOSE_POLICY: u16 = 1008;
+pub const CLOSE_TOO_BIG: u16 = 1009;
+pub const CLOSE_ERROR: u16 = 1011;
+
+/// Holds one of the session's client places until dropped.
+pub struct ClientSlot {
+    entry: Entry,
+    app: App,
+}
+
+impl ClientSlot {
+    pub fn take(app: &App, entry: &Entry) -> Result<Self, ApiError> {
+        let max = app.limits().max_clients_per_session;
+        entry
+            .hub
+            .clients
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < max).then_some(n + 1))
+            .map_err(|_| ApiError::unavailable("too_many_clients", format!("the session has the most clients allowed ({max})")))?;
+        app.telemetry().ws_clients.inc();
+        app.telemetry().ws_connections.inc();
+        Ok(ClientSlot { entry: entry.clone(), app: app.clone() })
+    }
+}
+
+impl Drop for ClientSlot {
+    fn drop(&mut self) {
+        self.entry.hub.clients.fetch_sub(1, Ordering::AcqRel);
+        self.app.telemetry().ws_clients.dec();
+    }
+}
+
+pub struct Writer {
+    pub sink: SplitSink<WebSocket, Message>,
+    pub stall: Duration,
+}
+
+impl Writer {
+    /// Sends, or gives up after the stall timeout.
+    pub async fn send(&mut self, m: Message) -> Result<(), &'static str> {
+        match tokio::time::timeout(self.stall, self.sink.send(m)).await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(_)) => Err("gone"),
+            Err(_) => Err("stalled"),
+        }
+    }
+
+    /// Queues without flushing, or gives up after the stall timeout.
+    pub async fn feed(&mut self, m: Message) -> Result<(), &'static str> {
+        match tokio::time::timeout(self.stall, self.sink.feed(m)).await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(_)) => Err("gone"),
+            Err(_) => Err("stalled"),
+        }
+    }
+
+    pub async fn flush(&mut self) -> Result<(), &'static str> {
+        match tokio::time::timeout(self.stall, self.sink.flush()).await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(_)) => Err("gone"),
+            Err(_) => Err("stalled"),
+        }
+    }
+
+    pub async fn close(&mut self, code: u16, reason: &'static str) {
+        let frame = CloseFrame { code, reason: reason.into() };
+        let _ = tokio::time::timeout(Duration::from_secs(1), self.sink.send(Message::Close(Some(frame)))).await;
+    }
+}
+
+/// Which state frames this client is due.
+impl Decimator {
+    pub fn new(frame_rate_hz: f64) -> Self {
+        Decimator { frame_rate_hz, last_tick: None, last_seq: 0, last_sent_at: None, force_from: None }
+    }
+}
+
+pub struct Decimator {
+    pub frame_rate_hz: f64,
+    pub last_tick: Option<u64>,
+    pub last_seq: u64,
+    pub last_sent_at: Option<Instant>,
+    pub force_from: Option<u64>,
+}
+
+impl Decimator {
+    /// Whether to send a frame; and how many due frames were skipped.
+    pub fn due(&mut self, tick: u64, command_seq: u64, tick_rate: Option<f64>, now: Instant) -> (bool, u64) {
+        if self.last_tick == Some(tick) && self.last_seq == command_seq {
+            return (false, 0);
+        }
+        let forced = self.force_from.is_some_and(|t| tick >= t);
+        let (due, dropped) = match (tick_rate, self.last_tick) {
+            (_, None) => (true, 0),
+            // Paced: every k-th tick, so that frames are evenly spaced in sim time.
+            (Some(rate), Some(last)) => Decimation::new(rate, self.frame_rate_hz).due_since(last, tick),
+            // Unthrottled or paused: by wall time.
+            (None, Some(_)) => {
+                let gap = Duration::from_secs_f64(1.0 / self.frame_rate_hz);
+                (self.last_sent_at.is_none_or(|t| now.duration_since(t) >= gap) || self.last_seq != command_seq, 0)
+            }
+        };
+        if due || forced {
+            self.last_tick = Some(tick);
+            self.last_seq = command_seq;
+            self.last_sent_at = Some(now);
+            if forced {
+                self.force_from = None;
+            }
+            (true, dropped)
+        } else {
+            (false, 0)
+        }
+    }
+}
+
+pub fn stalled(telemetry: &crate::telemetry::Telemetry, why: &'static str) -> (u16, &'static str) {
+    if why == "stalled" {
+        telemetry.ws_closed_stalled.inc();
+        tracing::info!("closing a websocket client that stopped reading");
+    }
+    (CLOSE_POLICY, why)
+}
