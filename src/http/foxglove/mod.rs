@@ -276,8 +276,7 @@ async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64) {
     ping.tick().await;
     let mut dec = Decimator::new(rate);
     let mut params = ParameterSubscriptions::default();
-    let mut skipped = 0u64;
-    let mut warned_at: Option<Instant> = None;
+    let mut skips = Skips::new(Instant::now());
     let shutdown = state.shutdown_token().clone();
     let going_away = shutdown.clone().cancelled_owned();
     tokio::pin!(going_away);
@@ -351,7 +350,6 @@ async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64) {
                 let now = Instant::now();
                 let (send, dropped) = dec.due(snap.frame.tick, snap.frame.command_seq, tick_rate, now);
                 telemetry.frames_dropped.add(dropped);
-                skipped += dropped;
                 if !send { continue; }
                 batch.clear();
                 batch.push(protocol::time(enc.log_time(snap.frame.sim_time)));
@@ -361,20 +359,7 @@ async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64) {
                         Ok::<(), ()>(())
                     });
                 }
-                if skipped > 0 && warned_at.is_none_or(|at| now.duration_since(at) >= DROP_WARNING_EVERY) {
-                    batch.push(ServerOp::Status {
-                        level: WARNING,
-                        message: format!("{skipped} states skipped: this connection is slower than the session at {} Hz; showing the newest", dec.frame_rate_hz),
-                        id: Some("states-skipped"),
-                    }.text());
-                    skipped = 0;
-                    warned_at = Some(now);
-                }
-                else if skipped == 0 && warned_at.is_some_and(|at| now.duration_since(at) >= 2 * DROP_WARNING_EVERY) {
-                    // Caught up: the warning no longer holds.
-                    batch.push(ServerOp::RemoveStatus { status_ids: vec!["states-skipped"] }.text());
-                    warned_at = None;
-                }
+                if let Some(m) = skips.sent(dropped, now, dec.frame_rate_hz) { batch.push(m); }
                 if let Err(why) = send_all(&mut out, std::mem::take(&mut batch)).await { break stalled(&telemetry, why); }
                 telemetry.frames_sent.inc();
             }
@@ -393,6 +378,50 @@ async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64) {
         out.close(code, reason).await;
     }
     tracing::debug!(session = entry.session.id(), code, reason, "foxglove websocket closed");
+}
+
+/// Whether a client keeps up, judged over windows of
+/// [`DROP_WARNING_EVERY`]: a `status` warning while it skips more than a
+/// tenth of the states it is due, taken back once it keeps up again. (A
+/// state skipped now and then, as a browser stalls for a moment, is not
+/// worth a problem in the client's list.)
+struct Skips {
+    since: Instant,
+    sent: u64,
+    skipped: u64,
+    warned: bool,
+}
+
+const SKIPS_STATUS: &str = "states-skipped";
+
+impl Skips {
+    fn new(now: Instant) -> Self {
+        Skips { since: now, sent: 0, skipped: 0, warned: false }
+    }
+
+    /// A state was sent after `skipped` were skipped; the status to send, if any.
+    fn sent(&mut self, skipped: u64, now: Instant, rate: f64) -> Option<Message> {
+        self.sent += 1;
+        self.skipped += skipped;
+        if now.duration_since(self.since) < DROP_WARNING_EVERY {
+            return None;
+        }
+        let (sent, skipped) = (self.sent, self.skipped);
+        *self = Skips { since: now, sent: 0, skipped: 0, warned: self.warned };
+        if skipped * 10 > sent + skipped {
+            self.warned = true;
+            let message = format!(
+                "{skipped} of {} states skipped in the last {} s: this connection is slower than the session at {rate} Hz; showing the newest",
+                sent + skipped,
+                DROP_WARNING_EVERY.as_secs()
+            );
+            Some(ServerOp::Status { level: WARNING, message, id: Some(SKIPS_STATUS) }.text())
+        } else if std::mem::take(&mut self.warned) {
+            Some(ServerOp::RemoveStatus { status_ids: vec![SKIPS_STATUS] }.text())
+        } else {
+            None
+        }
+    }
 }
 
 /// Sends messages in one flush.
@@ -565,16 +594,9 @@ impl Reader {
                 continue;
             }
             let kind = Kind::of(&c.schema_name);
-            if kind == Kind::Unused {
-                out.push(status(
-                    INFO,
-                    format!(
-                        "{} ({}) is not used here; this server takes geometry_msgs/Twist (drive the leader), \
-                         geometry_msgs/PoseStamped (send the leader there) and geometry_msgs/PointStamped (add an obstacle there)",
-                        c.topic, c.schema_name
-                    ),
-                ));
-            }
+            // Studio's 3D panel advertises `/initialpose` whatever the
+            // server; its messages are taken and not used (see the docs),
+            // without a status that would show as a problem.
             self.channels.by_id.insert(c.id, publish::ClientChannel { topic: c.topic, kind });
         }
         out
