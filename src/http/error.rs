@@ -20,7 +20,8 @@ pub struct ErrorBody {
     /// `session_not_running`, `not_paused`, `rate_limited`,
     /// `payload_too_large`, `too_many_sessions`, `too_many_clients`,
     /// `session_busy`, `shutting_down`, `method_not_allowed`,
-    /// `unsupported_media_type`, `fault_injection_disabled`, `internal`.
+    /// `unsupported_media_type`, `fault_injection_disabled`,
+    /// `websocket_required`, `subprotocol_required`, `internal`.
     pub code: &'static str,
     /// The dotted path of the field at fault (`obstacles[2].radius`), or
     /// null when no one field is.

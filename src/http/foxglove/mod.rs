@@ -80,6 +80,7 @@ pub async fn upgrade(
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let session = state.get(id)?;
+    let rate = state.limits().check_frame_rate("frame_rate_hz", q.frame_rate_hz.unwrap_or(state.config().ws_default_frame_rate_hz))?;
     let ws = ws.map_err(|e| {
         ApiError::new(StatusCode::UPGRADE_REQUIRED, "websocket_required", None, format!("this route is a Foxglove WebSocket: {e}"))
     })?;
@@ -92,7 +93,6 @@ pub async fn upgrade(
             "this route speaks the Foxglove WebSocket protocol: offer the subprotocol foxglove.websocket.v1 (or foxglove.sdk.v1)",
         ));
     }
-    let rate = state.limits().check_frame_rate("frame_rate_hz", q.frame_rate_hz.unwrap_or(state.config().ws_default_frame_rate_hz))?;
     if matches!(session.hub.snapshot().status, SessionStatus::Failed | SessionStatus::Ended) {
         return Err(ApiError::conflict("session_not_running", None, "the session is no longer running"));
     }

@@ -1,0 +1,88 @@
+//! The live Foxglove endpoint, driven by Foxglove's own client library
+//! (`FoxgloveClient` from npm `@foxglove/ws-protocol`, in
+//! `tests/readers/foxglove_client.cjs`) over a real socket, and checked
+//! against the session through our HTTP API.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+use serde_json::{json, Value};
+
+/// Runs the client script; its report.
+async fn client(server: &TestServer, session: u64, scenario: &str) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/foxglove_client.cjs");
+    let (base, scenario) = (server.url(""), scenario.to_string());
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new("node").arg(script).arg(base).arg(session.to_string()).arg(scenario).output()
+    })
+    .await
+    .unwrap()
+    .expect("node runs (.ci/run installs it and tests/readers' npm packages)");
+    assert!(out.status.success(), "the Foxglove client's checks failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn foxglove_clients_see_the_session_drive_its_leader_and_set_its_gains() {
+    let mut server = TestServer::start(test_config()).await;
+    let id = server.create(json!({ "preset": "paper-fig6-diamond", "rate_hz": 20 })).await;
+    // An obstacle from before the client came, which its scene must show.
+    let obstacle = json!({ "type": "circle", "center": { "x": -30, "y": -30 }, "radius": 2 });
+    assert_eq!(server.call("POST", &format!("/v1/sessions/{id}/obstacles"), Some(obstacle)).await.0, 201);
+    let report = client(&server, id, "live").await;
+
+    assert_eq!(report["channels"].as_array().unwrap().len(), 7);
+    assert!(report["data"]["vehicles"].as_u64().unwrap() > 5, "{}", report["data"]);
+    let t = &report["teleop"];
+    assert!(t["tookEffectAtTick"].as_u64().unwrap() <= t["askedAtTick"].as_u64().unwrap() + 3, "{t}");
+    let stopped = t["stoppedAfterMs"].as_f64().unwrap();
+    assert!((350.0..=1500.0).contains(&stopped), "{t}");
+    let goal = &report["published"]["goal"];
+    assert_eq!((goal["x"].as_f64(), goal["y"].as_f64()), (Some(5.0), Some(-3.0)), "{goal}");
+    assert!(report["parameters"]["rejected"].as_str().unwrap().contains("/gains/k_vl"));
+    assert_eq!(report["badMessages"].as_array().unwrap().len(), 7, "{}", report["badMessages"]);
+
+    // What the client did is in the session, as our API sees it.
+    let (status, obstacles) = server.call("GET", &format!("/v1/sessions/{id}/obstacles"), None).await;
+    assert_eq!(status, 200);
+    let list = obstacles.as_array().cloned().unwrap_or_else(|| obstacles["obstacles"].as_array().unwrap().clone());
+    assert!(list.iter().any(|o| o["center"]["x"].as_f64() == Some(40.0) && o["center"]["y"].as_f64() == Some(40.0)), "{obstacles}");
+    let info = server.get(&format!("/v1/sessions/{id}")).await;
+    assert_eq!(info["links"]["foxglove"], format!("/v1/sessions/{id}/foxglove"));
+    assert_eq!(info["status"], "running");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_foxglove_client_that_stops_reading_gets_the_newest_state_and_a_warning() {
+    let mut server = TestServer::start(test_config()).await;
+    // Big states, so that a client that stops reading fills the socket's
+    // buffers within its pause: 600 vehicles.
+    let n = 600;
+    let offsets: Vec<Value> = (0..n).map(|i| json!({ "leader_offset": { "x": (i % 30) as f64 * 3.0, "y": (i / 30) as f64 * 3.0 } })).collect();
+    let starts: Vec<Value> = (0..n).map(|i| json!({ "x": (i % 30) as f64 * 3.0, "y": (i / 30) as f64 * 3.0 })).collect();
+    let id = server.create(json!({ "rate_hz": 25, "formation": { "vehicles": offsets }, "vehicles": starts, "record": false })).await;
+    let report = client(&server, id, "slow").await;
+    assert!(report["slow"]["warning"].as_str().unwrap().contains("skipped"), "{report}");
+    assert!(report["slow"]["lagS"].as_f64().unwrap() < 1.0, "{report}");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_foxglove_route_refuses_what_is_not_a_foxglove_client() {
+    let mut server = TestServer::start(test_config()).await;
+    let id = server.create(diamond(10.0)).await;
+    // Plain HTTP: an upgrade is required.
+    let (status, body) = server.call("GET", &format!("/v1/sessions/{id}/foxglove"), None).await;
+    assert_eq!(status, 426, "{body}");
+    // No such session.
+    let (status, body) = server.call("GET", "/v1/sessions/999/foxglove", None).await;
+    assert_eq!(status, 404, "{body}");
+    // A bad frame rate is named.
+    let (status, body) = server.call("GET", &format!("/v1/sessions/{id}/foxglove?frame_rate_hz=0"), None).await;
+    assert!(status == 422 || status == 400, "{status} {body}");
+    assert_eq!(body["field"], "frame_rate_hz", "{body}");
+    server.stop().await;
+}

@@ -1,0 +1,327 @@
+// Drives a session's Foxglove WebSocket with FoxgloveClient from npm
+// @foxglove/ws-protocol (the client library Foxglove publishes), checks
+// what it sees against the session as our HTTP API gives it, and prints a
+// JSON report. Run by tests/foxglove.rs:
+//
+//   node foxglove_client.cjs http://HOST:PORT SESSION live
+//   node foxglove_client.cjs http://HOST:PORT SESSION slow
+//
+// Any failed check exits 1 with the reason on stderr.
+"use strict";
+const assert = require("node:assert/strict");
+const { isDeepStrictEqual } = require("node:util");
+const WebSocket = require("ws");
+const { FoxgloveClient } = require("@foxglove/ws-protocol");
+const foxglove = require("@foxglove/schemas/jsonschema");
+const Ajv = require("ajv");
+
+const [base, sessionArg, scenario] = process.argv.slice(2);
+const session = Number(sessionArg);
+const wsUrl = `${base.replace(/^http/, "ws")}/v1/sessions/${session}/foxglove`;
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+const report = {};
+
+async function api(method, path, body) {
+  const res = await fetch(`${base}${path}`, {
+    method,
+    headers: body ? { "content-type": "application/json" } : {},
+    body: body ? JSON.stringify(body) : undefined,
+  });
+  const text = await res.text();
+  return { status: res.status, body: text ? JSON.parse(text) : null };
+}
+
+/** Waits until `pred()` is truthy, or fails after `ms` with `what`. */
+async function until(what, pred, ms = 5000) {
+  const end = Date.now() + ms;
+  for (;;) {
+    const v = await pred();
+    if (v) return v;
+    if (Date.now() > end) throw new Error(`timed out waiting for ${what}`);
+    await sleep(20);
+  }
+}
+
+/** A FoxgloveClient with everything it receives kept. */
+function connect(protocol = FoxgloveClient.SUPPORTED_SUBPROTOCOL) {
+  const ws = new WebSocket(wsUrl, [protocol]);
+  const client = new FoxgloveClient({ ws });
+  const seen = {
+    ws,
+    client,
+    serverInfo: null,
+    channels: [],
+    statuses: [],
+    removed: [],
+    times: [],
+    params: [],
+    messages: [], // { sub, topic, timestamp, data, at }
+    subs: new Map(), // subscription id -> topic
+  };
+  client.on("serverInfo", (i) => (seen.serverInfo = i));
+  client.on("advertise", (chs) => seen.channels.push(...chs));
+  client.on("status", (s) => seen.statuses.push(s));
+  client.on("removeStatus", (r) => seen.removed.push(...r.statusIds));
+  client.on("time", (t) => seen.times.push(t.timestamp));
+  client.on("parameterValues", (p) => seen.params.push(p));
+  client.on("message", (m) => {
+    const data = JSON.parse(new TextDecoder().decode(m.data));
+    seen.messages.push({ sub: m.subscriptionId, topic: seen.subs.get(m.subscriptionId), timestamp: m.timestamp, data, at: Date.now() });
+  });
+  seen.subscribe = (topic) => {
+    const ch = seen.channels.find((c) => c.topic === topic);
+    assert.ok(ch, `${topic} is advertised`);
+    const id = client.subscribe(ch.id);
+    seen.subs.set(id, topic);
+    return id;
+  };
+  seen.last = (topic) => [...seen.messages].reverse().find((m) => m.topic === topic);
+  seen.after = (topic, t) => seen.messages.filter((m) => m.topic === topic && m.at > t);
+  seen.statusSince = (n, level) => seen.statuses.slice(n).filter((s) => level === undefined || s.level === level);
+  return seen;
+}
+
+async function opened(seen) {
+  await until("serverInfo and advertise", () => seen.serverInfo && seen.channels.length > 0);
+  return seen;
+}
+
+/** Publishes JSON on a client channel. */
+function publish(seen, channel, msg) {
+  seen.client.sendMessage(channel, new TextEncoder().encode(JSON.stringify(msg)));
+}
+
+async function live() {
+  // --- Negotiation: both names of the subprotocol; none is refused.
+  const sdk = new WebSocket(wsUrl, ["foxglove.sdk.v1"]);
+  await new Promise((ok, fail) => (sdk.on("open", ok), sdk.on("error", fail)));
+  assert.equal(sdk.protocol, "foxglove.sdk.v1");
+  sdk.close();
+  const plain = new WebSocket(wsUrl);
+  const refused = await new Promise((ok) => {
+    plain.on("unexpected-response", (_req, res) => ok(res.statusCode));
+    plain.on("open", () => ok("opened"));
+    plain.on("error", () => {});
+  });
+  assert.equal(refused, 400, "a client that offers no Foxglove subprotocol is refused");
+
+  const a = await opened(connect());
+  assert.equal(a.ws.protocol, "foxglove.websocket.v1");
+  // --- Capabilities.
+  const info = a.serverInfo;
+  for (const c of ["clientPublish", "parameters", "parametersSubscribe", "time"]) assert.ok(info.capabilities.includes(c), c);
+  assert.deepEqual(info.supportedEncodings, ["json"]);
+  assert.ok(info.metadata.ROS_DISTRO, "ROS_DISTRO set, so that Studio shows its publish tools");
+  report.serverInfo = info;
+
+  // --- Advertise: the recording's channels, with Foxglove's own schemas.
+  const topics = a.channels.map((c) => c.topic).sort();
+  assert.deepEqual(topics, ["/events", "/events/log", "/leader", "/metrics", "/scene", "/tf", "/vehicles"]);
+  for (const c of a.channels) {
+    assert.equal(c.encoding, "json");
+    assert.equal(c.schemaEncoding, "jsonschema");
+    const schema = JSON.parse(c.schema);
+    if (c.schemaName.startsWith("foxglove.")) {
+      assert.ok(isDeepStrictEqual(schema, foxglove[c.schemaName.slice(9)]), `${c.topic} carries the official ${c.schemaName}`);
+    }
+  }
+  report.channels = a.channels.map((c) => ({ topic: c.topic, schemaName: c.schemaName }));
+
+  // --- Subscribe and data.
+  const vehiclesSub = a.subscribe("/vehicles");
+  a.subscribe("/scene");
+  a.subscribe("/tf");
+  a.subscribe("/events");
+  a.subscribe("/leader");
+  await until("/vehicles, /scene and /tf data", () => a.last("/vehicles") && a.last("/scene") && a.last("/tf"));
+  await sleep(500);
+  const v = a.last("/vehicles");
+  const s0 = (await api("GET", `/v1/sessions/${session}`)).body;
+  assert.equal(v.data.vehicles.length, s0.vehicles);
+  const official = new Ajv({ strict: false, logger: false });
+  const sceneOk = official.compile(foxglove.SceneUpdate);
+  const tfOk = official.compile(foxglove.FrameTransforms);
+  const scenes = a.messages.filter((m) => m.topic === "/scene");
+  assert.ok(scenes.every((m) => sceneOk(m.data)), "every /scene message is a valid foxglove.SceneUpdate");
+  assert.ok(a.messages.filter((m) => m.topic === "/tf").every((m) => tfOk(m.data)), "every /tf is a valid foxglove.FrameTransforms");
+  const ids = new Set(scenes.flatMap((m) => m.data.entities.map((e) => e.id)));
+  for (let i = 0; i < s0.vehicles; i++) assert.ok(ids.has(`vehicle-${i}`), `vehicle-${i} in the scene`);
+  assert.ok([...ids].some((id) => id.startsWith("obstacle-")), "the obstacles are drawn for a new subscriber");
+  const frames = new Set(a.last("/tf").data.transforms.map((t) => t.child_frame_id));
+  assert.ok(frames.has("leader") && frames.has("vehicle-0"));
+  // Log times: in order, the session's clock (start + sim time), and the
+  // time messages say the same.
+  const vs = a.messages.filter((m) => m.topic === "/vehicles");
+  for (let i = 1; i < vs.length; i++) assert.ok(vs[i].timestamp >= vs[i - 1].timestamp, "log times in order");
+  const start = BigInt(s0.created_at_ms) * 1000000n;
+  const simNs = BigInt(Math.round(v.data.sim_time * 1e9));
+  const off = v.timestamp - start - simNs;
+  assert.ok(off > -5000000000n && off < 5000000000n, `log time is the session's start plus sim time (off by ${off} ns)`);
+  assert.ok(a.times.some((t) => t === v.timestamp), "a time message with each state's log time");
+  report.data = { vehicles: vs.length, scenes: scenes.length, times: a.times.length };
+
+  // --- Unsubscribe.
+  a.client.unsubscribe(vehiclesSub);
+  await sleep(300);
+  const cut = Date.now();
+  await sleep(700);
+  assert.equal(a.after("/vehicles", cut).length, 0, "no /vehicles after unsubscribing");
+  assert.ok(a.after("/tf", cut).length > 0, "the other subscriptions go on");
+
+  // --- Teleop: a twist moves the leader within a tick; the dead-man stops it.
+  const cmd = a.client.advertise({ topic: "/cmd_vel", encoding: "json", schemaName: "geometry_msgs/Twist" });
+  await sleep(100);
+  const tickBefore = a.last("/leader") && a.last("/tf");
+  const lastState = (await api("GET", `/v1/sessions/${session}`)).body.tick;
+  const twist = { linear: { x: 1, y: 0, z: 0 }, angular: { x: 0, y: 0, z: 0 } };
+  const evStart = a.messages.length;
+  publish(a, cmd, twist);
+  const started = await until("the twist's leader_mode event", () =>
+    a.messages.slice(evStart).find((m) => m.topic === "/events" && m.data.kind === "leader_mode" && m.data.source === "foxglove"),
+  );
+  const mode = JSON.parse(started.data.detail).mode;
+  assert.equal(mode.mode, "twist");
+  assert.deepEqual(mode.linear, { x: 1, y: 0 });
+  assert.ok(started.data.tick <= lastState + 3, `the twist took effect at tick ${started.data.tick}, asked at ${lastState}`);
+  // Held at 10 Hz for 1.5 s, then released (nothing sent, as Studio does).
+  for (let i = 0; i < 15; i++) {
+    await sleep(100);
+    publish(a, cmd, twist);
+  }
+  const released = Date.now();
+  const moving = (await api("GET", `/v1/sessions/${session}/leader`)).body;
+  assert.equal(moving.mode.mode, "twist");
+  assert.ok(Math.hypot(moving.velocity.x, moving.velocity.y) > 0.2, `the leader moves: ${JSON.stringify(moving.velocity)}`);
+  const stop = await until(
+    "the dead-man's hold",
+    () => a.messages.find((m) => m.topic === "/events" && m.at >= released && m.data.kind === "leader_mode" && JSON.parse(m.data.detail).mode.mode === "hold"),
+    4000,
+  );
+  const after = stop.at - released;
+  assert.ok(after >= 350 && after <= 1500, `stopped ${after} ms after the last twist (twice the interval, at least 0.5 s)`);
+  assert.equal(stop.data.source, "foxglove");
+  report.teleop = { tookEffectAtTick: started.data.tick, askedAtTick: lastState, stoppedAfterMs: after, speedWhileHeld: Math.hypot(moving.velocity.x, moving.velocity.y) };
+  void tickBefore;
+
+  // --- Goal pose: the leader goes there.
+  const goal = a.client.advertise({ topic: "/move_base_simple/goal", encoding: "json", schemaName: "geometry_msgs/PoseStamped" });
+  await sleep(100);
+  publish(a, goal, {
+    header: { frame_id: "world", stamp: { sec: 1, nsec: 2 } },
+    pose: { position: { x: 5, y: -3, z: 0 }, orientation: { x: 0, y: 0, z: 0, w: 1 } },
+  });
+  const going = await until("the leader going to the goal", async () => {
+    const l = (await api("GET", `/v1/sessions/${session}/leader`)).body;
+    return l.mode.mode === "go_to" && l;
+  });
+  assert.deepEqual(going.mode.target, { x: 5, y: -3 });
+
+  // --- Clicked point: a small circular obstacle there, drawn in /scene.
+  const point = a.client.advertise({ topic: "/clicked_point", encoding: "json", schemaName: "geometry_msgs/PointStamped" });
+  await sleep(100);
+  publish(a, point, { header: { frame_id: "world", stamp: { sec: 1, nsec: 2 } }, point: { x: 40, y: 40, z: 0 } });
+  const added = await until("the clicked obstacle", async () => {
+    const list = (await api("GET", `/v1/sessions/${session}/obstacles`)).body;
+    const obstacles = Array.isArray(list) ? list : list.obstacles;
+    return obstacles.find((o) => o.type === "circle" && o.center.x === 40 && o.center.y === 40);
+  });
+  assert.equal(added.radius, 1);
+  await until("the clicked obstacle in /scene", () =>
+    a.messages.some((m) => m.topic === "/scene" && m.data.entities.some((e) => e.id === `obstacle-${added.id}`)),
+  );
+  report.published = { goal: going.mode.target, obstacle: added };
+
+  // --- Parameters: get, set, reject, follow.
+  a.client.getParameters([], "get-all");
+  const all = await until("parameterValues for get-all", () => a.params.find((p) => p.id === "get-all"));
+  const names = all.parameters.map((p) => p.name);
+  for (const n of ["/gains/k_vl", "/gains/rotation", "/rate_hz", "/real_time_factor", "/paused"]) assert.ok(names.includes(n), n);
+  const kvl = all.parameters.find((p) => p.name === "/gains/k_vl").value;
+  a.client.setParameters([{ name: "/gains/k_vl", value: 0.05 }], "set-1");
+  const set1 = await until("parameterValues for set-1", () => a.params.find((p) => p.id === "set-1"));
+  assert.deepEqual(set1.parameters, [{ name: "/gains/k_vl", value: 0.05 }]);
+  await until("the settings event", () =>
+    a.messages.some((m) => m.topic === "/events" && m.data.kind === "settings" && m.data.source === "foxglove" && JSON.parse(m.data.detail).patch.gains.k_vl === 0.05),
+  );
+  // A bad value: a status error naming it, and nothing changed, not even
+  // the good value sent with it.
+  const n0 = a.statuses.length;
+  a.client.setParameters([{ name: "/rate_hz", value: 20 }, { name: "/gains/k_vl", value: -1 }], "set-2");
+  const set2 = await until("parameterValues for set-2", () => a.params.find((p) => p.id === "set-2"));
+  const err = a.statusSince(n0, 2);
+  assert.equal(err.length, 1, JSON.stringify(a.statusSince(n0)));
+  assert.match(err[0].message, /\/gains\/k_vl/);
+  assert.deepEqual(
+    Object.fromEntries(set2.parameters.map((p) => [p.name, p.value])),
+    { "/rate_hz": all.parameters.find((p) => p.name === "/rate_hz").value, "/gains/k_vl": 0.05 },
+    "the values as they are: unchanged",
+  );
+  a.client.setParameters([{ name: "/gains/k_nope", value: 1 }], "set-3");
+  await until("parameterValues for set-3", () => a.params.find((p) => p.id === "set-3"));
+  assert.match(a.statusSince(n0, 2).at(-1).message, /k_nope/);
+  // Followed: a change from elsewhere (our HTTP API) is pushed.
+  a.client.subscribeParameterUpdates(["/paused"]);
+  await sleep(100);
+  assert.equal((await api("PATCH", `/v1/sessions/${session}`, { paused: true })).status, 200);
+  const pushed = await until("the /paused update", () => a.params.find((p) => !p.id && p.parameters.some((x) => x.name === "/paused" && x.value === true)));
+  assert.ok(pushed.parameters.every((x) => x.name === "/paused"), "only what is followed");
+  assert.equal((await api("PATCH", `/v1/sessions/${session}`, { paused: false })).status, 200);
+  report.parameters = { count: names.length, kvlBefore: kvl, kvlAfter: 0.05, rejected: err[0].message };
+
+  // --- Bad messages: a status error each; the session and another client go on.
+  const b = await opened(connect());
+  b.subscribe("/metrics");
+  await until("/metrics for the second client", () => b.last("/metrics"));
+  const n1 = a.statuses.length;
+  a.ws.send("this is not JSON");
+  a.ws.send(JSON.stringify({ op: "subscribe", subscriptions: [{ id: 77, channelId: 999 }] }));
+  a.ws.send(JSON.stringify({ op: "launchRockets" }));
+  a.ws.send(JSON.stringify({ op: "setParameters", parameters: "all of them" }));
+  a.ws.send(Buffer.from([1, 9, 9, 9, 9, 123]));
+  a.ws.send(Buffer.from([7]));
+  publish(a, cmd, { linear: { x: "fast" } });
+  await until("seven status errors", () => a.statusSince(n1, 2).length >= 7);
+  const errors = a.statusSince(n1, 2).map((s) => s.message);
+  report.badMessages = errors;
+  const cut2 = Date.now();
+  await sleep(600);
+  assert.ok(b.after("/metrics", cut2).length > 5, "the other client goes on");
+  assert.ok(a.after("/tf", cut2).length > 5, "the client that sent them goes on");
+  assert.equal((await api("GET", `/v1/sessions/${session}`)).body.status, "running");
+  a.client.close();
+  b.client.close();
+}
+
+async function slow() {
+  // A client that stops reading for a while: afterwards it gets the newest
+  // states, not a backlog, and a status warning that it skipped some.
+  const a = await opened(connect());
+  a.subscribe("/scene");
+  a.subscribe("/vehicles");
+  await until("data", () => a.last("/vehicles"));
+  const socket = a.ws._socket;
+  socket.pause();
+  await sleep(4000);
+  const resumedAt = Date.now();
+  socket.resume();
+  const warning = await until("the skip warning", () => a.statuses.find((s) => s.level === 1 && /skipped/.test(s.message)), 15000);
+  // The newest: within a couple of seconds of resuming, a state whose sim
+  // time is that of the session now.
+  await sleep(1500);
+  const now = (await api("GET", `/v1/sessions/${session}`)).body;
+  const last = a.last("/vehicles");
+  assert.ok(now.sim_time - last.data.sim_time < 1.0, `the newest state: ${last.data.sim_time} against ${now.sim_time}`);
+  report.slow = { warning: warning.message, resumedAfterMs: Date.now() - resumedAt, lagS: now.sim_time - last.data.sim_time };
+  a.client.close();
+}
+
+(async () => {
+  if (scenario === "live") await live();
+  else if (scenario === "slow") await slow();
+  else throw new Error(`unknown scenario ${scenario}`);
+  console.log(JSON.stringify(report, (_k, v) => (typeof v === "bigint" ? v.toString() : v)));
+  process.exit(0);
+})().catch((e) => {
+  console.error(e && e.stack ? e.stack : String(e));
+  process.exit(1);
+});
