@@ -173,6 +173,16 @@ pub const ROUTES: &[Route] = &[
             ("forces", "boolean", "Include the force breakdown in frames (default false)"),
         ],
     },
+    Route {
+        method: "get",
+        path: "/v1/sessions/{id}/foxglove",
+        summary: "WebSocket, Foxglove WebSocket protocol v1 (subprotocol foxglove.websocket.v1 or foxglove.sdk.v1): \
+                  the recording's channels live, client publishing (Teleop, 3D goal pose and point), parameters. See docs/foxglove.md",
+        ok: 101,
+        errors: &[400, 404, 409, 422, 426, 503],
+        example: None,
+        query: &[("frame_rate_hz", "number", "States per second (default 25), decimated from the tick rate")],
+    },
 ];
 
 fn generator() -> SchemaGenerator {
