@@ -59,16 +59,16 @@ after=$(curl -sf "$base/v1/sessions/1/leader" | json "d['position']")
 echo "leader before $before, after $after; the session's Foxglove events:"
 cut -c1-160 "$OUT/live-events.txt" | sort | uniq -c | sort -rn | head
 
-echo "== 2. the running demo's recording, by URL"
-name=$(curl -sf "$base/v1/sessions/1" | json "d['recording']['file']")
-"$CHECK" --url "$base/v1/recordings/$name" --out "$OUT/running" \
-    --plot /metrics.formation_error_max --plot /metrics.min_clearance | tail -3
-
-echo "== 3. a finished recording (the Fig. 6 diamond at 10x), by URL and as a file"
+echo "== 2. a running session's recording (the Fig. 6 diamond at 10x), by URL from the server"
 id=$(curl -sf -X POST "$base/v1/sessions" -H 'content-type: application/json' \
     -d '{"preset": "paper-fig6-diamond", "real_time_factor": 10}' | json "d['id']")
-sleep 8
+sleep 6
 name=$(curl -sf "$base/v1/sessions/$id" | json "d['recording']['file']")
+[ -f "$OUT/recordings/$name" ] && { echo "the recording was already finished"; exit 1; }
+"$CHECK" --url "$base/v1/recordings/$name" --out "$OUT/running" \
+    --plot /metrics.formation_error_max --plot /metrics.formation_error_rms | tail -3
+
+echo "== 3. the same recording finished, by URL and as a file"
 curl -sf -X DELETE "$base/v1/sessions/$id" >/dev/null
 for _ in $(seq 100); do [ -f "$OUT/recordings/$name" ] && break; sleep 0.1; done
 "$CHECK" --url "$base/v1/recordings/$name" --out "$OUT/finished-url" \
