@@ -112,6 +112,10 @@ enum Control {
     Subscribe(Vec<protocol::Subscription>),
     Unsubscribe(Vec<u32>),
     ParameterUpdates { subscribe: bool, names: Vec<String> },
+    /// This client's command took effect at this tick: send the first
+    /// state at or after it whatever the decimation, so that the client
+    /// sees it at once (as our WebSocket does after an ack).
+    Applied(u64),
     Close(u16, &'static str),
 }
 
@@ -292,6 +296,7 @@ async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64) {
                     Some(Control::Subscribe(list)) => subs.subscribe(list, &mut enc),
                     Some(Control::Unsubscribe(ids)) => subs.unsubscribe(ids, &mut enc),
                     Some(Control::ParameterUpdates { subscribe, names }) => { params.change(subscribe, names); Vec::new() }
+                    Some(Control::Applied(tick)) => { dec.force_from = Some(dec.force_from.map_or(tick, |t| t.min(tick))); Vec::new() }
                     Some(Control::Close(code, reason)) => break (code, reason),
                     None => break (CLOSE_NORMAL, ""),
                 };
@@ -646,7 +651,8 @@ impl Reader {
                 applied = s.set_leader(twist(&self.limits), Source::Foxglove).await;
             }
         }
-        applied.map_err(|e| e.to_string())?;
+        let applied = applied.map_err(|e| e.to_string())?;
+        self.applied(applied.tick).await;
         self.dead_man.fed(Instant::now());
         self.driving.on = true;
         Ok(())
@@ -668,7 +674,8 @@ impl Reader {
         let now = self.entry.hub.snapshot();
         let (x, y) = publish::in_world(&g.header.frame_id, g.pose.position.x, g.pose.position.y, &now.frame)?;
         let mode = LeaderMode::GoTo { target: Vec2::new(x, y), speed: None };
-        self.entry.session.set_leader(mode, Source::Foxglove).await.map_err(|e| e.to_string())?;
+        let applied = self.entry.session.set_leader(mode, Source::Foxglove).await.map_err(|e| e.to_string())?;
+        self.applied(applied.tick).await;
         self.dead_man.disarm();
         self.driving.on = false;
         Ok(())
@@ -679,7 +686,13 @@ impl Reader {
         let now = self.entry.hub.snapshot();
         let (x, y) = publish::in_world(&p.header.frame_id, p.point.x, p.point.y, &now.frame)?;
         let shape = ObstacleShape::Circle { center: Vec2::new(x, y), radius: publish::CLICKED_OBSTACLE_RADIUS };
-        self.entry.session.add_obstacle(None, shape, Source::Foxglove).await.map(|_| ()).map_err(|e| e.to_string())
+        let (applied, _) = self.entry.session.add_obstacle(None, shape, Source::Foxglove).await.map_err(|e| e.to_string())?;
+        self.applied(applied.tick).await;
+        Ok(())
+    }
+
+    async fn applied(&self, tick: u64) {
+        let _ = self.control.send(Control::Applied(tick)).await;
     }
 
     async fn parameters(&self) -> Result<Vec<Parameter>, SessionError> {
@@ -692,7 +705,8 @@ impl Reader {
         let outcome: Result<(), String> = async {
             let patch = params::to_patch(&parameters).map_err(|r| format!("{}: {}", r.parameter, r.message))?;
             let update: Update = convert::update(self.state.limits(), patch).map_err(|e| as_parameter(e.to_string()))?;
-            self.entry.session.update(update, Source::Foxglove).await.map_err(|e| as_parameter(e.to_string()))?;
+            let applied = self.entry.session.update(update, Source::Foxglove).await.map_err(|e| as_parameter(e.to_string()))?;
+            self.applied(applied.tick).await;
             Ok(())
         }
         .await;

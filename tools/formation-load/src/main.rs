@@ -71,6 +71,11 @@ struct Args {
     /// of ticking, and of recording with `--record`, alone.
     #[arg(long)]
     no_viewers: bool,
+    /// The viewers' protocol: `ours` (`/ws`, state frames) or `foxglove`
+    /// (`/foxglove`, every channel subscribed, commands as goal poses
+    /// published on `/move_base_simple/goal`).
+    #[arg(long, default_value = "ours", value_parser = ["ours", "foxglove"])]
+    protocol: String,
 }
 
 /// What the viewers count, shared.
@@ -78,6 +83,8 @@ struct Args {
 struct Counts {
     measuring: AtomicBool,
     frames: AtomicU64,
+    /// Bytes of the messages that carry states (all of a state's channels on Foxglove's).
+    state_bytes: AtomicU64,
     acks: AtomicU64,
     errors: AtomicU64,
     disconnects: AtomicU64,
@@ -291,6 +298,7 @@ async fn viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: Arc<Atomi
                 if text.starts_with("{\"type\":\"state\"") {
                     if counts.measuring.load(Ordering::Relaxed) {
                         counts.frames.fetch_add(1, Ordering::Relaxed);
+                        counts.state_bytes.fetch_add(text.len() as u64, Ordering::Relaxed);
                     }
                     if let Some((tick, sent)) = awaiting_frame {
                         let t = text.find("\"tick\":").and_then(|i| {
@@ -327,6 +335,96 @@ async fn viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: Arc<Atomi
                 let cmd = json!({ "type": "set_leader", "request_id": request, "leader": { "mode": "go_to", "target": target } });
                 awaiting_ack = Some((request, Instant::now()));
                 if ws.send(Message::Text(cmd.to_string().into())).await.is_err() {
+                    counts.disconnects.fetch_add(1, Ordering::Relaxed);
+                    return;
+                }
+            }
+        }
+    }
+    let _ = ws.close(None).await;
+}
+
+/// A Foxglove client: subscribes to every channel, counts a state per
+/// `/vehicles` message and the bytes of every message data, and now and
+/// then publishes a goal pose, timing it to the first state after the
+/// session reports the leader's new mode on `/events`.
+async fn foxglove_viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: Arc<AtomicBool>, seed: u64) {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let mut req = ws_url.into_client_request().expect("a WebSocket URL");
+    req.headers_mut().insert("Sec-WebSocket-Protocol", "foxglove.websocket.v1".parse().expect("a header value"));
+    let Ok((mut ws, _)) = tokio_tungstenite::connect_async_with_config(req, None, true).await else {
+        counts.disconnects.fetch_add(1, Ordering::Relaxed);
+        return;
+    };
+    let mut rng = SplitMix64::new(seed);
+    let first = Duration::from_secs_f64(rng.uniform(0.0, args.command_interval));
+    let mut next_command = tokio::time::Instant::now() + first;
+    // Subscription id (= index) of each topic, once advertised.
+    let mut topics: Vec<String> = Vec::new();
+    let mut advertised_goal = false;
+    let mut awaiting_event: Option<Instant> = None;
+    let mut awaiting_state: Option<Instant> = None;
+    while !stop.load(Ordering::Relaxed) {
+        tokio::select! {
+            m = ws.next() => {
+                let measuring = counts.measuring.load(Ordering::Relaxed);
+                match m {
+                    Some(Ok(Message::Text(t))) => {
+                        let v: Value = serde_json::from_str(&t).unwrap_or(Value::Null);
+                        if v["op"] == "advertise" && topics.is_empty() {
+                            let channels = v["channels"].as_array().cloned().unwrap_or_default();
+                            let subs: Vec<Value> = channels.iter().enumerate().map(|(i, c)| json!({ "id": i, "channelId": c["id"] })).collect();
+                            topics = channels.iter().map(|c| c["topic"].as_str().unwrap_or_default().to_string()).collect();
+                            let sub = json!({ "op": "subscribe", "subscriptions": subs });
+                            let adv = json!({ "op": "advertise", "channels": [{ "id": 1, "topic": "/move_base_simple/goal", "encoding": "json", "schemaName": "geometry_msgs/PoseStamped" }] });
+                            if ws.send(Message::Text(sub.to_string().into())).await.is_err() || ws.send(Message::Text(adv.to_string().into())).await.is_err() {
+                                counts.disconnects.fetch_add(1, Ordering::Relaxed);
+                                return;
+                            }
+                            advertised_goal = true;
+                        } else if v["op"] == "status" && v["level"].as_u64() == Some(2) {
+                            counts.errors.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                    Some(Ok(Message::Binary(b))) => {
+                        if b.len() < 13 || b[0] != 1 { continue; }
+                        let sub = u32::from_le_bytes([b[1], b[2], b[3], b[4]]) as usize;
+                        let topic = topics.get(sub).map(String::as_str).unwrap_or_default();
+                        if measuring {
+                            counts.state_bytes.fetch_add(b.len() as u64, Ordering::Relaxed);
+                        }
+                        if topic == "/vehicles" {
+                            if measuring {
+                                counts.frames.fetch_add(1, Ordering::Relaxed);
+                            }
+                            if let Some(sent) = awaiting_state.take() {
+                                if measuring {
+                                    counts.latencies_ms.lock().unwrap().push(sent.elapsed().as_secs_f64() * 1e3);
+                                }
+                            }
+                        } else if topic == "/events" && awaiting_event.is_some() {
+                            let payload = std::str::from_utf8(&b[13..]).unwrap_or_default();
+                            if payload.contains("\"kind\":\"leader_mode\"") && payload.contains("\"source\":\"foxglove\"") {
+                                counts.acks.fetch_add(1, Ordering::Relaxed);
+                                awaiting_state = awaiting_event.take();
+                            }
+                        }
+                    }
+                    Some(Ok(_)) => {}
+                    _ => { counts.disconnects.fetch_add(1, Ordering::Relaxed); return; }
+                }
+            }
+            _ = tokio::time::sleep_until(next_command) => {
+                next_command += Duration::from_secs_f64(args.command_interval);
+                if !advertised_goal || awaiting_event.is_some() || awaiting_state.is_some() { continue; }
+                let goal = json!({
+                    "header": { "frame_id": "world", "stamp": { "sec": 0, "nsec": 0 } },
+                    "pose": { "position": { "x": rng.uniform(-50.0, 50.0), "y": rng.uniform(-50.0, 50.0), "z": 0 }, "orientation": { "x": 0, "y": 0, "z": 0, "w": 1 } },
+                });
+                let mut data = vec![1u8, 1, 0, 0, 0];
+                data.extend_from_slice(goal.to_string().as_bytes());
+                awaiting_event = Some(Instant::now());
+                if ws.send(Message::Binary(data.into())).await.is_err() {
                     counts.disconnects.fetch_add(1, Ordering::Relaxed);
                     return;
                 }
@@ -378,8 +476,13 @@ async fn run(args: Args) -> Result<Value, String> {
     let ws_base = base.replacen("http://", "ws://", 1);
     let mut tasks = Vec::new();
     for (i, id) in ids.iter().enumerate().filter(|_| !args.no_viewers) {
-        let url = format!("{ws_base}/v1/sessions/{id}/ws?frame_rate_hz={}", args.viewer_hz);
-        tasks.push(tokio::spawn(viewer(url, args.clone(), counts.clone(), stop.clone(), i as u64 + 7)));
+        if args.protocol == "foxglove" {
+            let url = format!("{ws_base}/v1/sessions/{id}/foxglove?frame_rate_hz={}", args.viewer_hz);
+            tasks.push(tokio::spawn(foxglove_viewer(url, args.clone(), counts.clone(), stop.clone(), i as u64 + 7)));
+        } else {
+            let url = format!("{ws_base}/v1/sessions/{id}/ws?frame_rate_hz={}", args.viewer_hz);
+            tasks.push(tokio::spawn(viewer(url, args.clone(), counts.clone(), stop.clone(), i as u64 + 7)));
+        }
     }
     tokio::time::sleep(Duration::from_secs_f64(args.warmup)).await;
 
@@ -438,6 +541,8 @@ async fn run(args: Args) -> Result<Value, String> {
         "frames_expected": expected_frames,
         "frames_delivered_percent": if expected_frames > 0.0 { json!(100.0 * frames / expected_frames) } else { Value::Null },
         "frames_dropped_by_server": dropped,
+        "protocol": args.protocol,
+        "bytes_per_state": if frames > 0.0 { json!(counts.state_bytes.load(Ordering::Relaxed) as f64 / frames) } else { Value::Null },
         "commands_acked": counts.acks.load(Ordering::Relaxed),
         "command_errors": counts.errors.load(Ordering::Relaxed),
         "command_to_state_ms": { "samples": lat.len(), "p50": percentile(&lat, 0.5), "p99": cmd_p99, "max": lat.last().copied().unwrap_or(f64::NAN) },
