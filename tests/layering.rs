@@ -5,10 +5,12 @@
 //!   framework, JSON, logging or I/O crate, and its source touches no file,
 //!   socket, clock, thread or terminal;
 //! - the service's rooms use only rooms below them, so there is no import
-//!   circle: `wire` and `telemetry` at the bottom, then `session`, then the
-//!   sinks (`hub`, `recorder`, which do not know each other), `config`,
-//!   `registry`, `http`, and the entry point in `lib.rs`;
-//! - inside `http`, the routes and the WebSocket do not use each other.
+//!   circle: `wire` and `telemetry` at the bottom, then `channels` (a state
+//!   as Foxglove's channels) and `session`, then the sinks (`hub`,
+//!   `recorder`, which do not know each other), `config`, `registry`,
+//!   `http`, and the entry point in `lib.rs`;
+//! - `channels` touches no file, socket or clock;
+//! - inside `http`, the routes and the two WebSockets do not use each other.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -140,10 +142,33 @@ fn the_service_rooms_use_only_the_rooms_below_them() {
 #[test]
 fn the_routes_and_the_websocket_do_not_use_each_other() {
     let http = root().join("src/http");
-    for (file, other) in [("ws.rs", "sessions"), ("sessions.rs", "ws"), ("recordings.rs", "ws"), ("ws.rs", "recordings")] {
+    let pairs = [
+        ("ws.rs", "sessions"),
+        ("sessions.rs", "ws"),
+        ("recordings.rs", "ws"),
+        ("ws.rs", "recordings"),
+        ("ws.rs", "foxglove"),
+        ("sessions.rs", "foxglove"),
+        ("foxglove/mod.rs", "ws"),
+        ("foxglove/mod.rs", "sessions"),
+    ];
+    for (file, other) in pairs {
         let text = code(&http.join(file));
         for pattern in [format!("super::{other}"), format!("http::{other}")] {
             assert!(!text.contains(&pattern), "http/{file} uses {pattern}");
+        }
+    }
+}
+
+#[test]
+fn the_channels_do_no_io() {
+    let mut files = Vec::new();
+    rust_files(&root().join("src/channels"), &mut files);
+    assert!(files.len() >= 4, "{files:?}");
+    for f in files {
+        let text = code(&f);
+        for banned in ["std::fs", "std::net", "std::thread", "Instant::now", "SystemTime", "tokio", "std::io::Write"] {
+            assert!(!text.contains(banned), "{} uses {banned}", f.display());
         }
     }
 }

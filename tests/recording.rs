@@ -240,6 +240,7 @@ async fn a_session_is_recorded_and_read_back() {
     let mut log_times = Vec::new();
     let mut start_ns = None;
     let mut last_scene = None;
+    let mut last_tf: Option<(u64, Vec<Value>)> = None;
     let mut scenes_checked = 0;
     let (mut deleted, mut drawn_added) = (false, false);
     let (mut last_full, mut fulls) = (None, 0);
@@ -258,6 +259,7 @@ async fn a_session_is_recorded_and_read_back() {
             assert_eq!(frames.len(), 13, "{frames:?}");
             assert_eq!((frames[0], frames[12]), ("leader", "vehicle-11"));
             assert!(v["transforms"].as_array().unwrap().iter().all(|t| t["parent_frame_id"] == "world"));
+            last_tf = Some((m.log_time, v["transforms"].as_array().unwrap()[1..].to_vec()));
         }
         if m.channel.topic == "/scene" {
             // The removed obstacle is deleted from the scene once, and not
@@ -280,27 +282,31 @@ async fn a_session_is_recorded_and_read_back() {
             let since = m.log_time - last_full.expect("the first scene is whole");
             assert!(since <= 5_000_000_000, "{since} ns of sim time since the whole scene was written");
             fulls += full as u32;
-            // One entity per vehicle, `vehicle-N`, each with its body.
-            let drawn: Vec<Value> = v["entities"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .filter(|e| e["id"].as_str().unwrap().starts_with("vehicle-"))
-                .map(|e| e["cylinders"][0].clone())
-                .collect();
-            last_scene = Some((m.log_time, drawn));
+            // One entity per vehicle, `vehicle-N`, each with its body,
+            // locked to its own frame; all of them in a whole scene.
+            let vehicles: Vec<&Value> =
+                v["entities"].as_array().unwrap().iter().filter(|e| e["id"].as_str().unwrap().starts_with("vehicle-")).collect();
+            for e in &vehicles {
+                assert_eq!((&e["frame_id"], &e["frame_locked"]), (&e["id"], &Value::Bool(true)), "{e}");
+                assert_eq!(e["cylinders"].as_array().unwrap().len(), 1);
+            }
+            if full {
+                assert_eq!(vehicles.len(), 12);
+            }
+            last_scene = Some(m.log_time);
         }
         if m.channel.topic == "/vehicles" {
-            // Each state's scene draws the vehicles where /vehicles has them.
-            let (at, drawn) = last_scene.take().expect("a scene before each state");
+            // Each state has its scene, and its /tf puts each vehicle's
+            // frame (and so its drawing) where /vehicles has it.
+            assert_eq!(last_scene.take(), Some(m.log_time), "a scene with each state");
+            let (at, frames) = last_tf.take().expect("a /tf with each state");
             assert_eq!(at, m.log_time);
-            let bodies = &drawn;
             let states = v["vehicles"].as_array().unwrap();
-            assert_eq!(bodies.len(), states.len());
-            for (body, state) in bodies.iter().zip(states) {
+            assert_eq!(frames.len(), states.len());
+            for (frame, state) in frames.iter().zip(states) {
                 for axis in ["x", "y"] {
                     let want = state[axis].as_f64().unwrap();
-                    let got = body["pose"]["position"][axis].as_f64().unwrap();
+                    let got = frame["translation"][axis].as_f64().unwrap();
                     assert!((got - want).abs() <= 0.5e-4, "{axis}: drawn at {got}, is at {want}");
                 }
             }

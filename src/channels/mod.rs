@@ -39,6 +39,8 @@ pub struct StartInfo {
     /// `(from, to)` pairs of the formation's neighbour links.
     pub links: Vec<(usize, usize)>,
     pub body_radius: f64,
+    /// How far each handle point is ahead of its axle.
+    pub handle_distance: f64,
     pub vehicles: usize,
 }
 
@@ -56,6 +58,7 @@ impl StartInfo {
             obstacles: crate::wire::obstacle_list(world.obstacles()),
             links,
             body_radius: world.params().vehicle.body_radius,
+            handle_distance: world.params().vehicle.handle_distance,
             vehicles: world.len(),
         }
     }
@@ -75,6 +78,11 @@ pub struct Encoder {
     /// Scene entities to delete with the next state (removed obstacles).
     deletions: Vec<String>,
     path_sent: Option<LeaderModeWire>,
+    /// Each vehicle's status as last drawn (its colour); empty until the
+    /// scene is first drawn.
+    drawn_status: Vec<&'static str>,
+    /// The vehicles to draw with this state (reused).
+    draw: Vec<usize>,
     scene_refresh: Duration,
     /// The channels to encode; the others are skipped (their state is
     /// still kept). All of them unless set.
@@ -91,7 +99,9 @@ impl Encoder {
             session: start.session,
             start_ns: start.start_ns,
             last_log_time: 0,
-            drawing: scene::Drawing::new(start.body_radius, start.vehicles, &start.links, forces),
+            drawing: scene::Drawing::new(start.body_radius, start.handle_distance, start.vehicles, &start.links, forces),
+            drawn_status: Vec::new(),
+            draw: Vec::new(),
             obstacles: start.obstacles.clone(),
             obstacles_sent: None,
             deletions: Vec::new(),
@@ -116,6 +126,7 @@ impl Encoder {
     pub fn redraw(&mut self) {
         self.obstacles_sent = None;
         self.path_sent = None;
+        self.drawn_status.clear();
     }
 
     /// The session's wall-clock start plus `sim_time`; never earlier than
@@ -208,7 +219,7 @@ impl Encoder {
         self.obstacles_sent = None;
     }
 
-    /// The messages of one state: `/scene`, `/vehicles`, `/leader`, `/tf`
+    /// The messages of one state: `/tf`, `/scene`, `/vehicles`, `/leader`
     /// and `/metrics`, all at the same log time.
     pub fn state<E>(&mut self, t: &StateFrame, mut emit: impl FnMut(Channel, u64, &[u8]) -> Result<(), E>) -> Result<(), E> {
         let log_time = self.log_time(t.sim_time);
@@ -220,10 +231,30 @@ impl Encoder {
         let obstacles_due = self.obstacles_sent.is_none_or(|at| t.sim_time - at >= refresh || t.sim_time < at);
         let path_changed = obstacles_due || self.path_sent.as_ref() != Some(&t.leader.mode);
         let forces = t.forces.as_deref().unwrap_or_default();
+        // The frames first: the leader's and each vehicle's, which the
+        // scene's entities are locked to and a 3D view can follow.
+        let l = t.leader.position;
+        let yaw = t.leader.heading;
+        self.put_with(Channel::Tf, log_time, |buf, me| scene::write_tf(buf, &me.drawing, stamp, l, yaw, &t.vehicles), &mut emit)?;
         // Deletions not sent are dropped: a viewer that takes `/scene`
         // again is drawn the whole scene.
         let deletions = std::mem::take(&mut self.deletions);
         if self.wanted[Channel::Scene as usize] {
+            // Vehicles are drawn with the whole scene, and when their
+            // status (colour) changes; `/tf` moves them in between.
+            let mut draw = std::mem::take(&mut self.draw);
+            draw.clear();
+            if obstacles_due || self.drawn_status.len() != t.vehicles.len() {
+                draw.extend(0..t.vehicles.len());
+                self.drawn_status = t.vehicles.iter().map(|v| v.status).collect();
+            } else {
+                for (i, (v, drawn)) in t.vehicles.iter().zip(&mut self.drawn_status).enumerate() {
+                    if v.status != *drawn {
+                        *drawn = v.status;
+                        draw.push(i);
+                    }
+                }
+            }
             let out = self.put_with(
                 Channel::Scene,
                 log_time,
@@ -233,7 +264,8 @@ impl Encoder {
                         deletions: &deletions,
                         vehicles: &t.vehicles,
                         forces,
-                        leader: t.leader.position,
+                        draw: &draw,
+                        leader: obstacles_due,
                         obstacles: obstacles_due.then_some(&me.obstacles[..]),
                         path: path_changed.then_some(&t.leader.mode),
                     };
@@ -241,6 +273,7 @@ impl Encoder {
                 },
                 &mut emit,
             );
+            self.draw = draw;
             out?;
             if obstacles_due {
                 self.obstacles_sent = Some(t.sim_time);
@@ -250,13 +283,8 @@ impl Encoder {
             }
         }
         self.put_with(Channel::Vehicles, log_time, |buf, _| scene::write_vehicles(buf, t.tick, t.sim_time, &t.vehicles, forces), &mut emit)?;
-        let l = t.leader.position;
-        let yaw = t.leader.heading;
         let pose = PoseInFrame { timestamp: stamp, frame_id: FRAME.into(), pose: Pose::planar(l.x, l.y, 0.0, yaw) };
         self.put(Channel::Leader, log_time, &pose, &mut emit)?;
-        // Frames for the leader and each vehicle, so that a 3D view can
-        // follow any of them.
-        self.put_with(Channel::Tf, log_time, |buf, me| scene::write_tf(buf, &me.drawing, stamp, l, yaw, &t.vehicles), &mut emit)?;
         if self.wanted[Channel::Metrics as usize] {
             let metrics = MetricsMessage { tick: t.tick, sim_time: t.sim_time, metrics: t.metrics };
             let mut metrics = serde_json::to_value(&metrics).expect("metrics serialise");

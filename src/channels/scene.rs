@@ -34,7 +34,8 @@ const DELETE_MATCHING_ID: u8 = 0;
 
 /// The constant parts of one recording's per-state entities.
 pub struct Drawing {
-    radius: f64,
+    /// How far the handle point is ahead of the axle.
+    handle_distance: f64,
     body_ok: String,
     body_faulted: String,
     heading: String,
@@ -57,7 +58,7 @@ fn planar0() -> Pose {
 }
 
 impl Drawing {
-    pub fn new(body_radius: f64, vehicles: usize, links: &[(usize, usize)], forces: bool) -> Self {
+    pub fn new(body_radius: f64, handle_distance: f64, vehicles: usize, links: &[(usize, usize)], forces: bool) -> Self {
         let r = body_radius.max(0.05);
         let pose = planar0();
         let body = |color| CylinderPrimitive {
@@ -106,7 +107,7 @@ impl Drawing {
         let (head, links_tail) = line_json.split_once("\"points\":[]").expect("an empty points array");
         let links_head = format!("{head}\"points\":");
         Drawing {
-            radius: r,
+            handle_distance,
             body_ok: tail_after_pose(&body(BLUE), &pose),
             body_faulted: tail_after_pose(&body(RED), &pose),
             heading: tail_after_pose(&heading, &pose),
@@ -124,13 +125,21 @@ impl Drawing {
 
 /// The start of an entity, up to and without its primitive arrays.
 fn entity_head(out: &mut Vec<u8>, stamp: Time, id: &str) {
+    entity_head_in(out, stamp, id, foxglove::FRAME, false);
+}
+
+/// … in `frame`; a frame-locked entity moves with its frame as `/tf`
+/// moves it, so it need not be sent again.
+fn entity_head_in(out: &mut Vec<u8>, stamp: Time, id: &str, frame: &str, locked: bool) {
     raw(out, "{\"timestamp\":");
     time(out, stamp);
     raw(out, ",\"frame_id\":\"");
-    raw(out, foxglove::FRAME);
+    raw(out, frame);
     raw(out, "\",\"id\":\"");
     raw(out, id);
-    raw(out, "\",\"lifetime\":{\"sec\":0,\"nsec\":0},\"frame_locked\":false,\"metadata\":[]");
+    raw(out, "\",\"lifetime\":{\"sec\":0,\"nsec\":0},\"frame_locked\":");
+    raw(out, if locked { "true" } else { "false" });
+    raw(out, ",\"metadata\":[]");
 }
 
 /// Writes the primitive arrays of an entity in their schema order; `fill`
@@ -158,15 +167,22 @@ fn comma(out: &mut Vec<u8>, first: &mut bool) {
     }
 }
 
-/// One recorded state's `/scene`: the vehicles, the leader, the links and,
-/// when due, the obstacles and the leader's path.
+/// One state's `/scene`. Each vehicle is an entity locked to its own
+/// frame in `/tf` (`vehicle-N`), and the leader one locked to `leader`:
+/// drawn when the whole scene is and when a vehicle's status changes,
+/// and moved by `/tf` in between. What changes shape with every state (the
+/// links between handle points, the controls if drawn) is written every
+/// time, in the world frame.
 pub struct SceneState<'a> {
     pub stamp: Time,
     /// Entities to take out of the scene (removed obstacles), by id.
     pub deletions: &'a [String],
     pub vehicles: &'a [VehicleOut],
     pub forces: &'a [ForcesOut],
-    pub leader: V2,
+    /// The vehicles whose entities to draw, by index.
+    pub draw: &'a [usize],
+    /// Draw the leader's entity.
+    pub leader: bool,
     /// Obstacles to draw again, if it is time.
     pub obstacles: Option<&'a [ObstacleWire]>,
     /// The leader's mode, if it changed.
@@ -182,24 +198,45 @@ pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
         serde_json::to_writer(&mut *out, &d).expect("deletions serialise");
     }
     raw(out, "],\"entities\":[");
+    let mut first = true;
     for o in s.obstacles.unwrap_or_default() {
+        comma(out, &mut first);
         serde_json::to_writer(&mut *out, &obstacle_entity(s.stamp, o)).expect("entities serialise");
-        out.push(b',');
     }
     if let Some(mode) = s.path {
+        comma(out, &mut first);
         serde_json::to_writer(&mut *out, &path_entity(s.stamp, mode)).expect("entities serialise");
-        out.push(b',');
     }
-    vehicles_entity(out, d, s);
-    entity_head(out, s.stamp, "leader");
-    entity_arrays(out, |out, name| {
-        if name == "cubes" {
-            primitive(out, s.leader.x, s.leader.y, Z_LEADER, std::f64::consts::FRAC_PI_4);
-            raw(out, &d.leader);
+    for &i in s.draw {
+        if let Some(v) = s.vehicles.get(i) {
+            comma(out, &mut first);
+            vehicle_entity(out, d, s.stamp, i, v);
         }
-    });
+    }
+    if s.leader {
+        comma(out, &mut first);
+        entity_head_in(out, s.stamp, "leader", "leader", true);
+        entity_arrays(out, |out, name| {
+            if name == "cubes" {
+                primitive(out, 0.0, 0.0, Z_LEADER, std::f64::consts::FRAC_PI_4);
+                raw(out, &d.leader);
+            }
+        });
+    }
+    if d.forces {
+        comma(out, &mut first);
+        entity_head(out, s.stamp, "controls");
+        entity_arrays(out, |out, name| {
+            if name == "arrows" {
+                let mut first = true;
+                for (v, f) in s.vehicles.iter().zip(s.forces) {
+                    control_arrow(out, &mut first, v.handle, f.control);
+                }
+            }
+        });
+    }
     if d.has_links {
-        out.push(b',');
+        comma(out, &mut first);
         entity_head(out, s.stamp, "links");
         entity_arrays(out, |out, name| {
             if name == "lines" {
@@ -228,52 +265,39 @@ fn point(out: &mut Vec<u8>, p: V2, z: f64) {
     out.push(b'}');
 }
 
-/// Every vehicle in one entity (a scene of many small entities is mostly
-/// their empty arrays): body, heading arrow, handle point, label and, if
-/// asked for, the control as an arrow. A vehicle whose state is not finite
-/// is not drawn.
-/// One entity per vehicle, `vehicle-N` (stable, and the name of its frame
-/// in `/tf`): body, heading arrow (and control), handle point, number. A
-/// vehicle whose state is not finite is left out.
-fn vehicles_entity(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
-    let r = d.radius;
-    let drawn = |v: &VehicleOut| [v.x, v.y, v.theta, v.handle.x, v.handle.y].iter().all(|c| c.is_finite());
-    for (i, v) in s.vehicles.iter().enumerate().filter(|(_, v)| drawn(v)) {
-        entity_head(out, s.stamp, &d.frames[i]);
-        entity_arrays(out, |out, name| match name {
-            "arrows" => {
-                primitive(out, v.x, v.y, Z_ARROW, v.theta);
-                raw(out, &d.heading);
-                if let Some(f) = s.forces.get(i).filter(|_| d.forces) {
-                    control_arrow(out, v.handle, f.control);
-                }
-            }
-            "spheres" => {
-                primitive(out, v.handle.x, v.handle.y, Z_HANDLE, 0.0);
-                raw(out, &d.handle);
-            }
-            "cylinders" => {
-                primitive(out, v.x, v.y, Z_BODY, v.theta);
-                raw(out, if v.status == "ok" { &d.body_ok } else { &d.body_faulted });
-            }
-            "texts" => {
-                primitive(out, v.x, v.y + 1.5 * r, Z_LABEL, 0.0);
-                raw(out, &d.labels[i]);
-            }
-            _ => {}
-        });
-        // The leader's entity always follows.
-        out.push(b',');
-    }
+/// Vehicle `i`'s entity, `vehicle-N` (stable, and the name of its frame in
+/// `/tf`), in that frame: body, heading arrow, handle point, number; red
+/// when the vehicle is faulted.
+fn vehicle_entity(out: &mut Vec<u8>, d: &Drawing, stamp: Time, i: usize, v: &VehicleOut) {
+    entity_head_in(out, stamp, &d.frames[i], &d.frames[i], true);
+    entity_arrays(out, |out, name| match name {
+        "arrows" => {
+            primitive(out, 0.0, 0.0, Z_ARROW, 0.0);
+            raw(out, &d.heading);
+        }
+        "spheres" => {
+            primitive(out, d.handle_distance, 0.0, Z_HANDLE, 0.0);
+            raw(out, &d.handle);
+        }
+        "cylinders" => {
+            primitive(out, 0.0, 0.0, Z_BODY, 0.0);
+            raw(out, if v.status == "ok" { &d.body_ok } else { &d.body_faulted });
+        }
+        "texts" => {
+            primitive(out, 0.0, 0.0, Z_LABEL, 0.0);
+            raw(out, &d.labels[i]);
+        }
+        _ => {}
+    });
 }
 
 /// The control `u` at the handle, four units long per unit of `u`.
-fn control_arrow(out: &mut Vec<u8>, at: V2, u: V2) {
+fn control_arrow(out: &mut Vec<u8>, first: &mut bool, at: V2, u: V2) {
     let len = u.x.hypot(u.y);
-    if !(len > 0.0 && len.is_finite()) {
+    if !(len > 0.0 && len.is_finite() && at.x.is_finite() && at.y.is_finite()) {
         return;
     }
-    out.push(b',');
+    comma(out, first);
     primitive(out, at.x, at.y, Z_FORCE, u.y.atan2(u.x));
     raw(out, ",\"shaft_length\":");
     fixed(out, 4.0 * len, 4);
@@ -487,22 +511,23 @@ mod tests {
     }
 
     #[test]
-    fn the_scene_reads_back_as_a_scene_update_with_every_vehicle_where_it_is() {
+    fn the_whole_scene_reads_back_with_every_vehicle_in_its_own_frame() {
         let w = running_world();
         let start = StartInfo::for_world(&w, 1, None, "{}".into(), 0);
         let mut t = tick_record(&w);
         t.vehicles[1].status = "runaway";
-        t.vehicles[2].x = f64::NAN;
-        let d = Drawing::new(start.body_radius, start.vehicles, &start.links, true);
+        let d = Drawing::new(start.body_radius, start.handle_distance, start.vehicles, &start.links, true);
         let stamp = Time { sec: 12, nsec: 345 };
         let mut out = Vec::new();
         let gone = vec![obstacle_entity_id(99)];
+        let all: Vec<usize> = (0..t.vehicles.len()).collect();
         let state = SceneState {
             stamp,
             deletions: &gone,
             vehicles: &t.vehicles,
             forces: &t.forces,
-            leader: t.leader.position,
+            draw: &all,
+            leader: true,
             obstacles: Some(&start.obstacles),
             path: Some(&t.leader.mode),
         };
@@ -513,39 +538,38 @@ mod tests {
         let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();
         assert_eq!(ids.iter().filter(|i| i.starts_with("obstacle-")).count(), start.obstacles.len());
         let n = t.vehicles.len();
-        // One entity per vehicle, by its stable id; the one that is not
-        // finite is left out.
-        let drawn: Vec<(usize, &VehicleOut)> = t.vehicles.iter().enumerate().filter(|(i, _)| *i != 2).collect();
         let mut want: Vec<String> = vec!["leader-path".into()];
-        want.extend(drawn.iter().map(|(i, _)| format!("vehicle-{i}")));
-        want.extend(["leader".into(), "links".into()]);
+        want.extend((0..n).map(vehicle_frame));
+        want.extend(["leader".into(), "controls".into(), "links".into()]);
         assert!(ids.ends_with(&want.iter().map(String::as_str).collect::<Vec<_>>()), "{ids:?}");
-        assert!(scene.entities.iter().all(|e| e.timestamp == stamp && e.frame_id == "world"));
+        assert!(scene.entities.iter().all(|e| e.timestamp == stamp));
 
-        let first = ids.len() - 2 - drawn.len();
-        let mut controls = 0;
-        for (k, &(i, o)) in drawn.iter().enumerate() {
-            let v = &scene.entities[first + k];
-            assert_eq!((v.cylinders.len(), v.spheres.len(), v.texts.len()), (1, 1, 1), "vehicle {i}");
-            let body = &v.cylinders[0];
-            assert_eq!(serde_json::to_value(body.pose).unwrap(), pose_value(o.x, o.y, 0.1, o.theta), "vehicle {i}");
-            assert_eq!(body.color, if i == 1 { RED } else { BLUE });
-            assert_eq!(serde_json::to_value(v.spheres[0].pose).unwrap(), pose_value(o.handle.x, o.handle.y, 0.25, 0.0));
+        // Each vehicle in its own frame, locked to it: the body at the
+        // frame's origin, the handle point ahead of it on its x axis.
+        let first = ids.len() - 3 - n;
+        for i in 0..n {
+            let v = &scene.entities[first + i];
+            assert_eq!((v.frame_id.as_str(), v.frame_locked), (vehicle_frame(i).as_str(), true));
+            assert_eq!((v.arrows.len(), v.cylinders.len(), v.spheres.len(), v.texts.len()), (1, 1, 1, 1), "vehicle {i}");
+            assert_eq!(serde_json::to_value(v.cylinders[0].pose).unwrap(), pose_value(0.0, 0.0, 0.1, 0.0));
+            assert_eq!(v.cylinders[0].color, if i == 1 { RED } else { BLUE });
+            assert_eq!(serde_json::to_value(v.spheres[0].pose).unwrap(), pose_value(start.handle_distance, 0.0, 0.25, 0.0));
             assert_eq!(v.texts[0].text, i.to_string());
-            // A heading arrow, and the control when it has one.
-            let control = t.forces[i].control.x.hypot(t.forces[i].control.y) > 0.0;
-            controls += control as usize;
-            assert_eq!(v.arrows.len(), 1 + control as usize, "vehicle {i}");
         }
-        assert!(controls > 0 && n > drawn.len());
+        let leader = &scene.entities[ids.len() - 3];
+        assert_eq!((leader.frame_id.as_str(), leader.frame_locked, leader.cubes.len()), ("leader", true, 1));
 
-        let leader = &scene.entities[ids.len() - 2];
-        assert_eq!(leader.cubes.len(), 1);
-        let l = t.leader.position;
-        assert_eq!(serde_json::to_value(leader.cubes[0].pose).unwrap(), pose_value(l.x, l.y, 0.2, std::f64::consts::FRAC_PI_4));
+        // The controls, in the world, where the handles are.
+        let controls = &scene.entities[ids.len() - 2];
+        assert_eq!(controls.frame_id, "world");
+        let moving = t.forces.iter().filter(|f| f.control.x.hypot(f.control.y) > 0.0).count();
+        assert!(moving > 0);
+        assert_eq!(controls.arrows.len(), moving);
 
         // The links: one point per handle, and a pair of indices per link.
-        let links = &scene.entities[ids.len() - 1].lines[0];
+        let links = &scene.entities[ids.len() - 1];
+        assert_eq!(links.frame_id, "world");
+        let links = &links.lines[0];
         assert_eq!(links.kind, LINE_LIST);
         assert_eq!(links.points.len(), n);
         assert_eq!(links.points[3], Point3 { x: foxglove::short(t.vehicles[3].handle.x), y: foxglove::short(t.vehicles[3].handle.y), z: 0.05 });
@@ -555,19 +579,34 @@ mod tests {
     }
 
     #[test]
-    fn without_obstacles_or_path_or_links_the_scene_is_just_vehicles_and_leader() {
+    fn between_whole_scenes_only_what_changes_shape_is_written() {
         let w = running_world();
         let t = tick_record(&w);
-        let d = Drawing::new(0.5, t.vehicles.len(), &[], false);
+        let links = [(0, 1), (1, 2)];
+        let d = Drawing::new(0.5, 0.5, t.vehicles.len(), &links, false);
         let mut out = Vec::new();
-        let state = SceneState { stamp: Time { sec: 1, nsec: 2 }, deletions: &[], vehicles: &t.vehicles, forces: &t.forces, leader: t.leader.position, obstacles: None, path: None };
+        let state = SceneState {
+            stamp: Time { sec: 1, nsec: 2 },
+            deletions: &[],
+            vehicles: &t.vehicles,
+            forces: &t.forces,
+            draw: &[4],
+            leader: false,
+            obstacles: None,
+            path: None,
+        };
         write_scene(&mut out, &d, &state);
         let scene: SceneUpdate = serde_json::from_slice(&out).unwrap();
         let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();
-        let mut want: Vec<String> = (0..t.vehicles.len()).map(|i| format!("vehicle-{i}")).collect();
-        want.push("leader".into());
-        assert_eq!(ids, want);
-        assert!(scene.entities[..t.vehicles.len()].iter().all(|e| e.arrows.len() == 1), "no control arrows unless asked for");
+        // Vehicle 4 (say its status changed) and the links; no controls
+        // unless asked for.
+        assert_eq!(ids, ["vehicle-4", "links"]);
+        // Without links, nothing at all.
+        let d = Drawing::new(0.5, 0.5, t.vehicles.len(), &[], false);
+        let mut out = Vec::new();
+        write_scene(&mut out, &d, &SceneState { draw: &[], ..state });
+        let scene: SceneUpdate = serde_json::from_slice(&out).unwrap();
+        assert!(scene.entities.is_empty() && scene.deletions.is_empty());
     }
 
     #[test]
@@ -576,7 +615,7 @@ mod tests {
         let w = running_world();
         let mut t = tick_record(&w);
         t.vehicles[4].x = f64::NAN;
-        let d = Drawing::new(0.5, t.vehicles.len(), &[], false);
+        let d = Drawing::new(0.5, 0.5, t.vehicles.len(), &[], false);
         let stamp = Time { sec: 3, nsec: 4 };
         let mut out = Vec::new();
         write_tf(&mut out, &d, stamp, t.leader.position, 0.7, &t.vehicles);

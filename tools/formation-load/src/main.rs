@@ -72,10 +72,16 @@ struct Args {
     #[arg(long)]
     no_viewers: bool,
     /// The viewers' protocol: `ours` (`/ws`, state frames) or `foxglove`
-    /// (`/foxglove`, every channel subscribed, commands as goal poses
-    /// published on `/move_base_simple/goal`).
+    /// (`/foxglove`, commands as goal poses published on
+    /// `/move_base_simple/goal`).
     #[arg(long, default_value = "ours", value_parser = ["ours", "foxglove"])]
     protocol: String,
+    /// With `--protocol foxglove`: the topics each client subscribes to,
+    /// comma-separated, or `all`. The default is what the layout in
+    /// clients/foxglove subscribes to (3D: /scene and /tf; Plot: /metrics;
+    /// Log: /events/log), and /events, which the tool times commands by.
+    #[arg(long, default_value = "/scene,/tf,/metrics,/events/log,/events")]
+    foxglove_topics: String,
 }
 
 /// What the viewers count, shared.
@@ -344,8 +350,8 @@ async fn viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: Arc<Atomi
     let _ = ws.close(None).await;
 }
 
-/// A Foxglove client: subscribes to every channel, counts a state per
-/// `/vehicles` message and the bytes of every message data, and now and
+/// A Foxglove client: subscribes to `--foxglove-topics`, counts a state per
+/// `/tf` message and the bytes of every message data, and now and
 /// then publishes a goal pose, timing it to the first state after the
 /// session reports the leader's new mode on `/events`.
 async fn foxglove_viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: Arc<AtomicBool>, seed: u64) {
@@ -373,7 +379,13 @@ async fn foxglove_viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: 
                         let v: Value = serde_json::from_str(&t).unwrap_or(Value::Null);
                         if v["op"] == "advertise" && topics.is_empty() {
                             let channels = v["channels"].as_array().cloned().unwrap_or_default();
-                            let subs: Vec<Value> = channels.iter().enumerate().map(|(i, c)| json!({ "id": i, "channelId": c["id"] })).collect();
+                            let wanted = |t: &str| args.foxglove_topics == "all" || args.foxglove_topics.split(',').any(|w| w == t);
+                            let subs: Vec<Value> = channels
+                                .iter()
+                                .enumerate()
+                                .filter(|(_, c)| wanted(c["topic"].as_str().unwrap_or_default()))
+                                .map(|(i, c)| json!({ "id": i, "channelId": c["id"] }))
+                                .collect();
                             topics = channels.iter().map(|c| c["topic"].as_str().unwrap_or_default().to_string()).collect();
                             let sub = json!({ "op": "subscribe", "subscriptions": subs });
                             let adv = json!({ "op": "advertise", "channels": [{ "id": 1, "topic": "/move_base_simple/goal", "encoding": "json", "schemaName": "geometry_msgs/PoseStamped" }] });
@@ -393,7 +405,9 @@ async fn foxglove_viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: 
                         if measuring {
                             counts.state_bytes.fetch_add(b.len() as u64, Ordering::Relaxed);
                         }
-                        if topic == "/vehicles" {
+                        // A state is counted by its /tf, which every layout showing
+                        // the 3D scene takes.
+                        if topic == "/tf" {
                             if measuring {
                                 counts.frames.fetch_add(1, Ordering::Relaxed);
                             }
@@ -542,6 +556,7 @@ async fn run(args: Args) -> Result<Value, String> {
         "frames_delivered_percent": if expected_frames > 0.0 { json!(100.0 * frames / expected_frames) } else { Value::Null },
         "frames_dropped_by_server": dropped,
         "protocol": args.protocol,
+        "foxglove_topics": if args.protocol == "foxglove" { json!(args.foxglove_topics) } else { Value::Null },
         "bytes_per_state": if frames > 0.0 { json!(counts.state_bytes.load(Ordering::Relaxed) as f64 / frames) } else { Value::Null },
         "commands_acked": counts.acks.load(Ordering::Relaxed),
         "command_errors": counts.errors.load(Ordering::Relaxed),
