@@ -166,6 +166,13 @@ fn main() {
     let dt = world.params().dt;
     let start = StartInfo::for_world(&world, 1, None, String::new(), 1_797_000_000_000_000_000);
     let mut enc = Encoder::new(&start, Duration::from_secs(5), false);
+    // The same, for Foxglove's channels only: the JSON cost to set against
+    // protobuf's.
+    let mut enc_fox = Encoder::new(&start, Duration::from_secs(5), false);
+    for c in Channel::ALL {
+        enc_fox.wanted[c as usize] = matches!(c, Channel::Scene | Channel::Leader | Channel::Tf | Channel::Log);
+    }
+    let mut json_fox_time = Duration::ZERO;
     let states = (seconds / dt).round() as usize;
     let per_chunk = (1.0 / dt).round() as usize;
     let (mut json, mut proto) = (Totals::default(), Totals::default());
@@ -185,6 +192,13 @@ fn main() {
         })
         .expect("encoding never fails");
         json_time += t0.elapsed();
+        let t0 = Instant::now();
+        enc_fox.state(&frame, |_, _, data| {
+            std::hint::black_box(data);
+            Ok::<(), ()>(())
+        })
+        .expect("encoding never fails");
+        json_fox_time += t0.elapsed();
         typed.clear();
         own.clear();
         for (c, data) in &messages {
@@ -218,8 +232,9 @@ fn main() {
     let vehicle_seconds = world.len() as f64 * states as f64 * dt;
     let per = |b: u64| b as f64 / vehicle_seconds;
     println!("{} vehicles, {states} states ({seconds} s of sim time at {} Hz), every state recorded", world.len(), 1.0 / dt);
-    println!("                         bytes/vehicle-s raw   in zstd-1 chunks of 1 s   encode us/state (foxglove.* channels)");
-    println!("JSON (ours)              {:>20.0}   {:>23.0}   {:>10.1}", per(json.raw), per(json.compressed), json_time.as_secs_f64() * 1e6 / states as f64);
-    println!("protobuf (foxglove crate){:>20.0}   {:>23.0}   {:>10.1}", per(proto.raw), per(proto.compressed), proto_time.as_secs_f64() * 1e6 / states as f64);
-    println!("(the JSON time covers every channel, our own /vehicles and /metrics included; the protobuf time only Foxglove's)");
+    let us = |d: Duration| d.as_secs_f64() * 1e6 / states as f64;
+    println!("                         bytes/vehicle-s raw   in zstd-1 chunks of 1 s   encode us/state: Foxglove's channels (all)");
+    println!("JSON (ours)              {:>20.0}   {:>23.0}   {:>10.1} ({:.1})", per(json.raw), per(json.compressed), us(json_fox_time), us(json_time));
+    println!("protobuf (foxglove crate){:>20.0}   {:>23.0}   {:>10.1}", per(proto.raw), per(proto.compressed), us(proto_time));
+    println!("(our own /vehicles and /metrics are JSON in both totals)");
 }
