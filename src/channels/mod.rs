@@ -144,15 +144,7 @@ impl Encoder {
         msg: &T,
         emit: &mut impl FnMut(Channel, u64, &[u8]) -> Result<(), E>,
     ) -> Result<(), E> {
-        if !self.wanted[channel as usize] {
-            return Ok(());
-        }
-        let mut buf = std::mem::take(&mut self.buf);
-        buf.clear();
-        serde_json::to_writer(&mut buf, msg).expect("channel messages serialise");
-        let out = emit(channel, log_time, &buf);
-        self.buf = buf;
-        out
+        self.put_with(channel, log_time, |buf, _| serde_json::to_writer(buf, msg).expect("channel messages serialise"), emit)
     }
 
     fn put_with<E>(

@@ -2,7 +2,8 @@
 //! session's clients, a writer that gives up on a client that stops
 //! reading, and which states a client is due.
 
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::extract::ws::{CloseFrame, Message, WebSocket};
@@ -138,4 +139,33 @@ pub fn stalled(telemetry: &crate::telemetry::Telemetry, why: &'static str) -> (u
         tracing::info!("closing a websocket client that stopped reading");
     }
     (CLOSE_POLICY, why)
+}
+
+/// When a client was last heard from: its reader marks each message, and
+/// the writer's ping check asks.
+#[derive(Clone)]
+pub struct Liveness {
+    started: Instant,
+    last_heard_ms: Arc<AtomicU64>,
+}
+
+impl Liveness {
+    pub fn new() -> Self {
+        Liveness { started: Instant::now(), last_heard_ms: Arc::default() }
+    }
+
+    pub fn heard(&self) {
+        self.last_heard_ms.store(self.started.elapsed().as_millis() as u64, Ordering::Relaxed);
+    }
+
+    /// Nothing heard for three ping intervals.
+    pub fn unresponsive(&self, ping_interval: Duration) -> bool {
+        let heard = Duration::from_millis(self.last_heard_ms.load(Ordering::Relaxed));
+        self.started.elapsed().saturating_sub(heard) > 3 * ping_interval
+    }
+}
+
+/// Whether a read failed because the message was over the size limit.
+pub fn too_big(e: axum::Error) -> bool {
+    matches!(e.into_inner().downcast_ref::<tungstenite::Error>(), Some(tungstenite::Error::Capacity(_)))
 }

@@ -7,9 +7,7 @@
 //! (a `watch`), so a slow client skips frames instead of queueing them, and
 //! a client that accepts nothing for the stall timeout is closed.
 
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
@@ -26,7 +24,7 @@ use formation_core::ObstacleId;
 use super::convert::{self, session_info};
 use super::error::{ApiError, ApiPath, ApiQuery};
 use super::ratelimit::TokenBucket;
-use super::stream::{stalled, ClientSlot, Decimator, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
+use super::stream::{stalled, too_big, ClientSlot, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
 use super::App;
 use crate::registry::Entry;
 use crate::session::{Applied, Decimation, SessionError, Source, Update};
@@ -126,10 +124,9 @@ async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces
         return;
     }
 
-    let last_seen = Arc::new(AtomicU64::new(0));
-    let started = Instant::now();
+    let liveness = Liveness::new();
     let (control_tx, mut control) = mpsc::channel::<Control>(64);
-    let reader = tokio::spawn(read(stream, state.clone(), session.clone(), control_tx, last_seen.clone(), started));
+    let reader = tokio::spawn(read(stream, state.clone(), session.clone(), control_tx, liveness.clone()));
     let mut ping = tokio::time::interval(cfg.ws_ping_interval);
     ping.tick().await;
     let mut dec = Decimator::new(rate);
@@ -203,8 +200,7 @@ async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces
                 }
             }
             _ = ping.tick() => {
-                let seen = Duration::from_millis(last_seen.load(Ordering::Relaxed));
-                if started.elapsed().saturating_sub(seen) > 3 * cfg.ws_ping_interval {
+                if liveness.unresponsive(cfg.ws_ping_interval) {
                     telemetry.ws_closed_unresponsive.inc();
                     break (CLOSE_POLICY, "no answer to pings");
                 }
@@ -236,12 +232,11 @@ async fn read(
     state: App,
     session: Entry,
     control: mpsc::Sender<Control>,
-    last_seen: Arc<AtomicU64>,
-    started: Instant,
+    liveness: Liveness,
 ) {
     let mut bucket = TokenBucket::new(state.limits().commands_per_second);
     while let Some(msg) = stream.next().await {
-        last_seen.store(started.elapsed().as_millis() as u64, Ordering::Relaxed);
+        liveness.heard();
         let text = match msg {
             Ok(Message::Text(t)) => t,
             Ok(Message::Binary(_)) => {
@@ -254,11 +249,7 @@ async fn read(
             Ok(Message::Ping(_) | Message::Pong(_)) => continue,
             Ok(Message::Close(_)) => break,
             Err(e) => {
-                let too_big = matches!(
-                    e.into_inner().downcast_ref::<tungstenite::Error>(),
-                    Some(tungstenite::Error::Capacity(_))
-                );
-                if too_big {
+                if too_big(e) {
                     let _ = control.send(Control::Close(CLOSE_TOO_BIG, "message larger than max_ws_message_bytes")).await;
                 }
                 return;

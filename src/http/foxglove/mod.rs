@@ -21,8 +21,6 @@ mod protocol;
 mod publish;
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
@@ -40,7 +38,7 @@ use formation_core::{LeaderMode, ObstacleShape, Vec2};
 use super::convert;
 use super::error::{ApiError, ApiPath, ApiQuery};
 use super::ratelimit::TokenBucket;
-use super::stream::{stalled, ClientSlot, Decimator, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
+use super::stream::{stalled, too_big, ClientSlot, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
 use super::App;
 use crate::channels::{Channel, Encoder, TOPICS};
 use crate::registry::Entry;
@@ -272,10 +270,9 @@ async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64) {
         }
     }
 
-    let last_seen = Arc::new(AtomicU64::new(0));
-    let started = Instant::now();
+    let liveness = Liveness::new();
     let (control_tx, mut control) = mpsc::channel::<Control>(64);
-    let reader = tokio::spawn(read(stream, state.clone(), entry.clone(), control_tx, last_seen.clone(), started, described.leader_limits));
+    let reader = tokio::spawn(read(stream, state.clone(), entry.clone(), control_tx, liveness.clone(), described.leader_limits));
     let mut ping = tokio::time::interval(cfg.ws_ping_interval);
     ping.tick().await;
     let mut dec = Decimator::new(rate);
@@ -369,8 +366,7 @@ async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64) {
                 telemetry.frames_sent.inc();
             }
             _ = ping.tick() => {
-                let seen = Duration::from_millis(last_seen.load(Ordering::Relaxed));
-                if started.elapsed().saturating_sub(seen) > 3 * cfg.ws_ping_interval {
+                if liveness.unresponsive(cfg.ws_ping_interval) {
                     telemetry.ws_closed_unresponsive.inc();
                     break (CLOSE_POLICY, "no answer to pings");
                 }
@@ -475,8 +471,7 @@ async fn read(
     state: App,
     entry: Entry,
     control: mpsc::Sender<Control>,
-    last_seen: Arc<AtomicU64>,
-    started: Instant,
+    liveness: Liveness,
     limits: LeaderLimitsPatch,
 ) {
     let mut bucket = TokenBucket::new(state.limits().commands_per_second);
@@ -492,13 +487,12 @@ async fn read(
             }
         };
         let Some(msg) = msg else { break };
-        last_seen.store(started.elapsed().as_millis() as u64, Ordering::Relaxed);
+        liveness.heard();
         let replies = match msg {
             Ok(Message::Ping(_) | Message::Pong(_)) => continue,
             Ok(Message::Close(_)) => break,
             Err(e) => {
-                let too_big = matches!(e.into_inner().downcast_ref::<tungstenite::Error>(), Some(tungstenite::Error::Capacity(_)));
-                if too_big {
+                if too_big(e) {
                     let _ = r.control.send(Control::Close(CLOSE_TOO_BIG, "message larger than max_ws_message_bytes")).await;
                 }
                 return;
