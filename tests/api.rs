@@ -107,8 +107,15 @@ async fn every_documented_route_is_served_as_documented() {
             let body = op["requestBody"]["content"]["application/json"]["example"].clone();
             let body = (!body.is_null()).then_some(body);
             let ok: u16 = op["responses"].as_object().unwrap().keys().map(|k| k.parse::<u16>().unwrap()).min().unwrap();
+            if ok == 101 && path.ends_with("/foxglove") {
+                // Foxglove's: a real handshake with its subprotocol.
+                let mut ws = srv.foxglove(&url).await.unwrap();
+                let d = ws.next_json(Duration::from_secs(5)).await.unwrap();
+                assert_eq!(d["op"], "serverInfo");
+                continue;
+            }
             if ok == 101 {
-                // The WebSocket: a real handshake.
+                // Ours: a real handshake.
                 let mut ws = srv.ws(&url).await;
                 let d = ws.next_json(Duration::from_secs(5)).await.unwrap();
                 assert_eq!(d["type"], "description");

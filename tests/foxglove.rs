@@ -87,16 +87,6 @@ async fn the_foxglove_route_refuses_what_is_not_a_foxglove_client() {
     server.stop().await;
 }
 
-/// A Foxglove connection to `path`, offering the protocol's subprotocol.
-async fn foxglove(server: &TestServer, path: &str) -> Result<Ws, tokio_tungstenite::tungstenite::Error> {
-    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-    let mut req = server.ws_url(path).into_client_request().unwrap();
-    req.headers_mut().insert("Sec-WebSocket-Protocol", "foxglove.websocket.v1".parse().unwrap());
-    let (stream, resp) = tokio_tungstenite::connect_async_with_config(req, None, true).await?;
-    assert_eq!(resp.headers()["sec-websocket-protocol"], "foxglove.websocket.v1");
-    Ok(Ws { stream })
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn foxglove_clients_share_the_limits_of_our_websocket() {
     use futures_util::{SinkExt, StreamExt};
@@ -110,10 +100,10 @@ async fn foxglove_clients_share_the_limits_of_our_websocket() {
     // Places are shared between the protocols: ours and Foxglove's take
     // the two, and a third of either kind is refused.
     let _ours = server.ws(&format!("/v1/sessions/{id}/ws")).await;
-    let mut fox = foxglove(&server, &format!("/v1/sessions/{id}/foxglove")).await.unwrap();
+    let mut fox = server.foxglove(&format!("/v1/sessions/{id}/foxglove")).await.unwrap();
     let first = fox.next_json(Duration::from_secs(5)).await.unwrap();
     assert_eq!(first["op"], "serverInfo", "{first}");
-    match foxglove(&server, &format!("/v1/sessions/{id}/foxglove")).await {
+    match server.foxglove(&format!("/v1/sessions/{id}/foxglove")).await {
         Err(tokio_tungstenite::tungstenite::Error::Http(r)) => assert_eq!(r.status(), 503),
         other => panic!("a third client was let in: {:?}", other.map(|_| ())),
     }
@@ -124,13 +114,13 @@ async fn foxglove_clients_share_the_limits_of_our_websocket() {
     let code = fox.close_code(Duration::from_secs(5)).await;
     assert_eq!(code, Some(1009));
     // Its place is given back.
-    let mut again = foxglove(&server, &format!("/v1/sessions/{id}/foxglove")).await;
+    let mut again = server.foxglove(&format!("/v1/sessions/{id}/foxglove")).await;
     for _ in 0..50 {
         if again.is_ok() {
             break;
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
-        again = foxglove(&server, &format!("/v1/sessions/{id}/foxglove")).await;
+        again = server.foxglove(&format!("/v1/sessions/{id}/foxglove")).await;
     }
     let mut again = again.expect("the place of the closed client is free again");
     assert_eq!(again.stream.next().await.is_some(), true);

@@ -88,6 +88,16 @@ impl TestServer {
         v["id"].as_u64().unwrap()
     }
 
+    /// A Foxglove WebSocket connection, offering its subprotocol.
+    pub async fn foxglove(&self, path: &str) -> Result<Ws, tokio_tungstenite::tungstenite::Error> {
+        use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+        let mut req = self.ws_url(path).into_client_request().unwrap();
+        req.headers_mut().insert("Sec-WebSocket-Protocol", "foxglove.websocket.v1".parse().unwrap());
+        let (stream, resp) = tokio_tungstenite::connect_async_with_config(req, None, true).await?;
+        assert_eq!(resp.headers()["sec-websocket-protocol"], "foxglove.websocket.v1");
+        Ok(Ws { stream })
+    }
+
     pub async fn ws(&self, path: &str) -> Ws {
         let (stream, _) = tokio_tungstenite::connect_async_with_config(self.ws_url(path), None, true).await.unwrap();
         Ws { stream }
