@@ -68,6 +68,10 @@ impl Default for Limits {
     }
 }
 
+/// The smallest real-time factor: a thousandth of real time (at 1 Hz, a
+/// tick every 1,000 s).
+pub const MIN_REAL_TIME_FACTOR: f64 = 1e-3;
+
 impl Limits {
     /// The limits a session enforces itself.
     pub fn session(&self) -> SessionLimits {
@@ -81,9 +85,15 @@ impl Limits {
         Ok(rate_hz)
     }
 
+    /// A real-time factor from [`MIN_REAL_TIME_FACTOR`] to the largest
+    /// allowed: smaller ones would make a tick's period (one over rate
+    /// times factor) longer than a clock can count.
     pub fn check_real_time_factor(&self, field: &str, rtf: f64) -> Result<f64, SessionError> {
-        if !(rtf > 0.0 && rtf <= self.max_real_time_factor) {
-            return Err(SessionError::limit(field, format!("must be above 0 and at most {}, got {rtf}", self.max_real_time_factor)));
+        if !(rtf >= MIN_REAL_TIME_FACTOR && rtf <= self.max_real_time_factor) {
+            return Err(SessionError::limit(
+                field,
+                format!("must be between {MIN_REAL_TIME_FACTOR} and {}, got {rtf}", self.max_real_time_factor),
+            ));
         }
         Ok(rtf)
     }
@@ -190,6 +200,144 @@ pub struct Config {
     pub recording_origins: Vec<String>,
     /// How sessions are recorded to MCAP; `None` records nothing.
     pub recorder: Option<crate::sinks::recorder::RecorderConfig>,
+    /// Who may do what: API tokens and their roles.
+    pub auth: Auth,
+}
+
+/// What a token lets its holder do; each role may do what the ones before
+/// it may.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Role {
+    /// Read and stream: every `GET`, our WebSocket and Foxglove's without
+    /// commands.
+    Viewer,
+    /// Also command sessions: the leader, obstacles, pause, settings,
+    /// advance; commands over both WebSockets.
+    Operator,
+    /// Also create and delete sessions and delete recordings.
+    Admin,
+}
+
+impl std::str::FromStr for Role {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "viewer" => Ok(Role::Viewer),
+            "operator" => Ok(Role::Operator),
+            "admin" => Ok(Role::Admin),
+            _ => Err(format!("no role {s:?}: the roles are viewer, operator and admin")),
+        }
+    }
+}
+
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Role::Viewer => "viewer",
+            Role::Operator => "operator",
+            Role::Admin => "admin",
+        })
+    }
+}
+
+/// Tokens shorter than this are refused: a token is a secret to guess.
+pub const MIN_TOKEN_CHARS: usize = 16;
+
+/// The API tokens. With none, the server is open to whoever reaches it,
+/// which it allows only on a loopback address unless told
+/// `insecure_no_auth`. Its `Debug` never shows a token.
+#[derive(Clone, Default, PartialEq)]
+pub struct Auth {
+    tokens: Vec<(Role, String)>,
+    pub insecure_no_auth: bool,
+}
+
+impl std::fmt::Debug for Auth {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let roles: Vec<Role> = self.tokens.iter().map(|t| t.0).collect();
+        f.debug_struct("Auth").field("tokens", &roles).field("insecure_no_auth", &self.insecure_no_auth).finish()
+    }
+}
+
+impl Auth {
+    /// Tokens and their roles; each token at least [`MIN_TOKEN_CHARS`]
+    /// long and given once.
+    pub fn new(tokens: Vec<(Role, String)>) -> Result<Self, String> {
+        for (i, (_, t)) in tokens.iter().enumerate() {
+            if t.chars().count() < MIN_TOKEN_CHARS {
+                return Err(format!("token {} is shorter than {MIN_TOKEN_CHARS} characters", i + 1));
+            }
+            if t.chars().any(|c| c.is_whitespace() || c.is_control()) {
+                return Err(format!("token {} has a space or a control character", i + 1));
+            }
+            if tokens[..i].iter().any(|(_, u)| u == t) {
+                return Err(format!("token {} is given twice", i + 1));
+            }
+        }
+        Ok(Auth { tokens, insecure_no_auth: false })
+    }
+
+    /// Whether every request is let in (no tokens).
+    pub fn open(&self) -> bool {
+        self.tokens.is_empty()
+    }
+
+    /// The role of a token, comparing in constant time per token.
+    pub fn role(&self, token: &str) -> Option<Role> {
+        let mut found = None;
+        for (role, t) in &self.tokens {
+            if constant_time_eq(t.as_bytes(), token.as_bytes()) {
+                found = Some(*role);
+            }
+        }
+        found
+    }
+
+    /// `ROLE TOKEN` lines (`#` comments, blank lines), or the same
+    /// comma-separated as `ROLE:TOKEN` (the environment's form).
+    pub fn parse_lines(text: &str, source: &str) -> Result<Vec<(Role, String)>, String> {
+        let mut out = Vec::new();
+        for (n, line) in text.lines().enumerate() {
+            let line = line.trim();
+            if line.is_empty() || line.starts_with('#') {
+                continue;
+            }
+            let (role, token) = line.split_once(char::is_whitespace).ok_or_else(|| format!("{source}:{}: want `ROLE TOKEN`", n + 1))?;
+            out.push((role.parse().map_err(|e| format!("{source}:{}: {e}", n + 1))?, token.trim().to_string()));
+        }
+        Ok(out)
+    }
+
+    pub fn parse_list(list: &str) -> Result<Vec<(Role, String)>, String> {
+        list.split(',')
+            .map(str::trim)
+            .filter(|e| !e.is_empty())
+            .enumerate()
+            .map(|(i, e)| {
+                let (role, token) = e.split_once(':').ok_or_else(|| format!("entry {}: want ROLE:TOKEN", i + 1))?;
+                Ok((role.trim().parse()?, token.trim().to_string()))
+            })
+            .collect()
+    }
+
+    /// Why the server must not start on `addr` with these settings, if it
+    /// must not.
+    pub fn refusal(&self, addr: SocketAddr) -> Option<String> {
+        (self.open() && !addr.ip().is_loopback() && !self.insecure_no_auth).then(|| {
+            format!(
+                "refusing to listen on {addr} with no API tokens: anyone who can reach it could drive and delete every session. \
+                 Give tokens (--tokens-file FILE, or FORMATION_TOKENS=role:token,...), listen on a loopback address \
+                 (127.0.0.1), or pass --insecure-no-auth true to serve it open anyway"
+            )
+        })
+    }
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 impl Default for Config {
@@ -206,6 +354,7 @@ impl Default for Config {
             log_json: false,
             recording_origins: DEFAULT_RECORDING_ORIGINS.iter().map(|s| s.to_string()).collect(),
             recorder: Some(crate::sinks::recorder::RecorderConfig::default()),
+            auth: Auth::default(),
         }
     }
 }
@@ -321,6 +470,15 @@ pub struct ServeArgs {
     /// Delete finished recordings this many seconds after they were written [default: never].
     #[arg(long, env = "FORMATION_RECORDINGS_MAX_AGE_SECONDS")]
     pub recordings_max_age_seconds: Option<f64>,
+    /// File of API tokens, one `ROLE TOKEN` a line (roles: viewer, operator, admin; `#` comments). Without tokens the server is open, which it allows only on a loopback address.
+    #[arg(long, env = "FORMATION_TOKENS_FILE")]
+    pub tokens_file: Option<PathBuf>,
+    /// API tokens as `ROLE:TOKEN,ROLE:TOKEN` (for the environment; a file keeps them out of process listings).
+    #[arg(long, env = "FORMATION_TOKENS", hide_env_values = true)]
+    pub tokens: Option<String>,
+    /// Serve a non-loopback address with no tokens: open to anyone who reaches it.
+    #[arg(long, env = "FORMATION_INSECURE_NO_AUTH")]
+    pub insecure_no_auth: Option<bool>,
 }
 
 /// A setting with a value it cannot have.
@@ -465,7 +623,18 @@ impl ServeArgs {
             Some(list) => list.split(',').map(str::trim).filter(|o| !o.is_empty()).map(check_origin).collect::<Result<_, _>>()?,
             None => d.recording_origins.clone(),
         };
+        let mut tokens = Vec::new();
+        if let Some(path) = &self.tokens_file {
+            let text = std::fs::read_to_string(path).map_err(|e| bad("tokens_file", format!("{}: {e}", path.display())))?;
+            tokens.extend(Auth::parse_lines(&text, &path.display().to_string()).map_err(|e| bad("tokens_file", e))?);
+        }
+        if let Some(list) = &self.tokens {
+            tokens.extend(Auth::parse_list(list).map_err(|e| bad("tokens", e))?);
+        }
+        let mut auth = Auth::new(tokens).map_err(|e| bad("tokens", e))?;
+        auth.insecure_no_auth = pick!(insecure_no_auth, false);
         Ok(Config {
+            auth,
             recording_origins,
             listen: pick!(listen, d.listen),
             limits,

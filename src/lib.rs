@@ -54,6 +54,9 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: impl Future<Ou
 /// is (the binary prints its URLs) before serving.
 pub async fn start(listener: TcpListener, config: Config) -> std::io::Result<Started> {
     let addr = listener.local_addr()?;
+    if let Some(why) = config.auth.refusal(addr) {
+        return Err(std::io::Error::new(std::io::ErrorKind::PermissionDenied, why));
+    }
     let registry = Registry::new(config);
     // Before any session starts: files a crash left unfinished.
     registry.recover_recordings().await;

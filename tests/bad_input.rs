@@ -48,6 +48,10 @@ fn cases() -> Vec<Case> {
         ("POST", "/v1/sessions", Some(preset(json!({ "rate_hz": 0 }))), 422, "limit_exceeded", Some("rate_hz")),
         ("POST", "/v1/sessions", Some(preset(json!({ "rate_hz": 5000 }))), 422, "limit_exceeded", Some("rate_hz")),
         ("POST", "/v1/sessions", Some(preset(json!({ "real_time_factor": -1 }))), 422, "limit_exceeded", Some("real_time_factor")),
+        // Positive, but a tick's period would be too long for a clock (issue 10, finding 3).
+        ("POST", "/v1/sessions", Some(preset(json!({ "real_time_factor": 1e-300 }))), 422, "limit_exceeded", Some("real_time_factor")),
+        ("POST", "/v1/sessions", Some(preset(json!({ "real_time_factor": 5e-324 }))), 422, "limit_exceeded", Some("real_time_factor")),
+        ("POST", "/v1/sessions", Some(preset(json!({ "real_time_factor": 1e-20 }))), 422, "limit_exceeded", Some("real_time_factor")),
         ("POST", "/v1/sessions", Some(preset(json!({ "seed": -1 }))), 400, "invalid_json", Some("seed")),
         ("POST", "/v1/sessions", Some(preset(json!({ "name": "a\u{7}b" }))), 422, "invalid_field", Some("name")),
         ("POST", "/v1/sessions", Some(preset(json!({ "params": { "gains": { "k_vl": -1 } } }))), 422, "invalid_field", Some("gains.k_vl")),
@@ -115,6 +119,7 @@ fn cases() -> Vec<Case> {
         ("PUT", "/v1/sessions/1", Some(json!({})), 405, "method_not_allowed", None),
         ("PATCH", "/v1/sessions/1", Some(json!({ "rate_hz": -5 })), 422, "limit_exceeded", Some("rate_hz")),
         ("PATCH", "/v1/sessions/1", Some(json!({ "real_time_factor": 1000 })), 422, "limit_exceeded", Some("real_time_factor")),
+        ("PATCH", "/v1/sessions/1", Some(json!({ "real_time_factor": 1e-300 })), 422, "limit_exceeded", Some("real_time_factor")),
         ("PATCH", "/v1/sessions/1", Some(json!({ "rate_hz": 20, "gains": { "clip": 0 } })), 422, "invalid_field", Some("gains.clip")),
         ("PATCH", "/v1/sessions/1", Some(json!({ "leader_limits": { "max_accel": -1 } })), 422, "invalid_field", Some("leader_limits.max_accel")),
         ("PATCH", "/v1/sessions/1", Some(json!({ "paused": "yes" })), 400, "invalid_json", Some("paused")),
@@ -235,6 +240,7 @@ async fn every_websocket_message_type_rejects_bad_input() {
         (json!({ "type": "pause", "request_id": 12, "now": true }), "invalid_json", None),
         (json!({ "type": "resume", "request_id": 13, "extra": 1 }), "invalid_json", None),
         (json!({ "type": "update", "request_id": 14, "patch": { "rate_hz": 0 } }), "limit_exceeded", Some("rate_hz")),
+        (json!({ "type": "update", "request_id": 144, "patch": { "real_time_factor": 1e-300 } }), "limit_exceeded", Some("real_time_factor")),
         (json!({ "type": "update", "request_id": 15, "patch": { "gains": { "k_f": -1 } } }), "invalid_field", Some("gains.k_f")),
         (json!({ "type": "subscribe", "request_id": 16, "frame_rate_hz": -1 }), "limit_exceeded", Some("frame_rate_hz")),
         (json!({ "type": "subscribe", "request_id": 17, "forces": "yes" }), "invalid_json", None),
@@ -272,3 +278,36 @@ async fn every_websocket_message_type_rejects_bad_input() {
 }
 
 use futures_util::SinkExt;
+
+/// Issue 10, finding 7: a client that names the largest id does not use up
+/// the numbering for everyone after it, and ids stay exact in every JSON
+/// reader.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn obstacle_ids_cannot_exhaust_the_numbering() {
+    let srv = TestServer::start(test_config()).await;
+    let id = srv.create(common::diamond(10.0)).await;
+    let path = format!("/v1/sessions/{id}/obstacles");
+    let circle = |id: Option<u64>| {
+        let mut o = json!({ "type": "circle", "center": { "x": 50, "y": 50 }, "radius": 1 });
+        if let Some(id) = id {
+            o["id"] = json!(id);
+        }
+        o
+    };
+    let (s, v) = srv.call("POST", &path, Some(circle(Some(u64::MAX)))).await;
+    assert_eq!((s, v["code"].as_str(), v["field"].as_str()), (422, Some("invalid_field"), Some("obstacle.id")), "{v}");
+    let largest = (1u64 << 53) - 1;
+    let (s, v) = srv.call("POST", &path, Some(circle(Some(largest)))).await;
+    assert_eq!(s, 201, "{v}");
+    // The next auto-numbered obstacles still get ids.
+    for want in [1, 2] {
+        let (s, v) = srv.call("POST", &path, Some(circle(None))).await;
+        assert_eq!((s, v["obstacle"]["id"].as_u64()), (201, Some(want)), "{v}");
+    }
+    // In a spec too.
+    let mut spec = common::diamond(10.0);
+    spec["obstacles"] = json!([circle(Some(u64::MAX))]);
+    let (s, v) = srv.call("POST", "/v1/sessions", Some(spec)).await;
+    assert_eq!((s, v["code"].as_str()), (422, Some("invalid_field")), "{v}");
+    assert!(v["field"].as_str().unwrap().starts_with("obstacles[0]"), "{v}");
+}

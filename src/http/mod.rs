@@ -10,6 +10,7 @@
 //! - `apidoc`: the OpenAPI document and WebSocket schemas.
 
 pub mod apidoc;
+mod auth;
 mod convert;
 mod cors;
 mod error;
@@ -109,9 +110,13 @@ pub fn router(registry: Registry) -> Router {
         )
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
+        .layer(middleware::from_fn_with_state(state.clone(), auth::authorize))
         .layer(middleware::from_fn_with_state(state.clone(), edge))
         .layer(DefaultBodyLimit::max(body_limit))
-        .layer(TraceLayer::new_for_http())
+        // The path only: a query may carry a token.
+        .layer(TraceLayer::new_for_http().make_span_with(|req: &Request| {
+            tracing::info_span!("request", method = %req.method(), path = %req.uri().path())
+        }))
         .with_state(state)
 }
 

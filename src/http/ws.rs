@@ -12,6 +12,7 @@ use std::time::Instant;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
+use axum::Extension;
 use axum::http::StatusCode;
 use axum::response::Response;
 use futures_util::stream::SplitStream;
@@ -26,6 +27,7 @@ use super::error::{ApiError, ApiPath, ApiQuery};
 use super::ratelimit::TokenBucket;
 use super::stream::{stalled, too_big, ClientSlot, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
 use super::App;
+use crate::config::Role;
 use crate::registry::Entry;
 use crate::session::{Applied, Decimation, SessionError, Source, Update};
 use crate::wire::{Ack, ClientMessage, Description, RequestId, ServerMessage, SessionStatus, WsError};
@@ -45,8 +47,10 @@ pub async fn upgrade(
     State(state): State<App>,
     ApiPath(id): ApiPath<u64>,
     ApiQuery(q): ApiQuery<WsQuery>,
+    role: Option<Extension<Role>>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
+    let role = role.map_or(Role::Viewer, |Extension(r)| r);
     let session = state.get(id)?;
     let ws = ws.map_err(|e| {
         ApiError::new(StatusCode::UPGRADE_REQUIRED, "websocket_required", None, format!("this route is a WebSocket: {e}"))
@@ -62,7 +66,7 @@ pub async fn upgrade(
     Ok(ws.max_message_size(max).max_frame_size(max).on_upgrade(move |socket| async move {
         let _guard = guard;
         let _slot = slot;
-        client(socket, state, session, rate, forces).await;
+        client(socket, state, session, rate, forces, role).await;
     }))
 }
 
@@ -102,7 +106,7 @@ async fn describe(entry: &Entry, rate: f64, forces: bool) -> Result<(Utf8Bytes, 
     Ok((encode(&msg), seq))
 }
 
-async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces: bool) {
+async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces: bool, role: Role) {
     let (sink, stream) = socket.split();
     let cfg = state.config().clone();
     let mut writer = Writer { sink, stall: cfg.ws_stall_timeout };
@@ -126,7 +130,7 @@ async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces
 
     let liveness = Liveness::new();
     let (control_tx, mut control) = mpsc::channel::<Control>(64);
-    let reader = tokio::spawn(read(stream, state.clone(), session.clone(), control_tx, liveness.clone()));
+    let reader = tokio::spawn(read(stream, state.clone(), session.clone(), control_tx, liveness.clone(), role));
     let mut ping = tokio::time::interval(cfg.ws_ping_interval);
     ping.tick().await;
     let mut dec = Decimator::new(rate);
@@ -233,6 +237,7 @@ async fn read(
     session: Entry,
     control: mpsc::Sender<Control>,
     liveness: Liveness,
+    role: Role,
 ) {
     let mut bucket = TokenBucket::new(state.limits().commands_per_second);
     while let Some(msg) = stream.next().await {
@@ -263,7 +268,7 @@ async fn read(
             }
             continue;
         }
-        let out = command(&state, &session, &text).await;
+        let out = command(&state, &session, &text, role).await;
         if control.send(out).await.is_err() {
             return;
         }
@@ -279,7 +284,7 @@ fn peek_request_id(text: &str) -> Option<RequestId> {
 }
 
 /// Parses and carries out one client message.
-async fn command(state: &App, session: &Entry, text: &str) -> Control {
+async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Control {
     let value: serde_json::Value = match serde_json::from_str(text) {
         Ok(v) => v,
         Err(e) => {
@@ -313,6 +318,10 @@ async fn command(state: &App, session: &Entry, text: &str) -> Control {
             let tick = session.hub.snapshot().frame.tick;
             let ack = encode(&ServerMessage::Ack(Ack { request_id, tick, command_seq: 0, result: None }));
             return Control::Subscribe { frame_rate_hz, forces, ack };
+        }
+        _ if role < Role::Operator => {
+            let e = ApiError::new(StatusCode::FORBIDDEN, "forbidden", None, format!("commands need the operator role; this connection's is {role}"));
+            return Control::Send(error_message(request_id, e));
         }
         other => other,
     };

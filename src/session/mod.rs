@@ -41,9 +41,11 @@ impl Pacing {
     }
 
     /// Wall time between ticks. The edges check rates and factors against
-    /// their limits; this stays finite and non-zero for any positive input.
+    /// their limits; whatever it is given, this stays between a nanosecond
+    /// and a day, so that a deadline a period ahead is always a time.
     fn period(&self) -> Duration {
-        Duration::try_from_secs_f64(1.0 / self.tick_rate_hz()).unwrap_or(Duration::MAX).max(Duration::from_nanos(1))
+        const DAY: Duration = Duration::from_secs(86_400);
+        Duration::try_from_secs_f64(1.0 / self.tick_rate_hz()).unwrap_or(DAY).clamp(Duration::from_nanos(1), DAY)
     }
 
     /// Whether ticks follow the wall clock (neither paused nor unthrottled).

@@ -26,7 +26,7 @@ pub use formation::{Formation, FormationError, FormationSpec, NeighbourLink, Veh
 pub use geometry::Vec2;
 pub use leader::{LeaderError, LeaderMode, LeaderState, VirtualLeader};
 pub use metrics::{ContactEvent, ContactKind, Metrics, SimEvent};
-pub use obstacles::{ObstacleError, ObstacleId, ObstacleSet, ObstacleShape};
+pub use obstacles::{ObstacleError, ObstacleId, ObstacleSet, ObstacleShape, MAX_OBSTACLE_ID};
 pub use params::{Gains, GainsChange, LeaderParameters, LeaderParametersChange, ParameterError, SimParameters, VehicleParameters};
 pub use vehicle::VehicleState;
 pub use world::{SpecError, VehicleStatus, World, WorldSpec};

@@ -44,6 +44,10 @@ pub enum ObstacleShape {
 /// checks every pair of edges, so this also bounds the cost of a bad input.
 pub const MAX_VERTICES: usize = 4096;
 
+/// The largest obstacle id: 2^53 - 1, the largest integer every JSON
+/// reader (JavaScript's included) reads exactly.
+pub const MAX_OBSTACLE_ID: u64 = (1 << 53) - 1;
+
 /// A rejected obstacle command. Nothing has changed when one is returned.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum ObstacleError {
@@ -423,9 +427,24 @@ impl ObstacleSet {
         self.by_id.get(&id).map(|&slot| &self.entry(slot).shape)
     }
 
-    /// The smallest id not in use above every id in use.
+    /// The id after the largest in use; when that would pass
+    /// [`MAX_OBSTACLE_ID`], the smallest not in use, so that a client that
+    /// names the largest id cannot use the numbering up.
     pub fn next_free_id(&self) -> ObstacleId {
-        ObstacleId(self.by_id.keys().next_back().map_or(1, |id| id.0.saturating_add(1)))
+        let after = self.by_id.keys().next_back().map_or(1, |id| id.0 + 1);
+        if after <= MAX_OBSTACLE_ID {
+            return ObstacleId(after);
+        }
+        // Fewer obstacles than ids, so a gap exists among the first len + 1
+        // (auto-numbering starts at 1).
+        let mut want = 1;
+        for id in self.by_id.keys().filter(|id| id.0 > 0) {
+            if id.0 != want {
+                break;
+            }
+            want += 1;
+        }
+        ObstacleId(want)
     }
 
     /// Checks a shape without adding it.
@@ -434,6 +453,9 @@ impl ObstacleSet {
     }
 
     pub fn insert(&mut self, id: ObstacleId, shape: ObstacleShape) -> Result<(), ObstacleError> {
+        if id.0 > MAX_OBSTACLE_ID {
+            return Err(invalid("id", format!("must be at most {MAX_OBSTACLE_ID}, got {}", id.0)));
+        }
         if self.by_id.contains_key(&id) {
             return Err(ObstacleError::DuplicateId(id));
         }
@@ -750,5 +772,19 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_largest_id_cannot_use_the_numbering_up() {
+        let mut set = ObstacleSet::new(9.0);
+        let c = ObstacleShape::Circle { center: Vec2::new(0.0, 0.0), radius: 1.0 };
+        assert!(matches!(set.insert(ObstacleId(u64::MAX), c.clone()), Err(ObstacleError::Invalid { .. })));
+        set.insert(ObstacleId(MAX_OBSTACLE_ID), c.clone()).unwrap();
+        assert_eq!(set.next_free_id(), ObstacleId(1));
+        set.insert(ObstacleId(1), c.clone()).unwrap();
+        set.insert(ObstacleId(3), c.clone()).unwrap();
+        assert_eq!(set.next_free_id(), ObstacleId(2));
+        set.insert(set.next_free_id(), c.clone()).unwrap();
+        assert_eq!(set.next_free_id(), ObstacleId(4));
     }
 }

@@ -26,6 +26,7 @@ use std::time::{Duration, Instant};
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
+use axum::Extension;
 use axum::http::StatusCode;
 use axum::response::Response;
 use futures_util::stream::SplitStream;
@@ -41,6 +42,7 @@ use super::ratelimit::TokenBucket;
 use super::stream::{stalled, too_big, ClientSlot, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
 use super::App;
 use crate::channels::{Channel, Encoder, TOPICS};
+use crate::config::Role;
 use crate::registry::Entry;
 use crate::session::{SessionError, SessionHandle, Source, Update};
 use crate::sinks::hub::HubEvent;
@@ -75,8 +77,10 @@ pub async fn upgrade(
     State(state): State<App>,
     ApiPath(id): ApiPath<u64>,
     ApiQuery(q): ApiQuery<FoxgloveQuery>,
+    role: Option<Extension<Role>>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
+    let role = role.map_or(Role::Viewer, |Extension(r)| r);
     let session = state.get(id)?;
     let rate = state.limits().check_frame_rate("frame_rate_hz", q.frame_rate_hz.unwrap_or(state.config().ws_default_frame_rate_hz))?;
     let ws = ws.map_err(|e| {
@@ -100,7 +104,7 @@ pub async fn upgrade(
     Ok(ws.max_message_size(max).max_frame_size(max).on_upgrade(move |socket| async move {
         let _guard = guard;
         let _slot = slot;
-        connection(socket, state, session, rate).await;
+        connection(socket, state, session, rate, role).await;
     }))
 }
 
@@ -242,7 +246,7 @@ fn advertise() -> Message {
     ServerOp::Advertise { channels }.text()
 }
 
-async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64) {
+async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64, role: Role) {
     let (sink, stream) = socket.split();
     let cfg = state.config().clone();
     let mut out = Writer { sink, stall: cfg.ws_stall_timeout };
@@ -272,7 +276,7 @@ async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64) {
 
     let liveness = Liveness::new();
     let (control_tx, mut control) = mpsc::channel::<Control>(64);
-    let reader = tokio::spawn(read(stream, state.clone(), entry.clone(), control_tx, liveness.clone(), described.leader_limits));
+    let reader = tokio::spawn(read(stream, state.clone(), entry.clone(), control_tx, liveness.clone(), described.leader_limits, role));
     let mut ping = tokio::time::interval(cfg.ws_ping_interval);
     ping.tick().await;
     let mut dec = Decimator::new(rate);
@@ -464,6 +468,9 @@ struct Reader {
     dead_man: DeadMan,
     driving: Driving,
     limits: LeaderLimitsPatch,
+    /// What this connection may do: publishing and setting parameters
+    /// need the operator role.
+    role: Role,
 }
 
 async fn read(
@@ -473,10 +480,11 @@ async fn read(
     control: mpsc::Sender<Control>,
     liveness: Liveness,
     limits: LeaderLimitsPatch,
+    role: Role,
 ) {
     let mut bucket = TokenBucket::new(state.limits().commands_per_second);
     let driving = Driving { session: entry.session.clone(), on: false };
-    let mut r = Reader { state, entry, control, channels: ClientChannels::default(), dead_man: DeadMan::default(), driving, limits };
+    let mut r = Reader { state, entry, control, channels: ClientChannels::default(), dead_man: DeadMan::default(), driving, limits, role };
     loop {
         let deadline = r.dead_man.deadline();
         let msg = tokio::select! {
@@ -611,6 +619,9 @@ impl Reader {
             return vec![status(ERROR, format!("message on client channel {id}, which was not advertised"))];
         };
         let payload = &b[5..];
+        if channel.kind != Kind::Unused && self.role < Role::Operator {
+            return vec![status(ERROR, format!("{}: commands need the operator role; this connection's is {}", channel.topic, self.role))];
+        }
         let out = match channel.kind {
             Kind::Twist => self.twist(payload).await,
             Kind::Goal => self.goal(payload).await,
@@ -696,7 +707,11 @@ impl Reader {
 
     async fn set_parameters(&mut self, parameters: Vec<Parameter>, id: Option<String>) -> Vec<Message> {
         let names: Vec<String> = parameters.iter().map(|p| p.name.clone()).collect();
+        let role = self.role;
         let outcome: Result<(), String> = async {
+            if role < Role::Operator {
+                return Err(format!("setting parameters needs the operator role; this connection's is {role}"));
+            }
             let patch = params::to_patch(&parameters).map_err(|r| format!("{}: {}", r.parameter, r.message))?;
             let update: Update = convert::update(self.state.limits(), patch).map_err(|e| as_parameter(e.to_string()))?;
             let applied = self.entry.session.update(update, Source::Foxglove).await.map_err(|e| as_parameter(e.to_string()))?;

@@ -1,0 +1,144 @@
+//! Who may do what (issue 10, finding 1), over real sockets: tokens and
+//! their roles on HTTP, on our WebSocket and on Foxglove's, and a server
+//! that will not listen beyond loopback with no tokens.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use formation_server::config::{Auth, Role};
+use serde_json::{json, Value};
+
+const VIEWER: &str = "viewer-token-0123456789";
+const OPERATOR: &str = "operator-token-0123456789";
+const ADMIN: &str = "admin-token-0123456789";
+
+fn secured() -> formation_server::Config {
+    let mut cfg = test_config();
+    cfg.auth = Auth::new(vec![(Role::Viewer, VIEWER.into()), (Role::Operator, OPERATOR.into()), (Role::Admin, ADMIN.into())]).unwrap();
+    cfg
+}
+
+async fn call(srv: &TestServer, method: &str, path: &str, token: Option<&str>, body: Option<Value>) -> (u16, Value, Option<String>) {
+    let mut req = srv.http.request(method.parse().unwrap(), srv.url(path));
+    if let Some(t) = token {
+        req = req.header("authorization", format!("Bearer {t}"));
+    }
+    if let Some(b) = body {
+        req = req.json(&b);
+    }
+    let r = req.send().await.unwrap();
+    let status = r.status().as_u16();
+    let challenge = r.headers().get("www-authenticate").map(|v| v.to_str().unwrap().to_string());
+    let text = r.text().await.unwrap();
+    (status, serde_json::from_str(&text).unwrap_or(Value::Null), challenge)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_route_needs_a_token_of_its_role() {
+    let mut srv = TestServer::start(secured()).await;
+    // Open: health and the API document.
+    assert_eq!(call(&srv, "GET", "/healthz", None, None).await.0, 200);
+    assert_eq!(call(&srv, "GET", "/openapi.json", None, None).await.0, 200);
+    // No token, a wrong token: 401 with the usual body and a challenge.
+    let (s, v, challenge) = call(&srv, "GET", "/v1/sessions", None, None).await;
+    assert_eq!((s, v["code"].as_str(), challenge.as_deref()), (401, Some("unauthorized"), Some("Bearer")), "{v}");
+    let (s, v, _) = call(&srv, "GET", "/v1/sessions", Some("not-a-token-of-this-server"), None).await;
+    assert_eq!((s, v["code"].as_str()), (401, Some("unauthorized")), "{v}");
+    // Only an admin creates.
+    for t in [VIEWER, OPERATOR] {
+        let (s, v, _) = call(&srv, "POST", "/v1/sessions", Some(t), Some(diamond(10.0))).await;
+        assert_eq!((s, v["code"].as_str()), (403, Some("forbidden")), "{v}");
+    }
+    let (s, v, _) = call(&srv, "POST", "/v1/sessions", Some(ADMIN), Some(diamond(10.0))).await;
+    assert_eq!(s, 201, "{v}");
+    let id = v["id"].as_u64().unwrap();
+    // A viewer reads but does not command.
+    assert_eq!(call(&srv, "GET", &format!("/v1/sessions/{id}/state"), Some(VIEWER), None).await.0, 200);
+    assert_eq!(call(&srv, "GET", "/metrics", Some(VIEWER), None).await.0, 200);
+    let hold = json!({ "mode": "go_to", "target": { "x": 5, "y": 5 } });
+    let (s, v, _) = call(&srv, "PUT", &format!("/v1/sessions/{id}/leader"), Some(VIEWER), Some(hold.clone())).await;
+    assert_eq!((s, v["code"].as_str()), (403, Some("forbidden")), "{v}");
+    assert!(v["message"].as_str().unwrap().contains("operator"), "{v}");
+    // An operator commands, but does not delete.
+    assert_eq!(call(&srv, "PUT", &format!("/v1/sessions/{id}/leader"), Some(OPERATOR), Some(hold)).await.0, 200);
+    assert_eq!(call(&srv, "PATCH", &format!("/v1/sessions/{id}"), Some(OPERATOR), Some(json!({ "paused": false }))).await.0, 200);
+    assert_eq!(call(&srv, "DELETE", &format!("/v1/sessions/{id}"), Some(OPERATOR), None).await.0, 403);
+    // A token in the query works where headers cannot be set, and is not
+    // taken for a query parameter of the route.
+    let r = srv.http.get(srv.url(&format!("/v1/sessions/{id}?access_token={VIEWER}"))).send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    // The admin deletes.
+    assert_eq!(call(&srv, "DELETE", &format!("/v1/sessions/{id}"), Some(ADMIN), None).await.0, 204);
+    srv.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn websocket_commands_need_the_operator_role() {
+    let mut srv = TestServer::start(secured()).await;
+    let (_, v, _) = call(&srv, "POST", "/v1/sessions", Some(ADMIN), Some(diamond(10.0))).await;
+    let id = v["id"].as_u64().unwrap();
+    // No token: refused at the handshake.
+    match tokio_tungstenite::connect_async(srv.ws_url(&format!("/v1/sessions/{id}/ws"))).await {
+        Err(tokio_tungstenite::tungstenite::Error::Http(r)) => assert_eq!(r.status().as_u16(), 401),
+        other => panic!("let in without a token: {:?}", other.map(|_| ())),
+    }
+    // A viewer watches, and its commands are refused with the usual body.
+    let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws?frame_rate_hz=5&access_token={VIEWER}")).await;
+    assert_eq!(ws.next_json(Duration::from_secs(5)).await.unwrap()["type"], "description");
+    assert!(ws.next_of("state", Duration::from_secs(5)).await.is_some());
+    ws.send(json!({ "type": "set_leader", "request_id": 1, "leader": { "mode": "hold" } })).await;
+    let r = ws.reply_to(&json!(1), Duration::from_secs(5)).await;
+    assert_eq!((r["type"].as_str(), r["code"].as_str()), (Some("error"), Some("forbidden")), "{r}");
+    ws.send(json!({ "type": "subscribe", "request_id": 2, "frame_rate_hz": 2 })).await;
+    assert_eq!(ws.reply_to(&json!(2), Duration::from_secs(5)).await["type"], "ack");
+    // An operator's are acked.
+    let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws?access_token={OPERATOR}")).await;
+    ws.send(json!({ "type": "set_leader", "request_id": 3, "leader": { "mode": "hold" } })).await;
+    assert_eq!(ws.reply_to(&json!(3), Duration::from_secs(5)).await["type"], "ack");
+
+    // Foxglove's: a viewer's twist is a status error and moves nothing.
+    let mut fox = srv.foxglove(&format!("/v1/sessions/{id}/foxglove?access_token={VIEWER}")).await.unwrap();
+    assert_eq!(fox.next_json(Duration::from_secs(5)).await.unwrap()["op"], "serverInfo");
+    let adv = json!({ "op": "advertise", "channels": [{ "id": 1, "topic": "/cmd_vel", "encoding": "json", "schemaName": "geometry_msgs/Twist" }] });
+    fox.send(adv).await;
+    let twist = br#"{"linear":{"x":1,"y":0,"z":0},"angular":{"x":0,"y":0,"z":0}}"#;
+    let mut data = vec![1u8, 1, 0, 0, 0];
+    data.extend_from_slice(twist);
+    use futures_util::SinkExt;
+    fox.stream.send(tokio_tungstenite::tungstenite::Message::Binary(data.into())).await.unwrap();
+    let mut refused = None;
+    for _ in 0..20 {
+        match fox.next_json(Duration::from_secs(2)).await {
+            Some(m) if m["op"] == "status" => {
+                refused = Some(m);
+                break;
+            }
+            Some(_) => continue,
+            None => break,
+        }
+    }
+    let refused = refused.expect("a status for the refused twist");
+    assert_eq!(refused["level"], 2);
+    assert!(refused["message"].as_str().unwrap().contains("operator"), "{refused}");
+    let leader = call(&srv, "GET", &format!("/v1/sessions/{id}/leader"), Some(VIEWER), None).await.1;
+    assert_eq!(leader["mode"]["mode"], "hold", "{leader}");
+    srv.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn no_tokens_means_loopback_only_unless_told_otherwise() {
+    // Any address but loopback with no tokens: refused, saying why.
+    let listener = tokio::net::TcpListener::bind("0.0.0.0:0").await.unwrap();
+    let mut cfg = test_config();
+    let err = formation_server::start(listener, cfg.clone()).await.err().expect("refused");
+    assert!(err.to_string().contains("no API tokens") && err.to_string().contains("--insecure-no-auth"), "{err}");
+    // Told, it serves.
+    cfg.auth.insecure_no_auth = true;
+    let listener = tokio::net::TcpListener::bind("0.0.0.0:0").await.unwrap();
+    assert!(formation_server::start(listener, cfg).await.is_ok());
+    // With tokens, it serves too.
+    let listener = tokio::net::TcpListener::bind("0.0.0.0:0").await.unwrap();
+    assert!(formation_server::start(listener, secured()).await.is_ok());
+}
