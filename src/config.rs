@@ -130,7 +130,7 @@ pub fn check_name(n: &str) -> Result<String, SessionError> {
 
 /// The origins allowed to read recordings by default: Foxglove's web apps,
 /// and pages served from this machine.
-pub const DEFAULT_RECORDING_ORIGINS: &[&str] = &[
+pub const DEFAULT_ORIGINS: &[&str] = &[
     "https://app.foxglove.dev",
     "https://studio.foxglove.dev",
     "https://embed.foxglove.dev",
@@ -165,7 +165,7 @@ fn check_origin(o: &str) -> Result<String, ConfigError> {
             && port.is_none_or(|p| p == "*" || (!p.is_empty() && p.len() <= 5 && p.bytes().all(|b| b.is_ascii_digit())))
     });
     if !ok {
-        return Err(bad("recording_origins", format!("{o:?} is not an origin like https://app.foxglove.dev or http://localhost:*")));
+        return Err(bad("origins", format!("{o:?} is not an origin like https://app.foxglove.dev or http://localhost:*")));
     }
     Ok(o.to_string())
 }
@@ -193,11 +193,15 @@ pub struct Config {
     pub fault_injection: bool,
     /// Log as JSON lines instead of text. Default off.
     pub log_json: bool,
-    /// Browser origins that may read recordings (`GET`, `HEAD`, `Range`
-    /// across origins): exact origins, or `scheme://host:*` for any port.
-    /// Default: Foxglove's web apps and this machine (`localhost`,
-    /// `127.0.0.1`, `[::1]`, any port).
-    pub recording_origins: Vec<String>,
+    /// Browser origins that may open WebSockets, send commands and read
+    /// recordings across origins (`GET`, `HEAD`, `Range`): exact origins,
+    /// or `scheme://host:*` for any port. Default: Foxglove's web apps and
+    /// this machine (`localhost`, `127.0.0.1`, `[::1]`, any port).
+    pub origins: Vec<String>,
+    /// Host names the server answers to besides the loopback names and the
+    /// address it listens on (`Host` checked against DNS rebinding); `*`
+    /// for any. Default none.
+    pub allowed_hosts: Vec<String>,
     /// How sessions are recorded to MCAP; `None` records nothing.
     pub recorder: Option<crate::sinks::recorder::RecorderConfig>,
     /// Who may do what: API tokens and their roles.
@@ -352,7 +356,8 @@ impl Default for Config {
             late_tick_threshold: Duration::from_millis(5),
             fault_injection: false,
             log_json: false,
-            recording_origins: DEFAULT_RECORDING_ORIGINS.iter().map(|s| s.to_string()).collect(),
+            origins: DEFAULT_ORIGINS.iter().map(|s| s.to_string()).collect(),
+            allowed_hosts: Vec::new(),
             recorder: Some(crate::sinks::recorder::RecorderConfig::default()),
             auth: Auth::default(),
         }
@@ -446,9 +451,13 @@ pub struct ServeArgs {
     /// Record no session.
     #[arg(long, env = "FORMATION_NO_RECORD")]
     pub no_record: Option<bool>,
-    /// Browser origins allowed to read recordings, comma-separated; `scheme://host:*` allows any port [default: https://app.foxglove.dev, https://studio.foxglove.dev, https://embed.foxglove.dev, http://localhost:*, http://127.0.0.1:*, http://[::1]:*].
-    #[arg(long, env = "FORMATION_RECORDING_ORIGINS")]
-    pub recording_origins: Option<String>,
+    /// Browser origins allowed to open WebSockets, send commands and read recordings, comma-separated; `scheme://host:*` allows any port [default: https://app.foxglove.dev, https://studio.foxglove.dev, https://embed.foxglove.dev, http://localhost:*, http://127.0.0.1:*, http://[::1]:*]. (`--recording-origins` is the old name.)
+    #[arg(long, alias = "recording-origins", env = "FORMATION_ORIGINS")]
+    #[serde(alias = "recording_origins")]
+    pub origins: Option<String>,
+    /// Host names the server answers to besides loopback names and its listen address, comma-separated (a name, or name:port); `*` for any [default: none].
+    #[arg(long, env = "FORMATION_ALLOWED_HOSTS")]
+    pub allowed_hosts: Option<String>,
     /// Recorded states per simulated second [default: 10].
     #[arg(long, env = "FORMATION_RECORD_RATE_HZ")]
     pub record_rate_hz: Option<f64>,
@@ -619,9 +628,13 @@ impl ServeArgs {
                 ..rd
             })
         };
-        let recording_origins = match &self.recording_origins {
+        let origins = match &self.origins {
             Some(list) => list.split(',').map(str::trim).filter(|o| !o.is_empty()).map(check_origin).collect::<Result<_, _>>()?,
-            None => d.recording_origins.clone(),
+            None => d.origins.clone(),
+        };
+        let allowed_hosts = match &self.allowed_hosts {
+            Some(list) => list.split(',').map(str::trim).filter(|h| !h.is_empty()).map(|h| h.to_ascii_lowercase()).collect(),
+            None => d.allowed_hosts.clone(),
         };
         let mut tokens = Vec::new();
         if let Some(path) = &self.tokens_file {
@@ -635,7 +648,8 @@ impl ServeArgs {
         auth.insecure_no_auth = pick!(insecure_no_auth, false);
         Ok(Config {
             auth,
-            recording_origins,
+            origins,
+            allowed_hosts,
             listen: pick!(listen, d.listen),
             limits,
             demo: !pick!(no_demo, !d.demo),
@@ -681,12 +695,12 @@ mod tests {
     }
 
     #[test]
-    fn recording_origins_are_checked() {
-        let c = ServeArgs { recording_origins: Some("https://a.example, http://[::1]:*,http://localhost:8080".into()), ..Default::default() };
-        assert_eq!(c.into_config().unwrap().recording_origins, ["https://a.example", "http://[::1]:*", "http://localhost:8080"]);
+    fn origins_are_checked() {
+        let c = ServeArgs { origins: Some("https://a.example, http://[::1]:*,http://localhost:8080".into()), ..Default::default() };
+        assert_eq!(c.into_config().unwrap().origins, ["https://a.example", "http://[::1]:*", "http://localhost:8080"]);
         for bad in ["a.example", "https://a.example/x", "https://*.example", "http://localhost:80a", "http://[::1", "ftp://a"] {
-            let e = ServeArgs { recording_origins: Some(bad.into()), ..Default::default() }.into_config().unwrap_err();
-            assert_eq!(e.setting, "recording_origins", "{bad}: {e}");
+            let e = ServeArgs { origins: Some(bad.into()), ..Default::default() }.into_config().unwrap_err();
+            assert_eq!(e.setting, "origins", "{bad}: {e}");
         }
     }
 

@@ -98,7 +98,7 @@ impl Started {
 
     /// Serves until `shutdown` completes (see [`run`]).
     pub async fn serve(self, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
-        let Started { listener, registry, .. } = self;
+        let Started { listener, registry, addr, .. } = self;
         let token = registry.shutdown_token().clone();
         let signal = {
             let token = token.clone();
@@ -111,7 +111,7 @@ impl Started {
                 token.cancel();
             }
         };
-        let app = http::router(registry.clone()).into_make_service_with_connect_info::<SocketAddr>();
+        let app = http::router(registry.clone(), addr).into_make_service_with_connect_info::<SocketAddr>();
         // Frames and acks are small writes that must go out at once; Nagle's
         // algorithm with delayed ACKs would hold them for 40 ms.
         let listener = axum::serve::ListenerExt::tap_io(listener, |tcp| {

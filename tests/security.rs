@@ -142,3 +142,57 @@ async fn no_tokens_means_loopback_only_unless_told_otherwise() {
     let listener = tokio::net::TcpListener::bind("0.0.0.0:0").await.unwrap();
     assert!(formation_server::start(listener, secured()).await.is_ok());
 }
+
+/// Issue 10, finding 1 (origins and hosts): a foreign page cannot drive a
+/// session over a WebSocket or a command, and a re-pointed name (DNS
+/// rebinding) is refused; clients that send no Origin are not affected.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn foreign_pages_and_foreign_host_names_are_refused() {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let mut cfg = test_config();
+    cfg.allowed_hosts = vec!["formation.example".into()];
+    let mut srv = TestServer::start(cfg).await;
+    let id = srv.create(diamond(10.0)).await;
+    let upgrade = |path: String, headers: Vec<(&'static str, String)>| {
+        let mut req = srv.ws_url(&path).into_client_request().unwrap();
+        for (k, v) in headers {
+            req.headers_mut().insert(k, v.parse().unwrap());
+        }
+        tokio_tungstenite::connect_async(req)
+    };
+    let status = |r: Result<_, tokio_tungstenite::tungstenite::Error>| match r {
+        Ok(_) => 101,
+        Err(tokio_tungstenite::tungstenite::Error::Http(resp)) => resp.status().as_u16(),
+        Err(e) => panic!("{e}"),
+    };
+    let ws = format!("/v1/sessions/{id}/ws");
+    assert_eq!(status(upgrade(ws.clone(), vec![("origin", "http://evil.example".into())]).await.map(|_| ())), 403);
+    assert_eq!(status(upgrade(ws.clone(), vec![("origin", "http://localhost:5173".into())]).await.map(|_| ())), 101);
+    assert_eq!(status(upgrade(ws.clone(), vec![]).await.map(|_| ())), 101, "no Origin: not a browser");
+    let fox = format!("/v1/sessions/{id}/foxglove");
+    let proto = ("sec-websocket-protocol", "foxglove.websocket.v1".to_string());
+    assert_eq!(status(upgrade(fox.clone(), vec![proto.clone(), ("origin", "https://evil.example".into())]).await.map(|_| ())), 403);
+    assert_eq!(status(upgrade(fox, vec![proto, ("origin", "https://app.foxglove.dev".into())]).await.map(|_| ())), 101);
+    // A command from a foreign page: refused, with the usual body.
+    let r = srv
+        .http
+        .put(srv.url(&format!("/v1/sessions/{id}/leader")))
+        .header("origin", "http://evil.example")
+        .json(&json!({ "mode": "hold" }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 403);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!((v["code"].as_str(), v["field"].as_str()), (Some("forbidden_origin"), Some("Origin")), "{v}");
+    // Host names: loopback and the allowed ones are served, others refused.
+    for (host, want) in [("evil.example", 403), ("evil.example:8080", 403), ("localhost:8080", 200), ("formation.example:8080", 200)] {
+        let r = srv.http.get(srv.url("/v1/sessions")).header("host", host).send().await.unwrap();
+        assert_eq!(r.status().as_u16(), want, "Host: {host}");
+        if want == 403 {
+            let v: Value = r.json().await.unwrap();
+            assert_eq!(v["code"], "forbidden_host", "{v}");
+        }
+    }
+    srv.stop().await;
+}

@@ -15,6 +15,7 @@ mod convert;
 mod cors;
 mod error;
 mod foxglove;
+mod guard;
 mod ratelimit;
 mod recordings;
 mod sessions;
@@ -52,6 +53,8 @@ pub struct App {
     http_limits: Arc<RateLimiter<IpAddr>>,
     /// Snapshots of recordings being written, while they are downloaded.
     snapshots: Arc<recordings::Snapshots>,
+    /// The address the server listens on (one of the names it answers to).
+    local_addr: SocketAddr,
 }
 
 impl std::ops::Deref for App {
@@ -62,6 +65,10 @@ impl std::ops::Deref for App {
 }
 
 impl App {
+    fn local_addr(&self) -> SocketAddr {
+        self.local_addr
+    }
+
     /// Whether an HTTP client may send one more command now.
     fn allow_command(&self, peer: Option<IpAddr>) -> bool {
         peer.is_none_or(|ip| self.http_limits.allow(ip))
@@ -69,11 +76,12 @@ impl App {
 }
 
 /// Every route of the service.
-pub fn router(registry: Registry) -> Router {
+pub fn router(registry: Registry, local_addr: SocketAddr) -> Router {
     let body_limit = registry.limits().max_body_bytes;
     let state = App {
         http_limits: Arc::new(RateLimiter::new(registry.limits().commands_per_second)),
         snapshots: Arc::new(recordings::Snapshots::new(registry.recordings_dir().as_deref())),
+        local_addr,
         registry,
     };
     Router::new()
@@ -106,11 +114,12 @@ pub fn router(registry: Registry) -> Router {
                 // Set before the layer, so that the layer sees an OPTIONS
                 // preflight before the 405 does.
                 .method_not_allowed_fallback(method_not_allowed)
-                .layer(cors::recordings(state.config().recording_origins.clone())),
+                .layer(cors::recordings(state.config().origins.clone())),
         )
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), auth::authorize))
+        .layer(middleware::from_fn_with_state(state.clone(), guard::guard))
         .layer(middleware::from_fn_with_state(state.clone(), edge))
         .layer(DefaultBodyLimit::max(body_limit))
         // The path only: a query may carry a token.
