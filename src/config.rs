@@ -695,6 +695,39 @@ mod tests {
     }
 
     #[test]
+    fn the_old_name_of_origins_still_works() {
+        let flags = ServeArgs::try_parse_from(["serve", "--recording-origins", "https://a.example"]).unwrap();
+        assert_eq!(flags.into_config().unwrap().origins, ["https://a.example"]);
+        let file: ServeArgs = toml::from_str("recording_origins = \"https://b.example\"").unwrap();
+        assert_eq!(file.into_config().unwrap().origins, ["https://b.example"]);
+    }
+
+    #[test]
+    fn tokens_come_from_a_file_or_a_list_and_are_never_shown() {
+        let dir = std::env::temp_dir().join(format!("formation-tokens-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("tokens");
+        std::fs::write(&file, "# who may do what\nviewer  watch-only-0123456789\n\nadmin all-of-it-0123456789\n").unwrap();
+        let args = ServeArgs { tokens_file: Some(file.clone()), tokens: Some("operator:drive-it-0123456789".into()), ..Default::default() };
+        let cfg = args.into_config().unwrap();
+        assert_eq!(cfg.auth.role("watch-only-0123456789"), Some(Role::Viewer));
+        assert_eq!(cfg.auth.role("drive-it-0123456789"), Some(Role::Operator));
+        assert_eq!(cfg.auth.role("all-of-it-0123456789"), Some(Role::Admin));
+        assert_eq!(cfg.auth.role("all-of-it-012345678"), None);
+        let shown = format!("{cfg:?}");
+        assert!(!shown.contains("0123456789"), "a token in Debug: {shown}");
+        // Short, unknown roles, malformed lines: refused, naming the place, not the token.
+        std::fs::write(&file, "admin short\n").unwrap();
+        let e = ServeArgs { tokens_file: Some(file.clone()), ..Default::default() }.into_config().unwrap_err();
+        assert!(e.message.contains("shorter than 16") && !e.message.contains("short\n"), "{e}");
+        std::fs::write(&file, "root abcdefghijklmnopqrstuvwxyz\n").unwrap();
+        let e = ServeArgs { tokens_file: Some(file.clone()), ..Default::default() }.into_config().unwrap_err();
+        assert!(e.message.contains(":1:") && e.message.contains("no role"), "{e}");
+        assert!(ServeArgs { tokens: Some("viewer".into()), ..Default::default() }.into_config().is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn origins_are_checked() {
         let c = ServeArgs { origins: Some("https://a.example, http://[::1]:*,http://localhost:8080".into()), ..Default::default() };
         assert_eq!(c.into_config().unwrap().origins, ["https://a.example", "http://[::1]:*", "http://localhost:8080"]);

@@ -58,6 +58,7 @@ pub async fn start(listener: TcpListener, config: Config) -> std::io::Result<Sta
         return Err(std::io::Error::new(std::io::ErrorKind::PermissionDenied, why));
     }
     let registry = Registry::new(config);
+    registry.lock_recordings().map_err(|e| std::io::Error::new(std::io::ErrorKind::AddrInUse, e))?;
     // Before any session starts: files a crash left unfinished.
     registry.recover_recordings().await;
     registry.spawn_pruner();

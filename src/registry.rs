@@ -69,6 +69,8 @@ struct Shared {
     started: Instant,
     /// The recording writers, when the server records.
     recorders: Option<RecorderPool>,
+    /// This server's hold on the recordings folder.
+    folder_lock: Mutex<Option<files::FolderLock>>,
 }
 
 impl Registry {
@@ -91,6 +93,7 @@ impl Registry {
                 tracker: TaskTracker::new(),
                 started: Instant::now(),
                 recorders,
+                folder_lock: Mutex::new(None),
             }),
         }
     }
@@ -267,6 +270,16 @@ impl Registry {
         spec.name = Some("demo: paper Fig. 10 passage, looping".into());
         spec.real_time_factor = Some(10.0);
         self.create_session(spec)
+    }
+
+    /// Takes the recordings folder for this server (before recovery, which
+    /// would otherwise take another server's live recordings for a crash's
+    /// leftovers); an error names the server that has it.
+    pub fn lock_recordings(&self) -> Result<(), String> {
+        let Some(dir) = self.recordings_dir() else { return Ok(()) };
+        let lock = files::lock_folder(&dir)?;
+        *self.inner.folder_lock.lock().expect("the folder lock is never poisoned") = Some(lock);
+        Ok(())
     }
 
     /// Rewrites the files a crash left unfinished; called before serving.

@@ -21,7 +21,8 @@ fn help_documents_every_setting() {
         "--max-ws-message-bytes", "--commands-per-second", "--max-clients-per-session", "--max-advance-steps",
         "--max-frame-rate-hz", "--ws-stall-timeout", "--ws-ping-interval", "--ws-default-frame-rate-hz",
         "--late-tick-threshold-ms", "--fault-injection", "--log-json", "--recordings-dir", "--no-record",
-        "--record-rate-hz", "--scene-forces", "--recording-max-bytes", "--recording-max-seconds", "--recording-origins",
+        "--record-rate-hz", "--scene-forces", "--recording-max-bytes", "--recording-max-seconds", "--origins",
+        "--allowed-hosts", "--tokens-file", "--tokens", "--insecure-no-auth",
     ] {
         assert!(help.contains(setting), "--help lacks {setting}");
         let env = format!("FORMATION_{}", setting.trim_start_matches("--").replace('-', "_").to_uppercase());

@@ -196,3 +196,31 @@ async fn foreign_pages_and_foreign_host_names_are_refused() {
     }
     srv.stop().await;
 }
+
+/// Issue 10, findings 6 and 7: a second server on the same recordings
+/// folder refuses to start (and so leaves the first one's live recordings
+/// alone), and links in the folder are not served or listed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_server_per_recordings_folder_and_no_links_followed() {
+    let cfg = test_config();
+    let dir = cfg.recorder.as_ref().unwrap().dir.clone();
+    let mut first = TestServer::start(cfg.clone()).await;
+    let id = first.create(diamond(10.0)).await;
+    let info = first.get(&format!("/v1/sessions/{id}")).await;
+    let live = format!("{}.partial", info["recording"]["file"].as_str().unwrap());
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let err = formation_server::start(listener, cfg).await.err().expect("a second server on the folder is refused");
+    assert!(err.to_string().contains("is using the recordings folder"), "{err}");
+    assert!(err.to_string().contains(&std::process::id().to_string()), "names the server that has it: {err}");
+    assert!(dir.join(&live).is_file(), "the first server's live recording is untouched");
+
+    // A link dressed as a recording, to a file outside the folder.
+    let outside = temp_dir("outside").join("secret.mcap");
+    std::fs::write(&outside, b"not yours").unwrap();
+    std::os::unix::fs::symlink(&outside, dir.join("session-99-1.mcap")).unwrap();
+    let (s, v) = first.call("GET", "/v1/recordings/session-99-1.mcap", None).await;
+    assert_eq!((s, v["code"].as_str()), (404, Some("recording_not_found")), "{v}");
+    let list = first.get("/v1/recordings").await;
+    assert!(!list.to_string().contains("session-99-1"), "{list}");
+    first.stop().await;
+}

@@ -124,16 +124,16 @@ fn find(state: &App, name: &str) -> Result<(PathBuf, Source), ApiError> {
     let path = recording_path(state, name)?;
     let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
     if let Some(final_name) = name.strip_suffix(PARTIAL) {
-        if path.is_file() {
+        if files::plain_file(&path) {
             return Ok((dir, Source::Live(final_name.to_string(), path)));
         }
         return Err(not_found(name));
     }
-    if path.is_file() {
+    if files::plain_file(&path) {
         return Ok((dir, Source::File(path)));
     }
     let partial = dir.join(format!("{name}{PARTIAL}"));
-    if partial.is_file() {
+    if files::plain_file(&partial) {
         return Ok((dir, Source::Live(name.to_string(), partial)));
     }
     Err(not_found(name))
@@ -214,11 +214,17 @@ pub(super) async fn download_recording(
         Source::Live(final_name, partial) => match state.snapshots.get(&dir, &final_name, partial).await {
             Ok(snapshot) => (snapshot, final_name),
             // It was finished in the meantime.
-            Err(_) if dir.join(&final_name).is_file() => (dir.join(&final_name), final_name),
+            Err(_) if files::plain_file(&dir.join(&final_name)) => (dir.join(&final_name), final_name),
             Err(e) => return Err(e),
         },
     };
-    let mut file = tokio::fs::File::open(&path).await.map_err(|e| ApiError::internal(format!("opening {name}: {e}")))?;
+    // Never through a link: only the folder's own plain files are served.
+    let mut file = tokio::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NOFOLLOW)
+        .open(&path)
+        .await
+        .map_err(|e| ApiError::internal(format!("opening {name}: {e}")))?;
     let len = file.metadata().await.map_err(|e| ApiError::internal(format!("{name}: {e}")))?.len();
     let range = parse_range(headers.get(header::RANGE), len)?;
     let (status, start, count) = match range {

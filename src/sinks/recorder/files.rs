@@ -27,6 +27,50 @@ pub fn valid_name(name: &str) -> bool {
         && (name.ends_with(".mcap") || name.ends_with(".mcap.partial"))
 }
 
+/// A server's hold on its recordings folder, released when dropped (or
+/// when the process ends, however it ends): `.lock` in the folder, locked
+/// with `flock`, holding the server's process id.
+#[derive(Debug)]
+pub struct FolderLock {
+    _file: File,
+}
+
+/// Takes the recordings folder for this server, or says which server has
+/// it. Creates the folder if need be.
+pub fn lock_folder(dir: &Path) -> Result<FolderLock, String> {
+    use std::io::Write;
+    use std::os::fd::AsRawFd;
+    std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+    let path = dir.join(".lock");
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(|e| format!("opening {}: {e}", path.display()))?;
+    // SAFETY: flock on a descriptor this function owns.
+    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        let mut holder = String::new();
+        let _ = file.read_to_string(&mut holder);
+        let holder = holder.trim();
+        let who = if holder.is_empty() { "another formation-server".to_string() } else { format!("another formation-server (pid {holder})") };
+        return Err(format!(
+            "{who} is using the recordings folder {}: two servers on one folder would take each other's recordings for a crash's leftovers. \
+             Give this one its own --recordings-dir",
+            dir.display()
+        ));
+    }
+    file.set_len(0).and_then(|()| file.seek(std::io::SeekFrom::Start(0))).and_then(|_| writeln!(file, "{}", std::process::id())).map_err(|e| format!("writing {}: {e}", path.display()))?;
+    Ok(FolderLock { _file: file })
+}
+
+/// Whether `path` is a plain file itself: not a link (to a file or not),
+/// not a folder, pipe or device. Only such files are recordings.
+pub fn plain_file(path: &Path) -> bool {
+    std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_file())
+}
+
 /// The session number in `session-{id}-{start}[.recovered].mcap[.partial]`.
 fn session_of(name: &str) -> Option<u64> {
     name.strip_prefix("session-")?.split('-').next()?.parse().ok()
