@@ -124,6 +124,12 @@ fn cases() -> Vec<Case> {
         ("PATCH", "/v1/sessions/1", Some(json!({ "leader_limits": { "max_accel": -1 } })), 422, "invalid_field", Some("leader_limits.max_accel")),
         ("PATCH", "/v1/sessions/1", Some(json!({ "paused": "yes" })), 400, "invalid_json", Some("paused")),
         ("PATCH", "/v1/sessions/1", Some(json!({ "bogus": 1 })), 400, "invalid_json", Some("bogus")),
+        // One JSON object, and no unknown field anywhere (issue 10, finding 7).
+        ("PATCH", "/v1/sessions/1", Some(json!([{ "paused": true }])), 400, "invalid_json", None),
+        ("POST", "/v1/sessions", Some(json!([{ "preset": "paper-fig6-diamond" }])), 400, "invalid_json", None),
+        ("POST", "/v1/sessions/1/advance", Some(json!([1])), 400, "invalid_json", None),
+        ("POST", "/v1/sessions/1/advance", Some(json!(3)), 400, "invalid_json", None),
+        ("PUT", "/v1/sessions/1/leader", Some(json!({ "mode": "hold", "x": 1 })), 400, "invalid_json", None),
         ("PATCH", "/v1/sessions/999", Some(json!({ "paused": true })), 404, "session_not_found", Some("id")),
         // Advance.
         ("POST", "/v1/sessions/1/advance", Some(json!({})), 422, "invalid_field", Some("steps")),
@@ -310,4 +316,21 @@ async fn obstacle_ids_cannot_exhaust_the_numbering() {
     let (s, v) = srv.call("POST", "/v1/sessions", Some(spec)).await;
     assert_eq!((s, v["code"].as_str()), (422, Some("invalid_field")), "{v}");
     assert!(v["field"].as_str().unwrap().starts_with("obstacles[0]"), "{v}");
+}
+
+/// Issue 10, finding 7: a body is exactly one JSON object; trailing data
+/// after it is refused, not ignored.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn trailing_data_after_a_body_is_refused() {
+    let srv = TestServer::start(test_config()).await;
+    for body in [r#"{"preset":"paper-fig6-diamond"}xyz"#, r#"{"preset":"paper-fig6-diamond"}{}"#, r#"{"preset":"paper-fig6-diamond"} 1"#] {
+        let r = srv.http.post(srv.url("/v1/sessions")).header("content-type", "application/json").body(body).send().await.unwrap();
+        assert_eq!(r.status().as_u16(), 400, "{body}");
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["code"], "invalid_json", "{body}: {v}");
+    }
+    // Whitespace after it is fine.
+    let r = srv.http.post(srv.url("/v1/sessions")).header("content-type", "application/json").body("{\"preset\":\"paper-fig6-diamond\"}\n").send().await.unwrap();
+    assert_eq!(r.status().as_u16(), 201);
+    assert_eq!(srv.get("/v1/sessions").await.as_array().unwrap().len(), 1, "only the good body made a session");
 }

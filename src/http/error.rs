@@ -165,10 +165,36 @@ impl From<JsonRejection> for ApiError {
     }
 }
 
-/// A JSON body whose rejections are [`ApiError`]s.
-#[derive(FromRequest)]
-#[from_request(via(axum::Json), rejection(ApiError))]
+/// A JSON body whose rejections are [`ApiError`]s: exactly one JSON
+/// object (no trailing data, not an array or a number), then read into
+/// `T`, whose unknown fields are refused.
 pub struct ApiJson<T>(pub T);
+
+impl<T: serde::de::DeserializeOwned, S: Send + Sync> FromRequest<S> for ApiJson<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, ApiError> {
+        // axum's `Json` checks the content type and the size, and refuses
+        // bad syntax and trailing data.
+        let axum::Json(value) = axum::Json::<serde_json::Value>::from_request(req, state).await?;
+        let kind = match &value {
+            serde_json::Value::Object(_) => None,
+            serde_json::Value::Array(_) => Some("an array"),
+            serde_json::Value::String(_) => Some("a string"),
+            serde_json::Value::Number(_) => Some("a number"),
+            serde_json::Value::Bool(_) => Some("a boolean"),
+            serde_json::Value::Null => Some("null"),
+        };
+        if let Some(kind) = kind {
+            return Err(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, format!("the body must be one JSON object, not {kind}")));
+        }
+        serde_path_to_error::deserialize(value).map(ApiJson).map_err(|e| {
+            let path = e.path().to_string();
+            let field = (!path.is_empty() && path != ".").then_some(path);
+            ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", field, e.into_inner().to_string())
+        })
+    }
+}
 
 /// A path whose rejections are [`ApiError`]s.
 #[derive(FromRequestParts)]

@@ -370,7 +370,7 @@ fn origin() -> V2 {
     V2 { x: 0.0, y: 0.0 }
 }
 fn hold() -> LeaderModeWire {
-    LeaderModeWire::Hold
+    LeaderModeWire::Hold {}
 }
 
 /// What the virtual leader does. Speeds are bounded by the leader limits.
@@ -378,8 +378,9 @@ fn hold() -> LeaderModeWire {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
 pub enum LeaderModeWire {
-    /// Brake to a stop and stay.
-    Hold,
+    /// Brake to a stop and stay. (A struct variant, with no fields, so that
+    /// unknown fields are refused here too.)
+    Hold {},
     /// Travel to `target` at `speed` (default the maximum) and stay.
     GoTo {
         target: V2,
@@ -411,7 +412,7 @@ pub enum LeaderModeWire {
 impl LeaderModeWire {
     pub fn to_core(&self) -> LeaderMode {
         match self {
-            LeaderModeWire::Hold => LeaderMode::Hold,
+            LeaderModeWire::Hold {} => LeaderMode::Hold,
             LeaderModeWire::GoTo { target, speed } => LeaderMode::GoTo { target: (*target).into(), speed: *speed },
             LeaderModeWire::Path { waypoints, speed, looping } => LeaderMode::Path {
                 waypoints: waypoints.iter().map(|&p| p.into()).collect(),
@@ -425,7 +426,7 @@ impl LeaderModeWire {
 
     pub fn from_core(m: &LeaderMode) -> Self {
         match m {
-            LeaderMode::Hold => LeaderModeWire::Hold,
+            LeaderMode::Hold => LeaderModeWire::Hold {},
             LeaderMode::GoTo { target, speed } => LeaderModeWire::GoTo { target: (*target).into(), speed: *speed },
             LeaderMode::Path { waypoints, speed, looping } => LeaderModeWire::Path {
                 waypoints: waypoints.iter().map(|&p| p.into()).collect(),
