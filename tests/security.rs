@@ -224,3 +224,98 @@ async fn one_server_per_recordings_folder_and_no_links_followed() {
     assert!(!list.to_string().contains("session-99-1"), "{list}");
     first.stop().await;
 }
+
+/// A WebSocket handshake on a raw socket, so that a test can send what no
+/// client library would; the socket after the server's 101.
+async fn raw_upgrade(srv: &TestServer, path: &str) -> tokio::net::TcpStream {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut tcp = tokio::net::TcpStream::connect(srv.addr).await.unwrap();
+    let req = format!(
+        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
+         Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
+    );
+    tcp.write_all(req.as_bytes()).await.unwrap();
+    let mut head = Vec::new();
+    let mut b = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        tcp.read_exact(&mut b).await.unwrap();
+        head.push(b[0]);
+    }
+    assert!(head.starts_with(b"HTTP/1.1 101"), "{}", String::from_utf8_lossy(&head));
+    tcp
+}
+
+/// A client frame (masked with a zero key) of `first` (FIN, RSV, opcode).
+fn frame(first: u8, payload: &[u8]) -> Vec<u8> {
+    assert!(payload.len() < 126);
+    let mut f = vec![first, 0x80 | payload.len() as u8, 0, 0, 0, 0];
+    f.extend_from_slice(payload);
+    f
+}
+
+/// The code of the close frame the server sends, skipping its other frames.
+async fn close_code(tcp: &mut tokio::net::TcpStream) -> Option<u16> {
+    use tokio::io::AsyncReadExt;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
+    loop {
+        let mut h = [0u8; 2];
+        tokio::time::timeout_at(deadline, tcp.read_exact(&mut h)).await.ok()?.ok()?;
+        let mut len = (h[1] & 0x7f) as usize;
+        if len == 126 {
+            let mut l = [0u8; 2];
+            tcp.read_exact(&mut l).await.ok()?;
+            len = u16::from_be_bytes(l) as usize;
+        } else if len == 127 {
+            let mut l = [0u8; 8];
+            tcp.read_exact(&mut l).await.ok()?;
+            len = u64::from_be_bytes(l) as usize;
+        }
+        let mut body = vec![0u8; len];
+        tcp.read_exact(&mut body).await.ok()?;
+        if h[0] & 0x0f == 0x8 {
+            return (body.len() >= 2).then(|| u16::from_be_bytes([body[0], body[1]]));
+        }
+    }
+}
+
+/// Issue 10, finding 7: protocol violations close with RFC 6455's codes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn protocol_violations_close_with_their_codes() {
+    use tokio::io::AsyncWriteExt;
+    let mut srv = TestServer::start(test_config()).await;
+    let id = srv.create(diamond(1.0)).await;
+    let ws = format!("/v1/sessions/{id}/ws?frame_rate_hz=1");
+    // Text that is not UTF-8: 1007.
+    let mut tcp = raw_upgrade(&srv, &ws).await;
+    tcp.write_all(&frame(0x81, &[0xff, 0xfe, 0xfd])).await.unwrap();
+    assert_eq!(close_code(&mut tcp).await, Some(1007));
+    // Reserved bits set: 1002.
+    let mut tcp = raw_upgrade(&srv, &ws).await;
+    tcp.write_all(&frame(0xC1, b"{}")).await.unwrap();
+    assert_eq!(close_code(&mut tcp).await, Some(1002));
+    // An unknown opcode: 1002.
+    let mut tcp = raw_upgrade(&srv, &ws).await;
+    tcp.write_all(&frame(0x83, b"x")).await.unwrap();
+    assert_eq!(close_code(&mut tcp).await, Some(1002));
+    srv.stop().await;
+}
+
+/// Issue 10, finding 7: a client that reads nothing does not hold the
+/// shutdown for its stall timeout.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_client_does_not_hold_the_shutdown() {
+    let mut cfg = test_config();
+    cfg.ws_stall_timeout = Duration::from_secs(120);
+    cfg.recorder = None;
+    let mut srv = TestServer::start(cfg).await;
+    // Big states, so that the writer is stuck on a full socket soon.
+    let n = 400;
+    let offsets: Vec<Value> = (0..n).map(|i| json!({ "leader_offset": { "x": (i % 20) as f64 * 3.0, "y": (i / 20) as f64 * 3.0 } })).collect();
+    let starts: Vec<Value> = (0..n).map(|i| json!({ "x": (i % 20) as f64 * 3.0, "y": (i / 20) as f64 * 3.0 })).collect();
+    let id = srv.create(json!({ "rate_hz": 50, "formation": { "vehicles": offsets }, "vehicles": starts })).await;
+    let _stalled = raw_upgrade(&srv, &format!("/v1/sessions/{id}/ws?frame_rate_hz=50")).await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let took = srv.stop().await;
+    // The promise is 10 s; the stall timeout here is 120 s.
+    assert!(took < Duration::from_secs(10), "shutdown took {took:?}");
+}

@@ -14,10 +14,17 @@ use super::error::ApiError;
 use super::App;
 use crate::registry::Entry;
 use crate::session::Decimation;
+use tokio_util::sync::CancellationToken;
 
 /// Close codes (RFC 6455).
 pub const CLOSE_NORMAL: u16 = 1000;
 pub const CLOSE_GOING_AWAY: u16 = 1001;
+/// Bytes a connection may have waiting to be written (twice the message
+/// size limit, if that is larger).
+pub const MAX_WRITE_BUFFER: usize = 4 << 20;
+
+pub const CLOSE_PROTOCOL: u16 = 1002;
+pub const CLOSE_INVALID_DATA: u16 = 1007;
 pub const CLOSE_POLICY: u16 = 1008;
 pub const CLOSE_TOO_BIG: u16 = 1009;
 pub const CLOSE_ERROR: u16 = 1011;
@@ -50,34 +57,50 @@ impl Drop for ClientSlot {
 }
 
 pub struct Writer {
-    pub sink: SplitSink<WebSocket, Message>,
-    pub stall: Duration,
+    sink: SplitSink<WebSocket, Message>,
+    stall: Duration,
+    shutdown: CancellationToken,
 }
 
 impl Writer {
-    /// Sends, or gives up after the stall timeout.
-    pub async fn send(&mut self, m: Message) -> Result<(), &'static str> {
-        match tokio::time::timeout(self.stall, self.sink.send(m)).await {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(_)) => Err("gone"),
-            Err(_) => Err("stalled"),
-        }
+    pub fn new(sink: SplitSink<WebSocket, Message>, stall: Duration, shutdown: CancellationToken) -> Self {
+        Writer { sink, stall, shutdown }
     }
 
-    /// Queues without flushing, or gives up after the stall timeout.
+    /// Sends, or gives up after the stall timeout, and at once when the
+    /// server shuts down, so that a client that reads nothing cannot hold
+    /// the shutdown.
+    pub async fn send(&mut self, m: Message) -> Result<(), &'static str> {
+        let shutdown = self.shutdown.clone();
+        let stall = self.stall;
+        Self::bounded_with(stall, &shutdown, self.sink.send(m)).await
+    }
+
+    /// Queues without flushing, or gives up.
     pub async fn feed(&mut self, m: Message) -> Result<(), &'static str> {
-        match tokio::time::timeout(self.stall, self.sink.feed(m)).await {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(_)) => Err("gone"),
-            Err(_) => Err("stalled"),
-        }
+        let shutdown = self.shutdown.clone();
+        let stall = self.stall;
+        Self::bounded_with(stall, &shutdown, self.sink.feed(m)).await
     }
 
     pub async fn flush(&mut self) -> Result<(), &'static str> {
-        match tokio::time::timeout(self.stall, self.sink.flush()).await {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(_)) => Err("gone"),
-            Err(_) => Err("stalled"),
+        let shutdown = self.shutdown.clone();
+        let stall = self.stall;
+        Self::bounded_with(stall, &shutdown, self.sink.flush()).await
+    }
+
+    async fn bounded_with<F: std::future::Future<Output = Result<(), axum::Error>>>(
+        stall: Duration,
+        shutdown: &CancellationToken,
+        write: F,
+    ) -> Result<(), &'static str> {
+        tokio::select! {
+            r = tokio::time::timeout(stall, write) => match r {
+                Ok(Ok(())) => Ok(()),
+                Ok(Err(_)) => Err("gone"),
+                Err(_) => Err("stalled"),
+            },
+            _ = shutdown.cancelled() => Err("shutting down"),
         }
     }
 
@@ -133,6 +156,20 @@ impl Decimator {
     }
 }
 
+/// Why a read failed, as the close code to answer with (RFC 6455): 1009
+/// for a message over the size limit, 1007 for text that is not UTF-8,
+/// 1002 for other protocol violations; `None` when the client just went.
+pub fn close_code_for(e: axum::Error) -> Option<(u16, &'static str)> {
+    use tungstenite::error::{CapacityError, Error as E};
+    match e.into_inner().downcast_ref::<E>() {
+        Some(E::Capacity(CapacityError::MessageTooLong { .. })) => Some((CLOSE_TOO_BIG, "message larger than max_ws_message_bytes")),
+        Some(E::Capacity(_)) => Some((CLOSE_TOO_BIG, "message too big")),
+        Some(E::Utf8(_)) => Some((CLOSE_INVALID_DATA, "text that is not UTF-8")),
+        Some(E::Protocol(_)) => Some((CLOSE_PROTOCOL, "protocol violation")),
+        _ => None,
+    }
+}
+
 pub fn stalled(telemetry: &crate::telemetry::Telemetry, why: &'static str) -> (u16, &'static str) {
     if why == "stalled" {
         telemetry.ws_closed_stalled.inc();
@@ -165,7 +202,3 @@ impl Liveness {
     }
 }
 
-/// Whether a read failed because the message was over the size limit.
-pub fn too_big(e: axum::Error) -> bool {
-    matches!(e.into_inner().downcast_ref::<tungstenite::Error>(), Some(tungstenite::Error::Capacity(_)))
-}

@@ -25,7 +25,7 @@ use formation_core::ObstacleId;
 use super::convert::{self, session_info};
 use super::error::{ApiError, ApiPath, ApiQuery};
 use super::ratelimit::TokenBucket;
-use super::stream::{stalled, too_big, ClientSlot, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY, CLOSE_TOO_BIG};
+use super::stream::{close_code_for, stalled, ClientSlot, MAX_WRITE_BUFFER, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY};
 use super::App;
 use crate::config::Role;
 use crate::registry::Entry;
@@ -63,7 +63,10 @@ pub async fn upgrade(
     let slot = ClientSlot::take(&state, &session)?;
     let guard = state.tracker().token();
     let max = state.limits().max_ws_message_bytes;
-    Ok(ws.max_message_size(max).max_frame_size(max).on_upgrade(move |socket| async move {
+    // What waits to be written is bounded too: a client that sends pings
+    // and reads nothing cannot make the server hold its pongs for ever.
+    let ws = ws.max_message_size(max).max_frame_size(max).max_write_buffer_size(MAX_WRITE_BUFFER.max(2 * max));
+    Ok(ws.on_upgrade(move |socket| async move {
         let _guard = guard;
         let _slot = slot;
         client(socket, state, session, rate, forces, role).await;
@@ -109,7 +112,7 @@ async fn describe(entry: &Entry, rate: f64, forces: bool) -> Result<(Utf8Bytes, 
 async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces: bool, role: Role) {
     let (sink, stream) = socket.split();
     let cfg = state.config().clone();
-    let mut writer = Writer { sink, stall: cfg.ws_stall_timeout };
+    let mut writer = Writer::new(sink, cfg.ws_stall_timeout, state.shutdown_token().clone());
     let telemetry = state.telemetry().clone();
     let mut events = session.hub.events();
     let mut states = session.hub.states();
@@ -254,8 +257,8 @@ async fn read(
             Ok(Message::Ping(_) | Message::Pong(_)) => continue,
             Ok(Message::Close(_)) => break,
             Err(e) => {
-                if too_big(e) {
-                    let _ = control.send(Control::Close(CLOSE_TOO_BIG, "message larger than max_ws_message_bytes")).await;
+                if let Some((code, why)) = close_code_for(e) {
+                    let _ = control.send(Control::Close(code, why)).await;
                 }
                 return;
             }
