@@ -206,6 +206,9 @@ pub struct Config {
     pub recorder: Option<crate::sinks::recorder::RecorderConfig>,
     /// Who may do what: API tokens and their roles.
     pub auth: Auth,
+    /// Caps on connections, and how long a client may take to send a
+    /// request's headers (or, idle, to start the next request).
+    pub connections: crate::http::connections::ConnectionLimits,
 }
 
 /// What a token lets its holder do; each role may do what the ones before
@@ -360,6 +363,11 @@ impl Default for Config {
             allowed_hosts: Vec::new(),
             recorder: Some(crate::sinks::recorder::RecorderConfig::default()),
             auth: Auth::default(),
+            connections: crate::http::connections::ConnectionLimits {
+                max_total: 8192,
+                max_per_address: 512,
+                header_read_timeout: Duration::from_secs(10),
+            },
         }
     }
 }
@@ -488,6 +496,15 @@ pub struct ServeArgs {
     /// Serve a non-loopback address with no tokens: open to anyone who reaches it.
     #[arg(long, env = "FORMATION_INSECURE_NO_AUTH")]
     pub insecure_no_auth: Option<bool>,
+    /// Most open connections (HTTP and WebSocket); more are closed at once [default: 8192].
+    #[arg(long, env = "FORMATION_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    /// Most open connections from one client address [default: 512].
+    #[arg(long, env = "FORMATION_MAX_CONNECTIONS_PER_ADDRESS")]
+    pub max_connections_per_address: Option<usize>,
+    /// Seconds a client may take to send a request's headers, and an idle connection to start its next request [default: 10].
+    #[arg(long, env = "FORMATION_HEADER_READ_TIMEOUT")]
+    pub header_read_timeout: Option<f64>,
 }
 
 /// A setting with a value it cannot have.
@@ -646,7 +663,14 @@ impl ServeArgs {
         }
         let mut auth = Auth::new(tokens).map_err(|e| bad("tokens", e))?;
         auth.insecure_no_auth = pick!(insecure_no_auth, false);
+        let dc = d.connections;
+        let connections = crate::http::connections::ConnectionLimits {
+            max_total: at_least_one("max_connections", pick!(max_connections, dc.max_total))?,
+            max_per_address: at_least_one("max_connections_per_address", pick!(max_connections_per_address, dc.max_per_address))?,
+            header_read_timeout: seconds("header_read_timeout", pick!(header_read_timeout, dc.header_read_timeout.as_secs_f64()))?,
+        };
         Ok(Config {
+            connections,
             auth,
             origins,
             allowed_hosts,

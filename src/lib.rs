@@ -30,7 +30,7 @@ pub mod wire;
 pub use config::{Config, Limits};
 pub use registry::raise_fd_limit;
 
-use std::future::{Future, IntoFuture};
+use std::future::Future;
 use std::net::SocketAddr;
 use std::time::Duration;
 
@@ -112,13 +112,10 @@ impl Started {
                 token.cancel();
             }
         };
-        let app = http::router(registry.clone(), addr).into_make_service_with_connect_info::<SocketAddr>();
-        // Frames and acks are small writes that must go out at once; Nagle's
-        // algorithm with delayed ACKs would hold them for 40 ms.
-        let listener = axum::serve::ListenerExt::tap_io(listener, |tcp| {
-            let _ = tcp.set_nodelay(true);
-        });
-        let mut served = tokio::spawn(axum::serve(listener, app).with_graceful_shutdown(signal).into_future());
+        let app = http::router(registry.clone(), addr);
+        let limits = registry.config().connections;
+        let mut served = tokio::spawn(http::connections::serve(listener, app, limits, token.clone(), registry.telemetry().clone()));
+        tokio::spawn(signal);
         let early = tokio::select! {
             r = &mut served => Some(r),
             _ = token.cancelled() => None,
@@ -145,9 +142,8 @@ impl Started {
             tracing::warn!(remaining = tracker.len(), "shutdown grace period over; abandoning the remaining tasks");
         }
         let result = match joined {
-            Some(Ok(r)) => r,
+            Some(Ok(())) | None => Ok(()),
             Some(Err(e)) => Err(std::io::Error::other(e)),
-            None => Ok(()),
         };
         tracing::info!("server stopped");
         result

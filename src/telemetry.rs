@@ -131,6 +131,9 @@ pub struct Telemetry {
     pub http_requests: Counter,
     pub http_errors: Counter,
     pub rate_limited: Counter,
+    pub connections_accepted: Counter,
+    pub connections_refused: Counter,
+    pub accept_errors: Counter,
 }
 
 impl Default for Telemetry {
@@ -157,6 +160,9 @@ impl Default for Telemetry {
             http_requests: Counter::default(),
             http_errors: Counter::default(),
             rate_limited: Counter::default(),
+            connections_accepted: Counter::default(),
+            connections_refused: Counter::default(),
+            accept_errors: Counter::default(),
         }
     }
 }
@@ -199,7 +205,7 @@ impl Telemetry {
         ] {
             let _ = writeln!(out, "formation_sessions{{status=\"{status}\"}} {n}");
         }
-        let counters: [(&str, &str, &Counter); 18] = [
+        let counters: [(&str, &str, &Counter); 21] = [
             ("formation_sessions_created_total", "Sessions created.", &self.sessions_created),
             ("formation_sessions_ended_total", "Sessions that ended (deleted, finished or at shutdown).", &self.sessions_ended),
             ("formation_sessions_failed_total", "Sessions whose task failed.", &self.sessions_failed),
@@ -218,6 +224,9 @@ impl Telemetry {
             ("formation_http_requests_total", "HTTP requests served.", &self.http_requests),
             ("formation_http_errors_total", "HTTP responses with a 4xx or 5xx status.", &self.http_errors),
             ("formation_rate_limited_total", "Commands refused by the per-client rate limit.", &self.rate_limited),
+            ("formation_connections_accepted_total", "TCP connections accepted.", &self.connections_accepted),
+            ("formation_connections_refused_total", "TCP connections closed at once: over the total or per-address cap.", &self.connections_refused),
+            ("formation_accept_errors_total", "Failed accepts (out of descriptors, mostly), each followed by a back-off.", &self.accept_errors),
         ];
         render_counters(&mut out, &counters);
         gauge(&mut out, "formation_ws_clients", "WebSocket clients connected.", self.ws_clients.get());

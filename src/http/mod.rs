@@ -11,6 +11,7 @@
 
 pub mod apidoc;
 mod auth;
+pub mod connections;
 mod convert;
 mod cors;
 mod error;

@@ -261,6 +261,9 @@ fn start_server(args: &Args) -> Result<(Child, String), String> {
         .args(["--listen", "127.0.0.1:0", "--no-demo", "true"])
         .args(["--max-sessions", &(args.sessions + 16).to_string()])
         .args(["--max-vehicles", &args.vehicles.max(1).to_string()])
+        // Every viewer connects from this machine's one address.
+        .args(["--max-connections", &(2 * args.sessions + 256).to_string()])
+        .args(["--max-connections-per-address", &(2 * args.sessions + 256).to_string()])
         .args(if args.record {
             vec!["--recordings-dir".to_string(), recordings_dir().display().to_string()]
         } else {
