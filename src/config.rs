@@ -208,7 +208,7 @@ pub struct Config {
     pub auth: Auth,
     /// Caps on connections, and how long a client may take to send a
     /// request's headers (or, idle, to start the next request).
-    pub connections: crate::http::connections::ConnectionLimits,
+    pub connections: ConnectionLimits,
 }
 
 /// What a token lets its holder do; each role may do what the ones before
@@ -245,6 +245,17 @@ impl std::fmt::Display for Role {
             Role::Admin => "admin",
         })
     }
+}
+
+/// The caps and deadlines of connections.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConnectionLimits {
+    /// Open connections in all. Default 8,192.
+    pub max_total: usize,
+    /// Open connections from one client address. Default 512.
+    pub max_per_address: usize,
+    /// To send a request's headers, or (idle) to start the next request. Default 10 s.
+    pub header_read_timeout: Duration,
 }
 
 /// Tokens shorter than this are refused: a token is a secret to guess.
@@ -363,7 +374,7 @@ impl Default for Config {
             allowed_hosts: Vec::new(),
             recorder: Some(crate::sinks::recorder::RecorderConfig::default()),
             auth: Auth::default(),
-            connections: crate::http::connections::ConnectionLimits {
+            connections: ConnectionLimits {
                 max_total: 8192,
                 max_per_address: 512,
                 header_read_timeout: Duration::from_secs(10),
@@ -664,7 +675,7 @@ impl ServeArgs {
         let mut auth = Auth::new(tokens).map_err(|e| bad("tokens", e))?;
         auth.insecure_no_auth = pick!(insecure_no_auth, false);
         let dc = d.connections;
-        let connections = crate::http::connections::ConnectionLimits {
+        let connections = ConnectionLimits {
             max_total: at_least_one("max_connections", pick!(max_connections, dc.max_total))?,
             max_per_address: at_least_one("max_connections_per_address", pick!(max_connections_per_address, dc.max_per_address))?,
             header_read_timeout: seconds("header_read_timeout", pick!(header_read_timeout, dc.header_read_timeout.as_secs_f64()))?,

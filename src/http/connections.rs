@@ -22,15 +22,8 @@ use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use tower::ServiceExt;
 
+use crate::config::ConnectionLimits;
 use crate::telemetry::Telemetry;
-
-/// The caps and deadlines of connections.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ConnectionLimits {
-    pub max_total: usize,
-    pub max_per_address: usize,
-    pub header_read_timeout: Duration,
-}
 
 #[derive(Default)]
 struct Counts {
