@@ -22,6 +22,14 @@ pub struct Limits {
     pub max_vehicles: usize,
     /// Obstacles in one session. Default 10,000.
     pub max_obstacles: usize,
+    /// Vehicles over all sessions: the memory and CPU budget. Default
+    /// 1,000,000 (about 1 GB; a core steps about 10 M vehicle-steps a second).
+    pub max_total_vehicles: usize,
+    /// Obstacles over all sessions. Default 1,000,000.
+    pub max_total_obstacles: usize,
+    /// Sessions one client address may create per second (bursts of twice
+    /// that). Default 5.
+    pub session_creates_per_second: f64,
     /// Vertices in one polygon or polyline. Default 4,096 (the core's own cap).
     pub max_vertices: usize,
     /// Waypoints in one leader path. Default 10,000 (the core's own cap).
@@ -51,6 +59,9 @@ impl Default for Limits {
     fn default() -> Self {
         Self {
             max_sessions: 2_000,
+            max_total_vehicles: 1_000_000,
+            max_total_obstacles: 1_000_000,
+            session_creates_per_second: 5.0,
             max_vehicles: 10_000,
             max_obstacles: 10_000,
             max_vertices: formation_core::obstacles::MAX_VERTICES,
@@ -410,6 +421,15 @@ pub struct ServeArgs {
     /// Most vehicles per session [default: 10000].
     #[arg(long, env = "FORMATION_MAX_VEHICLES")]
     pub max_vehicles: Option<usize>,
+    /// Most vehicles over all sessions, the memory and CPU budget [default: 1000000].
+    #[arg(long, env = "FORMATION_MAX_TOTAL_VEHICLES")]
+    pub max_total_vehicles: Option<usize>,
+    /// Most obstacles over all sessions [default: 1000000].
+    #[arg(long, env = "FORMATION_MAX_TOTAL_OBSTACLES")]
+    pub max_total_obstacles: Option<usize>,
+    /// Sessions one client address may create per second, in bursts of twice that [default: 5].
+    #[arg(long, env = "FORMATION_SESSION_CREATES_PER_SECOND")]
+    pub session_creates_per_second: Option<f64>,
     /// Most obstacles per session [default: 10000].
     #[arg(long, env = "FORMATION_MAX_OBSTACLES")]
     pub max_obstacles: Option<usize>,
@@ -614,6 +634,9 @@ impl ServeArgs {
             max_sessions: at_least_one("max_sessions", pick!(max_sessions, dl.max_sessions))?,
             max_vehicles: at_least_one("max_vehicles", pick!(max_vehicles, dl.max_vehicles))?,
             max_obstacles: pick!(max_obstacles, dl.max_obstacles),
+            max_total_vehicles: at_least_one("max_total_vehicles", pick!(max_total_vehicles, dl.max_total_vehicles))?,
+            max_total_obstacles: pick!(max_total_obstacles, dl.max_total_obstacles),
+            session_creates_per_second: positive("session_creates_per_second", pick!(session_creates_per_second, dl.session_creates_per_second))?,
             max_vertices,
             max_waypoints,
             min_rate_hz,

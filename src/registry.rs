@@ -33,6 +33,9 @@ pub enum RegistryError {
     Full(usize),
     #[error("the server is shutting down")]
     ShuttingDown,
+    /// Over the budget of all sessions together.
+    #[error("{what}: {message}")]
+    OverBudget { what: &'static str, message: String },
 }
 
 /// One session as the server holds it: the handle to its actor and the
@@ -212,6 +215,24 @@ impl Registry {
         if sessions.len() >= limits.max_sessions {
             return Err(RegistryError::Full(limits.max_sessions));
         }
+        let vehicles_now: usize = sessions.values().map(|e| e.session.vehicles()).sum();
+        if vehicles_now + world.len() > limits.max_total_vehicles {
+            return Err(RegistryError::OverBudget {
+                what: "vehicles",
+                message: format!(
+                    "the server runs {vehicles_now} vehicles of the {} it allows over all sessions; this session's {} do not fit",
+                    limits.max_total_vehicles,
+                    world.len()
+                ),
+            });
+        }
+        let obstacles_now: usize = sessions.values().map(|e| e.session.obstacle_count()).sum();
+        if obstacles_now + world.obstacles().len() > limits.max_total_obstacles {
+            return Err(RegistryError::OverBudget {
+                what: "obstacles",
+                message: format!("the server holds {obstacles_now} obstacles of the {} it allows over all sessions", limits.max_total_obstacles),
+            });
+        }
         let id = self.inner.next_id.fetch_add(1, Ordering::Relaxed);
         full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
 
@@ -254,6 +275,19 @@ impl Registry {
         self.inner.telemetry.sessions_created.inc();
         tracing::info!(session = id, preset = ?spec.preset, vehicles, obstacles, rate_hz, real_time_factor, unthrottled = pacing.unthrottled, "session created");
         Ok(entry)
+    }
+
+    /// Whether `more` obstacles fit the budget of all sessions together.
+    pub fn check_obstacle_budget(&self, more: usize) -> Result<(), RegistryError> {
+        let max = self.inner.config.limits.max_total_obstacles;
+        let now: usize = self.sessions().values().map(|e| e.session.obstacle_count()).sum();
+        if now + more > max {
+            return Err(RegistryError::OverBudget {
+                what: "obstacles",
+                message: format!("the server holds {now} obstacles of the {max} it allows over all sessions"),
+            });
+        }
+        Ok(())
     }
 
     /// Ends a session and forgets it.

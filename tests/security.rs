@@ -319,3 +319,45 @@ async fn a_stalled_client_does_not_hold_the_shutdown() {
     // The promise is 10 s; the stall timeout here is 120 s.
     assert!(took < Duration::from_secs(10), "shutdown took {took:?}");
 }
+
+/// Issue 10, finding 4: a budget over all sessions, and a rate of session
+/// creation per client.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_share_a_budget_and_creation_is_rate_limited() {
+    let mut cfg = test_config();
+    cfg.limits.max_total_vehicles = 10;
+    cfg.limits.max_total_obstacles = 2;
+    let mut srv = TestServer::start(cfg).await;
+    // The diamond has four vehicles: two fit, a third does not.
+    let a = srv.create(diamond(10.0)).await;
+    let _b = srv.create(diamond(10.0)).await;
+    let (s, v) = srv.call("POST", "/v1/sessions", Some(diamond(10.0))).await;
+    assert_eq!((s, v["code"].as_str(), v["field"].as_str()), (503, Some("over_budget"), Some("vehicles")), "{v}");
+    assert_eq!(srv.call("DELETE", &format!("/v1/sessions/{a}"), None).await.0, 204);
+    let c = srv.create(diamond(10.0)).await;
+    // Obstacles: two over all sessions.
+    let circle = json!({ "type": "circle", "center": { "x": 50, "y": 50 }, "radius": 1 });
+    assert_eq!(srv.call("POST", &format!("/v1/sessions/{c}/obstacles"), Some(circle.clone())).await.0, 201);
+    assert_eq!(srv.call("POST", &format!("/v1/sessions/{c}/obstacles"), Some(circle.clone())).await.0, 201);
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{c}/obstacles"), Some(circle.clone())).await;
+    assert_eq!((s, v["code"].as_str(), v["field"].as_str()), (503, Some("over_budget"), Some("obstacles")), "{v}");
+    let mut ws = srv.ws(&format!("/v1/sessions/{c}/ws")).await;
+    ws.send(json!({ "type": "add_obstacle", "request_id": 1, "obstacle": circle })).await;
+    let r = ws.reply_to(&json!(1), Duration::from_secs(5)).await;
+    assert_eq!((r["type"].as_str(), r["code"].as_str()), (Some("error"), Some("over_budget")), "{r}");
+    srv.stop().await;
+
+    // Creation: one a second per address, in bursts of two.
+    let mut cfg = test_config();
+    cfg.limits.session_creates_per_second = 1.0;
+    let mut srv = TestServer::start(cfg).await;
+    let mut statuses = Vec::new();
+    for _ in 0..4 {
+        statuses.push(srv.call("POST", "/v1/sessions", Some(diamond(10.0))).await);
+    }
+    assert_eq!(statuses.iter().filter(|(s, _)| *s == 201).count(), 2, "{statuses:?}");
+    let refused = statuses.iter().find(|(s, _)| *s == 429).expect("a refused creation");
+    assert_eq!(refused.1["code"], "rate_limited");
+    assert_eq!(srv.get("/v1/sessions").await.as_array().unwrap().len(), 2);
+    srv.stop().await;
+}

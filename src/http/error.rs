@@ -21,7 +21,9 @@ pub struct ErrorBody {
     /// `payload_too_large`, `too_many_sessions`, `too_many_clients`,
     /// `session_busy`, `shutting_down`, `method_not_allowed`,
     /// `unsupported_media_type`, `fault_injection_disabled`,
-    /// `websocket_required`, `subprotocol_required`, `internal`.
+    /// `websocket_required`, `subprotocol_required`, `over_budget`,
+    /// `unauthorized`, `forbidden`, `forbidden_origin`, `forbidden_host`,
+    /// `internal`.
     pub code: &'static str,
     /// The dotted path of the field at fault (`obstacles[2].radius`), or
     /// null when no one field is.
@@ -118,6 +120,9 @@ impl From<RegistryError> for ApiError {
             RegistryError::NotFound(id) => ApiError::session_not_found(id),
             RegistryError::Full(_) => ApiError::unavailable("too_many_sessions", message),
             RegistryError::ShuttingDown => ApiError::unavailable("shutting_down", message),
+            RegistryError::OverBudget { what, message } => {
+                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "over_budget", Some(what.to_string()), message)
+            }
         }
     }
 }

@@ -52,6 +52,8 @@ use sessions::*;
 pub struct App {
     registry: Registry,
     http_limits: Arc<RateLimiter<IpAddr>>,
+    /// The per-address rate of session creation.
+    create_limits: Arc<RateLimiter<IpAddr>>,
     /// Snapshots of recordings being written, while they are downloaded.
     snapshots: Arc<recordings::Snapshots>,
     /// The address the server listens on (one of the names it answers to).
@@ -70,6 +72,11 @@ impl App {
         self.local_addr
     }
 
+    /// Whether a client may create one more session now.
+    fn allow_create(&self, peer: Option<IpAddr>) -> bool {
+        peer.is_none_or(|ip| self.create_limits.allow(ip))
+    }
+
     /// Whether an HTTP client may send one more command now.
     fn allow_command(&self, peer: Option<IpAddr>) -> bool {
         peer.is_none_or(|ip| self.http_limits.allow(ip))
@@ -81,6 +88,7 @@ pub fn router(registry: Registry, local_addr: SocketAddr) -> Router {
     let body_limit = registry.limits().max_body_bytes;
     let state = App {
         http_limits: Arc::new(RateLimiter::new(registry.limits().commands_per_second)),
+        create_limits: Arc::new(RateLimiter::new(registry.limits().session_creates_per_second)),
         snapshots: Arc::new(recordings::Snapshots::new(registry.recordings_dir().as_deref())),
         local_addr,
         registry,

@@ -19,7 +19,20 @@ use crate::wire::{
     SessionSpec, SessionStatus, StateFrame,
 };
 
-pub(super) async fn create_session(State(app): State<App>, ApiJson(spec): ApiJson<SessionSpec>) -> Result<Response, ApiError> {
+pub(super) async fn create_session(
+    State(app): State<App>,
+    peer: Option<axum::Extension<axum::extract::ConnectInfo<std::net::SocketAddr>>>,
+    ApiJson(spec): ApiJson<SessionSpec>,
+) -> Result<Response, ApiError> {
+    if !app.allow_create(peer.map(|axum::Extension(c)| c.0.ip())) {
+        app.telemetry().rate_limited.inc();
+        return Err(ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "rate_limited",
+            None,
+            format!("at most {} new sessions a second from one address; try again shortly", app.limits().session_creates_per_second),
+        ));
+    }
     let e = app.create_session(spec)?;
     let location = format!("/v1/sessions/{}", e.session.id());
     Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(session_info(&e))).into_response())
@@ -132,7 +145,9 @@ pub(super) async fn add_obstacle(
     ApiJson(o): ApiJson<ObstacleWire>,
 ) -> Result<Response, ApiError> {
     let (oid, shape) = convert::obstacle(app.limits(), &o)?;
-    let (a, obstacle) = app.get(id)?.session.add_obstacle(oid, shape, Source::Http).await?;
+    let session = app.get(id)?;
+    app.check_obstacle_budget(1)?;
+    let (a, obstacle) = session.session.add_obstacle(oid, shape, Source::Http).await?;
     Ok((StatusCode::CREATED, applied_with(a, obstacle)).into_response())
 }
 

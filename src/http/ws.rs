@@ -328,6 +328,11 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
         }
         other => other,
     };
+    if matches!(command, ClientMessage::AddObstacle { .. }) {
+        if let Err(e) = state.check_obstacle_budget(1) {
+            return Control::Send(error_message(request_id, e.into()));
+        }
+    }
     let s = &session.session;
     let limits = state.limits();
     let out: Result<(Applied, Option<serde_json::Value>), SessionError> = async {

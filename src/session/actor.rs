@@ -266,6 +266,7 @@ impl Actor {
     }
 
     fn answer<T>(&self, reply: Reply<T>, out: Result<T, SessionError>, source: Source) {
+        self.shared.set_obstacles(self.world.obstacles().len());
         if let Err(e) = &out {
             self.telemetry.command_errors.inc();
             tracing::info!(session = self.shared.id, source = source.name(), error = %e, "command rejected");

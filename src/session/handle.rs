@@ -2,7 +2,7 @@
 //! methods that send the actor a command and await its answer. [`spawn`]
 //! starts the actor and the supervisor that reports a panic.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -39,6 +39,8 @@ pub(super) struct Inner {
     /// The latest tick and sim time (f64 bits), updated every tick.
     tick: AtomicU64,
     sim_time_bits: AtomicU64,
+    /// Obstacles now, updated before each command is answered.
+    obstacles: AtomicUsize,
     cancel: CancellationToken,
     /// Set once the token fires; the session checks it between steps, so
     /// that a tick costs no lock on the token.
@@ -51,6 +53,10 @@ impl Inner {
     pub(super) fn set_clock(&self, tick: u64, sim_time: f64) {
         self.tick.store(tick, Ordering::Release);
         self.sim_time_bits.store(sim_time.to_bits(), Ordering::Release);
+    }
+
+    pub(super) fn set_obstacles(&self, n: usize) {
+        self.obstacles.store(n, Ordering::Release);
     }
 
     pub(super) fn stopping(&self) -> bool {
@@ -89,6 +95,11 @@ impl SessionHandle {
     }
 
     /// The latest tick and its sim time.
+    /// How many obstacles the session has, as of its last answered command.
+    pub fn obstacle_count(&self) -> usize {
+        self.inner.obstacles.load(Ordering::Acquire)
+    }
+
     pub fn clock(&self) -> (u64, f64) {
         (self.inner.tick.load(Ordering::Acquire), f64::from_bits(self.inner.sim_time_bits.load(Ordering::Acquire)))
     }
@@ -215,6 +226,7 @@ pub fn spawn(
         commands: tx,
         tick: AtomicU64::new(world.tick()),
         sim_time_bits: AtomicU64::new(world.time().to_bits()),
+        obstacles: AtomicUsize::new(world.obstacles().len()),
         cancel: cancel.clone(),
         stopping: AtomicBool::new(false),
         failure: Mutex::new(None),

@@ -27,7 +27,11 @@ pub struct TestServer {
 /// folder of the test's own.
 pub fn test_config() -> Config {
     let recorder = formation_server::sinks::recorder::RecorderConfig { dir: temp_dir("recordings"), ..Default::default() };
-    Config { demo: false, recorder: Some(recorder), ..Config::default() }
+    let mut cfg = Config { demo: false, recorder: Some(recorder), ..Config::default() };
+    // Tests create sessions as fast as they can; the creation rate limit
+    // has its own test.
+    cfg.limits.session_creates_per_second = 1e6;
+    cfg
 }
 
 /// A new, empty folder under the system's temporary folder.

@@ -694,6 +694,7 @@ impl Reader {
         let now = self.entry.hub.snapshot();
         let (x, y) = publish::in_world(&p.header.frame_id, p.point.x, p.point.y, &now.frame)?;
         let shape = ObstacleShape::Circle { center: Vec2::new(x, y), radius: publish::CLICKED_OBSTACLE_RADIUS };
+        self.state.check_obstacle_budget(1).map_err(|e| e.to_string())?;
         let (applied, _) = self.entry.session.add_obstacle(None, shape, Source::Foxglove).await.map_err(|e| e.to_string())?;
         self.applied(applied.tick).await;
         Ok(())

@@ -264,6 +264,7 @@ fn start_server(args: &Args) -> Result<(Child, String), String> {
         // Every viewer connects from this machine's one address.
         .args(["--max-connections", &(2 * args.sessions + 256).to_string()])
         .args(["--max-connections-per-address", &(2 * args.sessions + 256).to_string()])
+        .args(["--session-creates-per-second", "1000000"])
         .args(if args.record {
             vec!["--recordings-dir".to_string(), recordings_dir().display().to_string()]
         } else {
