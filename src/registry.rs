@@ -311,8 +311,12 @@ impl Registry {
     /// leftovers); an error names the server that has it.
     pub fn lock_recordings(&self) -> Result<(), String> {
         let Some(dir) = self.recordings_dir() else { return Ok(()) };
-        let lock = files::lock_folder(&dir)?;
-        *self.inner.folder_lock.lock().expect("the folder lock is never poisoned") = Some(lock);
+        match files::lock_folder(&dir) {
+            Ok(lock) => *self.inner.folder_lock.lock().expect("the folder lock is never poisoned") = Some(lock),
+            Err(files::LockError::Held(why)) => return Err(why),
+            // Nothing to share, and each recording will fail saying why.
+            Err(files::LockError::Unusable(why)) => tracing::error!(error = %why, "the recordings folder is unusable"),
+        }
         Ok(())
     }
 

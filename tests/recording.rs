@@ -31,8 +31,10 @@ fn writers_that_keep_up() -> RecorderConfig {
     RecorderConfig { priority: formation_server::sinks::recorder::WriterPriority::Low, ..Default::default() }
 }
 
+/// The files in a recordings folder, but the server's `.lock`.
 fn recordings(dir: &Path) -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    let mut v: Vec<PathBuf> =
+        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| !p.ends_with(".lock")).collect();
     v.sort();
     v
 }

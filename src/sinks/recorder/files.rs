@@ -35,12 +35,22 @@ pub struct FolderLock {
     _file: File,
 }
 
+/// Why the recordings folder could not be taken.
+#[derive(Debug)]
+pub enum LockError {
+    /// Another server has it: this one must not start.
+    Held(String),
+    /// The folder or its lock file cannot be made; recordings will fail
+    /// one by one, saying why, and the server runs without them.
+    Unusable(String),
+}
+
 /// Takes the recordings folder for this server, or says which server has
 /// it. Creates the folder if need be.
-pub fn lock_folder(dir: &Path) -> Result<FolderLock, String> {
+pub fn lock_folder(dir: &Path) -> Result<FolderLock, LockError> {
     use std::io::Write;
     use std::os::fd::AsRawFd;
-    std::fs::create_dir_all(dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+    std::fs::create_dir_all(dir).map_err(|e| LockError::Unusable(format!("creating {}: {e}", dir.display())))?;
     let path = dir.join(".lock");
     let mut file = std::fs::OpenOptions::new()
         .read(true)
@@ -48,20 +58,23 @@ pub fn lock_folder(dir: &Path) -> Result<FolderLock, String> {
         .create(true)
         .truncate(false)
         .open(&path)
-        .map_err(|e| format!("opening {}: {e}", path.display()))?;
+        .map_err(|e| LockError::Unusable(format!("opening {}: {e}", path.display())))?;
     // SAFETY: flock on a descriptor this function owns.
     if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
         let mut holder = String::new();
         let _ = file.read_to_string(&mut holder);
         let holder = holder.trim();
         let who = if holder.is_empty() { "another formation-server".to_string() } else { format!("another formation-server (pid {holder})") };
-        return Err(format!(
+        return Err(LockError::Held(format!(
             "{who} is using the recordings folder {}: two servers on one folder would take each other's recordings for a crash's leftovers. \
              Give this one its own --recordings-dir",
             dir.display()
-        ));
+        )));
     }
-    file.set_len(0).and_then(|()| file.seek(std::io::SeekFrom::Start(0))).and_then(|_| writeln!(file, "{}", std::process::id())).map_err(|e| format!("writing {}: {e}", path.display()))?;
+    file.set_len(0)
+        .and_then(|()| file.seek(std::io::SeekFrom::Start(0)))
+        .and_then(|_| writeln!(file, "{}", std::process::id()))
+        .map_err(|e| LockError::Unusable(format!("writing {}: {e}", path.display())))?;
     Ok(FolderLock { _file: file })
 }
 
