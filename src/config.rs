@@ -220,6 +220,15 @@ pub struct Config {
     /// Caps on connections, and how long a client may take to send a
     /// request's headers (or, idle, to start the next request).
     pub connections: ConnectionLimits,
+    /// Serve TLS with this certificate chain and key (PEM files). Default none.
+    pub tls: Option<TlsFiles>,
+}
+
+/// A certificate chain and its private key, PEM files.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TlsFiles {
+    pub cert: PathBuf,
+    pub key: PathBuf,
 }
 
 /// What a token lets its holder do; each role may do what the ones before
@@ -390,6 +399,7 @@ impl Default for Config {
                 max_per_address: 512,
                 header_read_timeout: Duration::from_secs(10),
             },
+            tls: None,
         }
     }
 }
@@ -536,6 +546,12 @@ pub struct ServeArgs {
     /// Seconds a client may take to send a request's headers, and an idle connection to start its next request [default: 10].
     #[arg(long, env = "FORMATION_HEADER_READ_TIMEOUT")]
     pub header_read_timeout: Option<f64>,
+    /// Serve HTTPS and WSS with this certificate chain (PEM); needs --tls-key.
+    #[arg(long, env = "FORMATION_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, env = "FORMATION_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
 }
 
 /// A setting with a value it cannot have.
@@ -703,7 +719,14 @@ impl ServeArgs {
             max_per_address: at_least_one("max_connections_per_address", pick!(max_connections_per_address, dc.max_per_address))?,
             header_read_timeout: seconds("header_read_timeout", pick!(header_read_timeout, dc.header_read_timeout.as_secs_f64()))?,
         };
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Some(TlsFiles { cert: cert.clone(), key: key.clone() }),
+            (None, None) => None,
+            (Some(_), None) => return Err(bad("tls_key", "--tls-cert needs --tls-key")),
+            (None, Some(_)) => return Err(bad("tls_cert", "--tls-key needs --tls-cert")),
+        };
         Ok(Config {
+            tls,
             connections,
             auth,
             origins,

@@ -57,6 +57,10 @@ pub async fn start(listener: TcpListener, config: Config) -> std::io::Result<Sta
     if let Some(why) = config.auth.refusal(addr) {
         return Err(std::io::Error::new(std::io::ErrorKind::PermissionDenied, why));
     }
+    let tls = match &config.tls {
+        Some(files) => Some(http::connections::tls_config(files).map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?),
+        None => None,
+    };
     let registry = Registry::new(config);
     registry.lock_recordings().map_err(|e| std::io::Error::new(std::io::ErrorKind::AddrInUse, e))?;
     // Before any session starts: files a crash left unfinished.
@@ -76,7 +80,7 @@ pub async fn start(listener: TcpListener, config: Config) -> std::io::Result<Sta
     } else {
         None
     };
-    Ok(Started { listener, addr, registry, demo })
+    Ok(Started { listener, addr, registry, demo, tls })
 }
 
 /// A server that has done its start-up work; [`Started::serve`] serves it.
@@ -85,6 +89,7 @@ pub struct Started {
     addr: SocketAddr,
     registry: Registry,
     demo: Option<u64>,
+    tls: Option<std::sync::Arc<tokio_rustls::rustls::ServerConfig>>,
 }
 
 impl Started {
@@ -97,9 +102,14 @@ impl Started {
         self.demo
     }
 
+    /// Whether it serves TLS (`https://`, `wss://`).
+    pub fn tls(&self) -> bool {
+        self.tls.is_some()
+    }
+
     /// Serves until `shutdown` completes (see [`run`]).
     pub async fn serve(self, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
-        let Started { listener, registry, addr, .. } = self;
+        let Started { listener, registry, addr, tls, .. } = self;
         let token = registry.shutdown_token().clone();
         let signal = {
             let token = token.clone();
@@ -114,7 +124,7 @@ impl Started {
         };
         let app = http::router(registry.clone(), addr);
         let limits = registry.config().connections;
-        let mut served = tokio::spawn(http::connections::serve(listener, app, limits, token.clone(), registry.telemetry().clone()));
+        let mut served = tokio::spawn(http::connections::serve(listener, app, limits, token.clone(), registry.telemetry().clone(), tls));
         tokio::spawn(signal);
         let early = tokio::select! {
             r = &mut served => Some(r),

@@ -195,17 +195,18 @@ fn serve(args: ServeArgs) -> Result<(), String> {
         let listener = tokio::net::TcpListener::bind(config.listen).await.map_err(|e| format!("--listen {}: {e}", config.listen))?;
         let server = formation_server::start(listener, config).await.map_err(|e| e.to_string())?;
         let addr = server.local_addr();
-        println!("formation-server {} listening on http://{addr}", env!("CARGO_PKG_VERSION"));
-        println!("  API document     http://{addr}/openapi.json");
-        println!("  sessions         http://{addr}/v1/sessions");
-        println!("  health, metrics  http://{addr}/healthz  http://{addr}/metrics");
+        let (http, ws) = if server.tls() { ("https", "wss") } else { ("http", "ws") };
+        println!("formation-server {} listening on {http}://{addr}", env!("CARGO_PKG_VERSION"));
+        println!("  API document     {http}://{addr}/openapi.json");
+        println!("  sessions         {http}://{addr}/v1/sessions");
+        println!("  health, metrics  {http}://{addr}/healthz  {http}://{addr}/metrics");
         if let Some(id) = server.demo_session() {
-            println!("  demo session     http://{addr}/v1/sessions/{id}");
-            println!("  watch it live    ws://{addr}/v1/sessions/{id}/ws");
-            println!("  its state        http://{addr}/v1/sessions/{id}/state");
-            println!("  in Foxglove      ws://{addr}/v1/sessions/{id}/foxglove");
+            println!("  demo session     {http}://{addr}/v1/sessions/{id}");
+            println!("  watch it live    {ws}://{addr}/v1/sessions/{id}/ws");
+            println!("  its state        {http}://{addr}/v1/sessions/{id}/state");
+            println!("  in Foxglove      {ws}://{addr}/v1/sessions/{id}/foxglove");
             println!("    (Studio: Open connection > Foxglove WebSocket, or open");
-            println!("     https://app.foxglove.dev/~/view?ds=foxglove-websocket&ds.url=ws://{addr}/v1/sessions/{id}/foxglove)");
+            println!("     https://app.foxglove.dev/~/view?ds=foxglove-websocket&ds.url={ws}://{addr}/v1/sessions/{id}/foxglove)");
         }
         server.serve(shutdown_signal()).await.map_err(|e| e.to_string())
     })

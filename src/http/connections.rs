@@ -22,7 +22,8 @@ use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 use tower::ServiceExt;
 
-use crate::config::ConnectionLimits;
+use crate::config::{ConnectionLimits, TlsFiles};
+use tokio_rustls::rustls;
 use crate::telemetry::Telemetry;
 
 #[derive(Default)]
@@ -69,10 +70,45 @@ impl Drop for Place {
     }
 }
 
+/// The TLS side of the server, from its PEM files: the chain, and the
+/// key (PKCS#8, PKCS#1 or SEC1).
+pub fn tls_config(files: &TlsFiles) -> Result<Arc<rustls::ServerConfig>, String> {
+    use rustls_pki_types::pem::PemObject;
+    use rustls_pki_types::{CertificateDer, PrivateKeyDer};
+    let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(&files.cert)
+        .and_then(|it| it.collect::<Result<_, _>>())
+        .map_err(|e| format!("--tls-cert {}: {e}", files.cert.display()))?;
+    if certs.is_empty() {
+        return Err(format!("--tls-cert {}: no certificate in it", files.cert.display()));
+    }
+    let key = PrivateKeyDer::from_pem_file(&files.key).map_err(|e| format!("--tls-key {}: {e}", files.key.display()))?;
+    // ring, so that the build needs no cmake (aws-lc-rs would); rustls
+    // marks it deprecated for its lack of post-quantum key exchange.
+    #[allow(deprecated)]
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let mut config = rustls::ServerConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .map_err(|e| format!("TLS: {e}"))?
+        .with_no_client_auth()
+        .with_single_cert(certs, key)
+        .map_err(|e| format!("--tls-cert and --tls-key: {e}"))?;
+    config.alpn_protocols = vec![b"http/1.1".to_vec()];
+    Ok(Arc::new(config))
+}
+
 /// Serves `app` on `listener` until `token` is cancelled; then stops
 /// accepting and returns once every plain connection has finished its
-/// request (the caller bounds how long that may take).
-pub async fn serve(listener: TcpListener, app: Router, limits: ConnectionLimits, token: CancellationToken, telemetry: Arc<Telemetry>) {
+/// request (the caller bounds how long that may take). With `tls`, every
+/// connection is TLS first; its handshake has the header-read timeout.
+pub async fn serve(
+    listener: TcpListener,
+    app: Router,
+    limits: ConnectionLimits,
+    token: CancellationToken,
+    telemetry: Arc<Telemetry>,
+    tls: Option<Arc<rustls::ServerConfig>>,
+) {
+    let acceptor = tls.map(tokio_rustls::TlsAcceptor::from);
     let graceful = hyper_util::server::graceful::GracefulShutdown::new();
     let counts = Arc::new(Counts::default());
     let mut builder = Builder::new(TokioExecutor::new());
@@ -114,14 +150,35 @@ pub async fn serve(listener: TcpListener, app: Router, limits: ConnectionLimits,
             req.extensions_mut().insert(ConnectInfo(peer));
             app.clone().oneshot(req)
         });
-        let conn = builder.serve_connection_with_upgrades(TokioIo::new(tcp), service).into_owned();
-        let conn = graceful.watch(conn);
-        tokio::spawn(async move {
-            let _place = place;
-            if let Err(e) = conn.await {
-                tracing::debug!(error = %e, "connection ended with an error");
+        match &acceptor {
+            None => {
+                let conn = graceful.watch(builder.serve_connection_with_upgrades(TokioIo::new(tcp), service).into_owned());
+                tokio::spawn(async move {
+                    let _place = place;
+                    if let Err(e) = conn.await {
+                        tracing::debug!(error = %e, "connection ended with an error");
+                    }
+                });
             }
-        });
+            Some(acceptor) => {
+                // The handshake happens on the connection's own task; the
+                // graceful watch starts once it is done.
+                let (acceptor, builder, watcher) = (acceptor.clone(), builder.clone(), graceful.watcher());
+                let timeout = limits.header_read_timeout;
+                tokio::spawn(async move {
+                    let _place = place;
+                    let stream = match tokio::time::timeout(timeout, acceptor.accept(tcp)).await {
+                        Ok(Ok(s)) => s,
+                        Ok(Err(e)) => return tracing::debug!(error = %e, "TLS handshake failed"),
+                        Err(_) => return tracing::debug!("TLS handshake timed out"),
+                    };
+                    let conn = watcher.watch(builder.serve_connection_with_upgrades(TokioIo::new(stream), service).into_owned());
+                    if let Err(e) = conn.await {
+                        tracing::debug!(error = %e, "connection ended with an error");
+                    }
+                });
+            }
+        }
     }
     drop(listener);
     graceful.shutdown().await;
