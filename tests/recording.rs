@@ -808,3 +808,50 @@ async fn a_recording_that_fails_midway_stops_alone_and_says_why() {
     assert!(later["tick"].as_u64().unwrap() > info["tick"].as_u64().unwrap());
     assert_eq!(srv.get(&format!("/v1/sessions/{other}")).await["status"], "running");
 }
+
+/// Issue 10, finding 5 (first part): when a recording has to skip states,
+/// the file says which, so that a gap is never silent.
+#[test]
+fn skipped_states_are_told_in_the_file() {
+    use formation_server::channels::StartInfo;
+    use formation_server::sinks::recorder::{Record, RecorderPool};
+    use formation_server::wire::StateFrame;
+    use std::sync::Arc;
+    let _serial = serial();
+    let dir = temp_dir("skipped");
+    let cfg = RecorderConfig { dir: dir.clone(), rate_hz: 1000.0, ..RecorderConfig::default() };
+    let pool = RecorderPool::new(cfg, 1).unwrap();
+    let mut world = formation_core::World::new(formation_core::presets::fig10_passage_looping()).unwrap();
+    let start = StartInfo::for_world(&world, 7, None, "{}".into(), 1_000_000_000);
+    let mut rec = pool.start(start);
+    // Far faster than a writer can take them: the recording must thin out.
+    let offered = 400;
+    for _ in 0..offered {
+        world.step();
+        rec.send(Record::State(Arc::new(StateFrame::capture(7, &world, 0, false, true))));
+    }
+    let status = rec.status.clone();
+    (rec.finish())();
+    let dropped = status.lock().unwrap().dropped_states;
+    assert!(dropped > 0, "the writer kept up with {offered} states offered at once; nothing to check");
+    let file = recordings(&dir).into_iter().find(|p| p.extension().is_some_and(|e| e == "mcap")).expect("a recording");
+    let bytes = std::fs::read(&file).unwrap();
+    let (mut written, mut told, mut ranges) = (0u64, 0u64, Vec::new());
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let v: Value = serde_json::from_slice(&m.data).unwrap();
+        match m.channel.topic.as_str() {
+            "/vehicles" => written += 1,
+            "/events" if v["kind"] == "states_skipped" => {
+                let d: Value = serde_json::from_str(v["detail"].as_str().unwrap()).unwrap();
+                told += d["states"].as_u64().unwrap();
+                ranges.push((d["from_tick"].as_u64().unwrap(), d["to_tick"].as_u64().unwrap()));
+                assert_eq!(v["source"], "recorder");
+            }
+            _ => {}
+        }
+    }
+    assert_eq!(told, dropped, "every skipped state is told: {ranges:?}");
+    assert_eq!(written + told, offered, "written {written}, told {told}");
+    assert!(ranges.iter().all(|(a, b)| a <= b) && ranges.windows(2).all(|w| w[0].1 < w[1].0), "{ranges:?}");
+}

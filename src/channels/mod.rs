@@ -176,7 +176,7 @@ impl Encoder {
         let event = serde_json::to_value(&e.event).expect("events serialise");
         let level = match e.event {
             EventWire::SessionFailed { .. } | EventWire::VehicleFaulted { .. } => foxglove::ERROR,
-            EventWire::Contact { .. } | EventWire::TeleopTimedOut => foxglove::WARNING,
+            EventWire::Contact { .. } | EventWire::TeleopTimedOut | EventWire::StatesSkipped { .. } => foxglove::WARNING,
             _ => foxglove::INFO,
         };
         let kind = event.get("kind").and_then(|k| k.as_str()).unwrap_or_default().to_string();

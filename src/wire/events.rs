@@ -42,6 +42,11 @@ pub enum EventWire {
     VehicleFaulted { vehicle: usize, reason: &'static str },
     LeaderArrived { at: V2 },
     TeleopTimedOut,
+    /// In recordings only: the recording skipped `states` states from tick
+    /// `from_tick` to `to_tick` (its writer fell behind a busy machine);
+    /// `formation-server replay` recomputes them from the spec and the
+    /// command log.
+    StatesSkipped { from_tick: u64, to_tick: u64, states: u64 },
     SessionEnded { reason: String },
     SessionFailed { message: String },
 }

@@ -15,7 +15,7 @@ use super::{Record, RecorderConfig, RecordingError, WriterPriority};
 use crate::channels::StartInfo;
 use crate::session::{Decimation, Moment, Offer, Published, Sink, Want};
 use crate::telemetry::RecorderStats;
-use crate::wire::{EventMessage, RecordingStatus};
+use crate::wire::{EventMessage, EventWire, RecordingStatus};
 
 /// The writers: a few threads, each owning many recordings, so that a
 /// thousand sessions do not mean a thousand threads with their own heaps.
@@ -95,7 +95,17 @@ impl RecorderPool {
                 None
             }
         };
-        Recorder { tx, session, status, rate_hz: self.config.rate_hz, states_in_flight: in_flight, worker_states, worker_limit, stats: self.stats.clone() }
+        Recorder {
+            tx,
+            session,
+            status,
+            rate_hz: self.config.rate_hz,
+            states_in_flight: in_flight,
+            worker_states,
+            worker_limit,
+            stats: self.stats.clone(),
+            skipped: None,
+        }
     }
 }
 
@@ -112,6 +122,9 @@ pub struct Recorder {
     worker_states: Arc<AtomicUsize>,
     worker_limit: usize,
     stats: Arc<RecorderStats>,
+    /// States skipped since the last one written: `(first tick, its sim
+    /// time, last tick, how many)`, told to the file before the next state.
+    skipped: Option<(u64, f64, u64, u64)>,
 }
 
 /// States that may wait for a recording's writer; see [`Recorder::send`].
@@ -124,19 +137,40 @@ impl Recorder {
     /// events are never dropped; if the writer falls a whole queue behind on
     /// those, the recording stops with an error.
     pub fn send(&mut self, r: Record) {
-        let Some(tx) = &self.tx else { return };
-        if matches!(r, Record::State(_)) {
+        if self.tx.is_none() {
+            return;
+        }
+        if let Record::State(frame) = &r {
             use Ordering::{AcqRel, Acquire};
             if self.states_in_flight.load(Acquire) >= MAX_STATES_IN_FLIGHT
                 || self.worker_states.load(Acquire) >= self.worker_limit
             {
                 self.status.lock().expect("status lock").dropped_states += 1;
                 self.stats.states_dropped.inc();
+                let s = self.skipped.get_or_insert((frame.tick, frame.sim_time, frame.tick, 0));
+                s.2 = frame.tick;
+                s.3 += 1;
                 return;
             }
+            // The file says what it skipped before the state that follows.
+            self.tell_skipped();
             self.states_in_flight.fetch_add(1, AcqRel);
             self.worker_states.fetch_add(1, AcqRel);
         }
+        self.queue(r);
+    }
+
+    /// Queues a `states_skipped` event for the states skipped since the
+    /// last one written, if any (as an event, it is never dropped).
+    fn tell_skipped(&mut self) {
+        if let Some((from_tick, sim_time, to_tick, states)) = self.skipped.take() {
+            let event = EventMessage { seq: 0, tick: from_tick, sim_time, source: "recorder", event: EventWire::StatesSkipped { from_tick, to_tick, states } };
+            self.queue(Record::Event(Arc::new(event)));
+        }
+    }
+
+    fn queue(&mut self, r: Record) {
+        let Some(tx) = &self.tx else { return };
         match tx.try_send(Job::Record(self.session, r)) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
@@ -161,6 +195,7 @@ impl Recorder {
     /// Ends the recording. The returned function blocks until the file is
     /// finished; the caller runs it off the async runtime.
     pub fn finish(mut self) -> impl FnOnce() + Send + 'static {
+        self.tell_skipped();
         let tx = self.tx.take();
         let session = self.session;
         move || {
