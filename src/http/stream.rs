@@ -202,3 +202,29 @@ impl Liveness {
     }
 }
 
+
+/// The common half of both WebSocket upgrades: refuses a session that no
+/// longer runs, takes one of its client places, bounds message and write
+/// buffer sizes, and runs `connection` on the socket, holding the place
+/// and a shutdown token until it returns.
+pub fn accept<F, Fut>(state: &App, session: &Entry, ws: axum::extract::ws::WebSocketUpgrade, connection: F) -> Result<axum::response::Response, ApiError>
+where
+    F: FnOnce(WebSocket) -> Fut + Send + 'static,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    use crate::wire::SessionStatus;
+    if matches!(session.hub.snapshot().status, SessionStatus::Failed | SessionStatus::Ended) {
+        return Err(ApiError::conflict("session_not_running", None, "the session is no longer running"));
+    }
+    let slot = ClientSlot::take(state, session)?;
+    let guard = state.tracker().token();
+    let max = state.limits().max_ws_message_bytes;
+    // What waits to be written is bounded too: a client that sends pings
+    // and reads nothing cannot make the server hold its pongs for ever.
+    let ws = ws.max_message_size(max).max_frame_size(max).max_write_buffer_size(MAX_WRITE_BUFFER.max(2 * max));
+    Ok(ws.on_upgrade(move |socket| async move {
+        let _guard = guard;
+        let _slot = slot;
+        connection(socket).await;
+    }))
+}

@@ -39,7 +39,7 @@ use formation_core::{LeaderMode, ObstacleShape, Vec2};
 use super::convert;
 use super::error::{ApiError, ApiPath, ApiQuery};
 use super::ratelimit::TokenBucket;
-use super::stream::{close_code_for, stalled, ClientSlot, MAX_WRITE_BUFFER, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY};
+use super::stream::{accept, close_code_for, stalled, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY};
 use super::App;
 use crate::channels::{Channel, Encoder, TOPICS};
 use crate::config::Role;
@@ -95,20 +95,8 @@ pub async fn upgrade(
             "this route speaks the Foxglove WebSocket protocol: offer the subprotocol foxglove.websocket.v1 (or foxglove.sdk.v1)",
         ));
     }
-    if matches!(session.hub.snapshot().status, SessionStatus::Failed | SessionStatus::Ended) {
-        return Err(ApiError::conflict("session_not_running", None, "the session is no longer running"));
-    }
-    let slot = ClientSlot::take(&state, &session)?;
-    let guard = state.tracker().token();
-    let max = state.limits().max_ws_message_bytes;
-    // What waits to be written is bounded too: a client that sends pings
-    // and reads nothing cannot make the server hold its pongs for ever.
-    let ws = ws.max_message_size(max).max_frame_size(max).max_write_buffer_size(MAX_WRITE_BUFFER.max(2 * max));
-    Ok(ws.on_upgrade(move |socket| async move {
-        let _guard = guard;
-        let _slot = slot;
-        connection(socket, state, session, rate, role).await;
-    }))
+    let (app, entry) = (state.clone(), session.clone());
+    accept(&state, &session, ws, move |socket| connection(socket, app, entry, rate, role))
 }
 
 /// What the reader hands to the writer.
