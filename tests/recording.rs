@@ -855,3 +855,108 @@ fn skipped_states_are_told_in_the_file() {
     assert_eq!(written + told, offered, "written {written}, told {told}");
     assert!(ranges.iter().all(|(a, b)| a <= b) && ranges.windows(2).all(|w| w[0].1 < w[1].0), "{ranges:?}");
 }
+
+#[test]
+fn filling_a_thinned_recording_restores_every_state() {
+    use formation_server::channels::StartInfo;
+    use formation_server::sinks::recorder::replay::Recording;
+    use formation_server::sinks::recorder::{write_recording, Record, RecorderPool};
+    use formation_server::wire::{self, EventMessage, EventWire, ObstacleWire, StateFrame};
+    use std::collections::BTreeMap;
+    use std::sync::Arc;
+    let _serial = serial();
+    let spec = formation_core::presets::fig10_passage_looping();
+    let rate = 1.0 / spec.params.dt;
+    let mut full = wire::spec_to_wire(&spec);
+    full.rate_hz = Some(rate);
+    let mut world = formation_core::World::new(spec).unwrap();
+    let start = StartInfo::for_world(&world, 7, None, serde_json::to_string(&full).unwrap(), 1_000_000_000);
+
+    // A session's records: every state, with an obstacle added and the
+    // leader sent elsewhere on the way (commands, as the session logs them).
+    let mut records = Vec::new();
+    let event = |world: &formation_core::World, event: EventWire| {
+        Record::Event(Arc::new(EventMessage { seq: 1, tick: world.tick() + 1, sim_time: world.time(), source: "ws", event }))
+    };
+    for _ in 0..600 {
+        match world.tick() + 1 {
+            150 => {
+                let o: ObstacleWire = serde_json::from_value(json!({ "type": "circle", "id": 100, "center": { "x": -20, "y": 1 }, "radius": 1.5 })).unwrap();
+                world.add_obstacle(formation_core::ObstacleId(100), o.to_shape()).unwrap();
+                records.push(event(&world, EventWire::ObstacleAdded { obstacle: o }));
+            }
+            320 => {
+                let mode: wire::LeaderModeWire = serde_json::from_value(json!({ "mode": "velocity", "velocity": { "x": 0.4, "y": -0.3 } })).unwrap();
+                world.set_leader_mode(mode.to_core()).unwrap();
+                records.push(event(&world, EventWire::LeaderMode { mode }));
+            }
+            _ => {}
+        }
+        world.step();
+        records.push(Record::State(Arc::new(StateFrame::capture(7, &world, 0, false, true))));
+    }
+    let states = records.iter().filter(|r| matches!(r, Record::State(_))).count() as u64;
+
+    // The same records written whole, and thinned by a writer offered
+    // them far faster than it can take them.
+    let cfg = |dir: &Path| RecorderConfig { dir: dir.to_path_buf(), rate_hz: rate, ..RecorderConfig::default() };
+    let (whole_dir, thin_dir) = (temp_dir("whole"), temp_dir("thinned"));
+    let (whole, _) = write_recording(&cfg(&whole_dir), start.clone(), records.iter().cloned()).unwrap();
+    let pool = RecorderPool::new(cfg(&thin_dir), 1).unwrap();
+    let mut rec = pool.start(start);
+    for r in &records {
+        rec.send(r.clone());
+    }
+    let status = rec.status.clone();
+    (rec.finish())();
+    let dropped = status.lock().unwrap().dropped_states;
+    assert!(dropped > 0, "the writer kept up with {states} states offered at once; nothing to fill");
+    let thin = recordings(&thin_dir).into_iter().find(|p| p.extension().is_some_and(|e| e == "mcap")).expect("a recording");
+    let thin_bytes = std::fs::read(&thin).unwrap();
+    let read = Recording::read(&thin_bytes).unwrap();
+    assert_eq!(read.gaps.iter().map(|g| g.states).sum::<u64>(), dropped, "{:?}", read.gaps);
+
+    let (filled, f) = read.fill(&thin_bytes).unwrap();
+    assert_eq!((f.gaps, f.states), (read.gaps.len(), dropped), "{f:?}");
+    // Every message per state on every data channel, by its log time.
+    let by_time = |bytes: &[u8]| {
+        let mut m: BTreeMap<(String, u64), Vec<u8>> = BTreeMap::new();
+        let mut scenes = 0;
+        for msg in mcap::MessageStream::new(bytes).unwrap() {
+            let msg = msg.unwrap();
+            match msg.channel.topic.as_str() {
+                "/scene" => scenes += 1,
+                "/tf" | "/vehicles" | "/leader" | "/metrics" => {
+                    assert!(m.insert((msg.channel.topic.clone(), msg.log_time), msg.data.to_vec()).is_none(), "two at one time");
+                }
+                _ => {}
+            }
+        }
+        (m, scenes)
+    };
+    let (want, _) = by_time(&std::fs::read(&whole).unwrap());
+    let (got, scenes) = by_time(&filled);
+    let (thinned, _) = by_time(&thin_bytes);
+    assert_eq!(want.len() as u64, 4 * states);
+    assert_eq!(thinned.len() as u64, 4 * (states - dropped));
+    let differ: Vec<_> = want.iter().filter(|(k, v)| got.get(*k) != Some(*v)).map(|(k, _)| k.clone()).take(5).collect();
+    assert!(differ.is_empty(), "filled messages differ from the whole recording's: {differ:?}");
+    assert_eq!(got.len(), want.len());
+    assert_eq!(scenes, states, "one /scene message per state");
+    // The original's messages are all there as they were, the gaps' events too.
+    let count = |bytes: &[u8], topic: &str| mcap::MessageStream::new(bytes).unwrap().filter(|m| m.as_ref().unwrap().channel.topic == topic).count();
+    assert_eq!(count(&filled, "/events"), count(&thin_bytes, "/events"));
+    // The filled file replays with every state compared.
+    let again = Recording::read(&filled).unwrap().replay().unwrap();
+    assert_eq!((again.states_compared as u64, again.first_mismatch), (states, None));
+
+    // From the command line, read back by the PyPI reader.
+    let out_file = thin_dir.join("filled.mcap");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server")).arg("replay").arg(&thin).arg("--fill").arg(&out_file).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains(&format!("with {dropped} states")), "{}", String::from_utf8_lossy(&out.stdout));
+    let py = python_summary(&out_file);
+    assert_eq!(py["topics"]["/vehicles"]["count"].as_u64(), Some(states), "{py}");
+    assert_eq!(py["in_order"], true);
+    assert_eq!(py["chunks_without_message_indexes"], 0);
+}

@@ -61,7 +61,13 @@ enum Cmd {
     },
     /// Run a recording again from its spec and command log, and check that
     /// every recorded /vehicles state comes out the same, bit for bit.
-    Replay { file: PathBuf },
+    Replay {
+        file: PathBuf,
+        /// Also write the complete file here: the original's messages and,
+        /// in each gap its states_skipped events tell of, the skipped states.
+        #[arg(long, value_name = "OUT")]
+        fill: Option<PathBuf>,
+    },
     /// Write the OpenAPI document and the WebSocket schemas.
     WriteApi {
         #[arg(long, default_value = "api")]
@@ -139,9 +145,31 @@ fn write_api(dir: &std::path::Path) -> Result<(), String> {
     Ok(())
 }
 
-fn replay(file: &std::path::Path) -> Result<(), String> {
+fn replay(file: &std::path::Path, fill: Option<&std::path::Path>) -> Result<(), String> {
     let bytes = std::fs::read(file).map_err(|e| format!("{}: {e}", file.display()))?;
     let rec = formation_server::sinks::recorder::replay::Recording::read(&bytes).map_err(|e| format!("{}: {e}", file.display()))?;
+    if let Some(out) = fill {
+        let (filled, f) = rec.fill(&bytes).map_err(|e| format!("{}: {e}", file.display()))?;
+        // Written aside and renamed, so that a failed write leaves no half file.
+        let partial = out.with_extension("mcap.partial");
+        std::fs::write(&partial, &filled).map_err(|e| format!("{}: {e}", partial.display()))?;
+        std::fs::rename(&partial, out).map_err(|e| format!("{}: {e}", out.display()))?;
+        println!(
+            "replayed {} ticks with {} commands; {} recorded states match, bit for bit",
+            f.replay.ticks,
+            rec.commands.len(),
+            f.replay.states_compared
+        );
+        println!(
+            "filled {} gaps with {} states ({} messages added to the {} copied); wrote {}",
+            f.gaps,
+            f.states,
+            f.added,
+            f.copied,
+            out.display()
+        );
+        return Ok(());
+    }
     let out = rec.replay().map_err(|e| format!("{}: {e}", file.display()))?;
     println!(
         "replayed {} ticks with {} commands; compared {} recorded states",
@@ -149,6 +177,10 @@ fn replay(file: &std::path::Path) -> Result<(), String> {
         rec.commands.len(),
         out.states_compared
     );
+    if !rec.gaps.is_empty() {
+        let skipped: u64 = rec.gaps.iter().map(|g| g.states).sum();
+        println!("the file tells of {} gaps ({skipped} states skipped); --fill OUT writes them in", rec.gaps.len());
+    }
     match out.first_mismatch {
         None => {
             println!("every recorded state matches, bit for bit");
@@ -226,7 +258,7 @@ fn main() -> ExitCode {
         }
         Some(Cmd::Healthcheck { url }) => healthcheck(&url),
         Some(Cmd::WriteApi { dir }) => write_api(&dir),
-        Some(Cmd::Replay { file }) => replay(&file),
+        Some(Cmd::Replay { file, fill }) => replay(&file, fill.as_deref()),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

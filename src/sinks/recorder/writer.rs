@@ -209,6 +209,11 @@ pub(super) fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> R
     meta.insert("session".to_string(), start.session.to_string());
     meta.insert("start_ns".to_string(), start.start_ns.to_string());
     meta.insert("part".to_string(), part.to_string());
+    // What `formation-server replay --fill` needs to write the states a
+    // busy writer skipped as this writer would have.
+    meta.insert("state_rate_hz".to_string(), cfg.rate_hz.to_string());
+    meta.insert("scene_refresh_s".to_string(), cfg.scene_refresh.as_secs_f64().to_string());
+    meta.insert("scene_forces".to_string(), cfg.scene_forces.to_string());
     if let Some(n) = &start.name {
         meta.insert("name".to_string(), n.clone());
     }
