@@ -513,7 +513,7 @@ pub struct ServeArgs {
     /// Draw each vehicle's control as an arrow in the recorded /scene.
     #[arg(long, env = "FORMATION_SCENE_FORCES")]
     pub scene_forces: Option<bool>,
-    /// Recording writers' CPU share: idle (only idle cores; ticks never wait) or low (nice 10; recordings keep a share of a busy machine) [default: idle].
+    /// Recording writers' CPU share: low (nice 10: recordings keep a share of a busy machine) or idle (SCHED_IDLE: only cores nothing else wants; a machine kept busy starves the recordings) [default: low].
     #[arg(long, env = "FORMATION_RECORDER_PRIORITY")]
     pub recorder_priority: Option<String>,
     /// Start a new recording part past this many bytes [default: 1073741824].

@@ -1,8 +1,8 @@
 //! Recording a session to MCAP, as a sink. The session hands the frames and
 //! events it captured for every sink to a bounded queue and never waits;
 //! one of the pool's writer threads, which owns the recording, encodes them
-//! as JSON and writes the file, closing a zstd chunk at least every second
-//! so that a crash loses about a second. The simulation does not know this
+//! as JSON and writes the file, closing a zstd chunk at least every half
+//! second so that a crash loses less than a second. The simulation does not know this
 //! exists.
 //!
 //! - `pool`: the writer threads, and [`Recorder`], the session's end (the sink).
@@ -35,7 +35,8 @@ pub struct RecorderConfig {
     pub dir: PathBuf,
     /// States recorded per simulated second (decimated from the tick rate). Default 10.
     pub rate_hz: f64,
-    /// A chunk is closed at least this often. Default 1 s.
+    /// A chunk is closed at least this often, so that a crash loses less
+    /// than a second. Default 0.5 s.
     pub chunk_interval: Duration,
     /// The whole scene (obstacles, the leader's path) is written again
     /// this often in *sim* time, so that a player that seeks sees it.
@@ -48,7 +49,7 @@ pub struct RecorderConfig {
     /// Draw each vehicle's control as an arrow in `/scene`. Default off.
     pub scene_forces: bool,
     /// How the writer threads share the CPU with the sessions. Default
-    /// [`WriterPriority::Idle`].
+    /// [`WriterPriority::Low`].
     pub priority: WriterPriority,
     /// A part is finished and the next begun past this many bytes. Default 1 GiB.
     pub max_bytes: u64,
@@ -66,14 +67,14 @@ impl Default for RecorderConfig {
         RecorderConfig {
             dir: PathBuf::from("recordings"),
             rate_hz: 10.0,
-            chunk_interval: Duration::from_secs(1),
+            chunk_interval: Duration::from_millis(500),
             scene_refresh: Duration::from_secs(5),
             queue: 4096,
             scene_forces: false,
             max_bytes: 1 << 30,
             max_duration: Duration::from_secs(3600),
             retention: files::Retention { max_total_bytes: 10 << 30, max_age: None },
-            priority: WriterPriority::Idle,
+            priority: WriterPriority::Low,
             prune_interval: Duration::from_secs(60),
         }
     }

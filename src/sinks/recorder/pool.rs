@@ -378,7 +378,7 @@ impl Active {
 const SWEEP: Duration = Duration::from_millis(50);
 
 /// A writer thread: owns its recordings, writes what they are sent, closes
-/// each one's chunk every second and finishes it when asked.
+/// each one's chunk every `chunk_interval` and finishes it when asked.
 fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<AtomicUsize>, stats: Arc<RecorderStats>) {
     let mut active: HashMap<u64, Active> = HashMap::new();
     let mut last_sweep = Instant::now();

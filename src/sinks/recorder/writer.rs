@@ -196,7 +196,7 @@ pub(super) fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> R
         .compression_threads(0)
         .compression_level(1)
         // A chunk is compressed into memory and written whole; it is closed
-        // every second, or sooner past this many bytes.
+        // every `chunk_interval`, or sooner past this many bytes.
         .disable_seeking(true)
         .chunk_size(Some(256 << 10))
         .library(format!("formation {}", env!("CARGO_PKG_VERSION")));
