@@ -13,6 +13,7 @@ use tokio_util::task::TaskTracker;
 use formation_core::metrics::SimEvent;
 use formation_core::{ObstacleError, ObstacleId, World};
 
+use super::background;
 use super::command::{Command, Reply, Request};
 use super::handle::Inner;
 use super::{Advance, Applied, Described, Moment, Offer, Pacing, Published, SessionError, SessionLimits, Sink, Source, Update, Want};
@@ -25,7 +26,7 @@ use crate::wire::{
 /// A session this far behind its schedule gives up the missed deadlines.
 const MAX_BEHIND: Duration = Duration::from_secs(1);
 /// Unthrottled and advancing sessions step in slices of about this much
-/// wall time, then yield so that other sessions keep their rates.
+/// wall time (on a bulk-stepping thread), then take their commands.
 const SLICE: Duration = Duration::from_millis(2);
 
 pub(super) struct Actor {
@@ -94,21 +95,24 @@ impl Actor {
             if self.pacing.paused {
                 match rx.recv().await {
                     Some(Request { command: Command::Stop, .. }) => break "stopped",
-                    Some(r) => self.handle(r).await,
+                    Some(r) => self = self.handle(r).await,
                     None => break "dropped",
                 }
             } else if self.pacing.unthrottled {
-                // Step for a slice, then take every waiting command, then
-                // let the other tasks run.
-                let start = std::time::Instant::now();
-                while start.elapsed() < SLICE {
-                    self.step_once();
-                }
-                self.offer(Moment::Slice);
+                // Step for a slice on a bulk-stepping thread, then take
+                // every waiting command.
+                self = background::run(move || {
+                    let start = std::time::Instant::now();
+                    while start.elapsed() < SLICE {
+                        self.step_once();
+                    }
+                    self.offer(Moment::Slice);
+                    self
+                })
+                .await;
                 while let Ok(r) = rx.try_recv() {
-                    self.handle(r).await;
+                    self = self.handle(r).await;
                 }
-                tokio::task::yield_now().await;
             } else {
                 if sleep.deadline() != self.deadline {
                     sleep.as_mut().reset(self.deadline);
@@ -117,7 +121,7 @@ impl Actor {
                     biased;
                     r = rx.recv() => match r {
                         Some(Request { command: Command::Stop, .. }) => break "stopped",
-                        Some(r) => self.handle(r).await,
+                        Some(r) => self = self.handle(r).await,
                         None => break "dropped",
                     },
                     _ = &mut sleep => self.tick(),
@@ -274,7 +278,9 @@ impl Actor {
         let _ = reply.send(out);
     }
 
-    async fn handle(&mut self, r: Request) {
+    /// Carries out a request; takes the actor and gives it back, since an
+    /// advance moves it to a bulk-stepping thread.
+    async fn handle(mut self, r: Request) -> Self {
         let Request { command, source } = r;
         if command.mutates() {
             match source {
@@ -323,7 +329,8 @@ impl Actor {
                 self.answer(reply, out, source);
             }
             Command::Advance(advance, reply) => {
-                let out = self.advance(advance, source).await;
+                let (me, out) = self.advance(advance, source).await;
+                self = me;
                 self.answer(reply, out, source);
             }
             Command::State(forces, reply) => {
@@ -351,6 +358,7 @@ impl Actor {
             // work has already set the stopping flag.
             Command::Stop => {}
         }
+        self
     }
 
     /// After a change to obstacle `id`: the obstacle as it now is, in the
@@ -433,7 +441,15 @@ impl Actor {
         Ok(a)
     }
 
-    async fn advance(&mut self, advance: Advance, source: Source) -> Result<AdvanceResult, SessionError> {
+    async fn advance(self, advance: Advance, source: Source) -> (Self, Result<AdvanceResult, SessionError>) {
+        match self.steps(advance) {
+            Ok(steps) => self.advance_by(steps, source).await,
+            Err(e) => (self, Err(e)),
+        }
+    }
+
+    /// How many steps an advance asks for, within the limit.
+    fn steps(&self, advance: Advance) -> Result<u64, SessionError> {
         if !self.pacing.paused {
             return Err(SessionError::NotPaused);
         }
@@ -457,23 +473,33 @@ impl Actor {
                 n.max(1.0) as u64
             }
         };
+        Ok(steps)
+    }
+
+    /// Steps `steps` times in slices on a bulk-stepping thread, offering
+    /// each slice's last state, unless the session is stopped.
+    async fn advance_by(mut self, steps: u64, source: Source) -> (Self, Result<AdvanceResult, SessionError>) {
         let mut done = 0;
         while done < steps {
-            let start = std::time::Instant::now();
-            while done < steps && start.elapsed() < SLICE {
-                self.step_once();
-                done += 1;
-            }
-            self.offer(Moment::Slice);
+            (self, done) = background::run(move || {
+                let start = std::time::Instant::now();
+                while done < steps && start.elapsed() < SLICE {
+                    self.step_once();
+                    done += 1;
+                }
+                self.offer(Moment::Slice);
+                (self, done)
+            })
+            .await;
             if self.shared.stopping() {
                 break;
             }
-            tokio::task::yield_now().await;
         }
         self.command_seq += 1;
         self.emit(source, EventWire::Advanced { steps: done });
         self.offer(Moment::Change);
-        Ok(AdvanceResult { steps: done, tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()) })
+        let out = AdvanceResult { steps: done, tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()) };
+        (self, Ok(out))
     }
 }
 

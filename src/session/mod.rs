@@ -10,8 +10,10 @@
 //! - `actor`: the task: pacing on absolute deadlines, commands, advance.
 //! - `sink`: the [`Sink`] trait and what a sink is offered.
 //! - `decimation`: the one rule for which ticks a consumer at a rate gets.
+//! - `background`: the threads unthrottled sessions and advances step on.
 
 mod actor;
+pub mod background;
 mod command;
 mod decimation;
 mod handle;

@@ -261,10 +261,7 @@ fn lower_priority(priority: WriterPriority) {
                 let param = libc::sched_param { sched_priority: 0 };
                 libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
             }
-            WriterPriority::Low => {
-                let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-                libc::setpriority(libc::PRIO_PROCESS, tid, 10);
-            }
+            WriterPriority::Low => crate::session::background::nice_this_thread(10),
         }
     }
     #[cfg(not(target_os = "linux"))]

@@ -1,0 +1,91 @@
+//! Bulk stepping off the async runtime: an unthrottled session's slices
+//! and an advance's steps run on a few threads of their own, at nice 10,
+//! so that sessions that step as fast as they can never take the
+//! runtime's threads from the paced ones (whose ticks would be late), and
+//! when the cores are full the kernel gives the paced sessions first call.
+//! The session's task moves its actor to one of these threads for a slice
+//! and takes it back when the slice is done.
+
+use std::panic::AssertUnwindSafe;
+use std::sync::mpsc::{channel, Sender};
+use std::sync::{Arc, Mutex, OnceLock};
+
+type Job = Box<dyn FnOnce() + Send>;
+
+/// How much lower than the sessions' threads the bulk threads run.
+const NICE: i32 = 10;
+
+static POOL: OnceLock<Option<Sender<Job>>> = OnceLock::new();
+
+/// The threads, one per core, started on first use; `None` if none could
+/// be started (bulk work then runs on the caller's thread).
+fn pool() -> Option<&'static Sender<Job>> {
+    POOL.get_or_init(|| {
+        let (tx, rx) = channel::<Job>();
+        let rx = Arc::new(Mutex::new(rx));
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let mut started = 0;
+        for i in 0..threads {
+            let rx = rx.clone();
+            let spawned = std::thread::Builder::new().name(format!("bulk-step-{i}")).spawn(move || {
+                nice_this_thread(NICE);
+                loop {
+                    // The lock is held only while waiting for a job.
+                    let job = match rx.lock() {
+                        Ok(rx) => rx.recv(),
+                        Err(_) => return,
+                    };
+                    match job {
+                        Ok(job) => job(),
+                        Err(_) => return,
+                    }
+                }
+            });
+            match spawned {
+                Ok(_) => started += 1,
+                Err(e) => tracing::warn!(error = %e, "could not start a bulk-stepping thread"),
+            }
+        }
+        (started > 0).then_some(tx)
+    })
+    .as_ref()
+}
+
+/// Runs `f` on a bulk-stepping thread (inside the caller's runtime
+/// context) and waits for it without blocking the runtime. A panic in `f`
+/// comes back as a panic here, so the session's supervisor sees it.
+pub(super) async fn run<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> T {
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    let runtime = tokio::runtime::Handle::current();
+    let job: Job = Box::new(move || {
+        let _context = runtime.enter();
+        let _ = tx.send(std::panic::catch_unwind(AssertUnwindSafe(f)));
+    });
+    match pool() {
+        Some(p) => {
+            if let Err(e) = p.send(job) {
+                (e.0)();
+            }
+        }
+        None => job(),
+    }
+    match rx.await {
+        Ok(Ok(out)) => out,
+        Ok(Err(panic)) => std::panic::resume_unwind(panic),
+        Err(_) => panic!("a bulk-stepping thread dropped its work"),
+    }
+}
+
+/// Lowers the calling thread's priority to nice `n` (on Linux a thread's
+/// nice value is its own; elsewhere this does nothing).
+pub fn nice_this_thread(n: i32) {
+    #[cfg(target_os = "linux")]
+    // SAFETY: setpriority with the calling thread's own id acts on that
+    // thread only.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, n);
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = n;
+}
