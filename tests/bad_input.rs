@@ -43,6 +43,13 @@ fn cases() -> Vec<Case> {
         ("POST", "/v1/sessions", Some(json!("{")), 400, "invalid_json", None),
         ("POST", "/v1/sessions", Some(json!("preset=x")), 415, "unsupported_media_type", None),
         ("POST", "/v1/sessions", Some(json!([1, 2])), 400, "invalid_json", None),
+        // Arrays in place of objects, anywhere in a body (serde alone takes
+        // them as the fields in order).
+        ("POST", "/v1/sessions", Some(preset(json!({ "params": { "gains": [0.1, 0.2] } }))), 400, "invalid_json", Some("params.gains")),
+        ("POST", "/v1/sessions", Some(preset(json!({ "obstacles": [{ "type": "circle", "center": [1, 2], "radius": 1 }] }))), 400, "invalid_json", Some("obstacles[0].center")),
+        ("PATCH", "/v1/sessions/1", Some(json!({ "leader_limits": [null, null] })), 400, "invalid_json", Some("leader_limits")),
+        ("PUT", "/v1/sessions/1/leader", Some(json!({ "mode": "go_to", "target": [3, 4] })), 400, "invalid_json", Some("target")),
+        ("POST", "/v1/sessions/1/obstacles/1/move", Some(json!({ "by": [1, 0] })), 400, "invalid_json", Some("by")),
         ("POST", "/v1/sessions", Some(json!({ "presett": "x" })), 400, "invalid_json", Some("presett")),
         ("POST", "/v1/sessions", Some(json!({ "preset": "nope" })), 422, "invalid_field", Some("preset")),
         ("POST", "/v1/sessions", Some(preset(json!({ "rate_hz": 0 }))), 422, "limit_exceeded", Some("rate_hz")),
@@ -250,6 +257,8 @@ async fn every_websocket_message_type_rejects_bad_input() {
         (json!({ "type": "update", "request_id": 15, "patch": { "gains": { "k_f": -1 } } }), "invalid_field", Some("gains.k_f")),
         (json!({ "type": "subscribe", "request_id": 16, "frame_rate_hz": -1 }), "limit_exceeded", Some("frame_rate_hz")),
         (json!({ "type": "subscribe", "request_id": 17, "forces": "yes" }), "invalid_json", None),
+        (json!({ "type": "add_obstacle", "request_id": 18, "obstacle": { "type": "circle", "center": [0, 0], "radius": 1 } }), "invalid_json", Some("obstacle.center")),
+        (json!({ "type": "update", "request_id": 19, "patch": { "gains": [1, 2] } }), "invalid_json", Some("patch.gains")),
     ];
     for (msg, code, field) in &cases {
         ws.send(msg.clone()).await;
@@ -333,4 +342,21 @@ async fn trailing_data_after_a_body_is_refused() {
     let r = srv.http.post(srv.url("/v1/sessions")).header("content-type", "application/json").body("{\"preset\":\"paper-fig6-diamond\"}\n").send().await.unwrap();
     assert_eq!(r.status().as_u16(), 201);
     assert_eq!(srv.get("/v1/sessions").await.as_array().unwrap().len(), 1, "only the good body made a session");
+}
+
+/// JSON Schema counts `3.0` as an integer, so a client (or a fuzzer) that
+/// writes integers as floats is understood: ids, steps and seeds written
+/// `7.0` are taken as `7`; `7.5` is still refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn integers_written_as_floats_are_integers() {
+    let srv = TestServer::start(test_config()).await;
+    let (s, v) = srv.call("POST", "/v1/sessions", Some(json!({ "preset": "paper-fig6-diamond", "seed": 3.0, "paused": true }))).await;
+    assert_eq!(s, 201, "{v}");
+    let id = v["id"].as_u64().unwrap();
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{id}/obstacles"), Some(json!({ "id": 40.0, "type": "circle", "center": { "x": 50, "y": 50 }, "radius": 1 }))).await;
+    assert_eq!((s, v["obstacle"]["id"].as_u64()), (201, Some(40)), "{v}");
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": 5.0 }))).await;
+    assert_eq!((s, v["steps"].as_u64()), (200, Some(5)), "{v}");
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": 5.5 }))).await;
+    assert_eq!((s, v["code"].as_str(), v["field"].as_str()), (400, Some("invalid_json"), Some("steps")), "{v}");
 }

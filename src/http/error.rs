@@ -175,13 +175,13 @@ impl From<JsonRejection> for ApiError {
 /// `T`, whose unknown fields are refused.
 pub struct ApiJson<T>(pub T);
 
-impl<T: serde::de::DeserializeOwned, S: Send + Sync> FromRequest<S> for ApiJson<T> {
+impl<T: serde::de::DeserializeOwned + JsonSchema + 'static, S: Send + Sync> FromRequest<S> for ApiJson<T> {
     type Rejection = ApiError;
 
     async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, ApiError> {
         // axum's `Json` checks the content type and the size, and refuses
         // bad syntax and trailing data.
-        let axum::Json(value) = axum::Json::<serde_json::Value>::from_request(req, state).await?;
+        let axum::Json(mut value) = axum::Json::<serde_json::Value>::from_request(req, state).await?;
         let kind = match &value {
             serde_json::Value::Object(_) => None,
             serde_json::Value::Array(_) => Some("an array"),
@@ -193,6 +193,9 @@ impl<T: serde::de::DeserializeOwned, S: Send + Sync> FromRequest<S> for ApiJson<
         if let Some(kind) = kind {
             return Err(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, format!("the body must be one JSON object, not {kind}")));
         }
+        crate::wire::conform::conform::<T>(&mut value).map_err(|m| {
+            ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", (!m.path.is_empty()).then_some(m.path), m.message)
+        })?;
         serde_path_to_error::deserialize(value).map(ApiJson).map_err(|e| {
             let path = e.path().to_string();
             let field = (!path.is_empty() && path != ".").then_some(path);

@@ -276,7 +276,7 @@ fn peek_request_id(text: &str) -> Option<RequestId> {
 
 /// Parses and carries out one client message.
 async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Control {
-    let value: serde_json::Value = match serde_json::from_str(text) {
+    let mut value: serde_json::Value = match serde_json::from_str(text) {
         Ok(v) => v,
         Err(e) => {
             let e = ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, format!("not JSON: {e}"));
@@ -289,6 +289,10 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
             let e = ApiError::invalid("request_id", "at most 256 bytes");
             return Control::Send(error_message(None, e));
         }
+    }
+    if let Err(m) = crate::wire::conform::conform::<ClientMessage>(&mut value) {
+        let e = ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", (!m.path.is_empty()).then_some(m.path), m.message);
+        return Control::Send(error_message(request_id, e));
     }
     let msg: ClientMessage = match serde_path_to_error::deserialize(value) {
         Ok(m) => m,
