@@ -7,6 +7,9 @@ use schemars::{JsonSchema, SchemaGenerator};
 use serde_json::{json, Map, Value};
 
 use super::error::ErrorBody;
+use crate::config::{Limits, MIN_REAL_TIME_FACTOR};
+use formation_core::params::MAX_MAGNITUDE;
+use formation_core::MAX_OBSTACLE_ID;
 use crate::wire::{
     AdvanceRequest, AdvanceResult, ClientMessage, CommandResult, Health, LeaderModeWire, LeaderOut, MoveObstacle,
     ObstacleWire, PresetDetail, PresetSummary, ServerMessage, SessionInfo, SessionPatch, SessionSpec, StateFrame,
@@ -270,8 +273,121 @@ fn status_text(code: u16) -> &'static str {
     }
 }
 
-/// The OpenAPI 3.1 document of the HTTP API.
+/// The OpenAPI 3.1 document of the HTTP API, for the default limits (the
+/// checked-in `api/openapi.json`).
 pub fn openapi() -> Value {
+    openapi_for(&Limits::default())
+}
+
+/// The schema of a path parameter.
+fn path_parameter(name: &str) -> Value {
+    match name {
+        "id" => json!({ "type": "integer", "minimum": 0, "maximum": u64::MAX }),
+        "obstacle_id" => json!({ "type": "integer", "minimum": 0, "maximum": MAX_OBSTACLE_ID }),
+        _ => json!({ "type": "string", "minLength": 1 }),
+    }
+}
+
+/// The schema of a query parameter.
+fn query_parameter(name: &str, ty: &str, l: &Limits) -> Value {
+    match name {
+        "seed" => json!({ "type": "integer", "minimum": 0, "maximum": u64::MAX }),
+        "frame_rate_hz" => json!({ "type": "number", "exclusiveMinimum": 0, "maximum": l.max_frame_rate_hz }),
+        _ => json!({ "type": ty }),
+    }
+}
+
+/// The ranges the server checks, written into the schemas so that a
+/// request that fits the document is not refused for a number or a count
+/// (what the schema cannot say, a polygon that crosses itself or a leader
+/// speed over the session's own limit, is a 422).
+fn constrain(schemas: &mut Value, l: &Limits) {
+    bound_integers(schemas);
+    let mut set = |schema: &str, field: &str, extra: Value| {
+        let target = &mut schemas[schema]["properties"][field];
+        assert!(target.is_object(), "{schema}.{field} is in the document");
+        for (k, v) in extra.as_object().expect("constraints are objects") {
+            target[k] = v.clone();
+        }
+    };
+    let non_negative = json!({ "minimum": 0, "maximum": MAX_MAGNITUDE });
+    let positive = json!({ "exclusiveMinimum": 0, "maximum": MAX_MAGNITUDE });
+    for f in ["k_vl", "k_iv", "k_ob", "k_f"] {
+        set("GainsPatch", f, non_negative.clone());
+    }
+    for f in ["clip", "sensing_range"] {
+        set("GainsPatch", f, positive.clone());
+    }
+    for f in ["max_speed", "max_accel", "teleop_timeout", "max_turn_rate"] {
+        set("LeaderLimitsPatch", f, positive.clone());
+    }
+    set("VehiclePatch", "handle_distance", json!({ "minimum": 1e-6, "maximum": MAX_MAGNITUDE }));
+    for f in ["mass", "inertia"] {
+        set("VehiclePatch", f, positive.clone());
+    }
+    set("VehiclePatch", "body_radius", non_negative.clone());
+    for f in ["runaway_speed", "runaway_distance"] {
+        set("ParamsPatch", f, positive.clone());
+    }
+    for s in ["SessionSpec", "SessionPatch"] {
+        set(s, "rate_hz", json!({ "minimum": l.min_rate_hz, "maximum": l.max_rate_hz }));
+        set(s, "real_time_factor", json!({ "minimum": MIN_REAL_TIME_FACTOR, "maximum": l.max_real_time_factor }));
+        set(s, "name", json!({ "maxLength": 200, "pattern": "^[^\\u0000-\\u001f\\u007f-\\u009f]*$" }));
+    }
+    set("SessionSpec", "seed", json!({ "maximum": u64::MAX }));
+    set("SessionSpec", "vehicles", json!({ "maxItems": l.max_vehicles }));
+    set("SessionSpec", "obstacles", json!({ "maxItems": l.max_obstacles }));
+    set("AdvanceRequest", "steps", json!({ "minimum": 1, "maximum": l.max_advance_steps }));
+    // Exactly one of the two (a null one is not given).
+    schemas["AdvanceRequest"]["oneOf"] = json!([
+        { "required": ["steps"], "properties": { "steps": { "type": "integer" } } },
+        { "required": ["until"], "properties": { "until": { "type": "number" } } },
+    ]);
+    let Some(shapes) = schemas["ObstacleWire"]["oneOf"].as_array_mut() else { panic!("ObstacleWire is a tagged union") };
+    for shape in shapes {
+        let p = &mut shape["properties"];
+        p["id"]["maximum"] = json!(MAX_OBSTACLE_ID);
+        match p["type"]["const"].as_str() {
+            Some("circle") => p["radius"]["exclusiveMinimum"] = json!(0),
+            Some("polygon") => {
+                p["vertices"]["minItems"] = json!(3);
+                p["vertices"]["maxItems"] = json!(l.max_vertices);
+            }
+            Some("polyline") => {
+                p["vertices"]["minItems"] = json!(2);
+                p["vertices"]["maxItems"] = json!(l.max_vertices);
+            }
+            _ => {}
+        }
+    }
+}
+
+/// Every integer gets the largest value of its format (schemars gives only
+/// the smallest), so that a number that fits the document fits the field.
+fn bound_integers(v: &mut Value) {
+    match v {
+        Value::Object(o) => {
+            let max = match o.get("format").and_then(Value::as_str) {
+                Some("uint8") => Some(json!(u8::MAX)),
+                Some("uint16") => Some(json!(u16::MAX)),
+                Some("uint32") => Some(json!(u32::MAX)),
+                Some("uint64" | "uint") => Some(json!(u64::MAX)),
+                Some("int32") => Some(json!(i32::MAX)),
+                Some("int64" | "int") => Some(json!(i64::MAX)),
+                _ => None,
+            };
+            if let Some(max) = max {
+                o.entry("maximum").or_insert(max);
+            }
+            o.values_mut().for_each(bound_integers);
+        }
+        Value::Array(a) => a.iter_mut().for_each(bound_integers),
+        _ => {}
+    }
+}
+
+/// The document for a server's limits (served at `/openapi.json`).
+pub fn openapi_for(limits: &Limits) -> Value {
     let mut g = generator();
     let error = schema::<ErrorBody>(&mut g);
     let mut paths = Map::new();
@@ -283,12 +399,16 @@ pub fn openapi() -> Value {
             ("name", "Preset or recording name"),
         ] {
             if r.path.contains(&format!("{{{name}}}")) {
-                let ty = if name == "name" { json!({ "type": "string" }) } else { json!({ "type": "integer", "minimum": 0 }) };
+                let mut ty = path_parameter(name);
+                if name == "name" && r.path.starts_with("/v1/recordings") {
+                    ty["maxLength"] = json!(200);
+                    ty["pattern"] = json!("^[A-Za-z0-9_-]+(\\.[A-Za-z0-9_-]+)*\\.mcap(\\.partial)?$");
+                }
                 parameters.push(json!({ "name": name, "in": "path", "required": true, "description": desc, "schema": ty }));
             }
         }
         for (name, ty, desc) in r.query {
-            parameters.push(json!({ "name": name, "in": "query", "required": false, "description": desc, "schema": { "type": ty } }));
+            parameters.push(json!({ "name": name, "in": "query", "required": false, "description": desc, "schema": query_parameter(name, ty, limits) }));
         }
         let mut responses = Map::new();
         let ok_body = response_schema(&mut g, r.method, r.path);
@@ -340,6 +460,8 @@ pub fn openapi() -> Value {
         let entry = paths.entry(r.path.to_string()).or_insert_with(|| json!({}));
         entry[r.method] = op;
     }
+    let mut schemas = Value::Object(g.take_definitions(true));
+    constrain(&mut schemas, limits);
     json!({
         "openapi": "3.1.0",
         "info": {
@@ -349,7 +471,7 @@ pub fn openapi() -> Value {
         },
         "servers": [{ "url": "http://127.0.0.1:8080" }],
         "paths": paths,
-        "components": { "schemas": g.take_definitions(true) },
+        "components": { "schemas": schemas },
     })
 }
 

@@ -58,6 +58,8 @@ pub struct App {
     snapshots: Arc<recordings::Snapshots>,
     /// The address the server listens on (one of the names it answers to).
     local_addr: SocketAddr,
+    /// The OpenAPI document for this server's limits, made once.
+    openapi: Arc<serde_json::Value>,
 }
 
 impl std::ops::Deref for App {
@@ -91,6 +93,7 @@ pub fn router(registry: Registry, local_addr: SocketAddr) -> Router {
         create_limits: Arc::new(RateLimiter::new(registry.limits().session_creates_per_second)),
         snapshots: Arc::new(recordings::Snapshots::new(registry.recordings_dir().as_deref())),
         local_addr,
+        openapi: Arc::new(apidoc::openapi_for(registry.limits())),
         registry,
     };
     Router::new()
@@ -204,8 +207,9 @@ async fn metrics(State(state): State<App>) -> Response {
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
 }
 
-async fn openapi() -> Json<serde_json::Value> {
-    Json(apidoc::openapi())
+async fn openapi(State(state): State<App>) -> Response {
+    let body = serde_json::to_vec(&*state.openapi).expect("the document serialises");
+    ([(header::CONTENT_TYPE, "application/json")], body).into_response()
 }
 
 async fn list_presets() -> Json<Vec<PresetSummary>> {

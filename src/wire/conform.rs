@@ -148,6 +148,7 @@ fn check(v: &mut Value, s: &Value, defs: &Map<String, Value>, path: &str) -> Res
             let got = match v {
                 Value::Null => "null",
                 Value::Bool(_) => "a boolean",
+                Value::Number(n) if n.as_f64().is_some_and(|f| f.fract() == 0.0) => "an integer out of range",
                 Value::Number(_) => "a number with a fraction",
                 Value::String(_) => "a string",
                 Value::Array(_) => "an array",
