@@ -123,6 +123,6 @@ async fn foxglove_clients_share_the_limits_of_our_websocket() {
         again = server.foxglove(&format!("/v1/sessions/{id}/foxglove")).await;
     }
     let mut again = again.expect("the place of the closed client is free again");
-    assert_eq!(again.stream.next().await.is_some(), true);
+    assert!(again.stream.next().await.is_some());
     server.stop().await;
 }
