@@ -133,6 +133,7 @@ pub struct Telemetry {
     pub rate_limited: Counter,
     pub connections_accepted: Counter,
     pub connections_refused: Counter,
+    pub connections_evicted: Counter,
     pub accept_errors: Counter,
 }
 
@@ -162,6 +163,7 @@ impl Default for Telemetry {
             rate_limited: Counter::default(),
             connections_accepted: Counter::default(),
             connections_refused: Counter::default(),
+            connections_evicted: Counter::default(),
             accept_errors: Counter::default(),
         }
     }
@@ -205,7 +207,7 @@ impl Telemetry {
         ] {
             let _ = writeln!(out, "formation_sessions{{status=\"{status}\"}} {n}");
         }
-        let counters: [(&str, &str, &Counter); 21] = [
+        let counters: [(&str, &str, &Counter); 22] = [
             ("formation_sessions_created_total", "Sessions created.", &self.sessions_created),
             ("formation_sessions_ended_total", "Sessions that ended (deleted, finished or at shutdown).", &self.sessions_ended),
             ("formation_sessions_failed_total", "Sessions whose task failed.", &self.sessions_failed),
@@ -225,7 +227,8 @@ impl Telemetry {
             ("formation_http_errors_total", "HTTP responses with a 4xx or 5xx status.", &self.http_errors),
             ("formation_rate_limited_total", "Commands refused by the per-client rate limit.", &self.rate_limited),
             ("formation_connections_accepted_total", "TCP connections accepted.", &self.connections_accepted),
-            ("formation_connections_refused_total", "TCP connections closed at once: over the total or per-address cap.", &self.connections_refused),
+            ("formation_connections_refused_total", "TCP connections closed at once: over the per-address cap, or over the total with every connection in use.", &self.connections_refused),
+            ("formation_connections_evicted_total", "Connections that had sent no request, closed to make room for a new one when every place was taken.", &self.connections_evicted),
             ("formation_accept_errors_total", "Failed accepts (out of descriptors, mostly), each followed by a back-off.", &self.accept_errors),
         ];
         render_counters(&mut out, &counters);

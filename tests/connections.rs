@@ -125,3 +125,42 @@ async fn a_normal_client_is_served_through_a_flood_of_idle_and_slow_connections(
     drop(flood);
     srv.stop().await;
 }
+
+/// Issue 10, finding 2, from many addresses: idle connections from twenty
+/// addresses fill every place, and still a normal client is served (the
+/// oldest idle connection makes room), while a WebSocket viewer, which is
+/// in use, keeps its connection.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_from_many_addresses_cannot_fill_every_place() {
+    let mut srv = TestServer::start(limited(300, 50, Duration::from_secs(30))).await;
+    let id = srv.create(diamond(10.0)).await;
+    let mut viewer = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
+    assert_eq!(viewer.next_json(Duration::from_secs(5)).await.unwrap()["type"], "description");
+    let mut flood = Vec::new();
+    for i in 0..400 {
+        if let Ok(s) = connect_from(&format!("127.0.3.{}", 1 + i / 20), srv.addr).await {
+            flood.push(s);
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // Every place is taken (300), but the normal client gets one each time.
+    for _ in 0..20 {
+        let r = srv.http.get(srv.url(&format!("/v1/sessions/{id}/state"))).send().await.unwrap();
+        assert_eq!(r.status().as_u16(), 200);
+    }
+    let metrics = srv.http.get(srv.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    let evicted: f64 = metrics.lines().find_map(|l| l.strip_prefix("formation_connections_evicted_total ")).unwrap().trim().parse().unwrap();
+    assert!(evicted >= 100.0, "{evicted} idle connections were closed for newer ones");
+    // The oldest idle ones were closed; the newest are still open.
+    assert!(closed_within(&mut flood[0], Duration::from_secs(2)).await, "the oldest idle connection made room");
+    let last = flood.len() - 1;
+    assert!(!closed_within(&mut flood[last], Duration::from_millis(200)).await, "the newest idle connection is kept");
+    // The viewer, in use all along, still streams.
+    let mut states = 0;
+    while states < 3 {
+        let m = viewer.next_json(Duration::from_secs(5)).await.expect("the viewer's connection is kept");
+        states += (m["type"] == "state") as u32;
+    }
+    drop(flood);
+    srv.stop().await;
+}

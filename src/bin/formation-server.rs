@@ -224,7 +224,7 @@ fn serve(args: ServeArgs) -> Result<(), String> {
     formation_server::raise_fd_limit();
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| e.to_string())?;
     runtime.block_on(async move {
-        let listener = tokio::net::TcpListener::bind(config.listen).await.map_err(|e| format!("--listen {}: {e}", config.listen))?;
+        let listener = formation_server::http::connections::listen(config.listen).map_err(|e| format!("--listen {}: {e}", config.listen))?;
         let server = formation_server::start(listener, config).await.map_err(|e| e.to_string())?;
         let addr = server.local_addr();
         let (http, ws) = if server.tls() { ("https", "wss") } else { ("http", "ws") };

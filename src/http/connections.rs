@@ -3,14 +3,18 @@
 //! connection's next request) given a deadline, accept errors backed off
 //! rather than spun on, and a graceful end.
 //!
-//! A connection over a cap is closed at once, before anything is read; a
-//! client that opens a connection and sends nothing, or sends headers a
-//! byte at a time (slowloris), is closed at the header-read timeout. Upgraded
+//! A connection over its address's cap is closed at once, before anything
+//! is read. When every place is taken, the oldest connection that has not
+//! sent a request yet is closed to make room for the new one (a flood of
+//! idle connections from many addresses cannot keep a real client out);
+//! only when every connection is in use is the new one closed. A client
+//! that opens a connection and sends nothing, or sends headers a byte at a
+//! time (slowloris), is closed at the header-read timeout. Upgraded
 //! WebSockets are left to their own pings and stall timeout.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::net::{IpAddr, SocketAddr};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -26,47 +30,88 @@ use crate::config::{ConnectionLimits, TlsFiles};
 use tokio_rustls::rustls;
 use crate::telemetry::Telemetry;
 
+/// Every open connection, by address and by age, with what it has done.
 #[derive(Default)]
 struct Counts {
-    total: AtomicUsize,
-    /// A std mutex, held only to count.
-    per_address: Mutex<HashMap<IpAddr, usize>>,
+    /// A std mutex, held only to count and to choose.
+    table: Mutex<Table>,
+}
+
+#[derive(Default)]
+struct Table {
+    next_id: u64,
+    per_address: HashMap<IpAddr, usize>,
+    /// By id, which is by age.
+    open: BTreeMap<u64, (IpAddr, Arc<Activity>)>,
+}
+
+/// What a connection has done, and how to close it.
+#[derive(Default)]
+struct Activity {
+    /// Requests whose headers arrived whole.
+    requests: AtomicU64,
+    /// Cancelled to close the connection for a newer one.
+    evict: CancellationToken,
 }
 
 /// A connection's place in the counts, given back when it ends.
 struct Place {
     counts: Arc<Counts>,
-    address: IpAddr,
+    id: u64,
+    activity: Arc<Activity>,
+}
+
+/// Why a connection was not given a place.
+enum Refused {
+    PerAddress,
+    Total,
+}
+
+impl Table {
+    fn release(&mut self, id: u64) {
+        if let Some((address, _)) = self.open.remove(&id) {
+            if let Some(n) = self.per_address.get_mut(&address) {
+                *n -= 1;
+                if *n == 0 {
+                    self.per_address.remove(&address);
+                }
+            }
+        }
+    }
 }
 
 impl Counts {
-    fn take(self: &Arc<Self>, address: IpAddr, limits: &ConnectionLimits) -> Option<Place> {
-        if self.total.fetch_add(1, Ordering::AcqRel) >= limits.max_total {
-            self.total.fetch_sub(1, Ordering::AcqRel);
-            return None;
+    /// A place for a connection from `address`. When every place is taken,
+    /// the oldest connection that has not yet sent a request (an idle or
+    /// slowloris one) is closed to make room, so that a flood of them
+    /// from many addresses cannot keep a real client out; only when every
+    /// open connection is in use is the new one refused.
+    fn take(self: &Arc<Self>, address: IpAddr, limits: &ConnectionLimits) -> Result<(Place, bool), Refused> {
+        let mut t = self.table.lock().expect("the connection counts are never poisoned");
+        if t.per_address.get(&address).copied().unwrap_or(0) >= limits.max_per_address {
+            return Err(Refused::PerAddress);
         }
-        let mut per = self.per_address.lock().expect("the connection counts are never poisoned");
-        let n = per.entry(address).or_insert(0);
-        if *n >= limits.max_per_address {
-            drop(per);
-            self.total.fetch_sub(1, Ordering::AcqRel);
-            return None;
+        let mut evicted = false;
+        if t.open.len() >= limits.max_total {
+            let idle = t.open.iter().find(|(_, (_, a))| a.requests.load(Ordering::Acquire) == 0).map(|(id, (_, a))| (*id, a.clone()));
+            let Some((id, activity)) = idle else { return Err(Refused::Total) };
+            activity.evict.cancel();
+            t.release(id);
+            evicted = true;
         }
-        *n += 1;
-        Some(Place { counts: self.clone(), address })
+        let id = t.next_id;
+        t.next_id += 1;
+        *t.per_address.entry(address).or_insert(0) += 1;
+        let activity = Arc::new(Activity::default());
+        t.open.insert(id, (address, activity.clone()));
+        Ok((Place { counts: self.clone(), id, activity }, evicted))
     }
 }
 
 impl Drop for Place {
     fn drop(&mut self) {
-        self.counts.total.fetch_sub(1, Ordering::AcqRel);
-        let mut per = self.counts.per_address.lock().expect("the connection counts are never poisoned");
-        if let Some(n) = per.get_mut(&self.address) {
-            *n -= 1;
-            if *n == 0 {
-                per.remove(&self.address);
-            }
-        }
+        // An evicted connection's place was given back when it was chosen.
+        self.counts.table.lock().expect("the connection counts are never poisoned").release(self.id);
     }
 }
 
@@ -94,6 +139,21 @@ pub fn tls_config(files: &TlsFiles) -> Result<Arc<rustls::ServerConfig>, String>
         .map_err(|e| format!("--tls-cert and --tls-key: {e}"))?;
     config.alpn_protocols = vec![b"http/1.1".to_vec()];
     Ok(Arc::new(config))
+}
+
+/// Connections the kernel may hold for us while we are busy accepting
+/// (capped by `net.core.somaxconn`): a burst of thousands of connects then
+/// waits in the queue instead of having its SYNs dropped and retried a
+/// second later, which would also delay the normal clients among them.
+pub const LISTEN_BACKLOG: u32 = 8192;
+
+/// Binds `addr` with [`LISTEN_BACKLOG`] (the standard library's bind
+/// asks for 128, tokio's for 1,024).
+pub fn listen(addr: SocketAddr) -> std::io::Result<TcpListener> {
+    let socket = if addr.is_ipv4() { tokio::net::TcpSocket::new_v4()? } else { tokio::net::TcpSocket::new_v6()? };
+    socket.set_reuseaddr(true)?;
+    socket.bind(addr)?;
+    socket.listen(LISTEN_BACKLOG)
 }
 
 /// Serves `app` on `listener` until `token` is cancelled; then stops
@@ -136,27 +196,42 @@ pub async fn serve(
             },
             _ = token.cancelled() => break,
         };
-        let Some(place) = counts.take(peer.ip(), &limits) else {
-            telemetry.connections_refused.inc();
-            drop(tcp);
-            continue;
+        let place = match counts.take(peer.ip(), &limits) {
+            Ok((place, evicted)) => {
+                if evicted {
+                    telemetry.connections_evicted.inc();
+                }
+                place
+            }
+            Err(Refused::PerAddress | Refused::Total) => {
+                telemetry.connections_refused.inc();
+                drop(tcp);
+                continue;
+            }
         };
         telemetry.connections_accepted.inc();
         // Frames and acks are small writes that must go out at once; Nagle's
         // algorithm with delayed ACKs would hold them for 40 ms.
         let _ = tcp.set_nodelay(true);
         let app = app.clone();
+        let activity = place.activity.clone();
         let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
+            activity.requests.fetch_add(1, Ordering::AcqRel);
             req.extensions_mut().insert(ConnectInfo(peer));
             app.clone().oneshot(req)
         });
+        let evict = place.activity.evict.clone();
         match &acceptor {
             None => {
                 let conn = graceful.watch(builder.serve_connection_with_upgrades(TokioIo::new(tcp), service).into_owned());
                 tokio::spawn(async move {
                     let _place = place;
-                    if let Err(e) = conn.await {
-                        tracing::debug!(error = %e, "connection ended with an error");
+                    tokio::select! {
+                        r = conn => if let Err(e) = r {
+                            tracing::debug!(error = %e, "connection ended with an error");
+                        },
+                        // Dropping the connection closes it.
+                        _ = evict.cancelled() => {}
                     }
                 });
             }
@@ -167,14 +242,20 @@ pub async fn serve(
                 let timeout = limits.header_read_timeout;
                 tokio::spawn(async move {
                     let _place = place;
-                    let stream = match tokio::time::timeout(timeout, acceptor.accept(tcp)).await {
-                        Ok(Ok(s)) => s,
-                        Ok(Err(e)) => return tracing::debug!(error = %e, "TLS handshake failed"),
-                        Err(_) => return tracing::debug!("TLS handshake timed out"),
+                    let stream = tokio::select! {
+                        r = tokio::time::timeout(timeout, acceptor.accept(tcp)) => match r {
+                            Ok(Ok(s)) => s,
+                            Ok(Err(e)) => return tracing::debug!(error = %e, "TLS handshake failed"),
+                            Err(_) => return tracing::debug!("TLS handshake timed out"),
+                        },
+                        _ = evict.cancelled() => return,
                     };
                     let conn = watcher.watch(builder.serve_connection_with_upgrades(TokioIo::new(stream), service).into_owned());
-                    if let Err(e) = conn.await {
-                        tracing::debug!(error = %e, "connection ended with an error");
+                    tokio::select! {
+                        r = conn => if let Err(e) = r {
+                            tracing::debug!(error = %e, "connection ended with an error");
+                        },
+                        _ = evict.cancelled() => {}
                     }
                 });
             }
