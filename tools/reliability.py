@@ -20,6 +20,10 @@ Phases, each against a fresh server on an ephemeral port of this machine:
                   recording fails, every gap is marked, `replay --fill`
                   restores every state; then kill -9 (with the hogs still on)
                   and a restart that recovers the files: how much was lost
+  hogs, idle      the same with the writers at SCHED_IDLE (--recorder-priority
+                  idle), which the hogs starve, ended by SIGTERM once the
+                  hogs stop: the files have gaps, marked, and filling
+                  restores every state
   SIGTERM         50 recorded sessions, two hogs and 20 stalled viewers:
                   how long the server takes to exit, and what it leaves
 
@@ -519,7 +523,8 @@ def timed_healthz(port):
 def recorded_sessions(srv, n):
     ids = []
     for i in range(n):
-        s, b = call(srv.port, "POST", "/v1/sessions", {"preset": "paper-fig10-passage", "rate_hz": 50, "record": True, "name": f"hog {i}"})
+        # Five clients' worth each: the creation rate is per address.
+        s, b = call(srv.port, "POST", "/v1/sessions", {"preset": "paper-fig10-passage", "rate_hz": 50, "record": True, "name": f"hog {i}"}, src=f"127.0.7.{1 + i // 5}")
         if s != 201:
             raise RuntimeError(f"creating session {i}: {s} {b}")
         ids.append(b["id"])
@@ -540,8 +545,11 @@ def fill_check(binary, path):
     return {"ok": r2.returncode == 0, "gaps": int(m.group(1)), "filled": int(m.group(2)), "ticks": ticks, "states": compared}
 
 
-def hog_phase(binary, sessions=50, seconds=30):
-    srv = Server(binary)
+def hog_phase(binary, sessions=50, seconds=30, priority="low", end="kill"):
+    """`end`: `kill` (kill -9 with the hogs on, then a restart recovers the
+    files) or `term` (the hogs stopped, five seconds for the writers to
+    catch up, then SIGTERM: the files are finished, gaps and all)."""
+    srv = Server(binary, ["--recorder-priority", priority])
     ids = recorded_sessions(srv, sessions)
     time.sleep(2)
     hs = hogs(2)
@@ -552,31 +560,44 @@ def hog_phase(binary, sessions=50, seconds=30):
     failed = sum(i["recording"]["state"] == "failed" for i in infos)
     late = sum(i["timing"]["late_ticks"] for i in infos)
     ticks = sum(i["tick"] for i in infos)
-    # kill -9 with the hogs still on.
-    kill_ns = time.time_ns()
-    srv.proc.kill()
-    srv.proc.wait()
-    stop_hogs(hs)
-    # A new server on the folder recovers what the crash left.
-    again = Server(binary, folder=srv.folder)
-    _, recs = call(again.port, "GET", "/v1/recordings")
-    recovered = [r for r in recs if r["state"] == "recovered"]
-    lost = [(kill_ns - r["end_ns"]) / 1e9 for r in recovered if r.get("end_ns")]
-    checks = [fill_check(binary, os.path.join(srv.folder, r["name"])) for r in recovered]
+    if end == "kill":
+        # kill -9 with the hogs still on.
+        kill_ns = time.time_ns()
+        srv.proc.kill()
+        srv.proc.wait()
+        stop_hogs(hs)
+        # A new server on the folder recovers what the crash left.
+        again = Server(binary, folder=srv.folder)
+        _, recs = call(again.port, "GET", "/v1/recordings")
+        kept = [r for r in recs if r["state"] == "recovered"]
+        lost = [(kill_ns - r["end_ns"]) / 1e9 for r in kept if r.get("end_ns")]
+        ending = {
+            "kill_9": {
+                "recordings_recovered": len(kept),
+                "lost_seconds": {"mean": round(sum(lost) / len(lost), 2) if lost else None, "max": round(max(lost), 2) if lost else None},
+            }
+        }
+    else:
+        stop_hogs(hs)
+        time.sleep(5)
+        took = srv.stop(signal.SIGTERM)
+        again = Server(binary, folder=srv.folder)
+        _, recs = call(again.port, "GET", "/v1/recordings")
+        kept = [r for r in recs if r["state"] == "finished"]
+        ending = {"sigterm_after_the_hogs": {"exit_seconds": round(took, 2) if took else None, "recordings_finished": len(kept)}}
+    checks = [fill_check(binary, os.path.join(srv.folder, r["name"])) for r in kept]
     # Every state up to the last one kept: ticks / (50 Hz / 10 Hz recorded).
     complete = sum(c["ok"] and c["states"] == c["ticks"] // 5 for c in checks)
     again.stop()
     return {
+        "recorder_priority": priority,
         "sessions": sessions,
         "hog_seconds": seconds,
         "recordings_failed": failed,
         "states_dropped_by_the_writers": dropped,
         "late_ticks": late,
         "ticks": ticks,
-        "kill_9": {
-            "recordings_recovered": len(recovered),
-            "lost_seconds": {"mean": round(sum(lost) / len(lost), 2) if lost else None, "max": round(max(lost), 2) if lost else None},
-        },
+        **ending,
         "fill": {
             "recordings_filled_and_complete": complete,
             "gaps": sum(c.get("gaps", 0) for c in checks),
@@ -636,6 +657,9 @@ PHASES = {
     "command_flood": command_flood,
     "session_flood": session_flood,
     "hogs_recording_kill_9": hog_phase,
+    # The same with the writers at SCHED_IDLE, which the hogs starve: the
+    # recordings thin out, and the gaps are marked and filled.
+    "hogs_idle_writers": lambda binary: hog_phase(binary, priority="idle", end="term"),
     "sigterm": sigterm_phase,
 }
 
