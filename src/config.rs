@@ -23,7 +23,8 @@ pub struct Limits {
     /// Obstacles in one session. Default 10,000.
     pub max_obstacles: usize,
     /// Vehicles over all sessions: the memory and CPU budget. Default
-    /// 1,000,000 (about 1 GB; a core steps about 10 M vehicle-steps a second).
+    /// 1,000,000 (about 4 GB, measured in docs/reliability.md; a core steps
+    /// about 10 M vehicle-steps a second).
     pub max_total_vehicles: usize,
     /// Obstacles over all sessions. Default 1,000,000.
     pub max_total_obstacles: usize,
