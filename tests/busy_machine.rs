@@ -6,45 +6,23 @@
 //! writers no recording fails. SIGTERM ends the server within its 10 s.
 //! Alone in its own test binary: it keeps every core busy for seconds.
 
-use std::io::BufRead;
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use common::{spawn_server, Spawned};
 use formation_server::sinks::recorder::replay::Recording;
 use serde_json::{json, Value};
 
 /// The two tests take turns: each keeps every core busy.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-struct Server {
-    child: Child,
-    base: String,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn start(dir: &Path, priority: &str) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_formation-server"))
-        .args(["--listen", "127.0.0.1:0", "--no-demo", "true", "--session-creates-per-second", "1000", "--recorder-priority", priority])
-        .arg("--recordings-dir")
-        .arg(dir)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
-    let first = lines.next().unwrap().unwrap();
-    std::thread::spawn(move || for _ in lines {});
-    let base = first.rsplit_once("listening on ").unwrap_or_else(|| panic!("unexpected first line {first:?}")).1.to_string();
-    Server { child, base }
+fn start(dir: &Path, priority: &str) -> Spawned {
+    let args = [std::ffi::OsStr::new("--session-creates-per-second"), "1000".as_ref(), "--recorder-priority".as_ref(), priority.as_ref(), "--recordings-dir".as_ref(), dir.as_os_str()];
+    spawn_server(args)
 }
 
 /// One busy thread per core until dropped.
@@ -95,13 +73,13 @@ async fn statuses(http: &reqwest::Client, base: &str, ids: &[u64]) -> Vec<Value>
 }
 
 /// SIGTERM; how long the server took to exit, and whether it exited 0.
-fn terminate(mut s: Server) -> (Duration, bool) {
+fn terminate(mut s: Spawned) -> (Duration, bool) {
     let t = Instant::now();
     // SAFETY: kill(2) with our own child's pid.
-    unsafe { libc::kill(s.child.id() as libc::pid_t, libc::SIGTERM) };
+    unsafe { libc::kill(s.process.id() as libc::pid_t, libc::SIGTERM) };
     let deadline = t + Duration::from_secs(30);
     loop {
-        if let Some(status) = s.child.try_wait().unwrap() {
+        if let Some(status) = s.process.try_wait().unwrap() {
             return (t.elapsed(), status.success());
         }
         assert!(Instant::now() < deadline, "the server had not exited 30 s after SIGTERM");

@@ -507,35 +507,14 @@ async fn recordings_are_listed_downloaded_by_range_and_deleted() {
     assert_eq!(srv.call("GET", &format!("/v1/recordings/{name}"), None).await.0, 404);
 }
 
-/// A child server that is killed if the test fails before it does.
-struct KillOnDrop(std::process::Child);
-
-impl Drop for KillOnDrop {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 #[test]
 fn a_kill_9_loses_at_most_about_a_second() {
     let _serial = serial();
     let dir = temp_dir("killed");
-    let bin = env!("CARGO_BIN_EXE_formation-server");
     let start = |dir: &Path| {
-        use std::io::BufRead;
-        let mut child = std::process::Command::new(bin)
-            .args(["--listen", "127.0.0.1:0", "--no-demo", "true", "--recorder-priority", "low", "--recordings-dir"])
-            .arg(dir)
-            .env("RUST_LOG", "warn")
-            .stdout(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
-        let first = lines.next().unwrap().unwrap();
-        std::thread::spawn(move || for _ in lines {});
-        let base = first.rsplit_once("listening on ").unwrap_or_else(|| panic!("unexpected first line {first:?}")).1.to_string();
-        (KillOnDrop(child), base)
+        let s = common::spawn_server([std::ffi::OsStr::new("--recorder-priority"), "low".as_ref(), "--recordings-dir".as_ref(), dir.as_os_str()]);
+        let base = s.base.clone();
+        (s, base)
     };
     let rt = tokio::runtime::Runtime::new().unwrap();
     let (mut child, base) = start(&dir);
@@ -548,8 +527,8 @@ fn a_kill_9_loses_at_most_about_a_second() {
         let info: Value = http.get(format!("{base}/v1/sessions/{id}")).send().await.unwrap().json().await.unwrap();
         (info["tick"].as_u64().unwrap(), spec)
     });
-    child.0.kill().unwrap(); // SIGKILL
-    child.0.wait().unwrap();
+    child.process.kill().unwrap(); // SIGKILL
+    child.process.wait().unwrap();
     let left = recordings(&dir);
     assert_eq!(left.len(), 1);
     assert!(left[0].to_string_lossy().ends_with(".mcap.partial"), "{left:?}");

@@ -197,3 +197,40 @@ pub fn rss_bytes() -> u64 {
     let pages: u64 = statm.split_whitespace().nth(1).unwrap().parse().unwrap();
     pages * 4096
 }
+
+/// The real `formation-server` binary as a child process, killed when
+/// dropped (if the test has not ended it), with the URL it listens on.
+pub struct Spawned {
+    pub process: std::process::Child,
+    pub base: String,
+}
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        let _ = self.process.kill();
+        let _ = self.process.wait();
+    }
+}
+
+/// Starts the binary on an ephemeral loopback port, without the demo and
+/// logging warnings only, with `args` besides; returns once it has printed
+/// the URL it listens on.
+pub fn spawn_server<I, S>(args: I) -> Spawned
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    use std::io::BufRead;
+    let mut process = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"))
+        .args(["--listen", "127.0.0.1:0", "--no-demo", "true"])
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("the server binary starts");
+    let mut lines = std::io::BufReader::new(process.stdout.take().expect("piped stdout")).lines();
+    let first = lines.next().expect("the server prints its URL").expect("stdout is text");
+    std::thread::spawn(move || for _ in lines {});
+    let base = first.rsplit_once("listening on ").unwrap_or_else(|| panic!("unexpected first line {first:?}")).1.to_string();
+    Spawned { process, base }
+}
