@@ -164,3 +164,67 @@ async fn a_flood_from_many_addresses_cannot_fill_every_place() {
     drop(flood);
     srv.stop().await;
 }
+
+/// CPU seconds a process has used (Linux).
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    let fields: Vec<&str> = stat.rsplit_once(')').unwrap().1.split_whitespace().collect();
+    // SAFETY: sysconf has no preconditions.
+    let ticks = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    (fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap()) / ticks
+}
+
+/// Issue 10, finding 2: out of file descriptors, the accept loop backs off
+/// instead of spinning on the error, and serves again once descriptors
+/// are given back. The real binary, with a limit of 64 descriptors it
+/// cannot raise.
+#[test]
+fn out_of_descriptors_the_server_backs_off_and_recovers() {
+    use std::os::unix::process::CommandExt;
+    let dir = temp_dir("descriptors");
+    let args = [std::ffi::OsStr::new("--header-read-timeout"), "2".as_ref(), "--recordings-dir".as_ref(), dir.as_os_str()];
+    let srv = spawn_server_with(args, |c| {
+        // SAFETY: only setrlimit, which is async-signal-safe, between fork and exec.
+        unsafe {
+            c.pre_exec(|| {
+                let limit = libc::rlimit { rlim_cur: 64, rlim_max: 64 };
+                if libc::setrlimit(libc::RLIMIT_NOFILE, &limit) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+    });
+    let addr: SocketAddr = srv.base.trim_start_matches("http://").parse().unwrap();
+    let pid = srv.process.id();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        // Far more idle connections than the server has descriptors.
+        let mut idle = Vec::new();
+        for _ in 0..150 {
+            if let Ok(s) = connect_from("127.0.0.2", addr).await {
+                idle.push(s);
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let before = cpu_seconds(pid);
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let used = cpu_seconds(pid) - before;
+        assert!(used < 0.5, "the server used {used} s of CPU in a second out of descriptors: it spins");
+        // The idle clients go away, giving the descriptors back; then a
+        // normal client is served.
+        drop(idle);
+        let http = reqwest::Client::new();
+        let deadline = Instant::now() + Duration::from_secs(15);
+        let metrics = loop {
+            match http.get(format!("{}/metrics", srv.base)).timeout(Duration::from_secs(2)).send().await {
+                Ok(r) if r.status() == 200 => break r.text().await.unwrap(),
+                _ => assert!(Instant::now() < deadline, "the server never served again"),
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        };
+        let errors: f64 = metrics.lines().find_map(|l| l.strip_prefix("formation_accept_errors_total ")).unwrap().trim().parse().unwrap();
+        assert!(errors >= 1.0, "no accept failed: the test did not run out of descriptors");
+        assert!(errors < 100.0, "{errors} failed accepts: the loop did not back off");
+    });
+}

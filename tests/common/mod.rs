@@ -220,14 +220,20 @@ where
     I: IntoIterator<Item = S>,
     S: AsRef<std::ffi::OsStr>,
 {
+    spawn_server_with(args, |_| {})
+}
+
+/// [`spawn_server`], with the command set up further by `configure`.
+pub fn spawn_server_with<I, S>(args: I, configure: impl FnOnce(&mut std::process::Command)) -> Spawned
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
     use std::io::BufRead;
-    let mut process = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"))
-        .args(["--listen", "127.0.0.1:0", "--no-demo", "true"])
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .expect("the server binary starts");
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"));
+    command.args(["--listen", "127.0.0.1:0", "--no-demo", "true"]).args(args).env("RUST_LOG", "warn").stdout(std::process::Stdio::piped());
+    configure(&mut command);
+    let mut process = command.spawn().expect("the server binary starts");
     let mut lines = std::io::BufReader::new(process.stdout.take().expect("piped stdout")).lines();
     let first = lines.next().expect("the server prints its URL").expect("stdout is text");
     std::thread::spawn(move || for _ in lines {});
