@@ -841,6 +841,7 @@ fn filling_a_thinned_recording_restores_every_state() {
     use formation_server::sinks::recorder::replay::Recording;
     use formation_server::sinks::recorder::{write_recording, Record, RecorderPool};
     use formation_server::wire::{self, EventMessage, EventWire, ObstacleWire, StateFrame};
+
     use std::collections::BTreeMap;
     use std::sync::Arc;
     let _serial = serial();
@@ -864,7 +865,15 @@ fn filling_a_thinned_recording_restores_every_state() {
                 world.add_obstacle(formation_core::ObstacleId(100), o.to_shape()).unwrap();
                 records.push(event(&world, EventWire::ObstacleAdded { obstacle: o }));
             }
-            320 => {
+            // Somewhere near, so that the leader arrives (an event a step
+            // reports, which a busy writer may skip too).
+            250 => {
+                let p = world.leader().position;
+                let mode: wire::LeaderModeWire = serde_json::from_value(json!({ "mode": "go_to", "target": { "x": p.x + 1.0, "y": p.y } })).unwrap();
+                world.set_leader_mode(mode.to_core()).unwrap();
+                records.push(event(&world, EventWire::LeaderMode { mode }));
+            }
+            400 => {
                 let mode: wire::LeaderModeWire = serde_json::from_value(json!({ "mode": "velocity", "velocity": { "x": 0.4, "y": -0.3 } })).unwrap();
                 world.set_leader_mode(mode.to_core()).unwrap();
                 records.push(event(&world, EventWire::LeaderMode { mode }));
@@ -872,8 +881,13 @@ fn filling_a_thinned_recording_restores_every_state() {
             _ => {}
         }
         world.step();
+        for e in world.events() {
+            records.push(Record::Event(Arc::new(EventMessage { seq: 1, tick: world.tick(), sim_time: world.time(), source: "sim", event: EventWire::from_step(e) })));
+        }
         records.push(Record::State(Arc::new(StateFrame::capture(7, &world, 0, false, true))));
     }
+    let step_events = records.iter().filter(|r| matches!(r, Record::Event(e) if e.source == "sim")).count();
+    assert!(step_events > 0, "no step reported an event; nothing to skip");
     let states = records.iter().filter(|r| matches!(r, Record::State(_))).count() as u64;
 
     // The same records written whole, and thinned by a writer offered
@@ -897,6 +911,9 @@ fn filling_a_thinned_recording_restores_every_state() {
 
     let (filled, f) = read.fill(&thin_bytes).unwrap();
     assert_eq!((f.gaps, f.states), (read.gaps.len(), dropped), "{f:?}");
+    let dropped_events = status.lock().unwrap().dropped_events;
+    assert!(dropped_events > 0, "no step event was skipped: {f:?}");
+    assert_eq!(f.events, dropped_events);
     // Every message per state on every data channel, by its log time.
     let by_time = |bytes: &[u8]| {
         let mut m: BTreeMap<(String, u64), Vec<u8>> = BTreeMap::new();
@@ -922,9 +939,24 @@ fn filling_a_thinned_recording_restores_every_state() {
     assert!(differ.is_empty(), "filled messages differ from the whole recording's: {differ:?}");
     assert_eq!(got.len(), want.len());
     assert_eq!(scenes, states, "one /scene message per state");
-    // The original's messages are all there as they were, the gaps' events too.
-    let count = |bytes: &[u8], topic: &str| mcap::MessageStream::new(bytes).unwrap().filter(|m| m.as_ref().unwrap().channel.topic == topic).count();
-    assert_eq!(count(&filled, "/events"), count(&thin_bytes, "/events"));
+    // The original's messages are all there as they were, the gaps' events
+    // too, and the step events skipped are back, as the whole one has them.
+    let events = |bytes: &[u8]| -> Vec<(u64, Vec<u8>)> {
+        mcap::MessageStream::new(bytes)
+            .unwrap()
+            .map(|m| m.unwrap())
+            .filter(|m| m.channel.topic == "/events")
+            .map(|m| (m.log_time, m.data.to_vec()))
+            .collect()
+    };
+    let is_recorders = |d: &[u8]| serde_json::from_slice::<Value>(d).unwrap()["source"] == "recorder";
+    let (thin_events, filled_events, whole_events) = (events(&thin_bytes), events(&filled), events(&std::fs::read(&whole).unwrap()));
+    assert_eq!(filled_events.len() as u64, thin_events.len() as u64 + dropped_events);
+    let mut ours: Vec<_> = filled_events.into_iter().filter(|(_, d)| !is_recorders(d)).collect();
+    let mut theirs = whole_events;
+    ours.sort();
+    theirs.sort();
+    assert_eq!(ours, theirs, "the filled file's events are the whole recording's, and the gap markers");
     // The filled file replays with every state compared.
     let again = Recording::read(&filled).unwrap().replay().unwrap();
     assert_eq!((again.states_compared as u64, again.first_mismatch), (states, None));
@@ -933,7 +965,7 @@ fn filling_a_thinned_recording_restores_every_state() {
     let out_file = thin_dir.join("filled.mcap");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server")).arg("replay").arg(&thin).arg("--fill").arg(&out_file).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stdout).contains(&format!("with {dropped} states")), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(String::from_utf8_lossy(&out.stdout).contains(&format!("with {dropped} states and {dropped_events} events")), "{}", String::from_utf8_lossy(&out.stdout));
     let py = python_summary(&out_file);
     assert_eq!(py["topics"]["/vehicles"]["count"].as_u64(), Some(states), "{py}");
     assert_eq!(py["in_order"], true);

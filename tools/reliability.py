@@ -87,12 +87,19 @@ def ms(x):
     return None if x is None else round(x * 1e3, 2)
 
 
+# Every folder made for a server, removed at the end unless --keep.
+FOLDERS = []
+
+
 class Server:
     """formation-server on an ephemeral loopback port, with its own recordings folder."""
 
     def __init__(self, binary, extra=(), folder=None):
         self.binary = binary
-        self.folder = folder or tempfile.mkdtemp(prefix="formation-reliability-")
+        if folder is None:
+            folder = tempfile.mkdtemp(prefix="formation-reliability-")
+            FOLDERS.append(folder)
+        self.folder = folder
         self.port = free_port()
         self.log = open(os.path.join(self.folder, "server.log"), "ab")
         args = [binary, "--listen", f"127.0.0.1:{self.port}", "--no-demo", "true", "--recordings-dir", self.folder, *extra]
@@ -669,6 +676,7 @@ def main():
     ap.add_argument("--server", default=os.path.join(ROOT, "target/release/formation-server"))
     ap.add_argument("--only", help="comma-separated phases: " + ", ".join(PHASES))
     ap.add_argument("--out", help="also write the JSON here")
+    ap.add_argument("--keep", action="store_true", help="keep the servers' folders (recordings, logs) instead of removing them")
     a = ap.parse_args()
     if not os.path.exists(a.server):
         sys.exit(f"{a.server}: not found; run cargo build --release first")
@@ -684,6 +692,13 @@ def main():
             results[name] = {"error": f"{type(e).__name__}: {e}"}
         results[name]["phase_seconds"] = round(time.time() - t, 1)
         print(json.dumps({name: results[name]}), file=sys.stderr, flush=True)
+    if a.keep:
+        print("kept: " + " ".join(FOLDERS), file=sys.stderr)
+    else:
+        import shutil
+
+        for f in FOLDERS:
+            shutil.rmtree(f, ignore_errors=True)
     text = json.dumps(results, indent=2)
     print(text)
     if a.out:

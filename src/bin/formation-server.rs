@@ -161,9 +161,10 @@ fn replay(file: &std::path::Path, fill: Option<&std::path::Path>) -> Result<(), 
             f.replay.states_compared
         );
         println!(
-            "filled {} gaps with {} states ({} messages added to the {} copied); wrote {}",
+            "filled {} gaps with {} states and {} events ({} messages added to the {} copied); wrote {}",
             f.gaps,
             f.states,
+            f.events,
             f.added,
             f.copied,
             out.display()

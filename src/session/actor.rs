@@ -10,7 +10,6 @@ use tokio::sync::mpsc;
 use tokio::time::Instant;
 use tokio_util::task::TaskTracker;
 
-use formation_core::metrics::SimEvent;
 use formation_core::{ObstacleError, ObstacleId, World};
 
 use super::background;
@@ -217,17 +216,7 @@ impl Actor {
             self.event_seq += self.world.events().len() as u64;
             return;
         }
-        let events: Vec<EventWire> = self
-            .world
-            .events()
-            .iter()
-            .map(|e| match e {
-                SimEvent::Contact(c) => EventWire::contact(&c.kind),
-                SimEvent::VehicleFaulted { vehicle, reason, .. } => EventWire::VehicleFaulted { vehicle: *vehicle, reason: reason.name() },
-                SimEvent::LeaderArrived { at, .. } => EventWire::LeaderArrived { at: (*at).into() },
-                SimEvent::TeleopTimedOut { .. } => EventWire::TeleopTimedOut,
-            })
-            .collect();
+        let events: Vec<EventWire> = self.world.events().iter().map(EventWire::from_step).collect();
         for e in events {
             self.emit(Source::Sim, e);
         }
@@ -240,12 +229,7 @@ impl Actor {
         }
         // What happened in the last step took effect at its tick; commands
         // take effect at the next.
-        let tick = match event {
-            EventWire::Contact { .. } | EventWire::VehicleFaulted { .. } | EventWire::LeaderArrived { .. } | EventWire::TeleopTimedOut => {
-                self.world.tick()
-            }
-            _ => self.world.tick() + 1,
-        };
+        let tick = if event.is_from_step() { self.world.tick() } else { self.world.tick() + 1 };
         let msg = Arc::new(EventMessage { seq: self.event_seq, tick, sim_time: self.world.time(), source: source.name(), event });
         for sink in self.sinks.iter_mut().filter(|s| s.wants_events()) {
             sink.event(&msg);

@@ -4,7 +4,7 @@ use schemars::JsonSchema;
 use serde::Serialize;
 
 use super::*;
-use formation_core::metrics::ContactKind;
+use formation_core::metrics::{ContactKind, SimEvent};
 
 /// What happened, pushed to every WebSocket client of the session.
 #[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
@@ -42,16 +42,34 @@ pub enum EventWire {
     VehicleFaulted { vehicle: usize, reason: &'static str },
     LeaderArrived { at: V2 },
     TeleopTimedOut,
-    /// In recordings only: the recording skipped `states` states from tick
-    /// `from_tick` to `to_tick` (its writer fell behind a busy machine);
-    /// `formation-server replay` recomputes them from the spec and the
-    /// command log.
-    StatesSkipped { from_tick: u64, to_tick: u64, states: u64 },
+    /// In recordings only: the recording skipped `states` states and
+    /// `events` of the events a step reports (contacts, faults, arrivals,
+    /// teleop time-outs) from tick `from_tick` to `to_tick`, because its
+    /// writer fell behind a busy machine; `formation-server replay --fill`
+    /// recomputes them from the spec and the command log. Commands are
+    /// never skipped.
+    StatesSkipped { from_tick: u64, to_tick: u64, states: u64, events: u64 },
     SessionEnded { reason: String },
     SessionFailed { message: String },
 }
 
 impl EventWire {
+    /// What a step of the world reported.
+    pub fn from_step(e: &SimEvent) -> Self {
+        match e {
+            SimEvent::Contact(c) => EventWire::contact(&c.kind),
+            SimEvent::VehicleFaulted { vehicle, reason, .. } => EventWire::VehicleFaulted { vehicle: *vehicle, reason: reason.name() },
+            SimEvent::LeaderArrived { at, .. } => EventWire::LeaderArrived { at: (*at).into() },
+            SimEvent::TeleopTimedOut { .. } => EventWire::TeleopTimedOut,
+        }
+    }
+
+    /// Whether a step reported it: a replay computes it again, so a
+    /// recording under pressure may skip it (and says so).
+    pub fn is_from_step(&self) -> bool {
+        matches!(self, EventWire::Contact { .. } | EventWire::VehicleFaulted { .. } | EventWire::LeaderArrived { .. } | EventWire::TeleopTimedOut)
+    }
+
     pub fn contact(kind: &ContactKind) -> Self {
         match *kind {
             ContactKind::VehicleObstacle { vehicle, obstacle } => {

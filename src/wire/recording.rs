@@ -17,6 +17,9 @@ pub struct RecordingStatus {
     pub states: u64,
     /// States not recorded because the writer was behind.
     pub dropped_states: u64,
+    /// Events a step reported (contacts, faults, arrivals) not recorded
+    /// because the writer was behind; commands are never dropped.
+    pub dropped_events: u64,
     pub error: Option<String>,
 }
 

@@ -22,15 +22,27 @@ use crate::wire::{EventMessage, EventWire, RecordingStatus};
 /// Cheap to clone.
 #[derive(Clone)]
 pub struct RecorderPool {
-    workers: Arc<Vec<(SyncSender<Job>, Arc<AtomicUsize>)>>,
+    workers: Arc<Vec<(SyncSender<Job>, Arc<Load>)>>,
     config: RecorderConfig,
     stats: Arc<RecorderStats>,
 }
 
 
+/// What waits in a worker's queue.
+#[derive(Default)]
+struct Load {
+    /// States.
+    states: AtomicUsize,
+    /// Records of every kind.
+    records: AtomicUsize,
+}
+
 enum Job {
     Start(Box<StartJob>),
-    Record(u64, Record),
+    /// A record, and for a state after a gap the `states_skipped` event
+    /// to write before it: one place in the queue for both, so that the
+    /// gaps of a starved writer cannot fill its queue.
+    Record(u64, Record, Option<Arc<EventMessage>>),
     /// Finish the recording and say so on the channel.
     Finish(u64, Option<std::sync::mpsc::Sender<()>>),
 }
@@ -49,7 +61,7 @@ impl RecorderPool {
         for i in 0..threads.max(1) {
             let (tx, rx) = sync_channel(config.queue);
             let cfg = config.clone();
-            let queued = Arc::new(AtomicUsize::new(0));
+            let queued = Arc::new(Load::default());
             let q = queued.clone();
             let st = stats.clone();
             std::thread::Builder::new().name(format!("recorder-{i}")).spawn(move || {
@@ -79,7 +91,7 @@ impl RecorderPool {
         }));
         let in_flight = Arc::new(AtomicUsize::new(0));
         let session = start.session;
-        let (tx, worker_states) = self.workers[(session as usize) % self.workers.len()].clone();
+        let (tx, worker) = self.workers[(session as usize) % self.workers.len()].clone();
         // States may fill half of the worker's queue; the rest is kept for
         // commands and events, which are never dropped.
         let worker_limit = (self.config.queue / 2).max(1);
@@ -101,8 +113,9 @@ impl RecorderPool {
             status,
             rate_hz: self.config.rate_hz,
             states_in_flight: in_flight,
-            worker_states,
+            worker,
             worker_limit,
+            queue: self.config.queue,
             stats: self.stats.clone(),
             skipped: None,
         }
@@ -118,13 +131,16 @@ pub struct Recorder {
     rate_hz: f64,
     /// States handed over and not yet taken by the writer.
     states_in_flight: Arc<AtomicUsize>,
-    /// The same for all the recordings of this one's worker, and its cap.
-    worker_states: Arc<AtomicUsize>,
+    /// What waits for this one's worker, and its cap on states.
+    worker: Arc<Load>,
     worker_limit: usize,
+    /// The worker's queue, in records.
+    queue: usize,
     stats: Arc<RecorderStats>,
-    /// States skipped since the last one written: `(first tick, its sim
-    /// time, last tick, how many)`, told to the file before the next state.
-    skipped: Option<(u64, f64, u64, u64)>,
+    /// States and step events skipped since the last state written:
+    /// `(first tick, its sim time, last tick, states, events)`, told to the
+    /// file before the next state.
+    skipped: Option<(u64, f64, u64, u64, u64)>,
 }
 
 /// States that may wait for a recording's writer; see [`Recorder::send`].
@@ -133,45 +149,65 @@ pub const MAX_STATES_IN_FLIGHT: usize = 32;
 impl Recorder {
     /// Hands a record over without waiting. States are dropped (and
     /// counted) while the writer has `MAX_STATES_IN_FLIGHT` of them waiting:
-    /// a recording under pressure thins out instead of growing. Commands and
-    /// events are never dropped; if the writer falls a whole queue behind on
-    /// those, the recording stops with an error.
+    /// a recording under pressure thins out instead of growing. The events a
+    /// step reports (contacts and the like, which a replay computes again)
+    /// are dropped while states are, or while the writer's queue is three
+    /// quarters full; both are told in the file before the next state.
+    /// Commands are never dropped; if the writer falls a whole queue behind
+    /// on them, the recording stops with an error.
     pub fn send(&mut self, r: Record) {
+        use Ordering::{AcqRel, Acquire};
         if self.tx.is_none() {
             return;
         }
+        if let Record::Event(e) = &r {
+            if e.event.is_from_step() && (self.skipped.is_some() || self.worker.records.load(Acquire) >= self.queue / 4 * 3) {
+                self.status.lock().expect("status lock").dropped_events += 1;
+                let s = self.skipped.get_or_insert((e.tick, e.sim_time, e.tick, 0, 0));
+                s.2 = s.2.max(e.tick);
+                s.4 += 1;
+                return;
+            }
+        }
         if let Record::State(frame) = &r {
-            use Ordering::{AcqRel, Acquire};
             if self.states_in_flight.load(Acquire) >= MAX_STATES_IN_FLIGHT
-                || self.worker_states.load(Acquire) >= self.worker_limit
+                || self.worker.states.load(Acquire) >= self.worker_limit
             {
                 self.status.lock().expect("status lock").dropped_states += 1;
                 self.stats.states_dropped.inc();
-                let s = self.skipped.get_or_insert((frame.tick, frame.sim_time, frame.tick, 0));
+                let s = self.skipped.get_or_insert((frame.tick, frame.sim_time, frame.tick, 0, 0));
                 s.2 = frame.tick;
                 s.3 += 1;
                 return;
             }
-            // The file says what it skipped before the state that follows.
-            self.tell_skipped();
             self.states_in_flight.fetch_add(1, AcqRel);
-            self.worker_states.fetch_add(1, AcqRel);
+            self.worker.states.fetch_add(1, AcqRel);
+            // The file says what it skipped before the state that follows.
+            let gap = self.gap();
+            self.queue(r, gap);
+            return;
         }
-        self.queue(r);
+        self.queue(r, None);
     }
 
-    /// Queues a `states_skipped` event for the states skipped since the
-    /// last one written, if any (as an event, it is never dropped).
-    fn tell_skipped(&mut self) {
-        if let Some((from_tick, sim_time, to_tick, states)) = self.skipped.take() {
-            let event = EventMessage { seq: 0, tick: from_tick, sim_time, source: "recorder", event: EventWire::StatesSkipped { from_tick, to_tick, states } };
-            self.queue(Record::Event(Arc::new(event)));
-        }
+    /// The `states_skipped` event for the states skipped since the last
+    /// one written, if any (as an event, it is never dropped).
+    fn gap(&mut self) -> Option<Arc<EventMessage>> {
+        let (from_tick, sim_time, to_tick, states, events) = self.skipped.take()?;
+        let event = EventWire::StatesSkipped { from_tick, to_tick, states, events };
+        Some(Arc::new(EventMessage { seq: 0, tick: from_tick, sim_time, source: "recorder", event }))
     }
 
-    fn queue(&mut self, r: Record) {
+    fn queue(&mut self, r: Record, gap: Option<Arc<EventMessage>>) {
         let Some(tx) = &self.tx else { return };
-        match tx.try_send(Job::Record(self.session, r)) {
+        // Counted before the send, so that the worker never takes one
+        // that is not counted yet.
+        self.worker.records.fetch_add(1, Ordering::AcqRel);
+        let sent = tx.try_send(Job::Record(self.session, r, gap));
+        if sent.is_err() {
+            self.worker.records.fetch_sub(1, Ordering::AcqRel);
+        }
+        match sent {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
                 self.stats.failed.inc();
@@ -195,7 +231,9 @@ impl Recorder {
     /// Ends the recording. The returned function blocks until the file is
     /// finished; the caller runs it off the async runtime.
     pub fn finish(mut self) -> impl FnOnce() + Send + 'static {
-        self.tell_skipped();
+        if let Some(gap) = self.gap() {
+            self.queue(Record::Event(gap), None);
+        }
         let tx = self.tx.take();
         let session = self.session;
         move || {
@@ -344,10 +382,14 @@ impl Active {
         Ok(())
     }
 
-    /// Writes one record, starting the next part first when it is due.
-    fn write(&mut self, cfg: &RecorderConfig, r: Record) -> Result<(), RecordingError> {
+    /// Writes one record (after the gap before it, if any), starting the
+    /// next part first when it is due.
+    fn write(&mut self, cfg: &RecorderConfig, r: Record, gap: Option<Arc<EventMessage>>) -> Result<(), RecordingError> {
         if self.rotate && matches!(r, Record::State(_)) {
             self.rotate(cfg)?;
+        }
+        if let Some(gap) = gap {
+            self.sw.write(Record::Event(gap)).map_err(|e| RecordingError::new(format!("writing {}", self.name), e))?;
         }
         self.sw.write(r).map_err(|e| RecordingError::new(format!("writing {}", self.name), e))?;
         self.dirty = true;
@@ -376,7 +418,7 @@ const SWEEP: Duration = Duration::from_millis(50);
 
 /// A writer thread: owns its recordings, writes what they are sent, closes
 /// each one's chunk every `chunk_interval` and finishes it when asked.
-fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<AtomicUsize>, stats: Arc<RecorderStats>) {
+fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued: Arc<Load>, stats: Arc<RecorderStats>) {
     let mut active: HashMap<u64, Active> = HashMap::new();
     let mut last_sweep = Instant::now();
     loop {
@@ -390,16 +432,17 @@ fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued_states: Arc<AtomicUsize
                     Err((status, e)) => fail(&stats, &status, session, e),
                 }
             }
-            Ok(Job::Record(session, r)) => {
+            Ok(Job::Record(session, r, gap)) => {
+                queued.records.fetch_sub(1, Ordering::AcqRel);
                 if matches!(r, Record::State(_)) {
-                    queued_states.fetch_sub(1, Ordering::AcqRel);
+                    queued.states.fetch_sub(1, Ordering::AcqRel);
                 }
                 if let Some(a) = active.get_mut(&session) {
                     let state = matches!(r, Record::State(_));
                     if state {
                         a.in_flight.fetch_sub(1, Ordering::AcqRel);
                     }
-                    match a.write(&cfg, r) {
+                    match a.write(&cfg, r, gap) {
                         Ok(()) if state => stats.states.inc(),
                         Ok(()) => {}
                         Err(e) => {

@@ -14,7 +14,7 @@ use serde_json::Value;
 use formation_core::{ObstacleId, World};
 use crate::channels::{Channel, Encoder, StartInfo};
 use crate::session::Decimation;
-use crate::wire::{self, GainsPatch, LeaderLimitsPatch, LeaderModeWire, ObstacleWire, SessionSpec, StateFrame};
+use crate::wire::{self, EventMessage, EventWire, GainsPatch, LeaderLimitsPatch, LeaderModeWire, ObstacleWire, SessionSpec, StateFrame};
 
 /// A command from the log, at the tick whose state first reflects it.
 #[derive(Debug, Clone, PartialEq)]
@@ -29,6 +29,8 @@ pub struct Gap {
     pub from_tick: u64,
     pub to_tick: u64,
     pub states: u64,
+    /// Events a step reported (contacts, faults, arrivals) skipped too.
+    pub events: u64,
 }
 
 /// What a recording holds for a replay.
@@ -43,6 +45,8 @@ pub struct Recording {
     pub states: BTreeMap<u64, Value>,
     /// The gaps the file tells of, in order.
     pub gaps: Vec<Gap>,
+    /// The recorded events a step reported, as JSON text, by tick.
+    pub step_events: BTreeMap<u64, Vec<String>>,
 }
 
 /// How a filling went.
@@ -52,6 +56,8 @@ pub struct Filled {
     pub gaps: usize,
     /// States written into the gaps.
     pub states: u64,
+    /// Step events written into the gaps.
+    pub events: u64,
     /// Messages copied from the original, and written new.
     pub copied: u64,
     pub added: u64,
@@ -83,6 +89,8 @@ pub enum ReplayError {
     NotFirstPart(String),
     #[error("the gap at ticks {from_tick}..={to_tick} tells of {told} skipped states, but {found} of its ticks are due and missing")]
     GapMismatch { from_tick: u64, to_tick: u64, told: u64, found: u64 },
+    #[error("the gap at ticks {from_tick}..={to_tick} tells of {told} skipped events, but the replay finds {found} missing")]
+    GapEventMismatch { from_tick: u64, to_tick: u64, told: u64, found: u64 },
     #[error("the replayed state differs from the recording at tick {0}: the gaps cannot be filled")]
     Mismatch(u64),
 }
@@ -116,6 +124,7 @@ impl Recording {
         let mut commands = Vec::new();
         let mut states = BTreeMap::new();
         let mut gaps = Vec::new();
+        let mut step_events: BTreeMap<u64, Vec<String>> = BTreeMap::new();
         for m in mcap::MessageStream::new_with_options(bytes, options)? {
             let m = m?;
             match m.channel.topic.as_str() {
@@ -128,9 +137,19 @@ impl Recording {
                         };
                         if event["kind"] == "states_skipped" {
                             let n = |k: &str| event[k].as_u64().ok_or(ReplayError::Missing("a states_skipped event without its ticks"));
-                            gaps.push(Gap { from_tick: n("from_tick")?, to_tick: n("to_tick")?, states: n("states")? });
+                            let events = event["events"].as_u64().unwrap_or(0);
+                            gaps.push(Gap { from_tick: n("from_tick")?, to_tick: n("to_tick")?, states: n("states")?, events });
                         }
-                    } else if v["source"] != "sim" {
+                    } else if v["source"] == "sim" {
+                        let event: Value = match v["detail"].as_str() {
+                            Some(text) => serde_json::from_str(text).map_err(json("an event's detail"))?,
+                            None => v["event"].clone(),
+                        };
+                        if STEP_KINDS.contains(&event["kind"].as_str().unwrap_or("")) {
+                            let tick = v["tick"].as_u64().ok_or(ReplayError::Missing("an event without a tick"))?;
+                            step_events.entry(tick).or_default().push(event.to_string());
+                        }
+                    } else {
                         let tick = v["tick"].as_u64().ok_or(ReplayError::Missing("an event without a tick"))?;
                         // The event as JSON text in `detail`; recordings
                         // made before that carry it as an object in `event`.
@@ -149,7 +168,7 @@ impl Recording {
                 _ => {}
             }
         }
-        Ok(Recording { spec, metadata, commands, states, gaps })
+        Ok(Recording { spec, metadata, commands, states, gaps, step_events })
     }
 
     /// Runs the spec and the commands through the core up to the last
@@ -226,6 +245,7 @@ impl Recording {
         let start = StartInfo::for_world(&self.start()?.0, session, None, String::new(), start_ns);
         let mut encoder = Encoder::new(&start, scene_refresh, scene_forces);
         let mut found = vec![0u64; self.gaps.len()];
+        let mut found_events = vec![0u64; self.gaps.len()];
         let mut gap = 0;
         // The new messages, in time order.
         let mut added: Vec<(u64, Channel, Vec<u8>)> = Vec::new();
@@ -238,6 +258,25 @@ impl Recording {
                 gap += 1;
             }
             let g = self.gaps.get(gap).filter(|g| g.from_tick <= tick);
+            // The step's events the gap skipped: those the file lacks at
+            // this tick, written before the state, as the session did.
+            if g.is_some_and(|g| g.events > 0) && !world.events().is_empty() {
+                let mut recorded = self.step_events.get(&tick).cloned().unwrap_or_default();
+                for e in world.events() {
+                    let event = EventWire::from_step(e);
+                    let text = serde_json::to_value(&event).expect("events serialise").to_string();
+                    if let Some(i) = recorded.iter().position(|r| *r == text) {
+                        recorded.swap_remove(i);
+                        continue;
+                    }
+                    found_events[gap] += 1;
+                    let msg = EventMessage { seq: 0, tick, sim_time: world.time(), source: "sim", event };
+                    encoder.event(&msg, |c, t, data| {
+                        added.push((t, c, data.to_vec()));
+                        Ok::<(), ReplayError>(())
+                    })?;
+                }
+            }
             let skipped = g.is_some_and(|g| {
                 !self.states.contains_key(&tick)
                     && match state_rate {
@@ -265,13 +304,23 @@ impl Recording {
         if let Some(t) = outcome.first_mismatch {
             return Err(ReplayError::Mismatch(t));
         }
-        for (g, found) in self.gaps.iter().zip(found) {
+        for ((g, found), found_events) in self.gaps.iter().zip(found).zip(found_events) {
             if found != g.states {
                 return Err(ReplayError::GapMismatch { from_tick: g.from_tick, to_tick: g.to_tick, told: g.states, found });
             }
+            if found_events != g.events {
+                return Err(ReplayError::GapEventMismatch { from_tick: g.from_tick, to_tick: g.to_tick, told: g.events, found: found_events });
+            }
         }
         let (bytes, copied) = merge(original, &self.metadata, self.gaps.len(), &added)?;
-        let filled = Filled { replay: outcome, gaps: self.gaps.len(), states: self.gaps.iter().map(|g| g.states).sum(), copied, added: added.len() as u64 };
+        let filled = Filled {
+            replay: outcome,
+            gaps: self.gaps.len(),
+            states: self.gaps.iter().map(|g| g.states).sum(),
+            events: self.gaps.iter().map(|g| g.events).sum(),
+            copied,
+            added: added.len() as u64,
+        };
         Ok((bytes, filled))
     }
 }
@@ -290,6 +339,7 @@ fn merge(original: &[u8], metadata: &BTreeMap<String, String>, gaps: usize, adde
     let mut meta = metadata.clone();
     meta.insert("filled_gaps".to_string(), gaps.to_string());
     meta.insert("filled_states".to_string(), added.iter().filter(|a| a.1 == Channel::Vehicles).count().to_string());
+    meta.insert("filled_events".to_string(), added.iter().filter(|a| a.1 == Channel::Events).count().to_string());
     w.write_metadata(&mcap::records::Metadata { name: "session".into(), metadata: meta })?;
     // The original's channels, by topic, with the id each gets here.
     let mut ids: BTreeMap<String, u16> = BTreeMap::new();
@@ -342,6 +392,9 @@ fn merge(original: &[u8], metadata: &BTreeMap<String, String>, gaps: usize, adde
     w.finish()?;
     Ok((w.into_inner().into_inner(), copied))
 }
+
+/// The kinds of the events a step reports.
+const STEP_KINDS: [&str; 4] = ["contact", "vehicle_faulted", "leader_arrived", "teleop_timed_out"];
 
 /// Applies one logged command to the world, as the session did. `rate`
 /// is the session's step rate, which it changes only when it differs.
