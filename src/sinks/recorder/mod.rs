@@ -18,7 +18,7 @@ mod pool;
 pub mod replay;
 pub(crate) mod writer;
 
-pub use pool::{Recorder, RecorderPool, MAX_STATES_IN_FLIGHT};
+pub use pool::{Recorder, RecorderPool, MAX_STATES_IN_FLIGHT, MAX_WORKER_STATES};
 pub use crate::channels::StartInfo;
 pub use writer::{file_name, part_name, write_recording, LocalRecordings, PARTIAL};
 
@@ -42,9 +42,11 @@ pub struct RecorderConfig {
     /// this often in *sim* time, so that a player that seeks sees it.
     /// Default 5 s.
     pub scene_refresh: Duration,
-    /// Records waiting for the writer (states are capped far lower, see
-    /// [`MAX_STATES_IN_FLIGHT`]); a recording that falls this far behind on
-    /// commands and events stops with an error. Default 4,096 per writer thread.
+    /// Records waiting for a writer thread (states are capped far lower, see
+    /// [`MAX_STATES_IN_FLIGHT`] and [`MAX_WORKER_STATES`]); a recording
+    /// that falls this far behind on commands stops with an error. Default
+    /// 65,536 per writer thread: at most some 20 MB of commands, and
+    /// minutes of a busy machine's worth of them.
     pub queue: usize,
     /// Draw each vehicle's control as an arrow in `/scene`. Default off.
     pub scene_forces: bool,
@@ -69,7 +71,7 @@ impl Default for RecorderConfig {
             rate_hz: 10.0,
             chunk_interval: Duration::from_millis(500),
             scene_refresh: Duration::from_secs(5),
-            queue: 4096,
+            queue: 65_536,
             scene_forces: false,
             max_bytes: 1 << 30,
             max_duration: Duration::from_secs(3600),

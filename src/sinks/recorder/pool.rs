@@ -92,9 +92,9 @@ impl RecorderPool {
         let in_flight = Arc::new(AtomicUsize::new(0));
         let session = start.session;
         let (tx, worker) = self.workers[(session as usize) % self.workers.len()].clone();
-        // States may fill half of the worker's queue; the rest is kept for
-        // commands and events, which are never dropped.
-        let worker_limit = (self.config.queue / 2).max(1);
+        // States may fill at most half of the worker's queue; the rest is
+        // kept for commands and events.
+        let worker_limit = (self.config.queue / 2).clamp(1, MAX_WORKER_STATES);
         let job = Job::Start(Box::new(StartJob { start, status: status.clone(), in_flight: in_flight.clone() }));
         self.stats.started.inc();
         let tx = match tx.try_send(job) {
@@ -145,6 +145,9 @@ pub struct Recorder {
 
 /// States that may wait for a recording's writer; see [`Recorder::send`].
 pub const MAX_STATES_IN_FLIGHT: usize = 32;
+
+/// States that may wait for one writer thread, over all its recordings.
+pub const MAX_WORKER_STATES: usize = 2048;
 
 impl Recorder {
     /// Hands a record over without waiting. States are dropped (and
