@@ -230,6 +230,7 @@ fn serve(args: ServeArgs) -> Result<(), String> {
         let addr = server.local_addr();
         let (http, ws) = if server.tls() { ("https", "wss") } else { ("http", "ws") };
         println!("formation-server {} listening on {http}://{addr}", env!("CARGO_PKG_VERSION"));
+        println!("  dashboard        {http}://{addr}/   (open it in a browser)");
         println!("  API document     {http}://{addr}/openapi.json");
         println!("  sessions         {http}://{addr}/v1/sessions");
         println!("  health, metrics  {http}://{addr}/healthz  {http}://{addr}/metrics");

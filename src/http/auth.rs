@@ -24,7 +24,8 @@ pub const QUERY_TOKEN: &str = "access_token";
 
 /// The role a request needs; `None` for the open ones.
 pub fn required(method: &Method, path: &str) -> Option<Role> {
-    if method == Method::OPTIONS || matches!(path, "/" | "/healthz" | "/openapi.json") {
+    // The dashboard's files are public; what it shows comes through the API.
+    if method == Method::OPTIONS || matches!(path, "/" | "/healthz" | "/openapi.json") || path.starts_with("/web/") {
         return None;
     }
     let session_itself = path.strip_prefix("/v1/sessions/").is_some_and(|rest| !rest.is_empty() && !rest.contains('/'));

@@ -12,6 +12,7 @@
 pub mod apidoc;
 mod auth;
 pub mod connections;
+pub mod web;
 mod convert;
 mod cors;
 mod error;
@@ -101,6 +102,7 @@ pub fn router(registry: Registry, local_addr: SocketAddr) -> Router {
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
+        .route("/web/{file}", get(web::file))
         .route("/v1/presets", get(list_presets))
         .route("/v1/presets/{name}", get(get_preset))
         .route("/v1/sessions", get(list_sessions).post(create_session))
@@ -176,7 +178,11 @@ async fn method_not_allowed(req: Request) -> ApiError {
     )
 }
 
-async fn index() -> Json<serde_json::Value> {
+/// The dashboard for a browser; the service's links for anything else.
+async fn index(headers: axum::http::HeaderMap) -> Response {
+    if web::wants_html(&headers) {
+        return web::page();
+    }
     Json(serde_json::json!({
         "service": "formation-server",
         "version": env!("CARGO_PKG_VERSION"),
@@ -186,8 +192,10 @@ async fn index() -> Json<serde_json::Value> {
             "sessions": "/v1/sessions",
             "health": "/healthz",
             "metrics": "/metrics",
+            "dashboard": "/ (with Accept: text/html)",
         }
     }))
+    .into_response()
 }
 
 async fn healthz(State(state): State<App>) -> Response {

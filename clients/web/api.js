@@ -1,0 +1,157 @@
+// The dashboard's one way to the server: the public HTTP API and our
+// WebSocket (api/openapi.json, api/ws/), at URLs relative to the page, so
+// that it works under a path prefix and over TLS alike.
+
+/** An error body from the server: `{code, field, message}` and the status. */
+export class ApiError extends Error {
+  constructor(status, body) {
+    super(body?.message ?? `HTTP ${status}`);
+    this.status = status;
+    this.code = body?.code ?? "http_error";
+    this.field = body?.field ?? null;
+  }
+}
+
+const TOKEN_KEY = "formation-token";
+
+export class Api {
+  /** @param {URL} base the folder the page was served from */
+  constructor(base = new URL(".", location.href)) {
+    this.base = base;
+  }
+
+  get token() {
+    return sessionStorage.getItem(TOKEN_KEY);
+  }
+
+  /** Keeps a token for this tab only (sessionStorage), or forgets it. */
+  set token(t) {
+    if (t) sessionStorage.setItem(TOKEN_KEY, t);
+    else sessionStorage.removeItem(TOKEN_KEY);
+  }
+
+  /** An absolute URL for an API path (`v1/sessions`), with the token when `withToken`. */
+  url(path, withToken = false) {
+    const u = new URL(path.replace(/^\//, ""), this.base);
+    if (withToken && this.token) u.searchParams.set("access_token", this.token);
+    return u;
+  }
+
+  async request(method, path, body) {
+    const headers = {};
+    if (body !== undefined) headers["content-type"] = "application/json";
+    if (this.token) headers.authorization = `Bearer ${this.token}`;
+    const r = await fetch(this.url(path), { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+    const text = await r.text();
+    let parsed = null;
+    if (text) {
+      try {
+        parsed = JSON.parse(text);
+      } catch {
+        parsed = { message: text };
+      }
+    }
+    if (!r.ok) throw new ApiError(r.status, parsed);
+    return parsed;
+  }
+
+  presets() { return this.request("GET", "v1/presets"); }
+  sessions() { return this.request("GET", "v1/sessions"); }
+  session(id) { return this.request("GET", `v1/sessions/${id}`); }
+  createSession(spec) { return this.request("POST", "v1/sessions", spec); }
+  patchSession(id, patch) { return this.request("PATCH", `v1/sessions/${id}`, patch); }
+  deleteSession(id) { return this.request("DELETE", `v1/sessions/${id}`); }
+  advance(id, steps) { return this.request("POST", `v1/sessions/${id}/advance`, { steps }); }
+  setLeader(id, mode) { return this.request("PUT", `v1/sessions/${id}/leader`, mode); }
+  recordings() { return this.request("GET", "v1/recordings"); }
+
+  /** A live stream of session `id`; see {@link Stream}. */
+  stream(id, handlers) {
+    return new Stream(this, id, handlers);
+  }
+}
+
+/**
+ * Our WebSocket to one session: the description, state frames and events,
+ * and commands answered by request id. Reconnects by itself (with a
+ * growing pause) and says so through `onStatus`.
+ */
+export class Stream {
+  constructor(api, id, { onDescription, onState, onEvent, onStatus, frameRateHz = 25 } = {}) {
+    this.api = api;
+    this.id = id;
+    this.handlers = { onDescription, onState, onEvent, onStatus };
+    this.frameRateHz = frameRateHz;
+    this.pending = new Map();
+    this.nextRequest = 1;
+    this.closed = false;
+    this.retry = 250;
+    this.open();
+  }
+
+  open() {
+    const u = this.api.url(`v1/sessions/${this.id}/ws`, true);
+    u.protocol = u.protocol === "https:" ? "wss:" : "ws:";
+    u.searchParams.set("frame_rate_hz", String(this.frameRateHz));
+    const ws = new WebSocket(u);
+    this.ws = ws;
+    this.status("connecting");
+    ws.onopen = () => {
+      this.retry = 250;
+      this.status("live");
+    };
+    ws.onmessage = (m) => this.message(JSON.parse(m.data));
+    ws.onclose = (e) => {
+      for (const [, p] of this.pending) p.reject(new ApiError(0, { code: "disconnected", message: "the connection closed" }));
+      this.pending.clear();
+      if (this.closed) return;
+      // 4xxx: the server refused us for good (ended session, forbidden).
+      if (e.code === 1008 || e.code === 4404) {
+        this.status("closed", e.reason);
+        return;
+      }
+      this.status("reconnecting", e.reason);
+      setTimeout(() => !this.closed && this.open(), this.retry);
+      this.retry = Math.min(this.retry * 2, 5000);
+    };
+  }
+
+  status(s, detail) {
+    this.handlers.onStatus?.(s, detail);
+  }
+
+  message(m) {
+    switch (m.type) {
+      case "description": return this.handlers.onDescription?.(m);
+      case "state": return this.handlers.onState?.(m);
+      case "event": return this.handlers.onEvent?.(m);
+      case "ack":
+      case "error": {
+        const p = this.pending.get(m.request_id);
+        if (p) {
+          this.pending.delete(m.request_id);
+          if (m.type === "ack") p.resolve(m);
+          else p.reject(new ApiError(400, m));
+        }
+        return;
+      }
+    }
+  }
+
+  /** Sends a command; resolves with its ack, rejects with the server's error. */
+  send(command) {
+    if (this.ws?.readyState !== WebSocket.OPEN) {
+      return Promise.reject(new ApiError(0, { code: "disconnected", message: "not connected" }));
+    }
+    const request_id = this.nextRequest++;
+    return new Promise((resolve, reject) => {
+      this.pending.set(request_id, { resolve, reject });
+      this.ws.send(JSON.stringify({ ...command, request_id }));
+    });
+  }
+
+  close() {
+    this.closed = true;
+    this.ws?.close();
+  }
+}

@@ -1,0 +1,175 @@
+// The dashboard: the sessions page (`#/`) and a session's view
+// (`#/sessions/ID`), over the public API only (api.js).
+
+import { Api, ApiError } from "./api.js";
+import { el } from "./dom.js";
+import { SessionView } from "./view.js";
+
+const api = new Api(new URL("..", import.meta.url));
+const app = document.getElementById("app");
+const where = document.getElementById("where");
+let current = null;
+
+const fmt = (x, digits = 3) => (x === null || x === undefined ? "–" : Number(x).toFixed(digits));
+
+function route() {
+  current?.close?.();
+  current = null;
+  app.replaceChildren();
+  const m = location.hash.match(/^#\/sessions\/(\d+)/);
+  if (m) {
+    where.textContent = `session ${m[1]}`;
+    current = new SessionView(api, Number(m[1]), app, { onAuth: askToken });
+  } else {
+    where.textContent = "sessions";
+    current = new SessionsPage(app);
+  }
+}
+
+/** Asks for a token when the server wants one; kept for this tab only. */
+function askToken(message) {
+  if (document.getElementById("token-form")) return;
+  const input = el("input", { type: "password", placeholder: "API token", size: 40, autocomplete: "off" });
+  const form = el(
+    "form",
+    { id: "token-form", class: "inline", onsubmit: (e) => { e.preventDefault(); api.token = input.value.trim(); route(); } },
+    el("span", { class: "error" }, message || "This server wants a token."),
+    input,
+    el("button", { type: "submit" }, "Use token"),
+  );
+  app.prepend(form);
+}
+
+class SessionsPage {
+  constructor(root) {
+    this.root = root;
+    this.error = el("p", { class: "error" });
+    this.sessionsBody = el("tbody");
+    this.recordingsBody = el("tbody");
+    root.append(
+      el("h2", {}, "Sessions"),
+      el("table", {}, el("thead", {}, el("tr", {}, ["id", "name", "status", "vehicles", "rate Hz", "× real time", "tick", "error max", "clearance", "clients", ""].map((h) => el("th", {}, h)))), this.sessionsBody),
+      this.error,
+      el("h2", {}, "New session"),
+      this.createForm(),
+      el("h2", {}, "Recordings"),
+      el("table", {}, el("thead", {}, el("tr", {}, ["name", "session", "size", "length", "state", ""].map((h) => el("th", {}, h)))), this.recordingsBody),
+    );
+    this.timer = setInterval(() => this.refresh(), 1000);
+    this.refresh();
+  }
+
+  close() {
+    clearInterval(this.timer);
+  }
+
+  createForm() {
+    const preset = el("select", { name: "preset" });
+    api.presets().then((ps) => preset.append(...ps.map((p) => el("option", { value: p.name, title: p.description }, p.name)))).catch(() => {});
+    const num = (name, value, step = "any") => el("input", { type: "number", name, value, step });
+    const seed = num("seed", 1, 1), rate = num("rate_hz", ""), rtf = num("real_time_factor", "");
+    const paused = el("input", { type: "checkbox", name: "paused" });
+    const record = el("input", { type: "checkbox", name: "record", checked: true });
+    const spec = el("textarea", { name: "spec", placeholder: "…or paste a full spec (JSON) here; it is sent as is" });
+    const message = el("span", { class: "error" });
+    const submit = async (e) => {
+      e.preventDefault();
+      message.textContent = "";
+      let body;
+      if (spec.value.trim()) {
+        try {
+          body = JSON.parse(spec.value);
+        } catch (err) {
+          message.textContent = `not JSON: ${err.message}`;
+          return;
+        }
+      } else {
+        body = { preset: preset.value, seed: Number(seed.value), paused: paused.checked, record: record.checked };
+        if (rate.value) body.rate_hz = Number(rate.value);
+        if (rtf.value) body.real_time_factor = Number(rtf.value);
+      }
+      try {
+        const s = await api.createSession(body);
+        location.hash = `#/sessions/${s.id}`;
+      } catch (err) {
+        message.textContent = err.field ? `${err.field}: ${err.message}` : err.message;
+      }
+    };
+    return el(
+      "form",
+      { class: "inline", onsubmit: submit },
+      el("label", {}, "preset", preset),
+      el("label", {}, "seed", seed),
+      el("label", {}, "rate Hz", rate),
+      el("label", {}, "× real time", rtf),
+      el("label", {}, "paused", paused),
+      el("label", {}, "record", record),
+      el("button", { type: "submit" }, "Create"),
+      message,
+      spec,
+    );
+  }
+
+  async refresh() {
+    try {
+      const [sessions, recordings] = await Promise.all([api.sessions(), api.recordings()]);
+      this.error.textContent = "";
+      this.sessionsBody.replaceChildren(...sessions.map((s) => this.sessionRow(s)));
+      this.recordingsBody.replaceChildren(...recordings.map((r) => this.recordingRow(r)));
+    } catch (err) {
+      if (err instanceof ApiError && err.status === 401) askToken(err.message);
+      this.error.textContent = err.message;
+    }
+  }
+
+  sessionRow(s) {
+    const act = (label, f) => el("button", { onclick: async () => { try { await f(); this.refresh(); } catch (err) { this.error.textContent = err.message; } } }, label);
+    const running = s.status === "running";
+    return el(
+      "tr",
+      { "data-session": s.id },
+      el("td", { class: "num" }, el("a", { href: `#/sessions/${s.id}` }, s.id)),
+      el("td", {}, s.name ?? s.preset ?? ""),
+      el("td", { class: `status-${s.status}` }, s.status),
+      el("td", { class: "num" }, s.vehicles),
+      el("td", { class: "num" }, s.rate_hz),
+      el("td", { class: "num" }, s.unthrottled ? "max" : s.real_time_factor),
+      el("td", { class: "num" }, s.tick),
+      el("td", { class: "num" }, fmt(s.metrics?.formation_error_max)),
+      el("td", { class: "num" }, fmt(s.metrics?.min_clearance)),
+      el("td", { class: "num" }, s.clients),
+      el(
+        "td",
+        {},
+        el("a", { href: `#/sessions/${s.id}` }, "view"),
+        " ",
+        s.status === "running" || s.status === "paused" ? act(running ? "pause" : "resume", () => api.patchSession(s.id, { paused: running })) : null,
+        " ",
+        act("delete", () => api.deleteSession(s.id)),
+      ),
+    );
+  }
+
+  recordingRow(r) {
+    // A recording being written is served (as a snapshot) by its final name.
+    const name = r.name.replace(/\.partial$/, "");
+    const url = api.url(`v1/recordings/${encodeURIComponent(name)}`, true);
+    const seconds = r.start_ns && r.end_ns ? (r.end_ns - r.start_ns) / 1e9 : null;
+    const foxglove = new URL("https://app.foxglove.dev/~/view");
+    foxglove.searchParams.set("ds", "remote-file");
+    foxglove.searchParams.set("ds.url", url.href);
+    return el(
+      "tr",
+      {},
+      el("td", {}, r.name),
+      el("td", { class: "num" }, r.session ?? ""),
+      el("td", { class: "num" }, `${(r.size / 1e6).toFixed(2)} MB`),
+      el("td", { class: "num" }, seconds === null ? "–" : `${seconds.toFixed(1)} s`),
+      el("td", {}, r.state),
+      el("td", {}, el("a", { href: url.href, download: name }, "download"), " ", el("a", { href: foxglove.href, target: "_blank", rel: "noopener" }, "open in Foxglove")),
+    );
+  }
+}
+
+window.addEventListener("hashchange", route);
+route();

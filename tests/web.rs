@@ -1,0 +1,63 @@
+//! The dashboard (clients/web) in a real browser: headless Chromium driven
+//! by puppeteer-core (`tests/readers/dashboard.cjs`; `.ci/run` installs
+//! both) against a real server with its demo session, each thing it shows
+//! and does checked against the server's own state through the API.
+
+mod common;
+
+use std::path::Path;
+use std::time::Duration;
+
+use common::{test_config, TestServer};
+use serde_json::Value;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_shows_and_steers_the_demo() {
+    let mut cfg = test_config();
+    cfg.demo = true;
+    let srv = TestServer::start(cfg).await;
+    // The page for a browser at `/`, the JSON index for anything else.
+    let page = srv.http.get(srv.url("/")).header("accept", "text/html").send().await.unwrap();
+    assert_eq!(page.headers()["content-type"], "text/html; charset=utf-8");
+    assert!(page.headers().contains_key("content-security-policy"));
+    assert!(page.text().await.unwrap().contains("web/app.js"));
+    assert!(srv.get("/").await["links"]["sessions"].is_string());
+    assert_eq!(srv.call("GET", "/web/nope.js", None).await.0, 404);
+
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/dashboard.cjs");
+    let mut cmd = tokio::process::Command::new("node");
+    cmd.arg(&script).arg(srv.url("/")).kill_on_drop(true);
+    let out = tokio::time::timeout(Duration::from_secs(120), cmd.output())
+        .await
+        .expect("the browser run finished within 2 minutes")
+        .expect("node runs (.ci/run installs it, Chromium and puppeteer-core)");
+    assert!(out.status.success(), "the browser run failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
+    println!("{report}");
+
+    assert_eq!(report["console_errors"], serde_json::json!([]), "the page logged errors");
+    // The sessions page lists the demo with its name.
+    let demo = srv.get("/v1/sessions").await[0].clone();
+    let id = demo["id"].as_u64().unwrap();
+    assert_eq!(report["sessions_listed"], serde_json::json!([id]));
+    assert!(report["first_row"].as_str().unwrap().contains(demo["name"].as_str().unwrap()), "{}", report["first_row"]);
+    // Its view draws every vehicle, painted where the server has it, and moves on.
+    let vehicles = demo["vehicles"].as_u64().unwrap();
+    assert_eq!(report["vehicles_drawn"].as_u64(), Some(vehicles));
+    assert_eq!(report["vehicles_with_paint"].as_u64(), Some(vehicles), "a vehicle's centre is not painted");
+    let ticks = report["ticks_drawn"].as_array().unwrap();
+    assert!(ticks[1].as_u64() > ticks[0].as_u64(), "the drawn tick did not advance: {ticks:?}");
+    assert!(report["links"].as_u64().unwrap() > 0);
+    assert!(report["obstacles_drawn"].as_u64().unwrap() > 0);
+    // A click sent the leader to the point clicked.
+    let mode = &report["leader_after_click"];
+    assert_eq!(mode["mode"], "go_to", "{mode}");
+    let clicked = report["clicked_world"].as_array().unwrap();
+    let (dx, dy) = (mode["target"]["x"].as_f64().unwrap() - clicked[0].as_f64().unwrap(), mode["target"]["y"].as_f64().unwrap() - clicked[1].as_f64().unwrap());
+    assert!(dx.hypot(dy) < 0.5, "the leader went to {mode}, the click was at {clicked:?}");
+    // Pause and resume from the view.
+    assert_eq!(report["status_after_pause"], "paused");
+    assert_eq!(report["status_after_resume"], "running");
+    // Loading to the first drawn frame, for the record.
+    println!("first frame {} ms after loading", report["first_frame_ms"]);
+}
