@@ -55,9 +55,40 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     let clicked = report["clicked_world"].as_array().unwrap();
     let (dx, dy) = (mode["target"]["x"].as_f64().unwrap() - clicked[0].as_f64().unwrap(), mode["target"]["y"].as_f64().unwrap() - clicked[1].as_f64().unwrap());
     assert!(dx.hypot(dy) < 0.5, "the leader went to {mode}, the click was at {clicked:?}");
-    // Pause and resume from the view.
+    // Pause, a single step, resume from the view.
     assert_eq!(report["status_after_pause"], "paused");
+    assert_eq!(report["ticks_stepped"], 1);
     assert_eq!(report["status_after_resume"], "running");
+    // The arrow key drives the leader right; letting go holds it.
+    assert_eq!(report["leader_while_key"]["mode"], "velocity", "{}", report["leader_while_key"]);
+    assert!(report["leader_while_key"]["velocity"]["x"].as_f64().unwrap() > 0.0);
+    assert_eq!(report["leader_after_key"]["mode"], "hold", "{}", report["leader_after_key"]);
+    // Dragging the leader sends it where it was dropped.
+    let (drop, mode) = (&report["dropped_world"], &report["leader_after_drag"]);
+    assert_eq!(mode["mode"], "go_to");
+    let miss = (mode["target"]["x"].as_f64().unwrap() - drop[0].as_f64().unwrap()).hypot(mode["target"]["y"].as_f64().unwrap() - drop[1].as_f64().unwrap());
+    assert!(miss < 0.5, "dropped at {drop}, sent to {mode}");
+    // Drawing a rectangle added that rectangle; dragging it moved it; Delete removed it.
+    let r = &report["drawn_rectangle"];
+    let (a, b, o) = (&r["drawn_from"], &r["drawn_to"], &r["added"]);
+    assert_eq!(o["type"], "rectangle", "{r}");
+    let near = |x: &Value, y: f64| (x.as_f64().unwrap() - y).abs() < 0.2;
+    assert!(near(&o["center"]["x"], (a[0].as_f64().unwrap() + b[0].as_f64().unwrap()) / 2.0), "{r}");
+    assert!(near(&o["center"]["y"], (a[1].as_f64().unwrap() + b[1].as_f64().unwrap()) / 2.0), "{r}");
+    assert!(near(&o["half_extents"]["x"], (a[0].as_f64().unwrap() - b[0].as_f64().unwrap()).abs() / 2.0), "{r}");
+    let moved = &report["moved_rectangle"];
+    let dx = moved["center"]["x"].as_f64().unwrap() - o["center"]["x"].as_f64().unwrap();
+    assert!((dx - report["move_expected_dx"].as_f64().unwrap()).abs() < 0.2, "moved by {dx}: {moved}");
+    assert_eq!(report["rectangle_deleted"], true);
+    // A gain set on one page reaches the session and another page; a bad
+    // value shows the server's error and changes nothing.
+    assert_eq!(report["k_vl_after"].as_f64(), Some(0.0234));
+    assert_eq!(report["k_vl_on_the_other_page"].as_f64(), Some(0.0234));
+    assert!(report["k_vl_error"].as_str().unwrap().contains("gains.k_vl"), "{}", report["k_vl_error"]);
+    assert_eq!(report["k_vl_kept"].as_f64(), Some(0.0234));
+    // The other page saw the first one's leader command.
+    assert!(report["api_leader"].is_object());
+    assert_eq!(report["other_page_leader"], report["api_leader"]);
     // Loading to the first drawn frame, for the record.
     println!("first frame {} ms after loading", report["first_frame_ms"]);
 }

@@ -16,6 +16,27 @@ function errorColour(e) {
 }
 
 const lerp = (a, b, t) => a + (b - a) * t;
+
+/** Obstacle `o` moved by (dx, dy), for drawing it while it is dragged. */
+function moved(o, dx, dy) {
+  const p = (q) => ({ x: q.x + dx, y: q.y + dy });
+  return o.center ? { ...o, center: p(o.center) } : { ...o, vertices: o.vertices.map(p) };
+}
+
+function insidePolygon(x, y, vs) {
+  let inside = false;
+  for (let i = 0, j = vs.length - 1; i < vs.length; j = i++) {
+    const a = vs[i], b = vs[j];
+    if (a.y > y !== b.y > y && x < ((b.x - a.x) * (y - a.y)) / (b.y - a.y) + a.x) inside = !inside;
+  }
+  return inside;
+}
+
+function segmentDistance(x, y, a, b) {
+  const dx = b.x - a.x, dy = b.y - a.y;
+  const t = Math.max(0, Math.min(1, ((x - a.x) * dx + (y - a.y) * dy) / Math.max(1e-12, dx * dx + dy * dy)));
+  return Math.hypot(x - (a.x + t * dx), y - (a.y + t * dy));
+}
 const lerpAngle = (a, b, t) => {
   let d = b - a;
   while (d > Math.PI) d -= 2 * Math.PI;
@@ -41,8 +62,17 @@ export class SessionView {
     this.plot = el("canvas", { class: "plot" });
     this.info = el("div", { class: "muted" }, "connecting…");
     this.message = el("div", { class: "error" });
-    this.pauseButton = el("button", { onclick: () => this.command({ type: this.paused ? "resume" : "pause" }) }, "pause");
-    this.stepButton = el("button", { onclick: () => this.step() }, "step");
+    this.pauseButton = el("button", { class: "pause", onclick: () => this.command({ type: this.paused ? "resume" : "pause" }) }, "pause");
+    this.stepButton = el("button", { class: "step", onclick: () => this.step() }, "step");
+    this.toolButtons = Object.fromEntries(
+      [["pointer", "steer"], ["rectangle", "rectangle"], ["circle", "circle"], ["polygon", "polygon"], ["path", "path"]].map(([tool, label]) => [
+        tool,
+        el("button", { class: `tool tool-${tool}`, onclick: () => this.setTool(tool) }, label),
+      ]),
+    );
+    this.deleteButton = el("button", { class: "delete-obstacle", disabled: true, onclick: () => this.removeSelected() }, "delete obstacle");
+    this.loopPath = el("input", { type: "checkbox", checked: true });
+    this.settings = el("div", { class: "settings" });
     root.append(
       el(
         "div",
@@ -57,14 +87,23 @@ export class SessionView {
             {},
             el("h3", {}, "Steer"),
             el("div", { class: "row" }, this.pauseButton, this.stepButton, el("label", {}, this.follow, " follow the leader")),
-            el("p", { class: "muted" }, "Click to send the leader there; drag to pan, wheel to zoom."),
+            el("div", { class: "row" }, ...Object.values(this.toolButtons), this.deleteButton),
+            el("label", { class: "muted" }, this.loopPath, " paths loop"),
+            el(
+              "p",
+              { class: "muted" },
+              "Steer: click to send the leader there, drag it, or drive it with the arrow keys or WASD (it stops when you let go). ",
+              "Drag an obstacle to move it; click one and press Delete. Rectangle and circle: drag to draw. Polygon and path: click the points, double-click or Enter to finish. Drag the ground to pan, wheel to zoom.",
+            ),
             this.message,
           ),
+          el("section", {}, el("h3", {}, "Settings"), this.settings),
           el("section", {}, el("h3", {}, "Formation error (max, rms)"), this.plot),
         ),
       ),
     );
     this.bindInput();
+    this.setTool("pointer");
     this.stream = api.stream(id, {
       onDescription: (d) => this.describe(d),
       onState: (s) => this.state(s),
@@ -78,6 +117,11 @@ export class SessionView {
 
   close() {
     cancelAnimationFrame(this.frame);
+    clearInterval(this.driving);
+    window.removeEventListener("keydown", this.onKey);
+    window.removeEventListener("keyup", this.onKey);
+    window.removeEventListener("blur", this.onBlur);
+    document.removeEventListener("visibilitychange", this.onBlur);
     this.stream.close();
     if (window.formationView === this) delete window.formationView;
   }
@@ -98,7 +142,71 @@ export class SessionView {
     this.links = vehicles.flatMap((v, i) => (v.neighbours ?? []).map((n) => [i, n.index]));
     this.bodyRadius = d.spec.params?.vehicle?.body_radius ?? this.bodyRadius;
     this.leader = d.leader;
+    this.buildSettings(d);
     this.updateButtons();
+  }
+
+  /** The gains as sliders with their values, the rotation as a switch,
+   * the rate and real-time factor as numbers; each sends an `update` and
+   * shows the server's error beside itself when refused. */
+  buildSettings(d) {
+    this.controls = {};
+    const row = (label, input, key) => {
+      const error = el("div", { class: "error" });
+      this.controls[key] = { input, error };
+      return el("div", { class: "setting", "data-setting": key }, el("label", {}, label, input), error);
+    };
+    const send = async (key, patch) => {
+      const { error } = this.controls[key];
+      error.textContent = "";
+      try {
+        await this.stream.send({ type: "update", patch });
+      } catch (err) {
+        error.textContent = err.field ? `${err.field}: ${err.message}` : err.message;
+      }
+    };
+    const rows = [];
+    for (const [key, value] of Object.entries(d.gains)) {
+      if (typeof value === "boolean") {
+        const input = el("input", { type: "checkbox", checked: value, onchange: (e) => send(key, { gains: { [key]: e.target.checked } }) });
+        rows.push(row(`${key} `, input, key));
+        continue;
+      }
+      const max = Math.max(value * 4, 1e-3);
+      const number = el("input", { type: "number", value, step: "any" });
+      const slider = el("input", { type: "range", min: 0, max, step: max / 1000, value });
+      slider.addEventListener("input", () => (number.value = slider.value));
+      slider.addEventListener("change", () => send(key, { gains: { [key]: Number(slider.value) } }));
+      number.addEventListener("change", () => send(key, { gains: { [key]: Number(number.value) } }));
+      const both = el("span", { class: "row" }, slider, number);
+      rows.push(row(`${key} `, both, key));
+      this.controls[key].slider = slider;
+      this.controls[key].number = number;
+    }
+    for (const key of ["rate_hz", "real_time_factor"]) {
+      const input = el("input", { type: "number", step: "any", value: d.session[key], onchange: (e) => send(key, { [key]: Number(e.target.value) }) });
+      rows.push(row(`${key} `, input, key));
+      this.controls[key].number = input;
+    }
+    this.settings.replaceChildren(...rows);
+  }
+
+  /** Settings changed by anyone: the controls follow. */
+  settingsChanged(patch) {
+    for (const [key, value] of Object.entries(patch.gains ?? {})) {
+      const c = this.controls?.[key];
+      if (!c || value === null) continue;
+      if (typeof value === "boolean") c.input.checked = value;
+      else {
+        if (c.slider && value > Number(c.slider.max)) c.slider.max = value * 2;
+        if (c.slider) c.slider.value = value;
+        if (c.number && document.activeElement !== c.number) c.number.value = value;
+      }
+    }
+    for (const key of ["rate_hz", "real_time_factor"]) {
+      const c = this.controls?.[key];
+      if (c && patch[key] !== undefined && patch[key] !== null && document.activeElement !== c.number) c.number.value = patch[key];
+    }
   }
 
   state(s) {
@@ -132,6 +240,9 @@ export class SessionView {
         break;
       case "obstacle_removed":
         this.obstacles.delete(ev.id);
+        break;
+      case "settings":
+        this.settingsChanged(ev.patch ?? {});
         break;
       case "paused":
         this.paused = true;
@@ -190,28 +301,114 @@ export class SessionView {
     return [this.view.cx + (px - r.width / 2) / this.view.scale, this.view.cy - (py - r.height / 2) / this.view.scale];
   }
 
+  /** Which obstacle is under world point (x, y), if any. */
+  obstacleAt(x, y) {
+    const tolerance = 6 / this.view.scale;
+    for (const o of [...this.obstacles.values()].reverse()) {
+      if (o.type === "circle") {
+        if (Math.hypot(x - o.center.x, y - o.center.y) <= o.radius + tolerance) return o;
+      } else if (o.type === "rectangle") {
+        const c = Math.cos(-(o.angle ?? 0)), s = Math.sin(-(o.angle ?? 0));
+        const dx = x - o.center.x, dy = y - o.center.y;
+        const lx = c * dx - s * dy, ly = s * dx + c * dy;
+        if (Math.abs(lx) <= o.half_extents.x + tolerance && Math.abs(ly) <= o.half_extents.y + tolerance) return o;
+      } else if (o.type === "polygon" && insidePolygon(x, y, o.vertices)) {
+        return o;
+      } else if (o.vertices?.some((p, i) => i > 0 && segmentDistance(x, y, o.vertices[i - 1], p) <= tolerance)) {
+        return o;
+      }
+    }
+    return null;
+  }
+
+  nearLeader(px, py) {
+    if (!this.leader) return false;
+    const [lx, ly] = this.toScreen(this.leader.position.x, this.leader.position.y);
+    return Math.hypot(px - lx, py - ly) <= 12;
+  }
+
+  setTool(tool) {
+    this.tool = tool;
+    this.preview = null;
+    for (const [name, b] of Object.entries(this.toolButtons)) b.classList.toggle("active", name === tool);
+    this.canvas.style.cursor = tool === "pointer" ? "crosshair" : "copy";
+  }
+
   bindInput() {
     let drag = null;
+    const world = (e) => this.toWorld(e.offsetX, e.offsetY);
     this.canvas.addEventListener("pointerdown", (e) => {
-      drag = { x: e.offsetX, y: e.offsetY, cx: this.view.cx, cy: this.view.cy, moved: false };
       this.canvas.setPointerCapture(e.pointerId);
+      const [x, y] = world(e);
+      if (this.tool === "circle" || this.tool === "rectangle") {
+        drag = { kind: "draw", x, y };
+        this.preview = { type: this.tool, from: [x, y], to: [x, y] };
+        return;
+      }
+      if (this.tool === "polygon" || this.tool === "path") {
+        const points = this.preview?.points ?? [];
+        points.push([x, y]);
+        this.preview = { type: this.tool, points };
+        return;
+      }
+      if (this.nearLeader(e.offsetX, e.offsetY)) {
+        drag = { kind: "leader", sent: 0 };
+        return;
+      }
+      const o = this.obstacleAt(x, y);
+      this.selected = o?.id ?? null;
+      this.deleteButton.disabled = this.selected === null;
+      if (o) {
+        drag = { kind: "obstacle", id: o.id, x, y, dx: 0, dy: 0 };
+        return;
+      }
+      drag = { kind: "pan", px: e.offsetX, py: e.offsetY, cx: this.view.cx, cy: this.view.cy, moved: false };
     });
     this.canvas.addEventListener("pointermove", (e) => {
+      const [x, y] = world(e);
+      this.pointer = [x, y];
       if (!drag) return;
-      const dx = e.offsetX - drag.x, dy = e.offsetY - drag.y;
-      if (Math.hypot(dx, dy) > 4) drag.moved = true;
-      if (drag.moved) {
-        this.view.cx = drag.cx - dx / this.view.scale;
-        this.view.cy = drag.cy + dy / this.view.scale;
+      if (drag.kind === "draw") {
+        this.preview.to = [x, y];
+      } else if (drag.kind === "leader") {
+        // At most ten a second while dragging; the last one on release.
+        drag.target = [x, y];
+        if (performance.now() - drag.sent > 100) {
+          drag.sent = performance.now();
+          this.goTo(x, y);
+        }
+      } else if (drag.kind === "obstacle") {
+        drag.dx = x - drag.x;
+        drag.dy = y - drag.y;
+        this.dragging = { id: drag.id, dx: drag.dx, dy: drag.dy };
+      } else if (drag.kind === "pan") {
+        const dx = e.offsetX - drag.px, dy = e.offsetY - drag.py;
+        if (Math.hypot(dx, dy) > 4) drag.moved = true;
+        if (drag.moved) {
+          this.view.cx = drag.cx - dx / this.view.scale;
+          this.view.cy = drag.cy + dy / this.view.scale;
+        }
       }
     });
     this.canvas.addEventListener("pointerup", (e) => {
-      if (drag && !drag.moved) {
-        const [x, y] = this.toWorld(e.offsetX, e.offsetY);
-        this.command({ type: "set_leader", leader: { mode: "go_to", target: { x, y } } });
-      }
+      const d = drag;
       drag = null;
+      if (!d) return;
+      const [x, y] = world(e);
+      if (d.kind === "draw") {
+        const shape = this.shapeOf(this.preview);
+        this.preview = null;
+        if (shape) this.command({ type: "add_obstacle", obstacle: shape });
+      } else if (d.kind === "leader") {
+        this.goTo(...(d.target ?? [x, y]));
+      } else if (d.kind === "obstacle") {
+        this.dragging = null;
+        if (Math.hypot(d.dx, d.dy) * this.view.scale > 2) this.command({ type: "move_obstacle", id: d.id, by: { x: d.dx, y: d.dy } });
+      } else if (d.kind === "pan" && !d.moved) {
+        this.goTo(x, y);
+      }
     });
+    this.canvas.addEventListener("dblclick", () => this.finishPoints());
     this.canvas.addEventListener(
       "wheel",
       (e) => {
@@ -224,6 +421,92 @@ export class SessionView {
       },
       { passive: false },
     );
+    this.keys = new Set();
+    this.onKey = (e) => this.key(e);
+    window.addEventListener("keydown", this.onKey);
+    window.addEventListener("keyup", this.onKey);
+    // The dead-man: no keys held once the page loses focus.
+    this.onBlur = () => this.keys.size && (this.keys.clear(), this.drive());
+    window.addEventListener("blur", this.onBlur);
+    document.addEventListener("visibilitychange", this.onBlur);
+  }
+
+  goTo(x, y) {
+    return this.command({ type: "set_leader", leader: { mode: "go_to", target: { x, y } } });
+  }
+
+  /** The obstacle a finished drawing describes, in the API's shapes. */
+  shapeOf(p) {
+    if (!p) return null;
+    if (p.type === "circle") {
+      const radius = Math.hypot(p.to[0] - p.from[0], p.to[1] - p.from[1]);
+      return radius * this.view.scale < 3 ? null : { type: "circle", center: { x: p.from[0], y: p.from[1] }, radius };
+    }
+    if (p.type === "rectangle") {
+      const hx = Math.abs(p.to[0] - p.from[0]) / 2, hy = Math.abs(p.to[1] - p.from[1]) / 2;
+      if (Math.min(hx, hy) * this.view.scale < 2) return null;
+      return { type: "rectangle", center: { x: (p.from[0] + p.to[0]) / 2, y: (p.from[1] + p.to[1]) / 2 }, half_extents: { x: hx, y: hy }, angle: 0 };
+    }
+    return null;
+  }
+
+  /** Ends a polygon (an obstacle) or a path (the leader's waypoints). */
+  finishPoints() {
+    const p = this.preview;
+    if (!p?.points) return;
+    // A double click adds its point twice.
+    const points = p.points.filter((q, i, all) => i === 0 || Math.hypot(q[0] - all[i - 1][0], q[1] - all[i - 1][1]) > 1e-9).map(([x, y]) => ({ x, y }));
+    this.preview = null;
+    if (p.type === "polygon" && points.length >= 3) this.command({ type: "add_obstacle", obstacle: { type: "polygon", vertices: points } });
+    if (p.type === "path" && points.length >= 1) {
+      const speed = this.description?.leader_limits?.max_speed ?? 1;
+      this.command({ type: "set_leader", leader: { mode: "path", waypoints: points, speed, looping: this.loopPath.checked } });
+    }
+  }
+
+  /** Arrows and WASD drive the leader in velocity mode while held. */
+  key(e) {
+    if (e.target instanceof HTMLInputElement || e.target instanceof HTMLTextAreaElement) return;
+    if (e.type === "keydown" && e.key === "Enter") return this.finishPoints();
+    if (e.type === "keydown" && e.key === "Escape") return (this.preview = null);
+    if (e.type === "keydown" && (e.key === "Delete" || e.key === "Backspace") && this.selected !== null) return this.removeSelected();
+    const dir = { ArrowUp: [0, 1], w: [0, 1], ArrowDown: [0, -1], s: [0, -1], ArrowLeft: [-1, 0], a: [-1, 0], ArrowRight: [1, 0], d: [1, 0] }[e.key.length === 1 ? e.key.toLowerCase() : e.key];
+    if (!dir) return;
+    e.preventDefault();
+    const had = this.keys.has(e.key);
+    if (e.type === "keydown") this.keys.add(e.key);
+    else this.keys.delete(e.key);
+    if (had !== this.keys.has(e.key)) this.drive();
+  }
+
+  drive() {
+    clearInterval(this.driving);
+    const map = { ArrowUp: [0, 1], w: [0, 1], W: [0, 1], ArrowDown: [0, -1], s: [0, -1], S: [0, -1], ArrowLeft: [-1, 0], a: [-1, 0], A: [-1, 0], ArrowRight: [1, 0], d: [1, 0], D: [1, 0] };
+    let vx = 0, vy = 0;
+    for (const k of this.keys) {
+      vx += map[k]?.[0] ?? 0;
+      vy += map[k]?.[1] ?? 0;
+    }
+    if (!vx && !vy) {
+      if (this.wasDriving) this.command({ type: "set_leader", leader: { mode: "hold" } });
+      this.wasDriving = false;
+      return;
+    }
+    const n = Math.hypot(vx, vy), speed = this.description?.leader_limits?.max_speed ?? 1;
+    const send = () => this.command({ type: "set_leader", leader: { mode: "velocity", velocity: { x: (vx / n) * speed, y: (vy / n) * speed } } });
+    send();
+    this.wasDriving = true;
+    // Again before the server's dead-man (teleop_timeout of sim time) runs out.
+    const timeout = this.description?.leader_limits?.teleop_timeout ?? 0.5;
+    const rtf = this.description?.session?.real_time_factor ?? 1;
+    this.driving = setInterval(send, Math.max(20, Math.min(200, (400 * timeout) / rtf)));
+  }
+
+  removeSelected() {
+    const id = this.selected;
+    this.selected = null;
+    this.deleteButton.disabled = true;
+    return this.command({ type: "remove_obstacle", id });
   }
 
   /** The vehicles as they are drawn now: between the last two states. */
@@ -260,7 +543,11 @@ export class SessionView {
       this.view.cy = this.leader.position.y;
     }
     this.drawGrid(g, r);
-    for (const o of this.obstacles.values()) this.drawObstacle(g, o);
+    for (const o of this.obstacles.values()) {
+      const d = this.dragging?.id === o.id ? this.dragging : null;
+      this.drawObstacle(g, d ? moved(o, d.dx, d.dy) : o, o.id === this.selected);
+    }
+    this.drawPreview(g);
     this.drawLeader(g);
     const vehicles = this.vehiclesNow(now);
     g.strokeStyle = "rgba(120,150,180,0.35)";
@@ -320,9 +607,29 @@ export class SessionView {
     g.stroke();
   }
 
-  drawObstacle(g, o) {
-    g.fillStyle = "rgba(160,120,90,0.55)";
-    g.strokeStyle = "#c89a70";
+  drawPreview(g) {
+    const p = this.preview;
+    if (!p) return;
+    g.strokeStyle = "#4fb3ff";
+    g.setLineDash([4, 3]);
+    g.beginPath();
+    if (p.type === "circle") {
+      const [x, y] = this.toScreen(...p.from);
+      g.arc(x, y, Math.hypot(p.to[0] - p.from[0], p.to[1] - p.from[1]) * this.view.scale, 0, 2 * Math.PI);
+    } else if (p.type === "rectangle") {
+      const [x0, y0] = this.toScreen(...p.from), [x1, y1] = this.toScreen(...p.to);
+      g.rect(Math.min(x0, x1), Math.min(y0, y1), Math.abs(x1 - x0), Math.abs(y1 - y0));
+    } else if (p.points) {
+      p.points.forEach((q, i) => (i ? g.lineTo(...this.toScreen(...q)) : g.moveTo(...this.toScreen(...q))));
+      if (this.pointer) g.lineTo(...this.toScreen(...this.pointer));
+    }
+    g.stroke();
+    g.setLineDash([]);
+  }
+
+  drawObstacle(g, o, selected = false) {
+    g.fillStyle = selected ? "rgba(200,150,100,0.75)" : "rgba(160,120,90,0.55)";
+    g.strokeStyle = selected ? "#ffd080" : "#c89a70";
     g.lineWidth = 1.5;
     g.beginPath();
     if (o.type === "circle") {

@@ -9,16 +9,49 @@ const puppeteer = require("puppeteer-core");
 const base = process.argv[2].replace(/\/?$/, "/");
 const chromium = process.env.CHROMIUM || "/usr/bin/chromium";
 
+const WebSocket = require("ws");
+
 async function api(path, init) {
   const r = await fetch(new URL(path, base), init);
   return r.json();
+}
+
+/** The session's description, from a WebSocket of our own: its gains and obstacles now. */
+function describe(id) {
+  return new Promise((resolve, reject) => {
+    const u = new URL(`v1/sessions/${id}/ws`, base);
+    u.protocol = "ws:";
+    const ws = new WebSocket(u);
+    ws.on("message", (data) => {
+      const m = JSON.parse(data);
+      if (m.type === "description") {
+        ws.close();
+        resolve(m);
+      }
+    });
+    ws.on("error", reject);
+  });
+}
+
+const step = (name) => process.stderr.write(`step: ${name}\n`);
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+
+/** Polls `f` until it returns something truthy, or gives up with null. */
+async function until(f, ms = 5000) {
+  const end = Date.now() + ms;
+  while (Date.now() < end) {
+    const v = await f();
+    if (v) return v;
+    await sleep(100);
+  }
+  return null;
 }
 
 async function main() {
   const browser = await puppeteer.launch({
     executablePath: chromium,
     headless: true,
-    args: ["--no-sandbox", "--disable-gpu", "--window-size=1280,800"],
+    args: ["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1280,800"],
     defaultViewport: { width: 1280, height: 800 },
   });
   const report = { console_errors: [] };
@@ -26,7 +59,10 @@ async function main() {
     const page = await browser.newPage();
     page.on("console", (m) => m.type() === "error" && report.console_errors.push(m.text()));
     page.on("pageerror", (e) => report.console_errors.push(String(e)));
+    page.on("error", (e) => report.console_errors.push(`the page crashed: ${e}`));
+    page.on("close", () => process.stderr.write("the first page closed\n"));
 
+    step('The sessions page lists');
     // The sessions page lists the demo, live.
     const t0 = Date.now();
     await page.goto(base, { waitUntil: "domcontentloaded" });
@@ -34,6 +70,7 @@ async function main() {
     report.sessions_listed = await page.$$eval("tr[data-session]", (rows) => rows.map((r) => Number(r.dataset.session)));
     report.first_row = await page.$eval("tr[data-session]", (r) => r.innerText);
 
+    step('Its view draws');
     // Its view draws the vehicles where the server has them.
     const id = report.sessions_listed[0];
     await page.goto(`${base}#/sessions/${id}`, { waitUntil: "domcontentloaded" });
@@ -60,6 +97,7 @@ async function main() {
     report.links = scene.links;
     report.obstacles_drawn = scene.obstacles;
 
+    step('A click sends');
     // A click sends the leader there.
     const box = await (await page.$("canvas.scene")).boundingBox();
     const click = { x: box.x + box.width * 0.75, y: box.y + box.height * 0.3 };
@@ -69,13 +107,133 @@ async function main() {
     report.clicked_world = target;
     report.leader_after_click = (await api(`v1/sessions/${id}/leader`)).mode;
 
-    // Pause from the view; the server says paused; resume.
-    await page.click("div.side button");
-    await new Promise((r) => setTimeout(r, 500));
-    report.status_after_pause = (await api(`v1/sessions/${id}`)).status;
-    await page.click("div.side button");
-    await new Promise((r) => setTimeout(r, 500));
-    report.status_after_resume = (await api(`v1/sessions/${id}`)).status;
+    step('Pause from the view');
+    // Pause from the view; the server says paused; a step moves one tick; resume.
+    await page.click("button.pause");
+    report.status_after_pause = await until(async () => ((await api(`v1/sessions/${id}`)).status === "paused" ? "paused" : null)) ?? (await api(`v1/sessions/${id}`)).status;
+    const before = (await api(`v1/sessions/${id}`)).tick;
+    await page.click("button.step");
+    await sleep(500);
+    report.ticks_stepped = (await api(`v1/sessions/${id}`)).tick - before;
+    await page.click("button.pause");
+    report.status_after_resume = await until(async () => ((await api(`v1/sessions/${id}`)).status === "running" ? "running" : null)) ?? "still paused";
+
+    const screen = (x, y) => page.evaluate((x, y) => window.formationView.toScreen(x, y), x, y);
+    const at = async (x, y) => {
+      const [sx, sy] = await screen(x, y);
+      return { x: box.x + sx, y: box.y + sy };
+    };
+    const drag = async (from, to) => {
+      await page.mouse.move(from.x, from.y);
+      await page.mouse.down();
+      for (let i = 1; i <= 8; i++) await page.mouse.move(from.x + ((to.x - from.x) * i) / 8, from.y + ((to.y - from.y) * i) / 8);
+      await page.mouse.up();
+    };
+    await page.evaluate(() => (document.querySelector("input[type=checkbox]").checked = false));
+
+    step('The arrow keys');
+    // The arrow keys drive the leader; letting go stops it.
+    await page.keyboard.down("ArrowRight");
+    report.leader_while_key = await until(async () => {
+      const m = (await api(`v1/sessions/${id}/leader`)).mode;
+      return m.mode === "velocity" ? m : null;
+    });
+    await page.keyboard.up("ArrowRight");
+    report.leader_after_key = await until(async () => {
+      const m = (await api(`v1/sessions/${id}/leader`)).mode;
+      return m.mode === "hold" ? m : null;
+    });
+
+    step('Dragging the leader');
+    // Dragging the leader sends it where it is dropped.
+    const leader = (await api(`v1/sessions/${id}/leader`)).position;
+    const from = await at(leader.x, leader.y);
+    const to = { x: from.x - 120, y: from.y + 60 };
+    await drag(from, to);
+    report.dropped_world = await page.evaluate((x, y) => window.formationView.toWorld(x, y), to.x - box.x, to.y - box.y);
+    await sleep(400);
+    report.leader_after_drag = (await api(`v1/sessions/${id}/leader`)).mode;
+
+    step('Drawing a rectangle');
+    // Drawing a rectangle adds that obstacle.
+    const obstaclesBefore = await api(`v1/sessions/${id}/obstacles`);
+    await page.click("button.tool-rectangle");
+    const a = { x: box.x + box.width * 0.2, y: box.y + box.height * 0.2 };
+    const b = { x: a.x + 100, y: a.y + 50 };
+    const wa = await page.evaluate((x, y) => window.formationView.toWorld(x, y), a.x - box.x, a.y - box.y);
+    const wb = await page.evaluate((x, y) => window.formationView.toWorld(x, y), b.x - box.x, b.y - box.y);
+    await drag(a, b);
+    const added = await until(async () => {
+      const now = await api(`v1/sessions/${id}/obstacles`);
+      return now.find((o) => !obstaclesBefore.some((p) => p.id === o.id));
+    });
+    report.drawn_rectangle = { drawn_from: wa, drawn_to: wb, added };
+
+    step('Dragging it moves');
+    // Dragging it moves it.
+    await page.click("button.tool-pointer");
+    if (added) {
+      const c = await at(added.center.x, added.center.y);
+      await drag(c, { x: c.x + 80, y: c.y });
+      report.moved_rectangle = await until(async () => {
+        const o = (await api(`v1/sessions/${id}/obstacles`)).find((o) => o.id === added.id);
+        return o && Math.abs(o.center.x - added.center.x) > 1e-6 ? o : null;
+      });
+      report.move_expected_dx = 80 / (await page.evaluate(() => window.formationView.view.scale));
+      // Selected by a click, deleted with the Delete key.
+      const m = report.moved_rectangle ?? added;
+      const c2 = await at(m.center.x, m.center.y);
+      await page.mouse.click(c2.x, c2.y);
+      // That click also sent the leader nowhere: it selected the obstacle.
+      await page.keyboard.press("Delete");
+      report.rectangle_deleted = !!(await until(async () => !(await api(`v1/sessions/${id}/obstacles`)).some((o) => o.id === added.id)));
+    }
+
+    step('A second page');
+    // A second page on the same session sees the first one's commands.
+    const other = await browser.newPage();
+    other.on("pageerror", (e) => report.console_errors.push(String(e)));
+    await other.goto(`${base}#/sessions/${id}`, { waitUntil: "domcontentloaded" });
+    await other.waitForFunction(() => window.formationView?.drawn?.vehicles > 0, { timeout: 10000 });
+
+    step('A gain changed');
+    // A gain changed on the first page reaches the session and the second page.
+    // The slider moved to a value and let go (a range input's change).
+    const setControl = (selector, value) =>
+      page.$eval(selector, (e, v) => {
+        e.value = v;
+        e.dispatchEvent(new Event("input", { bubbles: true }));
+        e.dispatchEvent(new Event("change", { bubbles: true }));
+      }, value);
+    await setControl("[data-setting=k_vl] input[type=range]", "0.0234");
+    report.k_vl_after = await until(async () => {
+      const g = (await describe(id)).gains.k_vl;
+      return Math.abs(g - 0.0234) < 1e-12 ? g : null;
+    });
+    report.k_vl_on_the_other_page = await until(async () => {
+      const v = await other.$eval('[data-setting=k_vl] input[type=number]', (e) => Number(e.value));
+      return Math.abs(v - 0.0234) < 1e-12 ? v : null;
+    });
+    step('A bad value');
+    // A bad value shows the server's error beside the control.
+    await setControl("[data-setting=k_vl] input[type=number]", "-1");
+    report.k_vl_error = await until(() => page.$eval("[data-setting=k_vl] .error", (e) => e.textContent));
+    report.k_vl_kept = (await describe(id)).gains.k_vl;
+    step("The first page's leader");
+    // The first page's leader command, seen by the second.
+    const previous = (await api(`v1/sessions/${id}/leader`)).mode.target;
+    await page.mouse.click(box.x + box.width * 0.6, box.y + box.height * 0.6);
+    report.api_leader = (await until(async () => {
+      const m = (await api(`v1/sessions/${id}/leader`)).mode;
+      return m.target && (m.target.x !== previous?.x || m.target.y !== previous?.y) ? m : null;
+    }))?.target;
+    report.other_page_leader = await until(() =>
+      other.evaluate((t) => {
+        const m = window.formationView.leader?.mode;
+        return m?.mode === "go_to" && t && m.target.x === t.x && m.target.y === t.y ? m.target : null;
+      }, report.api_leader),
+    );
+    await other.close();
   } finally {
     await browser.close();
   }
