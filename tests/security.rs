@@ -368,3 +368,22 @@ async fn sessions_share_a_budget_and_creation_is_rate_limited() {
     assert_eq!(srv.get("/v1/sessions").await.as_array().unwrap().len(), 2);
     srv.stop().await;
 }
+
+/// `GET /v1/auth` tells a client what its token may do, so that a
+/// dashboard shows only the controls that would be accepted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_can_ask_what_its_token_allows() {
+    let srv = TestServer::start(secured()).await;
+    for (token, role) in [(VIEWER, "viewer"), (OPERATOR, "operator"), (ADMIN, "admin")] {
+        let (s, v, _) = call(&srv, "GET", "/v1/auth", Some(token), None).await;
+        assert_eq!((s, v["role"].as_str(), v["tokens_required"].as_bool()), (200, Some(role), Some(true)), "{v}");
+    }
+    let (s, v, _) = call(&srv, "GET", "/v1/auth", None, None).await;
+    assert_eq!((s, v["code"].as_str()), (401, Some("unauthorized")), "{v}");
+    let (s, _, _) = call(&srv, "GET", "/v1/auth", Some("not-a-token-of-ours-at-all"), None).await;
+    assert_eq!(s, 401);
+    // A server with no tokens: everyone is admin.
+    let open = TestServer::start(test_config()).await;
+    let v = open.get("/v1/auth").await;
+    assert_eq!((v["role"].as_str(), v["tokens_required"].as_bool()), (Some("admin"), Some(false)), "{v}");
+}

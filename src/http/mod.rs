@@ -103,6 +103,7 @@ pub fn router(registry: Registry, local_addr: SocketAddr) -> Router {
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
         .route("/web/{file}", get(web::file))
+        .route("/v1/auth", get(auth_info))
         .route("/v1/presets", get(list_presets))
         .route("/v1/presets/{name}", get(get_preset))
         .route("/v1/sessions", get(list_sessions).post(create_session))
@@ -176,6 +177,12 @@ async fn method_not_allowed(req: Request) -> ApiError {
         None,
         format!("{} is not allowed on {}; see /openapi.json", req.method(), req.uri().path()),
     )
+}
+
+/// The caller's role, for clients that show only what it allows.
+async fn auth_info(State(state): State<App>, role: Option<axum::Extension<crate::config::Role>>) -> Json<crate::wire::AuthInfo> {
+    let role = role.map_or(crate::config::Role::Viewer, |r| r.0);
+    Json(crate::wire::AuthInfo { role: role.to_string(), tokens_required: !state.config().auth.open() })
 }
 
 /// The dashboard for a browser; the service's links for anything else.

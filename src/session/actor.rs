@@ -333,6 +333,7 @@ impl Actor {
                     leader_limits: LeaderLimitsPatch::full(&self.world.params().leader),
                     obstacles: crate::wire::obstacle_list(self.world.obstacles()),
                     leader: (&self.world.leader()).into(),
+                    places: self.world.formation().shape().iter().map(|&p| p.into()).collect(),
                     event_seq: self.event_seq,
                 };
                 let _ = reply.send(Ok(Box::new(d)));

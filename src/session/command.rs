@@ -74,6 +74,8 @@ pub struct Described {
     pub leader_limits: LeaderLimitsPatch,
     pub obstacles: Vec<ObstacleWire>,
     pub leader: LeaderOut,
+    /// Where the formation puts each vehicle's handle point, from the leader.
+    pub places: Vec<crate::wire::V2>,
     /// The last event this description includes.
     pub event_seq: u64,
 }

@@ -33,6 +33,16 @@ pub struct Health {
     pub version: &'static str,
 }
 
+/// `GET /v1/auth`: what the caller may do.
+#[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
+pub struct AuthInfo {
+    /// The caller's role: `viewer`, `operator` or `admin` (`admin` on a
+    /// server that needs no tokens).
+    pub role: String,
+    /// Whether this server needs tokens.
+    pub tokens_required: bool,
+}
+
 /// `POST /v1/sessions/{id}/advance` answers when the steps are done.
 #[derive(Debug, Clone, Serialize, JsonSchema)]
 pub struct AdvanceResult {

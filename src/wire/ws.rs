@@ -26,6 +26,10 @@ pub struct Description {
     /// The obstacles now.
     pub obstacles: Vec<ObstacleWire>,
     pub leader: LeaderOut,
+    /// Where the formation puts each vehicle's handle point, relative to
+    /// the leader, in world axes (the formation's offsets are fixed in the
+    /// world frame): vehicle `i`'s place is `leader.position + places[i]`.
+    pub places: Vec<V2>,
     /// The last event this description includes; later events have larger `seq`.
     pub event_seq: u64,
     /// This client's frame rate, Hz, and whether frames carry forces.
