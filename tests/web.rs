@@ -47,6 +47,8 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     assert_eq!(report["vehicles_with_paint"].as_u64(), Some(vehicles), "a vehicle's centre is not painted");
     let ticks = report["ticks_drawn"].as_array().unwrap();
     assert!(ticks[1].as_u64() > ticks[0].as_u64(), "the drawn tick did not advance: {ticks:?}");
+    assert!(report["drawn_beyond_states"].as_f64().unwrap() < 1e-6, "a vehicle was drawn off its path between states: {}", report["drawn_beyond_states"]);
+    assert_eq!(report["places_drawn"].as_u64(), Some(vehicles), "the formation's places (ghosts)");
     assert!(report["links"].as_u64().unwrap() > 0);
     assert!(report["obstacles_drawn"].as_u64().unwrap() > 0);
     // A click sent the leader to the point clicked.
@@ -91,4 +93,42 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     assert_eq!(report["other_page_leader"], report["api_leader"]);
     // Loading to the first drawn frame, for the record.
     println!("first frame {} ms after loading", report["first_frame_ms"]);
+}
+
+/// With tokens on, the page asks for one and shows what its role allows:
+/// a viewer sees no controls (and a click steers nothing), an operator
+/// steers but neither creates nor deletes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_shows_what_a_token_allows() {
+    const VIEWER: &str = "viewer-token-0123456789";
+    const OPERATOR: &str = "operator-token-0123456789";
+    let mut cfg = test_config();
+    cfg.demo = true;
+    cfg.auth = formation_server::config::Auth::new(vec![
+        (formation_server::config::Role::Viewer, VIEWER.to_string()),
+        (formation_server::config::Role::Operator, OPERATOR.to_string()),
+    ])
+    .unwrap();
+    let srv = TestServer::start(cfg).await;
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/dashboard_auth.cjs");
+    let mut cmd = tokio::process::Command::new("node");
+    cmd.arg(&script).arg(srv.url("/")).arg(VIEWER).arg(OPERATOR).kill_on_drop(true);
+    let out = tokio::time::timeout(Duration::from_secs(120), cmd.output()).await.unwrap().expect("node runs");
+    assert!(out.status.success(), "the browser run failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    println!("{report}");
+    assert_eq!(report["page_errors"], serde_json::json!([]));
+    let (v, o) = (&report["viewer"], &report["operator"]);
+    assert_eq!((v["role"].as_str(), o["role"].as_str()), (Some("viewer"), Some("operator")));
+    assert_eq!(v["token_kept"], true);
+    // The viewer: no create form, no pause or delete, no steering or settings; its click changed nothing.
+    assert_eq!((v["create_form"].as_bool(), v["delete_buttons"].as_u64(), v["pause_buttons"].as_u64()), (Some(false), Some(0), Some(0)), "{v}");
+    assert_eq!((v["steer_visible"].as_bool(), v["settings_visible"].as_bool()), (Some(false), Some(false)), "{v}");
+    assert_eq!(v["leader_before"], v["leader_after"], "a viewer's click steered: {v}");
+    // The operator: pause, steering and settings, but no create or delete; its click sent the leader.
+    assert_eq!((o["create_form"].as_bool(), o["delete_buttons"].as_u64()), (Some(false), Some(0)), "{o}");
+    assert!(o["pause_buttons"].as_u64().unwrap() > 0, "{o}");
+    assert_eq!((o["steer_visible"].as_bool(), o["settings_visible"].as_bool()), (Some(true), Some(true)), "{o}");
+    assert_eq!(o["leader_after"]["mode"], "go_to", "{o}");
+    assert_ne!(o["leader_before"], o["leader_after"]);
 }

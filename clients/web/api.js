@@ -55,6 +55,8 @@ export class Api {
     return parsed;
   }
 
+  /** `{role, tokens_required}`: what this tab's token may do. */
+  auth() { return this.request("GET", "v1/auth"); }
   presets() { return this.request("GET", "v1/presets"); }
   sessions() { return this.request("GET", "v1/sessions"); }
   session(id) { return this.request("GET", `v1/sessions/${id}`); }

@@ -12,17 +12,33 @@ let current = null;
 
 const fmt = (x, digits = 3) => (x === null || x === undefined ? "–" : Number(x).toFixed(digits));
 
-function route() {
+/** What this tab's token may do: `viewer`, `operator` or `admin`. */
+async function whoAmI() {
+  try {
+    return (await api.auth()).role;
+  } catch (err) {
+    if (err instanceof ApiError && err.status === 401) {
+      askToken(api.token ? "That token is not one of this server's." : "This server needs a token.");
+      return null;
+    }
+    return "viewer";
+  }
+}
+
+async function route() {
   current?.close?.();
   current = null;
   app.replaceChildren();
+  const role = await whoAmI();
+  if (role === null) return;
+  document.body.dataset.role = role;
   const m = location.hash.match(/^#\/sessions\/(\d+)/);
   if (m) {
     where.textContent = `session ${m[1]}`;
-    current = new SessionView(api, Number(m[1]), app, { onAuth: askToken });
+    current = new SessionView(api, Number(m[1]), app, { onAuth: askToken, role });
   } else {
     where.textContent = "sessions";
-    current = new SessionsPage(app);
+    current = new SessionsPage(app, role);
   }
 }
 
@@ -41,8 +57,10 @@ function askToken(message) {
 }
 
 class SessionsPage {
-  constructor(root) {
+  constructor(root, role) {
     this.root = root;
+    this.role = role;
+    const admin = role === "admin";
     this.error = el("p", { class: "error" });
     this.sessionsBody = el("tbody");
     this.recordingsBody = el("tbody");
@@ -50,8 +68,8 @@ class SessionsPage {
       el("h2", {}, "Sessions"),
       el("table", {}, el("thead", {}, el("tr", {}, ["id", "name", "status", "vehicles", "rate Hz", "× real time", "tick", "error max", "clearance", "clients", ""].map((h) => el("th", {}, h)))), this.sessionsBody),
       this.error,
-      el("h2", {}, "New session"),
-      this.createForm(),
+      admin ? el("h2", {}, "New session") : null,
+      admin ? this.createForm() : null,
       el("h2", {}, "Recordings"),
       el("table", {}, el("thead", {}, el("tr", {}, ["name", "session", "size", "length", "state", ""].map((h) => el("th", {}, h)))), this.recordingsBody),
     );
@@ -143,9 +161,9 @@ class SessionsPage {
         {},
         el("a", { href: `#/sessions/${s.id}` }, "view"),
         " ",
-        s.status === "running" || s.status === "paused" ? act(running ? "pause" : "resume", () => api.patchSession(s.id, { paused: running })) : null,
+        this.role !== "viewer" && (s.status === "running" || s.status === "paused") ? act(running ? "pause" : "resume", () => api.patchSession(s.id, { paused: running })) : null,
         " ",
-        act("delete", () => api.deleteSession(s.id)),
+        this.role === "admin" ? act("delete", () => api.deleteSession(s.id)) : null,
       ),
     );
   }

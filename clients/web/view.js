@@ -44,11 +44,19 @@ const lerpAngle = (a, b, t) => {
   return a + d * t;
 };
 
+/** What a role may do in the view. */
+const MAY_STEER = new Set(["operator", "admin"]);
+
 export class SessionView {
-  constructor(api, id, root, { onAuth } = {}) {
+  constructor(api, id, root, { onAuth, role = "admin" } = {}) {
     this.api = api;
     this.id = id;
     this.onAuth = onAuth;
+    this.role = role;
+    this.places = [];
+    this.flashes = [];
+    this.hover = null;
+    this.pad = null;
     this.obstacles = new Map();
     this.links = [];
     this.bodyRadius = 0.5;
@@ -60,6 +68,7 @@ export class SessionView {
     this.follow = el("input", { type: "checkbox" });
     this.canvas = el("canvas", { class: "scene" });
     this.plot = el("canvas", { class: "plot" });
+    this.plot2 = el("canvas", { class: "plot" });
     this.info = el("div", { class: "muted" }, "connecting…");
     this.message = el("div", { class: "error" });
     this.pauseButton = el("button", { class: "pause", onclick: () => this.command({ type: this.paused ? "resume" : "pause" }) }, "pause");
@@ -84,7 +93,7 @@ export class SessionView {
           el("section", {}, el("h3", {}, `Session ${id}`), this.info),
           el(
             "section",
-            {},
+            { class: "steer", hidden: !MAY_STEER.has(role) },
             el("h3", {}, "Steer"),
             el("div", { class: "row" }, this.pauseButton, this.stepButton, el("label", {}, this.follow, " follow the leader")),
             el("div", { class: "row" }, ...Object.values(this.toolButtons), this.deleteButton),
@@ -97,8 +106,16 @@ export class SessionView {
             ),
             this.message,
           ),
-          el("section", {}, el("h3", {}, "Settings"), this.settings),
-          el("section", {}, el("h3", {}, "Formation error (max, rms)"), this.plot),
+          el("section", { class: "settings-section", hidden: !MAY_STEER.has(role) }, el("h3", {}, "Settings"), this.settings),
+          MAY_STEER.has(role) ? null : el("section", { class: "watching" }, el("p", { class: "muted" }, `Your token's role is ${role}: you can watch; steering needs operator.`)),
+          el("section", {}, el("h3", {}, "Formation error ", el("span", { class: "c-max" }, "max"), ", ", el("span", { class: "c-rms" }, "rms")), this.plot),
+          el(
+            "section",
+            {},
+            el("h3", {}, "Clearance ", el("span", { class: "c-clear" }, "smallest"), ", ", el("span", { class: "c-contacts" }, "contacts")),
+            this.plot2,
+            el("button", { class: "csv", onclick: () => this.downloadCsv() }, "download CSV"),
+          ),
         ),
       ),
     );
@@ -141,6 +158,8 @@ export class SessionView {
     const vehicles = d.spec.formation?.vehicles ?? [];
     this.links = vehicles.flatMap((v, i) => (v.neighbours ?? []).map((n) => [i, n.index]));
     this.bodyRadius = d.spec.params?.vehicle?.body_radius ?? this.bodyRadius;
+    this.places = d.places ?? [];
+    this.sensingRange = d.gains.sensing_range;
     this.leader = d.leader;
     this.buildSettings(d);
     this.updateButtons();
@@ -221,7 +240,7 @@ export class SessionView {
       t.push([v.x, v.y]);
       if (t.length > TRAIL) t.shift();
     });
-    this.history.push([s.sim_time, s.metrics.formation_error_max, s.metrics.formation_error_rms]);
+    this.history.push([s.sim_time, s.metrics.formation_error_max, s.metrics.formation_error_rms, s.metrics.min_clearance ?? null, s.metrics.contacts]);
     while (this.history.length && this.history[0][0] < s.sim_time - 60) this.history.shift();
     if (this.history.length && this.history.at(-1)[0] < this.history[0][0]) this.history = [this.history.at(-1)];
     if (!this.view.fitted) this.fit(s);
@@ -243,6 +262,12 @@ export class SessionView {
         break;
       case "settings":
         this.settingsChanged(ev.patch ?? {});
+        if (ev.patch?.gains?.sensing_range) this.sensingRange = ev.patch.gains.sensing_range;
+        break;
+      case "contact":
+      case "vehicle_faulted":
+        this.flashes.push({ vehicle: ev.vehicle, kind: ev.kind, until: performance.now() + 1200 });
+        if (this.flashes.length > 200) this.flashes.shift();
         break;
       case "paused":
         this.paused = true;
@@ -321,6 +346,18 @@ export class SessionView {
     return null;
   }
 
+  /** The vehicle drawn under canvas point (px, py), if any. */
+  vehicleAt(px, py) {
+    const vs = this.cur?.vehicles ?? [];
+    let best = null, bestD = Math.max(8, this.bodyRadius * this.view.scale + 3);
+    vs.forEach((v, i) => {
+      const [x, y] = this.toScreen(v.x, v.y);
+      const d = Math.hypot(px - x, py - y);
+      if (d < bestD) [best, bestD] = [i, d];
+    });
+    return best;
+  }
+
   nearLeader(px, py) {
     if (!this.leader) return false;
     const [lx, ly] = this.toScreen(this.leader.position.x, this.leader.position.y);
@@ -340,6 +377,10 @@ export class SessionView {
     this.canvas.addEventListener("pointerdown", (e) => {
       this.canvas.setPointerCapture(e.pointerId);
       const [x, y] = world(e);
+      if (!MAY_STEER.has(this.role)) {
+        drag = { kind: "pan", px: e.offsetX, py: e.offsetY, cx: this.view.cx, cy: this.view.cy, moved: true };
+        return;
+      }
       if (this.tool === "circle" || this.tool === "rectangle") {
         drag = { kind: "draw", x, y };
         this.preview = { type: this.tool, from: [x, y], to: [x, y] };
@@ -367,6 +408,7 @@ export class SessionView {
     this.canvas.addEventListener("pointermove", (e) => {
       const [x, y] = world(e);
       this.pointer = [x, y];
+      this.hover = this.vehicleAt(e.offsetX, e.offsetY);
       if (!drag) return;
       if (drag.kind === "draw") {
         this.preview.to = [x, y];
@@ -466,6 +508,7 @@ export class SessionView {
 
   /** Arrows and WASD drive the leader in velocity mode while held. */
   key(e) {
+    if (!MAY_STEER.has(this.role)) return;
     if (e.target instanceof HTMLInputElement || e.target instanceof HTMLTextAreaElement) return;
     if (e.type === "keydown" && e.key === "Enter") return this.finishPoints();
     if (e.type === "keydown" && e.key === "Escape") return (this.preview = null);
@@ -487,12 +530,14 @@ export class SessionView {
       vx += map[k]?.[0] ?? 0;
       vy += map[k]?.[1] ?? 0;
     }
+    if (this.pad) [vx, vy] = [vx + this.pad[0], vy + this.pad[1]];
     if (!vx && !vy) {
       if (this.wasDriving) this.command({ type: "set_leader", leader: { mode: "hold" } });
       this.wasDriving = false;
       return;
     }
-    const n = Math.hypot(vx, vy), speed = this.description?.leader_limits?.max_speed ?? 1;
+    // Keys give full speed; a stick, as far as it is pushed.
+    const n = Math.max(1, Math.hypot(vx, vy)), speed = this.description?.leader_limits?.max_speed ?? 1;
     const send = () => this.command({ type: "set_leader", leader: { mode: "velocity", velocity: { x: (vx / n) * speed, y: (vy / n) * speed } } });
     send();
     this.wasDriving = true;
@@ -542,6 +587,7 @@ export class SessionView {
       this.view.cx = this.leader.position.x;
       this.view.cy = this.leader.position.y;
     }
+    this.pollGamepad();
     this.drawGrid(g, r);
     for (const o of this.obstacles.values()) {
       const d = this.dragging?.id === o.id ? this.dragging : null;
@@ -569,6 +615,16 @@ export class SessionView {
       g.stroke();
     }
     const radius = Math.max(2, this.bodyRadius * this.view.scale);
+    // Each vehicle's place in the formation, as a ghost.
+    if (this.leader && this.places.length === vehicles.length) {
+      g.strokeStyle = "rgba(180,190,200,0.35)";
+      for (const p of this.places) {
+        const [x, y] = this.toScreen(this.leader.position.x + p.x, this.leader.position.y + p.y);
+        g.beginPath();
+        g.arc(x, y, Math.max(2, radius * 0.6), 0, 2 * Math.PI);
+        g.stroke();
+      }
+    }
     for (const v of vehicles) {
       const [x, y] = this.toScreen(v.x, v.y);
       g.fillStyle = v.status === "ok" ? errorColour(v.error) : "#ff4040";
@@ -584,8 +640,27 @@ export class SessionView {
       g.fillStyle = "#e8eef4";
       g.fillRect(hx - 1.5, hy - 1.5, 3, 3);
     }
-    this.drawn = { vehicles: vehicles.length, tick: this.cur?.tick ?? null, at: now };
+    // Contacts and faults flash where they happen.
+    this.flashes = this.flashes.filter((f) => f.until > now);
+    for (const f of this.flashes) {
+      const v = vehicles[f.vehicle];
+      if (!v) continue;
+      const [x, y] = this.toScreen(v.x, v.y);
+      const life = (f.until - now) / 1200;
+      g.strokeStyle = f.kind === "vehicle_faulted" ? `rgba(255,64,64,${life})` : `rgba(255,210,80,${life})`;
+      g.lineWidth = 2;
+      g.beginPath();
+      g.arc(x, y, radius + 6 + 14 * (1 - life), 0, 2 * Math.PI);
+      g.stroke();
+      g.lineWidth = 1;
+    }
+    if (this.hover !== null && vehicles[this.hover]) this.drawHover(g, vehicles[this.hover]);
+    this.drawn = { vehicles: vehicles.length, tick: this.cur?.tick ?? null, at: now, places: this.places.length };
+    this.drawnVehicles = vehicles;
+    // The two states it was drawn between.
+    this.drawnFrom = [this.prev, this.cur];
     this.drawPlot();
+    this.drawPlot2();
   }
 
   drawGrid(g, r) {
@@ -605,6 +680,83 @@ export class SessionView {
       g.lineTo(r.width, sy);
     }
     g.stroke();
+  }
+
+  /** The hovered vehicle: its sensing range and its numbers. */
+  drawHover(g, v) {
+    const [hx, hy] = this.toScreen(v.handle.x, v.handle.y);
+    if (this.sensingRange) {
+      g.strokeStyle = "rgba(79,179,255,0.45)";
+      g.setLineDash([3, 3]);
+      g.beginPath();
+      g.arc(hx, hy, this.sensingRange * this.view.scale, 0, 2 * Math.PI);
+      g.stroke();
+      g.setLineDash([]);
+    }
+    const text = `vehicle ${this.hover} · error ${v.error.toFixed(3)} · clearance ${v.clearance === undefined || v.clearance === null ? "–" : v.clearance.toFixed(2)}`;
+    g.font = "12px system-ui";
+    const w = g.measureText(text).width + 10;
+    g.fillStyle = "rgba(16,20,24,0.9)";
+    g.fillRect(hx + 10, hy - 24, w, 18);
+    g.fillStyle = "#dde4ea";
+    g.fillText(text, hx + 15, hy - 11);
+  }
+
+  /** A gamepad's left stick drives like the arrow keys. */
+  pollGamepad() {
+    if (!MAY_STEER.has(this.role) || !navigator.getGamepads) return;
+    const pad = [...navigator.getGamepads()].find((p) => p && p.connected);
+    let next = null;
+    if (pad && pad.axes.length >= 2) {
+      const [ax, ay] = [pad.axes[0], -pad.axes[1]];
+      if (Math.hypot(ax, ay) > 0.15) next = [ax, ay];
+    }
+    const changed = (next === null) !== (this.pad === null) || (next && Math.hypot(next[0] - this.pad[0], next[1] - this.pad[1]) > 0.05);
+    if (changed) {
+      this.pad = next;
+      this.drive();
+    }
+  }
+
+  /** What the plots show, as CSV. */
+  downloadCsv() {
+    const rows = [["sim_time", "formation_error_max", "formation_error_rms", "min_clearance", "contacts"], ...this.history.map((r) => r.map((x) => (x === null ? "" : x)))];
+    const blob = new Blob([rows.map((r) => r.join(",")).join("\n") + "\n"], { type: "text/csv" });
+    const a = el("a", { href: URL.createObjectURL(blob), download: `session-${this.id}-metrics.csv` });
+    document.body.append(a);
+    a.click();
+    a.remove();
+    setTimeout(() => URL.revokeObjectURL(a.href), 1000);
+  }
+
+  drawPlot2() {
+    const c = this.plot2, dpr = window.devicePixelRatio || 1;
+    const r = c.getBoundingClientRect();
+    if (c.width !== Math.round(r.width * dpr)) {
+      c.width = Math.round(r.width * dpr);
+      c.height = Math.round(r.height * dpr);
+    }
+    const g = c.getContext("2d");
+    g.setTransform(dpr, 0, 0, dpr, 0, 0);
+    g.clearRect(0, 0, r.width, r.height);
+    const h = this.history;
+    if (h.length < 2) return;
+    const t0 = h[0][0], t1 = h.at(-1)[0];
+    const sx = (t) => ((t - t0) / Math.max(1e-9, t1 - t0)) * (r.width - 4) + 2;
+    const clear = h.filter((p) => p[3] !== null);
+    const top = Math.max(1e-9, ...clear.map((p) => p[3]));
+    const topContacts = Math.max(1, ...h.map((p) => p[4]));
+    const line = (points, k, scale, colour) => {
+      g.strokeStyle = colour;
+      g.beginPath();
+      points.forEach((p, i) => (i ? g.lineTo(sx(p[0]), r.height - 14 - (p[k] / scale) * (r.height - 20)) : g.moveTo(sx(p[0]), r.height - 14 - (p[k] / scale) * (r.height - 20))));
+      g.stroke();
+    };
+    if (clear.length > 1) line(clear, 3, top, "#6bd68a");
+    line(h, 4, topContacts, "#f0c060");
+    g.fillStyle = "#8896a3";
+    g.font = "11px system-ui";
+    g.fillText(`${clear.length ? top.toFixed(2) : "nothing in range"} · contacts ${h.at(-1)[4]}`, 4, 10);
   }
 
   drawPreview(g) {

@@ -81,20 +81,27 @@ async function main() {
     await new Promise((r) => setTimeout(r, 1000));
     const scene = await page.evaluate(() => {
       const v = window.formationView;
-      const state = v.cur;
-      const canvas = v.canvas;
-      const g = canvas.getContext("2d");
+      const [[prev, cur], drawn] = [v.drawnFrom, v.drawnVehicles];
+      const g = v.canvas.getContext("2d");
       const dpr = window.devicePixelRatio || 1;
-      // The colour drawn at each vehicle's centre, and at a far corner.
+      // The colour drawn at each vehicle's centre as drawn, and at a far corner.
       const at = (x, y) => Array.from(g.getImageData(Math.round(x * dpr), Math.round(y * dpr), 1, 1).data);
-      const pixels = state.vehicles.map((s) => at(...v.toScreen(s.x, s.y)));
-      return { drawn: v.drawn, tick: state.tick, pixels, background: at(2, 2), links: v.links.length, obstacles: v.obstacles.size };
+      const pixels = drawn.map((d) => at(...v.toScreen(d.x, d.y)));
+      // Each drawn vehicle lies between its last two streamed states
+      // (the view interpolates): how far past that it is, at worst.
+      const beyond = Math.max(...drawn.map((d, i) => {
+        const c = cur.vehicles[i], p = prev ? prev.vehicles[i] : c;
+        return Math.hypot(d.x - c.x, d.y - c.y) + Math.hypot(d.x - p.x, d.y - p.y) - Math.hypot(c.x - p.x, c.y - p.y);
+      }));
+      return { drawn: v.drawn, tick: cur.tick, pixels, beyond, background: at(2, 2), links: v.links.length, obstacles: v.obstacles.size, places: v.places.length };
     });
     report.ticks_drawn = [tickA, scene.drawn.tick];
     report.vehicles_drawn = scene.drawn.vehicles;
     report.vehicles_with_paint = scene.pixels.filter((p) => p[3] > 0 && (p[0] > 60 || p[1] > 60)).length;
     report.background = scene.background;
     report.links = scene.links;
+    report.drawn_beyond_states = scene.beyond;
+    report.places_drawn = scene.places;
     report.obstacles_drawn = scene.obstacles;
 
     step('A click sends');
