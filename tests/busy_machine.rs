@@ -1,6 +1,6 @@
 //! Issue 10, finding 5: recordings on a machine that something else keeps
 //! busy. The real binary, recorded sessions, and CPU hogs in this process
-//! (one per core): with the writers at `SCHED_IDLE` the hogs starve them,
+//! (one more than the cores): with the writers at `SCHED_IDLE` the hogs starve them,
 //! so the recordings thin out; every state skipped is told in the file,
 //! and `replay --fill` gives the complete recording back. With the default
 //! writers no recording fails. SIGTERM ends the server within its 10 s.
@@ -21,16 +21,29 @@ use serde_json::{json, Value};
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn start(dir: &Path, priority: &str) -> Spawned {
-    let args = [std::ffi::OsStr::new("--session-creates-per-second"), "1000".as_ref(), "--recorder-priority".as_ref(), priority.as_ref(), "--recordings-dir".as_ref(), dir.as_os_str()];
+    // Every state recorded (50 Hz of 50 Hz sessions): five times what the
+    // 32 states a recording may have waiting take in a second, so that
+    // writers that get no CPU are sure to skip some.
+    let args = [
+        std::ffi::OsStr::new("--session-creates-per-second"),
+        "1000".as_ref(),
+        "--record-rate-hz".as_ref(),
+        "50".as_ref(),
+        "--recorder-priority".as_ref(),
+        priority.as_ref(),
+        "--recordings-dir".as_ref(),
+        dir.as_os_str(),
+    ];
     spawn_server(args)
 }
 
-/// One busy thread per core until dropped.
+/// Busy threads on every core until dropped.
 struct Hogs(Arc<AtomicBool>, Vec<std::thread::JoinHandle<()>>);
 
 fn hogs() -> Hogs {
     let stop = Arc::new(AtomicBool::new(false));
-    let n = std::thread::available_parallelism().map_or(2, |n| n.get());
+    // One more than the cores, so that no core is ever left idle.
+    let n = std::thread::available_parallelism().map_or(2, |n| n.get()) + 1;
     let threads = (0..n)
         .map(|_| {
             let stop = stop.clone();
@@ -130,11 +143,11 @@ fn starved_writers_mark_every_gap_and_filling_restores_every_state() {
         told += rec.gaps.iter().map(|g| g.states).sum::<u64>();
         let (complete, out) = rec.fill(&bytes).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
         filled += out.states;
-        // Recorded at 10 Hz of a 50 Hz session: every fifth tick, all of
-        // them there now, each as the session computed it.
+        // Every tick recorded: all of them there now, each as the session
+        // computed it.
         let again = Recording::read(&complete).unwrap();
         let last = *again.states.keys().next_back().unwrap();
-        let want: Vec<u64> = (1..=last / 5).map(|i| i * 5).collect();
+        let want: Vec<u64> = (1..=last).collect();
         assert_eq!(again.states.keys().copied().collect::<Vec<_>>(), want, "{}", f.display());
         assert_eq!(again.replay().unwrap().first_mismatch, None);
     }
