@@ -132,3 +132,53 @@ async fn the_dashboard_shows_what_a_token_allows() {
     assert_eq!(o["leader_after"]["mode"], "go_to", "{o}");
     assert_ne!(o["leader_before"], o["leader_after"]);
 }
+
+/// A server killed and started again on the same address: the open view
+/// says it is reconnecting, reconnects by itself, and draws the new
+/// server's session.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_reconnects_to_a_restarted_server() {
+    use tokio::io::AsyncBufReadExt;
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let listen = format!("127.0.0.1:{port}");
+    let start = |dir: &Path| common::spawn_server_exactly([std::ffi::OsStr::new("--listen"), listen.as_ref(), "--recordings-dir".as_ref(), dir.as_os_str()]);
+    let (dir_a, dir_b) = (common::temp_dir("reconnect-a"), common::temp_dir("reconnect-b"));
+    let mut first = Some(start(&dir_a));
+    let base = first.as_ref().unwrap().base.clone();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/dashboard_reconnect.cjs");
+    let mut node = tokio::process::Command::new("node")
+        .arg(&script)
+        .arg(&base)
+        .stdout(std::process::Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("node runs");
+    let mut lines = tokio::io::BufReader::new(node.stdout.take().unwrap()).lines();
+    let mut second = None;
+    let mut report = None;
+    let run = async {
+        while let Some(line) = lines.next_line().await.unwrap() {
+            if line == "ready" {
+                // kill -9, a moment with nothing there, then a new server.
+                let mut s = first.take().unwrap();
+                s.process.kill().unwrap();
+                s.process.wait().unwrap();
+                tokio::time::sleep(Duration::from_millis(1500)).await;
+                second = Some(start(&dir_b));
+            } else if line.starts_with('{') {
+                report = Some(serde_json::from_str::<Value>(&line).unwrap());
+            }
+        }
+    };
+    tokio::time::timeout(Duration::from_secs(90), run).await.expect("the browser run finished");
+    let status = node.wait().await.unwrap();
+    assert!(status.success(), "the browser run failed");
+    assert!(second.is_some(), "the view never drew the first server's session");
+    let report = report.expect("a report");
+    println!("{report}");
+    assert_eq!(report["page_errors"], serde_json::json!([]));
+    let statuses: Vec<&str> = report["statuses"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    assert!(statuses.contains(&"reconnecting"), "the view never said it was reconnecting: {statuses:?}");
+    assert_eq!(report["came_back"], true);
+    assert_eq!(report["connection"], "live");
+}

@@ -229,10 +229,26 @@ where
     I: IntoIterator<Item = S>,
     S: AsRef<std::ffi::OsStr>,
 {
-    use std::io::BufRead;
     let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"));
-    command.args(["--listen", "127.0.0.1:0", "--no-demo", "true"]).args(args).env("RUST_LOG", "warn").stdout(std::process::Stdio::piped());
+    command.args(["--listen", "127.0.0.1:0", "--no-demo", "true"]).args(args);
     configure(&mut command);
+    spawn_command(command)
+}
+
+/// The binary with exactly `args` (its own `--listen` among them).
+pub fn spawn_server_exactly<I, S>(args: I) -> Spawned
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"));
+    command.args(args);
+    spawn_command(command)
+}
+
+fn spawn_command(mut command: std::process::Command) -> Spawned {
+    use std::io::BufRead;
+    command.env("RUST_LOG", "warn").stdout(std::process::Stdio::piped());
     let mut process = command.spawn().expect("the server binary starts");
     let mut lines = std::io::BufReader::new(process.stdout.take().expect("piped stdout")).lines();
     let first = lines.next().expect("the server prints its URL").expect("stdout is text");
