@@ -116,6 +116,7 @@ mod tests {
             leader_limits: LeaderLimitsPatch::full(&Default::default()),
             obstacles: Vec::new(),
             leader: (&formation_core::VirtualLeader::new(Default::default(), Default::default()).state()).into(),
+            places: Vec::new(),
             event_seq: 0,
         };
         let pacing = Pacing { rate_hz: 10.0, real_time_factor: 2.0, unthrottled: false, paused: true };
