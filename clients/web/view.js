@@ -7,6 +7,10 @@
 import { el } from "./dom.js";
 
 const TRAIL = 40;
+/** Vehicles beyond which trails are not drawn. */
+const TRAILS_UP_TO = 300;
+/** Steps of the error colour scale. */
+const COLOURS = 16;
 
 /** The colour of a vehicle by its formation error: green at 0, red from 5 units. */
 function errorColour(e) {
@@ -317,12 +321,12 @@ export class SessionView {
 
   /** World to canvas pixels (CSS pixels), y up. */
   toScreen(x, y) {
-    const r = this.canvas.getBoundingClientRect();
+    const r = this.rect ?? this.canvas.getBoundingClientRect();
     return [r.width / 2 + (x - this.view.cx) * this.view.scale, r.height / 2 - (y - this.view.cy) * this.view.scale];
   }
 
   toWorld(px, py) {
-    const r = this.canvas.getBoundingClientRect();
+    const r = this.rect ?? this.canvas.getBoundingClientRect();
     return [this.view.cx + (px - r.width / 2) / this.view.scale, this.view.cy - (py - r.height / 2) / this.view.scale];
   }
 
@@ -575,7 +579,9 @@ export class SessionView {
   draw(now) {
     this.frame = requestAnimationFrame((t) => this.draw(t));
     const c = this.canvas, dpr = window.devicePixelRatio || 1;
+    // Measured once a frame; every point of the frame is placed with it.
     const r = c.getBoundingClientRect();
+    this.rect = r;
     if (c.width !== Math.round(r.width * dpr) || c.height !== Math.round(r.height * dpr)) {
       c.width = Math.round(r.width * dpr);
       c.height = Math.round(r.height * dpr);
@@ -598,48 +604,57 @@ export class SessionView {
     const vehicles = this.vehiclesNow(now);
     g.strokeStyle = "rgba(120,150,180,0.35)";
     g.lineWidth = 1;
+    g.beginPath();
     for (const [a, b] of this.links) {
       const va = vehicles[a], vb = vehicles[b];
       if (!va || !vb) continue;
-      g.beginPath();
       g.moveTo(...this.toScreen(va.handle.x, va.handle.y));
       g.lineTo(...this.toScreen(vb.handle.x, vb.handle.y));
-      g.stroke();
     }
-    g.strokeStyle = "rgba(200,200,200,0.18)";
-    for (const t of this.trails) {
-      if (t.length < 2) continue;
+    g.stroke();
+    // Trails, one path for all (left out past TRAILS_UP_TO vehicles).
+    if (this.trails.length <= TRAILS_UP_TO) {
+      g.strokeStyle = "rgba(200,200,200,0.18)";
       g.beginPath();
-      g.moveTo(...this.toScreen(...t[0]));
-      for (const p of t) g.lineTo(...this.toScreen(...p));
+      for (const t of this.trails) {
+        if (t.length < 2) continue;
+        g.moveTo(...this.toScreen(...t[0]));
+        for (const p of t) g.lineTo(...this.toScreen(...p));
+      }
       g.stroke();
     }
     const radius = Math.max(2, this.bodyRadius * this.view.scale);
     // Each vehicle's place in the formation, as a ghost.
     if (this.leader && this.places.length === vehicles.length) {
       g.strokeStyle = "rgba(180,190,200,0.35)";
+      const ghosts = new Path2D(), r = Math.max(2, radius * 0.6);
       for (const p of this.places) {
         const [x, y] = this.toScreen(this.leader.position.x + p.x, this.leader.position.y + p.y);
-        g.beginPath();
-        g.arc(x, y, Math.max(2, radius * 0.6), 0, 2 * Math.PI);
-        g.stroke();
+        ghosts.moveTo(x + r, y);
+        ghosts.arc(x, y, r, 0, 2 * Math.PI);
       }
+      g.stroke(ghosts);
     }
+    // The bodies, one path per colour (the error in COLOURS steps), and
+    // the headings to the handle points, one path for all.
+    const bodies = Array.from({ length: COLOURS + 1 }, () => new Path2D());
+    const headings = new Path2D();
     for (const v of vehicles) {
       const [x, y] = this.toScreen(v.x, v.y);
-      g.fillStyle = v.status === "ok" ? errorColour(v.error) : "#ff4040";
-      g.beginPath();
-      g.arc(x, y, radius, 0, 2 * Math.PI);
-      g.fill();
+      const k = v.status === "ok" ? Math.min(COLOURS - 1, Math.floor((Math.max(0, v.error ?? 0) / 5) * COLOURS)) : COLOURS;
+      bodies[k].moveTo(x + radius, y);
+      bodies[k].arc(x, y, radius, 0, 2 * Math.PI);
       const [hx, hy] = this.toScreen(v.handle.x, v.handle.y);
-      g.strokeStyle = "#e8eef4";
-      g.beginPath();
-      g.moveTo(x, y);
-      g.lineTo(hx, hy);
-      g.stroke();
-      g.fillStyle = "#e8eef4";
-      g.fillRect(hx - 1.5, hy - 1.5, 3, 3);
+      headings.moveTo(x, y);
+      headings.lineTo(hx, hy);
+      headings.rect(hx - 1.5, hy - 1.5, 3, 3);
     }
+    bodies.forEach((path, k) => {
+      g.fillStyle = k === COLOURS ? "#ff4040" : errorColour(((k + 0.5) / COLOURS) * 5);
+      g.fill(path);
+    });
+    g.strokeStyle = "#e8eef4";
+    g.stroke(headings);
     // Contacts and faults flash where they happen.
     this.flashes = this.flashes.filter((f) => f.until > now);
     for (const f of this.flashes) {
