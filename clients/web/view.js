@@ -21,6 +21,22 @@ function errorColour(e) {
 
 const lerp = (a, b, t) => a + (b - a) * t;
 
+/** A plot's canvas sized to its box and cleared, with the history it
+ * shows and its time span; null while there is too little to plot. */
+function clearPlot(c, h) {
+  const dpr = window.devicePixelRatio || 1;
+  const r = c.getBoundingClientRect();
+  if (c.width !== Math.round(r.width * dpr)) {
+    c.width = Math.round(r.width * dpr);
+    c.height = Math.round(r.height * dpr);
+  }
+  const g = c.getContext("2d");
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  g.clearRect(0, 0, r.width, r.height);
+  if (h.length < 2) return null;
+  return { g, r, h, t0: h[0][0], t1: h.at(-1)[0] };
+}
+
 /** Obstacle `o` moved by (dx, dy), for drawing it while it is dragged. */
 function moved(o, dx, dy) {
   const p = (q) => ({ x: q.x + dx, y: q.y + dy });
@@ -745,18 +761,9 @@ export class SessionView {
   }
 
   drawPlot2() {
-    const c = this.plot2, dpr = window.devicePixelRatio || 1;
-    const r = c.getBoundingClientRect();
-    if (c.width !== Math.round(r.width * dpr)) {
-      c.width = Math.round(r.width * dpr);
-      c.height = Math.round(r.height * dpr);
-    }
-    const g = c.getContext("2d");
-    g.setTransform(dpr, 0, 0, dpr, 0, 0);
-    g.clearRect(0, 0, r.width, r.height);
-    const h = this.history;
-    if (h.length < 2) return;
-    const t0 = h[0][0], t1 = h.at(-1)[0];
+    const plot = clearPlot(this.plot2, this.history);
+    if (!plot) return;
+    const { g, r, h, t0, t1 } = plot;
     const sx = (t) => ((t - t0) / Math.max(1e-9, t1 - t0)) * (r.width - 4) + 2;
     const clear = h.filter((p) => p[3] !== null);
     const top = Math.max(1e-9, ...clear.map((p) => p[3]));
@@ -862,18 +869,9 @@ export class SessionView {
   }
 
   drawPlot() {
-    const c = this.plot, dpr = window.devicePixelRatio || 1;
-    const r = c.getBoundingClientRect();
-    if (c.width !== Math.round(r.width * dpr)) {
-      c.width = Math.round(r.width * dpr);
-      c.height = Math.round(r.height * dpr);
-    }
-    const g = c.getContext("2d");
-    g.setTransform(dpr, 0, 0, dpr, 0, 0);
-    g.clearRect(0, 0, r.width, r.height);
-    const h = this.history;
-    if (h.length < 2) return;
-    const t0 = h[0][0], t1 = h.at(-1)[0];
+    const plot = clearPlot(this.plot, this.history);
+    if (!plot) return;
+    const { g, r, h, t0, t1 } = plot;
     const top = Math.max(1e-9, ...h.map((p) => p[1]));
     const sx = (t) => ((t - t0) / Math.max(1e-9, t1 - t0)) * (r.width - 4) + 2;
     const sy = (v) => r.height - 14 - (v / top) * (r.height - 20);

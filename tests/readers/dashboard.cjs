@@ -4,10 +4,9 @@
 // server's own state. Usage: node dashboard.cjs BASE_URL
 "use strict";
 
-const puppeteer = require("puppeteer-core");
+const { withBrowser } = require("./chromium.cjs");
 
 const base = process.argv[2].replace(/\/?$/, "/");
-const chromium = process.env.CHROMIUM || "/usr/bin/chromium";
 
 const WebSocket = require("ws");
 
@@ -47,15 +46,9 @@ async function until(f, ms = 5000) {
   return null;
 }
 
-async function main() {
-  const browser = await puppeteer.launch({
-    executablePath: chromium,
-    headless: true,
-    args: ["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1280,800"],
-    defaultViewport: { width: 1280, height: 800 },
-  });
+withBrowser(async (browser) => {
   const report = { console_errors: [] };
-  try {
+  {
     const page = await browser.newPage();
     page.on("console", (m) => m.type() === "error" && report.console_errors.push(m.text()));
     page.on("pageerror", (e) => report.console_errors.push(String(e)));
@@ -241,13 +234,6 @@ async function main() {
       }, report.api_leader),
     );
     await other.close();
-  } finally {
-    await browser.close();
   }
-  process.stdout.write(JSON.stringify(report) + "\n");
-}
-
-main().catch((e) => {
-  console.error(e);
-  process.exit(1);
+  return report;
 });

@@ -3,7 +3,7 @@
 // node dashboard_auth.cjs BASE_URL VIEWER_TOKEN OPERATOR_TOKEN
 "use strict";
 
-const puppeteer = require("puppeteer-core");
+const { withBrowser } = require("./chromium.cjs");
 
 const [base, viewer, operator] = [process.argv[2].replace(/\/?$/, "/"), process.argv[3], process.argv[4]];
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
@@ -15,15 +15,9 @@ async function signIn(page, token) {
   await page.click("#token-form button");
 }
 
-async function main() {
-  const browser = await puppeteer.launch({
-    executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-    headless: true,
-    args: ["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"],
-    defaultViewport: { width: 1280, height: 800 },
-  });
+withBrowser(async (browser) => {
   const report = { page_errors: [] };
-  try {
+  {
     // A fresh context per token: the token is kept for the tab only.
     for (const [name, token] of [["viewer", viewer], ["operator", operator]]) {
       const context = await browser.createBrowserContext();
@@ -54,13 +48,6 @@ async function main() {
       report[name] = { ...sessions, ...view, leader_before: before.mode, leader_after: after.mode };
       await context.close();
     }
-  } finally {
-    await browser.close();
   }
-  process.stdout.write(JSON.stringify(report) + "\n");
-}
-
-main().catch((e) => {
-  console.error(e);
-  process.exit(1);
+  return report;
 });

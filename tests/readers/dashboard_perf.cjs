@@ -6,7 +6,7 @@
 //   node dashboard_perf.cjs BASE_URL [VEHICLES,...]
 "use strict";
 
-const puppeteer = require("puppeteer-core");
+const { withBrowser } = require("./chromium.cjs");
 
 const base = process.argv[2].replace(/\/?$/, "/");
 const counts = (process.argv[3] || "12,1000,10000").split(",").map(Number);
@@ -37,15 +37,9 @@ const percentile = (xs, p) => {
   return s[Math.min(s.length - 1, Math.round((p / 100) * (s.length - 1)))];
 };
 
-async function main() {
-  const browser = await puppeteer.launch({
-    executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-    headless: true,
-    args: ["--no-sandbox", "--disable-dev-shm-usage", "--window-size=1280,800"],
-    defaultViewport: { width: 1280, height: 800 },
-  });
+withBrowser(async (browser) => {
   const results = [];
-  try {
+  {
     for (const n of counts) {
       const created = await (await fetch(new URL("v1/sessions", base), { method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify(circle(n)) })).json();
       if (!created.id) throw new Error(`creating ${n} vehicles: ${JSON.stringify(created)}`);
@@ -88,13 +82,6 @@ async function main() {
       await page.close();
       await fetch(new URL(`v1/sessions/${created.id}`, base), { method: "DELETE" });
     }
-  } finally {
-    await browser.close();
   }
-  process.stdout.write(JSON.stringify(results, null, 1) + "\n");
-}
-
-main().catch((e) => {
-  console.error(e);
-  process.exit(1);
-});
+  return results;
+}, { gpu: true });

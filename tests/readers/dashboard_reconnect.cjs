@@ -5,18 +5,13 @@
 // Usage: node dashboard_reconnect.cjs BASE_URL
 "use strict";
 
-const puppeteer = require("puppeteer-core");
+const { withBrowser } = require("./chromium.cjs");
 
 const base = process.argv[2].replace(/\/?$/, "/");
 
-async function main() {
-  const browser = await puppeteer.launch({
-    executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-    headless: true,
-    args: ["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"],
-  });
+withBrowser(async (browser) => {
   const report = { page_errors: [], statuses: [] };
-  try {
+  {
     const page = await browser.newPage();
     page.on("pageerror", (e) => report.page_errors.push(String(e)));
     await page.exposeFunction("reportStatus", (s) => report.statuses.push(s));
@@ -35,13 +30,6 @@ async function main() {
     await page.waitForFunction((t) => window.formationView.drawn.tick !== t, { timeout: 10000 }, tick);
     report.came_back = true;
     report.connection = await page.$eval("#conn", (c) => c.textContent);
-  } finally {
-    await browser.close();
   }
-  process.stdout.write(JSON.stringify(report) + "\n");
-}
-
-main().catch((e) => {
-  console.error(e);
-  process.exit(1);
+  return report;
 });
