@@ -191,24 +191,31 @@ fn replay(file: &std::path::Path, fill: Option<&std::path::Path>) -> Result<(), 
     }
 }
 
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
+/// Resolves at Ctrl-C or SIGTERM. The handlers are installed when this is
+/// called, not when it is first awaited, so that a SIGTERM during start-up
+/// (recovering or pruning a big recordings folder) is a graceful shutdown.
+fn shutdown_signal() -> impl std::future::Future<Output = ()> {
     #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
+    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    async move {
+        let ctrl_c = async {
+            let _ = tokio::signal::ctrl_c().await;
+        };
+        #[cfg(unix)]
+        let term = async move {
+            match term {
+                Some(mut s) => {
+                    s.recv().await;
+                }
+                None => std::future::pending::<()>().await,
             }
-            Err(_) => std::future::pending::<()>().await,
+        };
+        #[cfg(not(unix))]
+        let term = std::future::pending::<()>();
+        tokio::select! {
+            _ = ctrl_c => {}
+            _ = term => {}
         }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {}
-        _ = term => {}
     }
 }
 
@@ -225,6 +232,7 @@ fn serve(args: ServeArgs) -> Result<(), String> {
     formation_server::raise_fd_limit();
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| e.to_string())?;
     runtime.block_on(async move {
+        let shutdown = shutdown_signal();
         let listener = formation_server::http::connections::listen(config.listen).map_err(|e| format!("--listen {}: {e}", config.listen))?;
         let server = formation_server::start(listener, config).await.map_err(|e| e.to_string())?;
         let addr = server.local_addr();
@@ -242,7 +250,7 @@ fn serve(args: ServeArgs) -> Result<(), String> {
             println!("    (Studio: Open connection > Foxglove WebSocket, or open");
             println!("     https://app.foxglove.dev/~/view?ds=foxglove-websocket&ds.url={ws}://{addr}/v1/sessions/{id}/foxglove)");
         }
-        server.serve(shutdown_signal()).await.map_err(|e| e.to_string())
+        server.serve(shutdown).await.map_err(|e| e.to_string())
     })
 }
 
