@@ -424,7 +424,7 @@ pub struct ServeArgs {
     #[arg(long, env = "FORMATION_LISTEN")]
     pub listen: Option<SocketAddr>,
     /// Do not start the demo session.
-    #[arg(long, env = "FORMATION_NO_DEMO")]
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_NO_DEMO")]
     pub no_demo: Option<bool>,
     /// Most sessions at once [default: 2000].
     #[arg(long, env = "FORMATION_MAX_SESSIONS")]
@@ -490,16 +490,16 @@ pub struct ServeArgs {
     #[arg(long, env = "FORMATION_LATE_TICK_THRESHOLD_MS")]
     pub late_tick_threshold_ms: Option<f64>,
     /// Allow POST /v1/sessions/{id}/fault (makes that session panic; for tests).
-    #[arg(long, env = "FORMATION_FAULT_INJECTION")]
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_FAULT_INJECTION")]
     pub fault_injection: Option<bool>,
     /// Log JSON lines instead of text.
-    #[arg(long, env = "FORMATION_LOG_JSON")]
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_LOG_JSON")]
     pub log_json: Option<bool>,
     /// Folder for MCAP recordings [default: recordings].
     #[arg(long, env = "FORMATION_RECORDINGS_DIR")]
     pub recordings_dir: Option<PathBuf>,
     /// Record no session.
-    #[arg(long, env = "FORMATION_NO_RECORD")]
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_NO_RECORD")]
     pub no_record: Option<bool>,
     /// Browser origins allowed to open WebSockets, send commands and read recordings, comma-separated; `scheme://host:*` allows any port [default: https://app.foxglove.dev, https://studio.foxglove.dev, https://embed.foxglove.dev, http://localhost:*, http://127.0.0.1:*, http://[::1]:*]. (`--recording-origins` is the old name.)
     #[arg(long, alias = "recording-origins", env = "FORMATION_ORIGINS")]
@@ -512,7 +512,7 @@ pub struct ServeArgs {
     #[arg(long, env = "FORMATION_RECORD_RATE_HZ")]
     pub record_rate_hz: Option<f64>,
     /// Draw each vehicle's control as an arrow in the recorded /scene.
-    #[arg(long, env = "FORMATION_SCENE_FORCES")]
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_SCENE_FORCES")]
     pub scene_forces: Option<bool>,
     /// Recording writers' CPU share: low (nice 10: recordings keep a share of a busy machine) or idle (SCHED_IDLE: only cores nothing else wants; a machine kept busy starves the recordings) [default: low].
     #[arg(long, env = "FORMATION_RECORDER_PRIORITY")]
@@ -536,7 +536,7 @@ pub struct ServeArgs {
     #[arg(long, env = "FORMATION_TOKENS", hide_env_values = true)]
     pub tokens: Option<String>,
     /// Serve a non-loopback address with no tokens: open to anyone who reaches it.
-    #[arg(long, env = "FORMATION_INSECURE_NO_AUTH")]
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_INSECURE_NO_AUTH")]
     pub insecure_no_auth: Option<bool>,
     /// Most open connections (HTTP and WebSocket); more are closed at once [default: 8192].
     #[arg(long, env = "FORMATION_MAX_CONNECTIONS")]
@@ -782,6 +782,17 @@ mod tests {
         assert_eq!(flags.into_config().unwrap().origins, ["https://a.example"]);
         let file: ServeArgs = toml::from_str("recording_origins = \"https://b.example\"").unwrap();
         assert_eq!(file.into_config().unwrap().origins, ["https://b.example"]);
+    }
+
+    #[test]
+    fn a_switch_needs_no_value_but_takes_one() {
+        let on = ServeArgs::try_parse_from(["serve", "--no-demo", "--listen", "127.0.0.1:0"]).unwrap();
+        assert!(!on.into_config().unwrap().demo);
+        let off = ServeArgs::try_parse_from(["serve", "--no-demo", "false"]).unwrap();
+        assert!(off.into_config().unwrap().demo);
+        let eq = ServeArgs::try_parse_from(["serve", "--log-json=true"]).unwrap();
+        assert!(eq.into_config().unwrap().log_json);
+        assert!(ServeArgs::try_parse_from(["serve", "--no-demo", "maybe"]).is_err());
     }
 
     #[test]
