@@ -75,57 +75,37 @@ export class Api {
 
 /**
  * Our WebSocket to one session: the description, state frames and events,
- * and commands answered by request id. Reconnects by itself (with a
- * growing pause) and says so through `onStatus`.
+ * and commands answered by request id. The socket lives in a worker
+ * (stream-worker.js), which parses the messages off the main thread;
+ * it reconnects by itself (with a growing pause) and says so through
+ * `onStatus`.
  */
 export class Stream {
   constructor(api, id, { onDescription, onState, onEvent, onStatus, frameRateHz = 25 } = {}) {
     this.api = api;
     this.id = id;
     this.handlers = { onDescription, onState, onEvent, onStatus };
-    this.frameRateHz = frameRateHz;
     this.pending = new Map();
     this.nextRequest = 1;
-    this.closed = false;
-    this.retry = 250;
-    this.open();
-  }
-
-  open() {
-    const u = this.api.url(`v1/sessions/${this.id}/ws`, true);
+    this.live = false;
+    const u = api.url(`v1/sessions/${id}/ws`, true);
     u.protocol = u.protocol === "https:" ? "wss:" : "ws:";
-    u.searchParams.set("frame_rate_hz", String(this.frameRateHz));
-    const ws = new WebSocket(u);
-    this.ws = ws;
-    this.status("connecting");
-    ws.onopen = () => {
-      this.retry = 250;
-      this.status("live");
-    };
-    ws.onmessage = (m) => this.message(JSON.parse(m.data));
-    ws.onclose = (e) => {
-      for (const [, p] of this.pending) p.reject(new ApiError(0, { code: "disconnected", message: "the connection closed" }));
-      this.pending.clear();
-      if (this.closed) return;
-      // 4xxx: the server refused us for good (ended session, forbidden).
-      if (e.code === 1008 || e.code === 4404) {
-        this.status("closed", e.reason);
-        return;
-      }
-      this.status("reconnecting", e.reason);
-      setTimeout(() => !this.closed && this.open(), this.retry);
-      this.retry = Math.min(this.retry * 2, 5000);
-    };
+    u.searchParams.set("frame_rate_hz", String(frameRateHz));
+    this.worker = new Worker(new URL("./stream-worker.js", import.meta.url));
+    this.worker.onmessage = ({ data }) => this.receive(data);
+    this.worker.onerror = (e) => this.status("closed", e.message);
+    this.worker.postMessage({ open: u.href });
   }
 
-  status(s, detail) {
-    this.handlers.onStatus?.(s, detail);
-  }
-
-  message(m) {
+  receive(d) {
+    if (d.status) return this.status(d.status, d.detail);
+    if (d.state) {
+      d.state.vehicles = unpack(d.packed, d.statuses);
+      return this.handlers.onState?.(d.state);
+    }
+    const m = d.message;
     switch (m.type) {
       case "description": return this.handlers.onDescription?.(m);
-      case "state": return this.handlers.onState?.(m);
       case "event": return this.handlers.onEvent?.(m);
       case "ack":
       case "error": {
@@ -140,20 +120,46 @@ export class Stream {
     }
   }
 
+  status(s, detail) {
+    this.live = s === "live";
+    if (!this.live) {
+      for (const [, p] of this.pending) p.reject(new ApiError(0, { code: "disconnected", message: "the connection closed" }));
+      this.pending.clear();
+    }
+    this.handlers.onStatus?.(s, detail);
+  }
+
   /** Sends a command; resolves with its ack, rejects with the server's error. */
   send(command) {
-    if (this.ws?.readyState !== WebSocket.OPEN) {
-      return Promise.reject(new ApiError(0, { code: "disconnected", message: "not connected" }));
-    }
+    if (!this.live) return Promise.reject(new ApiError(0, { code: "disconnected", message: "not connected" }));
     const request_id = this.nextRequest++;
     return new Promise((resolve, reject) => {
       this.pending.set(request_id, { resolve, reject });
-      this.ws.send(JSON.stringify({ ...command, request_id }));
+      this.worker.postMessage({ send: JSON.stringify({ ...command, request_id }) });
     });
   }
 
   close() {
-    this.closed = true;
-    this.ws?.close();
+    this.worker.postMessage({ close: true });
+    this.worker.terminate();
+    this.live = false;
   }
+}
+
+/** A state's vehicles, as the worker packed them (8 numbers each). */
+function unpack(p, statuses) {
+  const n = p.length / 8;
+  const vehicles = new Array(n);
+  for (let i = 0, k = 0; i < n; i++, k += 8) {
+    vehicles[i] = {
+      x: p[k],
+      y: p[k + 1],
+      theta: p[k + 2],
+      handle: { x: p[k + 3], y: p[k + 4] },
+      error: p[k + 5],
+      clearance: Number.isNaN(p[k + 6]) ? null : p[k + 6],
+      status: statuses ? statuses[i] : "ok",
+    };
+  }
+  return vehicles;
 }

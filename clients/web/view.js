@@ -9,6 +9,8 @@ import { el } from "./dom.js";
 const TRAIL = 40;
 /** Vehicles beyond which trails are not drawn. */
 const TRAILS_UP_TO = 300;
+/** Per-vehicle errors are kept for a minute up to this many vehicles (12 MB). */
+const ERRORS_UP_TO = 2000;
 /** Steps of the error colour scale. */
 const COLOURS = 16;
 
@@ -128,7 +130,7 @@ export class SessionView {
           ),
           el("section", { class: "settings-section", hidden: !MAY_STEER.has(role) }, el("h3", {}, "Settings"), this.settings),
           MAY_STEER.has(role) ? null : el("section", { class: "watching" }, el("p", { class: "muted" }, `Your token's role is ${role}: you can watch; steering needs operator.`)),
-          el("section", {}, el("h3", {}, "Formation error ", el("span", { class: "c-max" }, "max"), ", ", el("span", { class: "c-rms" }, "rms")), this.plot),
+          el("section", {}, el("h3", {}, "Formation error ", el("span", { class: "c-max" }, "max"), ", ", el("span", { class: "c-rms" }, "rms"), ", ", el("span", { class: "c-hover" }, "the hovered vehicle")), this.plot),
           el(
             "section",
             {},
@@ -254,13 +256,22 @@ export class SessionView {
     this.cur = { ...s, at: now };
     this.leader = s.leader;
     this.paused = s.paused;
-    if (this.trails.length !== s.vehicles.length) this.trails = s.vehicles.map(() => []);
-    s.vehicles.forEach((v, i) => {
-      const t = this.trails[i];
-      t.push([v.x, v.y]);
-      if (t.length > TRAIL) t.shift();
-    });
-    this.history.push([s.sim_time, s.metrics.formation_error_max, s.metrics.formation_error_rms, s.metrics.min_clearance ?? null, s.metrics.contacts]);
+    // Trails are kept (and drawn) for up to TRAILS_UP_TO vehicles.
+    if (s.vehicles.length > TRAILS_UP_TO) this.trails = [];
+    else {
+      if (this.trails.length !== s.vehicles.length) this.trails = s.vehicles.map(() => []);
+      s.vehicles.forEach((v, i) => {
+        const t = this.trails[i];
+        t.push([v.x, v.y]);
+        if (t.length > TRAIL) t.shift();
+      });
+    }
+    // Each vehicle's error too, for the plot of the hovered one: all of
+    // them up to ERRORS_UP_TO vehicles, else the hovered one's alone.
+    const errors = s.vehicles.length <= ERRORS_UP_TO
+      ? Float32Array.from(s.vehicles, (v) => v.error)
+      : this.hover !== null && s.vehicles[this.hover] ? { vehicle: this.hover, error: s.vehicles[this.hover].error } : null;
+    this.history.push([s.sim_time, s.metrics.formation_error_max, s.metrics.formation_error_rms, s.metrics.min_clearance ?? null, s.metrics.contacts, errors]);
     while (this.history.length && this.history[0][0] < s.sim_time - 60) this.history.shift();
     if (this.history.length && this.history.at(-1)[0] < this.history[0][0]) this.history = [this.history.at(-1)];
     if (!this.view.fitted) this.fit(s);
@@ -465,7 +476,15 @@ export class SessionView {
         this.goTo(...(d.target ?? [x, y]));
       } else if (d.kind === "obstacle") {
         this.dragging = null;
-        if (Math.hypot(d.dx, d.dy) * this.view.scale > 2) this.command({ type: "move_obstacle", id: d.id, by: { x: d.dx, y: d.dy } });
+        const o = this.obstacles.get(d.id);
+        if (o && Math.hypot(d.dx, d.dy) * this.view.scale > 2) {
+          // Shown where it was dropped at once (the session's event
+          // confirms it); put back if the server refuses the move.
+          this.obstacles.set(d.id, moved(o, d.dx, d.dy));
+          this.command({ type: "move_obstacle", id: d.id, by: { x: d.dx, y: d.dy } }).then((ack) => {
+            if (!ack && this.obstacles.has(d.id)) this.obstacles.set(d.id, o);
+          });
+        }
       } else if (d.kind === "pan" && !d.moved) {
         this.goTo(x, y);
       }
@@ -629,7 +648,7 @@ export class SessionView {
     }
     g.stroke();
     // Trails, one path for all (left out past TRAILS_UP_TO vehicles).
-    if (this.trails.length <= TRAILS_UP_TO) {
+    if (this.trails.length) {
       g.strokeStyle = "rgba(200,200,200,0.18)";
       g.beginPath();
       for (const t of this.trails) {
@@ -751,7 +770,7 @@ export class SessionView {
 
   /** What the plots show, as CSV. */
   downloadCsv() {
-    const rows = [["sim_time", "formation_error_max", "formation_error_rms", "min_clearance", "contacts"], ...this.history.map((r) => r.map((x) => (x === null ? "" : x)))];
+    const rows = [["sim_time", "formation_error_max", "formation_error_rms", "min_clearance", "contacts"], ...this.history.map((r) => r.slice(0, 5).map((x) => (x === null ? "" : x)))];
     const blob = new Blob([rows.map((r) => r.join(",")).join("\n") + "\n"], { type: "text/csv" });
     const a = el("a", { href: URL.createObjectURL(blob), download: `session-${this.id}-metrics.csv` });
     document.body.append(a);
@@ -881,9 +900,19 @@ export class SessionView {
       h.forEach((p, i) => (i ? g.lineTo(sx(p[0]), sy(p[k])) : g.moveTo(sx(p[0]), sy(p[k]))));
       g.stroke();
     }
+    // The hovered vehicle's own error, over what is kept of it.
+    const k = this.hover;
+    const mine = k === null ? [] : h.map((p) => [p[0], p[5] instanceof Float32Array ? p[5][k] : p[5]?.vehicle === k ? p[5].error : null]).filter((p) => p[1] !== null && p[1] !== undefined);
+    if (mine.length > 1) {
+      g.strokeStyle = "#f4f4a0";
+      g.beginPath();
+      mine.forEach((p, i) => (i ? g.lineTo(sx(p[0]), sy(Math.min(p[1], top))) : g.moveTo(sx(p[0]), sy(Math.min(p[1], top)))));
+      g.stroke();
+    }
+    this.plotted = { vehicle: mine.length > 1 ? k : null, points: h.length };
     g.fillStyle = "#8896a3";
     g.font = "11px system-ui";
-    g.fillText(`${top.toFixed(2)}`, 4, 10);
+    g.fillText(`${top.toFixed(2)}${mine.length > 1 ? ` · vehicle ${k} (yellow) ${mine.at(-1)[1].toFixed(3)}` : ""}`, 4, 10);
     g.fillText(`t ${t0.toFixed(0)}–${t1.toFixed(0)} s`, 4, r.height - 2);
   }
 }

@@ -29,6 +29,7 @@ pub const ASSETS: &[Asset] = &[
     asset!("app.js", "text/javascript; charset=utf-8"),
     asset!("dom.js", "text/javascript; charset=utf-8"),
     asset!("view.js", "text/javascript; charset=utf-8"),
+    asset!("stream-worker.js", "text/javascript; charset=utf-8"),
 ];
 
 /// Whether a request asks for a page (a browser's `Accept`) rather than JSON.
