@@ -82,6 +82,36 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     let dx = moved["center"]["x"].as_f64().unwrap() - o["center"]["x"].as_f64().unwrap();
     assert!((dx - report["move_expected_dx"].as_f64().unwrap()).abs() < 0.2, "moved by {dx}: {moved}");
     assert_eq!(report["rectangle_deleted"], true);
+    // A circle dragged from its centre, a polygon clicked corner by corner.
+    let c = &report["drawn_circle"];
+    assert_eq!(c["added"]["type"], "circle", "{c}");
+    assert!(near(&c["added"]["center"]["x"], c["center"][0].as_f64().unwrap()) && near(&c["added"]["center"]["y"], c["center"][1].as_f64().unwrap()), "{c}");
+    let radius = c["radius_px"].as_f64().unwrap() / c["scale"].as_f64().unwrap();
+    assert!(near(&c["added"]["radius"], radius), "{c}: radius {radius}");
+    let p = &report["drawn_polygon"];
+    assert_eq!(p["added"]["type"], "polygon", "{p}");
+    let same_points = |got: &Value, clicked: &Value| {
+        let (got, clicked) = (got.as_array().unwrap(), clicked.as_array().unwrap());
+        got.len() == clicked.len() && got.iter().zip(clicked).all(|(g, c)| near(&g["x"], c[0].as_f64().unwrap()) && near(&g["y"], c[1].as_f64().unwrap()))
+    };
+    assert!(same_points(&p["added"]["vertices"], &p["clicked"]), "{p}");
+    // A path clicked waypoint by waypoint, not looping (the switch turned off).
+    let path = &report["drawn_path"];
+    assert_eq!(path["mode"]["looping"], false, "{path}");
+    assert!(same_points(&path["mode"]["waypoints"], &path["clicked"]), "{path}");
+    // Keys held when the page loses focus stop the leader; so does a gamepad let go.
+    assert_eq!(report["leader_before_blur"]["mode"], "velocity", "{}", report["leader_before_blur"]);
+    assert!(report["leader_before_blur"]["velocity"]["y"].as_f64().unwrap() > 0.0);
+    assert_eq!(report["leader_after_blur"]["mode"], "hold", "{}", report["leader_after_blur"]);
+    let pad = &report["leader_with_pad"]["velocity"];
+    let half = report["max_speed"].as_f64().unwrap() / 2.0;
+    assert!((pad["x"].as_f64().unwrap() - half).abs() < 1e-9 && pad["y"].as_f64().unwrap().abs() < 1e-9, "the stick half right gave {pad}");
+    assert_eq!(report["leader_pad_released"]["mode"], "hold", "{}", report["leader_pad_released"]);
+    // The plots scroll on, painted, and the hovered vehicle's error is plotted.
+    let plots = &report["plots"];
+    assert!(plots["after"]["last_time"].as_f64() > plots["before"]["last_time"].as_f64(), "{plots}");
+    assert!(plots["after"]["painted"].as_array().unwrap().iter().all(|n| n.as_u64().unwrap() > 100), "{plots}");
+    assert_eq!(plots["after"]["hovered"], plots["hovered_vehicle"], "{plots}");
     // A gain set on one page reaches the session and another page; a bad
     // value shows the server's error and changes nothing.
     assert_eq!(report["k_vl_after"].as_f64(), Some(0.0234));
@@ -91,6 +121,17 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     // The other page saw the first one's leader command.
     assert!(report["api_leader"].is_object());
     assert_eq!(report["other_page_leader"], report["api_leader"]);
+    // Everything the pages sent and received holds to api/ (Ajv, the
+    // schemas there), and it was the whole range of what they speak.
+    assert_eq!(report["contract_problems"], serde_json::json!([]), "traffic outside the contract in api/");
+    let t = &report["traffic"];
+    assert!(t["http"].as_u64().unwrap() > 5, "{t}");
+    for kind in ["add_obstacle", "move_obstacle", "pause", "remove_obstacle", "resume", "set_leader", "update"] {
+        assert!(t["sent"].as_array().unwrap().iter().any(|k| k == kind), "no {kind} sent: {t}");
+    }
+    for kind in ["ack", "description", "error", "event", "state"] {
+        assert!(t["received"].as_array().unwrap().iter().any(|k| k == kind), "no {kind} received: {t}");
+    }
     // Loading to the first drawn frame, for the record.
     println!("first frame {} ms after loading", report["first_frame_ms"]);
 }

@@ -102,7 +102,7 @@ export class SessionView {
       ]),
     );
     this.deleteButton = el("button", { class: "delete-obstacle", disabled: true, onclick: () => this.removeSelected() }, "delete obstacle");
-    this.loopPath = el("input", { type: "checkbox", checked: true });
+    this.loopPath = el("input", { type: "checkbox", class: "loop-path", checked: true });
     this.settings = el("div", { class: "settings" });
     root.append(
       el(

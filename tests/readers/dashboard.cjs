@@ -32,6 +32,47 @@ function describe(id) {
   });
 }
 
+const { check } = require("./api_schemas.cjs");
+
+/** What a page says to the server and hears back, for api_schemas.cjs:
+ * its fetches (from the page's responses) and its WebSocket messages
+ * (from the stream's worker, which holds the socket). */
+async function recordTraffic(page, traffic) {
+  await page.evaluateOnNewDocument(() => {
+    const W = window.Worker;
+    window.__traffic = { sent: [], received: [] };
+    window.Worker = class extends W {
+      constructor(...a) {
+        super(...a);
+        this.addEventListener("message", ({ data: d }) => {
+          if (d.message) window.__traffic.received.push(d.message);
+          // A state's vehicles travel packed; the rest of it as received.
+          else if (d.state) window.__traffic.received.push({ ...d.state, vehicles: [] });
+        });
+      }
+      postMessage(m, t) {
+        if (m?.send) window.__traffic.sent.push(JSON.parse(m.send));
+        return super.postMessage(m, t);
+      }
+    };
+  });
+  const prefix = new URL(base).pathname;
+  page.on("response", async (r) => {
+    const u = new URL(r.url());
+    const req = r.request();
+    if (!u.pathname.startsWith(prefix + "v1/") || req.resourceType() === "websocket") return;
+    const h = { method: req.method(), path: "/" + u.pathname.slice(prefix.length), status: r.status() };
+    if (req.postData()) h.request = JSON.parse(req.postData());
+    traffic.http.push(h);
+    if ((r.headers()["content-type"] ?? "").startsWith("application/json")) h.response = await r.json().catch(() => undefined);
+  });
+  return async () => {
+    const t = await page.evaluate(() => window.__traffic);
+    traffic.sent.push(...t.sent);
+    traffic.received.push(...t.received);
+  };
+}
+
 const step = (name) => process.stderr.write(`step: ${name}\n`);
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
@@ -48,8 +89,10 @@ async function until(f, ms = 5000) {
 
 withBrowser(async (browser) => {
   const report = { console_errors: [] };
+  const traffic = { http: [], sent: [], received: [] };
   {
     const page = await browser.newPage();
+    const collect = await recordTraffic(page, traffic);
     page.on("console", (m) => m.type() === "error" && report.console_errors.push(m.text()));
     page.on("pageerror", (e) => report.console_errors.push(String(e)));
     page.on("error", (e) => report.console_errors.push(`the page crashed: ${e}`));
@@ -189,9 +232,96 @@ withBrowser(async (browser) => {
       report.rectangle_deleted = !!(await until(async () => !(await api(`v1/sessions/${id}/obstacles`)).some((o) => o.id === added.id)));
     }
 
+    step("Drawing a circle and a polygon");
+    // A circle dragged from its centre; a polygon clicked vertex by vertex.
+    const toWorld = (p) => page.evaluate((x, y) => window.formationView.toWorld(x, y), p.x - box.x, p.y - box.y);
+    const newObstacle = async (before) =>
+      until(async () => (await api(`v1/sessions/${id}/obstacles`)).find((o) => !before.some((p) => p.id === o.id)));
+    let known = await api(`v1/sessions/${id}/obstacles`);
+    await page.click("button.tool-circle");
+    const cc = { x: box.x + box.width * 0.25, y: box.y + box.height * 0.75 };
+    await drag(cc, { x: cc.x + 30, y: cc.y + 40 });
+    report.drawn_circle = { center: await toWorld(cc), radius_px: 50, scale: await page.evaluate(() => window.formationView.view.scale), added: await newObstacle(known) };
+    known = await api(`v1/sessions/${id}/obstacles`);
+    await page.click("button.tool-polygon");
+    const corners = [{ x: box.x + box.width * 0.4, y: box.y + box.height * 0.8 }, { x: box.x + box.width * 0.48, y: box.y + box.height * 0.8 }, { x: box.x + box.width * 0.44, y: box.y + box.height * 0.7 }];
+    for (const c of corners) await page.mouse.click(c.x, c.y);
+    await page.keyboard.press("Enter");
+    report.drawn_polygon = { clicked: await Promise.all(corners.map(toWorld)), added: await newObstacle(known) };
+
+    step("Drawing a path");
+    // A path of waypoints, once (the loop switched off).
+    await page.click("input.loop-path");
+    await page.click("button.tool-path");
+    const stops = [{ x: box.x + box.width * 0.55, y: box.y + box.height * 0.4 }, { x: box.x + box.width * 0.65, y: box.y + box.height * 0.45 }];
+    for (const c of stops) await page.mouse.click(c.x, c.y);
+    await page.keyboard.press("Enter");
+    report.drawn_path = {
+      clicked: await Promise.all(stops.map(toWorld)),
+      mode: await until(async () => {
+        const m = (await api(`v1/sessions/${id}/leader`)).mode;
+        return m.mode === "path" && m.waypoints.length === 2 ? m : null;
+      }),
+    };
+    await page.click("button.tool-pointer");
+
+    step("The dead-man on losing focus");
+    // Held keys count for nothing once the page loses focus.
+    await page.keyboard.down("ArrowUp");
+    report.leader_before_blur = await until(async () => {
+      const m = (await api(`v1/sessions/${id}/leader`)).mode;
+      return m.mode === "velocity" ? m : null;
+    });
+    await page.evaluate(() => window.dispatchEvent(new Event("blur")));
+    report.leader_after_blur = await until(async () => {
+      const m = (await api(`v1/sessions/${id}/leader`)).mode;
+      return m.mode === "hold" ? m : null;
+    });
+    await page.keyboard.up("ArrowUp");
+
+    step("A gamepad");
+    // The browser's Gamepad API, given a stick pushed half right, then let go.
+    await page.evaluate(() => {
+      window.__pad = { connected: true, axes: [0.5, 0, 0, 0], buttons: [] };
+      navigator.getGamepads = () => [window.__pad];
+    });
+    report.leader_with_pad = await until(async () => {
+      const m = (await api(`v1/sessions/${id}/leader`)).mode;
+      return m.mode === "velocity" ? m : null;
+    });
+    await page.evaluate(() => (window.__pad.axes = [0, 0, 0, 0]));
+    report.leader_pad_released = await until(async () => {
+      const m = (await api(`v1/sessions/${id}/leader`)).mode;
+      return m.mode === "hold" ? m : null;
+    });
+    report.max_speed = (await describe(id)).leader_limits.max_speed;
+
+    step("The plots");
+    // The plots scroll with the session, and hovering a vehicle plots its own error.
+    const plotted = () =>
+      page.evaluate(() => {
+        const v = window.formationView;
+        const painted = (c) => {
+          const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+          let n = 0;
+          for (let i = 3; i < d.length; i += 4) n += d[i] > 0;
+          return n;
+        };
+        return { last_time: v.history.at(-1)[0], points: v.history.length, painted: [painted(v.plot), painted(v.plot2)], hovered: v.plotted?.vehicle ?? null };
+      });
+    const plotA = await plotted();
+    const some = (await api(`v1/sessions/${id}/state`)).vehicles.length - 1;
+    const [hx, hy] = await page.evaluate((i) => { const d = window.formationView.drawnVehicles[i]; return window.formationView.toScreen(d.x, d.y); }, some);
+    await page.mouse.move(box.x + hx, box.y + hy);
+    await sleep(1000);
+    const plotB = await plotted();
+    report.plots = { before: plotA, after: plotB, hovered_vehicle: some };
+    await page.mouse.move(box.x + 5, box.y + 5);
+
     step('A second page');
     // A second page on the same session sees the first one's commands.
     const other = await browser.newPage();
+    const collectOther = await recordTraffic(other, traffic);
     other.on("pageerror", (e) => report.console_errors.push(String(e)));
     await other.goto(`${base}#/sessions/${id}`, { waitUntil: "domcontentloaded" });
     await other.waitForFunction(() => window.formationView?.drawn?.vehicles > 0, { timeout: 10000 });
@@ -233,7 +363,15 @@ withBrowser(async (browser) => {
         return m?.mode === "go_to" && t && m.target.x === t.x && m.target.y === t.y ? m.target : null;
       }, report.api_leader),
     );
+    await collectOther();
+    await collect();
     await other.close();
   }
+  report.traffic = {
+    http: traffic.http.length,
+    sent: [...new Set(traffic.sent.map((m) => m.type))].sort(),
+    received: [...new Set(traffic.received.map((m) => m.type))].sort(),
+  };
+  report.contract_problems = check(traffic);
   return report;
 });
