@@ -223,3 +223,54 @@ async fn the_dashboard_reconnects_to_a_restarted_server() {
     assert_eq!(report["came_back"], true);
     assert_eq!(report["connection"], "live");
 }
+
+/// Behind a reverse proxy under a path prefix, and over TLS: the page's
+/// URLs are all relative and its WebSocket is `wss:` when the page is
+/// `https:`. The proxy (in `dashboard_proxy.cjs`) serves HTTPS at
+/// `/formation/` and forwards to this server, itself on TLS.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_works_under_a_path_prefix_and_over_tls() {
+    let made = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let dir = common::temp_dir("web-tls");
+    let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
+    std::fs::write(&cert, made.cert.pem()).unwrap();
+    std::fs::write(&key, made.key_pair.serialize_pem()).unwrap();
+    let mut cfg = test_config();
+    cfg.demo = true;
+    cfg.tls = Some(formation_server::config::TlsFiles { cert: cert.clone(), key: key.clone() });
+    let srv = TestServer::start(cfg).await;
+    let server = format!("https://localhost:{}/", srv.addr.port());
+
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/dashboard_proxy.cjs");
+    let mut cmd = tokio::process::Command::new("node");
+    cmd.arg(&script).arg(&server).arg(&cert).arg(&key).kill_on_drop(true);
+    let out = tokio::time::timeout(Duration::from_secs(120), cmd.output()).await.unwrap().expect("node runs");
+    assert!(out.status.success(), "the browser run failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    println!("{report}");
+
+    let leader = &report["server_leader"];
+    for (name, page, origin) in [
+        ("proxied", &report["proxied"], format!("https://localhost:{}/formation/", report["proxy_port"])),
+        ("direct", &report["direct"], server.clone()),
+    ] {
+        assert_eq!(page["errors"], serde_json::json!([]), "{name}: {page}");
+        assert_eq!(page["failed"], serde_json::json!([]), "{name}: requests failed: {page}");
+        // Every request the page made went under its own base, prefix and all.
+        let requests = page["requests"].as_array().unwrap();
+        assert!(requests.len() > 5, "{name}: {page}");
+        assert!(requests.iter().all(|u| u.as_str().unwrap().starts_with(&origin)), "{name}: a request left {origin}: {page}");
+        assert_eq!(page["sessions"], serde_json::json!([1]), "{name}: {page}");
+        // Its stream went over wss:, under the same base.
+        let socket = page["socket"].as_str().unwrap();
+        assert!(socket.starts_with(&origin.replacen("https:", "wss:", 1)), "{name}: the socket went to {socket}");
+        assert!(page["drawn"].as_u64().unwrap() > 0, "{name}: {page}");
+        assert_eq!(page["connection"], "live", "{name}: {page}");
+        assert!(page["leader"].is_object(), "{name}: the click did not steer: {page}");
+    }
+    // The last click, seen by the server itself.
+    let target = &report["direct"]["leader"];
+    assert_eq!(leader["mode"]["target"], *target, "the server's leader: {leader}");
+    // The proxy forwarded the stream's upgrade too.
+    assert!(report["proxy_saw"].as_array().unwrap().iter().any(|u| u.as_str().unwrap().starts_with("/formation/v1/sessions/1/ws")), "{}", report["proxy_saw"]);
+}

@@ -7,7 +7,9 @@
 //! - **Origin**: a browser sends the page's origin with every WebSocket
 //!   upgrade and every cross-origin request; an upgrade or a request that
 //!   changes something from an origin not in `--origins` is refused, so a
-//!   page the user visits cannot drive their sessions. Clients that are not
+//!   page the user visits cannot drive their sessions. The server's own
+//!   pages (the dashboard: an origin whose host and port are the `Host`)
+//!   are always allowed. Clients that are not
 //!   browsers send no `Origin` and are not affected.
 //!
 //! Both refusals are 403 with the usual error body.
@@ -48,6 +50,17 @@ pub fn host_allowed(allowed: &[String], listen: SocketAddr, host: &str) -> bool 
         || allowed.iter().any(|a| a == "*" || *a == name || a.eq_ignore_ascii_case(host.trim()))
 }
 
+/// Whether a page's `origin` is this server as the browser reached it:
+/// its host and port are the request's `Host` (already one of this
+/// server's names, above). The scheme is not compared, so that a proxy
+/// which ends TLS and keeps the `Host` still serves the dashboard; a
+/// page of another name or port is a different origin.
+pub fn same_origin(origin: &str, host: Option<&str>) -> bool {
+    let Some(host) = host else { return false };
+    let authority = origin.strip_prefix("https://").or_else(|| origin.strip_prefix("http://"));
+    authority.is_some_and(|a| !a.is_empty() && !a.contains('/') && a.eq_ignore_ascii_case(host.trim()))
+}
+
 pub async fn guard(State(state): State<App>, req: Request, next: Next) -> Response {
     let cfg = state.config();
     if let Some(host) = req.headers().get(header::HOST).and_then(|h| h.to_str().ok()) {
@@ -64,7 +77,8 @@ pub async fn guard(State(state): State<App>, req: Request, next: Next) -> Respon
     if let Some(origin) = req.headers().get(header::ORIGIN) {
         let upgrade = req.headers().get(header::UPGRADE).is_some_and(|u| u.as_bytes().eq_ignore_ascii_case(b"websocket"));
         let changes = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
-        let allowed = origin.to_str().is_ok_and(|o| origin_allowed(&cfg.origins, o));
+        let host = req.headers().get(header::HOST).and_then(|h| h.to_str().ok());
+        let allowed = origin.to_str().is_ok_and(|o| same_origin(o, host) || origin_allowed(&cfg.origins, o));
         if (upgrade || changes) && !allowed {
             return ApiError::new(
                 StatusCode::FORBIDDEN,
@@ -93,5 +107,24 @@ mod tests {
             assert!(!host_allowed(&allowed, listen, bad), "{bad}");
         }
         assert!(host_allowed(&["*".to_string()], listen, "anything.example"));
+    }
+
+    #[test]
+    fn a_page_of_this_server_is_its_own_origin() {
+        for (origin, host) in [("http://formation.example:8080", "formation.example:8080"), ("https://Formation.Example", "formation.example"), ("https://localhost:8443", "localhost:8443")] {
+            assert!(same_origin(origin, Some(host)), "{origin} {host}");
+        }
+        for (origin, host) in [
+            ("http://formation.example:8081", "formation.example:8080"),
+            ("http://evil.example", "formation.example"),
+            ("http://formation.example", "formation.example:80"),
+            ("null", "formation.example"),
+            ("ws://formation.example", "formation.example"),
+            ("http://formation.example/x", "formation.example/x"),
+            ("http://", ""),
+        ] {
+            assert!(!same_origin(origin, Some(host)), "{origin} {host}");
+        }
+        assert!(!same_origin("http://localhost:8080", None));
     }
 }

@@ -6,13 +6,14 @@ const puppeteer = require("puppeteer-core");
 
 /** Runs `body(browser)` in a fresh headless Chromium, prints what it
  * returns as one JSON line, and exits non-zero if it throws. `gpu: true`
- * leaves Chromium's own rendering choice (for measurements). */
-async function withBrowser(body, { gpu = false } = {}) {
+ * leaves Chromium's own rendering choice (for measurements); `args`
+ * are more of Chromium's switches. */
+async function withBrowser(body, { gpu = false, args = [] } = {}) {
   try {
     const browser = await puppeteer.launch({
       executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
       headless: true,
-      args: ["--no-sandbox", "--disable-dev-shm-usage", "--window-size=1280,800", ...(gpu ? [] : ["--disable-gpu"])],
+      args: ["--no-sandbox", "--disable-dev-shm-usage", "--window-size=1280,800", ...(gpu ? [] : ["--disable-gpu"]), ...args],
       defaultViewport: { width: 1280, height: 800 },
     });
     let out;
