@@ -87,7 +87,8 @@ export class SessionView {
     this.trails = [];
     this.history = [];
     this.view = { cx: 0, cy: 0, scale: 10, fitted: false };
-    this.follow = el("input", { type: "checkbox" });
+    // Centred on the leader until the user pans away.
+    this.follow = el("input", { type: "checkbox", class: "follow", checked: true });
     this.canvas = el("canvas", { class: "scene" });
     this.plot = el("canvas", { class: "plot" });
     this.plot2 = el("canvas", { class: "plot" });
@@ -458,6 +459,7 @@ export class SessionView {
         const dx = e.offsetX - drag.px, dy = e.offsetY - drag.py;
         if (Math.hypot(dx, dy) > 4) drag.moved = true;
         if (drag.moved) {
+          this.follow.checked = false;
           this.view.cx = drag.cx - dx / this.view.scale;
           this.view.cy = drag.cy + dy / this.view.scale;
         }
@@ -598,7 +600,8 @@ export class SessionView {
     if (!this.cur) return [];
     if (!this.prev || this.prev.vehicles.length !== this.cur.vehicles.length) return this.cur.vehicles;
     const span = Math.max(1, this.cur.at - this.prev.at);
-    const t = Math.min(1, (now - this.cur.at) / span);
+    // (A frame may start before the state that arrived in it: t < 0.)
+    const t = Math.max(0, Math.min(1, (now - this.cur.at) / span));
     return this.cur.vehicles.map((v, i) => {
       const p = this.prev.vehicles[i];
       return {

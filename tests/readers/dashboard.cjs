@@ -131,6 +131,11 @@ withBrowser(async (browser) => {
       }));
       return { drawn: v.drawn, tick: cur.tick, pixels, beyond, background: at(2, 2), links: v.links.length, obstacles: v.obstacles.size, places: v.places.length };
     });
+    // It follows the leader from the start: the leader drawn at the middle.
+    report.follows = await page.evaluate(() => {
+      const v = window.formationView, [x, y] = v.toScreen(v.leader.position.x, v.leader.position.y);
+      return { checked: document.querySelector("input.follow").checked, leader_off_centre_px: Math.hypot(x - v.canvas.clientWidth / 2, y - v.canvas.clientHeight / 2) };
+    });
     report.ticks_drawn = [tickA, scene.drawn.tick];
     report.vehicles_drawn = scene.drawn.vehicles;
     report.vehicles_with_paint = scene.pixels.filter((p) => p[3] > 0 && (p[0] > 60 || p[1] > 60)).length;
@@ -172,7 +177,7 @@ withBrowser(async (browser) => {
       for (let i = 1; i <= 8; i++) await page.mouse.move(from.x + ((to.x - from.x) * i) / 8, from.y + ((to.y - from.y) * i) / 8);
       await page.mouse.up();
     };
-    await page.evaluate(() => (document.querySelector("input[type=checkbox]").checked = false));
+    await page.evaluate(() => (document.querySelector("input.follow").checked = false));
 
     step('The arrow keys');
     // The arrow keys drive the leader; letting go stops it.
