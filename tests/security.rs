@@ -365,6 +365,9 @@ async fn sessions_share_a_budget_and_creation_is_rate_limited() {
     assert_eq!(statuses.iter().filter(|(s, _)| *s == 201).count(), 2, "{statuses:?}");
     let refused = statuses.iter().find(|(s, _)| *s == 429).expect("a refused creation");
     assert_eq!(refused.1["code"], "rate_limited");
+    // With when to try again, for clients that back off by themselves.
+    let again = srv.http.post(srv.url("/v1/sessions")).json(&diamond(10.0)).send().await.unwrap();
+    assert_eq!((again.status().as_u16(), again.headers().get("retry-after").map(|v| v.to_str().unwrap().to_string())), (429, Some("1".to_string())));
     assert_eq!(srv.get("/v1/sessions").await.as_array().unwrap().len(), 2);
     srv.stop().await;
 }

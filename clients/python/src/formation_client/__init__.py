@@ -1,0 +1,28 @@
+"""A client for formation-server: sessions over HTTP, live streams and
+commands over its WebSocket, recordings, trajectories and parameter sweeps.
+
+    from formation_client import Client
+    c = Client("http://127.0.0.1:8080")
+    s = c.create("paper-fig6-diamond", seed=3, paused=True)
+    traj = s.trajectory(60)          # arrays: traj.positions (T, n, 2), traj.error_max ...
+    with s.stream() as live:
+        s.resume()
+        for state in live:
+            print(state.tick, state.metrics.formation_error_max)
+
+See docs/python.md in the repository.
+"""
+
+from .arrays import StateArrays, Trajectory
+from .client import Client, Session
+from .errors import Disconnected, FormationError
+from .experiment import SweepResult, settle_time, sweep, trajectory
+from .models import Ack, AdvanceResult, Health, Leader, Metrics, PresetSummary, Recording, SessionInfo, State, Vehicle
+from .stream import AsyncStream, Stream
+
+__all__ = [
+    "Ack", "AdvanceResult", "AsyncStream", "Client", "Disconnected", "FormationError", "Health", "Leader", "Metrics",
+    "PresetSummary", "Recording", "Session", "SessionInfo", "State", "StateArrays", "Stream", "SweepResult", "Trajectory",
+    "Vehicle", "settle_time", "sweep", "trajectory",
+]
+__version__ = "0.1.0"

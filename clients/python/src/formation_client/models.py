@@ -1,0 +1,257 @@
+"""Typed views of what the server sends, matching ``api/openapi.json`` and
+``api/ws/`` (``tests/test_contract.py`` fails when they drift apart).
+
+Each model is a frozen dataclass built from the JSON by :func:`build`;
+fields the server adds later are ignored here until the model learns them.
+Obstacles, leader modes and specs stay plain dicts: they are what a client
+writes as much as reads, in the API's own shapes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import typing
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional
+
+
+@dataclass(frozen=True)
+class V2:
+    x: float
+    y: float
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """The formation's metrics at one tick (``MetricsWire``)."""
+
+    formation_error_max: float
+    formation_error_rms: float
+    contacts: int
+    vehicle_obstacle_contacts: int
+    vehicle_vehicle_contacts: int
+    active_contacts: int
+    faulted: int
+    min_clearance: Optional[float] = None
+    min_clearance_run: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class Timing:
+    """How well a session keeps its schedule (``TimingWire``)."""
+
+    late_ticks: int
+    skipped_ticks: int
+    lateness_max_ms: float
+    step_time_mean_us: float
+
+
+@dataclass(frozen=True)
+class Links:
+    ws: str
+    foxglove: str
+
+
+@dataclass(frozen=True)
+class RecordingStatus:
+    state: str
+    messages: int
+    states: int
+    dropped_states: int
+    dropped_events: int
+    file: Optional[str] = None
+    error: Optional[str] = None
+
+
+@dataclass(frozen=True)
+class SessionInfo:
+    """A session's status, settings and metrics (``SessionInfo``)."""
+
+    id: int
+    status: str
+    created_at_ms: int
+    rate_hz: float
+    real_time_factor: float
+    unthrottled: bool
+    tick: int
+    sim_time: float
+    vehicles: int
+    obstacles: int
+    clients: int
+    metrics: Metrics
+    timing: Timing
+    links: Links
+    name: Optional[str] = None
+    preset: Optional[str] = None
+    error: Optional[str] = None
+    recording: Optional[RecordingStatus] = None
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """One vehicle at one tick (``VehicleOut``)."""
+
+    x: float
+    y: float
+    theta: float
+    speed: float
+    omega: float
+    handle: V2
+    error: float
+    status: str
+    clearance: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class Leader:
+    """The virtual leader (``LeaderOut``); ``mode`` as the API writes it."""
+
+    position: V2
+    velocity: V2
+    heading: float
+    mode: Dict[str, Any]
+    arrived: bool
+    waypoint: Optional[int] = None
+
+
+@dataclass(frozen=True)
+class State:
+    """Every vehicle, the leader and the metrics at one tick (``StateFrame``).
+
+    ``skipped`` counts the frames this client let go by before this one
+    because it read more slowly than they came (0 from HTTP)."""
+
+    session: int
+    tick: int
+    sim_time: float
+    command_seq: int
+    paused: bool
+    vehicles: List[Vehicle]
+    leader: Leader
+    metrics: Metrics
+    forces: Optional[List[Dict[str, Any]]] = None
+    skipped: int = 0
+
+    def arrays(self) -> "StateArrays":
+        """The vehicles as numpy arrays; see :class:`StateArrays`."""
+        from .arrays import StateArrays
+
+        return StateArrays.of(self)
+
+
+@dataclass(frozen=True)
+class Recording:
+    """A recording on the server (``RecordingInfo``)."""
+
+    name: str
+    size: int
+    state: str
+    session: Optional[int] = None
+    start_ns: Optional[int] = None
+    end_ns: Optional[int] = None
+    message_count: Optional[int] = None
+
+    @property
+    def duration_s(self) -> Optional[float]:
+        if self.start_ns is None or self.end_ns is None:
+            return None
+        return (self.end_ns - self.start_ns) / 1e9
+
+
+@dataclass(frozen=True)
+class PresetSummary:
+    """A preset in the list; ``duration`` is the sim time after which the
+    paper's claim can be checked."""
+
+    name: str
+    description: str
+    duration: float
+
+
+@dataclass(frozen=True)
+class AdvanceResult:
+    """What ``advance`` did (``AdvanceResult``)."""
+
+    steps: int
+    tick: int
+    sim_time: float
+    metrics: Metrics
+
+
+@dataclass(frozen=True)
+class Health:
+    status: str
+    sessions: int
+    uptime_s: float
+    version: str
+
+
+@dataclass(frozen=True)
+class Ack:
+    """A command applied (``Ack``): the first tick that reflects it."""
+
+    tick: int
+    command_seq: int
+    request_id: Optional[Any] = None
+    result: Optional[Any] = None
+
+
+if typing.TYPE_CHECKING:  # pragma: no cover
+    from .arrays import StateArrays
+
+_HINTS: Dict[type, Dict[str, Any]] = {}
+
+
+def _hints(cls: type) -> Dict[str, Any]:
+    if cls not in _HINTS:
+        _HINTS[cls] = typing.get_type_hints(cls, vars(sys.modules[__name__]))
+    return _HINTS[cls]
+
+
+def _convert(tp: Any, value: Any) -> Any:
+    if value is None:
+        return None
+    origin = typing.get_origin(tp)
+    if origin is typing.Union:
+        inner = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _convert(inner[0], value) if len(inner) == 1 else value
+    if origin in (list, List):
+        (item,) = typing.get_args(tp)
+        return [_convert(item, v) for v in value]
+    if dataclasses.is_dataclass(tp):
+        return build(tp, value)
+    if tp is float and isinstance(value, int):
+        return float(value)
+    return value
+
+
+T = typing.TypeVar("T")
+
+
+def build(cls: typing.Type[T], data: Dict[str, Any]) -> T:
+    """``cls`` from its JSON object; unknown keys are left out."""
+    hints = _hints(cls)
+    kwargs = {f.name: _convert(hints[f.name], data[f.name]) for f in dataclasses.fields(cls) if f.name in data}
+    return cls(**kwargs)  # type: ignore[call-arg]
+
+
+#: Which schema in api/ each model mirrors (checked by tests/test_contract.py).
+SCHEMAS = {
+    V2: "V2",
+    Metrics: "MetricsWire",
+    Timing: "TimingWire",
+    Links: "SessionLinks",
+    RecordingStatus: "RecordingStatus",
+    SessionInfo: "SessionInfo",
+    Vehicle: "VehicleOut",
+    Leader: "LeaderOut",
+    State: "StateFrame",
+    Recording: "RecordingInfo",
+    PresetSummary: "PresetSummary",
+    AdvanceResult: "AdvanceResult",
+    Health: "Health",
+    Ack: "Ack",
+}
+#: Fields of ours that the server does not send.
+CLIENT_ONLY = {State: {"skipped"}}
