@@ -177,6 +177,24 @@ async fn sessions_keep_their_rates_and_advance_when_paused() {
     assert_eq!(s, 200);
     let (_, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(json!({ "steps": 100 }))).await;
     assert!((v["sim_time"].as_f64().unwrap() - (target + 1.0)).abs() < 1e-6, "{v}");
+    assert!(v.get("samples").is_none(), "{v}");
+
+    // With samples on the way: every 30 steps of 100, and the last one.
+    let tick = v["tick"].as_u64().unwrap();
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(json!({ "steps": 100, "sample_every": 30 }))).await;
+    assert_eq!(s, 200, "{v}");
+    let ticks: Vec<u64> = v["samples"].as_array().unwrap().iter().map(|x| x["tick"].as_u64().unwrap()).collect();
+    assert_eq!(ticks, [30, 60, 90, 100].map(|d| tick + d), "{v}");
+    let last = v["samples"].as_array().unwrap().last().unwrap();
+    assert_eq!((&last["metrics"], &last["sim_time"]), (&v["metrics"], &v["sim_time"]));
+    // The same state as one advance without samples would give.
+    let state = srv.get(&format!("/v1/sessions/{slow}")).await;
+    assert_eq!(state["tick"].as_u64(), Some(tick + 100));
+    for (body, field) in [(json!({ "steps": 10, "sample_every": 0 }), "sample_every"), (json!({ "steps": 1_000_000, "sample_every": 1 }), "sample_every")] {
+        let (s, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(body)).await;
+        assert!(s == 422 || s == 400, "{v}");
+        assert_eq!(v["field"], field, "{v}");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -340,6 +358,15 @@ async fn limits_are_enforced_with_clear_errors() {
         }
     }
     assert!((8..=12).contains(&limited), "{limited} of 20 refused");
+    // `advance` is not counted: a sweep advances many sessions at once.
+    tokio::time::sleep(2 * SEC).await;
+    let (s, v) = srv.call("PATCH", &format!("/v1/sessions/{a}"), Some(json!({ "paused": true }))).await;
+    assert_eq!(s, 200, "{v}");
+    for _ in 0..20 {
+        let (s, v) = srv.call("POST", &format!("/v1/sessions/{a}/advance"), Some(json!({ "steps": 1 }))).await;
+        assert_eq!(s, 200, "{v}");
+    }
+    srv.call("PATCH", &format!("/v1/sessions/{a}"), Some(json!({ "paused": false }))).await;
     // One client per session.
     let mut ws = srv.ws(&format!("/v1/sessions/{a}/ws")).await;
     ws.next_of("description", 5 * SEC).await.unwrap();

@@ -5,7 +5,8 @@ measurement, not a test; docs/python.md has the figures):
   1,000 vehicles: at 25 Hz, and asked for 1,000 Hz from a session ticking
   1,000 times a second;
 - a 50-run sweep (k_VL, ten values x five seeds, the Fig. 6 diamond, 150 s
-  each) side by side, and the same 50 runs one after another.
+  each) side by side, and the same 50 runs one after another; and the same
+  on the Fig. 10 passage (12 vehicles, 600 s each), which has more to step.
 
     python bench.py [--url URL] [--seconds 10] [--skip-sweep]
 """
@@ -63,6 +64,10 @@ def main() -> None:
             print({"sweep": "one after another", "runs": len(one.rows), "wall_s": round(one.wall_s, 2), "speed_up": round(one.wall_s / side.wall_s, 2)}, flush=True)
             same = all(abs(x["final_error"] - y["final_error"]) < 1e-12 for x, y in zip(side.rows, one.rows))
             print({"same_results": same})
+            # Runs with more to step: the Fig. 10 passage, 12 vehicles, 600 s each.
+            for parallel in (None, 1):
+                r = sweep(c, "paper-fig10-passage", {"k_vl": values}, seeds=range(1, 6), until=600, parallel=parallel)
+                print({"sweep": "fig10, " + ("side by side" if parallel is None else "one after another"), "runs": len(r.rows), "wall_s": round(r.wall_s, 2)}, flush=True)
 
 
 if __name__ == "__main__":

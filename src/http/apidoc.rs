@@ -348,6 +348,7 @@ fn constrain(schemas: &mut Value, l: &Limits) {
     set("SessionSpec", "vehicles", json!({ "maxItems": l.max_vehicles }));
     set("SessionSpec", "obstacles", json!({ "maxItems": l.max_obstacles }));
     set("AdvanceRequest", "steps", json!({ "minimum": 1, "maximum": l.max_advance_steps }));
+    set("AdvanceRequest", "sample_every", json!({ "minimum": 1, "maximum": l.max_advance_steps }));
     // Exactly one of the two (a null one is not given).
     schemas["AdvanceRequest"]["oneOf"] = json!([
         { "required": ["steps"], "properties": { "steps": { "type": "integer" } } },

@@ -7,7 +7,7 @@ use formation_core::{LeaderMode, ObstacleId, ObstacleShape};
 
 use crate::config::{check_name, Limits};
 use crate::registry::Entry;
-use crate::session::{Advance, SessionError, Update};
+use crate::session::{Advance, AdvanceOrder, SessionError, Update};
 use crate::wire::{AdvanceRequest, LeaderModeWire, ObstacleWire, SessionInfo, SessionPatch};
 
 /// The status, settings and metrics of a session, from its hub's latest
@@ -72,10 +72,14 @@ pub fn update(limits: &Limits, p: SessionPatch) -> Result<Update, SessionError> 
     })
 }
 
-pub fn advance(r: AdvanceRequest) -> Result<Advance, SessionError> {
-    match (r.steps, r.until) {
-        (Some(n), None) => Ok(Advance::Steps(n)),
-        (None, Some(t)) => Ok(Advance::Until(t)),
-        _ => Err(SessionError::invalid("steps", "give exactly one of steps or until")),
+pub fn advance(r: AdvanceRequest) -> Result<AdvanceOrder, SessionError> {
+    let advance = match (r.steps, r.until) {
+        (Some(n), None) => Advance::Steps(n),
+        (None, Some(t)) => Advance::Until(t),
+        _ => return Err(SessionError::invalid("steps", "give exactly one of steps or until")),
+    };
+    if r.sample_every == Some(0) {
+        return Err(SessionError::invalid("sample_every", "must be 1 or more steps"));
     }
+    Ok(AdvanceOrder { advance, sample_every: r.sample_every })
 }

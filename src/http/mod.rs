@@ -145,12 +145,16 @@ pub fn router(registry: Registry, local_addr: SocketAddr) -> Router {
 }
 
 /// Counts requests and error responses, and applies the command rate limit
-/// to every request that changes a session.
+/// to every request that changes a session, but `advance`: its cost is the
+/// steps it asks for (bounded, on the bulk-stepping threads), not how
+/// often, and a parameter sweep advances many paused sessions side by side.
 async fn edge(State(state): State<App>, req: Request, next: Next) -> Response {
     let t = state.telemetry().clone();
     t.http_requests.inc();
+    let path = req.uri().path();
     let changes = matches!(*req.method(), Method::POST | Method::PUT | Method::PATCH | Method::DELETE)
-        && req.uri().path().starts_with("/v1/sessions/");
+        && path.starts_with("/v1/sessions/")
+        && !path.ends_with("/advance");
     if changes {
         let peer = req.extensions().get::<ConnectInfo<SocketAddr>>().map(|c| c.0.ip());
         if !state.allow_command(peer) {

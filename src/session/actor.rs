@@ -15,10 +15,10 @@ use formation_core::{ObstacleError, ObstacleId, World};
 use super::background;
 use super::command::{Command, Reply, Request};
 use super::handle::Inner;
-use super::{Advance, Applied, Described, Moment, Offer, Pacing, Published, SessionError, SessionLimits, Sink, Source, Update, Want};
+use super::{Advance, AdvanceOrder, Applied, Described, Moment, Offer, Pacing, Published, SessionError, SessionLimits, Sink, Source, Update, Want};
 use crate::telemetry::Telemetry;
 use crate::wire::{
-    AdvanceResult, EventMessage, EventWire, GainsPatch, LeaderLimitsPatch, LeaderModeWire, MetricsWire, ObstacleWire,
+    AdvanceResult, AdvanceSample, EventMessage, EventWire, GainsPatch, LeaderLimitsPatch, LeaderModeWire, MetricsWire, ObstacleWire,
     SessionPatch, SessionStatus, StateFrame, TimingWire,
 };
 
@@ -27,6 +27,8 @@ const MAX_BEHIND: Duration = Duration::from_secs(1);
 /// Unthrottled and advancing sessions step in slices of about this much
 /// wall time (on a bulk-stepping thread), then take their commands.
 const SLICE: Duration = Duration::from_millis(2);
+/// The most metrics samples one advance answers with (about 10 MB of JSON).
+const MAX_SAMPLES: u64 = 100_000;
 
 pub(super) struct Actor {
     shared: Arc<Inner>,
@@ -312,8 +314,8 @@ impl Actor {
                 let out = self.update(*update, source);
                 self.answer(reply, out, source);
             }
-            Command::Advance(advance, reply) => {
-                let (me, out) = self.advance(advance, source).await;
+            Command::Advance(order, reply) => {
+                let (me, out) = self.advance(order, source).await;
                 self = me;
                 self.answer(reply, out, source);
             }
@@ -426,11 +428,18 @@ impl Actor {
         Ok(a)
     }
 
-    async fn advance(self, advance: Advance, source: Source) -> (Self, Result<AdvanceResult, SessionError>) {
-        match self.steps(advance) {
-            Ok(steps) => self.advance_by(steps, source).await,
-            Err(e) => (self, Err(e)),
+    async fn advance(self, order: AdvanceOrder, source: Source) -> (Self, Result<AdvanceResult, SessionError>) {
+        let steps = match self.steps(order.advance) {
+            Ok(steps) => steps,
+            Err(e) => return (self, Err(e)),
+        };
+        if let Some(every) = order.sample_every {
+            if steps / every > MAX_SAMPLES {
+                let e = SessionError::limit("sample_every", format!("{steps} steps every {every} are {} samples; at most {MAX_SAMPLES}", steps / every));
+                return (self, Err(e));
+            }
         }
+        self.advance_by(steps, order.sample_every, source).await
     }
 
     /// How many steps an advance asks for, within the limit.
@@ -463,17 +472,23 @@ impl Actor {
 
     /// Steps `steps` times in slices on a bulk-stepping thread, offering
     /// each slice's last state, unless the session is stopped.
-    async fn advance_by(mut self, steps: u64, source: Source) -> (Self, Result<AdvanceResult, SessionError>) {
+    async fn advance_by(mut self, steps: u64, sample_every: Option<u64>, source: Source) -> (Self, Result<AdvanceResult, SessionError>) {
         let mut done = 0;
+        let mut samples = sample_every.map(|every| Vec::with_capacity((steps / every + 1) as usize));
         while done < steps {
-            (self, done) = background::run(move || {
+            (self, done, samples) = background::run(move || {
                 let start = std::time::Instant::now();
                 while done < steps && start.elapsed() < SLICE {
                     self.step_once();
                     done += 1;
+                    if let (Some(every), Some(samples)) = (sample_every, samples.as_mut()) {
+                        if done % every == 0 || done == steps {
+                            samples.push(AdvanceSample { tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()) });
+                        }
+                    }
                 }
                 self.offer(Moment::Slice);
-                (self, done)
+                (self, done, samples)
             })
             .await;
             if self.shared.stopping() {
@@ -483,7 +498,7 @@ impl Actor {
         self.command_seq += 1;
         self.emit(source, EventWire::Advanced { steps: done });
         self.offer(Moment::Change);
-        let out = AdvanceResult { steps: done, tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()) };
+        let out = AdvanceResult { steps: done, tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()), samples };
         (self, Ok(out))
     }
 }

@@ -67,6 +67,13 @@ pub enum Advance {
     Until(f64),
 }
 
+/// An advance, and every how many steps to sample the metrics on the way.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdvanceOrder {
+    pub advance: Advance,
+    pub sample_every: Option<u64>,
+}
+
 /// The current settings, obstacles and leader, for a description.
 #[derive(Debug, Clone)]
 pub struct Described {
@@ -90,7 +97,7 @@ pub(super) enum Command {
     MoveObstacle(ObstacleId, Vec2, Reply<(Applied, ObstacleWire)>),
     RemoveObstacle(ObstacleId, Reply<Applied>),
     Update(Box<Update>, Reply<Applied>),
-    Advance(Advance, Reply<AdvanceResult>),
+    Advance(AdvanceOrder, Reply<AdvanceResult>),
     /// The state now, with forces when asked.
     State(bool, Reply<Box<StateFrame>>),
     Obstacles(Reply<Vec<ObstacleWire>>),

@@ -14,7 +14,7 @@ use formation_core::{LeaderMode, ObstacleId, ObstacleShape, Vec2, World};
 
 use super::actor::Actor;
 use super::command::{Command, Reply, Request};
-use super::{Advance, Applied, Described, Failure, Pacing, SessionError, SessionLimits, Sink, Source, Update};
+use super::{AdvanceOrder, Applied, Described, Failure, Pacing, SessionError, SessionLimits, Sink, Source, Update};
 use crate::telemetry::Telemetry;
 use crate::wire::{AdvanceResult, LeaderOut, ObstacleWire, SessionSpec, StateFrame};
 
@@ -154,8 +154,8 @@ impl SessionHandle {
     }
 
     /// Steps a paused session; answers when the steps are done.
-    pub async fn advance(&self, advance: Advance, source: Source) -> Result<AdvanceResult, SessionError> {
-        self.ask(source, |r| Command::Advance(advance, r)).await
+    pub async fn advance(&self, order: AdvanceOrder, source: Source) -> Result<AdvanceResult, SessionError> {
+        self.ask(source, |r| Command::Advance(order, r)).await
     }
 
     /// The state of the latest tick.

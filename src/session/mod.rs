@@ -19,7 +19,7 @@ mod decimation;
 mod handle;
 mod sink;
 
-pub use command::{Advance, Applied, Described, Source, Update};
+pub use command::{Advance, AdvanceOrder, Applied, Described, Source, Update};
 pub use decimation::Decimation;
 pub use handle::{spawn, NewSession, SessionHandle};
 pub use sink::{Failure, FailureHook, Moment, Offer, Published, Sink, Want};

@@ -44,9 +44,21 @@ pub struct AuthInfo {
 }
 
 /// `POST /v1/sessions/{id}/advance` answers when the steps are done.
+#[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, Serialize, JsonSchema)]
 pub struct AdvanceResult {
     pub steps: u64,
+    pub tick: u64,
+    pub sim_time: f64,
+    pub metrics: MetricsWire,
+    /// With `sample_every`: the metrics after every that many steps, the
+    /// last step's among them.
+    pub samples: Option<Vec<AdvanceSample>>,
+}
+
+/// The metrics at one tick of an advance.
+#[derive(Debug, Clone, Serialize, JsonSchema)]
+pub struct AdvanceSample {
     pub tick: u64,
     pub sim_time: f64,
     pub metrics: MetricsWire,

@@ -29,7 +29,9 @@ pub struct SessionPatch {
     pub leader_limits: Option<LeaderLimitsPatch>,
 }
 
-/// Step a paused session: exactly one of `steps` or `until` (simulated seconds).
+/// Step a paused session: exactly one of `steps` or `until` (simulated
+/// seconds); with `sample_every`, the answer carries the metrics every
+/// that many steps on the way (at most 100,000 samples).
 #[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -38,6 +40,8 @@ pub struct AdvanceRequest {
     pub steps: Option<u64>,
     #[serde(default)]
     pub until: Option<f64>,
+    #[serde(default)]
+    pub sample_every: Option<u64>,
 }
 
 /// Move an obstacle by a displacement.

@@ -68,7 +68,14 @@ class Client:
         give_up = time.monotonic() + self.retry_for
         while True:
             try:
-                r = self.http.request(method, path.lstrip("/"), json=body, **kw)
+                try:
+                    r = self.http.request(method, path.lstrip("/"), json=body, **kw)
+                except httpx.RemoteProtocolError:
+                    # A kept-alive connection the server had closed (it
+                    # closes one after answering a refusal without reading
+                    # its body, or after an idle while): nothing was
+                    # answered, so once more on a new one.
+                    r = self.http.request(method, path.lstrip("/"), json=body, **kw)
             except httpx.HTTPError as e:
                 raise FormationError(0, "unreachable", f"{method} {self.url}{path.lstrip('/')}: {e}") from e
             if r.status_code != 429 or time.monotonic() >= give_up:
@@ -262,12 +269,15 @@ class Session:
     def resume(self) -> SessionInfo:
         return self.update(paused=False)
 
-    def advance(self, steps: Optional[int] = None, until: Optional[float] = None) -> AdvanceResult:
+    def advance(self, steps: Optional[int] = None, until: Optional[float] = None, sample_every: Optional[int] = None) -> AdvanceResult:
         """Steps a paused session by ``steps`` ticks, or up to sim time
-        ``until``; answers when done."""
+        ``until``; answers when done. With ``sample_every``, the result's
+        ``samples`` hold the metrics every that many steps on the way."""
         if (steps is None) == (until is None):
             raise ValueError("advance takes exactly one of steps= or until=")
-        body = {"steps": int(steps)} if steps is not None else {"until": float(until)}  # type: ignore[arg-type]
+        body: Dict[str, Any] = {"steps": int(steps)} if steps is not None else {"until": float(until)}  # type: ignore[arg-type]
+        if sample_every is not None:
+            body["sample_every"] = int(sample_every)
         return build(AdvanceResult, self.client.request("POST", self._path("/advance"), body))
 
     def delete(self) -> None:

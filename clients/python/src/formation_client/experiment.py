@@ -6,7 +6,6 @@ from __future__ import annotations
 import copy
 import csv
 import itertools
-import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -167,18 +166,18 @@ def sweep(client: "Client", preset: str, vary: Mapping[str, Sequence[Any]], seed
             _set(body, spec_path(k), v)
         session = client.create(preset=preset if spec is None else None, spec=body, seed=seed, paused=True, record=False)
         try:
-            times, errors, rms = [0.0], [], []
-            m: Metrics = session.metrics()
-            errors.append(m.formation_error_max)
-            rms.append(m.formation_error_rms)
-            steps = max(1, int(math.ceil(until / sample_every)))
-            for i in range(1, steps + 1):
-                t = min(until, i * sample_every)
-                r = session.advance(until=t)
-                times.append(r.sim_time)
-                errors.append(r.metrics.formation_error_max)
-                rms.append(r.metrics.formation_error_rms)
-                m = r.metrics
+            # The whole run in one request: the server steps it and samples
+            # the metrics on the way (so runs side by side use its cores).
+            info = session.last_info
+            assert info is not None
+            m: Metrics = info.metrics
+            every = max(1, int(round(sample_every * info.rate_hz)))
+            r = session.advance(until=until, sample_every=every)
+            samples = r.samples or []
+            times = [info.sim_time] + [x.sim_time for x in samples]
+            errors = [m.formation_error_max] + [x.metrics.formation_error_max for x in samples]
+            rms = [m.formation_error_rms] + [x.metrics.formation_error_rms for x in samples]
+            m = r.metrics
         finally:
             try:
                 session.delete()

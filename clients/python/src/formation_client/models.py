@@ -170,13 +170,24 @@ class PresetSummary:
 
 
 @dataclass(frozen=True)
+class AdvanceSample:
+    """The metrics at one tick of an advance (``AdvanceSample``)."""
+
+    tick: int
+    sim_time: float
+    metrics: Metrics
+
+
+@dataclass(frozen=True)
 class AdvanceResult:
-    """What ``advance`` did (``AdvanceResult``)."""
+    """What ``advance`` did (``AdvanceResult``); with ``sample_every``,
+    the metrics on the way in ``samples``."""
 
     steps: int
     tick: int
     sim_time: float
     metrics: Metrics
+    samples: Optional[List[AdvanceSample]] = None
 
 
 @dataclass(frozen=True)
@@ -200,30 +211,45 @@ class Ack:
 if typing.TYPE_CHECKING:  # pragma: no cover
     from .arrays import StateArrays
 
-_HINTS: Dict[type, Dict[str, Any]] = {}
+_PLANS: Dict[type, Any] = {}
 
 
-def _hints(cls: type) -> Dict[str, Any]:
-    if cls not in _HINTS:
-        _HINTS[cls] = typing.get_type_hints(cls, vars(sys.modules[__name__]))
-    return _HINTS[cls]
+def _identity(v: Any) -> Any:
+    return v
 
 
-def _convert(tp: Any, value: Any) -> Any:
-    if value is None:
-        return None
+def _to_float(v: Any) -> Any:
+    return float(v) if isinstance(v, int) and not isinstance(v, bool) else v
+
+
+def _converter(tp: Any) -> Any:
+    """A function from JSON to ``tp``, worked out once per field."""
     origin = typing.get_origin(tp)
     if origin is typing.Union:
         inner = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _convert(inner[0], value) if len(inner) == 1 else value
+        if len(inner) != 1:
+            return _identity
+        conv = _converter(inner[0])
+        return lambda v: None if v is None else conv(v)
     if origin in (list, List):
         (item,) = typing.get_args(tp)
-        return [_convert(item, v) for v in value]
+        conv = _converter(item)
+        if conv is _identity:
+            return lambda v: None if v is None else list(v)
+        return lambda v: None if v is None else [conv(x) for x in v]
     if dataclasses.is_dataclass(tp):
-        return build(tp, value)
-    if tp is float and isinstance(value, int):
-        return float(value)
-    return value
+        return lambda v: None if v is None else build(tp, v)
+    if tp is float:
+        return _to_float
+    return _identity
+
+
+def _plan(cls: type) -> Any:
+    plan = _PLANS.get(cls)
+    if plan is None:
+        hints = typing.get_type_hints(cls, vars(sys.modules[__name__]))
+        plan = _PLANS[cls] = [(f.name, _converter(hints[f.name])) for f in dataclasses.fields(cls)]
+    return plan
 
 
 T = typing.TypeVar("T")
@@ -231,9 +257,7 @@ T = typing.TypeVar("T")
 
 def build(cls: typing.Type[T], data: Dict[str, Any]) -> T:
     """``cls`` from its JSON object; unknown keys are left out."""
-    hints = _hints(cls)
-    kwargs = {f.name: _convert(hints[f.name], data[f.name]) for f in dataclasses.fields(cls) if f.name in data}
-    return cls(**kwargs)  # type: ignore[call-arg]
+    return cls(**{name: conv(data[name]) for name, conv in _plan(cls) if name in data})  # type: ignore[call-arg]
 
 
 #: Which schema in api/ each model mirrors (checked by tests/test_contract.py).
@@ -250,6 +274,7 @@ SCHEMAS = {
     Recording: "RecordingInfo",
     PresetSummary: "PresetSummary",
     AdvanceResult: "AdvanceResult",
+    AdvanceSample: "AdvanceSample",
     Health: "Health",
     Ack: "Ack",
 }
