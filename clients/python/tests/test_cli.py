@@ -121,7 +121,9 @@ def test_teleop_in_a_terminal_drives_and_stops(server: Server, client: Client) -
         pump(1.0)  # it connects and says how
         assert b"arrows/WASD" in output, bytes(output)
         # The right arrow held: the terminal repeats it every 30 ms.
+        x0 = s.leader().position.x
         pump(1.0, b"\x1b[C")
+        assert s.leader().position.x > x0 + 0.05, (x0, s.leader())  # it moved right
         m = s.leader().mode
         assert m["mode"] == "velocity" and m["velocity"]["x"] > 0 and m["velocity"]["y"] == 0, m
         speed = m["velocity"]["x"]

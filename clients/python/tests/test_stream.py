@@ -122,6 +122,7 @@ def test_a_restarted_server_is_reconnected_to_and_says_so(kind: str) -> None:
         if kind == "sync":
             live = s.stream(rate_hz=10, on_status=lambda st, why: statuses.append(st))
             before = live.next(timeout=5)
+            live.subscribe(rate_hz=4)
             first.stop()
             assert wait_for(lambda: live.status == "reconnecting", 10)
             with pytest.raises(Disconnected):
@@ -132,6 +133,8 @@ def test_a_restarted_server_is_reconnected_to_and_says_so(kind: str) -> None:
                 Client(second.url).create("paper-fig8b-triangle", record=False)
                 after = wait_for(lambda: (lambda x: x if len(x.vehicles) == 6 else None)(live.next(timeout=10)), 20)
                 assert after is not None and live.status == "live" and live.reconnects >= 1
+                # Subscribed again as it last was.
+                assert live.description["frame_rate_hz"] == 4
                 assert live.hold() >= 0
             finally:
                 live.close()
