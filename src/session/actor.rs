@@ -27,8 +27,8 @@ const MAX_BEHIND: Duration = Duration::from_secs(1);
 /// Unthrottled and advancing sessions step in slices of about this much
 /// wall time (on a bulk-stepping thread), then take their commands.
 const SLICE: Duration = Duration::from_millis(2);
-/// The most metrics samples one advance answers with (about 10 MB of JSON).
-const MAX_SAMPLES: u64 = 100_000;
+/// The most metrics samples one advance answers with (about 5 MB of JSON).
+const MAX_SAMPLES: u64 = 20_000;
 
 pub(super) struct Actor {
     shared: Arc<Inner>,

@@ -31,7 +31,7 @@ pub struct SessionPatch {
 
 /// Step a paused session: exactly one of `steps` or `until` (simulated
 /// seconds); with `sample_every`, the answer carries the metrics every
-/// that many steps on the way (at most 100,000 samples).
+/// that many steps on the way (at most 20,000 samples).
 #[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
