@@ -190,11 +190,30 @@ async fn sessions_keep_their_rates_and_advance_when_paused() {
     // The same state as one advance without samples would give.
     let state = srv.get(&format!("/v1/sessions/{slow}")).await;
     assert_eq!(state["tick"].as_u64(), Some(tick + 100));
-    for (body, field) in [(json!({ "steps": 10, "sample_every": 0 }), "sample_every"), (json!({ "steps": 1_000_000, "sample_every": 1 }), "sample_every")] {
+    // And the whole state at each sample.
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(json!({ "steps": 10, "sample_every": 5, "sample_states": true }))).await;
+    assert_eq!(s, 200, "{v}");
+    let states = v["states"].as_array().unwrap();
+    assert_eq!(states.iter().map(|x| x["tick"].as_u64().unwrap()).collect::<Vec<_>>(), [tick + 105, tick + 110], "{v}");
+    assert_eq!(states[1]["vehicles"], srv.get(&format!("/v1/sessions/{slow}/state")).await["vehicles"]);
+    assert_eq!(states[0]["metrics"], v["samples"][0]["metrics"]);
+    for (body, field) in [
+        (json!({ "steps": 10, "sample_every": 0 }), "sample_every"),
+        (json!({ "steps": 1_000_000, "sample_every": 1 }), "sample_every"),
+        (json!({ "steps": 10, "sample_states": true }), "sample_states"),
+        (json!({ "steps": 10, "sample_every": 1_000_001 }), "sample_every"),
+    ] {
         let (s, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(body)).await;
         assert!(s == 422 || s == 400, "{v}");
         assert_eq!(v["field"], field, "{v}");
     }
+    // At most 100,000 vehicle states in one answer: twelve vehicles, 19,000 samples.
+    let (s, v) = srv.call("POST", "/v1/sessions", Some(json!({ "preset": "paper-fig10-passage", "paused": true, "record": false }))).await;
+    assert_eq!(s, 201, "{v}");
+    let big = v["id"].as_u64().unwrap();
+    let (s, v) = srv.call("POST", &format!("/v1/sessions/{big}/advance"), Some(json!({ "steps": 19_000, "sample_every": 1, "sample_states": true }))).await;
+    assert!((s, v["field"].as_str()) == (422, Some("sample_every")), "{s} {v}");
+    assert!(v["message"].as_str().unwrap().contains("vehicle states"), "{v}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

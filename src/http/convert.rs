@@ -81,5 +81,9 @@ pub fn advance(r: AdvanceRequest) -> Result<AdvanceOrder, SessionError> {
     if r.sample_every == Some(0) {
         return Err(SessionError::invalid("sample_every", "must be 1 or more steps"));
     }
-    Ok(AdvanceOrder { advance, sample_every: r.sample_every })
+    let sample_states = r.sample_states.unwrap_or(false);
+    if sample_states && r.sample_every.is_none() {
+        return Err(SessionError::invalid("sample_states", "needs sample_every, the steps between the states"));
+    }
+    Ok(AdvanceOrder { advance, sample_every: r.sample_every, sample_states })
 }

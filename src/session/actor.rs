@@ -29,6 +29,8 @@ const MAX_BEHIND: Duration = Duration::from_secs(1);
 const SLICE: Duration = Duration::from_millis(2);
 /// The most metrics samples one advance answers with (about 5 MB of JSON).
 const MAX_SAMPLES: u64 = 20_000;
+/// The most vehicle states one advance answers with (about 25 MB of JSON).
+const MAX_SAMPLED_STATES: u64 = 100_000;
 
 pub(super) struct Actor {
     shared: Arc<Inner>,
@@ -434,12 +436,25 @@ impl Actor {
             Err(e) => return (self, Err(e)),
         };
         if let Some(every) = order.sample_every {
-            if steps / every > MAX_SAMPLES {
-                let e = SessionError::limit("sample_every", format!("{steps} steps every {every} are {} samples; at most {MAX_SAMPLES}", steps / every));
+            let max = self.limits.max_advance_steps;
+            if every > max {
+                return (self, Err(SessionError::limit("sample_every", format!("must be between 1 and {max}, got {every}"))));
+            }
+            let samples = steps / every + 1;
+            if samples > MAX_SAMPLES {
+                let e = SessionError::limit("sample_every", format!("{steps} steps every {every} are {samples} samples; at most {MAX_SAMPLES}"));
+                return (self, Err(e));
+            }
+            let states = samples * self.world.vehicles().len().max(1) as u64;
+            if order.sample_states && states > MAX_SAMPLED_STATES {
+                let e = SessionError::limit(
+                    "sample_every",
+                    format!("{samples} samples of {} vehicles are {states} vehicle states; at most {MAX_SAMPLED_STATES} a request (advance in chunks)", self.world.vehicles().len()),
+                );
                 return (self, Err(e));
             }
         }
-        self.advance_by(steps, order.sample_every, source).await
+        self.advance_by(steps, order, source).await
     }
 
     /// How many steps an advance asks for, within the limit.
@@ -472,23 +487,28 @@ impl Actor {
 
     /// Steps `steps` times in slices on a bulk-stepping thread, offering
     /// each slice's last state, unless the session is stopped.
-    async fn advance_by(mut self, steps: u64, sample_every: Option<u64>, source: Source) -> (Self, Result<AdvanceResult, SessionError>) {
+    async fn advance_by(mut self, steps: u64, order: AdvanceOrder, source: Source) -> (Self, Result<AdvanceResult, SessionError>) {
         let mut done = 0;
-        let mut samples = sample_every.map(|every| Vec::with_capacity((steps / every + 1) as usize));
+        let every = order.sample_every;
+        let mut samples = every.map(|every| Vec::with_capacity((steps / every + 1) as usize));
+        let mut states = (every.is_some() && order.sample_states).then(Vec::new);
         while done < steps {
-            (self, done, samples) = background::run(move || {
+            (self, done, samples, states) = background::run(move || {
                 let start = std::time::Instant::now();
                 while done < steps && start.elapsed() < SLICE {
                     self.step_once();
                     done += 1;
-                    if let (Some(every), Some(samples)) = (sample_every, samples.as_mut()) {
+                    if let (Some(every), Some(samples)) = (every, samples.as_mut()) {
                         if done % every == 0 || done == steps {
                             samples.push(AdvanceSample { tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()) });
+                            if let Some(states) = states.as_mut() {
+                                states.push(StateFrame::capture(self.shared.id, &self.world, self.command_seq, true, false));
+                            }
                         }
                     }
                 }
                 self.offer(Moment::Slice);
-                (self, done, samples)
+                (self, done, samples, states)
             })
             .await;
             if self.shared.stopping() {
@@ -498,7 +518,7 @@ impl Actor {
         self.command_seq += 1;
         self.emit(source, EventWire::Advanced { steps: done });
         self.offer(Moment::Change);
-        let out = AdvanceResult { steps: done, tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()), samples };
+        let out = AdvanceResult { steps: done, tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()), samples, states };
         (self, Ok(out))
     }
 }

@@ -72,6 +72,8 @@ pub enum Advance {
 pub struct AdvanceOrder {
     pub advance: Advance,
     pub sample_every: Option<u64>,
+    /// The whole state at each sample, not only the metrics.
+    pub sample_states: bool,
 }
 
 /// The current settings, obstacles and leader, for a description.

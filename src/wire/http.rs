@@ -54,6 +54,8 @@ pub struct AdvanceResult {
     /// With `sample_every`: the metrics after every that many steps, the
     /// last step's among them.
     pub samples: Option<Vec<AdvanceSample>>,
+    /// With `sample_states` too: the whole state at each of those ticks.
+    pub states: Option<Vec<StateFrame>>,
 }
 
 /// The metrics at one tick of an advance.

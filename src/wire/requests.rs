@@ -31,7 +31,9 @@ pub struct SessionPatch {
 
 /// Step a paused session: exactly one of `steps` or `until` (simulated
 /// seconds); with `sample_every`, the answer carries the metrics every
-/// that many steps on the way (at most 20,000 samples).
+/// that many steps on the way (at most 20,000 samples), and with
+/// `sample_states` each of those ticks' whole state too (at most 100,000
+/// vehicle states in all).
 #[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -42,6 +44,8 @@ pub struct AdvanceRequest {
     pub until: Option<f64>,
     #[serde(default)]
     pub sample_every: Option<u64>,
+    #[serde(default)]
+    pub sample_states: Option<bool>,
 }
 
 /// Move an obstacle by a displacement.

@@ -269,15 +269,19 @@ class Session:
     def resume(self) -> SessionInfo:
         return self.update(paused=False)
 
-    def advance(self, steps: Optional[int] = None, until: Optional[float] = None, sample_every: Optional[int] = None) -> AdvanceResult:
+    def advance(self, steps: Optional[int] = None, until: Optional[float] = None, sample_every: Optional[int] = None,
+                sample_states: bool = False) -> AdvanceResult:
         """Steps a paused session by ``steps`` ticks, or up to sim time
         ``until``; answers when done. With ``sample_every``, the result's
-        ``samples`` hold the metrics every that many steps on the way."""
+        ``samples`` hold the metrics every that many steps on the way, and
+        with ``sample_states`` its ``states`` the whole state at each."""
         if (steps is None) == (until is None):
             raise ValueError("advance takes exactly one of steps= or until=")
         body: Dict[str, Any] = {"steps": int(steps)} if steps is not None else {"until": float(until)}  # type: ignore[arg-type]
         if sample_every is not None:
             body["sample_every"] = int(sample_every)
+        if sample_states:
+            body["sample_states"] = True
         return build(AdvanceResult, self.client.request("POST", self._path("/advance"), body))
 
     def delete(self) -> None:

@@ -23,10 +23,17 @@ GAINS = {"k_vl", "k_iv", "k_ob", "k_f", "clip", "sensing_range", "rotation"}
 LEADER_LIMITS = {"max_speed", "max_accel", "max_turn_rate", "teleop_timeout"}
 
 
+#: What one advance may answer with (the server's limits).
+MAX_SAMPLES = 20_000
+MAX_SAMPLED_STATES = 100_000
+
+
 def trajectory(session: "Session", duration: float, every: int = 1) -> Trajectory:
-    """Advances the paused ``session`` ``duration`` sim seconds, ``every``
-    ticks at a time, reading the state after each: the trajectory from the
-    state now to the end (``1 + duration·rate/every`` samples)."""
+    """Advances the paused ``session`` ``duration`` sim seconds and returns
+    the trajectory from the state now to the end, a state every ``every``
+    ticks (``1 + duration·rate/every`` of them). The server steps and
+    samples; each request carries as many states as it allows (20,000, or
+    100,000 vehicle states), so a small formation's run is one request."""
     if duration <= 0:
         raise ValueError("duration must be positive")
     if every < 1:
@@ -35,13 +42,20 @@ def trajectory(session: "Session", duration: float, every: int = 1) -> Trajector
     if info.status != "paused":
         raise ValueError(f"session {session.id} is {info.status}; a trajectory is taken from a paused session (pause it, or create it with paused=True)")
     ticks = int(round(duration * info.rate_hz))
+    per_request = max(1, min(MAX_SAMPLES, MAX_SAMPLED_STATES // max(1, info.vehicles)) - 1)
     states = [session.state()]
     done = 0
     while done < ticks:
-        n = min(every, ticks - done)
-        session.advance(steps=n)
+        n = min(every * per_request, ticks - done)
+        r = session.advance(steps=n, sample_every=every, sample_states=True)
+        got = r.states or []
+        # The last step is sampled too; keep it only where the grid puts one,
+        # or at the very end.
+        for st in got:
+            if (st.tick - states[0].tick) % every == 0 or st.tick == states[0].tick + ticks:
+                if st.tick != states[-1].tick:
+                    states.append(st)
         done += n
-        states.append(session.state())
     return Trajectory.of(states)
 
 

@@ -188,6 +188,7 @@ class AdvanceResult:
     sim_time: float
     metrics: Metrics
     samples: Optional[List[AdvanceSample]] = None
+    states: Optional[List[State]] = None
 
 
 @dataclass(frozen=True)
