@@ -162,3 +162,24 @@ def test_a_restarted_server_is_reconnected_to_and_says_so(kind: str) -> None:
         assert "reconnecting" in statuses and statuses[-1] in ("live", "closed") and statuses.count("live") >= 2, statuses
     finally:
         first.stop()
+
+
+def test_a_session_gone_after_a_restart_is_given_up_on() -> None:
+    port = free_port()
+    first = Server(listen=f"127.0.0.1:{port}")
+    second = None
+    try:
+        s = Client(first.url).create("paper-fig6-diamond", record=False)
+        live = s.stream(rate_hz=10, give_up_after=1.5)
+        live.next(timeout=5)
+        first.stop()
+        second = Server(listen=f"127.0.0.1:{port}")  # without the session
+        # It keeps trying (the session might come back), then gives up, and says why.
+        assert wait_for(lambda: live.status == "closed", 15), live.status
+        assert live.reconnects >= 2
+        with pytest.raises(Disconnected, match="gave up"):
+            live.next(timeout=1)
+    finally:
+        first.stop()
+        if second:
+            second.stop()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import itertools
 import json
 import logging
@@ -105,15 +106,12 @@ class _Commands:
         return self._command({"type": "update", "patch": patch})
 
 
-class Stream(_Commands):
-    """Session ``session``'s live stream at ``rate_hz`` states a second.
+class _Base(_Commands):
+    """What both streams share: their state, the messages they take in,
+    and what to do when a connection ends."""
 
-    Iterate it for states (it ends when the session does); send commands
-    with its methods, each of which waits for the ack and returns the tick
-    it applied at (:meth:`send` returns the whole :class:`Ack`)."""
-
-    def __init__(self, session: "Session", rate_hz: float = 25.0, forces: bool = False, reconnect: bool = True,
-                 on_status: Optional[Callable[[str, str], None]] = None, timeout: float = 10.0, give_up_after: float = 60.0):
+    def __init__(self, session: "Session", rate_hz: float, forces: bool, reconnect: bool,
+                 on_status: Optional[Callable[[str, str], None]], timeout: float, give_up_after: float):
         self.session = session
         self.rate_hz, self.forces = float(rate_hz), bool(forces)
         self.reconnect, self.on_status, self.timeout, self.give_up_after = reconnect, on_status, timeout, give_up_after
@@ -121,25 +119,26 @@ class Stream(_Commands):
         self.reconnects = 0
         self.description: Optional[Dict[str, Any]] = None
         self.events: Deque[Dict[str, Any]] = collections.deque(maxlen=EVENTS_KEPT)
-        self._cond = threading.Condition()
         self._latest: Optional[Dict[str, Any]] = None
         self._replaced = 0
         self._ended: Optional[BaseException] = None
         self._finished = False
-        self._pending: Dict[int, Future] = {}
+        self._pending: Dict[int, Any] = {}
         self._ids = itertools.count(1)
         self._ws: Any = None
         self._closing = False
-        self._described = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"formation-stream-{session.id}", daemon=True)
-        self._thread.start()
-        # Opened (or refused) before the constructor returns.
-        self._described.wait(timeout)
-        with self._cond:
-            if self._ended is not None and self.description is None:
-                raise self._ended
 
-    # -- the reader thread ------------------------------------------------
+    def _url(self) -> str:
+        return self.session.client.ws_url(f"v1/sessions/{self.session.id}/ws") + _query(self.rate_hz, self.forces)
+
+    def _lock(self) -> Any:
+        return contextlib.nullcontext()
+
+    def _state_arrived(self) -> None:  # pragma: no cover - each stream wakes its reader its way
+        raise NotImplementedError
+
+    def _described_now(self) -> None:  # pragma: no cover
+        raise NotImplementedError
 
     def _say(self, status: str, detail: str = "") -> None:
         self.status = status
@@ -151,19 +150,124 @@ class Stream(_Commands):
             except Exception:  # a callback's bug is not the stream's
                 log.exception("on_status raised")
 
+    def _receive(self, raw: Any) -> None:
+        m = json.loads(raw)
+        kind = m.get("type")
+        if kind == "state":
+            with self._lock():
+                if self._latest is not None:
+                    self._replaced += 1
+                self._latest = m
+                self._state_arrived()
+        elif kind == "event":
+            self.events.append(m)
+        elif kind == "description":
+            self.description = m
+            self._described_now()
+        elif kind in ("ack", "error"):
+            with self._lock():
+                f = self._pending.pop(m.get("request_id"), None)
+            if f is not None and not f.done():
+                if kind == "ack":
+                    f.set_result(build(Ack, m))
+                else:
+                    f.set_exception(FormationError(0, m.get("code", "error"), m.get("message", ""), m.get("field")))
+
+    def _take(self) -> State:
+        """The newest state (there is one), with how many it replaced."""
+        with self._lock():
+            m, skipped = self._latest, self._replaced
+            self._latest, self._replaced = None, 0
+        state = build(State, m)  # type: ignore[arg-type]
+        object.__setattr__(state, "skipped", skipped)
+        return state
+
     def _fail_pending(self, why: str) -> None:
-        with self._cond:
+        with self._lock():
             pending, self._pending = self._pending, {}
         for f in pending.values():
             if not f.done():
                 f.set_exception(Disconnected(why))
 
+    def _end(self, error: Optional[BaseException], why: str) -> None:
+        self._fail_pending(why)
+        with self._lock():
+            self._ended, self._finished = error, True
+            self._state_arrived()
+        self._described_now()
+        self._say("closed", why)
+
+    def _after(self, ws: Any, error: Optional[BaseException], lost_at: Optional[float]) -> Optional[float]:
+        """After a connection ended (``ws`` closed, or ``error`` raised): ends
+        the stream and returns None, or returns since when it is lost and
+        says it is reconnecting."""
+        if self._closing:
+            self._end(None, "closed by the client")
+            return None
+        if error is None:
+            code = ws.close_code if ws.close_code is not None else 1006
+            reason = ws.close_reason or FINAL_CLOSES.get(code, "the connection dropped")
+            if code in FINAL_CLOSES:
+                self._end(None if code == 1000 else FormationError(0, "closed", f"{FINAL_CLOSES[code]}: {reason}"), reason)
+                return None
+            why = f"closed {code} {reason}"
+        else:
+            refusal = _refusal(error)
+            # Refused for good: a token that may not; or, on the first
+            # connection only, no such session (after a restart the server
+            # may not have it again yet, so a reconnection keeps trying).
+            first = self.description is None
+            if refusal is not None and (refusal.status in (401, 403) or (first and refusal.status in (404, 409))):
+                self._end(refusal, str(refusal))
+                return None
+            why = str(error) or type(error).__name__
+        self._fail_pending(why)
+        if not self.reconnect:
+            self._end(Disconnected(why), why)
+            return None
+        lost_at = lost_at or time.monotonic()
+        if time.monotonic() - lost_at > self.give_up_after:
+            self._end(Disconnected(f"gave up after {self.give_up_after:g} s: {why}"), why)
+            return None
+        self.reconnects += 1
+        self._say("reconnecting", why)
+        return lost_at
+
+
+class Stream(_Base):
+    """Session ``session``'s live stream at ``rate_hz`` states a second.
+
+    Iterate it for states (it ends when the session does); send commands
+    with its methods, each of which waits for the ack and returns the tick
+    it applied at (:meth:`send` returns the whole :class:`Ack`)."""
+
+    def __init__(self, session: "Session", rate_hz: float = 25.0, forces: bool = False, reconnect: bool = True,
+                 on_status: Optional[Callable[[str, str], None]] = None, timeout: float = 10.0, give_up_after: float = 60.0):
+        super().__init__(session, rate_hz, forces, reconnect, on_status, timeout, give_up_after)
+        self._cond = threading.Condition()
+        self._described = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"formation-stream-{session.id}", daemon=True)
+        self._thread.start()
+        # Opened (or refused) before the constructor returns.
+        self._described.wait(timeout)
+        if self._ended is not None and self.description is None:
+            raise self._ended
+
+    def _lock(self) -> Any:
+        return self._cond
+
+    def _state_arrived(self) -> None:
+        self._cond.notify_all()
+
+    def _described_now(self) -> None:
+        self._described.set()
+
     def _run(self) -> None:
-        url = self.session.client.ws_url(f"v1/sessions/{self.session.id}/ws")
         pause, lost_at = 0.25, None
-        while not self._closing:
+        while True:
+            ws, error = None, None
             try:
-                with connect_sync(url + _query(self.rate_hz, self.forces), open_timeout=self.timeout, max_size=MAX_MESSAGE) as ws:
+                with connect_sync(self._url(), open_timeout=self.timeout, max_size=MAX_MESSAGE) as ws:
                     self._ws = ws
                     pause, lost_at = 0.25, None
                     self._say("live")
@@ -172,69 +276,15 @@ class Stream(_Commands):
                             self._receive(raw)
                     except ConnectionClosed:
                         pass
-                code = ws.close_code if ws.close_code is not None else 1006
-                reason = ws.close_reason or FINAL_CLOSES.get(code, "the connection dropped")
-                if self._closing:
-                    break
-                if code in FINAL_CLOSES:
-                    self._end(None if code == 1000 else FormationError(0, "closed", f"{FINAL_CLOSES[code]}: {reason}"), reason)
-                    return
-                why = f"closed {code} {reason}"
             except (OSError, WebSocketException, TimeoutError) as e:
-                if self._closing:
-                    break
-                refusal = _refusal(e)
-                if refusal is not None and refusal.status in (401, 403, 404, 409):
-                    self._end(refusal, str(refusal))
-                    return
-                why = str(e) or type(e).__name__
+                error = e
             finally:
                 self._ws = None
-            self._fail_pending(why)
-            if not self.reconnect:
-                self._end(Disconnected(why), why)
+            lost_at = self._after(ws, error, lost_at)
+            if lost_at is None:
                 return
-            lost_at = lost_at or time.monotonic()
-            if time.monotonic() - lost_at > self.give_up_after:
-                self._end(Disconnected(f"gave up after {self.give_up_after:g} s: {why}"), why)
-                return
-            self.reconnects += 1
-            self._say("reconnecting", why)
             time.sleep(pause)
             pause = min(pause * 2, 5.0)
-        self._end(None, "closed by the client")
-
-    def _end(self, error: Optional[BaseException], why: str) -> None:
-        self._fail_pending(why)
-        with self._cond:
-            self._ended = error
-            self._finished = True
-            self._cond.notify_all()
-        self._described.set()
-        self._say("closed", why)
-
-    def _receive(self, raw: Any) -> None:
-        m = json.loads(raw)
-        kind = m.get("type")
-        if kind == "state":
-            with self._cond:
-                if self._latest is not None:
-                    self._replaced += 1
-                self._latest = m
-                self._cond.notify_all()
-        elif kind == "event":
-            self.events.append(m)
-        elif kind == "description":
-            self.description = m
-            self._described.set()
-        elif kind in ("ack", "error"):
-            with self._cond:
-                f = self._pending.pop(m.get("request_id"), None)
-            if f is not None and not f.done():
-                if kind == "ack":
-                    f.set_result(build(Ack, m))
-                else:
-                    f.set_exception(FormationError(0, m.get("code", "error"), m.get("message", ""), m.get("field")))
 
     # -- the caller's side ------------------------------------------------
 
@@ -252,11 +302,7 @@ class Stream(_Commands):
                 if left is not None and left <= 0:
                     raise TimeoutError(f"no state within {timeout} s")
                 self._cond.wait(left)
-            m, skipped = self._latest, self._replaced
-            self._latest, self._replaced = None, 0
-        state = build(State, m)
-        object.__setattr__(state, "skipped", skipped)
-        return state
+        return self._take()
 
     def __iter__(self) -> Iterator[State]:
         while True:
@@ -327,27 +373,13 @@ def describe(session: "Session") -> Dict[str, Any]:
     raise Disconnected("closed before the description")
 
 
-class AsyncStream(_Commands):
+class AsyncStream(_Base):
     """:class:`Stream` for asyncio: ``async with session.astream() as s:``,
     then ``async for state in s`` and ``await s.go_to(x, y)``."""
 
     def __init__(self, session: "Session", rate_hz: float = 25.0, forces: bool = False, reconnect: bool = True,
                  on_status: Optional[Callable[[str, str], None]] = None, timeout: float = 10.0, give_up_after: float = 60.0):
-        self.session = session
-        self.rate_hz, self.forces = float(rate_hz), bool(forces)
-        self.reconnect, self.on_status, self.timeout, self.give_up_after = reconnect, on_status, timeout, give_up_after
-        self.status = "connecting"
-        self.reconnects = 0
-        self.description: Optional[Dict[str, Any]] = None
-        self.events: Deque[Dict[str, Any]] = collections.deque(maxlen=EVENTS_KEPT)
-        self._latest: Optional[Dict[str, Any]] = None
-        self._replaced = 0
-        self._ended: Optional[BaseException] = None
-        self._finished = False
-        self._pending: Dict[int, "asyncio.Future[Ack]"] = {}
-        self._ids = itertools.count(1)
-        self._ws: Any = None
-        self._closing = False
+        super().__init__(session, rate_hz, forces, reconnect, on_status, timeout, give_up_after)
         self._changed: Optional[asyncio.Event] = None
         self._described: Optional[asyncio.Event] = None
         self._task: Optional["asyncio.Task[None]"] = None
@@ -369,28 +401,20 @@ class AsyncStream(_Commands):
         if self._ended is not None and self.description is None:
             raise self._ended
 
-    _say = Stream._say
-
-    def _fail_pending(self, why: str) -> None:
-        pending, self._pending = self._pending, {}
-        for f in pending.values():
-            if not f.done():
-                f.set_exception(Disconnected(why))
-
-    def _end(self, error: Optional[BaseException], why: str) -> None:
-        self._fail_pending(why)
-        self._ended, self._finished = error, True
-        assert self._changed is not None and self._described is not None
+    def _state_arrived(self) -> None:
+        assert self._changed is not None
         self._changed.set()
+
+    def _described_now(self) -> None:
+        assert self._described is not None
         self._described.set()
-        self._say("closed", why)
 
     async def _run(self) -> None:
-        url = self.session.client.ws_url(f"v1/sessions/{self.session.id}/ws")
         pause, lost_at = 0.25, None
-        while not self._closing:
+        while True:
+            ws, error = None, None
             try:
-                async with connect_async(url + _query(self.rate_hz, self.forces), open_timeout=self.timeout, max_size=MAX_MESSAGE) as ws:
+                async with connect_async(self._url(), open_timeout=self.timeout, max_size=MAX_MESSAGE) as ws:
                     self._ws = ws
                     pause, lost_at = 0.25, None
                     self._say("live")
@@ -399,60 +423,15 @@ class AsyncStream(_Commands):
                             self._receive(raw)
                     except ConnectionClosed:
                         pass
-                code = ws.close_code if ws.close_code is not None else 1006
-                reason = ws.close_reason or FINAL_CLOSES.get(code, "the connection dropped")
-                if self._closing:
-                    break
-                if code in FINAL_CLOSES:
-                    self._end(None if code == 1000 else FormationError(0, "closed", f"{FINAL_CLOSES[code]}: {reason}"), reason)
-                    return
-                why = f"closed {code} {reason}"
             except (OSError, WebSocketException, asyncio.TimeoutError) as e:
-                if self._closing:
-                    break
-                refusal = _refusal(e)
-                if refusal is not None and refusal.status in (401, 403, 404, 409):
-                    self._end(refusal, str(refusal))
-                    return
-                why = str(e) or type(e).__name__
+                error = e
             finally:
                 self._ws = None
-            self._fail_pending(why)
-            if not self.reconnect:
-                self._end(Disconnected(why), why)
+            lost_at = self._after(ws, error, lost_at)
+            if lost_at is None:
                 return
-            lost_at = lost_at or time.monotonic()
-            if time.monotonic() - lost_at > self.give_up_after:
-                self._end(Disconnected(f"gave up after {self.give_up_after:g} s: {why}"), why)
-                return
-            self.reconnects += 1
-            self._say("reconnecting", why)
             await asyncio.sleep(pause)
             pause = min(pause * 2, 5.0)
-        self._end(None, "closed by the client")
-
-    def _receive(self, raw: Any) -> None:
-        m = json.loads(raw)
-        kind = m.get("type")
-        if kind == "state":
-            if self._latest is not None:
-                self._replaced += 1
-            self._latest = m
-            assert self._changed is not None
-            self._changed.set()
-        elif kind == "event":
-            self.events.append(m)
-        elif kind == "description":
-            self.description = m
-            assert self._described is not None
-            self._described.set()
-        elif kind in ("ack", "error"):
-            f = self._pending.pop(m.get("request_id"), None)
-            if f is not None and not f.done():
-                if kind == "ack":
-                    f.set_result(build(Ack, m))
-                else:
-                    f.set_exception(FormationError(0, m.get("code", "error"), m.get("message", ""), m.get("field")))
 
     async def next(self) -> Optional[State]:
         """The newest state not yet taken (waiting for one); None once ended."""
@@ -464,11 +443,7 @@ class AsyncStream(_Commands):
                 return None
             self._changed.clear()
             await self._changed.wait()
-        m, skipped = self._latest, self._replaced
-        self._latest, self._replaced = None, 0
-        state = build(State, m)
-        object.__setattr__(state, "skipped", skipped)
-        return state
+        return self._take()
 
     def __aiter__(self) -> AsyncIterator[State]:
         return self._states()
