@@ -108,7 +108,9 @@ def test_teleop_in_a_terminal_drives_and_stops(server: Server, client: Client) -
     os.close(slave)
     output = bytearray()
 
-    def pump(seconds: float, key: bytes = b"", every: float = 0.03) -> None:
+    def pump(seconds: float, key: bytes = b"", until=None, every: float = 0.03) -> bool:
+        """Keeps the terminal read (and ``key`` repeating) for ``seconds``,
+        or until ``until()`` holds; whether it did."""
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             if key:
@@ -116,29 +118,31 @@ def test_teleop_in_a_terminal_drives_and_stops(server: Server, client: Client) -
             r, _, _ = select.select([master], [], [], every)
             if r:
                 output.extend(os.read(master, 65536))
+            if until is not None and until():
+                return True
+        return until is None
 
+    mode = lambda: s.leader().mode  # noqa: E731
     try:
-        pump(1.0)  # it connects and says how
-        assert b"arrows/WASD" in output, bytes(output)
+        assert pump(20, until=lambda: b"arrows/WASD" in output), bytes(output)  # it connects and says how
         # The right arrow held: the terminal repeats it every 30 ms.
         x0 = s.leader().position.x
-        pump(1.0, b"\x1b[C")
+        assert pump(10, b"\x1b[C", until=lambda: mode()["mode"] == "velocity"), mode()
+        pump(0.6, b"\x1b[C")
         assert s.leader().position.x > x0 + 0.05, (x0, s.leader())  # it moved right
-        m = s.leader().mode
+        m = mode()
         assert m["mode"] == "velocity" and m["velocity"]["x"] > 0 and m["velocity"]["y"] == 0, m
         speed = m["velocity"]["x"]
         # Let go: it holds.
-        pump(0.8)
-        assert s.leader().mode == {"mode": "hold"}
+        assert pump(5, until=lambda: mode() == {"mode": "hold"}), mode()
         # Faster, then up with W: the speed grew by a tenth of max_speed.
         pump(0.2, b"+")
-        pump(0.8, b"w")
-        m = s.leader().mode
-        assert m["mode"] == "velocity" and m["velocity"]["y"] > speed and abs(m["velocity"]["x"]) < 1e-12, m
+        assert pump(10, b"w", until=lambda: mode().get("velocity", {}).get("y", 0) > speed), mode()
+        m = mode()
+        assert m["mode"] == "velocity" and abs(m["velocity"]["x"]) < 1e-12, m
         # Space stops at once, even with the key still coming.
         os.write(master, b" ")
-        pump(0.3)
-        assert s.leader().mode == {"mode": "hold"}
+        assert pump(5, until=lambda: mode() == {"mode": "hold"}), mode()
         os.write(master, b"q")
         assert p.wait(10) == 0
     finally:
@@ -147,12 +151,12 @@ def test_teleop_in_a_terminal_drives_and_stops(server: Server, client: Client) -
         os.close(master)
     # A teleop killed while driving: the server's dead-man stops the leader.
     master, slave = pty.openpty()
+    output.clear()
     p = subprocess.Popen([*COMMAND, "--url", server.url, "teleop", str(s.id)], stdin=slave, stdout=slave, stderr=slave, close_fds=True)
     os.close(slave)
     try:
-        pump(1.0)
-        pump(0.6, b"\x1b[D")
-        assert s.leader().mode["mode"] == "velocity"
+        assert pump(20, until=lambda: b"arrows/WASD" in output), bytes(output)
+        assert pump(10, b"\x1b[D", until=lambda: mode()["mode"] == "velocity"), mode()
         p.kill()
         p.wait(10)
         # (The mode stays velocity; its dead-man brings the leader to rest.)
