@@ -25,4 +25,4 @@ with Client(a.url) as c:
     finally:
         s.delete()
 
-print(f"error max {t.error_max[0]:.2f} at t = 0 -> {t.error_max[-1]:.4f} at t = {t.times[-1]:.0f} s; wrote {a.out}")
+print(f"error max {t.error_max[0]:.2f} at t = 0 -> {t.error_max[-1]:.3g} at t = {t.times[-1]:.0f} s; wrote {a.out}")
