@@ -217,3 +217,51 @@ def test_a_sweep_of_twenty_sessions(server: Server, client: Client, tmp_path) ->
     # To standard output without --csv.
     out = formation(server, "sweep", "paper-fig6-diamond", "--vary", "k_vl=0.01", "--until", "2").stdout
     assert out.splitlines()[0] == "k_vl,seed,settle_time,final_error,final_error_rms,min_clearance,contacts" and len(out.splitlines()) == 2
+
+
+def test_teleop_rides_out_a_lost_connection() -> None:
+    from conftest import free_port
+
+    port = free_port()
+    first = Server(listen=f"127.0.0.1:{port}")
+    second = None
+    master, slave = pty.openpty()
+    p = None
+    output = bytearray()
+
+    def pump(seconds: float, key: bytes = b"", until=None) -> bool:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if key:
+                os.write(master, key)
+            r, _, _ = select.select([master], [], [], 0.03)
+            if r:
+                output.extend(os.read(master, 65536))
+            if until is not None and until():
+                return True
+        return until is None
+
+    try:
+        c = Client(first.url)
+        s = c.create("paper-fig6-diamond", record=False)
+        p = subprocess.Popen([*COMMAND, "--url", first.url, "teleop", str(s.id)], stdin=slave, stdout=slave, stderr=slave, close_fds=True)
+        os.close(slave)
+        assert pump(20, until=lambda: b"arrows/WASD" in output), bytes(output)
+        assert pump(10, b"\x1b[C", until=lambda: s.leader().mode["mode"] == "velocity")
+        first.stop()
+        # Keys held while the server is gone: the command stays, and says why the leader holds.
+        assert pump(10, b"\x1b[C", until=lambda: b"until the connection is back" in output), bytes(output[-400:])
+        assert p.poll() is None
+        second = Server(listen=f"127.0.0.1:{port}")
+        t = Client(second.url).create("paper-fig6-diamond", record=False)
+        assert t.id == s.id
+        assert pump(20, b"\x1b[A", until=lambda: t.leader().mode.get("velocity", {}).get("y", 0) > 0), t.leader()
+        os.write(master, b"q")
+        assert p.wait(10) == 0
+    finally:
+        if p is not None and p.poll() is None:
+            p.kill()
+        os.close(master)
+        first.stop()
+        if second:
+            second.stop()

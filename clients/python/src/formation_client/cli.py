@@ -15,7 +15,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 
 from .client import Client, Session
-from .errors import FormationError
+from .errors import Disconnected, FormationError
 from .experiment import spec_path, sweep, _set
 
 TOP_LEVEL = {"seed", "rate_hz", "real_time_factor", "paused", "record", "name", "unthrottled"}
@@ -219,18 +219,26 @@ def cmd_teleop(c: Client, a: argparse.Namespace) -> None:
                         del held[k]
                 vx = sum(DIRECTIONS[k][0] for k in held)
                 vy = sum(DIRECTIONS[k][1] for k in held)
-                if vx or vy:
-                    n = max(1.0, float(np.hypot(vx, vy)))
-                    v = (vx / n * fraction * max_speed, vy / n * fraction * max_speed)
-                    if now - sent_at >= every:
-                        live.velocity(*v)
-                        sent_at = now
-                        driving = True
-                        show(f"driving ({v[0]:+.2f}, {v[1]:+.2f}) · speed {fraction * max_speed:.2f} · {live.status}")
-                elif driving:
-                    live.hold()
+                try:
+                    if vx or vy:
+                        n = max(1.0, float(np.hypot(vx, vy)))
+                        v = (vx / n * fraction * max_speed, vy / n * fraction * max_speed)
+                        if now - sent_at >= every:
+                            sent_at = now
+                            live.velocity(*v)
+                            driving = True
+                            show(f"driving ({v[0]:+.2f}, {v[1]:+.2f}) · speed {fraction * max_speed:.2f} · {live.status}")
+                    elif driving:
+                        live.hold()
+                        driving = False
+                        show(f"holding · speed {fraction * max_speed:.2f} · {live.status}")
+                except Disconnected:
+                    # The server's dead-man holds the leader meanwhile; the
+                    # stream reconnects by itself (or has ended, and says so).
                     driving = False
-                    show(f"holding · speed {fraction * max_speed:.2f} · {live.status}")
+                    if live.status == "closed":
+                        raise
+                    show(f"{live.status}: the leader holds (the server's dead-man) until the connection is back")
         finally:
             termios.tcsetattr(fd, termios.TCSADRAIN, old)
             try:
