@@ -315,13 +315,21 @@ withBrowser(async (browser) => {
         return { last_time: v.history.at(-1)[0], points: v.history.length, painted: [painted(v.plot), painted(v.plot2)], hovered: v.plotted?.vehicle ?? null };
       });
     const plotA = await plotted();
+    await sleep(1000);
+    const plotB = await plotted();
+    // Paused, so that the vehicle stays under the pointer however slow the machine.
+    await fetch(new URL(`v1/sessions/${id}`, base), { method: "PATCH", headers: { "content-type": "application/json" }, body: JSON.stringify({ paused: true }) });
+    await until(() => page.evaluate(() => window.formationView.paused));
+    await sleep(300);
     const some = (await api(`v1/sessions/${id}/state`)).vehicles.length - 1;
     const [hx, hy] = await page.evaluate((i) => { const d = window.formationView.drawnVehicles[i]; return window.formationView.toScreen(d.x, d.y); }, some);
     await page.mouse.move(box.x + hx, box.y + hy);
-    await sleep(1000);
-    const plotB = await plotted();
+    await sleep(300);
+    plotB.hovered = (await plotted()).hovered;
     report.plots = { before: plotA, after: plotB, hovered_vehicle: some };
     await page.mouse.move(box.x + 5, box.y + 5);
+    await fetch(new URL(`v1/sessions/${id}`, base), { method: "PATCH", headers: { "content-type": "application/json" }, body: JSON.stringify({ paused: false }) });
+    await until(async () => (await api(`v1/sessions/${id}`)).status === "running");
 
     step('A second page');
     // A second page on the same session sees the first one's commands.
