@@ -217,3 +217,48 @@ fn fig10_passage(looping: bool) -> WorldSpec {
         leader_mode: LeaderMode::Path { waypoints, speed: 0.25, looping },
     }
 }
+
+/// The benchmarks' scenario: a circle of `n` vehicles 3 apart (each tied to
+/// its two ring neighbours and the leader), each started up to 1 away from
+/// its place facing anywhere, so that everything moves; `obstacles` circles,
+/// rotated rectangles, non-convex polygons and walls scattered over a square
+/// of side `max(400, 2R + 40)` around it; the leader at rest at the origin.
+/// The core's criterion benchmark and its trajectory-agreement test share it.
+pub fn scattered_circle(n: usize, obstacles: usize, seed: u64) -> WorldSpec {
+    let mut rng = SplitMix64::new(seed);
+    let radius = (3.0 * n as f64 / std::f64::consts::TAU).max(6.0);
+    let formation = FormationSpec::circle(n, radius, 1, 0.0);
+    let f = super::formation::Formation::new(formation.clone()).expect("circle formations are valid");
+    let params = SimParameters::default();
+    let vehicles = f
+        .shape()
+        .iter()
+        .map(|s| {
+            let h = s + Vec2::new(rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0));
+            VehicleState::at_rest_with_handle(h, rng.uniform(-3.0, 3.0), params.vehicle.handle_distance)
+        })
+        .collect();
+    let side = (2.0 * radius + 40.0).max(400.0);
+    let scene = (0..obstacles as u64)
+        .map(|i| {
+            let c = Vec2::new(rng.uniform(-side / 2.0, side / 2.0), rng.uniform(-side / 2.0, side / 2.0));
+            let shape = match i % 4 {
+                0 => ObstacleShape::Circle { center: c, radius: rng.uniform(0.5, 3.0) },
+                1 => ObstacleShape::Rectangle { center: c, half_extents: Vec2::new(2.0, 1.0), angle: rng.uniform(-3.0, 3.0) },
+                2 => ObstacleShape::Polygon {
+                    vertices: vec![c, c + Vec2::new(3.0, 0.0), c + Vec2::new(3.0, 3.0), c + Vec2::new(1.5, 1.0), c + Vec2::new(0.0, 3.0)],
+                },
+                _ => ObstacleShape::Polyline { vertices: vec![c, c + Vec2::new(4.0, 1.0), c + Vec2::new(6.0, -2.0)] },
+            };
+            (ObstacleId(i + 1), shape)
+        })
+        .collect();
+    WorldSpec {
+        params,
+        vehicles,
+        formation,
+        obstacles: scene,
+        leader_position: Vec2::zeros(),
+        leader_mode: LeaderMode::Velocity { velocity: Vec2::new(0.0, 0.0) },
+    }
+}
