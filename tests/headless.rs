@@ -22,7 +22,7 @@ fn a_preset_run_writes_its_csv_and_plot() {
     // The last row is vehicle 5 at tick 2000, and its handle point is where the world says.
     let last = rows.last().unwrap();
     assert_eq!((last[0], last[2]), (2000.0, 5.0));
-    let h = world.handle_points()[4];
+    let h = world.handle_points().get(4);
     assert!((last[8] - h.x).abs() < 1e-9 && (last[9] - h.y).abs() < 1e-9);
 
     let metrics = std::fs::read_to_string(dir.join("fig9-metrics.csv")).unwrap();

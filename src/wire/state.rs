@@ -240,7 +240,7 @@ impl StateFrame {
                 theta: v.theta,
                 speed: v.speed,
                 omega: v.omega,
-                handle: (*h).into(),
+                handle: h.into(),
                 error: *e,
                 clearance: world.clearance(i),
                 status: status_name(*s),
@@ -255,7 +255,7 @@ impl StateFrame {
             vehicles,
             leader: (&world.leader()).into(),
             metrics: world.metrics().into(),
-            forces: forces.then(|| world.forces().iter().map(ForcesOut::from).collect()),
+            forces: forces.then(|| world.forces().iter().map(|f| ForcesOut::from(&f)).collect()),
         }
     }
 }

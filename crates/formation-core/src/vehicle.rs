@@ -3,6 +3,7 @@
 //! control held over the step.
 
 use super::geometry::{wrap_angle, Vec2};
+use super::kinematics::{sin_cos, small_turn};
 
 /// The state `x = (q_x, q_y, θ, p, ω)` of one vehicle.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -105,17 +106,15 @@ pub fn rk4_step(x: &VehicleState, c0: f64, s0: f64, u: Vec2, l: f64, dt: f64) ->
 
 /// `(sin, cos)` of `theta + d`, given `cos θ, sin θ`. Small turns, the usual
 /// case within one step, use the angle-addition formulas with a short
-/// series for `d`, which is exact to rounding and much cheaper than libm.
+/// series for `d`, exact to rounding; larger ones our own `sin_cos` of the
+/// wrapped angle. No libm: the same bits on every platform.
 #[inline(always)]
 fn turned(theta: f64, c0: f64, s0: f64, d: f64) -> (f64, f64) {
-    if d.abs() < 0.125 {
-        let d2 = d * d;
-        // Taylor series to d^11 and d^10: truncation below 1e-17 for |d| < 1/8.
-        let sd = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0 * (1.0 - d2 / 110.0)))));
-        let cd = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))));
-        (s0 * cd + c0 * sd, c0 * cd - s0 * sd)
+    let (small, s, c) = small_turn(c0, s0, d);
+    if small {
+        (s, c)
     } else {
-        (theta + d).sin_cos()
+        sin_cos(wrap_angle(theta + d))
     }
 }
 

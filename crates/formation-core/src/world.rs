@@ -6,14 +6,15 @@ use rustc_hash::FxHashSet;
 use thiserror::Error;
 
 use super::contacts::ContactTracker;
-use super::forces::{clip, damping, obstacle_repulsion, rotate_halfway, ForceBreakdown};
+use super::forces::{obstacle_repulsion, ForceBreakdown};
 use super::formation::{Formation, FormationError, FormationSpec};
 use super::geometry::Vec2;
 use super::leader::{LeaderError, LeaderEvent, LeaderMode, LeaderState, VirtualLeader};
 use super::metrics::{ContactEvent, ContactKind, FaultReason, Metrics, SimEvent};
 use super::obstacles::{ObstacleError, ObstacleId, ObstacleSet, ObstacleShape};
 use super::params::{Gains, LeaderParameters, ParameterError, SimParameters, MAX_MAGNITUDE};
-use super::vehicle::{body_inputs, handle_velocity, rk4_step, VehicleState};
+use super::kinematics::{self, sin_cos, ForceArrays, ForcesMut, Inputs, Kinematics, LanesMut, StepConstants};
+use super::vehicle::{rk4_step, VehicleState};
 
 /// Everything needed to build a world.
 #[derive(Debug, Clone, PartialEq)]
@@ -83,24 +84,32 @@ pub struct World {
     epoch: (u64, f64),
 
     // The current state and what is derived from it, per vehicle.
-    states: Vec<VehicleState>,
-    cos_sin: Vec<(f64, f64)>,
-    handle: Vec<Vec2>,
-    handle_vel: Vec<Vec2>,
+    now: Kinematics,
     status: Vec<VehicleStatus>,
+    /// How many vehicles are not `Ok`.
+    faulted: usize,
     /// Raw obstacle force at the current handle point and the number sensed.
-    obstacle_force: Vec<(Vec2, u32)>,
+    ob_x: Vec<f64>,
+    ob_y: Vec<f64>,
+    ob_sensed: Vec<u32>,
+    /// Each vehicle's leader offset as the vectorised step reads it, and
+    /// whether it has one; 1 for each vehicle whose status is `Ok`.
+    lead_dx: Vec<f64>,
+    lead_dy: Vec<f64>,
+    lead_on: Vec<u8>,
+    ok: Vec<u8>,
     /// Clearance of each body disc, `INFINITY` when nothing is in range.
     clearance: Vec<f64>,
     error: Vec<f64>,
-    forces: Vec<ForceBreakdown>,
+    forces: ForceArrays,
     obstacles_dirty: bool,
 
-    // Scratch for the next state, swapped in after each step.
-    next_states: Vec<VehicleState>,
-    next_cos_sin: Vec<(f64, f64)>,
-    next_handle: Vec<Vec2>,
-    next_handle_vel: Vec<Vec2>,
+    // Scratch for the next state, swapped in after each step: the
+    // vehicles the vectorised step handed back, and the state.
+    handed_back: Vec<u8>,
+    next: Kinematics,
+    /// Threads a step may use (1: the caller's only).
+    threads: usize,
 
     contact_tracker: ContactTracker,
     centres: Vec<Vec2>,
@@ -151,20 +160,23 @@ impl World {
             tick: 0,
             time: 0.0,
             epoch: (0, 0.0),
-            states: vehicles.iter().map(|v| VehicleState { theta: super::geometry::wrap_angle(v.theta), ..*v }).collect(),
-            cos_sin: vec![(1.0, 0.0); n],
-            handle: vec![Vec2::zeros(); n],
-            handle_vel: vec![Vec2::zeros(); n],
+            now: Kinematics::zeros(n),
             status: vec![VehicleStatus::Ok; n],
-            obstacle_force: vec![(Vec2::zeros(), 0); n],
+            faulted: 0,
+            ob_x: vec![0.0; n],
+            ob_y: vec![0.0; n],
+            ob_sensed: vec![0; n],
+            lead_dx: Vec::with_capacity(n),
+            lead_dy: Vec::with_capacity(n),
+            lead_on: Vec::with_capacity(n),
+            ok: vec![1; n],
             clearance: vec![f64::INFINITY; n],
             error: vec![0.0; n],
-            forces: vec![ForceBreakdown::default(); n],
+            forces: ForceArrays::zeros(n),
             obstacles_dirty: false,
-            next_states: Vec::with_capacity(n),
-            next_cos_sin: Vec::with_capacity(n),
-            next_handle: Vec::with_capacity(n),
-            next_handle_vel: Vec::with_capacity(n),
+            handed_back: vec![0; n],
+            next: Kinematics::zeros(n),
+            threads: 1,
             contact_tracker: ContactTracker::default(),
             centres: Vec::with_capacity(n),
             vv_active: FxHashSet::default(),
@@ -175,12 +187,16 @@ impl World {
             metrics: Metrics::default(),
         };
         let l = world.params.vehicle.handle_distance;
-        for i in 0..n {
-            let v = world.states[i];
-            let (s, c) = v.theta.sin_cos();
-            world.cos_sin[i] = (c, s);
-            world.handle[i] = Vec2::new(v.x + l * c, v.y + l * s);
-            world.handle_vel[i] = handle_velocity(v.speed, v.omega, c, s, l);
+        for d in &world.formation.leader_offset {
+            let d = d.unwrap_or_else(Vec2::zeros);
+            world.lead_dx.push(d.x);
+            world.lead_dy.push(d.y);
+        }
+        world.lead_on.extend(world.formation.leader_offset.iter().map(|d| d.is_some() as u8));
+        for (i, v) in vehicles.iter().enumerate() {
+            let v = VehicleState { theta: super::geometry::wrap_angle(v.theta), ..*v };
+            let (s, c) = sin_cos(v.theta);
+            world.now.set(i, v, c, s, l);
         }
         // Contacts present at the start become events of tick 0.
         world.derive();
@@ -217,19 +233,22 @@ impl World {
         self.time
     }
     pub fn len(&self) -> usize {
-        self.states.len()
+        self.now.len()
     }
     pub fn is_empty(&self) -> bool {
-        self.states.is_empty()
+        self.now.len() == 0
     }
-    pub fn vehicles(&self) -> &[VehicleState] {
-        &self.states
+    /// Every vehicle's state.
+    pub fn vehicles(&self) -> Vehicles<'_> {
+        Vehicles { k: &self.now }
     }
-    pub fn handle_points(&self) -> &[Vec2] {
-        &self.handle
+    /// Every handle point `h`.
+    pub fn handle_points(&self) -> Points<'_> {
+        Points { x: &self.now.hx, y: &self.now.hy }
     }
-    pub fn handle_velocities(&self) -> &[Vec2] {
-        &self.handle_vel
+    /// Every handle point's velocity `ḣ`.
+    pub fn handle_velocities(&self) -> Points<'_> {
+        Points { x: &self.now.hvx, y: &self.now.hvy }
     }
     pub fn status(&self) -> &[VehicleStatus] {
         &self.status
@@ -248,8 +267,8 @@ impl World {
         self.leader.position() + self.formation.shape()[i]
     }
     /// The forces of the last step (all zero before the first).
-    pub fn forces(&self) -> &[ForceBreakdown] {
-        &self.forces
+    pub fn forces(&self) -> Forces<'_> {
+        Forces { f: &self.forces }
     }
     pub fn metrics(&self) -> &Metrics {
         &self.metrics
@@ -312,6 +331,14 @@ impl World {
         Ok(shape)
     }
 
+    /// Lets a step of a large world use up to `threads` threads (scoped to
+    /// the step: none outlives it). Worlds of fewer than 16,384 vehicles
+    /// are stepped on the caller's thread whatever this says. The results
+    /// are the same bits for any number.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
+    }
+
     // ----- Stepping -----
 
     /// Advances the world by one step of `dt`.
@@ -320,94 +347,99 @@ impl World {
         if self.obstacles_dirty {
             self.sense_obstacles();
         }
-        let n = self.states.len();
-        let g = self.params.gains;
-        let vp = self.params.vehicle;
-        let l = vp.handle_distance;
+        let n = self.len();
+        let l = self.params.vehicle.handle_distance;
         let dt = self.params.dt;
-        let q_vl = self.leader.position();
         let next_tick = self.tick + 1;
         let next_time = self.epoch.1 + (next_tick - self.epoch.0) as f64 * dt;
 
-        self.next_states.clear();
-        self.next_cos_sin.clear();
-        self.next_handle.clear();
-        self.next_handle_vel.clear();
-        for i in 0..n {
-            let x = self.states[i];
-            if self.status[i] != VehicleStatus::Ok {
-                self.forces[i] = ForceBreakdown::default();
-                self.next_states.push(x);
-                self.next_cos_sin.push(self.cos_sin[i]);
-                self.next_handle.push(self.handle[i]);
-                self.next_handle_vel.push(self.handle_vel[i]);
-                continue;
-            }
-            let h = self.handle[i];
-            let hd = self.handle_vel[i];
-            let to_leader = q_vl - h;
+        let g = self.params.gains;
+        let q_vl = self.leader.position();
+        let ctx = StepContext {
+            constants: StepConstants {
+                l,
+                dt,
+                k_vl: g.k_vl,
+                k_iv: g.k_iv,
+                k_f: g.k_f,
+                clip: g.clip,
+                rotation: g.rotation,
+                leader_x: q_vl.x,
+                leader_y: q_vl.y,
+                mass: self.params.vehicle.mass,
+                inertia: self.params.vehicle.inertia,
+                runaway_speed: self.params.runaway_speed,
+                runaway_distance: self.params.runaway_distance,
+            },
+            formation: &self.formation,
+            now: &self.now,
+            inputs: Inputs { lead_dx: &self.lead_dx, lead_dy: &self.lead_dy, lead_on: &self.lead_on, ok: &self.ok, ob_x: &self.ob_x, ob_y: &self.ob_y },
+        };
+        let (forces, sensed) = self.forces.lanes_mut();
+        sensed.copy_from_slice(&self.ob_sensed);
+        let out = StepOutput { forces, handed_back: &mut self.handed_back, next: self.next.slice_mut(0..n) };
+        let threads = self.threads.min(n / PARALLEL_SHARE).max(1);
+        let any = if threads == 1 {
+            ctx.run(0, out)
+        } else {
+            // Contiguous shares, each a multiple of 8 vehicles but the last:
+            // every vehicle is computed alone, so the split changes no bit.
+            let share = n.div_ceil(threads).next_multiple_of(8);
+            std::thread::scope(|scope| {
+                let mut rest = out;
+                let mut start = 0;
+                let mut running = Vec::with_capacity(threads - 1);
+                while n - start > share {
+                    let (mine, later) = rest.split_at(share);
+                    let ctx = &ctx;
+                    running.push(scope.spawn(move || ctx.run(start, mine)));
+                    rest = later;
+                    start += share;
+                }
+                let last = ctx.run(start, rest);
+                running.into_iter().fold(last, |any, t| t.join().expect("a step's share does not panic") | any)
+            })
+        };
 
-            let f_vl = match self.formation.leader_offset[i] {
-                Some(d) => g.k_vl * (to_leader - d),
-                None => Vec2::zeros(),
-            };
-            let mut sum = Vec2::zeros();
-            for k in self.formation.links(i) {
-                let j = self.formation.neighbour[k] as usize;
-                sum += self.handle[j] - h - self.formation.neighbour_offset[k];
+        // What the vectorised step handed back, and the faulted vehicles.
+        if any || self.faulted > 0 {
+            for i in 0..n {
+                if self.ok[i] == 0 {
+                    self.next.copy_from(&self.now, i);
+                    self.forces.sensed[i] = 0;
+                    continue;
+                }
+                if self.handed_back[i] == 0 {
+                    continue;
+                }
+                let x = self.now.state(i);
+                let (c, s) = (self.now.cos[i], self.now.sin[i]);
+                let u = Vec2::new(self.forces.control_x[i], self.forces.control_y[i]);
+                let next = rk4_step(&x, c, s, u, l, dt);
+                let fault = if !next.is_finite() {
+                    Some(FaultReason::NonFinite)
+                } else if next.speed.abs() > self.params.runaway_speed
+                    || (next.omega * l).abs() > self.params.runaway_speed
+                    || next.x.abs().max(next.y.abs()) > self.params.runaway_distance
+                {
+                    Some(FaultReason::Runaway)
+                } else {
+                    None
+                };
+                if let Some(reason) = fault {
+                    // Held where it was, at rest, and no longer integrated.
+                    self.status[i] = VehicleStatus::Faulted(reason);
+                    self.ok[i] = 0;
+                    self.faulted += 1;
+                    self.events.push(SimEvent::VehicleFaulted { tick: next_tick, time: next_time, vehicle: i, reason });
+                    self.next.set(i, VehicleState { speed: 0.0, omega: 0.0, ..x }, c, s, l);
+                } else {
+                    let (s1, c1) = sin_cos(next.theta);
+                    self.next.set(i, next, c1, s1, l);
+                }
             }
-            let f_iv = g.k_iv * sum;
-            let (f_ob, sensed) = self.obstacle_force[i];
-            let f_ob_rot = if g.rotation { rotate_halfway(f_ob, to_leader) } else { f_ob };
-            let f_d = damping(g.k_f, hd);
-            let u = clip(f_vl + f_iv + f_ob_rot + f_d, g.clip);
-
-            let (c, s) = self.cos_sin[i];
-            let (a, alpha) = body_inputs(u, x.speed, x.omega, c, s, l);
-            self.forces[i] = ForceBreakdown {
-                leader: f_vl,
-                neighbours: f_iv,
-                obstacles: f_ob,
-                obstacles_rotated: f_ob_rot,
-                damping: f_d,
-                control: u,
-                force: vp.mass * a,
-                torque: vp.inertia * alpha,
-                obstacles_sensed: sensed,
-            };
-
-            let next = rk4_step(&x, c, s, u, l, dt);
-            let fault = if !next.is_finite() {
-                Some(FaultReason::NonFinite)
-            } else if next.speed.abs() > self.params.runaway_speed
-                || (next.omega * l).abs() > self.params.runaway_speed
-                || next.x.abs().max(next.y.abs()) > self.params.runaway_distance
-            {
-                Some(FaultReason::Runaway)
-            } else {
-                None
-            };
-            if let Some(reason) = fault {
-                // Held where it was, at rest, and no longer integrated.
-                self.status[i] = VehicleStatus::Faulted(reason);
-                self.events.push(SimEvent::VehicleFaulted { tick: next_tick, time: next_time, vehicle: i, reason });
-                let held = VehicleState { speed: 0.0, omega: 0.0, ..x };
-                self.next_states.push(held);
-                self.next_cos_sin.push((c, s));
-                self.next_handle.push(h);
-                self.next_handle_vel.push(Vec2::zeros());
-                continue;
-            }
-            let (s1, c1) = next.theta.sin_cos();
-            self.next_states.push(next);
-            self.next_cos_sin.push((c1, s1));
-            self.next_handle.push(Vec2::new(next.x + l * c1, next.y + l * s1));
-            self.next_handle_vel.push(handle_velocity(next.speed, next.omega, c1, s1, l));
         }
-        std::mem::swap(&mut self.states, &mut self.next_states);
-        std::mem::swap(&mut self.cos_sin, &mut self.next_cos_sin);
-        std::mem::swap(&mut self.handle, &mut self.next_handle);
-        std::mem::swap(&mut self.handle_vel, &mut self.next_handle_vel);
+        std::mem::swap(&mut self.now, &mut self.next);
 
         match self.leader.step(dt, self.time) {
             Some(LeaderEvent::Arrived { at }) => {
@@ -428,13 +460,13 @@ impl World {
     /// the metrics.
     fn derive(&mut self) {
         self.sense_obstacles();
-        let n = self.states.len();
+        let n = self.len();
         let q_vl = self.leader.position();
         let shape = self.formation.shape();
         let mut sum2 = 0.0;
         let mut max = 0.0f64;
-        for ((e_out, h), s) in self.error.iter_mut().zip(&self.handle).zip(shape) {
-            let e = (h - (q_vl + s)).norm();
+        for (i, (e_out, s)) in self.error.iter_mut().zip(shape).enumerate() {
+            let e = (self.now.handle(i) - (q_vl + s)).norm();
             *e_out = e;
             sum2 += e * e;
             max = max.max(e);
@@ -457,7 +489,7 @@ impl World {
 
         // Vehicle-vehicle contacts.
         self.centres.clear();
-        self.centres.extend(self.states.iter().map(|v| v.position()));
+        self.centres.extend(self.now.x.iter().zip(&self.now.y).map(|(x, y)| Vec2::new(*x, *y)));
         self.vv_next.clear();
         let vv_next = &mut self.vv_next;
         self.contact_tracker.overlapping_pairs(&self.centres, r, |a, b| {
@@ -496,9 +528,11 @@ impl World {
     fn sense_obstacles(&mut self) {
         self.obstacles_dirty = false;
         self.vo_next.clear();
-        let n = self.states.len();
+        let n = self.len();
         if self.obstacles.is_empty() {
-            self.obstacle_force.iter_mut().for_each(|f| *f = (Vec2::zeros(), 0));
+            self.ob_x.fill(0.0);
+            self.ob_y.fill(0.0);
+            self.ob_sensed.fill(0);
             self.clearance.iter_mut().for_each(|c| *c = f64::INFINITY);
             return;
         }
@@ -507,8 +541,8 @@ impl World {
         let l = self.params.vehicle.handle_distance;
         let r = self.params.vehicle.body_radius;
         for i in 0..n {
-            let h = self.handle[i];
-            let q = self.states[i].position();
+            let h = self.now.handle(i);
+            let q = Vec2::new(self.now.x[i], self.now.y[i]);
             let mut force = Vec2::zeros();
             let mut sensed = 0u32;
             let mut nearest = f64::INFINITY;
@@ -540,8 +574,199 @@ impl World {
                     }
                 }
             });
-            self.obstacle_force[i] = (force, sensed);
+            (self.ob_x[i], self.ob_y[i], self.ob_sensed[i]) = (force.x, force.y, sensed);
             self.clearance[i] = nearest;
         }
     }
 }
+
+/// Below this many vehicles per thread a step is not split.
+const PARALLEL_SHARE: usize = 8_192;
+
+/// What every share of a step reads.
+struct StepContext<'a> {
+    constants: StepConstants,
+    formation: &'a Formation,
+    now: &'a Kinematics,
+    inputs: Inputs<'a>,
+}
+
+/// What one share of a step writes: its vehicles' elements of each array.
+struct StepOutput<'a> {
+    forces: ForcesMut<'a>,
+    handed_back: &'a mut [u8],
+    next: LanesMut<'a>,
+}
+
+impl<'a> StepOutput<'a> {
+    fn split_at(self, mid: usize) -> (StepOutput<'a>, StepOutput<'a>) {
+        let (fa, fb) = self.forces.split_at(mid);
+        let (ha, hb) = self.handed_back.split_at_mut(mid);
+        let (na, nb) = self.next.split_at(mid);
+        (StepOutput { forces: fa, handed_back: ha, next: na }, StepOutput { forces: fb, handed_back: hb, next: nb })
+    }
+}
+
+impl StepContext<'_> {
+    /// Vehicles `start..start + out.len()`: their neighbour sums (the one
+    /// irregular read, so in scalar code), then their vectorised step.
+    /// Returns whether any vehicle was handed back.
+    fn run(&self, start: usize, out: StepOutput) -> bool {
+        let now = self.now;
+        let f = &self.formation;
+        let len = out.handed_back.len();
+        for (k, (sx, sy)) in out.forces.neighbours_x.iter_mut().zip(out.forces.neighbours_y.iter_mut()).enumerate() {
+            let i = start + k;
+            let (hx, hy) = (now.hx[i], now.hy[i]);
+            // `Σ (h_j - h_i - d_ij)` in `Vec2`'s order of operations.
+            let (mut x, mut y) = (0.0, 0.0);
+            for link in f.links(i) {
+                let j = f.neighbour[link] as usize;
+                let d = f.neighbour_offset[link];
+                x += now.hx[j] - hx - d.x;
+                y += now.hy[j] - hy - d.y;
+            }
+            (*sx, *sy) = (x, y);
+        }
+        let range = start..start + len;
+        let i = &self.inputs;
+        let inputs = Inputs {
+            lead_dx: &i.lead_dx[range.clone()],
+            lead_dy: &i.lead_dy[range.clone()],
+            lead_on: &i.lead_on[range.clone()],
+            ok: &i.ok[range.clone()],
+            ob_x: &i.ob_x[range.clone()],
+            ob_y: &i.ob_y[range.clone()],
+        };
+        kinematics::integrate(&self.constants, now.slice(range), inputs, out.forces, out.next, out.handed_back)
+    }
+}
+
+/// The forces of the last step, read from the world's arrays.
+#[derive(Clone, Copy)]
+pub struct Forces<'a> {
+    f: &'a ForceArrays,
+}
+
+impl<'a> Forces<'a> {
+    pub fn len(&self) -> usize {
+        self.f.force.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.f.force.is_empty()
+    }
+    /// Vehicle `i`'s forces; panics when there is no vehicle `i`.
+    pub fn get(&self, i: usize) -> ForceBreakdown {
+        let f = self.f;
+        ForceBreakdown {
+            leader: Vec2::new(f.leader_x[i], f.leader_y[i]),
+            neighbours: Vec2::new(f.neighbours_x[i], f.neighbours_y[i]),
+            obstacles: Vec2::new(f.obstacles_x[i], f.obstacles_y[i]),
+            obstacles_rotated: Vec2::new(f.rotated_x[i], f.rotated_y[i]),
+            damping: Vec2::new(f.damping_x[i], f.damping_y[i]),
+            control: Vec2::new(f.control_x[i], f.control_y[i]),
+            force: f.force[i],
+            torque: f.torque[i],
+            obstacles_sensed: f.sensed[i],
+        }
+    }
+    pub fn iter(&self) -> impl ExactSizeIterator<Item = ForceBreakdown> + 'a {
+        let me = *self;
+        (0..me.len()).map(move |i| me.get(i))
+    }
+    pub fn to_vec(&self) -> Vec<ForceBreakdown> {
+        self.iter().collect()
+    }
+}
+
+/// Every vehicle's state, read from the world's arrays.
+#[derive(Clone, Copy)]
+pub struct Vehicles<'a> {
+    k: &'a Kinematics,
+}
+
+impl<'a> Vehicles<'a> {
+    pub fn len(&self) -> usize {
+        self.k.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.k.len() == 0
+    }
+    /// Vehicle `i`'s state; panics when there is no vehicle `i`.
+    pub fn get(&self, i: usize) -> VehicleState {
+        self.k.state(i)
+    }
+    pub fn iter(&self) -> VehicleIter<'a> {
+        VehicleIter { k: self.k, next: 0 }
+    }
+    pub fn to_vec(&self) -> Vec<VehicleState> {
+        self.iter().collect()
+    }
+}
+
+impl<'a> IntoIterator for Vehicles<'a> {
+    type Item = VehicleState;
+    type IntoIter = VehicleIter<'a>;
+    fn into_iter(self) -> Self::IntoIter {
+        self.iter()
+    }
+}
+
+/// The vehicles' states in order.
+pub struct VehicleIter<'a> {
+    k: &'a Kinematics,
+    next: usize,
+}
+
+impl Iterator for VehicleIter<'_> {
+    type Item = VehicleState;
+    fn next(&mut self) -> Option<VehicleState> {
+        (self.next < self.k.len()).then(|| {
+            self.next += 1;
+            self.k.state(self.next - 1)
+        })
+    }
+    fn size_hint(&self) -> (usize, Option<usize>) {
+        let left = self.k.len() - self.next;
+        (left, Some(left))
+    }
+}
+
+impl ExactSizeIterator for VehicleIter<'_> {}
+
+/// A point per vehicle (its handle point, or that point's velocity).
+#[derive(Clone, Copy)]
+pub struct Points<'a> {
+    x: &'a [f64],
+    y: &'a [f64],
+}
+
+impl<'a> Points<'a> {
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+    /// Vehicle `i`'s point; panics when there is no vehicle `i`.
+    pub fn get(&self, i: usize) -> Vec2 {
+        Vec2::new(self.x[i], self.y[i])
+    }
+    pub fn iter(&self) -> PointIter<'a> {
+        self.x.iter().zip(self.y.iter()).map(|(x, y)| Vec2::new(*x, *y))
+    }
+    pub fn to_vec(&self) -> Vec<Vec2> {
+        self.iter().collect()
+    }
+}
+
+impl<'a> IntoIterator for Points<'a> {
+    type Item = Vec2;
+    type IntoIter = PointIter<'a>;
+    fn into_iter(self) -> Self::IntoIter {
+        self.iter()
+    }
+}
+
+/// The points of [`Points`] in order.
+pub type PointIter<'a> = std::iter::Map<std::iter::Zip<std::slice::Iter<'a, f64>, std::slice::Iter<'a, f64>>, fn((&'a f64, &'a f64)) -> Vec2>;

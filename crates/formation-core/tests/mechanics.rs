@@ -153,20 +153,20 @@ fn a_runaway_vehicle_is_flagged_held_and_reported_while_the_rest_run_on() {
     let (vehicle, tick) = faulted_at.expect("the vehicle is flagged");
     assert_eq!(vehicle, 2);
     assert!(matches!(world.status()[2], VehicleStatus::Faulted(_)));
-    let held = world.vehicles()[2];
+    let held = world.vehicles().get(2);
     assert_eq!((held.speed, held.omega), (0.0, 0.0));
     assert_eq!(world.metrics().faulted, 1);
     eprintln!("runaway flagged at tick {tick}; held at {:?}", held.position());
     for v in world.vehicles() {
         assert!(v.is_finite());
     }
-    for f in world.forces() {
+    for f in world.forces().iter() {
         assert!(f.control.x.is_finite() && f.control.y.is_finite() && f.force.is_finite() && f.torque.is_finite());
     }
     // The held vehicle stays put; the others keep moving.
     let before = world.vehicles().to_vec();
     world.step();
-    assert_eq!(world.vehicles()[2], before[2]);
+    assert_eq!(world.vehicles().get(2), before[2]);
 }
 
 #[test]
@@ -289,7 +289,7 @@ fn the_force_breakdown_adds_up_to_the_control() {
     for _ in 0..2500 {
         world.step();
         let clip = world.params().gains.clip;
-        for f in world.forces() {
+        for f in world.forces().iter() {
             let sum = f.leader + f.neighbours + f.obstacles_rotated + f.damping;
             let clipped = Vec2::new(sum.x.clamp(-clip, clip), sum.y.clamp(-clip, clip));
             assert!((clipped - f.control).norm() < 1e-12);
@@ -317,7 +317,7 @@ fn a_body_larger_than_the_sensing_range_still_reports_its_contact() {
     assert_eq!(world.metrics().vehicle_obstacle_contacts, 1);
     // The handle point is 9 from the obstacle, beyond the sensing range.
     world.step();
-    assert_eq!(world.forces()[0].obstacles_sensed, 0);
+    assert_eq!(world.forces().get(0).obstacles_sensed, 0);
     assert_eq!(world.metrics().vehicle_obstacle_contacts, 1, "an ongoing contact is one event");
 }
 

@@ -45,7 +45,7 @@ fn fig7_distances_to_the_leader_converge_to_the_offsets() {
     let q = world.leader_position();
     for (i, links) in world.formation().spec().vehicles.iter().enumerate() {
         let d = links.leader_offset.expect("every diamond vehicle sees the leader");
-        let actual = q - world.handle_points()[i];
+        let actual = q - world.handle_points().get(i);
         eprintln!("fig7 vehicle {}: horizontal {:.4} (want {:.4}), vertical {:.4} (want {:.4})", i + 1, actual.x, d.x, actual.y, d.y);
         assert!((actual.x - d.x).abs() < 0.01 && (actual.y - d.y).abs() < 0.01);
     }
@@ -54,7 +54,7 @@ fn fig7_distances_to_the_leader_converge_to_the_offsets() {
 #[test]
 fn fig8a_line_forms_with_only_vehicle_2_seeing_the_leader() {
     let (world, _, settled_by, _) = run("paper-fig8a-line", 1);
-    let h = world.handle_points();
+    let h = world.handle_points().to_vec();
     eprintln!("fig8a: settled by {settled_by:.1} s; handle points {:?}", h);
     assert!(settled_by < 200.0);
     // d_2VL0 = (15, 0) from the leader at (54, 19); d_21 = (10, 0), d_23 = (-10, 0).
