@@ -83,24 +83,40 @@ enum Geometry {
     Convex(ConvexPolygon),
     /// A non-convex polygon: its closed boundary for the closest point, and
     /// its vertices for the even-odd inside test.
-    Concave { boundary: Polyline, vertices: Vec<Vec2> },
-    Wall { line: Polyline, vertices: Vec<Vec2> },
+    Concave { boundary: Polyline, vertices: Vec<Vec2>, segments: Segments },
+    Wall { line: Polyline, segments: Segments },
+}
+
+/// The segments of a small polyline, each as its start, its direction and
+/// the reciprocal of its squared length, for a closest-point scan with no
+/// division.
+#[derive(Clone)]
+struct Segments {
+    start: Vec<Vec2>,
+    along: Vec<Vec2>,
+    inv_len2: Vec<f64>,
+}
+
+impl Segments {
+    /// The segments through `v` (closed: back to the start); none for a
+    /// polyline too large to scan.
+    fn new(v: &[Vec2], closed: bool) -> Self {
+        let n = if v.len() > SMALL_POLYLINE { 0 } else if closed { v.len() } else { v.len() - 1 };
+        let along: Vec<Vec2> = (0..n).map(|i| v[(i + 1) % v.len()] - v[i]).collect();
+        Segments { start: v[..n].to_vec(), inv_len2: along.iter().map(|ab| 1.0 / ab.norm_squared()).collect(), along }
+    }
 }
 
 /// Polylines with at most this many vertices are scanned segment by segment,
 /// which beats a tree traversal at that size; larger ones use parry's BVH.
 const SMALL_POLYLINE: usize = 24;
 
-/// The closest point to `p` on the segments through `v` (closed: back to the start).
-fn closest_on_segments(v: &[Vec2], closed: bool, p: Vec2) -> Vec2 {
-    let n = v.len();
-    let segments = if closed { n } else { n - 1 };
-    let mut best = v[0];
+/// The closest point to `p` on `segments`, which are not empty.
+fn closest_on_segments(segments: &Segments, p: Vec2) -> Vec2 {
+    let mut best = segments.start[0];
     let mut best_d2 = f64::INFINITY;
-    for i in 0..segments {
-        let (a, b) = (v[i], v[(i + 1) % n]);
-        let ab = b - a;
-        let t = ((p - a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0);
+    for ((a, ab), inv) in segments.start.iter().zip(&segments.along).zip(&segments.inv_len2) {
+        let t = ((p - a).dot(ab) * inv).clamp(0.0, 1.0);
         let c = a + ab * t;
         let d2 = (p - c).norm_squared();
         if d2 < best_d2 {
@@ -109,6 +125,24 @@ fn closest_on_segments(v: &[Vec2], closed: bool, p: Vec2) -> Vec2 {
         }
     }
     best
+}
+
+/// [`closest_on_segments`] of two points in one pass.
+fn closest_on_segments_both(segments: &Segments, p: Vec2, q: Vec2) -> (Vec2, Vec2) {
+    let mut best = [segments.start[0]; 2];
+    let mut best_d2 = [f64::INFINITY; 2];
+    for ((a, ab), inv) in segments.start.iter().zip(&segments.along).zip(&segments.inv_len2) {
+        for (k, x) in [p, q].into_iter().enumerate() {
+            let t = ((x - a).dot(ab) * inv).clamp(0.0, 1.0);
+            let c = a + ab * t;
+            let d2 = (x - c).norm_squared();
+            if d2 < best_d2[k] {
+                best_d2[k] = d2;
+                best[k] = c;
+            }
+        }
+    }
+    (best[0], best[1])
 }
 
 /// A validated shape with its query geometry and bounds.
@@ -171,7 +205,7 @@ impl Compiled {
                 let (min, max) = bounds(vertices);
                 let pts = vertices.iter().map(|v| to_parry(*v)).collect();
                 Ok(Self {
-                    geometry: Geometry::Wall { line: Polyline::new(pts, None), vertices: vertices.clone() },
+                    geometry: Geometry::Wall { line: Polyline::new(pts, None), segments: Segments::new(vertices, false) },
                     min,
                     max,
                     centroid: (min + max) * 0.5,
@@ -210,7 +244,7 @@ impl Compiled {
         let pts: Vec<_> = ccw.iter().map(|v| to_parry(*v)).collect();
         let indices: Vec<[u32; 2]> = (0..n as u32).map(|i| [i, (i + 1) % n as u32]).collect();
         Ok(Self {
-            geometry: Geometry::Concave { boundary: Polyline::new(pts, Some(indices)), vertices: ccw },
+            geometry: Geometry::Concave { boundary: Polyline::new(pts, Some(indices)), segments: Segments::new(&ccw, true), vertices: ccw },
             min,
             max,
             centroid,
@@ -234,22 +268,41 @@ impl Compiled {
                 let proj = poly.project_local_point(to_parry(p), false);
                 (from_parry(proj.point), proj.is_inside)
             }
-            Geometry::Concave { boundary, vertices } => {
-                let c = if vertices.len() <= SMALL_POLYLINE {
-                    closest_on_segments(vertices, true, p)
+            Geometry::Concave { boundary, vertices, segments } => {
+                let c = if !segments.start.is_empty() {
+                    closest_on_segments(segments, p)
                 } else {
                     from_parry(boundary.project_local_point(to_parry(p), false).point)
                 };
                 (c, self.in_bounds(p) && contains_even_odd(vertices, p))
             }
-            Geometry::Wall { line, vertices } => {
-                let c = if vertices.len() <= SMALL_POLYLINE {
-                    closest_on_segments(vertices, false, p)
+            Geometry::Wall { line, segments, .. } => {
+                let c = if !segments.start.is_empty() {
+                    closest_on_segments(segments, p)
                 } else {
                     from_parry(line.project_local_point(to_parry(p), false).point)
                 };
                 (c, false)
             }
+        }
+    }
+
+    /// [`closest`](Self::closest) of two points at once (a vehicle's handle
+    /// point and axle): one dispatch on the shape, one pass over a small
+    /// polygon's segments, the same results as two calls.
+    #[inline]
+    pub(crate) fn closest_both(&self, p: Vec2, q: Vec2) -> ((Vec2, bool), (Vec2, bool)) {
+        match &self.geometry {
+            Geometry::Concave { vertices, segments, .. } if !segments.start.is_empty() => {
+                let (cp, cq) = closest_on_segments_both(segments, p, q);
+                let (ip, iq) = contains_even_odd_both(vertices, p, q);
+                ((cp, self.in_bounds(p) && ip), (cq, self.in_bounds(q) && iq))
+            }
+            Geometry::Wall { segments, .. } if !segments.start.is_empty() => {
+                let (cp, cq) = closest_on_segments_both(segments, p, q);
+                ((cp, false), (cq, false))
+            }
+            _ => (self.closest(p), self.closest(q)),
         }
     }
 
@@ -358,6 +411,23 @@ fn contains_even_odd(v: &[Vec2], p: Vec2) -> bool {
         j = i;
     }
     inside
+}
+
+/// [`contains_even_odd`] of two points in one pass.
+fn contains_even_odd_both(v: &[Vec2], p: Vec2, q: Vec2) -> (bool, bool) {
+    let mut inside = [false; 2];
+    let n = v.len();
+    let mut j = n - 1;
+    for i in 0..n {
+        let (a, b) = (v[i], v[j]);
+        for (k, x) in [p, q].into_iter().enumerate() {
+            if (a.y > x.y) != (b.y > x.y) && x.x < (b.x - a.x) * (x.y - a.y) / (b.y - a.y) + a.x {
+                inside[k] = !inside[k];
+            }
+        }
+        j = i;
+    }
+    (inside[0], inside[1])
 }
 
 type CellKey = (i32, i32);
@@ -681,6 +751,26 @@ mod tests {
     }
 
     #[test]
+    fn closest_both_is_two_closest() {
+        let mut rng = crate::rng::SplitMix64::new(5);
+        let shapes = [
+            ObstacleShape::Circle { center: v(1.0, 2.0), radius: 1.5 },
+            ObstacleShape::Rectangle { center: v(-1.0, 0.5), half_extents: v(2.0, 1.0), angle: 0.4 },
+            ObstacleShape::Polygon { vertices: vec![v(0.0, 0.0), v(3.0, 0.0), v(3.0, 3.0), v(0.0, 3.0)] },
+            ObstacleShape::Polygon { vertices: vec![v(0.0, 0.0), v(3.0, 0.0), v(3.0, 3.0), v(1.5, 1.0), v(0.0, 3.0)] },
+            ObstacleShape::Polyline { vertices: vec![v(0.0, 0.0), v(4.0, 1.0), v(6.0, -2.0)] },
+        ];
+        for shape in &shapes {
+            let c = Compiled::new(shape).unwrap();
+            for _ in 0..2000 {
+                let p = v(rng.uniform(-5.0, 8.0), rng.uniform(-5.0, 8.0));
+                let q = p + v(rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5));
+                assert_eq!(c.closest_both(p, q), (c.closest(p), c.closest(q)), "{shape:?} at {p:?}, {q:?}");
+            }
+        }
+    }
+
+    #[test]
     fn the_segment_scan_agrees_with_parry() {
         let mut rng = crate::rng::SplitMix64::new(11);
         let wall: Vec<Vec2> = (0..10).map(|i| v(i as f64 * 3.0, rng.uniform(-4.0, 4.0))).collect();
@@ -688,7 +778,7 @@ mod tests {
         let line = Polyline::new(pts, None);
         for _ in 0..2000 {
             let p = v(rng.uniform(-5.0, 35.0), rng.uniform(-10.0, 10.0));
-            let ours = closest_on_segments(&wall, false, p);
+            let ours = closest_on_segments(&Segments::new(&wall, false), p);
             let theirs = from_parry(line.project_local_point(to_parry(p), false).point);
             assert!(((p - ours).norm() - (p - theirs).norm()).abs() < 1e-9);
         }

@@ -556,22 +556,18 @@ impl World {
                 if c.bounds_distance2(h) > far2 {
                     return;
                 }
-                let (cp, inside) = c.closest(h);
+                let ((cp, inside), (cq, q_inside)) = c.closest_both(h, q);
                 let dh = (h - cp).norm();
                 if inside || dh <= rs {
                     force += obstacle_repulsion(g.k_ob, h, cp, inside, h - c.centroid);
                     sensed += 1;
                 }
-                // The axle is within L of the handle point: skip obstacles
-                // that cannot be within the sensing range of it.
-                if inside || dh - l <= seen {
-                    let dq = c.distance(q);
-                    if dq <= seen {
-                        nearest = nearest.min(dq - r);
-                    }
-                    if dq <= r {
-                        touching.insert((i as u32, id));
-                    }
+                let dq = if q_inside { 0.0 } else { (q - cq).norm() };
+                if dq <= seen {
+                    nearest = nearest.min(dq - r);
+                }
+                if dq <= r {
+                    touching.insert((i as u32, id));
                 }
             });
             (self.ob_x[i], self.ob_y[i], self.ob_sensed[i]) = (force.x, force.y, sensed);
