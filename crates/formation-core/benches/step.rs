@@ -1,5 +1,6 @@
 //! Vehicle-steps per second of circle formations at N = 12 … 100,000, with
-//! 0, 10 and 1,000 obstacles in the scene. Criterion reports the throughput
+//! 0, 10 and 1,000 obstacles in the scene, and of large worlds on one and
+//! two threads. Criterion reports the throughput
 //! in elements per second, one element being one vehicle advanced one step.
 
 use std::time::Duration;
@@ -25,5 +26,27 @@ fn step(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, step);
+/// One large world split across threads: vehicle-steps per second at
+/// N = 50,000 and 200,000 on one and on two threads.
+fn threads(c: &mut Criterion) {
+    let mut group = c.benchmark_group("threads");
+    group.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
+    for obstacles in [0usize, 1000] {
+        for n in [50_000usize, 200_000] {
+            for threads in [1usize, 2] {
+                let mut world = World::new(scattered_circle(n, obstacles, 1)).unwrap();
+                world.set_threads(threads);
+                for _ in 0..20 {
+                    world.step();
+                }
+                group.throughput(Throughput::Elements(n as u64));
+                let id = BenchmarkId::new(format!("obstacles-{obstacles}/threads-{threads}"), n);
+                group.bench_with_input(id, &n, |b, _| b.iter(|| world.step()));
+            }
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, step, threads);
 criterion_main!(benches);

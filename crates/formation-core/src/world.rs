@@ -98,6 +98,8 @@ pub struct World {
     lead_dy: Vec<f64>,
     lead_on: Vec<u8>,
     ok: Vec<u8>,
+    /// Whether the obstacle arrays hold the nothing of an empty scene.
+    sensed_nothing: bool,
     /// Clearance of each body disc, `INFINITY` when nothing is in range.
     clearance: Vec<f64>,
     error: Vec<f64>,
@@ -170,6 +172,7 @@ impl World {
             lead_dy: Vec::with_capacity(n),
             lead_on: Vec::with_capacity(n),
             ok: vec![1; n],
+            sensed_nothing: false,
             clearance: vec![f64::INFINITY; n],
             error: vec![0.0; n],
             forces: ForceArrays::zeros(n),
@@ -530,27 +533,93 @@ impl World {
         self.vo_next.clear();
         let n = self.len();
         if self.obstacles.is_empty() {
-            self.ob_x.fill(0.0);
-            self.ob_y.fill(0.0);
-            self.ob_sensed.fill(0);
-            self.clearance.iter_mut().for_each(|c| *c = f64::INFINITY);
+            if !self.sensed_nothing {
+                self.ob_x.fill(0.0);
+                self.ob_y.fill(0.0);
+                self.ob_sensed.fill(0);
+                self.clearance.fill(f64::INFINITY);
+                self.sensed_nothing = true;
+            }
             return;
         }
-        let g = self.params.gains;
-        let rs = g.sensing_range;
-        let l = self.params.vehicle.handle_distance;
-        let r = self.params.vehicle.body_radius;
-        for i in 0..n {
+        self.sensed_nothing = false;
+        let ctx = SenseContext {
+            obstacles: &self.obstacles,
+            now: &self.now,
+            k_ob: self.params.gains.k_ob,
+            rs: self.params.gains.sensing_range,
+            l: self.params.vehicle.handle_distance,
+            r: self.params.vehicle.body_radius,
+        };
+        let threads = self.threads.min(n / PARALLEL_SHARE).max(1);
+        let share = n.div_ceil(threads).next_multiple_of(8).max(1);
+        let shares = self
+            .ob_x
+            .chunks_mut(share)
+            .zip(self.ob_y.chunks_mut(share))
+            .zip(self.ob_sensed.chunks_mut(share))
+            .zip(self.clearance.chunks_mut(share))
+            .enumerate()
+            .map(|(k, (((ob_x, ob_y), sensed), clearance))| (k * share, Sensed { ob_x, ob_y, sensed, clearance }));
+        if threads == 1 {
+            for (start, out) in shares {
+                ctx.run(start, out, &mut self.vo_next);
+            }
+        } else {
+            let ctx = &ctx;
+            let touching: Vec<Vec<(u32, ObstacleId)>> = std::thread::scope(|scope| {
+                let running: Vec<_> = shares
+                    .map(|(start, out)| {
+                        scope.spawn(move || {
+                            let mut touching = Vec::new();
+                            ctx.run(start, out, &mut touching);
+                            touching
+                        })
+                    })
+                    .collect();
+                running.into_iter().map(|t| t.join().expect("sensing does not panic")).collect()
+            });
+            self.vo_next.extend(touching.into_iter().flatten());
+        }
+    }
+}
+
+/// What obstacle sensing reads.
+struct SenseContext<'a> {
+    obstacles: &'a ObstacleSet,
+    now: &'a Kinematics,
+    k_ob: f64,
+    /// The sensing range, the handle distance and the body radius.
+    rs: f64,
+    l: f64,
+    r: f64,
+}
+
+/// What it writes for a run of vehicles.
+struct Sensed<'a> {
+    ob_x: &'a mut [f64],
+    ob_y: &'a mut [f64],
+    sensed: &'a mut [u32],
+    clearance: &'a mut [f64],
+}
+
+impl SenseContext<'_> {
+    /// The raw obstacle force at each handle point of vehicles `start..`,
+    /// each body's clearance, and the bodies touching an obstacle, from one
+    /// pass over the obstacles near each vehicle.
+    fn run(&self, start: usize, out: Sensed, touching: &mut impl Extend<(u32, ObstacleId)>) {
+        let (rs, l, r) = (self.rs, self.l, self.r);
+        // Clearance is reported within the sensing range, and always
+        // when the body touches, however large the body is.
+        let seen = rs.max(r);
+        let far2 = (seen + l) * (seen + l);
+        for k in 0..out.ob_x.len() {
+            let i = start + k;
             let h = self.now.handle(i);
             let q = Vec2::new(self.now.x[i], self.now.y[i]);
             let mut force = Vec2::zeros();
             let mut sensed = 0u32;
             let mut nearest = f64::INFINITY;
-            // Clearance is reported within the sensing range, and always
-            // when the body touches, however large the body is.
-            let seen = rs.max(r);
-            let far2 = (seen + l) * (seen + l);
-            let touching = &mut self.vo_next;
             self.obstacles.for_each_near(h, |id, c| {
                 // Neither the handle point nor the axle can be in range.
                 if c.bounds_distance2(h) > far2 {
@@ -559,7 +628,7 @@ impl World {
                 let ((cp, inside), (cq, q_inside)) = c.closest_both(h, q);
                 let dh = (h - cp).norm();
                 if inside || dh <= rs {
-                    force += obstacle_repulsion(g.k_ob, h, cp, inside, h - c.centroid);
+                    force += obstacle_repulsion(self.k_ob, h, cp, inside, h - c.centroid);
                     sensed += 1;
                 }
                 let dq = if q_inside { 0.0 } else { (q - cq).norm() };
@@ -567,11 +636,11 @@ impl World {
                     nearest = nearest.min(dq - r);
                 }
                 if dq <= r {
-                    touching.insert((i as u32, id));
+                    touching.extend([(i as u32, id)]);
                 }
             });
-            (self.ob_x[i], self.ob_y[i], self.ob_sensed[i]) = (force.x, force.y, sensed);
-            self.clearance[i] = nearest;
+            (out.ob_x[k], out.ob_y[k], out.sensed[k]) = (force.x, force.y, sensed);
+            out.clearance[k] = nearest;
         }
     }
 }
