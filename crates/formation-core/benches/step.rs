@@ -7,7 +7,9 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use formation_core::presets::scattered_circle;
-use formation_core::World;
+use std::sync::Arc;
+
+use formation_core::{Job, Parallel, World};
 
 fn step(c: &mut Criterion) {
     let mut group = c.benchmark_group("step");
@@ -26,6 +28,22 @@ fn step(c: &mut Criterion) {
     group.finish();
 }
 
+/// Runs a step's shares on scoped threads, one each.
+struct Scoped(usize);
+
+impl Parallel for Scoped {
+    fn threads(&self) -> usize {
+        self.0
+    }
+    fn run(&self, jobs: Vec<Job<'_>>) {
+        std::thread::scope(|s| {
+            for job in jobs {
+                s.spawn(job);
+            }
+        });
+    }
+}
+
 /// One large world split across threads: vehicle-steps per second at
 /// N = 50,000 and 200,000 on one and on two threads.
 fn threads(c: &mut Criterion) {
@@ -35,7 +53,7 @@ fn threads(c: &mut Criterion) {
         for n in [50_000usize, 200_000] {
             for threads in [1usize, 2] {
                 let mut world = World::new(scattered_circle(n, obstacles, 1)).unwrap();
-                world.set_threads(threads);
+                world.set_parallel(Some(Arc::new(Scoped(threads))));
                 for _ in 0..20 {
                     world.step();
                 }

@@ -881,7 +881,9 @@ mod tests {
         let angles = (0..200_000).map(|_| rng.uniform(-PI, PI)).chain(edges.iter().flat_map(|e| {
             (-50..=50).map(move |k| e + k as f64 * 1e-15)
         }));
+        let mut compared = 0;
         for t in angles.filter(|t| t.abs() <= PI) {
+            compared += 1;
             let (s, c) = sin_cos(t);
             let (ws, wc) = t.sin_cos();
             // Near a zero of sin or cos compare with the ulp of the unit
@@ -891,7 +893,7 @@ mod tests {
             worst = worst.max(es).max(ec);
             assert!(es <= 2.0 && ec <= 2.0, "θ {t:e}: ({s:e}, {c:e}) against libm ({ws:e}, {wc:e})");
         }
-        eprintln!("worst: {worst} ulp");
+        assert!(compared > 200_000, "only {compared} angles compared (worst {worst} ulp)");
     }
 
     /// Random states, controls, leader links and obstacle forces, some

@@ -30,4 +30,4 @@ pub use metrics::{ContactEvent, ContactKind, Metrics, SimEvent};
 pub use obstacles::{ObstacleError, ObstacleId, ObstacleSet, ObstacleShape, MAX_OBSTACLE_ID};
 pub use params::{Gains, GainsChange, LeaderParameters, LeaderParametersChange, ParameterError, SimParameters, VehicleParameters};
 pub use vehicle::VehicleState;
-pub use world::{Forces, Points, SpecError, VehicleIter, VehicleStatus, Vehicles, World, WorldSpec};
+pub use world::{Forces, Job, Parallel, Points, SpecError, VehicleIter, VehicleStatus, Vehicles, World, WorldSpec};

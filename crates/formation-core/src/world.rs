@@ -2,6 +2,8 @@
 //! a time. Commands between steps change the leader, the obstacles or the
 //! gains; each is validated first and either applies whole or not at all.
 
+use std::sync::Arc;
+
 use rustc_hash::FxHashSet;
 use thiserror::Error;
 
@@ -110,8 +112,8 @@ pub struct World {
     // vehicles the vectorised step handed back, and the state.
     handed_back: Vec<u8>,
     next: Kinematics,
-    /// Threads a step may use (1: the caller's only).
-    threads: usize,
+    /// What runs a large world's shares of a step at once, if anything.
+    parallel: Option<Arc<dyn Parallel>>,
 
     contact_tracker: ContactTracker,
     centres: Vec<Vec2>,
@@ -179,7 +181,7 @@ impl World {
             obstacles_dirty: false,
             handed_back: vec![0; n],
             next: Kinematics::zeros(n),
-            threads: 1,
+            parallel: None,
             contact_tracker: ContactTracker::default(),
             centres: Vec::with_capacity(n),
             vv_active: FxHashSet::default(),
@@ -334,12 +336,17 @@ impl World {
         Ok(shape)
     }
 
-    /// Lets a step of a large world use up to `threads` threads (scoped to
-    /// the step: none outlives it). Worlds of fewer than 16,384 vehicles
-    /// are stepped on the caller's thread whatever this says. The results
-    /// are the same bits for any number.
-    pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads.max(1);
+    /// Lets `runner` run a large world's step in shares at once (none to
+    /// step on the caller's thread alone). Worlds of fewer than 16,384
+    /// vehicles are stepped whole whatever it says. The results are the
+    /// same bits for any runner and any number of shares.
+    pub fn set_parallel(&mut self, runner: Option<Arc<dyn Parallel>>) {
+        self.parallel = runner;
+    }
+
+    /// How many shares a step of `n` vehicles is cut into.
+    fn shares(&self) -> usize {
+        self.parallel.as_ref().map_or(1, |p| p.threads()).min(self.len() / PARALLEL_SHARE).max(1)
     }
 
     // ----- Stepping -----
@@ -378,30 +385,34 @@ impl World {
             now: &self.now,
             inputs: Inputs { lead_dx: &self.lead_dx, lead_dy: &self.lead_dy, lead_on: &self.lead_on, ok: &self.ok, ob_x: &self.ob_x, ob_y: &self.ob_y },
         };
+        let shares = self.shares();
         let (forces, sensed) = self.forces.lanes_mut();
         sensed.copy_from_slice(&self.ob_sensed);
         let out = StepOutput { forces, handed_back: &mut self.handed_back, next: self.next.slice_mut(0..n) };
-        let threads = self.threads.min(n / PARALLEL_SHARE).max(1);
-        let any = if threads == 1 {
+        let any = if shares == 1 {
             ctx.run(0, out)
         } else {
             // Contiguous shares, each a multiple of 8 vehicles but the last:
             // every vehicle is computed alone, so the split changes no bit.
-            let share = n.div_ceil(threads).next_multiple_of(8);
-            std::thread::scope(|scope| {
-                let mut rest = out;
-                let mut start = 0;
-                let mut running = Vec::with_capacity(threads - 1);
-                while n - start > share {
-                    let (mine, later) = rest.split_at(share);
-                    let ctx = &ctx;
-                    running.push(scope.spawn(move || ctx.run(start, mine)));
-                    rest = later;
-                    start += share;
-                }
-                let last = ctx.run(start, rest);
-                running.into_iter().fold(last, |any, t| t.join().expect("a step's share does not panic") | any)
-            })
+            let share = n.div_ceil(shares).next_multiple_of(8);
+            let mut handed_back = vec![false; n.div_ceil(share)];
+            let mut jobs: Vec<Job<'_>> = Vec::with_capacity(handed_back.len());
+            let mut rest = Some(out);
+            let ctx = &ctx;
+            for (k, any) in handed_back.iter_mut().enumerate() {
+                let start = k * share;
+                let all = rest.take().expect("a share per slot");
+                let mine = if n - start > share {
+                    let (mine, later) = all.split_at(share);
+                    rest = Some(later);
+                    mine
+                } else {
+                    all
+                };
+                jobs.push(Box::new(move || *any = ctx.run(start, mine)));
+            }
+            self.parallel.as_ref().expect("shares come from a runner").run(jobs);
+            handed_back.contains(&true)
         };
 
         // What the vectorised step handed back, and the faulted vehicles.
@@ -551,9 +562,9 @@ impl World {
             l: self.params.vehicle.handle_distance,
             r: self.params.vehicle.body_radius,
         };
-        let threads = self.threads.min(n / PARALLEL_SHARE).max(1);
-        let share = n.div_ceil(threads).next_multiple_of(8).max(1);
-        let shares = self
+        let shares = self.shares();
+        let share = n.div_ceil(shares).next_multiple_of(8).max(1);
+        let mut outs = self
             .ob_x
             .chunks_mut(share)
             .zip(self.ob_y.chunks_mut(share))
@@ -561,27 +572,36 @@ impl World {
             .zip(self.clearance.chunks_mut(share))
             .enumerate()
             .map(|(k, (((ob_x, ob_y), sensed), clearance))| (k * share, Sensed { ob_x, ob_y, sensed, clearance }));
-        if threads == 1 {
-            for (start, out) in shares {
+        if shares == 1 {
+            for (start, out) in outs {
                 ctx.run(start, out, &mut self.vo_next);
             }
         } else {
             let ctx = &ctx;
-            let touching: Vec<Vec<(u32, ObstacleId)>> = std::thread::scope(|scope| {
-                let running: Vec<_> = shares
-                    .map(|(start, out)| {
-                        scope.spawn(move || {
-                            let mut touching = Vec::new();
-                            ctx.run(start, out, &mut touching);
-                            touching
-                        })
-                    })
-                    .collect();
-                running.into_iter().map(|t| t.join().expect("sensing does not panic")).collect()
-            });
+            let mut touching: Vec<Vec<(u32, ObstacleId)>> = vec![Vec::new(); n.div_ceil(share)];
+            let jobs: Vec<Job<'_>> = touching
+                .iter_mut()
+                .map(|t| {
+                    let (start, out) = outs.next().expect("a share per slot");
+                    Box::new(move || ctx.run(start, out, t)) as Job<'_>
+                })
+                .collect();
+            self.parallel.as_ref().expect("shares come from a runner").run(jobs);
             self.vo_next.extend(touching.into_iter().flatten());
         }
     }
+}
+
+/// One share of a step, for a [`Parallel`] runner.
+pub type Job<'a> = Box<dyn FnOnce() + Send + 'a>;
+
+/// A way to run several jobs at once, given by the caller: the core starts
+/// no thread of its own. `run` must run every job and return only when all
+/// have finished (a scoped thread pool, for instance).
+pub trait Parallel: Send + Sync {
+    /// How many jobs it runs at once, at most.
+    fn threads(&self) -> usize;
+    fn run(&self, jobs: Vec<Job<'_>>);
 }
 
 /// What obstacle sensing reads.

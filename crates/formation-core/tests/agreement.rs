@@ -23,7 +23,9 @@ use std::f64::consts::{PI, TAU};
 use std::fmt::Write as _;
 
 use formation_core::presets;
-use formation_core::{LeaderMode, Vec2, World, WorldSpec};
+use std::sync::Arc;
+
+use formation_core::{Job, LeaderMode, Parallel, Vec2, World, WorldSpec};
 
 const STEPS: u64 = 1_000;
 const TOLERANCE: f64 = 1e-12;
@@ -162,6 +164,22 @@ fn stepping_is_bit_identical_from_run_to_run() {
     }
 }
 
+/// Runs a step's shares on scoped threads, one each.
+struct Scoped(usize);
+
+impl Parallel for Scoped {
+    fn threads(&self) -> usize {
+        self.0
+    }
+    fn run(&self, jobs: Vec<Job<'_>>) {
+        std::thread::scope(|s| {
+            for job in jobs {
+                s.spawn(job);
+            }
+        });
+    }
+}
+
 /// A world large enough to be split: one, two and three threads give the
 /// same bits, forces and metrics included.
 #[test]
@@ -172,7 +190,7 @@ fn a_large_world_steps_to_the_same_bits_on_any_number_of_threads() {
     };
     let run = |threads| {
         let mut world = World::new(spec.clone()).unwrap();
-        world.set_threads(threads);
+        world.set_parallel(Some(Arc::new(Scoped(threads))));
         for _ in 0..30 {
             world.step();
         }
