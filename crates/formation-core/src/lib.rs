@@ -1,7 +1,8 @@
 //! The simulation core: the paper's formation model, pure and deterministic.
 //!
-//! Nothing in this module performs I/O, reads a clock, logs, allocates threads
-//! or knows about async runtimes and wire formats. The edges (the headless
+//! Nothing in this module performs I/O, reads a clock, logs, starts threads
+//! or knows about async runtimes and wire formats (a large world runs its
+//! shares on a [`Parallel`] runner only when its caller gives it one). The edges (the headless
 //! runner, the server, the recorder) drive a [`World`] one step at a time and
 //! convert its state to whatever they need.
 
