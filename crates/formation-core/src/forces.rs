@@ -31,7 +31,7 @@ pub struct ForceBreakdown {
 /// `F_D = -k_f ḣ / sqrt(1 + |ḣ|)` (eq. 25, sign resolved).
 #[inline(always)]
 pub fn damping(k_f: f64, hdot: Vec2) -> Vec2 {
-    -k_f * hdot / (1.0 + hdot.norm()).sqrt()
+    -k_f * hdot * (1.0 / (1.0 + hdot.norm()).sqrt())
 }
 
 /// Component-wise clip into `[-λ, λ]` (eq. 28).
@@ -54,10 +54,11 @@ pub fn rotate_halfway(f: Vec2, towards: Vec2) -> Vec2 {
     if magnitude == 0.0 || t == 0.0 {
         return f;
     }
-    let a = f / magnitude;
-    let sum = a + towards / t;
+    // Products with reciprocals: one division each, not one a component.
+    let a = f * (1.0 / magnitude);
+    let sum = a + towards * (1.0 / t);
     let n2 = sum.norm_squared();
-    let dir = if n2 > 1e-24 { sum / n2.sqrt() } else { Vec2::new(-a.y, a.x) };
+    let dir = if n2 > 1e-24 { sum * (1.0 / n2.sqrt()) } else { Vec2::new(-a.y, a.x) };
     dir * magnitude
 }
 

@@ -502,8 +502,8 @@ fn lane_control<T: Lane>(
     let f_iv = pair(|k| sum[k] * c.k_iv);
     let f_rot = if c.rotation { rotate_halfway(f_ob, to_leader) } else { f_ob };
     // `forces::damping`: -k_f ḣ / sqrt(1 + |ḣ|).
-    let root = (norm(hd) + 1.0).sqrt();
-    let f_d = pair(|k| hd[k] * -c.k_f / root);
+    let inv_root = T::splat(1.0) / (norm(hd) + 1.0).sqrt();
+    let f_d = pair(|k| hd[k] * -c.k_f * inv_root);
     let u = pair(|k| {
         let total = f_vl[k] + f_iv[k] + f_rot[k] + f_d[k];
         // `f64::clamp`, NaN kept.
@@ -513,7 +513,7 @@ fn lane_control<T: Lane>(
     let u_par = u[0] * cos + u[1] * sin;
     let u_perp = -u[0] * sin + u[1] * cos;
     let a = u_par + omega * c.l * omega;
-    let alpha = (u_perp - speed * omega) / c.l;
+    let alpha = (u_perp - speed * omega) * (1.0 / c.l);
     let z = |v: T| T::select(ok, v, zero);
     let z2 = |v: [T; 2]| [z(v[0]), z(v[1])];
     LaneForces {
@@ -540,12 +540,14 @@ fn rotate_halfway<T: Lane>(f: [T; 2], towards: [T; 2]) -> [T; 2] {
     let zero = T::splat(0.0);
     let magnitude = norm(f);
     let t = norm(towards);
-    let a = pair(|k| f[k] / magnitude);
-    let sum = [a[0] + towards[0] / t, a[1] + towards[1] / t];
+    let inv_m = T::splat(1.0) / magnitude;
+    let a = pair(|k| f[k] * inv_m);
+    let inv_t = T::splat(1.0) / t;
+    let sum = [a[0] + towards[0] * inv_t, a[1] + towards[1] * inv_t];
     let n2 = sum[0] * sum[0] + sum[1] * sum[1];
     let wide = n2.gt(T::splat(1e-24));
-    let root = n2.sqrt();
-    let dir = [T::select(wide, sum[0] / root, -a[1]), T::select(wide, sum[1] / root, a[0])];
+    let inv_root = T::splat(1.0) / n2.sqrt();
+    let dir = [T::select(wide, sum[0] * inv_root, -a[1]), T::select(wide, sum[1] * inv_root, a[0])];
     let unchanged = T::any([magnitude.eq(zero), t.eq(zero)]);
     pair(|k| T::select(unchanged, f[k], dir[k] * magnitude))
 }
@@ -565,10 +567,11 @@ fn lane_step<T: Lane>(x: T, y: T, th: T, p: T, w: T, c0: T, s0: T, ux: T, uy: T,
     let (l, dt) = (c.l, c.dt);
     let h2 = 0.5 * dt;
     // `vehicle::derivative`: the body inputs of `vehicle::body_inputs`.
+    let inv_l = 1.0 / l;
     let d = |p: T, w: T, co: T, si: T| {
         let u_par = ux * co + uy * si;
         let u_perp = -ux * si + uy * co;
-        [p * co, p * si, w, u_par + w * l * w, (u_perp - p * w) / l]
+        [p * co, p * si, w, u_par + w * l * w, (u_perp - p * w) * inv_l]
     };
     let k1 = d(p, w, c0, s0);
     let (t1, si, co) = small_turn(c0, s0, k1[2] * h2);

@@ -67,7 +67,7 @@ pub(crate) fn handle_velocity(p: f64, w: f64, c: f64, s: f64, l: f64) -> Vec2 {
 pub fn body_inputs(u: Vec2, speed: f64, omega: f64, c: f64, s: f64, l: f64) -> (f64, f64) {
     let u_par = u.x * c + u.y * s;
     let u_perp = -u.x * s + u.y * c;
-    (u_par + l * omega * omega, (u_perp - speed * omega) / l)
+    (u_par + l * omega * omega, (u_perp - speed * omega) * (1.0 / l))
 }
 
 /// The state derivative `ẋ` with the control `u` held.
