@@ -9,7 +9,11 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Through
 use formation_core::presets::scattered_circle;
 use std::sync::Arc;
 
-use formation_core::{Job, Parallel, World};
+use formation_core::World;
+use scoped::Scoped;
+
+#[path = "../tests/common/scoped.rs"]
+mod scoped;
 
 fn step(c: &mut Criterion) {
     let mut group = c.benchmark_group("step");
@@ -26,22 +30,6 @@ fn step(c: &mut Criterion) {
         }
     }
     group.finish();
-}
-
-/// Runs a step's shares on scoped threads, one each.
-struct Scoped(usize);
-
-impl Parallel for Scoped {
-    fn threads(&self) -> usize {
-        self.0
-    }
-    fn run(&self, jobs: Vec<Job<'_>>) {
-        std::thread::scope(|s| {
-            for job in jobs {
-                s.spawn(job);
-            }
-        });
-    }
 }
 
 /// One large world split across threads: vehicle-steps per second at

@@ -25,7 +25,11 @@ use std::fmt::Write as _;
 use formation_core::presets;
 use std::sync::Arc;
 
-use formation_core::{Job, LeaderMode, Parallel, Vec2, World, WorldSpec};
+use formation_core::{LeaderMode, Vec2, World, WorldSpec};
+use scoped::Scoped;
+
+#[path = "common/scoped.rs"]
+mod scoped;
 
 const STEPS: u64 = 1_000;
 const TOLERANCE: f64 = 1e-12;
@@ -161,22 +165,6 @@ fn stepping_is_bit_identical_from_run_to_run() {
         let twice = run(&s);
         let bits = |t: &Trajectories| t.values().flat_map(|v| v.map(f64::to_bits)).collect::<Vec<_>>();
         assert!(bits(&once) == bits(&twice), "{}: two runs differ", s.name);
-    }
-}
-
-/// Runs a step's shares on scoped threads, one each.
-struct Scoped(usize);
-
-impl Parallel for Scoped {
-    fn threads(&self) -> usize {
-        self.0
-    }
-    fn run(&self, jobs: Vec<Job<'_>>) {
-        std::thread::scope(|s| {
-            for job in jobs {
-                s.spawn(job);
-            }
-        });
     }
 }
 
