@@ -533,7 +533,7 @@ impl World {
         }
         m.contacts = m.vehicle_obstacle_contacts + m.vehicle_vehicle_contacts;
         m.active_contacts = self.vo_active.len() + self.vv_active.len();
-        m.faulted = self.status.iter().filter(|s| **s != VehicleStatus::Ok).count();
+        m.faulted = self.faulted;
     }
 
     /// The raw obstacle force at each handle point, each body's clearance and
