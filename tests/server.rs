@@ -510,3 +510,106 @@ async fn metrics_keep_the_smallest_clearance_of_the_run() {
     assert!(run < 1.0, "{info}");
     assert!(info["metrics"]["min_clearance"].as_f64().is_none_or(|now| now > run), "{info}");
 }
+
+/// Reads a binary state frame as api/ws/state-frame-binary.md lays it out,
+/// into the JSON frame's shape (missing values as null, the mode as its
+/// code), independently of the server's encoder.
+fn decode_binary_frame(b: &[u8]) -> Value {
+    let u32_at = |o: usize| u32::from_le_bytes(b[o..o + 4].try_into().unwrap());
+    let u64_at = |o: usize| u64::from_le_bytes(b[o..o + 8].try_into().unwrap());
+    let f64_at = |o: usize| f64::from_le_bytes(b[o..o + 8].try_into().unwrap());
+    let num = |o: usize| serde_json::Number::from_f64(f64_at(o)).map_or(Value::Null, Value::Number);
+    assert_eq!(&b[0..4], b"FST1");
+    let (header, n, vb, fb) = (u32_at(4) as usize, u32_at(8) as usize, u32_at(12) as usize, u32_at(16) as usize);
+    assert_eq!(b.len(), header + n * vb + n * fb, "the frame is exactly its records");
+    let statuses = ["ok", "non_finite", "runaway"];
+    let vehicles: Vec<Value> = (0..n)
+        .map(|i| {
+            let o = header + i * vb;
+            json!({ "x": num(o), "y": num(o + 8), "theta": num(o + 16), "speed": num(o + 24), "omega": num(o + 32),
+                    "handle": { "x": num(o + 40), "y": num(o + 48) }, "error": num(o + 56), "clearance": num(o + 64),
+                    "status": statuses[u32_at(o + 72) as usize] })
+        })
+        .collect();
+    let v2 = |o: usize| json!({ "x": num(o), "y": num(o + 8) });
+    let forces: Vec<Value> = (0..if fb > 0 { n } else { 0 })
+        .map(|i| {
+            let o = header + n * vb + i * fb;
+            json!({ "leader": v2(o), "neighbours": v2(o + 16), "obstacles": v2(o + 32), "obstacles_rotated": v2(o + 48),
+                    "damping": v2(o + 64), "control": v2(o + 80), "force": num(o + 96), "torque": num(o + 104),
+                    "obstacles_sensed": u32_at(o + 112) })
+        })
+        .collect();
+    let waypoint = u32_at(100);
+    json!({
+        "session": u64_at(24), "tick": u64_at(32), "sim_time": num(40), "command_seq": u64_at(48), "paused": u32_at(20) & 1 == 1,
+        "leader": { "position": v2(56), "velocity": v2(72), "heading": num(88), "mode": u32_at(96),
+                    "waypoint": if waypoint == u32::MAX { Value::Null } else { json!(waypoint) }, "arrived": u32_at(20) & 2 == 2 },
+        "metrics": { "formation_error_max": num(104), "formation_error_rms": num(112), "min_clearance": num(120), "min_clearance_run": num(128),
+                     "contacts": u64_at(136), "vehicle_obstacle_contacts": u64_at(144), "vehicle_vehicle_contacts": u64_at(152),
+                     "active_contacts": u64_at(160), "faulted": u64_at(168) },
+        "vehicles": vehicles,
+        "forces": if fb > 0 { Value::Array(forces) } else { Value::Null },
+    })
+}
+
+/// Issue 13: a client that asks for binary frames gets each state as one
+/// binary message carrying the JSON frame's numbers bit for bit; everything
+/// else stays JSON, and an unknown encoding is refused at the handshake.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn binary_frames_carry_the_json_frames_numbers() {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::Message;
+    let srv = TestServer::start(Config { recorder: None, ..test_config() }).await;
+    let mut spec = diamond(20.0);
+    spec["obstacles"] = json!([{ "type": "circle", "center": { "x": 0, "y": 12 }, "radius": 2 }]);
+    spec["leader"] = json!({ "mode": { "mode": "path", "waypoints": [{ "x": 0, "y": 20 }, { "x": 20, "y": 20 }], "speed": 0.5, "looping": true } });
+    let id = srv.create(spec).await;
+    let mut text = srv.ws(&format!("/v1/sessions/{id}/ws?forces=true&frame_rate_hz=20")).await;
+    let mut bin = srv.ws(&format!("/v1/sessions/{id}/ws?forces=true&frame_rate_hz=20&encoding=binary")).await;
+    assert_eq!(text.next_of("description", 5 * SEC).await.unwrap()["encoding"], "json");
+    assert_eq!(bin.next_of("description", 5 * SEC).await.unwrap()["encoding"], "binary");
+    // Commands and their acks stay JSON on a binary connection.
+    bin.send(json!({ "type": "move_obstacle", "request_id": "m", "id": 1, "by": { "x": 0.5, "y": 0 } })).await;
+    let mut json_frames = std::collections::HashMap::new();
+    while json_frames.len() < 30 {
+        let f = text.next_of("state", 5 * SEC).await.expect("a JSON state");
+        json_frames.insert(f["tick"].as_u64().unwrap(), f);
+    }
+    let (mut binary, mut acked, mut compared) = (0, false, 0);
+    let deadline = tokio::time::Instant::now() + 10 * SEC;
+    while compared < 5 && tokio::time::Instant::now() < deadline {
+        match tokio::time::timeout_at(deadline, bin.stream.next()).await {
+            Ok(Some(Ok(Message::Binary(b)))) => {
+                binary += 1;
+                let got = decode_binary_frame(&b);
+                let Some(want) = json_frames.get(&got["tick"].as_u64().unwrap()) else { continue };
+                let mut want = want.clone();
+                let modes = ["hold", "go_to", "path", "velocity", "twist"];
+                assert_eq!(got["leader"]["mode"], modes.iter().position(|m| *m == want["leader"]["mode"]["mode"]).unwrap());
+                want["leader"]["mode"] = got["leader"]["mode"].clone();
+                want.as_object_mut().unwrap().remove("type");
+                assert_eq!(got, want, "binary and JSON frames of tick {}", got["tick"]);
+                compared += 1;
+            }
+            Ok(Some(Ok(Message::Text(t)))) => {
+                let m: Value = serde_json::from_str(&t).unwrap();
+                assert_ne!(m["type"], "state", "a binary client got a JSON state");
+                acked |= m["type"] == "ack" && m["request_id"] == "m";
+            }
+            Ok(Some(Ok(_))) => {}
+            other => panic!("binary stream ended: {other:?}"),
+        }
+    }
+    assert!(acked, "the command on the binary connection was acked in JSON");
+    assert!(compared >= 5, "{compared} binary frames matched a JSON frame of the same tick ({binary} binary frames)");
+    let r = tokio_tungstenite::connect_async(srv.ws_url(&format!("/v1/sessions/{id}/ws?encoding=msgpack"))).await;
+    match r {
+        Err(tokio_tungstenite::tungstenite::Error::Http(resp)) => {
+            assert_eq!(resp.status().as_u16(), 400);
+            let body = String::from_utf8(resp.body().clone().unwrap_or_default()).unwrap();
+            assert!(body.contains("encoding"), "{body}");
+        }
+        other => panic!("accepted an unknown encoding: {other:?}"),
+    }
+}

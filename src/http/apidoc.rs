@@ -183,6 +183,7 @@ pub const ROUTES: &[Route] = &[
         query: &[
             ("frame_rate_hz", "number", "State frames per second (default 25), decimated from the tick rate"),
             ("forces", "boolean", "Include the force breakdown in frames (default false)"),
+            ("encoding", "string", "`json` (default): states as JSON text; `binary`: each state one binary message, laid out in api/ws/state-frame-binary.md"),
         ],
     },
     Route {
@@ -303,6 +304,7 @@ fn query_parameter(name: &str, ty: &str, l: &Limits) -> Value {
     match name {
         "seed" => json!({ "type": "integer", "minimum": 0, "maximum": u64::MAX }),
         "frame_rate_hz" => json!({ "type": "number", "exclusiveMinimum": 0, "maximum": l.max_frame_rate_hz }),
+        "encoding" => json!({ "type": "string", "enum": ["json", "binary"] }),
         _ => json!({ "type": ty }),
     }
 }
@@ -533,5 +535,6 @@ pub fn files() -> Vec<(String, String)> {
     for (name, v) in ws_schemas() {
         out.push((format!("ws/{name}"), pretty(&v)));
     }
+    out.push(("ws/state-frame-binary.md".to_string(), crate::wire::binary::layout_markdown()));
     out
 }

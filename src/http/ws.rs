@@ -30,13 +30,14 @@ use super::App;
 use crate::config::Role;
 use crate::registry::Entry;
 use crate::session::{Applied, Decimation, SessionError, Source, Update};
-use crate::wire::{Ack, ClientMessage, Description, RequestId, ServerMessage, SessionStatus, WsError};
+use crate::wire::{Ack, ClientMessage, Description, FrameEncoding, RequestId, ServerMessage, SessionStatus, WsError};
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct WsQuery {
     frame_rate_hz: Option<f64>,
     forces: Option<bool>,
+    encoding: Option<FrameEncoding>,
 }
 
 fn check_frame_rate(app: &App, rate: f64) -> Result<f64, ApiError> {
@@ -57,8 +58,9 @@ pub async fn upgrade(
     })?;
     let rate = check_frame_rate(&state, q.frame_rate_hz.unwrap_or(state.config().ws_default_frame_rate_hz))?;
     let forces = q.forces.unwrap_or(false);
+    let encoding = q.encoding.unwrap_or_default();
     let (app, entry) = (state.clone(), session.clone());
-    accept(&state, &session, ws, move |socket| client(socket, app, entry, rate, forces, role))
+    accept(&state, &session, ws, move |socket| client(socket, app, entry, Stream { rate, forces, encoding }, role))
 }
 
 /// What the reader hands to the writer.
@@ -80,7 +82,15 @@ fn error_message(request_id: Option<RequestId>, e: ApiError) -> Utf8Bytes {
     encode(&ServerMessage::Error(WsError { request_id, code: e.body.code, field: e.body.field, message: e.body.message }))
 }
 
-async fn describe(entry: &Entry, rate: f64, forces: bool) -> Result<(Utf8Bytes, u64), SessionError> {
+/// What a client asked its stream to be.
+#[derive(Clone, Copy)]
+struct Stream {
+    rate: f64,
+    forces: bool,
+    encoding: FrameEncoding,
+}
+
+async fn describe(entry: &Entry, stream: Stream) -> Result<(Utf8Bytes, u64), SessionError> {
     let d = entry.session.describe().await?;
     let seq = d.event_seq;
     let msg = ServerMessage::Description(Box::new(Description {
@@ -92,13 +102,15 @@ async fn describe(entry: &Entry, rate: f64, forces: bool) -> Result<(Utf8Bytes, 
         leader: d.leader,
         places: d.places,
         event_seq: seq,
-        frame_rate_hz: rate,
-        forces,
+        frame_rate_hz: stream.rate,
+        forces: stream.forces,
+        encoding: stream.encoding,
     }));
     Ok((encode(&msg), seq))
 }
 
-async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces: bool, role: Role) {
+async fn client(socket: WebSocket, state: App, session: Entry, stream_as: Stream, role: Role) {
+    let Stream { rate, forces, encoding } = stream_as;
     let (sink, stream) = socket.split();
     let cfg = state.config().clone();
     let mut writer = Writer::new(sink, cfg.ws_stall_timeout, state.shutdown_token().clone());
@@ -108,7 +120,7 @@ async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces
     let mut viewer = session.hub.viewer(rate, forces);
     let mut with_forces = forces;
 
-    let (mut event_floor, first) = match describe(&session, rate, forces).await {
+    let (mut event_floor, first) = match describe(&session, stream_as).await {
         Ok((text, seq)) => (seq, text),
         Err(e) => {
             let _ = writer.send(Message::Text(error_message(None, e.into()))).await;
@@ -161,7 +173,7 @@ async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces
                 Err(broadcast::error::RecvError::Lagged(n)) => {
                     // Too far behind the events: start again from a fresh description.
                     telemetry.events_dropped.add(n);
-                    match describe(&session, dec.frame_rate_hz, with_forces).await {
+                    match describe(&session, Stream { rate: dec.frame_rate_hz, forces: with_forces, encoding }).await {
                         Ok((text, seq)) => {
                             event_floor = seq;
                             if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
@@ -190,8 +202,11 @@ async fn client(socket: WebSocket, state: App, session: Entry, rate: f64, forces
                 let (send, dropped) = dec.due(snap.frame.tick, snap.frame.command_seq, tick_rate, Instant::now());
                 telemetry.frames_dropped.add(dropped);
                 if send {
-                    let text = snap.encoded(with_forces);
-                    if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
+                    let msg = match encoding {
+                        FrameEncoding::Json => Message::Text(snap.encoded(with_forces)),
+                        FrameEncoding::Binary => Message::Binary(snap.encoded_binary(with_forces)),
+                    };
+                    if let Err(why) = writer.send(msg).await { break stalled(&telemetry, why); }
                     telemetry.frames_sent.inc();
                 }
             }

@@ -9,11 +9,12 @@ use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
 use axum::extract::ws::Utf8Bytes;
+use axum::body::Bytes;
 use serde::Serialize;
 use tokio::sync::{broadcast, watch};
 
 use crate::session::{Decimation, Failure, FailureHook, Moment, Offer, Pacing, Published, Sink, Want};
-use crate::wire::{EventMessage, EventWire, ForcesOut, LeaderOut, MetricsWire, SessionStatus, StateFrame, TimingWire, VehicleOut};
+use crate::wire::{binary, EventMessage, EventWire, ForcesOut, LeaderOut, MetricsWire, SessionStatus, StateFrame, TimingWire, VehicleOut};
 
 /// Events kept for clients that fall behind; one that falls further gets
 /// a fresh description instead.
@@ -35,6 +36,8 @@ pub struct Snapshot {
     /// The frame as a WebSocket text message, without and with forces,
     /// encoded by the first viewer that needs it and shared by the rest.
     encoded: Arc<[OnceLock<Utf8Bytes>; 2]>,
+    /// The same as binary frames (`wire::binary`).
+    encoded_binary: Arc<[OnceLock<Bytes>; 2]>,
 }
 
 /// A `state` message, with forces only when asked and captured.
@@ -64,7 +67,15 @@ impl Snapshot {
             timing: p.timing,
             error: None,
             encoded: Arc::default(),
+            encoded_binary: Arc::default(),
         }
+    }
+
+    /// The frame as a binary state frame, with forces when asked and
+    /// captured; encoded once, like [`Snapshot::encoded`].
+    pub fn encoded_binary(&self, with_forces: bool) -> Bytes {
+        let with_forces = with_forces && self.frame.forces.is_some();
+        self.encoded_binary[with_forces as usize].get_or_init(|| binary::encode_state(&self.frame, with_forces).into()).clone()
     }
 
     /// The frame as a `state` message, with forces when asked and captured.

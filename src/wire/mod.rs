@@ -5,6 +5,7 @@
 //! not shaped by JSON, and everything the wire can express is checked here
 //! or by the core.
 
+pub mod binary;
 pub mod conform;
 mod events;
 mod http;

@@ -35,6 +35,22 @@ pub struct Description {
     /// This client's frame rate, Hz, and whether frames carry forces.
     pub frame_rate_hz: f64,
     pub forces: bool,
+    /// How this connection's `state` messages come: JSON text, or the
+    /// binary frame of `api/ws/state-frame-binary.md`
+    /// (`?encoding=binary`). Every other message is JSON text either way.
+    pub encoding: FrameEncoding,
+}
+
+/// How a WebSocket client's state frames are encoded, chosen when it
+/// connects (`?encoding=`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameEncoding {
+    /// A `state` JSON text message.
+    #[default]
+    Json,
+    /// One binary message, little-endian fixed-size records.
+    Binary,
 }
 
 /// Messages the server sends on the WebSocket.

@@ -76,6 +76,10 @@ struct Args {
     /// `/move_base_simple/goal`).
     #[arg(long, default_value = "ours", value_parser = ["ours", "foxglove"])]
     protocol: String,
+    /// With `--protocol ours`: how the viewers ask for state frames,
+    /// `json` (text) or `binary` (api/ws/state-frame-binary.md).
+    #[arg(long, default_value = "json", value_parser = ["json", "binary"])]
+    encoding: String,
     /// With `--protocol foxglove`: the topics each client subscribes to,
     /// comma-separated, or `all`. The default is what the layout in
     /// clients/foxglove subscribes to (3D: /scene and /tf; Plot: /metrics;
@@ -300,21 +304,31 @@ async fn viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: Arc<Atomi
     while !stop.load(Ordering::Relaxed) {
         tokio::select! {
             m = ws.next() => {
-                let text = match m {
-                    Some(Ok(Message::Text(t))) => t,
+                // A state frame's size and tick, read without decoding the rest.
+                let (text, state) = match m {
+                    Some(Ok(Message::Text(t))) => {
+                        let state = t.starts_with("{\"type\":\"state\"").then(|| {
+                            let tick = t.find("\"tick\":").and_then(|i| {
+                                let rest = &t[i + 7..];
+                                rest[..rest.find(',').unwrap_or(rest.len())].parse::<u64>().ok()
+                            });
+                            (t.len(), tick)
+                        });
+                        (t, state)
+                    }
+                    // The binary frame's tick is the u64 at offset 32.
+                    Some(Ok(Message::Binary(b))) if b.starts_with(b"FST1") && b.len() >= 40 => {
+                        (Default::default(), Some((b.len(), Some(u64::from_le_bytes(b[32..40].try_into().expect("eight bytes"))))))
+                    }
                     Some(Ok(_)) => continue,
                     _ => { counts.disconnects.fetch_add(1, Ordering::Relaxed); return; }
                 };
-                if text.starts_with("{\"type\":\"state\"") {
+                if let Some((len, t)) = state {
                     if counts.measuring.load(Ordering::Relaxed) {
                         counts.frames.fetch_add(1, Ordering::Relaxed);
-                        counts.state_bytes.fetch_add(text.len() as u64, Ordering::Relaxed);
+                        counts.state_bytes.fetch_add(len as u64, Ordering::Relaxed);
                     }
                     if let Some((tick, sent)) = awaiting_frame {
-                        let t = text.find("\"tick\":").and_then(|i| {
-                            let rest = &text[i + 7..];
-                            rest[..rest.find(',').unwrap_or(rest.len())].parse::<u64>().ok()
-                        });
                         if t.is_some_and(|t| t >= tick) {
                             if counts.measuring.load(Ordering::Relaxed) {
                                 counts.latencies_ms.lock().unwrap().push(sent.elapsed().as_secs_f64() * 1e3);
@@ -498,7 +512,7 @@ async fn run(args: Args) -> Result<Value, String> {
             let url = format!("{ws_base}/v1/sessions/{id}/foxglove?frame_rate_hz={}", args.viewer_hz);
             tasks.push(tokio::spawn(foxglove_viewer(url, args.clone(), counts.clone(), stop.clone(), i as u64 + 7)));
         } else {
-            let url = format!("{ws_base}/v1/sessions/{id}/ws?frame_rate_hz={}", args.viewer_hz);
+            let url = format!("{ws_base}/v1/sessions/{id}/ws?frame_rate_hz={}&encoding={}", args.viewer_hz, args.encoding);
             tasks.push(tokio::spawn(viewer(url, args.clone(), counts.clone(), stop.clone(), i as u64 + 7)));
         }
     }
@@ -560,6 +574,7 @@ async fn run(args: Args) -> Result<Value, String> {
         "frames_delivered_percent": if expected_frames > 0.0 { json!(100.0 * frames / expected_frames) } else { Value::Null },
         "frames_dropped_by_server": dropped,
         "protocol": args.protocol,
+        "encoding": args.encoding,
         "foxglove_topics": if args.protocol == "foxglove" { json!(args.foxglove_topics) } else { Value::Null },
         "bytes_per_state": if frames > 0.0 { json!(counts.state_bytes.load(Ordering::Relaxed) as f64 / frames) } else { Value::Null },
         "commands_acked": counts.acks.load(Ordering::Relaxed),
