@@ -94,7 +94,10 @@ impl Writer {
         shutdown: &CancellationToken,
         write: F,
     ) -> Result<(), &'static str> {
+        // The write first: it usually completes at once, and then the
+        // token (shared by every connection) is never waited on.
         tokio::select! {
+            biased;
             r = tokio::time::timeout(stall, write) => match r {
                 Ok(Ok(())) => Ok(()),
                 Ok(Err(_)) => Err("gone"),

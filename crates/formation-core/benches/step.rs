@@ -1,12 +1,13 @@
 //! Vehicle-steps per second of circle formations at N = 12 … 100,000, with
 //! 0, 10 and 1,000 obstacles in the scene, and of large worlds on one and
-//! two threads. Criterion reports the throughput
+//! two threads, and of a thousand small worlds stepped in turn (as a
+//! server steps its sessions). Criterion reports the throughput
 //! in elements per second, one element being one vehicle advanced one step.
 
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use formation_core::presets::scattered_circle;
+use formation_core::presets::{load_circle, scattered_circle};
 use std::sync::Arc;
 
 use formation_core::World;
@@ -54,5 +55,32 @@ fn threads(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, step, threads);
+/// Many small worlds stepped in turn, as a server steps its sessions:
+/// 1,000 of the load tool's worlds (`presets::load_circle`: 12 vehicles
+/// round a looping leader, four obstacles), warmed up for 30 s, one step
+/// of each per iteration, so that every world is cold in the cache when
+/// its turn comes. Throughput in vehicle-steps per second, as above.
+fn many(c: &mut Criterion) {
+    let mut group = c.benchmark_group("many");
+    group.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
+    for (worlds, n) in [(1usize, 12usize), (1_000, 12)] {
+        let mut all: Vec<World> = (0..worlds as u64).map(|i| World::new(load_circle(n, 50.0, i + 1)).unwrap()).collect();
+        for w in &mut all {
+            for _ in 0..1500 {
+                w.step();
+            }
+        }
+        group.throughput(Throughput::Elements((worlds * n) as u64));
+        group.bench_with_input(BenchmarkId::new(format!("worlds-{worlds}"), n), &n, |b, _| {
+            b.iter(|| {
+                for w in &mut all {
+                    w.step();
+                }
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, step, threads, many);
 criterion_main!(benches);

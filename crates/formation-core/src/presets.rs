@@ -262,3 +262,24 @@ pub fn scattered_circle(n: usize, obstacles: usize, seed: u64) -> WorldSpec {
         leader_mode: LeaderMode::Velocity { velocity: Vec2::new(0.0, 0.0) },
     }
 }
+
+/// The load tool's session (tools/formation-load) and the core's
+/// many-worlds benchmark: a circle of `n` of radius 10, each vehicle tied
+/// to two neighbours each side, started at rest anywhere in a 40 × 40
+/// square, following a leader that loops round a square of side 120 at 1
+/// unit/s past four circles of radius 4, stepped at `rate_hz`.
+pub fn load_circle(n: usize, rate_hz: f64, seed: u64) -> WorldSpec {
+    let mut rng = SplitMix64::new(seed);
+    let formation = FormationSpec::circle(n, 10.0, 2, 0.0);
+    let vehicles = (0..n).map(|_| VehicleState::at_rest(rng.uniform(-20.0, 20.0), rng.uniform(-20.0, 20.0), rng.uniform(-3.0, 3.0))).collect();
+    let square = [Vec2::new(-60.0, -60.0), Vec2::new(60.0, -60.0), Vec2::new(60.0, 60.0), Vec2::new(-60.0, 60.0)];
+    let obstacles = square.iter().enumerate().map(|(i, &c)| (ObstacleId(i as u64 + 1), ObstacleShape::Circle { center: c * 0.5, radius: 4.0 })).collect();
+    WorldSpec {
+        params: SimParameters { dt: 1.0 / rate_hz, ..SimParameters::default() },
+        vehicles,
+        formation,
+        obstacles,
+        leader_position: Vec2::zeros(),
+        leader_mode: LeaderMode::Path { waypoints: square.to_vec(), speed: 1.0, looping: true },
+    }
+}

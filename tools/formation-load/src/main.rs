@@ -17,9 +17,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use clap::Parser;
-use formation_core::formation::FormationSpec;
 use formation_core::rng::SplitMix64;
-use formation_core::{LeaderMode, ObstacleId, ObstacleShape, SimParameters, Vec2, VehicleState, WorldSpec};
 use formation_server::wire::spec_to_wire;
 use futures_util::{SinkExt, StreamExt};
 use serde_json::{json, Value};
@@ -80,6 +78,13 @@ struct Args {
     /// `json` (text) or `binary` (api/ws/state-frame-binary.md).
     #[arg(long, default_value = "json", value_parser = ["json", "binary"])]
     encoding: String,
+    /// Run this tool's threads at this nice value (0 to 19; the server it
+    /// starts keeps the caller's), so that on a machine it shares with the
+    /// server it takes the cores the server leaves rather than preempting
+    /// its ticks. Frames and acks then wait for the tool too, which shows
+    /// in the command-to-state latency.
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
+    nice: i32,
     /// With `--protocol foxglove`: the topics each client subscribes to,
     /// comma-separated, or `all`. The default is what the layout in
     /// clients/foxglove subscribes to (3D: /scene and /tf; Plot: /metrics;
@@ -102,26 +107,7 @@ struct Counts {
 }
 
 fn session_spec(vehicles: usize, rate_hz: f64, seed: u64) -> Value {
-    let mut rng = SplitMix64::new(seed);
-    let formation = FormationSpec::circle(vehicles, 10.0, 2, 0.0);
-    let states = (0..vehicles)
-        .map(|_| VehicleState::at_rest(rng.uniform(-20.0, 20.0), rng.uniform(-20.0, 20.0), rng.uniform(-3.0, 3.0)))
-        .collect();
-    let square = [Vec2::new(-60.0, -60.0), Vec2::new(60.0, -60.0), Vec2::new(60.0, 60.0), Vec2::new(-60.0, 60.0)];
-    let obstacles = (0..4)
-        .map(|i| {
-            let c = square[i] * 0.5;
-            (ObstacleId(i as u64 + 1), ObstacleShape::Circle { center: c, radius: 4.0 })
-        })
-        .collect();
-    let spec = WorldSpec {
-        params: SimParameters { dt: 1.0 / rate_hz, ..SimParameters::default() },
-        vehicles: states,
-        formation,
-        obstacles,
-        leader_position: Vec2::zeros(),
-        leader_mode: LeaderMode::Path { waypoints: square.to_vec(), speed: 1.0, looping: true },
-    };
+    let spec = formation_core::presets::load_circle(vehicles, rate_hz, seed);
     let mut wire = serde_json::to_value(spec_to_wire(&spec)).expect("specs serialise");
     wire["name"] = json!(format!("load {seed}"));
     wire
@@ -466,13 +452,11 @@ async fn foxglove_viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: 
     let _ = ws.close(None).await;
 }
 
-async fn run(args: Args) -> Result<Value, String> {
-    let (mut child, base) = match &args.url {
-        Some(u) => (None, u.trim_end_matches('/').to_string()),
-        None => {
-            let (c, u) = start_server(&args)?;
-            (Some(c), u)
-        }
+async fn run(args: Args, server: Option<(Child, String)>) -> Result<Value, String> {
+    let (mut child, base) = match (&args.url, server) {
+        (Some(u), _) => (None, u.trim_end_matches('/').to_string()),
+        (None, Some((c, u))) => (Some(c), u),
+        (None, None) => unreachable!("main starts the server when no --url is given"),
     };
     let server_pid = child.as_ref().map(|c| c.id().to_string());
     let http = reqwest::Client::new();
@@ -575,6 +559,7 @@ async fn run(args: Args) -> Result<Value, String> {
         "frames_dropped_by_server": dropped,
         "protocol": args.protocol,
         "encoding": args.encoding,
+        "tool_nice": args.nice,
         "foxglove_topics": if args.protocol == "foxglove" { json!(args.foxglove_topics) } else { Value::Null },
         "bytes_per_state": if frames > 0.0 { json!(counts.state_bytes.load(Ordering::Relaxed) as f64 / frames) } else { Value::Null },
         "commands_acked": counts.acks.load(Ordering::Relaxed),
@@ -629,8 +614,27 @@ async fn run(args: Args) -> Result<Value, String> {
 fn main() -> std::process::ExitCode {
     let args = Args::parse();
     formation_server::raise_fd_limit();
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(args.threads.max(1)).enable_all().build().expect("runtime");
-    match rt.block_on(run(args.clone())) {
+    // The server first, from this thread at its own priority: a child
+    // takes the nice value of the thread that starts it.
+    let server = match args.url {
+        Some(_) => None,
+        None => match start_server(&args) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return std::process::ExitCode::FAILURE;
+            }
+        },
+    };
+    let nice = args.nice;
+    formation_server::session::background::nice_this_thread(nice);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(args.threads.max(1))
+        .on_thread_start(move || formation_server::session::background::nice_this_thread(nice))
+        .enable_all()
+        .build()
+        .expect("runtime");
+    match rt.block_on(run(args.clone(), server)) {
         Ok(report) => {
             println!("{}", serde_json::to_string_pretty(&report).expect("json"));
             if let Some(p) = &args.json {
