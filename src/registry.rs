@@ -74,6 +74,8 @@ struct Shared {
     recorders: Option<RecorderPool>,
     /// This server's hold on the recordings folder.
     folder_lock: Mutex<Option<files::FolderLock>>,
+    /// The tasks that tick the paced sessions.
+    wheels: session::Wheels,
 }
 
 impl Registry {
@@ -97,6 +99,7 @@ impl Registry {
                 started: Instant::now(),
                 recorders,
                 folder_lock: Mutex::new(None),
+                wheels: session::Wheels::default(),
             }),
         }
     }
@@ -268,7 +271,7 @@ impl Registry {
             limits: limits.session(),
             late_threshold: self.inner.config.late_tick_threshold,
         };
-        let handle = session::spawn(new, sinks, self.inner.telemetry.clone(), self.inner.shutdown.child_token(), &self.inner.tracker);
+        let handle = session::spawn(new, sinks, self.inner.telemetry.clone(), self.inner.shutdown.child_token(), &self.inner.tracker, &self.inner.wheels);
         let entry = Entry { session: handle, hub, recording, start };
         sessions.insert(id, entry.clone());
         drop(sessions);

@@ -1,6 +1,7 @@
-//! The session's task: it owns the world, sleeps until each tick's absolute
-//! deadline, takes commands between ticks, and offers every state and event
-//! to its sinks. Late and skipped ticks are counted; a session that falls
+//! The session's task: it owns the world, has it ticked at each tick's
+//! absolute deadline (by its wheel, `wheel.rs`, while it waits for
+//! commands), takes commands between ticks, and offers every state and
+//! event to its sinks. Late and skipped ticks are counted; a session that falls
 //! more than a second behind gives up the missed deadlines.
 
 use std::sync::Arc;
@@ -15,6 +16,7 @@ use formation_core::{ObstacleError, ObstacleId, World};
 use super::background;
 use super::command::{Command, Reply, Request};
 use super::handle::Inner;
+use super::wheel::{Leave, Slot};
 use super::{Advance, AdvanceOrder, Applied, Described, Moment, Offer, Pacing, Published, SessionError, SessionLimits, Sink, Source, Update, Want};
 use crate::telemetry::Telemetry;
 use crate::wire::{
@@ -52,6 +54,8 @@ pub(super) struct Actor {
     /// Where finishing sinks are run off the runtime, so that shutdown
     /// waits for their files.
     tracker: TaskTracker,
+    /// Fault injection: fail in the next paced tick.
+    fault_next_tick: bool,
 }
 
 impl Actor {
@@ -82,15 +86,13 @@ impl Actor {
             wants: vec![None; sinks.len()],
             sinks,
             tracker,
+            fault_next_tick: false,
         }
     }
 
-    pub(super) async fn run(mut self, mut rx: mpsc::Receiver<Request>) {
+    pub(super) async fn run(mut self, mut rx: mpsc::Receiver<Request>, slot: Arc<Slot>) {
+        let _leave = Leave(slot.clone());
         self.deadline = Instant::now() + self.pacing.period();
-        // One timer for the session's life: a tick costs a reset, not a
-        // registration.
-        let sleep = tokio::time::sleep_until(self.deadline);
-        tokio::pin!(sleep);
         let reason = loop {
             if self.shared.stopping() {
                 break "stopped";
@@ -117,25 +119,39 @@ impl Actor {
                     self = self.handle(r).await;
                 }
             } else {
-                if sleep.deadline() != self.deadline {
-                    sleep.as_mut().reset(self.deadline);
-                }
-                tokio::select! {
+                // Paced: the wheel ticks the actor until a command comes,
+                // then gives it back between two ticks.
+                slot.park(self);
+                let r = tokio::select! {
                     biased;
-                    r = rx.recv() => match r {
-                        Some(Request { command: Command::Stop, .. }) => break "stopped",
-                        Some(r) => self = self.handle(r).await,
-                        None => break "dropped",
-                    },
-                    _ = &mut sleep => self.tick(),
+                    _ = slot.failed.notified() => None,
+                    r = rx.recv() => Some(r),
+                };
+                self = match slot.take() {
+                    Ok(actor) => actor,
+                    Err(panic) => std::panic::resume_unwind(panic),
+                };
+                match r {
+                    Some(Some(Request { command: Command::Stop, .. })) => break "stopped",
+                    Some(Some(r)) => self = self.handle(r).await,
+                    Some(None) => break "dropped",
+                    None => unreachable!("a failed tick leaves no actor to take back"),
                 }
             }
         };
         self.end(reason);
     }
 
+    /// When the next paced tick is due.
+    pub(super) fn deadline(&self) -> Instant {
+        self.deadline
+    }
+
     /// One paced tick: account for lateness, step (which offers the state).
-    fn tick(&mut self) {
+    pub(super) fn tick(&mut self) {
+        if self.fault_next_tick {
+            panic!("fault injected into session {}", self.shared.id);
+        }
         let now = Instant::now();
         let late = now.saturating_duration_since(self.deadline);
         self.telemetry.tick_lateness.observe(late.as_secs_f64());
@@ -342,6 +358,9 @@ impl Actor {
                 };
                 let _ = reply.send(Ok(Box::new(d)));
             }
+            // A paced session fails in its next tick, where a bug in
+            // stepping would strike (on its wheel); any other at once.
+            Command::Fault if self.pacing.paced() => self.fault_next_tick = true,
             Command::Fault => panic!("fault injected into session {}", self.shared.id),
             // The loop takes Stop; one that arrives in the middle of other
             // work has already set the stopping flag.

@@ -13,6 +13,7 @@ use tokio_util::task::TaskTracker;
 use formation_core::{LeaderMode, ObstacleId, ObstacleShape, Vec2, World};
 
 use super::actor::Actor;
+use super::wheel::Wheels;
 use super::command::{Command, Reply, Request};
 use super::{AdvanceOrder, Applied, Described, Failure, Pacing, SessionError, SessionLimits, Sink, Source, Update};
 use crate::telemetry::Telemetry;
@@ -213,6 +214,7 @@ pub fn spawn(
     telemetry: Arc<Telemetry>,
     cancel: CancellationToken,
     tracker: &TaskTracker,
+    wheels: &Wheels,
 ) -> SessionHandle {
     let NewSession { id, name, preset, spec, world, pacing, limits, late_threshold } = new;
     let (tx, rx) = mpsc::channel(COMMAND_QUEUE);
@@ -248,7 +250,7 @@ pub fn spawn(
     }
     let hooks: Vec<_> = sinks.iter().filter_map(|s| s.on_failure()).collect();
     let actor = Actor::new(inner.clone(), world, pacing, limits, late_threshold, telemetry.clone(), sinks, tracker.clone());
-    let task = tokio::spawn(actor.run(rx));
+    let task = tokio::spawn(actor.run(rx, wheels.place()));
     let supervised = inner.clone();
     tracker.spawn(async move {
         let Err(e) = task.await else { return };

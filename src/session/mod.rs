@@ -11,6 +11,7 @@
 //! - `sink`: the [`Sink`] trait and what a sink is offered.
 //! - `decimation`: the one rule for which ticks a consumer at a rate gets.
 //! - `background`: the threads unthrottled sessions and advances step on.
+//! - `wheel`: the tasks that tick paced sessions, all those due in one wake-up.
 
 mod actor;
 pub mod background;
@@ -18,11 +19,13 @@ mod command;
 mod decimation;
 mod handle;
 mod sink;
+mod wheel;
 
 pub use command::{Advance, AdvanceOrder, Applied, Described, Source, Update};
 pub use decimation::Decimation;
 pub use handle::{spawn, NewSession, SessionHandle};
 pub use sink::{Failure, FailureHook, Moment, Offer, Published, Sink, Want};
+pub use wheel::Wheels;
 
 use std::time::Duration;
 
