@@ -115,6 +115,40 @@ fn bench(c: &mut Criterion) {
         });
     }
     group.finish();
+
+    // The same, with each recording's states written in runs of `batch`
+    // (a writer that takes what waits for it and groups it by recording):
+    // its compressor and buffers stay in the cache for the run.
+    let mut group = c.benchmark_group("record_state_grouped");
+    group.measurement_time(Duration::from_secs(10)).sample_size(10);
+    for (recordings, batch) in [(500usize, 1u64), (500, 5), (500, 10)] {
+        group.throughput(Throughput::Elements(recordings as u64));
+        group.bench_with_input(BenchmarkId::new(format!("recordings-{recordings}"), batch), &batch, |b, &batch| {
+            b.iter_custom(|rounds| {
+                let starts = (0..recordings).map(|i| start(&w, 1_000_000 * (session + 1) + i as u64)).collect();
+                session += 1;
+                let mut rec = LocalRecordings::create(&cfg, starts).unwrap();
+                let t = Instant::now();
+                let mut round = 0;
+                while round < rounds {
+                    let run = batch.min(rounds - round);
+                    for i in 0..recordings {
+                        for r in round..round + run {
+                            rec.write(i, states12[r as usize % states12.len()].clone()).unwrap();
+                        }
+                    }
+                    round += run;
+                }
+                let files = rec.finish().unwrap();
+                let elapsed = t.elapsed();
+                for (path, _) in files {
+                    std::fs::remove_file(path).unwrap();
+                }
+                elapsed
+            })
+        });
+    }
+    group.finish();
     let _ = std::fs::remove_dir_all(dir);
 }
 

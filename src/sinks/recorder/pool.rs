@@ -419,48 +419,37 @@ impl Active {
 /// How often a worker looks for chunks to close, at the least.
 const SWEEP: Duration = Duration::from_millis(50);
 
+/// Jobs a worker takes from its queue at once, when that many wait.
+const BATCH: usize = 512;
+
 /// A writer thread: owns its recordings, writes what they are sent, closes
 /// each one's chunk every `chunk_interval` and finishes it when asked.
+/// It takes whatever waits (up to [`BATCH`] jobs) and carries it out
+/// recording by recording, each recording's jobs in the order they came:
+/// a recording's compressor and buffers then stay in the cache for its
+/// run of states (`cargo bench --bench record -- grouped`: 100 µs a state
+/// with 500 recordings one state each in turn, 77-79 µs in runs of 5-10).
 fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued: Arc<Load>, stats: Arc<RecorderStats>) {
     let mut active: HashMap<u64, Active> = HashMap::new();
     let mut last_sweep = Instant::now();
+    let mut batch: Vec<Job> = Vec::with_capacity(BATCH);
     loop {
         match rx.recv_timeout(SWEEP) {
-            Ok(Job::Start(job)) => {
-                let session = job.start.session;
-                match Active::open(&cfg, *job) {
-                    Ok(a) => {
-                        active.insert(session, a);
-                    }
-                    Err((status, e)) => fail(&stats, &status, session, e),
-                }
-            }
-            Ok(Job::Record(session, r, gap)) => {
-                queued.records.fetch_sub(1, Ordering::AcqRel);
-                if matches!(r, Record::State(_)) {
-                    queued.states.fetch_sub(1, Ordering::AcqRel);
-                }
-                if let Some(a) = active.get_mut(&session) {
-                    let state = matches!(r, Record::State(_));
-                    if state {
-                        a.in_flight.fetch_sub(1, Ordering::AcqRel);
-                    }
-                    match a.write(&cfg, r, gap) {
-                        Ok(()) if state => stats.states.inc(),
-                        Ok(()) => {}
-                        Err(e) => {
-                            let a = active.remove(&session).expect("present");
-                            fail(&stats, &a.status, session, e);
-                        }
+            Ok(job) => {
+                batch.push(job);
+                while batch.len() < BATCH {
+                    match rx.try_recv() {
+                        Ok(job) => batch.push(job),
+                        Err(_) => break,
                     }
                 }
-            }
-            Ok(Job::Finish(session, done)) => {
-                if let Some(a) = active.remove(&session) {
-                    a.close(&cfg, &stats);
-                }
-                if let Some(d) = done {
-                    let _ = d.send(());
+                // Stable: each recording's jobs keep their order.
+                batch.sort_by_key(|j| match j {
+                    Job::Start(s) => s.start.session,
+                    Job::Record(session, ..) | Job::Finish(session, _) => *session,
+                });
+                for job in batch.drain(..) {
+                    carry_out(&cfg, job, &mut active, &queued, &stats);
                 }
             }
             Err(RecvTimeoutError::Timeout) => {}
@@ -487,3 +476,46 @@ fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued: Arc<Load>, stats: Arc<
     }
 }
 
+
+/// One job of a worker's batch.
+fn carry_out(cfg: &RecorderConfig, job: Job, active: &mut HashMap<u64, Active>, queued: &Load, stats: &RecorderStats) {
+    match job {
+        Job::Start(job) => {
+            let session = job.start.session;
+            match Active::open(cfg, *job) {
+                Ok(a) => {
+                    active.insert(session, a);
+                }
+                Err((status, e)) => fail(stats, &status, session, e),
+            }
+        }
+        Job::Record(session, r, gap) => {
+            queued.records.fetch_sub(1, Ordering::AcqRel);
+            let state = matches!(r, Record::State(_));
+            if state {
+                queued.states.fetch_sub(1, Ordering::AcqRel);
+            }
+            if let Some(a) = active.get_mut(&session) {
+                if state {
+                    a.in_flight.fetch_sub(1, Ordering::AcqRel);
+                }
+                match a.write(cfg, r, gap) {
+                    Ok(()) if state => stats.states.inc(),
+                    Ok(()) => {}
+                    Err(e) => {
+                        let a = active.remove(&session).expect("present");
+                        fail(stats, &a.status, session, e);
+                    }
+                }
+            }
+        }
+        Job::Finish(session, done) => {
+            if let Some(a) = active.remove(&session) {
+                a.close(cfg, stats);
+            }
+            if let Some(d) = done {
+                let _ = d.send(());
+            }
+        }
+    }
+}
