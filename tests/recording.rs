@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::{temp_dir, TestServer};
-use formation_server::sinks::recorder::RecorderConfig;
+use formation_server::sinks::recorder::{RecorderConfig, RecordingCompression};
 use formation_server::Config;
 use serde_json::{json, Value};
 
@@ -212,6 +212,7 @@ async fn a_session_is_recorded_and_read_back() {
     // without), so the first chunk starts where the data does, not in 1970.
     let chunks = serde_json::json!([py["chunks"], py["chunks_without_message_indexes"], py["first_chunk_start_ns"], py["start_ns"]]);
     assert!(py["chunks"].as_u64().unwrap() > 1, "chunks, without indexes, first start, start: {chunks}");
+    assert_eq!(py["compression"], json!(["zstd"]), "the default compression");
     assert_eq!(py["chunks_without_message_indexes"], 0, "chunks, without indexes, first start, start: {chunks}");
     assert_eq!(py["first_chunk_start_ns"], py["start_ns"], "chunks, without indexes, first start, start: {chunks}");
     assert!(py["start_ns"].as_u64().unwrap() > 1_000_000_000_000_000_000, "the data starts after 2001: {chunks}");
@@ -223,6 +224,7 @@ async fn a_session_is_recorded_and_read_back() {
     assert_eq!(js["invalid"], 0, "{}", js["first_invalid"]);
     assert_eq!(js["message_count"].as_u64().unwrap(), total);
     assert!(js["chunks"].as_u64().unwrap() >= 1);
+    assert_eq!(js["compression"], py["compression"]);
     assert_eq!(js["metadata_indexes"], 1);
     assert_eq!(
         js["official_schemas_embedded"],
@@ -970,4 +972,40 @@ fn filling_a_thinned_recording_restores_every_state() {
     assert_eq!(py["topics"]["/vehicles"]["count"].as_u64(), Some(states), "{py}");
     assert_eq!(py["in_order"], true);
     assert_eq!(py["chunks_without_message_indexes"], 0);
+}
+
+/// Issue 13: recordings compressed with lz4 (about half the writers' CPU)
+/// or not at all read back whole in both independent readers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lz4_and_uncompressed_recordings_read_back_in_both_readers() {
+    let _serial = serial();
+    for (compression, name) in [(RecordingCompression::Lz4, "lz4"), (RecordingCompression::None, "")] {
+        let dir = temp_dir(&format!("compressed-{name}"));
+        let cfg = Config {
+            demo: false,
+            recorder: Some(RecorderConfig { dir: dir.clone(), rate_hz: 10.0, compression, ..writers_that_keep_up() }),
+            ..Config::default()
+        };
+        let mut srv = TestServer::start(cfg).await;
+        let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 10, "real_time_factor": 20 })).await;
+        tokio::time::sleep(Duration::from_millis(1200)).await;
+        let ticks = srv.get(&format!("/v1/sessions/{id}")).await["tick"].as_u64().unwrap();
+        srv.stop().await;
+        let files = recordings(&dir);
+        assert_eq!(files.len(), 1, "{files:?}");
+        let py = python_summary(&files[0]);
+        let js = node_summary(&files[0]);
+        // mcap writes an uncompressed chunk's compression as "".
+        assert_eq!(py["compression"], json!([name]), "{compression:?}");
+        assert_eq!(js["compression"], py["compression"]);
+        assert_eq!(js["topics"], py["topics"]);
+        assert_eq!((py["in_order"].clone(), js["in_order"].clone()), (json!(true), json!(true)));
+        assert_eq!(py["bad_json"], 0);
+        assert_eq!(js["invalid"], 0, "{}", js["first_invalid"]);
+        assert_eq!(js["message_count"], py["message_count"]);
+        let states = py["topics"]["/vehicles"]["count"].as_u64().unwrap();
+        assert!(states >= ticks / 2 && states <= ticks + 50, "{states} states for {ticks} ticks ({compression:?})");
+        assert_eq!(py["last_vehicles"]["vehicles"].as_array().unwrap().len(), 12);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -11,6 +11,7 @@ const foxglove = require("@foxglove/schemas/jsonschema");
 const Ajv = require("ajv");
 const Ajv2020 = require("ajv/dist/2020");
 const fzstd = require("fzstd");
+const lz4 = require("lz4js");
 
 async function main(path) {
   const fd = fs.openSync(path, "r");
@@ -25,7 +26,10 @@ async function main(path) {
   };
   const reader = await McapIndexedReader.Initialize({
     readable,
-    decompressHandlers: { zstd: (data, decompressedSize) => fzstd.decompress(data, new Uint8Array(Number(decompressedSize))) },
+    decompressHandlers: {
+      zstd: (data, decompressedSize) => fzstd.decompress(data, new Uint8Array(Number(decompressedSize))),
+      lz4: (data, decompressedSize) => lz4.decompress(data, Number(decompressedSize)),
+    },
   });
 
   const official = new Ajv({ strict: false, logger: false });
@@ -86,6 +90,7 @@ async function main(path) {
       first_invalid: firstInvalid,
       message_count: stats ? Number(stats.messageCount) : null,
       chunks: reader.chunkIndexes.length,
+      compression: [...new Set(reader.chunkIndexes.map((c) => c.compression))].sort(),
       metadata_indexes: reader.metadataIndexes.length,
       official_schemas_embedded: officialEmbedded,
     }),

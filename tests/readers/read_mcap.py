@@ -61,6 +61,7 @@ def main(path):
                 "metadata": metadata,
                 "message_count": stats.message_count if stats else None,
                 "chunks": len(chunks),
+                "compression": sorted({c.compression for c in chunks}),
                 "chunks_without_message_indexes": empty_chunks,
                 "first_chunk_start_ns": first_time,
                 "start_ns": stats.message_start_time if stats else None,

@@ -192,7 +192,7 @@ pub(super) fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> R
     let path = cfg.dir.join(format!("{name}{PARTIAL}"));
     let file = File::create_new(&path).map_err(|e| RecordingError::new(format!("creating {}", path.display()), e))?;
     let options = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
+        .compression(cfg.compression.to_mcap())
         .compression_threads(0)
         .compression_level(1)
         // A chunk is compressed into memory and written whole; it is closed

@@ -85,6 +85,9 @@ struct Args {
     /// in the command-to-state latency.
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
     nice: i32,
+    /// With `--record`: the server's `--recording-compression` (zstd, lz4 or none).
+    #[arg(long, default_value = "zstd", value_parser = ["zstd", "lz4", "none"])]
+    recording_compression: String,
     /// With `--protocol foxglove`: the topics each client subscribes to,
     /// comma-separated, or `all`. The default is what the layout in
     /// clients/foxglove subscribes to (3D: /scene and /tf; Plot: /metrics;
@@ -256,7 +259,12 @@ fn start_server(args: &Args) -> Result<(Child, String), String> {
         .args(["--max-connections-per-address", &(2 * args.sessions + 256).to_string()])
         .args(["--session-creates-per-second", "1000000"])
         .args(if args.record {
-            vec!["--recordings-dir".to_string(), recordings_dir().display().to_string()]
+            vec![
+                "--recordings-dir".to_string(),
+                recordings_dir().display().to_string(),
+                "--recording-compression".to_string(),
+                args.recording_compression.clone(),
+            ]
         } else {
             vec!["--no-record".to_string(), "true".to_string()]
         })
@@ -560,6 +568,7 @@ async fn run(args: Args, server: Option<(Child, String)>) -> Result<Value, Strin
         "protocol": args.protocol,
         "encoding": args.encoding,
         "tool_nice": args.nice,
+        "recording_compression": args.record.then_some(&args.recording_compression),
         "foxglove_topics": if args.protocol == "foxglove" { json!(args.foxglove_topics) } else { Value::Null },
         "bytes_per_state": if frames > 0.0 { json!(counts.state_bytes.load(Ordering::Relaxed) as f64 / frames) } else { Value::Null },
         "commands_acked": counts.acks.load(Ordering::Relaxed),
