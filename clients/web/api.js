@@ -91,6 +91,8 @@ export class Stream {
     const u = api.url(`v1/sessions/${id}/ws`, true);
     u.protocol = u.protocol === "https:" ? "wss:" : "ws:";
     u.searchParams.set("frame_rate_hz", String(frameRateHz));
+    // States as binary frames, read by the worker without parsing JSON.
+    u.searchParams.set("encoding", "binary");
     this.worker = new Worker(new URL("./stream-worker.js", import.meta.url));
     this.worker.onmessage = ({ data }) => this.receive(data);
     this.worker.onerror = (e) => this.status("closed", e.message);

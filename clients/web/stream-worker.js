@@ -3,7 +3,10 @@
 // cost the view its frames. Here the socket is opened (and opened again
 // after a drop, with a growing pause), each message parsed, and a state's
 // vehicles packed into one Float64Array that moves to the page without a
-// copy. The page's side is `Stream` in api.js; the protocol between the
+// copy. States come as binary frames (`encoding=binary`, laid out in
+// api/ws/state-frame-binary.md), read straight from the buffer; the
+// leader's mode, which a binary frame carries only as a code, is kept from
+// the description and the `leader_mode` events. The page's side is `Stream` in api.js; the protocol between the
 // two is private to them.
 //
 // page → worker: {open: url} | {send: text} | {close: true}
@@ -15,11 +18,18 @@ const FIELDS = 8; // x, y, theta, handle.x, handle.y, error, clearance (NaN: non
 
 let ws = null;
 let url = null;
+/** The leader's modes as the description and the `leader_mode` events
+ * said, each with the tick it took effect at: a frame of an earlier tick
+ * can arrive after the event of a command (the event is sent first). */
+let leaderModes = [];
+const MODES = ["hold", "go_to", "path", "velocity", "twist"];
+const STATUSES = ["ok", "non_finite", "runaway"];
 let closed = false;
 let retry = 250;
 
 function open() {
   ws = new WebSocket(url);
+  ws.binaryType = "arraybuffer";
   post({ status: "connecting" });
   ws.onopen = () => {
     retry = 250;
@@ -39,8 +49,14 @@ function open() {
   };
 }
 
-function receive(text) {
-  const m = JSON.parse(text);
+function receive(data) {
+  if (typeof data !== "string") return receiveBinary(data);
+  const m = JSON.parse(data);
+  if (m.type === "description") leaderModes = [{ tick: -Infinity, mode: m.leader.mode }];
+  if (m.type === "event" && m.event.kind === "leader_mode") {
+    leaderModes.push({ tick: m.tick, mode: m.event.mode });
+    if (leaderModes.length > 8) leaderModes.shift();
+  }
   if (m.type !== "state") return post({ message: m });
   const vs = m.vehicles;
   const packed = new Float64Array(vs.length * FIELDS);
@@ -57,6 +73,71 @@ function receive(text) {
   }
   m.vehicles = null;
   self.postMessage({ state: m, packed, statuses: vs.some((v) => v.status !== "ok") ? vs.map((v) => v.status) : null }, [packed.buffer]);
+}
+
+/** A binary state frame: the header's numbers as the JSON frame names
+ * them, the vehicles packed as for a JSON frame. */
+function receiveBinary(buf) {
+  const dv = new DataView(buf);
+  if (buf.byteLength < 176 || dv.getUint32(0, true) !== 0x31545346) return; // "FST1"
+  const header = dv.getUint32(4, true);
+  const n = dv.getUint32(8, true);
+  const stride = dv.getUint32(12, true);
+  const f = (o) => dv.getFloat64(o, true);
+  const u64 = (o) => Number(dv.getBigUint64(o, true));
+  const orNull = (v) => (Number.isNaN(v) ? null : v);
+  const flags = dv.getUint32(20, true);
+  const code = dv.getUint32(96, true);
+  const waypoint = dv.getUint32(100, true);
+  const tick = u64(32);
+  const kept = leaderModes.findLast((k) => k.tick <= tick)?.mode;
+  const mode = kept?.mode === MODES[code] ? kept : { mode: MODES[code] };
+  const state = {
+    type: "state",
+    session: u64(24),
+    tick,
+    sim_time: f(40),
+    command_seq: u64(48),
+    paused: (flags & 1) === 1,
+    leader: {
+      position: { x: f(56), y: f(64) },
+      velocity: { x: f(72), y: f(80) },
+      heading: f(88),
+      mode,
+      waypoint: waypoint === 0xffffffff ? null : waypoint,
+      arrived: (flags & 2) === 2,
+    },
+    metrics: {
+      formation_error_max: f(104),
+      formation_error_rms: f(112),
+      min_clearance: orNull(f(120)),
+      min_clearance_run: orNull(f(128)),
+      contacts: u64(136),
+      vehicle_obstacle_contacts: u64(144),
+      vehicle_vehicle_contacts: u64(152),
+      active_contacts: u64(160),
+      faulted: u64(168),
+    },
+    vehicles: null,
+  };
+  const packed = new Float64Array(n * FIELDS);
+  let statuses = null;
+  for (let i = 0, k = 0, o = header; i < n; i++, k += FIELDS, o += stride) {
+    packed[k] = f(o);
+    packed[k + 1] = f(o + 8);
+    packed[k + 2] = f(o + 16);
+    packed[k + 3] = f(o + 40);
+    packed[k + 4] = f(o + 48);
+    packed[k + 5] = f(o + 56);
+    packed[k + 6] = f(o + 64);
+    const s = dv.getUint32(o + 72, true);
+    packed[k + 7] = s === 0 ? 0 : 1;
+    if (s !== 0) {
+      statuses ??= new Array(n).fill("ok");
+      statuses[i] = STATUSES[s] ?? "runaway";
+    }
+  }
+  self.postMessage({ state, packed, statuses }, [packed.buffer]);
 }
 
 function post(m) {
