@@ -183,3 +183,31 @@ def test_a_session_gone_after_a_restart_is_given_up_on() -> None:
         first.stop()
         if second:
             second.stop()
+
+
+def test_binary_frames_give_the_same_states_as_json(client: Client) -> None:
+    s = client.create("paper-fig6-diamond", rate_hz=20, record=False)
+    s.set_leader({"mode": "path", "waypoints": [{"x": 0, "y": 20}, {"x": 20, "y": 20}], "speed": 0.5, "looping": True})
+    with s.stream(rate_hz=20, forces=True) as text, s.stream(rate_hz=20, forces=True, encoding="binary") as binary:
+        assert binary.description["encoding"] == "binary" and text.description["encoding"] == "json"
+        # Read both in turn, each keeping its newest, until five ticks came on both.
+        texts, binaries, compared = {}, {}, 0
+        deadline = time.monotonic() + 20
+        while compared < 5 and time.monotonic() < deadline:
+            a, b = text.next(timeout=5), binary.next(timeout=5)
+            texts[a.tick], binaries[b.tick] = a, b
+            for tick in sorted(set(texts) & set(binaries)):
+                got, want = binaries.pop(tick), texts.pop(tick)
+                assert got.leader.mode["mode"] == "path" and got.leader.mode["waypoints"], got.leader.mode
+                assert (got.vehicles, got.leader, got.metrics, got.forces, got.command_seq, got.sim_time) == (
+                    want.vehicles, want.leader, want.metrics, want.forces, want.command_seq, want.sim_time)
+                compared += 1
+        assert compared == 5
+        # A command on a binary stream is acked as on any other.
+        assert binary.go_to(3.0, 4.0) > 0
+        later = wait_for(lambda: (lambda x: x if x.leader.mode["mode"] == "go_to" else None)(binary.next(timeout=5)))
+        assert later.leader.mode == {"mode": "go_to", "target": {"x": 3.0, "y": 4.0}}
+        assert later.arrays().positions.shape == (4, 2)
+    with pytest.raises(ValueError, match="encoding"):
+        s.stream(encoding="msgpack")
+    s.delete()

@@ -28,6 +28,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus, WebSocketExce
 from websockets.asyncio.client import connect as connect_async
 from websockets.sync.client import connect as connect_sync
 
+from .binary import LeaderModes, decode_state
 from .errors import Disconnected, FormationError
 from .models import Ack, State, build
 
@@ -42,8 +43,12 @@ MAX_MESSAGE = 64 << 20
 EVENTS_KEPT = 4096
 
 
-def _query(rate_hz: float, forces: bool) -> str:
-    return f"?frame_rate_hz={float(rate_hz):g}&forces={'true' if forces else 'false'}"
+ENCODINGS = ("json", "binary")
+
+
+def _query(rate_hz: float, forces: bool, encoding: str = "json") -> str:
+    q = f"?frame_rate_hz={float(rate_hz):g}&forces={'true' if forces else 'false'}"
+    return q + ("&encoding=binary" if encoding == "binary" else "")
 
 
 def _refusal(e: Exception) -> Optional[FormationError]:
@@ -111,8 +116,12 @@ class _Base(_Commands):
     and what to do when a connection ends."""
 
     def __init__(self, session: "Session", rate_hz: float, forces: bool, reconnect: bool,
-                 on_status: Optional[Callable[[str, str], None]], timeout: float, give_up_after: float):
+                 on_status: Optional[Callable[[str, str], None]], timeout: float, give_up_after: float, encoding: str = "json"):
+        if encoding not in ENCODINGS:
+            raise ValueError(f"encoding: must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
         self.session = session
+        self.encoding = encoding
+        self._modes = LeaderModes()
         self.rate_hz, self.forces = float(rate_hz), bool(forces)
         self.reconnect, self.on_status, self.timeout, self.give_up_after = reconnect, on_status, timeout, give_up_after
         self.status = "connecting"
@@ -129,7 +138,7 @@ class _Base(_Commands):
         self._closing = False
 
     def _url(self) -> str:
-        return self.session.client.ws_url(f"v1/sessions/{self.session.id}/ws") + _query(self.rate_hz, self.forces)
+        return self.session.client.ws_url(f"v1/sessions/{self.session.id}/ws") + _query(self.rate_hz, self.forces, self.encoding)
 
     def _lock(self) -> Any:
         return contextlib.nullcontext()
@@ -151,7 +160,7 @@ class _Base(_Commands):
                 log.exception("on_status raised")
 
     def _receive(self, raw: Any) -> None:
-        m = json.loads(raw)
+        m = decode_state(raw, self._modes) if isinstance(raw, (bytes, bytearray, memoryview)) else json.loads(raw)
         kind = m.get("type")
         if kind == "state":
             with self._lock():
@@ -161,8 +170,11 @@ class _Base(_Commands):
                 self._state_arrived()
         elif kind == "event":
             self.events.append(m)
+            if m.get("event", {}).get("kind") == "leader_mode":
+                self._modes.changed(m["tick"], m["event"]["mode"])
         elif kind == "description":
             self.description = m
+            self._modes.described(m["leader"]["mode"])
             self._described_now()
         elif kind in ("ack", "error"):
             with self._lock():
@@ -239,11 +251,15 @@ class Stream(_Base):
 
     Iterate it for states (it ends when the session does); send commands
     with its methods, each of which waits for the ack and returns the tick
-    it applied at (:meth:`send` returns the whole :class:`Ack`)."""
+    it applied at (:meth:`send` returns the whole :class:`Ack`).
+    ``encoding="binary"`` asks for binary state frames (a third of the
+    bytes, no JSON to parse; see :mod:`formation_client.binary`): the
+    states are the same."""
 
     def __init__(self, session: "Session", rate_hz: float = 25.0, forces: bool = False, reconnect: bool = True,
-                 on_status: Optional[Callable[[str, str], None]] = None, timeout: float = 10.0, give_up_after: float = 60.0):
-        super().__init__(session, rate_hz, forces, reconnect, on_status, timeout, give_up_after)
+                 on_status: Optional[Callable[[str, str], None]] = None, timeout: float = 10.0, give_up_after: float = 60.0,
+                 encoding: str = "json"):
+        super().__init__(session, rate_hz, forces, reconnect, on_status, timeout, give_up_after, encoding)
         self._cond = threading.Condition()
         self._described = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"formation-stream-{session.id}", daemon=True)
@@ -378,8 +394,9 @@ class AsyncStream(_Base):
     then ``async for state in s`` and ``await s.go_to(x, y)``."""
 
     def __init__(self, session: "Session", rate_hz: float = 25.0, forces: bool = False, reconnect: bool = True,
-                 on_status: Optional[Callable[[str, str], None]] = None, timeout: float = 10.0, give_up_after: float = 60.0):
-        super().__init__(session, rate_hz, forces, reconnect, on_status, timeout, give_up_after)
+                 on_status: Optional[Callable[[str, str], None]] = None, timeout: float = 10.0, give_up_after: float = 60.0,
+                 encoding: str = "json"):
+        super().__init__(session, rate_hz, forces, reconnect, on_status, timeout, give_up_after, encoding)
         self._changed: Optional[asyncio.Event] = None
         self._described: Optional[asyncio.Event] = None
         self._task: Optional["asyncio.Task[None]"] = None
