@@ -95,22 +95,8 @@ fn bench(c: &mut Criterion) {
         group.throughput(Throughput::Elements(recordings as u64));
         group.bench_with_input(BenchmarkId::new("recordings", recordings), &recordings, |b, &k| {
             b.iter_custom(|rounds| {
-                let starts = (0..k).map(|i| start(&w, 1_000_000 * (session + 1) + i as u64)).collect();
                 session += 1;
-                let mut rec = LocalRecordings::create(&cfg, starts).unwrap();
-                let t = Instant::now();
-                for round in 0..rounds {
-                    let state = &states12[round as usize % states12.len()];
-                    for i in 0..k {
-                        rec.write(i, state.clone()).unwrap();
-                    }
-                }
-                let files = rec.finish().unwrap();
-                let elapsed = t.elapsed();
-                for (path, _) in files {
-                    std::fs::remove_file(path).unwrap();
-                }
-                elapsed
+                side_by_side(&cfg, &w, &states12, session, k, 1, rounds)
             })
         });
     }
@@ -125,31 +111,38 @@ fn bench(c: &mut Criterion) {
         group.throughput(Throughput::Elements(recordings as u64));
         group.bench_with_input(BenchmarkId::new(format!("recordings-{recordings}"), batch), &batch, |b, &batch| {
             b.iter_custom(|rounds| {
-                let starts = (0..recordings).map(|i| start(&w, 1_000_000 * (session + 1) + i as u64)).collect();
                 session += 1;
-                let mut rec = LocalRecordings::create(&cfg, starts).unwrap();
-                let t = Instant::now();
-                let mut round = 0;
-                while round < rounds {
-                    let run = batch.min(rounds - round);
-                    for i in 0..recordings {
-                        for r in round..round + run {
-                            rec.write(i, states12[r as usize % states12.len()].clone()).unwrap();
-                        }
-                    }
-                    round += run;
-                }
-                let files = rec.finish().unwrap();
-                let elapsed = t.elapsed();
-                for (path, _) in files {
-                    std::fs::remove_file(path).unwrap();
-                }
-                elapsed
+                side_by_side(&cfg, &w, &states12, session, recordings, batch, rounds)
             })
         });
     }
     group.finish();
     let _ = std::fs::remove_dir_all(dir);
+}
+
+/// Writes `rounds` states to each of `recordings` recordings side by side
+/// on this thread, each recording's in runs of `batch`; the time it took,
+/// the files removed after.
+fn side_by_side(cfg: &RecorderConfig, w: &World, states: &[Record], session: u64, recordings: usize, batch: u64, rounds: u64) -> Duration {
+    let starts = (0..recordings).map(|i| start(w, 1_000_000 * session + i as u64)).collect();
+    let mut rec = LocalRecordings::create(cfg, starts).unwrap();
+    let t = Instant::now();
+    let mut round = 0;
+    while round < rounds {
+        let run = batch.min(rounds - round);
+        for i in 0..recordings {
+            for r in round..round + run {
+                rec.write(i, states[r as usize % states.len()].clone()).unwrap();
+            }
+        }
+        round += run;
+    }
+    let files = rec.finish().unwrap();
+    let elapsed = t.elapsed();
+    for (path, _) in files {
+        std::fs::remove_file(path).unwrap();
+    }
+    elapsed
 }
 
 criterion_group!(benches, bench);
