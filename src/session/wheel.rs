@@ -129,8 +129,7 @@ impl Slot {
         match std::panic::catch_unwind(AssertUnwindSafe(|| actor.tick())) {
             Ok(()) => {
                 let next = actor.deadline().saturating_duration_since(epoch).as_nanos() as u64;
-                // The task may have taken it meanwhile only under the lock,
-                // which is held here: `due` is still this wheel's to write.
+                // The task takes the actor only under the lock held here.
                 self.due.store(next, Ordering::Release);
                 next
             }

@@ -31,7 +31,7 @@ pub enum Ty {
 }
 
 impl Ty {
-    pub fn size(self) -> usize {
+    pub const fn size(self) -> usize {
         match self {
             Ty::Bytes4 | Ty::U32 => 4,
             Ty::U64 | Ty::F64 => 8,
@@ -132,10 +132,7 @@ pub const fn record_bytes(fields: &[Field]) -> usize {
     let mut n = 0;
     let mut i = 0;
     while i < fields.len() {
-        n += match fields[i].ty {
-            Ty::Bytes4 | Ty::U32 => 4,
-            Ty::U64 | Ty::F64 => 8,
-        };
+        n += fields[i].ty.size();
         i += 1;
     }
     n
