@@ -8,12 +8,21 @@
 //! the next tick. Paused, unthrottled and advancing sessions are not on a
 //! wheel at all.
 //!
+//! A wheel keeps its slots in a heap by due time, so that a wake-up
+//! touches only the sessions due then (a scan of every slot at every
+//! wake-up was a sixth of the ticking's time at 1,000 sessions). The heap's
+//! entries are hints: a slot's own `due` is the truth, and an entry whose
+//! generation is not its slot's latest is stale and dropped when it comes
+//! up.
+//!
 //! A panic in a tick is caught here, for that session alone: the actor is
 //! dropped, the payload left in its slot, and the session's task woken to
 //! re-raise it, so that its supervisor reports the failure as it would any
 //! other.
 
 use std::any::Any;
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
 use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -36,6 +45,9 @@ pub(super) struct Slot {
     due: AtomicU64,
     /// Set when the session has left for good; the wheel drops the slot.
     left: AtomicBool,
+    /// The generation of the slot's latest heap entry; only the wheel's
+    /// task writes it.
+    generation: AtomicU64,
     /// A tick's panic, for the session's task to re-raise.
     panic: Mutex<Option<Box<dyn Any + Send>>>,
     pub(super) failed: Notify,
@@ -51,7 +63,7 @@ pub struct Wheels {
 
 struct Wheel {
     epoch: Instant,
-    /// Slots placed since the wheel last woke.
+    /// Slots parked since the wheel last woke.
     incoming: Mutex<Vec<Arc<Slot>>>,
     wake: Notify,
 }
@@ -77,21 +89,22 @@ impl Wheels {
             actor: Mutex::new(None),
             due: AtomicU64::new(NOT_DUE),
             left: AtomicBool::new(false),
+            generation: AtomicU64::new(0),
             panic: Mutex::new(None),
             failed: Notify::new(),
-            wheel: wheel.clone(),
+            wheel,
         });
-        wheel.incoming.lock().expect("the incoming list is never poisoned").push(slot.clone());
         slot
     }
 }
 
 impl Slot {
     /// Hands the actor to the wheel until [`Slot::take`].
-    pub(super) fn park(&self, actor: Actor) {
+    pub(super) fn park(self: &Arc<Self>, actor: Actor) {
         let due = actor.deadline().saturating_duration_since(self.wheel.epoch).as_nanos() as u64;
         *self.lock() = Some(actor);
         self.due.store(due, Ordering::Release);
+        self.wheel.incoming.lock().expect("the incoming list is never poisoned").push(self.clone());
         self.wheel.wake.notify_one();
     }
 
@@ -144,26 +157,75 @@ impl Slot {
     }
 }
 
+/// A slot's place in its wheel's heap: when it was due as the wheel last
+/// saw it, and the generation of that sighting.
+struct Entry {
+    due: u64,
+    generation: u64,
+    slot: Arc<Slot>,
+}
+
+impl PartialEq for Entry {
+    fn eq(&self, other: &Self) -> bool {
+        self.due == other.due
+    }
+}
+impl Eq for Entry {}
+impl PartialOrd for Entry {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+impl Ord for Entry {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.due.cmp(&other.due)
+    }
+}
+
 /// A wheel's task: tick whatever is due, sleep until the next, wake early
 /// for a newly parked session. It holds nothing but the slots of live
-/// sessions and lasts as long as the runtime.
+/// sessions (and, for at most a period, stale entries of them) and lasts
+/// as long as the runtime.
 async fn run(wheel: Arc<Wheel>) {
-    let mut slots: Vec<Arc<Slot>> = Vec::new();
+    let mut heap: BinaryHeap<Reverse<Entry>> = BinaryHeap::new();
+    let mut parked: Vec<Arc<Slot>> = Vec::new();
+    // Stale entries wait for their due time to be dropped; a slow session
+    // sent many commands could pile them up, so past this size the heap
+    // keeps only the current ones.
+    let mut compact_at = 1024;
     let epoch = wheel.epoch;
     let since_epoch = || Instant::now().saturating_duration_since(epoch).as_nanos() as u64;
     let sleep = tokio::time::sleep(std::time::Duration::from_secs(3600));
     tokio::pin!(sleep);
     loop {
-        slots.append(&mut wheel.incoming.lock().expect("the incoming list is never poisoned"));
-        let now = since_epoch();
-        let mut next = NOT_DUE;
-        slots.retain(|s| {
-            if s.left.load(Ordering::Acquire) {
-                return false;
+        std::mem::swap(&mut parked, &mut wheel.incoming.lock().expect("the incoming list is never poisoned"));
+        for slot in parked.drain(..) {
+            // A newer sighting makes the slot's older entries stale.
+            let generation = slot.generation.load(Ordering::Relaxed) + 1;
+            slot.generation.store(generation, Ordering::Relaxed);
+            let due = slot.due.load(Ordering::Acquire);
+            if due != NOT_DUE {
+                heap.push(Reverse(Entry { due, generation, slot }));
             }
-            next = next.min(s.tick_if_due(now, epoch));
-            true
-        });
+        }
+        if heap.len() > compact_at {
+            heap.retain(|e| e.0.generation == e.0.slot.generation.load(Ordering::Relaxed) && !e.0.slot.left.load(Ordering::Acquire));
+            compact_at = (2 * heap.len()).max(1024);
+        }
+        let now = since_epoch();
+        while heap.peek().is_some_and(|e| e.0.due <= now) {
+            let Reverse(mut e) = heap.pop().expect("peeked");
+            if e.generation != e.slot.generation.load(Ordering::Relaxed) || e.slot.left.load(Ordering::Acquire) {
+                continue;
+            }
+            // Not parked (its task has the actor, and parks it again
+            // through `incoming`) or failed: the slot leaves the heap.
+            e.due = e.slot.tick_if_due(now, epoch);
+            if e.due != NOT_DUE {
+                heap.push(Reverse(e));
+            }
+        }
+        let next = heap.peek().map_or(NOT_DUE, |e| e.0.due);
         if next <= since_epoch() {
             // Something fell due while the others ticked: let the rest of
             // the runtime run, then tick it.
