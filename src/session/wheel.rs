@@ -85,7 +85,7 @@ impl Wheels {
             }
             wheels[self.next.fetch_add(1, Ordering::Relaxed) % wheels.len()].clone()
         };
-        let slot = Arc::new(Slot {
+        Arc::new(Slot {
             actor: Mutex::new(None),
             due: AtomicU64::new(NOT_DUE),
             left: AtomicBool::new(false),
@@ -93,8 +93,7 @@ impl Wheels {
             panic: Mutex::new(None),
             failed: Notify::new(),
             wheel,
-        });
-        slot
+        })
     }
 }
 
