@@ -217,6 +217,28 @@ async fn sessions_keep_their_rates_and_advance_when_paused() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_running_session_takes_a_new_rate_at_once() {
+    // The wheel keeps a session by the deadline it last saw; a faster rate
+    // moves the deadline earlier, and the session must not wait out the old one.
+    let srv = TestServer::start(test_config()).await;
+    let id = srv.create(json!({ "preset": "paper-fig6-diamond", "rate_hz": 1 })).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let (s, v) = srv.call("PATCH", &format!("/v1/sessions/{id}"), Some(json!({ "rate_hz": 50 }))).await;
+    assert_eq!(s, 200, "{v}");
+    let t0 = srv.get(&format!("/v1/sessions/{id}")).await["tick"].as_f64().unwrap();
+    let t = std::time::Instant::now();
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    let el = t.elapsed().as_secs_f64();
+    let v = srv.get(&format!("/v1/sessions/{id}")).await;
+    let ticks = v["tick"].as_f64().unwrap() - t0;
+    // At 1 Hz the old deadline was 0.8 s away; at 50 Hz a second holds 50 ticks,
+    // each on time (a tick held until the old deadline would be that late).
+    assert!((ticks - 50.0 * el).abs() <= 5.0, "{ticks} ticks in {el}s after the change to 50 Hz");
+    let late = v["timing"]["lateness_max_ms"].as_f64().unwrap();
+    assert!(late < 300.0, "a tick was {late} ms late after the change: {v}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_failing_session_ends_alone() {
     let srv = TestServer::start(Config { fault_injection: true, ..test_config() }).await;
     let a = srv.create(diamond(50.0)).await;
