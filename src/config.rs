@@ -203,6 +203,11 @@ pub struct Config {
     /// Allow `POST /v1/sessions/{id}/fault`, which makes a session's task
     /// panic, to show that the rest of the server survives. Default off.
     pub fault_injection: bool,
+    /// Threads one large session's step may use (a world of 16,384
+    /// vehicles or more is cut into shares of at least 8,192; smaller ones
+    /// step whole). 1 steps every world on one thread. Default: the cores
+    /// the server may use.
+    pub step_threads: usize,
     /// Log as JSON lines instead of text. Default off.
     pub log_json: bool,
     /// Browser origins that may open WebSockets, send commands and read
@@ -281,6 +286,9 @@ pub struct ConnectionLimits {
 
 /// Tokens shorter than this are refused: a token is a secret to guess.
 pub const MIN_TOKEN_CHARS: usize = 16;
+
+/// The most threads `step_threads` may name.
+pub const MAX_STEP_THREADS: usize = 64;
 
 /// The API tokens. With none, the server is open to whoever reaches it,
 /// which it allows only on a loopback address unless told
@@ -390,6 +398,7 @@ impl Default for Config {
             ws_default_frame_rate_hz: 25.0,
             late_tick_threshold: Duration::from_millis(5),
             fault_injection: false,
+            step_threads: std::thread::available_parallelism().map_or(1, |n| n.get()).min(MAX_STEP_THREADS),
             log_json: false,
             origins: DEFAULT_ORIGINS.iter().map(|s| s.to_string()).collect(),
             allowed_hosts: Vec::new(),
@@ -492,6 +501,9 @@ pub struct ServeArgs {
     /// Allow POST /v1/sessions/{id}/fault (makes that session panic; for tests).
     #[arg(long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_FAULT_INJECTION")]
     pub fault_injection: Option<bool>,
+    /// Threads one large session's step may use, 1 to 64 (worlds of 16,384 vehicles or more are split) [default: the cores].
+    #[arg(long, env = "FORMATION_STEP_THREADS")]
+    pub step_threads: Option<usize>,
     /// Log JSON lines instead of text.
     #[arg(long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_LOG_JSON")]
     pub log_json: Option<bool>,
@@ -747,6 +759,10 @@ impl ServeArgs {
             ws_default_frame_rate_hz,
             late_tick_threshold: seconds("late_tick_threshold_ms", late_ms / 1e3)?,
             fault_injection: pick!(fault_injection, d.fault_injection),
+            step_threads: match pick!(step_threads, d.step_threads) {
+                n @ 1..=MAX_STEP_THREADS => n,
+                n => return Err(bad("step_threads", format!("must be 1 to {MAX_STEP_THREADS}, got {n}"))),
+            },
             log_json: pick!(log_json, d.log_json),
             recorder,
         })
@@ -860,5 +876,16 @@ mod tests {
             assert!(["recorder_priority", "recordings_max_age_seconds", "recording_compression"].contains(&e.setting.as_str()), "{e}");
         }
         assert!(ServeArgs { no_record: Some(true), ..Default::default() }.into_config().unwrap().recorder.is_none());
+    }
+
+    #[test]
+    fn step_threads_are_checked() {
+        assert!(ServeArgs::default().into_config().unwrap().step_threads >= 1);
+        assert_eq!(ServeArgs { step_threads: Some(1), ..Default::default() }.into_config().unwrap().step_threads, 1);
+        for n in [0, MAX_STEP_THREADS + 1] {
+            let e = ServeArgs { step_threads: Some(n), ..Default::default() }.into_config().unwrap_err();
+            assert_eq!(e.setting, "step_threads", "{e}");
+            assert!(e.to_string().contains(&format!("got {n}")), "{e}");
+        }
     }
 }

@@ -76,6 +76,8 @@ struct Shared {
     folder_lock: Mutex<Option<files::FolderLock>>,
     /// The tasks that tick the paced sessions.
     wheels: session::Wheels,
+    /// Runs a large world's step in shares (`step_threads` > 1).
+    shares: Option<Arc<dyn formation_core::Parallel>>,
 }
 
 impl Registry {
@@ -90,7 +92,6 @@ impl Registry {
         });
         Registry {
             inner: Arc::new(Shared {
-                config,
                 sessions: Mutex::new(BTreeMap::new()),
                 next_id: AtomicU64::new(1),
                 telemetry: Arc::new(Telemetry::default()),
@@ -100,6 +101,8 @@ impl Registry {
                 recorders,
                 folder_lock: Mutex::new(None),
                 wheels: session::Wheels::default(),
+                shares: session::StepShares::new(config.step_threads).map(|s| Arc::new(s) as Arc<dyn formation_core::Parallel>),
+                config,
             }),
         }
     }
@@ -196,7 +199,7 @@ impl Registry {
         let mut world_spec = wire::spec_from_wire(&spec, base);
         world_spec.params.dt = 1.0 / rate_hz;
         let mut full = wire::spec_to_wire(&world_spec);
-        let world = World::new(world_spec).map_err(|e| {
+        let mut world = World::new(world_spec).map_err(|e| {
             let field = e.field();
             let text = e.to_string();
             // The core's messages start with the field; do not say it twice.
@@ -206,6 +209,7 @@ impl Registry {
         if world.len() > limits.max_vehicles {
             return Err(SessionError::limit("vehicles", format!("at most {} vehicles, got {}", limits.max_vehicles, world.len())).into());
         }
+        world.set_parallel(self.inner.shares.clone());
         full.preset = spec.preset.clone();
         full.seed = spec.preset.as_ref().map(|_| seed);
         full.name = name.clone();

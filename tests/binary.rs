@@ -22,7 +22,7 @@ fn help_documents_every_setting() {
         "--max-frame-rate-hz", "--ws-stall-timeout", "--ws-ping-interval", "--ws-default-frame-rate-hz",
         "--late-tick-threshold-ms", "--fault-injection", "--log-json", "--recordings-dir", "--no-record",
         "--record-rate-hz", "--scene-forces", "--recording-max-bytes", "--recording-max-seconds", "--origins",
-        "--allowed-hosts", "--tokens-file", "--tokens", "--insecure-no-auth",
+        "--allowed-hosts", "--tokens-file", "--tokens", "--insecure-no-auth", "--step-threads", "--recording-compression",
     ] {
         assert!(help.contains(setting), "--help lacks {setting}");
         let env = format!("FORMATION_{}", setting.trim_start_matches("--").replace('-', "_").to_uppercase());

@@ -12,12 +12,14 @@
 //! - `decimation`: the one rule for which ticks a consumer at a rate gets.
 //! - `background`: the threads unthrottled sessions and advances step on.
 //! - `wheel`: the tasks that tick paced sessions, all those due in one wake-up.
+//! - `shares`: the runner that steps one large world on several cores.
 
 mod actor;
 pub mod background;
 mod command;
 mod decimation;
 mod handle;
+mod shares;
 mod sink;
 mod wheel;
 
@@ -25,6 +27,7 @@ pub use command::{Advance, AdvanceOrder, Applied, Described, Source, Update};
 pub use decimation::Decimation;
 pub use handle::{spawn, NewSession, SessionHandle};
 pub use sink::{Failure, FailureHook, Moment, Offer, Published, Sink, Want};
+pub use shares::StepShares;
 pub use wheel::Wheels;
 
 use std::time::Duration;
