@@ -7,6 +7,7 @@
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
+use std::time::{Duration, Instant};
 
 use axum::extract::ws::Utf8Bytes;
 use axum::body::Bytes;
@@ -150,7 +151,19 @@ impl Hub {
 
     /// The half the session feeds.
     pub fn sink(self: &Arc<Self>) -> Box<dyn Sink> {
-        Box::new(HubSink { hub: self.clone(), version: u64::MAX, tick_rate: 0.0, every: Vec::new(), floor: 1, last_published: 0, last_seq: 0, moment: Moment::Change })
+        Box::new(HubSink {
+            hub: self.clone(),
+            version: u64::MAX,
+            tick_rate: 0.0,
+            every: Vec::new(),
+            floor: 1,
+            slice_version: u64::MAX,
+            slice_every: Duration::ZERO,
+            last_slice: None,
+            last_published: 0,
+            last_seq: 0,
+            moment: Moment::Change,
+        })
     }
 
     pub fn snapshot(&self) -> Arc<Snapshot> {
@@ -225,6 +238,13 @@ struct HubSink {
     every: Vec<Decimation>,
     /// Ticks between states at the floor rate.
     floor: u64,
+    /// The viewer list `slice_every` was computed for.
+    slice_version: u64,
+    /// Wall time between two slices' states: half the fastest viewer's
+    /// period, at most half the floor's.
+    slice_every: Duration,
+    /// When the last slice's state was taken.
+    last_slice: Option<Instant>,
     last_published: u64,
     /// The command sequence of the last state published after a step.
     last_seq: u64,
@@ -252,13 +272,38 @@ impl HubSink {
     }
 }
 
+impl HubSink {
+    /// Whether a slice's state is due: slices (an unthrottled session's, or
+    /// an advance's) come every 2 ms, or every step of a large world, far
+    /// more often than any viewer takes a state, and a large world's
+    /// capture costs as much as its step; so at twice the fastest viewer's
+    /// rate (or the floor's) in wall time, which every viewer's own
+    /// schedule still finds a fresh state at.
+    fn slice_due(&mut self) -> bool {
+        let version = self.hub.viewers_version.load(Ordering::Acquire);
+        if version != self.slice_version {
+            let fastest = self.hub.viewers().iter().map(|&(_, r)| r).fold(FLOOR_HZ, f64::max);
+            self.slice_every = Duration::from_secs_f64(0.5 / fastest);
+            self.slice_version = version;
+            self.last_slice = None;
+        }
+        let now = Instant::now();
+        if self.last_slice.is_some_and(|t| now.duration_since(t) < self.slice_every) {
+            return false;
+        }
+        self.last_slice = Some(now);
+        true
+    }
+}
+
 impl Sink for HubSink {
     fn wants(&mut self, offer: &Offer) -> Option<Want> {
         let want = Want { forces: self.hub.force_watchers.load(Ordering::Relaxed) > 0 };
         self.moment = offer.moment;
         match offer.moment {
-            Moment::Change | Moment::Slice => Some(want),
-            // Unthrottled or advancing: once a slice, not once a step.
+            Moment::Change => Some(want),
+            Moment::Slice => self.slice_due().then_some(want),
+            // Unthrottled or advancing: by slices, not once a step.
             Moment::Step if !offer.pacing.paced() => None,
             Moment::Step => self.due(offer).then_some(want),
         }
