@@ -164,6 +164,13 @@ struct Entry {
     slot: Arc<Slot>,
 }
 
+impl Entry {
+    /// Whether this is its slot's latest entry and the slot is still live.
+    fn current(&self) -> bool {
+        self.generation == self.slot.generation.load(Ordering::Relaxed) && !self.slot.left.load(Ordering::Acquire)
+    }
+}
+
 impl PartialEq for Entry {
     fn eq(&self, other: &Self) -> bool {
         self.due == other.due
@@ -208,13 +215,13 @@ async fn run(wheel: Arc<Wheel>) {
             }
         }
         if heap.len() > compact_at {
-            heap.retain(|e| e.0.generation == e.0.slot.generation.load(Ordering::Relaxed) && !e.0.slot.left.load(Ordering::Acquire));
+            heap.retain(|e| e.0.current());
             compact_at = (2 * heap.len()).max(1024);
         }
         let now = since_epoch();
         while heap.peek().is_some_and(|e| e.0.due <= now) {
             let Reverse(mut e) = heap.pop().expect("peeked");
-            if e.generation != e.slot.generation.load(Ordering::Relaxed) || e.slot.left.load(Ordering::Acquire) {
+            if !e.current() {
                 continue;
             }
             // Not parked (its task has the actor, and parks it again

@@ -157,7 +157,6 @@ impl Hub {
             tick_rate: 0.0,
             every: Vec::new(),
             floor: 1,
-            slice_version: u64::MAX,
             slice_every: Duration::ZERO,
             last_slice: None,
             last_published: 0,
@@ -231,15 +230,14 @@ impl Drop for Viewer {
 /// The session's half of the hub: decides which ticks some viewer is due.
 struct HubSink {
     hub: Arc<Hub>,
-    /// The viewer list and tick rate `every` was computed for.
+    /// The viewer list and tick rate `every`, `floor` and `slice_every`
+    /// were computed for.
     version: u64,
     tick_rate: f64,
     /// Each viewer's decimation, without repeats.
     every: Vec<Decimation>,
     /// Ticks between states at the floor rate.
     floor: u64,
-    /// The viewer list `slice_every` was computed for.
-    slice_version: u64,
     /// Wall time between two slices' states: half the fastest viewer's
     /// period, at most half the floor's.
     slice_every: Duration,
@@ -253,40 +251,42 @@ struct HubSink {
 }
 
 impl HubSink {
+    /// Recomputes what follows from the viewer list and the tick rate when
+    /// either has changed since last time.
+    fn refresh(&mut self, tick_rate: f64) {
+        let version = self.hub.viewers_version.load(Ordering::Acquire);
+        if version == self.version && tick_rate == self.tick_rate {
+            return;
+        }
+        let viewers = self.hub.viewers();
+        self.every = viewers.iter().map(|&(_, r)| Decimation::new(tick_rate, r)).collect();
+        self.every.sort_unstable_by_key(Decimation::every);
+        self.every.dedup();
+        self.floor = Decimation::new(tick_rate, FLOOR_HZ).every();
+        let fastest = viewers.iter().map(|&(_, r)| r).fold(FLOOR_HZ, f64::max);
+        self.slice_every = Duration::from_secs_f64(0.5 / fastest);
+        self.last_slice = None;
+        self.version = version;
+        self.tick_rate = tick_rate;
+    }
+
     /// Whether some viewer is due this step's state: every `k`-th tick for
     /// each viewer's `k`, at least ten a second, and the first step after
     /// a command whatever the rates.
     fn due(&mut self, offer: &Offer) -> bool {
-        let version = self.hub.viewers_version.load(Ordering::Acquire);
-        let tick_rate = offer.pacing.tick_rate_hz();
-        if version != self.version || tick_rate != self.tick_rate {
-            self.every = self.hub.viewers().iter().map(|&(_, r)| Decimation::new(tick_rate, r)).collect();
-            self.every.sort_unstable_by_key(Decimation::every);
-            self.every.dedup();
-            self.floor = Decimation::new(tick_rate, FLOOR_HZ).every();
-            self.version = version;
-            self.tick_rate = tick_rate;
-        }
+        self.refresh(offer.pacing.tick_rate_hz());
         let t = offer.tick;
         offer.command_seq != self.last_seq || t.saturating_sub(self.last_published) >= self.floor || self.every.iter().any(|d| d.takes(t))
     }
-}
 
-impl HubSink {
     /// Whether a slice's state is due: slices (an unthrottled session's, or
     /// an advance's) come every 2 ms, or every step of a large world, far
     /// more often than any viewer takes a state, and a large world's
     /// capture costs as much as its step; so at twice the fastest viewer's
     /// rate (or the floor's) in wall time, which every viewer's own
     /// schedule still finds a fresh state at.
-    fn slice_due(&mut self) -> bool {
-        let version = self.hub.viewers_version.load(Ordering::Acquire);
-        if version != self.slice_version {
-            let fastest = self.hub.viewers().iter().map(|&(_, r)| r).fold(FLOOR_HZ, f64::max);
-            self.slice_every = Duration::from_secs_f64(0.5 / fastest);
-            self.slice_version = version;
-            self.last_slice = None;
-        }
+    fn slice_due(&mut self, offer: &Offer) -> bool {
+        self.refresh(offer.pacing.tick_rate_hz());
         let now = Instant::now();
         if self.last_slice.is_some_and(|t| now.duration_since(t) < self.slice_every) {
             return false;
@@ -302,7 +302,7 @@ impl Sink for HubSink {
         self.moment = offer.moment;
         match offer.moment {
             Moment::Change => Some(want),
-            Moment::Slice => self.slice_due().then_some(want),
+            Moment::Slice => self.slice_due(offer).then_some(want),
             // Unthrottled or advancing: by slices, not once a step.
             Moment::Step if !offer.pacing.paced() => None,
             Moment::Step => self.due(offer).then_some(want),
