@@ -228,6 +228,61 @@ pub struct Config {
     pub connections: ConnectionLimits,
     /// Serve TLS with this certificate chain and key (PEM files). Default none.
     pub tls: Option<TlsFiles>,
+    /// Run as a node of a cluster on NATS. Default none: one server alone.
+    pub cluster: Option<ClusterConfig>,
+}
+
+/// How a node joins its cluster (`--nats-url` and the settings beside it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClusterConfig {
+    /// The NATS servers, comma-separated (`nats://host:4222`, `tls://…`);
+    /// a user and password or a token may be in the URL.
+    pub nats_url: String,
+    /// This node's name in the cluster: letters, digits, `-` and `_`, at
+    /// most 64. Default: the host name.
+    pub node: String,
+    /// A NATS credentials file (a JWT and an NKey seed).
+    pub creds: Option<PathBuf>,
+    /// A PEM file of the CAs that sign the NATS servers' certificates;
+    /// implies TLS.
+    pub ca: Option<PathBuf>,
+    /// A client certificate and its key for NATS (PEM), when the servers
+    /// ask for one.
+    pub client_cert: Option<TlsFiles>,
+}
+
+/// The most characters a node name may have.
+pub const MAX_NODE_NAME: usize = 64;
+
+/// Checks a node name: it is a token of NATS subjects and a key of the
+/// cluster's buckets.
+pub fn check_node_name(name: &str) -> Result<(), String> {
+    if name.is_empty() || name.len() > MAX_NODE_NAME {
+        return Err(format!("1 to {MAX_NODE_NAME} characters, got {}", name.len()));
+    }
+    if let Some(c) = name.chars().find(|c| !(c.is_ascii_alphanumeric() || *c == '-' || *c == '_')) {
+        return Err(format!("only letters, digits, '-' and '_'; {c:?} is not allowed"));
+    }
+    Ok(())
+}
+
+/// The default node name: the host name, with what a node name may not
+/// hold replaced by `-`.
+fn default_node_name() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .or_else(|_| std::fs::read_to_string("/etc/hostname"))
+        .unwrap_or_default();
+    let name: String = host
+        .trim()
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '-' })
+        .take(MAX_NODE_NAME)
+        .collect();
+    if name.is_empty() {
+        "node".into()
+    } else {
+        name
+    }
 }
 
 /// A certificate chain and its private key, PEM files.
@@ -410,6 +465,7 @@ impl Default for Config {
                 header_read_timeout: Duration::from_secs(10),
             },
             tls: None,
+            cluster: None,
         }
     }
 }
@@ -568,6 +624,24 @@ pub struct ServeArgs {
     /// The private key of --tls-cert (PEM).
     #[arg(long, env = "FORMATION_TLS_KEY")]
     pub tls_key: Option<PathBuf>,
+    /// Run as a node of a cluster on these NATS servers (with JetStream), comma-separated: nats://host:4222, tls://host:4222; a user and password or a token may be in the URL [default: no cluster].
+    #[arg(long, env = "FORMATION_NATS_URL", hide_env_values = true)]
+    pub nats_url: Option<String>,
+    /// This node's name in the cluster: letters, digits, '-' and '_' [default: the host name].
+    #[arg(long, env = "FORMATION_NODE_NAME")]
+    pub node_name: Option<String>,
+    /// NATS credentials file (JWT and NKey seed), when the NATS servers ask for one.
+    #[arg(long, env = "FORMATION_NATS_CREDS")]
+    pub nats_creds: Option<PathBuf>,
+    /// PEM file of the CAs that sign the NATS servers' certificates (implies TLS to NATS).
+    #[arg(long, env = "FORMATION_NATS_CA")]
+    pub nats_ca: Option<PathBuf>,
+    /// Client certificate (PEM) for NATS servers that verify clients; needs --nats-key.
+    #[arg(long, env = "FORMATION_NATS_CERT")]
+    pub nats_cert: Option<PathBuf>,
+    /// The private key of --nats-cert (PEM).
+    #[arg(long, env = "FORMATION_NATS_KEY")]
+    pub nats_key: Option<PathBuf>,
 }
 
 /// A setting with a value it cannot have.
@@ -745,7 +819,38 @@ impl ServeArgs {
             (Some(_), None) => return Err(bad("tls_key", "--tls-cert needs --tls-key")),
             (None, Some(_)) => return Err(bad("tls_cert", "--tls-key needs --tls-cert")),
         };
+        let cluster = match &self.nats_url {
+            None => {
+                for (set, name) in [
+                    (self.node_name.is_some(), "node_name"),
+                    (self.nats_creds.is_some(), "nats_creds"),
+                    (self.nats_ca.is_some(), "nats_ca"),
+                    (self.nats_cert.is_some(), "nats_cert"),
+                    (self.nats_key.is_some(), "nats_key"),
+                ] {
+                    if set {
+                        return Err(bad(name, "is a cluster setting; it needs --nats-url"));
+                    }
+                }
+                None
+            }
+            Some(url) => {
+                if url.trim().is_empty() {
+                    return Err(bad("nats_url", "is empty; give nats://host:4222 or leave it out to run alone"));
+                }
+                let node = self.node_name.clone().unwrap_or_else(default_node_name);
+                check_node_name(&node).map_err(|e| bad("node_name", e))?;
+                let client_cert = match (&self.nats_cert, &self.nats_key) {
+                    (Some(cert), Some(key)) => Some(TlsFiles { cert: cert.clone(), key: key.clone() }),
+                    (None, None) => None,
+                    (Some(_), None) => return Err(bad("nats_key", "--nats-cert needs --nats-key")),
+                    (None, Some(_)) => return Err(bad("nats_cert", "--nats-key needs --nats-cert")),
+                };
+                Some(ClusterConfig { nats_url: url.trim().to_string(), node, creds: self.nats_creds.clone(), ca: self.nats_ca.clone(), client_cert })
+            }
+        };
         Ok(Config {
+            cluster,
             tls,
             connections,
             auth,
@@ -876,6 +981,26 @@ mod tests {
             assert!(["recorder_priority", "recordings_max_age_seconds", "recording_compression"].contains(&e.setting.as_str()), "{e}");
         }
         assert!(ServeArgs { no_record: Some(true), ..Default::default() }.into_config().unwrap().recorder.is_none());
+    }
+
+    #[test]
+    fn cluster_settings_are_checked() {
+        assert_eq!(ServeArgs::default().into_config().unwrap().cluster, None);
+        let args = ServeArgs { nats_url: Some("nats://127.0.0.1:4222".into()), node_name: Some("node-a_1".into()), ..Default::default() };
+        let c = args.into_config().unwrap().cluster.unwrap();
+        assert_eq!((c.nats_url.as_str(), c.node.as_str()), ("nats://127.0.0.1:4222", "node-a_1"));
+        for bad_name in ["", "a.b", "a b", "*", ">", &"n".repeat(65)] {
+            let e = ServeArgs { nats_url: Some("nats://x".into()), node_name: Some(bad_name.into()), ..Default::default() }.into_config().unwrap_err();
+            assert_eq!(e.setting, "node_name", "{bad_name:?}");
+        }
+        let e = ServeArgs { node_name: Some("a".into()), ..Default::default() }.into_config().unwrap_err();
+        assert_eq!(e.setting, "node_name");
+        assert!(e.message.contains("--nats-url"), "{e}");
+        let e = ServeArgs { nats_url: Some("nats://x".into()), nats_cert: Some("c.pem".into()), ..Default::default() }.into_config().unwrap_err();
+        assert_eq!(e.setting, "nats_key");
+        // The default name is the host's, made a valid token.
+        let c = ServeArgs { nats_url: Some("nats://x".into()), ..Default::default() }.into_config().unwrap().cluster.unwrap();
+        assert!(check_node_name(&c.node).is_ok(), "{:?}", c.node);
     }
 
     #[test]

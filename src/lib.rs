@@ -18,6 +18,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod channels;
+pub mod cluster;
 pub mod config;
 pub mod headless;
 pub mod http;
@@ -66,8 +67,20 @@ pub async fn start(listener: TcpListener, config: Config) -> std::io::Result<Sta
     // Before any session starts: files a crash left unfinished.
     registry.recover_recordings().await;
     registry.spawn_pruner();
+    let cluster = match registry.config().cluster.clone() {
+        Some(c) => Some(
+            cluster::Cluster::join(&c, registry.clone())
+                .await
+                .map_err(|e| std::io::Error::new(std::io::ErrorKind::ConnectionRefused, e.to_string()))?,
+        ),
+        None => None,
+    };
     let demo = if registry.config().demo {
-        match registry.create_demo() {
+        let created = match &cluster {
+            Some(c) => c.create_demo().await,
+            None => registry.create_demo(),
+        };
+        match created {
             Ok(e) => {
                 tracing::info!(session = e.session.id(), "demo session running");
                 Some(e.session.id())
@@ -80,7 +93,7 @@ pub async fn start(listener: TcpListener, config: Config) -> std::io::Result<Sta
     } else {
         None
     };
-    Ok(Started { listener, addr, registry, demo, tls })
+    Ok(Started { listener, addr, registry, demo, tls, cluster })
 }
 
 /// A server that has done its start-up work; [`Started::serve`] serves it.
@@ -90,6 +103,7 @@ pub struct Started {
     registry: Registry,
     demo: Option<u64>,
     tls: Option<std::sync::Arc<tokio_rustls::rustls::ServerConfig>>,
+    cluster: Option<cluster::Cluster>,
 }
 
 impl Started {
@@ -109,7 +123,7 @@ impl Started {
 
     /// Serves until `shutdown` completes (see [`run`]).
     pub async fn serve(self, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
-        let Started { listener, registry, addr, tls, .. } = self;
+        let Started { listener, registry, addr, tls, cluster, .. } = self;
         let token = registry.shutdown_token().clone();
         let signal = {
             let token = token.clone();
@@ -122,7 +136,10 @@ impl Started {
                 token.cancel();
             }
         };
-        let app = http::router(registry.clone(), addr);
+        let app = http::router(registry.clone(), addr, cluster.clone());
+        if let Some(c) = &cluster {
+            c.set_router(app.clone());
+        }
         let limits = registry.config().connections;
         let mut served = tokio::spawn(http::connections::serve(listener, app, limits, token.clone(), registry.telemetry().clone(), tls));
         tokio::spawn(signal);

@@ -33,6 +33,9 @@ pub enum RegistryError {
     Full(usize),
     #[error("the server is shutting down")]
     ShuttingDown,
+    /// The cluster could not do its part (NATS away, no node with room).
+    #[error("{0}")]
+    Cluster(String),
     /// Over the budget of all sessions together.
     #[error("{what}: {message}")]
     OverBudget { what: &'static str, message: String },
@@ -49,6 +52,35 @@ pub struct Entry {
     /// What a stream of the session's Foxglove channels starts from (its
     /// recording's and the live Foxglove WebSocket's).
     pub start: Arc<StartInfo>,
+    /// The node that runs it, in a cluster.
+    pub node: Option<Arc<str>>,
+}
+
+/// The demo's spec: the Fig. 10 passage with its leader path looping, at
+/// ten times real time.
+pub fn demo_spec() -> SessionSpec {
+    let mut spec = wire::spec_to_wire(&presets::fig10_passage_looping());
+    spec.name = Some("demo: paper Fig. 10 passage, looping".into());
+    spec.real_time_factor = Some(10.0);
+    spec
+}
+
+/// A session checked and built, not started yet ([`Registry::prepare`]).
+pub struct Prepared {
+    world: World,
+    full: SessionSpec,
+    pacing: Pacing,
+    name: Option<String>,
+    preset: Option<String>,
+    rate_hz: f64,
+    real_time_factor: f64,
+}
+
+impl Prepared {
+    /// The complete spec: what the session reports and a replay starts from.
+    pub fn spec(&self) -> &SessionSpec {
+        &self.full
+    }
 }
 
 /// A cheap handle to the server's shared state.
@@ -168,6 +200,16 @@ impl Registry {
     /// Validates a spec against the limits and the core, and starts its
     /// session with its sinks. Nothing is created when it fails.
     pub fn create_session(&self, spec: SessionSpec) -> Result<Entry, RegistryError> {
+        let prepared = self.prepare(spec)?;
+        let id = self.inner.next_id.fetch_add(1, Ordering::Relaxed);
+        self.start(prepared, id)
+    }
+
+    /// The first half of [`Registry::create_session`]: the spec checked
+    /// against the limits and made a world, and the complete spec the
+    /// session will report; nothing runs yet. A cluster gives the session
+    /// its id in between.
+    pub fn prepare(&self, spec: SessionSpec) -> Result<Prepared, RegistryError> {
         if self.inner.shutdown.is_cancelled() {
             return Err(RegistryError::ShuttingDown);
         }
@@ -199,7 +241,7 @@ impl Registry {
         let mut world_spec = wire::spec_from_wire(&spec, base);
         world_spec.params.dt = 1.0 / rate_hz;
         let mut full = wire::spec_to_wire(&world_spec);
-        let mut world = World::new(world_spec).map_err(|e| {
+        let world = World::new(world_spec).map_err(|e| {
             let field = e.field();
             let text = e.to_string();
             // The core's messages start with the field; do not say it twice.
@@ -209,7 +251,6 @@ impl Registry {
         if world.len() > limits.max_vehicles {
             return Err(SessionError::limit("vehicles", format!("at most {} vehicles, got {}", limits.max_vehicles, world.len())).into());
         }
-        world.set_parallel(self.inner.shares.clone());
         full.preset = spec.preset.clone();
         full.seed = spec.preset.as_ref().map(|_| seed);
         full.name = name.clone();
@@ -217,8 +258,19 @@ impl Registry {
         full.real_time_factor = Some(real_time_factor);
         full.unthrottled = Some(pacing.unthrottled);
         full.paused = Some(pacing.paused);
+        full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
+        self.check_room(&world)?;
+        Ok(Prepared { world, full, pacing, name, preset: spec.preset, rate_hz, real_time_factor })
+    }
 
-        let mut sessions = self.sessions();
+    /// Whether `world` fits beside the sessions there are.
+    fn check_room(&self, world: &World) -> Result<(), RegistryError> {
+        let sessions = self.sessions();
+        self.room_in(&sessions, world)
+    }
+
+    fn room_in(&self, sessions: &BTreeMap<u64, Entry>, world: &World) -> Result<(), RegistryError> {
+        let limits = &self.inner.config.limits;
         if sessions.len() >= limits.max_sessions {
             return Err(RegistryError::Full(limits.max_sessions));
         }
@@ -240,8 +292,21 @@ impl Registry {
                 message: format!("the server holds {obstacles_now} obstacles of the {} it allows over all sessions", limits.max_total_obstacles),
             });
         }
-        let id = self.inner.next_id.fetch_add(1, Ordering::Relaxed);
-        full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
+        Ok(())
+    }
+
+    /// The second half of [`Registry::create_session`]: starts a prepared
+    /// session under `id` (which no session of this server has), checking
+    /// the room again.
+    pub fn start(&self, prepared: Prepared, id: u64) -> Result<Entry, RegistryError> {
+        let Prepared { mut world, full, pacing, name, preset, rate_hz, real_time_factor } = prepared;
+        world.set_parallel(self.inner.shares.clone());
+        let limits = &self.inner.config.limits;
+        let mut sessions = self.sessions();
+        if sessions.contains_key(&id) {
+            return Err(SessionError::invalid("id", format!("a session with id {id} exists")).into());
+        }
+        self.room_in(&sessions, &world)?;
 
         // The sinks: the hub for viewers and HTTP readers, and the recording.
         let status = if pacing.paused { SessionStatus::Paused } else { SessionStatus::Running };
@@ -268,7 +333,7 @@ impl Registry {
         let new = NewSession {
             id,
             name,
-            preset: spec.preset.clone(),
+            preset: preset.clone(),
             spec: full,
             world,
             pacing,
@@ -276,11 +341,12 @@ impl Registry {
             late_threshold: self.inner.config.late_tick_threshold,
         };
         let handle = session::spawn(new, sinks, self.inner.telemetry.clone(), self.inner.shutdown.child_token(), &self.inner.tracker, &self.inner.wheels);
-        let entry = Entry { session: handle, hub, recording, start };
+        let node = self.inner.config.cluster.as_ref().map(|c| Arc::from(c.node.as_str()));
+        let entry = Entry { session: handle, hub, recording, start, node };
         sessions.insert(id, entry.clone());
         drop(sessions);
         self.inner.telemetry.sessions_created.inc();
-        tracing::info!(session = id, preset = ?spec.preset, vehicles, obstacles, rate_hz, real_time_factor, unthrottled = pacing.unthrottled, "session created");
+        tracing::info!(session = id, preset = ?preset, vehicles, obstacles, rate_hz, real_time_factor, unthrottled = pacing.unthrottled, "session created");
         Ok(entry)
     }
 
@@ -307,10 +373,7 @@ impl Registry {
     /// The demo: the Fig. 10 passage with its leader path looping, at ten
     /// times real time.
     pub fn create_demo(&self) -> Result<Entry, RegistryError> {
-        let mut spec = wire::spec_to_wire(&presets::fig10_passage_looping());
-        spec.name = Some("demo: paper Fig. 10 passage, looping".into());
-        spec.real_time_factor = Some(10.0);
-        self.create_session(spec)
+        self.create_session(demo_spec())
     }
 
     /// Takes the recordings folder for this server (before recovery, which

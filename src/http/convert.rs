@@ -35,6 +35,7 @@ pub fn session_info(e: &Entry) -> SessionInfo {
         error: snap.error.clone(),
         recording: e.recording.as_ref().map(|r| r.lock().expect("the recording status is never poisoned").clone()),
         links: crate::wire::SessionLinks::of(s.id()),
+        node: e.node.as_deref().map(str::to_string),
     }
 }
 

@@ -23,7 +23,7 @@ pub struct ErrorBody {
     /// `unsupported_media_type`, `fault_injection_disabled`,
     /// `websocket_required`, `subprotocol_required`, `over_budget`,
     /// `unauthorized`, `forbidden`, `forbidden_origin`, `forbidden_host`,
-    /// `internal`.
+    /// `cluster_unavailable`, `node_unavailable`, `internal`.
     pub code: &'static str,
     /// The dotted path of the field at fault (`obstacles[2].radius`), or
     /// null when no one field is.
@@ -125,6 +125,7 @@ impl From<RegistryError> for ApiError {
             RegistryError::NotFound(id) => ApiError::session_not_found(id),
             RegistryError::Full(_) => ApiError::unavailable("too_many_sessions", message),
             RegistryError::ShuttingDown => ApiError::unavailable("shutting_down", message),
+            RegistryError::Cluster(_) => ApiError::unavailable("cluster_unavailable", message),
             RegistryError::OverBudget { what, message } => {
                 ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "over_budget", Some(what.to_string()), message)
             }

@@ -62,6 +62,10 @@ pub fn same_origin(origin: &str, host: Option<&str>) -> bool {
 }
 
 pub async fn guard(State(state): State<App>, req: Request, next: Next) -> Response {
+    // Judged by the node the client reached, by the names it goes by.
+    if req.extensions().get::<crate::cluster::Forwarded>().is_some() {
+        return next.run(req).await;
+    }
     let cfg = state.config();
     if let Some(host) = req.headers().get(header::HOST).and_then(|h| h.to_str().ok()) {
         if !host_allowed(&cfg.allowed_hosts, state.local_addr(), host) {

@@ -11,6 +11,7 @@
 
 pub mod apidoc;
 mod auth;
+pub mod cluster;
 pub mod connections;
 pub mod web;
 mod convert;
@@ -61,6 +62,8 @@ pub struct App {
     local_addr: SocketAddr,
     /// The OpenAPI document for this server's limits, made once.
     openapi: Arc<serde_json::Value>,
+    /// This node's cluster, when it is in one.
+    cluster: Option<crate::cluster::Cluster>,
 }
 
 impl std::ops::Deref for App {
@@ -87,7 +90,7 @@ impl App {
 }
 
 /// Every route of the service.
-pub fn router(registry: Registry, local_addr: SocketAddr) -> Router {
+pub fn router(registry: Registry, local_addr: SocketAddr, cluster: Option<crate::cluster::Cluster>) -> Router {
     let body_limit = registry.limits().max_body_bytes;
     let state = App {
         http_limits: Arc::new(RateLimiter::new(registry.limits().commands_per_second)),
@@ -96,6 +99,7 @@ pub fn router(registry: Registry, local_addr: SocketAddr) -> Router {
         local_addr,
         openapi: Arc::new(apidoc::openapi_for(registry.limits())),
         registry,
+        cluster,
     };
     Router::new()
         .route("/", get(index))
@@ -134,6 +138,10 @@ pub fn router(registry: Registry, local_addr: SocketAddr) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), auth::authorize))
+        // Before the tokens are read (and a query's token taken out of the
+        // URI), so that the owner of a session judges the request's token
+        // itself; after the edge's Host and Origin checks.
+        .layer(middleware::from_fn_with_state(state.clone(), cluster::route))
         .layer(middleware::from_fn_with_state(state.clone(), guard::guard))
         .layer(middleware::from_fn_with_state(state.clone(), edge))
         .layer(DefaultBodyLimit::max(body_limit))
@@ -222,7 +230,10 @@ async fn healthz(State(state): State<App>) -> Response {
 }
 
 async fn metrics(State(state): State<App>) -> Response {
-    let text = state.telemetry().render(state.session_counts(), state.recorder_stats());
+    let mut text = state.telemetry().render(state.session_counts(), state.recorder_stats());
+    if let Some(c) = &state.cluster {
+        c.stats().render(&mut text, c.nodes().len(), c.pipes().open_count());
+    }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
 }
 

@@ -163,7 +163,8 @@ pub(super) async fn list_recordings(State(state): State<App>) -> Result<Json<Vec
         .await
         .map_err(|e| ApiError::internal(format!("listing recordings: {e}")))?
         .map_err(|e| ApiError::internal(format!("listing recordings: {e}")))?;
-    Ok(Json(list))
+    let node = state.registry.config().cluster.as_ref().map(|c| c.node.clone());
+    Ok(Json(list.into_iter().map(|r| RecordingInfo { node: node.clone(), ..r }).collect()))
 }
 
 /// `bytes=a-b`, `bytes=a-` or `bytes=-n` against a file of `len` bytes:

@@ -33,7 +33,10 @@ pub(super) async fn create_session(
             format!("at most {} new sessions a second from one address; try again shortly", app.limits().session_creates_per_second),
         ));
     }
-    let e = app.create_session(spec)?;
+    let e = match &app.cluster {
+        Some(c) => c.create_session(spec).await?,
+        None => app.create_session(spec)?,
+    };
     let location = format!("/v1/sessions/{}", e.session.id());
     Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(session_info(&e))).into_response())
 }
@@ -58,6 +61,9 @@ pub(super) async fn patch_session(
 
 pub(super) async fn delete_session(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<StatusCode, ApiError> {
     app.delete_session(id)?;
+    if let Some(c) = &app.cluster {
+        c.forget_session(id).await;
+    }
     Ok(StatusCode::NO_CONTENT)
 }
 

@@ -38,4 +38,8 @@ pub struct RecordingInfo {
     /// Log time of the first and last message, nanoseconds since the Unix epoch.
     pub start_ns: Option<u64>,
     pub end_ns: Option<u64>,
+    /// The node of the cluster whose folder holds it; absent on a server
+    /// that runs alone. Every node serves every recording.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub node: Option<String>,
 }

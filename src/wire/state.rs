@@ -46,6 +46,10 @@ pub struct SessionInfo {
     pub recording: Option<RecordingStatus>,
     /// Where to stream it from, as paths on this server.
     pub links: SessionLinks,
+    /// The node of the cluster that runs it; absent on a server that runs
+    /// alone. Every node serves every session, whichever runs it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub node: Option<String>,
 }
 
 /// A session's streams, as paths on this server (`ws://HOST` + path).

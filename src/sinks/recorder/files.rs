@@ -27,6 +27,12 @@ pub fn valid_name(name: &str) -> bool {
         && (name.ends_with(".mcap") || name.ends_with(".mcap.partial"))
 }
 
+/// Whether recording `name` (a valid name) is in `dir`, finished or still
+/// being written.
+pub fn here(dir: &Path, name: &str) -> bool {
+    valid_name(name) && (plain_file(&dir.join(name)) || plain_file(&dir.join(format!("{name}{PARTIAL}"))))
+}
+
 /// A server's hold on its recordings folder, released when dropped (or
 /// when the process ends, however it ends): `.lock` in the folder, locked
 /// with `flock`, holding the server's process id.
@@ -157,6 +163,7 @@ pub fn list(dir: &Path) -> std::io::Result<Vec<RecordingInfo>> {
             message_count: stats.map(|s| s.0),
             start_ns: stats.map(|s| s.1),
             end_ns: stats.map(|s| s.2),
+            node: None,
         });
     }
     out.sort_by(|a, b| a.name.cmp(&b.name));

@@ -1,0 +1,628 @@
+//! A server as one node of a cluster on NATS (`--nats-url`). The cluster
+//! keeps nothing of its own making: its state is in JetStream.
+//!
+//! - **Nodes** (`formation_nodes`, a key-value bucket whose entries expire
+//!   after [`NODE_TTL`]): each node writes its record (capacity, sessions,
+//!   whether it is draining) every [`HEARTBEAT`]; a node that stops writing
+//!   drops out of every node's view.
+//! - **Sessions** (`formation_sessions`, a bucket): session id to the node
+//!   that runs it, written by that node. Ids are the sequence numbers of
+//!   the sessions' specs in the `FORMATION_LOG` stream, so unique across
+//!   the cluster without a counter to share.
+//! - **Pipes** ([`pipe`]): how a node serves a session another node runs.
+//!
+//! Placement ([`Cluster::place`]) is the documented rule in
+//! `docs/cluster.md`: the live node, not draining, with the lowest share
+//! of its capacity in use; ties go to the fewest sessions, then the name.
+
+pub mod pipe;
+pub mod stats;
+
+use std::collections::{BTreeMap, HashMap};
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use async_nats::jetstream::{self, kv};
+use axum::Router;
+use bytes::Bytes;
+use futures_util::StreamExt;
+use serde::{Deserialize, Serialize};
+
+use crate::config::ClusterConfig;
+use crate::registry::{Entry, Registry, RegistryError};
+use crate::wire::SessionSpec;
+pub use pipe::Pipes;
+pub use stats::{ClusterStats, Rejected};
+
+/// How often a node writes its record.
+pub const HEARTBEAT: Duration = Duration::from_millis(500);
+/// A node record not written again for this long is gone, from the
+/// bucket and from every node's view.
+pub const NODE_TTL: Duration = Duration::from_secs(2);
+/// How long a node waits for NATS at start before giving up.
+const CONNECT_WAIT: Duration = Duration::from_secs(30);
+/// How long a node waits for another's answer to a small request.
+const ASK_TIMEOUT: Duration = Duration::from_secs(2);
+
+const NODES_BUCKET: &str = "formation_nodes";
+const SESSIONS_BUCKET: &str = "formation_sessions";
+const LOG_STREAM: &str = "FORMATION_LOG";
+const SPEC_SUBJECT: &str = "formation.spec";
+
+/// A node as it announces itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NodeRecord {
+    pub node: String,
+    pub version: String,
+    /// The most sessions it holds (its `max_sessions`).
+    pub capacity: usize,
+    pub sessions: usize,
+    /// Leaving: takes no new sessions and is handing its own over.
+    pub draining: bool,
+    pub started_at_ms: u64,
+}
+
+/// What a session's directory entry says.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SessionRecord {
+    pub node: String,
+}
+
+/// Marks a request that came through a pipe from another node: it is
+/// served here, never sent on again.
+#[derive(Debug, Clone)]
+pub struct Forwarded {
+    pub from: String,
+}
+
+/// Why the cluster could not be joined or could not do what was asked.
+#[derive(Debug, thiserror::Error)]
+pub enum ClusterError {
+    #[error("could not reach NATS at {url}: {message}")]
+    Connect { url: String, message: String },
+    #[error("NATS has no JetStream, which the cluster keeps its state in (start nats-server with -js): {0}")]
+    JetStream(String),
+    #[error("another live node is named {0:?}; give each node its own --node-name")]
+    NameTaken(String),
+    #[error("NATS: {0}")]
+    Nats(String),
+}
+
+fn nats(e: impl std::fmt::Display) -> ClusterError {
+    ClusterError::Nats(e.to_string())
+}
+
+fn now_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+/// A node's handle on its cluster; cheap to clone.
+#[derive(Clone)]
+pub struct Cluster {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    node: String,
+    client: async_nats::Client,
+    js: jetstream::Context,
+    nodes_kv: kv::Store,
+    sessions_kv: kv::Store,
+    log: jetstream::stream::Stream,
+    pipes: Pipes,
+    stats: Arc<ClusterStats>,
+    registry: Registry,
+    view: Mutex<View>,
+    /// The router pipes are served with, set once the server has one.
+    router: OnceLock<Router>,
+    started_at_ms: u64,
+    draining: std::sync::atomic::AtomicBool,
+}
+
+/// What a node knows of the cluster, from the two buckets' watches.
+#[derive(Default)]
+struct View {
+    /// Live nodes, with when their record was last seen (here, by this
+    /// node's clock: no two clocks are compared).
+    nodes: BTreeMap<String, (NodeRecord, Instant)>,
+    /// Session to node, as the directory says.
+    owners: HashMap<u64, String>,
+    /// Sessions this node placed whose owner answered but whose entry the
+    /// watch has not brought yet, so that placements in quick succession
+    /// count them; dropped once the directory has them, or after a while.
+    placed: HashMap<u64, (String, Instant)>,
+    /// Placements under way, by node.
+    in_flight: HashMap<String, usize>,
+}
+
+impl View {
+    fn live(&self, now: Instant) -> impl Iterator<Item = &NodeRecord> {
+        self.nodes.values().filter(move |(_, seen)| now.duration_since(*seen) < NODE_TTL).map(|(r, _)| r)
+    }
+
+    /// Sessions on each node: the directory's, with the placements it does
+    /// not show yet and those under way.
+    fn load(&self) -> HashMap<&str, usize> {
+        let mut n: HashMap<&str, usize> = HashMap::new();
+        for node in self.owners.values() {
+            *n.entry(node.as_str()).or_default() += 1;
+        }
+        for (id, (node, _)) in &self.placed {
+            if !self.owners.contains_key(id) {
+                *n.entry(node.as_str()).or_default() += 1;
+            }
+        }
+        for (node, k) in &self.in_flight {
+            *n.entry(node.as_str()).or_default() += k;
+        }
+        n
+    }
+}
+
+/// A placement under way; counted against its node until dropped.
+pub struct Placement {
+    cluster: Cluster,
+    pub node: String,
+}
+
+impl Drop for Placement {
+    fn drop(&mut self) {
+        let mut v = self.cluster.view();
+        if let Some(k) = v.in_flight.get_mut(&self.node) {
+            *k -= 1;
+            if *k == 0 {
+                v.in_flight.remove(&self.node);
+            }
+        }
+    }
+}
+
+impl Placement {
+    /// The owner took the session as `id`.
+    pub fn placed(self, id: u64) {
+        self.cluster.view().placed.insert(id, (self.node.clone(), Instant::now()));
+    }
+}
+
+impl Cluster {
+    /// Connects to NATS (waiting up to 30 s for it), makes sure the
+    /// buckets and the stream exist, refuses a name another live node
+    /// has, and starts the heartbeat, the watches and the pipes.
+    pub async fn join(config: &ClusterConfig, registry: Registry) -> Result<Cluster, ClusterError> {
+        let connect_error = |message: String| ClusterError::Connect { url: config.nats_url.clone(), message };
+        let stats = Arc::new(ClusterStats::default());
+        let mut options = async_nats::ConnectOptions::new()
+            .name(format!("formation-server {}", config.node))
+            .retry_on_initial_connect()
+            .connection_timeout(Duration::from_secs(5));
+        if let Some(creds) = &config.creds {
+            options = options.credentials_file(creds).await.map_err(|e| connect_error(format!("--nats-creds {}: {e}", creds.display())))?;
+        }
+        if let Some(ca) = &config.ca {
+            options = options.add_root_certificates(ca.clone()).require_tls(true);
+        }
+        if let Some(files) = &config.client_cert {
+            options = options.add_client_certificate(files.cert.clone(), files.key.clone());
+        }
+        let events = stats.clone();
+        let node_name = config.node.clone();
+        let first = Arc::new(std::sync::atomic::AtomicBool::new(true));
+        options = options.event_callback(move |event| {
+            let (stats, node, first) = (events.clone(), node_name.clone(), first.clone());
+            async move {
+                match event {
+                    async_nats::Event::Connected => {
+                        // The first connection is not a reconnect.
+                        if !first.swap(false, std::sync::atomic::Ordering::AcqRel) {
+                            stats.nats_reconnects.inc();
+                        }
+                        tracing::info!(node, "connected to NATS");
+                    }
+                    async_nats::Event::Disconnected => tracing::warn!(node, "lost NATS; sessions run on here, and the node reconnects"),
+                    other => tracing::info!(node, event = %other, "NATS"),
+                }
+            }
+        });
+        let urls: Vec<&str> = config.nats_url.split(',').map(str::trim).filter(|u| !u.is_empty()).collect();
+        let client = tokio::time::timeout(CONNECT_WAIT, options.connect(urls))
+            .await
+            .map_err(|_| connect_error(format!("no answer in {} s", CONNECT_WAIT.as_secs())))?
+            .map_err(|e| connect_error(e.to_string()))?;
+        let js = jetstream::new(client.clone());
+        let wait_connected = async {
+            loop {
+                if client.connection_state() == async_nats::connection::State::Connected {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        };
+        tokio::time::timeout(CONNECT_WAIT, wait_connected)
+            .await
+            .map_err(|_| connect_error(format!("not connected after {} s", CONNECT_WAIT.as_secs())))?;
+        let nodes_kv = bucket(&js, NODES_BUCKET, "formation-server nodes: each node's record, rewritten every 500 ms", NODE_TTL).await?;
+        let sessions_kv = bucket(&js, SESSIONS_BUCKET, "formation-server sessions: the node that runs each", Duration::ZERO).await?;
+        let log = js
+            .get_or_create_stream(jetstream::stream::Config {
+                name: LOG_STREAM.into(),
+                description: Some("formation-server: each session's spec, the ids of the cluster".into()),
+                subjects: vec![SPEC_SUBJECT.into(), "formation.log.*".into()],
+                allow_direct: true,
+                ..Default::default()
+            })
+            .await
+            .map_err(|e| ClusterError::JetStream(e.to_string()))?;
+        // A live node of the same name would have its sessions taken.
+        if let Some(entry) = nodes_kv.entry(config.node.clone()).await.map_err(nats)? {
+            let fresh = matches!(entry.operation, kv::Operation::Put)
+                && SystemTime::now().duration_since(SystemTime::from(entry.created)).unwrap_or_default() < NODE_TTL;
+            if fresh {
+                return Err(ClusterError::NameTaken(config.node.clone()));
+            }
+        }
+        let (pipes, accepted) = Pipes::start(client.clone(), config.node.clone(), stats.clone()).await.map_err(nats)?;
+        let cluster = Cluster {
+            inner: Arc::new(Inner {
+                node: config.node.clone(),
+                client,
+                js,
+                nodes_kv,
+                sessions_kv,
+                log,
+                pipes,
+                stats,
+                registry,
+                view: Mutex::default(),
+                router: OnceLock::new(),
+                started_at_ms: now_ms(),
+                draining: false.into(),
+            }),
+        };
+        cluster.heartbeat_once().await?;
+        cluster.spawn_watch(NODES_BUCKET);
+        cluster.spawn_watch(SESSIONS_BUCKET);
+        tokio::spawn(cluster.clone().heartbeats());
+        tokio::spawn(cluster.clone().serve_pipes(accepted));
+        cluster.spawn_answers().await?;
+        tracing::info!(node = cluster.node(), "joined the cluster");
+        Ok(cluster)
+    }
+
+    pub fn node(&self) -> &str {
+        &self.inner.node
+    }
+
+    pub fn stats(&self) -> &ClusterStats {
+        &self.inner.stats
+    }
+
+    pub fn pipes(&self) -> &Pipes {
+        &self.inner.pipes
+    }
+
+    fn view(&self) -> std::sync::MutexGuard<'_, View> {
+        self.inner.view.lock().expect("the cluster view is never poisoned")
+    }
+
+    /// Serves the pipes other nodes open with `router`.
+    pub fn set_router(&self, router: Router) {
+        let _ = self.inner.router.set(router);
+    }
+
+    /// This node's record now.
+    fn record(&self) -> NodeRecord {
+        NodeRecord {
+            node: self.inner.node.clone(),
+            version: env!("CARGO_PKG_VERSION").into(),
+            capacity: self.inner.registry.limits().max_sessions,
+            sessions: self.inner.registry.list().len(),
+            draining: self.inner.draining.load(std::sync::atomic::Ordering::Acquire),
+            started_at_ms: self.inner.started_at_ms,
+        }
+    }
+
+    async fn heartbeat_once(&self) -> Result<(), ClusterError> {
+        let record = self.record();
+        let value = serde_json::to_vec(&record).expect("records serialise");
+        self.inner.nodes_kv.put(&self.inner.node, value.into()).await.map_err(nats)?;
+        // Seen at once by this node, before its watch brings it.
+        self.view().nodes.insert(record.node.clone(), (record, Instant::now()));
+        Ok(())
+    }
+
+    async fn heartbeats(self) {
+        let mut ticker = tokio::time::interval(HEARTBEAT);
+        ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let shutdown = self.inner.registry.shutdown_token().clone();
+        loop {
+            tokio::select! {
+                _ = ticker.tick() => {}
+                _ = shutdown.cancelled() => break,
+            }
+            if let Err(e) = self.heartbeat_once().await {
+                self.inner.stats.heartbeats_failed.inc();
+                tracing::debug!(error = %e, "heartbeat not written");
+            }
+            self.forget_lost_nodes();
+        }
+        // Gone from the cluster at once, not after the record expires.
+        let _ = self.inner.nodes_kv.delete(&self.inner.node).await;
+    }
+
+    /// Drops nodes whose records stopped, and resets the pipes to them.
+    fn forget_lost_nodes(&self) {
+        let now = Instant::now();
+        let lost: Vec<String> = {
+            let mut v = self.view();
+            let lost: Vec<String> =
+                v.nodes.iter().filter(|(_, (_, seen))| now.duration_since(*seen) >= NODE_TTL).map(|(n, _)| n.clone()).collect();
+            for n in &lost {
+                v.nodes.remove(n);
+            }
+            v.placed.retain(|_, (_, at)| now.duration_since(*at) < Duration::from_secs(30));
+            lost
+        };
+        for n in lost {
+            tracing::warn!(node = n, "a node left the cluster");
+            self.inner.pipes.reset_node(&n);
+        }
+    }
+
+    /// Follows a bucket, keeping the view: the latest value of every key
+    /// first, then every change. A watch that ends (NATS went away) is
+    /// started again.
+    fn spawn_watch(&self, bucket: &'static str) {
+        let this = self.clone();
+        tokio::spawn(async move {
+            let shutdown = this.inner.registry.shutdown_token().clone();
+            loop {
+                let store = if bucket == NODES_BUCKET { &this.inner.nodes_kv } else { &this.inner.sessions_kv };
+                match store.watch_with_history(">").await {
+                    Ok(mut watch) => loop {
+                        let next = tokio::select! {
+                            n = watch.next() => n,
+                            _ = shutdown.cancelled() => return,
+                        };
+                        match next {
+                            Some(Ok(entry)) => this.apply(bucket, entry),
+                            Some(Err(e)) => {
+                                tracing::debug!(error = %e, bucket, "watch error");
+                                break;
+                            }
+                            None => break,
+                        }
+                    },
+                    Err(e) => tracing::debug!(error = %e, bucket, "could not watch"),
+                }
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_millis(250)) => {}
+                    _ = shutdown.cancelled() => return,
+                }
+            }
+        });
+    }
+
+    fn apply(&self, bucket: &str, entry: kv::Entry) {
+        let put = matches!(entry.operation, kv::Operation::Put);
+        if bucket == NODES_BUCKET {
+            let mut v = self.view();
+            if !put {
+                v.nodes.remove(&entry.key);
+                return;
+            }
+            match serde_json::from_slice::<NodeRecord>(&entry.value) {
+                Ok(r) if r.node == entry.key && crate::config::check_node_name(&r.node).is_ok() => {
+                    // An old record from the history is not a sign of life.
+                    let age = SystemTime::now().duration_since(SystemTime::from(entry.created)).unwrap_or_default();
+                    if age < NODE_TTL {
+                        v.nodes.insert(r.node.clone(), (r, Instant::now() - age.min(NODE_TTL)));
+                    }
+                }
+                _ => self.inner.stats.reject(Rejected::Foreign),
+            }
+        } else {
+            let Ok(id) = entry.key.parse::<u64>() else {
+                self.inner.stats.reject(Rejected::Foreign);
+                return;
+            };
+            let mut v = self.view();
+            if !put {
+                v.owners.remove(&id);
+                return;
+            }
+            match serde_json::from_slice::<SessionRecord>(&entry.value) {
+                Ok(r) if crate::config::check_node_name(&r.node).is_ok() => {
+                    v.placed.remove(&id);
+                    v.owners.insert(id, r.node);
+                }
+                _ => self.inner.stats.reject(Rejected::Foreign),
+            }
+        }
+    }
+
+    /// The live nodes, by name.
+    pub fn nodes(&self) -> Vec<NodeRecord> {
+        let now = Instant::now();
+        self.view().live(now).cloned().collect()
+    }
+
+    /// Sessions the directory gives each node.
+    pub fn sessions_by_node(&self) -> BTreeMap<String, usize> {
+        self.view().load().into_iter().map(|(n, k)| (n.to_string(), k)).collect()
+    }
+
+    /// Where a new session goes (see the module's rule); `None` when no
+    /// live node has room.
+    pub fn place(&self) -> Option<Placement> {
+        let now = Instant::now();
+        let mut v = self.view();
+        let load = v.load();
+        let best = v
+            .live(now)
+            .filter(|r| !r.draining && r.capacity > 0)
+            .map(|r| {
+                let n = load.get(r.node.as_str()).copied().unwrap_or(0);
+                (r, n)
+            })
+            .filter(|(r, n)| *n < r.capacity)
+            .min_by(|(a, na), (b, nb)| {
+                let (ua, ub) = (*na as f64 / a.capacity as f64, *nb as f64 / b.capacity as f64);
+                ua.total_cmp(&ub).then(na.cmp(nb)).then(a.node.cmp(&b.node))
+            })
+            .map(|(r, _)| r.node.clone())?;
+        *v.in_flight.entry(best.clone()).or_default() += 1;
+        drop(v);
+        Some(Placement { cluster: self.clone(), node: best })
+    }
+
+    /// The node that runs session `id`, as the directory says (asked of
+    /// NATS when the watch has not brought it yet).
+    pub async fn owner(&self, id: u64) -> Option<String> {
+        if let Some(n) = self.view().owners.get(&id) {
+            return Some(n.clone());
+        }
+        let value = self.inner.sessions_kv.get(id.to_string()).await.ok()??;
+        let r = serde_json::from_slice::<SessionRecord>(&value).ok()?;
+        Some(r.node)
+    }
+
+    /// Creates a session here under a cluster-wide id: the spec is
+    /// checked, then logged (its sequence number in the log stream is the
+    /// id), the session started, and its directory entry written.
+    pub async fn create_session(&self, spec: SessionSpec) -> Result<Entry, RegistryError> {
+        let registry = &self.inner.registry;
+        let prepared = registry.prepare(spec)?;
+        let text = serde_json::to_vec(prepared.spec()).expect("specs serialise");
+        let unavailable = |e: &dyn std::fmt::Display| RegistryError::Cluster(format!("the cluster could not take the session: {e}"));
+        let ack = self.inner.js.publish(SPEC_SUBJECT, text.into()).await.map_err(|e| unavailable(&e))?;
+        let id = ack.await.map_err(|e| unavailable(&e))?.sequence;
+        let entry = match registry.start(prepared, id) {
+            Ok(e) => e,
+            Err(e) => {
+                let _ = self.inner.log.delete_message(id).await;
+                return Err(e);
+            }
+        };
+        let record = serde_json::to_vec(&SessionRecord { node: self.inner.node.clone() }).expect("records serialise");
+        if let Err(e) = self.inner.sessions_kv.put(id.to_string(), record.into()).await {
+            let _ = registry.delete_session(id);
+            let _ = self.inner.log.delete_message(id).await;
+            return Err(unavailable(&e));
+        }
+        self.view().owners.insert(id, self.inner.node.clone());
+        Ok(entry)
+    }
+
+    /// The demo session, on this node.
+    pub async fn create_demo(&self) -> Result<Entry, RegistryError> {
+        self.create_session(crate::registry::demo_spec()).await
+    }
+
+    /// Forgets a session this node ran and deleted.
+    pub async fn forget_session(&self, id: u64) {
+        self.view().owners.remove(&id);
+        if let Err(e) = self.inner.sessions_kv.delete(id.to_string()).await {
+            tracing::warn!(session = id, error = %e, "could not remove the session from the directory");
+        }
+        let _ = self.inner.log.purge().filter(format!("formation.log.{id}")).await;
+        let _ = self.inner.log.delete_message(id).await;
+    }
+
+    /// Opens a pipe to `node` for a client at `peer`.
+    pub async fn open_pipe(&self, node: &str, peer: SocketAddr) -> Result<tokio::io::DuplexStream, ClusterError> {
+        self.inner.pipes.open(node, peer).await.map_err(nats)
+    }
+
+    /// Serves the pipes other nodes open, each as an HTTP/1.1 connection
+    /// to this node's router, from the client the edge saw.
+    async fn serve_pipes(self, mut accepted: tokio::sync::mpsc::Receiver<pipe::Accepted>) {
+        while let Some(a) = accepted.recv().await {
+            let Some(router) = self.inner.router.get().cloned() else {
+                continue;
+            };
+            let pipe::Accepted { io, peer, from } = a;
+            tokio::spawn(async move {
+                let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
+                    req.extensions_mut().insert(axum::extract::ConnectInfo(peer));
+                    req.extensions_mut().insert(Forwarded { from: from.clone() });
+                    tower::ServiceExt::oneshot(router.clone(), req)
+                });
+                let conn = hyper::server::conn::http1::Builder::new()
+                    .serve_connection(hyper_util::rt::TokioIo::new(io), service)
+                    .with_upgrades();
+                if let Err(e) = conn.await {
+                    tracing::debug!(error = %e, "a pipe's connection ended with an error");
+                }
+            });
+        }
+    }
+
+    /// Answers other nodes' small questions: whether a recording is here.
+    async fn spawn_answers(&self) -> Result<(), ClusterError> {
+        let subject = format!("formation.node.{}.recording", self.inner.node);
+        let mut sub = self.inner.client.subscribe(subject).await.map_err(nats)?;
+        let this = self.clone();
+        tokio::spawn(async move {
+            while let Some(msg) = sub.next().await {
+                let Some(reply) = msg.reply else {
+                    this.inner.stats.reject(Rejected::Malformed);
+                    continue;
+                };
+                let answer = match std::str::from_utf8(&msg.payload) {
+                    Ok(name) if crate::sinks::recorder::files::valid_name(name) => {
+                        let here = this.inner.registry.recordings_dir().is_some_and(|d| crate::sinks::recorder::files::here(&d, name));
+                        Bytes::from_static(if here { b"1" } else { b"0" })
+                    }
+                    _ => {
+                        this.inner.stats.reject(Rejected::Malformed);
+                        Bytes::from_static(b"0")
+                    }
+                };
+                let _ = this.inner.client.publish(reply, answer).await;
+            }
+        });
+        Ok(())
+    }
+
+    /// The live node, other than this one, that has the recording `name`.
+    pub async fn recording_node(&self, name: &str) -> Option<String> {
+        let others: Vec<String> = self.nodes().into_iter().map(|r| r.node).filter(|n| n != self.node()).collect();
+        let asks = others.into_iter().map(|n| {
+            let client = self.inner.client.clone();
+            let name = Bytes::from(name.to_string());
+            async move {
+                let subject = format!("formation.node.{n}.recording");
+                match tokio::time::timeout(ASK_TIMEOUT, client.request(subject, name)).await {
+                    Ok(Ok(m)) if &m.payload[..] == b"1" => Some(n),
+                    _ => None,
+                }
+            }
+        });
+        futures_util::future::join_all(asks).await.into_iter().flatten().next()
+    }
+}
+
+/// A bucket, made if it is not there yet. Its stream is made here, as
+/// the key-value convention lays it out (`KV_<bucket>`, subjects
+/// `$KV.<bucket>.>`), rather than by the client's `create_key_value`,
+/// which first reads account fields that servers before 2.10 do not send.
+async fn bucket(js: &jetstream::Context, name: &str, description: &str, max_age: Duration) -> Result<kv::Store, ClusterError> {
+    let config = jetstream::stream::Config {
+        name: format!("KV_{name}"),
+        description: Some(description.into()),
+        subjects: vec![format!("$KV.{name}.>")],
+        max_messages_per_subject: 1,
+        max_age,
+        max_message_size: 4096,
+        allow_rollup: true,
+        deny_delete: true,
+        allow_direct: true,
+        discard: jetstream::stream::DiscardPolicy::New,
+        ..Default::default()
+    };
+    js.get_or_create_stream(config).await.map_err(|e| ClusterError::JetStream(e.to_string()))?;
+    js.get_key_value(name).await.map_err(|e| ClusterError::JetStream(e.to_string()))
+}

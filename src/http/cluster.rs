@@ -1,0 +1,200 @@
+//! The cluster at the HTTP edge: which node serves a request. It runs
+//! after the edge's own checks (`Host`, `Origin`, tokens), so a request is
+//! judged where the client reached the cluster; what it passes on goes
+//! through a pipe to the node that owns the session, which serves it with
+//! its own router as if the client were connected there.
+//!
+//! - A route under `/v1/sessions/{id}` goes to the session's node.
+//! - `POST /v1/sessions` goes to the node placement picks.
+//! - `GET /v1/sessions` and `GET /v1/recordings` are every live node's
+//!   lists, merged; a node that does not answer in time is left out, and
+//!   the response says which in `Formation-Missing-Nodes`.
+//! - `/v1/recordings/{name}` goes to the node that has the file.
+//!
+//! Everything else (health, metrics, presets, the dashboard) is this
+//! node's own.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use axum::body::Body;
+use axum::extract::{ConnectInfo, Request, State};
+use axum::http::{header, HeaderValue, Method, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use hyper_util::rt::TokioIo;
+
+use super::error::ApiError;
+use super::App;
+use crate::cluster::{Cluster, Forwarded};
+
+/// How long a node's part of a merged list may take.
+const LIST_TIMEOUT: Duration = Duration::from_secs(3);
+/// The most bytes of one node's list that are read.
+const MAX_LIST_BYTES: usize = 64 << 20;
+
+pub(super) async fn route(State(app): State<App>, req: Request, next: Next) -> Response {
+    let Some(cluster) = app.cluster.clone() else { return next.run(req).await };
+    if req.extensions().get::<Forwarded>().is_some() {
+        return next.run(req).await;
+    }
+    let path = req.uri().path().to_string();
+    let parts: Vec<&str> = path.trim_start_matches('/').split('/').collect();
+    match (req.method().clone(), parts.as_slice()) {
+        (Method::POST, ["v1", "sessions"]) => create(&cluster, req, next).await,
+        (Method::GET, ["v1", "sessions"]) | (Method::GET, ["v1", "recordings"]) => merge(&cluster, req, next).await,
+        (_, ["v1", "sessions", id, ..]) => {
+            let Ok(id) = id.parse::<u64>() else { return next.run(req).await };
+            if app.get(id).is_ok() {
+                return next.run(req).await;
+            }
+            match cluster.owner(id).await {
+                Some(node) if node != cluster.node() => forward(&cluster, &node, req).await,
+                _ => next.run(req).await,
+            }
+        }
+        (_, ["v1", "recordings", name]) => {
+            let here = app.recordings_dir().is_some_and(|d| crate::sinks::recorder::files::here(&d, name));
+            if here || !crate::sinks::recorder::files::valid_name(name) {
+                return next.run(req).await;
+            }
+            match cluster.recording_node(name).await {
+                Some(node) => forward(&cluster, &node, req).await,
+                None => next.run(req).await,
+            }
+        }
+        _ => next.run(req).await,
+    }
+}
+
+fn peer(req: &Request) -> SocketAddr {
+    req.extensions().get::<ConnectInfo<SocketAddr>>().map_or(SocketAddr::from(([0, 0, 0, 0], 0)), |c| c.0)
+}
+
+/// A session created on the node placement picks.
+async fn create(cluster: &Cluster, req: Request, next: Next) -> Response {
+    let Some(placement) = cluster.place() else {
+        return ApiError::unavailable("too_many_sessions", "no node of the cluster has room for another session").into_response();
+    };
+    if placement.node == cluster.node() {
+        return next.run(req).await;
+    }
+    let node = placement.node.clone();
+    let response = forward(cluster, &node, req).await;
+    let id = response
+        .headers()
+        .get(header::LOCATION)
+        .and_then(|l| l.to_str().ok())
+        .and_then(|l| l.rsplit('/').next())
+        .and_then(|id| id.parse::<u64>().ok());
+    if let (StatusCode::CREATED, Some(id)) = (response.status(), id) {
+        placement.placed(id);
+    }
+    response
+}
+
+/// Sends `req` to `node` through a pipe and gives back its answer; an
+/// upgrade the owner accepts is joined to the client's.
+pub async fn forward(cluster: &Cluster, node: &str, mut req: Request) -> Response {
+    cluster.stats().forwarded.inc();
+    let failed = |why: String| {
+        cluster.stats().forward_failures.inc();
+        ApiError::unavailable("node_unavailable", format!("node {node} runs this, and it did not answer ({why}); retry shortly")).into_response()
+    };
+    let io = match cluster.open_pipe(node, peer(&req)).await {
+        Ok(io) => io,
+        Err(e) => return failed(e.to_string()),
+    };
+    let (mut sender, conn) = match hyper::client::conn::http1::handshake::<_, Body>(TokioIo::new(io)).await {
+        Ok(c) => c,
+        Err(e) => return failed(e.to_string()),
+    };
+    tokio::spawn(async move {
+        if let Err(e) = conn.with_upgrades().await {
+            tracing::debug!(error = %e, "a forwarded connection ended with an error");
+        }
+    });
+    let upgrade = req.headers().contains_key(header::UPGRADE).then(|| hyper::upgrade::on(&mut req));
+    let mut response = match sender.send_request(req).await {
+        Ok(r) => r,
+        Err(e) => return failed(e.to_string()),
+    };
+    if response.status() == StatusCode::SWITCHING_PROTOCOLS {
+        if let Some(client) = upgrade {
+            let owner = hyper::upgrade::on(&mut response);
+            tokio::spawn(async move {
+                let (Ok(client), Ok(owner)) = (client.await, owner.await) else { return };
+                let (mut client, mut owner) = (TokioIo::new(client), TokioIo::new(owner));
+                let _ = tokio::io::copy_bidirectional(&mut client, &mut owner).await;
+            });
+        }
+    }
+    response.map(Body::new)
+}
+
+/// Every live node's list (sessions or recordings), as one JSON array,
+/// in the order of `id` (sessions) or `name` (recordings).
+async fn merge(cluster: &Cluster, req: Request, next: Next) -> Response {
+    let others: Vec<String> = cluster.nodes().into_iter().map(|r| r.node).filter(|n| n != cluster.node()).collect();
+    let sessions = req.uri().path() == "/v1/sessions";
+    let subs: Vec<Request> = others
+        .iter()
+        .map(|_| {
+            let mut sub = Request::builder().method(req.method()).uri(req.uri().clone());
+            for (k, v) in req.headers() {
+                sub = sub.header(k, v);
+            }
+            let mut sub = sub.body(Body::empty()).expect("a copy of a valid request is valid");
+            if let Some(c) = req.extensions().get::<ConnectInfo<SocketAddr>>() {
+                sub.extensions_mut().insert(*c);
+            }
+            sub
+        })
+        .collect();
+    let asks = others.iter().zip(subs).map(|(node, sub)| {
+        async move {
+            let answer = tokio::time::timeout(LIST_TIMEOUT, async {
+                let r = forward(cluster, node, sub).await;
+                if !r.status().is_success() {
+                    return None;
+                }
+                let bytes = axum::body::to_bytes(r.into_body(), MAX_LIST_BYTES).await.ok()?;
+                serde_json::from_slice::<Vec<serde_json::Value>>(&bytes).ok()
+            })
+            .await;
+            (node.clone(), answer.ok().flatten())
+        }
+    });
+    let (local, remote) = futures_util::join!(next.run(req), futures_util::future::join_all(asks));
+    if !local.status().is_success() {
+        return local;
+    }
+    let (parts, body) = local.into_parts();
+    let Ok(bytes) = axum::body::to_bytes(body, MAX_LIST_BYTES).await else {
+        return ApiError::internal("reading this node's list").into_response();
+    };
+    let Ok(mut all) = serde_json::from_slice::<Vec<serde_json::Value>>(&bytes) else {
+        return ApiError::internal("this node's list is not a JSON array").into_response();
+    };
+    let mut missing = Vec::new();
+    for (node, list) in remote {
+        match list {
+            Some(list) => all.extend(list),
+            None => missing.push(node),
+        }
+    }
+    if sessions {
+        all.sort_by_key(|s| s["id"].as_u64().unwrap_or(u64::MAX));
+    } else {
+        all.sort_by(|a, b| a["name"].as_str().cmp(&b["name"].as_str()));
+    }
+    let mut response = Response::from_parts(parts, Body::from(serde_json::to_vec(&all).expect("JSON values serialise")));
+    response.headers_mut().remove(header::CONTENT_LENGTH);
+    if !missing.is_empty() {
+        missing.sort();
+        if let Ok(v) = HeaderValue::from_str(&missing.join(",")) {
+            response.headers_mut().insert("formation-missing-nodes", v);
+        }
+    }
+    response
+}
