@@ -116,6 +116,11 @@ impl Started {
         self.demo
     }
 
+    /// This node's name, when it is a node of a cluster.
+    pub fn cluster_node(&self) -> Option<&str> {
+        self.cluster.as_ref().map(|c| c.node())
+    }
+
     /// Whether it serves TLS (`https://`, `wss://`).
     pub fn tls(&self) -> bool {
         self.tls.is_some()

@@ -242,6 +242,9 @@ fn serve(args: ServeArgs) -> Result<(), String> {
         println!("  API document     {http}://{addr}/openapi.json");
         println!("  sessions         {http}://{addr}/v1/sessions");
         println!("  health, metrics  {http}://{addr}/healthz  {http}://{addr}/metrics");
+        if let Some(node) = server.cluster_node() {
+            println!("  cluster          node {node}; every node serves every session ({http}://{addr}/v1/cluster)");
+        }
         if let Some(id) = server.demo_session() {
             println!("  demo session     {http}://{addr}/v1/sessions/{id}");
             println!("  watch it live    {ws}://{addr}/v1/sessions/{id}/ws");

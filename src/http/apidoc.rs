@@ -58,6 +58,15 @@ pub const ROUTES: &[Route] = &[
     Route { method: "get", path: "/v1/presets", summary: "List the scenario presets", ok: 200, errors: &[], example: None, query: &[] },
     Route {
         method: "get",
+        path: "/v1/cluster",
+        summary: "The nodes of this server's cluster, with their capacity and sessions (none when it runs alone)",
+        ok: 200,
+        errors: &[401],
+        example: None,
+        query: &[],
+    },
+    Route {
+        method: "get",
         path: "/v1/auth",
         summary: "The caller's role (viewer, operator or admin) and whether the server needs tokens",
         ok: 200,
@@ -243,6 +252,7 @@ fn response_schema(g: &mut SchemaGenerator, method: &str, path: &str) -> Option<
         ("get", "/metrics") => return None,
         ("get", "/v1/presets") => schema::<Vec<PresetSummary>>(g),
         ("get", "/v1/auth") => schema::<crate::wire::AuthInfo>(g),
+        ("get", "/v1/cluster") => schema::<crate::wire::ClusterInfo>(g),
         ("get", "/v1/presets/{name}") => schema::<PresetDetail>(g),
         ("get", "/v1/recordings") => schema::<Vec<crate::wire::RecordingInfo>>(g),
         ("get", "/v1/sessions") => schema::<Vec<SessionInfo>>(g),

@@ -108,6 +108,7 @@ pub fn router(registry: Registry, local_addr: SocketAddr, cluster: Option<crate:
         .route("/openapi.json", get(openapi))
         .route("/web/{file}", get(web::file))
         .route("/v1/auth", get(auth_info))
+        .route("/v1/cluster", get(cluster_info))
         .route("/v1/presets", get(list_presets))
         .route("/v1/presets/{name}", get(get_preset))
         .route("/v1/sessions", get(list_sessions).post(create_session))
@@ -189,6 +190,24 @@ async fn method_not_allowed(req: Request) -> ApiError {
         None,
         format!("{} is not allowed on {}; see /openapi.json", req.method(), req.uri().path()),
     )
+}
+
+/// The live nodes, with the sessions the directory gives each.
+async fn cluster_info(State(state): State<App>) -> Json<crate::wire::ClusterInfo> {
+    let Some(c) = &state.cluster else { return Json(crate::wire::ClusterInfo { node: None, nodes: Vec::new() }) };
+    let counts = c.sessions_by_node();
+    let nodes = c
+        .nodes()
+        .into_iter()
+        .map(|r| crate::wire::NodeInfo {
+            sessions: counts.get(&r.node).copied().unwrap_or(0),
+            node: r.node,
+            version: r.version,
+            capacity: r.capacity,
+            draining: r.draining,
+        })
+        .collect();
+    Json(crate::wire::ClusterInfo { node: Some(c.node().to_string()), nodes })
 }
 
 /// The caller's role, for clients that show only what it allows.

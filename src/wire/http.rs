@@ -43,6 +43,28 @@ pub struct AuthInfo {
     pub tokens_required: bool,
 }
 
+/// `GET /v1/cluster`: the nodes this server sees.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ClusterInfo {
+    /// This server's node name; null when it runs alone (no `--nats-url`).
+    pub node: Option<String>,
+    /// The live nodes, by name; empty when it runs alone.
+    pub nodes: Vec<NodeInfo>,
+}
+
+/// A live node of the cluster.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct NodeInfo {
+    pub node: String,
+    pub version: String,
+    /// The most sessions it holds (its `max_sessions`).
+    pub capacity: usize,
+    /// Sessions it runs, as the cluster's directory says.
+    pub sessions: usize,
+    /// Leaving: it takes no new sessions and hands its own to the others.
+    pub draining: bool,
+}
+
 /// `POST /v1/sessions/{id}/advance` answers when the steps are done.
 #[serde_with::skip_serializing_none]
 #[derive(Debug, Clone, Serialize, JsonSchema)]

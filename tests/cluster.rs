@@ -1,0 +1,269 @@
+//! Issue 14: `formation-server` nodes as a cluster on NATS. Every test
+//! starts Debian's `nats-server` with JetStream and three nodes, as
+//! separate processes on loopback, and talks to them as a user would.
+
+mod cluster_harness;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::Duration;
+
+use futures_util::{SinkExt, StreamExt};
+use serde_json::{json, Value};
+use tokio_tungstenite::tungstenite::Message;
+
+use cluster_harness::{metric, Cluster, Node};
+
+const SEC: Duration = Duration::from_secs(1);
+
+/// Paused small sessions: placement, not stepping, is what is measured.
+fn small_paused() -> Value {
+    json!({ "preset": "paper-fig6-diamond", "paused": true, "record": false })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn placement_spreads_300_sessions_within_ten_percent_per_node() {
+    let c = Cluster::start(3, &[]).await;
+    // Through every node at once, two clients each.
+    let clients = (0..6).map(|k| {
+        let c = &c;
+        async move {
+            let node = &c.nodes[k % 3];
+            let mut made = Vec::new();
+            for _ in 0..50 {
+                made.push(c.create(node, small_paused()).await);
+            }
+            made
+        }
+    });
+    let made: Vec<(u64, String)> = futures_util::future::join_all(clients).await.into_iter().flatten().collect();
+    assert_eq!(made.len(), 300);
+    let ids: BTreeSet<u64> = made.iter().map(|(id, _)| *id).collect();
+    assert_eq!(ids.len(), 300, "ids are unique across the cluster");
+    let mut per_node: BTreeMap<&str, usize> = BTreeMap::new();
+    for (_, n) in &made {
+        *per_node.entry(n.as_str()).or_default() += 1;
+    }
+    for name in ["a", "b", "c"] {
+        let n = per_node.get(name).copied().unwrap_or(0);
+        assert!((90..=110).contains(&n), "node {name} got {n} of 300 sessions: {per_node:?}");
+    }
+    // Every node lists the whole cluster, each session with its node.
+    for node in &c.nodes {
+        let list = c.get(node, "/v1/sessions").await;
+        let listed: BTreeMap<u64, String> =
+            list.as_array().unwrap().iter().map(|s| (s["id"].as_u64().unwrap(), s["node"].as_str().unwrap().to_string())).collect();
+        let expected: BTreeMap<u64, String> = made.iter().cloned().collect();
+        assert_eq!(listed, expected, "GET /v1/sessions on {}", node.name);
+    }
+    // And the cluster's page agrees.
+    let info = c.get(&c.nodes[0], "/v1/cluster").await;
+    assert_eq!(info["node"], "a");
+    let counts: BTreeMap<String, usize> =
+        info["nodes"].as_array().unwrap().iter().map(|n| (n["node"].as_str().unwrap().to_string(), n["sessions"].as_u64().unwrap() as usize)).collect();
+    assert_eq!(counts, per_node.iter().map(|(k, v)| (k.to_string(), *v)).collect::<BTreeMap<_, _>>());
+}
+
+/// A session run by one node, and another node that does not run it.
+async fn remote_session(c: &Cluster, spec: Value) -> (u64, &Node, &Node) {
+    for _ in 0..6 {
+        let (id, owner) = c.create(&c.nodes[0], spec.clone()).await;
+        if owner != "a" {
+            return (id, c.node(&owner), &c.nodes[0]);
+        }
+    }
+    panic!("placement never chose another node");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_route_works_through_a_node_that_does_not_run_the_session() {
+    let c = Cluster::start(3, &["--record-rate-hz", "20"]).await;
+    let (id, owner, edge) = remote_session(&c, json!({ "preset": "paper-fig6-diamond", "rate_hz": 50 })).await;
+    assert_ne!(owner.name, edge.name);
+    let path = |p: &str| format!("/v1/sessions/{id}{p}");
+
+    // Reads.
+    let info = c.get(edge, &path("")).await;
+    assert_eq!((info["id"].as_u64(), info["node"].as_str()), (Some(id), Some(owner.name.as_str())));
+    let state = c.get(edge, &path("/state")).await;
+    assert_eq!(state["vehicles"].as_array().unwrap().len(), 4);
+    assert!(c.get(edge, &path("/leader")).await["position"]["x"].is_f64());
+
+    // Commands, answered by the owner with their ticks.
+    let (s, v) = c.call(edge, "PATCH", &path(""), Some(json!({ "paused": true }))).await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["status"], "paused");
+    let before = c.get(owner, &path("")).await["tick"].as_u64().unwrap();
+    let (s, v) = c.call(edge, "POST", &path("/advance"), Some(json!({ "steps": 25 }))).await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["tick"].as_u64(), Some(before + 25), "{v}");
+    assert_eq!(c.get(owner, &path("")).await["tick"].as_u64(), Some(before + 25), "the owner stepped");
+    let (s, v) = c.call(edge, "PUT", &path("/leader"), Some(json!({ "mode": "go_to", "target": { "x": 30, "y": 10 } }))).await;
+    assert_eq!(s, 200, "{v}");
+    assert!(v["tick"].is_u64());
+    let (s, v) = c.call(edge, "POST", &path("/obstacles"), Some(json!({ "type": "circle", "center": { "x": 20, "y": 5 }, "radius": 2 }))).await;
+    assert_eq!(s, 201, "{v}");
+    let oid = v["obstacle"]["id"].as_u64().unwrap();
+    assert_eq!(c.get(edge, &path(&format!("/obstacles/{oid}"))).await["radius"], 2.0);
+    let (s, v) = c.call(edge, "PUT", &path(&format!("/obstacles/{oid}")), Some(json!({ "type": "circle", "center": { "x": 20, "y": 5 }, "radius": 3 }))).await;
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = c.call(edge, "POST", &path(&format!("/obstacles/{oid}/move")), Some(json!({ "by": { "x": 1, "y": 0 } }))).await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(c.get(owner, &path(&format!("/obstacles/{oid}"))).await["center"]["x"], 21.0);
+    assert_eq!(c.get(edge, &path("/obstacles")).await.as_array().unwrap().len(), 1);
+    let (s, _) = c.call(edge, "DELETE", &path(&format!("/obstacles/{oid}")), None).await;
+    assert_eq!(s, 200);
+    // Bad input gets the owner's own answer, naming the field.
+    let (s, v) = c.call(edge, "PATCH", &path(""), Some(json!({ "rate_hz": -1 }))).await;
+    assert_eq!(s, 422, "{v}");
+    assert_eq!(v["field"], "rate_hz");
+    let (s, v) = c.call(edge, "PATCH", &path(""), Some(json!({ "no_such_field": 1 }))).await;
+    assert_eq!(s, 400, "{v}");
+    let (s, _) = c.call(edge, "PATCH", &path(""), Some(json!({ "paused": false }))).await;
+    assert_eq!(s, 200);
+
+    // Our WebSocket through the edge: the description, frames, a command
+    // and its ack.
+    let (mut ws, _) = tokio_tungstenite::connect_async(edge.ws_url(&path("/ws?frame_rate_hz=20"))).await.unwrap();
+    let first = next_json(&mut ws).await;
+    assert_eq!(first["type"], "description", "{first}");
+    assert_eq!(first["session"]["node"], owner.name.as_str());
+    let mut ticks = Vec::new();
+    while ticks.len() < 5 {
+        let m = next_json(&mut ws).await;
+        if m["type"] == "state" {
+            ticks.push(m["tick"].as_u64().unwrap());
+        }
+    }
+    assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
+    ws.send(Message::Text(json!({ "type": "set_leader", "request_id": "via-edge", "leader": { "mode": "hold" } }).to_string().into())).await.unwrap();
+    let ack = loop {
+        let m = next_json(&mut ws).await;
+        if m["request_id"] == "via-edge" {
+            break m;
+        }
+    };
+    assert_eq!(ack["type"], "ack", "{ack}");
+    ws.close(None).await.unwrap();
+
+    // Foxglove's WebSocket through the edge, with its subprotocol.
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let mut req = edge.ws_url(&path("/foxglove")).into_client_request().unwrap();
+    req.headers_mut().insert("Sec-WebSocket-Protocol", "foxglove.websocket.v1".parse().unwrap());
+    let (mut fox, resp) = tokio_tungstenite::connect_async(req).await.unwrap();
+    assert_eq!(resp.headers()["sec-websocket-protocol"], "foxglove.websocket.v1");
+    let hello = next_json(&mut fox).await;
+    assert_eq!(hello["op"], "serverInfo", "{hello}");
+    let advertise = next_json(&mut fox).await;
+    assert_eq!(advertise["op"], "advertise", "{advertise}");
+    let channel = advertise["channels"].as_array().unwrap().iter().find(|ch| ch["topic"] == "/vehicles").unwrap()["id"].clone();
+    fox.send(Message::Text(json!({ "op": "subscribe", "subscriptions": [{ "id": 1, "channelId": channel }] }).to_string().into())).await.unwrap();
+    let data = loop {
+        match tokio::time::timeout(10 * SEC, fox.next()).await.unwrap().unwrap().unwrap() {
+            // Time messages (opcode 2) come too.
+            Message::Binary(b) if b[0] == 1 => break b,
+            _ => continue,
+        }
+    };
+    assert_eq!(data[0], 1, "message data (opcode 1)");
+    fox.close(None).await.unwrap();
+
+    // Its recording, downloaded through the edge: the owner's file, whole
+    // and in a range.
+    let (s, _) = c.call(edge, "DELETE", &path(""), None).await;
+    assert_eq!(s, 204);
+    let recording = {
+        let deadline = std::time::Instant::now() + 15 * SEC;
+        loop {
+            let list = c.get(edge, "/v1/recordings").await;
+            let found = list.as_array().unwrap().iter().find(|r| r["session"].as_u64() == Some(id) && r["state"] == "finished").cloned();
+            if let Some(r) = found {
+                break r;
+            }
+            assert!(std::time::Instant::now() < deadline, "the recording did not finish: {list}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    };
+    assert_eq!(recording["node"], owner.name.as_str());
+    let name = recording["name"].as_str().unwrap();
+    let on_disk = std::fs::read(owner.recordings.join(name)).unwrap();
+    let whole = c.http.get(edge.url(&format!("/v1/recordings/{name}"))).send().await.unwrap();
+    assert_eq!(whole.status(), 200);
+    assert_eq!(whole.bytes().await.unwrap().as_ref(), &on_disk[..], "the download through the edge is the owner's file");
+    let part = c.http.get(edge.url(&format!("/v1/recordings/{name}"))).header("Range", "bytes=8-107").send().await.unwrap();
+    assert_eq!(part.status(), 206);
+    assert_eq!(part.headers()["content-range"], format!("bytes 8-107/{}", on_disk.len()).as_str());
+    assert_eq!(part.bytes().await.unwrap().as_ref(), &on_disk[8..108]);
+
+    // Gone everywhere.
+    for node in &c.nodes {
+        let (s, v) = c.call(node, "GET", &path(""), None).await;
+        assert_eq!(s, 404, "{} still has it: {v}", node.name);
+    }
+    let (s, v) = c.call(edge, "GET", "/v1/recordings/no-such-recording.mcap", None).await;
+    assert_eq!(s, 404, "{v}");
+    let text = c.http.get(edge.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert!(metric(&text, "formation_cluster_forwarded_requests_total").unwrap() >= 15.0, "{text}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_and_foreign_messages_on_the_cluster_subjects_are_rejected_and_counted() {
+    let c = Cluster::start(3, &[]).await;
+    let a = &c.nodes[0];
+    let nats = async_nats::connect(c.nats.url()).await.unwrap();
+    let rejected = |text: &str, reason: &str| metric(text, &format!("formation_cluster_rejected_messages_total{{reason=\"{reason}\"}}")).unwrap();
+    let before = c.http.get(a.url("/metrics")).send().await.unwrap().text().await.unwrap();
+
+    // Pipe frames: not a pipe name, not a frame, a frame for no pipe.
+    nats.publish("formation.pipe.a.garbage", "hello".into()).await.unwrap();
+    nats.publish("formation.pipe.a.b.1", bytes::Bytes::from_static(b"\xff\x00")).await.unwrap();
+    let mut data = vec![2u8];
+    data.extend_from_slice(&0u64.to_le_bytes());
+    data.extend_from_slice(b"GET / HTTP/1.1\r\n\r\n");
+    nats.publish("formation.pipe.a.b.999999", data.into()).await.unwrap();
+    // An opening whose client address is not one.
+    nats.publish("formation.pipe.a.x.5", bytes::Bytes::from_static(b"\x01not-an-address")).await.unwrap();
+    // Records in the buckets that are not ours.
+    let js = async_nats::jetstream::new(nats.clone());
+    let nodes = js.get_key_value("formation_nodes").await.unwrap();
+    nodes.put("intruder", "{\"not\": \"a node\"}".into()).await.unwrap();
+    nodes.put("liar", serde_json::to_vec(&json!({ "node": "someone-else", "version": "0", "capacity": 5, "sessions": 0, "draining": false, "started_at_ms": 0 })).unwrap().into()).await.unwrap();
+    let sessions = js.get_key_value("formation_sessions").await.unwrap();
+    sessions.put("not-an-id", "{}".into()).await.unwrap();
+    sessions.put("123456", "not json".into()).await.unwrap();
+    // A question with no reply subject.
+    nats.publish("formation.node.a.recording", "x.mcap".into()).await.unwrap();
+    nats.flush().await.unwrap();
+
+    let deadline = std::time::Instant::now() + 10 * SEC;
+    loop {
+        let after = c.http.get(a.url("/metrics")).send().await.unwrap().text().await.unwrap();
+        let grew = |r: &str| rejected(&after, r) - rejected(&before, r);
+        if grew("malformed") >= 4.0 && grew("unknown_pipe") >= 1.0 && grew("foreign") >= 4.0 {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "not all counted: {after}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // None of it is taken for a node, and the cluster works on.
+    let info = c.get(a, "/v1/cluster").await;
+    let names: BTreeSet<&str> = info["nodes"].as_array().unwrap().iter().map(|n| n["node"].as_str().unwrap()).collect();
+    assert_eq!(names, BTreeSet::from(["a", "b", "c"]));
+    let (id, owner) = c.create(a, small_paused()).await;
+    for node in &c.nodes {
+        let v = c.get(node, &format!("/v1/sessions/{id}")).await;
+        assert_eq!(v["node"], owner.as_str());
+    }
+    assert_eq!(c.call(a, "GET", "/v1/sessions/123456", None).await.0, 404);
+}
+
+async fn next_json<S>(ws: &mut S) -> Value
+where
+    S: futures_util::Stream<Item = Result<Message, tokio_tungstenite::tungstenite::Error>> + Unpin,
+{
+    loop {
+        match tokio::time::timeout(10 * SEC, ws.next()).await.expect("a message within 10 s").expect("the socket is open").unwrap() {
+            Message::Text(t) => return serde_json::from_str(&t).unwrap(),
+            _ => continue,
+        }
+    }
+}
