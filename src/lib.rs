@@ -42,6 +42,10 @@ use registry::Registry;
 /// How long shutdown may take before the remaining tasks are abandoned.
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(8);
 
+/// How long a node of a cluster may take to hand its sessions over when
+/// told to stop, before the rest of shutdown.
+const HANDOVER_GRACE: Duration = Duration::from_secs(20);
+
 /// Does everything a server does before it serves: recovers recordings a
 /// crash left unfinished, starts keeping the recordings folder within its
 /// budget, starts the demo session, and serves `listener` until `shutdown`
@@ -132,10 +136,19 @@ impl Started {
         let token = registry.shutdown_token().clone();
         let signal = {
             let token = token.clone();
+            let cluster = cluster.clone();
             async move {
                 tokio::select! {
                     _ = shutdown => {}
                     _ = token.cancelled() => {}
+                }
+                // A node of a cluster first hands its sessions to the
+                // others, while it still serves (requests for them go on
+                // to their new nodes).
+                if let Some(c) = cluster.filter(|_| !token.is_cancelled()) {
+                    if tokio::time::timeout(HANDOVER_GRACE, c.hand_over()).await.is_err() {
+                        tracing::warn!("handing over took too long; the rest will be restored from their logs");
+                    }
                 }
                 tracing::info!("shutting down: no new connections; closing sockets and ending sessions");
                 token.cancel();

@@ -74,9 +74,18 @@ pub struct Prepared {
     preset: Option<String>,
     rate_hz: f64,
     real_time_factor: f64,
+    command_seq: u64,
 }
 
 impl Prepared {
+    /// A session rebuilt elsewhere (a cluster's restore): its world at the
+    /// tick it had reached, its complete spec, its pacing and name then,
+    /// and the commands it had taken.
+    pub fn restored(world: World, full: SessionSpec, pacing: Pacing, name: Option<String>, command_seq: u64) -> Prepared {
+        let preset = full.preset.clone();
+        Prepared { world, full, rate_hz: pacing.rate_hz, real_time_factor: pacing.real_time_factor, pacing, name, preset, command_seq }
+    }
+
     /// The complete spec: what the session reports and a replay starts from.
     pub fn spec(&self) -> &SessionSpec {
         &self.full
@@ -260,7 +269,7 @@ impl Registry {
         full.paused = Some(pacing.paused);
         full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
         self.check_room(&world)?;
-        Ok(Prepared { world, full, pacing, name, preset: spec.preset, rate_hz, real_time_factor })
+        Ok(Prepared { world, full, pacing, name, preset: spec.preset, rate_hz, real_time_factor, command_seq: 0 })
     }
 
     /// Whether `world` fits beside the sessions there are.
@@ -299,7 +308,13 @@ impl Registry {
     /// session under `id` (which no session of this server has), checking
     /// the room again.
     pub fn start(&self, prepared: Prepared, id: u64) -> Result<Entry, RegistryError> {
-        let Prepared { mut world, full, pacing, name, preset, rate_hz, real_time_factor } = prepared;
+        self.start_with(prepared, id, Vec::new())
+    }
+
+    /// [`Registry::start`] with more sinks beside the hub and the recorder
+    /// (a cluster's journal).
+    pub fn start_with(&self, prepared: Prepared, id: u64, extra: Vec<Box<dyn Sink>>) -> Result<Entry, RegistryError> {
+        let Prepared { mut world, full, pacing, name, preset, rate_hz, real_time_factor, command_seq } = prepared;
         world.set_parallel(self.inner.shares.clone());
         let limits = &self.inner.config.limits;
         let mut sessions = self.sessions();
@@ -328,6 +343,7 @@ impl Registry {
             recording = Some(recorder.status.clone());
             sinks.push(Box::new(recorder));
         }
+        sinks.extend(extra);
 
         let (vehicles, obstacles) = (world.len(), world.obstacles().len());
         let new = NewSession {
@@ -339,6 +355,7 @@ impl Registry {
             pacing,
             limits: limits.session(),
             late_threshold: self.inner.config.late_tick_threshold,
+            command_seq,
         };
         let handle = session::spawn(new, sinks, self.inner.telemetry.clone(), self.inner.shutdown.child_token(), &self.inner.tracker, &self.inner.wheels);
         let node = self.inner.config.cluster.as_ref().map(|c| Arc::from(c.node.as_str()));

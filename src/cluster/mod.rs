@@ -15,7 +15,9 @@
 //! `docs/cluster.md`: the live node, not draining, with the lowest share
 //! of its capacity in use; ties go to the fewest sessions, then the name.
 
+pub mod journal;
 pub mod pipe;
+pub mod restore;
 pub mod stats;
 
 use std::collections::{BTreeMap, HashMap};
@@ -28,6 +30,7 @@ use axum::Router;
 use bytes::Bytes;
 use futures_util::StreamExt;
 use serde::{Deserialize, Serialize};
+use serde_json::Value;
 
 use crate::config::ClusterConfig;
 use crate::registry::{Entry, Registry, RegistryError};
@@ -47,8 +50,17 @@ const ASK_TIMEOUT: Duration = Duration::from_secs(2);
 
 const NODES_BUCKET: &str = "formation_nodes";
 const SESSIONS_BUCKET: &str = "formation_sessions";
+const TICKS_BUCKET: &str = "formation_ticks";
 const LOG_STREAM: &str = "FORMATION_LOG";
-const SPEC_SUBJECT: &str = "formation.spec";
+pub(crate) const SPEC_SUBJECT: &str = "formation.spec";
+/// A node that came (back) to NATS waits this long before it takes any
+/// node for lost, so that every live node's record has come again first.
+const SETTLE_AFTER_CONNECT: Duration = Duration::from_secs(5);
+/// A session whose node is gone is restored by the node the rendezvous
+/// hash picks; if that has not done it after this long, by any node.
+const CLAIM_FALLBACK: Duration = Duration::from_secs(2);
+/// Sessions handed over at once when a node stops.
+const HANDOVER_PARALLEL: usize = 8;
 
 /// A node as it announces itself.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -69,6 +81,24 @@ pub struct NodeRecord {
 #[serde(deny_unknown_fields)]
 pub struct SessionRecord {
     pub node: String,
+}
+
+/// The ticks a node's sessions have logged up to (`formation_ticks`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TicksRecord {
+    /// `[session, tick]` pairs.
+    pub ticks: Vec<(u64, u64)>,
+}
+
+/// A node's request that another take one of its sessions, stopped at
+/// `tick` (`formation.node.<node>.adopt`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Adopt {
+    pub session: u64,
+    pub tick: u64,
+    pub from: String,
 }
 
 /// Marks a request that came through a pipe from another node: it is
@@ -111,7 +141,13 @@ struct Inner {
     js: jetstream::Context,
     nodes_kv: kv::Store,
     sessions_kv: kv::Store,
+    ticks_kv: kv::Store,
     log: jetstream::stream::Stream,
+    journal: journal::Journal,
+    /// Since when the NATS connection has been up (`None` while it is down).
+    connected_since: Arc<Mutex<Option<Instant>>>,
+    /// Sessions being restored or handed over here, not yet running.
+    moving: Mutex<std::collections::HashSet<u64>>,
     pipes: Pipes,
     stats: Arc<ClusterStats>,
     registry: Registry,
@@ -129,7 +165,10 @@ struct View {
     /// node's clock: no two clocks are compared).
     nodes: BTreeMap<String, (NodeRecord, Instant)>,
     /// Session to node, as the directory says.
-    owners: HashMap<u64, String>,
+    /// With the entry's revision, for a claim that must not race another.
+    owners: HashMap<u64, (String, u64)>,
+    /// Sessions whose node is gone, since when this node has known it.
+    orphaned: HashMap<u64, Instant>,
     /// Sessions this node placed whose owner answered but whose entry the
     /// watch has not brought yet, so that placements in quick succession
     /// count them; dropped once the directory has them, or after a while.
@@ -147,7 +186,7 @@ impl View {
     /// not show yet and those under way.
     fn load(&self) -> HashMap<&str, usize> {
         let mut n: HashMap<&str, usize> = HashMap::new();
-        for node in self.owners.values() {
+        for (node, _) in self.owners.values() {
             *n.entry(node.as_str()).or_default() += 1;
         }
         for (id, (node, _)) in &self.placed {
@@ -210,8 +249,10 @@ impl Cluster {
         let events = stats.clone();
         let node_name = config.node.clone();
         let first = Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let connected_since: Arc<Mutex<Option<Instant>>> = Arc::new(Mutex::new(None));
+        let since = connected_since.clone();
         options = options.event_callback(move |event| {
-            let (stats, node, first) = (events.clone(), node_name.clone(), first.clone());
+            let (stats, node, first, since) = (events.clone(), node_name.clone(), first.clone(), since.clone());
             async move {
                 match event {
                     async_nats::Event::Connected => {
@@ -219,9 +260,13 @@ impl Cluster {
                         if !first.swap(false, std::sync::atomic::Ordering::AcqRel) {
                             stats.nats_reconnects.inc();
                         }
+                        *since.lock().expect("never poisoned") = Some(Instant::now());
                         tracing::info!(node, "connected to NATS");
                     }
-                    async_nats::Event::Disconnected => tracing::warn!(node, "lost NATS; sessions run on here, and the node reconnects"),
+                    async_nats::Event::Disconnected => {
+                        *since.lock().expect("never poisoned") = None;
+                        tracing::warn!(node, "lost NATS; sessions run on here, and the node reconnects");
+                    }
                     other => tracing::info!(node, event = %other, "NATS"),
                 }
             }
@@ -243,8 +288,10 @@ impl Cluster {
         tokio::time::timeout(CONNECT_WAIT, wait_connected)
             .await
             .map_err(|_| connect_error(format!("not connected after {} s", CONNECT_WAIT.as_secs())))?;
-        let nodes_kv = bucket(&js, NODES_BUCKET, "formation-server nodes: each node's record, rewritten every 500 ms", NODE_TTL).await?;
-        let sessions_kv = bucket(&js, SESSIONS_BUCKET, "formation-server sessions: the node that runs each", Duration::ZERO).await?;
+        connected_since.lock().expect("never poisoned").get_or_insert_with(Instant::now);
+        let nodes_kv = bucket(&js, NODES_BUCKET, "formation-server nodes: each node's record, rewritten every 500 ms", NODE_TTL, 4096).await?;
+        let sessions_kv = bucket(&js, SESSIONS_BUCKET, "formation-server sessions: the node that runs each", Duration::ZERO, 4096).await?;
+        let ticks_kv = bucket(&js, TICKS_BUCKET, "formation-server: the tick each node's sessions have logged up to", Duration::ZERO, 1 << 20).await?;
         let log = js
             .get_or_create_stream(jetstream::stream::Config {
                 name: LOG_STREAM.into(),
@@ -268,9 +315,13 @@ impl Cluster {
             inner: Arc::new(Inner {
                 node: config.node.clone(),
                 client,
-                js,
+                js: js.clone(),
                 nodes_kv,
                 sessions_kv,
+                ticks_kv,
+                journal: journal::Journal::start(js.clone()),
+                connected_since,
+                moving: Mutex::default(),
                 log,
                 pipes,
                 stats,
@@ -287,6 +338,7 @@ impl Cluster {
         tokio::spawn(cluster.clone().heartbeats());
         tokio::spawn(cluster.clone().serve_pipes(accepted));
         cluster.spawn_answers().await?;
+        cluster.spawn_adoptions().await?;
         tracing::info!(node = cluster.node(), "joined the cluster");
         Ok(cluster)
     }
@@ -330,6 +382,8 @@ impl Cluster {
         self.inner.nodes_kv.put(&self.inner.node, value.into()).await.map_err(nats)?;
         // Seen at once by this node, before its watch brings it.
         self.view().nodes.insert(record.node.clone(), (record, Instant::now()));
+        let ticks = serde_json::to_vec(&TicksRecord { ticks: self.inner.journal.durable_ticks() }).expect("records serialise");
+        self.inner.ticks_kv.put(&self.inner.node, ticks.into()).await.map_err(nats)?;
         Ok(())
     }
 
@@ -347,6 +401,7 @@ impl Cluster {
                 tracing::debug!(error = %e, "heartbeat not written");
             }
             self.forget_lost_nodes();
+            self.adopt_orphans();
         }
         // Gone from the cluster at once, not after the record expires.
         let _ = self.inner.nodes_kv.delete(&self.inner.node).await;
@@ -431,16 +486,236 @@ impl Cluster {
             let mut v = self.view();
             if !put {
                 v.owners.remove(&id);
+                v.orphaned.remove(&id);
                 return;
             }
             match serde_json::from_slice::<SessionRecord>(&entry.value) {
                 Ok(r) if crate::config::check_node_name(&r.node).is_ok() => {
                     v.placed.remove(&id);
-                    v.owners.insert(id, r.node);
+                    v.orphaned.remove(&id);
+                    let moved_away = r.node != self.inner.node;
+                    v.owners.insert(id, (r.node.clone(), entry.revision));
+                    drop(v);
+                    // Another node runs it now (it took this node for lost,
+                    // or this node handed it over): no second copy here.
+                    if moved_away && self.inner.registry.get(id).is_ok() {
+                        tracing::warn!(session = id, node = r.node, "the session runs on another node now; stopping it here");
+                        let _ = self.inner.registry.delete_session(id);
+                    }
                 }
                 _ => self.inner.stats.reject(Rejected::Foreign),
             }
         }
+    }
+
+    /// Whether this node has been on NATS long enough to judge who is gone.
+    fn settled(&self) -> bool {
+        self.inner.connected_since.lock().expect("never poisoned").is_some_and(|t| t.elapsed() >= SETTLE_AFTER_CONNECT)
+    }
+
+    /// Restores the sessions whose node is gone: each by the live node the
+    /// rendezvous hash of its id picks (so that they spread), or by any
+    /// node once that one has let [`CLAIM_FALLBACK`] pass.
+    fn adopt_orphans(&self) {
+        if !self.settled() || self.inner.draining.load(std::sync::atomic::Ordering::Acquire) {
+            return;
+        }
+        let now = Instant::now();
+        let mine: Vec<(u64, String, u64)> = {
+            let mut v = self.view();
+            let live: Vec<String> = v.live(now).filter(|r| !r.draining).map(|r| r.node.clone()).collect();
+            let all_live: std::collections::HashSet<String> = v.live(now).map(|r| r.node.clone()).collect();
+            let orphans: Vec<(u64, String, u64)> =
+                v.owners.iter().filter(|(_, (n, _))| !all_live.contains(n)).map(|(id, (n, rev))| (*id, n.clone(), *rev)).collect();
+            let mut mine = Vec::new();
+            for (id, node, rev) in orphans {
+                let since = *v.orphaned.entry(id).or_insert(now);
+                let pick = live.iter().max_by_key(|n| rendezvous(id, n));
+                if pick.is_some_and(|p| *p == self.inner.node) || now.duration_since(since) >= CLAIM_FALLBACK {
+                    mine.push((id, node, rev));
+                }
+            }
+            mine
+        };
+        for (id, from, revision) in mine {
+            if !self.inner.moving.lock().expect("never poisoned").insert(id) {
+                continue;
+            }
+            let this = self.clone();
+            tokio::spawn(async move {
+                let claimed = this.claim(id, revision).await;
+                if claimed {
+                    match this.restore(id, &from, None).await {
+                        Ok(tick) => tracing::info!(session = id, from, tick, "restored a session of a lost node"),
+                        Err(e) => {
+                            this.inner.stats.restore_failures.inc();
+                            tracing::error!(session = id, from, error = %e, "could not restore a session of a lost node; it is gone");
+                            let _ = this.inner.sessions_kv.delete(id.to_string()).await;
+                        }
+                    }
+                }
+                this.inner.moving.lock().expect("never poisoned").remove(&id);
+            });
+        }
+    }
+
+    /// Takes session `id` for this node, if its directory entry is still
+    /// at `revision` (no other node took it first).
+    async fn claim(&self, id: u64, revision: u64) -> bool {
+        let record = serde_json::to_vec(&SessionRecord { node: self.inner.node.clone() }).expect("records serialise");
+        match self.inner.sessions_kv.update(id.to_string(), record.into(), revision).await {
+            Ok(rev) => {
+                self.view().owners.insert(id, (self.inner.node.clone(), rev));
+                true
+            }
+            Err(_) => false,
+        }
+    }
+
+    /// Rebuilds session `id` from its log and starts it here: at `tick`
+    /// when the node that ran it said where it stopped, else at the last
+    /// tick that node logged. Returns the tick it starts from.
+    async fn restore(&self, id: u64, from: &str, tick: Option<u64>) -> Result<u64, String> {
+        let logged = restore::read(&self.inner.log, id).await?;
+        if logged.ended() {
+            let _ = self.inner.log.purge().filter(journal::subject(id)).await;
+            let _ = self.inner.log.delete_message(id).await;
+            return Err("it had ended".into());
+        }
+        let target = match tick {
+            Some(t) => t,
+            None => {
+                let marked = match self.inner.ticks_kv.get(from).await {
+                    Ok(Some(v)) => serde_json::from_slice::<TicksRecord>(&v).ok().and_then(|r| r.ticks.iter().find(|(s, _)| *s == id).map(|(_, t)| *t)),
+                    _ => None,
+                };
+                marked.unwrap_or(0).max(logged.reached())
+            }
+        };
+        let next_seq = logged.next_seq();
+        let full = logged.spec.clone();
+        let rebuilt = tokio::task::spawn_blocking(move || restore::rebuild(&logged, target)).await.map_err(|e| e.to_string())??;
+        let prepared = crate::registry::Prepared::restored(rebuilt.world, full, rebuilt.pacing, rebuilt.name, rebuilt.command_seq);
+        self.inner
+            .registry
+            .start_with(prepared, id, vec![self.inner.journal.sink(id, next_seq)])
+            .map_err(|e| e.to_string())?;
+        self.inner.stats.restored.inc();
+        Ok(target)
+    }
+
+    /// Answers other nodes' requests to take a session they are handing over.
+    async fn spawn_adoptions(&self) -> Result<(), ClusterError> {
+        let subject = format!("formation.node.{}.adopt", self.inner.node);
+        let mut sub = self.inner.client.subscribe(subject).await.map_err(nats)?;
+        let this = self.clone();
+        tokio::spawn(async move {
+            while let Some(msg) = sub.next().await {
+                let (Some(reply), Ok(adopt)) = (msg.reply.clone(), serde_json::from_slice::<Adopt>(&msg.payload)) else {
+                    this.inner.stats.reject(Rejected::Malformed);
+                    continue;
+                };
+                let this = this.clone();
+                tokio::spawn(async move {
+                    let answer = this.adopt(&adopt).await;
+                    let body = match answer {
+                        Ok(()) => serde_json::json!({ "ok": true }),
+                        Err(e) => serde_json::json!({ "ok": false, "error": e }),
+                    };
+                    let _ = this.inner.client.publish(reply, serde_json::to_vec(&body).expect("JSON").into()).await;
+                });
+            }
+        });
+        Ok(())
+    }
+
+    /// Takes a session another node stopped at `adopt.tick`: only while
+    /// the directory still names that node, and only if this one is not
+    /// leaving too.
+    async fn adopt(&self, adopt: &Adopt) -> Result<(), String> {
+        if self.inner.draining.load(std::sync::atomic::Ordering::Acquire) {
+            return Err(format!("node {} is leaving too", self.inner.node));
+        }
+        let id = adopt.session;
+        let entry = self.inner.sessions_kv.entry(id.to_string()).await.map_err(|e| e.to_string())?.ok_or("no such session")?;
+        let owner = serde_json::from_slice::<SessionRecord>(&entry.value).map_err(|e| e.to_string())?;
+        if owner.node != adopt.from {
+            self.inner.stats.reject(Rejected::Foreign);
+            return Err(format!("session {id} runs on {}, not {}", owner.node, adopt.from));
+        }
+        if !self.inner.moving.lock().expect("never poisoned").insert(id) {
+            return Err("already being restored".into());
+        }
+        let out = async {
+            if !self.claim(id, entry.revision).await {
+                return Err("another node took it first".to_string());
+            }
+            self.restore(id, &adopt.from, Some(adopt.tick)).await.map(|_| ())
+        }
+        .await;
+        self.inner.moving.lock().expect("never poisoned").remove(&id);
+        out
+    }
+
+    /// Whether session `id` is being restored or handed over to this node.
+    pub fn is_moving(&self, id: u64) -> bool {
+        self.inner.moving.lock().expect("never poisoned").contains(&id)
+    }
+
+    /// Hands every session of this node to the others before it stops:
+    /// takes no new ones, then stops each at a tick, sees its log in, and
+    /// asks another node to take it from exactly there. A session no node
+    /// takes is left to be restored from its log once this node is gone.
+    pub async fn hand_over(&self) {
+        self.inner.draining.store(true, std::sync::atomic::Ordering::Release);
+        let _ = self.heartbeat_once().await;
+        let sessions = self.inner.registry.list();
+        tracing::info!(node = self.node(), sessions = sessions.len(), "handing the sessions over");
+        let jobs = sessions.into_iter().map(|e| {
+            let this = self.clone();
+            async move { this.hand_over_one(e).await }
+        });
+        let results: Vec<bool> = futures_util::stream::iter(jobs).buffer_unordered(HANDOVER_PARALLEL).collect().await;
+        let moved = results.iter().filter(|ok| **ok).count();
+        tracing::info!(node = self.node(), moved, left = results.len() - moved, "sessions handed over");
+    }
+
+    async fn hand_over_one(&self, e: Entry) -> bool {
+        let id = e.session.id();
+        let over = matches!(e.hub.snapshot().status, crate::wire::SessionStatus::Ended | crate::wire::SessionStatus::Failed);
+        if over {
+            return false;
+        }
+        e.hub.moving();
+        e.session.stop();
+        e.session.stopped().await;
+        let tick = e.session.clock().0;
+        if !self.inner.journal.flush(id).await {
+            tracing::warn!(session = id, "its log is not complete; it cannot be handed over");
+            return false;
+        }
+        for _ in 0..3 {
+            let Some(placement) = self.place() else { break };
+            let node = placement.node.clone();
+            drop(placement);
+            let ask = Adopt { session: id, tick, from: self.inner.node.clone() };
+            let subject = format!("formation.node.{node}.adopt");
+            let answer = tokio::time::timeout(
+                Duration::from_secs(10),
+                self.inner.client.request(subject, serde_json::to_vec(&ask).expect("JSON").into()),
+            )
+            .await;
+            match answer {
+                Ok(Ok(m)) if serde_json::from_slice::<Value>(&m.payload).is_ok_and(|v| v["ok"] == true) => {
+                    let _ = self.inner.registry.delete_session(id);
+                    self.inner.stats.handed_over.inc();
+                    tracing::info!(session = id, node, tick, "handed over");
+                    return true;
+                }
+                other => tracing::warn!(session = id, node, answer = ?other.map(|r| r.map(|m| String::from_utf8_lossy(&m.payload).into_owned())), "not taken; trying another node"),
+            }
+        }
+        false
     }
 
     /// The live nodes, by name.
@@ -481,7 +756,7 @@ impl Cluster {
     /// The node that runs session `id`, as the directory says (asked of
     /// NATS when the watch has not brought it yet).
     pub async fn owner(&self, id: u64) -> Option<String> {
-        if let Some(n) = self.view().owners.get(&id) {
+        if let Some((n, _)) = self.view().owners.get(&id) {
             return Some(n.clone());
         }
         let value = self.inner.sessions_kv.get(id.to_string()).await.ok()??;
@@ -499,7 +774,7 @@ impl Cluster {
         let unavailable = |e: &dyn std::fmt::Display| RegistryError::Cluster(format!("the cluster could not take the session: {e}"));
         let ack = self.inner.js.publish(SPEC_SUBJECT, text.into()).await.map_err(|e| unavailable(&e))?;
         let id = ack.await.map_err(|e| unavailable(&e))?.sequence;
-        let entry = match registry.start(prepared, id) {
+        let entry = match registry.start_with(prepared, id, vec![self.inner.journal.sink(id, 1)]) {
             Ok(e) => e,
             Err(e) => {
                 let _ = self.inner.log.delete_message(id).await;
@@ -507,12 +782,15 @@ impl Cluster {
             }
         };
         let record = serde_json::to_vec(&SessionRecord { node: self.inner.node.clone() }).expect("records serialise");
-        if let Err(e) = self.inner.sessions_kv.put(id.to_string(), record.into()).await {
+        let revision = self.inner.sessions_kv.put(id.to_string(), record.into()).await;
+        if let Err(e) = &revision {
             let _ = registry.delete_session(id);
             let _ = self.inner.log.delete_message(id).await;
-            return Err(unavailable(&e));
+            return Err(unavailable(e));
         }
-        self.view().owners.insert(id, self.inner.node.clone());
+        if let Ok(rev) = revision {
+            self.view().owners.insert(id, (self.inner.node.clone(), rev));
+        }
         Ok(entry)
     }
 
@@ -605,18 +883,35 @@ impl Cluster {
     }
 }
 
+/// The rendezvous (highest random weight) score of node `node` for
+/// session `id`: every node computes the same, and the sessions of a lost
+/// node spread evenly over the rest.
+fn rendezvous(id: u64, node: &str) -> u64 {
+    // FNV-1a over the id and the name, then a SplitMix64 finish.
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in id.to_le_bytes().iter().chain(node.as_bytes()) {
+        h ^= u64::from(*b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h ^= h >> 30;
+    h = h.wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    h ^= h >> 27;
+    h = h.wrapping_mul(0x94d0_49bb_1331_11eb);
+    h ^ (h >> 31)
+}
+
 /// A bucket, made if it is not there yet. Its stream is made here, as
 /// the key-value convention lays it out (`KV_<bucket>`, subjects
 /// `$KV.<bucket>.>`), rather than by the client's `create_key_value`,
 /// which first reads account fields that servers before 2.10 do not send.
-async fn bucket(js: &jetstream::Context, name: &str, description: &str, max_age: Duration) -> Result<kv::Store, ClusterError> {
+async fn bucket(js: &jetstream::Context, name: &str, description: &str, max_age: Duration, max_value: i32) -> Result<kv::Store, ClusterError> {
     let config = jetstream::stream::Config {
         name: format!("KV_{name}"),
         description: Some(description.into()),
         subjects: vec![format!("$KV.{name}.>")],
         max_messages_per_subject: 1,
         max_age,
-        max_message_size: 4096,
+        max_message_size: max_value,
         allow_rollup: true,
         deny_delete: true,
         allow_direct: true,

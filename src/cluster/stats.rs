@@ -47,6 +47,12 @@ pub struct ClusterStats {
     /// Forwarded requests whose owner did not answer.
     pub forward_failures: Counter,
     pub heartbeats_failed: Counter,
+    /// Sessions of lost nodes restored here.
+    pub restored: Counter,
+    /// Sessions of lost nodes that could not be restored.
+    pub restore_failures: Counter,
+    /// Sessions this node handed to another as it stopped.
+    pub handed_over: Counter,
     pub nats_reconnects: Counter,
 }
 
@@ -76,6 +82,9 @@ impl ClusterStats {
             ("formation_cluster_forwarded_requests_total", "Requests sent on to the node that owns their session.", &self.forwarded),
             ("formation_cluster_forward_failures_total", "Forwarded requests whose node did not answer.", &self.forward_failures),
             ("formation_cluster_heartbeats_failed_total", "Heartbeats that could not be written.", &self.heartbeats_failed),
+            ("formation_cluster_sessions_restored_total", "Sessions of lost nodes, or handed over, restored here from their logs.", &self.restored),
+            ("formation_cluster_restore_failures_total", "Sessions of lost nodes that could not be restored.", &self.restore_failures),
+            ("formation_cluster_sessions_handed_over_total", "Sessions this node handed to another as it stopped.", &self.handed_over),
             ("formation_cluster_nats_reconnects_total", "Times the NATS connection came back.", &self.nats_reconnects),
         ] {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {}", c.get());

@@ -48,6 +48,12 @@ pub(super) async fn route(State(app): State<App>, req: Request, next: Next) -> R
             if app.get(id).is_ok() {
                 return next.run(req).await;
             }
+            if cluster.is_moving(id) {
+                let mut r = ApiError::unavailable("session_moving", format!("session {id} is being restored on this node; retry in a moment"))
+                    .into_response();
+                r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+                return r;
+            }
             match cluster.owner(id).await {
                 Some(node) if node != cluster.node() => forward(&cluster, &node, req).await,
                 _ => next.run(req).await,

@@ -23,7 +23,7 @@ pub struct ErrorBody {
     /// `unsupported_media_type`, `fault_injection_disabled`,
     /// `websocket_required`, `subprotocol_required`, `over_budget`,
     /// `unauthorized`, `forbidden`, `forbidden_origin`, `forbidden_host`,
-    /// `cluster_unavailable`, `node_unavailable`, `internal`.
+    /// `cluster_unavailable`, `node_unavailable`, `session_moving`, `internal`.
     pub code: &'static str,
     /// The dotted path of the field at fault (`obstacles[2].radius`), or
     /// null when no one field is.

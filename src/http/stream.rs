@@ -28,6 +28,10 @@ pub const CLOSE_INVALID_DATA: u16 = 1007;
 pub const CLOSE_POLICY: u16 = 1008;
 pub const CLOSE_TOO_BIG: u16 = 1009;
 pub const CLOSE_ERROR: u16 = 1011;
+/// Service restart (RFC 6455's registry): the session moved to another
+/// node of the cluster, or its node went away; reconnect, to any node.
+pub const CLOSE_MOVED: u16 = 1012;
+pub const MOVED_REASON: &str = "the session moved to another node; reconnect";
 
 /// Holds one of the session's client places until dropped.
 pub struct ClientSlot {

@@ -25,7 +25,7 @@ use formation_core::ObstacleId;
 use super::convert::{self, session_info};
 use super::error::{ApiError, ApiPath, ApiQuery};
 use super::ratelimit::TokenBucket;
-use super::stream::{accept, close_code_for, stalled, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY};
+use super::stream::{accept, close_code_for, stalled, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_MOVED, CLOSE_NORMAL, CLOSE_POLICY, MOVED_REASON};
 use super::App;
 use crate::config::Role;
 use crate::registry::Entry;
@@ -166,8 +166,10 @@ async fn client(socket: WebSocket, state: App, session: Entry, stream_as: Stream
                 None => break (CLOSE_NORMAL, ""),
             },
             e = events.recv() => match e {
-                Ok(crate::sinks::hub::HubEvent { seq, text, .. }) => {
+                Ok(crate::sinks::hub::HubEvent { seq, text, event }) => {
                     if seq <= event_floor { continue; }
+                    // A session moving on to another node has not ended.
+                    if matches!(event.event, crate::wire::EventWire::SessionEnded { .. }) && session.hub.is_moving() { continue; }
                     if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
                 }
                 Err(broadcast::error::RecvError::Lagged(n)) => {
@@ -187,6 +189,7 @@ async fn client(socket: WebSocket, state: App, session: Entry, stream_as: Stream
                 if changed.is_err() { break (CLOSE_NORMAL, "session ended"); }
                 let snap = states.borrow_and_update().clone();
                 match snap.status {
+                    SessionStatus::Ended if session.hub.is_moving() => break (CLOSE_MOVED, MOVED_REASON),
                     SessionStatus::Failed | SessionStatus::Ended => {
                         // Pass on the last events (the end, the failure), then close.
                         while let Ok(crate::sinks::hub::HubEvent { seq, text, .. }) = events.try_recv() {

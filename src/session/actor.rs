@@ -90,6 +90,11 @@ impl Actor {
         }
     }
 
+    /// Counts on from `command_seq` commands (a session restored from its log).
+    pub(super) fn resume_count(&mut self, command_seq: u64) {
+        self.command_seq = command_seq;
+    }
+
     pub(super) async fn run(mut self, mut rx: mpsc::Receiver<Request>, slot: Arc<Slot>) {
         let _leave = Leave(slot.clone());
         self.deadline = Instant::now() + self.pacing.period();

@@ -110,6 +110,12 @@ impl SessionHandle {
         self.inner.cancel.cancel();
     }
 
+    /// Resolves once the session's task has ended (after [`stop`](Self::stop),
+    /// or a failure): its clock then holds its last tick.
+    pub async fn stopped(&self) {
+        self.inner.commands.closed().await;
+    }
+
     /// Why the session's task failed, if it did.
     pub fn failure(&self) -> Option<String> {
         self.inner.failure.lock().expect("the failure lock is never poisoned").clone()
@@ -202,6 +208,9 @@ pub struct NewSession {
     pub limits: SessionLimits,
     /// A tick that starts this much after its deadline is counted late.
     pub late_threshold: std::time::Duration,
+    /// Commands the session took before (0 for a new one; a session
+    /// restored from its log goes on counting).
+    pub command_seq: u64,
 }
 
 /// Starts the session's task with its sinks, and a supervisor that marks
@@ -216,7 +225,7 @@ pub fn spawn(
     tracker: &TaskTracker,
     wheels: &Wheels,
 ) -> SessionHandle {
-    let NewSession { id, name, preset, spec, world, pacing, limits, late_threshold } = new;
+    let NewSession { id, name, preset, spec, world, pacing, limits, late_threshold, command_seq } = new;
     let (tx, rx) = mpsc::channel(COMMAND_QUEUE);
     let inner = Arc::new(Inner {
         id,
@@ -249,7 +258,8 @@ pub fn spawn(
         });
     }
     let hooks: Vec<_> = sinks.iter().filter_map(|s| s.on_failure()).collect();
-    let actor = Actor::new(inner.clone(), world, pacing, limits, late_threshold, telemetry.clone(), sinks, tracker.clone());
+    let mut actor = Actor::new(inner.clone(), world, pacing, limits, late_threshold, telemetry.clone(), sinks, tracker.clone());
+    actor.resume_count(command_seq);
     let task = tokio::spawn(actor.run(rx, wheels.place()));
     let supervised = inner.clone();
     tracker.spawn(async move {

@@ -131,6 +131,9 @@ pub struct Hub {
     viewers: Mutex<Vec<(u64, f64)>>,
     viewers_version: AtomicU64,
     next_viewer: AtomicU64,
+    /// The session is ending here to go on on another node of the cluster:
+    /// its viewers are told to reconnect, not that it ended.
+    moving: std::sync::atomic::AtomicBool,
 }
 
 impl Hub {
@@ -146,7 +149,18 @@ impl Hub {
             viewers: Mutex::new(Vec::new()),
             viewers_version: AtomicU64::new(0),
             next_viewer: AtomicU64::new(1),
+            moving: std::sync::atomic::AtomicBool::new(false),
         })
+    }
+
+    /// Marks the session as moving to another node (before it is stopped).
+    pub fn moving(&self) {
+        self.moving.store(true, Ordering::Release);
+    }
+
+    /// Whether the session ended here to go on elsewhere.
+    pub fn is_moving(&self) -> bool {
+        self.moving.load(Ordering::Acquire)
     }
 
     /// The half the session feeds.

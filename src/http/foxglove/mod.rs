@@ -39,7 +39,7 @@ use formation_core::{LeaderMode, ObstacleShape, Vec2};
 use super::convert;
 use super::error::{ApiError, ApiPath, ApiQuery};
 use super::ratelimit::TokenBucket;
-use super::stream::{accept, close_code_for, stalled, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_NORMAL, CLOSE_POLICY};
+use super::stream::{accept, close_code_for, stalled, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_MOVED, CLOSE_NORMAL, CLOSE_POLICY, MOVED_REASON};
 use super::App;
 use crate::channels::{Channel, Encoder, TOPICS};
 use crate::config::Role;
@@ -332,6 +332,10 @@ async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64, role
             changed = states.changed() => {
                 if changed.is_err() { break (CLOSE_NORMAL, "session ended"); }
                 let snap = states.borrow_and_update().clone();
+                if snap.status == SessionStatus::Ended && entry.hub.is_moving() {
+                    let _ = out.send(status(WARNING, MOVED_REASON)).await;
+                    break (CLOSE_MOVED, MOVED_REASON);
+                }
                 if let SessionStatus::Failed | SessionStatus::Ended = snap.status {
                     let why = if snap.status == SessionStatus::Failed {
                         format!("the session failed: {}", snap.error.as_deref().unwrap_or("unknown error"))

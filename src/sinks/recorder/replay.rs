@@ -398,7 +398,8 @@ const STEP_KINDS: [&str; 4] = ["contact", "vehicle_faulted", "leader_arrived", "
 
 /// Applies one logged command to the world, as the session did. `rate`
 /// is the session's step rate, which it changes only when it differs.
-fn apply(world: &mut World, rate: &mut f64, e: &Value) -> Result<(), String> {
+/// A recording's replay and a cluster's restore both use it.
+pub fn apply(world: &mut World, rate: &mut f64, e: &Value) -> Result<(), String> {
     let parse_obstacle = |v: &Value| -> Result<(ObstacleId, ObstacleWire), String> {
         let o: ObstacleWire = serde_json::from_value(v.clone()).map_err(err)?;
         let id = o.id().ok_or("a logged obstacle without an id")?;

@@ -1,0 +1,141 @@
+//! A session rebuilt from its log: its spec run through the core with
+//! its commands, each at the tick the session took it, up to the tick it
+//! had reached. The core is deterministic, so the world at that tick is
+//! the one the lost node had, to the bit; a recording's replay
+//! (`sinks::recorder::replay`) applies the commands the same way.
+
+use async_nats::jetstream;
+use futures_util::StreamExt;
+use serde_json::Value;
+
+use formation_core::World;
+
+use super::journal::{subject, COMMAND_KINDS, END_KINDS};
+use super::SPEC_SUBJECT;
+use crate::session::Pacing;
+use crate::wire::{self, SessionPatch, SessionSpec};
+
+/// A session's log as JetStream holds it.
+#[derive(Debug, Clone)]
+pub struct Logged {
+    pub spec: SessionSpec,
+    /// `(seq, tick, event)`, in order.
+    pub entries: Vec<(u64, u64, Value)>,
+}
+
+impl Logged {
+    /// Whether the log says the session ended (it is not restored).
+    pub fn ended(&self) -> bool {
+        self.entries.iter().any(|(_, _, e)| END_KINDS.contains(&e["kind"].as_str().unwrap_or("")))
+    }
+
+    /// The number the next entry gets.
+    pub fn next_seq(&self) -> u64 {
+        self.entries.last().map_or(1, |(seq, _, _)| seq + 1)
+    }
+
+    /// The least tick the session reached, as its commands show: a
+    /// command logged at tick `t` was taken when it was at `t - 1`.
+    pub fn reached(&self) -> u64 {
+        self.entries.iter().map(|(_, t, _)| t.saturating_sub(1)).max().unwrap_or(0)
+    }
+}
+
+/// Reads session `id`'s spec and log.
+pub async fn read(stream: &jetstream::stream::Stream, id: u64) -> Result<Logged, String> {
+    let spec_msg = stream.direct_get(id).await.map_err(|e| format!("the spec of session {id}: {e}"))?;
+    if spec_msg.subject.as_str() != SPEC_SUBJECT {
+        return Err(format!("message {id} of the log is not a session's spec"));
+    }
+    let spec: SessionSpec = serde_json::from_slice(&spec_msg.payload).map_err(|e| format!("the spec of session {id}: {e}"))?;
+    let subject = subject(id);
+    let last = match stream.direct_get_last_for_subject(&subject).await {
+        Ok(m) => m.sequence,
+        // No commands.
+        Err(_) => return Ok(Logged { spec, entries: Vec::new() }),
+    };
+    let consumer = stream
+        .create_consumer(jetstream::consumer::pull::OrderedConfig { filter_subject: subject.clone(), ..Default::default() })
+        .await
+        .map_err(|e| format!("reading the log of session {id}: {e}"))?;
+    let mut messages = consumer.messages().await.map_err(|e| format!("reading the log of session {id}: {e}"))?;
+    let mut entries = Vec::new();
+    while let Some(m) = tokio::time::timeout(std::time::Duration::from_secs(10), messages.next())
+        .await
+        .map_err(|_| format!("the log of session {id} stopped coming"))?
+    {
+        let m = m.map_err(|e| format!("reading the log of session {id}: {e}"))?;
+        let seq_in_stream = m.info().map_err(|e| e.to_string())?.stream_sequence;
+        let v: Value = serde_json::from_slice(&m.payload).map_err(|e| format!("an entry of session {id}'s log: {e}"))?;
+        let (Some(seq), Some(tick)) = (v["seq"].as_u64(), v["tick"].as_u64()) else {
+            return Err(format!("an entry of session {id}'s log without its seq or tick"));
+        };
+        entries.push((seq, tick, v["event"].clone()));
+        if seq_in_stream >= last {
+            break;
+        }
+    }
+    Ok(Logged { spec, entries })
+}
+
+/// What a rebuilt session starts from.
+pub struct Rebuilt {
+    pub world: World,
+    pub pacing: Pacing,
+    pub name: Option<String>,
+    pub command_seq: u64,
+}
+
+/// Runs the log up to tick `target` (CPU work; call it off the runtime).
+pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, String> {
+    let mut spec = logged.spec.clone();
+    spec.preset = None;
+    let mut rate = spec.rate_hz.ok_or("the logged spec has no rate")?;
+    let mut pacing = Pacing {
+        rate_hz: rate,
+        real_time_factor: spec.real_time_factor.unwrap_or(1.0),
+        unthrottled: spec.unthrottled.unwrap_or(false),
+        paused: spec.paused.unwrap_or(false),
+    };
+    let mut name = spec.name.clone();
+    let mut ws = wire::spec_from_wire(&spec, wire::empty_spec());
+    ws.params.dt = 1.0 / rate;
+    let mut world = World::new(ws).map_err(|e| format!("the logged spec: {e}"))?;
+    let mut command_seq = 0;
+    let mut apply = |world: &mut World, rate: &mut f64, pacing: &mut Pacing, e: &Value, tick: u64| -> Result<(), String> {
+        let kind = e["kind"].as_str().unwrap_or("");
+        if !COMMAND_KINDS.contains(&kind) {
+            return Ok(());
+        }
+        // An update logs its settings, then paused or resumed: one command.
+        if !matches!(kind, "paused" | "resumed") {
+            command_seq += 1;
+        }
+        crate::sinks::recorder::replay::apply(world, rate, e).map_err(|m| format!("the command at tick {tick}: {m}"))?;
+        if kind == "settings" {
+            let patch: SessionPatch = serde_json::from_value(e["patch"].clone()).map_err(|m| format!("the settings at tick {tick}: {m}"))?;
+            pacing.rate_hz = *rate;
+            pacing.real_time_factor = patch.real_time_factor.unwrap_or(pacing.real_time_factor);
+            pacing.unthrottled = patch.unthrottled.unwrap_or(pacing.unthrottled);
+            pacing.paused = patch.paused.unwrap_or(pacing.paused);
+            if let Some(n) = patch.name {
+                name = Some(n);
+            }
+        }
+        Ok(())
+    };
+    let mut entries = logged.entries.iter().peekable();
+    while world.tick() < target {
+        let next = world.tick() + 1;
+        while let Some((_, tick, e)) = entries.next_if(|(_, t, _)| *t <= next) {
+            apply(&mut world, &mut rate, &mut pacing, e, *tick)?;
+        }
+        world.step();
+    }
+    // Commands taken while it stood at the target (paused, or just before
+    // the last mark).
+    for (_, tick, e) in entries.by_ref().take_while(|(_, t, _)| *t <= target + 1) {
+        apply(&mut world, &mut rate, &mut pacing, e, *tick)?;
+    }
+    Ok(Rebuilt { world, pacing, name, command_seq })
+}
