@@ -267,3 +267,303 @@ where
         }
     }
 }
+
+/// A command sent through `node`, and the tick its answer gives (the
+/// first tick whose state reflects it).
+async fn command(c: &Cluster, node: &Node, method: &str, path: &str, body: Value) -> u64 {
+    let (s, v) = c.call(node, method, path, Some(body.clone())).await;
+    assert!(s == 200 || s == 201, "{method} {path} {body}: {s} {v}");
+    v["tick"].as_u64().unwrap_or_else(|| panic!("no tick in {v}"))
+}
+
+/// The commands a test sends to one session, with their ticks.
+#[derive(Default, Clone)]
+struct Schedule {
+    commands: Vec<(u64, String, String, Value)>,
+}
+
+impl Schedule {
+    async fn send(&mut self, c: &Cluster, node: &Node, id: u64, method: &str, sub: &str, body: Value) {
+        let tick = command(c, node, method, &format!("/v1/sessions/{id}{sub}"), body.clone()).await;
+        self.commands.push((tick, method.to_string(), sub.to_string(), body));
+    }
+}
+
+/// Changes a running session's gains, at a tick known for sure: paused
+/// (at tick `p`), the change applies at `p + 1`, then it runs on.
+async fn change_gains(c: &Cluster, node: &Node, id: u64, schedule: &mut Schedule) {
+    let p = pause_and_read(c, node, id).await["tick"].as_u64().unwrap();
+    let (s, v) = c.call(node, "PATCH", &format!("/v1/sessions/{id}"), Some(json!({ "gains": { "k_f": 1.2 } }))).await;
+    assert_eq!(s, 200, "{v}");
+    schedule.commands.push((p + 1, "PATCH".into(), "".into(), json!({ "gains": { "k_f": 1.2 } })));
+    let (s, v) = c.call(node, "PATCH", &format!("/v1/sessions/{id}"), Some(json!({ "paused": false }))).await;
+    assert_eq!(s, 200, "{v}");
+}
+
+/// The vehicles of an uninterrupted run of `spec` with the same commands
+/// at the same ticks, at tick `until`: a paused session on `node`
+/// advanced to just before each command's tick, given the command, and
+/// advanced to `until` at the end.
+async fn control_run(c: &Cluster, node: &Node, spec: &Value, schedule: &Schedule, until: u64) -> Value {
+    let mut spec = spec.clone();
+    spec["paused"] = json!(true);
+    let (id, _) = c.create(node, spec).await;
+    let mut at = 0u64;
+    for (tick, method, sub, body) in &schedule.commands {
+        assert!(*tick >= 1, "{method} {sub} {body} at tick {tick}");
+        let before = tick - 1;
+        if before > at {
+            let (s, v) = c.call(node, "POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": before - at }))).await;
+            assert_eq!(s, 200, "{v}");
+            at = before;
+        }
+        let t = command(c, node, method, &format!("/v1/sessions/{id}{sub}"), body.clone()).await;
+        // A PATCH answers with the session's tick, which the change
+        // first shows in the next.
+        let applied = if method == "PATCH" { t + 1 } else { t };
+        assert_eq!(applied, *tick, "the control takes {method} {sub} at the same tick");
+    }
+    if until > at {
+        let (s, v) = c.call(node, "POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": until - at }))).await;
+        assert_eq!(s, 200, "{v}");
+    }
+    let state = c.get(node, &format!("/v1/sessions/{id}/state")).await;
+    assert_eq!(state["tick"].as_u64(), Some(until));
+    let _ = c.call(node, "DELETE", &format!("/v1/sessions/{id}"), None).await;
+    state["vehicles"].clone()
+}
+
+/// Pauses session `id` and returns its state then.
+async fn pause_and_read(c: &Cluster, node: &Node, id: u64) -> Value {
+    let (s, v) = c.call(node, "PATCH", &format!("/v1/sessions/{id}"), Some(json!({ "paused": true }))).await;
+    assert_eq!(s, 200, "{v}");
+    c.get(node, &format!("/v1/sessions/{id}/state")).await
+}
+
+/// Waits until every session in `ids` runs on a node other than `gone`,
+/// as `via` sees it; returns how long that took.
+async fn wait_moved(c: &Cluster, via: &Node, ids: &[u64], gone: &str, within: Duration) -> Duration {
+    let t = std::time::Instant::now();
+    loop {
+        let mut all = true;
+        for id in ids {
+            let (s, v) = c.call(via, "GET", &format!("/v1/sessions/{id}"), None).await;
+            all &= s == 200 && v["node"] != gone && v["status"] != "ended";
+        }
+        if all {
+            return t.elapsed();
+        }
+        assert!(t.elapsed() < within, "the sessions of {gone} did not run again elsewhere within {within:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn running(rate: f64) -> Value {
+    json!({ "preset": "paper-fig8b-triangle", "rate_hz": rate, "record": false })
+}
+
+/// Creates sessions through `a` until `node` runs `n` of them (every node
+/// gets its share by placement); returns them all, with their nodes.
+async fn sessions_on(c: &Cluster, node: &str, n: usize, spec: &Value) -> Vec<(u64, String)> {
+    let mut all = Vec::new();
+    while all.iter().filter(|(_, o): &&(u64, String)| o == node).count() < n {
+        all.push(c.create(&c.nodes[0], spec.clone()).await);
+        assert!(all.len() < 10 * n, "placement never chose {node}");
+    }
+    all
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_of_a_killed_node_run_again_elsewhere_within_5_s_bit_identical_to_a_control_run() {
+    let mut c = Cluster::start(3, &[]).await;
+    let spec = running(20.0);
+    let all = sessions_on(&c, "b", 3, &spec).await;
+    let victims: Vec<u64> = all.iter().filter(|(_, n)| n == "b").map(|(id, _)| *id).collect();
+    let a = &c.nodes[0];
+    // Commands to each, through a node that does not run it.
+    let mut schedules: BTreeMap<u64, Schedule> = BTreeMap::new();
+    for (k, id) in victims.iter().enumerate() {
+        let s = schedules.entry(*id).or_default();
+        s.send(&c, a, *id, "PUT", "/leader", json!({ "mode": "go_to", "target": { "x": 20 + 5 * k, "y": 10 } })).await;
+        s.send(&c, a, *id, "POST", "/obstacles", json!({ "type": "circle", "center": { "x": 12, "y": 6 }, "radius": 1.5 })).await;
+        change_gains(&c, a, *id, s).await;
+    }
+    // One session paused where it is: it must come back at that very tick.
+    let paused_id = victims[0];
+    let paused_at = pause_and_read(&c, a, paused_id).await["tick"].as_u64().unwrap();
+    // A viewer of another, through a.
+    let watched = victims[1];
+    let (mut ws, _) = tokio_tungstenite::connect_async(a.ws_url(&format!("/v1/sessions/{watched}/ws"))).await.unwrap();
+    assert_eq!(next_json(&mut ws).await["type"], "description");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+
+    c.node_mut("b").kill();
+    let a = &c.nodes[0];
+    let took = wait_moved(&c, a, &victims, "b", 5 * SEC).await;
+    eprintln!("the sessions of the killed node ran again elsewhere after {took:?}");
+    // The viewer's stream ends; it reconnects, through the same node.
+    let ended = tokio::time::timeout(15 * SEC, async {
+        loop {
+            match ws.next().await {
+                None | Some(Err(_)) | Some(Ok(Message::Close(_))) => break,
+                _ => continue,
+            }
+        }
+    })
+    .await;
+    assert!(ended.is_ok(), "the viewer was not told");
+    let (mut ws, _) = tokio_tungstenite::connect_async(a.ws_url(&format!("/v1/sessions/{watched}/ws"))).await.unwrap();
+    let d = next_json(&mut ws).await;
+    assert_eq!(d["type"], "description");
+    assert_ne!(d["session"]["node"], "b");
+    loop {
+        if next_json(&mut ws).await["type"] == "state" {
+            break;
+        }
+    }
+    drop(ws);
+
+    // The paused one is where it was.
+    let state = c.get(a, &format!("/v1/sessions/{paused_id}/state")).await;
+    assert_eq!(state["tick"].as_u64(), Some(paused_at), "the paused session came back at its tick");
+    // The others run on; a command after the restore, then they are
+    // paused and compared with a run that was never interrupted.
+    for id in victims.iter().filter(|id| **id != paused_id) {
+        schedules.get_mut(id).unwrap().send(&c, a, *id, "PUT", "/leader", json!({ "mode": "go_to", "target": { "x": 0, "y": 30 } })).await;
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    for id in &victims {
+        let state = if *id == paused_id { c.get(a, &format!("/v1/sessions/{id}/state")).await } else { pause_and_read(&c, a, *id).await };
+        let tick = state["tick"].as_u64().unwrap();
+        let control = control_run(&c, a, &spec, &schedules[id], tick).await;
+        assert_eq!(state["vehicles"], control, "session {id} at tick {tick} differs from the uninterrupted run");
+    }
+    let mut restored = 0.0;
+    for n in ["a", "c"] {
+        let text = c.http.get(c.node(n).url("/metrics")).send().await.unwrap().text().await.unwrap();
+        restored += metric(&text, "formation_cluster_sessions_restored_total").unwrap();
+    }
+    assert_eq!(restored, victims.len() as f64);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_node_told_to_stop_hands_its_sessions_over_with_no_tick_lost() {
+    let mut c = Cluster::start(3, &[]).await;
+    let spec = running(20.0);
+    let all = sessions_on(&c, "c", 3, &spec).await;
+    let leaving: Vec<u64> = all.iter().filter(|(_, n)| n == "c").map(|(id, _)| *id).collect();
+    let a = &c.nodes[0];
+    let mut schedules: BTreeMap<u64, Schedule> = BTreeMap::new();
+    for id in &leaving {
+        let s = schedules.entry(*id).or_default();
+        s.send(&c, a, *id, "PUT", "/leader", json!({ "mode": "go_to", "target": { "x": 25, "y": -5 } })).await;
+        s.send(&c, a, *id, "POST", "/obstacles", json!({ "type": "circle", "center": { "x": 8, "y": -2 }, "radius": 1 })).await;
+        change_gains(&c, a, *id, s).await;
+    }
+    let paused_id = leaving[0];
+    let paused_at = pause_and_read(&c, a, paused_id).await["tick"].as_u64().unwrap();
+    let watched = leaving[1];
+    let (mut ws, _) = tokio_tungstenite::connect_async(a.ws_url(&format!("/v1/sessions/{watched}/ws?frame_rate_hz=20"))).await.unwrap();
+    assert_eq!(next_json(&mut ws).await["type"], "description");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+
+    let node_c = c.node_mut("c");
+    let exited = tokio::task::block_in_place(|| node_c.terminate(30 * SEC));
+    assert!(exited, "node c did not exit cleanly");
+    let a = &c.nodes[0];
+    // Handed over before it exited: already elsewhere.
+    wait_moved(&c, a, &leaving, "c", 2 * SEC).await;
+    // The viewer was told to reconnect (1012), after the last state the
+    // leaving node computed.
+    let mut last_seen = 0;
+    let code = tokio::time::timeout(10 * SEC, async {
+        loop {
+            match ws.next().await {
+                Some(Ok(Message::Text(t))) => {
+                    let m: Value = serde_json::from_str(&t).unwrap();
+                    assert_ne!(m["event"]["kind"], "session_ended", "a moving session has not ended");
+                    if m["type"] == "state" {
+                        last_seen = m["tick"].as_u64().unwrap();
+                    }
+                }
+                Some(Ok(Message::Close(f))) => break f.map(|f| u16::from(f.code)),
+                None | Some(Err(_)) => break None,
+                _ => {}
+            }
+        }
+    })
+    .await
+    .expect("the viewer was told");
+    assert_eq!(code, Some(1012), "close code");
+    let (mut ws, _) = tokio_tungstenite::connect_async(a.ws_url(&format!("/v1/sessions/{watched}/ws?frame_rate_hz=20"))).await.unwrap();
+    assert_ne!(next_json(&mut ws).await["session"]["node"], "c");
+    let first = loop {
+        let m = next_json(&mut ws).await;
+        if m["type"] == "state" {
+            break m["tick"].as_u64().unwrap();
+        }
+    };
+    assert!(first >= last_seen, "the session went back in time: {first} after {last_seen}");
+    drop(ws);
+    // The paused one is at its very tick; the others match a run that was
+    // never handed over.
+    let state = c.get(a, &format!("/v1/sessions/{paused_id}/state")).await;
+    assert_eq!(state["tick"].as_u64(), Some(paused_at));
+    for id in &leaving {
+        let state = if *id == paused_id { state.clone() } else { pause_and_read(&c, a, *id).await };
+        let tick = state["tick"].as_u64().unwrap();
+        let control = control_run(&c, a, &spec, &schedules[id], tick).await;
+        assert_eq!(state["vehicles"], control, "session {id} at tick {tick} differs from the uninterrupted run");
+    }
+    let log = c.node("c").log_text();
+    assert!(log.contains(&format!("moved={} left=0", leaving.len())), "{log}");
+}
+
+/// Each session's tick, asked of the node that runs it: no NATS in between.
+async fn ticks_on_owners(c: &Cluster, made: &[(u64, String)]) -> Vec<u64> {
+    let mut out = Vec::new();
+    for (id, node) in made {
+        out.push(c.get(c.node(node), &format!("/v1/sessions/{id}")).await["tick"].as_u64().unwrap());
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_cluster_survives_a_restart_of_nats() {
+    let mut c = Cluster::start(3, &[]).await;
+    let made: Vec<(u64, String)> = {
+        let mut v = Vec::new();
+        for _ in 0..6 {
+            v.push(c.create(&c.nodes[0], running(20.0)).await);
+        }
+        v
+    };
+    let before = ticks_on_owners(&c, &made).await;
+    tokio::task::block_in_place(|| c.nats.restart(3 * SEC));
+    // While NATS was away, every session ran on.
+    let during = ticks_on_owners(&c, &made).await;
+    assert!(before.iter().zip(&during).all(|(b, d)| d > b), "{before:?} {during:?}");
+    // The nodes find each other again, and nothing moved.
+    c.wait_for_nodes(3).await;
+    tokio::time::sleep(Duration::from_secs(6)).await;
+    for node in &c.nodes {
+        let list = c.get(node, "/v1/sessions").await;
+        let listed: BTreeMap<u64, String> =
+            list.as_array().unwrap().iter().map(|s| (s["id"].as_u64().unwrap(), s["node"].as_str().unwrap().to_string())).collect();
+        assert_eq!(listed, made.iter().cloned().collect::<BTreeMap<_, _>>(), "as {} lists them", node.name);
+    }
+    // Each session still runs once, where it did.
+    for node in &c.nodes {
+        let text = c.http.get(node.url("/metrics")).send().await.unwrap().text().await.unwrap();
+        assert_eq!(metric(&text, "formation_cluster_sessions_restored_total"), Some(0.0), "{}", node.name);
+        assert!(metric(&text, "formation_cluster_nats_reconnects_total").unwrap() >= 1.0);
+    }
+    // Through other nodes again, and new sessions too.
+    for (id, node) in &made {
+        let edge = c.nodes.iter().find(|n| &n.name != node).unwrap();
+        let v = c.get(edge, &format!("/v1/sessions/{id}/state")).await;
+        assert!(v["tick"].as_u64().unwrap() > 0);
+    }
+    let (id, _) = c.create(&c.nodes[1], small_paused()).await;
+    assert_eq!(c.get(&c.nodes[2], &format!("/v1/sessions/{id}")).await["id"].as_u64(), Some(id));
+}

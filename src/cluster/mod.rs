@@ -54,8 +54,9 @@ const TICKS_BUCKET: &str = "formation_ticks";
 const LOG_STREAM: &str = "FORMATION_LOG";
 pub(crate) const SPEC_SUBJECT: &str = "formation.spec";
 /// A node that came (back) to NATS waits this long before it takes any
-/// node for lost, so that every live node's record has come again first.
-const SETTLE_AFTER_CONNECT: Duration = Duration::from_secs(5);
+/// node for lost, so that every live node's record has come again first
+/// (a record is rewritten every [`HEARTBEAT`] and lives [`NODE_TTL`]).
+const SETTLE_AFTER_CONNECT: Duration = Duration::from_secs(3);
 /// A session whose node is gone is restored by the node the rendezvous
 /// hash picks; if that has not done it after this long, by any node.
 const CLAIM_FALLBACK: Duration = Duration::from_secs(2);
@@ -146,6 +147,10 @@ struct Inner {
     journal: journal::Journal,
     /// Since when the NATS connection has been up (`None` while it is down).
     connected_since: Arc<Mutex<Option<Instant>>>,
+    /// The ticks this node's name logged before it (re)started, read
+    /// before its first heartbeat overwrites them: for its own sessions
+    /// of before, which it restores.
+    inherited: Option<TicksRecord>,
     /// Sessions being restored or handed over here, not yet running.
     moving: Mutex<std::collections::HashSet<u64>>,
     pipes: Pipes,
@@ -310,6 +315,10 @@ impl Cluster {
                 return Err(ClusterError::NameTaken(config.node.clone()));
             }
         }
+        let inherited = match ticks_kv.get(config.node.clone()).await {
+            Ok(Some(v)) => serde_json::from_slice::<TicksRecord>(&v).ok(),
+            _ => None,
+        };
         let (pipes, accepted) = Pipes::start(client.clone(), config.node.clone(), stats.clone()).await.map_err(nats)?;
         let cluster = Cluster {
             inner: Arc::new(Inner {
@@ -322,6 +331,7 @@ impl Cluster {
                 journal: journal::Journal::start(js.clone()),
                 connected_since,
                 moving: Mutex::default(),
+                inherited,
                 log,
                 pipes,
                 stats,
@@ -525,8 +535,16 @@ impl Cluster {
             let mut v = self.view();
             let live: Vec<String> = v.live(now).filter(|r| !r.draining).map(|r| r.node.clone()).collect();
             let all_live: std::collections::HashSet<String> = v.live(now).map(|r| r.node.clone()).collect();
-            let orphans: Vec<(u64, String, u64)> =
-                v.owners.iter().filter(|(_, (n, _))| !all_live.contains(n)).map(|(id, (n, rev))| (*id, n.clone(), *rev)).collect();
+            // Sessions of nodes that are gone, and those the directory gives
+            // this node that it does not run (it ran them before a restart).
+            let registry = &self.inner.registry;
+            let me = &self.inner.node;
+            let orphans: Vec<(u64, String, u64)> = v
+                .owners
+                .iter()
+                .filter(|(id, (n, _))| !all_live.contains(n) || (n == me && registry.get(**id).is_err()))
+                .map(|(id, (n, rev))| (*id, n.clone(), *rev))
+                .collect();
             let mut mine = Vec::new();
             for (id, node, rev) in orphans {
                 let since = *v.orphaned.entry(id).or_insert(now);
@@ -585,10 +603,15 @@ impl Cluster {
         let target = match tick {
             Some(t) => t,
             None => {
-                let marked = match self.inner.ticks_kv.get(from).await {
-                    Ok(Some(v)) => serde_json::from_slice::<TicksRecord>(&v).ok().and_then(|r| r.ticks.iter().find(|(s, _)| *s == id).map(|(_, t)| *t)),
-                    _ => None,
+                let record = if from == self.inner.node {
+                    self.inner.inherited.clone()
+                } else {
+                    match self.inner.ticks_kv.get(from).await {
+                        Ok(Some(v)) => serde_json::from_slice::<TicksRecord>(&v).ok(),
+                        _ => None,
+                    }
                 };
+                let marked = record.and_then(|r| r.ticks.iter().find(|(s, _)| *s == id).map(|(_, t)| *t));
                 marked.unwrap_or(0).max(logged.reached())
             }
         };
