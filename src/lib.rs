@@ -82,10 +82,14 @@ pub async fn start(listener: TcpListener, config: Config) -> std::io::Result<Sta
     let demo = if registry.config().demo {
         let created = match &cluster {
             Some(c) => c.create_demo().await,
-            None => registry.create_demo(),
+            None => registry.create_demo().map(Some),
         };
         match created {
-            Ok(e) => {
+            Ok(None) => {
+                tracing::info!("the cluster has sessions already; no demo session started");
+                None
+            }
+            Ok(Some(e)) => {
                 tracing::info!(session = e.session.id(), "demo session running");
                 Some(e.session.id())
             }

@@ -401,17 +401,20 @@ async fn sessions_of_a_killed_node_run_again_elsewhere_within_5_s_bit_identical_
     let a = &c.nodes[0];
     let took = wait_moved(&c, a, &victims, "b", 5 * SEC).await;
     eprintln!("the sessions of the killed node ran again elsewhere after {took:?}");
-    // The viewer's stream ends; it reconnects, through the same node.
-    let ended = tokio::time::timeout(15 * SEC, async {
+    // The viewer is told by the node it is connected to (1012: reconnect);
+    // it reconnects, through the same node.
+    let code = tokio::time::timeout(15 * SEC, async {
         loop {
             match ws.next().await {
-                None | Some(Err(_)) | Some(Ok(Message::Close(_))) => break,
+                Some(Ok(Message::Close(f))) => break f.map(|f| u16::from(f.code)),
+                None | Some(Err(_)) => break None,
                 _ => continue,
             }
         }
     })
-    .await;
-    assert!(ended.is_ok(), "the viewer was not told");
+    .await
+    .expect("the viewer was told within 15 s");
+    assert_eq!(code, Some(1012));
     let (mut ws, _) = tokio_tungstenite::connect_async(a.ws_url(&format!("/v1/sessions/{watched}/ws"))).await.unwrap();
     let d = next_json(&mut ws).await;
     assert_eq!(d["type"], "description");

@@ -66,6 +66,19 @@ pub struct JournalStats {
     pub lost: Counter,
 }
 
+impl JournalStats {
+    pub fn render(&self, out: &mut String) {
+        use std::fmt::Write;
+        for (name, help, c) in [
+            ("formation_cluster_log_entries_total", "Commands logged for restores.", &self.entries),
+            ("formation_cluster_log_publish_failures_total", "Attempts to log commands that NATS did not take (retried).", &self.publish_failures),
+            ("formation_cluster_log_lost_total", "Sessions whose log fell behind for good: they run on but can no longer be restored elsewhere.", &self.lost),
+        ] {
+            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {}", c.get());
+        }
+    }
+}
+
 /// The node's journal: the writer task and what the sinks share with it.
 #[derive(Clone)]
 pub struct Journal {

@@ -53,6 +53,8 @@ const SESSIONS_BUCKET: &str = "formation_sessions";
 const TICKS_BUCKET: &str = "formation_ticks";
 const LOG_STREAM: &str = "FORMATION_LOG";
 pub(crate) const SPEC_SUBJECT: &str = "formation.spec";
+/// The most bytes the log stream keeps.
+const LOG_MAX_BYTES: i64 = 8 << 30;
 /// A node that came (back) to NATS waits this long before it takes any
 /// node for lost, so that every live node's record has come again first
 /// (a record is rewritten every [`HEARTBEAT`] and lives [`NODE_TTL`]).
@@ -303,6 +305,12 @@ impl Cluster {
                 description: Some("formation-server: each session's spec, the ids of the cluster".into()),
                 subjects: vec![SPEC_SUBJECT.into(), "formation.log.*".into()],
                 allow_direct: true,
+                // Bounded: past this, new entries are refused (their
+                // sessions can then no longer be restored, and say so)
+                // rather than old ones dropped, which would break replays.
+                max_bytes: LOG_MAX_BYTES,
+                discard: jetstream::stream::DiscardPolicy::New,
+                max_message_size: 1 << 20,
                 ..Default::default()
             })
             .await
@@ -363,6 +371,12 @@ impl Cluster {
 
     pub fn pipes(&self) -> &Pipes {
         &self.inner.pipes
+    }
+
+    /// The cluster's part of `/metrics`.
+    pub fn render_metrics(&self, out: &mut String) {
+        self.inner.stats.render(out, self.nodes().len(), self.inner.pipes.open_count());
+        self.inner.journal.stats.render(out);
     }
 
     fn view(&self) -> std::sync::MutexGuard<'_, View> {
@@ -794,6 +808,14 @@ impl Cluster {
         let registry = &self.inner.registry;
         let prepared = registry.prepare(spec)?;
         let text = serde_json::to_vec(prepared.spec()).expect("specs serialise");
+        let max = self.inner.client.server_info().max_payload;
+        if text.len() > max {
+            return Err(crate::session::SessionError::limit(
+                "spec",
+                format!("in a cluster a session's complete spec must fit in one NATS message ({max} bytes); this one is {} bytes", text.len()),
+            )
+            .into());
+        }
         let unavailable = |e: &dyn std::fmt::Display| RegistryError::Cluster(format!("the cluster could not take the session: {e}"));
         let ack = self.inner.js.publish(SPEC_SUBJECT, text.into()).await.map_err(|e| unavailable(&e))?;
         let id = ack.await.map_err(|e| unavailable(&e))?.sequence;
@@ -817,9 +839,14 @@ impl Cluster {
         Ok(entry)
     }
 
-    /// The demo session, on this node.
-    pub async fn create_demo(&self) -> Result<Entry, RegistryError> {
-        self.create_session(crate::registry::demo_spec()).await
+    /// The demo session, on this node, if the cluster has no session yet:
+    /// one demo for the cluster, not one more each time a node starts.
+    pub async fn create_demo(&self) -> Result<Option<Entry>, RegistryError> {
+        let mut keys = self.inner.sessions_kv.keys().await.map_err(|e| RegistryError::Cluster(format!("reading the session directory: {e}")))?;
+        if keys.next().await.is_some() {
+            return Ok(None);
+        }
+        self.create_session(crate::registry::demo_spec()).await.map(Some)
     }
 
     /// Forgets a session this node ran and deleted.

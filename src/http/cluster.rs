@@ -130,8 +130,7 @@ pub async fn forward(cluster: &Cluster, node: &str, mut req: Request) -> Respons
             let owner = hyper::upgrade::on(&mut response);
             tokio::spawn(async move {
                 let (Ok(client), Ok(owner)) = (client.await, owner.await) else { return };
-                let (mut client, mut owner) = (TokioIo::new(client), TokioIo::new(owner));
-                let _ = tokio::io::copy_bidirectional(&mut client, &mut owner).await;
+                bridge(TokioIo::new(client), TokioIo::new(owner)).await;
             });
         }
     }
@@ -203,4 +202,131 @@ async fn merge(cluster: &Cluster, req: Request, next: Next) -> Response {
         }
     }
     response
+}
+
+/// Joins a client's upgraded connection to the owner's. If the owner's
+/// side ends without a WebSocket close (its node went away), the client is
+/// sent one, `1012` (reconnect), when that falls between frames, so that
+/// it is told rather than cut off.
+async fn bridge<C, O>(client: C, owner: O)
+where
+    C: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+    O: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (mut client_rd, mut client_wr) = tokio::io::split(client);
+    let (mut owner_rd, mut owner_wr) = tokio::io::split(owner);
+    let up = tokio::spawn(async move {
+        let _ = tokio::io::copy(&mut client_rd, &mut owner_wr).await;
+        let _ = owner_wr.shutdown().await;
+    });
+    let mut frames = Frames::default();
+    let mut buf = vec![0u8; 32 * 1024];
+    loop {
+        match owner_rd.read(&mut buf).await {
+            Ok(0) | Err(_) => break,
+            Ok(n) => {
+                frames.feed(&buf[..n]);
+                if client_wr.write_all(&buf[..n]).await.is_err() {
+                    up.abort();
+                    return;
+                }
+            }
+        }
+    }
+    if !frames.closed && frames.between() {
+        let reason = crate::http::stream::MOVED_REASON.as_bytes();
+        let mut close = vec![0x88, (2 + reason.len()) as u8];
+        close.extend_from_slice(&crate::http::stream::CLOSE_MOVED.to_be_bytes());
+        close.extend_from_slice(reason);
+        let _ = client_wr.write_all(&close).await;
+    }
+    let _ = client_wr.shutdown().await;
+    up.abort();
+}
+
+/// Where a stream of WebSocket frames is: inside a frame's header or
+/// payload, or between frames; and whether a close frame went by.
+#[derive(Default)]
+struct Frames {
+    /// The bytes of a header not complete yet.
+    header: Vec<u8>,
+    /// Payload bytes of the current frame still to come.
+    payload: u64,
+    closed: bool,
+}
+
+impl Frames {
+    fn between(&self) -> bool {
+        self.header.is_empty() && self.payload == 0
+    }
+
+    fn feed(&mut self, mut bytes: &[u8]) {
+        while !bytes.is_empty() {
+            if self.payload > 0 {
+                let n = (self.payload.min(bytes.len() as u64)) as usize;
+                self.payload -= n as u64;
+                bytes = &bytes[n..];
+                continue;
+            }
+            self.header.push(bytes[0]);
+            bytes = &bytes[1..];
+            if let Some((len, payload)) = Self::parse(&self.header) {
+                debug_assert_eq!(len, self.header.len());
+                if self.header[0] & 0x0f == 0x8 {
+                    self.closed = true;
+                }
+                self.payload = payload;
+                self.header.clear();
+            }
+        }
+    }
+
+    /// A complete header's length and its payload length.
+    fn parse(h: &[u8]) -> Option<(usize, u64)> {
+        if h.len() < 2 {
+            return None;
+        }
+        let masked = h[1] & 0x80 != 0;
+        let (ext, short) = match h[1] & 0x7f {
+            126 => (2, None),
+            127 => (8, None),
+            n => (0, Some(u64::from(n))),
+        };
+        let len = 2 + ext + if masked { 4 } else { 0 };
+        if h.len() < len {
+            return None;
+        }
+        let payload = short.unwrap_or_else(|| h[2..2 + ext].iter().fold(0u64, |a, b| (a << 8) | u64::from(*b)));
+        Some((len, payload))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Frames;
+
+    #[test]
+    fn frames_are_followed_through_any_split() {
+        // A text frame of 5, one of 300 (16-bit length), a masked one of 2,
+        // then a close.
+        let mut stream = vec![0x81, 5];
+        stream.extend_from_slice(b"hello");
+        stream.extend_from_slice(&[0x82, 126, 0x01, 0x2c]);
+        stream.extend(std::iter::repeat_n(7u8, 300));
+        stream.extend_from_slice(&[0x81, 0x82, 1, 2, 3, 4, 9, 9]);
+        let before_close = stream.len();
+        stream.extend_from_slice(&[0x88, 2, 0x03, 0xe8]);
+        for cut in 1..stream.len() {
+            let mut f = Frames::default();
+            f.feed(&stream[..cut]);
+            let boundary = [2 + 5, 2 + 5 + 4 + 300, before_close, stream.len()].contains(&cut);
+            assert_eq!(f.between(), boundary, "after {cut} bytes");
+            f.feed(&stream[cut..]);
+            assert!(f.between() && f.closed, "whole, cut at {cut}");
+        }
+        let mut f = Frames::default();
+        f.feed(&stream[..before_close]);
+        assert!(!f.closed);
+    }
 }

@@ -251,7 +251,7 @@ async fn healthz(State(state): State<App>) -> Response {
 async fn metrics(State(state): State<App>) -> Response {
     let mut text = state.telemetry().render(state.session_counts(), state.recorder_stats());
     if let Some(c) = &state.cluster {
-        c.stats().render(&mut text, c.nodes().len(), c.pipes().open_count());
+        c.render_metrics(&mut text);
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
 }
