@@ -7,7 +7,7 @@
 //! - the service's rooms use only rooms below them, so there is no import
 //!   circle: `wire` and `telemetry` at the bottom, then `channels` (a state
 //!   as Foxglove's channels) and `session`, then the sinks (`hub`,
-//!   `recorder`, which do not know each other), `config`, `registry`,
+//!   `recorder`, which do not know each other), `config`, `registry`, `cluster`,
 //!   `http`, and the entry point in `lib.rs`;
 //! - `channels` touches no file, socket or clock;
 //! - inside `http`, the routes and the two WebSockets do not use each other.
@@ -95,9 +95,10 @@ fn rank(room: &str) -> u32 {
         "sinks::hub" | "sinks::recorder" | "sinks" => 2,
         "config" => 3,
         "registry" => 4,
-        "http" => 5,
+        "cluster" => 5,
+        "http" => 6,
         "headless" => 0,
-        "lib" => 6,
+        "lib" => 7,
         other => panic!("a room the layering does not know: {other}; give it its place in tests/layering.rs"),
     }
 }

@@ -7,7 +7,11 @@
 //!     formation-load --sessions 1000 --vehicles 12 --rate-hz 50 --viewer-hz 25
 //!
 //! Without `--url` it starts `formation-server` (beside its own binary) on
-//! an ephemeral port and stops it at the end.
+//! an ephemeral port and stops it at the end. With `--cluster N` it starts
+//! `nats-server` and N nodes instead, creates the sessions through all of
+//! them, and connects each viewer through the node that runs its session
+//! (`--via local`), through another one (`--via remote`), or round the
+//! nodes (`--via any`); `--url` takes several nodes' URLs, comma-separated.
 
 use std::io::BufRead;
 use std::path::PathBuf;
@@ -47,9 +51,20 @@ struct Args {
     /// Seconds between leader commands of each viewer.
     #[arg(long, default_value_t = 2.0)]
     command_interval: f64,
-    /// An already running server (http://host:port); otherwise one is started.
+    /// An already running server (http://host:port), or several nodes of a
+    /// cluster, comma-separated; otherwise one is started.
     #[arg(long)]
     url: Option<String>,
+    /// Start NATS and this many cluster nodes instead of one server.
+    #[arg(long)]
+    cluster: Option<usize>,
+    /// The nats-server binary for `--cluster`.
+    #[arg(long, default_value = "nats-server")]
+    nats_server: PathBuf,
+    /// Which node each viewer connects through: `local` (the one that runs
+    /// its session), `remote` (another one) or `any` (round the nodes).
+    #[arg(long, default_value = "any", value_parser = ["any", "local", "remote"])]
+    via: String,
     /// The server binary to start [default: formation-server beside this one].
     #[arg(long)]
     server_bin: Option<PathBuf>,
@@ -246,7 +261,7 @@ fn recordings_dir() -> PathBuf {
     std::env::temp_dir().join(format!("formation-load-{}", std::process::id()))
 }
 
-fn start_server(args: &Args) -> Result<(Child, String), String> {
+fn start_server(args: &Args, extra: &[String]) -> Result<(Child, String), String> {
     let bin = args.server_bin.clone().unwrap_or_else(|| {
         std::env::current_exe().expect("own path").with_file_name("formation-server")
     });
@@ -268,6 +283,7 @@ fn start_server(args: &Args) -> Result<(Child, String), String> {
         } else {
             vec!["--no-record".to_string(), "true".to_string()]
         })
+        .args(extra)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
@@ -460,21 +476,100 @@ async fn foxglove_viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: 
     let _ = ws.close(None).await;
 }
 
-async fn run(args: Args, server: Option<(Child, String)>) -> Result<Value, String> {
-    let (mut child, base) = match (&args.url, server) {
-        (Some(u), _) => (None, u.trim_end_matches('/').to_string()),
-        (None, Some((c, u))) => (Some(c), u),
-        (None, None) => unreachable!("main starts the server when no --url is given"),
+/// What the tool started: servers (or cluster nodes), and NATS.
+struct Started {
+    servers: Vec<(Child, String)>,
+    nats: Option<(Child, PathBuf)>,
+}
+
+/// Starts NATS with JetStream and `n` nodes on it.
+fn start_cluster(args: &Args, n: usize) -> Result<Started, String> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map_err(|e| e.to_string())?.port();
+    let store = std::env::temp_dir().join(format!("formation-load-nats-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&store);
+    let nats = Command::new(&args.nats_server)
+        .args(["-a", "127.0.0.1", "-p", &port.to_string(), "-js", "-sd"])
+        .arg(&store)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .map_err(|e| format!("{}: {e} (install nats-server, or give --nats-server)", args.nats_server.display()))?;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        if Instant::now() > deadline {
+            return Err("nats-server did not listen".into());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let url = format!("nats://127.0.0.1:{port}");
+    let mut servers = Vec::new();
+    for k in 0..n {
+        let extra = vec!["--nats-url".to_string(), url.clone(), "--node-name".to_string(), format!("n{k}")];
+        servers.push(start_server(args, &extra)?);
+    }
+    Ok(Started { servers, nats: Some((nats, store)) })
+}
+
+/// The sum of a histogram over several nodes' metrics.
+fn histogram_sum(texts: &[String], name: &str) -> Vec<(f64, u64)> {
+    let mut sum: Vec<(f64, u64)> = Vec::new();
+    for t in texts {
+        let h = histogram(t, name);
+        if sum.is_empty() {
+            sum = h;
+        } else {
+            for (s, x) in sum.iter_mut().zip(h) {
+                s.1 += x.1;
+            }
+        }
+    }
+    sum
+}
+
+fn counter_sum(texts: &[String], name: &str) -> f64 {
+    texts.iter().map(|t| counter(t, name)).sum()
+}
+
+async fn run(args: Args, started: Started) -> Result<Value, String> {
+    let Started { servers, nats } = started;
+    let (mut children, bases): (Vec<Child>, Vec<String>) = match &args.url {
+        Some(u) => (Vec::new(), u.split(',').map(|b| b.trim().trim_end_matches('/').to_string()).filter(|b| !b.is_empty()).collect()),
+        None => servers.into_iter().unzip(),
     };
-    let server_pid = child.as_ref().map(|c| c.id().to_string());
+    let server_pids: Vec<String> = children.iter().map(|c| c.id().to_string()).collect();
+    let nats_pid = nats.as_ref().map(|(c, _)| c.id().to_string());
+    let base = bases[0].clone();
     let http = reqwest::Client::new();
-    eprintln!("server {base}; creating {} sessions of {} vehicles at {} Hz", args.sessions, args.vehicles, args.rate_hz);
+    // Each URL's node name, in a cluster.
+    let mut node_of_base = Vec::new();
+    for b in &bases {
+        let v: Value = match http.get(format!("{b}/v1/cluster")).send().await {
+            Ok(r) => r.json().await.unwrap_or(Value::Null),
+            Err(e) => return Err(format!("{b}: {e}")),
+        };
+        node_of_base.push(v["node"].as_str().map(str::to_string));
+    }
+    if bases.len() > 1 {
+        // Every node sees every other before sessions are placed.
+        let deadline = Instant::now() + Duration::from_secs(15);
+        loop {
+            let v: Value = http.get(format!("{base}/v1/cluster")).send().await.map_err(|e| e.to_string())?.json().await.map_err(|e| e.to_string())?;
+            if v["nodes"].as_array().map_or(0, |a| a.len()) >= bases.len() {
+                break;
+            }
+            if Instant::now() > deadline {
+                return Err(format!("the nodes do not see each other: {v}"));
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+    eprintln!("servers {}; creating {} sessions of {} vehicles at {} Hz", bases.join(" "), args.sessions, args.vehicles, args.rate_hz);
     let t = Instant::now();
     let mut ids = Vec::with_capacity(args.sessions);
     for chunk in (0..args.sessions).collect::<Vec<_>>().chunks(32) {
         let futs = chunk.iter().map(|&i| {
             let http = http.clone();
-            let url = format!("{base}/v1/sessions");
+            let url = format!("{}/v1/sessions", bases[i % bases.len()]);
             let spec = session_spec(args.vehicles, args.rate_hz, i as u64 + 1);
             async move {
                 let r = http.post(url).json(&spec).send().await.map_err(|e| e.to_string())?;
@@ -483,13 +578,24 @@ async fn run(args: Args, server: Option<(Child, String)>) -> Result<Value, Strin
                 if status.as_u16() != 201 {
                     return Err(format!("create: {status} {v}"));
                 }
-                Ok::<u64, String>(v["id"].as_u64().unwrap_or(0))
+                Ok::<(u64, Option<String>), String>((v["id"].as_u64().unwrap_or(0), v["node"].as_str().map(str::to_string)))
             }
         });
         for r in futures_util::future::join_all(futs).await {
             ids.push(r?);
         }
     }
+    // Which URL each viewer goes through.
+    let via = |i: usize, owner: &Option<String>| -> String {
+        let n = bases.len();
+        let local = node_of_base.iter().position(|b| b.is_some() && b == owner);
+        let k = match (args.via.as_str(), local) {
+            ("local", Some(l)) => l,
+            ("remote", Some(l)) => (l + 1 + i % (n - 1).max(1)) % n,
+            _ => i % n,
+        };
+        bases[k].clone()
+    };
     if args.no_viewers {
         eprintln!("created in {:.1} s; no viewers", t.elapsed().as_secs_f64());
     } else {
@@ -497,9 +603,13 @@ async fn run(args: Args, server: Option<(Child, String)>) -> Result<Value, Strin
     }
     let counts = Arc::new(Counts::default());
     let stop = Arc::new(AtomicBool::new(false));
-    let ws_base = base.replacen("http://", "ws://", 1);
     let mut tasks = Vec::new();
-    for (i, id) in ids.iter().enumerate().filter(|_| !args.no_viewers) {
+    let mut per_node: std::collections::BTreeMap<String, usize> = std::collections::BTreeMap::new();
+    for (_, owner) in &ids {
+        *per_node.entry(owner.clone().unwrap_or_else(|| "-".into())).or_default() += 1;
+    }
+    for (i, (id, owner)) in ids.iter().enumerate().filter(|_| !args.no_viewers) {
+        let ws_base = via(i, owner).replacen("http://", "ws://", 1);
         if args.protocol == "foxglove" {
             let url = format!("{ws_base}/v1/sessions/{id}/foxglove?frame_rate_hz={}", args.viewer_hz);
             tasks.push(tokio::spawn(foxglove_viewer(url, args.clone(), counts.clone(), stop.clone(), i as u64 + 7)));
@@ -511,12 +621,22 @@ async fn run(args: Args, server: Option<(Child, String)>) -> Result<Value, Strin
     tokio::time::sleep(Duration::from_secs_f64(args.warmup)).await;
 
     let scrape = || async {
-        http.get(format!("{base}/metrics")).send().await.map_err(|e| e.to_string())?.text().await.map_err(|e| e.to_string())
+        let mut texts = Vec::new();
+        for b in &bases {
+            texts.push(http.get(format!("{b}/metrics")).send().await.map_err(|e| e.to_string())?.text().await.map_err(|e| e.to_string())?);
+        }
+        Ok::<Vec<String>, String>(texts)
+    };
+    let usage = |pids: &[String]| -> Option<(f64, u64)> {
+        let all: Option<Vec<(f64, u64)>> = pids.iter().map(|p| proc_usage(p)).collect();
+        let all = all?;
+        (!all.is_empty()).then(|| (all.iter().map(|u| u.0).sum(), all.iter().map(|u| u.1).sum()))
     };
     let m0 = scrape().await?;
     let rec0 = recording_totals(&http, &base).await?;
     let own = std::process::id().to_string();
-    let s0 = server_pid.as_deref().and_then(proc_usage);
+    let s0 = usage(&server_pids);
+    let n0 = nats_pid.as_deref().and_then(proc_usage);
     let o0 = proc_usage(&own);
     let t0 = Instant::now();
     counts.measuring.store(true, Ordering::Relaxed);
@@ -524,17 +644,21 @@ async fn run(args: Args, server: Option<(Child, String)>) -> Result<Value, Strin
     counts.measuring.store(false, Ordering::Relaxed);
     let window = t0.elapsed().as_secs_f64();
     let m1 = scrape().await?;
-    let s1 = server_pid.as_deref().and_then(proc_usage);
+    let s1 = usage(&server_pids);
+    let n1 = nats_pid.as_deref().and_then(proc_usage);
     let o1 = proc_usage(&own);
     stop.store(true, Ordering::Relaxed);
     let rec1 = recording_totals(&http, &base).await?;
-    let lat0 = histogram(&m0, "formation_tick_lateness_seconds");
-    let lat1 = histogram(&m1, "formation_tick_lateness_seconds");
-    let ticks = counter(&m1, "formation_ticks_total") - counter(&m0, "formation_ticks_total");
-    let late = counter(&m1, "formation_late_ticks_total") - counter(&m0, "formation_late_ticks_total");
-    let dropped = counter(&m1, "formation_frames_dropped_total") - counter(&m0, "formation_frames_dropped_total");
-    let step0 = counter(&m0, "formation_step_seconds_sum");
-    let step1 = counter(&m1, "formation_step_seconds_sum");
+    let lat0 = histogram_sum(&m0, "formation_tick_lateness_seconds");
+    let lat1 = histogram_sum(&m1, "formation_tick_lateness_seconds");
+    let delta = |name: &str| counter_sum(&m1, name) - counter_sum(&m0, name);
+    let ticks = delta("formation_ticks_total");
+    let late = delta("formation_late_ticks_total");
+    let dropped = delta("formation_frames_dropped_total");
+    let forwarded = delta("formation_cluster_forwarded_requests_total");
+    let step0 = counter_sum(&m0, "formation_step_seconds_sum");
+    let step1 = counter_sum(&m1, "formation_step_seconds_sum");
+    let lateness_max = m1.iter().map(|t| counter(t, "formation_tick_lateness_max_seconds")).fold(0.0, f64::max);
     let frames = counts.frames.load(Ordering::Relaxed) as f64;
     let viewer_hz = if args.no_viewers { 0.0 } else { args.viewer_hz };
     let expected_frames = args.sessions as f64 * viewer_hz * window;
@@ -559,7 +683,7 @@ async fn run(args: Args, server: Option<(Child, String)>) -> Result<Value, Strin
         "ticks_expected": expected_ticks,
         "late_ticks": late,
         "late_ticks_percent": if ticks > 0.0 { 100.0 * late / ticks } else { 0.0 },
-        "tick_lateness_ms": { "p50": p50, "p99": p99, "max_bucket": max_bucket(&lat0, &lat1) * 1e3, "max_since_start": counter(&m1, "formation_tick_lateness_max_seconds") * 1e3 },
+        "tick_lateness_ms": { "p50": p50, "p99": p99, "max_bucket": max_bucket(&lat0, &lat1) * 1e3, "max_since_start": lateness_max * 1e3 },
         "step_time_mean_us": if ticks > 0.0 { (step1 - step0) / ticks * 1e6 } else { 0.0 },
         "frames": frames,
         "frames_expected": expected_frames,
@@ -580,6 +704,11 @@ async fn run(args: Args, server: Option<(Child, String)>) -> Result<Value, Strin
             "whole_run": rec1.report(),
         }) } else { Value::Null },
         "server": cpu(s0, s1),
+        "nodes": bases.len(),
+        "sessions_per_node": per_node,
+        "viewers_via": args.via,
+        "requests_forwarded": forwarded,
+        "nats_server": cpu(n0, n1),
         "load_tool": cpu(o0, o1),
         "targets_met": {
             "tick_lateness_p99_under_5ms": p99 < 5.0,
@@ -590,14 +719,26 @@ async fn run(args: Args, server: Option<(Child, String)>) -> Result<Value, Strin
     for t in tasks {
         let _ = tokio::time::timeout(Duration::from_secs(2), t).await;
     }
-    if let Some(c) = child.as_mut() {
+    let started_any = !children.is_empty();
+    for c in children.iter_mut() {
         // SAFETY: kill with a pid we own.
         unsafe {
             libc::kill(c.id() as i32, libc::SIGTERM);
         }
-        let t = Instant::now();
+    }
+    let t = Instant::now();
+    for c in children.iter_mut() {
         let _ = c.wait();
-        eprintln!("server stopped {:.2} s after SIGTERM", t.elapsed().as_secs_f64());
+    }
+    if started_any {
+        eprintln!("servers stopped {:.2} s after SIGTERM", t.elapsed().as_secs_f64());
+    }
+    if let Some((mut c, store)) = nats {
+        let _ = c.kill();
+        let _ = c.wait();
+        let _ = std::fs::remove_dir_all(store);
+    }
+    if started_any {
         if args.record {
             // What the whole run put on disk, then the files go unless kept.
             let dir = recordings_dir();
@@ -625,15 +766,17 @@ fn main() -> std::process::ExitCode {
     formation_server::raise_fd_limit();
     // The server first, from this thread at its own priority: a child
     // takes the nice value of the thread that starts it.
-    let server = match args.url {
-        Some(_) => None,
-        None => match start_server(&args) {
-            Ok(s) => Some(s),
-            Err(e) => {
-                eprintln!("error: {e}");
-                return std::process::ExitCode::FAILURE;
-            }
-        },
+    let started = match (&args.url, args.cluster) {
+        (Some(_), _) => Ok(Started { servers: Vec::new(), nats: None }),
+        (None, Some(n)) if n >= 1 => start_cluster(&args, n),
+        (None, _) => start_server(&args, &[]).map(|s| Started { servers: vec![s], nats: None }),
+    };
+    let server = match started {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return std::process::ExitCode::FAILURE;
+        }
     };
     let nice = args.nice;
     formation_server::session::background::nice_this_thread(nice);

@@ -86,6 +86,8 @@ class SessionInfo:
     preset: Optional[str] = None
     error: Optional[str] = None
     recording: Optional[RecordingStatus] = None
+    #: The node of the cluster that runs it; None on a server that runs alone.
+    node: Optional[str] = None
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,8 @@ class Recording:
     start_ns: Optional[int] = None
     end_ns: Optional[int] = None
     message_count: Optional[int] = None
+    #: The node of the cluster whose folder holds it; None on a server alone.
+    node: Optional[str] = None
 
     @property
     def duration_s(self) -> Optional[float]:
