@@ -375,11 +375,20 @@ async fn sessions_on(c: &Cluster, node: &str, n: usize, spec: &Value) -> Vec<(u6
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sessions_of_a_killed_node_run_again_elsewhere_within_5_s_bit_identical_to_a_control_run() {
-    let mut c = Cluster::start(3, &[]).await;
+    let mut c = Cluster::start(3, &["--fault-injection"]).await;
     let spec = running(20.0);
-    let all = sessions_on(&c, "b", 3, &spec).await;
-    let victims: Vec<u64> = all.iter().filter(|(_, n)| n == "b").map(|(id, _)| *id).collect();
+    let all = sessions_on(&c, "b", 4, &spec).await;
+    let mut victims: Vec<u64> = all.iter().filter(|(_, n)| n == "b").map(|(id, _)| *id).collect();
     let a = &c.nodes[0];
+    // One of them fails (a panic in its task): it is not brought back.
+    let failed = victims.pop().unwrap();
+    let (s, v) = c.call(a, "POST", &format!("/v1/sessions/{failed}/fault"), None).await;
+    assert_eq!(s, 202, "{v}");
+    let deadline = std::time::Instant::now() + 5 * SEC;
+    while c.get(a, &format!("/v1/sessions/{failed}")).await["status"] != "failed" {
+        assert!(std::time::Instant::now() < deadline, "the fault did not fail the session");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     // Commands to each, through a node that does not run it.
     let mut schedules: BTreeMap<u64, Schedule> = BTreeMap::new();
     for (k, id) in victims.iter().enumerate() {
@@ -441,12 +450,18 @@ async fn sessions_of_a_killed_node_run_again_elsewhere_within_5_s_bit_identical_
         let control = control_run(&c, a, &spec, &schedules[id], tick).await;
         assert_eq!(state["vehicles"], control, "session {id} at tick {tick} differs from the uninterrupted run");
     }
-    let mut restored = 0.0;
+    let (mut restored, mut refused) = (0.0, 0.0);
     for n in ["a", "c"] {
         let text = c.http.get(c.node(n).url("/metrics")).send().await.unwrap().text().await.unwrap();
         restored += metric(&text, "formation_cluster_sessions_restored_total").unwrap();
+        refused += metric(&text, "formation_cluster_restore_failures_total").unwrap();
     }
-    assert_eq!(restored, victims.len() as f64);
+    assert_eq!((restored, refused), (victims.len() as f64, 1.0));
+    // The failed one is gone from the cluster, not running again.
+    for node in [&c.nodes[0], c.node("c")] {
+        let (s, v) = c.call(node, "GET", &format!("/v1/sessions/{failed}"), None).await;
+        assert_eq!(s, 404, "{v}");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -569,4 +584,42 @@ async fn the_cluster_survives_a_restart_of_nats() {
     }
     let (id, _) = c.create(&c.nodes[1], small_paused()).await;
     assert_eq!(c.get(&c.nodes[2], &format!("/v1/sessions/{id}")).await["id"].as_u64(), Some(id));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nodes_join_a_nats_that_asks_for_credentials_and_say_why_when_they_cannot() {
+    let nats = cluster_harness::Nats::start_with(&["--user", "formation", "--pass", "s3cret-pass"]);
+    let good = format!("nats://formation:s3cret-pass@127.0.0.1:{}", nats.port);
+    let a = Node::start("a", &good, &[]);
+    let b = Node::start("b", &good, &[]);
+    let http = reqwest::Client::new();
+    let deadline = std::time::Instant::now() + 15 * SEC;
+    loop {
+        let v: Value = http.get(b.url("/v1/cluster")).send().await.unwrap().json().await.unwrap();
+        if v["nodes"].as_array().unwrap().len() == 2 {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "{v}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let r = http.post(a.url("/v1/sessions")).json(&small_paused()).send().await.unwrap();
+    assert_eq!(r.status(), 201);
+    // The wrong password: the node exits at once, saying so, and does not
+    // print the password.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"))
+        .args(["--listen", "127.0.0.1:0", "--node-name", "c", "--no-demo", "--no-record"])
+        .args(["--nats-url", &format!("nats://formation:wrong-pass@127.0.0.1:{}", nats.port)])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("could not reach NATS at nats://***@127.0.0.1"), "{err}");
+    assert!(!err.contains("wrong-pass"), "{err}");
+    // A second node of a name that is taken is refused.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"))
+        .args(["--listen", "127.0.0.1:0", "--node-name", "a", "--no-demo", "--no-record", "--nats-url", &good])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("another live node is named \"a\""), "{}", String::from_utf8_lossy(&out.stderr));
 }

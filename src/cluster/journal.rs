@@ -43,8 +43,9 @@ const IN_FLIGHT: usize = 256;
 /// what tells it the session's pacing and how far it went.
 pub const COMMAND_KINDS: [&str; 9] =
     ["obstacle_added", "obstacle_replaced", "obstacle_moved", "obstacle_removed", "leader_mode", "settings", "paused", "resumed", "advanced"];
-/// The kinds that end a session; one logged means it is not restored.
-pub const END_KINDS: [&str; 2] = ["session_ended", "session_failed"];
+/// The kinds that end a session for good; one logged means it is not
+/// restored. Only a failure is logged so (a deletion purges the log).
+pub const END_KINDS: [&str; 1] = ["session_failed"];
 
 /// The subject of session `id`'s log.
 pub fn subject(id: u64) -> String {
@@ -99,7 +100,14 @@ impl Journal {
 
     /// A sink for session `id`, whose next entry is number `next_seq`.
     pub fn sink(&self, id: u64, next_seq: u64) -> Box<dyn Sink> {
-        Box::new(JournalSink { id, seq: next_seq, tx: self.tx.clone(), last_mark: None, lost: false, stats: self.stats.clone() })
+        Box::new(JournalSink {
+            id,
+            seq: Arc::new(std::sync::atomic::AtomicU64::new(next_seq)),
+            tx: self.tx.clone(),
+            last_mark: None,
+            lost: false,
+            stats: self.stats.clone(),
+        })
     }
 
     /// Every session's durable tick.
@@ -123,7 +131,8 @@ impl Journal {
 
 struct JournalSink {
     id: u64,
-    seq: u64,
+    /// The next entry's number; shared with the failure hook.
+    seq: Arc<std::sync::atomic::AtomicU64>,
     tx: mpsc::Sender<Item>,
     last_mark: Option<(Instant, u64)>,
     lost: bool,
@@ -167,21 +176,38 @@ impl Sink for JournalSink {
     }
 
     fn event(&mut self, e: &Arc<EventMessage>) {
-        let value = serde_json::to_value(&e.event).expect("events serialise");
-        let kind = value["kind"].as_str().unwrap_or("");
-        if e.source == "sim" || !(COMMAND_KINDS.contains(&kind) || END_KINDS.contains(&kind)) {
+        // Commands only: what a step reports is computed again by a
+        // replay, and an end here (a deletion, a handover, a shutdown) is
+        // not the session's end elsewhere.
+        if e.source == "sim" {
             return;
         }
-        let body = serde_json::to_vec(&serde_json::json!({ "seq": self.seq, "tick": e.tick, "event": value })).expect("entries serialise");
-        let item = Item::Entry { id: self.id, seq: self.seq, body: body.into() };
-        self.seq += 1;
+        let value = serde_json::to_value(&e.event).expect("events serialise");
+        if !COMMAND_KINDS.contains(&value["kind"].as_str().unwrap_or("")) {
+            return;
+        }
+        let seq = self.seq.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
+        let body = serde_json::to_vec(&serde_json::json!({ "seq": seq, "tick": e.tick, "event": value })).expect("entries serialise");
         self.stats.entries.inc();
-        self.send(item);
+        self.send(Item::Entry { id: self.id, seq, body: body.into() });
     }
 
     fn finish(self: Box<Self>) -> Option<Box<dyn FnOnce() + Send>> {
         let _ = self.tx.try_send(Item::Forget { id: self.id });
         None
+    }
+
+    /// A session whose task panicked is logged as failed: not restored
+    /// elsewhere to fail again.
+    fn on_failure(&self) -> Option<crate::session::FailureHook> {
+        let (id, seq, tx) = (self.id, self.seq.clone(), self.tx.clone());
+        Some(Box::new(move |f: &crate::session::Failure| {
+            let seq = seq.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
+            let event = serde_json::json!({ "kind": "session_failed", "message": f.message });
+            let body = serde_json::to_vec(&serde_json::json!({ "seq": seq, "tick": f.tick, "event": event })).expect("entries serialise");
+            let _ = tx.try_send(Item::Entry { id, seq, body: body.into() });
+            let _ = tx.try_send(Item::Forget { id });
+        }))
     }
 }
 

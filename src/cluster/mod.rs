@@ -238,12 +238,28 @@ impl Cluster {
     /// buckets and the stream exist, refuses a name another live node
     /// has, and starts the heartbeat, the watches and the pipes.
     pub async fn join(config: &ClusterConfig, registry: Registry) -> Result<Cluster, ClusterError> {
-        let connect_error = |message: String| ClusterError::Connect { url: config.nats_url.clone(), message };
+        let connect_error = |message: String| ClusterError::Connect { url: redacted(&config.nats_url), message };
         let stats = Arc::new(ClusterStats::default());
         let mut options = async_nats::ConnectOptions::new()
             .name(format!("formation-server {}", config.node))
             .retry_on_initial_connect()
             .connection_timeout(Duration::from_secs(5));
+        // A user and password, or a token, in a URL: the client does not
+        // take them from there itself.
+        for url in config.nats_url.split(',').map(str::trim).filter(|u| !u.is_empty()) {
+            let addr: async_nats::ServerAddr = url.parse().map_err(|e| connect_error(format!("{}: {e}", redacted(url))))?;
+            match (addr.username(), addr.password()) {
+                (Some(user), Some(pass)) => {
+                    options = options.user_and_password(user.to_string(), pass.to_string());
+                    break;
+                }
+                (Some(token), None) => {
+                    options = options.token(token.to_string());
+                    break;
+                }
+                _ => {}
+            }
+        }
         if let Some(creds) = &config.creds {
             options = options.credentials_file(creds).await.map_err(|e| connect_error(format!("--nats-creds {}: {e}", creds.display())))?;
         }
@@ -258,8 +274,12 @@ impl Cluster {
         let first = Arc::new(std::sync::atomic::AtomicBool::new(true));
         let connected_since: Arc<Mutex<Option<Instant>>> = Arc::new(Mutex::new(None));
         let since = connected_since.clone();
+        // Why NATS refused this node, if it did: reported at once rather
+        // than after the whole wait.
+        let refusal: Arc<Mutex<Option<String>>> = Arc::default();
+        let refused_by = refusal.clone();
         options = options.event_callback(move |event| {
-            let (stats, node, first, since) = (events.clone(), node_name.clone(), first.clone(), since.clone());
+            let (stats, node, first, since, refused) = (events.clone(), node_name.clone(), first.clone(), since.clone(), refused_by.clone());
             async move {
                 match event {
                     async_nats::Event::Connected => {
@@ -274,6 +294,14 @@ impl Cluster {
                         *since.lock().expect("never poisoned") = None;
                         tracing::warn!(node, "lost NATS; sessions run on here, and the node reconnects");
                     }
+                    async_nats::Event::ClientError(e) if e.to_string().contains("authorization") => {
+                        *refused.lock().expect("never poisoned") = Some(e.to_string());
+                        tracing::error!(node, error = %e, "NATS refused this node's credentials");
+                    }
+                    async_nats::Event::ServerError(e) if e.to_string().contains("authorization") => {
+                        *refused.lock().expect("never poisoned") = Some(e.to_string());
+                        tracing::error!(node, error = %e, "NATS refused this node's credentials");
+                    }
                     other => tracing::info!(node, event = %other, "NATS"),
                 }
             }
@@ -287,14 +315,18 @@ impl Cluster {
         let wait_connected = async {
             loop {
                 if client.connection_state() == async_nats::connection::State::Connected {
-                    break;
+                    return Ok(());
+                }
+                if let Some(why) = refusal.lock().expect("never poisoned").clone() {
+                    return Err(why);
                 }
                 tokio::time::sleep(Duration::from_millis(50)).await;
             }
         };
         tokio::time::timeout(CONNECT_WAIT, wait_connected)
             .await
-            .map_err(|_| connect_error(format!("not connected after {} s", CONNECT_WAIT.as_secs())))?;
+            .map_err(|_| connect_error(format!("not connected after {} s", CONNECT_WAIT.as_secs())))?
+            .map_err(|why| connect_error(format!("it refused this node ({why}); check the credentials")))?;
         connected_since.lock().expect("never poisoned").get_or_insert_with(Instant::now);
         let nodes_kv = bucket(&js, NODES_BUCKET, "formation-server nodes: each node's record, rewritten every 500 ms", NODE_TTL, 4096).await?;
         let sessions_kv = bucket(&js, SESSIONS_BUCKET, "formation-server sessions: the node that runs each", Duration::ZERO, 4096).await?;
@@ -761,6 +793,12 @@ impl Cluster {
         self.view().live(now).cloned().collect()
     }
 
+    /// Whether `node` is live, as this node sees it.
+    pub fn is_live(&self, node: &str) -> bool {
+        let now = Instant::now();
+        self.view().live(now).any(|r| r.node == node)
+    }
+
     /// Sessions the directory gives each node.
     pub fn sessions_by_node(&self) -> BTreeMap<String, usize> {
         self.view().load().into_iter().map(|(n, k)| (n.to_string(), k)).collect()
@@ -849,6 +887,11 @@ impl Cluster {
         self.create_session(crate::registry::demo_spec()).await.map(Some)
     }
 
+    /// About to delete session `id`: no longer one to restore.
+    pub fn forgetting(&self, id: u64) {
+        self.view().owners.remove(&id);
+    }
+
     /// Forgets a session this node ran and deleted.
     pub async fn forget_session(&self, id: u64) {
         self.view().owners.remove(&id);
@@ -933,6 +976,20 @@ impl Cluster {
     }
 }
 
+/// NATS URLs as they may be shown: without the password or token in them.
+pub fn redacted(urls: &str) -> String {
+    urls.split(',')
+        .map(|u| {
+            let u = u.trim();
+            match (u.find("://"), u.rfind('@')) {
+                (Some(s), Some(at)) if at > s => format!("{}://***@{}", &u[..s], &u[at + 1..]),
+                _ => u.to_string(),
+            }
+        })
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
 /// The rendezvous (highest random weight) score of node `node` for
 /// session `id`: every node computes the same, and the sessions of a lost
 /// node spread evenly over the rest.
@@ -948,6 +1005,37 @@ fn rendezvous(id: u64, node: &str) -> u64 {
     h ^= h >> 27;
     h = h.wrapping_mul(0x94d0_49bb_1331_11eb);
     h ^ (h >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn urls_are_shown_without_their_secrets() {
+        assert_eq!(redacted("nats://u:secret@h:4222, tls://tok@k:1"), "nats://***@h:4222,tls://***@k:1");
+        assert_eq!(redacted("nats://127.0.0.1:4222"), "nats://127.0.0.1:4222");
+    }
+
+    #[test]
+    fn rendezvous_spreads_sessions_evenly() {
+        let nodes = ["a", "b", "c"];
+        let mut n = [0usize; 3];
+        for id in 1..=3000u64 {
+            let (k, _) = nodes.iter().enumerate().max_by_key(|(_, name)| rendezvous(id, name)).unwrap();
+            n[k] += 1;
+        }
+        assert!(n.iter().all(|k| (900..=1100).contains(k)), "{n:?}");
+        // Without one node, only its share moves.
+        let moved = (1..=3000u64)
+            .filter(|id| {
+                let all = nodes.iter().max_by_key(|name| rendezvous(*id, name)).unwrap();
+                let two = nodes[..2].iter().max_by_key(|name| rendezvous(*id, name)).unwrap();
+                all != two
+            })
+            .count();
+        assert_eq!(moved, n[2]);
+    }
 }
 
 /// A bucket, made if it is not there yet. Its stream is made here, as

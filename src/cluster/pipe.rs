@@ -288,7 +288,11 @@ impl Pipes {
                             let cost = data.len() as u64 + FRAME_COST;
                             granted.fetch_add(cost, Ordering::AcqRel);
                             owed += cost;
-                            if owed >= WINDOW / 4 || writer_rx.is_empty() {
+                            // A quarter of the window at a time: the far end
+                            // still has three quarters to send on meanwhile,
+                            // and a stream of small frames costs one credit
+                            // message per 256 KiB rather than one per frame.
+                            if owed >= WINDOW / 4 {
                                 if client.publish(far.clone(), Frame::Credit(owed).encode()).await.is_err() {
                                     return false;
                                 }

@@ -105,8 +105,16 @@ pub async fn forward(cluster: &Cluster, node: &str, mut req: Request) -> Respons
     cluster.stats().forwarded.inc();
     let failed = |why: String| {
         cluster.stats().forward_failures.inc();
-        ApiError::unavailable("node_unavailable", format!("node {node} runs this, and it did not answer ({why}); retry shortly")).into_response()
+        let mut r = ApiError::unavailable("node_unavailable", format!("node {node} runs this, and it did not answer ({why}); retry shortly"))
+            .into_response();
+        r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+        r
     };
+    // A node that left: its sessions are being restored elsewhere, which
+    // the directory will say in a moment.
+    if !cluster.is_live(node) {
+        return failed("it left the cluster; its sessions are being restored on the others".into());
+    }
     let io = match cluster.open_pipe(node, peer(&req)).await {
         Ok(io) => io,
         Err(e) => return failed(e.to_string()),

@@ -60,6 +60,11 @@ pub(super) async fn patch_session(
 }
 
 pub(super) async fn delete_session(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<StatusCode, ApiError> {
+    // Out of the cluster's view first, so that the session, gone here, is
+    // not taken for one of this node's to restore.
+    if let Some(c) = &app.cluster {
+        c.forgetting(id);
+    }
     app.delete_session(id)?;
     if let Some(c) = &app.cluster {
         c.forget_session(id).await;

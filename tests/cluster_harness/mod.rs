@@ -49,12 +49,18 @@ pub struct Nats {
     child: Option<Child>,
     pub port: u16,
     pub dir: PathBuf,
+    extra: Vec<String>,
 }
 
 impl Nats {
     pub fn start() -> Nats {
+        Nats::start_with(&[])
+    }
+
+    /// With more flags for nats-server (`--user`, `--pass`).
+    pub fn start_with(extra: &[&str]) -> Nats {
         let dir = temp_dir("nats");
-        let mut n = Nats { child: None, port: free_port(), dir };
+        let mut n = Nats { child: None, port: free_port(), dir, extra: extra.iter().map(|s| s.to_string()).collect() };
         n.spawn();
         n
     }
@@ -68,6 +74,7 @@ impl Nats {
         let child = Command::new(nats_binary())
             .args(["-a", "127.0.0.1", "-p", &self.port.to_string(), "-js", "-sd"])
             .arg(self.dir.join("store"))
+            .args(&self.extra)
             .stdout(log.try_clone().unwrap())
             .stderr(log)
             .spawn()
