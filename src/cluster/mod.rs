@@ -1007,6 +1007,28 @@ fn rendezvous(id: u64, node: &str) -> u64 {
     h ^ (h >> 31)
 }
 
+/// A bucket, made if it is not there yet. Its stream is made here, as
+/// the key-value convention lays it out (`KV_<bucket>`, subjects
+/// `$KV.<bucket>.>`), rather than by the client's `create_key_value`,
+/// which first reads account fields that servers before 2.10 do not send.
+async fn bucket(js: &jetstream::Context, name: &str, description: &str, max_age: Duration, max_value: i32) -> Result<kv::Store, ClusterError> {
+    let config = jetstream::stream::Config {
+        name: format!("KV_{name}"),
+        description: Some(description.into()),
+        subjects: vec![format!("$KV.{name}.>")],
+        max_messages_per_subject: 1,
+        max_age,
+        max_message_size: max_value,
+        allow_rollup: true,
+        deny_delete: true,
+        allow_direct: true,
+        discard: jetstream::stream::DiscardPolicy::New,
+        ..Default::default()
+    };
+    js.get_or_create_stream(config).await.map_err(|e| ClusterError::JetStream(e.to_string()))?;
+    js.get_key_value(name).await.map_err(|e| ClusterError::JetStream(e.to_string()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1036,26 +1058,4 @@ mod tests {
             .count();
         assert_eq!(moved, n[2]);
     }
-}
-
-/// A bucket, made if it is not there yet. Its stream is made here, as
-/// the key-value convention lays it out (`KV_<bucket>`, subjects
-/// `$KV.<bucket>.>`), rather than by the client's `create_key_value`,
-/// which first reads account fields that servers before 2.10 do not send.
-async fn bucket(js: &jetstream::Context, name: &str, description: &str, max_age: Duration, max_value: i32) -> Result<kv::Store, ClusterError> {
-    let config = jetstream::stream::Config {
-        name: format!("KV_{name}"),
-        description: Some(description.into()),
-        subjects: vec![format!("$KV.{name}.>")],
-        max_messages_per_subject: 1,
-        max_age,
-        max_message_size: max_value,
-        allow_rollup: true,
-        deny_delete: true,
-        allow_direct: true,
-        discard: jetstream::stream::DiscardPolicy::New,
-        ..Default::default()
-    };
-    js.get_or_create_stream(config).await.map_err(|e| ClusterError::JetStream(e.to_string()))?;
-    js.get_key_value(name).await.map_err(|e| ClusterError::JetStream(e.to_string()))
 }

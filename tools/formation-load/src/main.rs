@@ -256,12 +256,29 @@ fn proc_usage(pid: &str) -> Option<(f64, u64)> {
     Some((ticks / hz, rss_kb * 1024))
 }
 
+/// The bytes of the files in `dir` and the folders in it.
+fn folder_bytes(dir: &std::path::Path) -> u64 {
+    std::fs::read_dir(dir)
+        .map(|d| {
+            d.flatten()
+                .map(|e| match e.metadata() {
+                    Ok(m) if m.is_dir() => folder_bytes(&e.path()),
+                    Ok(m) => m.len(),
+                    Err(_) => 0,
+                })
+                .sum()
+        })
+        .unwrap_or(0)
+}
+
 /// Where a started server records, with `--record`.
 fn recordings_dir() -> PathBuf {
     std::env::temp_dir().join(format!("formation-load-{}", std::process::id()))
 }
 
-fn start_server(args: &Args, extra: &[String]) -> Result<(Child, String), String> {
+/// Starts a server; `node` names a cluster node, which records into a
+/// folder of its own.
+fn start_server(args: &Args, extra: &[String], node: Option<&str>) -> Result<(Child, String), String> {
     let bin = args.server_bin.clone().unwrap_or_else(|| {
         std::env::current_exe().expect("own path").with_file_name("formation-server")
     });
@@ -276,7 +293,7 @@ fn start_server(args: &Args, extra: &[String]) -> Result<(Child, String), String
         .args(if args.record {
             vec![
                 "--recordings-dir".to_string(),
-                recordings_dir().display().to_string(),
+                node.map_or_else(recordings_dir, |n| recordings_dir().join(n)).display().to_string(),
                 "--recording-compression".to_string(),
                 args.recording_compression.clone(),
             ]
@@ -504,8 +521,9 @@ fn start_cluster(args: &Args, n: usize) -> Result<Started, String> {
     let url = format!("nats://127.0.0.1:{port}");
     let mut servers = Vec::new();
     for k in 0..n {
-        let extra = vec!["--nats-url".to_string(), url.clone(), "--node-name".to_string(), format!("n{k}")];
-        servers.push(start_server(args, &extra)?);
+        let name = format!("n{k}");
+        let extra = vec!["--nats-url".to_string(), url.clone(), "--node-name".to_string(), name.clone()];
+        servers.push(start_server(args, &extra, Some(&name))?);
     }
     Ok(Started { servers, nats: Some((nats, store)) })
 }
@@ -738,24 +756,21 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
         let _ = c.wait();
         let _ = std::fs::remove_dir_all(store);
     }
-    if started_any {
-        if args.record {
-            // What the whole run put on disk, then the files go unless kept.
-            let dir = recordings_dir();
-            let bytes: u64 = std::fs::read_dir(&dir)
-                .map(|d| d.flatten().filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum())
-                .unwrap_or(0);
-            // States per simulated second: the server's default, which this
-            // tool does not change.
-            let rate = formation_server::sinks::recorder::RecorderConfig::default().rate_hz;
-            let vehicle_seconds = rec1.states as f64 * args.vehicles as f64 / rate;
-            report["recording"]["bytes_on_disk"] = json!(bytes);
-            report["recording"]["bytes_per_vehicle_second"] = json!(bytes as f64 / vehicle_seconds.max(1.0));
-            if args.keep_recordings {
-                eprintln!("recordings kept in {}", dir.display());
-            } else if let Err(e) = std::fs::remove_dir_all(&dir) {
-                eprintln!("removing {}: {e}", dir.display());
-            }
+    if started_any && args.record {
+        // What the whole run put on disk (every node's folder), then the
+        // files go unless kept.
+        let dir = recordings_dir();
+        let bytes = folder_bytes(&dir);
+        // States per simulated second: the server's default, which this
+        // tool does not change.
+        let rate = formation_server::sinks::recorder::RecorderConfig::default().rate_hz;
+        let vehicle_seconds = rec1.states as f64 * args.vehicles as f64 / rate;
+        report["recording"]["bytes_on_disk"] = json!(bytes);
+        report["recording"]["bytes_per_vehicle_second"] = json!(bytes as f64 / vehicle_seconds.max(1.0));
+        if args.keep_recordings {
+            eprintln!("recordings kept in {}", dir.display());
+        } else if let Err(e) = std::fs::remove_dir_all(&dir) {
+            eprintln!("removing {}: {e}", dir.display());
         }
     }
     Ok(report)
@@ -769,7 +784,7 @@ fn main() -> std::process::ExitCode {
     let started = match (&args.url, args.cluster) {
         (Some(_), _) => Ok(Started { servers: Vec::new(), nats: None }),
         (None, Some(n)) if n >= 1 => start_cluster(&args, n),
-        (None, _) => start_server(&args, &[]).map(|s| Started { servers: vec![s], nats: None }),
+        (None, _) => start_server(&args, &[], None).map(|s| Started { servers: vec![s], nats: None }),
     };
     let server = match started {
         Ok(s) => s,
