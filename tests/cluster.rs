@@ -623,3 +623,33 @@ async fn nodes_join_a_nats_that_asks_for_credentials_and_say_why_when_they_canno
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("another live node is named \"a\""), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// Foxglove's own client library (npm `@foxglove/ws-protocol`, in
+/// `tests/readers/foxglove_client.cjs`) through a node that does not run
+/// the session: channels, data, teleop, a published goal, parameters and
+/// bad messages, as tests/foxglove.rs checks them on a server alone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn foxglove_s_own_client_drives_a_session_through_a_node_that_does_not_run_it() {
+    let c = Cluster::start(3, &[]).await;
+    let (id, owner, edge) = remote_session(&c, json!({ "preset": "paper-fig6-diamond", "rate_hz": 20 })).await;
+    let obstacle = json!({ "type": "circle", "center": { "x": -30, "y": -30 }, "radius": 2 });
+    assert_eq!(c.call(edge, "POST", &format!("/v1/sessions/{id}/obstacles"), Some(obstacle)).await.0, 201);
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/foxglove_client.cjs");
+    let base = edge.url("");
+    let out = tokio::task::spawn_blocking(move || std::process::Command::new("node").arg(script).arg(base).arg(id.to_string()).arg("live").output())
+        .await
+        .unwrap()
+        .expect("node runs (.ci/run installs it and tests/readers' npm packages)");
+    assert!(out.status.success(), "the Foxglove client's checks failed through {} (session on {}):\n{}", edge.name, owner.name, String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["channels"].as_array().unwrap().len(), 7);
+    assert!(report["data"]["vehicles"].as_u64().unwrap() > 5, "{}", report["data"]);
+    let t = &report["teleop"];
+    assert!(t["tookEffectAtTick"].as_u64().unwrap() <= t["askedAtTick"].as_u64().unwrap() + 3, "{t}");
+    let goal = &report["published"]["goal"];
+    assert_eq!((goal["x"].as_f64(), goal["y"].as_f64()), (Some(5.0), Some(-3.0)), "{goal}");
+    assert_eq!(report["badMessages"].as_array().unwrap().len(), 7, "{}", report["badMessages"]);
+    // What it did is the owner's: its leader went where the client sent it.
+    let leader = c.get(owner, &format!("/v1/sessions/{id}/leader")).await;
+    assert!(leader["mode"].is_object(), "{leader}");
+}

@@ -122,6 +122,8 @@ struct Counts {
     errors: AtomicU64,
     disconnects: AtomicU64,
     latencies_ms: Mutex<Vec<f64>>,
+    /// From a command's send to its ack: the round trip alone.
+    ack_latencies_ms: Mutex<Vec<f64>>,
 }
 
 fn session_spec(vehicles: usize, rate_hz: f64, seed: u64) -> Value {
@@ -370,6 +372,9 @@ async fn viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: Arc<Atomi
                             awaiting_ack = None;
                             if v["type"] == "ack" {
                                 counts.acks.fetch_add(1, Ordering::Relaxed);
+                                if counts.measuring.load(Ordering::Relaxed) {
+                                    counts.ack_latencies_ms.lock().unwrap().push(sent.elapsed().as_secs_f64() * 1e3);
+                                }
                                 awaiting_frame = v["tick"].as_u64().map(|t| (t, sent));
                             } else {
                                 counts.errors.fetch_add(1, Ordering::Relaxed);
@@ -683,6 +688,8 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
     let expected_ticks = args.sessions as f64 * args.rate_hz * window;
     let mut lat = counts.latencies_ms.lock().unwrap().clone();
     lat.sort_by(f64::total_cmp);
+    let mut acks = counts.ack_latencies_ms.lock().unwrap().clone();
+    acks.sort_by(f64::total_cmp);
     let tick_ms = 1e3 / args.rate_hz;
     let cpu = |a: Option<(f64, u64)>, b: Option<(f64, u64)>| match (a, b) {
         (Some(a), Some(b)) => json!({ "cpu_percent_of_one_core": 100.0 * (b.0 - a.0) / window, "rss_mb": b.1 as f64 / 1048576.0 }),
@@ -716,6 +723,7 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
         "commands_acked": counts.acks.load(Ordering::Relaxed),
         "command_errors": counts.errors.load(Ordering::Relaxed),
         "command_to_state_ms": { "samples": lat.len(), "p50": percentile(&lat, 0.5), "p99": cmd_p99, "max": lat.last().copied().unwrap_or(f64::NAN) },
+        "command_to_ack_ms": { "samples": acks.len(), "p50": percentile(&acks, 0.5), "p99": percentile(&acks, 0.99), "max": acks.last().copied().unwrap_or(f64::NAN) },
         "disconnects": counts.disconnects.load(Ordering::Relaxed),
         "recording": if args.record { json!({
             "window": rec1.since(&rec0).report(),
