@@ -249,6 +249,8 @@ pub struct ClusterConfig {
     /// A client certificate and its key for NATS (PEM), when the servers
     /// ask for one.
     pub client_cert: Option<TlsFiles>,
+    /// How long a node waits for NATS at start before it gives up. Default 30 s.
+    pub connect_timeout: Duration,
 }
 
 /// The most characters a node name may have.
@@ -642,6 +644,9 @@ pub struct ServeArgs {
     /// The private key of --nats-cert (PEM).
     #[arg(long, env = "FORMATION_NATS_KEY")]
     pub nats_key: Option<PathBuf>,
+    /// Seconds a node waits for NATS at start before it exits with an error [default: 30].
+    #[arg(long, env = "FORMATION_NATS_CONNECT_TIMEOUT")]
+    pub nats_connect_timeout: Option<f64>,
 }
 
 /// A setting with a value it cannot have.
@@ -827,6 +832,7 @@ impl ServeArgs {
                     (self.nats_ca.is_some(), "nats_ca"),
                     (self.nats_cert.is_some(), "nats_cert"),
                     (self.nats_key.is_some(), "nats_key"),
+                    (self.nats_connect_timeout.is_some(), "nats_connect_timeout"),
                 ] {
                     if set {
                         return Err(bad(name, "is a cluster setting; it needs --nats-url"));
@@ -846,7 +852,18 @@ impl ServeArgs {
                     (Some(_), None) => return Err(bad("nats_key", "--nats-cert needs --nats-key")),
                     (None, Some(_)) => return Err(bad("nats_cert", "--nats-key needs --nats-cert")),
                 };
-                Some(ClusterConfig { nats_url: url.trim().to_string(), node, creds: self.nats_creds.clone(), ca: self.nats_ca.clone(), client_cert })
+                let connect_timeout = seconds("nats_connect_timeout", self.nats_connect_timeout.unwrap_or(30.0))?;
+                if connect_timeout.is_zero() {
+                    return Err(bad("nats_connect_timeout", "must be above 0"));
+                }
+                Some(ClusterConfig {
+                    nats_url: url.trim().to_string(),
+                    node,
+                    creds: self.nats_creds.clone(),
+                    ca: self.nats_ca.clone(),
+                    client_cert,
+                    connect_timeout,
+                })
             }
         };
         Ok(Config {

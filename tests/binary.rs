@@ -23,7 +23,7 @@ fn help_documents_every_setting() {
         "--late-tick-threshold-ms", "--fault-injection", "--log-json", "--recordings-dir", "--no-record",
         "--record-rate-hz", "--scene-forces", "--recording-max-bytes", "--recording-max-seconds", "--origins",
         "--allowed-hosts", "--tokens-file", "--tokens", "--insecure-no-auth", "--step-threads", "--recording-compression",
-        "--nats-url", "--node-name", "--nats-creds", "--nats-ca", "--nats-cert", "--nats-key",
+        "--nats-url", "--node-name", "--nats-creds", "--nats-ca", "--nats-cert", "--nats-key", "--nats-connect-timeout",
     ] {
         assert!(help.contains(setting), "--help lacks {setting}");
         let env = format!("FORMATION_{}", setting.trim_start_matches("--").replace('-', "_").to_uppercase());

@@ -358,6 +358,26 @@ async fn wait_moved(c: &Cluster, via: &Node, ids: &[u64], gone: &str, within: Du
     }
 }
 
+type Viewer = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// Through `via`, which runs none of them: steers each session of `ids`
+/// (a go-to, an obstacle, new gains), pauses the first where it is, and
+/// watches the second on our WebSocket (with `query`). Their schedules,
+/// the first's tick, and the viewer after its description.
+async fn steer_pause_and_watch(c: &Cluster, via: &Node, ids: &[u64], query: &str) -> (BTreeMap<u64, Schedule>, u64, Viewer) {
+    let mut schedules: BTreeMap<u64, Schedule> = BTreeMap::new();
+    for (k, id) in ids.iter().enumerate() {
+        let s = schedules.entry(*id).or_default();
+        s.send(c, via, *id, "PUT", "/leader", json!({ "mode": "go_to", "target": { "x": 20 + 5 * k, "y": 10 - 5 * k as i64 } })).await;
+        s.send(c, via, *id, "POST", "/obstacles", json!({ "type": "circle", "center": { "x": 12, "y": 6 }, "radius": 1.5 })).await;
+        change_gains(c, via, *id, s).await;
+    }
+    let paused_at = pause_and_read(c, via, ids[0]).await["tick"].as_u64().unwrap();
+    let (mut ws, _) = tokio_tungstenite::connect_async(via.ws_url(&format!("/v1/sessions/{}/ws{query}", ids[1]))).await.unwrap();
+    assert_eq!(next_json(&mut ws).await["type"], "description");
+    (schedules, paused_at, ws)
+}
+
 fn running(rate: f64) -> Value {
     json!({ "preset": "paper-fig8b-triangle", "rate_hz": rate, "record": false })
 }
@@ -390,20 +410,8 @@ async fn sessions_of_a_killed_node_run_again_elsewhere_within_5_s_bit_identical_
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     // Commands to each, through a node that does not run it.
-    let mut schedules: BTreeMap<u64, Schedule> = BTreeMap::new();
-    for (k, id) in victims.iter().enumerate() {
-        let s = schedules.entry(*id).or_default();
-        s.send(&c, a, *id, "PUT", "/leader", json!({ "mode": "go_to", "target": { "x": 20 + 5 * k, "y": 10 } })).await;
-        s.send(&c, a, *id, "POST", "/obstacles", json!({ "type": "circle", "center": { "x": 12, "y": 6 }, "radius": 1.5 })).await;
-        change_gains(&c, a, *id, s).await;
-    }
-    // One session paused where it is: it must come back at that very tick.
-    let paused_id = victims[0];
-    let paused_at = pause_and_read(&c, a, paused_id).await["tick"].as_u64().unwrap();
-    // A viewer of another, through a.
-    let watched = victims[1];
-    let (mut ws, _) = tokio_tungstenite::connect_async(a.ws_url(&format!("/v1/sessions/{watched}/ws"))).await.unwrap();
-    assert_eq!(next_json(&mut ws).await["type"], "description");
+    let (mut schedules, paused_at, mut ws) = steer_pause_and_watch(&c, a, &victims, "").await;
+    let (paused_id, watched) = (victims[0], victims[1]);
     tokio::time::sleep(Duration::from_millis(1500)).await;
 
     c.node_mut("b").kill();
@@ -471,18 +479,8 @@ async fn a_node_told_to_stop_hands_its_sessions_over_with_no_tick_lost() {
     let all = sessions_on(&c, "c", 3, &spec).await;
     let leaving: Vec<u64> = all.iter().filter(|(_, n)| n == "c").map(|(id, _)| *id).collect();
     let a = &c.nodes[0];
-    let mut schedules: BTreeMap<u64, Schedule> = BTreeMap::new();
-    for id in &leaving {
-        let s = schedules.entry(*id).or_default();
-        s.send(&c, a, *id, "PUT", "/leader", json!({ "mode": "go_to", "target": { "x": 25, "y": -5 } })).await;
-        s.send(&c, a, *id, "POST", "/obstacles", json!({ "type": "circle", "center": { "x": 8, "y": -2 }, "radius": 1 })).await;
-        change_gains(&c, a, *id, s).await;
-    }
-    let paused_id = leaving[0];
-    let paused_at = pause_and_read(&c, a, paused_id).await["tick"].as_u64().unwrap();
-    let watched = leaving[1];
-    let (mut ws, _) = tokio_tungstenite::connect_async(a.ws_url(&format!("/v1/sessions/{watched}/ws?frame_rate_hz=20"))).await.unwrap();
-    assert_eq!(next_json(&mut ws).await["type"], "description");
+    let (schedules, paused_at, mut ws) = steer_pause_and_watch(&c, a, &leaving, "?frame_rate_hz=20").await;
+    let (paused_id, watched) = (leaving[0], leaving[1]);
     tokio::time::sleep(Duration::from_millis(500)).await;
 
     let node_c = c.node_mut("c");
@@ -652,4 +650,47 @@ async fn foxglove_s_own_client_drives_a_session_through_a_node_that_does_not_run
     // What it did is the owner's: its leader went where the client sent it.
     let leader = c.get(owner, &format!("/v1/sessions/{id}/leader")).await;
     assert!(leader["mode"].is_object(), "{leader}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nodes_join_a_nats_over_tls_given_its_ca() {
+    let dir = cluster_harness::temp_dir("nats-tls");
+    let made = rcgen::generate_simple_self_signed(vec!["127.0.0.1".to_string(), "localhost".to_string()]).unwrap();
+    let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
+    std::fs::write(&cert, made.cert.pem()).unwrap();
+    std::fs::write(&key, made.key_pair.serialize_pem()).unwrap();
+    let nats = cluster_harness::Nats::start_with(&["--tls", "--tlscert", cert.to_str().unwrap(), "--tlskey", key.to_str().unwrap()]);
+    let url = format!("tls://127.0.0.1:{}", nats.port);
+    let ca = cert.to_str().unwrap();
+    let a = Node::start("a", &url, &["--nats-ca", ca]);
+    let b = Node::start("b", &url, &["--nats-ca", ca]);
+    let http = reqwest::Client::new();
+    let deadline = std::time::Instant::now() + 15 * SEC;
+    loop {
+        let v: Value = http.get(a.url("/v1/cluster")).send().await.unwrap().json().await.unwrap();
+        if v["nodes"].as_array().unwrap().len() == 2 {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "{v}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // Through the other node, over TLS to NATS and back.
+    let r = http.post(a.url("/v1/sessions")).json(&small_paused()).send().await.unwrap();
+    assert_eq!(r.status(), 201);
+    let id = r.json::<Value>().await.unwrap()["id"].as_u64().unwrap();
+    let v: Value = http.get(b.url(&format!("/v1/sessions/{id}/state"))).send().await.unwrap().json().await.unwrap();
+    assert_eq!(v["session"].as_u64(), Some(id), "{v}");
+    // Without the CA the server's certificate is not trusted: the node
+    // says it could not reach NATS, and exits.
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"))
+            .args(["--listen", "127.0.0.1:0", "--node-name", "c", "--no-demo", "--no-record", "--nats-url", &url])
+            .args(["--nats-connect-timeout", "3"])
+            .output()
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("could not reach NATS at tls://127.0.0.1"), "{}", String::from_utf8_lossy(&out.stderr));
 }

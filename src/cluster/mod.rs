@@ -43,8 +43,6 @@ pub const HEARTBEAT: Duration = Duration::from_millis(500);
 /// A node record not written again for this long is gone, from the
 /// bucket and from every node's view.
 pub const NODE_TTL: Duration = Duration::from_secs(2);
-/// How long a node waits for NATS at start before giving up.
-const CONNECT_WAIT: Duration = Duration::from_secs(30);
 /// How long a node waits for another's answer to a small request.
 const ASK_TIMEOUT: Duration = Duration::from_secs(2);
 
@@ -234,7 +232,7 @@ impl Placement {
 }
 
 impl Cluster {
-    /// Connects to NATS (waiting up to 30 s for it), makes sure the
+    /// Connects to NATS (waiting up to `--nats-connect-timeout` for it), makes sure the
     /// buckets and the stream exist, refuses a name another live node
     /// has, and starts the heartbeat, the watches and the pipes.
     pub async fn join(config: &ClusterConfig, registry: Registry) -> Result<Cluster, ClusterError> {
@@ -307,9 +305,10 @@ impl Cluster {
             }
         });
         let urls: Vec<&str> = config.nats_url.split(',').map(str::trim).filter(|u| !u.is_empty()).collect();
-        let client = tokio::time::timeout(CONNECT_WAIT, options.connect(urls))
+        let wait = config.connect_timeout;
+        let client = tokio::time::timeout(wait, options.connect(urls))
             .await
-            .map_err(|_| connect_error(format!("no answer in {} s", CONNECT_WAIT.as_secs())))?
+            .map_err(|_| connect_error(format!("no answer in {} s", wait.as_secs_f64())))?
             .map_err(|e| connect_error(e.to_string()))?;
         let js = jetstream::new(client.clone());
         let wait_connected = async {
@@ -323,9 +322,9 @@ impl Cluster {
                 tokio::time::sleep(Duration::from_millis(50)).await;
             }
         };
-        tokio::time::timeout(CONNECT_WAIT, wait_connected)
+        tokio::time::timeout(wait, wait_connected)
             .await
-            .map_err(|_| connect_error(format!("not connected after {} s", CONNECT_WAIT.as_secs())))?
+            .map_err(|_| connect_error(format!("not connected after {} s (--nats-connect-timeout)", wait.as_secs_f64())))?
             .map_err(|why| connect_error(format!("it refused this node ({why}); check the credentials")))?;
         connected_since.lock().expect("never poisoned").get_or_insert_with(Instant::now);
         let nodes_kv = bucket(&js, NODES_BUCKET, "formation-server nodes: each node's record, rewritten every 500 ms", NODE_TTL, 4096).await?;
@@ -843,6 +842,11 @@ impl Cluster {
     /// checked, then logged (its sequence number in the log stream is the
     /// id), the session started, and its directory entry written.
     pub async fn create_session(&self, spec: SessionSpec) -> Result<Entry, RegistryError> {
+        // A node that is leaving takes none (a placement made just before
+        // it said so): the client retries, and lands on another.
+        if self.inner.draining.load(std::sync::atomic::Ordering::Acquire) {
+            return Err(RegistryError::ShuttingDown);
+        }
         let registry = &self.inner.registry;
         let prepared = registry.prepare(spec)?;
         let text = serde_json::to_vec(prepared.spec()).expect("specs serialise");
