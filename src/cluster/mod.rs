@@ -798,6 +798,12 @@ impl Cluster {
         self.view().live(now).any(|r| r.node == node)
     }
 
+    /// The nodes the directory gives sessions to, live or not.
+    pub fn nodes_with_sessions(&self) -> Vec<String> {
+        let set: std::collections::BTreeSet<String> = self.view().owners.values().map(|(n, _)| n.clone()).collect();
+        set.into_iter().collect()
+    }
+
     /// Sessions the directory gives each node.
     pub fn sessions_by_node(&self) -> BTreeMap<String, usize> {
         self.view().load().into_iter().map(|(n, k)| (n.to_string(), k)).collect()

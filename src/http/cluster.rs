@@ -189,7 +189,9 @@ async fn merge(cluster: &Cluster, req: Request, next: Next) -> Response {
     let Ok(mut all) = serde_json::from_slice::<Vec<serde_json::Value>>(&bytes) else {
         return ApiError::internal("this node's list is not a JSON array").into_response();
     };
-    let mut missing = Vec::new();
+    // Nodes the directory gives sessions to that are not live (NATS away,
+    // or a node just lost) are missing too.
+    let mut missing: Vec<String> = cluster.nodes_with_sessions().into_iter().filter(|n| n != cluster.node() && !others.contains(n)).collect();
     for (node, list) in remote {
         match list {
             Some(list) => all.extend(list),
