@@ -104,6 +104,20 @@ pub struct GainsPatch {
     /// Turn the obstacle force halfway towards the leader. Default true.
     #[serde(default)]
     pub rotation: Option<bool>,
+    /// An extension beyond the paper: push each vehicle away from the
+    /// bodies of the others (docs/model.md). Default false.
+    #[serde(default)]
+    pub vehicle_repulsion: Option<bool>,
+    /// `k_VV`, the other vehicles' repulsion, units²/s². Default 1.
+    #[serde(default)]
+    pub k_vv: Option<f64>,
+    /// `R_v`, the range of another vehicle's push, units. Default 2.
+    #[serde(default)]
+    pub vehicle_range: Option<f64>,
+    /// Turn the other vehicles' push halfway towards the leader with the
+    /// obstacle force. Default true.
+    #[serde(default)]
+    pub vehicle_rotation: Option<bool>,
 }
 
 impl GainsPatch {
@@ -120,6 +134,10 @@ impl GainsPatch {
             clip: Some(g.clip),
             sensing_range: Some(g.sensing_range),
             rotation: Some(g.rotation),
+            vehicle_repulsion: Some(g.vehicle_repulsion),
+            k_vv: Some(g.k_vv),
+            vehicle_range: Some(g.vehicle_range),
+            vehicle_rotation: Some(g.vehicle_rotation),
         }
     }
 }
@@ -134,6 +152,10 @@ impl From<GainsPatch> for GainsChange {
             clip: p.clip,
             sensing_range: p.sensing_range,
             rotation: p.rotation,
+            vehicle_repulsion: p.vehicle_repulsion,
+            k_vv: p.k_vv,
+            vehicle_range: p.vehicle_range,
+            vehicle_rotation: p.vehicle_rotation,
         }
     }
 }
@@ -148,6 +170,10 @@ impl From<GainsChange> for GainsPatch {
             clip: c.clip,
             sensing_range: c.sensing_range,
             rotation: c.rotation,
+            vehicle_repulsion: c.vehicle_repulsion,
+            k_vv: c.k_vv,
+            vehicle_range: c.vehicle_range,
+            vehicle_rotation: c.vehicle_rotation,
         }
     }
 }

@@ -82,6 +82,26 @@ pub fn obstacle_repulsion(k_ob: f64, h: Vec2, c: Vec2, inside: bool, fallback: V
     k_ob * d / n2
 }
 
+/// Issue 15's extension: the push on a vehicle whose handle point is `h`
+/// from the body of another vehicle, a disc of radius `r` around its axle
+/// centre `c`, by the obstacle law: `k_vv d / |d|²` with `d` from the
+/// nearest point of that disc to `h`; nothing when that point is farther
+/// than `range`. A handle point inside the other body is pushed out along
+/// `h - c`, as from an obstacle it is inside.
+#[inline]
+pub fn vehicle_repulsion(k_vv: f64, h: Vec2, c: Vec2, r: f64, range: f64) -> Option<Vec2> {
+    let away = h - c;
+    let dist = away.norm();
+    if dist - r > range {
+        return None;
+    }
+    let inside = dist <= r;
+    // The nearest point of the disc (for a point inside, the rim point
+    // beyond it); at the very centre, no direction is better than another.
+    let nearest = if dist > 0.0 { c + away * (r / dist) } else { c + Vec2::new(r, 0.0) };
+    Some(obstacle_repulsion(k_vv, h, nearest, inside, away))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -112,6 +132,25 @@ mod tests {
             prop_assert!(from_f.abs() <= arc.abs() / 2.0 + 1e-9);
             prop_assert!(from_f * arc >= -1e-12);
         }
+    }
+
+    #[test]
+    fn another_vehicle_pushes_like_an_obstacle_at_its_rim() {
+        let c = Vec2::new(0.0, 0.0);
+        // 1.5 from the rim of a body of radius 0.5: k/1.5 straight out.
+        let f = vehicle_repulsion(2.0, Vec2::new(2.0, 0.0), c, 0.5, 3.0).unwrap();
+        assert!((f - Vec2::new(2.0 / 1.5, 0.0)).norm() < 1e-15, "{f:?}");
+        // The same as an obstacle whose closest point is that rim point.
+        assert_eq!(f, obstacle_repulsion(2.0, Vec2::new(2.0, 0.0), Vec2::new(0.5, 0.0), false, Vec2::new(1.0, 0.0)));
+        // Beyond the range, nothing; at it, something.
+        assert!(vehicle_repulsion(2.0, Vec2::new(3.6, 0.0), c, 0.5, 3.0).is_none());
+        assert!(vehicle_repulsion(2.0, Vec2::new(0.0, 3.5), c, 0.5, 3.0).is_some());
+        // Inside the other body: out, along h - c, never towards its centre.
+        let f = vehicle_repulsion(1.0, Vec2::new(0.0, 0.2), c, 0.5, 3.0).unwrap();
+        assert!(f.y > 0.0 && f.x.abs() < 1e-12, "{f:?}");
+        // At its centre: a push of the capped size, not a NaN.
+        let f = vehicle_repulsion(1.0, c, c, 0.5, 3.0).unwrap();
+        assert!(f.x.is_finite() && f.y.is_finite() && f.norm() > 0.0, "{f:?}");
     }
 
     #[test]

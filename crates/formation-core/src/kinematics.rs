@@ -203,6 +203,10 @@ pub(crate) struct StepConstants {
     /// not finite, is handed back to be checked for a fault.
     pub runaway_speed: f64,
     pub runaway_distance: f64,
+    /// Add the other vehicles' push (`Inputs::vv_*`) after the obstacle
+    /// force's rotation. Off, the arrays are not read at all, so a world
+    /// without the push steps to exactly the bits it always did.
+    pub vehicles_after_rotation: bool,
 }
 
 /// What a step reads of each vehicle besides its state.
@@ -216,6 +220,10 @@ pub(crate) struct Inputs<'a> {
     /// The raw obstacle force at the handle point.
     pub ob_x: &'a [f64],
     pub ob_y: &'a [f64],
+    /// The other vehicles' push, added after the rotation (read only with
+    /// `StepConstants::vehicles_after_rotation`).
+    pub vv_x: &'a [f64],
+    pub vv_y: &'a [f64],
 }
 
 /// The forces of a step, one array per component (see `ForceBreakdown`).
@@ -419,6 +427,7 @@ fn step_at<T: Lane>(c: &StepConstants, now: &Lanes, inputs: &Inputs, f: &mut For
         T::load_mask(inputs.ok, i),
         [ld(f.neighbours_x), ld(f.neighbours_y)],
         [ld(inputs.ob_x), ld(inputs.ob_y)],
+        if c.vehicles_after_rotation { [ld(inputs.vv_x), ld(inputs.vv_y)] } else { [T::splat(0.0); 2] },
     );
     u.leader[0].store(f.leader_x, i);
     u.leader[1].store(f.leader_y, i);
@@ -495,12 +504,14 @@ fn lane_control<T: Lane>(
     ok: T::Mask,
     sum: [T; 2],
     f_ob: [T; 2],
+    vv: [T; 2],
 ) -> LaneForces<T> {
     let zero = T::splat(0.0);
     let to_leader = [T::splat(c.leader_x) - h[0], T::splat(c.leader_y) - h[1]];
     let f_vl = pair(|k| T::select(lead_on, (to_leader[k] - lead[k]) * c.k_vl, zero));
     let f_iv = pair(|k| sum[k] * c.k_iv);
     let f_rot = if c.rotation { rotate_halfway(f_ob, to_leader) } else { f_ob };
+    let f_rot = if c.vehicles_after_rotation { [f_rot[0] + vv[0], f_rot[1] + vv[1]] } else { f_rot };
     // `forces::damping`: -k_f ḣ / sqrt(1 + |ḣ|).
     let inv_root = T::splat(1.0) / (norm(hd) + 1.0).sqrt();
     let f_d = pair(|k| hd[k] * -c.k_f * inv_root);
@@ -924,6 +935,7 @@ mod tests {
             inertia: 0.3,
             runaway_speed: 1e3,
             runaway_distance: 1e8,
+            vehicles_after_rotation: false,
         };
         let mut r = |a: f64, b: f64| rng.uniform(a, b);
         let mut lanes = |k: usize| (0..n).map(|_| r(-1.0, 1.0) * k as f64).collect::<Vec<f64>>();
@@ -940,7 +952,7 @@ mod tests {
             let (s, co) = th.sin_cos();
             now.set(i, v, co, s, c.l);
         }
-        let inputs = || Inputs { lead_dx: &lead_dx, lead_dy: &lead_dy, lead_on: &lead_on, ok: &ok, ob_x: &ob_x, ob_y: &ob_y };
+        let inputs = || Inputs { lead_dx: &lead_dx, lead_dy: &lead_dy, lead_on: &lead_on, ok: &ok, ob_x: &ob_x, ob_y: &ob_y, vv_x: &[], vv_y: &[] };
         let run = |portable: bool| {
             let mut next = Kinematics::zeros(n);
             let mut forces = ForceArrays::zeros(n);

@@ -67,11 +67,37 @@ pub struct Gains {
     pub sensing_range: f64,
     /// Turn the obstacle force halfway towards the leader (eq. 17-21). Default on.
     pub rotation: bool,
+    /// An extension beyond the paper (docs/model.md): each vehicle is also
+    /// pushed away from the bodies of the other vehicles within
+    /// `vehicle_range`, by the obstacle law with gain `k_vv`. Default off,
+    /// which leaves every result exactly as without it.
+    pub vehicle_repulsion: bool,
+    /// `k_VV`, the other vehicles' repulsion, units²/s². Default 1.
+    pub k_vv: f64,
+    /// `R_v`, another vehicle's body pushes when its nearest point is this
+    /// near the handle point, units. Default 2.
+    pub vehicle_range: f64,
+    /// Turn the other vehicles' push halfway towards the leader together
+    /// with the obstacle force (with `rotation` on); otherwise it is added
+    /// as it is. Default on.
+    pub vehicle_rotation: bool,
 }
 
 impl Default for Gains {
     fn default() -> Self {
-        Self { k_vl: 0.01, k_iv: 0.005, k_ob: 1.0, k_f: 0.2, clip: 1.0, sensing_range: 8.0, rotation: true }
+        Self {
+            k_vl: 0.01,
+            k_iv: 0.005,
+            k_ob: 1.0,
+            k_f: 0.2,
+            clip: 1.0,
+            sensing_range: 8.0,
+            rotation: true,
+            vehicle_repulsion: false,
+            k_vv: 1.0,
+            vehicle_range: 2.0,
+            vehicle_rotation: true,
+        }
     }
 }
 
@@ -83,6 +109,8 @@ impl Gains {
         check_non_negative("gains.k_f", self.k_f)?;
         check_positive("gains.clip", self.clip)?;
         check_positive("gains.sensing_range", self.sensing_range)?;
+        check_non_negative("gains.k_vv", self.k_vv)?;
+        check_positive("gains.vehicle_range", self.vehicle_range)?;
         Ok(())
     }
 }
@@ -98,6 +126,10 @@ pub struct GainsChange {
     pub clip: Option<f64>,
     pub sensing_range: Option<f64>,
     pub rotation: Option<bool>,
+    pub vehicle_repulsion: Option<bool>,
+    pub k_vv: Option<f64>,
+    pub vehicle_range: Option<f64>,
+    pub vehicle_rotation: Option<bool>,
 }
 
 impl GainsChange {
@@ -111,6 +143,10 @@ impl GainsChange {
             clip: self.clip.unwrap_or(g.clip),
             sensing_range: self.sensing_range.unwrap_or(g.sensing_range),
             rotation: self.rotation.unwrap_or(g.rotation),
+            vehicle_repulsion: self.vehicle_repulsion.unwrap_or(g.vehicle_repulsion),
+            k_vv: self.k_vv.unwrap_or(g.k_vv),
+            vehicle_range: self.vehicle_range.unwrap_or(g.vehicle_range),
+            vehicle_rotation: self.vehicle_rotation.unwrap_or(g.vehicle_rotation),
         }
     }
 }

@@ -7,8 +7,8 @@ use std::sync::Arc;
 use rustc_hash::FxHashSet;
 use thiserror::Error;
 
-use super::contacts::ContactTracker;
-use super::forces::{obstacle_repulsion, ForceBreakdown};
+use super::contacts::{ContactGrid, ContactTracker};
+use super::forces::{obstacle_repulsion, vehicle_repulsion, ForceBreakdown};
 use super::formation::{Formation, FormationError, FormationSpec};
 use super::geometry::Vec2;
 use super::leader::{LeaderError, LeaderEvent, LeaderMode, LeaderState, VirtualLeader};
@@ -117,6 +117,16 @@ pub struct World {
 
     contact_tracker: ContactTracker,
     centres: Vec<Vec2>,
+    /// With `gains.vehicle_repulsion`: the other vehicles' push at each
+    /// handle point, the pairs near enough to push, found on this grid,
+    /// and the obstacle force with the push in it (when it is turned with
+    /// the obstacle force).
+    vv_x: Vec<f64>,
+    vv_y: Vec<f64>,
+    vv_grid: ContactGrid,
+    vv_pairs: Vec<(u32, u32)>,
+    ob_vv_x: Vec<f64>,
+    ob_vv_y: Vec<f64>,
     vv_active: FxHashSet<(u32, u32)>,
     vv_next: FxHashSet<(u32, u32)>,
     vo_active: FxHashSet<(u32, ObstacleId)>,
@@ -184,6 +194,12 @@ impl World {
             parallel: None,
             contact_tracker: ContactTracker::default(),
             centres: Vec::with_capacity(n),
+            vv_x: vec![0.0; n],
+            vv_y: vec![0.0; n],
+            vv_grid: ContactGrid::default(),
+            vv_pairs: Vec::new(),
+            ob_vv_x: vec![0.0; n],
+            ob_vv_y: vec![0.0; n],
             vv_active: FxHashSet::default(),
             vv_next: FxHashSet::default(),
             vo_active: FxHashSet::default(),
@@ -365,6 +381,16 @@ impl World {
 
         let g = self.params.gains;
         let q_vl = self.leader.position();
+        // The other vehicles' push: in the obstacle force, to be turned
+        // with it, or added after. Without it nothing here changes.
+        let vv_turned = g.vehicle_repulsion && g.vehicle_rotation;
+        if vv_turned {
+            for i in 0..n {
+                self.ob_vv_x[i] = self.ob_x[i] + self.vv_x[i];
+                self.ob_vv_y[i] = self.ob_y[i] + self.vv_y[i];
+            }
+        }
+        let (ob_x, ob_y) = if vv_turned { (&self.ob_vv_x, &self.ob_vv_y) } else { (&self.ob_x, &self.ob_y) };
         let ctx = StepContext {
             constants: StepConstants {
                 l,
@@ -380,10 +406,20 @@ impl World {
                 inertia: self.params.vehicle.inertia,
                 runaway_speed: self.params.runaway_speed,
                 runaway_distance: self.params.runaway_distance,
+                vehicles_after_rotation: g.vehicle_repulsion && !g.vehicle_rotation,
             },
             formation: &self.formation,
             now: &self.now,
-            inputs: Inputs { lead_dx: &self.lead_dx, lead_dy: &self.lead_dy, lead_on: &self.lead_on, ok: &self.ok, ob_x: &self.ob_x, ob_y: &self.ob_y },
+            inputs: Inputs {
+                lead_dx: &self.lead_dx,
+                lead_dy: &self.lead_dy,
+                lead_on: &self.lead_on,
+                ok: &self.ok,
+                ob_x,
+                ob_y,
+                vv_x: &self.vv_x,
+                vv_y: &self.vv_y,
+            },
         };
         let shares = self.shares();
         let (forces, sensed) = self.forces.lanes_mut();
@@ -520,6 +556,9 @@ impl World {
             }));
         }
         std::mem::swap(&mut self.vv_active, &mut self.vv_next);
+        if self.params.gains.vehicle_repulsion {
+            self.sense_vehicles();
+        }
 
         let min_clearance = self.clearance.iter().copied().fold(f64::INFINITY, f64::min);
         let m = &mut self.metrics;
@@ -534,6 +573,38 @@ impl World {
         m.contacts = m.vehicle_obstacle_contacts + m.vehicle_vehicle_contacts;
         m.active_contacts = self.vo_active.len() + self.vv_active.len();
         m.faulted = self.faulted;
+    }
+
+    /// The other vehicles' push at each handle point (issue 15's extension,
+    /// docs/model.md): every pair of bodies near enough that one could push
+    /// the other's handle point, from a spatial hash of the body centres
+    /// (so linear in the vehicles), then each way by
+    /// [`vehicle_repulsion`], summed in the pairs' ascending order. A
+    /// faulted body still pushes; a faulted vehicle is not pushed.
+    fn sense_vehicles(&mut self) {
+        let g = self.params.gains;
+        let (r, l) = (self.params.vehicle.body_radius, self.params.vehicle.handle_distance);
+        self.vv_x.fill(0.0);
+        self.vv_y.fill(0.0);
+        self.vv_pairs.clear();
+        // A body pushes a handle point at most `range + r` from its centre,
+        // and a handle point is `l` from its own centre.
+        let reach = g.vehicle_range + r + l;
+        let pairs = &mut self.vv_pairs;
+        self.vv_grid.overlapping_pairs(&self.centres, reach / 2.0, |i, j| pairs.push((i as u32, j as u32)));
+        self.vv_pairs.sort_unstable();
+        for &(i, j) in &self.vv_pairs {
+            for (a, b) in [(i as usize, j as usize), (j as usize, i as usize)] {
+                if self.ok[a] == 0 {
+                    continue;
+                }
+                let h = self.now.handle(a);
+                if let Some(f) = vehicle_repulsion(g.k_vv, h, self.centres[b], r, g.vehicle_range) {
+                    self.vv_x[a] += f.x;
+                    self.vv_y[a] += f.y;
+                }
+            }
+        }
     }
 
     /// The raw obstacle force at each handle point, each body's clearance and
@@ -722,6 +793,8 @@ impl StepContext<'_> {
             ok: &i.ok[range.clone()],
             ob_x: &i.ob_x[range.clone()],
             ob_y: &i.ob_y[range.clone()],
+            vv_x: &i.vv_x[range.clone()],
+            vv_y: &i.vv_y[range.clone()],
         };
         kinematics::integrate(&self.constants, now.slice(range), inputs, out.forces, out.next, out.handed_back)
     }
