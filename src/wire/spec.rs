@@ -108,14 +108,14 @@ pub struct GainsPatch {
     /// bodies of the others (docs/model.md). Default false.
     #[serde(default)]
     pub vehicle_repulsion: Option<bool>,
-    /// `k_VV`, the other vehicles' repulsion, units²/s². Default 1.
+    /// `k_VV`, the other vehicles' repulsion, units²/s². Default 5.
     #[serde(default)]
     pub k_vv: Option<f64>,
-    /// `R_v`, the range of another vehicle's push, units. Default 2.
+    /// `R_v`, the range of another vehicle's push, units. Default 3.
     #[serde(default)]
     pub vehicle_range: Option<f64>,
     /// Turn the other vehicles' push halfway towards the leader with the
-    /// obstacle force. Default true.
+    /// obstacle force. Default false.
     #[serde(default)]
     pub vehicle_rotation: Option<bool>,
 }

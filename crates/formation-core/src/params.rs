@@ -72,14 +72,16 @@ pub struct Gains {
     /// `vehicle_range`, by the obstacle law with gain `k_vv`. Default off,
     /// which leaves every result exactly as without it.
     pub vehicle_repulsion: bool,
-    /// `k_VV`, the other vehicles' repulsion, units²/s². Default 1.
+    /// `k_VV`, the other vehicles' repulsion, units²/s². Default 5.
     pub k_vv: f64,
     /// `R_v`, another vehicle's body pushes when its nearest point is this
-    /// near the handle point, units. Default 2.
+    /// near the handle point, units. Default 3.
     pub vehicle_range: f64,
     /// Turn the other vehicles' push halfway towards the leader together
     /// with the obstacle force (with `rotation` on); otherwise it is added
-    /// as it is. Default on.
+    /// as it is. Default off: turned, it keeps bodies apart far less well
+    /// (measured on the triangle from random starts, seeds 1-20: 11
+    /// contacts turned, 0 after the start not turned, k_VV 5, R_v 3).
     pub vehicle_rotation: bool,
 }
 
@@ -94,9 +96,9 @@ impl Default for Gains {
             sensing_range: 8.0,
             rotation: true,
             vehicle_repulsion: false,
-            k_vv: 1.0,
-            vehicle_range: 2.0,
-            vehicle_rotation: true,
+            k_vv: 5.0,
+            vehicle_range: 3.0,
+            vehicle_rotation: false,
         }
     }
 }
