@@ -10,7 +10,7 @@ use crate::session::{Described, Pacing};
 use crate::wire::SessionPatch;
 
 /// Every parameter, in the order the Parameters panel lists them.
-pub const NAMES: [&str; 15] = [
+pub const NAMES: [&str; 19] = [
     "/gains/k_vl",
     "/gains/k_iv",
     "/gains/k_ob",
@@ -18,6 +18,10 @@ pub const NAMES: [&str; 15] = [
     "/gains/clip",
     "/gains/sensing_range",
     "/gains/rotation",
+    "/gains/vehicle_repulsion",
+    "/gains/k_vv",
+    "/gains/vehicle_range",
+    "/gains/vehicle_rotation",
     "/leader_limits/max_speed",
     "/leader_limits/max_accel",
     "/leader_limits/teleop_timeout",
@@ -124,7 +128,7 @@ mod tests {
         let names: Vec<&str> = all.iter().map(|p| p.name.as_str()).collect();
         assert_eq!(names, NAMES);
         assert_eq!(all[0].value, Some(serde_json::json!(0.01)));
-        assert_eq!(all[13].value, Some(Value::Bool(true)));
+        assert_eq!(all[17].value, Some(Value::Bool(true)), "/paused");
         // Setting every parameter to its value is a PATCH of all of them.
         let patch = to_patch(&all).unwrap();
         assert_eq!(patch.gains, Some(d.gains));

@@ -254,7 +254,9 @@ class Session:
 
     def set_gains(self, **gains: Any) -> SessionInfo:
         """Changes gains (``k_vl``, ``k_iv``, ``k_ob``, ``k_f``, ``clip``,
-        ``sensing_range``, ``rotation``); the others keep their values."""
+        ``sensing_range``, ``rotation``, and the extension's
+        ``vehicle_repulsion``, ``k_vv``, ``vehicle_range``,
+        ``vehicle_rotation``); the others keep their values."""
         return self.update(gains=gains)
 
     def gains(self) -> Dict[str, Any]:

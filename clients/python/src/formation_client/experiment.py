@@ -19,7 +19,8 @@ from .models import Metrics
 if TYPE_CHECKING:  # pragma: no cover
     from .client import Client, Session
 
-GAINS = {"k_vl", "k_iv", "k_ob", "k_f", "clip", "sensing_range", "rotation"}
+GAINS = {"k_vl", "k_iv", "k_ob", "k_f", "clip", "sensing_range", "rotation", "vehicle_repulsion", "k_vv", "vehicle_range",
+         "vehicle_rotation"}
 LEADER_LIMITS = {"max_speed", "max_accel", "max_turn_rate", "teleop_timeout"}
 
 
