@@ -54,6 +54,23 @@ pub const PRESETS: &[PresetInfo] = &[
                       sharp corners and re-forms after the exit.",
         duration: 1200.0,
     },
+    PresetInfo {
+        name: "apart-triangle",
+        description: "Beyond the paper: Fig. 8b's triangle from random starts (none overlapping) with the \
+                      vehicles pushing each other apart (gains.vehicle_repulsion).",
+        duration: 200.0,
+    },
+    PresetInfo {
+        name: "apart-passage",
+        description: "Beyond the paper: the Fig. 10 passage with the vehicles pushing each other apart.",
+        duration: 1200.0,
+    },
+    PresetInfo {
+        name: "apart-crossing",
+        description: "Beyond the paper: two columns of six swap sides through each other's paths, pushing \
+                      each other apart.",
+        duration: 300.0,
+    },
 ];
 
 /// The preset's metadata, by name.
@@ -71,6 +88,9 @@ pub fn spec(name: &str, seed: u64) -> Option<WorldSpec> {
         "paper-fig9-corner" => fig9_corner(true),
         "paper-fig9-corner-no-rotation" => fig9_corner(false),
         "paper-fig10-passage" => fig10_passage(false),
+        "apart-triangle" => apart(fig8b_triangle_apart(&mut rng)),
+        "apart-passage" => apart(fig10_passage(false)),
+        "apart-crossing" => apart(crossing()),
         _ => return None,
     })
 }
@@ -93,6 +113,60 @@ fn random_starts(rng: &mut SplitMix64, n: usize, corner: Vec2, side: f64, l: f64
             VehicleState::at_rest_with_handle(h, rng.uniform(-std::f64::consts::PI, std::f64::consts::PI), l)
         })
         .collect()
+}
+
+/// Like [`random_starts`], but no two bodies (discs of `radius` around
+/// the axle centres) closer than `gap` apart: a start is drawn again until
+/// it keeps clear of the ones before it.
+fn random_starts_apart(rng: &mut SplitMix64, n: usize, corner: Vec2, side: f64, l: f64, radius: f64, gap: f64) -> Vec<VehicleState> {
+    let mut out: Vec<VehicleState> = Vec::with_capacity(n);
+    while out.len() < n {
+        let h = corner + Vec2::new(rng.uniform(0.0, side), rng.uniform(0.0, side));
+        let v = VehicleState::at_rest_with_handle(h, rng.uniform(-std::f64::consts::PI, std::f64::consts::PI), l);
+        let clear = out.iter().all(|o| ((o.x - v.x).powi(2) + (o.y - v.y).powi(2)).sqrt() >= 2.0 * radius + gap);
+        if clear {
+            out.push(v);
+        }
+    }
+    out
+}
+
+/// A preset with the vehicles pushing each other apart, at the defaults.
+fn apart(mut spec: WorldSpec) -> WorldSpec {
+    spec.params.gains.vehicle_repulsion = true;
+    spec
+}
+
+fn fig8b_triangle_apart(rng: &mut SplitMix64) -> WorldSpec {
+    let params = paper_params();
+    let (l, r) = (params.vehicle.handle_distance, params.vehicle.body_radius);
+    WorldSpec {
+        vehicles: random_starts_apart(rng, 6, Vec2::zeros(), 40.0, l, r, 1.0),
+        formation: FormationSpec::paper_triangle(8.0, 6.0),
+        params,
+        obstacles: vec![],
+        leader_position: Vec2::new(20.0, 20.0),
+        leader_mode: LeaderMode::Hold,
+    }
+}
+
+/// Two columns of six, 6 apart, whose vehicles start on the other side,
+/// 40 across: to take their places, they pass through each other's paths.
+fn crossing() -> WorldSpec {
+    let params = paper_params();
+    let l = params.vehicle.handle_distance;
+    let formation = FormationSpec::grid(6, 2, 6.0, 0.0);
+    let places = super::formation::Formation::new(formation.clone()).expect("preset formations are valid").shape().to_vec();
+    let leader = Vec2::new(0.0, 0.0);
+    let vehicles = places
+        .iter()
+        .map(|p| {
+            let side = if p.x > 0.0 { -1.0 } else { 1.0 };
+            let start = leader + Vec2::new(side * 20.0, p.y + 1.5 * side);
+            VehicleState::at_rest_with_handle(start, if side > 0.0 { std::f64::consts::PI } else { 0.0 }, l)
+        })
+        .collect();
+    WorldSpec { vehicles, formation, params, obstacles: vec![], leader_position: leader, leader_mode: LeaderMode::Hold }
 }
 
 /// Vehicles at rest exactly at their formation places.
