@@ -88,7 +88,16 @@ pub fn spec(name: &str, seed: u64) -> Option<WorldSpec> {
         "paper-fig9-corner" => fig9_corner(true),
         "paper-fig9-corner-no-rotation" => fig9_corner(false),
         "paper-fig10-passage" => fig10_passage(false),
-        "apart-triangle" => apart(fig8b_triangle_apart(&mut rng)),
+        "apart-triangle" => {
+            // An earlier, gentler push: head-on pairs of this scramble meet
+            // at closing speeds near 2, too fast to stop within 3 at λ = 1.
+            // Below the gap between places (10 - 2 r), so at rest it is
+            // silent.
+            let mut spec = apart(fig8b_triangle_apart(&mut rng));
+            spec.params.gains.k_vv = 1.0;
+            spec.params.gains.vehicle_range = 6.0;
+            spec
+        }
         "apart-passage" => apart(fig10_passage(false)),
         "apart-crossing" => apart(crossing()),
         _ => return None,
