@@ -1,0 +1,79 @@
+//! Issue 15, beyond the paper: with the vehicles pushing each other apart
+//! (`gains.vehicle_repulsion`), no contact of any kind in the presets made
+//! for it, the formation still settling; without it, nothing changes.
+
+use formation_core::presets;
+use formation_core::World;
+
+/// Runs `spec` for `duration` s; the world, and the last time the max
+/// formation error was 0.5 or more.
+fn run(mut world: World, duration: f64) -> (World, f64) {
+    let steps = (duration / world.params().dt).round() as u64;
+    let mut last_unsettled = 0.0;
+    for _ in 0..steps {
+        world.step();
+        if world.metrics().formation_error_max >= 0.5 {
+            last_unsettled = world.time();
+        }
+    }
+    (world, last_unsettled)
+}
+
+fn preset(name: &str, seed: u64, push: bool) -> (World, f64) {
+    let duration = presets::info(name).expect("preset exists").duration;
+    let mut spec = presets::spec(name, seed).unwrap();
+    spec.params.gains.vehicle_repulsion = push;
+    run(World::new(spec).unwrap(), duration)
+}
+
+#[test]
+fn the_apart_presets_have_no_contact_and_still_settle() {
+    for (name, seeds) in [("apart-triangle", 20), ("apart-crossing", 1), ("apart-passage", 1)] {
+        let (mut with, mut without) = (0, 0);
+        let (mut settle_with, mut settle_without) = (0.0f64, 0.0f64);
+        for seed in 1..=seeds {
+            let (w, settled) = preset(name, seed, true);
+            let m = w.metrics();
+            assert_eq!((m.vehicle_vehicle_contacts, m.vehicle_obstacle_contacts), (0, 0), "{name} seed {seed}");
+            assert!(m.formation_error_max < 0.01, "{name} seed {seed}: final error {}", m.formation_error_max);
+            with += m.contacts;
+            settle_with = settle_with.max(settled);
+            let (w, settled) = preset(name, seed, false);
+            without += w.metrics().contacts;
+            settle_without = settle_without.max(settled);
+        }
+        eprintln!("{name}: contacts {with} with the push, {without} without; settled by {settle_with:.1} s with, {settle_without:.1} s without");
+        // It is the push that keeps them apart where they would meet.
+        if name != "apart-passage" {
+            assert!(without > 0, "{name} has no contact to prevent");
+        }
+    }
+}
+
+#[test]
+fn the_push_switched_off_changes_no_bit_whatever_its_settings() {
+    for name in ["paper-fig8b-triangle", "paper-fig10-passage", "apart-crossing"] {
+        let plain = presets::spec(name, 3).unwrap();
+        let mut other = plain.clone();
+        other.params.gains.vehicle_repulsion = false;
+        other.params.gains.k_vv = 123.0;
+        other.params.gains.vehicle_range = 9.0;
+        other.params.gains.vehicle_rotation = !other.params.gains.vehicle_rotation;
+        let mut plain = plain;
+        plain.params.gains.vehicle_repulsion = false;
+        let (a, b) = (run(World::new(plain).unwrap(), 60.0).0, run(World::new(other).unwrap(), 60.0).0);
+        for (x, y) in a.vehicles().iter().zip(b.vehicles().iter()) {
+            assert_eq!((x.x.to_bits(), x.y.to_bits(), x.theta.to_bits()), (y.x.to_bits(), y.y.to_bits(), y.theta.to_bits()), "{name}");
+        }
+    }
+}
+
+#[test]
+fn the_push_turned_with_the_obstacle_force_differs_from_the_push_added_after() {
+    let mut spec = presets::spec("apart-crossing", 1).unwrap();
+    let a = run(World::new(spec.clone()).unwrap(), 30.0).0;
+    spec.params.gains.vehicle_rotation = true;
+    let b = run(World::new(spec).unwrap(), 30.0).0;
+    let moved: f64 = a.vehicles().iter().zip(b.vehicles().iter()).map(|(x, y)| (x.x - y.x).abs() + (x.y - y.y).abs()).sum();
+    assert!(moved > 1e-6, "the switch did nothing");
+}
