@@ -33,6 +33,28 @@ fn step(c: &mut Criterion) {
     group.finish();
 }
 
+/// Issue 15: the step with the vehicles pushing each other apart against
+/// the same world without, at N = 12, 1,000 and 100,000 (target: at most
+/// 1.5 times the cost).
+fn vehicle_push(c: &mut Criterion) {
+    let mut group = c.benchmark_group("vehicle-push");
+    group.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2));
+    for n in [12usize, 1_000, 100_000] {
+        for push in [false, true] {
+            let mut spec = scattered_circle(n, 0, 1);
+            spec.params.gains.vehicle_repulsion = push;
+            let mut world = World::new(spec).unwrap();
+            for _ in 0..20 {
+                world.step();
+            }
+            group.throughput(Throughput::Elements(n as u64));
+            let name = if push { "on" } else { "off" };
+            group.bench_with_input(BenchmarkId::new(name, n), &n, |b, _| b.iter(|| world.step()));
+        }
+    }
+    group.finish();
+}
+
 /// One large world split across threads: vehicle-steps per second at
 /// N = 50,000 and 200,000 on one and on two threads.
 fn threads(c: &mut Criterion) {
@@ -82,5 +104,5 @@ fn many(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, step, threads, many);
+criterion_group!(benches, step, vehicle_push, threads, many);
 criterion_main!(benches);
