@@ -91,6 +91,11 @@ pub fn obstacle_repulsion(k_ob: f64, h: Vec2, c: Vec2, inside: bool, fallback: V
 #[inline]
 pub fn vehicle_repulsion(k_vv: f64, h: Vec2, c: Vec2, r: f64, range: f64) -> Option<Vec2> {
     let away = h - c;
+    // Most pairs the search gives are out of range: no square root for them.
+    let reach = range + r;
+    if away.norm_squared() > reach * reach {
+        return None;
+    }
     let dist = away.norm();
     if dist - r > range {
         return None;

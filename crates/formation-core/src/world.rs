@@ -7,7 +7,7 @@ use std::sync::Arc;
 use rustc_hash::FxHashSet;
 use thiserror::Error;
 
-use super::contacts::{ContactGrid, ContactTracker};
+use super::contacts::ContactTracker;
 use super::forces::{obstacle_repulsion, vehicle_repulsion, ForceBreakdown};
 use super::formation::{Formation, FormationError, FormationSpec};
 use super::geometry::Vec2;
@@ -123,8 +123,7 @@ pub struct World {
     /// the obstacle force).
     vv_x: Vec<f64>,
     vv_y: Vec<f64>,
-    vv_grid: ContactGrid,
-    vv_pairs: Vec<(u32, u32)>,
+    vv_tracker: ContactTracker,
     ob_vv_x: Vec<f64>,
     ob_vv_y: Vec<f64>,
     vv_active: FxHashSet<(u32, u32)>,
@@ -196,8 +195,7 @@ impl World {
             centres: Vec::with_capacity(n),
             vv_x: vec![0.0; n],
             vv_y: vec![0.0; n],
-            vv_grid: ContactGrid::default(),
-            vv_pairs: Vec::new(),
+            vv_tracker: ContactTracker::default(),
             ob_vv_x: vec![0.0; n],
             ob_vv_y: vec![0.0; n],
             vv_active: FxHashSet::default(),
@@ -577,8 +575,8 @@ impl World {
 
     /// The other vehicles' push at each handle point (issue 15's extension,
     /// docs/model.md): every pair of bodies near enough that one could push
-    /// the other's handle point, from a spatial hash of the body centres
-    /// (so linear in the vehicles), then each way by
+    /// the other's handle point, from a Verlet list over a spatial hash of
+    /// the body centres (so linear in the vehicles), then each way by
     /// [`vehicle_repulsion`], summed in the pairs' ascending order. A
     /// faulted body still pushes; a faulted vehicle is not pushed.
     fn sense_vehicles(&mut self) {
@@ -586,25 +584,24 @@ impl World {
         let (r, l) = (self.params.vehicle.body_radius, self.params.vehicle.handle_distance);
         self.vv_x.fill(0.0);
         self.vv_y.fill(0.0);
-        self.vv_pairs.clear();
         // A body pushes a handle point at most `range + r` from its centre,
         // and a handle point is `l` from its own centre.
         let reach = g.vehicle_range + r + l;
-        let pairs = &mut self.vv_pairs;
-        self.vv_grid.overlapping_pairs(&self.centres, reach / 2.0, |i, j| pairs.push((i as u32, j as u32)));
-        self.vv_pairs.sort_unstable();
-        for &(i, j) in &self.vv_pairs {
-            for (a, b) in [(i as usize, j as usize), (j as usize, i as usize)] {
-                if self.ok[a] == 0 {
+        // The pairs within `reach`, ascending, from a candidate list kept
+        // across steps (a Verlet list, as for contacts).
+        let (now, ok, centres) = (&self.now, &self.ok, &self.centres);
+        let (vv_x, vv_y) = (&mut self.vv_x, &mut self.vv_y);
+        self.vv_tracker.overlapping_pairs(centres, reach / 2.0, |i, j| {
+            for (a, b) in [(i, j), (j, i)] {
+                if ok[a] == 0 {
                     continue;
                 }
-                let h = self.now.handle(a);
-                if let Some(f) = vehicle_repulsion(g.k_vv, h, self.centres[b], r, g.vehicle_range) {
-                    self.vv_x[a] += f.x;
-                    self.vv_y[a] += f.y;
+                if let Some(f) = vehicle_repulsion(g.k_vv, now.handle(a), centres[b], r, g.vehicle_range) {
+                    vv_x[a] += f.x;
+                    vv_y[a] += f.y;
                 }
             }
-        }
+        });
     }
 
     /// The raw obstacle force at each handle point, each body's clearance and
