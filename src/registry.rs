@@ -268,14 +268,14 @@ impl Registry {
         full.unthrottled = Some(pacing.unthrottled);
         full.paused = Some(pacing.paused);
         full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
-        self.check_room(&world)?;
         Ok(Prepared { world, full, pacing, name, preset: spec.preset, rate_hz, real_time_factor, command_seq: 0 })
     }
 
-    /// Whether `world` fits beside the sessions there are.
-    fn check_room(&self, world: &World) -> Result<(), RegistryError> {
+    /// Whether a prepared session fits beside the sessions there are now
+    /// ([`Registry::start`] checks again, as it starts it).
+    pub fn check_room(&self, prepared: &Prepared) -> Result<(), RegistryError> {
         let sessions = self.sessions();
-        self.room_in(&sessions, world)
+        self.room_in(&sessions, &prepared.world)
     }
 
     fn room_in(&self, sessions: &BTreeMap<u64, Entry>, world: &World) -> Result<(), RegistryError> {

@@ -591,15 +591,7 @@ async fn nodes_join_a_nats_that_asks_for_credentials_and_say_why_when_they_canno
     let a = Node::start("a", &good, &[]);
     let b = Node::start("b", &good, &[]);
     let http = reqwest::Client::new();
-    let deadline = std::time::Instant::now() + 15 * SEC;
-    loop {
-        let v: Value = http.get(b.url("/v1/cluster")).send().await.unwrap().json().await.unwrap();
-        if v["nodes"].as_array().unwrap().len() == 2 {
-            break;
-        }
-        assert!(std::time::Instant::now() < deadline, "{v}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    cluster_harness::wait_for_nodes(&http, &[&a, &b], 2).await;
     let r = http.post(a.url("/v1/sessions")).json(&small_paused()).send().await.unwrap();
     assert_eq!(r.status(), 201);
     // The wrong password: the node exits at once, saying so, and does not
@@ -665,15 +657,7 @@ async fn nodes_join_a_nats_over_tls_given_its_ca() {
     let a = Node::start("a", &url, &["--nats-ca", ca]);
     let b = Node::start("b", &url, &["--nats-ca", ca]);
     let http = reqwest::Client::new();
-    let deadline = std::time::Instant::now() + 15 * SEC;
-    loop {
-        let v: Value = http.get(a.url("/v1/cluster")).send().await.unwrap().json().await.unwrap();
-        if v["nodes"].as_array().unwrap().len() == 2 {
-            break;
-        }
-        assert!(std::time::Instant::now() < deadline, "{v}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    cluster_harness::wait_for_nodes(&http, &[&a, &b], 2).await;
     // Through the other node, over TLS to NATS and back.
     let r = http.post(a.url("/v1/sessions")).json(&small_paused()).send().await.unwrap();
     assert_eq!(r.status(), 201);

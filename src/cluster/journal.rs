@@ -26,7 +26,7 @@ use async_nats::jetstream;
 use bytes::Bytes;
 use tokio::sync::{mpsc, oneshot};
 
-use crate::session::{Offer, Published, Sink, Want};
+use crate::session::{Moment, Offer, Published, Sink, Want};
 use crate::telemetry::Counter;
 use crate::wire::EventMessage;
 
@@ -160,10 +160,19 @@ impl JournalSink {
 
 impl Sink for JournalSink {
     fn wants(&mut self, offer: &Offer) -> Option<Want> {
-        let now = Instant::now();
-        let due = self.last_mark.is_none_or(|(at, tick)| tick != offer.tick && now.duration_since(at) >= MARK_EVERY);
+        let due = match self.last_mark {
+            None => true,
+            Some((_, tick)) if tick == offer.tick => false,
+            // A paced step counts its ticks (a quarter second's worth at
+            // its tick rate), so that no clock is read on a tick's path.
+            Some((_, tick)) if offer.moment == Moment::Step && offer.pacing.paced() => {
+                let every = (offer.pacing.tick_rate_hz() * MARK_EVERY.as_secs_f64()).ceil().max(1.0) as u64;
+                offer.tick >= tick.saturating_add(every)
+            }
+            Some((at, _)) => at.elapsed() >= MARK_EVERY,
+        };
         if due {
-            self.last_mark = Some((now, offer.tick));
+            self.last_mark = Some((Instant::now(), offer.tick));
             self.send(Item::Mark { id: self.id, tick: offer.tick });
         }
         None
@@ -221,8 +230,6 @@ struct Log {
     mark: Option<(u64, u64)>,
     /// Entries acknowledged: numbers below this one.
     acked_below: u64,
-    /// The first entry number this writer was given.
-    first: Option<u64>,
     lost: bool,
     forget: bool,
     flushes: Vec<oneshot::Sender<bool>>,
@@ -274,7 +281,6 @@ impl Writer {
                 if log.lost {
                     return;
                 }
-                log.first.get_or_insert(seq);
                 if log.queue.is_empty() {
                     log.acked_below = seq;
                     self.order.push_back(id);

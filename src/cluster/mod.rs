@@ -855,6 +855,8 @@ impl Cluster {
         }
         let registry = &self.inner.registry;
         let prepared = registry.prepare(spec)?;
+        // Before an id is taken from the log for it.
+        registry.check_room(&prepared)?;
         let text = serde_json::to_vec(prepared.spec()).expect("specs serialise");
         let max = self.inner.client.server_info().max_payload;
         if text.len() > max {

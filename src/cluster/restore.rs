@@ -13,7 +13,7 @@ use formation_core::World;
 use super::journal::{subject, COMMAND_KINDS, END_KINDS};
 use super::SPEC_SUBJECT;
 use crate::session::Pacing;
-use crate::wire::{self, SessionPatch, SessionSpec};
+use crate::wire::{SessionPatch, SessionSpec};
 
 /// A session's log as JetStream holds it.
 #[derive(Debug, Clone)]
@@ -86,11 +86,23 @@ pub struct Rebuilt {
     pub command_seq: u64,
 }
 
-/// Runs the log up to tick `target` (CPU work; call it off the runtime).
+/// Runs the log up to tick `target` (CPU work; call it off the runtime),
+/// with the replay recordings are checked with.
 pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, String> {
-    let mut spec = logged.spec.clone();
-    spec.preset = None;
-    let mut rate = spec.rate_hz.ok_or("the logged spec has no rate")?;
+    use crate::sinks::recorder::replay;
+    let (mut world, mut rate) = replay::start(&logged.spec).map_err(|e| e.to_string())?;
+    // Every entry is at most one tick past the target (see `reached`).
+    let mut commands = logged.entries.iter().map(|(_, tick, e)| (*tick, e)).peekable();
+    replay::step_through(&mut world, &mut rate, &mut commands, target, |_, _, _| Ok(())).map_err(|e| e.to_string())?;
+    // Commands taken while it stood at the target (paused, or just before
+    // the last mark).
+    for (tick, e) in commands.take_while(|(t, _)| *t <= target + 1) {
+        replay::apply(&mut world, &mut rate, e).map_err(|m| format!("the command at tick {tick}: {m}"))?;
+    }
+    // What the session was, beside its world: its pacing and name from its
+    // settings, and how many commands it took (an update logs its
+    // settings, then paused or resumed: one command).
+    let spec = &logged.spec;
     let mut pacing = Pacing {
         rate_hz: rate,
         real_time_factor: spec.real_time_factor.unwrap_or(1.0),
@@ -98,23 +110,14 @@ pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, String> {
         paused: spec.paused.unwrap_or(false),
     };
     let mut name = spec.name.clone();
-    let mut ws = wire::spec_from_wire(&spec, wire::empty_spec());
-    ws.params.dt = 1.0 / rate;
-    let mut world = World::new(ws).map_err(|e| format!("the logged spec: {e}"))?;
     let mut command_seq = 0;
-    let mut apply = |world: &mut World, rate: &mut f64, pacing: &mut Pacing, e: &Value, tick: u64| -> Result<(), String> {
+    for (_, tick, e) in &logged.entries {
         let kind = e["kind"].as_str().unwrap_or("");
-        if !COMMAND_KINDS.contains(&kind) {
-            return Ok(());
-        }
-        // An update logs its settings, then paused or resumed: one command.
-        if !matches!(kind, "paused" | "resumed") {
+        if COMMAND_KINDS.contains(&kind) && !matches!(kind, "paused" | "resumed") {
             command_seq += 1;
         }
-        crate::sinks::recorder::replay::apply(world, rate, e).map_err(|m| format!("the command at tick {tick}: {m}"))?;
         if kind == "settings" {
             let patch: SessionPatch = serde_json::from_value(e["patch"].clone()).map_err(|m| format!("the settings at tick {tick}: {m}"))?;
-            pacing.rate_hz = *rate;
             pacing.real_time_factor = patch.real_time_factor.unwrap_or(pacing.real_time_factor);
             pacing.unthrottled = patch.unthrottled.unwrap_or(pacing.unthrottled);
             pacing.paused = patch.paused.unwrap_or(pacing.paused);
@@ -122,20 +125,6 @@ pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, String> {
                 name = Some(n);
             }
         }
-        Ok(())
-    };
-    let mut entries = logged.entries.iter().peekable();
-    while world.tick() < target {
-        let next = world.tick() + 1;
-        while let Some((_, tick, e)) = entries.next_if(|(_, t, _)| *t <= next) {
-            apply(&mut world, &mut rate, &mut pacing, e, *tick)?;
-        }
-        world.step();
-    }
-    // Commands taken while it stood at the target (paused, or just before
-    // the last mark).
-    for (_, tick, e) in entries.by_ref().take_while(|(_, t, _)| *t <= target + 1) {
-        apply(&mut world, &mut rate, &mut pacing, e, *tick)?;
     }
     Ok(Rebuilt { world, pacing, name, command_seq })
 }

@@ -246,22 +246,8 @@ impl Cluster {
 
     /// Waits until every node still running sees `n` live nodes.
     pub async fn wait_for_nodes(&self, n: usize) {
-        let deadline = Instant::now() + Duration::from_secs(15);
-        loop {
-            let mut all = true;
-            for node in self.nodes.iter().filter(|n| n.child.is_some()) {
-                let seen = match self.call(node, "GET", "/v1/cluster", None).await {
-                    (200, v) => v["nodes"].as_array().map_or(0, |a| a.len()),
-                    _ => 0,
-                };
-                all &= seen == n;
-            }
-            if all {
-                return;
-            }
-            assert!(Instant::now() < deadline, "the nodes did not all see {n} nodes");
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        let running: Vec<&Node> = self.nodes.iter().filter(|n| n.child.is_some()).collect();
+        wait_for_nodes(&self.http, &running, n).await;
     }
 
     /// Sends a request to `node`: the status and the body as JSON (null
@@ -293,6 +279,27 @@ impl Cluster {
         let (status, v) = self.call(node, "POST", "/v1/sessions", Some(spec.clone())).await;
         assert_eq!(status, 201, "create {spec} on {}: {v}", node.name);
         (v["id"].as_u64().unwrap(), v["node"].as_str().unwrap().to_string())
+    }
+}
+
+/// Waits (up to 15 s) until each of `nodes` sees `n` live nodes in
+/// `GET /v1/cluster`.
+pub async fn wait_for_nodes(http: &reqwest::Client, nodes: &[&Node], n: usize) {
+    let deadline = Instant::now() + Duration::from_secs(15);
+    loop {
+        let mut all = true;
+        for node in nodes {
+            let seen = match http.get(node.url("/v1/cluster")).send().await {
+                Ok(r) => r.json::<Value>().await.ok().and_then(|v| v["nodes"].as_array().map(|a| a.len())).unwrap_or(0),
+                Err(_) => 0,
+            };
+            all &= seen == n;
+        }
+        if all {
+            return;
+        }
+        assert!(Instant::now() < deadline, "the nodes did not all see {n} nodes");
+        tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
 

@@ -180,13 +180,7 @@ impl Recording {
 
     /// The world as the session started, and its rate.
     fn start(&self) -> Result<(World, f64), ReplayError> {
-        let mut spec = self.spec.clone();
-        // The recorded spec is complete; the preset it came from is not needed.
-        spec.preset = None;
-        let rate = spec.rate_hz.ok_or(ReplayError::Missing("the recorded spec has no rate"))?;
-        let mut ws = wire::spec_from_wire(&spec, wire::empty_spec());
-        ws.params.dt = 1.0 / rate;
-        Ok((World::new(ws).map_err(|e| ReplayError::Spec(e.to_string()))?, rate))
+        start(&self.spec)
     }
 
     /// Runs the spec and the commands through the core up to tick `until`,
@@ -199,20 +193,13 @@ impl Recording {
         mut each: impl FnMut(&World, f64, bool) -> Result<(), ReplayError>,
     ) -> Result<Outcome, ReplayError> {
         let (mut world, mut rate) = self.start()?;
-        let mut commands = self.commands.iter().peekable();
+        let mut commands = self.commands.iter().map(|c| (c.tick, &c.event)).peekable();
         let mut outcome = Outcome { ticks: 0, states_compared: 0, first_mismatch: None };
-        while world.tick() < until {
-            let next = world.tick() + 1;
-            let mut obstacles_changed = false;
-            while let Some(c) = commands.next_if(|c| c.tick <= next) {
-                apply(&mut world, &mut rate, &c.event).map_err(|message| ReplayError::Command { tick: c.tick, message })?;
-                obstacles_changed |= c.event["kind"].as_str().is_some_and(|k| k.starts_with("obstacle_"));
-            }
-            world.step();
+        step_through(&mut world, &mut rate, &mut commands, until, |world, rate, obstacles_changed| {
             outcome.ticks += 1;
             if let Some(recorded) = self.states.get(&world.tick()) {
                 outcome.states_compared += 1;
-                let mut replayed = serde_json::to_value(StateFrame::capture(0, &world, 0, false, false).vehicles).expect("states serialise");
+                let mut replayed = serde_json::to_value(StateFrame::capture(0, world, 0, false, false).vehicles).expect("states serialise");
                 // Recorded without the fields that had no value.
                 crate::channels::strip_nulls(&mut replayed);
                 let mut recorded = recorded.clone();
@@ -221,8 +208,8 @@ impl Recording {
                     outcome.first_mismatch = Some(world.tick());
                 }
             }
-            each(&world, rate, obstacles_changed)?;
-        }
+            each(world, rate, obstacles_changed)
+        })?;
         Ok(outcome)
     }
 
@@ -391,6 +378,44 @@ fn merge(original: &[u8], metadata: &BTreeMap<String, String>, gaps: usize, adde
     }
     w.finish()?;
     Ok((w.into_inner().into_inner(), copied))
+}
+
+/// The world a logged session started as, and its rate: its complete
+/// spec (as a recording's metadata or a cluster's log holds it) through
+/// the core.
+pub fn start(spec: &SessionSpec) -> Result<(World, f64), ReplayError> {
+    let mut spec = spec.clone();
+    // The logged spec is complete; the preset it came from is not needed.
+    spec.preset = None;
+    let rate = spec.rate_hz.ok_or(ReplayError::Missing("the logged spec has no rate"))?;
+    let mut ws = wire::spec_from_wire(&spec, wire::empty_spec());
+    ws.params.dt = 1.0 / rate;
+    Ok((World::new(ws).map_err(|e| ReplayError::Spec(e.to_string()))?, rate))
+}
+
+/// Steps `world` up to tick `until`, applying each logged command
+/// (`(tick, event)`, ticks ascending) before the step that first shows
+/// it, as the session did; calls `each` after every step with the world,
+/// the rate then, and whether that tick's commands changed the obstacles.
+/// Commands for later ticks are left in `commands`.
+pub fn step_through<'a>(
+    world: &mut World,
+    rate: &mut f64,
+    commands: &mut std::iter::Peekable<impl Iterator<Item = (u64, &'a Value)>>,
+    until: u64,
+    mut each: impl FnMut(&World, f64, bool) -> Result<(), ReplayError>,
+) -> Result<(), ReplayError> {
+    while world.tick() < until {
+        let next = world.tick() + 1;
+        let mut obstacles_changed = false;
+        while let Some((tick, event)) = commands.next_if(|(t, _)| *t <= next) {
+            apply(world, rate, event).map_err(|message| ReplayError::Command { tick, message })?;
+            obstacles_changed |= event["kind"].as_str().is_some_and(|k| k.starts_with("obstacle_"));
+        }
+        world.step();
+        each(world, *rate, obstacles_changed)?;
+    }
+    Ok(())
 }
 
 /// The kinds of the events a step reports.
