@@ -1,5 +1,5 @@
-//! Vehicle-vehicle contact detection. A spatial hash (a counting sort of the
-//! vehicles into hashed cells) finds the pairs within a body diameter plus a
+//! Vehicle-vehicle contact detection. A grid (the vehicles sorted by cell,
+//! then swept row by row) finds the pairs within a body diameter plus a
 //! skin, and that candidate list is reused until some vehicle has moved half
 //! the skin (a Verlet list), so most steps only re-check a few pairs. The
 //! cost grows with the number of vehicles, never with its square, and the
@@ -7,39 +7,41 @@
 
 use super::geometry::Vec2;
 
-/// One vehicle as the grid stores it: contiguous, so a bucket scan reads
+/// One vehicle as the grid stores it: contiguous, so a cell's vehicles are
 /// one run of memory.
 #[derive(Clone, Copy, Default)]
 struct Entry {
     p: Vec2,
-    cell: (i32, i32),
+    key: i64,
     index: u32,
 }
 
-/// Reused buffers for finding overlapping body discs.
+/// Cells are clamped to this many either side of the origin, so that keys
+/// and their neighbours' keys never overflow. Clamping keeps cells that
+/// touch touching, so the search stays exact; cells beyond merely merge.
+const CELL_LIMIT: f64 = (1u64 << 30) as f64;
+
+/// The key of the cell (`cx`, `cy`): row by row, so the cell to the right
+/// is `key + 1` and the row above starts near `key + ROW`.
+const ROW: i64 = 1 << 32;
+
+/// Reused buffers for finding overlapping body discs: the vehicles sorted
+/// by cell, swept row by row (every read in order, so large worlds stay in
+/// the cache's stride).
 #[derive(Default)]
 pub struct ContactGrid {
-    bucket_start: Vec<u32>,
-    bucket_of: Vec<u32>,
-    /// One bit per bucket: set when some vehicle hashes there. Small enough
-    /// to stay in cache, it spares most lookups of empty neighbour cells.
-    occupied: Vec<u64>,
+    /// The vehicles in the last call's cell order: sorting them again after
+    /// they have moved a little is nearly free, as the sort finds the runs.
+    order: Vec<u32>,
     entries: Vec<Entry>,
+    /// Each cell's key and its first entry, and a sentinel after the last.
+    runs: Vec<(i64, u32)>,
 }
-
-#[inline(always)]
-fn hash(c: (i32, i32), mask: usize) -> usize {
-    let h = (c.0 as u32 as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (c.1 as u32 as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
-    ((h ^ (h >> 32)) as usize) & mask
-}
-
-/// The neighbouring cells visited from each cell; with the cell itself,
-/// every pair of touching cells is visited from exactly one side.
-const FORWARD: [(i32, i32); 4] = [(1, -1), (1, 0), (1, 1), (0, 1)];
 
 impl ContactGrid {
     /// Calls `pair(i, j)` with `i < j` for every two discs of `radius`
-    /// around `centres` that overlap, in a deterministic order.
+    /// around `centres` that overlap, in an order that depends only on the
+    /// centres.
     pub fn overlapping_pairs(&mut self, centres: &[Vec2], radius: f64, mut pair: impl FnMut(usize, usize)) {
         let n = centres.len();
         if n < 2 || !(radius > 0.0) {
@@ -48,66 +50,60 @@ impl ContactGrid {
         let size = 2.0 * radius;
         let inv = 1.0 / size;
         let limit2 = size * size;
-        let buckets = (4 * n).next_power_of_two();
-        let mask = buckets - 1;
-        self.bucket_of.clear();
-        self.bucket_start.clear();
-        self.bucket_start.resize(buckets + 1, 0);
-        let clamp = |v: f64| (v * inv).floor().clamp(i32::MIN as f64, i32::MAX as f64) as i32;
-        for p in centres {
-            let b = hash((clamp(p.x), clamp(p.y)), mask);
-            self.bucket_of.push(b as u32);
-            self.bucket_start[b + 1] += 1;
-        }
-        self.occupied.clear();
-        self.occupied.resize(buckets.div_ceil(64), 0);
-        for &b in &self.bucket_of {
-            self.occupied[b as usize >> 6] |= 1 << (b & 63);
-        }
-        for b in 0..buckets {
-            self.bucket_start[b + 1] += self.bucket_start[b];
+        let cell = |v: f64| (v * inv).floor().clamp(-CELL_LIMIT, CELL_LIMIT) as i64;
+        let key = |p: &Vec2| cell(p.y) * ROW + cell(p.x) + ROW / 2;
+        if self.order.len() != n {
+            self.order.clear();
+            self.order.extend(0..n as u32);
         }
         self.entries.clear();
-        self.entries.resize(n, Entry::default());
-        // Reuse bucket_of as the fill cursor once each vehicle is placed.
-        for (i, p) in centres.iter().enumerate() {
-            let b = self.bucket_of[i] as usize;
-            let slot = self.bucket_start[b] as usize;
-            self.bucket_start[b] += 1;
-            self.entries[slot] = Entry { p: *p, cell: (clamp(p.x), clamp(p.y)), index: i as u32 };
-        }
-        // The fill moved every start to the next bucket's start; shift back.
-        for b in (1..=buckets).rev() {
-            self.bucket_start[b] = self.bucket_start[b - 1];
-        }
-        self.bucket_start[0] = 0;
-
-        let close = |a: &Entry, b: &Entry| (a.p - b.p).norm_squared() < limit2;
-        let emit = |a: &Entry, b: &Entry, pair: &mut dyn FnMut(usize, usize)| {
-            let (i, j) = (a.index.min(b.index), a.index.max(b.index));
-            pair(i as usize, j as usize);
-        };
-        for k in 0..n {
-            let e = self.entries[k];
-            let b = hash(e.cell, mask);
-            let end = self.bucket_start[b + 1] as usize;
-            for f in &self.entries[k + 1..end] {
-                if f.cell == e.cell && close(&e, f) {
-                    emit(&e, f, &mut pair);
-                }
+        self.entries.extend(self.order.iter().map(|&i| {
+            let p = centres[i as usize];
+            Entry { p, key: key(&p), index: i }
+        }));
+        self.entries.sort_by_key(|e| (e.key, e.index));
+        self.order.clear();
+        self.order.extend(self.entries.iter().map(|e| e.index));
+        self.runs.clear();
+        for (k, e) in self.entries.iter().enumerate() {
+            if self.runs.last().is_none_or(|r| r.0 != e.key) {
+                self.runs.push((e.key, k as u32));
             }
-            for (dx, dy) in FORWARD {
-                let c = (e.cell.0.wrapping_add(dx), e.cell.1.wrapping_add(dy));
-                let nb = hash(c, mask);
-                if self.occupied[nb >> 6] & (1 << (nb & 63)) == 0 {
-                    continue;
-                }
-                let (s, t) = (self.bucket_start[nb] as usize, self.bucket_start[nb + 1] as usize);
-                for f in &self.entries[s..t] {
-                    if f.cell == c && close(&e, f) {
-                        emit(&e, f, &mut pair);
+        }
+        self.runs.push((i64::MAX, n as u32));
+
+        let entries = &self.entries;
+        let runs = &self.runs;
+        let cell_of = |r: usize| &entries[runs[r].1 as usize..runs[r + 1].1 as usize];
+        let mut across = |a: &[Entry], b: &[Entry]| {
+            for e in a {
+                for f in b {
+                    if (e.p - f.p).norm_squared() < limit2 {
+                        pair(e.index.min(f.index) as usize, e.index.max(f.index) as usize);
                     }
                 }
+            }
+        };
+        // Each cell with itself, the cell to its right and the three above:
+        // every two touching cells are visited from exactly one side.
+        let mut up = 0;
+        for r in 0..runs.len() - 1 {
+            let k = runs[r].0;
+            let here = cell_of(r);
+            for (m, e) in here.iter().enumerate() {
+                across(std::slice::from_ref(e), &here[m + 1..]);
+            }
+            if runs[r + 1].0 == k + 1 {
+                across(here, cell_of(r + 1));
+            }
+            let (lo, hi) = (k + ROW - 1, k + ROW + 1);
+            while runs[up].0 < lo {
+                up += 1;
+            }
+            let mut u = up;
+            while runs[u].0 <= hi {
+                across(here, cell_of(u));
+                u += 1;
             }
         }
     }
@@ -154,6 +150,118 @@ impl ContactTracker {
         for &(i, j) in &self.candidates {
             if (centres[i as usize] - centres[j as usize]).norm_squared() < limit2 {
                 pair(i as usize, j as usize);
+            }
+        }
+    }
+}
+
+/// Every two bodies closer than a reach, kept across steps as each
+/// vehicle's row of the others in ascending order (a Verlet list in rows):
+/// the inter-vehicle push (issue 15) sums a vehicle's row on its own, so
+/// its sum has one order whatever the hash and whichever thread runs it,
+/// and with the push on the contacts read the same rows rather than a
+/// tracker of their own.
+#[derive(Default)]
+pub struct NeighbourList {
+    grid: ContactGrid,
+    reference: Vec<Vec2>,
+    reach: f64,
+    /// Row `i` is `others[row_start[i]..row_start[i + 1]]`.
+    row_start: Vec<u32>,
+    others: Vec<u32>,
+    /// Scratch for a rebuild: the grid's pairs, each row's fill cursor
+    /// and the rows before they are sorted.
+    pairs: Vec<(u32, u32)>,
+    cursor: Vec<u32>,
+    unsorted: Vec<u32>,
+    /// How many times the rows were rebuilt (for benchmarks).
+    pub rebuilds: u64,
+}
+
+impl NeighbourList {
+    /// Brings the rows up to date for `centres`: afterwards every two
+    /// centres closer than `reach` are in each other's rows (with others up
+    /// to a skin farther). Rebuilt only when some centre has moved half the
+    /// skin since the last rebuild, or `reach` or the count changed.
+    pub fn update(&mut self, centres: &[Vec2], reach: f64) {
+        let half_skin2 = (SKIN / 2.0) * (SKIN / 2.0);
+        let stale = reach != self.reach
+            || centres.len() != self.reference.len()
+            || centres.iter().zip(&self.reference).any(|(p, r)| (p - r).norm_squared() > half_skin2);
+        if !stale {
+            return;
+        }
+        self.rebuilds += 1;
+        self.reach = reach;
+        self.reference.clear();
+        self.reference.extend_from_slice(centres);
+        let n = centres.len();
+        self.pairs.clear();
+        if reach > 0.0 {
+            let pairs = &mut self.pairs;
+            self.grid.overlapping_pairs(centres, (reach + SKIN) / 2.0, |i, j| pairs.push((i as u32, j as u32)));
+        }
+        // Rows by two counting sorts: first each pair into both its ends'
+        // rows in the grid's order, then, reading those rows in ascending
+        // order, each entry into its partner's row, which so fills
+        // ascending. (The rows are symmetric: whoever is in row `b` has `b`
+        // in its own row.)
+        self.row_start.clear();
+        self.row_start.resize(n + 1, 0);
+        for &(i, j) in &self.pairs {
+            self.row_start[i as usize + 1] += 1;
+            self.row_start[j as usize + 1] += 1;
+        }
+        for i in 0..n {
+            self.row_start[i + 1] += self.row_start[i];
+        }
+        let fill = |cursor: &mut Vec<u32>, row_start: &[u32]| {
+            cursor.clear();
+            cursor.extend_from_slice(&row_start[..n]);
+        };
+        fill(&mut self.cursor, &self.row_start);
+        self.unsorted.clear();
+        self.unsorted.resize(2 * self.pairs.len(), 0);
+        for &(i, j) in &self.pairs {
+            for (a, b) in [(i, j), (j, i)] {
+                let slot = &mut self.cursor[a as usize];
+                self.unsorted[*slot as usize] = b;
+                *slot += 1;
+            }
+        }
+        fill(&mut self.cursor, &self.row_start);
+        self.others.clear();
+        self.others.resize(2 * self.pairs.len(), 0);
+        for b in 0..n {
+            for &a in &self.unsorted[self.row_start[b] as usize..self.row_start[b + 1] as usize] {
+                let slot = &mut self.cursor[a as usize];
+                self.others[*slot as usize] = b as u32;
+                *slot += 1;
+            }
+        }
+    }
+
+    /// The vehicles that may lie within the reach of vehicle `i`, ascending
+    /// (as of the last [`update`](Self::update)).
+    #[inline]
+    pub fn row(&self, i: usize) -> &[u32] {
+        &self.others[self.row_start[i] as usize..self.row_start[i + 1] as usize]
+    }
+
+    /// Calls `pair(i, j)`, `i < j`, in ascending order, for every two discs
+    /// of `radius` around `centres` that overlap, given rows updated for
+    /// these centres with a reach of at least `2 * radius`.
+    pub fn overlapping_pairs(&self, centres: &[Vec2], radius: f64, mut pair: impl FnMut(usize, usize)) {
+        debug_assert!(2.0 * radius <= self.reach || self.reference.is_empty());
+        let limit2 = 4.0 * radius * radius;
+        for i in 0..self.row_start.len().saturating_sub(1) {
+            let row = self.row(i);
+            // Rows are ascending: the partners above `i` are a suffix.
+            let above = row.partition_point(|&j| (j as usize) < i);
+            for &j in &row[above..] {
+                if (centres[i] - centres[j as usize]).norm_squared() < limit2 {
+                    pair(i, j as usize);
+                }
             }
         }
     }
@@ -210,5 +318,45 @@ mod tests {
             assert_eq!(found, want, "step {step}");
         }
         assert!(tracker.rebuilds > 10 && tracker.rebuilds < 200, "{}", tracker.rebuilds);
+    }
+
+    #[test]
+    fn neighbour_rows_hold_every_pair_in_reach_as_points_move() {
+        let mut rng = SplitMix64::new(11);
+        let mut pts: Vec<Vec2> = (0..300).map(|_| Vec2::new(rng.uniform(-20.0, 20.0), rng.uniform(-20.0, 20.0))).collect();
+        let mut list = NeighbourList::default();
+        let reach = 4.0;
+        for step in 0..150 {
+            for p in &mut pts {
+                *p += Vec2::new(rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2));
+            }
+            list.update(&pts, reach);
+            for i in 0..pts.len() {
+                let row = list.row(i);
+                assert!(row.windows(2).all(|w| w[0] < w[1]), "row {i} ascending");
+                assert!(!row.contains(&(i as u32)));
+                for j in 0..pts.len() {
+                    if j != i && (pts[i] - pts[j]).norm() < reach {
+                        assert!(row.contains(&(j as u32)), "step {step}: {j} missing from row {i}");
+                    }
+                }
+                for &j in row {
+                    assert!(list.row(j as usize).contains(&(i as u32)), "rows are symmetric");
+                }
+            }
+            // The contacts read from the rows are exactly the contacts.
+            let mut found = Vec::new();
+            list.overlapping_pairs(&pts, 0.5, |i, j| found.push((i, j)));
+            let mut want = Vec::new();
+            for i in 0..pts.len() {
+                for j in i + 1..pts.len() {
+                    if (pts[i] - pts[j]).norm() < 1.0 {
+                        want.push((i, j));
+                    }
+                }
+            }
+            assert_eq!(found, want, "step {step}");
+        }
+        assert!(list.rebuilds > 5 && list.rebuilds < 150, "{}", list.rebuilds);
     }
 }

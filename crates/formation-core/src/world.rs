@@ -7,7 +7,7 @@ use std::sync::Arc;
 use rustc_hash::FxHashSet;
 use thiserror::Error;
 
-use super::contacts::ContactTracker;
+use super::contacts::{ContactTracker, NeighbourList};
 use super::forces::{obstacle_repulsion, vehicle_repulsion, ForceBreakdown};
 use super::formation::{Formation, FormationError, FormationSpec};
 use super::geometry::Vec2;
@@ -118,12 +118,14 @@ pub struct World {
     contact_tracker: ContactTracker,
     centres: Vec<Vec2>,
     /// With `gains.vehicle_repulsion`: the other vehicles' push at each
-    /// handle point, the pairs near enough to push, found on this grid,
-    /// and the obstacle force with the push in it (when it is turned with
-    /// the obstacle force).
+    /// handle point, the vehicles near enough to push each (which then
+    /// give the contacts too, in place of `contact_tracker`), and the
+    /// obstacle force with the push in it (when it is turned with the
+    /// obstacle force).
     vv_x: Vec<f64>,
     vv_y: Vec<f64>,
-    vv_tracker: ContactTracker,
+    neighbours: NeighbourList,
+    vv_touching: Vec<(u32, u32)>,
     ob_vv_x: Vec<f64>,
     ob_vv_y: Vec<f64>,
     vv_active: FxHashSet<(u32, u32)>,
@@ -195,7 +197,8 @@ impl World {
             centres: Vec::with_capacity(n),
             vv_x: vec![0.0; n],
             vv_y: vec![0.0; n],
-            vv_tracker: ContactTracker::default(),
+            neighbours: NeighbourList::default(),
+            vv_touching: Vec::new(),
             ob_vv_x: vec![0.0; n],
             ob_vv_y: vec![0.0; n],
             vv_active: FxHashSet::default(),
@@ -535,14 +538,25 @@ impl World {
         }
         std::mem::swap(&mut self.vo_active, &mut self.vo_next);
 
-        // Vehicle-vehicle contacts.
+        // Vehicle-vehicle contacts: from the push's rows when it is on
+        // (they reach at least a body diameter), else from a tracker.
         self.centres.clear();
         self.centres.extend(self.now.x.iter().zip(&self.now.y).map(|(x, y)| Vec2::new(*x, *y)));
         self.vv_next.clear();
         let vv_next = &mut self.vv_next;
-        self.contact_tracker.overlapping_pairs(&self.centres, r, |a, b| {
-            vv_next.insert((a as u32, b as u32));
-        });
+        let push = self.params.gains.vehicle_repulsion;
+        if push {
+            // A body pushes a handle point at most `range + r` from its
+            // centre, and a handle point is `l` from its own centre.
+            let l = self.params.vehicle.handle_distance;
+            let reach = (self.params.gains.vehicle_range + r + l).max(2.0 * r);
+            self.neighbours.update(&self.centres, reach);
+            self.sense_vehicles();
+        } else {
+            self.contact_tracker.overlapping_pairs(&self.centres, r, |a, b| {
+                vv_next.insert((a as u32, b as u32));
+            });
+        }
         let mut vv_new: Vec<(u32, u32)> = self.vv_next.difference(&self.vv_active).copied().collect();
         vv_new.sort_unstable();
         for (a, b) in vv_new {
@@ -554,9 +568,6 @@ impl World {
             }));
         }
         std::mem::swap(&mut self.vv_active, &mut self.vv_next);
-        if self.params.gains.vehicle_repulsion {
-            self.sense_vehicles();
-        }
 
         let min_clearance = self.clearance.iter().copied().fold(f64::INFINITY, f64::min);
         let m = &mut self.metrics;
@@ -574,34 +585,61 @@ impl World {
     }
 
     /// The other vehicles' push at each handle point (issue 15's extension,
-    /// docs/model.md): every pair of bodies near enough that one could push
-    /// the other's handle point, from a Verlet list over a spatial hash of
-    /// the body centres (so linear in the vehicles), then each way by
-    /// [`vehicle_repulsion`], summed in the pairs' ascending order. A
-    /// faulted body still pushes; a faulted vehicle is not pushed.
+    /// docs/model.md), and the bodies touching, in one pass: each vehicle's
+    /// row of the vehicles near enough to push it, from [`NeighbourList`]
+    /// (so linear in the vehicles), each by [`vehicle_repulsion`], summed
+    /// in the row's ascending order. Each vehicle is summed alone, so large
+    /// worlds split the pass into shares like the step. A faulted body
+    /// still pushes and touches; a faulted vehicle is not pushed.
     fn sense_vehicles(&mut self) {
         let g = self.params.gains;
-        let (r, l) = (self.params.vehicle.body_radius, self.params.vehicle.handle_distance);
-        self.vv_x.fill(0.0);
-        self.vv_y.fill(0.0);
-        // A body pushes a handle point at most `range + r` from its centre,
-        // and a handle point is `l` from its own centre.
-        let reach = g.vehicle_range + r + l;
-        // The pairs within `reach`, ascending, from a candidate list kept
-        // across steps (a Verlet list, as for contacts).
-        let (now, ok, centres) = (&self.now, &self.ok, &self.centres);
-        let (vv_x, vv_y) = (&mut self.vv_x, &mut self.vv_y);
-        self.vv_tracker.overlapping_pairs(centres, reach / 2.0, |i, j| {
-            for (a, b) in [(i, j), (j, i)] {
-                if ok[a] == 0 {
-                    continue;
+        let r = self.params.vehicle.body_radius;
+        let touch2 = 4.0 * r * r;
+        let (now, ok, centres, rows) = (&self.now, &self.ok, &self.centres, &self.neighbours);
+        let pass = move |start: usize, vv_x: &mut [f64], vv_y: &mut [f64], touching: &mut Vec<(u32, u32)>| {
+            for (k, (x, y)) in vv_x.iter_mut().zip(vv_y.iter_mut()).enumerate() {
+                let a = start + k;
+                let c = centres[a];
+                let pushed = ok[a] != 0;
+                let h = now.handle(a);
+                let mut f = Vec2::zeros();
+                for &b in rows.row(a) {
+                    let other = centres[b as usize];
+                    if b as usize > a && (c - other).norm_squared() < touch2 {
+                        touching.push((a as u32, b));
+                    }
+                    if pushed {
+                        if let Some(p) = vehicle_repulsion(g.k_vv, h, other, r, g.vehicle_range) {
+                            f += p;
+                        }
+                    }
                 }
-                if let Some(f) = vehicle_repulsion(g.k_vv, now.handle(a), centres[b], r, g.vehicle_range) {
-                    vv_x[a] += f.x;
-                    vv_y[a] += f.y;
-                }
+                (*x, *y) = (f.x, f.y);
             }
-        });
+        };
+        let n = self.len();
+        let shares = self.shares();
+        if shares == 1 {
+            let mut touching = std::mem::take(&mut self.vv_touching);
+            touching.clear();
+            pass(0, &mut self.vv_x, &mut self.vv_y, &mut touching);
+            self.vv_next.extend(touching.iter().copied());
+            self.vv_touching = touching;
+            return;
+        }
+        let share = n.div_ceil(shares).next_multiple_of(8);
+        let pass = &pass;
+        let mut touching: Vec<Vec<(u32, u32)>> = vec![Vec::new(); n.div_ceil(share)];
+        let jobs: Vec<Job<'_>> = self
+            .vv_x
+            .chunks_mut(share)
+            .zip(self.vv_y.chunks_mut(share))
+            .zip(touching.iter_mut())
+            .enumerate()
+            .map(|(k, ((x, y), t))| Box::new(move || pass(k * share, x, y, t)) as Job<'_>)
+            .collect();
+        self.parallel.as_ref().expect("shares come from a runner").run(jobs);
+        self.vv_next.extend(touching.into_iter().flatten());
     }
 
     /// The raw obstacle force at each handle point, each body's clearance and
