@@ -444,7 +444,7 @@ impl Actor {
             gains: u.gains.map(GainsPatch::from),
             leader_limits: u.leader_limits.map(LeaderLimitsPatch::from),
         };
-        self.emit(source, EventWire::Settings { patch });
+        self.emit(source, EventWire::Settings { patch: Box::new(patch) });
         match (was_paused, self.pacing.paused) {
             (false, true) => self.emit(source, EventWire::Paused),
             (true, false) => self.emit(source, EventWire::Resumed),

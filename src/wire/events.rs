@@ -27,7 +27,7 @@ pub enum EventWire {
     ObstacleMoved { obstacle: ObstacleWire },
     ObstacleRemoved { id: u64 },
     LeaderMode { mode: LeaderModeWire },
-    Settings { patch: SessionPatch },
+    Settings { patch: Box<SessionPatch> },
     Paused,
     Resumed,
     Advanced { steps: u64 },
