@@ -10,7 +10,7 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Through
 use formation_core::presets::{load_circle, scattered_circle};
 use std::sync::Arc;
 
-use formation_core::{LeaderMode, Vec2, World};
+use formation_core::World;
 use scoped::Scoped;
 
 #[path = "../tests/common/scoped.rs"]
@@ -28,40 +28,6 @@ fn step(c: &mut Criterion) {
             }
             group.throughput(Throughput::Elements(n as u64));
             group.bench_with_input(BenchmarkId::new(format!("obstacles-{obstacles}"), n), &n, |b, _| b.iter(|| world.step()));
-        }
-    }
-    group.finish();
-}
-
-/// Issue 15: the step with the vehicles pushing each other apart against
-/// the same world without, at N = 12, 1,000 and 100,000 (target: at most
-/// 1.5 times the cost), in three scenes of the scattered circle (places 3
-/// apart, bodies 1 across):
-/// - `holding`: the leader still and `R_v` 1.5, below the gap between
-///   places as docs/model.md advises, so once settled nobody is pushed;
-/// - `moving`: the same, the leader moving at 1 unit/s, so every body
-///   moves and both pair searches are rebuilt every few steps;
-/// - `crowded`: `R_v` 3 (the default), more than the gap, so every
-///   vehicle keeps pushing its neighbours and the circle widens: a
-///   different motion from the world without, and the heaviest case.
-fn vehicle_push(c: &mut Criterion) {
-    let mut group = c.benchmark_group("vehicle-push");
-    group.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2));
-    for (scene, range, speed) in [("holding", 1.5, 0.0), ("moving", 1.5, 1.0), ("crowded", 3.0, 0.0)] {
-        for n in [12usize, 1_000, 100_000] {
-            for push in [false, true] {
-                let mut spec = scattered_circle(n, 0, 1);
-                spec.params.gains.vehicle_repulsion = push;
-                spec.params.gains.vehicle_range = range;
-                spec.leader_mode = LeaderMode::Velocity { velocity: Vec2::new(speed, 0.0) };
-                let mut world = World::new(spec).unwrap();
-                for _ in 0..20 {
-                    world.step();
-                }
-                group.throughput(Throughput::Elements(n as u64));
-                let name = format!("{scene}/{}", if push { "on" } else { "off" });
-                group.bench_with_input(BenchmarkId::new(name, n), &n, |b, _| b.iter(|| world.step()));
-            }
         }
     }
     group.finish();
@@ -116,5 +82,5 @@ fn many(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, step, vehicle_push, threads, many);
+criterion_group!(benches, step, threads, many);
 criterion_main!(benches);

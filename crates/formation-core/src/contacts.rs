@@ -30,8 +30,8 @@ const ROW: i64 = 1 << 32;
 /// the cache's stride).
 #[derive(Default)]
 pub struct ContactGrid {
-    /// The vehicles in the last call's cell order: sorting them again after
-    /// they have moved a little is nearly free, as the sort finds the runs.
+    /// The vehicles in the last call's cell order: after they have moved a
+    /// little, most are already in place for the next sort.
     order: Vec<u32>,
     entries: Vec<Entry>,
     /// Each cell's key and its first entry, and a sentinel after the last.
@@ -61,7 +61,7 @@ impl ContactGrid {
             let p = centres[i as usize];
             Entry { p, key: key(&p), index: i }
         }));
-        self.entries.sort_by_key(|e| (e.key, e.index));
+        self.entries.sort_unstable_by_key(|e| (e.key, e.index));
         self.order.clear();
         self.order.extend(self.entries.iter().map(|e| e.index));
         self.runs.clear();
@@ -174,9 +174,21 @@ pub struct NeighbourList {
     pairs: Vec<(u32, u32)>,
     cursor: Vec<u32>,
     unsorted: Vec<u32>,
+    /// The skin the rows were built with, and the updates since.
+    skin: f64,
+    age: u32,
     /// How many times the rows were rebuilt (for benchmarks).
     pub rebuilds: u64,
 }
+
+/// Rows rebuilt sooner than this many updates apart get a wider skin next
+/// time, and rows that lasted longer than `SKIN_NARROW_AFTER` a narrower
+/// one (never below [`SKIN`], never above twice the reach): fast crowds
+/// rebuild less often, slow ones check fewer candidates. The skin changes
+/// which candidates a row holds, never which pairs are in reach, so no
+/// result depends on it.
+const SKIN_WIDEN_BEFORE: u32 = 8;
+const SKIN_NARROW_AFTER: u32 = 64;
 
 impl NeighbourList {
     /// Brings the rows up to date for `centres`: afterwards every two
@@ -184,13 +196,25 @@ impl NeighbourList {
     /// to a skin farther). Rebuilt only when some centre has moved half the
     /// skin since the last rebuild, or `reach` or the count changed.
     pub fn update(&mut self, centres: &[Vec2], reach: f64) {
-        let half_skin2 = (SKIN / 2.0) * (SKIN / 2.0);
+        let half_skin2 = (self.skin / 2.0) * (self.skin / 2.0);
+        self.age = self.age.saturating_add(1);
         let stale = reach != self.reach
             || centres.len() != self.reference.len()
             || centres.iter().zip(&self.reference).any(|(p, r)| (p - r).norm_squared() > half_skin2);
         if !stale {
             return;
         }
+        let widest = (2.0 * reach).max(SKIN);
+        self.skin = if self.rebuilds == 0 || reach != self.reach {
+            SKIN
+        } else if self.age < SKIN_WIDEN_BEFORE {
+            (self.skin * 1.5).min(widest)
+        } else if self.age > SKIN_NARROW_AFTER {
+            (self.skin / 1.5).max(SKIN)
+        } else {
+            self.skin
+        };
+        self.age = 0;
         self.rebuilds += 1;
         self.reach = reach;
         self.reference.clear();
@@ -199,7 +223,7 @@ impl NeighbourList {
         self.pairs.clear();
         if reach > 0.0 {
             let pairs = &mut self.pairs;
-            self.grid.overlapping_pairs(centres, (reach + SKIN) / 2.0, |i, j| pairs.push((i as u32, j as u32)));
+            self.grid.overlapping_pairs(centres, (reach + self.skin) / 2.0, |i, j| pairs.push((i as u32, j as u32)));
         }
         // Rows by two counting sorts: first each pair into both its ends'
         // rows in the grid's order, then, reading those rows in ascending

@@ -100,6 +100,12 @@ pub fn vehicle_repulsion(k_vv: f64, h: Vec2, c: Vec2, r: f64, range: f64) -> Opt
     if dist - r > range {
         return None;
     }
+    let gap = dist - r;
+    if gap >= MIN_OBSTACLE_DISTANCE {
+        // Outside: `d = away (gap / dist)`, so `k d / |d|²` is
+        // `k away / (dist gap)`, one division.
+        return Some(away * (k_vv / (dist * gap)));
+    }
     let inside = dist <= r;
     // The nearest point of the disc (for a point inside, the rim point
     // beyond it); at the very centre, no direction is better than another.
@@ -139,6 +145,26 @@ mod tests {
         }
     }
 
+    proptest! {
+        /// Anywhere in range, the push is the obstacle law from the nearest
+        /// point of the other body's rim.
+        #[test]
+        fn the_push_is_the_obstacle_law_from_the_rim(x in -4.0f64..4.0, y in -4.0f64..4.0, r in 0.0f64..1.0, k in 0.1f64..10.0) {
+            let (h, c) = (Vec2::new(x, y), Vec2::new(0.0, 0.0));
+            let dist = h.norm();
+            prop_assume!(dist > 1e-9);
+            let got = vehicle_repulsion(k, h, c, r, 3.0);
+            if dist - r > 3.0 {
+                prop_assert!(got.is_none());
+            } else {
+                let rim = h * (r / dist);
+                let want = obstacle_repulsion(k, h, rim, dist <= r, h);
+                let got = got.unwrap();
+                prop_assert!((got - want).norm() <= 1e-12 * want.norm(), "{got:?} against {want:?}");
+            }
+        }
+    }
+
     #[test]
     fn another_vehicle_pushes_like_an_obstacle_at_its_rim() {
         let c = Vec2::new(0.0, 0.0);
@@ -146,7 +172,8 @@ mod tests {
         let f = vehicle_repulsion(2.0, Vec2::new(2.0, 0.0), c, 0.5, 3.0).unwrap();
         assert!((f - Vec2::new(2.0 / 1.5, 0.0)).norm() < 1e-15, "{f:?}");
         // The same as an obstacle whose closest point is that rim point.
-        assert_eq!(f, obstacle_repulsion(2.0, Vec2::new(2.0, 0.0), Vec2::new(0.5, 0.0), false, Vec2::new(1.0, 0.0)));
+        let rim = obstacle_repulsion(2.0, Vec2::new(2.0, 0.0), Vec2::new(0.5, 0.0), false, Vec2::new(1.0, 0.0));
+        assert!((f - rim).norm() < 1e-15, "{f:?} against {rim:?}");
         // Beyond the range, nothing; at it, something.
         assert!(vehicle_repulsion(2.0, Vec2::new(3.6, 0.0), c, 0.5, 3.0).is_none());
         assert!(vehicle_repulsion(2.0, Vec2::new(0.0, 3.5), c, 0.5, 3.0).is_some());
