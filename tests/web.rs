@@ -121,6 +121,13 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     assert_eq!(report["k_vl_on_the_other_page"].as_f64(), Some(0.0234));
     assert!(report["k_vl_error"].as_str().unwrap().contains("gains.k_vl"), "{}", report["k_vl_error"]);
     assert_eq!(report["k_vl_kept"].as_f64(), Some(0.0234));
+    // The vehicles' push switched on and its range set from the page; a
+    // bad range refused with the field named.
+    assert_eq!(report["push_after"], true);
+    assert_eq!(report["push_on_the_other_page"], true);
+    assert_eq!(report["range_after"].as_f64(), Some(1.75));
+    assert!(report["range_error"].as_str().unwrap().contains("gains.vehicle_range"), "{}", report["range_error"]);
+    assert_eq!(report["range_kept"].as_f64(), Some(1.75));
     // The other page saw the first one's leader command.
     assert!(report["api_leader"].is_object());
     assert_eq!(report["other_page_leader"], report["api_leader"]);

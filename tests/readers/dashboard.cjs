@@ -362,6 +362,23 @@ withBrowser(async (browser) => {
     await setControl("[data-setting=k_vl] input[type=number]", "-1");
     report.k_vl_error = await until(() => page.$eval("[data-setting=k_vl] .error", (e) => e.textContent));
     report.k_vl_kept = (await describe(id)).gains.k_vl;
+    step("The vehicles' push");
+    // Issue 15's switch and range are controls like any gain.
+    await page.$eval("[data-setting=vehicle_repulsion] input[type=checkbox]", (e) => {
+      e.checked = true;
+      e.dispatchEvent(new Event("change", { bubbles: true }));
+    });
+    report.push_after = await until(async () => ((await describe(id)).gains.vehicle_repulsion === true ? true : null));
+    report.push_on_the_other_page = await until(() =>
+      other.$eval("[data-setting=vehicle_repulsion] input[type=checkbox]", (e) => (e.checked ? true : null)));
+    await setControl("[data-setting=vehicle_range] input[type=number]", "1.75");
+    report.range_after = await until(async () => {
+      const r = (await describe(id)).gains.vehicle_range;
+      return r === 1.75 ? r : null;
+    });
+    await setControl("[data-setting=vehicle_range] input[type=number]", "-2");
+    report.range_error = await until(() => page.$eval("[data-setting=vehicle_range] .error", (e) => e.textContent || null));
+    report.range_kept = (await describe(id)).gains.vehicle_range;
     step("The first page's leader");
     // The first page's leader command, seen by the second.
     const previous = (await api(`v1/sessions/${id}/leader`)).mode.target;
