@@ -635,3 +635,80 @@ async fn binary_frames_carry_the_json_frames_numbers() {
         other => panic!("accepted an unknown encoding: {other:?}"),
     }
 }
+
+/// Issue 15: the vehicles' push is a parameter wherever a gain is (the
+/// spec, PATCH, the WebSocket's update), checked and refused whole like
+/// one, and it does what it says: through the server, the crossing preset
+/// has no contact with it and has some without.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_vehicles_push_is_a_parameter_everywhere_and_keeps_bodies_apart() {
+    let srv = TestServer::start(test_config()).await;
+    let on = srv.create(json!({ "preset": "apart-crossing", "paused": true, "unthrottled": true })).await;
+    let off = srv
+        .create(json!({ "preset": "apart-crossing", "paused": true, "unthrottled": true, "params": { "gains": { "vehicle_repulsion": false } } }))
+        .await;
+    // The gains, as a session's description on its WebSocket gives them.
+    let gains = |id: u64| {
+        let srv = &srv;
+        async move {
+            let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
+            loop {
+                let m = ws.next_json(Duration::from_secs(5)).await.expect("a description");
+                if m["type"] == "description" {
+                    return m["gains"].clone();
+                }
+            }
+        }
+    };
+    let g = gains(on).await;
+    assert_eq!((g["vehicle_repulsion"].as_bool(), g["vehicle_rotation"].as_bool()), (Some(true), Some(false)), "{g}");
+    assert_eq!(gains(off).await["vehicle_repulsion"], false);
+
+    // Both run the same 120 s; only the one without the push has contacts.
+    let mut contacts = Vec::new();
+    for id in [on, off] {
+        let (s, v) = srv.call("POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "until": 120.0 }))).await;
+        assert_eq!(s, 200, "{v}");
+        contacts.push(v["metrics"]["contacts"].as_u64().unwrap());
+    }
+    assert_eq!(contacts[0], 0, "with the push");
+    assert!(contacts[1] > 0, "without the push: {contacts:?}");
+
+    // PATCH: set, then refused whole with the field named.
+    let (s, v) = srv.call("PATCH", &format!("/v1/sessions/{on}"), Some(json!({ "gains": { "k_vv": 2.5, "vehicle_range": 1.25, "vehicle_rotation": true } }))).await;
+    assert_eq!(s, 200, "{v}");
+    let g = gains(on).await;
+    assert_eq!((g["k_vv"].as_f64(), g["vehicle_range"].as_f64(), g["vehicle_rotation"].as_bool()), (Some(2.5), Some(1.25), Some(true)), "{g}");
+    for (patch, field) in [
+        (json!({ "gains": { "k_vv": 9, "vehicle_range": 0 } }), "gains.vehicle_range"),
+        (json!({ "gains": { "vehicle_range": 2, "k_vv": -1 } }), "gains.k_vv"),
+        (json!({ "gains": { "k_vv": f64::MAX } }), "gains.k_vv"),
+    ] {
+        let (s, v) = srv.call("PATCH", &format!("/v1/sessions/{on}"), Some(patch.clone())).await;
+        assert_eq!((s, v["field"].as_str()), (422, Some(field)), "{patch}: {v}");
+    }
+    let (s, v) = srv.call("PATCH", &format!("/v1/sessions/{on}"), Some(json!({ "gains": { "vehicle_repulsion": "yes" } }))).await;
+    assert_eq!(s, 400, "{v}");
+    assert!(v["field"].as_str().unwrap_or_default().contains("vehicle_repulsion"), "{v}");
+    assert_eq!(gains(on).await, g, "nothing half-applied");
+
+    // The WebSocket's update: acknowledged and applied, or an error naming the field.
+    let mut ws = srv.ws(&format!("/v1/sessions/{on}/ws")).await;
+    ws.send(json!({ "type": "update", "request_id": 1, "patch": { "gains": { "vehicle_repulsion": false, "vehicle_range": 2 } } })).await;
+    ws.send(json!({ "type": "update", "request_id": 2, "patch": { "gains": { "vehicle_range": -3 } } })).await;
+    let (mut acked, mut refused) = (None, None);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
+    while (acked.is_none() || refused.is_none()) && tokio::time::Instant::now() < deadline {
+        let Some(m) = ws.next_json(Duration::from_secs(5)).await else { break };
+        match (m["type"].as_str(), m["request_id"].as_i64()) {
+            (Some("ack"), Some(1)) => acked = Some(m),
+            (Some("error"), Some(2)) => refused = Some(m),
+            _ => {}
+        }
+    }
+    assert!(acked.is_some(), "no ack of the update");
+    let refused = refused.expect("no error for the bad range");
+    assert_eq!(refused["field"], "gains.vehicle_range", "{refused}");
+    let g = gains(on).await;
+    assert_eq!((g["vehicle_repulsion"].as_bool(), g["vehicle_range"].as_f64()), (Some(false), Some(2.0)), "{g}");
+}

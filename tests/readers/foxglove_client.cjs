@@ -243,6 +243,18 @@ async function live() {
   await until("the settings event", () =>
     a.messages.some((m) => m.topic === "/events" && m.data.kind === "settings" && m.data.source === "foxglove" && JSON.parse(m.data.detail).patch.gains.k_vl === 0.05),
   );
+  // Issue 15's push: its switch and range set from Foxglove.
+  for (const n of ["/gains/vehicle_repulsion", "/gains/k_vv", "/gains/vehicle_range", "/gains/vehicle_rotation"]) assert.ok(names.includes(n), n);
+  assert.equal(all.parameters.find((p) => p.name === "/gains/vehicle_repulsion").value, false);
+  a.client.setParameters([{ name: "/gains/vehicle_repulsion", value: true }, { name: "/gains/vehicle_range", value: 1.5 }], "set-push");
+  const setPush = await until("parameterValues for set-push", () => a.params.find((p) => p.id === "set-push"));
+  assert.deepEqual(
+    Object.fromEntries(setPush.parameters.map((p) => [p.name, p.value])),
+    { "/gains/vehicle_repulsion": true, "/gains/vehicle_range": 1.5 },
+  );
+  await until("the push's settings event", () =>
+    a.messages.some((m) => m.topic === "/events" && m.data.kind === "settings" && m.data.source === "foxglove" && JSON.parse(m.data.detail).patch.gains.vehicle_repulsion === true),
+  );
   // A bad value: a status error naming it, and nothing changed, not even
   // the good value sent with it.
   const n0 = a.statuses.length;
