@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from formation_client import Client, FormationError, SessionInfo, State
+from formation_client import Client, FormationError, SessionInfo, State, sweep
 from conftest import wait_for
 
 
@@ -58,6 +58,7 @@ def test_bad_input_is_an_exception_naming_the_field(client: Client) -> None:
     s = client.create("paper-fig6-diamond", paused=True, record=False)
     cases += [
         (lambda: s.set_gains(k_vl=-1), "gains.k_vl"),
+        (lambda: s.set_gains(vehicle_repulsion=True, vehicle_range=-1), "gains.vehicle_range"),
         (lambda: s.add_circle(0, 0, -2), "radius"),
         (lambda: s.follow_path([], speed=1), "waypoints"),
         (lambda: s.go_to(math.inf, 0), "target.x"),
@@ -200,3 +201,21 @@ def test_a_token_is_sent_and_a_missing_one_refused() -> None:
             assert e.value.status == 403
     finally:
         srv.stop()
+
+
+def test_the_vehicles_push_swept_on_and_off(client: Client) -> None:
+    """Issue 15 as a researcher would try it: the crossing preset with the
+    vehicles' push on and off, side by side; only the run without it has
+    contacts, and both settle."""
+    r = sweep(client, "apart-crossing", vary={"vehicle_repulsion": [True, False]})
+    by = {row["vehicle_repulsion"]: row for row in r.rows}
+    assert by[True]["contacts"] == 0, by[True]
+    assert by[False]["contacts"] > 0, by[False]
+    for row in r.rows:
+        assert row["final_error"] < 0.01 and row["settle_time"] is not None, row
+    # And set on a running session like any gain.
+    s = client.create("apart-crossing", paused=True, record=False)
+    s.set_gains(vehicle_repulsion=False, k_vv=2.0)
+    g = s.gains()
+    assert (g["vehicle_repulsion"], g["k_vv"]) == (False, 2.0)
+    s.delete()
