@@ -559,7 +559,7 @@ fn decode_binary_frame(b: &[u8]) -> Value {
             let o = header + n * vb + i * fb;
             json!({ "leader": v2(o), "neighbours": v2(o + 16), "obstacles": v2(o + 32), "obstacles_rotated": v2(o + 48),
                     "damping": v2(o + 64), "control": v2(o + 80), "force": num(o + 96), "torque": num(o + 104),
-                    "obstacles_sensed": u32_at(o + 112) })
+                    "obstacles_sensed": u32_at(o + 112), "vehicles": v2(o + 120) })
         })
         .collect();
     let waypoint = u32_at(100);

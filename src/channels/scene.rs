@@ -452,6 +452,8 @@ pub fn write_vehicles(out: &mut Vec<u8>, tick: u64, sim_time: f64, vehicles: &[V
         v2(out, f.obstacles);
         raw(out, ",\"obstacles_rotated\":");
         v2(out, f.obstacles_rotated);
+        raw(out, ",\"vehicles\":");
+        v2(out, f.vehicles);
         raw(out, ",\"damping\":");
         v2(out, f.damping);
         raw(out, ",\"control\":");

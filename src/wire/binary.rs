@@ -125,6 +125,8 @@ pub const FORCES: &[Field] = &[
     f("torque", Ty::F64, ""),
     f("obstacles_sensed", Ty::U32, ""),
     f("reserved", Ty::U32, "0"),
+    f("vehicles.x", Ty::F64, "the other vehicles' push (issue 15; added at the end)"),
+    f("vehicles.y", Ty::F64, ""),
 ];
 
 /// The size of a record of `fields`.
@@ -246,6 +248,8 @@ fn force(o: &mut Out, f: &ForcesOut) {
     o.f64(f.torque);
     o.u32(f.obstacles_sensed);
     o.u32(0);
+    o.f64(f.vehicles.x);
+    o.f64(f.vehicles.y);
 }
 
 /// The layout as a Markdown page, for `api/ws/`.

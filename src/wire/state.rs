@@ -147,8 +147,14 @@ pub struct ForcesOut {
     pub neighbours: V2,
     /// As sensed, before the rotation.
     pub obstacles: V2,
-    /// After the rotation towards the leader.
+    /// After the rotation towards the leader (with the other vehicles'
+    /// push in it when that is turned too, `gains.vehicle_rotation`).
     pub obstacles_rotated: V2,
+    /// The other vehicles' push (zero when `gains.vehicle_repulsion` is
+    /// off). `control` is the clip of `leader + neighbours +
+    /// obstacles_rotated + vehicles + damping`, without `vehicles` when it
+    /// is turned with the obstacle force.
+    pub vehicles: V2,
     pub damping: V2,
     /// The clipped control `u`.
     pub control: V2,
@@ -166,6 +172,7 @@ impl From<&ForceBreakdown> for ForcesOut {
             neighbours: f.neighbours.into(),
             obstacles: f.obstacles.into(),
             obstacles_rotated: f.obstacles_rotated.into(),
+            vehicles: f.vehicles.into(),
             damping: f.damping.into(),
             control: f.control.into(),
             force: f.force,

@@ -14,8 +14,15 @@ pub struct ForceBreakdown {
     /// `F_OB` as sensed, before the rotation.
     pub obstacles: Vec2,
     /// `F_OB` after the rotation towards the leader (equal to `obstacles`
-    /// when the rotation is off).
+    /// when the rotation is off). With the other vehicles' push turned
+    /// with it (`gains.vehicle_rotation`), the rotation of `obstacles +
+    /// vehicles`.
     pub obstacles_rotated: Vec2,
+    /// `F_V`, the other vehicles' push (issue 15; zero when it is off).
+    /// The control is `clip(leader + neighbours + obstacles_rotated +
+    /// vehicles + damping)`, without `vehicles` when it is turned with the
+    /// obstacle force, as it is then inside `obstacles_rotated`.
+    pub vehicles: Vec2,
     /// `F_D`, opposing the handle point's velocity.
     pub damping: Vec2,
     /// The clipped control `u`, the commanded handle-point acceleration.

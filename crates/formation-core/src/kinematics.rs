@@ -203,10 +203,12 @@ pub(crate) struct StepConstants {
     /// not finite, is handed back to be checked for a fault.
     pub runaway_speed: f64,
     pub runaway_distance: f64,
-    /// Add the other vehicles' push (`Inputs::vv_*`) after the obstacle
-    /// force's rotation. Off, the arrays are not read at all, so a world
-    /// without the push steps to exactly the bits it always did.
-    pub vehicles_after_rotation: bool,
+    /// The other vehicles' push (`Inputs::vv_*`): read at all only with
+    /// `vehicles` (so a world without it steps to exactly the bits it
+    /// always did), then added to the obstacle force before its rotation
+    /// with `vehicles_turned`, else after it.
+    pub vehicles: bool,
+    pub vehicles_turned: bool,
 }
 
 /// What a step reads of each vehicle besides its state.
@@ -220,8 +222,7 @@ pub(crate) struct Inputs<'a> {
     /// The raw obstacle force at the handle point.
     pub ob_x: &'a [f64],
     pub ob_y: &'a [f64],
-    /// The other vehicles' push, added after the rotation (read only with
-    /// `StepConstants::vehicles_after_rotation`).
+    /// The other vehicles' push (read only with `StepConstants::vehicles`).
     pub vv_x: &'a [f64],
     pub vv_y: &'a [f64],
 }
@@ -239,6 +240,8 @@ pub(crate) struct ForceArrays {
     pub obstacles_y: Vec<f64>,
     pub rotated_x: Vec<f64>,
     pub rotated_y: Vec<f64>,
+    pub vehicles_x: Vec<f64>,
+    pub vehicles_y: Vec<f64>,
     pub damping_x: Vec<f64>,
     pub damping_y: Vec<f64>,
     /// The clipped control `u`.
@@ -260,6 +263,8 @@ pub(crate) struct ForcesMut<'a> {
     pub obstacles_y: &'a mut [f64],
     pub rotated_x: &'a mut [f64],
     pub rotated_y: &'a mut [f64],
+    pub vehicles_x: &'a mut [f64],
+    pub vehicles_y: &'a mut [f64],
     pub damping_x: &'a mut [f64],
     pub damping_y: &'a mut [f64],
     pub control_x: &'a mut [f64],
@@ -280,6 +285,8 @@ impl ForceArrays {
             obstacles_y: z(),
             rotated_x: z(),
             rotated_y: z(),
+            vehicles_x: z(),
+            vehicles_y: z(),
             damping_x: z(),
             damping_y: z(),
             control_x: z(),
@@ -301,6 +308,8 @@ impl ForceArrays {
             obstacles_y,
             rotated_x,
             rotated_y,
+            vehicles_x,
+            vehicles_y,
             damping_x,
             damping_y,
             control_x,
@@ -319,6 +328,8 @@ impl ForceArrays {
                 obstacles_y,
                 rotated_x,
                 rotated_y,
+                vehicles_x,
+                vehicles_y,
                 damping_x,
                 damping_y,
                 control_x,
@@ -343,6 +354,8 @@ impl<'a> ForcesMut<'a> {
         let (obstacles_y, obstacles_y2) = s(self.obstacles_y);
         let (rotated_x, rotated_x2) = s(self.rotated_x);
         let (rotated_y, rotated_y2) = s(self.rotated_y);
+        let (vehicles_x, vehicles_x2) = s(self.vehicles_x);
+        let (vehicles_y, vehicles_y2) = s(self.vehicles_y);
         let (damping_x, damping_x2) = s(self.damping_x);
         let (damping_y, damping_y2) = s(self.damping_y);
         let (control_x, control_x2) = s(self.control_x);
@@ -350,7 +363,7 @@ impl<'a> ForcesMut<'a> {
         let (force, force2) = s(self.force);
         let (torque, torque2) = s(self.torque);
         (
-            ForcesMut { leader_x, leader_y, neighbours_x, neighbours_y, obstacles_x, obstacles_y, rotated_x, rotated_y, damping_x, damping_y, control_x, control_y, force, torque },
+            ForcesMut { leader_x, leader_y, neighbours_x, neighbours_y, obstacles_x, obstacles_y, rotated_x, rotated_y, vehicles_x, vehicles_y, damping_x, damping_y, control_x, control_y, force, torque },
             ForcesMut {
                 leader_x: leader_x2,
                 leader_y: leader_y2,
@@ -360,6 +373,8 @@ impl<'a> ForcesMut<'a> {
                 obstacles_y: obstacles_y2,
                 rotated_x: rotated_x2,
                 rotated_y: rotated_y2,
+                vehicles_x: vehicles_x2,
+                vehicles_y: vehicles_y2,
                 damping_x: damping_x2,
                 damping_y: damping_y2,
                 control_x: control_x2,
@@ -427,7 +442,7 @@ fn step_at<T: Lane>(c: &StepConstants, now: &Lanes, inputs: &Inputs, f: &mut For
         T::load_mask(inputs.ok, i),
         [ld(f.neighbours_x), ld(f.neighbours_y)],
         [ld(inputs.ob_x), ld(inputs.ob_y)],
-        if c.vehicles_after_rotation { [ld(inputs.vv_x), ld(inputs.vv_y)] } else { [T::splat(0.0); 2] },
+        if c.vehicles { [ld(inputs.vv_x), ld(inputs.vv_y)] } else { [T::splat(0.0); 2] },
     );
     u.leader[0].store(f.leader_x, i);
     u.leader[1].store(f.leader_y, i);
@@ -437,6 +452,8 @@ fn step_at<T: Lane>(c: &StepConstants, now: &Lanes, inputs: &Inputs, f: &mut For
     u.obstacles[1].store(f.obstacles_y, i);
     u.rotated[0].store(f.rotated_x, i);
     u.rotated[1].store(f.rotated_y, i);
+    u.vehicles[0].store(f.vehicles_x, i);
+    u.vehicles[1].store(f.vehicles_y, i);
     u.damping[0].store(f.damping_x, i);
     u.damping[1].store(f.damping_y, i);
     u.control[0].store(f.control_x, i);
@@ -481,6 +498,7 @@ struct LaneForces<T> {
     neighbours: [T; 2],
     obstacles: [T; 2],
     rotated: [T; 2],
+    vehicles: [T; 2],
     damping: [T; 2],
     control: [T; 2],
     force: T,
@@ -510,13 +528,17 @@ fn lane_control<T: Lane>(
     let to_leader = [T::splat(c.leader_x) - h[0], T::splat(c.leader_y) - h[1]];
     let f_vl = pair(|k| T::select(lead_on, (to_leader[k] - lead[k]) * c.k_vl, zero));
     let f_iv = pair(|k| sum[k] * c.k_iv);
-    let f_rot = if c.rotation { rotate_halfway(f_ob, to_leader) } else { f_ob };
-    let f_rot = if c.vehicles_after_rotation { [f_rot[0] + vv[0], f_rot[1] + vv[1]] } else { f_rot };
+    // The other vehicles' push: into the obstacle force to be turned with
+    // it, or added after the rotation.
+    let turned = c.vehicles && c.vehicles_turned;
+    let f_sensed = if turned { [f_ob[0] + vv[0], f_ob[1] + vv[1]] } else { f_ob };
+    let f_rot = if c.rotation { rotate_halfway(f_sensed, to_leader) } else { f_sensed };
+    let f_rot_vv = if c.vehicles && !turned { [f_rot[0] + vv[0], f_rot[1] + vv[1]] } else { f_rot };
     // `forces::damping`: -k_f ḣ / sqrt(1 + |ḣ|).
     let inv_root = T::splat(1.0) / (norm(hd) + 1.0).sqrt();
     let f_d = pair(|k| hd[k] * -c.k_f * inv_root);
     let u = pair(|k| {
-        let total = f_vl[k] + f_iv[k] + f_rot[k] + f_d[k];
+        let total = f_vl[k] + f_iv[k] + f_rot_vv[k] + f_d[k];
         // `f64::clamp`, NaN kept.
         T::select(total.lt(T::splat(-c.clip)), T::splat(-c.clip), T::select(total.gt(T::splat(c.clip)), T::splat(c.clip), total))
     });
@@ -532,6 +554,7 @@ fn lane_control<T: Lane>(
         neighbours: z2(f_iv),
         obstacles: z2(f_ob),
         rotated: z2(f_rot),
+        vehicles: z2(vv),
         damping: z2(f_d),
         control: z2(u),
         force: z(a * c.mass),
@@ -935,7 +958,8 @@ mod tests {
             inertia: 0.3,
             runaway_speed: 1e3,
             runaway_distance: 1e8,
-            vehicles_after_rotation: false,
+            vehicles: false,
+            vehicles_turned: false,
         };
         let mut r = |a: f64, b: f64| rng.uniform(a, b);
         let mut lanes = |k: usize| (0..n).map(|_| r(-1.0, 1.0) * k as f64).collect::<Vec<f64>>();
@@ -973,7 +997,7 @@ mod tests {
         let mut handed_back = 0;
         for i in 0..n {
             let bits = |k: &Kinematics| [k.x[i], k.y[i], k.theta[i], k.speed[i], k.omega[i], k.cos[i], k.sin[i], k.hx[i], k.hy[i], k.hvx[i], k.hvy[i]].map(f64::to_bits);
-            let fbits = |f: &ForceArrays| [f.leader_x[i], f.leader_y[i], f.neighbours_x[i], f.neighbours_y[i], f.obstacles_x[i], f.obstacles_y[i], f.rotated_x[i], f.rotated_y[i], f.damping_x[i], f.damping_y[i], f.control_x[i], f.control_y[i], f.force[i], f.torque[i]].map(f64::to_bits);
+            let fbits = |f: &ForceArrays| [f.leader_x[i], f.leader_y[i], f.neighbours_x[i], f.neighbours_y[i], f.obstacles_x[i], f.obstacles_y[i], f.rotated_x[i], f.rotated_y[i], f.vehicles_x[i], f.vehicles_y[i], f.damping_x[i], f.damping_y[i], f.control_x[i], f.control_y[i], f.force[i], f.torque[i]].map(f64::to_bits);
             assert_eq!(bits(&a), bits(&b), "vehicle {i}");
             assert_eq!(fbits(&fa), fbits(&fb), "vehicle {i}");
             if ok[i] == 0 {
@@ -991,7 +1015,7 @@ mod tests {
             let f_d = damping(c.k_f, hd);
             let u = clip(f_vl + f_iv + f_rot + f_d, c.clip);
             let (acc, alpha) = body_inputs(u, now.speed[i], now.omega[i], now.cos[i], now.sin[i], c.l);
-            let want = [f_vl.x, f_vl.y, f_iv.x, f_iv.y, f_ob.x, f_ob.y, f_rot.x, f_rot.y, f_d.x, f_d.y, u.x, u.y, c.mass * acc, c.inertia * alpha].map(f64::to_bits);
+            let want = [f_vl.x, f_vl.y, f_iv.x, f_iv.y, f_ob.x, f_ob.y, f_rot.x, f_rot.y, 0.0, 0.0, f_d.x, f_d.y, u.x, u.y, c.mass * acc, c.inertia * alpha].map(f64::to_bits);
             assert_eq!(fbits(&fa), want, "vehicle {i}'s forces");
             if ba[i] == 1 {
                 handed_back += 1;

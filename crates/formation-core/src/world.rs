@@ -120,14 +120,11 @@ pub struct World {
     /// With `gains.vehicle_repulsion`: the other vehicles' push at each
     /// handle point, the vehicles near enough to push each (which then
     /// give the contacts too, in place of `contact_tracker`), and the
-    /// obstacle force with the push in it (when it is turned with the
-    /// obstacle force).
+    /// pairs found touching by that pass.
     vv_x: Vec<f64>,
     vv_y: Vec<f64>,
     neighbours: NeighbourList,
     vv_touching: Vec<(u32, u32)>,
-    ob_vv_x: Vec<f64>,
-    ob_vv_y: Vec<f64>,
     vv_active: FxHashSet<(u32, u32)>,
     vv_next: FxHashSet<(u32, u32)>,
     vo_active: FxHashSet<(u32, ObstacleId)>,
@@ -199,8 +196,6 @@ impl World {
             vv_y: vec![0.0; n],
             neighbours: NeighbourList::default(),
             vv_touching: Vec::new(),
-            ob_vv_x: vec![0.0; n],
-            ob_vv_y: vec![0.0; n],
             vv_active: FxHashSet::default(),
             vv_next: FxHashSet::default(),
             vo_active: FxHashSet::default(),
@@ -382,16 +377,6 @@ impl World {
 
         let g = self.params.gains;
         let q_vl = self.leader.position();
-        // The other vehicles' push: in the obstacle force, to be turned
-        // with it, or added after. Without it nothing here changes.
-        let vv_turned = g.vehicle_repulsion && g.vehicle_rotation;
-        if vv_turned {
-            for i in 0..n {
-                self.ob_vv_x[i] = self.ob_x[i] + self.vv_x[i];
-                self.ob_vv_y[i] = self.ob_y[i] + self.vv_y[i];
-            }
-        }
-        let (ob_x, ob_y) = if vv_turned { (&self.ob_vv_x, &self.ob_vv_y) } else { (&self.ob_x, &self.ob_y) };
         let ctx = StepContext {
             constants: StepConstants {
                 l,
@@ -407,7 +392,8 @@ impl World {
                 inertia: self.params.vehicle.inertia,
                 runaway_speed: self.params.runaway_speed,
                 runaway_distance: self.params.runaway_distance,
-                vehicles_after_rotation: g.vehicle_repulsion && !g.vehicle_rotation,
+                vehicles: g.vehicle_repulsion,
+                vehicles_turned: g.vehicle_rotation,
             },
             formation: &self.formation,
             now: &self.now,
@@ -416,8 +402,8 @@ impl World {
                 lead_dy: &self.lead_dy,
                 lead_on: &self.lead_on,
                 ok: &self.ok,
-                ob_x,
-                ob_y,
+                ob_x: &self.ob_x,
+                ob_y: &self.ob_y,
                 vv_x: &self.vv_x,
                 vv_y: &self.vv_y,
             },
@@ -856,6 +842,7 @@ impl<'a> Forces<'a> {
             neighbours: Vec2::new(f.neighbours_x[i], f.neighbours_y[i]),
             obstacles: Vec2::new(f.obstacles_x[i], f.obstacles_y[i]),
             obstacles_rotated: Vec2::new(f.rotated_x[i], f.rotated_y[i]),
+            vehicles: Vec2::new(f.vehicles_x[i], f.vehicles_y[i]),
             damping: Vec2::new(f.damping_x[i], f.damping_y[i]),
             control: Vec2::new(f.control_x[i], f.control_y[i]),
             force: f.force[i],

@@ -65,6 +65,7 @@ fn the_push_switched_off_changes_no_bit_whatever_its_settings() {
         for (x, y) in a.vehicles().iter().zip(b.vehicles().iter()) {
             assert_eq!((x.x.to_bits(), x.y.to_bits(), x.theta.to_bits()), (y.x.to_bits(), y.y.to_bits(), y.theta.to_bits()), "{name}");
         }
+        assert!(b.forces().iter().all(|f| f.vehicles == formation_core::Vec2::zeros()), "{name}: a push shown while off");
     }
 }
 
@@ -76,4 +77,34 @@ fn the_push_turned_with_the_obstacle_force_differs_from_the_push_added_after() {
     let b = run(World::new(spec).unwrap(), 30.0).0;
     let moved: f64 = a.vehicles().iter().zip(b.vehicles().iter()).map(|(x, y)| (x.x - y.x).abs() + (x.y - y.y).abs()).sum();
     assert!(moved > 1e-6, "the switch did nothing");
+}
+
+#[test]
+fn the_breakdown_shows_the_push_and_its_terms_add_up_to_the_control() {
+    use formation_core::forces::{clip, rotate_halfway};
+    use formation_core::Vec2;
+    for turned in [false, true] {
+        let mut spec = presets::spec("apart-crossing", 1).unwrap();
+        spec.params.gains.vehicle_rotation = turned;
+        let (lambda, rotation) = (spec.params.gains.clip, spec.params.gains.rotation);
+        let mut world = World::new(spec).unwrap();
+        let mut pushed = 0;
+        for _ in 0..600 {
+            // The forces of a step are those of the state it started from.
+            let (handles, leader) = (world.handle_points().to_vec(), world.leader_position());
+            world.step();
+            for (f, h) in world.forces().iter().zip(&handles) {
+                let after = if turned { Vec2::zeros() } else { f.vehicles };
+                let want = clip(f.leader + f.neighbours + f.obstacles_rotated + after + f.damping, lambda);
+                assert!((f.control - want).norm() < 1e-12, "turned {turned}: {f:?}");
+                let sensed = if turned { f.obstacles + f.vehicles } else { f.obstacles };
+                let rotated = if rotation { rotate_halfway(sensed, leader - h) } else { sensed };
+                assert!((f.obstacles_rotated - rotated).norm() <= 1e-12 * (1.0 + rotated.norm()), "turned {turned}: {f:?}");
+                if f.vehicles != Vec2::zeros() {
+                    pushed += 1;
+                }
+            }
+        }
+        assert!(pushed > 100, "turned {turned}: the push showed {pushed} times");
+    }
 }

@@ -19,6 +19,8 @@ NO_WAYPOINT = 0xFFFFFFFF
 _HEADER = struct.Struct("<4sIIIII QQdQ 5d II 4d 5Q")
 _VEHICLE = struct.Struct("<9dII")
 _FORCES = struct.Struct("<14dII")
+# Added at the end of a forces record (issue 15): the other vehicles' push.
+_FORCES_VEHICLES = struct.Struct("<2d")
 
 
 class LeaderModes:
@@ -73,7 +75,13 @@ def decode_state(buf: bytes, modes: LeaderModes) -> Dict[str, Any]:
         for i in range(n):
             f = _FORCES.unpack_from(buf, at + i * fbytes)
             v2 = lambda k: {"x": f[k], "y": f[k + 1]}  # noqa: E731
-            forces.append({"leader": v2(0), "neighbours": v2(2), "obstacles": v2(4), "obstacles_rotated": v2(6),
-                           "damping": v2(8), "control": v2(10), "force": f[12], "torque": f[13], "obstacles_sensed": f[14]})
+            one = {"leader": v2(0), "neighbours": v2(2), "obstacles": v2(4), "obstacles_rotated": v2(6),
+                   "damping": v2(8), "control": v2(10), "force": f[12], "torque": f[13], "obstacles_sensed": f[14]}
+            # Records are read by the sizes the header gives, so a server
+            # that writes more than we know, or less, still parses.
+            if fbytes >= _FORCES.size + _FORCES_VEHICLES.size:
+                vx, vy = _FORCES_VEHICLES.unpack_from(buf, at + i * fbytes + _FORCES.size)
+                one["vehicles"] = {"x": vx, "y": vy}
+            forces.append(one)
         m["forces"] = forces
     return m
