@@ -7,23 +7,37 @@ use formation_core::World;
 
 /// Runs `spec` for `duration` s; the world, and the last time the max
 /// formation error was 0.5 or more.
-fn run(mut world: World, duration: f64) -> (World, f64) {
+fn run(world: World, duration: f64) -> (World, f64) {
+    let (world, last_unsettled, _) = run_apart(world, duration);
+    (world, last_unsettled)
+}
+
+/// As [`run`], and the smallest distance between two axle centres over
+/// the run (bodies touch below twice the body radius).
+fn run_apart(mut world: World, duration: f64) -> (World, f64, f64) {
     let steps = (duration / world.params().dt).round() as u64;
     let mut last_unsettled = 0.0;
+    let mut closest = f64::INFINITY;
     for _ in 0..steps {
         world.step();
         if world.metrics().formation_error_max >= 0.5 {
             last_unsettled = world.time();
         }
+        let v = world.vehicles().to_vec();
+        for (i, a) in v.iter().enumerate() {
+            for b in &v[i + 1..] {
+                closest = closest.min((a.position() - b.position()).norm());
+            }
+        }
     }
-    (world, last_unsettled)
+    (world, last_unsettled, closest)
 }
 
-fn preset(name: &str, seed: u64, push: bool) -> (World, f64) {
+fn preset(name: &str, seed: u64, push: bool) -> (World, f64, f64) {
     let duration = presets::info(name).expect("preset exists").duration;
     let mut spec = presets::spec(name, seed).unwrap();
     spec.params.gains.vehicle_repulsion = push;
-    run(World::new(spec).unwrap(), duration)
+    run_apart(World::new(spec).unwrap(), duration)
 }
 
 #[test]
@@ -31,18 +45,30 @@ fn the_apart_presets_have_no_contact_and_still_settle() {
     for (name, seeds) in [("apart-triangle", 20), ("apart-crossing", 1), ("apart-passage", 1)] {
         let (mut with, mut without) = (0, 0);
         let (mut settle_with, mut settle_without) = (0.0f64, 0.0f64);
+        let (mut final_with, mut final_without) = (0.0f64, 0.0f64);
+        let (mut closest_with, mut closest_without) = (f64::INFINITY, f64::INFINITY);
         for seed in 1..=seeds {
-            let (w, settled) = preset(name, seed, true);
+            let (w, settled, closest) = preset(name, seed, true);
+            closest_with = closest_with.min(closest);
             let m = w.metrics();
             assert_eq!((m.vehicle_vehicle_contacts, m.vehicle_obstacle_contacts), (0, 0), "{name} seed {seed}");
             assert!(m.formation_error_max < 0.01, "{name} seed {seed}: final error {}", m.formation_error_max);
             with += m.contacts;
             settle_with = settle_with.max(settled);
-            let (w, settled) = preset(name, seed, false);
+            final_with = final_with.max(m.formation_error_max);
+            let (w, settled, closest) = preset(name, seed, false);
+            closest_without = closest_without.min(closest);
             without += w.metrics().contacts;
             settle_without = settle_without.max(settled);
+            final_without = final_without.max(w.metrics().formation_error_max);
         }
-        eprintln!("{name}: contacts {with} with the push, {without} without; settled by {settle_with:.1} s with, {settle_without:.1} s without");
+        eprintln!(
+            "{name}: contacts {with} with the push, {without} without; settled by {settle_with:.1} s with, {settle_without:.1} s without; \
+             final max error {final_with:.1e} with, {final_without:.1e} without; \
+             closest two bodies {closest_with:.2} apart with, {closest_without:.2} without (1.0 is touching)"
+        );
+        // The push keeps bodies farther apart than the paper's model does.
+        assert!(closest_with > closest_without, "{name}: {closest_with} with, {closest_without} without");
         // It is the push that keeps them apart where they would meet.
         if name != "apart-passage" {
             assert!(without > 0, "{name} has no contact to prevent");
