@@ -271,30 +271,25 @@ impl NeighbourList {
     pub fn row(&self, i: usize) -> &[u32] {
         &self.others[self.row_start[i] as usize..self.row_start[i + 1] as usize]
     }
-
-    /// Calls `pair(i, j)`, `i < j`, in ascending order, for every two discs
-    /// of `radius` around `centres` that overlap, given rows updated for
-    /// these centres with a reach of at least `2 * radius`.
-    pub fn overlapping_pairs(&self, centres: &[Vec2], radius: f64, mut pair: impl FnMut(usize, usize)) {
-        debug_assert!(2.0 * radius <= self.reach || self.reference.is_empty());
-        let limit2 = 4.0 * radius * radius;
-        for i in 0..self.row_start.len().saturating_sub(1) {
-            let row = self.row(i);
-            // Rows are ascending: the partners above `i` are a suffix.
-            let above = row.partition_point(|&j| (j as usize) < i);
-            for &j in &row[above..] {
-                if (centres[i] - centres[j as usize]).norm_squared() < limit2 {
-                    pair(i, j as usize);
-                }
-            }
-        }
-    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::rng::SplitMix64;
+
+    /// Every pair `i < j` of `pts` closer than `dist`, by brute force.
+    fn pairs_closer_than(pts: &[Vec2], dist: f64) -> Vec<(usize, usize)> {
+        let mut want = Vec::new();
+        for i in 0..pts.len() {
+            for j in i + 1..pts.len() {
+                if (pts[i] - pts[j]).norm() < dist {
+                    want.push((i, j));
+                }
+            }
+        }
+        want
+    }
 
     #[test]
     fn finds_exactly_the_pairs_brute_force_finds() {
@@ -305,17 +300,26 @@ mod tests {
             let mut grid = ContactGrid::default();
             let mut found = Vec::new();
             grid.overlapping_pairs(&pts, 0.5, |i, j| found.push((i, j)));
-            let mut want = Vec::new();
-            for i in 0..pts.len() {
-                for j in i + 1..pts.len() {
-                    if (pts[i] - pts[j]).norm() < 1.0 {
-                        want.push((i, j));
-                    }
-                }
-            }
+            let want = pairs_closer_than(&pts, 1.0);
             found.sort();
             assert!(!want.is_empty());
             assert_eq!(found, want, "seed {seed}");
+        }
+    }
+
+    #[test]
+    fn stays_exact_beyond_the_clamped_cells() {
+        // Far beyond `CELL_LIMIT` cells every centre falls in one edge cell
+        // (or a row or column of them): slower, still exact.
+        let mut rng = SplitMix64::new(8);
+        for corner in [Vec2::new(5e9, -5e9), Vec2::new(-3e9, 2e3), Vec2::new(0.0, 4e9)] {
+            let pts: Vec<Vec2> = (0..300).map(|_| corner + Vec2::new(rng.uniform(-8.0, 8.0), rng.uniform(-8.0, 8.0))).collect();
+            let mut found = Vec::new();
+            ContactGrid::default().overlapping_pairs(&pts, 0.5, |i, j| found.push((i, j)));
+            found.sort();
+            let want = pairs_closer_than(&pts, 1.0);
+            assert!(!want.is_empty());
+            assert_eq!(found, want, "around {corner:?}");
         }
     }
 
@@ -331,15 +335,7 @@ mod tests {
             let mut found = Vec::new();
             tracker.overlapping_pairs(&pts, 0.5, |i, j| found.push((i, j)));
             found.sort();
-            let mut want = Vec::new();
-            for i in 0..pts.len() {
-                for j in i + 1..pts.len() {
-                    if (pts[i] - pts[j]).norm() < 1.0 {
-                        want.push((i, j));
-                    }
-                }
-            }
-            assert_eq!(found, want, "step {step}");
+            assert_eq!(found, pairs_closer_than(&pts, 1.0), "step {step}");
         }
         assert!(tracker.rebuilds > 10 && tracker.rebuilds < 200, "{}", tracker.rebuilds);
     }
@@ -359,27 +355,13 @@ mod tests {
                 let row = list.row(i);
                 assert!(row.windows(2).all(|w| w[0] < w[1]), "row {i} ascending");
                 assert!(!row.contains(&(i as u32)));
-                for j in 0..pts.len() {
-                    if j != i && (pts[i] - pts[j]).norm() < reach {
-                        assert!(row.contains(&(j as u32)), "step {step}: {j} missing from row {i}");
-                    }
-                }
                 for &j in row {
                     assert!(list.row(j as usize).contains(&(i as u32)), "rows are symmetric");
                 }
             }
-            // The contacts read from the rows are exactly the contacts.
-            let mut found = Vec::new();
-            list.overlapping_pairs(&pts, 0.5, |i, j| found.push((i, j)));
-            let mut want = Vec::new();
-            for i in 0..pts.len() {
-                for j in i + 1..pts.len() {
-                    if (pts[i] - pts[j]).norm() < 1.0 {
-                        want.push((i, j));
-                    }
-                }
+            for (i, j) in pairs_closer_than(&pts, reach) {
+                assert!(list.row(i).contains(&(j as u32)), "step {step}: {j} missing from row {i}");
             }
-            assert_eq!(found, want, "step {step}");
         }
         assert!(list.rebuilds > 5 && list.rebuilds < 150, "{}", list.rebuilds);
     }

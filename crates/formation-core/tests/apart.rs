@@ -134,3 +134,47 @@ fn the_breakdown_shows_the_push_and_its_terms_add_up_to_the_control() {
         assert!(pushed > 100, "turned {turned}: the push showed {pushed} times");
     }
 }
+
+/// With the push on, the contacts come from the push's own pair search:
+/// still every one of them, at every step (a push too weak to keep these
+/// bodies apart, so that there are contacts to see).
+#[test]
+fn with_the_push_on_every_contact_is_still_seen() {
+    use formation_core::{ContactKind, SimEvent};
+    let mut crossing = presets::spec("apart-crossing", 1).unwrap();
+    crossing.params.gains.k_vv = 0.001;
+    let mut circle = presets::scattered_circle(300, 0, 5);
+    circle.params.gains.vehicle_repulsion = true;
+    circle.params.gains.k_vv = 0.001;
+    for (name, spec) in [("crossing", crossing), ("circle", circle)] {
+        let r = spec.params.vehicle.body_radius;
+        let mut world = World::new(spec).unwrap();
+        let (mut seen, mut begun) = (0, 0);
+        for _ in 0..600 {
+            world.step();
+            let v = world.vehicles().to_vec();
+            let mut touching = std::collections::BTreeSet::new();
+            for (i, a) in v.iter().enumerate() {
+                for (j, b) in v.iter().enumerate().skip(i + 1) {
+                    if (a.position() - b.position()).norm() < 2.0 * r {
+                        touching.insert((i, j));
+                    }
+                }
+            }
+            assert_eq!(world.metrics().active_contacts, touching.len(), "{name} at tick {}", world.tick());
+            for e in world.events() {
+                if let SimEvent::Contact(c) = e {
+                    if let ContactKind::VehicleVehicle { a, b } = c.kind {
+                        assert!(touching.contains(&(a, b)), "{name}: reported {a}-{b}, not touching");
+                        begun += 1;
+                    }
+                }
+            }
+            seen += touching.len();
+        }
+        // The circle's start overlaps (counted when the world is built);
+        // the crossing's contacts begin on the way.
+        assert!(seen > 0, "{name}: no contact to check");
+        assert!(name == "circle" || begun > 0, "{name}: no contact began");
+    }
+}
