@@ -107,6 +107,8 @@ pub struct World {
     error: Vec<f64>,
     forces: ForceArrays,
     obstacles_dirty: bool,
+    /// The push's gains changed since it was last computed.
+    push_dirty: bool,
 
     // Scratch for the next state, swapped in after each step: the
     // vehicles the vectorised step handed back, and the state.
@@ -187,6 +189,7 @@ impl World {
             error: vec![0.0; n],
             forces: ForceArrays::zeros(n),
             obstacles_dirty: false,
+            push_dirty: false,
             handed_back: vec![0; n],
             next: Kinematics::zeros(n),
             parallel: None,
@@ -313,6 +316,7 @@ impl World {
         self.params.gains = gains;
         self.obstacles.set_reach(Self::reach(&self.params));
         self.obstacles_dirty = true;
+        self.push_dirty = true;
         Ok(())
     }
 
@@ -368,6 +372,13 @@ impl World {
         self.events.clear();
         if self.obstacles_dirty {
             self.sense_obstacles();
+        }
+        // The push as the gains now say, not as they said at the last step
+        // (it may have been off then, or had another range).
+        if std::mem::take(&mut self.push_dirty) && self.params.gains.vehicle_repulsion {
+            self.sense_vehicles();
+            // Only the push was wanted here; the contacts are `derive`'s.
+            self.vv_next.clear();
         }
         let n = self.len();
         let l = self.params.vehicle.handle_distance;
@@ -532,11 +543,6 @@ impl World {
         let vv_next = &mut self.vv_next;
         let push = self.params.gains.vehicle_repulsion;
         if push {
-            // A body pushes a handle point at most `range + r` from its
-            // centre, and a handle point is `l` from its own centre.
-            let l = self.params.vehicle.handle_distance;
-            let reach = (self.params.gains.vehicle_range + r + l).max(2.0 * r);
-            self.neighbours.update(&self.centres, reach);
             self.sense_vehicles();
         } else {
             self.contact_tracker.overlapping_pairs(&self.centres, r, |a, b| {
@@ -576,10 +582,15 @@ impl World {
     /// (so linear in the vehicles), each by [`vehicle_repulsion`], summed
     /// in the row's ascending order. Each vehicle is summed alone, so large
     /// worlds split the pass into shares like the step. A faulted body
-    /// still pushes and touches; a faulted vehicle is not pushed.
+    /// still pushes and touches; a faulted vehicle is not pushed. Reads the
+    /// body centres of the last `derive`.
     fn sense_vehicles(&mut self) {
         let g = self.params.gains;
-        let r = self.params.vehicle.body_radius;
+        let (r, l) = (self.params.vehicle.body_radius, self.params.vehicle.handle_distance);
+        // A body pushes a handle point at most `range + r` from its centre,
+        // and a handle point is `l` from its own centre; the rows reach a
+        // body diameter at least, for the contacts.
+        self.neighbours.update(&self.centres, (g.vehicle_range + r + l).max(2.0 * r));
         let touch2 = 4.0 * r * r;
         let (now, ok, centres, rows) = (&self.now, &self.ok, &self.centres, &self.neighbours);
         let pass = move |start: usize, vv_x: &mut [f64], vv_y: &mut [f64], touching: &mut Vec<(u32, u32)>| {

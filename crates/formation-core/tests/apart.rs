@@ -178,3 +178,37 @@ fn with_the_push_on_every_contact_is_still_seen() {
         assert!(name == "circle" || begun > 0, "{name}: no contact began");
     }
 }
+
+/// Switched on (or re-tuned) while a world runs, the push's next step is
+/// the one a world started in that state with those gains takes: it is
+/// computed afresh, never left from when it was last on.
+#[test]
+fn the_push_changed_mid_run_acts_from_the_next_step() {
+    let spec = presets::spec("apart-crossing", 1).unwrap();
+    let mut world = World::new(spec.clone()).unwrap();
+    let set = |world: &mut World, on: bool, k_vv: f64| {
+        let mut g = world.params().gains;
+        g.vehicle_repulsion = on;
+        g.k_vv = k_vv;
+        world.set_gains(g).unwrap();
+    };
+    for (steps, on, k_vv) in [(132, true, 5.0), (5, false, 5.0), (1, true, 2.0), (1, true, 7.0)] {
+        for _ in 0..steps {
+            world.step();
+        }
+        set(&mut world, on, k_vv);
+        let mut fresh = spec.clone();
+        fresh.vehicles = world.vehicles().to_vec();
+        fresh.params.gains = world.params().gains;
+        let mut fresh = World::new(fresh).unwrap();
+        world.step();
+        fresh.step();
+        let bits = |w: &World| w.vehicles().iter().flat_map(|v| [v.x, v.y, v.theta, v.speed, v.omega].map(f64::to_bits)).collect::<Vec<_>>();
+        assert_eq!(bits(&world), bits(&fresh), "after switching to on={on}, k_vv={k_vv}");
+        let pushes = |w: &World| w.forces().iter().map(|f| (f.vehicles.x.to_bits(), f.vehicles.y.to_bits())).collect::<Vec<_>>();
+        assert_eq!(pushes(&world), pushes(&fresh));
+        if on {
+            assert!(world.forces().iter().any(|f| f.vehicles != formation_core::Vec2::zeros()), "no push to compare");
+        }
+    }
+}
