@@ -683,6 +683,7 @@ async fn the_vehicles_push_is_a_parameter_everywhere_and_keeps_bodies_apart() {
         (json!({ "gains": { "k_vv": 9, "vehicle_range": 0 } }), "gains.vehicle_range"),
         (json!({ "gains": { "vehicle_range": 2, "k_vv": -1 } }), "gains.k_vv"),
         (json!({ "gains": { "k_vv": f64::MAX } }), "gains.k_vv"),
+        (json!({ "gains": { "vehicle_range": 50.5 } }), "gains.vehicle_range"),
     ] {
         let (s, v) = srv.call("PATCH", &format!("/v1/sessions/{on}"), Some(patch.clone())).await;
         assert_eq!((s, v["field"].as_str()), (422, Some(field)), "{patch}: {v}");

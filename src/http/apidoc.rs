@@ -334,9 +334,10 @@ fn constrain(schemas: &mut Value, l: &Limits) {
     };
     let non_negative = json!({ "minimum": 0, "maximum": MAX_MAGNITUDE });
     let positive = json!({ "exclusiveMinimum": 0, "maximum": MAX_MAGNITUDE });
-    for f in ["k_vl", "k_iv", "k_ob", "k_f"] {
+    for f in ["k_vl", "k_iv", "k_ob", "k_f", "k_vv"] {
         set("GainsPatch", f, non_negative.clone());
     }
+    set("GainsPatch", "vehicle_range", json!({ "exclusiveMinimum": 0, "maximum": formation_core::params::MAX_VEHICLE_RANGE }));
     for f in ["clip", "sensing_range"] {
         set("GainsPatch", f, positive.clone());
     }

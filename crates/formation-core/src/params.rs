@@ -23,6 +23,11 @@ impl ParameterError {
 /// is a unit mistake, and would make sums lose all precision.
 pub const MAX_MAGNITUDE: f64 = 1.0e9;
 
+/// The largest `gains.vehicle_range`. The push is meant to be local (below
+/// the gap between places, docs/model.md); a range that spans the whole
+/// formation would make its pair search all-pairs, in time and memory.
+pub const MAX_VEHICLE_RANGE: f64 = 50.0;
+
 pub(crate) fn check_finite(field: &str, v: f64) -> Result<(), ParameterError> {
     if !v.is_finite() {
         return Err(ParameterError::new(field, format!("must be a finite number, got {v}")));
@@ -113,6 +118,12 @@ impl Gains {
         check_positive("gains.sensing_range", self.sensing_range)?;
         check_non_negative("gains.k_vv", self.k_vv)?;
         check_positive("gains.vehicle_range", self.vehicle_range)?;
+        if self.vehicle_range > MAX_VEHICLE_RANGE {
+            return Err(ParameterError::new(
+                "gains.vehicle_range",
+                format!("must be at most {MAX_VEHICLE_RANGE} (the push is local), got {}", self.vehicle_range),
+            ));
+        }
         Ok(())
     }
 }
