@@ -111,7 +111,7 @@ pub struct GainsPatch {
     /// `k_VV`, the other vehicles' repulsion, units²/s². Default 5.
     #[serde(default)]
     pub k_vv: Option<f64>,
-    /// `R_v`, the range of another vehicle's push, units. Default 3.
+    /// `R_v`, the range of another vehicle's push, units. Default 3, at most 50.
     #[serde(default)]
     pub vehicle_range: Option<f64>,
     /// Turn the other vehicles' push halfway towards the leader with the
