@@ -53,7 +53,7 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     assert!(report["obstacles_drawn"].as_u64().unwrap() > 0);
     // Centred on the leader, so the demo never drives out of sight.
     assert_eq!(report["follows"]["checked"], true);
-    assert!(report["follows"]["leader_off_centre_px"].as_f64().unwrap() < 20.0, "{}", report["follows"]);
+    assert!(report["follows"]["leader_off_centre_px"].as_f64().unwrap() < 0.5, "{}", report["follows"]);
     // A click sent the leader to the point clicked.
     let mode = &report["leader_after_click"];
     assert_eq!(mode["mode"], "go_to", "{mode}");

@@ -638,6 +638,8 @@ export class SessionView {
       this.drawObstacle(g, d ? moved(o, d.dx, d.dy) : o, o.id === this.selected);
     }
     this.drawPreview(g);
+    // The leader as this frame drew it (for tests: states arrive between frames).
+    this.drawnLeader = this.leader ? { ...this.leader.position } : null;
     this.drawLeader(g);
     const vehicles = this.vehiclesNow(now);
     g.strokeStyle = "rgba(120,150,180,0.35)";

@@ -131,10 +131,12 @@ withBrowser(async (browser) => {
       }));
       return { drawn: v.drawn, tick: cur.tick, pixels, beyond, background: at(2, 2), links: v.links.length, obstacles: v.obstacles.size, places: v.places.length };
     });
-    // It follows the leader from the start: the leader drawn at the middle.
+    // It follows the leader from the start: the leader drawn at the middle
+    // (the leader of the last frame drawn, as a state may have come since).
     report.follows = await page.evaluate(() => {
-      const v = window.formationView, [x, y] = v.toScreen(v.leader.position.x, v.leader.position.y);
-      return { checked: document.querySelector("input.follow").checked, leader_off_centre_px: Math.hypot(x - v.canvas.clientWidth / 2, y - v.canvas.clientHeight / 2) };
+      const v = window.formationView, [x, y] = v.toScreen(v.drawnLeader.x, v.drawnLeader.y);
+      const r = v.rect; // the canvas as that frame measured it
+      return { checked: document.querySelector("input.follow").checked, leader_off_centre_px: Math.hypot(x - r.width / 2, y - r.height / 2) };
     });
     report.ticks_drawn = [tickA, scene.drawn.tick];
     report.vehicles_drawn = scene.drawn.vehicles;
