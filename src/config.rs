@@ -210,6 +210,11 @@ pub struct Config {
     pub step_threads: usize,
     /// Log as JSON lines instead of text. Default off.
     pub log_json: bool,
+    /// Where a server that must have tokens (it listens beyond loopback)
+    /// and is given none keeps its own: the first start makes this file
+    /// with one new admin token. Default none: such a server refuses to
+    /// start. The container image sets it.
+    pub auto_tokens_file: Option<PathBuf>,
     /// Browser origins that may open WebSockets, send commands and read
     /// recordings across origins (`GET`, `HEAD`, `Range`): exact origins,
     /// or `scheme://host:*` for any port. Default: Foxglove's web apps and
@@ -424,14 +429,22 @@ impl Auth {
             .collect()
     }
 
+    /// Whether a server on `addr` must have tokens before it may start:
+    /// it has none, `addr` is beyond loopback, and it was not told to
+    /// serve open.
+    pub fn wanted_on(&self, addr: SocketAddr) -> bool {
+        self.open() && !addr.ip().is_loopback() && !self.insecure_no_auth
+    }
+
     /// Why the server must not start on `addr` with these settings, if it
     /// must not.
     pub fn refusal(&self, addr: SocketAddr) -> Option<String> {
-        (self.open() && !addr.ip().is_loopback() && !self.insecure_no_auth).then(|| {
+        self.wanted_on(addr).then(|| {
             format!(
                 "refusing to listen on {addr} with no API tokens: anyone who can reach it could drive and delete every session. \
-                 Give tokens (--tokens-file FILE, or FORMATION_TOKENS=role:token,...), listen on a loopback address \
-                 (127.0.0.1), or pass --insecure-no-auth true to serve it open anyway"
+                 Give tokens (--tokens-file FILE, or FORMATION_TOKENS=role:token,...), have the first start make one \
+                 (--auto-tokens-file FILE), listen on a loopback address (127.0.0.1), or pass --insecure-no-auth true \
+                 to serve it open anyway"
             )
         })
     }
@@ -457,6 +470,7 @@ impl Default for Config {
             fault_injection: false,
             step_threads: std::thread::available_parallelism().map_or(1, |n| n.get()).min(MAX_STEP_THREADS),
             log_json: false,
+            auto_tokens_file: None,
             origins: DEFAULT_ORIGINS.iter().map(|s| s.to_string()).collect(),
             allowed_hosts: Vec::new(),
             recorder: Some(crate::sinks::recorder::RecorderConfig::default()),
@@ -562,9 +576,12 @@ pub struct ServeArgs {
     /// Threads one large session's step may use, 1 to 64 (worlds of 16,384 vehicles or more are split) [default: the cores].
     #[arg(long, env = "FORMATION_STEP_THREADS")]
     pub step_threads: Option<usize>,
-    /// Log JSON lines instead of text.
+    /// Log JSON lines instead of text (the same as --log-format json).
     #[arg(long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_LOG_JSON")]
     pub log_json: Option<bool>,
+    /// Logs as text (coloured only on a terminal, and not with NO_COLOR set) or json (one object a line, for log shippers) [default: text].
+    #[arg(long, env = "FORMATION_LOG_FORMAT")]
+    pub log_format: Option<String>,
     /// Folder for MCAP recordings [default: recordings].
     #[arg(long, env = "FORMATION_RECORDINGS_DIR")]
     pub recordings_dir: Option<PathBuf>,
@@ -608,6 +625,10 @@ pub struct ServeArgs {
     /// API tokens as `ROLE:TOKEN,ROLE:TOKEN` (for the environment; a file keeps them out of process listings).
     #[arg(long, env = "FORMATION_TOKENS", hide_env_values = true)]
     pub tokens: Option<String>,
+    /// When the server listens beyond loopback and is given no tokens: keep them in this file, which the first start makes (mode 0600) with one new admin token, printed once with the dashboard's URL [default: none, such a server refuses to start; the container image sets /var/lib/formation/tokens].
+    // Empty is allowed (and means none), to turn the image's default off.
+    #[arg(long, env = "FORMATION_AUTO_TOKENS_FILE", value_parser = clap::builder::TypedValueParser::map(clap::builder::OsStringValueParser::new(), PathBuf::from))]
+    pub auto_tokens_file: Option<PathBuf>,
     /// Serve a non-loopback address with no tokens: open to anyone who reaches it.
     #[arg(long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_INSECURE_NO_AUTH")]
     pub insecure_no_auth: Option<bool>,
@@ -885,7 +906,17 @@ impl ServeArgs {
                 n @ 1..=MAX_STEP_THREADS => n,
                 n => return Err(bad("step_threads", format!("must be 1 to {MAX_STEP_THREADS}, got {n}"))),
             },
-            log_json: pick!(log_json, d.log_json),
+            log_json: match (self.log_format.as_deref(), self.log_json) {
+                (None, json) => json.unwrap_or(d.log_json),
+                (Some("json"), Some(false)) | (Some("text"), Some(true)) => {
+                    return Err(bad("log_format", "disagrees with --log-json; give one of them"))
+                }
+                (Some("json"), _) => true,
+                (Some("text"), _) => false,
+                (Some(other), _) => return Err(bad("log_format", format!("{other:?} is not a log format: text or json"))),
+            },
+            // Empty (FORMATION_AUTO_TOKENS_FILE="") turns the image's default off.
+            auto_tokens_file: self.auto_tokens_file.clone().filter(|p| !p.as_os_str().is_empty()),
             recorder,
         })
     }

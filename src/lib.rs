@@ -22,10 +22,12 @@ pub mod cluster;
 pub mod config;
 pub mod headless;
 pub mod http;
+pub mod probe;
 pub mod registry;
 pub mod session;
 pub mod sinks;
 pub mod telemetry;
+pub mod tokens_file;
 pub mod wire;
 
 pub use config::{Config, Limits};
@@ -57,8 +59,20 @@ pub async fn run(listener: TcpListener, config: Config, shutdown: impl Future<Ou
 
 /// [`run`] in two halves, for a caller that wants to say where the server
 /// is (the binary prints its URLs) before serving.
-pub async fn start(listener: TcpListener, config: Config) -> std::io::Result<Started> {
+pub async fn start(listener: TcpListener, mut config: Config) -> std::io::Result<Started> {
     let addr = listener.local_addr()?;
+    let mut auto_tokens = None;
+    if let (true, Some(path)) = (config.auth.wanted_on(addr), config.auto_tokens_file.clone()) {
+        let loaded = tokens_file::load_or_make(&path)
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("--auto-tokens-file: {e}")))?;
+        let insecure_no_auth = config.auth.insecure_no_auth;
+        config.auth = config::Auth::new(loaded.tokens).map_err(|e| {
+            std::io::Error::new(std::io::ErrorKind::InvalidData, format!("--auto-tokens-file: {}: {e}", path.display()))
+        })?;
+        config.auth.insecure_no_auth = insecure_no_auth;
+        tracing::info!(file = %path.display(), made = loaded.made.is_some(), "API tokens from the auto tokens file");
+        auto_tokens = Some(AutoTokens { file: path, made: loaded.made });
+    }
     if let Some(why) = config.auth.refusal(addr) {
         return Err(std::io::Error::new(std::io::ErrorKind::PermissionDenied, why));
     }
@@ -101,7 +115,7 @@ pub async fn start(listener: TcpListener, config: Config) -> std::io::Result<Sta
     } else {
         None
     };
-    Ok(Started { listener, addr, registry, demo, tls, cluster })
+    Ok(Started { listener, addr, registry, demo, tls, cluster, auto_tokens })
 }
 
 /// A server that has done its start-up work; [`Started::serve`] serves it.
@@ -112,6 +126,15 @@ pub struct Started {
     demo: Option<u64>,
     tls: Option<std::sync::Arc<tokio_rustls::rustls::ServerConfig>>,
     cluster: Option<cluster::Cluster>,
+    auto_tokens: Option<AutoTokens>,
+}
+
+/// The tokens a server keeps for itself (`--auto-tokens-file`).
+#[derive(Debug, Clone)]
+pub struct AutoTokens {
+    pub file: std::path::PathBuf,
+    /// The admin token, when this start made the file.
+    pub made: Option<String>,
 }
 
 impl Started {
@@ -132,6 +155,13 @@ impl Started {
     /// Whether it serves TLS (`https://`, `wss://`).
     pub fn tls(&self) -> bool {
         self.tls.is_some()
+    }
+
+    /// Where the tokens came from when they came from
+    /// `--auto-tokens-file`, with the admin token this start made there:
+    /// for the binary to show once (it is never logged).
+    pub fn auto_tokens(&self) -> Option<&AutoTokens> {
+        self.auto_tokens.as_ref()
     }
 
     /// Serves until `shutdown` completes (see [`run`]).

@@ -20,7 +20,7 @@ fn help_documents_every_setting() {
         "--max-waypoints", "--min-rate-hz", "--max-rate-hz", "--max-real-time-factor", "--max-body-bytes",
         "--max-ws-message-bytes", "--commands-per-second", "--max-clients-per-session", "--max-advance-steps",
         "--max-frame-rate-hz", "--ws-stall-timeout", "--ws-ping-interval", "--ws-default-frame-rate-hz",
-        "--late-tick-threshold-ms", "--fault-injection", "--log-json", "--recordings-dir", "--no-record",
+        "--late-tick-threshold-ms", "--fault-injection", "--log-json", "--log-format", "--auto-tokens-file", "--recordings-dir", "--no-record",
         "--record-rate-hz", "--scene-forces", "--recording-max-bytes", "--recording-max-seconds", "--origins",
         "--allowed-hosts", "--tokens-file", "--tokens", "--insecure-no-auth", "--step-threads", "--recording-compression",
         "--nats-url", "--node-name", "--nats-creds", "--nats-ca", "--nats-cert", "--nats-key", "--nats-connect-timeout",
@@ -115,4 +115,127 @@ fn the_binary_prunes_a_recordings_folder_that_starts_over_budget() {
     assert!(child.wait().unwrap().success());
     assert_eq!(left, names[3..].to_vec(), "the newest two are kept, the oldest three deleted");
     assert!(mine.exists(), "a file that is not one of ours is never touched");
+}
+
+/// Reads the lines the server prints before serving: the first (where it
+/// listens) and the rest up to the health line.
+fn printed(child: &mut std::process::Child) -> (String, Vec<String>) {
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let first = lines.next().unwrap().unwrap();
+    let mut rest = Vec::new();
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        let done = line.contains("health, metrics");
+        rest.push(line);
+        if done {
+            break;
+        }
+    }
+    std::thread::spawn(move || for _ in lines {});
+    (first, rest)
+}
+
+fn sigterm_and_wait(child: &mut std::process::Child) -> std::process::ExitStatus {
+    // SAFETY: signalling our own child.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGTERM);
+    }
+    child.wait().unwrap()
+}
+
+/// A server beyond loopback with no tokens and `--auto-tokens-file`, as
+/// the container image runs it: the first start makes an admin token,
+/// keeps it in the file (mode 0600), prints it once with the dashboard's
+/// URL that carries it, and the API wants it; the next start reads the
+/// same file and prints where it is instead. Logs to a pipe carry no
+/// colour codes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_first_start_beyond_loopback_makes_and_prints_an_admin_token() {
+    let dir = common::temp_dir("auto-tokens");
+    let file = dir.join("data").join("tokens");
+    let start = || {
+        Command::new(BIN)
+            .args(["--listen", "0.0.0.0:0", "--no-demo", "--recordings-dir"])
+            .arg(dir.join("recordings"))
+            .arg("--auto-tokens-file")
+            .arg(&file)
+            .env("RUST_LOG", "info")
+            .env_remove("NO_COLOR")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let mut child = start();
+    let (first, lines) = printed(&mut child);
+    let port = first.rsplit_once(':').unwrap().1.to_string();
+    assert!(first.contains("listening on http://0.0.0.0:"), "{first}");
+    let token = lines.iter().find_map(|l| l.strip_prefix("  admin token      ")).unwrap_or_else(|| panic!("no token in {lines:?}")).to_string();
+    assert_eq!(token.len(), 48, "{token}");
+    let dashboard = format!("  dashboard        http://127.0.0.1:{port}/#access_token={token}");
+    assert!(lines.iter().any(|l| l.starts_with(&dashboard)), "{lines:?}");
+    assert!(lines.iter().any(|l| l.contains(&file.display().to_string())), "{lines:?}");
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        assert_eq!(std::fs::metadata(&file).unwrap().permissions().mode() & 0o777, 0o600);
+    }
+    let base = format!("http://127.0.0.1:{port}");
+    let http = reqwest::Client::new();
+    let status = |t: Option<String>| {
+        let mut req = http.get(format!("{base}/v1/sessions"));
+        if let Some(t) = t {
+            req = req.bearer_auth(t);
+        }
+        async move { req.send().await.unwrap().status().as_u16() }
+    };
+    assert_eq!(status(None).await, 401);
+    assert_eq!(status(Some(token.clone())).await, 200);
+    assert!(sigterm_and_wait(&mut child).success());
+    let mut logs = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut logs).unwrap();
+    assert!(logs.contains("auto tokens file") && !logs.contains(&token), "the token is never logged: {logs}");
+    assert!(!logs.contains('\u{1b}'), "colour codes in logs to a pipe: {logs:?}");
+
+    let mut again = start();
+    let (_, lines) = printed(&mut again);
+    assert!(!lines.iter().any(|l| l.contains(&token)), "printed twice: {lines:?}");
+    assert!(lines.iter().any(|l| l.starts_with("  API tokens       in ") && l.contains("made on the first start")), "{lines:?}");
+    let port = lines.iter().find_map(|l| l.split("http://127.0.0.1:").nth(1)).unwrap().split('/').next().unwrap().to_string();
+    let base = format!("http://127.0.0.1:{port}");
+    let code = http.get(format!("{base}/v1/sessions")).bearer_auth(&token).send().await.unwrap().status().as_u16();
+    assert_eq!(code, 200);
+    assert!(sigterm_and_wait(&mut again).success());
+}
+
+/// `--log-format json` writes one JSON object a line; a format it does
+/// not know, or one that disagrees with `--log-json`, is refused naming
+/// the setting.
+#[test]
+fn logs_as_json_lines_on_request() {
+    let dir = common::temp_dir("json-logs");
+    let mut child = Command::new(BIN)
+        .args(["--listen", "127.0.0.1:0", "--no-demo", "--log-format", "json", "--recordings-dir"])
+        .arg(&dir)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let _ = printed(&mut child);
+    assert!(sigterm_and_wait(&mut child).success());
+    let mut logs = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut logs).unwrap();
+    let lines: Vec<&str> = logs.lines().collect();
+    assert!(lines.len() >= 2, "{logs}");
+    for line in lines {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"));
+        assert!(v["level"].is_string() && v["fields"].is_object(), "{line}");
+    }
+    for args in [&["--log-format", "yaml"][..], &["--log-format", "json", "--log-json", "false"]] {
+        let out = Command::new(BIN).args(["--listen", "127.0.0.1:0"]).args(args).output().unwrap();
+        assert!(!out.status.success());
+        let said = String::from_utf8_lossy(&out.stderr);
+        assert!(said.contains("log_format"), "{said}");
+    }
 }

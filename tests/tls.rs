@@ -91,3 +91,37 @@ async fn bad_certificate_files_are_refused_at_start() {
     let err = formation_server::start(listener, cfg).await.err().expect("refused");
     assert!(err.to_string().contains("--tls-cert"), "{err}");
 }
+
+/// The container's health probe (`formation-server healthcheck`) with no
+/// `--url` reads the server's settings from the environment, as the
+/// server does, and so asks a TLS server over TLS on its port; told to
+/// speak plain HTTP to it, it fails and says why.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_health_probe_follows_the_servers_tls_and_port() {
+    let c = certificate();
+    let mut cfg = test_config();
+    cfg.tls = Some(c.files.clone());
+    let mut srv = TestServer::start(cfg).await;
+    let probe = |args: &[&str], env: Vec<(&str, std::path::PathBuf)>| {
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"));
+        cmd.arg("healthcheck").args(args);
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        cmd.output().unwrap()
+    };
+    let settings =
+        vec![("FORMATION_LISTEN", srv.addr.to_string().into()), ("FORMATION_TLS_CERT", c.files.cert.clone()), ("FORMATION_TLS_KEY", c.files.key.clone())];
+    let out = tokio::task::spawn_blocking(move || probe(&[], settings)).await.unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let https = format!("https://{}", srv.addr);
+    let plain = format!("http://{}", srv.addr);
+    let (ok, bad) = tokio::task::spawn_blocking(move || (probe(&["--url", &https], vec![]), probe(&["--url", &plain, "--timeout", "2"], vec![])))
+        .await
+        .unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    assert!(!bad.status.success());
+    let said = String::from_utf8_lossy(&bad.stderr);
+    assert!(said.contains("/healthz"), "{said}");
+    srv.stop().await;
+}

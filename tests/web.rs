@@ -182,6 +182,12 @@ async fn the_dashboard_shows_what_a_token_allows() {
     assert_eq!((o["steer_visible"].as_bool(), o["settings_visible"].as_bool()), (Some(true), Some(true)), "{o}");
     assert_eq!(o["leader_after"]["mode"], "go_to", "{o}");
     assert_ne!(o["leader_before"], o["leader_after"]);
+    // A link carrying the operator's token: let in without asking, the
+    // token kept for the tab, and no longer in the address bar.
+    let c = &report["carried"];
+    assert_eq!((c["role"].as_str(), c["asked"].as_bool(), c["token_kept"].as_str()), (Some("operator"), Some(false), Some(OPERATOR)), "{c}");
+    let address = c["address"].as_str().unwrap();
+    assert!(!address.contains(OPERATOR) && address.ends_with("#/"), "{c}");
 }
 
 /// A server killed and started again on the same address: the open view

@@ -189,5 +189,19 @@ class SessionsPage {
   }
 }
 
-window.addEventListener("hashchange", route);
+/** A link that carries a token (`#access_token=…`, as the server prints
+ * it on its first start): the token is kept for this tab, and taken out of
+ * the address bar and the history. */
+function takeCarriedToken() {
+  const m = location.hash.match(/^#access_token=([^&]*)/);
+  if (!m) return;
+  api.token = decodeURIComponent(m[1]);
+  history.replaceState(null, "", `${location.pathname}${location.search}#/`);
+}
+
+takeCarriedToken();
+window.addEventListener("hashchange", () => {
+  takeCarriedToken();
+  route();
+});
 route();

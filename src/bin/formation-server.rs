@@ -4,7 +4,7 @@
 //!     formation-server [SETTINGS]             serve (see --help for every setting)
 //!     formation-server run PRESET [opts]      run a preset headless to CSV and SVG
 //!     formation-server presets                list the presets
-//!     formation-server healthcheck [--url]    exit 0 when /healthz answers 200
+//!     formation-server healthcheck [--url]    exit 0 when /healthz answers 200 (the server's own, by default)
 //!     formation-server write-api [--dir api]  regenerate the API contracts
 
 // Sessions allocate on one thread and their readers free on another;
@@ -12,8 +12,7 @@
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-use std::io::{Read, Write};
-use std::net::{TcpStream, ToSocketAddrs};
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -22,6 +21,7 @@ use clap::{Parser, Subcommand};
 use formation_core::presets;
 use formation_core::World;
 use formation_server::headless;
+use formation_server::AutoTokens;
 use formation_server::config::ServeArgs;
 use formation_server::http::apidoc;
 
@@ -56,8 +56,12 @@ enum Cmd {
     Presets,
     /// Exit 0 when the server's /healthz answers 200 (for container health checks).
     Healthcheck {
-        #[arg(long, env = "FORMATION_LISTEN", default_value = "127.0.0.1:8080")]
-        url: String,
+        /// The server to ask: host:port, http://host:port or https://host:port [default: the server this machine's settings describe (the FORMATION_* environment and FORMATION_CONFIG, as the server reads them): its port on loopback, over TLS when it serves TLS].
+        #[arg(long)]
+        url: Option<String>,
+        /// Seconds to wait for the connection, and again for the answer.
+        #[arg(long, default_value_t = 3.0)]
+        timeout: f64,
     },
     /// Run a recording again from its spec and command log, and check that
     /// every recorded /vehicles state comes out the same, bit for bit.
@@ -117,20 +121,21 @@ fn run_headless(preset: &str, seed: u64, duration: Option<f64>, every: u64, out:
     Ok(())
 }
 
-fn healthcheck(url: &str) -> Result<(), String> {
-    let addr = url.trim_start_matches("http://").trim_end_matches('/');
-    let sock = addr.to_socket_addrs().map_err(|e| format!("{addr}: {e}"))?.next().ok_or("no address")?;
-    let mut s = TcpStream::connect_timeout(&sock, Duration::from_secs(2)).map_err(|e| format!("{addr}: {e}"))?;
-    s.set_read_timeout(Some(Duration::from_secs(2))).map_err(|e| e.to_string())?;
-    s.write_all(format!("GET /healthz HTTP/1.0\r\nHost: {addr}\r\n\r\n").as_bytes()).map_err(|e| e.to_string())?;
-    let mut reply = String::new();
-    s.read_to_string(&mut reply).map_err(|e| e.to_string())?;
-    let status = reply.lines().next().unwrap_or("");
-    if status.split_whitespace().nth(1) == Some("200") {
-        Ok(())
-    } else {
-        Err(format!("/healthz answered {status:?}"))
+fn healthcheck(url: Option<&str>, timeout: f64) -> Result<(), String> {
+    use formation_server::probe::{healthz, Target};
+    if !(timeout.is_finite() && timeout > 0.0 && timeout <= 600.0) {
+        return Err(format!("--timeout: must be between 0 and 600 seconds, got {timeout}"));
     }
+    let target = match url {
+        Some(url) => Target::parse(url)?,
+        None => {
+            // The settings the server itself reads, from the same environment.
+            let settings = ServeArgs::try_parse_from(["formation-server"]).map_err(|e| e.to_string())?;
+            let config = settings.into_config().map_err(|e| format!("the server's settings: {e}"))?;
+            Target::listening_on(config.listen, config.tls.is_some())?
+        }
+    };
+    healthz(&target, Duration::from_secs_f64(timeout))
 }
 
 fn write_api(dir: &std::path::Path) -> Result<(), String> {
@@ -223,11 +228,13 @@ fn serve(args: ServeArgs) -> Result<(), String> {
     let config = args.into_config().map_err(|e| e.to_string())?;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=warn"));
+    // Logs go to stderr; stdout carries only the URLs to open. Colour only
+    // on a terminal, and never with NO_COLOR set (https://no-color.org).
     if config.log_json {
         tracing_subscriber::fmt().json().with_env_filter(filter).with_writer(std::io::stderr).init();
     } else {
-        // Logs go to stderr; stdout carries only the URLs to open.
-        tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+        let colour = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
+        tracing_subscriber::fmt().with_ansi(colour).with_env_filter(filter).with_writer(std::io::stderr).init();
     }
     formation_server::raise_fd_limit();
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(|e| e.to_string())?;
@@ -238,7 +245,21 @@ fn serve(args: ServeArgs) -> Result<(), String> {
         let addr = server.local_addr();
         let (http, ws) = if server.tls() { ("https", "wss") } else { ("http", "ws") };
         println!("formation-server {} listening on {http}://{addr}", env!("CARGO_PKG_VERSION"));
-        println!("  dashboard        {http}://{addr}/   (open it in a browser)");
+        // On every interface: the URLs below name this machine's loopback
+        // (in a container, the host's, as the port is published).
+        let addr = formation_server::probe::reachable(addr);
+        match server.auto_tokens() {
+            Some(AutoTokens { file, made: Some(token) }) => {
+                println!("  admin token      {token}");
+                println!("    (made on this first start and kept in {}; shown only now)", file.display());
+                println!("  dashboard        {http}://{addr}/#access_token={token}   (open it in a browser)");
+            }
+            Some(AutoTokens { file, made: None }) => {
+                println!("  API tokens       in {} (made on the first start)", file.display());
+                println!("  dashboard        {http}://{addr}/   (open it in a browser; it asks for a token)");
+            }
+            None => println!("  dashboard        {http}://{addr}/   (open it in a browser)"),
+        }
         println!("  API document     {http}://{addr}/openapi.json");
         println!("  sessions         {http}://{addr}/v1/sessions");
         println!("  health, metrics  {http}://{addr}/healthz  {http}://{addr}/metrics");
@@ -269,7 +290,7 @@ fn main() -> ExitCode {
             }
             Ok(())
         }
-        Some(Cmd::Healthcheck { url }) => healthcheck(&url),
+        Some(Cmd::Healthcheck { url, timeout }) => healthcheck(url.as_deref(), timeout),
         Some(Cmd::WriteApi { dir }) => write_api(&dir),
         Some(Cmd::Replay { file, fill }) => replay(&file, fill.as_deref()),
     };

@@ -49,5 +49,21 @@ withBrowser(async (browser) => {
       await context.close();
     }
   }
+  {
+    // A link that carries the token, as the server prints on a first start:
+    // no form, the token kept for the tab and gone from the address bar.
+    const context = await browser.createBrowserContext();
+    const page = await context.newPage();
+    page.on("pageerror", (e) => report.page_errors.push(String(e)));
+    await page.goto(`${base}#access_token=${encodeURIComponent(operator)}`, { waitUntil: "domcontentloaded" });
+    await page.waitForSelector("tr[data-session]", { timeout: 10000 });
+    report.carried = await page.evaluate(() => ({
+      role: document.body.dataset.role,
+      asked: !!document.getElementById("token-form"),
+      token_kept: sessionStorage.getItem("formation-token"),
+      address: location.href,
+    }));
+    await context.close();
+  }
   return report;
 });
