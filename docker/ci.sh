@@ -87,7 +87,8 @@ debian_image() {
     : >"$root/etc/hostname"
     tar --numeric-owner -C "$root" -c . | podman import -q \
         --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
-        --change 'CMD ["bash"]' - "localhost/$BASE" >/dev/null
+        --change 'CMD ["bash"]' - "localhost/$BASE" >"$STATE/import.log" 2>&1 \
+        || die "podman import failed (see $STATE/import.log)"
     rm -rf "$root"
     tag_both "$BASE"
 }

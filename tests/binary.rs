@@ -239,3 +239,27 @@ fn logs_as_json_lines_on_request() {
         assert!(said.contains("log_format"), "{said}");
     }
 }
+
+/// On a terminal the text logs are coloured, unless NO_COLOR is set
+/// (https://no-color.org); `script` (util-linux) gives the server a
+/// terminal.
+#[test]
+fn logs_are_coloured_only_on_a_terminal_without_no_color() {
+    let dir = common::temp_dir("colour");
+    let run = |no_color: Option<&str>| {
+        let line = format!("timeout -s TERM 3 {BIN} --listen 127.0.0.1:0 --no-demo --recordings-dir {}", dir.display());
+        let mut cmd = Command::new("script");
+        cmd.args(["-qec", &line, "/dev/null"]).env("RUST_LOG", "info").stdin(Stdio::null());
+        match no_color {
+            Some(v) => cmd.env("NO_COLOR", v),
+            None => cmd.env_remove("NO_COLOR"),
+        };
+        let out = cmd.output().expect("script (util-linux) runs");
+        let text = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(text.contains("server stopped"), "the server's logs did not come through the terminal: {text}");
+        text.contains("\u{1b}[")
+    };
+    assert!(run(None), "no colour on a terminal");
+    assert!(!run(Some("1")), "colour on a terminal with NO_COLOR=1");
+    assert!(run(Some("")), "an empty NO_COLOR turns colour off, which the convention says it must not");
+}
