@@ -28,7 +28,7 @@ mkdir -p "$STATE"
 export CONTAINERS_CONF="$STATE/containers.conf"
 [ -f "$CONTAINERS_CONF" ] || : >"$CONTAINERS_CONF"
 
-say() { printf '[container %s] %s\n' "$(date +%T)" "$*" >&2; }
+say() { printf '[container %s] %s\n' "$(date +%T)" "$*" >&"${SAY_FD:-2}"; }
 die() { say "error: $*"; exit 1; }
 
 # Settings under which a container runs on this machine, kept in a
@@ -167,10 +167,10 @@ expect() { # NAME, then a command that must succeed
     if "$@"; then pass "$name"; else fail "$name"; fi
 }
 URL="http://127.0.0.1:$PORT"
-CONTAINERS=(fc-plain fc-env fc-file fc-tls fc-json)
+CONTAINERS=(fc-plain fc-env fc-file fc-tls fc-json fc-ro)
 cleanup() {
     for c in "${CONTAINERS[@]}"; do podman rm -f -v -t 2 "$c" >/dev/null 2>&1 || true; done
-    podman volume rm -f fc-data >/dev/null 2>&1 || true
+    podman volume rm -f fc-data fc-ro-data >/dev/null 2>&1 || true
 }
 # Until GET URL answers 200, up to 30 s; extra curl arguments after the URL.
 wait_up() {
@@ -189,6 +189,10 @@ no_colour() { ! podman logs "$1" 2>&1 | grep -q $'\x1b\['; }
 check() {
     podman image exists "$IMAGE" || die "no image $IMAGE: run 'bash docker/ci.sh build' first"
     [ -s "$CONTAINERS_CONF" ] || engine_settings
+    # podman's own complaints (no systemd for health check timers, here)
+    # go to a log; what the checks say goes to the terminal.
+    exec 3>&2 2>>"$STATE/podman.log"
+    SAY_FD=3
     cleanup
     trap cleanup EXIT
     local out token
@@ -286,8 +290,24 @@ check() {
         python3 -c 'import json, sys; lines = open(sys.argv[1]).read().splitlines(); assert lines; [json.loads(l)["level"] for l in lines]' "$STATE/json.log"
     podman rm -f -v -t 2 fc-json >/dev/null
 
+    # 6. A read-only root file system, as deploy/kubernetes/ runs it:
+    # everything it writes is in the volume.
+    podman run -d --name fc-ro --read-only -p "127.0.0.1:$PORT:8080" -v fc-ro-data:/var/lib/formation "$IMAGE" >/dev/null
+    expect "with a read-only root file system it serves /healthz" wait_up "$URL/healthz"
+    mp=$(podman volume inspect fc-ro-data --format '{{.Mountpoint}}')
+    rec=
+    for _ in $(seq 1 40); do
+        rec=$(ls "$mp/recordings" 2>/dev/null | head -1)
+        [ -n "$rec" ] && break
+        sleep 0.5
+    done
+    expect "with a read-only root file system it records ($rec)" [ -n "$rec" ]
+    podman stop -t 15 fc-ro >/dev/null
+    expect "with a read-only root file system it stops with exit 0" [ "$(podman inspect fc-ro --format '{{.State.ExitCode}}')" = 0 ]
+    podman rm -f -v -t 2 fc-ro >/dev/null
+
     echo
-    echo "container checks of $IMAGE ($(podman image inspect "$IMAGE" --format '{{.Size}}' | awk '{printf "%.0f MB", $1 / 1e6}')):"
+    echo "container checks of $IMAGE ($(podman image inspect "$IMAGE" --format '{{.Size}}' | awk '{printf "%.0f MB", $1 / 1e6}'); podman's own messages in $STATE/podman.log):"
     printf '  %s\n' "${RESULTS[@]}"
     [ "$FAILED" = 0 ]
 }
