@@ -184,6 +184,14 @@ wait_up() {
 status() { curl -s -o /dev/null -w '%{http_code}' "$@"; }
 hex() { od -An -N24 -tx1 /dev/urandom | tr -d ' \n'; }
 healthy() { podman healthcheck run "$1" >/dev/null 2>&1; }
+# The first file in a volume's recordings folder (its mount point, $1),
+# waiting up to 20 s for one.
+first_recording() {
+    for _ in $(seq 1 40); do
+        ls "$1/recordings" 2>/dev/null | head -1 | grep . && return 0
+        sleep 0.5
+    done
+}
 no_colour() { ! podman logs "$1" 2>&1 | grep -q $'\x1b\['; }
 
 check() {
@@ -250,13 +258,9 @@ check() {
     expect "with a tokens file: 401 without a token, 200 with one" \
         [ "$(status "$URL/v1/sessions")/$(status -H "Authorization: Bearer $token" "$URL/v1/sessions")" = 401/200 ]
     expect "the HEALTHCHECK passes" healthy fc-file
-    local mp rec=
+    local mp rec
     mp=$(podman volume inspect fc-data --format '{{.Mountpoint}}')
-    for _ in $(seq 1 40); do
-        rec=$(ls "$mp/recordings" 2>/dev/null | head -1)
-        [ -n "$rec" ] && break
-        sleep 0.5
-    done
+    rec=$(first_recording "$mp")
     expect "a recording appears in the volume ($rec)" [ -n "$rec" ]
     local t0 took code
     t0=$(date +%s%N)
@@ -295,12 +299,7 @@ check() {
     podman run -d --name fc-ro --read-only -p "127.0.0.1:$PORT:8080" -v fc-ro-data:/var/lib/formation "$IMAGE" >/dev/null
     expect "with a read-only root file system it serves /healthz" wait_up "$URL/healthz"
     mp=$(podman volume inspect fc-ro-data --format '{{.Mountpoint}}')
-    rec=
-    for _ in $(seq 1 40); do
-        rec=$(ls "$mp/recordings" 2>/dev/null | head -1)
-        [ -n "$rec" ] && break
-        sleep 0.5
-    done
+    rec=$(first_recording "$mp")
     expect "with a read-only root file system it records ($rec)" [ -n "$rec" ]
     podman stop -t 15 fc-ro >/dev/null
     expect "with a read-only root file system it stops with exit 0" [ "$(podman inspect fc-ro --format '{{.State.ExitCode}}')" = 0 ]
