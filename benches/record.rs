@@ -12,7 +12,9 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Through
 use formation_core::formation::FormationSpec;
 use formation_core::rng::SplitMix64;
 use formation_core::{LeaderMode, ObstacleId, ObstacleShape, SimParameters, Vec2, VehicleState, World, WorldSpec};
-use formation_server::sinks::recorder::{state_record, write_recording, LocalRecordings, Record, RecorderConfig, StartInfo};
+use formation_server::sinks::recorder::{
+    state_record, write_recording, LocalRecordings, Record, RecorderConfig, StartInfo,
+};
 
 /// The load tool's kind of session: a circle formation started at random,
 /// following a leader round a square with an obstacle near each side.
@@ -21,10 +23,18 @@ fn world(n: usize) -> World {
     let radius = (3.0 * n as f64 / std::f64::consts::TAU).max(10.0);
     let formation = FormationSpec::circle(n, radius, 2, 0.0);
     let spread = 2.0 * radius;
-    let vehicles = (0..n).map(|_| VehicleState::at_rest(rng.uniform(-spread, spread), rng.uniform(-spread, spread), rng.uniform(-3.0, 3.0))).collect();
+    let vehicles = (0..n)
+        .map(|_| {
+            VehicleState::at_rest(rng.uniform(-spread, spread), rng.uniform(-spread, spread), rng.uniform(-3.0, 3.0))
+        })
+        .collect();
     let side = 6.0 * radius;
     let square = [Vec2::new(-side, -side), Vec2::new(side, -side), Vec2::new(side, side), Vec2::new(-side, side)];
-    let obstacles = square.iter().enumerate().map(|(i, &c)| (ObstacleId(i as u64 + 1), ObstacleShape::Circle { center: c * 0.5, radius: 4.0 })).collect();
+    let obstacles = square
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| (ObstacleId(i as u64 + 1), ObstacleShape::Circle { center: c * 0.5, radius: 4.0 }))
+        .collect();
     World::new(WorldSpec {
         params: SimParameters::default(),
         vehicles,
@@ -71,7 +81,10 @@ fn bench(c: &mut Criterion) {
         session += 1;
         let (path, bytes) = write_recording(&cfg, start(&w, session), records).unwrap();
         std::fs::remove_file(path).unwrap();
-        println!("record_state/{n}: {:.0} bytes on disk per vehicle-second at 10 states/s", bytes as f64 / (n as f64 * 60.0));
+        println!(
+            "record_state/{n}: {:.0} bytes on disk per vehicle-second at 10 states/s",
+            bytes as f64 / (n as f64 * 60.0)
+        );
         group.throughput(Throughput::Elements(1));
         group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, &n| {
             b.iter_custom(|iters| {
@@ -123,7 +136,15 @@ fn bench(c: &mut Criterion) {
 /// Writes `rounds` states to each of `recordings` recordings side by side
 /// on this thread, each recording's in runs of `batch`; the time it took,
 /// the files removed after.
-fn side_by_side(cfg: &RecorderConfig, w: &World, states: &[Record], session: u64, recordings: usize, batch: u64, rounds: u64) -> Duration {
+fn side_by_side(
+    cfg: &RecorderConfig,
+    w: &World,
+    states: &[Record],
+    session: u64,
+    recordings: usize,
+    batch: u64,
+    rounds: u64,
+) -> Duration {
     let starts = (0..recordings).map(|i| start(w, 1_000_000 * session + i as u64)).collect();
     let mut rec = LocalRecordings::create(cfg, starts).unwrap();
     let t = Instant::now();

@@ -92,7 +92,10 @@ impl Limits {
 
     pub fn check_rate(&self, field: &str, rate_hz: f64) -> Result<f64, SessionError> {
         if !(rate_hz >= self.min_rate_hz && rate_hz <= self.max_rate_hz) {
-            return Err(SessionError::limit(field, format!("must be between {} and {} Hz, got {rate_hz}", self.min_rate_hz, self.max_rate_hz)));
+            return Err(SessionError::limit(
+                field,
+                format!("must be between {} and {} Hz, got {rate_hz}", self.min_rate_hz, self.max_rate_hz),
+            ));
         }
         Ok(rate_hz)
     }
@@ -112,7 +115,10 @@ impl Limits {
 
     pub fn check_frame_rate(&self, field: &str, rate: f64) -> Result<f64, SessionError> {
         if !(rate > 0.0 && rate <= self.max_frame_rate_hz) {
-            return Err(SessionError::limit(field, format!("must be above 0 and at most {}, got {rate}", self.max_frame_rate_hz)));
+            return Err(SessionError::limit(
+                field,
+                format!("must be above 0 and at most {}, got {rate}", self.max_frame_rate_hz),
+            ));
         }
         Ok(rate)
     }
@@ -177,7 +183,10 @@ fn check_origin(o: &str) -> Result<String, ConfigError> {
             && port.is_none_or(|p| p == "*" || (!p.is_empty() && p.len() <= 5 && p.bytes().all(|b| b.is_ascii_digit())))
     });
     if !ok {
-        return Err(bad("origins", format!("{o:?} is not an origin like https://app.foxglove.dev or http://localhost:*")));
+        return Err(bad(
+            "origins",
+            format!("{o:?} is not an origin like https://app.foxglove.dev or http://localhost:*"),
+        ));
     }
     Ok(o.to_string())
 }
@@ -411,7 +420,8 @@ impl Auth {
             if line.is_empty() || line.starts_with('#') {
                 continue;
             }
-            let (role, token) = line.split_once(char::is_whitespace).ok_or_else(|| format!("{source}:{}: want `ROLE TOKEN`", n + 1))?;
+            let (role, token) =
+                line.split_once(char::is_whitespace).ok_or_else(|| format!("{source}:{}: want `ROLE TOKEN`", n + 1))?;
             out.push((role.parse().map_err(|e| format!("{source}:{}: {e}", n + 1))?, token.trim().to_string()));
         }
         Ok(out)
@@ -716,13 +726,15 @@ impl ServeArgs {
     /// These settings over `base`: every setting given here wins, every
     /// other comes from `base`.
     pub fn over(self, base: ServeArgs) -> Result<ServeArgs, ConfigError> {
-        let (serde_json::Value::Object(mut merged), serde_json::Value::Object(mine)) =
-            (serde_json::to_value(base).expect("settings serialise"), serde_json::to_value(&self).expect("settings serialise"))
-        else {
+        let (serde_json::Value::Object(mut merged), serde_json::Value::Object(mine)) = (
+            serde_json::to_value(base).expect("settings serialise"),
+            serde_json::to_value(&self).expect("settings serialise"),
+        ) else {
             unreachable!("settings serialise as objects")
         };
         merged.extend(mine.into_iter().filter(|(_, v)| !v.is_null()));
-        let mut out: ServeArgs = serde_json::from_value(serde_json::Value::Object(merged)).map_err(|e| bad("settings", e.to_string()))?;
+        let mut out: ServeArgs =
+            serde_json::from_value(serde_json::Value::Object(merged)).map_err(|e| bad("settings", e.to_string()))?;
         out.config = self.config;
         Ok(out)
     }
@@ -732,8 +744,10 @@ impl ServeArgs {
     pub fn into_config(self) -> Result<Config, ConfigError> {
         let args = match &self.config {
             Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|e| bad("--config", format!("{}: {e}", path.display())))?;
-                let file = toml::from_str::<ServeArgs>(&text).map_err(|e| bad("--config", format!("{}: {e}", path.display())))?;
+                let text =
+                    std::fs::read_to_string(path).map_err(|e| bad("--config", format!("{}: {e}", path.display())))?;
+                let file = toml::from_str::<ServeArgs>(&text)
+                    .map_err(|e| bad("--config", format!("{}: {e}", path.display())))?;
                 self.over(file)?
             }
             None => self,
@@ -756,11 +770,17 @@ impl ServeArgs {
         }
         let max_vertices = at_least_one("max_vertices", pick!(max_vertices, dl.max_vertices))?;
         if max_vertices > dl.max_vertices {
-            return Err(bad("max_vertices", format!("at most {} (the core's own limit), got {max_vertices}", dl.max_vertices)));
+            return Err(bad(
+                "max_vertices",
+                format!("at most {} (the core's own limit), got {max_vertices}", dl.max_vertices),
+            ));
         }
         let max_waypoints = at_least_one("max_waypoints", pick!(max_waypoints, dl.max_waypoints))?;
         if max_waypoints > dl.max_waypoints {
-            return Err(bad("max_waypoints", format!("at most {} (the core's own limit), got {max_waypoints}", dl.max_waypoints)));
+            return Err(bad(
+                "max_waypoints",
+                format!("at most {} (the core's own limit), got {max_waypoints}", dl.max_waypoints),
+            ));
         }
         let limits = Limits {
             max_sessions: at_least_one("max_sessions", pick!(max_sessions, dl.max_sessions))?,
@@ -768,14 +788,23 @@ impl ServeArgs {
             max_obstacles: pick!(max_obstacles, dl.max_obstacles),
             max_total_vehicles: at_least_one("max_total_vehicles", pick!(max_total_vehicles, dl.max_total_vehicles))?,
             max_total_obstacles: pick!(max_total_obstacles, dl.max_total_obstacles),
-            session_creates_per_second: positive("session_creates_per_second", pick!(session_creates_per_second, dl.session_creates_per_second))?,
+            session_creates_per_second: positive(
+                "session_creates_per_second",
+                pick!(session_creates_per_second, dl.session_creates_per_second),
+            )?,
             max_vertices,
             max_waypoints,
             min_rate_hz,
             max_rate_hz,
-            max_real_time_factor: positive("max_real_time_factor", pick!(max_real_time_factor, dl.max_real_time_factor))?,
+            max_real_time_factor: positive(
+                "max_real_time_factor",
+                pick!(max_real_time_factor, dl.max_real_time_factor),
+            )?,
             max_body_bytes: at_least_one("max_body_bytes", pick!(max_body_bytes, dl.max_body_bytes))?,
-            max_ws_message_bytes: at_least_one("max_ws_message_bytes", pick!(max_ws_message_bytes, dl.max_ws_message_bytes))?,
+            max_ws_message_bytes: at_least_one(
+                "max_ws_message_bytes",
+                pick!(max_ws_message_bytes, dl.max_ws_message_bytes),
+            )?,
             commands_per_second: positive("commands_per_second", pick!(commands_per_second, dl.commands_per_second))?,
             max_clients_per_session: pick!(max_clients_per_session, dl.max_clients_per_session),
             max_advance_steps: at_least_one("max_advance_steps", pick!(max_advance_steps, dl.max_advance_steps))?,
@@ -784,7 +813,10 @@ impl ServeArgs {
         let ws_default_frame_rate_hz =
             positive("ws_default_frame_rate_hz", pick!(ws_default_frame_rate_hz, d.ws_default_frame_rate_hz))?;
         if ws_default_frame_rate_hz > limits.max_frame_rate_hz {
-            return Err(bad("ws_default_frame_rate_hz", format!("{ws_default_frame_rate_hz} is above max_frame_rate_hz")));
+            return Err(bad(
+                "ws_default_frame_rate_hz",
+                format!("{ws_default_frame_rate_hz} is above max_frame_rate_hz"),
+            ));
         }
         let late_ms = pick!(late_tick_threshold_ms, d.late_tick_threshold.as_secs_f64() * 1e3);
         let rd = crate::sinks::recorder::RecorderConfig::default();
@@ -804,7 +836,10 @@ impl ServeArgs {
                     None => rd.compression,
                 },
                 max_bytes: at_least_one("recording_max_bytes", pick!(recording_max_bytes, rd.max_bytes))?,
-                max_duration: seconds("recording_max_seconds", pick!(recording_max_seconds, rd.max_duration.as_secs_f64()))?,
+                max_duration: seconds(
+                    "recording_max_seconds",
+                    pick!(recording_max_seconds, rd.max_duration.as_secs_f64()),
+                )?,
                 retention: crate::sinks::recorder::files::Retention {
                     max_total_bytes: pick!(recordings_max_total_bytes, rd.retention.max_total_bytes),
                     max_age: match self.recordings_max_age_seconds {
@@ -816,16 +851,21 @@ impl ServeArgs {
             })
         };
         let origins = match &self.origins {
-            Some(list) => list.split(',').map(str::trim).filter(|o| !o.is_empty()).map(check_origin).collect::<Result<_, _>>()?,
+            Some(list) => {
+                list.split(',').map(str::trim).filter(|o| !o.is_empty()).map(check_origin).collect::<Result<_, _>>()?
+            }
             None => d.origins.clone(),
         };
         let allowed_hosts = match &self.allowed_hosts {
-            Some(list) => list.split(',').map(str::trim).filter(|h| !h.is_empty()).map(|h| h.to_ascii_lowercase()).collect(),
+            Some(list) => {
+                list.split(',').map(str::trim).filter(|h| !h.is_empty()).map(|h| h.to_ascii_lowercase()).collect()
+            }
             None => d.allowed_hosts.clone(),
         };
         let mut tokens = Vec::new();
         if let Some(path) = &self.tokens_file {
-            let text = std::fs::read_to_string(path).map_err(|e| bad("tokens_file", format!("{}: {e}", path.display())))?;
+            let text =
+                std::fs::read_to_string(path).map_err(|e| bad("tokens_file", format!("{}: {e}", path.display())))?;
             tokens.extend(Auth::parse_lines(&text, &path.display().to_string()).map_err(|e| bad("tokens_file", e))?);
         }
         if let Some(list) = &self.tokens {
@@ -836,8 +876,14 @@ impl ServeArgs {
         let dc = d.connections;
         let connections = ConnectionLimits {
             max_total: at_least_one("max_connections", pick!(max_connections, dc.max_total))?,
-            max_per_address: at_least_one("max_connections_per_address", pick!(max_connections_per_address, dc.max_per_address))?,
-            header_read_timeout: seconds("header_read_timeout", pick!(header_read_timeout, dc.header_read_timeout.as_secs_f64()))?,
+            max_per_address: at_least_one(
+                "max_connections_per_address",
+                pick!(max_connections_per_address, dc.max_per_address),
+            )?,
+            header_read_timeout: seconds(
+                "header_read_timeout",
+                pick!(header_read_timeout, dc.header_read_timeout.as_secs_f64()),
+            )?,
         };
         let tls = match (&self.tls_cert, &self.tls_key) {
             (Some(cert), Some(key)) => Some(TlsFiles { cert: cert.clone(), key: key.clone() }),
@@ -913,7 +959,9 @@ impl ServeArgs {
                 }
                 (Some("json"), _) => true,
                 (Some("text"), _) => false,
-                (Some(other), _) => return Err(bad("log_format", format!("{other:?} is not a log format: text or json"))),
+                (Some(other), _) => {
+                    return Err(bad("log_format", format!("{other:?} is not a log format: text or json")))
+                }
             },
             // Empty (FORMATION_AUTO_TOKENS_FILE="") turns the image's default off.
             auto_tokens_file: self.auto_tokens_file.clone().filter(|p| !p.as_os_str().is_empty()),
@@ -945,7 +993,9 @@ mod tests {
         let e = ServeArgs { config: Some(path.clone()), ..Default::default() }.into_config().unwrap_err();
         assert!(e.to_string().contains("max_sesions"), "{e}");
 
-        let e = ServeArgs { min_rate_hz: Some(10.0), max_rate_hz: Some(5.0), ..Default::default() }.into_config().unwrap_err();
+        let e = ServeArgs { min_rate_hz: Some(10.0), max_rate_hz: Some(5.0), ..Default::default() }
+            .into_config()
+            .unwrap_err();
         assert_eq!(e.setting, "min_rate_hz", "{e}");
         let e = ServeArgs { max_vertices: Some(1 << 20), ..Default::default() }.into_config().unwrap_err();
         assert_eq!(e.setting, "max_vertices", "{e}");
@@ -976,8 +1026,13 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("formation-tokens-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("tokens");
-        std::fs::write(&file, "# who may do what\nviewer  watch-only-0123456789\n\nadmin all-of-it-0123456789\n").unwrap();
-        let args = ServeArgs { tokens_file: Some(file.clone()), tokens: Some("operator:drive-it-0123456789".into()), ..Default::default() };
+        std::fs::write(&file, "# who may do what\nviewer  watch-only-0123456789\n\nadmin all-of-it-0123456789\n")
+            .unwrap();
+        let args = ServeArgs {
+            tokens_file: Some(file.clone()),
+            tokens: Some("operator:drive-it-0123456789".into()),
+            ..Default::default()
+        };
         let cfg = args.into_config().unwrap();
         assert_eq!(cfg.auth.role("watch-only-0123456789"), Some(Role::Viewer));
         assert_eq!(cfg.auth.role("drive-it-0123456789"), Some(Role::Operator));
@@ -998,9 +1053,14 @@ mod tests {
 
     #[test]
     fn origins_are_checked() {
-        let c = ServeArgs { origins: Some("https://a.example, http://[::1]:*,http://localhost:8080".into()), ..Default::default() };
+        let c = ServeArgs {
+            origins: Some("https://a.example, http://[::1]:*,http://localhost:8080".into()),
+            ..Default::default()
+        };
         assert_eq!(c.into_config().unwrap().origins, ["https://a.example", "http://[::1]:*", "http://localhost:8080"]);
-        for bad in ["a.example", "https://a.example/x", "https://*.example", "http://localhost:80a", "http://[::1", "ftp://a"] {
+        for bad in
+            ["a.example", "https://a.example/x", "https://*.example", "http://localhost:80a", "http://[::1", "ftp://a"]
+        {
             let e = ServeArgs { origins: Some(bad.into()), ..Default::default() }.into_config().unwrap_err();
             assert_eq!(e.setting, "origins", "{bad}: {e}");
         }
@@ -1026,7 +1086,11 @@ mod tests {
             ServeArgs { recording_compression: Some("gzip".into()), ..Default::default() },
         ] {
             let e = bad.into_config().unwrap_err();
-            assert!(["recorder_priority", "recordings_max_age_seconds", "recording_compression"].contains(&e.setting.as_str()), "{e}");
+            assert!(
+                ["recorder_priority", "recordings_max_age_seconds", "recording_compression"]
+                    .contains(&e.setting.as_str()),
+                "{e}"
+            );
         }
         assert!(ServeArgs { no_record: Some(true), ..Default::default() }.into_config().unwrap().recorder.is_none());
     }
@@ -1034,20 +1098,33 @@ mod tests {
     #[test]
     fn cluster_settings_are_checked() {
         assert_eq!(ServeArgs::default().into_config().unwrap().cluster, None);
-        let args = ServeArgs { nats_url: Some("nats://127.0.0.1:4222".into()), node_name: Some("node-a_1".into()), ..Default::default() };
+        let args = ServeArgs {
+            nats_url: Some("nats://127.0.0.1:4222".into()),
+            node_name: Some("node-a_1".into()),
+            ..Default::default()
+        };
         let c = args.into_config().unwrap().cluster.unwrap();
         assert_eq!((c.nats_url.as_str(), c.node.as_str()), ("nats://127.0.0.1:4222", "node-a_1"));
         for bad_name in ["", "a.b", "a b", "*", ">", &"n".repeat(65)] {
-            let e = ServeArgs { nats_url: Some("nats://x".into()), node_name: Some(bad_name.into()), ..Default::default() }.into_config().unwrap_err();
+            let e =
+                ServeArgs { nats_url: Some("nats://x".into()), node_name: Some(bad_name.into()), ..Default::default() }
+                    .into_config()
+                    .unwrap_err();
             assert_eq!(e.setting, "node_name", "{bad_name:?}");
         }
         let e = ServeArgs { node_name: Some("a".into()), ..Default::default() }.into_config().unwrap_err();
         assert_eq!(e.setting, "node_name");
         assert!(e.message.contains("--nats-url"), "{e}");
-        let e = ServeArgs { nats_url: Some("nats://x".into()), nats_cert: Some("c.pem".into()), ..Default::default() }.into_config().unwrap_err();
+        let e = ServeArgs { nats_url: Some("nats://x".into()), nats_cert: Some("c.pem".into()), ..Default::default() }
+            .into_config()
+            .unwrap_err();
         assert_eq!(e.setting, "nats_key");
         // The default name is the host's, made a valid token.
-        let c = ServeArgs { nats_url: Some("nats://x".into()), ..Default::default() }.into_config().unwrap().cluster.unwrap();
+        let c = ServeArgs { nats_url: Some("nats://x".into()), ..Default::default() }
+            .into_config()
+            .unwrap()
+            .cluster
+            .unwrap();
         assert!(check_node_name(&c.node).is_ok(), "{:?}", c.node);
     }
 

@@ -82,7 +82,19 @@ pub fn write_csv(t: &Trajectory, out: &mut impl Write) -> io::Result<()> {
             writeln!(
                 out,
                 "{},{},{},{},{},{},{},{},{},{},{},{},{}",
-                s.tick, s.time, i + 1, v.x, v.y, v.theta, v.speed, v.omega, h.x, h.y, s.errors[i], s.leader.x, s.leader.y
+                s.tick,
+                s.time,
+                i + 1,
+                v.x,
+                v.y,
+                v.theta,
+                v.speed,
+                v.omega,
+                h.x,
+                h.y,
+                s.errors[i],
+                s.leader.x,
+                s.leader.y
             )?;
         }
     }
@@ -104,9 +116,8 @@ pub fn write_metrics_csv(t: &Trajectory, out: &mut impl Write) -> io::Result<()>
     Ok(())
 }
 
-const COLOURS: &[&str] = &[
-    "#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f",
-];
+const COLOURS: &[&str] =
+    &["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f"];
 
 /// Draws the obstacles, the leader's path, every vehicle's trajectory, the
 /// starts (filled) and the final formation with its links, as SVG.
@@ -132,9 +143,17 @@ pub fn svg(t: &Trajectory, world: &World, title: &str) -> String {
     let px = |p: Vec2| (margin + (p.x - lo.x) * s, h - margin - (p.y - lo.y) * s);
 
     let mut o = String::new();
-    let _ = writeln!(o, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0}" height="{h:.0}" viewBox="0 0 {w:.0} {h:.0}" font-family="sans-serif" font-size="12">"#);
+    let _ = writeln!(
+        o,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0}" height="{h:.0}" viewBox="0 0 {w:.0} {h:.0}" font-family="sans-serif" font-size="12">"#
+    );
     let _ = writeln!(o, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(o, r##"<defs><clipPath id="plot"><rect x="{margin}" y="{margin}" width="{:.1}" height="{:.1}"/></clipPath></defs>"##, w - 2.0 * margin, h - 2.0 * margin);
+    let _ = writeln!(
+        o,
+        r##"<defs><clipPath id="plot"><rect x="{margin}" y="{margin}" width="{:.1}" height="{:.1}"/></clipPath></defs>"##,
+        w - 2.0 * margin,
+        h - 2.0 * margin
+    );
     // Axes with ticks at round numbers.
     let step = nice_step((hi - lo).amax() / 8.0);
     let _ = writeln!(o, r##"<g stroke="#ddd" stroke-width="1">"##);
@@ -142,14 +161,23 @@ pub fn svg(t: &Trajectory, world: &World, title: &str) -> String {
     while x <= hi.x {
         let (a, _) = px(Vec2::new(x, lo.y));
         let _ = writeln!(o, r#"<line x1="{a:.1}" y1="{margin}" x2="{a:.1}" y2="{:.1}"/>"#, h - margin);
-        let _ = writeln!(o, r##"<text x="{a:.1}" y="{:.1}" text-anchor="middle" stroke="none" fill="#555">{x}</text>"##, h - margin + 16.0);
+        let _ = writeln!(
+            o,
+            r##"<text x="{a:.1}" y="{:.1}" text-anchor="middle" stroke="none" fill="#555">{x}</text>"##,
+            h - margin + 16.0
+        );
         x += step;
     }
     let mut y = (lo.y / step).ceil() * step;
     while y <= hi.y {
         let (_, b) = px(Vec2::new(lo.x, y));
         let _ = writeln!(o, r#"<line x1="{margin}" y1="{b:.1}" x2="{:.1}" y2="{b:.1}"/>"#, w - margin);
-        let _ = writeln!(o, r##"<text x="{:.1}" y="{:.1}" text-anchor="end" stroke="none" fill="#555">{y}</text>"##, margin - 6.0, b + 4.0);
+        let _ = writeln!(
+            o,
+            r##"<text x="{:.1}" y="{:.1}" text-anchor="end" stroke="none" fill="#555">{y}</text>"##,
+            margin - 6.0,
+            b + 4.0
+        );
         y += step;
     }
     let _ = writeln!(o, "</g>");
@@ -158,19 +186,38 @@ pub fn svg(t: &Trajectory, world: &World, title: &str) -> String {
         let _ = writeln!(o, "{}", obstacle_svg(shape, &px, s));
     }
     // The leader's path as sampled, and its waypoints.
-    let path: Vec<String> = t.samples.iter().map(|p| { let (a, b) = px(p.leader); format!("{a:.1},{b:.1}") }).collect();
-    let _ = writeln!(o, r##"<polyline points="{}" fill="none" stroke="#0050ff" stroke-width="1.5" stroke-dasharray="6 3"/>"##, path.join(" "));
+    let path: Vec<String> = t
+        .samples
+        .iter()
+        .map(|p| {
+            let (a, b) = px(p.leader);
+            format!("{a:.1},{b:.1}")
+        })
+        .collect();
+    let _ = writeln!(
+        o,
+        r##"<polyline points="{}" fill="none" stroke="#0050ff" stroke-width="1.5" stroke-dasharray="6 3"/>"##,
+        path.join(" ")
+    );
     if let LeaderMode::Path { waypoints, .. } = &world.leader().mode {
         for wp in waypoints {
             let (a, b) = px(*wp);
-            let _ = writeln!(o, r##"<rect x="{:.1}" y="{:.1}" width="6" height="6" fill="#0050ff"/>"##, a - 3.0, b - 3.0);
+            let _ =
+                writeln!(o, r##"<rect x="{:.1}" y="{:.1}" width="6" height="6" fill="#0050ff"/>"##, a - 3.0, b - 3.0);
         }
     }
     let n = t.samples.first().map_or(0, |s| s.handles.len());
     let stride = (n / 200).max(1);
     for i in (0..n).step_by(stride) {
         let c = COLOURS[i % COLOURS.len()];
-        let pts: Vec<String> = t.samples.iter().map(|p| { let (a, b) = px(p.handles[i]); format!("{a:.1},{b:.1}") }).collect();
+        let pts: Vec<String> = t
+            .samples
+            .iter()
+            .map(|p| {
+                let (a, b) = px(p.handles[i]);
+                format!("{a:.1},{b:.1}")
+            })
+            .collect();
         let _ = writeln!(o, r#"<polyline points="{}" fill="none" stroke="{c}" stroke-width="1.2"/>"#, pts.join(" "));
     }
     if let (Some(first), Some(last)) = (t.samples.first(), t.samples.last()) {
@@ -179,7 +226,10 @@ pub fn svg(t: &Trajectory, world: &World, title: &str) -> String {
             for j in f.spec().vehicles[i].neighbours.iter().map(|l| l.index) {
                 let (a, b) = px(last.handles[i]);
                 let (c, d) = px(last.handles[j]);
-                let _ = writeln!(o, r##"<line x1="{a:.1}" y1="{b:.1}" x2="{c:.1}" y2="{d:.1}" stroke="#888" stroke-width="0.8"/>"##);
+                let _ = writeln!(
+                    o,
+                    r##"<line x1="{a:.1}" y1="{b:.1}" x2="{c:.1}" y2="{d:.1}" stroke="#888" stroke-width="0.8"/>"##
+                );
             }
         }
         let r = (world.params().vehicle.body_radius * s).max(2.5);
@@ -190,32 +240,72 @@ pub fn svg(t: &Trajectory, world: &World, title: &str) -> String {
             let v = last.vehicles[i];
             let (a, b) = px(v.position());
             let (hx, hy) = px(last.handles[i]);
-            let _ = writeln!(o, r#"<circle cx="{a:.1}" cy="{b:.1}" r="{r:.1}" fill="white" stroke="{c}" stroke-width="1.5"/>"#);
-            let _ = writeln!(o, r#"<line x1="{a:.1}" y1="{b:.1}" x2="{hx:.1}" y2="{hy:.1}" stroke="{c}" stroke-width="1.5"/>"#);
+            let _ = writeln!(
+                o,
+                r#"<circle cx="{a:.1}" cy="{b:.1}" r="{r:.1}" fill="white" stroke="{c}" stroke-width="1.5"/>"#
+            );
+            let _ = writeln!(
+                o,
+                r#"<line x1="{a:.1}" y1="{b:.1}" x2="{hx:.1}" y2="{hy:.1}" stroke="{c}" stroke-width="1.5"/>"#
+            );
             if n <= 30 {
-                let _ = writeln!(o, r##"<text x="{:.1}" y="{:.1}" fill="#222">{}</text>"##, a + r + 2.0, b - r - 2.0, i + 1);
+                let _ = writeln!(
+                    o,
+                    r##"<text x="{:.1}" y="{:.1}" fill="#222">{}</text>"##,
+                    a + r + 2.0,
+                    b - r - 2.0,
+                    i + 1
+                );
             }
         }
         let (a, b) = px(last.leader);
-        let _ = writeln!(o, r##"<path d="M{a:.1},{:.1} L{:.1},{:.1} L{:.1},{:.1} Z" fill="#0050ff"/>"##, b - 7.0, a - 6.0, b + 5.0, a + 6.0, b + 5.0);
+        let _ = writeln!(
+            o,
+            r##"<path d="M{a:.1},{:.1} L{:.1},{:.1} L{:.1},{:.1} Z" fill="#0050ff"/>"##,
+            b - 7.0,
+            a - 6.0,
+            b + 5.0,
+            a + 6.0,
+            b + 5.0
+        );
     }
     let _ = writeln!(o, "</g>");
-    let _ = writeln!(o, r##"<rect x="{margin}" y="{margin}" width="{:.1}" height="{:.1}" fill="none" stroke="#333"/>"##, w - 2.0 * margin, h - 2.0 * margin);
+    let _ = writeln!(
+        o,
+        r##"<rect x="{margin}" y="{margin}" width="{:.1}" height="{:.1}" fill="none" stroke="#333"/>"##,
+        w - 2.0 * margin,
+        h - 2.0 * margin
+    );
     let last = t.last().map(|s| s.metrics).unwrap_or_default();
     let clearance = t.min_clearance.map_or("none in range".to_string(), |c| format!("{c:.2}"));
     let _ = writeln!(
         o,
         r##"<text x="{margin}" y="20" font-size="15" fill="#111">{} — t = {:.0} s, max error {:.2}, min clearance {}, contacts {}</text>"##,
-        xml_escape(title), last.time, last.formation_error_max, clearance, last.contacts
+        xml_escape(title),
+        last.time,
+        last.formation_error_max,
+        clearance,
+        last.contacts
     );
-    let _ = writeln!(o, r##"<text x="{margin}" y="38" fill="#555">filled: starts; rings: final bodies with heading; dashed blue: leader path; grey: formation links</text>"##);
+    let _ = writeln!(
+        o,
+        r##"<text x="{margin}" y="38" fill="#555">filled: starts; rings: final bodies with heading; dashed blue: leader path; grey: formation links</text>"##
+    );
     let _ = writeln!(o, "</svg>");
     o
 }
 
 fn obstacle_svg(shape: &ObstacleShape, px: &impl Fn(Vec2) -> (f64, f64), scale: f64) -> String {
     let style = r##"fill="#b8b8b8" stroke="#555" stroke-width="1""##;
-    let poly = |pts: &[Vec2]| pts.iter().map(|p| { let (a, b) = px(*p); format!("{a:.1},{b:.1}") }).collect::<Vec<_>>().join(" ");
+    let poly = |pts: &[Vec2]| {
+        pts.iter()
+            .map(|p| {
+                let (a, b) = px(*p);
+                format!("{a:.1},{b:.1}")
+            })
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
     match shape {
         ObstacleShape::Circle { center, radius } => {
             let (a, b) = px(*center);
@@ -240,7 +330,15 @@ fn obstacle_svg(shape: &ObstacleShape, px: &impl Fn(Vec2) -> (f64, f64), scale: 
 fn nice_step(raw: f64) -> f64 {
     let p = 10f64.powf(raw.max(1e-9).log10().floor());
     let m = raw / p;
-    p * if m < 1.5 { 1.0 } else if m < 3.5 { 2.0 } else if m < 7.5 { 5.0 } else { 10.0 }
+    p * if m < 1.5 {
+        1.0
+    } else if m < 3.5 {
+        2.0
+    } else if m < 7.5 {
+        5.0
+    } else {
+        10.0
+    }
 }
 
 fn xml_escape(s: &str) -> String {

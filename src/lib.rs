@@ -53,7 +53,11 @@ const HANDOVER_GRACE: Duration = Duration::from_secs(20);
 /// budget, starts the demo session, and serves `listener` until `shutdown`
 /// completes; then closes every WebSocket with 1001, ends every session,
 /// finishes every recording and returns within about 10 s.
-pub async fn run(listener: TcpListener, config: Config, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
+pub async fn run(
+    listener: TcpListener,
+    config: Config,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
     start(listener, config).await?.serve(shutdown).await
 }
 
@@ -77,7 +81,10 @@ pub async fn start(listener: TcpListener, mut config: Config) -> std::io::Result
         return Err(std::io::Error::new(std::io::ErrorKind::PermissionDenied, why));
     }
     let tls = match &config.tls {
-        Some(files) => Some(http::connections::tls_config(files).map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?),
+        Some(files) => Some(
+            http::connections::tls_config(files)
+                .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?,
+        ),
         None => None,
     };
     let registry = Registry::new(config);
@@ -193,7 +200,14 @@ impl Started {
             c.set_router(app.clone());
         }
         let limits = registry.config().connections;
-        let mut served = tokio::spawn(http::connections::serve(listener, app, limits, token.clone(), registry.telemetry().clone(), tls));
+        let mut served = tokio::spawn(http::connections::serve(
+            listener,
+            app,
+            limits,
+            token.clone(),
+            registry.telemetry().clone(),
+            tls,
+        ));
         tokio::spawn(signal);
         let early = tokio::select! {
             r = &mut served => Some(r),

@@ -81,9 +81,24 @@ impl Prepared {
     /// A session rebuilt elsewhere (a cluster's restore): its world at the
     /// tick it had reached, its complete spec, its pacing and name then,
     /// and the commands it had taken.
-    pub fn restored(world: World, full: SessionSpec, pacing: Pacing, name: Option<String>, command_seq: u64) -> Prepared {
+    pub fn restored(
+        world: World,
+        full: SessionSpec,
+        pacing: Pacing,
+        name: Option<String>,
+        command_seq: u64,
+    ) -> Prepared {
         let preset = full.preset.clone();
-        Prepared { world, full, rate_hz: pacing.rate_hz, real_time_factor: pacing.real_time_factor, pacing, name, preset, command_seq }
+        Prepared {
+            world,
+            full,
+            rate_hz: pacing.rate_hz,
+            real_time_factor: pacing.real_time_factor,
+            pacing,
+            name,
+            preset,
+            command_seq,
+        }
     }
 
     /// The complete spec: what the session reports and a replay starts from.
@@ -142,7 +157,8 @@ impl Registry {
                 recorders,
                 folder_lock: Mutex::new(None),
                 wheels: session::Wheels::default(),
-                shares: session::StepShares::new(config.step_threads).map(|s| Arc::new(s) as Arc<dyn formation_core::Parallel>),
+                shares: session::StepShares::new(config.step_threads)
+                    .map(|s| Arc::new(s) as Arc<dyn formation_core::Parallel>),
                 config,
             }),
         }
@@ -227,8 +243,9 @@ impl Registry {
         let name = spec.name.as_deref().map(check_name).transpose()?;
         let seed = spec.seed.unwrap_or(1);
         let base = match &spec.preset {
-            Some(p) => presets::spec(p, seed)
-                .ok_or_else(|| SessionError::invalid("preset", format!("no preset named {p:?}; GET /v1/presets lists them")))?,
+            Some(p) => presets::spec(p, seed).ok_or_else(|| {
+                SessionError::invalid("preset", format!("no preset named {p:?}; GET /v1/presets lists them"))
+            })?,
             None => {
                 if spec.vehicles.is_none() {
                     return Err(SessionError::invalid("vehicles", "required when no preset is given").into());
@@ -240,7 +257,8 @@ impl Registry {
             }
         };
         let rate_hz = limits.check_rate("rate_hz", spec.rate_hz.unwrap_or(1.0 / base.params.dt))?;
-        let real_time_factor = limits.check_real_time_factor("real_time_factor", spec.real_time_factor.unwrap_or(1.0))?;
+        let real_time_factor =
+            limits.check_real_time_factor("real_time_factor", spec.real_time_factor.unwrap_or(1.0))?;
         let pacing = Pacing {
             rate_hz,
             real_time_factor,
@@ -258,7 +276,11 @@ impl Registry {
             SessionError::invalid(field, message)
         })?;
         if world.len() > limits.max_vehicles {
-            return Err(SessionError::limit("vehicles", format!("at most {} vehicles, got {}", limits.max_vehicles, world.len())).into());
+            return Err(SessionError::limit(
+                "vehicles",
+                format!("at most {} vehicles, got {}", limits.max_vehicles, world.len()),
+            )
+            .into());
         }
         full.preset = spec.preset.clone();
         full.seed = spec.preset.as_ref().map(|_| seed);
@@ -298,7 +320,10 @@ impl Registry {
         if obstacles_now + world.obstacles().len() > limits.max_total_obstacles {
             return Err(RegistryError::OverBudget {
                 what: "obstacles",
-                message: format!("the server holds {obstacles_now} obstacles of the {} it allows over all sessions", limits.max_total_obstacles),
+                message: format!(
+                    "the server holds {obstacles_now} obstacles of the {} it allows over all sessions",
+                    limits.max_total_obstacles
+                ),
             });
         }
         Ok(())
@@ -357,7 +382,14 @@ impl Registry {
             late_threshold: self.inner.config.late_tick_threshold,
             command_seq,
         };
-        let handle = session::spawn(new, sinks, self.inner.telemetry.clone(), self.inner.shutdown.child_token(), &self.inner.tracker, &self.inner.wheels);
+        let handle = session::spawn(
+            new,
+            sinks,
+            self.inner.telemetry.clone(),
+            self.inner.shutdown.child_token(),
+            &self.inner.tracker,
+            &self.inner.wheels,
+        );
         let node = self.inner.config.cluster.as_ref().map(|c| Arc::from(c.node.as_str()));
         let entry = Entry { session: handle, hub, recording, start, node };
         sessions.insert(id, entry.clone());
@@ -413,7 +445,9 @@ impl Registry {
         let results = tokio::task::spawn_blocking(move || files::recover(&dir)).await.unwrap_or_default();
         for r in results {
             match r {
-                Ok(r) => tracing::warn!(from = %r.from, to = %r.to, messages = r.messages, "recovered an unfinished recording"),
+                Ok(r) => {
+                    tracing::warn!(from = %r.from, to = %r.to, messages = r.messages, "recovered an unfinished recording")
+                }
                 Err(e) => tracing::error!(error = %e, "could not recover an unfinished recording"),
             }
         }
@@ -470,7 +504,10 @@ impl Registry {
 fn check_spec_limits(limits: &Limits, spec: &SessionSpec) -> Result<(), SessionError> {
     if let Some(v) = &spec.vehicles {
         if v.len() > limits.max_vehicles {
-            return Err(SessionError::limit("vehicles", format!("at most {} vehicles, got {}", limits.max_vehicles, v.len())));
+            return Err(SessionError::limit(
+                "vehicles",
+                format!("at most {} vehicles, got {}", limits.max_vehicles, v.len()),
+            ));
         }
     }
     if let Some(f) = &spec.formation {
@@ -483,7 +520,10 @@ fn check_spec_limits(limits: &Limits, spec: &SessionSpec) -> Result<(), SessionE
     }
     if let Some(os) = &spec.obstacles {
         if os.len() > limits.max_obstacles {
-            return Err(SessionError::limit("obstacles", format!("at most {} obstacles, got {}", limits.max_obstacles, os.len())));
+            return Err(SessionError::limit(
+                "obstacles",
+                format!("at most {} obstacles, got {}", limits.max_obstacles, os.len()),
+            ));
         }
         for (i, o) in os.iter().enumerate() {
             limits.check_vertices(&format!("obstacles[{i}].vertices"), o.vertex_count())?;

@@ -103,9 +103,8 @@ const LATENESS_BOUNDS: &[f64] = &[
     0.0001, 0.00025, 0.0005, 0.001, 0.0015, 0.002, 0.003, 0.004, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1,
     0.25, 0.5, 1.0,
 ];
-const STEP_BOUNDS: &[f64] = &[
-    1e-6, 2.5e-6, 5e-6, 1e-5, 2.5e-5, 5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 0.1, 1.0,
-];
+const STEP_BOUNDS: &[f64] =
+    &[1e-6, 2.5e-6, 5e-6, 1e-5, 2.5e-5, 5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 0.1, 1.0];
 
 /// Everything `/metrics` reports, for one server.
 #[derive(Debug)]
@@ -198,7 +197,8 @@ impl Telemetry {
     /// The Prometheus text exposition (format 0.0.4).
     pub fn render(&self, sessions: SessionCounts, recordings: Option<&RecorderStats>) -> String {
         let mut out = String::with_capacity(8 << 10);
-        let _ = writeln!(out, "# HELP formation_sessions Sessions that exist, by status.\n# TYPE formation_sessions gauge");
+        let _ =
+            writeln!(out, "# HELP formation_sessions Sessions that exist, by status.\n# TYPE formation_sessions gauge");
         for (status, n) in [
             ("running", sessions.running),
             ("paused", sessions.paused),
@@ -233,20 +233,50 @@ impl Telemetry {
         ];
         render_counters(&mut out, &counters);
         gauge(&mut out, "formation_ws_clients", "WebSocket clients connected.", self.ws_clients.get());
-        self.tick_lateness.render(&mut out, "formation_tick_lateness_seconds", "How long after its deadline each tick started.");
-        gauge(&mut out, "formation_tick_lateness_max_seconds", "Largest tick lateness since start.", self.tick_lateness.max());
+        self.tick_lateness.render(
+            &mut out,
+            "formation_tick_lateness_seconds",
+            "How long after its deadline each tick started.",
+        );
+        gauge(
+            &mut out,
+            "formation_tick_lateness_max_seconds",
+            "Largest tick lateness since start.",
+            self.tick_lateness.max(),
+        );
         self.step_time.render(&mut out, "formation_step_seconds", "Wall time of one simulation step.");
         if let Some(r) = recordings {
             let counters: [(&str, &str, &Counter); 6] = [
                 ("formation_recordings_started_total", "Recordings started.", &r.started),
-                ("formation_recordings_failed_total", "Recordings stopped by an error (their sessions ran on).", &r.failed),
+                (
+                    "formation_recordings_failed_total",
+                    "Recordings stopped by an error (their sessions ran on).",
+                    &r.failed,
+                ),
                 ("formation_recorded_states_total", "States written to recordings.", &r.states),
-                ("formation_recorded_states_dropped_total", "States not recorded because a writer was behind.", &r.states_dropped),
-                ("formation_recordings_pruned_total", "Finished recordings deleted to keep the folder within its budget.", &r.pruned),
-                ("formation_recordings_pruned_bytes_total", "Bytes of the recordings deleted for the budget.", &r.pruned_bytes),
+                (
+                    "formation_recorded_states_dropped_total",
+                    "States not recorded because a writer was behind.",
+                    &r.states_dropped,
+                ),
+                (
+                    "formation_recordings_pruned_total",
+                    "Finished recordings deleted to keep the folder within its budget.",
+                    &r.pruned,
+                ),
+                (
+                    "formation_recordings_pruned_bytes_total",
+                    "Bytes of the recordings deleted for the budget.",
+                    &r.pruned_bytes,
+                ),
             ];
             render_counters(&mut out, &counters);
-            gauge(&mut out, "formation_recordings_bytes", "Bytes in the recordings folder at the last look.", r.folder_bytes.get());
+            gauge(
+                &mut out,
+                "formation_recordings_bytes",
+                "Bytes in the recordings folder at the last look.",
+                r.folder_bytes.get(),
+            );
         }
         out
     }

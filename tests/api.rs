@@ -34,7 +34,10 @@ fn checked_in_contracts_match_the_code() {
     on_disk.sort();
     let mut names: Vec<String> = generated.iter().map(|(n, _)| n.clone()).collect();
     names.sort();
-    assert_eq!(on_disk, names, "api/ holds files the code does not generate, or lacks some; run `cargo run -- write-api`");
+    assert_eq!(
+        on_disk, names,
+        "api/ holds files the code does not generate, or lacks some; run `cargo run -- write-api`"
+    );
     for (name, text) in generated {
         let path = api_dir().join(&name);
         let on_disk = std::fs::read_to_string(&path).unwrap_or_default();
@@ -99,10 +102,15 @@ async fn every_documented_route_is_served_as_documented() {
             let method = method.as_str();
             let id = srv.create(json!({ "preset": "paper-fig6-diamond", "paused": true })).await;
             let (s, _) = srv
-                .call("POST", &format!("/v1/sessions/{id}/obstacles"), Some(json!({ "id": 1, "type": "circle", "center": { "x": 60, "y": 60 }, "radius": 1 })))
+                .call(
+                    "POST",
+                    &format!("/v1/sessions/{id}/obstacles"),
+                    Some(json!({ "id": 1, "type": "circle", "center": { "x": 60, "y": 60 }, "radius": 1 })),
+                )
                 .await;
             assert_eq!(s, 201);
-            let recording = if path.starts_with("/v1/recordings/") { finished_recording(&srv).await } else { String::new() };
+            let recording =
+                if path.starts_with("/v1/recordings/") { finished_recording(&srv).await } else { String::new() };
             let url = concrete(path, id, &recording);
             let body = op["requestBody"]["content"]["application/json"]["example"].clone();
             let body = (!body.is_null()).then_some(body);
@@ -144,7 +152,10 @@ async fn every_documented_route_is_served_as_documented() {
             // Every documented error status comes with the error body.
             for (code, r) in op["responses"].as_object().unwrap() {
                 if code.starts_with('4') || code.starts_with('5') {
-                    assert_eq!(r["content"]["application/json"]["schema"]["$ref"], "#/components/schemas/ErrorBody", "{method} {path} {code}");
+                    assert_eq!(
+                        r["content"]["application/json"]["schema"]["$ref"], "#/components/schemas/ErrorBody",
+                        "{method} {path} {code}"
+                    );
                 }
             }
             // And the request schema accepts the example.
@@ -162,7 +173,9 @@ async fn every_documented_route_is_served_as_documented() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn websocket_messages_match_their_schemas() {
-    let read = |name: &str| -> Value { serde_json::from_str(&std::fs::read_to_string(api_dir().join("ws").join(name)).unwrap()).unwrap() };
+    let read = |name: &str| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(api_dir().join("ws").join(name)).unwrap()).unwrap()
+    };
     let server_schema = jsonschema::validator_for(&read("server-message.schema.json")).unwrap();
     let client_schema = jsonschema::validator_for(&read("client-message.schema.json")).unwrap();
     let srv = TestServer::start(test_config()).await;
@@ -184,7 +197,8 @@ async fn websocket_messages_match_their_schemas() {
     for c in &commands {
         let errors: Vec<String> = client_schema.iter_errors(c).map(|e| e.to_string()).collect();
         assert!(errors.is_empty(), "{c}: {errors:?}");
-        let own = jsonschema::validator_for(&read(&format!("client/{}.schema.json", c["type"].as_str().unwrap()))).unwrap();
+        let own =
+            jsonschema::validator_for(&read(&format!("client/{}.schema.json", c["type"].as_str().unwrap()))).unwrap();
         assert!(own.is_valid(c), "{c} fails its own type's schema");
         let other = if c["type"] == "pause" { "resume" } else { "pause" };
         let wrong = jsonschema::validator_for(&read(&format!("client/{other}.schema.json"))).unwrap();
@@ -195,10 +209,12 @@ async fn websocket_messages_match_their_schemas() {
     let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
     while tokio::time::Instant::now() < deadline && seen.len() < 5 {
         let Some(m) = ws.next_json(Duration::from_secs(5)).await else { break };
-        let errors: Vec<String> = server_schema.iter_errors(&m).map(|e| format!("{e} at {}", e.instance_path)).collect();
+        let errors: Vec<String> =
+            server_schema.iter_errors(&m).map(|e| format!("{e} at {}", e.instance_path)).collect();
         assert!(errors.is_empty(), "{m}: {errors:?}");
         // And against the schema of its own type alone.
-        let own = jsonschema::validator_for(&read(&format!("server/{}.schema.json", m["type"].as_str().unwrap()))).unwrap();
+        let own =
+            jsonschema::validator_for(&read(&format!("server/{}.schema.json", m["type"].as_str().unwrap()))).unwrap();
         assert!(own.is_valid(&m), "{m} fails its own type's schema");
         seen.insert(m["type"].as_str().unwrap().to_string());
     }

@@ -45,52 +45,203 @@ fn cases() -> Vec<Case> {
         ("POST", "/v1/sessions", Some(json!([1, 2])), 400, "invalid_json", None),
         // Arrays in place of objects, anywhere in a body (serde alone takes
         // them as the fields in order).
-        ("POST", "/v1/sessions", Some(preset(json!({ "params": { "gains": [0.1, 0.2] } }))), 400, "invalid_json", Some("params.gains")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "obstacles": [{ "type": "circle", "center": [1, 2], "radius": 1 }] }))), 400, "invalid_json", Some("obstacles[0].center")),
-        ("PATCH", "/v1/sessions/1", Some(json!({ "leader_limits": [null, null] })), 400, "invalid_json", Some("leader_limits")),
-        ("PUT", "/v1/sessions/1/leader", Some(json!({ "mode": "go_to", "target": [3, 4] })), 400, "invalid_json", Some("target")),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "params": { "gains": [0.1, 0.2] } }))),
+            400,
+            "invalid_json",
+            Some("params.gains"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "obstacles": [{ "type": "circle", "center": [1, 2], "radius": 1 }] }))),
+            400,
+            "invalid_json",
+            Some("obstacles[0].center"),
+        ),
+        (
+            "PATCH",
+            "/v1/sessions/1",
+            Some(json!({ "leader_limits": [null, null] })),
+            400,
+            "invalid_json",
+            Some("leader_limits"),
+        ),
+        (
+            "PUT",
+            "/v1/sessions/1/leader",
+            Some(json!({ "mode": "go_to", "target": [3, 4] })),
+            400,
+            "invalid_json",
+            Some("target"),
+        ),
         ("POST", "/v1/sessions/1/obstacles/1/move", Some(json!({ "by": [1, 0] })), 400, "invalid_json", Some("by")),
         ("POST", "/v1/sessions", Some(json!({ "presett": "x" })), 400, "invalid_json", Some("presett")),
         ("POST", "/v1/sessions", Some(json!({ "preset": "nope" })), 422, "invalid_field", Some("preset")),
         ("POST", "/v1/sessions", Some(preset(json!({ "rate_hz": 0 }))), 422, "limit_exceeded", Some("rate_hz")),
         ("POST", "/v1/sessions", Some(preset(json!({ "rate_hz": 5000 }))), 422, "limit_exceeded", Some("rate_hz")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "real_time_factor": -1 }))), 422, "limit_exceeded", Some("real_time_factor")),
-        // Positive, but a tick's period would be too long for a clock (issue 10, finding 3).
-        ("POST", "/v1/sessions", Some(preset(json!({ "real_time_factor": 1e-300 }))), 422, "limit_exceeded", Some("real_time_factor")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "real_time_factor": 5e-324 }))), 422, "limit_exceeded", Some("real_time_factor")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "real_time_factor": 1e-20 }))), 422, "limit_exceeded", Some("real_time_factor")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "seed": -1 }))), 400, "invalid_json", Some("seed")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "name": "a\u{7}b" }))), 422, "invalid_field", Some("name")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "params": { "gains": { "k_vl": -1 } } }))), 422, "invalid_field", Some("gains.k_vl")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "params": { "gains": { "k_iv": 1e300 } } }))), 422, "invalid_field", Some("gains.k_iv")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "params": { "gains": { "rotation": 1 } } }))), 400, "invalid_json", Some("params.gains.rotation")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "params": { "vehicle": { "handle_distance": 0 } } }))), 422, "invalid_field", Some("vehicle.handle_distance")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "params": { "leader_limits": { "max_speed": 0 } } }))), 422, "invalid_field", Some("leader_limits.max_speed")),
-        ("POST", "/v1/sessions", Some(preset(json!({ "params": { "runaway_speed": -3 } }))), 422, "invalid_field", Some("runaway_speed")),
-        ("POST", "/v1/sessions", Some(json!({ "vehicles": [{ "x": 0, "y": 0 }] })), 422, "invalid_field", Some("formation")),
-        ("POST", "/v1/sessions", Some(json!({ "formation": { "vehicles": [] } })), 422, "invalid_field", Some("vehicles")),
-        ("POST", "/v1/sessions", Some(one_vehicle(json!({ "vehicles": [] }))), 422, "invalid_field", Some("vehicles")),
-        ("POST", "/v1/sessions", Some(one_vehicle(json!({ "vehicles": [{ "x": 1e12, "y": 0 }] }))), 422, "invalid_field", Some("vehicles[0].x")),
-        ("POST", "/v1/sessions", Some(one_vehicle(json!({ "vehicles": [{ "y": 0 }] }))), 400, "invalid_json", Some("vehicles[0]")),
-        ("POST", "/v1/sessions", Some(json!("{\"preset\": \"paper-fig6-diamond\", \"rate_hz\": 1e400}")), 400, "invalid_json", Some("rate_hz")),
         (
             "POST",
             "/v1/sessions",
-            Some(one_vehicle(json!({ "formation": { "vehicles": [{ "neighbours": [{ "index": 5, "offset": { "x": 1, "y": 0 } }] }] } }))),
+            Some(preset(json!({ "real_time_factor": -1 }))),
+            422,
+            "limit_exceeded",
+            Some("real_time_factor"),
+        ),
+        // Positive, but a tick's period would be too long for a clock (issue 10, finding 3).
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "real_time_factor": 1e-300 }))),
+            422,
+            "limit_exceeded",
+            Some("real_time_factor"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "real_time_factor": 5e-324 }))),
+            422,
+            "limit_exceeded",
+            Some("real_time_factor"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "real_time_factor": 1e-20 }))),
+            422,
+            "limit_exceeded",
+            Some("real_time_factor"),
+        ),
+        ("POST", "/v1/sessions", Some(preset(json!({ "seed": -1 }))), 400, "invalid_json", Some("seed")),
+        ("POST", "/v1/sessions", Some(preset(json!({ "name": "a\u{7}b" }))), 422, "invalid_field", Some("name")),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "params": { "gains": { "k_vl": -1 } } }))),
+            422,
+            "invalid_field",
+            Some("gains.k_vl"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "params": { "gains": { "k_iv": 1e300 } } }))),
+            422,
+            "invalid_field",
+            Some("gains.k_iv"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "params": { "gains": { "rotation": 1 } } }))),
+            400,
+            "invalid_json",
+            Some("params.gains.rotation"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "params": { "vehicle": { "handle_distance": 0 } } }))),
+            422,
+            "invalid_field",
+            Some("vehicle.handle_distance"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "params": { "leader_limits": { "max_speed": 0 } } }))),
+            422,
+            "invalid_field",
+            Some("leader_limits.max_speed"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(preset(json!({ "params": { "runaway_speed": -3 } }))),
+            422,
+            "invalid_field",
+            Some("runaway_speed"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(json!({ "vehicles": [{ "x": 0, "y": 0 }] })),
+            422,
+            "invalid_field",
+            Some("formation"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(json!({ "formation": { "vehicles": [] } })),
+            422,
+            "invalid_field",
+            Some("vehicles"),
+        ),
+        ("POST", "/v1/sessions", Some(one_vehicle(json!({ "vehicles": [] }))), 422, "invalid_field", Some("vehicles")),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(one_vehicle(json!({ "vehicles": [{ "x": 1e12, "y": 0 }] }))),
+            422,
+            "invalid_field",
+            Some("vehicles[0].x"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(one_vehicle(json!({ "vehicles": [{ "y": 0 }] }))),
+            400,
+            "invalid_json",
+            Some("vehicles[0]"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(json!("{\"preset\": \"paper-fig6-diamond\", \"rate_hz\": 1e400}")),
+            400,
+            "invalid_json",
+            Some("rate_hz"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(one_vehicle(
+                json!({ "formation": { "vehicles": [{ "neighbours": [{ "index": 5, "offset": { "x": 1, "y": 0 } }] }] } }),
+            )),
             422,
             "invalid_field",
             Some("formation.vehicles[0].neighbours[0].index"),
         ),
-        ("POST", "/v1/sessions", Some(one_vehicle(json!({ "formation": { "vehicles": [{}] } }))), 422, "invalid_field", Some("formation")),
         (
             "POST",
             "/v1/sessions",
-            Some(one_vehicle(json!({ "obstacles": [{ "type": "circle", "center": { "x": 9, "y": 9 }, "radius": -1 }] }))),
+            Some(one_vehicle(json!({ "formation": { "vehicles": [{}] } }))),
+            422,
+            "invalid_field",
+            Some("formation"),
+        ),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(one_vehicle(
+                json!({ "obstacles": [{ "type": "circle", "center": { "x": 9, "y": 9 }, "radius": -1 }] }),
+            )),
             422,
             "invalid_field",
             Some("obstacles[0].radius"),
         ),
-        ("POST", "/v1/sessions", Some(one_vehicle(json!({ "obstacles": [{ "type": "blob" }] }))), 400, "invalid_json", Some("obstacles[0].type")),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(one_vehicle(json!({ "obstacles": [{ "type": "blob" }] }))),
+            400,
+            "invalid_json",
+            Some("obstacles[0].type"),
+        ),
         (
             "POST",
             "/v1/sessions",
@@ -112,12 +263,21 @@ fn cases() -> Vec<Case> {
         (
             "POST",
             "/v1/sessions",
-            Some(one_vehicle(json!({ "leader": { "mode": { "mode": "path", "waypoints": [{ "x": 1, "y": 1 }], "speed": -1 } } }))),
+            Some(one_vehicle(
+                json!({ "leader": { "mode": { "mode": "path", "waypoints": [{ "x": 1, "y": 1 }], "speed": -1 } } }),
+            )),
             422,
             "invalid_field",
             Some("leader.speed"),
         ),
-        ("POST", "/v1/sessions", Some(one_vehicle(json!({ "leader": { "position": { "x": "a", "y": 0 } } }))), 400, "invalid_json", Some("leader.position.x")),
+        (
+            "POST",
+            "/v1/sessions",
+            Some(one_vehicle(json!({ "leader": { "position": { "x": "a", "y": 0 } } }))),
+            400,
+            "invalid_json",
+            Some("leader.position.x"),
+        ),
         // One session.
         ("GET", "/v1/sessions/abc", None, 400, "invalid_field", Some("id")),
         ("GET", "/v1/sessions/-1", None, 400, "invalid_field", Some("id")),
@@ -125,10 +285,38 @@ fn cases() -> Vec<Case> {
         ("DELETE", "/v1/sessions/999", None, 404, "session_not_found", Some("id")),
         ("PUT", "/v1/sessions/1", Some(json!({})), 405, "method_not_allowed", None),
         ("PATCH", "/v1/sessions/1", Some(json!({ "rate_hz": -5 })), 422, "limit_exceeded", Some("rate_hz")),
-        ("PATCH", "/v1/sessions/1", Some(json!({ "real_time_factor": 1000 })), 422, "limit_exceeded", Some("real_time_factor")),
-        ("PATCH", "/v1/sessions/1", Some(json!({ "real_time_factor": 1e-300 })), 422, "limit_exceeded", Some("real_time_factor")),
-        ("PATCH", "/v1/sessions/1", Some(json!({ "rate_hz": 20, "gains": { "clip": 0 } })), 422, "invalid_field", Some("gains.clip")),
-        ("PATCH", "/v1/sessions/1", Some(json!({ "leader_limits": { "max_accel": -1 } })), 422, "invalid_field", Some("leader_limits.max_accel")),
+        (
+            "PATCH",
+            "/v1/sessions/1",
+            Some(json!({ "real_time_factor": 1000 })),
+            422,
+            "limit_exceeded",
+            Some("real_time_factor"),
+        ),
+        (
+            "PATCH",
+            "/v1/sessions/1",
+            Some(json!({ "real_time_factor": 1e-300 })),
+            422,
+            "limit_exceeded",
+            Some("real_time_factor"),
+        ),
+        (
+            "PATCH",
+            "/v1/sessions/1",
+            Some(json!({ "rate_hz": 20, "gains": { "clip": 0 } })),
+            422,
+            "invalid_field",
+            Some("gains.clip"),
+        ),
+        (
+            "PATCH",
+            "/v1/sessions/1",
+            Some(json!({ "leader_limits": { "max_accel": -1 } })),
+            422,
+            "invalid_field",
+            Some("leader_limits.max_accel"),
+        ),
         ("PATCH", "/v1/sessions/1", Some(json!({ "paused": "yes" })), 400, "invalid_json", Some("paused")),
         ("PATCH", "/v1/sessions/1", Some(json!({ "bogus": 1 })), 400, "invalid_json", Some("bogus")),
         // One JSON object, and no unknown field anywhere (issue 10, finding 7).
@@ -142,7 +330,14 @@ fn cases() -> Vec<Case> {
         ("POST", "/v1/sessions/1/advance", Some(json!({})), 422, "invalid_field", Some("steps")),
         ("POST", "/v1/sessions/1/advance", Some(json!({ "steps": 0 })), 422, "limit_exceeded", Some("steps")),
         ("POST", "/v1/sessions/1/advance", Some(json!({ "steps": 10_000_000 })), 422, "limit_exceeded", Some("steps")),
-        ("POST", "/v1/sessions/1/advance", Some(json!({ "steps": 1, "until": 3 })), 422, "invalid_field", Some("steps")),
+        (
+            "POST",
+            "/v1/sessions/1/advance",
+            Some(json!({ "steps": 1, "until": 3 })),
+            422,
+            "invalid_field",
+            Some("steps"),
+        ),
         ("POST", "/v1/sessions/1/advance", Some(json!({ "until": -1 })), 422, "invalid_field", Some("until")),
         ("POST", "/v1/sessions/1/advance", Some(json!({ "until": 1e12 })), 422, "limit_exceeded", Some("until")),
         ("POST", "/v1/sessions/1/advance", Some(json!({ "steps": 1.5 })), 400, "invalid_json", Some("steps")),
@@ -152,29 +347,141 @@ fn cases() -> Vec<Case> {
         ("GET", "/v1/sessions/999/leader", None, 404, "session_not_found", Some("id")),
         ("PUT", "/v1/sessions/1/leader", Some(json!({ "mode": "fly" })), 400, "invalid_json", None),
         ("PUT", "/v1/sessions/1/leader", Some(json!({ "mode": "go_to" })), 400, "invalid_json", None),
-        ("PUT", "/v1/sessions/1/leader", Some(json!({ "mode": "go_to", "target": { "x": 1e10, "y": 0 } })), 422, "invalid_field", Some("leader.target")),
-        ("PUT", "/v1/sessions/1/leader", Some(json!({ "mode": "go_to", "target": { "x": 1, "y": 0 }, "speed": 0 })), 422, "invalid_field", Some("leader.speed")),
-        ("PUT", "/v1/sessions/1/leader", Some(json!({ "mode": "path", "waypoints": [], "speed": 1 })), 422, "invalid_field", Some("leader.waypoints")),
-        ("PUT", "/v1/sessions/1/leader", Some(json!({ "mode": "velocity", "velocity": { "x": 1e10, "y": 0 } })), 422, "invalid_field", Some("leader.velocity")),
+        (
+            "PUT",
+            "/v1/sessions/1/leader",
+            Some(json!({ "mode": "go_to", "target": { "x": 1e10, "y": 0 } })),
+            422,
+            "invalid_field",
+            Some("leader.target"),
+        ),
+        (
+            "PUT",
+            "/v1/sessions/1/leader",
+            Some(json!({ "mode": "go_to", "target": { "x": 1, "y": 0 }, "speed": 0 })),
+            422,
+            "invalid_field",
+            Some("leader.speed"),
+        ),
+        (
+            "PUT",
+            "/v1/sessions/1/leader",
+            Some(json!({ "mode": "path", "waypoints": [], "speed": 1 })),
+            422,
+            "invalid_field",
+            Some("leader.waypoints"),
+        ),
+        (
+            "PUT",
+            "/v1/sessions/1/leader",
+            Some(json!({ "mode": "velocity", "velocity": { "x": 1e10, "y": 0 } })),
+            422,
+            "invalid_field",
+            Some("leader.velocity"),
+        ),
         ("PUT", "/v1/sessions/999/leader", Some(json!({ "mode": "hold" })), 404, "session_not_found", Some("id")),
         // Obstacles.
         ("GET", "/v1/sessions/999/obstacles", None, 404, "session_not_found", Some("id")),
-        ("POST", "/v1/sessions/1/obstacles", Some(json!({ "type": "circle", "center": { "x": 0, "y": 0 }, "radius": 0 })), 422, "invalid_field", Some("obstacle.radius")),
-        ("POST", "/v1/sessions/1/obstacles", Some(json!({ "type": "rectangle", "center": { "x": 0, "y": 0 }, "half_extents": { "x": -1, "y": 1 } })), 422, "invalid_field", Some("obstacle.half_extents.x")),
-        ("POST", "/v1/sessions/1/obstacles", Some(json!({ "type": "polygon", "vertices": square })), 422, "invalid_field", Some("obstacle.vertices")),
-        ("POST", "/v1/sessions/1/obstacles", Some(json!({ "type": "polyline", "vertices": [{ "x": 0, "y": 0 }] })), 422, "invalid_field", Some("obstacle.vertices")),
-        ("POST", "/v1/sessions/1/obstacles", Some(json!({ "id": 1, "type": "circle", "center": { "x": 0, "y": 0 }, "radius": 1 })), 409, "obstacle_exists", Some("obstacle.id")),
-        ("POST", "/v1/sessions/1/obstacles", Some(json!({ "type": "circle", "centre": { "x": 0, "y": 0 }, "radius": 1 })), 400, "invalid_json", None),
+        (
+            "POST",
+            "/v1/sessions/1/obstacles",
+            Some(json!({ "type": "circle", "center": { "x": 0, "y": 0 }, "radius": 0 })),
+            422,
+            "invalid_field",
+            Some("obstacle.radius"),
+        ),
+        (
+            "POST",
+            "/v1/sessions/1/obstacles",
+            Some(json!({ "type": "rectangle", "center": { "x": 0, "y": 0 }, "half_extents": { "x": -1, "y": 1 } })),
+            422,
+            "invalid_field",
+            Some("obstacle.half_extents.x"),
+        ),
+        (
+            "POST",
+            "/v1/sessions/1/obstacles",
+            Some(json!({ "type": "polygon", "vertices": square })),
+            422,
+            "invalid_field",
+            Some("obstacle.vertices"),
+        ),
+        (
+            "POST",
+            "/v1/sessions/1/obstacles",
+            Some(json!({ "type": "polyline", "vertices": [{ "x": 0, "y": 0 }] })),
+            422,
+            "invalid_field",
+            Some("obstacle.vertices"),
+        ),
+        (
+            "POST",
+            "/v1/sessions/1/obstacles",
+            Some(json!({ "id": 1, "type": "circle", "center": { "x": 0, "y": 0 }, "radius": 1 })),
+            409,
+            "obstacle_exists",
+            Some("obstacle.id"),
+        ),
+        (
+            "POST",
+            "/v1/sessions/1/obstacles",
+            Some(json!({ "type": "circle", "centre": { "x": 0, "y": 0 }, "radius": 1 })),
+            400,
+            "invalid_json",
+            None,
+        ),
         ("GET", "/v1/sessions/1/obstacles/77", None, 404, "obstacle_not_found", Some("obstacle_id")),
         ("GET", "/v1/sessions/1/obstacles/x", None, 400, "invalid_field", Some("obstacle_id")),
-        ("PUT", "/v1/sessions/1/obstacles/77", Some(json!({ "type": "circle", "center": { "x": 0, "y": 0 }, "radius": 1 })), 404, "obstacle_not_found", Some("obstacle_id")),
-        ("PUT", "/v1/sessions/1/obstacles/1", Some(json!({ "id": 2, "type": "circle", "center": { "x": 0, "y": 0 }, "radius": 1 })), 422, "invalid_field", Some("obstacle.id")),
-        ("PUT", "/v1/sessions/1/obstacles/1", Some(json!({ "type": "circle", "center": { "x": 0, "y": 0 }, "radius": -2 })), 422, "invalid_field", Some("obstacle.radius")),
+        (
+            "PUT",
+            "/v1/sessions/1/obstacles/77",
+            Some(json!({ "type": "circle", "center": { "x": 0, "y": 0 }, "radius": 1 })),
+            404,
+            "obstacle_not_found",
+            Some("obstacle_id"),
+        ),
+        (
+            "PUT",
+            "/v1/sessions/1/obstacles/1",
+            Some(json!({ "id": 2, "type": "circle", "center": { "x": 0, "y": 0 }, "radius": 1 })),
+            422,
+            "invalid_field",
+            Some("obstacle.id"),
+        ),
+        (
+            "PUT",
+            "/v1/sessions/1/obstacles/1",
+            Some(json!({ "type": "circle", "center": { "x": 0, "y": 0 }, "radius": -2 })),
+            422,
+            "invalid_field",
+            Some("obstacle.radius"),
+        ),
         ("DELETE", "/v1/sessions/1/obstacles/77", None, 404, "obstacle_not_found", Some("obstacle_id")),
-        ("POST", "/v1/sessions/1/obstacles/1/move", Some(json!({ "by": { "x": "a", "y": 0 } })), 400, "invalid_json", Some("by.x")),
+        (
+            "POST",
+            "/v1/sessions/1/obstacles/1/move",
+            Some(json!({ "by": { "x": "a", "y": 0 } })),
+            400,
+            "invalid_json",
+            Some("by.x"),
+        ),
         ("POST", "/v1/sessions/1/obstacles/1/move", Some(json!({})), 400, "invalid_json", None),
-        ("POST", "/v1/sessions/1/obstacles/1/move", Some(json!({ "by": { "x": 2e9, "y": 0 } })), 422, "invalid_field", None),
-        ("POST", "/v1/sessions/1/obstacles/77/move", Some(json!({ "by": { "x": 1, "y": 0 } })), 404, "obstacle_not_found", Some("obstacle_id")),
+        (
+            "POST",
+            "/v1/sessions/1/obstacles/1/move",
+            Some(json!({ "by": { "x": 2e9, "y": 0 } })),
+            422,
+            "invalid_field",
+            None,
+        ),
+        (
+            "POST",
+            "/v1/sessions/1/obstacles/77/move",
+            Some(json!({ "by": { "x": 1, "y": 0 } })),
+            404,
+            "obstacle_not_found",
+            Some("obstacle_id"),
+        ),
         // Fault injection is off by default; the WebSocket route wants an upgrade.
         ("POST", "/v1/sessions/1/fault", None, 403, "fault_injection_disabled", None),
         ("GET", "/v1/sessions/1/ws", None, 426, "websocket_required", None),
@@ -188,7 +495,11 @@ async fn every_route_rejects_bad_input_with_a_named_field() {
     let id = srv.create(json!({ "preset": "paper-fig6-diamond", "paused": true })).await;
     assert_eq!(id, 1);
     let (s, _) = srv
-        .call("POST", "/v1/sessions/1/obstacles", Some(json!({ "id": 1, "type": "circle", "center": { "x": 50, "y": 50 }, "radius": 1 })))
+        .call(
+            "POST",
+            "/v1/sessions/1/obstacles",
+            Some(json!({ "id": 1, "type": "circle", "center": { "x": 50, "y": 50 }, "radius": 1 })),
+        )
         .await;
     assert_eq!(s, 201);
     let before = srv.get("/v1/sessions/1/state").await;
@@ -214,7 +525,8 @@ async fn every_route_rejects_bad_input_with_a_named_field() {
             && field.is_none_or(|f| got["field"] == f)
             && got["message"].as_str().is_some_and(|m| !m.is_empty());
         if !ok {
-            failures.push(format!("{method} {path} {body:?}: expected {status} {code} {field:?}, got {got_status} {got}"));
+            failures
+                .push(format!("{method} {path} {body:?}: expected {status} {code} {field:?}, got {got_status} {got}"));
         }
         assert!(got_status < 500, "{method} {path}: {got_status} {got}");
     }
@@ -241,24 +553,60 @@ async fn every_websocket_message_type_rejects_bad_input() {
     let cases: Vec<(Value, &str, Option<&str>)> = vec![
         (json!({ "type": "nope", "request_id": 1 }), "invalid_json", None),
         (json!({ "request_id": 2 }), "invalid_json", None),
-        (json!({ "type": "set_leader", "request_id": 3, "leader": { "mode": "go_to", "target": { "x": 1e12, "y": 0 } } }), "invalid_field", Some("leader.target")),
+        (
+            json!({ "type": "set_leader", "request_id": 3, "leader": { "mode": "go_to", "target": { "x": 1e12, "y": 0 } } }),
+            "invalid_field",
+            Some("leader.target"),
+        ),
         (json!({ "type": "set_leader", "request_id": 4, "leader": { "mode": "hover" } }), "invalid_json", None),
-        (json!({ "type": "add_obstacle", "request_id": 5, "obstacle": { "type": "circle", "center": { "x": 0, "y": 0 }, "radius": -1 } }), "invalid_field", Some("obstacle.radius")),
+        (
+            json!({ "type": "add_obstacle", "request_id": 5, "obstacle": { "type": "circle", "center": { "x": 0, "y": 0 }, "radius": -1 } }),
+            "invalid_field",
+            Some("obstacle.radius"),
+        ),
         (json!({ "type": "add_obstacle", "request_id": 6 }), "invalid_json", None),
-        (json!({ "type": "replace_obstacle", "request_id": 7, "id": 77, "obstacle": circle }), "obstacle_not_found", Some("obstacle_id")),
+        (
+            json!({ "type": "replace_obstacle", "request_id": 7, "id": 77, "obstacle": circle }),
+            "obstacle_not_found",
+            Some("obstacle_id"),
+        ),
         (json!({ "type": "replace_obstacle", "request_id": 8, "id": -1, "obstacle": circle }), "invalid_json", None),
-        (json!({ "type": "move_obstacle", "request_id": 9, "id": 77, "by": { "x": 1, "y": 0 } }), "obstacle_not_found", Some("obstacle_id")),
+        (
+            json!({ "type": "move_obstacle", "request_id": 9, "id": 77, "by": { "x": 1, "y": 0 } }),
+            "obstacle_not_found",
+            Some("obstacle_id"),
+        ),
         (json!({ "type": "move_obstacle", "request_id": 10, "id": 1 }), "invalid_json", None),
         (json!({ "type": "remove_obstacle", "request_id": 11, "id": 77 }), "obstacle_not_found", Some("obstacle_id")),
         (json!({ "type": "pause", "request_id": 12, "now": true }), "invalid_json", None),
         (json!({ "type": "resume", "request_id": 13, "extra": 1 }), "invalid_json", None),
         (json!({ "type": "update", "request_id": 14, "patch": { "rate_hz": 0 } }), "limit_exceeded", Some("rate_hz")),
-        (json!({ "type": "update", "request_id": 144, "patch": { "real_time_factor": 1e-300 } }), "limit_exceeded", Some("real_time_factor")),
-        (json!({ "type": "update", "request_id": 15, "patch": { "gains": { "k_f": -1 } } }), "invalid_field", Some("gains.k_f")),
-        (json!({ "type": "subscribe", "request_id": 16, "frame_rate_hz": -1 }), "limit_exceeded", Some("frame_rate_hz")),
+        (
+            json!({ "type": "update", "request_id": 144, "patch": { "real_time_factor": 1e-300 } }),
+            "limit_exceeded",
+            Some("real_time_factor"),
+        ),
+        (
+            json!({ "type": "update", "request_id": 15, "patch": { "gains": { "k_f": -1 } } }),
+            "invalid_field",
+            Some("gains.k_f"),
+        ),
+        (
+            json!({ "type": "subscribe", "request_id": 16, "frame_rate_hz": -1 }),
+            "limit_exceeded",
+            Some("frame_rate_hz"),
+        ),
         (json!({ "type": "subscribe", "request_id": 17, "forces": "yes" }), "invalid_json", None),
-        (json!({ "type": "add_obstacle", "request_id": 18, "obstacle": { "type": "circle", "center": [0, 0], "radius": 1 } }), "invalid_json", Some("obstacle.center")),
-        (json!({ "type": "update", "request_id": 19, "patch": { "gains": [1, 2] } }), "invalid_json", Some("patch.gains")),
+        (
+            json!({ "type": "add_obstacle", "request_id": 18, "obstacle": { "type": "circle", "center": [0, 0], "radius": 1 } }),
+            "invalid_json",
+            Some("obstacle.center"),
+        ),
+        (
+            json!({ "type": "update", "request_id": 19, "patch": { "gains": [1, 2] } }),
+            "invalid_json",
+            Some("patch.gains"),
+        ),
     ];
     for (msg, code, field) in &cases {
         ws.send(msg.clone()).await;
@@ -332,14 +680,32 @@ async fn obstacle_ids_cannot_exhaust_the_numbering() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn trailing_data_after_a_body_is_refused() {
     let srv = TestServer::start(test_config()).await;
-    for body in [r#"{"preset":"paper-fig6-diamond"}xyz"#, r#"{"preset":"paper-fig6-diamond"}{}"#, r#"{"preset":"paper-fig6-diamond"} 1"#] {
-        let r = srv.http.post(srv.url("/v1/sessions")).header("content-type", "application/json").body(body).send().await.unwrap();
+    for body in [
+        r#"{"preset":"paper-fig6-diamond"}xyz"#,
+        r#"{"preset":"paper-fig6-diamond"}{}"#,
+        r#"{"preset":"paper-fig6-diamond"} 1"#,
+    ] {
+        let r = srv
+            .http
+            .post(srv.url("/v1/sessions"))
+            .header("content-type", "application/json")
+            .body(body)
+            .send()
+            .await
+            .unwrap();
         assert_eq!(r.status().as_u16(), 400, "{body}");
         let v: Value = r.json().await.unwrap();
         assert_eq!(v["code"], "invalid_json", "{body}: {v}");
     }
     // Whitespace after it is fine.
-    let r = srv.http.post(srv.url("/v1/sessions")).header("content-type", "application/json").body("{\"preset\":\"paper-fig6-diamond\"}\n").send().await.unwrap();
+    let r = srv
+        .http
+        .post(srv.url("/v1/sessions"))
+        .header("content-type", "application/json")
+        .body("{\"preset\":\"paper-fig6-diamond\"}\n")
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 201);
     assert_eq!(srv.get("/v1/sessions").await.as_array().unwrap().len(), 1, "only the good body made a session");
 }
@@ -350,10 +716,18 @@ async fn trailing_data_after_a_body_is_refused() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn integers_written_as_floats_are_integers() {
     let srv = TestServer::start(test_config()).await;
-    let (s, v) = srv.call("POST", "/v1/sessions", Some(json!({ "preset": "paper-fig6-diamond", "seed": 3.0, "paused": true }))).await;
+    let (s, v) = srv
+        .call("POST", "/v1/sessions", Some(json!({ "preset": "paper-fig6-diamond", "seed": 3.0, "paused": true })))
+        .await;
     assert_eq!(s, 201, "{v}");
     let id = v["id"].as_u64().unwrap();
-    let (s, v) = srv.call("POST", &format!("/v1/sessions/{id}/obstacles"), Some(json!({ "id": 40.0, "type": "circle", "center": { "x": 50, "y": 50 }, "radius": 1 }))).await;
+    let (s, v) = srv
+        .call(
+            "POST",
+            &format!("/v1/sessions/{id}/obstacles"),
+            Some(json!({ "id": 40.0, "type": "circle", "center": { "x": 50, "y": 50 }, "radius": 1 })),
+        )
+        .await;
     assert_eq!((s, v["obstacle"]["id"].as_u64()), (201, Some(40)), "{v}");
     let (s, v) = srv.call("POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": 5.0 }))).await;
     assert_eq!((s, v["steps"].as_u64()), (200, Some(5)), "{v}");

@@ -16,21 +16,61 @@ fn help_documents_every_setting() {
     assert!(out.status.success());
     let help = String::from_utf8(out.stdout).unwrap();
     for setting in [
-        "--listen", "--config", "--no-demo", "--max-sessions", "--max-vehicles", "--max-obstacles", "--max-vertices",
-        "--max-waypoints", "--min-rate-hz", "--max-rate-hz", "--max-real-time-factor", "--max-body-bytes",
-        "--max-ws-message-bytes", "--commands-per-second", "--max-clients-per-session", "--max-advance-steps",
-        "--max-frame-rate-hz", "--ws-stall-timeout", "--ws-ping-interval", "--ws-default-frame-rate-hz",
-        "--late-tick-threshold-ms", "--fault-injection", "--log-json", "--log-format", "--auto-tokens-file", "--recordings-dir", "--no-record",
-        "--record-rate-hz", "--scene-forces", "--recording-max-bytes", "--recording-max-seconds", "--origins",
-        "--allowed-hosts", "--tokens-file", "--tokens", "--insecure-no-auth", "--step-threads", "--recording-compression",
-        "--nats-url", "--node-name", "--nats-creds", "--nats-ca", "--nats-cert", "--nats-key", "--nats-connect-timeout",
+        "--listen",
+        "--config",
+        "--no-demo",
+        "--max-sessions",
+        "--max-vehicles",
+        "--max-obstacles",
+        "--max-vertices",
+        "--max-waypoints",
+        "--min-rate-hz",
+        "--max-rate-hz",
+        "--max-real-time-factor",
+        "--max-body-bytes",
+        "--max-ws-message-bytes",
+        "--commands-per-second",
+        "--max-clients-per-session",
+        "--max-advance-steps",
+        "--max-frame-rate-hz",
+        "--ws-stall-timeout",
+        "--ws-ping-interval",
+        "--ws-default-frame-rate-hz",
+        "--late-tick-threshold-ms",
+        "--fault-injection",
+        "--log-json",
+        "--log-format",
+        "--auto-tokens-file",
+        "--recordings-dir",
+        "--no-record",
+        "--record-rate-hz",
+        "--scene-forces",
+        "--recording-max-bytes",
+        "--recording-max-seconds",
+        "--origins",
+        "--allowed-hosts",
+        "--tokens-file",
+        "--tokens",
+        "--insecure-no-auth",
+        "--step-threads",
+        "--recording-compression",
+        "--nats-url",
+        "--node-name",
+        "--nats-creds",
+        "--nats-ca",
+        "--nats-cert",
+        "--nats-key",
+        "--nats-connect-timeout",
     ] {
         assert!(help.contains(setting), "--help lacks {setting}");
         let env = format!("FORMATION_{}", setting.trim_start_matches("--").replace('-', "_").to_uppercase());
         assert!(help.contains(&env), "--help lacks {env}");
     }
     // A bad setting is refused before anything starts, naming it.
-    let out = Command::new(BIN).args(["--listen", "127.0.0.1:0", "--min-rate-hz", "9", "--max-rate-hz", "3"]).output().unwrap();
+    let out = Command::new(BIN)
+        .args(["--listen", "127.0.0.1:0", "--min-rate-hz", "9", "--max-rate-hz", "3"])
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("min_rate_hz"));
 }
@@ -94,7 +134,15 @@ fn the_binary_prunes_a_recordings_folder_that_starts_over_budget() {
     let mine = dir.join("notes.txt");
     std::fs::write(&mine, vec![0u8; 500_000]).unwrap();
     let mut child = Command::new(BIN)
-        .args(["--listen", "127.0.0.1:0", "--no-demo", "true", "--recordings-max-total-bytes", "250000", "--recordings-dir"])
+        .args([
+            "--listen",
+            "127.0.0.1:0",
+            "--no-demo",
+            "true",
+            "--recordings-max-total-bytes",
+            "250000",
+            "--recordings-dir",
+        ])
         .arg(&dir)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
@@ -170,7 +218,11 @@ async fn a_first_start_beyond_loopback_makes_and_prints_an_admin_token() {
     let (first, lines) = printed(&mut child);
     let port = first.rsplit_once(':').unwrap().1.to_string();
     assert!(first.contains("listening on http://0.0.0.0:"), "{first}");
-    let token = lines.iter().find_map(|l| l.strip_prefix("  admin token      ")).unwrap_or_else(|| panic!("no token in {lines:?}")).to_string();
+    let token = lines
+        .iter()
+        .find_map(|l| l.strip_prefix("  admin token      "))
+        .unwrap_or_else(|| panic!("no token in {lines:?}"))
+        .to_string();
     assert_eq!(token.len(), 48, "{token}");
     let dashboard = format!("  dashboard        http://127.0.0.1:{port}/#access_token={token}");
     assert!(lines.iter().any(|l| l.starts_with(&dashboard)), "{lines:?}");
@@ -200,8 +252,12 @@ async fn a_first_start_beyond_loopback_makes_and_prints_an_admin_token() {
     let mut again = start();
     let (_, lines) = printed(&mut again);
     assert!(!lines.iter().any(|l| l.contains(&token)), "printed twice: {lines:?}");
-    assert!(lines.iter().any(|l| l.starts_with("  API tokens       in ") && l.contains("made on the first start")), "{lines:?}");
-    let port = lines.iter().find_map(|l| l.split("http://127.0.0.1:").nth(1)).unwrap().split('/').next().unwrap().to_string();
+    assert!(
+        lines.iter().any(|l| l.starts_with("  API tokens       in ") && l.contains("made on the first start")),
+        "{lines:?}"
+    );
+    let port =
+        lines.iter().find_map(|l| l.split("http://127.0.0.1:").nth(1)).unwrap().split('/').next().unwrap().to_string();
     let base = format!("http://127.0.0.1:{port}");
     let code = http.get(format!("{base}/v1/sessions")).bearer_auth(&token).send().await.unwrap().status().as_u16();
     assert_eq!(code, 200);

@@ -101,7 +101,11 @@ fn terminate(mut s: Spawned) -> (Duration, bool) {
 }
 
 fn mcap_files(dir: &Path) -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "mcap")).collect();
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
     v.sort();
     v
 }
@@ -153,7 +157,9 @@ fn starved_writers_mark_every_gap_and_filling_restores_every_state() {
     }
     assert!(told >= dropped, "the files tell of {told} skipped states; {dropped} had been dropped before the end");
     assert_eq!(filled, told);
-    println!("{dropped} states dropped under the hogs, {told} told in the files, {filled} filled; SIGTERM took {took:?}");
+    println!(
+        "{dropped} states dropped under the hogs, {told} told in the files, {filled} filled; SIGTERM took {took:?}"
+    );
 }
 
 #[test]

@@ -50,16 +50,24 @@ async fn placement_spreads_300_sessions_within_ten_percent_per_node() {
     // Every node lists the whole cluster, each session with its node.
     for node in &c.nodes {
         let list = c.get(node, "/v1/sessions").await;
-        let listed: BTreeMap<u64, String> =
-            list.as_array().unwrap().iter().map(|s| (s["id"].as_u64().unwrap(), s["node"].as_str().unwrap().to_string())).collect();
+        let listed: BTreeMap<u64, String> = list
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| (s["id"].as_u64().unwrap(), s["node"].as_str().unwrap().to_string()))
+            .collect();
         let expected: BTreeMap<u64, String> = made.iter().cloned().collect();
         assert_eq!(listed, expected, "GET /v1/sessions on {}", node.name);
     }
     // And the cluster's page agrees.
     let info = c.get(&c.nodes[0], "/v1/cluster").await;
     assert_eq!(info["node"], "a");
-    let counts: BTreeMap<String, usize> =
-        info["nodes"].as_array().unwrap().iter().map(|n| (n["node"].as_str().unwrap().to_string(), n["sessions"].as_u64().unwrap() as usize)).collect();
+    let counts: BTreeMap<String, usize> = info["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| (n["node"].as_str().unwrap().to_string(), n["sessions"].as_u64().unwrap() as usize))
+        .collect();
     assert_eq!(counts, per_node.iter().map(|(k, v)| (k.to_string(), *v)).collect::<BTreeMap<_, _>>());
 }
 
@@ -97,16 +105,32 @@ async fn every_route_works_through_a_node_that_does_not_run_the_session() {
     assert_eq!(s, 200, "{v}");
     assert_eq!(v["tick"].as_u64(), Some(before + 25), "{v}");
     assert_eq!(c.get(owner, &path("")).await["tick"].as_u64(), Some(before + 25), "the owner stepped");
-    let (s, v) = c.call(edge, "PUT", &path("/leader"), Some(json!({ "mode": "go_to", "target": { "x": 30, "y": 10 } }))).await;
+    let (s, v) =
+        c.call(edge, "PUT", &path("/leader"), Some(json!({ "mode": "go_to", "target": { "x": 30, "y": 10 } }))).await;
     assert_eq!(s, 200, "{v}");
     assert!(v["tick"].is_u64());
-    let (s, v) = c.call(edge, "POST", &path("/obstacles"), Some(json!({ "type": "circle", "center": { "x": 20, "y": 5 }, "radius": 2 }))).await;
+    let (s, v) = c
+        .call(
+            edge,
+            "POST",
+            &path("/obstacles"),
+            Some(json!({ "type": "circle", "center": { "x": 20, "y": 5 }, "radius": 2 })),
+        )
+        .await;
     assert_eq!(s, 201, "{v}");
     let oid = v["obstacle"]["id"].as_u64().unwrap();
     assert_eq!(c.get(edge, &path(&format!("/obstacles/{oid}"))).await["radius"], 2.0);
-    let (s, v) = c.call(edge, "PUT", &path(&format!("/obstacles/{oid}")), Some(json!({ "type": "circle", "center": { "x": 20, "y": 5 }, "radius": 3 }))).await;
+    let (s, v) = c
+        .call(
+            edge,
+            "PUT",
+            &path(&format!("/obstacles/{oid}")),
+            Some(json!({ "type": "circle", "center": { "x": 20, "y": 5 }, "radius": 3 })),
+        )
+        .await;
     assert_eq!(s, 200, "{v}");
-    let (s, v) = c.call(edge, "POST", &path(&format!("/obstacles/{oid}/move")), Some(json!({ "by": { "x": 1, "y": 0 } }))).await;
+    let (s, v) =
+        c.call(edge, "POST", &path(&format!("/obstacles/{oid}/move")), Some(json!({ "by": { "x": 1, "y": 0 } }))).await;
     assert_eq!(s, 200, "{v}");
     assert_eq!(c.get(owner, &path(&format!("/obstacles/{oid}"))).await["center"]["x"], 21.0);
     assert_eq!(c.get(edge, &path("/obstacles")).await.as_array().unwrap().len(), 1);
@@ -135,7 +159,11 @@ async fn every_route_works_through_a_node_that_does_not_run_the_session() {
         }
     }
     assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
-    ws.send(Message::Text(json!({ "type": "set_leader", "request_id": "via-edge", "leader": { "mode": "hold" } }).to_string().into())).await.unwrap();
+    ws.send(Message::Text(
+        json!({ "type": "set_leader", "request_id": "via-edge", "leader": { "mode": "hold" } }).to_string().into(),
+    ))
+    .await
+    .unwrap();
     let ack = loop {
         let m = next_json(&mut ws).await;
         if m["request_id"] == "via-edge" {
@@ -155,8 +183,13 @@ async fn every_route_works_through_a_node_that_does_not_run_the_session() {
     assert_eq!(hello["op"], "serverInfo", "{hello}");
     let advertise = next_json(&mut fox).await;
     assert_eq!(advertise["op"], "advertise", "{advertise}");
-    let channel = advertise["channels"].as_array().unwrap().iter().find(|ch| ch["topic"] == "/vehicles").unwrap()["id"].clone();
-    fox.send(Message::Text(json!({ "op": "subscribe", "subscriptions": [{ "id": 1, "channelId": channel }] }).to_string().into())).await.unwrap();
+    let channel =
+        advertise["channels"].as_array().unwrap().iter().find(|ch| ch["topic"] == "/vehicles").unwrap()["id"].clone();
+    fox.send(Message::Text(
+        json!({ "op": "subscribe", "subscriptions": [{ "id": 1, "channelId": channel }] }).to_string().into(),
+    ))
+    .await
+    .unwrap();
     let data = loop {
         match tokio::time::timeout(10 * SEC, fox.next()).await.unwrap().unwrap().unwrap() {
             // Time messages (opcode 2) come too.
@@ -175,7 +208,12 @@ async fn every_route_works_through_a_node_that_does_not_run_the_session() {
         let deadline = std::time::Instant::now() + 15 * SEC;
         loop {
             let list = c.get(edge, "/v1/recordings").await;
-            let found = list.as_array().unwrap().iter().find(|r| r["session"].as_u64() == Some(id) && r["state"] == "finished").cloned();
+            let found = list
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|r| r["session"].as_u64() == Some(id) && r["state"] == "finished")
+                .cloned();
             if let Some(r) = found {
                 break r;
             }
@@ -188,8 +226,13 @@ async fn every_route_works_through_a_node_that_does_not_run_the_session() {
     let on_disk = std::fs::read(owner.recordings.join(name)).unwrap();
     let whole = c.http.get(edge.url(&format!("/v1/recordings/{name}"))).send().await.unwrap();
     assert_eq!(whole.status(), 200);
-    assert_eq!(whole.bytes().await.unwrap().as_ref(), &on_disk[..], "the download through the edge is the owner's file");
-    let part = c.http.get(edge.url(&format!("/v1/recordings/{name}"))).header("Range", "bytes=8-107").send().await.unwrap();
+    assert_eq!(
+        whole.bytes().await.unwrap().as_ref(),
+        &on_disk[..],
+        "the download through the edge is the owner's file"
+    );
+    let part =
+        c.http.get(edge.url(&format!("/v1/recordings/{name}"))).header("Range", "bytes=8-107").send().await.unwrap();
     assert_eq!(part.status(), 206);
     assert_eq!(part.headers()["content-range"], format!("bytes 8-107/{}", on_disk.len()).as_str());
     assert_eq!(part.bytes().await.unwrap().as_ref(), &on_disk[8..108]);
@@ -210,7 +253,9 @@ async fn bad_and_foreign_messages_on_the_cluster_subjects_are_rejected_and_count
     let c = Cluster::start(3, &[]).await;
     let a = &c.nodes[0];
     let nats = async_nats::connect(c.nats.url()).await.unwrap();
-    let rejected = |text: &str, reason: &str| metric(text, &format!("formation_cluster_rejected_messages_total{{reason=\"{reason}\"}}")).unwrap();
+    let rejected = |text: &str, reason: &str| {
+        metric(text, &format!("formation_cluster_rejected_messages_total{{reason=\"{reason}\"}}")).unwrap()
+    };
     let before = c.http.get(a.url("/metrics")).send().await.unwrap().text().await.unwrap();
 
     // Pipe frames: not a pipe name, not a frame, a frame for no pipe.
@@ -261,7 +306,12 @@ where
     S: futures_util::Stream<Item = Result<Message, tokio_tungstenite::tungstenite::Error>> + Unpin,
 {
     loop {
-        match tokio::time::timeout(10 * SEC, ws.next()).await.expect("a message within 10 s").expect("the socket is open").unwrap() {
+        match tokio::time::timeout(10 * SEC, ws.next())
+            .await
+            .expect("a message within 10 s")
+            .expect("the socket is open")
+            .unwrap()
+        {
             Message::Text(t) => return serde_json::from_str(&t).unwrap(),
             _ => continue,
         }
@@ -313,7 +363,9 @@ async fn control_run(c: &Cluster, node: &Node, spec: &Value, schedule: &Schedule
         assert!(*tick >= 1, "{method} {sub} {body} at tick {tick}");
         let before = tick - 1;
         if before > at {
-            let (s, v) = c.call(node, "POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": before - at }))).await;
+            let (s, v) = c
+                .call(node, "POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": before - at })))
+                .await;
             assert_eq!(s, 200, "{v}");
             at = before;
         }
@@ -324,7 +376,8 @@ async fn control_run(c: &Cluster, node: &Node, spec: &Value, schedule: &Schedule
         assert_eq!(applied, *tick, "the control takes {method} {sub} at the same tick");
     }
     if until > at {
-        let (s, v) = c.call(node, "POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": until - at }))).await;
+        let (s, v) =
+            c.call(node, "POST", &format!("/v1/sessions/{id}/advance"), Some(json!({ "steps": until - at }))).await;
         assert_eq!(s, 200, "{v}");
     }
     let state = c.get(node, &format!("/v1/sessions/{id}/state")).await;
@@ -364,16 +417,38 @@ type Viewer = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStre
 /// (a go-to, an obstacle, new gains), pauses the first where it is, and
 /// watches the second on our WebSocket (with `query`). Their schedules,
 /// the first's tick, and the viewer after its description.
-async fn steer_pause_and_watch(c: &Cluster, via: &Node, ids: &[u64], query: &str) -> (BTreeMap<u64, Schedule>, u64, Viewer) {
+async fn steer_pause_and_watch(
+    c: &Cluster,
+    via: &Node,
+    ids: &[u64],
+    query: &str,
+) -> (BTreeMap<u64, Schedule>, u64, Viewer) {
     let mut schedules: BTreeMap<u64, Schedule> = BTreeMap::new();
     for (k, id) in ids.iter().enumerate() {
         let s = schedules.entry(*id).or_default();
-        s.send(c, via, *id, "PUT", "/leader", json!({ "mode": "go_to", "target": { "x": 20 + 5 * k, "y": 10 - 5 * k as i64 } })).await;
-        s.send(c, via, *id, "POST", "/obstacles", json!({ "type": "circle", "center": { "x": 12, "y": 6 }, "radius": 1.5 })).await;
+        s.send(
+            c,
+            via,
+            *id,
+            "PUT",
+            "/leader",
+            json!({ "mode": "go_to", "target": { "x": 20 + 5 * k, "y": 10 - 5 * k as i64 } }),
+        )
+        .await;
+        s.send(
+            c,
+            via,
+            *id,
+            "POST",
+            "/obstacles",
+            json!({ "type": "circle", "center": { "x": 12, "y": 6 }, "radius": 1.5 }),
+        )
+        .await;
         change_gains(c, via, *id, s).await;
     }
     let paused_at = pause_and_read(c, via, ids[0]).await["tick"].as_u64().unwrap();
-    let (mut ws, _) = tokio_tungstenite::connect_async(via.ws_url(&format!("/v1/sessions/{}/ws{query}", ids[1]))).await.unwrap();
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(via.ws_url(&format!("/v1/sessions/{}/ws{query}", ids[1]))).await.unwrap();
     assert_eq!(next_json(&mut ws).await["type"], "description");
     (schedules, paused_at, ws)
 }
@@ -449,11 +524,19 @@ async fn sessions_of_a_killed_node_run_again_elsewhere_within_5_s_bit_identical_
     // The others run on; a command after the restore, then they are
     // paused and compared with a run that was never interrupted.
     for id in victims.iter().filter(|id| **id != paused_id) {
-        schedules.get_mut(id).unwrap().send(&c, a, *id, "PUT", "/leader", json!({ "mode": "go_to", "target": { "x": 0, "y": 30 } })).await;
+        schedules
+            .get_mut(id)
+            .unwrap()
+            .send(&c, a, *id, "PUT", "/leader", json!({ "mode": "go_to", "target": { "x": 0, "y": 30 } }))
+            .await;
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
     for id in &victims {
-        let state = if *id == paused_id { c.get(a, &format!("/v1/sessions/{id}/state")).await } else { pause_and_read(&c, a, *id).await };
+        let state = if *id == paused_id {
+            c.get(a, &format!("/v1/sessions/{id}/state")).await
+        } else {
+            pause_and_read(&c, a, *id).await
+        };
         let tick = state["tick"].as_u64().unwrap();
         let control = control_run(&c, a, &spec, &schedules[id], tick).await;
         assert_eq!(state["vehicles"], control, "session {id} at tick {tick} differs from the uninterrupted run");
@@ -511,7 +594,10 @@ async fn a_node_told_to_stop_hands_its_sessions_over_with_no_tick_lost() {
     .await
     .expect("the viewer was told");
     assert_eq!(code, Some(1012), "close code");
-    let (mut ws, _) = tokio_tungstenite::connect_async(a.ws_url(&format!("/v1/sessions/{watched}/ws?frame_rate_hz=20"))).await.unwrap();
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(a.ws_url(&format!("/v1/sessions/{watched}/ws?frame_rate_hz=20")))
+            .await
+            .unwrap();
     assert_ne!(next_json(&mut ws).await["session"]["node"], "c");
     let first = loop {
         let m = next_json(&mut ws).await;
@@ -564,8 +650,12 @@ async fn the_cluster_survives_a_restart_of_nats() {
     tokio::time::sleep(Duration::from_secs(6)).await;
     for node in &c.nodes {
         let list = c.get(node, "/v1/sessions").await;
-        let listed: BTreeMap<u64, String> =
-            list.as_array().unwrap().iter().map(|s| (s["id"].as_u64().unwrap(), s["node"].as_str().unwrap().to_string())).collect();
+        let listed: BTreeMap<u64, String> = list
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| (s["id"].as_u64().unwrap(), s["node"].as_str().unwrap().to_string()))
+            .collect();
         assert_eq!(listed, made.iter().cloned().collect::<BTreeMap<_, _>>(), "as {} lists them", node.name);
     }
     // Each session still runs once, where it did.
@@ -611,7 +701,11 @@ async fn nodes_join_a_nats_that_asks_for_credentials_and_say_why_when_they_canno
         .output()
         .unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("another live node is named \"a\""), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("another live node is named \"a\""),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// Foxglove's own client library (npm `@foxglove/ws-protocol`, in
@@ -626,11 +720,19 @@ async fn foxglove_s_own_client_drives_a_session_through_a_node_that_does_not_run
     assert_eq!(c.call(edge, "POST", &format!("/v1/sessions/{id}/obstacles"), Some(obstacle)).await.0, 201);
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/foxglove_client.cjs");
     let base = edge.url("");
-    let out = tokio::task::spawn_blocking(move || std::process::Command::new("node").arg(script).arg(base).arg(id.to_string()).arg("live").output())
-        .await
-        .unwrap()
-        .expect("node runs (.ci/run installs it and tests/readers' npm packages)");
-    assert!(out.status.success(), "the Foxglove client's checks failed through {} (session on {}):\n{}", edge.name, owner.name, String::from_utf8_lossy(&out.stderr));
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new("node").arg(script).arg(base).arg(id.to_string()).arg("live").output()
+    })
+    .await
+    .unwrap()
+    .expect("node runs (.ci/run installs it and tests/readers' npm packages)");
+    assert!(
+        out.status.success(),
+        "the Foxglove client's checks failed through {} (session on {}):\n{}",
+        edge.name,
+        owner.name,
+        String::from_utf8_lossy(&out.stderr)
+    );
     let report: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(report["channels"].as_array().unwrap().len(), 7);
     assert!(report["data"]["vehicles"].as_u64().unwrap() > 5, "{}", report["data"]);
@@ -651,7 +753,13 @@ async fn nodes_join_a_nats_over_tls_given_its_ca() {
     let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
     std::fs::write(&cert, made.cert.pem()).unwrap();
     std::fs::write(&key, made.key_pair.serialize_pem()).unwrap();
-    let nats = cluster_harness::Nats::start_with(&["--tls", "--tlscert", cert.to_str().unwrap(), "--tlskey", key.to_str().unwrap()]);
+    let nats = cluster_harness::Nats::start_with(&[
+        "--tls",
+        "--tlscert",
+        cert.to_str().unwrap(),
+        "--tlskey",
+        key.to_str().unwrap(),
+    ]);
     let url = format!("tls://127.0.0.1:{}", nats.port);
     let ca = cert.to_str().unwrap();
     let a = Node::start("a", &url, &["--nats-ca", ca]);
@@ -676,5 +784,9 @@ async fn nodes_join_a_nats_over_tls_given_its_ca() {
     .unwrap()
     .unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("could not reach NATS at tls://127.0.0.1"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("could not reach NATS at tls://127.0.0.1"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }

@@ -53,7 +53,13 @@ async fn one_address_cannot_take_every_connection() {
     let r = srv.http.get(srv.url("/healthz")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 200);
     let metrics = srv.http.get(srv.url("/metrics")).send().await.unwrap().text().await.unwrap();
-    let refused: f64 = metrics.lines().find_map(|l| l.strip_prefix("formation_connections_refused_total ")).unwrap().trim().parse().unwrap();
+    let refused: f64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("formation_connections_refused_total "))
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
     assert!(refused >= 1.0, "{refused}");
     // A place given back is free again.
     drop(held.pop());
@@ -120,7 +126,8 @@ async fn a_normal_client_is_served_through_a_flood_of_idle_and_slow_connections(
     }
     let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
     assert_eq!(ws.next_json(Duration::from_secs(5)).await.unwrap()["type"], "description");
-    let (s, v) = srv.call("PUT", &format!("/v1/sessions/{id}/leader"), Some(serde_json::json!({ "mode": "hold" }))).await;
+    let (s, v) =
+        srv.call("PUT", &format!("/v1/sessions/{id}/leader"), Some(serde_json::json!({ "mode": "hold" }))).await;
     assert_eq!(s, 200, "{v}");
     drop(flood);
     srv.stop().await;
@@ -149,7 +156,13 @@ async fn a_flood_from_many_addresses_cannot_fill_every_place() {
         assert_eq!(r.status().as_u16(), 200);
     }
     let metrics = srv.http.get(srv.url("/metrics")).send().await.unwrap().text().await.unwrap();
-    let evicted: f64 = metrics.lines().find_map(|l| l.strip_prefix("formation_connections_evicted_total ")).unwrap().trim().parse().unwrap();
+    let evicted: f64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("formation_connections_evicted_total "))
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
     assert!(evicted >= 100.0, "{evicted} idle connections were closed for newer ones");
     // The oldest idle ones were closed; the newest are still open.
     assert!(closed_within(&mut flood[0], Duration::from_secs(2)).await, "the oldest idle connection made room");
@@ -182,7 +195,8 @@ fn cpu_seconds(pid: u32) -> f64 {
 fn out_of_descriptors_the_server_backs_off_and_recovers() {
     use std::os::unix::process::CommandExt;
     let dir = temp_dir("descriptors");
-    let args = [std::ffi::OsStr::new("--header-read-timeout"), "2".as_ref(), "--recordings-dir".as_ref(), dir.as_os_str()];
+    let args =
+        [std::ffi::OsStr::new("--header-read-timeout"), "2".as_ref(), "--recordings-dir".as_ref(), dir.as_os_str()];
     let srv = spawn_server_with(args, |c| {
         // SAFETY: only setrlimit, which is async-signal-safe, between fork and exec.
         unsafe {
@@ -223,7 +237,13 @@ fn out_of_descriptors_the_server_backs_off_and_recovers() {
             }
             tokio::time::sleep(Duration::from_millis(200)).await;
         };
-        let errors: f64 = metrics.lines().find_map(|l| l.strip_prefix("formation_accept_errors_total ")).unwrap().trim().parse().unwrap();
+        let errors: f64 = metrics
+            .lines()
+            .find_map(|l| l.strip_prefix("formation_accept_errors_total "))
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap();
         assert!(errors >= 1.0, "no accept failed: the test did not run out of descriptors");
         assert!(errors < 100.0, "{errors} failed accepts: the loop did not back off");
     });

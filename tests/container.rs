@@ -64,7 +64,10 @@ fn included(source: &Path, text: &str) -> Vec<PathBuf> {
             let args = &text[i + mac.len()..];
             let args = args.strip_prefix("concat!(").unwrap_or(args);
             let Some(lit) = args.strip_prefix('"').and_then(|a| a.split('"').next()) else {
-                panic!("{}: {mac} of something other than a literal; teach tests/container.rs to read it", source.display());
+                panic!(
+                    "{}: {mac} of something other than a literal; teach tests/container.rs to read it",
+                    source.display()
+                );
             };
             out.push(source.parent().unwrap().join(lit));
         }
@@ -96,7 +99,9 @@ fn the_build_stage_copies_everything_the_build_reads() {
             let text = std::fs::read_to_string(&f).unwrap();
             for inc in included(&f, &text) {
                 let inc = normalise(&inc);
-                let inc_rel = inc.strip_prefix(&root).unwrap_or_else(|_| panic!("{} includes {} from outside the tree", rel.display(), inc.display()));
+                let inc_rel = inc
+                    .strip_prefix(&root)
+                    .unwrap_or_else(|_| panic!("{} includes {} from outside the tree", rel.display(), inc.display()));
                 assert!(
                     is_copied(&copied, inc_rel),
                     "{} includes {}, which docker/Dockerfile does not copy into the build stage (it copies {copied:?})",
@@ -133,7 +138,8 @@ fn the_build_context_sends_what_is_copied_and_no_secrets() {
     let ignore = read(".dockerignore");
     let lines: Vec<&str> = ignore.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).collect();
     assert_eq!(lines.first(), Some(&"*"), ".dockerignore should start by excluding everything");
-    let let_in: BTreeSet<String> = lines.iter().filter_map(|l| l.strip_prefix('!')).map(|l| l.trim_end_matches('/').to_string()).collect();
+    let let_in: BTreeSet<String> =
+        lines.iter().filter_map(|l| l.strip_prefix('!')).map(|l| l.trim_end_matches('/').to_string()).collect();
     for c in copied() {
         assert!(let_in.contains(&c), "docker/Dockerfile copies {c}, which .dockerignore does not let in");
     }
@@ -154,7 +160,11 @@ fn the_build_context_sends_what_is_copied_and_no_secrets() {
 #[test]
 fn the_kubernetes_manifests_are_valid() {
     let dir = root().join("deploy/kubernetes");
-    let mut manifests: Vec<PathBuf> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "yaml")).collect();
+    let mut manifests: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "yaml"))
+        .collect();
     manifests.sort();
     assert_eq!(manifests.len(), 2, "{manifests:?}");
     let validate = |files: &[PathBuf]| {
@@ -170,7 +180,9 @@ fn the_kubernetes_manifests_are_valid() {
     assert_eq!(said.matches(" passed for resource ").count(), 4, "two resources a file: {said}");
 
     let bad = std::env::temp_dir().join(format!("formation-bad-manifest-{}.yaml", std::process::id()));
-    let text = std::fs::read_to_string(dir.join("formation.yaml")).unwrap().replace("terminationGracePeriodSeconds:", "terminationGracePeriod:");
+    let text = std::fs::read_to_string(dir.join("formation.yaml"))
+        .unwrap()
+        .replace("terminationGracePeriodSeconds:", "terminationGracePeriod:");
     std::fs::write(&bad, text).unwrap();
     let out = validate(std::slice::from_ref(&bad));
     let _ = std::fs::remove_file(&bad);

@@ -48,7 +48,10 @@ async fn foxglove_clients_see_the_session_drive_its_leader_and_set_its_gains() {
     let (status, obstacles) = server.call("GET", &format!("/v1/sessions/{id}/obstacles"), None).await;
     assert_eq!(status, 200);
     let list = obstacles.as_array().cloned().unwrap_or_else(|| obstacles["obstacles"].as_array().unwrap().clone());
-    assert!(list.iter().any(|o| o["center"]["x"].as_f64() == Some(40.0) && o["center"]["y"].as_f64() == Some(40.0)), "{obstacles}");
+    assert!(
+        list.iter().any(|o| o["center"]["x"].as_f64() == Some(40.0) && o["center"]["y"].as_f64() == Some(40.0)),
+        "{obstacles}"
+    );
     let info = server.get(&format!("/v1/sessions/{id}")).await;
     assert_eq!(info["links"]["foxglove"], format!("/v1/sessions/{id}/foxglove"));
     assert_eq!(info["status"], "running");
@@ -61,9 +64,14 @@ async fn a_foxglove_client_that_stops_reading_gets_the_newest_state_and_a_warnin
     // Big states, so that a client that stops reading fills the socket's
     // buffers within its pause: 600 vehicles.
     let n = 600;
-    let offsets: Vec<Value> = (0..n).map(|i| json!({ "leader_offset": { "x": (i % 30) as f64 * 3.0, "y": (i / 30) as f64 * 3.0 } })).collect();
-    let starts: Vec<Value> = (0..n).map(|i| json!({ "x": (i % 30) as f64 * 3.0, "y": (i / 30) as f64 * 3.0 })).collect();
-    let id = server.create(json!({ "rate_hz": 25, "formation": { "vehicles": offsets }, "vehicles": starts, "record": false })).await;
+    let offsets: Vec<Value> = (0..n)
+        .map(|i| json!({ "leader_offset": { "x": (i % 30) as f64 * 3.0, "y": (i / 30) as f64 * 3.0 } }))
+        .collect();
+    let starts: Vec<Value> =
+        (0..n).map(|i| json!({ "x": (i % 30) as f64 * 3.0, "y": (i / 30) as f64 * 3.0 })).collect();
+    let id = server
+        .create(json!({ "rate_hz": 25, "formation": { "vehicles": offsets }, "vehicles": starts, "record": false }))
+        .await;
     let report = client(&server, id, "slow").await;
     assert!(report["slow"]["warning"].as_str().unwrap().contains("skipped"), "{report}");
     assert!(report["slow"]["lagS"].as_f64().unwrap() < 1.0, "{report}");

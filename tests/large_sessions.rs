@@ -34,7 +34,9 @@ async fn a_large_session_steps_in_shares_and_keeps_its_bits() {
     let vehicles = state["vehicles"].as_array().unwrap();
     assert_eq!(vehicles.len(), 20_000);
     for (i, (got, want)) in vehicles.iter().zip(alone.vehicles().iter()).enumerate() {
-        for (field, w) in [("x", want.x), ("y", want.y), ("theta", want.theta), ("speed", want.speed), ("omega", want.omega)] {
+        for (field, w) in
+            [("x", want.x), ("y", want.y), ("theta", want.theta), ("speed", want.speed), ("omega", want.omega)]
+        {
             assert_eq!(got[field].as_f64().unwrap().to_bits(), w.to_bits(), "vehicle {i} {field}");
         }
     }

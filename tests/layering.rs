@@ -58,8 +58,26 @@ fn the_core_cannot_name_io_async_json_or_logging() {
     }
     assert!(deps.contains(&"nalgebra".to_string()), "the manifest was not read: {deps:?}");
     let forbidden = [
-        "tokio", "async-std", "futures", "futures-util", "axum", "hyper", "tower", "tower-http", "reqwest", "serde", "serde_json",
-        "schemars", "tracing", "log", "mcap", "chrono", "time", "libc", "mio", "tungstenite",
+        "tokio",
+        "async-std",
+        "futures",
+        "futures-util",
+        "axum",
+        "hyper",
+        "tower",
+        "tower-http",
+        "reqwest",
+        "serde",
+        "serde_json",
+        "schemars",
+        "tracing",
+        "log",
+        "mcap",
+        "chrono",
+        "time",
+        "libc",
+        "mio",
+        "tungstenite",
     ];
     for d in &deps {
         assert!(!forbidden.contains(&d.as_str()), "formation-core depends on {d}");
@@ -70,7 +88,17 @@ fn the_core_cannot_name_io_async_json_or_logging() {
     assert!(files.len() > 10);
     for f in files {
         let text = code(&f);
-        for banned in ["std::fs", "std::net", "std::thread", "std::time", "std::process", "std::env", "println!", "eprintln!", "std::io"] {
+        for banned in [
+            "std::fs",
+            "std::net",
+            "std::thread",
+            "std::time",
+            "std::process",
+            "std::env",
+            "println!",
+            "eprintln!",
+            "std::io",
+        ] {
             assert!(!text.contains(banned), "{} uses {banned}", f.display());
         }
     }
@@ -118,10 +146,17 @@ fn the_service_rooms_use_only_the_rooms_below_them() {
         let from = room_of_file(rel);
         let text = code(f);
         for (i, _) in text.match_indices("crate::") {
-            let path: String = text[i + "crate::".len()..].chars().take_while(|c| c.is_alphanumeric() || *c == '_' || *c == ':').collect();
+            let path: String = text[i + "crate::".len()..]
+                .chars()
+                .take_while(|c| c.is_alphanumeric() || *c == '_' || *c == ':')
+                .collect();
             let mut segs = path.split("::");
             let first = segs.next().unwrap_or("");
-            let to = if first == "sinks" { segs.next().map_or("sinks".to_string(), |s| format!("sinks::{s}")) } else { first.to_string() };
+            let to = if first == "sinks" {
+                segs.next().map_or("sinks".to_string(), |s| format!("sinks::{s}"))
+            } else {
+                first.to_string()
+            };
             if to.is_empty() || to == from {
                 continue;
             }

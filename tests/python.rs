@@ -9,7 +9,8 @@ use std::process::Command;
 #[test]
 fn the_python_client_passes_its_tests() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("clients/python");
-    let probe = Command::new("python3").args(["-c", "import formation_client, pytest, jsonschema, matplotlib"]).output();
+    let probe =
+        Command::new("python3").args(["-c", "import formation_client, pytest, jsonschema, matplotlib"]).output();
     match probe {
         Ok(o) if o.status.success() => {}
         Ok(o) => panic!(

@@ -63,7 +63,9 @@ fn player_schema_problems(schema: &Value, path: &str, out: &mut Vec<String>) {
     if schema["type"] != "object" {
         return out.push(format!("{path}: expected \"type\": \"object\", got {}", schema["type"]));
     }
-    let Some(props) = schema["properties"].as_object() else { return out.push(format!("{path}: an object without properties")) };
+    let Some(props) = schema["properties"].as_object() else {
+        return out.push(format!("{path}: an object without properties"));
+    };
     for (name, field) in props {
         let at = format!("{path}.{name}");
         if let Some(alts) = field["oneOf"].as_array() {
@@ -148,7 +150,13 @@ async fn a_session_is_recorded_and_read_back() {
     let ack = ws.reply_to(&json!(1), Duration::from_secs(5)).await;
     assert_eq!(ack["type"], "ack");
     let added = ack["result"]["id"].as_u64().unwrap();
-    let (s, _) = srv.call("PUT", &format!("/v1/sessions/{id}/leader"), Some(json!({ "mode": "go_to", "target": { "x": 10, "y": 10 } }))).await;
+    let (s, _) = srv
+        .call(
+            "PUT",
+            &format!("/v1/sessions/{id}/leader"),
+            Some(json!({ "mode": "go_to", "target": { "x": 10, "y": 10 } })),
+        )
+        .await;
     assert_eq!(s, 200);
     tokio::time::sleep(Duration::from_millis(700)).await;
     let (s, _) = srv.call("DELETE", &format!("/v1/sessions/{id}/obstacles/{added}"), None).await;
@@ -199,7 +207,10 @@ async fn a_session_is_recorded_and_read_back() {
     // One state per tick (10 Hz session, 10 Hz recording), but for those
     // the writer dropped while it was behind (counted).
     let states = topics["/vehicles"]["count"].as_u64().unwrap();
-    assert!(states + dropped >= ticks && states <= ticks + 400, "{states} states (+{dropped} dropped) for {ticks} ticks at the last look");
+    assert!(
+        states + dropped >= ticks && states <= ticks + 400,
+        "{states} states (+{dropped} dropped) for {ticks} ticks at the last look"
+    );
     for t in ["/scene", "/leader", "/metrics", "/tf"] {
         assert_eq!(topics[t]["count"].as_u64().unwrap(), states, "{t}");
     }
@@ -210,7 +221,12 @@ async fn a_session_is_recorded_and_read_back() {
     assert_eq!(py["message_count"].as_u64().unwrap(), total, "the summary's statistics match the messages");
     // Every chunk holds messages and their indexes (players refuse chunks
     // without), so the first chunk starts where the data does, not in 1970.
-    let chunks = serde_json::json!([py["chunks"], py["chunks_without_message_indexes"], py["first_chunk_start_ns"], py["start_ns"]]);
+    let chunks = serde_json::json!([
+        py["chunks"],
+        py["chunks_without_message_indexes"],
+        py["first_chunk_start_ns"],
+        py["start_ns"]
+    ]);
     assert!(py["chunks"].as_u64().unwrap() > 1, "chunks, without indexes, first start, start: {chunks}");
     assert_eq!(py["compression"], json!(["zstd"]), "the default compression");
     assert_eq!(py["chunks_without_message_indexes"], 0, "chunks, without indexes, first start, start: {chunks}");
@@ -259,7 +275,8 @@ async fn a_session_is_recorded_and_read_back() {
         }
         if m.channel.topic == "/tf" {
             // A frame for the leader and for each vehicle, in the world.
-            let frames: Vec<&str> = v["transforms"].as_array().unwrap().iter().map(|t| t["child_frame_id"].as_str().unwrap()).collect();
+            let frames: Vec<&str> =
+                v["transforms"].as_array().unwrap().iter().map(|t| t["child_frame_id"].as_str().unwrap()).collect();
             assert_eq!(frames.len(), 13, "{frames:?}");
             assert_eq!((frames[0], frames[12]), ("leader", "vehicle-11"));
             assert!(v["transforms"].as_array().unwrap().iter().all(|t| t["parent_frame_id"] == "world"));
@@ -288,8 +305,12 @@ async fn a_session_is_recorded_and_read_back() {
             fulls += full as u32;
             // One entity per vehicle, `vehicle-N`, each with its body,
             // locked to its own frame; all of them in a whole scene.
-            let vehicles: Vec<&Value> =
-                v["entities"].as_array().unwrap().iter().filter(|e| e["id"].as_str().unwrap().starts_with("vehicle-")).collect();
+            let vehicles: Vec<&Value> = v["entities"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|e| e["id"].as_str().unwrap().starts_with("vehicle-"))
+                .collect();
             for e in &vehicles {
                 assert_eq!((&e["frame_id"], &e["frame_locked"]), (&e["id"], &Value::Bool(true)), "{e}");
                 assert_eq!(e["cylinders"].as_array().unwrap().len(), 1);
@@ -378,7 +399,9 @@ async fn finish(srv: &TestServer, id: u64) -> Value {
     assert_eq!(srv.call("DELETE", &format!("/v1/sessions/{id}"), None).await.0, 204);
     for _ in 0..250 {
         let list = srv.get("/v1/recordings").await;
-        if let Some(r) = list.as_array().unwrap().iter().find(|r| r["name"] == file.as_str() && r["state"] == "finished") {
+        if let Some(r) =
+            list.as_array().unwrap().iter().find(|r| r["name"] == file.as_str() && r["state"] == "finished")
+        {
             return r.clone();
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -390,7 +413,11 @@ async fn finish(srv: &TestServer, id: u64) -> Value {
 async fn recordings_are_listed_downloaded_by_range_and_deleted() {
     let _serial = serial();
     let dir = temp_dir("listed");
-    let cfg = Config { demo: false, recorder: Some(RecorderConfig { dir: dir.clone(), ..writers_that_keep_up() }), ..Config::default() };
+    let cfg = Config {
+        demo: false,
+        recorder: Some(RecorderConfig { dir: dir.clone(), ..writers_that_keep_up() }),
+        ..Config::default()
+    };
     let srv = TestServer::start(cfg).await;
     let id = srv.create(json!({ "preset": "paper-fig6-diamond", "rate_hz": 10, "real_time_factor": 20 })).await;
     let live = srv.create(json!({ "preset": "paper-fig6-diamond" })).await;
@@ -402,7 +429,8 @@ async fn recordings_are_listed_downloaded_by_range_and_deleted() {
     assert_eq!(entry["size"].as_u64().unwrap(), on_disk.len() as u64);
     assert!(entry["message_count"].as_u64().unwrap() > 0);
     assert!(entry["start_ns"].as_u64().unwrap() <= entry["end_ns"].as_u64().unwrap());
-    let live_entry = srv.get("/v1/recordings").await.as_array().unwrap().iter().find(|r| r["session"] == live).cloned().unwrap();
+    let live_entry =
+        srv.get("/v1/recordings").await.as_array().unwrap().iter().find(|r| r["session"] == live).cloned().unwrap();
     assert_eq!(live_entry["state"], "recording");
 
     // The whole file, then ranges.
@@ -413,7 +441,9 @@ async fn recordings_are_listed_downloaded_by_range_and_deleted() {
     assert_eq!(r.headers()["accept-ranges"], "bytes");
     assert_eq!(r.bytes().await.unwrap().as_ref(), on_disk.as_slice());
     let n = on_disk.len();
-    for (range, from, to) in [("bytes=0-99", 0, 99), ("bytes=-50", n - 50, n - 1), ("bytes=10-", 10, n - 1), ("bytes=5-999999999", 5, n - 1)] {
+    for (range, from, to) in
+        [("bytes=0-99", 0, 99), ("bytes=-50", n - 50, n - 1), ("bytes=10-", 10, n - 1), ("bytes=5-999999999", 5, n - 1)]
+    {
         let r = srv.http.get(&url).header("range", range).send().await.unwrap();
         assert_eq!(r.status().as_u16(), 206, "{range}");
         assert_eq!(r.headers()["content-range"].to_str().unwrap(), format!("bytes {from}-{to}/{n}"), "{range}");
@@ -427,7 +457,8 @@ async fn recordings_are_listed_downloaded_by_range_and_deleted() {
 
     // Browsers on the allowed origins (Foxglove's apps, localhost) may read
     // it, by range; other origins, and anything but reading, are not let in.
-    let r = srv.http.get(&url).header("origin", "http://localhost:5173").header("range", "bytes=0-9").send().await.unwrap();
+    let r =
+        srv.http.get(&url).header("origin", "http://localhost:5173").header("range", "bytes=0-9").send().await.unwrap();
     assert_eq!(r.status().as_u16(), 206);
     assert_eq!(r.headers()["access-control-allow-origin"], "http://localhost:5173");
     let exposed = r.headers()["access-control-expose-headers"].to_str().unwrap().to_ascii_lowercase();
@@ -457,7 +488,9 @@ async fn recordings_are_listed_downloaded_by_range_and_deleted() {
 
     // No name, encoded or not, reaches outside the folder.
     std::fs::write(dir.parent().unwrap().join("secret.mcap"), b"secret").unwrap();
-    for bad in ["..%2Fsecret.mcap", "%2e%2e%2fsecret.mcap", "..%5Csecret.mcap", ".hidden.mcap", "secret.txt", "%00.mcap"] {
+    for bad in
+        ["..%2Fsecret.mcap", "%2e%2e%2fsecret.mcap", "..%5Csecret.mcap", ".hidden.mcap", "secret.txt", "%00.mcap"]
+    {
         let (s, v) = srv.call("GET", &format!("/v1/recordings/{bad}"), None).await;
         assert_eq!((s, v["code"].as_str()), (400, Some("invalid_field")), "{bad}: {v}");
         let (s, _) = srv.call("DELETE", &format!("/v1/recordings/{bad}"), None).await;
@@ -498,7 +531,14 @@ async fn recordings_are_listed_downloaded_by_range_and_deleted() {
     assert_eq!(by_partial.status().as_u16(), 200);
     assert_eq!(by_partial.bytes().await.unwrap().len(), n);
     // Snapshots are not recordings: the listing does not show them.
-    let listed: Vec<String> = srv.get("/v1/recordings").await.as_array().unwrap().iter().map(|r| r["name"].as_str().unwrap().to_string()).collect();
+    let listed: Vec<String> = srv
+        .get("/v1/recordings")
+        .await
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["name"].as_str().unwrap().to_string())
+        .collect();
     assert!(listed.iter().all(|l| !l.contains("snapshot") && !l.starts_with('.')), "{listed:?}");
 
     // A recording being written cannot be deleted; a finished one can.
@@ -514,7 +554,12 @@ fn a_kill_9_loses_at_most_about_a_second() {
     let _serial = serial();
     let dir = temp_dir("killed");
     let start = |dir: &Path| {
-        let s = common::spawn_server([std::ffi::OsStr::new("--recorder-priority"), "low".as_ref(), "--recordings-dir".as_ref(), dir.as_os_str()]);
+        let s = common::spawn_server([
+            std::ffi::OsStr::new("--recorder-priority"),
+            "low".as_ref(),
+            "--recordings-dir".as_ref(),
+            dir.as_os_str(),
+        ]);
         let base = s.base.clone();
         (s, base)
     };
@@ -537,7 +582,8 @@ fn a_kill_9_loses_at_most_about_a_second() {
 
     // On restart the server rewrites it as a valid, indexed file.
     let (child, base) = start(&dir);
-    let list: Value = rt.block_on(async { http.get(format!("{base}/v1/recordings")).send().await.unwrap().json().await.unwrap() });
+    let list: Value =
+        rt.block_on(async { http.get(format!("{base}/v1/recordings")).send().await.unwrap().json().await.unwrap() });
     drop(child);
     let list = list.as_array().unwrap();
     assert_eq!(list.len(), 1, "{list:?}");
@@ -564,7 +610,11 @@ fn a_kill_9_loses_at_most_about_a_second() {
 async fn a_replay_reproduces_the_recorded_states_exactly() {
     let _serial = serial();
     let dir = temp_dir("replayed");
-    let cfg = Config { demo: false, recorder: Some(RecorderConfig { dir: dir.clone(), rate_hz: 10.0, ..writers_that_keep_up() }), ..Config::default() };
+    let cfg = Config {
+        demo: false,
+        recorder: Some(RecorderConfig { dir: dir.clone(), rate_hz: 10.0, ..writers_that_keep_up() }),
+        ..Config::default()
+    };
     let srv = TestServer::start(cfg).await;
     let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 10, "real_time_factor": 40 })).await;
     let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
@@ -586,7 +636,15 @@ async fn a_replay_reproduces_the_recorded_states_exactly() {
         let mut c = c.clone();
         if i == 1 || i == 4 || i == 7 {
             // The id the server gave the new obstacle.
-            c["id"] = json!(srv.get(&format!("/v1/sessions/{id}/obstacles")).await.as_array().unwrap().iter().map(|o| o["id"].as_u64().unwrap()).max().unwrap());
+            c["id"] = json!(srv
+                .get(&format!("/v1/sessions/{id}/obstacles"))
+                .await
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|o| o["id"].as_u64().unwrap())
+                .max()
+                .unwrap());
         }
         ws.send(c.clone()).await;
         let r = ws.reply_to(&c["request_id"], Duration::from_secs(5)).await;
@@ -615,7 +673,8 @@ async fn a_replay_reproduces_the_recorded_states_exactly() {
 
     // And from the command line.
     let file = dir.join(entry["name"].as_str().unwrap());
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server")).arg("replay").arg(&file).output().unwrap();
+    let out =
+        std::process::Command::new(env!("CARGO_BIN_EXE_formation-server")).arg("replay").arg(&file).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("every recorded state matches"));
 }
@@ -623,9 +682,17 @@ async fn a_replay_reproduces_the_recorded_states_exactly() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn recordings_rotate_by_size_and_by_duration_into_valid_parts() {
     let _serial = serial();
-    for (what, max_bytes, max_duration) in [("size", 30_000, Duration::from_secs(3600)), ("duration", 1 << 30, Duration::from_millis(400))] {
+    for (what, max_bytes, max_duration) in
+        [("size", 30_000, Duration::from_secs(3600)), ("duration", 1 << 30, Duration::from_millis(400))]
+    {
         let dir = temp_dir("rotated");
-        let rc = RecorderConfig { dir: dir.clone(), chunk_interval: Duration::from_millis(100), max_bytes, max_duration, ..writers_that_keep_up() };
+        let rc = RecorderConfig {
+            dir: dir.clone(),
+            chunk_interval: Duration::from_millis(100),
+            max_bytes,
+            max_duration,
+            ..writers_that_keep_up()
+        };
         let srv = TestServer::start(Config { demo: false, recorder: Some(rc), ..Config::default() }).await;
         let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 10, "real_time_factor": 10 })).await;
         tokio::time::sleep(Duration::from_millis(1600)).await;
@@ -634,7 +701,10 @@ async fn recordings_rotate_by_size_and_by_duration_into_valid_parts() {
         finish(&srv, id).await;
         // A writer that was behind may still be rotating through the
         // states it had queued: every part is finished in the end.
-        eventually("a part was left unfinished", || recordings(&dir).iter().all(|f| !f.to_string_lossy().ends_with(".partial"))).await;
+        eventually("a part was left unfinished", || {
+            recordings(&dir).iter().all(|f| !f.to_string_lossy().ends_with(".partial"))
+        })
+        .await;
         let mut files = recordings(&dir);
         let part = |f: &PathBuf| -> u32 {
             let n = f.file_name().unwrap().to_string_lossy().into_owned();
@@ -670,7 +740,12 @@ async fn recordings_rotate_by_size_and_by_duration_into_valid_parts() {
                 continue;
             }
             let scene = first_scene.unwrap();
-            let obstacles = scene["entities"].as_array().unwrap().iter().filter(|e| e["id"].as_str().unwrap().starts_with("obstacle-")).count();
+            let obstacles = scene["entities"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|e| e["id"].as_str().unwrap().starts_with("obstacle-"))
+                .count();
             assert_eq!(obstacles, 6, "{f:?}");
             // The parts follow each other in order, and without a gap when
             // nothing was dropped.
@@ -695,7 +770,10 @@ async fn recordings_rotate_by_size_and_by_duration_into_valid_parts() {
 /// A counter's value in the server's `/metrics`.
 async fn metric(srv: &TestServer, name: &str) -> u64 {
     let text = srv.http.get(srv.url("/metrics")).send().await.unwrap().text().await.unwrap();
-    let line = text.lines().find_map(|l| l.strip_prefix(name).and_then(|r| r.strip_prefix(' '))).unwrap_or_else(|| panic!("{name} not in /metrics"));
+    let line = text
+        .lines()
+        .find_map(|l| l.strip_prefix(name).and_then(|r| r.strip_prefix(' ')))
+        .unwrap_or_else(|| panic!("{name} not in /metrics"));
     line.trim().parse().unwrap()
 }
 
@@ -771,11 +849,19 @@ async fn a_recording_that_fails_midway_stops_alone_and_says_why() {
     let _serial = serial();
     let dir = temp_dir("midway");
     // Small parts, so that the writer soon needs a new file.
-    let rc = RecorderConfig { dir: dir.clone(), max_bytes: 50_000, chunk_interval: Duration::from_millis(100), ..writers_that_keep_up() };
+    let rc = RecorderConfig {
+        dir: dir.clone(),
+        max_bytes: 50_000,
+        chunk_interval: Duration::from_millis(100),
+        ..writers_that_keep_up()
+    };
     let srv = TestServer::start(Config { demo: false, recorder: Some(rc), ..Config::default() }).await;
     let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 50, "real_time_factor": 10 })).await;
     let other = srv.create(json!({ "preset": "paper-fig6-diamond", "record": false })).await;
-    eventually("the recording never wrote a chunk", || recordings(&dir).iter().any(|f| std::fs::metadata(f).is_ok_and(|m| m.len() > 0))).await;
+    eventually("the recording never wrote a chunk", || {
+        recordings(&dir).iter().any(|f| std::fs::metadata(f).is_ok_and(|m| m.len() > 0))
+    })
+    .await;
     // The folder goes away under the running recording: its next part
     // cannot be created.
     std::fs::remove_dir_all(&dir).unwrap();
@@ -858,12 +944,21 @@ fn filling_a_thinned_recording_restores_every_state() {
     // leader sent elsewhere on the way (commands, as the session logs them).
     let mut records = Vec::new();
     let event = |world: &formation_core::World, event: EventWire| {
-        Record::Event(Arc::new(EventMessage { seq: 1, tick: world.tick() + 1, sim_time: world.time(), source: "ws", event }))
+        Record::Event(Arc::new(EventMessage {
+            seq: 1,
+            tick: world.tick() + 1,
+            sim_time: world.time(),
+            source: "ws",
+            event,
+        }))
     };
     for _ in 0..600 {
         match world.tick() + 1 {
             150 => {
-                let o: ObstacleWire = serde_json::from_value(json!({ "type": "circle", "id": 100, "center": { "x": -20, "y": 1 }, "radius": 1.5 })).unwrap();
+                let o: ObstacleWire = serde_json::from_value(
+                    json!({ "type": "circle", "id": 100, "center": { "x": -20, "y": 1 }, "radius": 1.5 }),
+                )
+                .unwrap();
                 world.add_obstacle(formation_core::ObstacleId(100), o.to_shape()).unwrap();
                 records.push(event(&world, EventWire::ObstacleAdded { obstacle: o }));
             }
@@ -871,12 +966,14 @@ fn filling_a_thinned_recording_restores_every_state() {
             // reports, which a busy writer may skip too).
             250 => {
                 let p = world.leader().position;
-                let mode: wire::LeaderModeWire = serde_json::from_value(json!({ "mode": "go_to", "target": { "x": p.x + 1.0, "y": p.y } })).unwrap();
+                let mode: wire::LeaderModeWire =
+                    serde_json::from_value(json!({ "mode": "go_to", "target": { "x": p.x + 1.0, "y": p.y } })).unwrap();
                 world.set_leader_mode(mode.to_core()).unwrap();
                 records.push(event(&world, EventWire::LeaderMode { mode }));
             }
             400 => {
-                let mode: wire::LeaderModeWire = serde_json::from_value(json!({ "mode": "velocity", "velocity": { "x": 0.4, "y": -0.3 } })).unwrap();
+                let mode: wire::LeaderModeWire =
+                    serde_json::from_value(json!({ "mode": "velocity", "velocity": { "x": 0.4, "y": -0.3 } })).unwrap();
                 world.set_leader_mode(mode.to_core()).unwrap();
                 records.push(event(&world, EventWire::LeaderMode { mode }));
             }
@@ -884,7 +981,13 @@ fn filling_a_thinned_recording_restores_every_state() {
         }
         world.step();
         for e in world.events() {
-            records.push(Record::Event(Arc::new(EventMessage { seq: 1, tick: world.tick(), sim_time: world.time(), source: "sim", event: EventWire::from_step(e) })));
+            records.push(Record::Event(Arc::new(EventMessage {
+                seq: 1,
+                tick: world.tick(),
+                sim_time: world.time(),
+                source: "sim",
+                event: EventWire::from_step(e),
+            })));
         }
         records.push(Record::State(Arc::new(StateFrame::capture(7, &world, 0, false, true))));
     }
@@ -906,7 +1009,8 @@ fn filling_a_thinned_recording_restores_every_state() {
     (rec.finish())();
     let dropped = status.lock().unwrap().dropped_states;
     assert!(dropped > 0, "the writer kept up with {states} states offered at once; nothing to fill");
-    let thin = recordings(&thin_dir).into_iter().find(|p| p.extension().is_some_and(|e| e == "mcap")).expect("a recording");
+    let thin =
+        recordings(&thin_dir).into_iter().find(|p| p.extension().is_some_and(|e| e == "mcap")).expect("a recording");
     let thin_bytes = std::fs::read(&thin).unwrap();
     let read = Recording::read(&thin_bytes).unwrap();
     assert_eq!(read.gaps.iter().map(|g| g.states).sum::<u64>(), dropped, "{:?}", read.gaps);
@@ -925,7 +1029,10 @@ fn filling_a_thinned_recording_restores_every_state() {
             match msg.channel.topic.as_str() {
                 "/scene" => scenes += 1,
                 "/tf" | "/vehicles" | "/leader" | "/metrics" => {
-                    assert!(m.insert((msg.channel.topic.clone(), msg.log_time), msg.data.to_vec()).is_none(), "two at one time");
+                    assert!(
+                        m.insert((msg.channel.topic.clone(), msg.log_time), msg.data.to_vec()).is_none(),
+                        "two at one time"
+                    );
                 }
                 _ => {}
             }
@@ -952,7 +1059,8 @@ fn filling_a_thinned_recording_restores_every_state() {
             .collect()
     };
     let is_recorders = |d: &[u8]| serde_json::from_slice::<Value>(d).unwrap()["source"] == "recorder";
-    let (thin_events, filled_events, whole_events) = (events(&thin_bytes), events(&filled), events(&std::fs::read(&whole).unwrap()));
+    let (thin_events, filled_events, whole_events) =
+        (events(&thin_bytes), events(&filled), events(&std::fs::read(&whole).unwrap()));
     assert_eq!(filled_events.len() as u64, thin_events.len() as u64 + dropped_events);
     let mut ours: Vec<_> = filled_events.into_iter().filter(|(_, d)| !is_recorders(d)).collect();
     let mut theirs = whole_events;
@@ -965,9 +1073,19 @@ fn filling_a_thinned_recording_restores_every_state() {
 
     // From the command line, read back by the PyPI reader.
     let out_file = thin_dir.join("filled.mcap");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server")).arg("replay").arg(&thin).arg("--fill").arg(&out_file).output().unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"))
+        .arg("replay")
+        .arg(&thin)
+        .arg("--fill")
+        .arg(&out_file)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stdout).contains(&format!("with {dropped} states and {dropped_events} events")), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains(&format!("with {dropped} states and {dropped_events} events")),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     let py = python_summary(&out_file);
     assert_eq!(py["topics"]["/vehicles"]["count"].as_u64(), Some(states), "{py}");
     assert_eq!(py["in_order"], true);

@@ -16,11 +16,19 @@ const ADMIN: &str = "admin-token-0123456789";
 
 fn secured() -> formation_server::Config {
     let mut cfg = test_config();
-    cfg.auth = Auth::new(vec![(Role::Viewer, VIEWER.into()), (Role::Operator, OPERATOR.into()), (Role::Admin, ADMIN.into())]).unwrap();
+    cfg.auth =
+        Auth::new(vec![(Role::Viewer, VIEWER.into()), (Role::Operator, OPERATOR.into()), (Role::Admin, ADMIN.into())])
+            .unwrap();
     cfg
 }
 
-async fn call(srv: &TestServer, method: &str, path: &str, token: Option<&str>, body: Option<Value>) -> (u16, Value, Option<String>) {
+async fn call(
+    srv: &TestServer,
+    method: &str,
+    path: &str,
+    token: Option<&str>,
+    body: Option<Value>,
+) -> (u16, Value, Option<String>) {
     let mut req = srv.http.request(method.parse().unwrap(), srv.url(path));
     if let Some(t) = token {
         req = req.header("authorization", format!("Bearer {t}"));
@@ -63,7 +71,10 @@ async fn every_route_needs_a_token_of_its_role() {
     assert!(v["message"].as_str().unwrap().contains("operator"), "{v}");
     // An operator commands, but does not delete.
     assert_eq!(call(&srv, "PUT", &format!("/v1/sessions/{id}/leader"), Some(OPERATOR), Some(hold)).await.0, 200);
-    assert_eq!(call(&srv, "PATCH", &format!("/v1/sessions/{id}"), Some(OPERATOR), Some(json!({ "paused": false }))).await.0, 200);
+    assert_eq!(
+        call(&srv, "PATCH", &format!("/v1/sessions/{id}"), Some(OPERATOR), Some(json!({ "paused": false }))).await.0,
+        200
+    );
     assert_eq!(call(&srv, "DELETE", &format!("/v1/sessions/{id}"), Some(OPERATOR), None).await.0, 403);
     // A token in the query works where headers cannot be set, and is not
     // taken for a query parameter of the route.
@@ -171,7 +182,10 @@ async fn foreign_pages_and_foreign_host_names_are_refused() {
     assert_eq!(status(upgrade(ws.clone(), vec![]).await.map(|_| ())), 101, "no Origin: not a browser");
     let fox = format!("/v1/sessions/{id}/foxglove");
     let proto = ("sec-websocket-protocol", "foxglove.websocket.v1".to_string());
-    assert_eq!(status(upgrade(fox.clone(), vec![proto.clone(), ("origin", "https://evil.example".into())]).await.map(|_| ())), 403);
+    assert_eq!(
+        status(upgrade(fox.clone(), vec![proto.clone(), ("origin", "https://evil.example".into())]).await.map(|_| ())),
+        403
+    );
     assert_eq!(status(upgrade(fox, vec![proto, ("origin", "https://app.foxglove.dev".into())]).await.map(|_| ())), 101);
     // A command from a foreign page: refused, with the usual body.
     let r = srv
@@ -186,7 +200,9 @@ async fn foreign_pages_and_foreign_host_names_are_refused() {
     let v: Value = r.json().await.unwrap();
     assert_eq!((v["code"].as_str(), v["field"].as_str()), (Some("forbidden_origin"), Some("Origin")), "{v}");
     // Host names: loopback and the allowed ones are served, others refused.
-    for (host, want) in [("evil.example", 403), ("evil.example:8080", 403), ("localhost:8080", 200), ("formation.example:8080", 200)] {
+    for (host, want) in
+        [("evil.example", 403), ("evil.example:8080", 403), ("localhost:8080", 200), ("formation.example:8080", 200)]
+    {
         let r = srv.http.get(srv.url("/v1/sessions")).header("host", host).send().await.unwrap();
         assert_eq!(r.status().as_u16(), want, "Host: {host}");
         if want == 403 {
@@ -317,8 +333,11 @@ async fn a_stalled_client_does_not_hold_the_shutdown() {
     let mut srv = TestServer::start(cfg).await;
     // Big states, so that the writer is stuck on a full socket soon.
     let n = 400;
-    let offsets: Vec<Value> = (0..n).map(|i| json!({ "leader_offset": { "x": (i % 20) as f64 * 3.0, "y": (i / 20) as f64 * 3.0 } })).collect();
-    let starts: Vec<Value> = (0..n).map(|i| json!({ "x": (i % 20) as f64 * 3.0, "y": (i / 20) as f64 * 3.0 })).collect();
+    let offsets: Vec<Value> = (0..n)
+        .map(|i| json!({ "leader_offset": { "x": (i % 20) as f64 * 3.0, "y": (i / 20) as f64 * 3.0 } }))
+        .collect();
+    let starts: Vec<Value> =
+        (0..n).map(|i| json!({ "x": (i % 20) as f64 * 3.0, "y": (i / 20) as f64 * 3.0 })).collect();
     let id = srv.create(json!({ "rate_hz": 50, "formation": { "vehicles": offsets }, "vehicles": starts })).await;
     let _stalled = raw_upgrade(&srv, &format!("/v1/sessions/{id}/ws?frame_rate_hz=50")).await;
     tokio::time::sleep(Duration::from_secs(3)).await;
@@ -367,7 +386,10 @@ async fn sessions_share_a_budget_and_creation_is_rate_limited() {
     assert_eq!(refused.1["code"], "rate_limited");
     // With when to try again, for clients that back off by themselves.
     let again = srv.http.post(srv.url("/v1/sessions")).json(&diamond(10.0)).send().await.unwrap();
-    assert_eq!((again.status().as_u16(), again.headers().get("retry-after").map(|v| v.to_str().unwrap().to_string())), (429, Some("1".to_string())));
+    assert_eq!(
+        (again.status().as_u16(), again.headers().get("retry-after").map(|v| v.to_str().unwrap().to_string())),
+        (429, Some("1".to_string()))
+    );
     assert_eq!(srv.get("/v1/sessions").await.as_array().unwrap().len(), 2);
     srv.stop().await;
 }

@@ -79,7 +79,11 @@ async fn a_websocket_command_is_reflected_in_the_next_tick() {
     // Over HTTP too: the command answers with its tick, and the state at
     // that tick shows it.
     let (status, r) = srv
-        .call("POST", &format!("/v1/sessions/{id}/obstacles"), Some(json!({ "type": "circle", "center": { "x": 5, "y": 5 }, "radius": 1 })))
+        .call(
+            "POST",
+            &format!("/v1/sessions/{id}/obstacles"),
+            Some(json!({ "type": "circle", "center": { "x": 5, "y": 5 }, "radius": 1 })),
+        )
         .await;
     assert_eq!(status, 201, "{r}");
     let oid = r["obstacle"]["id"].as_u64().unwrap();
@@ -181,7 +185,9 @@ async fn sessions_keep_their_rates_and_advance_when_paused() {
 
     // With samples on the way: every 30 steps of 100, and the last one.
     let tick = v["tick"].as_u64().unwrap();
-    let (s, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(json!({ "steps": 100, "sample_every": 30 }))).await;
+    let (s, v) = srv
+        .call("POST", &format!("/v1/sessions/{slow}/advance"), Some(json!({ "steps": 100, "sample_every": 30 })))
+        .await;
     assert_eq!(s, 200, "{v}");
     let ticks: Vec<u64> = v["samples"].as_array().unwrap().iter().map(|x| x["tick"].as_u64().unwrap()).collect();
     assert_eq!(ticks, [30, 60, 90, 100].map(|d| tick + d), "{v}");
@@ -191,7 +197,13 @@ async fn sessions_keep_their_rates_and_advance_when_paused() {
     let state = srv.get(&format!("/v1/sessions/{slow}")).await;
     assert_eq!(state["tick"].as_u64(), Some(tick + 100));
     // And the whole state at each sample.
-    let (s, v) = srv.call("POST", &format!("/v1/sessions/{slow}/advance"), Some(json!({ "steps": 10, "sample_every": 5, "sample_states": true }))).await;
+    let (s, v) = srv
+        .call(
+            "POST",
+            &format!("/v1/sessions/{slow}/advance"),
+            Some(json!({ "steps": 10, "sample_every": 5, "sample_states": true })),
+        )
+        .await;
     assert_eq!(s, 200, "{v}");
     let states = v["states"].as_array().unwrap();
     assert_eq!(states.iter().map(|x| x["tick"].as_u64().unwrap()).collect::<Vec<_>>(), [tick + 105, tick + 110], "{v}");
@@ -208,10 +220,18 @@ async fn sessions_keep_their_rates_and_advance_when_paused() {
         assert_eq!(v["field"], field, "{v}");
     }
     // At most 100,000 vehicle states in one answer: twelve vehicles, 19,000 samples.
-    let (s, v) = srv.call("POST", "/v1/sessions", Some(json!({ "preset": "paper-fig10-passage", "paused": true, "record": false }))).await;
+    let (s, v) = srv
+        .call("POST", "/v1/sessions", Some(json!({ "preset": "paper-fig10-passage", "paused": true, "record": false })))
+        .await;
     assert_eq!(s, 201, "{v}");
     let big = v["id"].as_u64().unwrap();
-    let (s, v) = srv.call("POST", &format!("/v1/sessions/{big}/advance"), Some(json!({ "steps": 19_000, "sample_every": 1, "sample_states": true }))).await;
+    let (s, v) = srv
+        .call(
+            "POST",
+            &format!("/v1/sessions/{big}/advance"),
+            Some(json!({ "steps": 19_000, "sample_every": 1, "sample_states": true })),
+        )
+        .await;
     assert!((s, v["field"].as_str()) == (422, Some("sample_every")), "{s} {v}");
     assert!(v["message"].as_str().unwrap().contains("vehicle states"), "{v}");
 }
@@ -326,7 +346,8 @@ async fn a_client_that_never_reads_slows_nothing_and_is_closed() {
     }
     assert!(closed, "the stalled client was not closed");
     let m = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
-    let dropped: u64 = m.lines().find_map(|l| l.strip_prefix("formation_frames_dropped_total ")).unwrap().parse().unwrap();
+    let dropped: u64 =
+        m.lines().find_map(|l| l.strip_prefix("formation_frames_dropped_total ")).unwrap().parse().unwrap();
     assert!(dropped > 0, "frames the stalled client was due are counted as dropped");
     assert_eq!(srv.get(&format!("/v1/sessions/{id}")).await["clients"], 0);
     drop(stalled);
@@ -378,12 +399,28 @@ async fn limits_are_enforced_with_clear_errors() {
     let (s, v) = srv.call("POST", "/v1/sessions", Some(json!({ "preset": "paper-fig8b-triangle" }))).await;
     assert_eq!((s, v["code"].as_str(), v["field"].as_str()), (422, Some("limit_exceeded"), Some("vehicles")), "{v}");
     let (s, v) = srv.call("POST", &format!("/v1/sessions/{a}/obstacles"), Some(json!({ "type": "polygon", "vertices": [{"x":0,"y":0},{"x":1,"y":0},{"x":1,"y":1},{"x":0,"y":1},{"x":-1,"y":0.5}] }))).await;
-    assert_eq!((s, v["code"].as_str(), v["field"].as_str()), (422, Some("limit_exceeded"), Some("obstacle.vertices")), "{v}");
+    assert_eq!(
+        (s, v["code"].as_str(), v["field"].as_str()),
+        (422, Some("limit_exceeded"), Some("obstacle.vertices")),
+        "{v}"
+    );
     // The rate limit refills at 5 per second, so pace these.
     tokio::time::sleep(SEC).await;
-    let (s, _) = srv.call("POST", &format!("/v1/sessions/{a}/obstacles"), Some(json!({ "type": "circle", "center": {"x":0,"y":40}, "radius": 1 }))).await;
+    let (s, _) = srv
+        .call(
+            "POST",
+            &format!("/v1/sessions/{a}/obstacles"),
+            Some(json!({ "type": "circle", "center": {"x":0,"y":40}, "radius": 1 })),
+        )
+        .await;
     assert_eq!(s, 201);
-    let (s, v) = srv.call("POST", &format!("/v1/sessions/{a}/obstacles"), Some(json!({ "type": "circle", "center": {"x":0,"y":50}, "radius": 1 }))).await;
+    let (s, v) = srv
+        .call(
+            "POST",
+            &format!("/v1/sessions/{a}/obstacles"),
+            Some(json!({ "type": "circle", "center": {"x":0,"y":50}, "radius": 1 })),
+        )
+        .await;
     assert_eq!((s, v["code"].as_str()), (422, Some("limit_exceeded")), "{v}");
     let big = json!({ "preset": "paper-fig6-diamond", "name": "x".repeat(3000) });
     let (s, v) = srv.call("POST", "/v1/sessions", Some(big)).await;
@@ -608,7 +645,10 @@ async fn binary_frames_carry_the_json_frames_numbers() {
                 let Some(want) = json_frames.get(&got["tick"].as_u64().unwrap()) else { continue };
                 let mut want = want.clone();
                 let modes = ["hold", "go_to", "path", "velocity", "twist"];
-                assert_eq!(got["leader"]["mode"], modes.iter().position(|m| *m == want["leader"]["mode"]["mode"]).unwrap());
+                assert_eq!(
+                    got["leader"]["mode"],
+                    modes.iter().position(|m| *m == want["leader"]["mode"]["mode"]).unwrap()
+                );
                 want["leader"]["mode"] = got["leader"]["mode"].clone();
                 want.as_object_mut().unwrap().remove("type");
                 assert_eq!(got, want, "binary and JSON frames of tick {}", got["tick"]);
@@ -675,10 +715,20 @@ async fn the_vehicles_push_is_a_parameter_everywhere_and_keeps_bodies_apart() {
     assert!(contacts[1] > 0, "without the push: {contacts:?}");
 
     // PATCH: set, then refused whole with the field named.
-    let (s, v) = srv.call("PATCH", &format!("/v1/sessions/{on}"), Some(json!({ "gains": { "k_vv": 2.5, "vehicle_range": 1.25, "vehicle_rotation": true } }))).await;
+    let (s, v) = srv
+        .call(
+            "PATCH",
+            &format!("/v1/sessions/{on}"),
+            Some(json!({ "gains": { "k_vv": 2.5, "vehicle_range": 1.25, "vehicle_rotation": true } })),
+        )
+        .await;
     assert_eq!(s, 200, "{v}");
     let g = gains(on).await;
-    assert_eq!((g["k_vv"].as_f64(), g["vehicle_range"].as_f64(), g["vehicle_rotation"].as_bool()), (Some(2.5), Some(1.25), Some(true)), "{g}");
+    assert_eq!(
+        (g["k_vv"].as_f64(), g["vehicle_range"].as_f64(), g["vehicle_rotation"].as_bool()),
+        (Some(2.5), Some(1.25), Some(true)),
+        "{g}"
+    );
     for (patch, field) in [
         (json!({ "gains": { "k_vv": 9, "vehicle_range": 0 } }), "gains.vehicle_range"),
         (json!({ "gains": { "vehicle_range": 2, "k_vv": -1 } }), "gains.k_vv"),
@@ -688,7 +738,9 @@ async fn the_vehicles_push_is_a_parameter_everywhere_and_keeps_bodies_apart() {
         let (s, v) = srv.call("PATCH", &format!("/v1/sessions/{on}"), Some(patch.clone())).await;
         assert_eq!((s, v["field"].as_str()), (422, Some(field)), "{patch}: {v}");
     }
-    let (s, v) = srv.call("PATCH", &format!("/v1/sessions/{on}"), Some(json!({ "gains": { "vehicle_repulsion": "yes" } }))).await;
+    let (s, v) = srv
+        .call("PATCH", &format!("/v1/sessions/{on}"), Some(json!({ "gains": { "vehicle_repulsion": "yes" } })))
+        .await;
     assert_eq!(s, 400, "{v}");
     assert!(v["field"].as_str().unwrap_or_default().contains("vehicle_repulsion"), "{v}");
     assert_eq!(gains(on).await, g, "nothing half-applied");

@@ -42,19 +42,26 @@ async fn unthrottled_sessions_leave_paced_ones_on_time() {
     };
     // Past the start, then a window of four seconds.
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let (before, hogs_before) = (read(paced).await, [read(hogs[0]).await["tick"].as_u64().unwrap(), read(hogs[1]).await["tick"].as_u64().unwrap()]);
+    let (before, hogs_before) = (
+        read(paced).await,
+        [read(hogs[0]).await["tick"].as_u64().unwrap(), read(hogs[1]).await["tick"].as_u64().unwrap()],
+    );
     let window = Duration::from_secs(4);
     tokio::time::sleep(window).await;
     let after = read(paced).await;
     let ticks = after["tick"].as_u64().unwrap() - before["tick"].as_u64().unwrap();
     let late = after["timing"]["late_ticks"].as_u64().unwrap() - before["timing"]["late_ticks"].as_u64().unwrap();
-    let skipped = after["timing"]["skipped_ticks"].as_u64().unwrap() - before["timing"]["skipped_ticks"].as_u64().unwrap();
+    let skipped =
+        after["timing"]["skipped_ticks"].as_u64().unwrap() - before["timing"]["skipped_ticks"].as_u64().unwrap();
     for (id, from) in hogs.iter().zip(hogs_before) {
         let to = read(*id).await["tick"].as_u64().unwrap();
         assert!(to > from + 10, "unthrottled session {id} hardly stepped ({from} to {to}): nothing was competing");
     }
     let scheduled = window.as_secs_f64() * 50.0;
-    println!("paced session: {ticks} ticks of {scheduled} scheduled, {late} late, {skipped} given up; timing {}", after["timing"]);
+    println!(
+        "paced session: {ticks} ticks of {scheduled} scheduled, {late} late, {skipped} given up; timing {}",
+        after["timing"]
+    );
     assert!(ticks as f64 >= 0.9 * scheduled, "the paced session ticked {ticks} times in {window:?} at 50 Hz");
     assert!((late as f64) <= 0.05 * ticks as f64, "{late} of {ticks} ticks were late next to two unthrottled sessions");
     assert_eq!(skipped, 0);

@@ -31,7 +31,10 @@ fn certificate() -> Certificate {
         .unwrap()
         .with_root_certificates(roots)
         .with_no_client_auth();
-    Certificate { connector: tokio_rustls::TlsConnector::from(Arc::new(config)), files: formation_server::config::TlsFiles { cert, key } }
+    Certificate {
+        connector: tokio_rustls::TlsConnector::from(Arc::new(config)),
+        files: formation_server::config::TlsFiles { cert, key },
+    }
 }
 
 async fn tls_connect(srv: &TestServer, c: &Certificate) -> tokio_rustls::client::TlsStream<tokio::net::TcpStream> {
@@ -62,10 +65,13 @@ async fn https_and_wss_with_a_certificate() {
 
     // WSS: our WebSocket, through the TLS stream.
     let s = tls_connect(&srv, &c).await;
-    let (mut ws, _) = tokio::time::timeout(Duration::from_secs(5), tokio_tungstenite::client_async("wss://localhost/v1/sessions/1/ws", s))
-        .await
-        .expect("a handshake in time")
-        .unwrap();
+    let (mut ws, _) = tokio::time::timeout(
+        Duration::from_secs(5),
+        tokio_tungstenite::client_async("wss://localhost/v1/sessions/1/ws", s),
+    )
+    .await
+    .expect("a handshake in time")
+    .unwrap();
     let first = tokio::time::timeout(Duration::from_secs(5), ws.next()).await.unwrap().unwrap().unwrap();
     let v: serde_json::Value = serde_json::from_str(first.to_text().unwrap()).unwrap();
     assert_eq!(v["type"], "description");
@@ -110,15 +116,20 @@ async fn the_health_probe_follows_the_servers_tls_and_port() {
         }
         cmd.output().unwrap()
     };
-    let settings =
-        vec![("FORMATION_LISTEN", srv.addr.to_string().into()), ("FORMATION_TLS_CERT", c.files.cert.clone()), ("FORMATION_TLS_KEY", c.files.key.clone())];
+    let settings = vec![
+        ("FORMATION_LISTEN", srv.addr.to_string().into()),
+        ("FORMATION_TLS_CERT", c.files.cert.clone()),
+        ("FORMATION_TLS_KEY", c.files.key.clone()),
+    ];
     let out = tokio::task::spawn_blocking(move || probe(&[], settings)).await.unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let https = format!("https://{}", srv.addr);
     let plain = format!("http://{}", srv.addr);
-    let (ok, bad) = tokio::task::spawn_blocking(move || (probe(&["--url", &https], vec![]), probe(&["--url", &plain, "--timeout", "2"], vec![])))
-        .await
-        .unwrap();
+    let (ok, bad) = tokio::task::spawn_blocking(move || {
+        (probe(&["--url", &https], vec![]), probe(&["--url", &plain, "--timeout", "2"], vec![]))
+    })
+    .await
+    .unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     assert!(!bad.status.success());
     let said = String::from_utf8_lossy(&bad.stderr);

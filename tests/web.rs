@@ -32,7 +32,8 @@ async fn the_dashboard_shows_and_steers_the_demo() {
         .expect("the browser run finished within 2 minutes")
         .expect("node runs (.ci/run installs it, Chromium and puppeteer-core)");
     assert!(out.status.success(), "the browser run failed: {}", String::from_utf8_lossy(&out.stderr));
-    let report: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
+    let report: Value =
+        serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
     println!("{report}");
 
     assert_eq!(report["console_errors"], serde_json::json!([]), "the page logged errors");
@@ -47,7 +48,11 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     assert_eq!(report["vehicles_with_paint"].as_u64(), Some(vehicles), "a vehicle's centre is not painted");
     let ticks = report["ticks_drawn"].as_array().unwrap();
     assert!(ticks[1].as_u64() > ticks[0].as_u64(), "the drawn tick did not advance: {ticks:?}");
-    assert!(report["drawn_beyond_states"].as_f64().unwrap() < 1e-6, "a vehicle was drawn off its path between states: {}", report["drawn_beyond_states"]);
+    assert!(
+        report["drawn_beyond_states"].as_f64().unwrap() < 1e-6,
+        "a vehicle was drawn off its path between states: {}",
+        report["drawn_beyond_states"]
+    );
     assert_eq!(report["places_drawn"].as_u64(), Some(vehicles), "the formation's places (ghosts)");
     assert!(report["links"].as_u64().unwrap() > 0);
     assert!(report["obstacles_drawn"].as_u64().unwrap() > 0);
@@ -58,7 +63,10 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     let mode = &report["leader_after_click"];
     assert_eq!(mode["mode"], "go_to", "{mode}");
     let clicked = report["clicked_world"].as_array().unwrap();
-    let (dx, dy) = (mode["target"]["x"].as_f64().unwrap() - clicked[0].as_f64().unwrap(), mode["target"]["y"].as_f64().unwrap() - clicked[1].as_f64().unwrap());
+    let (dx, dy) = (
+        mode["target"]["x"].as_f64().unwrap() - clicked[0].as_f64().unwrap(),
+        mode["target"]["y"].as_f64().unwrap() - clicked[1].as_f64().unwrap(),
+    );
     assert!(dx.hypot(dy) < 0.5, "the leader went to {mode}, the click was at {clicked:?}");
     // Pause, a single step, resume from the view.
     assert_eq!(report["status_after_pause"], "paused");
@@ -71,7 +79,8 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     // Dragging the leader sends it where it was dropped.
     let (drop, mode) = (&report["dropped_world"], &report["leader_after_drag"]);
     assert_eq!(mode["mode"], "go_to");
-    let miss = (mode["target"]["x"].as_f64().unwrap() - drop[0].as_f64().unwrap()).hypot(mode["target"]["y"].as_f64().unwrap() - drop[1].as_f64().unwrap());
+    let miss = (mode["target"]["x"].as_f64().unwrap() - drop[0].as_f64().unwrap())
+        .hypot(mode["target"]["y"].as_f64().unwrap() - drop[1].as_f64().unwrap());
     assert!(miss < 0.5, "dropped at {drop}, sent to {mode}");
     // Drawing a rectangle added that rectangle; dragging it moved it; Delete removed it.
     let r = &report["drawn_rectangle"];
@@ -88,14 +97,22 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     // A circle dragged from its centre, a polygon clicked corner by corner.
     let c = &report["drawn_circle"];
     assert_eq!(c["added"]["type"], "circle", "{c}");
-    assert!(near(&c["added"]["center"]["x"], c["center"][0].as_f64().unwrap()) && near(&c["added"]["center"]["y"], c["center"][1].as_f64().unwrap()), "{c}");
+    assert!(
+        near(&c["added"]["center"]["x"], c["center"][0].as_f64().unwrap())
+            && near(&c["added"]["center"]["y"], c["center"][1].as_f64().unwrap()),
+        "{c}"
+    );
     let radius = c["radius_px"].as_f64().unwrap() / c["scale"].as_f64().unwrap();
     assert!(near(&c["added"]["radius"], radius), "{c}: radius {radius}");
     let p = &report["drawn_polygon"];
     assert_eq!(p["added"]["type"], "polygon", "{p}");
     let same_points = |got: &Value, clicked: &Value| {
         let (got, clicked) = (got.as_array().unwrap(), clicked.as_array().unwrap());
-        got.len() == clicked.len() && got.iter().zip(clicked).all(|(g, c)| near(&g["x"], c[0].as_f64().unwrap()) && near(&g["y"], c[1].as_f64().unwrap()))
+        got.len() == clicked.len()
+            && got
+                .iter()
+                .zip(clicked)
+                .all(|(g, c)| near(&g["x"], c[0].as_f64().unwrap()) && near(&g["y"], c[1].as_f64().unwrap()))
     };
     assert!(same_points(&p["added"]["vertices"], &p["clicked"]), "{p}");
     // A path clicked waypoint by waypoint, not looping (the switch turned off).
@@ -108,7 +125,10 @@ async fn the_dashboard_shows_and_steers_the_demo() {
     assert_eq!(report["leader_after_blur"]["mode"], "hold", "{}", report["leader_after_blur"]);
     let pad = &report["leader_with_pad"]["velocity"];
     let half = report["max_speed"].as_f64().unwrap() / 2.0;
-    assert!((pad["x"].as_f64().unwrap() - half).abs() < 1e-9 && pad["y"].as_f64().unwrap().abs() < 1e-9, "the stick half right gave {pad}");
+    assert!(
+        (pad["x"].as_f64().unwrap() - half).abs() < 1e-9 && pad["y"].as_f64().unwrap().abs() < 1e-9,
+        "the stick half right gave {pad}"
+    );
     assert_eq!(report["leader_pad_released"]["mode"], "hold", "{}", report["leader_pad_released"]);
     // The plots scroll on, painted, and the hovered vehicle's error is plotted.
     let plots = &report["plots"];
@@ -173,7 +193,11 @@ async fn the_dashboard_shows_what_a_token_allows() {
     assert_eq!((v["role"].as_str(), o["role"].as_str()), (Some("viewer"), Some("operator")));
     assert_eq!(v["token_kept"], true);
     // The viewer: no create form, no pause or delete, no steering or settings; its click changed nothing.
-    assert_eq!((v["create_form"].as_bool(), v["delete_buttons"].as_u64(), v["pause_buttons"].as_u64()), (Some(false), Some(0), Some(0)), "{v}");
+    assert_eq!(
+        (v["create_form"].as_bool(), v["delete_buttons"].as_u64(), v["pause_buttons"].as_u64()),
+        (Some(false), Some(0), Some(0)),
+        "{v}"
+    );
     assert_eq!((v["steer_visible"].as_bool(), v["settings_visible"].as_bool()), (Some(false), Some(false)), "{v}");
     assert_eq!(v["leader_before"], v["leader_after"], "a viewer's click steered: {v}");
     // The operator: pause, steering and settings, but no create or delete; its click sent the leader.
@@ -185,7 +209,11 @@ async fn the_dashboard_shows_what_a_token_allows() {
     // A link carrying the operator's token: let in without asking, the
     // token kept for the tab, and no longer in the address bar.
     let c = &report["carried"];
-    assert_eq!((c["role"].as_str(), c["asked"].as_bool(), c["token_kept"].as_str()), (Some("operator"), Some(false), Some(OPERATOR)), "{c}");
+    assert_eq!(
+        (c["role"].as_str(), c["asked"].as_bool(), c["token_kept"].as_str()),
+        (Some("operator"), Some(false), Some(OPERATOR)),
+        "{c}"
+    );
     let address = c["address"].as_str().unwrap();
     assert!(!address.contains(OPERATOR) && address.ends_with("#/"), "{c}");
 }
@@ -198,7 +226,14 @@ async fn the_dashboard_reconnects_to_a_restarted_server() {
     use tokio::io::AsyncBufReadExt;
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let listen = format!("127.0.0.1:{port}");
-    let start = |dir: &Path| common::spawn_server_exactly([std::ffi::OsStr::new("--listen"), listen.as_ref(), "--recordings-dir".as_ref(), dir.as_os_str()]);
+    let start = |dir: &Path| {
+        common::spawn_server_exactly([
+            std::ffi::OsStr::new("--listen"),
+            listen.as_ref(),
+            "--recordings-dir".as_ref(),
+            dir.as_os_str(),
+        ])
+    };
     let (dir_a, dir_b) = (common::temp_dir("reconnect-a"), common::temp_dir("reconnect-b"));
     let mut first = Some(start(&dir_a));
     let base = first.as_ref().unwrap().base.clone();
@@ -275,7 +310,10 @@ async fn the_dashboard_works_under_a_path_prefix_and_over_tls() {
         // Every request the page made went under its own base, prefix and all.
         let requests = page["requests"].as_array().unwrap();
         assert!(requests.len() > 5, "{name}: {page}");
-        assert!(requests.iter().all(|u| u.as_str().unwrap().starts_with(&origin)), "{name}: a request left {origin}: {page}");
+        assert!(
+            requests.iter().all(|u| u.as_str().unwrap().starts_with(&origin)),
+            "{name}: a request left {origin}: {page}"
+        );
         assert_eq!(page["sessions"], serde_json::json!([1]), "{name}: {page}");
         // Its stream went over wss:, under the same base.
         let socket = page["socket"].as_str().unwrap();
@@ -288,5 +326,13 @@ async fn the_dashboard_works_under_a_path_prefix_and_over_tls() {
     let target = &report["direct"]["leader"];
     assert_eq!(leader["mode"]["target"], *target, "the server's leader: {leader}");
     // The proxy forwarded the stream's upgrade too.
-    assert!(report["proxy_saw"].as_array().unwrap().iter().any(|u| u.as_str().unwrap().starts_with("/formation/v1/sessions/1/ws")), "{}", report["proxy_saw"]);
+    assert!(
+        report["proxy_saw"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|u| u.as_str().unwrap().starts_with("/formation/v1/sessions/1/ws")),
+        "{}",
+        report["proxy_saw"]
+    );
 }

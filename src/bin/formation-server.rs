@@ -20,13 +20,18 @@ use std::time::Duration;
 use clap::{Parser, Subcommand};
 use formation_core::presets;
 use formation_core::World;
-use formation_server::headless;
-use formation_server::AutoTokens;
 use formation_server::config::ServeArgs;
+use formation_server::headless;
 use formation_server::http::apidoc;
+use formation_server::AutoTokens;
 
 #[derive(Parser)]
-#[command(name = "formation-server", version, about = "Formation control sessions over HTTP and WebSocket", args_conflicts_with_subcommands = true)]
+#[command(
+    name = "formation-server",
+    version,
+    about = "Formation control sessions over HTTP and WebSocket",
+    args_conflicts_with_subcommands = true
+)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Cmd>,
@@ -96,7 +101,12 @@ fn run_headless(preset: &str, seed: u64, duration: Option<f64>, every: u64, out:
     let mut world = World::new(spec).map_err(|e| format!("{}: {e}", info.name))?;
     let duration = duration.unwrap_or(info.duration);
     println!("{}: {}", info.name, info.description);
-    println!("{} vehicles, {} obstacles, {duration} s of simulated time at dt = {} s", world.len(), world.obstacles().len(), world.params().dt);
+    println!(
+        "{} vehicles, {} obstacles, {duration} s of simulated time at dt = {} s",
+        world.len(),
+        world.obstacles().len(),
+        world.params().dt
+    );
     let report_every = ((duration / 10.0) / world.params().dt).max(1.0) as u64;
     let t = headless::run_and_write(&mut world, info.name, duration, every, &out, |s| {
         if s.tick % report_every < every {
@@ -113,7 +123,10 @@ fn run_headless(preset: &str, seed: u64, duration: Option<f64>, every: u64, out:
     println!(
         "       smallest clearance over the run {}, contacts {} (vehicle-obstacle {}, vehicle-vehicle {}), faulted {}",
         t.min_clearance.map_or("none in range".into(), |c| format!("{c:.3}")),
-        m.contacts, m.vehicle_obstacle_contacts, m.vehicle_vehicle_contacts, m.faulted
+        m.contacts,
+        m.vehicle_obstacle_contacts,
+        m.vehicle_vehicle_contacts,
+        m.faulted
     );
     for name in [format!("{}.csv", info.name), format!("{}-metrics.csv", info.name), format!("{}.svg", info.name)] {
         println!("wrote {}", out.join(name).display());
@@ -152,7 +165,8 @@ fn write_api(dir: &std::path::Path) -> Result<(), String> {
 
 fn replay(file: &std::path::Path, fill: Option<&std::path::Path>) -> Result<(), String> {
     let bytes = std::fs::read(file).map_err(|e| format!("{}: {e}", file.display()))?;
-    let rec = formation_server::sinks::recorder::replay::Recording::read(&bytes).map_err(|e| format!("{}: {e}", file.display()))?;
+    let rec = formation_server::sinks::recorder::replay::Recording::read(&bytes)
+        .map_err(|e| format!("{}: {e}", file.display()))?;
     if let Some(out) = fill {
         let (filled, f) = rec.fill(&bytes).map_err(|e| format!("{}: {e}", file.display()))?;
         // Written aside and renamed, so that a failed write leaves no half file.

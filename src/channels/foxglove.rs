@@ -276,7 +276,13 @@ impl FrameTransform {
     /// `child` at `(x, y)` on the ground plane of [`FRAME`], turned by `yaw`.
     pub fn planar(timestamp: Time, child: String, x: f64, y: f64, yaw: f64) -> Self {
         let p = Pose::planar(x, y, 0.0, yaw);
-        FrameTransform { timestamp, parent_frame_id: FRAME.into(), child_frame_id: child, translation: p.position, rotation: p.orientation }
+        FrameTransform {
+            timestamp,
+            parent_frame_id: FRAME.into(),
+            child_frame_id: child,
+            translation: p.position,
+            rotation: p.orientation,
+        }
     }
 }
 

@@ -125,7 +125,8 @@ mod tests {
 
     #[test]
     fn fixed_is_the_rounded_number() {
-        let cases = [0.0, -0.0, 1.0, -1.0, 0.25, -40.46421, 12.00004, 12.00005, -0.00004, 1e-4, 123456.789012, 0.1, 7.0e9];
+        let cases =
+            [0.0, -0.0, 1.0, -1.0, 0.25, -40.46421, 12.00004, 12.00005, -0.00004, 1e-4, 123456.789012, 0.1, 7.0e9];
         for x in cases {
             for digits in [4, 6] {
                 let s = fixed_str(x, digits);

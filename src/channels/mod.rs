@@ -46,7 +46,13 @@ pub struct StartInfo {
 
 impl StartInfo {
     /// What a stream of `world` starts from.
-    pub fn for_world(world: &formation_core::World, session: u64, name: Option<String>, spec_json: String, start_ns: u64) -> Self {
+    pub fn for_world(
+        world: &formation_core::World,
+        session: u64,
+        name: Option<String>,
+        spec_json: String,
+        start_ns: u64,
+    ) -> Self {
         let links = (0..world.len())
             .flat_map(|i| world.formation().spec().vehicles[i].neighbours.iter().map(move |n| (i, n.index)))
             .collect();
@@ -99,7 +105,13 @@ impl Encoder {
             session: start.session,
             start_ns: start.start_ns,
             last_log_time: 0,
-            drawing: scene::Drawing::new(start.body_radius, start.handle_distance, start.vehicles, &start.links, forces),
+            drawing: scene::Drawing::new(
+                start.body_radius,
+                start.handle_distance,
+                start.vehicles,
+                &start.links,
+                forces,
+            ),
             drawn_status: Vec::new(),
             draw: Vec::new(),
             obstacles: start.obstacles.clone(),
@@ -144,7 +156,12 @@ impl Encoder {
         msg: &T,
         emit: &mut impl FnMut(Channel, u64, &[u8]) -> Result<(), E>,
     ) -> Result<(), E> {
-        self.put_with(channel, log_time, |buf, _| serde_json::to_writer(buf, msg).expect("channel messages serialise"), emit)
+        self.put_with(
+            channel,
+            log_time,
+            |buf, _| serde_json::to_writer(buf, msg).expect("channel messages serialise"),
+            emit,
+        )
     }
 
     fn put_with<E>(
@@ -167,7 +184,11 @@ impl Encoder {
 
     /// `/events` and `/events/log` for an event; obstacle events also keep
     /// the scene's obstacles up to date (drawn with the next state).
-    pub fn event<E>(&mut self, e: &EventMessage, mut emit: impl FnMut(Channel, u64, &[u8]) -> Result<(), E>) -> Result<(), E> {
+    pub fn event<E>(
+        &mut self,
+        e: &EventMessage,
+        mut emit: impl FnMut(Channel, u64, &[u8]) -> Result<(), E>,
+    ) -> Result<(), E> {
         self.track_obstacles(&e.event);
         let log_time = self.log_time(e.sim_time);
         if !self.wanted[Channel::Events as usize] && !self.wanted[Channel::Log as usize] {
@@ -176,12 +197,20 @@ impl Encoder {
         let event = serde_json::to_value(&e.event).expect("events serialise");
         let level = match e.event {
             EventWire::SessionFailed { .. } | EventWire::VehicleFaulted { .. } => foxglove::ERROR,
-            EventWire::Contact { .. } | EventWire::TeleopTimedOut | EventWire::StatesSkipped { .. } => foxglove::WARNING,
+            EventWire::Contact { .. } | EventWire::TeleopTimedOut | EventWire::StatesSkipped { .. } => {
+                foxglove::WARNING
+            }
             _ => foxglove::INFO,
         };
         let kind = event.get("kind").and_then(|k| k.as_str()).unwrap_or_default().to_string();
         let text = format!("tick {} ({}): {}", e.tick, e.source, event);
-        let msg = EventRecordMessage { tick: e.tick, sim_time: e.sim_time, source: e.source.into(), kind, detail: event.to_string() };
+        let msg = EventRecordMessage {
+            tick: e.tick,
+            sim_time: e.sim_time,
+            source: e.source.into(),
+            kind,
+            detail: event.to_string(),
+        };
         self.put(Channel::Events, log_time, &msg, &mut emit)?;
         let log = Log {
             timestamp: Time::from_nanos(log_time),
@@ -213,7 +242,11 @@ impl Encoder {
 
     /// The messages of one state: `/tf`, `/scene`, `/vehicles`, `/leader`
     /// and `/metrics`, all at the same log time.
-    pub fn state<E>(&mut self, t: &StateFrame, mut emit: impl FnMut(Channel, u64, &[u8]) -> Result<(), E>) -> Result<(), E> {
+    pub fn state<E>(
+        &mut self,
+        t: &StateFrame,
+        mut emit: impl FnMut(Channel, u64, &[u8]) -> Result<(), E>,
+    ) -> Result<(), E> {
         let log_time = self.log_time(t.sim_time);
         let stamp = Time::from_nanos(log_time);
         // The whole scene (obstacles, path) again every `scene_refresh` of
@@ -227,7 +260,12 @@ impl Encoder {
         // scene's entities are locked to and a 3D view can follow.
         let l = t.leader.position;
         let yaw = t.leader.heading;
-        self.put_with(Channel::Tf, log_time, |buf, me| scene::write_tf(buf, &me.drawing, stamp, l, yaw, &t.vehicles), &mut emit)?;
+        self.put_with(
+            Channel::Tf,
+            log_time,
+            |buf, me| scene::write_tf(buf, &me.drawing, stamp, l, yaw, &t.vehicles),
+            &mut emit,
+        )?;
         // Deletions not sent are dropped: a viewer that takes `/scene`
         // again is drawn the whole scene.
         let deletions = std::mem::take(&mut self.deletions);
@@ -274,7 +312,12 @@ impl Encoder {
                 self.path_sent = Some(t.leader.mode.clone());
             }
         }
-        self.put_with(Channel::Vehicles, log_time, |buf, _| scene::write_vehicles(buf, t.tick, t.sim_time, &t.vehicles, forces), &mut emit)?;
+        self.put_with(
+            Channel::Vehicles,
+            log_time,
+            |buf, _| scene::write_vehicles(buf, t.tick, t.sim_time, &t.vehicles, forces),
+            &mut emit,
+        )?;
         let pose = PoseInFrame { timestamp: stamp, frame_id: FRAME.into(), pose: Pose::planar(l.x, l.y, 0.0, yaw) };
         self.put(Channel::Leader, log_time, &pose, &mut emit)?;
         if self.wanted[Channel::Metrics as usize] {

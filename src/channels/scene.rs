@@ -6,8 +6,8 @@
 //! rarely and go through serde whole.
 
 use super::foxglove::{
-    self, SceneEntityDeletion, ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive, Point3, Pose, SceneEntity,
-    SpherePrimitive, TextPrimitive, Time, Vector3, LINE_LIST, LINE_LOOP, LINE_STRIP,
+    self, ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive, Point3, Pose, SceneEntity,
+    SceneEntityDeletion, SpherePrimitive, TextPrimitive, Time, Vector3, LINE_LIST, LINE_LOOP, LINE_STRIP,
 };
 use super::json::{exact, fixed, planar_pose, raw, tail_after_pose, time, uint, yaw_quaternion};
 use crate::wire::{ForcesOut, LeaderModeWire, ObstacleWire, VehicleOut, V2};
@@ -58,7 +58,13 @@ fn planar0() -> Pose {
 }
 
 impl Drawing {
-    pub fn new(body_radius: f64, handle_distance: f64, vehicles: usize, links: &[(usize, usize)], forces: bool) -> Self {
+    pub fn new(
+        body_radius: f64,
+        handle_distance: f64,
+        vehicles: usize,
+        links: &[(usize, usize)],
+        forces: bool,
+    ) -> Self {
         let r = body_radius.max(0.05);
         let pose = planar0();
         let body = |color| CylinderPrimitive {
@@ -85,11 +91,8 @@ impl Drawing {
             color: WHITE,
             text: format!("{i}"),
         };
-        let leader = CubePrimitive {
-            pose,
-            size: Vector3 { x: 1.2 * r.max(0.5), y: 1.2 * r.max(0.5), z: 0.4 },
-            color: ORANGE,
-        };
+        let leader =
+            CubePrimitive { pose, size: Vector3 { x: 1.2 * r.max(0.5), y: 1.2 * r.max(0.5), z: 0.4 }, color: ORANGE };
         // The links' line: the points are the handles, written per state,
         // and the pairs are indices into them.
         let indices = links.iter().flat_map(|&(a, b)| [a as u32, b as u32]).collect();
@@ -480,11 +483,11 @@ fn v2(out: &mut Vec<u8>, p: V2) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use formation_core::{presets, World};
     use crate::channels::foxglove::SceneUpdate;
     use crate::channels::schemas::VehiclesMessage;
     use crate::channels::StartInfo;
     use crate::wire::{LeaderOut, StateFrame};
+    use formation_core::{presets, World};
 
     /// A recorded state's parts, owned, so that a test can spoil them.
     struct Parts {
@@ -536,7 +539,10 @@ mod tests {
         write_scene(&mut out, &d, &state);
         // Every field of the format, and no other.
         let scene: SceneUpdate = serde_json::from_slice(&out).unwrap();
-        assert_eq!(scene.deletions, [SceneEntityDeletion { timestamp: stamp, kind: DELETE_MATCHING_ID, id: "obstacle-99".into() }]);
+        assert_eq!(
+            scene.deletions,
+            [SceneEntityDeletion { timestamp: stamp, kind: DELETE_MATCHING_ID, id: "obstacle-99".into() }]
+        );
         let ids: Vec<&str> = scene.entities.iter().map(|e| e.id.as_str()).collect();
         assert_eq!(ids.iter().filter(|i| i.starts_with("obstacle-")).count(), start.obstacles.len());
         let n = t.vehicles.len();
@@ -552,10 +558,17 @@ mod tests {
         for i in 0..n {
             let v = &scene.entities[first + i];
             assert_eq!((v.frame_id.as_str(), v.frame_locked), (vehicle_frame(i).as_str(), true));
-            assert_eq!((v.arrows.len(), v.cylinders.len(), v.spheres.len(), v.texts.len()), (1, 1, 1, 1), "vehicle {i}");
+            assert_eq!(
+                (v.arrows.len(), v.cylinders.len(), v.spheres.len(), v.texts.len()),
+                (1, 1, 1, 1),
+                "vehicle {i}"
+            );
             assert_eq!(serde_json::to_value(v.cylinders[0].pose).unwrap(), pose_value(0.0, 0.0, 0.1, 0.0));
             assert_eq!(v.cylinders[0].color, if i == 1 { RED } else { BLUE });
-            assert_eq!(serde_json::to_value(v.spheres[0].pose).unwrap(), pose_value(start.handle_distance, 0.0, 0.25, 0.0));
+            assert_eq!(
+                serde_json::to_value(v.spheres[0].pose).unwrap(),
+                pose_value(start.handle_distance, 0.0, 0.25, 0.0)
+            );
             assert_eq!(v.texts[0].text, i.to_string());
         }
         let leader = &scene.entities[ids.len() - 3];
@@ -574,7 +587,10 @@ mod tests {
         let links = &links.lines[0];
         assert_eq!(links.kind, LINE_LIST);
         assert_eq!(links.points.len(), n);
-        assert_eq!(links.points[3], Point3 { x: foxglove::short(t.vehicles[3].handle.x), y: foxglove::short(t.vehicles[3].handle.y), z: 0.05 });
+        assert_eq!(
+            links.points[3],
+            Point3 { x: foxglove::short(t.vehicles[3].handle.x), y: foxglove::short(t.vehicles[3].handle.y), z: 0.05 }
+        );
         let pairs: Vec<(usize, usize)> = links.indices.chunks(2).map(|p| (p[0] as usize, p[1] as usize)).collect();
         assert_eq!(pairs, start.links);
         assert!(!pairs.is_empty());
@@ -622,7 +638,8 @@ mod tests {
         let mut out = Vec::new();
         write_tf(&mut out, &d, stamp, t.leader.position, 0.7, &t.vehicles);
         let ours: FrameTransforms = serde_json::from_slice(&out).unwrap();
-        let mut want = vec![FrameTransform::planar(stamp, "leader".into(), t.leader.position.x, t.leader.position.y, 0.7)];
+        let mut want =
+            vec![FrameTransform::planar(stamp, "leader".into(), t.leader.position.x, t.leader.position.y, 0.7)];
         for (i, v) in t.vehicles.iter().enumerate().filter(|(i, _)| *i != 4) {
             want.push(FrameTransform::planar(stamp, vehicle_frame(i), v.x, v.y, v.theta));
         }
@@ -641,7 +658,12 @@ mod tests {
         t.vehicles[3].status = "non_finite";
         let mut out = Vec::new();
         write_vehicles(&mut out, t.tick, t.sim_time, &t.vehicles, &t.forces);
-        let msg = VehiclesMessage { tick: t.tick, sim_time: t.sim_time, vehicles: t.vehicles.clone(), forces: t.forces.clone() };
+        let msg = VehiclesMessage {
+            tick: t.tick,
+            sim_time: t.sim_time,
+            vehicles: t.vehicles.clone(),
+            forces: t.forces.clone(),
+        };
         assert_eq!(String::from_utf8(out).unwrap(), serde_json::to_string(&msg).unwrap(), "byte for byte");
 
         // A vehicle with no obstacle in range has no clearance field at all.
@@ -651,7 +673,13 @@ mod tests {
         write_vehicles(&mut out, t.tick, t.sim_time, &t.vehicles, &t.forces);
         let ours: serde_json::Value = serde_json::from_slice(&out).unwrap();
         assert!(ours["vehicles"][0].get("clearance").is_none(), "{}", ours["vehicles"][0]);
-        let mut theirs = serde_json::to_value(VehiclesMessage { tick: t.tick, sim_time: t.sim_time, vehicles: t.vehicles, forces: t.forces }).unwrap();
+        let mut theirs = serde_json::to_value(VehiclesMessage {
+            tick: t.tick,
+            sim_time: t.sim_time,
+            vehicles: t.vehicles,
+            forces: t.forces,
+        })
+        .unwrap();
         crate::channels::strip_nulls(&mut theirs);
         assert_eq!(ours, theirs);
     }

@@ -59,8 +59,15 @@ pub enum Channel {
 }
 
 impl Channel {
-    pub const ALL: [Channel; 7] =
-        [Channel::Scene, Channel::Vehicles, Channel::Leader, Channel::Metrics, Channel::Events, Channel::Log, Channel::Tf];
+    pub const ALL: [Channel; 7] = [
+        Channel::Scene,
+        Channel::Vehicles,
+        Channel::Leader,
+        Channel::Metrics,
+        Channel::Events,
+        Channel::Log,
+        Channel::Tf,
+    ];
 
     pub fn topic(self) -> &'static str {
         TOPICS[self as usize]
@@ -104,7 +111,8 @@ pub fn for_players(mut root: serde_json::Value) -> serde_json::Value {
                 }
                 // `Option<Struct>`: anyOf [the struct, null].
                 if let Some(Value::Array(alts)) = o.get("anyOf").cloned() {
-                    let non_null: Vec<Value> = alts.into_iter().filter(|a| a.get("type") != Some(&Value::String("null".into()))).collect();
+                    let non_null: Vec<Value> =
+                        alts.into_iter().filter(|a| a.get("type") != Some(&Value::String("null".into()))).collect();
                     if non_null.len() == 1 {
                         o.remove("anyOf");
                         let mut only = non_null.into_iter().next().expect("one");

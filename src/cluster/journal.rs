@@ -41,8 +41,17 @@ const IN_FLIGHT: usize = 256;
 
 /// The kinds of event that are commands: what a restore applies, and
 /// what tells it the session's pacing and how far it went.
-pub const COMMAND_KINDS: [&str; 9] =
-    ["obstacle_added", "obstacle_replaced", "obstacle_moved", "obstacle_removed", "leader_mode", "settings", "paused", "resumed", "advanced"];
+pub const COMMAND_KINDS: [&str; 9] = [
+    "obstacle_added",
+    "obstacle_replaced",
+    "obstacle_moved",
+    "obstacle_removed",
+    "leader_mode",
+    "settings",
+    "paused",
+    "resumed",
+    "advanced",
+];
 /// The kinds that end a session for good; one logged means it is not
 /// restored. Only a failure is logged so (a deletion purges the log).
 pub const END_KINDS: [&str; 1] = ["session_failed"];
@@ -53,11 +62,23 @@ pub fn subject(id: u64) -> String {
 }
 
 enum Item {
-    Entry { id: u64, seq: u64, body: Bytes },
-    Mark { id: u64, tick: u64 },
-    Flush { id: u64, done: oneshot::Sender<bool> },
+    Entry {
+        id: u64,
+        seq: u64,
+        body: Bytes,
+    },
+    Mark {
+        id: u64,
+        tick: u64,
+    },
+    Flush {
+        id: u64,
+        done: oneshot::Sender<bool>,
+    },
     /// The session ended here: once its queue is empty its state goes.
-    Forget { id: u64 },
+    Forget {
+        id: u64,
+    },
 }
 
 #[derive(Default)]
@@ -72,8 +93,16 @@ impl JournalStats {
         use std::fmt::Write;
         for (name, help, c) in [
             ("formation_cluster_log_entries_total", "Commands logged for restores.", &self.entries),
-            ("formation_cluster_log_publish_failures_total", "Attempts to log commands that NATS did not take (retried).", &self.publish_failures),
-            ("formation_cluster_log_lost_total", "Sessions whose log fell behind for good: they run on but can no longer be restored elsewhere.", &self.lost),
+            (
+                "formation_cluster_log_publish_failures_total",
+                "Attempts to log commands that NATS did not take (retried).",
+                &self.publish_failures,
+            ),
+            (
+                "formation_cluster_log_lost_total",
+                "Sessions whose log fell behind for good: they run on but can no longer be restored elsewhere.",
+                &self.lost,
+            ),
         ] {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {}", c.get());
         }
@@ -94,7 +123,17 @@ impl Journal {
         let (tx, rx) = mpsc::channel(QUEUE);
         let durable = Arc::new(Mutex::new(HashMap::new()));
         let stats = Arc::new(JournalStats::default());
-        tokio::spawn(Writer { js, rx, logs: HashMap::new(), durable: durable.clone(), stats: stats.clone(), order: VecDeque::new() }.run());
+        tokio::spawn(
+            Writer {
+                js,
+                rx,
+                logs: HashMap::new(),
+                durable: durable.clone(),
+                stats: stats.clone(),
+                order: VecDeque::new(),
+            }
+            .run(),
+        );
         Journal { tx, durable, stats }
     }
 
@@ -112,7 +151,8 @@ impl Journal {
 
     /// Every session's durable tick.
     pub fn durable_ticks(&self) -> Vec<(u64, u64)> {
-        let mut v: Vec<(u64, u64)> = self.durable.lock().expect("the durable ticks are never poisoned").iter().map(|(k, v)| (*k, *v)).collect();
+        let mut v: Vec<(u64, u64)> =
+            self.durable.lock().expect("the durable ticks are never poisoned").iter().map(|(k, v)| (*k, *v)).collect();
         v.sort_unstable();
         v
     }
@@ -153,7 +193,10 @@ impl JournalSink {
         if !self.lost {
             self.lost = true;
             self.stats.lost.inc();
-            tracing::error!(session = self.id, "the session's log fell behind; it runs on here but cannot be restored elsewhere");
+            tracing::error!(
+                session = self.id,
+                "the session's log fell behind; it runs on here but cannot be restored elsewhere"
+            );
         }
     }
 }
@@ -196,7 +239,8 @@ impl Sink for JournalSink {
             return;
         }
         let seq = self.seq.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
-        let body = serde_json::to_vec(&serde_json::json!({ "seq": seq, "tick": e.tick, "event": value })).expect("entries serialise");
+        let body = serde_json::to_vec(&serde_json::json!({ "seq": seq, "tick": e.tick, "event": value }))
+            .expect("entries serialise");
         self.stats.entries.inc();
         self.send(Item::Entry { id: self.id, seq, body: body.into() });
     }
@@ -213,7 +257,8 @@ impl Sink for JournalSink {
         Some(Box::new(move |f: &crate::session::Failure| {
             let seq = seq.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
             let event = serde_json::json!({ "kind": "session_failed", "message": f.message });
-            let body = serde_json::to_vec(&serde_json::json!({ "seq": seq, "tick": f.tick, "event": event })).expect("entries serialise");
+            let body = serde_json::to_vec(&serde_json::json!({ "seq": seq, "tick": f.tick, "event": event }))
+                .expect("entries serialise");
             let _ = tx.try_send(Item::Entry { id, seq, body: body.into() });
             let _ = tx.try_send(Item::Forget { id });
         }))
@@ -290,7 +335,10 @@ impl Writer {
                     log.lost = true;
                     log.queue.clear();
                     self.stats.lost.inc();
-                    tracing::error!(session = id, "the session's log is too far behind NATS; it can no longer be restored elsewhere");
+                    tracing::error!(
+                        session = id,
+                        "the session's log is too far behind NATS; it can no longer be restored elsewhere"
+                    );
                     self.durable.lock().expect("the durable ticks are never poisoned").remove(&id);
                 }
             }
@@ -371,7 +419,10 @@ impl Writer {
             self.stats.publish_failures.inc();
             return false;
         }
-        let acks = futures_util::future::join_all(pending.into_iter().map(|(id, seq, ack)| async move { (id, seq, ack.await.is_ok()) })).await;
+        let acks = futures_util::future::join_all(
+            pending.into_iter().map(|(id, seq, ack)| async move { (id, seq, ack.await.is_ok()) }),
+        )
+        .await;
         let mut ok = true;
         // In order: an entry counts only if every one before it in its
         // session's log is in.

@@ -245,7 +245,8 @@ impl Cluster {
         // A user and password, or a token, in a URL: the client does not
         // take them from there itself.
         for url in config.nats_url.split(',').map(str::trim).filter(|u| !u.is_empty()) {
-            let addr: async_nats::ServerAddr = url.parse().map_err(|e| connect_error(format!("{}: {e}", redacted(url))))?;
+            let addr: async_nats::ServerAddr =
+                url.parse().map_err(|e| connect_error(format!("{}: {e}", redacted(url))))?;
             match (addr.username(), addr.password()) {
                 (Some(user), Some(pass)) => {
                     options = options.user_and_password(user.to_string(), pass.to_string());
@@ -259,7 +260,10 @@ impl Cluster {
             }
         }
         if let Some(creds) = &config.creds {
-            options = options.credentials_file(creds).await.map_err(|e| connect_error(format!("--nats-creds {}: {e}", creds.display())))?;
+            options = options
+                .credentials_file(creds)
+                .await
+                .map_err(|e| connect_error(format!("--nats-creds {}: {e}", creds.display())))?;
         }
         if let Some(ca) = &config.ca {
             options = options.add_root_certificates(ca.clone()).require_tls(true);
@@ -277,7 +281,8 @@ impl Cluster {
         let refusal: Arc<Mutex<Option<String>>> = Arc::default();
         let refused_by = refusal.clone();
         options = options.event_callback(move |event| {
-            let (stats, node, first, since, refused) = (events.clone(), node_name.clone(), first.clone(), since.clone(), refused_by.clone());
+            let (stats, node, first, since, refused) =
+                (events.clone(), node_name.clone(), first.clone(), since.clone(), refused_by.clone());
             async move {
                 match event {
                     async_nats::Event::Connected => {
@@ -324,12 +329,30 @@ impl Cluster {
         };
         tokio::time::timeout(wait, wait_connected)
             .await
-            .map_err(|_| connect_error(format!("not connected after {} s (--nats-connect-timeout)", wait.as_secs_f64())))?
+            .map_err(|_| {
+                connect_error(format!("not connected after {} s (--nats-connect-timeout)", wait.as_secs_f64()))
+            })?
             .map_err(|why| connect_error(format!("it refused this node ({why}); check the credentials")))?;
         connected_since.lock().expect("never poisoned").get_or_insert_with(Instant::now);
-        let nodes_kv = bucket(&js, NODES_BUCKET, "formation-server nodes: each node's record, rewritten every 500 ms", NODE_TTL, 4096).await?;
-        let sessions_kv = bucket(&js, SESSIONS_BUCKET, "formation-server sessions: the node that runs each", Duration::ZERO, 4096).await?;
-        let ticks_kv = bucket(&js, TICKS_BUCKET, "formation-server: the tick each node's sessions have logged up to", Duration::ZERO, 1 << 20).await?;
+        let nodes_kv = bucket(
+            &js,
+            NODES_BUCKET,
+            "formation-server nodes: each node's record, rewritten every 500 ms",
+            NODE_TTL,
+            4096,
+        )
+        .await?;
+        let sessions_kv =
+            bucket(&js, SESSIONS_BUCKET, "formation-server sessions: the node that runs each", Duration::ZERO, 4096)
+                .await?;
+        let ticks_kv = bucket(
+            &js,
+            TICKS_BUCKET,
+            "formation-server: the tick each node's sessions have logged up to",
+            Duration::ZERO,
+            1 << 20,
+        )
+        .await?;
         let log = js
             .get_or_create_stream(jetstream::stream::Config {
                 name: LOG_STREAM.into(),
@@ -437,7 +460,8 @@ impl Cluster {
         self.inner.nodes_kv.put(&self.inner.node, value.into()).await.map_err(nats)?;
         // Seen at once by this node, before its watch brings it.
         self.view().nodes.insert(record.node.clone(), (record, Instant::now()));
-        let ticks = serde_json::to_vec(&TicksRecord { ticks: self.inner.journal.durable_ticks() }).expect("records serialise");
+        let ticks =
+            serde_json::to_vec(&TicksRecord { ticks: self.inner.journal.durable_ticks() }).expect("records serialise");
         self.inner.ticks_kv.put(&self.inner.node, ticks.into()).await.map_err(nats)?;
         Ok(())
     }
@@ -467,8 +491,12 @@ impl Cluster {
         let now = Instant::now();
         let lost: Vec<String> = {
             let mut v = self.view();
-            let lost: Vec<String> =
-                v.nodes.iter().filter(|(_, (_, seen))| now.duration_since(*seen) >= NODE_TTL).map(|(n, _)| n.clone()).collect();
+            let lost: Vec<String> = v
+                .nodes
+                .iter()
+                .filter(|(_, (_, seen))| now.duration_since(*seen) >= NODE_TTL)
+                .map(|(n, _)| n.clone())
+                .collect();
             for n in &lost {
                 v.nodes.remove(n);
             }
@@ -554,7 +582,11 @@ impl Cluster {
                     // Another node runs it now (it took this node for lost,
                     // or this node handed it over): no second copy here.
                     if moved_away && self.inner.registry.get(id).is_ok() {
-                        tracing::warn!(session = id, node = r.node, "the session runs on another node now; stopping it here");
+                        tracing::warn!(
+                            session = id,
+                            node = r.node,
+                            "the session runs on another node now; stopping it here"
+                        );
                         let _ = self.inner.registry.delete_session(id);
                     }
                 }
@@ -662,8 +694,11 @@ impl Cluster {
         };
         let next_seq = logged.next_seq();
         let full = logged.spec.clone();
-        let rebuilt = tokio::task::spawn_blocking(move || restore::rebuild(&logged, target)).await.map_err(|e| e.to_string())??;
-        let prepared = crate::registry::Prepared::restored(rebuilt.world, full, rebuilt.pacing, rebuilt.name, rebuilt.command_seq);
+        let rebuilt = tokio::task::spawn_blocking(move || restore::rebuild(&logged, target))
+            .await
+            .map_err(|e| e.to_string())??;
+        let prepared =
+            crate::registry::Prepared::restored(rebuilt.world, full, rebuilt.pacing, rebuilt.name, rebuilt.command_seq);
         self.inner
             .registry
             .start_with(prepared, id, vec![self.inner.journal.sink(id, next_seq)])
@@ -679,7 +714,8 @@ impl Cluster {
         let this = self.clone();
         tokio::spawn(async move {
             while let Some(msg) = sub.next().await {
-                let (Some(reply), Ok(adopt)) = (msg.reply.clone(), serde_json::from_slice::<Adopt>(&msg.payload)) else {
+                let (Some(reply), Ok(adopt)) = (msg.reply.clone(), serde_json::from_slice::<Adopt>(&msg.payload))
+                else {
                     this.inner.stats.reject(Rejected::Malformed);
                     continue;
                 };
@@ -705,7 +741,8 @@ impl Cluster {
             return Err(format!("node {} is leaving too", self.inner.node));
         }
         let id = adopt.session;
-        let entry = self.inner.sessions_kv.entry(id.to_string()).await.map_err(|e| e.to_string())?.ok_or("no such session")?;
+        let entry =
+            self.inner.sessions_kv.entry(id.to_string()).await.map_err(|e| e.to_string())?.ok_or("no such session")?;
         let owner = serde_json::from_slice::<SessionRecord>(&entry.value).map_err(|e| e.to_string())?;
         if owner.node != adopt.from {
             self.inner.stats.reject(Rejected::Foreign);
@@ -750,7 +787,8 @@ impl Cluster {
 
     async fn hand_over_one(&self, e: Entry) -> bool {
         let id = e.session.id();
-        let over = matches!(e.hub.snapshot().status, crate::wire::SessionStatus::Ended | crate::wire::SessionStatus::Failed);
+        let over =
+            matches!(e.hub.snapshot().status, crate::wire::SessionStatus::Ended | crate::wire::SessionStatus::Failed);
         if over {
             return false;
         }
@@ -780,7 +818,9 @@ impl Cluster {
                     tracing::info!(session = id, node, tick, "handed over");
                     return true;
                 }
-                other => tracing::warn!(session = id, node, answer = ?other.map(|r| r.map(|m| String::from_utf8_lossy(&m.payload).into_owned())), "not taken; trying another node"),
+                other => {
+                    tracing::warn!(session = id, node, answer = ?other.map(|r| r.map(|m| String::from_utf8_lossy(&m.payload).into_owned())), "not taken; trying another node")
+                }
             }
         }
         false
@@ -866,7 +906,8 @@ impl Cluster {
             )
             .into());
         }
-        let unavailable = |e: &dyn std::fmt::Display| RegistryError::Cluster(format!("the cluster could not take the session: {e}"));
+        let unavailable =
+            |e: &dyn std::fmt::Display| RegistryError::Cluster(format!("the cluster could not take the session: {e}"));
         let ack = self.inner.js.publish(SPEC_SUBJECT, text.into()).await.map_err(|e| unavailable(&e))?;
         let id = ack.await.map_err(|e| unavailable(&e))?.sequence;
         let entry = match registry.start_with(prepared, id, vec![self.inner.journal.sink(id, 1)]) {
@@ -892,7 +933,12 @@ impl Cluster {
     /// The demo session, on this node, if the cluster has no session yet:
     /// one demo for the cluster, not one more each time a node starts.
     pub async fn create_demo(&self) -> Result<Option<Entry>, RegistryError> {
-        let mut keys = self.inner.sessions_kv.keys().await.map_err(|e| RegistryError::Cluster(format!("reading the session directory: {e}")))?;
+        let mut keys = self
+            .inner
+            .sessions_kv
+            .keys()
+            .await
+            .map_err(|e| RegistryError::Cluster(format!("reading the session directory: {e}")))?;
         if keys.next().await.is_some() {
             return Ok(None);
         }
@@ -956,7 +1002,11 @@ impl Cluster {
                 };
                 let answer = match std::str::from_utf8(&msg.payload) {
                     Ok(name) if crate::sinks::recorder::files::valid_name(name) => {
-                        let here = this.inner.registry.recordings_dir().is_some_and(|d| crate::sinks::recorder::files::here(&d, name));
+                        let here = this
+                            .inner
+                            .registry
+                            .recordings_dir()
+                            .is_some_and(|d| crate::sinks::recorder::files::here(&d, name));
                         Bytes::from_static(if here { b"1" } else { b"0" })
                     }
                     _ => {
@@ -1023,7 +1073,13 @@ fn rendezvous(id: u64, node: &str) -> u64 {
 /// the key-value convention lays it out (`KV_<bucket>`, subjects
 /// `$KV.<bucket>.>`), rather than by the client's `create_key_value`,
 /// which first reads account fields that servers before 2.10 do not send.
-async fn bucket(js: &jetstream::Context, name: &str, description: &str, max_age: Duration, max_value: i32) -> Result<kv::Store, ClusterError> {
+async fn bucket(
+    js: &jetstream::Context,
+    name: &str,
+    description: &str,
+    max_age: Duration,
+    max_value: i32,
+) -> Result<kv::Store, ClusterError> {
     let config = jetstream::stream::Config {
         name: format!("KV_{name}"),
         description: Some(description.into()),

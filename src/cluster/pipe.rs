@@ -166,7 +166,8 @@ impl Pipes {
     ) -> Result<(Pipes, mpsc::Receiver<Accepted>), PipeError> {
         let prefix = format!("formation.pipe.{node}.");
         let sub = client.subscribe(format!("{prefix}>")).await.map_err(|e| PipeError::Nats(e.to_string()))?;
-        let pipes = Pipes { inner: Arc::new(Inner { client, node, next: AtomicU64::new(1), open: Mutex::default(), stats }) };
+        let pipes =
+            Pipes { inner: Arc::new(Inner { client, node, next: AtomicU64::new(1), open: Mutex::default(), stats }) };
         let (accepted_tx, accepted_rx) = mpsc::channel(256);
         tokio::spawn(pipes.clone().dispatch(sub, prefix, accepted_tx));
         Ok((pipes, accepted_rx))
@@ -221,7 +222,8 @@ impl Pipes {
                 stats.reject(Rejected::Malformed);
                 continue;
             };
-            let Some((opener, _)) = name.split_once('.').filter(|(o, n)| !o.is_empty() && n.parse::<u64>().is_ok()) else {
+            let Some((opener, _)) = name.split_once('.').filter(|(o, n)| !o.is_empty() && n.parse::<u64>().is_ok())
+            else {
                 stats.reject(Rejected::Malformed);
                 continue;
             };
@@ -258,7 +260,11 @@ impl Pipes {
                     // end, which may not know.
                     stats.reject(Rejected::UnknownPipe);
                     if opener != self.inner.node {
-                        let _ = self.inner.client.publish(format!("formation.pipe.{opener}.{name}"), Frame::Rst.encode()).await;
+                        let _ = self
+                            .inner
+                            .client
+                            .publish(format!("formation.pipe.{opener}.{name}"), Frame::Rst.encode())
+                            .await;
                     }
                 }
             }

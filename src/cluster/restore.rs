@@ -47,7 +47,8 @@ pub async fn read(stream: &jetstream::stream::Stream, id: u64) -> Result<Logged,
     if spec_msg.subject.as_str() != SPEC_SUBJECT {
         return Err(format!("message {id} of the log is not a session's spec"));
     }
-    let spec: SessionSpec = serde_json::from_slice(&spec_msg.payload).map_err(|e| format!("the spec of session {id}: {e}"))?;
+    let spec: SessionSpec =
+        serde_json::from_slice(&spec_msg.payload).map_err(|e| format!("the spec of session {id}: {e}"))?;
     let subject = subject(id);
     let last = match stream.direct_get_last_for_subject(&subject).await {
         Ok(m) => m.sequence,
@@ -55,7 +56,10 @@ pub async fn read(stream: &jetstream::stream::Stream, id: u64) -> Result<Logged,
         Err(_) => return Ok(Logged { spec, entries: Vec::new() }),
     };
     let consumer = stream
-        .create_consumer(jetstream::consumer::pull::OrderedConfig { filter_subject: subject.clone(), ..Default::default() })
+        .create_consumer(jetstream::consumer::pull::OrderedConfig {
+            filter_subject: subject.clone(),
+            ..Default::default()
+        })
         .await
         .map_err(|e| format!("reading the log of session {id}: {e}"))?;
     let mut messages = consumer.messages().await.map_err(|e| format!("reading the log of session {id}: {e}"))?;
@@ -66,7 +70,8 @@ pub async fn read(stream: &jetstream::stream::Stream, id: u64) -> Result<Logged,
     {
         let m = m.map_err(|e| format!("reading the log of session {id}: {e}"))?;
         let seq_in_stream = m.info().map_err(|e| e.to_string())?.stream_sequence;
-        let v: Value = serde_json::from_slice(&m.payload).map_err(|e| format!("an entry of session {id}'s log: {e}"))?;
+        let v: Value =
+            serde_json::from_slice(&m.payload).map_err(|e| format!("an entry of session {id}'s log: {e}"))?;
         let (Some(seq), Some(tick)) = (v["seq"].as_u64(), v["tick"].as_u64()) else {
             return Err(format!("an entry of session {id}'s log without its seq or tick"));
         };
@@ -117,7 +122,8 @@ pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, String> {
             command_seq += 1;
         }
         if kind == "settings" {
-            let patch: SessionPatch = serde_json::from_value(e["patch"].clone()).map_err(|m| format!("the settings at tick {tick}: {m}"))?;
+            let patch: SessionPatch =
+                serde_json::from_value(e["patch"].clone()).map_err(|m| format!("the settings at tick {tick}: {m}"))?;
             pacing.real_time_factor = patch.real_time_factor.unwrap_or(pacing.real_time_factor);
             pacing.unthrottled = patch.unthrottled.unwrap_or(pacing.unthrottled);
             pacing.paused = patch.paused.unwrap_or(pacing.paused);

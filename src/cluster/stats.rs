@@ -22,7 +22,8 @@ pub enum Rejected {
 }
 
 impl Rejected {
-    const ALL: [Rejected; 5] = [Rejected::Malformed, Rejected::UnknownPipe, Rejected::PipeProtocol, Rejected::Foreign, Rejected::Overloaded];
+    const ALL: [Rejected; 5] =
+        [Rejected::Malformed, Rejected::UnknownPipe, Rejected::PipeProtocol, Rejected::Foreign, Rejected::Overloaded];
 
     fn label(self) -> &'static str {
         match self {
@@ -72,19 +73,56 @@ impl ClusterStats {
             "# HELP formation_cluster_rejected_messages_total Messages on the cluster's subjects this node did not take, by reason.\n# TYPE formation_cluster_rejected_messages_total counter"
         );
         for r in Rejected::ALL {
-            let _ = writeln!(out, "formation_cluster_rejected_messages_total{{reason=\"{}\"}} {}", r.label(), self.rejected(r));
+            let _ = writeln!(
+                out,
+                "formation_cluster_rejected_messages_total{{reason=\"{}\"}} {}",
+                r.label(),
+                self.rejected(r)
+            );
         }
         for (name, help, c) in [
-            ("formation_cluster_pipes_opened_total", "Pipes this node opened to owners of sessions.", &self.pipes_opened),
+            (
+                "formation_cluster_pipes_opened_total",
+                "Pipes this node opened to owners of sessions.",
+                &self.pipes_opened,
+            ),
             ("formation_cluster_pipes_accepted_total", "Pipes other nodes opened to this one.", &self.pipes_accepted),
-            ("formation_cluster_pipes_timed_out_total", "Pipes reset because their far end fell silent.", &self.pipes_timed_out),
+            (
+                "formation_cluster_pipes_timed_out_total",
+                "Pipes reset because their far end fell silent.",
+                &self.pipes_timed_out,
+            ),
             ("formation_cluster_pipe_bytes_sent_total", "Bytes this node sent through pipes.", &self.pipe_bytes_out),
-            ("formation_cluster_forwarded_requests_total", "Requests sent on to the node that owns their session.", &self.forwarded),
-            ("formation_cluster_forward_failures_total", "Forwarded requests whose node did not answer.", &self.forward_failures),
-            ("formation_cluster_heartbeats_failed_total", "Heartbeats that could not be written.", &self.heartbeats_failed),
-            ("formation_cluster_sessions_restored_total", "Sessions of lost nodes, or handed over, restored here from their logs.", &self.restored),
-            ("formation_cluster_restore_failures_total", "Sessions of lost nodes that could not be restored.", &self.restore_failures),
-            ("formation_cluster_sessions_handed_over_total", "Sessions this node handed to another as it stopped.", &self.handed_over),
+            (
+                "formation_cluster_forwarded_requests_total",
+                "Requests sent on to the node that owns their session.",
+                &self.forwarded,
+            ),
+            (
+                "formation_cluster_forward_failures_total",
+                "Forwarded requests whose node did not answer.",
+                &self.forward_failures,
+            ),
+            (
+                "formation_cluster_heartbeats_failed_total",
+                "Heartbeats that could not be written.",
+                &self.heartbeats_failed,
+            ),
+            (
+                "formation_cluster_sessions_restored_total",
+                "Sessions of lost nodes, or handed over, restored here from their logs.",
+                &self.restored,
+            ),
+            (
+                "formation_cluster_restore_failures_total",
+                "Sessions of lost nodes that could not be restored.",
+                &self.restore_failures,
+            ),
+            (
+                "formation_cluster_sessions_handed_over_total",
+                "Sessions this node handed to another as it stopped.",
+                &self.handed_over,
+            ),
             ("formation_cluster_nats_reconnects_total", "Times the NATS connection came back.", &self.nats_reconnects),
         ] {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {}", c.get());

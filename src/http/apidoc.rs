@@ -8,12 +8,12 @@ use serde_json::{json, Map, Value};
 
 use super::error::ErrorBody;
 use crate::config::{Limits, MIN_REAL_TIME_FACTOR};
-use formation_core::params::MAX_MAGNITUDE;
-use formation_core::MAX_OBSTACLE_ID;
 use crate::wire::{
     AdvanceRequest, AdvanceResult, ClientMessage, CommandResult, Health, LeaderModeWire, LeaderOut, MoveObstacle,
     ObstacleWire, PresetDetail, PresetSummary, ServerMessage, SessionInfo, SessionPatch, SessionSpec, StateFrame,
 };
+use formation_core::params::MAX_MAGNITUDE;
+use formation_core::MAX_OBSTACLE_ID;
 
 /// One documented operation.
 pub struct Route {
@@ -337,7 +337,11 @@ fn constrain(schemas: &mut Value, l: &Limits) {
     for f in ["k_vl", "k_iv", "k_ob", "k_f", "k_vv"] {
         set("GainsPatch", f, non_negative.clone());
     }
-    set("GainsPatch", "vehicle_range", json!({ "exclusiveMinimum": 0, "maximum": formation_core::params::MAX_VEHICLE_RANGE }));
+    set(
+        "GainsPatch",
+        "vehicle_range",
+        json!({ "exclusiveMinimum": 0, "maximum": formation_core::params::MAX_VEHICLE_RANGE }),
+    );
     for f in ["clip", "sensing_range"] {
         set("GainsPatch", f, positive.clone());
     }
@@ -367,7 +371,9 @@ fn constrain(schemas: &mut Value, l: &Limits) {
         { "required": ["steps"], "properties": { "steps": { "type": "integer" } } },
         { "required": ["until"], "properties": { "until": { "type": "number" } } },
     ]);
-    let Some(shapes) = schemas["ObstacleWire"]["oneOf"].as_array_mut() else { panic!("ObstacleWire is a tagged union") };
+    let Some(shapes) = schemas["ObstacleWire"]["oneOf"].as_array_mut() else {
+        panic!("ObstacleWire is a tagged union")
+    };
     for shape in shapes {
         let p = &mut shape["properties"];
         p["id"]["maximum"] = json!(MAX_OBSTACLE_ID);
@@ -417,18 +423,16 @@ pub fn openapi_for(limits: &Limits) -> Value {
     let mut paths = Map::new();
     for r in ROUTES {
         let mut parameters = Vec::new();
-        for (name, desc) in [
-            ("id", "Session id"),
-            ("obstacle_id", "Obstacle id"),
-            ("name", "Preset or recording name"),
-        ] {
+        for (name, desc) in [("id", "Session id"), ("obstacle_id", "Obstacle id"), ("name", "Preset or recording name")]
+        {
             if r.path.contains(&format!("{{{name}}}")) {
                 let mut ty = path_parameter(name);
                 if name == "name" && r.path.starts_with("/v1/recordings") {
                     ty["maxLength"] = json!(200);
                     ty["pattern"] = json!("^[A-Za-z0-9_-]+(\\.[A-Za-z0-9_-]+)*\\.mcap(\\.partial)?$");
                 }
-                parameters.push(json!({ "name": name, "in": "path", "required": true, "description": desc, "schema": ty }));
+                parameters
+                    .push(json!({ "name": name, "in": "path", "required": true, "description": desc, "schema": ty }));
             }
         }
         for (name, ty, desc) in r.query {
@@ -528,7 +532,8 @@ pub fn ws_schemas() -> Vec<(String, Value)> {
             let kind = variant["properties"]["type"]["const"].as_str().expect("every message has a type");
             let mut one = variant.clone();
             one["$schema"] = union["$schema"].clone();
-            one["title"] = json!(format!("The `{kind}` message ({dir} to {})", if dir == "server" { "client" } else { "server" }));
+            one["title"] =
+                json!(format!("The `{kind}` message ({dir} to {})", if dir == "server" { "client" } else { "server" }));
             if let Some(defs) = union.get("$defs") {
                 one["$defs"] = defs.clone();
             }

@@ -126,8 +126,13 @@ pub async fn authorize(State(state): State<App>, mut req: Request, next: Next) -
                 )
             }
             Some(r) if r < need => {
-                return ApiError::new(StatusCode::FORBIDDEN, "forbidden", None, format!("this needs the {need} role; the token's role is {r}"))
-                    .into_response()
+                return ApiError::new(
+                    StatusCode::FORBIDDEN,
+                    "forbidden",
+                    None,
+                    format!("this needs the {need} role; the token's role is {r}"),
+                )
+                .into_response()
             }
             Some(_) => {}
         }
@@ -161,13 +166,21 @@ mod tests {
 
     #[test]
     fn a_query_token_is_taken_out_of_the_uri() {
-        let req = Request::builder().uri("/v1/sessions/1/ws?frame_rate_hz=5&access_token=abc%2Bdef%3D").body(axum::body::Body::empty()).unwrap();
+        let req = Request::builder()
+            .uri("/v1/sessions/1/ws?frame_rate_hz=5&access_token=abc%2Bdef%3D")
+            .body(axum::body::Body::empty())
+            .unwrap();
         let (t, uri) = take_token(&req);
         assert_eq!(t.as_deref(), Some("abc+def="));
         assert_eq!(uri.unwrap().to_string(), "/v1/sessions/1/ws?frame_rate_hz=5");
-        let req = Request::builder().uri("/v1/recordings/a.mcap?access_token=x").body(axum::body::Body::empty()).unwrap();
+        let req =
+            Request::builder().uri("/v1/recordings/a.mcap?access_token=x").body(axum::body::Body::empty()).unwrap();
         assert_eq!(take_token(&req).1.unwrap().to_string(), "/v1/recordings/a.mcap");
-        let req = Request::builder().uri("/x?y=1").header("authorization", "Bearer tok").body(axum::body::Body::empty()).unwrap();
+        let req = Request::builder()
+            .uri("/x?y=1")
+            .header("authorization", "Bearer tok")
+            .body(axum::body::Body::empty())
+            .unwrap();
         assert_eq!(take_token(&req), (Some("tok".into()), None));
         assert_eq!(percent_decode("%zz%4"), "%zz%4");
     }

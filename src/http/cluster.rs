@@ -49,8 +49,11 @@ pub(super) async fn route(State(app): State<App>, req: Request, next: Next) -> R
                 return next.run(req).await;
             }
             if cluster.is_moving(id) {
-                let mut r = ApiError::unavailable("session_moving", format!("session {id} is being restored on this node; retry in a moment"))
-                    .into_response();
+                let mut r = ApiError::unavailable(
+                    "session_moving",
+                    format!("session {id} is being restored on this node; retry in a moment"),
+                )
+                .into_response();
                 r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
                 return r;
             }
@@ -80,7 +83,8 @@ fn peer(req: &Request) -> SocketAddr {
 /// A session created on the node placement picks.
 async fn create(cluster: &Cluster, req: Request, next: Next) -> Response {
     let Some(placement) = cluster.place() else {
-        return ApiError::unavailable("too_many_sessions", "no node of the cluster has room for another session").into_response();
+        return ApiError::unavailable("too_many_sessions", "no node of the cluster has room for another session")
+            .into_response();
     };
     if placement.node == cluster.node() {
         return next.run(req).await;
@@ -105,8 +109,11 @@ pub async fn forward(cluster: &Cluster, node: &str, mut req: Request) -> Respons
     cluster.stats().forwarded.inc();
     let failed = |why: String| {
         cluster.stats().forward_failures.inc();
-        let mut r = ApiError::unavailable("node_unavailable", format!("node {node} runs this, and it did not answer ({why}); retry shortly"))
-            .into_response();
+        let mut r = ApiError::unavailable(
+            "node_unavailable",
+            format!("node {node} runs this, and it did not answer ({why}); retry shortly"),
+        )
+        .into_response();
         r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         r
     };
@@ -164,19 +171,17 @@ async fn merge(cluster: &Cluster, req: Request, next: Next) -> Response {
             sub
         })
         .collect();
-    let asks = others.iter().zip(subs).map(|(node, sub)| {
-        async move {
-            let answer = tokio::time::timeout(LIST_TIMEOUT, async {
-                let r = forward(cluster, node, sub).await;
-                if !r.status().is_success() {
-                    return None;
-                }
-                let bytes = axum::body::to_bytes(r.into_body(), MAX_LIST_BYTES).await.ok()?;
-                serde_json::from_slice::<Vec<serde_json::Value>>(&bytes).ok()
-            })
-            .await;
-            (node.clone(), answer.ok().flatten())
-        }
+    let asks = others.iter().zip(subs).map(|(node, sub)| async move {
+        let answer = tokio::time::timeout(LIST_TIMEOUT, async {
+            let r = forward(cluster, node, sub).await;
+            if !r.status().is_success() {
+                return None;
+            }
+            let bytes = axum::body::to_bytes(r.into_body(), MAX_LIST_BYTES).await.ok()?;
+            serde_json::from_slice::<Vec<serde_json::Value>>(&bytes).ok()
+        })
+        .await;
+        (node.clone(), answer.ok().flatten())
     });
     let (local, remote) = futures_util::join!(next.run(req), futures_util::future::join_all(asks));
     if !local.status().is_success() {
@@ -191,7 +196,8 @@ async fn merge(cluster: &Cluster, req: Request, next: Next) -> Response {
     };
     // Nodes the directory gives sessions to that are not live (NATS away,
     // or a node just lost) are missing too.
-    let mut missing: Vec<String> = cluster.nodes_with_sessions().into_iter().filter(|n| n != cluster.node() && !others.contains(n)).collect();
+    let mut missing: Vec<String> =
+        cluster.nodes_with_sessions().into_iter().filter(|n| n != cluster.node() && !others.contains(n)).collect();
     for (node, list) in remote {
         match list {
             Some(list) => all.extend(list),
@@ -203,7 +209,8 @@ async fn merge(cluster: &Cluster, req: Request, next: Next) -> Response {
     } else {
         all.sort_by(|a, b| a["name"].as_str().cmp(&b["name"].as_str()));
     }
-    let mut response = Response::from_parts(parts, Body::from(serde_json::to_vec(&all).expect("JSON values serialise")));
+    let mut response =
+        Response::from_parts(parts, Body::from(serde_json::to_vec(&all).expect("JSON values serialise")));
     response.headers_mut().remove(header::CONTENT_LENGTH);
     if !missing.is_empty() {
         missing.sort();

@@ -27,8 +27,8 @@ use tokio_util::sync::CancellationToken;
 use tower::ServiceExt;
 
 use crate::config::{ConnectionLimits, TlsFiles};
-use tokio_rustls::rustls;
 use crate::telemetry::Telemetry;
+use tokio_rustls::rustls;
 
 /// Every open connection, by address and by age, with what it has done.
 #[derive(Default)]
@@ -93,7 +93,11 @@ impl Counts {
         }
         let mut evicted = false;
         if t.open.len() >= limits.max_total {
-            let idle = t.open.iter().find(|(_, (_, a))| a.requests.load(Ordering::Acquire) == 0).map(|(id, (_, a))| (*id, a.clone()));
+            let idle = t
+                .open
+                .iter()
+                .find(|(_, (_, a))| a.requests.load(Ordering::Acquire) == 0)
+                .map(|(id, (_, a))| (*id, a.clone()));
             let Some((id, activity)) = idle else { return Err(Refused::Total) };
             activity.evict.cancel();
             t.release(id);
@@ -126,7 +130,8 @@ pub fn tls_config(files: &TlsFiles) -> Result<Arc<rustls::ServerConfig>, String>
     if certs.is_empty() {
         return Err(format!("--tls-cert {}: no certificate in it", files.cert.display()));
     }
-    let key = PrivateKeyDer::from_pem_file(&files.key).map_err(|e| format!("--tls-key {}: {e}", files.key.display()))?;
+    let key =
+        PrivateKeyDer::from_pem_file(&files.key).map_err(|e| format!("--tls-key {}: {e}", files.key.display()))?;
     // ring, so that the build needs no cmake (aws-lc-rs would); rustls
     // marks it deprecated for its lack of post-quantum key exchange.
     #[allow(deprecated)]
@@ -223,7 +228,8 @@ pub async fn serve(
         let evict = place.activity.evict.clone();
         match &acceptor {
             None => {
-                let conn = graceful.watch(builder.serve_connection_with_upgrades(TokioIo::new(tcp), service).into_owned());
+                let conn =
+                    graceful.watch(builder.serve_connection_with_upgrades(TokioIo::new(tcp), service).into_owned());
                 tokio::spawn(async move {
                     let _place = place;
                     tokio::select! {
@@ -250,7 +256,8 @@ pub async fn serve(
                         },
                         _ = evict.cancelled() => return,
                     };
-                    let conn = watcher.watch(builder.serve_connection_with_upgrades(TokioIo::new(stream), service).into_owned());
+                    let conn = watcher
+                        .watch(builder.serve_connection_with_upgrades(TokioIo::new(stream), service).into_owned());
                     tokio::select! {
                         r = conn => if let Err(e) = r {
                             tracing::debug!(error = %e, "connection ended with an error");

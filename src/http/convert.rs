@@ -55,7 +55,10 @@ pub fn replacement(limits: &Limits, id: u64, o: &ObstacleWire) -> Result<Obstacl
     let (given, shape) = obstacle(limits, o)?;
     if let Some(ObstacleId(given)) = given {
         if given != id {
-            return Err(SessionError::invalid("obstacle.id", format!("{given} does not match the obstacle being replaced ({id})")));
+            return Err(SessionError::invalid(
+                "obstacle.id",
+                format!("{given} does not match the obstacle being replaced ({id})"),
+            ));
         }
     }
     Ok(shape)
@@ -65,7 +68,10 @@ pub fn update(limits: &Limits, p: SessionPatch) -> Result<Update, SessionError> 
     Ok(Update {
         name: p.name.as_deref().map(check_name).transpose()?,
         rate_hz: p.rate_hz.map(|r| limits.check_rate("rate_hz", r)).transpose()?,
-        real_time_factor: p.real_time_factor.map(|f| limits.check_real_time_factor("real_time_factor", f)).transpose()?,
+        real_time_factor: p
+            .real_time_factor
+            .map(|f| limits.check_real_time_factor("real_time_factor", f))
+            .transpose()?,
         unthrottled: p.unthrottled,
         paused: p.paused,
         gains: p.gains.map(Into::into),

@@ -11,9 +11,13 @@ use tower_http::cors::{AllowOrigin, AllowPrivateNetwork, CorsLayer};
 /// (`http://localhost:*`), which matches that scheme and host on any port.
 pub fn origin_allowed(allowed: &[String], origin: &str) -> bool {
     allowed.iter().any(|a| match a.strip_suffix(":*") {
-        Some(base) => origin == base || origin.strip_prefix(base).and_then(|r| r.strip_prefix(':')).is_some_and(|port| {
-            !port.is_empty() && port.len() <= 5 && port.bytes().all(|b| b.is_ascii_digit())
-        }),
+        Some(base) => {
+            origin == base
+                || origin
+                    .strip_prefix(base)
+                    .and_then(|r| r.strip_prefix(':'))
+                    .is_some_and(|port| !port.is_empty() && port.len() <= 5 && port.bytes().all(|b| b.is_ascii_digit()))
+        }
         None => origin == a,
     })
 }
@@ -23,14 +27,23 @@ pub fn recordings(allowed: Vec<String>) -> CorsLayer {
     let allowed = std::sync::Arc::new(allowed);
     let check = {
         let allowed = allowed.clone();
-        move |origin: &HeaderValue, _: &axum::http::request::Parts| origin.to_str().is_ok_and(|o| origin_allowed(&allowed, o))
+        move |origin: &HeaderValue, _: &axum::http::request::Parts| {
+            origin.to_str().is_ok_and(|o| origin_allowed(&allowed, o))
+        }
     };
-    let private = move |origin: &HeaderValue, _: &axum::http::request::Parts| origin.to_str().is_ok_and(|o| origin_allowed(&allowed, o));
+    let private = move |origin: &HeaderValue, _: &axum::http::request::Parts| {
+        origin.to_str().is_ok_and(|o| origin_allowed(&allowed, o))
+    };
     CorsLayer::new()
         .allow_origin(AllowOrigin::predicate(check))
         .allow_methods([Method::GET, Method::HEAD])
         .allow_headers([header::RANGE])
-        .expose_headers([header::CONTENT_LENGTH, header::CONTENT_RANGE, header::ACCEPT_RANGES, header::CONTENT_DISPOSITION])
+        .expose_headers([
+            header::CONTENT_LENGTH,
+            header::CONTENT_RANGE,
+            header::ACCEPT_RANGES,
+            header::CONTENT_DISPOSITION,
+        ])
         // A page on a public origin reading from a server on this machine
         // (Chrome's Private Network Access asks in the preflight).
         .allow_private_network(AllowPrivateNetwork::predicate(private))

@@ -109,7 +109,9 @@ impl From<SessionError> for ApiError {
             SessionError::Invalid { field, message } => ApiError::invalid(field, message),
             SessionError::Limit { field, message } => ApiError::limit(field, message),
             SessionError::ObstacleExists { field, .. } => ApiError::conflict("obstacle_exists", Some(field), message),
-            SessionError::ObstacleNotFound(_) => ApiError::new(StatusCode::NOT_FOUND, "obstacle_not_found", Some("obstacle_id".into()), message),
+            SessionError::ObstacleNotFound(_) => {
+                ApiError::new(StatusCode::NOT_FOUND, "obstacle_not_found", Some("obstacle_id".into()), message)
+            }
             SessionError::NotPaused => ApiError::conflict("not_paused", None, message),
             SessionError::NotRunning(_) => ApiError::conflict("session_not_running", None, message),
             SessionError::Busy => ApiError::unavailable("session_busy", message),
@@ -135,7 +137,9 @@ impl From<RegistryError> for ApiError {
 
 /// The serde error with the path of the field at fault, somewhere in a
 /// rejection's chain of sources.
-fn path_error_in<'a>(e: &'a (dyn std::error::Error + 'static)) -> Option<&'a serde_path_to_error::Error<serde_json::Error>> {
+fn path_error_in<'a>(
+    e: &'a (dyn std::error::Error + 'static),
+) -> Option<&'a serde_path_to_error::Error<serde_json::Error>> {
     let mut cur = Some(e);
     while let Some(c) = cur {
         if let Some(p) = c.downcast_ref() {
@@ -197,7 +201,12 @@ impl<T: serde::de::DeserializeOwned + JsonSchema + 'static, S: Send + Sync> From
             serde_json::Value::Null => Some("null"),
         };
         if let Some(kind) = kind {
-            return Err(ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, format!("the body must be one JSON object, not {kind}")));
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_json",
+                None,
+                format!("the body must be one JSON object, not {kind}"),
+            ));
         }
         crate::wire::conform::conform::<T>(&mut value).map_err(|m| {
             ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", (!m.path.is_empty()).then_some(m.path), m.message)
@@ -227,12 +236,19 @@ fn path_error(e: PathRejection) -> ApiError {
     let field = match &e {
         PathRejection::FailedToDeserializePathParams(d) => match d.kind() {
             ErrorKind::ParseErrorAtKey { key, .. } | ErrorKind::InvalidUtf8InPathParam { key } => key.clone(),
-            ErrorKind::ParseErrorAtIndex { index, .. } => ["id", "obstacle_id"].get(*index).unwrap_or(&"id").to_string(),
+            ErrorKind::ParseErrorAtIndex { index, .. } => {
+                ["id", "obstacle_id"].get(*index).unwrap_or(&"id").to_string()
+            }
             _ => "id".to_string(),
         },
         _ => "id".to_string(),
     };
-    ApiError::new(StatusCode::BAD_REQUEST, "invalid_field", Some(field), format!("bad path parameter: {}", e.body_text()))
+    ApiError::new(
+        StatusCode::BAD_REQUEST,
+        "invalid_field",
+        Some(field),
+        format!("bad path parameter: {}", e.body_text()),
+    )
 }
 
 /// A query string whose rejections are [`ApiError`]s.

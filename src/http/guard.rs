@@ -79,7 +79,8 @@ pub async fn guard(State(state): State<App>, req: Request, next: Next) -> Respon
         }
     }
     if let Some(origin) = req.headers().get(header::ORIGIN) {
-        let upgrade = req.headers().get(header::UPGRADE).is_some_and(|u| u.as_bytes().eq_ignore_ascii_case(b"websocket"));
+        let upgrade =
+            req.headers().get(header::UPGRADE).is_some_and(|u| u.as_bytes().eq_ignore_ascii_case(b"websocket"));
         let changes = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
         let host = req.headers().get(header::HOST).and_then(|h| h.to_str().ok());
         let allowed = origin.to_str().is_ok_and(|o| same_origin(o, host) || origin_allowed(&cfg.origins, o));
@@ -104,10 +105,20 @@ mod tests {
     fn hosts_are_this_servers_names() {
         let listen: SocketAddr = "10.0.0.5:8080".parse().unwrap();
         let allowed = vec!["formation.example".to_string()];
-        for ok in ["localhost:8080", "LOCALHOST", "127.0.0.1:1", "[::1]:8080", "10.0.0.5:8080", "formation.example", "formation.example:443"] {
+        for ok in [
+            "localhost:8080",
+            "LOCALHOST",
+            "127.0.0.1:1",
+            "[::1]:8080",
+            "10.0.0.5:8080",
+            "formation.example",
+            "formation.example:443",
+        ] {
             assert!(host_allowed(&allowed, listen, ok), "{ok}");
         }
-        for bad in ["evil.example", "evil.example:8080", "localhost.evil.example", "10.0.0.6:8080", "formation.example.evil"] {
+        for bad in
+            ["evil.example", "evil.example:8080", "localhost.evil.example", "10.0.0.6:8080", "formation.example.evil"]
+        {
             assert!(!host_allowed(&allowed, listen, bad), "{bad}");
         }
         assert!(host_allowed(&["*".to_string()], listen, "anything.example"));
@@ -115,7 +126,11 @@ mod tests {
 
     #[test]
     fn a_page_of_this_server_is_its_own_origin() {
-        for (origin, host) in [("http://formation.example:8080", "formation.example:8080"), ("https://Formation.Example", "formation.example"), ("https://localhost:8443", "localhost:8443")] {
+        for (origin, host) in [
+            ("http://formation.example:8080", "formation.example:8080"),
+            ("https://Formation.Example", "formation.example"),
+            ("https://localhost:8443", "localhost:8443"),
+        ] {
             assert!(same_origin(origin, Some(host)), "{origin} {host}");
         }
         for (origin, host) in [

@@ -13,7 +13,6 @@ pub mod apidoc;
 mod auth;
 pub mod cluster;
 pub mod connections;
-pub mod web;
 mod convert;
 mod cors;
 mod error;
@@ -23,6 +22,7 @@ mod ratelimit;
 mod recordings;
 mod sessions;
 mod stream;
+pub mod web;
 mod ws;
 
 pub use error::{ApiError, ErrorBody};
@@ -147,9 +147,9 @@ pub fn router(registry: Registry, local_addr: SocketAddr, cluster: Option<crate:
         .layer(middleware::from_fn_with_state(state.clone(), edge))
         .layer(DefaultBodyLimit::max(body_limit))
         // The path only: a query may carry a token.
-        .layer(TraceLayer::new_for_http().make_span_with(|req: &Request| {
-            tracing::info_span!("request", method = %req.method(), path = %req.uri().path())
-        }))
+        .layer(TraceLayer::new_for_http().make_span_with(
+            |req: &Request| tracing::info_span!("request", method = %req.method(), path = %req.uri().path()),
+        ))
         .with_state(state)
 }
 
@@ -211,7 +211,10 @@ async fn cluster_info(State(state): State<App>) -> Json<crate::wire::ClusterInfo
 }
 
 /// The caller's role, for clients that show only what it allows.
-async fn auth_info(State(state): State<App>, role: Option<axum::Extension<crate::config::Role>>) -> Json<crate::wire::AuthInfo> {
+async fn auth_info(
+    State(state): State<App>,
+    role: Option<axum::Extension<crate::config::Role>>,
+) -> Json<crate::wire::AuthInfo> {
     let role = role.map_or(crate::config::Role::Viewer, |r| r.0);
     Json(crate::wire::AuthInfo { role: role.to_string(), tokens_required: !state.config().auth.open() })
 }
@@ -275,9 +278,17 @@ struct SeedQuery {
     seed: Option<u64>,
 }
 
-async fn get_preset(ApiPath(name): ApiPath<String>, ApiQuery(q): ApiQuery<SeedQuery>) -> Result<Json<PresetDetail>, ApiError> {
+async fn get_preset(
+    ApiPath(name): ApiPath<String>,
+    ApiQuery(q): ApiQuery<SeedQuery>,
+) -> Result<Json<PresetDetail>, ApiError> {
     let info = presets::info(&name).ok_or_else(|| {
-        ApiError::new(StatusCode::NOT_FOUND, "preset_not_found", Some("name".into()), format!("no preset named {name:?}"))
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            "preset_not_found",
+            Some("name".into()),
+            format!("no preset named {name:?}"),
+        )
     })?;
     let seed = q.seed.unwrap_or(1);
     let spec = presets::spec(info.name, seed).expect("listed presets build");

@@ -140,7 +140,12 @@ fn find(state: &App, name: &str) -> Result<(PathBuf, Source), ApiError> {
 }
 
 fn not_found(name: &str) -> ApiError {
-    ApiError::new(StatusCode::NOT_FOUND, "recording_not_found", Some("name".into()), format!("no recording named {name:?}"))
+    ApiError::new(
+        StatusCode::NOT_FOUND,
+        "recording_not_found",
+        Some("name".into()),
+        format!("no recording named {name:?}"),
+    )
 }
 
 /// The path of recording `name` in the folder (which may not exist yet).
@@ -178,7 +183,12 @@ fn parse_range(header: Option<&axum::http::HeaderValue>, len: u64) -> Result<Opt
         return Ok(None);
     }
     let unsatisfiable = || {
-        ApiError::new(StatusCode::RANGE_NOT_SATISFIABLE, "range_not_satisfiable", Some("range".into()), format!("{h:?} is outside the {len} bytes of the file"))
+        ApiError::new(
+            StatusCode::RANGE_NOT_SATISFIABLE,
+            "range_not_satisfiable",
+            Some("range".into()),
+            format!("{h:?} is outside the {len} bytes of the file"),
+        )
     };
     let (a, b) = spec.split_once('-').ok_or_else(unsatisfiable)?;
     let (a, b) = (a.trim(), b.trim());
@@ -248,7 +258,10 @@ pub(super) async fn download_recording(
     r.body(body).map_err(|e| ApiError::internal(format!("{name}: {e}")))
 }
 
-pub(super) async fn delete_recording(State(state): State<App>, ApiPath(name): ApiPath<String>) -> Result<StatusCode, ApiError> {
+pub(super) async fn delete_recording(
+    State(state): State<App>,
+    ApiPath(name): ApiPath<String>,
+) -> Result<StatusCode, ApiError> {
     let (_, source) = find(&state, &name)?;
     let Source::File(path) = source else {
         return Err(ApiError::conflict(

@@ -15,8 +15,8 @@ use super::error::{ApiError, ApiJson, ApiPath, ApiQuery};
 use super::App;
 use crate::session::{Applied, Source};
 use crate::wire::{
-    AdvanceRequest, AdvanceResult, CommandResult, LeaderModeWire, LeaderOut, MoveObstacle, ObstacleWire, SessionInfo, SessionPatch,
-    SessionSpec, SessionStatus, StateFrame,
+    AdvanceRequest, AdvanceResult, CommandResult, LeaderModeWire, LeaderOut, MoveObstacle, ObstacleWire, SessionInfo,
+    SessionPatch, SessionSpec, SessionStatus, StateFrame,
 };
 
 pub(super) async fn create_session(
@@ -30,7 +30,10 @@ pub(super) async fn create_session(
             StatusCode::TOO_MANY_REQUESTS,
             "rate_limited",
             None,
-            format!("at most {} new sessions a second from one address; try again shortly", app.limits().session_creates_per_second),
+            format!(
+                "at most {} new sessions a second from one address; try again shortly",
+                app.limits().session_creates_per_second
+            ),
         ));
     }
     let e = match &app.cluster {
@@ -45,7 +48,10 @@ pub(super) async fn list_sessions(State(app): State<App>) -> Json<Vec<SessionInf
     Json(app.list().iter().map(session_info).collect())
 }
 
-pub(super) async fn get_session(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<Json<SessionInfo>, ApiError> {
+pub(super) async fn get_session(
+    State(app): State<App>,
+    ApiPath(id): ApiPath<u64>,
+) -> Result<Json<SessionInfo>, ApiError> {
     Ok(Json(session_info(&app.get(id)?)))
 }
 
@@ -139,14 +145,25 @@ pub(super) async fn set_leader(
     Ok(applied(app.get(id)?.session.set_leader(mode, Source::Http).await?))
 }
 
-pub(super) async fn list_obstacles(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<Json<Vec<ObstacleWire>>, ApiError> {
+pub(super) async fn list_obstacles(
+    State(app): State<App>,
+    ApiPath(id): ApiPath<u64>,
+) -> Result<Json<Vec<ObstacleWire>>, ApiError> {
     Ok(Json(app.get(id)?.session.obstacles().await?))
 }
 
-pub(super) async fn get_obstacle(State(app): State<App>, ApiPath((id, oid)): ApiPath<(u64, u64)>) -> Result<Json<ObstacleWire>, ApiError> {
+pub(super) async fn get_obstacle(
+    State(app): State<App>,
+    ApiPath((id, oid)): ApiPath<(u64, u64)>,
+) -> Result<Json<ObstacleWire>, ApiError> {
     let list = app.get(id)?.session.obstacles().await?;
     list.into_iter().find(|o| o.id() == Some(oid)).map(Json).ok_or_else(|| {
-        ApiError::new(StatusCode::NOT_FOUND, "obstacle_not_found", Some("obstacle_id".into()), format!("no obstacle with id {oid}"))
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            "obstacle_not_found",
+            Some("obstacle_id".into()),
+            format!("no obstacle with id {oid}"),
+        )
     })
 }
 
@@ -181,7 +198,10 @@ pub(super) async fn move_obstacle(
     Ok(applied_with(a, obstacle))
 }
 
-pub(super) async fn remove_obstacle(State(app): State<App>, ApiPath((id, oid)): ApiPath<(u64, u64)>) -> Result<Json<CommandResult>, ApiError> {
+pub(super) async fn remove_obstacle(
+    State(app): State<App>,
+    ApiPath((id, oid)): ApiPath<(u64, u64)>,
+) -> Result<Json<CommandResult>, ApiError> {
     Ok(applied(app.get(id)?.session.remove_obstacle(ObstacleId(oid), Source::Http).await?))
 }
 

@@ -42,11 +42,9 @@ pub struct ClientSlot {
 impl ClientSlot {
     pub fn take(app: &App, entry: &Entry) -> Result<Self, ApiError> {
         let max = app.limits().max_clients_per_session;
-        entry
-            .hub
-            .clients
-            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < max).then_some(n + 1))
-            .map_err(|_| ApiError::unavailable("too_many_clients", format!("the session has the most clients allowed ({max})")))?;
+        entry.hub.clients.fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < max).then_some(n + 1)).map_err(
+            |_| ApiError::unavailable("too_many_clients", format!("the session has the most clients allowed ({max})")),
+        )?;
         app.telemetry().ws_clients.inc();
         app.telemetry().ws_connections.inc();
         Ok(ClientSlot { entry: entry.clone(), app: app.clone() })
@@ -169,7 +167,9 @@ impl Decimator {
 pub fn close_code_for(e: axum::Error) -> Option<(u16, &'static str)> {
     use tungstenite::error::{CapacityError, Error as E};
     match e.into_inner().downcast_ref::<E>() {
-        Some(E::Capacity(CapacityError::MessageTooLong { .. })) => Some((CLOSE_TOO_BIG, "message larger than max_ws_message_bytes")),
+        Some(E::Capacity(CapacityError::MessageTooLong { .. })) => {
+            Some((CLOSE_TOO_BIG, "message larger than max_ws_message_bytes"))
+        }
         Some(E::Capacity(_)) => Some((CLOSE_TOO_BIG, "message too big")),
         Some(E::Utf8(_)) => Some((CLOSE_INVALID_DATA, "text that is not UTF-8")),
         Some(E::Protocol(_)) => Some((CLOSE_PROTOCOL, "protocol violation")),
@@ -209,12 +209,16 @@ impl Liveness {
     }
 }
 
-
 /// The common half of both WebSocket upgrades: refuses a session that no
 /// longer runs, takes one of its client places, bounds message and write
 /// buffer sizes, and runs `connection` on the socket, holding the place
 /// and a shutdown token until it returns.
-pub fn accept<F, Fut>(state: &App, session: &Entry, ws: axum::extract::ws::WebSocketUpgrade, connection: F) -> Result<axum::response::Response, ApiError>
+pub fn accept<F, Fut>(
+    state: &App,
+    session: &Entry,
+    ws: axum::extract::ws::WebSocketUpgrade,
+    connection: F,
+) -> Result<axum::response::Response, ApiError>
 where
     F: FnOnce(WebSocket) -> Fut + Send + 'static,
     Fut: std::future::Future<Output = ()> + Send + 'static,

@@ -47,7 +47,9 @@ fn serve(asset: &Asset) -> Response {
     // Only our own scripts, styles and connections (WebSockets included).
     h.insert(
         header::CONTENT_SECURITY_POLICY,
-        HeaderValue::from_static("default-src 'self'; connect-src 'self'; img-src 'self' data:; frame-ancestors 'none'"),
+        HeaderValue::from_static(
+            "default-src 'self'; connect-src 'self'; img-src 'self' data:; frame-ancestors 'none'",
+        ),
     );
     r
 }
@@ -71,7 +73,8 @@ mod tests {
     #[test]
     fn every_file_of_the_dashboard_is_served() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("clients/web");
-        let mut on_disk: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        let mut on_disk: Vec<String> =
+            std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
         on_disk.sort();
         let mut served: Vec<String> = ASSETS.iter().map(|a| a.name.to_string()).collect();
         served.sort();

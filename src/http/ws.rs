@@ -12,9 +12,9 @@ use std::time::Instant;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
-use axum::Extension;
 use axum::http::StatusCode;
 use axum::response::Response;
+use axum::Extension;
 use futures_util::stream::SplitStream;
 use futures_util::StreamExt;
 use serde::Deserialize;
@@ -25,7 +25,10 @@ use formation_core::ObstacleId;
 use super::convert::{self, session_info};
 use super::error::{ApiError, ApiPath, ApiQuery};
 use super::ratelimit::TokenBucket;
-use super::stream::{accept, close_code_for, stalled, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_MOVED, CLOSE_NORMAL, CLOSE_POLICY, MOVED_REASON};
+use super::stream::{
+    accept, close_code_for, stalled, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_MOVED,
+    CLOSE_NORMAL, CLOSE_POLICY, MOVED_REASON,
+};
 use super::App;
 use crate::config::Role;
 use crate::registry::Entry;
@@ -54,7 +57,12 @@ pub async fn upgrade(
     let role = role.map_or(Role::Viewer, |Extension(r)| r);
     let session = state.get(id)?;
     let ws = ws.map_err(|e| {
-        ApiError::new(StatusCode::UPGRADE_REQUIRED, "websocket_required", None, format!("this route is a WebSocket: {e}"))
+        ApiError::new(
+            StatusCode::UPGRADE_REQUIRED,
+            "websocket_required",
+            None,
+            format!("this route is a WebSocket: {e}"),
+        )
     })?;
     let rate = check_frame_rate(&state, q.frame_rate_hz.unwrap_or(state.config().ws_default_frame_rate_hz))?;
     let forces = q.forces.unwrap_or(false);
@@ -70,7 +78,11 @@ enum Control {
     /// An ack: send it, then the first frame at or after `tick` whatever
     /// the decimation, so the client sees its command take effect.
     Ack(Utf8Bytes, u64),
-    Subscribe { frame_rate_hz: Option<f64>, forces: Option<bool>, ack: Utf8Bytes },
+    Subscribe {
+        frame_rate_hz: Option<f64>,
+        forces: Option<bool>,
+        ack: Utf8Bytes,
+    },
     Close(u16, &'static str),
 }
 
@@ -79,7 +91,12 @@ fn encode(m: &ServerMessage) -> Utf8Bytes {
 }
 
 fn error_message(request_id: Option<RequestId>, e: ApiError) -> Utf8Bytes {
-    encode(&ServerMessage::Error(WsError { request_id, code: e.body.code, field: e.body.field, message: e.body.message }))
+    encode(&ServerMessage::Error(WsError {
+        request_id,
+        code: e.body.code,
+        field: e.body.field,
+        message: e.body.message,
+    }))
 }
 
 /// What a client asked its stream to be.
@@ -228,7 +245,9 @@ async fn client(socket: WebSocket, state: App, session: Entry, stream_as: Stream
         let snap = states.borrow().clone();
         let p = snap.pacing;
         if let (Some(last), false) = (dec.last_tick, p.paused || p.unthrottled) {
-            if let (true, missed) = Decimation::new(p.tick_rate_hz(), dec.frame_rate_hz).due_since(last, snap.frame.tick) {
+            if let (true, missed) =
+                Decimation::new(p.tick_rate_hz(), dec.frame_rate_hz).due_since(last, snap.frame.tick)
+            {
                 if snap.frame.tick > last {
                     telemetry.frames_dropped.add(missed + 1);
                 }
@@ -255,7 +274,8 @@ async fn read(
         let text = match msg {
             Ok(Message::Text(t)) => t,
             Ok(Message::Binary(_)) => {
-                let e = ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, "send commands as JSON text messages");
+                let e =
+                    ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, "send commands as JSON text messages");
                 if control.send(Control::Send(error_message(None, e))).await.is_err() {
                     return;
                 }
@@ -310,7 +330,8 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
         }
     }
     if let Err(m) = crate::wire::conform::conform::<ClientMessage>(&mut value) {
-        let e = ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", (!m.path.is_empty()).then_some(m.path), m.message);
+        let e =
+            ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", (!m.path.is_empty()).then_some(m.path), m.message);
         return Control::Send(error_message(request_id, e));
     }
     let msg: ClientMessage = match serde_path_to_error::deserialize(value) {
@@ -334,7 +355,12 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
             return Control::Subscribe { frame_rate_hz, forces, ack };
         }
         _ if role < Role::Operator => {
-            let e = ApiError::new(StatusCode::FORBIDDEN, "forbidden", None, format!("commands need the operator role; this connection's is {role}"));
+            let e = ApiError::new(
+                StatusCode::FORBIDDEN,
+                "forbidden",
+                None,
+                format!("commands need the operator role; this connection's is {role}"),
+            );
             return Control::Send(error_message(request_id, e));
         }
         other => other,
@@ -347,9 +373,13 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
     let s = &session.session;
     let limits = state.limits();
     let out: Result<(Applied, Option<serde_json::Value>), SessionError> = async {
-        let with = |(a, o): (Applied, crate::wire::ObstacleWire)| (a, Some(serde_json::to_value(o).expect("obstacles serialise")));
+        let with = |(a, o): (Applied, crate::wire::ObstacleWire)| {
+            (a, Some(serde_json::to_value(o).expect("obstacles serialise")))
+        };
         Ok(match command {
-            ClientMessage::SetLeader { leader, .. } => (s.set_leader(convert::leader_mode(limits, &leader)?, Source::Ws).await?, None),
+            ClientMessage::SetLeader { leader, .. } => {
+                (s.set_leader(convert::leader_mode(limits, &leader)?, Source::Ws).await?, None)
+            }
             ClientMessage::AddObstacle { obstacle, .. } => {
                 let (id, shape) = convert::obstacle(limits, &obstacle)?;
                 with(s.add_obstacle(id, shape, Source::Ws).await?)
@@ -358,7 +388,9 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
                 let shape = convert::replacement(limits, id, &obstacle)?;
                 with(s.replace_obstacle(ObstacleId(id), shape, Source::Ws).await?)
             }
-            ClientMessage::MoveObstacle { id, by, .. } => with(s.move_obstacle(ObstacleId(id), by.into(), Source::Ws).await?),
+            ClientMessage::MoveObstacle { id, by, .. } => {
+                with(s.move_obstacle(ObstacleId(id), by.into(), Source::Ws).await?)
+            }
             ClientMessage::RemoveObstacle { id, .. } => (s.remove_obstacle(ObstacleId(id), Source::Ws).await?, None),
             ClientMessage::Pause { .. } => (s.update(Update::pause(true), Source::Ws).await?, None),
             ClientMessage::Resume { .. } => (s.update(Update::pause(false), Source::Ws).await?, None),
@@ -368,9 +400,10 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
     }
     .await;
     match out {
-        Ok((a, result)) => {
-            Control::Ack(encode(&ServerMessage::Ack(Ack { request_id, tick: a.tick, command_seq: a.command_seq, result })), a.tick)
-        }
+        Ok((a, result)) => Control::Ack(
+            encode(&ServerMessage::Ack(Ack { request_id, tick: a.tick, command_seq: a.command_seq, result })),
+            a.tick,
+        ),
         Err(e) => Control::Send(error_message(request_id, e.into())),
     }
 }

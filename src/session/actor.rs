@@ -17,11 +17,14 @@ use super::background;
 use super::command::{Command, Reply, Request};
 use super::handle::Inner;
 use super::wheel::{Leave, Slot};
-use super::{Advance, AdvanceOrder, Applied, Described, Moment, Offer, Pacing, Published, SessionError, SessionLimits, Sink, Source, Update, Want};
+use super::{
+    Advance, AdvanceOrder, Applied, Described, Moment, Offer, Pacing, Published, SessionError, SessionLimits, Sink,
+    Source, Update, Want,
+};
 use crate::telemetry::Telemetry;
 use crate::wire::{
-    AdvanceResult, AdvanceSample, EventMessage, EventWire, GainsPatch, LeaderLimitsPatch, LeaderModeWire, MetricsWire, ObstacleWire,
-    SessionPatch, SessionStatus, StateFrame, TimingWire,
+    AdvanceResult, AdvanceSample, EventMessage, EventWire, GainsPatch, LeaderLimitsPatch, LeaderModeWire, MetricsWire,
+    ObstacleWire, SessionPatch, SessionStatus, StateFrame, TimingWire,
 };
 
 /// A session this far behind its schedule gives up the missed deadlines.
@@ -225,7 +228,13 @@ impl Actor {
         let published = Published {
             status,
             pacing: self.pacing,
-            frame: Arc::new(StateFrame::capture(self.shared.id, &self.world, self.command_seq, self.pacing.paused, forces)),
+            frame: Arc::new(StateFrame::capture(
+                self.shared.id,
+                &self.world,
+                self.command_seq,
+                self.pacing.paused,
+                forces,
+            )),
             obstacles: self.world.obstacles().len(),
             timing: self.timing,
         };
@@ -255,7 +264,13 @@ impl Actor {
         // What happened in the last step took effect at its tick; commands
         // take effect at the next.
         let tick = if event.is_from_step() { self.world.tick() } else { self.world.tick() + 1 };
-        let msg = Arc::new(EventMessage { seq: self.event_seq, tick, sim_time: self.world.time(), source: source.name(), event });
+        let msg = Arc::new(EventMessage {
+            seq: self.event_seq,
+            tick,
+            sim_time: self.world.time(),
+            source: source.name(),
+            event,
+        });
         for sink in self.sinks.iter_mut().filter(|s| s.wants_events()) {
             sink.event(&msg);
         }
@@ -270,7 +285,13 @@ impl Actor {
             }
         }
         self.telemetry.sessions_ended.inc();
-        tracing::info!(session = self.shared.id, tick = self.world.tick(), sim_time = self.world.time(), reason, "session ended");
+        tracing::info!(
+            session = self.shared.id,
+            tick = self.world.tick(),
+            sim_time = self.world.time(),
+            reason,
+            "session ended"
+        );
     }
 
     fn applied(&mut self) -> Applied {
@@ -317,12 +338,14 @@ impl Actor {
             }
             Command::ReplaceObstacle(id, shape, reply) => {
                 let out = self.world.replace_obstacle(id, shape).map_err(|e| obstacle_error("obstacle", e));
-                let out = out.map(|()| self.obstacle_changed(id, source, |obstacle| EventWire::ObstacleReplaced { obstacle }));
+                let out = out
+                    .map(|()| self.obstacle_changed(id, source, |obstacle| EventWire::ObstacleReplaced { obstacle }));
                 self.answer(reply, out, source);
             }
             Command::MoveObstacle(id, by, reply) => {
                 let out = self.world.translate_obstacle(id, by).map_err(|e| obstacle_error("by", e));
-                let out = out.map(|()| self.obstacle_changed(id, source, |obstacle| EventWire::ObstacleMoved { obstacle }));
+                let out =
+                    out.map(|()| self.obstacle_changed(id, source, |obstacle| EventWire::ObstacleMoved { obstacle }));
                 self.answer(reply, out, source);
             }
             Command::RemoveObstacle(id, reply) => {
@@ -343,7 +366,8 @@ impl Actor {
                 self.answer(reply, out, source);
             }
             Command::State(forces, reply) => {
-                let frame = StateFrame::capture(self.shared.id, &self.world, self.command_seq, self.pacing.paused, forces);
+                let frame =
+                    StateFrame::capture(self.shared.id, &self.world, self.command_seq, self.pacing.paused, forces);
                 let _ = reply.send(Ok(Box::new(frame)));
             }
             Command::Obstacles(reply) => {
@@ -376,14 +400,25 @@ impl Actor {
 
     /// After a change to obstacle `id`: the obstacle as it now is, in the
     /// answer and in the event.
-    fn obstacle_changed(&mut self, id: ObstacleId, source: Source, event: fn(ObstacleWire) -> EventWire) -> (Applied, ObstacleWire) {
-        let obstacle = ObstacleWire::from_shape(id, self.world.obstacles().get(id).expect("the obstacle was just changed"));
+    fn obstacle_changed(
+        &mut self,
+        id: ObstacleId,
+        source: Source,
+        event: fn(ObstacleWire) -> EventWire,
+    ) -> (Applied, ObstacleWire) {
+        let obstacle =
+            ObstacleWire::from_shape(id, self.world.obstacles().get(id).expect("the obstacle was just changed"));
         let a = self.applied();
         self.emit(source, event(obstacle.clone()));
         (a, obstacle)
     }
 
-    fn add_obstacle(&mut self, id: Option<ObstacleId>, shape: formation_core::ObstacleShape, source: Source) -> Result<(Applied, ObstacleWire), SessionError> {
+    fn add_obstacle(
+        &mut self,
+        id: Option<ObstacleId>,
+        shape: formation_core::ObstacleShape,
+        source: Source,
+    ) -> Result<(Applied, ObstacleWire), SessionError> {
         if self.world.obstacles().len() >= self.limits.max_obstacles {
             return Err(SessionError::limit(
                 "obstacle",
@@ -413,7 +448,10 @@ impl Actor {
         if pacing.rate_hz != self.pacing.rate_hz {
             let dt = 1.0 / pacing.rate_hz;
             if !(dt.is_finite() && dt > 0.0 && dt <= 10.0) {
-                return Err(SessionError::invalid("rate_hz", format!("gives a step of {dt} s; it must be above 0 and at most 10 s")));
+                return Err(SessionError::invalid(
+                    "rate_hz",
+                    format!("gives a step of {dt} s; it must be above 0 and at most 10 s"),
+                ));
             }
         }
         // Everything is valid; nothing below can fail.
@@ -462,11 +500,17 @@ impl Actor {
         if let Some(every) = order.sample_every {
             let max = self.limits.max_advance_steps;
             if every > max {
-                return (self, Err(SessionError::limit("sample_every", format!("must be between 1 and {max}, got {every}"))));
+                return (
+                    self,
+                    Err(SessionError::limit("sample_every", format!("must be between 1 and {max}, got {every}"))),
+                );
             }
             let samples = steps / every + 1;
             if samples > MAX_SAMPLES {
-                let e = SessionError::limit("sample_every", format!("{steps} steps every {every} are {samples} samples; at most {MAX_SAMPLES}"));
+                let e = SessionError::limit(
+                    "sample_every",
+                    format!("{steps} steps every {every} are {samples} samples; at most {MAX_SAMPLES}"),
+                );
                 return (self, Err(e));
             }
             let states = samples * self.world.vehicles().len().max(1) as u64;
@@ -497,11 +541,17 @@ impl Actor {
             Advance::Until(t) => {
                 let now = self.world.time();
                 if !t.is_finite() || t <= now {
-                    return Err(SessionError::invalid("until", format!("must be after the current sim time {now}, got {t}")));
+                    return Err(SessionError::invalid(
+                        "until",
+                        format!("must be after the current sim time {now}, got {t}"),
+                    ));
                 }
                 let n = ((t - now) / self.world.params().dt - 1e-9).ceil();
                 if n > max as f64 {
-                    return Err(SessionError::limit("until", format!("{t} is {n} steps away; at most {max} per request")));
+                    return Err(SessionError::limit(
+                        "until",
+                        format!("{t} is {n} steps away; at most {max} per request"),
+                    ));
                 }
                 n.max(1.0) as u64
             }
@@ -511,7 +561,12 @@ impl Actor {
 
     /// Steps `steps` times in slices on a bulk-stepping thread, offering
     /// each slice's last state, unless the session is stopped.
-    async fn advance_by(mut self, steps: u64, order: AdvanceOrder, source: Source) -> (Self, Result<AdvanceResult, SessionError>) {
+    async fn advance_by(
+        mut self,
+        steps: u64,
+        order: AdvanceOrder,
+        source: Source,
+    ) -> (Self, Result<AdvanceResult, SessionError>) {
         let mut done = 0;
         let every = order.sample_every;
         let mut samples = every.map(|every| Vec::with_capacity((steps / every + 1) as usize));
@@ -524,9 +579,19 @@ impl Actor {
                     done += 1;
                     if let (Some(every), Some(samples)) = (every, samples.as_mut()) {
                         if done % every == 0 || done == steps {
-                            samples.push(AdvanceSample { tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()) });
+                            samples.push(AdvanceSample {
+                                tick: self.world.tick(),
+                                sim_time: self.world.time(),
+                                metrics: MetricsWire::from(self.world.metrics()),
+                            });
                             if let Some(states) = states.as_mut() {
-                                states.push(StateFrame::capture(self.shared.id, &self.world, self.command_seq, true, false));
+                                states.push(StateFrame::capture(
+                                    self.shared.id,
+                                    &self.world,
+                                    self.command_seq,
+                                    true,
+                                    false,
+                                ));
                             }
                         }
                     }
@@ -542,7 +607,14 @@ impl Actor {
         self.command_seq += 1;
         self.emit(source, EventWire::Advanced { steps: done });
         self.offer(Moment::Change);
-        let out = AdvanceResult { steps: done, tick: self.world.tick(), sim_time: self.world.time(), metrics: MetricsWire::from(self.world.metrics()), samples, states };
+        let out = AdvanceResult {
+            steps: done,
+            tick: self.world.tick(),
+            sim_time: self.world.time(),
+            metrics: MetricsWire::from(self.world.metrics()),
+            samples,
+            states,
+        };
         (self, Ok(out))
     }
 }

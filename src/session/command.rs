@@ -114,7 +114,10 @@ pub(super) enum Command {
 impl Command {
     /// Whether the command changes the session (and so counts as a command).
     pub(super) fn mutates(&self) -> bool {
-        !matches!(self, Command::State(..) | Command::Obstacles(_) | Command::Leader(_) | Command::Describe(_) | Command::Stop)
+        !matches!(
+            self,
+            Command::State(..) | Command::Obstacles(_) | Command::Leader(_) | Command::Describe(_) | Command::Stop
+        )
     }
 }
 

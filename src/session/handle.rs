@@ -13,8 +13,8 @@ use tokio_util::task::TaskTracker;
 use formation_core::{LeaderMode, ObstacleId, ObstacleShape, Vec2, World};
 
 use super::actor::Actor;
-use super::wheel::Wheels;
 use super::command::{Command, Reply, Request};
+use super::wheel::Wheels;
 use super::{AdvanceOrder, Applied, Described, Failure, Pacing, SessionError, SessionLimits, Sink, Source, Update};
 use crate::telemetry::Telemetry;
 use crate::wire::{AdvanceResult, LeaderOut, ObstacleWire, SessionSpec, StateFrame};
@@ -124,7 +124,9 @@ impl SessionHandle {
     async fn ask<T>(&self, source: Source, command: impl FnOnce(Reply<T>) -> Command) -> Result<T, SessionError> {
         let (reply, rx) = oneshot::channel();
         let gone = || {
-            SessionError::NotRunning(self.failure().map_or_else(|| "the session has ended".into(), |e| format!("the session failed: {e}")))
+            SessionError::NotRunning(
+                self.failure().map_or_else(|| "the session has ended".into(), |e| format!("the session failed: {e}")),
+            )
         };
         match self.inner.commands.try_send(Request { command: command(reply), source }) {
             Ok(()) => {}
@@ -140,15 +142,30 @@ impl SessionHandle {
 
     /// Adds an obstacle (with the next free id when `id` is `None`) and
     /// answers with it as the session now holds it.
-    pub async fn add_obstacle(&self, id: Option<ObstacleId>, shape: ObstacleShape, source: Source) -> Result<(Applied, ObstacleWire), SessionError> {
+    pub async fn add_obstacle(
+        &self,
+        id: Option<ObstacleId>,
+        shape: ObstacleShape,
+        source: Source,
+    ) -> Result<(Applied, ObstacleWire), SessionError> {
         self.ask(source, |r| Command::AddObstacle(id, shape, r)).await
     }
 
-    pub async fn replace_obstacle(&self, id: ObstacleId, shape: ObstacleShape, source: Source) -> Result<(Applied, ObstacleWire), SessionError> {
+    pub async fn replace_obstacle(
+        &self,
+        id: ObstacleId,
+        shape: ObstacleShape,
+        source: Source,
+    ) -> Result<(Applied, ObstacleWire), SessionError> {
         self.ask(source, |r| Command::ReplaceObstacle(id, shape, r)).await
     }
 
-    pub async fn move_obstacle(&self, id: ObstacleId, by: Vec2, source: Source) -> Result<(Applied, ObstacleWire), SessionError> {
+    pub async fn move_obstacle(
+        &self,
+        id: ObstacleId,
+        by: Vec2,
+        source: Source,
+    ) -> Result<(Applied, ObstacleWire), SessionError> {
         self.ask(source, |r| Command::MoveObstacle(id, by, r)).await
     }
 
@@ -258,7 +275,8 @@ pub fn spawn(
         });
     }
     let hooks: Vec<_> = sinks.iter().filter_map(|s| s.on_failure()).collect();
-    let mut actor = Actor::new(inner.clone(), world, pacing, limits, late_threshold, telemetry.clone(), sinks, tracker.clone());
+    let mut actor =
+        Actor::new(inner.clone(), world, pacing, limits, late_threshold, telemetry.clone(), sinks, tracker.clone());
     actor.resume_count(command_seq);
     let task = tokio::spawn(actor.run(rx, wheels.place()));
     let supervised = inner.clone();

@@ -26,8 +26,8 @@ mod wheel;
 pub use command::{Advance, AdvanceOrder, Applied, Described, Source, Update};
 pub use decimation::Decimation;
 pub use handle::{spawn, NewSession, SessionHandle};
-pub use sink::{Failure, FailureHook, Moment, Offer, Published, Sink, Want};
 pub use shares::StepShares;
+pub use sink::{Failure, FailureHook, Moment, Offer, Published, Sink, Want};
 pub use wheel::Wheels;
 
 use std::time::Duration;

@@ -45,11 +45,12 @@ impl Parallel for StepShares {
         }
         std::thread::scope(|s| {
             for (k, slot) in rest.iter().enumerate() {
-                let started = std::thread::Builder::new().name(format!("step-share-{}", k + 1)).spawn_scoped(s, move || {
-                    if let Some(job) = take(slot) {
-                        job();
-                    }
-                });
+                let started =
+                    std::thread::Builder::new().name(format!("step-share-{}", k + 1)).spawn_scoped(s, move || {
+                        if let Some(job) = take(slot) {
+                            job();
+                        }
+                    });
                 if let Err(e) = started {
                     tracing::warn!(error = %e, "could not start a step-share thread; running the share here");
                     if let Some(job) = take(slot) {

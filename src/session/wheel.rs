@@ -78,7 +78,11 @@ impl Wheels {
             if wheels.is_empty() {
                 let n = tokio::runtime::Handle::current().metrics().num_workers().max(1);
                 for _ in 0..n {
-                    let w = Arc::new(Wheel { epoch: Instant::now(), incoming: Mutex::new(Vec::new()), wake: Notify::new() });
+                    let w = Arc::new(Wheel {
+                        epoch: Instant::now(),
+                        incoming: Mutex::new(Vec::new()),
+                        wake: Notify::new(),
+                    });
                     tokio::spawn(run(w.clone()));
                     wheels.push(w);
                 }
@@ -113,7 +117,12 @@ impl Slot {
         self.due.store(NOT_DUE, Ordering::Release);
         match self.lock().take() {
             Some(a) => Ok(a),
-            None => Err(self.panic.lock().expect("the panic slot is never poisoned").take().unwrap_or_else(|| Box::new("the session's tick failed"))),
+            None => Err(self
+                .panic
+                .lock()
+                .expect("the panic slot is never poisoned")
+                .take()
+                .unwrap_or_else(|| Box::new("the session's tick failed"))),
         }
     }
 

@@ -9,13 +9,16 @@ use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
-use axum::extract::ws::Utf8Bytes;
 use axum::body::Bytes;
+use axum::extract::ws::Utf8Bytes;
 use serde::Serialize;
 use tokio::sync::{broadcast, watch};
 
 use crate::session::{Decimation, Failure, FailureHook, Moment, Offer, Pacing, Published, Sink, Want};
-use crate::wire::{binary, EventMessage, EventWire, ForcesOut, LeaderOut, MetricsWire, SessionStatus, StateFrame, TimingWire, VehicleOut};
+use crate::wire::{
+    binary, EventMessage, EventWire, ForcesOut, LeaderOut, MetricsWire, SessionStatus, StateFrame, TimingWire,
+    VehicleOut,
+};
 
 /// Events kept for clients that fall behind; one that falls further gets
 /// a fresh description instead.
@@ -76,7 +79,9 @@ impl Snapshot {
     /// captured; encoded once, like [`Snapshot::encoded`].
     pub fn encoded_binary(&self, with_forces: bool) -> Bytes {
         let with_forces = with_forces && self.frame.forces.is_some();
-        self.encoded_binary[with_forces as usize].get_or_init(|| binary::encode_state(&self.frame, with_forces).into()).clone()
+        self.encoded_binary[with_forces as usize]
+            .get_or_init(|| binary::encode_state(&self.frame, with_forces).into())
+            .clone()
     }
 
     /// The frame as a `state` message, with forces when asked and captured.
@@ -290,7 +295,9 @@ impl HubSink {
     fn due(&mut self, offer: &Offer) -> bool {
         self.refresh(offer.pacing.tick_rate_hz());
         let t = offer.tick;
-        offer.command_seq != self.last_seq || t.saturating_sub(self.last_published) >= self.floor || self.every.iter().any(|d| d.takes(t))
+        offer.command_seq != self.last_seq
+            || t.saturating_sub(self.last_published) >= self.floor
+            || self.every.iter().any(|d| d.takes(t))
     }
 
     /// Whether a slice's state is due: slices (an unthrottled session's, or

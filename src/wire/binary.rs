@@ -217,7 +217,13 @@ pub fn encode_state(frame: &StateFrame, with_forces: bool) -> Vec<u8> {
     o.f64(m.formation_error_rms);
     o.opt(m.min_clearance);
     o.opt(m.min_clearance_run);
-    for v in [m.contacts, m.vehicle_obstacle_contacts, m.vehicle_vehicle_contacts, m.active_contacts as u64, m.faulted as u64] {
+    for v in [
+        m.contacts,
+        m.vehicle_obstacle_contacts,
+        m.vehicle_vehicle_contacts,
+        m.active_contacts as u64,
+        m.faulted as u64,
+    ] {
         o.u64(v);
     }
     for v in &frame.vehicles {
@@ -270,7 +276,10 @@ pub fn layout_markdown() -> String {
          here it is the number itself.\n",
     );
     let table = |s: &mut String, title: &str, at: &str, fields: &[Field]| {
-        s.push_str(&format!("\n## {title} ({} bytes{at})\n\n| offset | field | type | meaning |\n|---|---|---|---|\n", record_bytes(fields)));
+        s.push_str(&format!(
+            "\n## {title} ({} bytes{at})\n\n| offset | field | type | meaning |\n|---|---|---|---|\n",
+            record_bytes(fields)
+        ));
         let mut off = 0;
         for fl in fields {
             s.push_str(&format!("| {off} | `{}` | {} | {} |\n", fl.name, fl.ty.name(), fl.about));
@@ -301,7 +310,9 @@ mod tests {
                 Ty::Bytes4 => Value::String(String::from_utf8(b.to_vec()).unwrap()),
                 Ty::U32 => json!(u32::from_le_bytes(b.try_into().unwrap())),
                 Ty::U64 => json!(u64::from_le_bytes(b.try_into().unwrap())),
-                Ty::F64 => Number::from_f64(f64::from_le_bytes(b.try_into().unwrap())).map_or(Value::Null, Value::Number),
+                Ty::F64 => {
+                    Number::from_f64(f64::from_le_bytes(b.try_into().unwrap())).map_or(Value::Null, Value::Number)
+                }
             };
             out.insert(fl.name.to_string(), v);
             off += fl.ty.size();
@@ -359,7 +370,10 @@ mod tests {
             assert_eq!(checked, HEADER.len() - 8, "header fields checked against JSON");
             assert_eq!(header["flags"], fr.paused as u32 | (fr.leader.arrived as u32) << 1);
             let mode = json["leader"]["mode"]["mode"].as_str().unwrap();
-            assert_eq!(header["leader.mode"], ["hold", "go_to", "path", "velocity", "twist"].iter().position(|m| *m == mode).unwrap());
+            assert_eq!(
+                header["leader.mode"],
+                ["hold", "go_to", "path", "velocity", "twist"].iter().position(|m| *m == mode).unwrap()
+            );
             match &json["leader"]["waypoint"] {
                 Value::Null => assert_eq!(header["leader.waypoint"], NO_WAYPOINT),
                 w => assert_eq!(&header["leader.waypoint"], w),

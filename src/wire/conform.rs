@@ -39,7 +39,14 @@ fn schema_of<T: JsonSchema + 'static>() -> Arc<Value> {
     let mut cache = cache.lock().unwrap_or_else(|e| e.into_inner());
     cache
         .entry(TypeId::of::<T>())
-        .or_insert_with(|| Arc::new(schemars::generate::SchemaSettings::draft2020_12().into_generator().into_root_schema_for::<T>().to_value()))
+        .or_insert_with(|| {
+            Arc::new(
+                schemars::generate::SchemaSettings::draft2020_12()
+                    .into_generator()
+                    .into_root_schema_for::<T>()
+                    .to_value(),
+            )
+        })
         .clone()
 }
 
@@ -68,7 +75,9 @@ fn tag_matches(v: &Value, b: &Value, defs: &Map<String, Value>) -> Option<bool> 
 
 fn check(v: &mut Value, s: &Value, defs: &Map<String, Value>, path: &str) -> Result<(), Mismatch> {
     let Some(s) = s.as_object() else { return Ok(()) };
-    if let Some(target) = s.get("$ref").and_then(Value::as_str).and_then(|r| r.strip_prefix("#/$defs/")).and_then(|name| defs.get(name)) {
+    if let Some(target) =
+        s.get("$ref").and_then(Value::as_str).and_then(|r| r.strip_prefix("#/$defs/")).and_then(|name| defs.get(name))
+    {
         check(v, target, defs, path)?;
     }
     for key in ["anyOf", "oneOf"] {

@@ -22,15 +22,29 @@ pub struct EventMessage {
 #[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum EventWire {
-    ObstacleAdded { obstacle: ObstacleWire },
-    ObstacleReplaced { obstacle: ObstacleWire },
-    ObstacleMoved { obstacle: ObstacleWire },
-    ObstacleRemoved { id: u64 },
-    LeaderMode { mode: LeaderModeWire },
-    Settings { patch: Box<SessionPatch> },
+    ObstacleAdded {
+        obstacle: ObstacleWire,
+    },
+    ObstacleReplaced {
+        obstacle: ObstacleWire,
+    },
+    ObstacleMoved {
+        obstacle: ObstacleWire,
+    },
+    ObstacleRemoved {
+        id: u64,
+    },
+    LeaderMode {
+        mode: LeaderModeWire,
+    },
+    Settings {
+        patch: Box<SessionPatch>,
+    },
     Paused,
     Resumed,
-    Advanced { steps: u64 },
+    Advanced {
+        steps: u64,
+    },
     /// A body disc began touching an obstacle or another vehicle.
     Contact {
         vehicle: usize,
@@ -39,8 +53,13 @@ pub enum EventWire {
         #[serde(skip_serializing_if = "Option::is_none")]
         other_vehicle: Option<usize>,
     },
-    VehicleFaulted { vehicle: usize, reason: &'static str },
-    LeaderArrived { at: V2 },
+    VehicleFaulted {
+        vehicle: usize,
+        reason: &'static str,
+    },
+    LeaderArrived {
+        at: V2,
+    },
     TeleopTimedOut,
     /// In recordings only: the recording skipped `states` states and
     /// `events` of the events a step reports (contacts, faults, arrivals,
@@ -48,9 +67,18 @@ pub enum EventWire {
     /// writer fell behind a busy machine; `formation-server replay --fill`
     /// recomputes them from the spec and the command log. Commands are
     /// never skipped.
-    StatesSkipped { from_tick: u64, to_tick: u64, states: u64, events: u64 },
-    SessionEnded { reason: String },
-    SessionFailed { message: String },
+    StatesSkipped {
+        from_tick: u64,
+        to_tick: u64,
+        states: u64,
+        events: u64,
+    },
+    SessionEnded {
+        reason: String,
+    },
+    SessionFailed {
+        message: String,
+    },
 }
 
 impl EventWire {
@@ -58,7 +86,9 @@ impl EventWire {
     pub fn from_step(e: &SimEvent) -> Self {
         match e {
             SimEvent::Contact(c) => EventWire::contact(&c.kind),
-            SimEvent::VehicleFaulted { vehicle, reason, .. } => EventWire::VehicleFaulted { vehicle: *vehicle, reason: reason.name() },
+            SimEvent::VehicleFaulted { vehicle, reason, .. } => {
+                EventWire::VehicleFaulted { vehicle: *vehicle, reason: reason.name() }
+            }
             SimEvent::LeaderArrived { at, .. } => EventWire::LeaderArrived { at: (*at).into() },
             SimEvent::TeleopTimedOut { .. } => EventWire::TeleopTimedOut,
         }
@@ -67,7 +97,13 @@ impl EventWire {
     /// Whether a step reported it: a replay computes it again, so a
     /// recording under pressure may skip it (and says so).
     pub fn is_from_step(&self) -> bool {
-        matches!(self, EventWire::Contact { .. } | EventWire::VehicleFaulted { .. } | EventWire::LeaderArrived { .. } | EventWire::TeleopTimedOut)
+        matches!(
+            self,
+            EventWire::Contact { .. }
+                | EventWire::VehicleFaulted { .. }
+                | EventWire::LeaderArrived { .. }
+                | EventWire::TeleopTimedOut
+        )
     }
 
     pub fn contact(kind: &ContactKind) -> Self {
@@ -75,7 +111,9 @@ impl EventWire {
             ContactKind::VehicleObstacle { vehicle, obstacle } => {
                 EventWire::Contact { vehicle, obstacle: Some(obstacle.0), other_vehicle: None }
             }
-            ContactKind::VehicleVehicle { a, b } => EventWire::Contact { vehicle: a, obstacle: None, other_vehicle: Some(b) },
+            ContactKind::VehicleVehicle { a, b } => {
+                EventWire::Contact { vehicle: a, obstacle: None, other_vehicle: Some(b) }
+            }
         }
     }
 }

@@ -7,8 +7,8 @@ use serde::{Deserialize, Serialize};
 
 use super::*;
 use formation_core::{
-    FormationSpec, Gains, GainsChange, LeaderMode, LeaderParameters, LeaderParametersChange, NeighbourLink, ObstacleId, ObstacleShape,
-    SimParameters, VehicleLinks, VehicleParameters, VehicleState, WorldSpec,
+    FormationSpec, Gains, GainsChange, LeaderMode, LeaderParameters, LeaderParametersChange, NeighbourLink, ObstacleId,
+    ObstacleShape, SimParameters, VehicleLinks, VehicleParameters, VehicleState, WorldSpec,
 };
 
 /// A session to create, or the full description of a preset or a running
@@ -244,13 +244,23 @@ impl LeaderLimitsPatch {
 
 impl From<LeaderLimitsPatch> for LeaderParametersChange {
     fn from(p: LeaderLimitsPatch) -> Self {
-        LeaderParametersChange { max_speed: p.max_speed, max_accel: p.max_accel, teleop_timeout: p.teleop_timeout, max_turn_rate: p.max_turn_rate }
+        LeaderParametersChange {
+            max_speed: p.max_speed,
+            max_accel: p.max_accel,
+            teleop_timeout: p.teleop_timeout,
+            max_turn_rate: p.max_turn_rate,
+        }
     }
 }
 
 impl From<LeaderParametersChange> for LeaderLimitsPatch {
     fn from(c: LeaderParametersChange) -> Self {
-        LeaderLimitsPatch { max_speed: c.max_speed, max_accel: c.max_accel, teleop_timeout: c.teleop_timeout, max_turn_rate: c.max_turn_rate }
+        LeaderLimitsPatch {
+            max_speed: c.max_speed,
+            max_accel: c.max_accel,
+            teleop_timeout: c.teleop_timeout,
+            max_turn_rate: c.max_turn_rate,
+        }
     }
 }
 
@@ -352,10 +362,14 @@ impl ObstacleWire {
     pub fn to_shape(&self) -> ObstacleShape {
         let pts = |v: &[V2]| v.iter().map(|&p| p.into()).collect();
         match self {
-            ObstacleWire::Circle { center, radius, .. } => ObstacleShape::Circle { center: (*center).into(), radius: *radius },
-            ObstacleWire::Rectangle { center, half_extents, angle, .. } => {
-                ObstacleShape::Rectangle { center: (*center).into(), half_extents: (*half_extents).into(), angle: *angle }
+            ObstacleWire::Circle { center, radius, .. } => {
+                ObstacleShape::Circle { center: (*center).into(), radius: *radius }
             }
+            ObstacleWire::Rectangle { center, half_extents, angle, .. } => ObstacleShape::Rectangle {
+                center: (*center).into(),
+                half_extents: (*half_extents).into(),
+                angle: *angle,
+            },
             ObstacleWire::Polygon { vertices, .. } => ObstacleShape::Polygon { vertices: pts(vertices) },
             ObstacleWire::Polyline { vertices, .. } => ObstacleShape::Polyline { vertices: pts(vertices) },
         }
@@ -365,10 +379,15 @@ impl ObstacleWire {
         let id = Some(id.0);
         let pts = |v: &[Vec2]| v.iter().map(|&p| p.into()).collect();
         match shape {
-            ObstacleShape::Circle { center, radius } => ObstacleWire::Circle { id, center: (*center).into(), radius: *radius },
-            ObstacleShape::Rectangle { center, half_extents, angle } => {
-                ObstacleWire::Rectangle { id, center: (*center).into(), half_extents: (*half_extents).into(), angle: *angle }
+            ObstacleShape::Circle { center, radius } => {
+                ObstacleWire::Circle { id, center: (*center).into(), radius: *radius }
             }
+            ObstacleShape::Rectangle { center, half_extents, angle } => ObstacleWire::Rectangle {
+                id,
+                center: (*center).into(),
+                half_extents: (*half_extents).into(),
+                angle: *angle,
+            },
             ObstacleShape::Polygon { vertices } => ObstacleWire::Polygon { id, vertices: pts(vertices) },
             ObstacleShape::Polyline { vertices } => ObstacleWire::Polyline { id, vertices: pts(vertices) },
         }
@@ -446,7 +465,9 @@ impl LeaderModeWire {
                 looping: *looping,
             },
             LeaderModeWire::Velocity { velocity } => LeaderMode::Velocity { velocity: (*velocity).into() },
-            LeaderModeWire::Twist { linear, angular } => LeaderMode::Twist { linear: (*linear).into(), angular: *angular },
+            LeaderModeWire::Twist { linear, angular } => {
+                LeaderMode::Twist { linear: (*linear).into(), angular: *angular }
+            }
         }
     }
 
@@ -460,7 +481,9 @@ impl LeaderModeWire {
                 looping: *looping,
             },
             LeaderMode::Velocity { velocity } => LeaderModeWire::Velocity { velocity: (*velocity).into() },
-            LeaderMode::Twist { linear, angular } => LeaderModeWire::Twist { linear: (*linear).into(), angular: *angular },
+            LeaderMode::Twist { linear, angular } => {
+                LeaderModeWire::Twist { linear: (*linear).into(), angular: *angular }
+            }
         }
     }
 
@@ -471,7 +494,6 @@ impl LeaderModeWire {
         }
     }
 }
-
 
 /// Builds the complete spec a world came from, for descriptions and presets.
 pub fn spec_to_wire(spec: &WorldSpec) -> SessionSpec {
@@ -510,13 +532,20 @@ pub fn spec_to_wire(spec: &WorldSpec) -> SessionSpec {
                 .iter()
                 .map(|v| VehicleLinksWire {
                     leader_offset: v.leader_offset.map(V2::from),
-                    neighbours: v.neighbours.iter().map(|n| NeighbourWire { index: n.index, offset: n.offset.into() }).collect(),
+                    neighbours: v
+                        .neighbours
+                        .iter()
+                        .map(|n| NeighbourWire { index: n.index, offset: n.offset.into() })
+                        .collect(),
                 })
                 .collect(),
             allow_inconsistent: spec.formation.allow_inconsistent,
         }),
         obstacles: Some(spec.obstacles.iter().map(|(id, s)| ObstacleWire::from_shape(*id, s)).collect()),
-        leader: Some(LeaderInit { position: spec.leader_position.into(), mode: LeaderModeWire::from_core(&spec.leader_mode) }),
+        leader: Some(LeaderInit {
+            position: spec.leader_position.into(),
+            mode: LeaderModeWire::from_core(&spec.leader_mode),
+        }),
     }
 }
 
@@ -538,8 +567,10 @@ pub fn spec_from_wire(wire: &SessionSpec, mut base: WorldSpec) -> WorldSpec {
         bp.runaway_distance = p.runaway_distance.unwrap_or(bp.runaway_distance);
     }
     if let Some(vs) = &wire.vehicles {
-        base.vehicles =
-            vs.iter().map(|v| VehicleState { x: v.x, y: v.y, theta: v.theta, speed: v.speed, omega: v.omega }).collect();
+        base.vehicles = vs
+            .iter()
+            .map(|v| VehicleState { x: v.x, y: v.y, theta: v.theta, speed: v.speed, omega: v.omega })
+            .collect();
     }
     if let Some(f) = &wire.formation {
         base.formation = FormationSpec {
@@ -548,7 +579,11 @@ pub fn spec_from_wire(wire: &SessionSpec, mut base: WorldSpec) -> WorldSpec {
                 .iter()
                 .map(|v| VehicleLinks {
                     leader_offset: v.leader_offset.map(Vec2::from),
-                    neighbours: v.neighbours.iter().map(|n| NeighbourLink { index: n.index, offset: n.offset.into() }).collect(),
+                    neighbours: v
+                        .neighbours
+                        .iter()
+                        .map(|n| NeighbourLink { index: n.index, offset: n.offset.into() })
+                        .collect(),
                 })
                 .collect(),
             allow_inconsistent: f.allow_inconsistent,

@@ -17,7 +17,11 @@ use serde_json::Value;
 pub fn temp_dir(what: &str) -> PathBuf {
     use std::sync::atomic::{AtomicU64, Ordering};
     static N: AtomicU64 = AtomicU64::new(0);
-    let d = std::env::temp_dir().join(format!("formation-cluster-{}-{}-{what}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
+    let d = std::env::temp_dir().join(format!(
+        "formation-cluster-{}-{}-{what}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
@@ -82,7 +86,11 @@ impl Nats {
         self.child = Some(child);
         let deadline = Instant::now() + Duration::from_secs(10);
         while std::net::TcpStream::connect(("127.0.0.1", self.port)).is_err() {
-            assert!(Instant::now() < deadline, "nats-server did not listen: {}", std::fs::read_to_string(self.dir.join("nats.log")).unwrap_or_default());
+            assert!(
+                Instant::now() < deadline,
+                "nats-server did not listen: {}",
+                std::fs::read_to_string(self.dir.join("nats.log")).unwrap_or_default()
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
     }
@@ -121,7 +129,10 @@ impl Node {
     /// says where it listens.
     pub fn start(name: &str, nats: &str, extra: &[&str]) -> Node {
         let recordings = temp_dir(&format!("recordings-{name}"));
-        let log = recordings.parent().unwrap().join(format!("{}-{name}.log", recordings.file_name().unwrap().to_string_lossy()));
+        let log = recordings
+            .parent()
+            .unwrap()
+            .join(format!("{}-{name}.log", recordings.file_name().unwrap().to_string_lossy()));
         let err = std::fs::File::create(&log).unwrap();
         let mut child = Command::new(env!("CARGO_BIN_EXE_formation-server"))
             .args(["--listen", "127.0.0.1:0", "--nats-url", nats, "--node-name", name, "--no-demo"])
@@ -231,7 +242,8 @@ impl Cluster {
         let url = nats.url();
         let names = ["a", "b", "c", "d", "e"];
         let nodes = names[..n].iter().map(|name| Node::start(name, &url, extra)).collect();
-        let c = Cluster { nats, nodes, http: reqwest::Client::builder().timeout(Duration::from_secs(30)).build().unwrap() };
+        let c =
+            Cluster { nats, nodes, http: reqwest::Client::builder().timeout(Duration::from_secs(30)).build().unwrap() };
         c.wait_for_nodes(n).await;
         c
     }
@@ -264,7 +276,8 @@ impl Cluster {
         };
         let status = resp.status().as_u16();
         let text = resp.text().await.unwrap_or_default();
-        let value = if text.is_empty() { Value::Null } else { serde_json::from_str(&text).unwrap_or(Value::String(text)) };
+        let value =
+            if text.is_empty() { Value::Null } else { serde_json::from_str(&text).unwrap_or(Value::String(text)) };
         (status, value)
     }
 
@@ -305,7 +318,10 @@ pub async fn wait_for_nodes(http: &reqwest::Client, nodes: &[&Node], n: usize) {
 
 /// A metric's value in a Prometheus text page.
 pub fn metric(text: &str, name: &str) -> Option<f64> {
-    text.lines().find(|l| l.starts_with(name) && l[name.len()..].starts_with(' ')).and_then(|l| l.rsplit(' ').next()).and_then(|v| v.parse().ok())
+    text.lines()
+        .find(|l| l.starts_with(name) && l[name.len()..].starts_with(' '))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
 }
 
 pub fn read_file(p: &Path) -> Vec<u8> {

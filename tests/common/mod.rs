@@ -26,7 +26,8 @@ pub struct TestServer {
 /// A config for tests: no demo session unless asked; recordings in a
 /// folder of the test's own.
 pub fn test_config() -> Config {
-    let recorder = formation_server::sinks::recorder::RecorderConfig { dir: temp_dir("recordings"), ..Default::default() };
+    let recorder =
+        formation_server::sinks::recorder::RecorderConfig { dir: temp_dir("recordings"), ..Default::default() };
     let mut cfg = Config { demo: false, recorder: Some(recorder), ..Config::default() };
     // Tests create sessions as fast as they can; the creation rate limit
     // has its own test.
@@ -38,7 +39,11 @@ pub fn test_config() -> Config {
 pub fn temp_dir(what: &str) -> std::path::PathBuf {
     use std::sync::atomic::{AtomicU64, Ordering};
     static N: AtomicU64 = AtomicU64::new(0);
-    let d = std::env::temp_dir().join(format!("formation-test-{}-{}-{what}", std::process::id(), N.fetch_add(1, Ordering::Relaxed)));
+    let d = std::env::temp_dir().join(format!(
+        "formation-test-{}-{}-{what}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    ));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
@@ -75,7 +80,8 @@ impl TestServer {
         let resp = req.send().await.unwrap();
         let status = resp.status().as_u16();
         let text = resp.text().await.unwrap();
-        let value = if text.is_empty() { Value::Null } else { serde_json::from_str(&text).unwrap_or(Value::String(text)) };
+        let value =
+            if text.is_empty() { Value::Null } else { serde_json::from_str(&text).unwrap_or(Value::String(text)) };
         (status, value)
     }
 
@@ -253,6 +259,7 @@ fn spawn_command(mut command: std::process::Command) -> Spawned {
     let mut lines = std::io::BufReader::new(process.stdout.take().expect("piped stdout")).lines();
     let first = lines.next().expect("the server prints its URL").expect("stdout is text");
     std::thread::spawn(move || for _ in lines {});
-    let base = first.rsplit_once("listening on ").unwrap_or_else(|| panic!("unexpected first line {first:?}")).1.to_string();
+    let base =
+        first.rsplit_once("listening on ").unwrap_or_else(|| panic!("unexpected first line {first:?}")).1.to_string();
     Spawned { process, base }
 }

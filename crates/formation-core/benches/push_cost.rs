@@ -81,12 +81,7 @@ fn main() {
                 ratios.push(b / a);
             }
             let fmt = |s: f64| if s < 1e-3 { format!("{:.2} µs", s * 1e6) } else { format!("{:.2} ms", s * 1e3) };
-            println!(
-                "{scene:<8} {n:>7} {:>12} {:>12} {:>6.2}x",
-                fmt(median(t_off)),
-                fmt(median(t_on)),
-                median(ratios)
-            );
+            println!("{scene:<8} {n:>7} {:>12} {:>12} {:>6.2}x", fmt(median(t_off)), fmt(median(t_on)), median(ratios));
         }
     }
 }

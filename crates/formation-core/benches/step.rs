@@ -27,7 +27,9 @@ fn step(c: &mut Criterion) {
                 world.step();
             }
             group.throughput(Throughput::Elements(n as u64));
-            group.bench_with_input(BenchmarkId::new(format!("obstacles-{obstacles}"), n), &n, |b, _| b.iter(|| world.step()));
+            group.bench_with_input(BenchmarkId::new(format!("obstacles-{obstacles}"), n), &n, |b, _| {
+                b.iter(|| world.step())
+            });
         }
     }
     group.finish();
@@ -64,7 +66,8 @@ fn many(c: &mut Criterion) {
     let mut group = c.benchmark_group("many");
     group.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
     for (worlds, n) in [(1usize, 12usize), (1_000, 12)] {
-        let mut all: Vec<World> = (0..worlds as u64).map(|i| World::new(load_circle(n, 50.0, i + 1)).unwrap()).collect();
+        let mut all: Vec<World> =
+            (0..worlds as u64).map(|i| World::new(load_circle(n, 50.0, i + 1)).unwrap()).collect();
         for w in &mut all {
             for _ in 0..1500 {
                 w.step();

@@ -313,7 +313,8 @@ mod tests {
         // (or a row or column of them): slower, still exact.
         let mut rng = SplitMix64::new(8);
         for corner in [Vec2::new(5e9, -5e9), Vec2::new(-3e9, 2e3), Vec2::new(0.0, 4e9)] {
-            let pts: Vec<Vec2> = (0..300).map(|_| corner + Vec2::new(rng.uniform(-8.0, 8.0), rng.uniform(-8.0, 8.0))).collect();
+            let pts: Vec<Vec2> =
+                (0..300).map(|_| corner + Vec2::new(rng.uniform(-8.0, 8.0), rng.uniform(-8.0, 8.0))).collect();
             let mut found = Vec::new();
             ContactGrid::default().overlapping_pairs(&pts, 0.5, |i, j| found.push((i, j)));
             found.sort();
@@ -326,7 +327,8 @@ mod tests {
     #[test]
     fn the_tracker_stays_exact_as_points_move() {
         let mut rng = SplitMix64::new(9);
-        let mut pts: Vec<Vec2> = (0..400).map(|_| Vec2::new(rng.uniform(-15.0, 15.0), rng.uniform(-15.0, 15.0))).collect();
+        let mut pts: Vec<Vec2> =
+            (0..400).map(|_| Vec2::new(rng.uniform(-15.0, 15.0), rng.uniform(-15.0, 15.0))).collect();
         let mut tracker = ContactTracker::default();
         for step in 0..200 {
             for p in &mut pts {
@@ -343,7 +345,8 @@ mod tests {
     #[test]
     fn neighbour_rows_hold_every_pair_in_reach_as_points_move() {
         let mut rng = SplitMix64::new(11);
-        let mut pts: Vec<Vec2> = (0..300).map(|_| Vec2::new(rng.uniform(-20.0, 20.0), rng.uniform(-20.0, 20.0))).collect();
+        let mut pts: Vec<Vec2> =
+            (0..300).map(|_| Vec2::new(rng.uniform(-20.0, 20.0), rng.uniform(-20.0, 20.0))).collect();
         let mut list = NeighbourList::default();
         let reach = 4.0;
         for step in 0..150 {

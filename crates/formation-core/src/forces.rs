@@ -122,8 +122,8 @@ pub fn vehicle_repulsion(k_vv: f64, h: Vec2, c: Vec2, r: f64, range: f64) -> Opt
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use super::super::geometry::wrap_angle;
+    use super::*;
     use proptest::prelude::*;
     use std::f64::consts::PI;
 
@@ -211,7 +211,10 @@ mod tests {
             let t: f64 = t_deg * PI / 180.0;
             let r = rotate_halfway(Vec2::new(f.cos(), f.sin()) * 2.0, Vec2::new(t.cos(), t.sin()));
             let got = angle(r) * 180.0 / PI;
-            assert!(wrap_angle((got - want_deg) * PI / 180.0).abs() < 1e-9, "{f_deg} towards {t_deg}: {got}, want {want_deg}");
+            assert!(
+                wrap_angle((got - want_deg) * PI / 180.0).abs() < 1e-9,
+                "{f_deg} towards {t_deg}: {got}, want {want_deg}"
+            );
         }
     }
 

@@ -300,10 +300,8 @@ impl Formation {
             }
             apply(&p, &mut ap);
             let pap = dot(&p, &ap);
-            let alpha = Vec2::new(
-                if pap.x > 0.0 { rr.x / pap.x } else { 0.0 },
-                if pap.y > 0.0 { rr.y / pap.y } else { 0.0 },
-            );
+            let alpha =
+                Vec2::new(if pap.x > 0.0 { rr.x / pap.x } else { 0.0 }, if pap.y > 0.0 { rr.y / pap.y } else { 0.0 });
             for i in 0..n {
                 s[i] += alpha.component_mul(&p[i]);
                 r[i] -= alpha.component_mul(&ap[i]);
@@ -341,7 +339,10 @@ impl FormationSpec {
             .enumerate()
             .map(|(i, &p)| VehicleLinks {
                 leader_offset: leader_linked[i].then_some(-p),
-                neighbours: neighbours[i].iter().map(|&j| NeighbourLink { index: j, offset: positions[j] - p }).collect(),
+                neighbours: neighbours[i]
+                    .iter()
+                    .map(|&j| NeighbourLink { index: j, offset: positions[j] - p })
+                    .collect(),
             })
             .collect();
         FormationSpec { vehicles, allow_inconsistent: false }
@@ -387,10 +388,7 @@ impl FormationSpec {
     pub fn diamond(n: usize, spacing: f64, heading: f64) -> Self {
         let m = (n as f64).sqrt().ceil().max(1.0) as usize;
         let (positions, neighbours) = lattice(n, m, spacing);
-        let turned = positions
-            .into_iter()
-            .map(|p| Vec2::new(p.x + p.y, p.y - p.x) * FRAC_1_SQRT_2)
-            .collect();
+        let turned = positions.into_iter().map(|p| Vec2::new(p.x + p.y, p.y - p.x) * FRAC_1_SQRT_2).collect();
         Self::all_linked(turned, neighbours, heading)
     }
 
@@ -554,13 +552,19 @@ mod tests {
         let base = FormationSpec::line(3, 5.0, 0.0);
         let mut s = base.clone();
         s.vehicles[1].neighbours[0].index = 7;
-        assert!(matches!(Formation::new(s), Err(FormationError::Invalid { field, .. }) if field == "formation.vehicles[1].neighbours[0].index"));
+        assert!(
+            matches!(Formation::new(s), Err(FormationError::Invalid { field, .. }) if field == "formation.vehicles[1].neighbours[0].index")
+        );
         let mut s = base.clone();
         s.vehicles[2].neighbours[0].index = 2;
-        assert!(matches!(Formation::new(s), Err(FormationError::Invalid { field, .. }) if field == "formation.vehicles[2].neighbours[0].index"));
+        assert!(
+            matches!(Formation::new(s), Err(FormationError::Invalid { field, .. }) if field == "formation.vehicles[2].neighbours[0].index")
+        );
         let mut s = base.clone();
         s.vehicles[0].leader_offset = Some(Vec2::new(f64::INFINITY, 0.0));
-        assert!(matches!(Formation::new(s), Err(FormationError::Invalid { field, .. }) if field == "formation.vehicles[0].leader_offset"));
+        assert!(
+            matches!(Formation::new(s), Err(FormationError::Invalid { field, .. }) if field == "formation.vehicles[0].leader_offset")
+        );
         let mut s = base.clone();
         let dup = s.vehicles[1].neighbours[0];
         s.vehicles[1].neighbours.push(dup);
@@ -593,13 +597,20 @@ mod tests {
         // other 2 apart: the least-squares answer splits the difference.
         let spec = FormationSpec {
             vehicles: vec![
-                VehicleLinks { leader_offset: Some(Vec2::zeros()), neighbours: vec![NeighbourLink { index: 1, offset: Vec2::new(2.0, 0.0) }] },
+                VehicleLinks {
+                    leader_offset: Some(Vec2::zeros()),
+                    neighbours: vec![NeighbourLink { index: 1, offset: Vec2::new(2.0, 0.0) }],
+                },
                 VehicleLinks { leader_offset: Some(Vec2::zeros()), neighbours: vec![] },
             ],
             allow_inconsistent: true,
         };
         let f = Formation::new(spec).unwrap();
         // Minimise s0² + s1² + (s1 - s0 - 2)²: s0 = -2/3, s1 = 2/3.
-        assert!((f.shape()[0].x + 2.0 / 3.0).abs() < 1e-6 && (f.shape()[1].x - 2.0 / 3.0).abs() < 1e-6, "{:?}", f.shape());
+        assert!(
+            (f.shape()[0].x + 2.0 / 3.0).abs() < 1e-6 && (f.shape()[1].x - 2.0 / 3.0).abs() < 1e-6,
+            "{:?}",
+            f.shape()
+        );
     }
 }

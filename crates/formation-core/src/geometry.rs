@@ -53,15 +53,9 @@ mod tests {
 
     #[test]
     fn wrap_angle_lands_in_half_open_interval() {
-        for &(a, w) in &[
-            (0.0, 0.0),
-            (PI, PI),
-            (-PI, PI),
-            (3.0 * PI, PI),
-            (1.5 * PI, -0.5 * PI),
-            (-1.5 * PI, 0.5 * PI),
-            (TAU, 0.0),
-        ] {
+        for &(a, w) in
+            &[(0.0, 0.0), (PI, PI), (-PI, PI), (3.0 * PI, PI), (1.5 * PI, -0.5 * PI), (-1.5 * PI, 0.5 * PI), (TAU, 0.0)]
+        {
             assert!((wrap_angle(a) - w).abs() < 1e-12, "wrap({a}) = {} not {w}", wrap_angle(a));
         }
     }

@@ -44,7 +44,19 @@ impl Kinematics {
     /// `n` vehicles, all zero.
     pub fn zeros(n: usize) -> Self {
         let z = || vec![0.0; n];
-        Self { x: z(), y: z(), theta: z(), speed: z(), omega: z(), cos: z(), sin: z(), hx: z(), hy: z(), hvx: z(), hvy: z() }
+        Self {
+            x: z(),
+            y: z(),
+            theta: z(),
+            speed: z(),
+            omega: z(),
+            cos: z(),
+            sin: z(),
+            hx: z(),
+            hy: z(),
+            hvx: z(),
+            hvy: z(),
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -164,7 +176,19 @@ impl<'a> LanesMut<'a> {
         let (hvy, hvy2) = hvy.split_at_mut(mid);
         (
             LanesMut { x, y, theta, speed, omega, cos, sin, hx, hy, hvx, hvy },
-            LanesMut { x: x2, y: y2, theta: theta2, speed: speed2, omega: omega2, cos: cos2, sin: sin2, hx: hx2, hy: hy2, hvx: hvx2, hvy: hvy2 },
+            LanesMut {
+                x: x2,
+                y: y2,
+                theta: theta2,
+                speed: speed2,
+                omega: omega2,
+                cos: cos2,
+                sin: sin2,
+                hx: hx2,
+                hy: hy2,
+                hvx: hvx2,
+                hvy: hvy2,
+            },
         )
     }
 }
@@ -363,7 +387,24 @@ impl<'a> ForcesMut<'a> {
         let (force, force2) = s(self.force);
         let (torque, torque2) = s(self.torque);
         (
-            ForcesMut { leader_x, leader_y, neighbours_x, neighbours_y, obstacles_x, obstacles_y, rotated_x, rotated_y, vehicles_x, vehicles_y, damping_x, damping_y, control_x, control_y, force, torque },
+            ForcesMut {
+                leader_x,
+                leader_y,
+                neighbours_x,
+                neighbours_y,
+                obstacles_x,
+                obstacles_y,
+                rotated_x,
+                rotated_y,
+                vehicles_x,
+                vehicles_y,
+                damping_x,
+                damping_y,
+                control_x,
+                control_y,
+                force,
+                torque,
+            },
             ForcesMut {
                 leader_x: leader_x2,
                 leader_y: leader_y2,
@@ -394,7 +435,14 @@ impl<'a> ForcesMut<'a> {
 /// fault (a number not finite, or past the runaway bounds), 0 otherwise; a
 /// faulted vehicle gets zero forces and whatever state, for the caller to
 /// put back. Returns whether any vehicle was handed back.
-pub(crate) fn integrate(c: &StepConstants, now: Lanes, inputs: Inputs, forces: ForcesMut, next: LanesMut, handed_back: &mut [u8]) -> bool {
+pub(crate) fn integrate(
+    c: &StepConstants,
+    now: Lanes,
+    inputs: Inputs,
+    forces: ForcesMut,
+    next: LanesMut,
+    handed_back: &mut [u8],
+) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx2") {
@@ -407,14 +455,28 @@ pub(crate) fn integrate(c: &StepConstants, now: Lanes, inputs: Inputs, forces: F
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn integrate_avx2(c: &StepConstants, now: Lanes, inputs: Inputs, forces: ForcesMut, next: LanesMut, handed_back: &mut [u8]) -> bool {
+unsafe fn integrate_avx2(
+    c: &StepConstants,
+    now: Lanes,
+    inputs: Inputs,
+    forces: ForcesMut,
+    next: LanesMut,
+    handed_back: &mut [u8],
+) -> bool {
     integrate_lanes(c, now, inputs, forces, next, handed_back)
 }
 
 /// The loop itself, inlined into each target's function so that each gets
 /// its own code: four vehicles at a time as [`F4`], the rest one by one.
 #[inline(always)]
-fn integrate_lanes(c: &StepConstants, now: Lanes, inputs: Inputs, mut forces: ForcesMut, mut next: LanesMut, handed_back: &mut [u8]) -> bool {
+fn integrate_lanes(
+    c: &StepConstants,
+    now: Lanes,
+    inputs: Inputs,
+    mut forces: ForcesMut,
+    mut next: LanesMut,
+    handed_back: &mut [u8],
+) -> bool {
     let n = now.x.len();
     let four = n - n % 4;
     let mut any = false;
@@ -429,7 +491,15 @@ fn integrate_lanes(c: &StepConstants, now: Lanes, inputs: Inputs, mut forces: Fo
 
 /// Steps the vehicle (or four) at `i`; returns whether any was handed back.
 #[inline(always)]
-fn step_at<T: Lane>(c: &StepConstants, now: &Lanes, inputs: &Inputs, f: &mut ForcesMut, next: &mut LanesMut, handed_back: &mut [u8], i: usize) -> bool {
+fn step_at<T: Lane>(
+    c: &StepConstants,
+    now: &Lanes,
+    inputs: &Inputs,
+    f: &mut ForcesMut,
+    next: &mut LanesMut,
+    handed_back: &mut [u8],
+    i: usize,
+) -> bool {
     let ld = |v: &[f64]| T::load(v, i);
     let (speed, omega, cos, sin) = (ld(now.speed), ld(now.omega), ld(now.cos), ld(now.sin));
     let u = lane_control(
@@ -540,7 +610,11 @@ fn lane_control<T: Lane>(
     let u = pair(|k| {
         let total = f_vl[k] + f_iv[k] + f_rot_vv[k] + f_d[k];
         // `f64::clamp`, NaN kept.
-        T::select(total.lt(T::splat(-c.clip)), T::splat(-c.clip), T::select(total.gt(T::splat(c.clip)), T::splat(c.clip), total))
+        T::select(
+            total.lt(T::splat(-c.clip)),
+            T::splat(-c.clip),
+            T::select(total.gt(T::splat(c.clip)), T::splat(c.clip), total),
+        )
     });
     // `vehicle::body_inputs`.
     let u_par = u[0] * cos + u[1] * sin;
@@ -625,7 +699,16 @@ fn lane_step<T: Lane>(x: T, y: T, th: T, p: T, w: T, c0: T, s0: T, ux: T, uy: T,
     let (x, y, speed, omega) = (x + comb(0), y + comb(1), p + comb(3), w + comb(4));
     let (rs, rd) = (T::splat(c.runaway_speed), T::splat(c.runaway_distance));
     // Every comparison fails for NaN, which is then handed back too.
-    let fine = T::all([t1, t2, t3, a.abs().lt(T::splat(TAU)), speed.abs().le(rs), (omega * l).abs().le(rs), x.abs().le(rd), y.abs().le(rd)]);
+    let fine = T::all([
+        t1,
+        t2,
+        t3,
+        a.abs().lt(T::splat(TAU)),
+        speed.abs().le(rs),
+        (omega * l).abs().le(rs),
+        x.abs().le(rd),
+        y.abs().le(rd),
+    ]);
     LaneState {
         x,
         y,
@@ -703,8 +786,16 @@ pub(crate) fn sin_cos<T: Lane>(theta: T) -> (T, T) {
 /// What the step's arithmetic needs of a number: `f64` for one vehicle,
 /// [`F4`] for four, with the same operations lane by lane.
 pub(crate) trait Lane:
-    Copy + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self> + Neg<Output = Self>
-    + Add<f64, Output = Self> + Sub<f64, Output = Self> + Mul<f64, Output = Self> + Div<f64, Output = Self>
+    Copy
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Neg<Output = Self>
+    + Add<f64, Output = Self>
+    + Sub<f64, Output = Self>
+    + Mul<f64, Output = Self>
+    + Div<f64, Output = Self>
 {
     type Mask: Copy;
     fn splat(v: f64) -> Self;
@@ -915,9 +1006,9 @@ mod tests {
         let mut rng = SplitMix64::new(7);
         let mut worst = 0.0f64;
         let edges = [-PI, -3.0 * PI / 4.0, -PI / 2.0, -PI / 4.0, 0.0, PI / 4.0, PI / 2.0, 3.0 * PI / 4.0, PI];
-        let angles = (0..200_000).map(|_| rng.uniform(-PI, PI)).chain(edges.iter().flat_map(|e| {
-            (-50..=50).map(move |k| e + k as f64 * 1e-15)
-        }));
+        let angles = (0..200_000)
+            .map(|_| rng.uniform(-PI, PI))
+            .chain(edges.iter().flat_map(|e| (-50..=50).map(move |k| e + k as f64 * 1e-15)));
         let mut compared = 0;
         for t in angles.filter(|t| t.abs() <= PI) {
             compared += 1;
@@ -963,7 +1054,8 @@ mod tests {
         };
         let mut r = |a: f64, b: f64| rng.uniform(a, b);
         let mut lanes = |k: usize| (0..n).map(|_| r(-1.0, 1.0) * k as f64).collect::<Vec<f64>>();
-        let (lead_dx, lead_dy, ob_x, ob_y, sums_x, sums_y) = (lanes(5), lanes(5), lanes(2), lanes(2), lanes(3), lanes(3));
+        let (lead_dx, lead_dy, ob_x, ob_y, sums_x, sums_y) =
+            (lanes(5), lanes(5), lanes(2), lanes(2), lanes(3), lanes(3));
         let mut rng = SplitMix64::new(12);
         let lead_on: Vec<u8> = (0..n).map(|i| (i % 3 != 0) as u8).collect();
         let ok: Vec<u8> = (0..n).map(|i| (i % 97 != 5) as u8).collect();
@@ -972,11 +1064,26 @@ mod tests {
         let ob_y: Vec<f64> = ob_y.iter().enumerate().map(|(i, v)| if i % 4 == 0 { 0.0 } else { *v }).collect();
         for i in 0..n {
             let th = rng.uniform(-PI, PI);
-            let v = VehicleState { x: rng.uniform(-100.0, 100.0), y: rng.uniform(-100.0, 100.0), theta: th, speed: rng.uniform(-2.0, 2.0), omega: rng.uniform(-1.5, 1.5) };
+            let v = VehicleState {
+                x: rng.uniform(-100.0, 100.0),
+                y: rng.uniform(-100.0, 100.0),
+                theta: th,
+                speed: rng.uniform(-2.0, 2.0),
+                omega: rng.uniform(-1.5, 1.5),
+            };
             let (s, co) = th.sin_cos();
             now.set(i, v, co, s, c.l);
         }
-        let inputs = || Inputs { lead_dx: &lead_dx, lead_dy: &lead_dy, lead_on: &lead_on, ok: &ok, ob_x: &ob_x, ob_y: &ob_y, vv_x: &[], vv_y: &[] };
+        let inputs = || Inputs {
+            lead_dx: &lead_dx,
+            lead_dy: &lead_dy,
+            lead_on: &lead_on,
+            ok: &ok,
+            ob_x: &ob_x,
+            ob_y: &ob_y,
+            vv_x: &[],
+            vv_y: &[],
+        };
         let run = |portable: bool| {
             let mut next = Kinematics::zeros(n);
             let mut forces = ForceArrays::zeros(n);
@@ -996,8 +1103,34 @@ mod tests {
         assert_eq!(ba, bb);
         let mut handed_back = 0;
         for i in 0..n {
-            let bits = |k: &Kinematics| [k.x[i], k.y[i], k.theta[i], k.speed[i], k.omega[i], k.cos[i], k.sin[i], k.hx[i], k.hy[i], k.hvx[i], k.hvy[i]].map(f64::to_bits);
-            let fbits = |f: &ForceArrays| [f.leader_x[i], f.leader_y[i], f.neighbours_x[i], f.neighbours_y[i], f.obstacles_x[i], f.obstacles_y[i], f.rotated_x[i], f.rotated_y[i], f.vehicles_x[i], f.vehicles_y[i], f.damping_x[i], f.damping_y[i], f.control_x[i], f.control_y[i], f.force[i], f.torque[i]].map(f64::to_bits);
+            let bits = |k: &Kinematics| {
+                [
+                    k.x[i], k.y[i], k.theta[i], k.speed[i], k.omega[i], k.cos[i], k.sin[i], k.hx[i], k.hy[i], k.hvx[i],
+                    k.hvy[i],
+                ]
+                .map(f64::to_bits)
+            };
+            let fbits = |f: &ForceArrays| {
+                [
+                    f.leader_x[i],
+                    f.leader_y[i],
+                    f.neighbours_x[i],
+                    f.neighbours_y[i],
+                    f.obstacles_x[i],
+                    f.obstacles_y[i],
+                    f.rotated_x[i],
+                    f.rotated_y[i],
+                    f.vehicles_x[i],
+                    f.vehicles_y[i],
+                    f.damping_x[i],
+                    f.damping_y[i],
+                    f.control_x[i],
+                    f.control_y[i],
+                    f.force[i],
+                    f.torque[i],
+                ]
+                .map(f64::to_bits)
+            };
             assert_eq!(bits(&a), bits(&b), "vehicle {i}");
             assert_eq!(fbits(&fa), fbits(&fb), "vehicle {i}");
             if ok[i] == 0 {
@@ -1008,14 +1141,33 @@ mod tests {
             let h = Vec2::new(now.hx[i], now.hy[i]);
             let hd = Vec2::new(now.hvx[i], now.hvy[i]);
             let to_leader = Vec2::new(c.leader_x, c.leader_y) - h;
-            let f_vl = if lead_on[i] == 1 { c.k_vl * (to_leader - Vec2::new(lead_dx[i], lead_dy[i])) } else { Vec2::zeros() };
+            let f_vl =
+                if lead_on[i] == 1 { c.k_vl * (to_leader - Vec2::new(lead_dx[i], lead_dy[i])) } else { Vec2::zeros() };
             let f_iv = c.k_iv * Vec2::new(sums_x[i], sums_y[i]);
             let f_ob = Vec2::new(ob_x[i], ob_y[i]);
             let f_rot = rotate_halfway(f_ob, to_leader);
             let f_d = damping(c.k_f, hd);
             let u = clip(f_vl + f_iv + f_rot + f_d, c.clip);
             let (acc, alpha) = body_inputs(u, now.speed[i], now.omega[i], now.cos[i], now.sin[i], c.l);
-            let want = [f_vl.x, f_vl.y, f_iv.x, f_iv.y, f_ob.x, f_ob.y, f_rot.x, f_rot.y, 0.0, 0.0, f_d.x, f_d.y, u.x, u.y, c.mass * acc, c.inertia * alpha].map(f64::to_bits);
+            let want = [
+                f_vl.x,
+                f_vl.y,
+                f_iv.x,
+                f_iv.y,
+                f_ob.x,
+                f_ob.y,
+                f_rot.x,
+                f_rot.y,
+                0.0,
+                0.0,
+                f_d.x,
+                f_d.y,
+                u.x,
+                u.y,
+                c.mass * acc,
+                c.inertia * alpha,
+            ]
+            .map(f64::to_bits);
             assert_eq!(fbits(&fa), want, "vehicle {i}'s forces");
             if ba[i] == 1 {
                 handed_back += 1;
@@ -1023,7 +1175,11 @@ mod tests {
             }
             let want = rk4_step(&now.state(i), now.cos[i], now.sin[i], u, c.l, c.dt);
             let got = a.state(i);
-            assert_eq!([got.x, got.y, got.theta, got.speed, got.omega].map(f64::to_bits), [want.x, want.y, want.theta, want.speed, want.omega].map(f64::to_bits), "vehicle {i}");
+            assert_eq!(
+                [got.x, got.y, got.theta, got.speed, got.omega].map(f64::to_bits),
+                [want.x, want.y, want.theta, want.speed, want.omega].map(f64::to_bits),
+                "vehicle {i}"
+            );
         }
         // ω up to 1.5 rad/s turns up to 0.15 rad a step: some are handed back.
         assert!(handed_back > 0 && handed_back < n / 2, "{handed_back} handed back");

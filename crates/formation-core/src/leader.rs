@@ -113,13 +113,19 @@ pub fn validate_mode(mode: &LeaderMode, limits: &LeaderParameters) -> Result<(),
         LeaderMode::Twist { linear, angular } => {
             check_vec("linear", *linear)?;
             if linear.norm() > limits.max_speed {
-                return Err(err("linear", format!("speed {} exceeds leader_limits.max_speed = {}", linear.norm(), limits.max_speed)));
+                return Err(err(
+                    "linear",
+                    format!("speed {} exceeds leader_limits.max_speed = {}", linear.norm(), limits.max_speed),
+                ));
             }
             if !angular.is_finite() {
                 return Err(err("angular", "must be finite"));
             }
             if angular.abs() > limits.max_turn_rate {
-                return Err(err("angular", format!("turn rate {angular} exceeds leader_limits.max_turn_rate = {}", limits.max_turn_rate)));
+                return Err(err(
+                    "angular",
+                    format!("turn rate {angular} exceeds leader_limits.max_turn_rate = {}", limits.max_turn_rate),
+                ));
             }
             Ok(())
         }
@@ -440,9 +446,18 @@ mod tests {
     #[test]
     fn twist_is_held_within_the_limits_and_the_heading_follows_motion_otherwise() {
         let lim = limits();
-        assert_eq!(validate_mode(&LeaderMode::Twist { linear: Vec2::new(1.5, 0.0), angular: 0.0 }, &lim).unwrap_err().field, "linear");
-        assert_eq!(validate_mode(&LeaderMode::Twist { linear: Vec2::zeros(), angular: -1.5 }, &lim).unwrap_err().field, "angular");
-        assert_eq!(validate_mode(&LeaderMode::Twist { linear: Vec2::zeros(), angular: f64::NAN }, &lim).unwrap_err().field, "angular");
+        assert_eq!(
+            validate_mode(&LeaderMode::Twist { linear: Vec2::new(1.5, 0.0), angular: 0.0 }, &lim).unwrap_err().field,
+            "linear"
+        );
+        assert_eq!(
+            validate_mode(&LeaderMode::Twist { linear: Vec2::zeros(), angular: -1.5 }, &lim).unwrap_err().field,
+            "angular"
+        );
+        assert_eq!(
+            validate_mode(&LeaderMode::Twist { linear: Vec2::zeros(), angular: f64::NAN }, &lim).unwrap_err().field,
+            "angular"
+        );
         let mut l = VirtualLeader::new(Vec2::zeros(), lim);
         l.set_mode(LeaderMode::GoTo { target: Vec2::new(0.0, -10.0), speed: None }, 0.0).unwrap();
         run(&mut l, 20, 0.1, 0.0);
@@ -481,10 +496,19 @@ mod tests {
         let e = l.set_mode(LeaderMode::Velocity { velocity: Vec2::new(2.0, 0.0) }, 0.0).unwrap_err();
         assert_eq!(e.field, "velocity");
         let e = l
-            .set_mode(LeaderMode::Path { waypoints: vec![Vec2::zeros(), Vec2::new(f64::NAN, 0.0)], speed: 0.5, looping: false }, 0.0)
+            .set_mode(
+                LeaderMode::Path {
+                    waypoints: vec![Vec2::zeros(), Vec2::new(f64::NAN, 0.0)],
+                    speed: 0.5,
+                    looping: false,
+                },
+                0.0,
+            )
             .unwrap_err();
         assert_eq!(e.field, "waypoints[1]");
-        let e = l.set_mode(LeaderMode::Path { waypoints: vec![Vec2::zeros()], speed: 0.5, looping: true }, 0.0).unwrap_err();
+        let e = l
+            .set_mode(LeaderMode::Path { waypoints: vec![Vec2::zeros()], speed: 0.5, looping: true }, 0.0)
+            .unwrap_err();
         assert_eq!(e.field, "waypoints");
         assert_eq!(l.mode(), &LeaderMode::Hold);
     }

@@ -29,6 +29,8 @@ pub use geometry::Vec2;
 pub use leader::{LeaderError, LeaderMode, LeaderState, VirtualLeader};
 pub use metrics::{ContactEvent, ContactKind, Metrics, SimEvent};
 pub use obstacles::{ObstacleError, ObstacleId, ObstacleSet, ObstacleShape, MAX_OBSTACLE_ID};
-pub use params::{Gains, GainsChange, LeaderParameters, LeaderParametersChange, ParameterError, SimParameters, VehicleParameters};
+pub use params::{
+    Gains, GainsChange, LeaderParameters, LeaderParametersChange, ParameterError, SimParameters, VehicleParameters,
+};
 pub use vehicle::VehicleState;
 pub use world::{Forces, Job, Parallel, Points, SpecError, VehicleIter, VehicleStatus, Vehicles, World, WorldSpec};

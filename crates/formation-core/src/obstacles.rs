@@ -78,13 +78,26 @@ fn check_point(field: &str, p: Vec2) -> Result<(), ObstacleError> {
 /// The geometry parry answers queries on, built once per shape.
 #[derive(Clone)]
 enum Geometry {
-    Ball { center: Vec2, ball: Ball },
-    Cuboid { pose: Pose, cuboid: Cuboid },
+    Ball {
+        center: Vec2,
+        ball: Ball,
+    },
+    Cuboid {
+        pose: Pose,
+        cuboid: Cuboid,
+    },
     Convex(ConvexPolygon),
     /// A non-convex polygon: its closed boundary for the closest point, and
     /// its vertices for the even-odd inside test.
-    Concave { boundary: Polyline, vertices: Vec<Vec2>, segments: Segments },
-    Wall { line: Polyline, segments: Segments },
+    Concave {
+        boundary: Polyline,
+        vertices: Vec<Vec2>,
+        segments: Segments,
+    },
+    Wall {
+        line: Polyline,
+        segments: Segments,
+    },
 }
 
 /// The segments of a small polyline, each as its start, its direction and
@@ -101,7 +114,13 @@ impl Segments {
     /// The segments through `v` (closed: back to the start); none for a
     /// polyline too large to scan.
     fn new(v: &[Vec2], closed: bool) -> Self {
-        let n = if v.len() > SMALL_POLYLINE { 0 } else if closed { v.len() } else { v.len() - 1 };
+        let n = if v.len() > SMALL_POLYLINE {
+            0
+        } else if closed {
+            v.len()
+        } else {
+            v.len() - 1
+        };
         let along: Vec<Vec2> = (0..n).map(|i| v[(i + 1) % v.len()] - v[i]).collect();
         Segments { start: v[..n].to_vec(), inv_len2: along.iter().map(|ab| 1.0 / ab.norm_squared()).collect(), along }
     }
@@ -205,7 +224,10 @@ impl Compiled {
                 let (min, max) = bounds(vertices);
                 let pts = vertices.iter().map(|v| to_parry(*v)).collect();
                 Ok(Self {
-                    geometry: Geometry::Wall { line: Polyline::new(pts, None), segments: Segments::new(vertices, false) },
+                    geometry: Geometry::Wall {
+                        line: Polyline::new(pts, None),
+                        segments: Segments::new(vertices, false),
+                    },
                     min,
                     max,
                     centroid: (min + max) * 0.5,
@@ -244,7 +266,11 @@ impl Compiled {
         let pts: Vec<_> = ccw.iter().map(|v| to_parry(*v)).collect();
         let indices: Vec<[u32; 2]> = (0..n as u32).map(|i| [i, (i + 1) % n as u32]).collect();
         Ok(Self {
-            geometry: Geometry::Concave { boundary: Polyline::new(pts, Some(indices)), segments: Segments::new(&ccw, true), vertices: ccw },
+            geometry: Geometry::Concave {
+                boundary: Polyline::new(pts, Some(indices)),
+                segments: Segments::new(&ccw, true),
+                vertices: ccw,
+            },
             min,
             max,
             centroid,
@@ -803,10 +829,7 @@ mod tests {
             err(ObstacleShape::Polygon { vertices: vec![v(0.0, 0.0), v(2.0, 2.0), v(2.0, 0.0), v(0.0, 2.0)] }),
             "vertices"
         );
-        assert_eq!(
-            err(ObstacleShape::Polygon { vertices: vec![v(0.0, 0.0), v(1.0, 0.0), v(2.0, 0.0)] }),
-            "vertices"
-        );
+        assert_eq!(err(ObstacleShape::Polygon { vertices: vec![v(0.0, 0.0), v(1.0, 0.0), v(2.0, 0.0)] }), "vertices");
         assert_eq!(err(ObstacleShape::Polyline { vertices: vec![v(0.0, 0.0), v(0.0, 0.0)] }), "vertices[1]");
     }
 
@@ -823,8 +846,10 @@ mod tests {
         assert_eq!(near(&set, v(5.0, 5.0)), vec![1]);
         assert_eq!(near(&set, v(95.0, 0.0)), vec![2]);
         assert!(near(&set, v(50.0, 0.0)).is_empty());
-        assert_eq!(set.insert(ObstacleId(1), ObstacleShape::Circle { center: v(0.0, 0.0), radius: 1.0 }),
-            Err(ObstacleError::DuplicateId(ObstacleId(1))));
+        assert_eq!(
+            set.insert(ObstacleId(1), ObstacleShape::Circle { center: v(0.0, 0.0), radius: 1.0 }),
+            Err(ObstacleError::DuplicateId(ObstacleId(1)))
+        );
         set.translate(ObstacleId(1), v(50.0, 0.0)).unwrap();
         assert!(near(&set, v(5.0, 5.0)).is_empty());
         assert_eq!(near(&set, v(50.0, 3.0)), vec![1]);
@@ -847,7 +872,9 @@ mod tests {
             let shape = match i % 3 {
                 0 => ObstacleShape::Circle { center: c, radius: rng.uniform(0.5, 5.0) },
                 1 => ObstacleShape::Rectangle { center: c, half_extents: v(3.0, 0.5), angle: rng.uniform(-3.0, 3.0) },
-                _ => ObstacleShape::Polyline { vertices: vec![c, c + v(rng.uniform(-30.0, 30.0), rng.uniform(-30.0, 30.0))] },
+                _ => ObstacleShape::Polyline {
+                    vertices: vec![c, c + v(rng.uniform(-30.0, 30.0), rng.uniform(-30.0, 30.0))],
+                },
             };
             set.insert(ObstacleId(i), shape.clone()).unwrap();
             shapes.push(Compiled::new(&shape).unwrap());

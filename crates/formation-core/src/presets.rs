@@ -127,7 +127,15 @@ fn random_starts(rng: &mut SplitMix64, n: usize, corner: Vec2, side: f64, l: f64
 /// Like [`random_starts`], but no two bodies (discs of `radius` around
 /// the axle centres) closer than `gap` apart: a start is drawn again until
 /// it keeps clear of the ones before it.
-fn random_starts_apart(rng: &mut SplitMix64, n: usize, corner: Vec2, side: f64, l: f64, radius: f64, gap: f64) -> Vec<VehicleState> {
+fn random_starts_apart(
+    rng: &mut SplitMix64,
+    n: usize,
+    corner: Vec2,
+    side: f64,
+    l: f64,
+    radius: f64,
+    gap: f64,
+) -> Vec<VehicleState> {
     let mut out: Vec<VehicleState> = Vec::with_capacity(n);
     while out.len() < n {
         let h = corner + Vec2::new(rng.uniform(0.0, side), rng.uniform(0.0, side));
@@ -165,7 +173,8 @@ fn crossing() -> WorldSpec {
     let params = paper_params();
     let l = params.vehicle.handle_distance;
     let formation = FormationSpec::grid(6, 2, 6.0, 0.0);
-    let places = super::formation::Formation::new(formation.clone()).expect("preset formations are valid").shape().to_vec();
+    let places =
+        super::formation::Formation::new(formation.clone()).expect("preset formations are valid").shape().to_vec();
     let leader = Vec2::new(0.0, 0.0);
     let vehicles = places
         .iter()
@@ -232,7 +241,10 @@ fn fig8b_triangle(rng: &mut SplitMix64) -> WorldSpec {
 
 fn rect(id: u64, min: (f64, f64), max: (f64, f64)) -> (ObstacleId, ObstacleShape) {
     let (min, max) = (Vec2::new(min.0, min.1), Vec2::new(max.0, max.1));
-    (ObstacleId(id), ObstacleShape::Rectangle { center: (min + max) / 2.0, half_extents: (max - min) / 2.0, angle: 0.0 })
+    (
+        ObstacleId(id),
+        ObstacleShape::Rectangle { center: (min + max) / 2.0, half_extents: (max - min) / 2.0, angle: 0.0 },
+    )
 }
 
 /// A column of five heading east behind its leader. The leader turns north
@@ -278,14 +290,30 @@ fn fig10_passage(looping: bool) -> WorldSpec {
         // South wall of the first leg, east wall of the second, south wall of the third.
         rect(1, (0.0, -w - 15.0), (x1 + w + 15.0, -w)),
         rect(2, (x1 + w, -w), (x1 + w + 15.0, y1 - w)),
-        (ObstacleId(3), ObstacleShape::Rectangle { center: v(x1 + w + 20.0, y1 - w - 4.0), half_extents: v(20.0, 4.0), angle: 0.0 }),
+        (
+            ObstacleId(3),
+            ObstacleShape::Rectangle { center: v(x1 + w + 20.0, y1 - w - 4.0), half_extents: v(20.0, 4.0), angle: 0.0 },
+        ),
         // The inside of both corners: one non-convex polygon.
-        (ObstacleId(4), ObstacleShape::Polygon {
-            vertices: vec![v(0.0, w), v(x1 - w, w), v(x1 - w, y1 + w), v(x2, y1 + w), v(x2, y1 + w + 15.0), v(0.0, y1 + w + 15.0)],
-        }),
+        (
+            ObstacleId(4),
+            ObstacleShape::Polygon {
+                vertices: vec![
+                    v(0.0, w),
+                    v(x1 - w, w),
+                    v(x1 - w, y1 + w),
+                    v(x2, y1 + w),
+                    v(x2, y1 + w + 15.0),
+                    v(0.0, y1 + w + 15.0),
+                ],
+            },
+        ),
         // A pillar and a fence beside the entrance.
         (ObstacleId(5), ObstacleShape::Circle { center: v(-20.0, 26.0), radius: 4.0 }),
-        (ObstacleId(6), ObstacleShape::Polyline { vertices: vec![v(-30.0, -28.0), v(-10.0, -24.0), v(0.0, -w - 15.0)] }),
+        (
+            ObstacleId(6),
+            ObstacleShape::Polyline { vertices: vec![v(-30.0, -28.0), v(-10.0, -24.0), v(0.0, -w - 15.0)] },
+        ),
     ];
     let mut waypoints = vec![start, v(x1, 0.0), v(x1, y1), v(x2 + 40.0, y1)];
     if looping {
@@ -327,9 +355,19 @@ pub fn scattered_circle(n: usize, obstacles: usize, seed: u64) -> WorldSpec {
             let c = Vec2::new(rng.uniform(-side / 2.0, side / 2.0), rng.uniform(-side / 2.0, side / 2.0));
             let shape = match i % 4 {
                 0 => ObstacleShape::Circle { center: c, radius: rng.uniform(0.5, 3.0) },
-                1 => ObstacleShape::Rectangle { center: c, half_extents: Vec2::new(2.0, 1.0), angle: rng.uniform(-3.0, 3.0) },
+                1 => ObstacleShape::Rectangle {
+                    center: c,
+                    half_extents: Vec2::new(2.0, 1.0),
+                    angle: rng.uniform(-3.0, 3.0),
+                },
                 2 => ObstacleShape::Polygon {
-                    vertices: vec![c, c + Vec2::new(3.0, 0.0), c + Vec2::new(3.0, 3.0), c + Vec2::new(1.5, 1.0), c + Vec2::new(0.0, 3.0)],
+                    vertices: vec![
+                        c,
+                        c + Vec2::new(3.0, 0.0),
+                        c + Vec2::new(3.0, 3.0),
+                        c + Vec2::new(1.5, 1.0),
+                        c + Vec2::new(0.0, 3.0),
+                    ],
                 },
                 _ => ObstacleShape::Polyline { vertices: vec![c, c + Vec2::new(4.0, 1.0), c + Vec2::new(6.0, -2.0)] },
             };
@@ -354,9 +392,15 @@ pub fn scattered_circle(n: usize, obstacles: usize, seed: u64) -> WorldSpec {
 pub fn load_circle(n: usize, rate_hz: f64, seed: u64) -> WorldSpec {
     let mut rng = SplitMix64::new(seed);
     let formation = FormationSpec::circle(n, 10.0, 2, 0.0);
-    let vehicles = (0..n).map(|_| VehicleState::at_rest(rng.uniform(-20.0, 20.0), rng.uniform(-20.0, 20.0), rng.uniform(-3.0, 3.0))).collect();
+    let vehicles = (0..n)
+        .map(|_| VehicleState::at_rest(rng.uniform(-20.0, 20.0), rng.uniform(-20.0, 20.0), rng.uniform(-3.0, 3.0)))
+        .collect();
     let square = [Vec2::new(-60.0, -60.0), Vec2::new(60.0, -60.0), Vec2::new(60.0, 60.0), Vec2::new(-60.0, 60.0)];
-    let obstacles = square.iter().enumerate().map(|(i, &c)| (ObstacleId(i as u64 + 1), ObstacleShape::Circle { center: c * 0.5, radius: 4.0 })).collect();
+    let obstacles = square
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| (ObstacleId(i as u64 + 1), ObstacleShape::Circle { center: c * 0.5, radius: 4.0 }))
+        .collect();
     WorldSpec {
         params: SimParameters { dt: 1.0 / rate_hz, ..SimParameters::default() },
         vehicles,

@@ -11,11 +11,11 @@ use super::contacts::{ContactTracker, NeighbourList};
 use super::forces::{obstacle_repulsion, vehicle_repulsion, ForceBreakdown};
 use super::formation::{Formation, FormationError, FormationSpec};
 use super::geometry::Vec2;
+use super::kinematics::{self, sin_cos, ForceArrays, ForcesMut, Inputs, Kinematics, LanesMut, StepConstants};
 use super::leader::{LeaderError, LeaderEvent, LeaderMode, LeaderState, VirtualLeader};
 use super::metrics::{ContactEvent, ContactKind, FaultReason, Metrics, SimEvent};
 use super::obstacles::{ObstacleError, ObstacleId, ObstacleSet, ObstacleShape};
 use super::params::{Gains, LeaderParameters, ParameterError, SimParameters, MAX_MAGNITUDE};
-use super::kinematics::{self, sin_cos, ForceArrays, ForcesMut, Inputs, Kinematics, LanesMut, StepConstants};
 use super::vehicle::{rk4_step, VehicleState};
 
 /// Everything needed to build a world.
@@ -145,11 +145,13 @@ impl World {
             return Err(SpecError::VehicleCount { vehicles: vehicles.len(), formation: formation.len() });
         }
         for (index, v) in vehicles.iter().enumerate() {
-            for (field, value) in
-                [("x", v.x), ("y", v.y), ("theta", v.theta), ("speed", v.speed), ("omega", v.omega)]
-            {
+            for (field, value) in [("x", v.x), ("y", v.y), ("theta", v.theta), ("speed", v.speed), ("omega", v.omega)] {
                 if !value.is_finite() || value.abs() > MAX_MAGNITUDE {
-                    return Err(SpecError::Vehicle { index, field, message: format!("must be finite and at most {MAX_MAGNITUDE:e} in size, got {value}") });
+                    return Err(SpecError::Vehicle {
+                        index,
+                        field,
+                        message: format!("must be finite and at most {MAX_MAGNITUDE:e} in size, got {value}"),
+                    });
                 }
             }
         }
@@ -157,9 +159,7 @@ impl World {
         for (index, (id, shape)) in obstacle_list.into_iter().enumerate() {
             obstacles.insert(id, shape).map_err(|error| SpecError::Obstacle { index, error })?;
         }
-        if !(leader_position.x.is_finite() && leader_position.y.is_finite())
-            || leader_position.amax() > MAX_MAGNITUDE
-        {
+        if !(leader_position.x.is_finite() && leader_position.y.is_finite()) || leader_position.amax() > MAX_MAGNITUDE {
             return Err(SpecError::Leader(LeaderError { field: "position".into(), message: "must be finite".into() }));
         }
         let mut leader = VirtualLeader::new(leader_position, params.leader);
@@ -960,4 +960,7 @@ impl<'a> IntoIterator for Points<'a> {
 }
 
 /// The points of [`Points`] in order.
-pub type PointIter<'a> = std::iter::Map<std::iter::Zip<std::slice::Iter<'a, f64>, std::slice::Iter<'a, f64>>, fn((&'a f64, &'a f64)) -> Vec2>;
+pub type PointIter<'a> = std::iter::Map<
+    std::iter::Zip<std::slice::Iter<'a, f64>, std::slice::Iter<'a, f64>>,
+    fn((&'a f64, &'a f64)) -> Vec2,
+>;

@@ -182,8 +182,15 @@ fn a_large_world_steps_to_the_same_bits_on_any_number_of_threads() {
         for _ in 0..30 {
             world.step();
         }
-        let mut bits: Vec<u64> = world.vehicles().iter().flat_map(|v| [v.x, v.y, v.theta, v.speed, v.omega]).map(f64::to_bits).collect();
-        bits.extend(world.forces().iter().flat_map(|f| [f.control.x, f.control.y, f.obstacles_rotated.x, f.torque]).map(f64::to_bits));
+        let mut bits: Vec<u64> =
+            world.vehicles().iter().flat_map(|v| [v.x, v.y, v.theta, v.speed, v.omega]).map(f64::to_bits).collect();
+        bits.extend(
+            world
+                .forces()
+                .iter()
+                .flat_map(|f| [f.control.x, f.control.y, f.obstacles_rotated.x, f.torque])
+                .map(f64::to_bits),
+        );
         let m = world.metrics();
         bits.extend([m.formation_error_max, m.formation_error_rms].map(f64::to_bits));
         bits.push(m.contacts as u64);

@@ -89,9 +89,16 @@ fn the_push_switched_off_changes_no_bit_whatever_its_settings() {
         plain.params.gains.vehicle_repulsion = false;
         let (a, b) = (run(World::new(plain).unwrap(), 60.0).0, run(World::new(other).unwrap(), 60.0).0);
         for (x, y) in a.vehicles().iter().zip(b.vehicles().iter()) {
-            assert_eq!((x.x.to_bits(), x.y.to_bits(), x.theta.to_bits()), (y.x.to_bits(), y.y.to_bits(), y.theta.to_bits()), "{name}");
+            assert_eq!(
+                (x.x.to_bits(), x.y.to_bits(), x.theta.to_bits()),
+                (y.x.to_bits(), y.y.to_bits(), y.theta.to_bits()),
+                "{name}"
+            );
         }
-        assert!(b.forces().iter().all(|f| f.vehicles == formation_core::Vec2::zeros()), "{name}: a push shown while off");
+        assert!(
+            b.forces().iter().all(|f| f.vehicles == formation_core::Vec2::zeros()),
+            "{name}: a push shown while off"
+        );
     }
 }
 
@@ -101,7 +108,8 @@ fn the_push_turned_with_the_obstacle_force_differs_from_the_push_added_after() {
     let a = run(World::new(spec.clone()).unwrap(), 30.0).0;
     spec.params.gains.vehicle_rotation = true;
     let b = run(World::new(spec).unwrap(), 30.0).0;
-    let moved: f64 = a.vehicles().iter().zip(b.vehicles().iter()).map(|(x, y)| (x.x - y.x).abs() + (x.y - y.y).abs()).sum();
+    let moved: f64 =
+        a.vehicles().iter().zip(b.vehicles().iter()).map(|(x, y)| (x.x - y.x).abs() + (x.y - y.y).abs()).sum();
     assert!(moved > 1e-6, "the switch did nothing");
 }
 
@@ -125,7 +133,10 @@ fn the_breakdown_shows_the_push_and_its_terms_add_up_to_the_control() {
                 assert!((f.control - want).norm() < 1e-12, "turned {turned}: {f:?}");
                 let sensed = if turned { f.obstacles + f.vehicles } else { f.obstacles };
                 let rotated = if rotation { rotate_halfway(sensed, leader - h) } else { sensed };
-                assert!((f.obstacles_rotated - rotated).norm() <= 1e-12 * (1.0 + rotated.norm()), "turned {turned}: {f:?}");
+                assert!(
+                    (f.obstacles_rotated - rotated).norm() <= 1e-12 * (1.0 + rotated.norm()),
+                    "turned {turned}: {f:?}"
+                );
                 if f.vehicles != Vec2::zeros() {
                     pushed += 1;
                 }
@@ -203,9 +214,15 @@ fn the_push_changed_mid_run_acts_from_the_next_step() {
         let mut fresh = World::new(fresh).unwrap();
         world.step();
         fresh.step();
-        let bits = |w: &World| w.vehicles().iter().flat_map(|v| [v.x, v.y, v.theta, v.speed, v.omega].map(f64::to_bits)).collect::<Vec<_>>();
+        let bits = |w: &World| {
+            w.vehicles()
+                .iter()
+                .flat_map(|v| [v.x, v.y, v.theta, v.speed, v.omega].map(f64::to_bits))
+                .collect::<Vec<_>>()
+        };
         assert_eq!(bits(&world), bits(&fresh), "after switching to on={on}, k_vv={k_vv}");
-        let pushes = |w: &World| w.forces().iter().map(|f| (f.vehicles.x.to_bits(), f.vehicles.y.to_bits())).collect::<Vec<_>>();
+        let pushes =
+            |w: &World| w.forces().iter().map(|f| (f.vehicles.x.to_bits(), f.vehicles.y.to_bits())).collect::<Vec<_>>();
         assert_eq!(pushes(&world), pushes(&fresh));
         if on {
             assert!(world.forces().iter().any(|f| f.vehicles != formation_core::Vec2::zeros()), "no push to compare");

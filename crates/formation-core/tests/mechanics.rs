@@ -13,7 +13,12 @@ fn world_in_place(formation: FormationSpec, leader: Vec2, params: SimParameters)
     let f = formation_core::Formation::new(formation.clone()).unwrap();
     let l = params.vehicle.handle_distance;
     WorldSpec {
-        vehicles: f.shape().iter().enumerate().map(|(i, s)| VehicleState::at_rest_with_handle(leader + s, i as f64, l)).collect(),
+        vehicles: f
+            .shape()
+            .iter()
+            .enumerate()
+            .map(|(i, s)| VehicleState::at_rest_with_handle(leader + s, i as f64, l))
+            .collect(),
         formation,
         params,
         obstacles: vec![],
@@ -24,7 +29,11 @@ fn world_in_place(formation: FormationSpec, leader: Vec2, params: SimParameters)
 
 #[test]
 fn a_formation_at_rest_stays_at_rest() {
-    for formation in [FormationSpec::circle(12, 10.0, 2, 0.0), FormationSpec::paper_triangle(8.0, 6.0), FormationSpec::grid(4, 5, 3.0, 0.7)] {
+    for formation in [
+        FormationSpec::circle(12, 10.0, 2, 0.0),
+        FormationSpec::paper_triangle(8.0, 6.0),
+        FormationSpec::grid(4, 5, 3.0, 0.7),
+    ] {
         let spec = world_in_place(formation, Vec2::new(3.0, -4.0), SimParameters::default());
         let start = spec.vehicles.clone();
         let mut world = World::new(spec).unwrap();
@@ -83,8 +92,11 @@ fn rk4_error_falls_at_fourth_order() {
     };
     let reference = integrate(0.4 / 1024.0);
     let err = |x: VehicleState| {
-        ((x.x - reference.x).powi(2) + (x.y - reference.y).powi(2) + (x.theta - reference.theta).powi(2)
-            + (x.speed - reference.speed).powi(2) + (x.omega - reference.omega).powi(2))
+        ((x.x - reference.x).powi(2)
+            + (x.y - reference.y).powi(2)
+            + (x.theta - reference.theta).powi(2)
+            + (x.speed - reference.speed).powi(2)
+            + (x.omega - reference.omega).powi(2))
         .sqrt()
     };
     let errors: Vec<f64> = [0.4, 0.2, 0.1, 0.05].iter().map(|&dt| err(integrate(dt))).collect();
@@ -99,7 +111,9 @@ fn run_with_commands(seed: u64) -> Vec<VehicleState> {
     let mut world = World::new(presets::spec("paper-fig10-passage", seed).unwrap()).unwrap();
     for tick in 0..3000 {
         match tick {
-            500 => world.add_obstacle(ObstacleId(99), ObstacleShape::Circle { center: Vec2::new(-10.0, 5.0), radius: 2.0 }).unwrap(),
+            500 => world
+                .add_obstacle(ObstacleId(99), ObstacleShape::Circle { center: Vec2::new(-10.0, 5.0), radius: 2.0 })
+                .unwrap(),
             900 => world.translate_obstacle(ObstacleId(99), Vec2::new(0.0, 10.0)).unwrap(),
             1200 => world.set_leader_mode(LeaderMode::Velocity { velocity: Vec2::new(0.2, 0.1) }).unwrap(),
             1203 => world.set_leader_mode(LeaderMode::Velocity { velocity: Vec2::new(0.2, 0.1) }).unwrap(),
@@ -177,7 +191,8 @@ fn contacts_are_events_with_who_and_when() {
     // A wall the line must cross to reach its leader at (0, 20).
     spec.leader_position = Vec2::new(0.0, 20.0);
     spec.formation = FormationSpec::line(2, 0.6, 0.0); // places 0.6 apart: the discs overlap
-    spec.obstacles = vec![(ObstacleId(7), ObstacleShape::Polyline { vertices: vec![Vec2::new(-10.0, 8.0), Vec2::new(10.0, 8.0)] })];
+    spec.obstacles =
+        vec![(ObstacleId(7), ObstacleShape::Polyline { vertices: vec![Vec2::new(-10.0, 8.0), Vec2::new(10.0, 8.0)] })];
     let mut world = World::new(spec).unwrap();
     let mut contacts = Vec::new();
     for _ in 0..1500 {
@@ -378,5 +393,8 @@ fn the_smallest_clearance_over_the_run_is_kept_beside_the_current_one() {
     }
     let run = world.metrics().min_clearance_run.unwrap();
     assert!(run < 1.0, "{run}");
-    assert!(world.metrics().min_clearance.is_none_or(|now| now > run), "the current clearance is not the run's smallest");
+    assert!(
+        world.metrics().min_clearance.is_none_or(|now| now > run),
+        "the current clearance is not the run's smallest"
+    );
 }

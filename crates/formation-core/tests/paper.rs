@@ -32,7 +32,10 @@ fn fig6_diamond_settles_from_random_starts() {
     for seed in 1..=5 {
         let (world, _, settled_by, _) = run("paper-fig6-diamond", seed);
         let m = world.metrics();
-        eprintln!("fig6 seed {seed}: settled (max error < 0.5) by {settled_by:.1} s, final max error {:.2e}", m.formation_error_max);
+        eprintln!(
+            "fig6 seed {seed}: settled (max error < 0.5) by {settled_by:.1} s, final max error {:.2e}",
+            m.formation_error_max
+        );
         assert!(m.formation_error_max < 0.01, "seed {seed}: final error {}", m.formation_error_max);
         assert!(settled_by < 90.0, "seed {seed}: still unsettled at {settled_by} s");
         assert_eq!(m.contacts, 0, "seed {seed}");
@@ -46,7 +49,14 @@ fn fig7_distances_to_the_leader_converge_to_the_offsets() {
     for (i, links) in world.formation().spec().vehicles.iter().enumerate() {
         let d = links.leader_offset.expect("every diamond vehicle sees the leader");
         let actual = q - world.handle_points().get(i);
-        eprintln!("fig7 vehicle {}: horizontal {:.4} (want {:.4}), vertical {:.4} (want {:.4})", i + 1, actual.x, d.x, actual.y, d.y);
+        eprintln!(
+            "fig7 vehicle {}: horizontal {:.4} (want {:.4}), vertical {:.4} (want {:.4})",
+            i + 1,
+            actual.x,
+            d.x,
+            actual.y,
+            d.y
+        );
         assert!((actual.x - d.x).abs() < 0.01 && (actual.y - d.y).abs() < 0.01);
     }
 }

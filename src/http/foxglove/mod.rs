@@ -26,9 +26,9 @@ use std::time::{Duration, Instant};
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
-use axum::Extension;
 use axum::http::StatusCode;
 use axum::response::Response;
+use axum::Extension;
 use futures_util::stream::SplitStream;
 use futures_util::StreamExt;
 use serde::Deserialize;
@@ -39,7 +39,10 @@ use formation_core::{LeaderMode, ObstacleShape, Vec2};
 use super::convert;
 use super::error::{ApiError, ApiPath, ApiQuery};
 use super::ratelimit::TokenBucket;
-use super::stream::{accept, close_code_for, stalled, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_MOVED, CLOSE_NORMAL, CLOSE_POLICY, MOVED_REASON};
+use super::stream::{
+    accept, close_code_for, stalled, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_MOVED,
+    CLOSE_NORMAL, CLOSE_POLICY, MOVED_REASON,
+};
 use super::App;
 use crate::channels::{Channel, Encoder, TOPICS};
 use crate::config::Role;
@@ -82,9 +85,16 @@ pub async fn upgrade(
 ) -> Result<Response, ApiError> {
     let role = role.map_or(Role::Viewer, |Extension(r)| r);
     let session = state.get(id)?;
-    let rate = state.limits().check_frame_rate("frame_rate_hz", q.frame_rate_hz.unwrap_or(state.config().ws_default_frame_rate_hz))?;
+    let rate = state
+        .limits()
+        .check_frame_rate("frame_rate_hz", q.frame_rate_hz.unwrap_or(state.config().ws_default_frame_rate_hz))?;
     let ws = ws.map_err(|e| {
-        ApiError::new(StatusCode::UPGRADE_REQUIRED, "websocket_required", None, format!("this route is a Foxglove WebSocket: {e}"))
+        ApiError::new(
+            StatusCode::UPGRADE_REQUIRED,
+            "websocket_required",
+            None,
+            format!("this route is a Foxglove WebSocket: {e}"),
+        )
     })?;
     let ws = ws.protocols(protocol::SUBPROTOCOLS);
     if ws.selected_protocol().is_none() {
@@ -104,7 +114,10 @@ enum Control {
     Send(Message),
     Subscribe(Vec<protocol::Subscription>),
     Unsubscribe(Vec<u32>),
-    ParameterUpdates { subscribe: bool, names: Vec<String> },
+    ParameterUpdates {
+        subscribe: bool,
+        names: Vec<String>,
+    },
     /// This client's command took effect at this tick: send the first
     /// state at or after it whatever the decimation, so that the client
     /// sees it at once (as our WebSocket does after an ack).
@@ -157,7 +170,10 @@ impl Subscriptions {
         let mut problems = Vec::new();
         for s in list {
             let Some(c) = Channel::ALL.into_iter().find(|&c| channel_id(c) == s.channel_id) else {
-                problems.push(status(ERROR, format!("subscribe: no channel {} (the channels are 1 to {})", s.channel_id, TOPICS.len())));
+                problems.push(status(
+                    ERROR,
+                    format!("subscribe: no channel {} (the channels are 1 to {})", s.channel_id, TOPICS.len()),
+                ));
                 continue;
             };
             if self.by_channel.contains(&Some(s.id)) {
@@ -165,7 +181,10 @@ impl Subscriptions {
                 continue;
             }
             if let Some(other) = self.by_channel[c as usize] {
-                problems.push(status(ERROR, format!("subscribe: {} is already subscribed, as subscription {other}", c.topic())));
+                problems.push(status(
+                    ERROR,
+                    format!("subscribe: {} is already subscribed, as subscription {other}", c.topic()),
+                ));
                 continue;
             }
             self.by_channel[c as usize] = Some(s.id);
@@ -267,7 +286,15 @@ async fn connection(socket: WebSocket, state: App, entry: Entry, rate: f64, role
 
     let liveness = Liveness::new();
     let (control_tx, mut control) = mpsc::channel::<Control>(64);
-    let reader = tokio::spawn(read(stream, state.clone(), entry.clone(), control_tx, liveness.clone(), described.leader_limits, role));
+    let reader = tokio::spawn(read(
+        stream,
+        state.clone(),
+        entry.clone(),
+        control_tx,
+        liveness.clone(),
+        described.leader_limits,
+        role,
+    ));
     let mut ping = tokio::time::interval(cfg.ws_ping_interval);
     ping.tick().await;
     let mut dec = Decimator::new(rate);
@@ -479,7 +506,16 @@ async fn read(
 ) {
     let mut bucket = TokenBucket::new(state.limits().commands_per_second);
     let driving = Driving { session: entry.session.clone(), on: false };
-    let mut r = Reader { state, entry, control, channels: ClientChannels::default(), dead_man: DeadMan::default(), driving, limits, role };
+    let mut r = Reader {
+        state,
+        entry,
+        control,
+        channels: ClientChannels::default(),
+        dead_man: DeadMan::default(),
+        driving,
+        limits,
+        role,
+    };
     loop {
         let deadline = r.dead_man.deadline();
         let msg = tokio::select! {
@@ -502,7 +538,13 @@ async fn read(
             }
             Ok(_) if !bucket.allow() => {
                 r.state.telemetry().rate_limited.inc();
-                vec![status(ERROR, format!("too many messages: at most {} a second; this one was dropped", r.state.limits().commands_per_second))]
+                vec![status(
+                    ERROR,
+                    format!(
+                        "too many messages: at most {} a second; this one was dropped",
+                        r.state.limits().commands_per_second
+                    ),
+                )]
             }
             Ok(Message::Text(t)) => r.text(&t).await,
             Ok(Message::Binary(b)) => r.binary(&b).await,
@@ -536,7 +578,9 @@ impl Reader {
         }
         let op: ClientOp = match serde_path_to_error::deserialize(value) {
             Ok(op) => op,
-            Err(e) if op_name.is_empty() => return vec![status(ERROR, format!("a message without a string \"op\": {}", e.into_inner()))],
+            Err(e) if op_name.is_empty() => {
+                return vec![status(ERROR, format!("a message without a string \"op\": {}", e.into_inner()))]
+            }
             Err(e) => {
                 let path = e.path().to_string();
                 let at = if path.is_empty() || path == "." { String::new() } else { format!(" at {path}") };
@@ -557,7 +601,9 @@ impl Reader {
                 let mut out = Vec::new();
                 for id in channel_ids {
                     match self.channels.by_id.remove(&id) {
-                        Some(c) if c.kind == Kind::Twist && self.dead_man.deadline().is_some() => self.stop_teleop().await,
+                        Some(c) if c.kind == Kind::Twist && self.dead_man.deadline().is_some() => {
+                            self.stop_teleop().await
+                        }
                         Some(_) => {}
                         None => out.push(status(WARNING, format!("unadvertise: no client channel {id}"))),
                     }
@@ -588,11 +634,17 @@ impl Reader {
         let mut out = Vec::new();
         for c in channels {
             if c.encoding != "json" {
-                out.push(status(ERROR, format!("advertise {}: encoding {:?} is not supported; use json", c.topic, c.encoding)));
+                out.push(status(
+                    ERROR,
+                    format!("advertise {}: encoding {:?} is not supported; use json", c.topic, c.encoding),
+                ));
                 continue;
             }
             if !self.channels.by_id.contains_key(&c.id) && self.channels.by_id.len() >= publish::MAX_CLIENT_CHANNELS {
-                out.push(status(ERROR, format!("advertise {}: at most {} client channels", c.topic, publish::MAX_CLIENT_CHANNELS)));
+                out.push(status(
+                    ERROR,
+                    format!("advertise {}: at most {} client channels", c.topic, publish::MAX_CLIENT_CHANNELS),
+                ));
                 continue;
             }
             let kind = Kind::of(&c.schema_name);
@@ -607,7 +659,10 @@ impl Reader {
     /// One binary message: client message data on an advertised channel.
     async fn binary(&mut self, b: &[u8]) -> Vec<Message> {
         if b.first() != Some(&protocol::CLIENT_MESSAGE_DATA) || b.len() < 5 {
-            return vec![status(ERROR, "binary messages must be client message data: opcode 1, a 4-byte channel id, then the payload")];
+            return vec![status(
+                ERROR,
+                "binary messages must be client message data: opcode 1, a 4-byte channel id, then the payload",
+            )];
         }
         let id = u32::from_le_bytes([b[1], b[2], b[3], b[4]]);
         let Some(channel) = self.channels.by_id.get(&id).cloned() else {
@@ -615,7 +670,10 @@ impl Reader {
         };
         let payload = &b[5..];
         if channel.kind != Kind::Unused && self.role < Role::Operator {
-            return vec![status(ERROR, format!("{}: commands need the operator role; this connection's is {}", channel.topic, self.role))];
+            return vec![status(
+                ERROR,
+                format!("{}: commands need the operator role; this connection's is {}", channel.topic, self.role),
+            )];
         }
         let out = match channel.kind {
             Kind::Twist => self.twist(payload).await,
@@ -687,7 +745,8 @@ impl Reader {
         let (x, y) = publish::in_world(&p.header.frame_id, p.point.x, p.point.y, &now.frame)?;
         let shape = ObstacleShape::Circle { center: Vec2::new(x, y), radius: publish::CLICKED_OBSTACLE_RADIUS };
         self.state.check_obstacle_budget(1).map_err(|e| e.to_string())?;
-        let (applied, _) = self.entry.session.add_obstacle(None, shape, Source::Foxglove).await.map_err(|e| e.to_string())?;
+        let (applied, _) =
+            self.entry.session.add_obstacle(None, shape, Source::Foxglove).await.map_err(|e| e.to_string())?;
         self.applied(applied.tick).await;
         Ok(())
     }
@@ -709,8 +768,10 @@ impl Reader {
                 return Err(format!("setting parameters needs the operator role; this connection's is {role}"));
             }
             let patch = params::to_patch(&parameters).map_err(|r| format!("{}: {}", r.parameter, r.message))?;
-            let update: Update = convert::update(self.state.limits(), patch).map_err(|e| as_parameter(e.to_string()))?;
-            let applied = self.entry.session.update(update, Source::Foxglove).await.map_err(|e| as_parameter(e.to_string()))?;
+            let update: Update =
+                convert::update(self.state.limits(), patch).map_err(|e| as_parameter(e.to_string()))?;
+            let applied =
+                self.entry.session.update(update, Source::Foxglove).await.map_err(|e| as_parameter(e.to_string()))?;
             self.applied(applied.tick).await;
             Ok(())
         }

@@ -94,7 +94,11 @@ pub fn to_patch(params: &[Parameter]) -> Result<SessionPatch, Refused> {
             if parts.peek().is_none() {
                 at.insert(part.to_string(), value.clone());
             } else {
-                at = at.entry(part).or_insert_with(|| Value::Object(Map::new())).as_object_mut().expect("parameter groups are objects");
+                at = at
+                    .entry(part)
+                    .or_insert_with(|| Value::Object(Map::new()))
+                    .as_object_mut()
+                    .expect("parameter groups are objects");
             }
         }
     }
@@ -133,7 +137,10 @@ mod tests {
         let patch = to_patch(&all).unwrap();
         assert_eq!(patch.gains, Some(d.gains));
         assert_eq!(patch.leader_limits, Some(d.leader_limits));
-        assert_eq!((patch.rate_hz, patch.real_time_factor, patch.paused, patch.unthrottled), (Some(10.0), Some(2.0), Some(true), Some(false)));
+        assert_eq!(
+            (patch.rate_hz, patch.real_time_factor, patch.paused, patch.unthrottled),
+            (Some(10.0), Some(2.0), Some(true), Some(false))
+        );
     }
 
     #[test]

@@ -39,8 +39,12 @@ pub enum ServerOp<'a> {
         id: Option<&'a str>,
     },
     #[serde(rename_all = "camelCase")]
-    RemoveStatus { status_ids: Vec<&'a str> },
-    Advertise { channels: Vec<ServerChannel<'a>> },
+    RemoveStatus {
+        status_ids: Vec<&'a str>,
+    },
+    Advertise {
+        channels: Vec<ServerChannel<'a>>,
+    },
     ParameterValues {
         parameters: Vec<Parameter>,
         #[serde(skip_serializing_if = "Option::is_none")]

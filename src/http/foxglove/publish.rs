@@ -117,7 +117,12 @@ pub fn in_world(frame: &str, x: f64, y: f64, now: &StateFrame) -> Result<(f64, f
         "leader" => (now.leader.position.x, now.leader.position.y, now.leader.heading),
         f => match f.strip_prefix("vehicle-").and_then(|n| n.parse::<usize>().ok()).and_then(|i| now.vehicles.get(i)) {
             Some(v) => (v.x, v.y, v.theta),
-            None => return Err(format!("unknown frame {f:?}: the frames are world, leader and vehicle-0 to vehicle-{}", now.vehicles.len().saturating_sub(1))),
+            None => {
+                return Err(format!(
+                    "unknown frame {f:?}: the frames are world, leader and vehicle-0 to vehicle-{}",
+                    now.vehicles.len().saturating_sub(1)
+                ))
+            }
         },
     };
     let (s, c) = yaw.sin_cos();

@@ -13,7 +13,6 @@ use enumset::enum_set;
 use super::{RecordingError, PARTIAL};
 use crate::wire::RecordingInfo;
 
-
 /// Whether `name` is one of ours: a plain file name (no separators, no
 /// leading dot, nothing but letters, digits, `-`, `_` and `.`) ending in
 /// `.mcap` or `.mcap.partial`. Anything else could reach outside the folder
@@ -70,7 +69,11 @@ pub fn lock_folder(dir: &Path) -> Result<FolderLock, LockError> {
         let mut holder = String::new();
         let _ = file.read_to_string(&mut holder);
         let holder = holder.trim();
-        let who = if holder.is_empty() { "another formation-server".to_string() } else { format!("another formation-server (pid {holder})") };
+        let who = if holder.is_empty() {
+            "another formation-server".to_string()
+        } else {
+            format!("another formation-server (pid {holder})")
+        };
         return Err(LockError::Held(format!(
             "{who} is using the recordings folder {}: two servers on one folder would take each other's recordings for a crash's leftovers. \
              Give this one its own --recordings-dir",
@@ -350,7 +353,8 @@ mod tests {
     }
 
     fn names(dir: &Path) -> Vec<String> {
-        let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        let mut v: Vec<String> =
+            std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
         v.sort();
         v
     }
@@ -388,7 +392,11 @@ mod tests {
 
     #[test]
     fn old_recordings_go_whatever_the_size() {
-        let dir = folder(&[("session-1-1.mcap", 10, 7200), ("session-2-2.mcap", 10, 60), ("session-3-3.mcap.partial", 10, 9000)]);
+        let dir = folder(&[
+            ("session-1-1.mcap", 10, 7200),
+            ("session-2-2.mcap", 10, 60),
+            ("session-3-3.mcap.partial", 10, 9000),
+        ]);
         let r = Retention { max_total_bytes: u64::MAX, max_age: Some(Duration::from_secs(3600)) };
         let out = prune(&dir, r, SystemTime::now()).unwrap();
         assert_eq!(out.deleted, [Pruned { name: "session-1-1.mcap".into(), size: 10, reason: "age" }]);
@@ -397,7 +405,12 @@ mod tests {
 
     #[test]
     fn a_missing_folder_is_empty() {
-        let out = prune(Path::new("/nonexistent/formation"), Retention { max_total_bytes: 0, max_age: None }, SystemTime::now()).unwrap();
+        let out = prune(
+            Path::new("/nonexistent/formation"),
+            Retention { max_total_bytes: 0, max_age: None },
+            SystemTime::now(),
+        )
+        .unwrap();
         assert_eq!(out, PruneOutcome::default());
     }
 
@@ -407,8 +420,18 @@ mod tests {
             assert!(valid_name(good), "{good}");
         }
         for bad in [
-            "", "../x.mcap", "..mcap", "a/b.mcap", "a\\b.mcap", ".hidden.mcap", "x.txt", "x.mcap/..", "%2e%2e.mcap",
-            "/etc/passwd", "session-1.mcap\0", "x .mcap",
+            "",
+            "../x.mcap",
+            "..mcap",
+            "a/b.mcap",
+            "a\\b.mcap",
+            ".hidden.mcap",
+            "x.txt",
+            "x.mcap/..",
+            "%2e%2e.mcap",
+            "/etc/passwd",
+            "session-1.mcap\0",
+            "x .mcap",
         ] {
             assert!(!valid_name(bad), "{bad:?}");
         }

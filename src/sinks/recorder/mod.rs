@@ -18,8 +18,8 @@ mod pool;
 pub mod replay;
 pub(crate) mod writer;
 
-pub use pool::{Recorder, RecorderPool, MAX_STATES_IN_FLIGHT, MAX_WORKER_STATES};
 pub use crate::channels::StartInfo;
+pub use pool::{Recorder, RecorderPool, MAX_STATES_IN_FLIGHT, MAX_WORKER_STATES};
 pub use writer::{file_name, part_name, write_recording, LocalRecordings, PARTIAL};
 
 use std::path::PathBuf;
@@ -107,7 +107,6 @@ impl std::str::FromStr for WriterPriority {
         }
     }
 }
-
 
 /// How a recording's chunks are compressed. Every reader of MCAP takes
 /// all three; they trade the writers' CPU against disk (`cargo bench

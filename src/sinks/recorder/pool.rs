@@ -27,7 +27,6 @@ pub struct RecorderPool {
     stats: Arc<RecorderStats>,
 }
 
-
 /// What waits in a worker's queue.
 #[derive(Default)]
 struct Load {
@@ -164,7 +163,9 @@ impl Recorder {
             return;
         }
         if let Record::Event(e) = &r {
-            if e.event.is_from_step() && (self.skipped.is_some() || self.worker.records.load(Acquire) >= self.queue / 4 * 3) {
+            if e.event.is_from_step()
+                && (self.skipped.is_some() || self.worker.records.load(Acquire) >= self.queue / 4 * 3)
+            {
                 self.status.lock().expect("status lock").dropped_events += 1;
                 let s = self.skipped.get_or_insert((e.tick, e.sim_time, e.tick, 0, 0));
                 s.2 = s.2.max(e.tick);
@@ -286,7 +287,6 @@ impl Drop for Recorder {
     }
 }
 
-
 /// Writers yield the CPU to the sessions (see [`WriterPriority`]; nice 10
 /// and even nice 19 let a writer hold a core for its whole slice against a
 /// waking session thread, which showed as tick lateness under load). On
@@ -341,7 +341,18 @@ impl Active {
         };
         let sw = SessionWriter::new(w, ch, start, cfg);
         let now = Instant::now();
-        Ok(Active { sw, name, part: 1, size, part_started: now, next_flush: now + cfg.chunk_interval, dirty: false, rotate: false, status, in_flight })
+        Ok(Active {
+            sw,
+            name,
+            part: 1,
+            size,
+            part_started: now,
+            next_flush: now + cfg.chunk_interval,
+            dirty: false,
+            rotate: false,
+            status,
+            in_flight,
+        })
     }
 
     /// Closes the chunk when its second is up, and marks the part for
@@ -361,8 +372,8 @@ impl Active {
         status.messages = self.sw.messages;
         status.states = self.sw.states;
         drop(status);
-        let full = self.size.load(Ordering::Relaxed) >= cfg.max_bytes
-            || self.part_started.elapsed() >= cfg.max_duration;
+        let full =
+            self.size.load(Ordering::Relaxed) >= cfg.max_bytes || self.part_started.elapsed() >= cfg.max_duration;
         // The next part starts with the next state, so that every part holds
         // states (a session that ends now leaves no empty last part).
         self.rotate |= full;
@@ -475,7 +486,6 @@ fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued: Arc<Load>, stats: Arc<
         a.close(&cfg, &stats);
     }
 }
-
 
 /// One job of a worker's batch.
 fn carry_out(cfg: &RecorderConfig, job: Job, active: &mut HashMap<u64, Active>, queued: &Load, stats: &RecorderStats) {

@@ -11,10 +11,12 @@ use std::collections::BTreeMap;
 use enumset::enum_set;
 use serde_json::Value;
 
-use formation_core::{ObstacleId, World};
 use crate::channels::{Channel, Encoder, StartInfo};
 use crate::session::Decimation;
-use crate::wire::{self, EventMessage, EventWire, GainsPatch, LeaderLimitsPatch, LeaderModeWire, ObstacleWire, SessionSpec, StateFrame};
+use crate::wire::{
+    self, EventMessage, EventWire, GainsPatch, LeaderLimitsPatch, LeaderModeWire, ObstacleWire, SessionSpec, StateFrame,
+};
+use formation_core::{ObstacleId, World};
 
 /// A command from the log, at the tick whose state first reflects it.
 #[derive(Debug, Clone, PartialEq)]
@@ -89,7 +91,9 @@ pub enum ReplayError {
     NotFirstPart(String),
     #[error("the gap at ticks {from_tick}..={to_tick} tells of {told} skipped states, but {found} of its ticks are due and missing")]
     GapMismatch { from_tick: u64, to_tick: u64, told: u64, found: u64 },
-    #[error("the gap at ticks {from_tick}..={to_tick} tells of {told} skipped events, but the replay finds {found} missing")]
+    #[error(
+        "the gap at ticks {from_tick}..={to_tick} tells of {told} skipped events, but the replay finds {found} missing"
+    )]
     GapEventMismatch { from_tick: u64, to_tick: u64, told: u64, found: u64 },
     #[error("the replayed state differs from the recording at tick {0}: the gaps cannot be filled")]
     Mismatch(u64),
@@ -136,9 +140,18 @@ impl Recording {
                             None => v["event"].clone(),
                         };
                         if event["kind"] == "states_skipped" {
-                            let n = |k: &str| event[k].as_u64().ok_or(ReplayError::Missing("a states_skipped event without its ticks"));
+                            let n = |k: &str| {
+                                event[k]
+                                    .as_u64()
+                                    .ok_or(ReplayError::Missing("a states_skipped event without its ticks"))
+                            };
                             let events = event["events"].as_u64().unwrap_or(0);
-                            gaps.push(Gap { from_tick: n("from_tick")?, to_tick: n("to_tick")?, states: n("states")?, events });
+                            gaps.push(Gap {
+                                from_tick: n("from_tick")?,
+                                to_tick: n("to_tick")?,
+                                states: n("states")?,
+                                events,
+                            });
                         }
                     } else if v["source"] == "sim" {
                         let event: Value = match v["detail"].as_str() {
@@ -199,7 +212,8 @@ impl Recording {
             outcome.ticks += 1;
             if let Some(recorded) = self.states.get(&world.tick()) {
                 outcome.states_compared += 1;
-                let mut replayed = serde_json::to_value(StateFrame::capture(0, world, 0, false, false).vehicles).expect("states serialise");
+                let mut replayed = serde_json::to_value(StateFrame::capture(0, world, 0, false, false).vehicles)
+                    .expect("states serialise");
                 // Recorded without the fields that had no value.
                 crate::channels::strip_nulls(&mut replayed);
                 let mut recorded = recorded.clone();
@@ -223,11 +237,18 @@ impl Recording {
         // Files from before the writer said its rate: the gap's states
         // are evenly spaced over its ticks.
         let state_rate = number("state_rate_hz");
-        let scene_refresh = std::time::Duration::from_secs_f64(number("scene_refresh_s").filter(|s| s.is_finite() && *s >= 0.0).unwrap_or(5.0));
+        let scene_refresh = std::time::Duration::from_secs_f64(
+            number("scene_refresh_s").filter(|s| s.is_finite() && *s >= 0.0).unwrap_or(5.0),
+        );
         let scene_forces = self.metadata.get("scene_forces").is_some_and(|v| v == "true");
         let session = self.metadata.get("session").and_then(|v| v.parse().ok()).unwrap_or(0);
-        let start_ns = self.metadata.get("start_ns").and_then(|v| v.parse().ok()).ok_or(ReplayError::Missing("the session metadata has no start_ns"))?;
-        let until = self.gaps.iter().map(|g| g.to_tick).chain(self.states.keys().next_back().copied()).max().unwrap_or(0);
+        let start_ns = self
+            .metadata
+            .get("start_ns")
+            .and_then(|v| v.parse().ok())
+            .ok_or(ReplayError::Missing("the session metadata has no start_ns"))?;
+        let until =
+            self.gaps.iter().map(|g| g.to_tick).chain(self.states.keys().next_back().copied()).max().unwrap_or(0);
 
         let start = StartInfo::for_world(&self.start()?.0, session, None, String::new(), start_ns);
         let mut encoder = Encoder::new(&start, scene_refresh, scene_forces);
@@ -269,7 +290,10 @@ impl Recording {
                     && match state_rate {
                         Some(r) => Decimation::new(rate, r).takes(tick),
                         None if g.states <= 1 => tick == g.from_tick,
-                        None => (g.to_tick - g.from_tick) % (g.states - 1) == 0 && (tick - g.from_tick) % ((g.to_tick - g.from_tick) / (g.states - 1)).max(1) == 0,
+                        None => {
+                            (g.to_tick - g.from_tick) % (g.states - 1) == 0
+                                && (tick - g.from_tick) % ((g.to_tick - g.from_tick) / (g.states - 1)).max(1) == 0
+                        }
                     }
             });
             let due = skipped || self.states.contains_key(&tick);
@@ -293,10 +317,20 @@ impl Recording {
         }
         for ((g, found), found_events) in self.gaps.iter().zip(found).zip(found_events) {
             if found != g.states {
-                return Err(ReplayError::GapMismatch { from_tick: g.from_tick, to_tick: g.to_tick, told: g.states, found });
+                return Err(ReplayError::GapMismatch {
+                    from_tick: g.from_tick,
+                    to_tick: g.to_tick,
+                    told: g.states,
+                    found,
+                });
             }
             if found_events != g.events {
-                return Err(ReplayError::GapEventMismatch { from_tick: g.from_tick, to_tick: g.to_tick, told: g.events, found: found_events });
+                return Err(ReplayError::GapEventMismatch {
+                    from_tick: g.from_tick,
+                    to_tick: g.to_tick,
+                    told: g.events,
+                    found: found_events,
+                });
             }
         }
         let (bytes, copied) = merge(original, &self.metadata, self.gaps.len(), &added)?;
@@ -316,7 +350,12 @@ impl Recording {
 /// into a new file, the added before an original at the same log time.
 /// Channels keep the original's schemas; a channel the original never
 /// used gets today's. Returns the file and how many messages were copied.
-fn merge(original: &[u8], metadata: &BTreeMap<String, String>, gaps: usize, added: &[(u64, Channel, Vec<u8>)]) -> Result<(Vec<u8>, u64), ReplayError> {
+fn merge(
+    original: &[u8],
+    metadata: &BTreeMap<String, String>,
+    gaps: usize,
+    added: &[(u64, Channel, Vec<u8>)],
+) -> Result<(Vec<u8>, u64), ReplayError> {
     let options = enum_set!(mcap::read::Options::IgnoreEndMagic);
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
@@ -331,7 +370,10 @@ fn merge(original: &[u8], metadata: &BTreeMap<String, String>, gaps: usize, adde
     // The original's channels, by topic, with the id each gets here.
     let mut ids: BTreeMap<String, u16> = BTreeMap::new();
     let none = BTreeMap::new();
-    let mut channel = |w: &mut mcap::Writer<std::io::Cursor<Vec<u8>>>, c: Option<&mcap::Channel>, topic: &str| -> Result<u16, ReplayError> {
+    let mut channel = |w: &mut mcap::Writer<std::io::Cursor<Vec<u8>>>,
+                       c: Option<&mcap::Channel>,
+                       topic: &str|
+     -> Result<u16, ReplayError> {
         if let Some(id) = ids.get(topic) {
             return Ok(*id);
         }
@@ -344,7 +386,8 @@ fn merge(original: &[u8], metadata: &BTreeMap<String, String>, gaps: usize, adde
                 w.add_channel(schema, &c.topic, &c.message_encoding, &c.metadata)?
             }
             None => {
-                let ours = Channel::ALL.into_iter().find(|c| c.topic() == topic).expect("added messages are on our channels");
+                let ours =
+                    Channel::ALL.into_iter().find(|c| c.topic() == topic).expect("added messages are on our channels");
                 let (name, data) = ours.schema();
                 let schema = w.add_schema(name, "jsonschema", data)?;
                 w.add_channel(schema, topic, "json", &none)?
@@ -366,15 +409,29 @@ fn merge(original: &[u8], metadata: &BTreeMap<String, String>, gaps: usize, adde
         let m = m?;
         while let Some((t, c, data)) = next.next_if(|a| a.0 <= m.log_time) {
             let id = channel(&mut w, seen.get(c.topic()).map(|c| &**c), c.topic())?;
-            w.write_to_known_channel(&mcap::records::MessageHeader { channel_id: id, sequence: 0, log_time: *t, publish_time: *t }, data)?;
+            w.write_to_known_channel(
+                &mcap::records::MessageHeader { channel_id: id, sequence: 0, log_time: *t, publish_time: *t },
+                data,
+            )?;
         }
         let id = channel(&mut w, Some(&m.channel), &m.channel.topic)?;
-        w.write_to_known_channel(&mcap::records::MessageHeader { channel_id: id, sequence: m.sequence, log_time: m.log_time, publish_time: m.publish_time }, &m.data)?;
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: id,
+                sequence: m.sequence,
+                log_time: m.log_time,
+                publish_time: m.publish_time,
+            },
+            &m.data,
+        )?;
         copied += 1;
     }
     for (t, c, data) in next {
         let id = channel(&mut w, seen.get(c.topic()).map(|c| &**c), c.topic())?;
-        w.write_to_known_channel(&mcap::records::MessageHeader { channel_id: id, sequence: 0, log_time: *t, publish_time: *t }, data)?;
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader { channel_id: id, sequence: 0, log_time: *t, publish_time: *t },
+            data,
+        )?;
     }
     w.finish()?;
     Ok((w.into_inner().into_inner(), copied))
@@ -441,7 +498,9 @@ pub fn apply(world: &mut World, rate: &mut f64, e: &Value) -> Result<(), String>
             world.replace_obstacle(id, o.to_shape()).map_err(err)?;
         }
         "obstacle_removed" => {
-            world.remove_obstacle(ObstacleId(e["id"].as_u64().ok_or("obstacle_removed without an id")?)).map_err(err)?;
+            world
+                .remove_obstacle(ObstacleId(e["id"].as_u64().ok_or("obstacle_removed without an id")?))
+                .map_err(err)?;
         }
         "leader_mode" => {
             let mode: LeaderModeWire = serde_json::from_value(e["mode"].clone()).map_err(err)?;

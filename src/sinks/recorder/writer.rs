@@ -36,7 +36,8 @@ impl LocalRecordings {
 
     /// Writes a record to recording `i` (in the order of the starts).
     pub fn write(&mut self, i: usize, r: Record) -> Result<(), RecordingError> {
-        let (sw, name) = self.open.get_mut(i).ok_or_else(|| RecordingError::new(format!("recording {i}"), "no such recording"))?;
+        let (sw, name) =
+            self.open.get_mut(i).ok_or_else(|| RecordingError::new(format!("recording {i}"), "no such recording"))?;
         let closes_chunk = matches!(r, Record::State(_)) && (sw.states + 1).is_multiple_of(self.per_chunk);
         sw.write(r).map_err(|e| RecordingError::new(format!("writing {name}"), e))?;
         if closes_chunk {
@@ -72,7 +73,6 @@ pub fn write_recording(
     Ok(rec.finish()?.remove(0))
 }
 
-
 /// The name of a session's recording; `.partial` until it is finished.
 pub fn file_name(session: u64, start_ns: u64) -> String {
     format!("session-{session}-{start_ns}.mcap")
@@ -96,7 +96,15 @@ pub(super) type Channels = [u16; TOPICS.len()];
 
 impl SessionWriter {
     pub(super) fn new(w: mcap::Writer<Counted>, ch: Channels, start: StartInfo, cfg: &RecorderConfig) -> Self {
-        SessionWriter { w, ch, encoder: Encoder::new(&start, cfg.scene_refresh, cfg.scene_forces), start, seq: 0, messages: 0, states: 0 }
+        SessionWriter {
+            w,
+            ch,
+            encoder: Encoder::new(&start, cfg.scene_refresh, cfg.scene_forces),
+            start,
+            seq: 0,
+            messages: 0,
+            states: 0,
+        }
     }
 
     pub(super) fn write(&mut self, r: Record) -> mcap::McapResult<()> {
@@ -104,7 +112,12 @@ impl SessionWriter {
         let mut put = |channel: Channel, log_time: u64, data: &[u8]| {
             *seq = seq.wrapping_add(1);
             *messages += 1;
-            let header = mcap::records::MessageHeader { channel_id: ch[channel as usize], sequence: *seq, log_time, publish_time: log_time };
+            let header = mcap::records::MessageHeader {
+                channel_id: ch[channel as usize],
+                sequence: *seq,
+                log_time,
+                publish_time: log_time,
+            };
             w.write_to_known_channel(&header, data)
         };
         match r {
@@ -231,6 +244,6 @@ pub(super) fn close_part(cfg: &RecorderConfig, mut w: mcap::Writer<Counted>, nam
     w.finish().map_err(|e| RecordingError::new(format!("finishing {name}"), e))?;
     drop(w);
     let partial = cfg.dir.join(format!("{name}{PARTIAL}"));
-    std::fs::rename(&partial, cfg.dir.join(name)).map_err(|e| RecordingError::new(format!("renaming {}", partial.display()), e))
+    std::fs::rename(&partial, cfg.dir.join(name))
+        .map_err(|e| RecordingError::new(format!("renaming {}", partial.display()), e))
 }
-

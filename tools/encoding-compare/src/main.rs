@@ -56,8 +56,16 @@ fn entity(e: &ours::SceneEntity) -> pb::SceneEntity {
                 color: color(a.color),
             })
             .collect(),
-        cubes: e.cubes.iter().map(|c| pb::CubePrimitive { pose: pose(c.pose), size: v3(c.size), color: color(c.color) }).collect(),
-        spheres: e.spheres.iter().map(|s| pb::SpherePrimitive { pose: pose(s.pose), size: v3(s.size), color: color(s.color) }).collect(),
+        cubes: e
+            .cubes
+            .iter()
+            .map(|c| pb::CubePrimitive { pose: pose(c.pose), size: v3(c.size), color: color(c.color) })
+            .collect(),
+        spheres: e
+            .spheres
+            .iter()
+            .map(|s| pb::SpherePrimitive { pose: pose(s.pose), size: v3(s.size), color: color(s.color) })
+            .collect(),
         cylinders: e
             .cylinders
             .iter()
@@ -114,12 +122,18 @@ fn protobuf(t: &Typed, out: &mut Vec<u8>) {
             deletions: s
                 .deletions
                 .iter()
-                .map(|d| pb::SceneEntityDeletion { timestamp: ts(d.timestamp), r#type: d.kind as i32, id: d.id.clone() })
+                .map(|d| pb::SceneEntityDeletion {
+                    timestamp: ts(d.timestamp),
+                    r#type: d.kind as i32,
+                    id: d.id.clone(),
+                })
                 .collect(),
             entities: s.entities.iter().map(entity).collect(),
         }
         .encode(out),
-        Typed::Leader(p) => pb::PoseInFrame { timestamp: ts(p.timestamp), frame_id: p.frame_id.clone(), pose: pose(p.pose) }.encode(out),
+        Typed::Leader(p) => {
+            pb::PoseInFrame { timestamp: ts(p.timestamp), frame_id: p.frame_id.clone(), pose: pose(p.pose) }.encode(out)
+        }
         Typed::Tf(f) => pb::FrameTransforms {
             transforms: f
                 .transforms
@@ -129,7 +143,12 @@ fn protobuf(t: &Typed, out: &mut Vec<u8>) {
                     parent_frame_id: t.parent_frame_id.clone(),
                     child_frame_id: t.child_frame_id.clone(),
                     translation: v3(t.translation),
-                    rotation: Some(pb::Quaternion { x: t.rotation.x, y: t.rotation.y, z: t.rotation.z, w: t.rotation.w }),
+                    rotation: Some(pb::Quaternion {
+                        x: t.rotation.x,
+                        y: t.rotation.y,
+                        z: t.rotation.z,
+                        w: t.rotation.w,
+                    }),
                 })
                 .collect(),
         }
@@ -193,19 +212,24 @@ fn main() {
         .expect("encoding never fails");
         json_time += t0.elapsed();
         let t0 = Instant::now();
-        enc_fox.state(&frame, |_, _, data| {
-            std::hint::black_box(data);
-            Ok::<(), ()>(())
-        })
-        .expect("encoding never fails");
+        enc_fox
+            .state(&frame, |_, _, data| {
+                std::hint::black_box(data);
+                Ok::<(), ()>(())
+            })
+            .expect("encoding never fails");
         json_fox_time += t0.elapsed();
         typed.clear();
         own.clear();
         for (c, data) in &messages {
             json.add(data);
             match c {
-                Channel::Scene => typed.push(Typed::Scene(serde_json::from_slice(data).expect("our /scene reads back"))),
-                Channel::Leader => typed.push(Typed::Leader(serde_json::from_slice(data).expect("our /leader reads back"))),
+                Channel::Scene => {
+                    typed.push(Typed::Scene(serde_json::from_slice(data).expect("our /scene reads back")))
+                }
+                Channel::Leader => {
+                    typed.push(Typed::Leader(serde_json::from_slice(data).expect("our /leader reads back")))
+                }
                 Channel::Tf => typed.push(Typed::Tf(serde_json::from_slice(data).expect("our /tf reads back"))),
                 _ => own.push(data.clone()),
             }
@@ -231,10 +255,25 @@ fn main() {
     proto.close();
     let vehicle_seconds = world.len() as f64 * states as f64 * dt;
     let per = |b: u64| b as f64 / vehicle_seconds;
-    println!("{} vehicles, {states} states ({seconds} s of sim time at {} Hz), every state recorded", world.len(), 1.0 / dt);
+    println!(
+        "{} vehicles, {states} states ({seconds} s of sim time at {} Hz), every state recorded",
+        world.len(),
+        1.0 / dt
+    );
     let us = |d: Duration| d.as_secs_f64() * 1e6 / states as f64;
     println!("                         bytes/vehicle-s raw   in zstd-1 chunks of 1 s   encode us/state: Foxglove's channels (all)");
-    println!("JSON (ours)              {:>20.0}   {:>23.0}   {:>10.1} ({:.1})", per(json.raw), per(json.compressed), us(json_fox_time), us(json_time));
-    println!("protobuf (foxglove crate){:>20.0}   {:>23.0}   {:>10.1}", per(proto.raw), per(proto.compressed), us(proto_time));
+    println!(
+        "JSON (ours)              {:>20.0}   {:>23.0}   {:>10.1} ({:.1})",
+        per(json.raw),
+        per(json.compressed),
+        us(json_fox_time),
+        us(json_time)
+    );
+    println!(
+        "protobuf (foxglove crate){:>20.0}   {:>23.0}   {:>10.1}",
+        per(proto.raw),
+        per(proto.compressed),
+        us(proto_time)
+    );
     println!("(our own /vehicles and /metrics are JSON in both totals)");
 }

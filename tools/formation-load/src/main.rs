@@ -167,7 +167,14 @@ impl RecordingTotals {
 /// The writers report what reached the file once a second, when they close
 /// a chunk; the counts lag by up to that.
 async fn recording_totals(http: &reqwest::Client, base: &str) -> Result<RecordingTotals, String> {
-    let sessions: Value = http.get(format!("{base}/v1/sessions")).send().await.map_err(|e| e.to_string())?.json().await.map_err(|e| e.to_string())?;
+    let sessions: Value = http
+        .get(format!("{base}/v1/sessions"))
+        .send()
+        .await
+        .map_err(|e| e.to_string())?
+        .json()
+        .await
+        .map_err(|e| e.to_string())?;
     let mut t = RecordingTotals::default();
     for s in sessions.as_array().into_iter().flatten() {
         let r = &s["recording"];
@@ -254,7 +261,8 @@ fn proc_usage(pid: &str) -> Option<(f64, u64)> {
     // SAFETY: sysconf has no preconditions.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let rss_kb: u64 = status.lines().find_map(|l| l.strip_prefix("VmRSS:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    let rss_kb: u64 =
+        status.lines().find_map(|l| l.strip_prefix("VmRSS:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
     Some((ticks / hz, rss_kb * 1024))
 }
 
@@ -281,9 +289,10 @@ fn recordings_dir() -> PathBuf {
 /// Starts a server; `node` names a cluster node, which records into a
 /// folder of its own.
 fn start_server(args: &Args, extra: &[String], node: Option<&str>) -> Result<(Child, String), String> {
-    let bin = args.server_bin.clone().unwrap_or_else(|| {
-        std::env::current_exe().expect("own path").with_file_name("formation-server")
-    });
+    let bin = args
+        .server_bin
+        .clone()
+        .unwrap_or_else(|| std::env::current_exe().expect("own path").with_file_name("formation-server"));
     let mut child = Command::new(&bin)
         .args(["--listen", "127.0.0.1:0", "--no-demo", "true"])
         .args(["--max-sessions", &(args.sessions + 16).to_string()])
@@ -311,7 +320,8 @@ fn start_server(args: &Args, extra: &[String], node: Option<&str>) -> Result<(Ch
     let stdout = child.stdout.take().expect("piped");
     let mut lines = std::io::BufReader::new(stdout).lines();
     let first = lines.next().ok_or("the server printed nothing")?.map_err(|e| e.to_string())?;
-    let url = first.rsplit_once("listening on ").ok_or_else(|| format!("unexpected first line {first:?}"))?.1.to_string();
+    let url =
+        first.rsplit_once("listening on ").ok_or_else(|| format!("unexpected first line {first:?}"))?.1.to_string();
     // Keep draining its output so that it never blocks on a full pipe.
     std::thread::spawn(move || for _ in lines {});
     Ok((child, url))
@@ -506,7 +516,8 @@ struct Started {
 
 /// Starts NATS with JetStream and `n` nodes on it.
 fn start_cluster(args: &Args, n: usize) -> Result<Started, String> {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map_err(|e| e.to_string())?.port();
+    let port =
+        std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map_err(|e| e.to_string())?.port();
     let store = std::env::temp_dir().join(format!("formation-load-nats-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&store);
     let nats = Command::new(&args.nats_server)
@@ -556,7 +567,10 @@ fn counter_sum(texts: &[String], name: &str) -> f64 {
 async fn run(args: Args, started: Started) -> Result<Value, String> {
     let Started { servers, nats } = started;
     let (mut children, bases): (Vec<Child>, Vec<String>) = match &args.url {
-        Some(u) => (Vec::new(), u.split(',').map(|b| b.trim().trim_end_matches('/').to_string()).filter(|b| !b.is_empty()).collect()),
+        Some(u) => (
+            Vec::new(),
+            u.split(',').map(|b| b.trim().trim_end_matches('/').to_string()).filter(|b| !b.is_empty()).collect(),
+        ),
         None => servers.into_iter().unzip(),
     };
     let server_pids: Vec<String> = children.iter().map(|c| c.id().to_string()).collect();
@@ -576,7 +590,14 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
         // Every node sees every other before sessions are placed.
         let deadline = Instant::now() + Duration::from_secs(15);
         loop {
-            let v: Value = http.get(format!("{base}/v1/cluster")).send().await.map_err(|e| e.to_string())?.json().await.map_err(|e| e.to_string())?;
+            let v: Value = http
+                .get(format!("{base}/v1/cluster"))
+                .send()
+                .await
+                .map_err(|e| e.to_string())?
+                .json()
+                .await
+                .map_err(|e| e.to_string())?;
             if v["nodes"].as_array().map_or(0, |a| a.len()) >= bases.len() {
                 break;
             }
@@ -586,7 +607,13 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
     }
-    eprintln!("servers {}; creating {} sessions of {} vehicles at {} Hz", bases.join(" "), args.sessions, args.vehicles, args.rate_hz);
+    eprintln!(
+        "servers {}; creating {} sessions of {} vehicles at {} Hz",
+        bases.join(" "),
+        args.sessions,
+        args.vehicles,
+        args.rate_hz
+    );
     let t = Instant::now();
     let mut ids = Vec::with_capacity(args.sessions);
     for chunk in (0..args.sessions).collect::<Vec<_>>().chunks(32) {
@@ -601,7 +628,10 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
                 if status.as_u16() != 201 {
                     return Err(format!("create: {status} {v}"));
                 }
-                Ok::<(u64, Option<String>), String>((v["id"].as_u64().unwrap_or(0), v["node"].as_str().map(str::to_string)))
+                Ok::<(u64, Option<String>), String>((
+                    v["id"].as_u64().unwrap_or(0),
+                    v["node"].as_str().map(str::to_string),
+                ))
             }
         });
         for r in futures_util::future::join_all(futs).await {
@@ -637,7 +667,8 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
             let url = format!("{ws_base}/v1/sessions/{id}/foxglove?frame_rate_hz={}", args.viewer_hz);
             tasks.push(tokio::spawn(foxglove_viewer(url, args.clone(), counts.clone(), stop.clone(), i as u64 + 7)));
         } else {
-            let url = format!("{ws_base}/v1/sessions/{id}/ws?frame_rate_hz={}&encoding={}", args.viewer_hz, args.encoding);
+            let url =
+                format!("{ws_base}/v1/sessions/{id}/ws?frame_rate_hz={}&encoding={}", args.viewer_hz, args.encoding);
             tasks.push(tokio::spawn(viewer(url, args.clone(), counts.clone(), stop.clone(), i as u64 + 7)));
         }
     }
@@ -646,7 +677,15 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
     let scrape = || async {
         let mut texts = Vec::new();
         for b in &bases {
-            texts.push(http.get(format!("{b}/metrics")).send().await.map_err(|e| e.to_string())?.text().await.map_err(|e| e.to_string())?);
+            texts.push(
+                http.get(format!("{b}/metrics"))
+                    .send()
+                    .await
+                    .map_err(|e| e.to_string())?
+                    .text()
+                    .await
+                    .map_err(|e| e.to_string())?,
+            );
         }
         Ok::<Vec<String>, String>(texts)
     };
@@ -692,7 +731,9 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
     acks.sort_by(f64::total_cmp);
     let tick_ms = 1e3 / args.rate_hz;
     let cpu = |a: Option<(f64, u64)>, b: Option<(f64, u64)>| match (a, b) {
-        (Some(a), Some(b)) => json!({ "cpu_percent_of_one_core": 100.0 * (b.0 - a.0) / window, "rss_mb": b.1 as f64 / 1048576.0 }),
+        (Some(a), Some(b)) => {
+            json!({ "cpu_percent_of_one_core": 100.0 * (b.0 - a.0) / window, "rss_mb": b.1 as f64 / 1048576.0 })
+        }
         _ => Value::Null,
     };
     let p50 = quantile(&lat0, &lat1, 0.50) * 1e3;
