@@ -90,7 +90,7 @@ fn cases() -> Vec<Case> {
             "limit_exceeded",
             Some("real_time_factor"),
         ),
-        // Positive, but a tick's period would be too long for a clock (issue 10, finding 3).
+        // Positive, but a tick's period would be too long for a clock.
         (
             "POST",
             "/v1/sessions",
@@ -319,7 +319,7 @@ fn cases() -> Vec<Case> {
         ),
         ("PATCH", "/v1/sessions/1", Some(json!({ "paused": "yes" })), 400, "invalid_json", Some("paused")),
         ("PATCH", "/v1/sessions/1", Some(json!({ "bogus": 1 })), 400, "invalid_json", Some("bogus")),
-        // One JSON object, and no unknown field anywhere (issue 10, finding 7).
+        // One JSON object, and no unknown field anywhere.
         ("PATCH", "/v1/sessions/1", Some(json!([{ "paused": true }])), 400, "invalid_json", None),
         ("POST", "/v1/sessions", Some(json!([{ "preset": "paper-fig6-diamond" }])), 400, "invalid_json", None),
         ("POST", "/v1/sessions/1/advance", Some(json!([1])), 400, "invalid_json", None),
@@ -642,7 +642,7 @@ async fn every_websocket_message_type_rejects_bad_input() {
 
 use futures_util::SinkExt;
 
-/// Issue 10, finding 7: a client that names the largest id does not use up
+/// A client that names the largest id does not use up
 /// the numbering for everyone after it, and ids stay exact in every JSON
 /// reader.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -675,7 +675,7 @@ async fn obstacle_ids_cannot_exhaust_the_numbering() {
     assert!(v["field"].as_str().unwrap().starts_with("obstacles[0]"), "{v}");
 }
 
-/// Issue 10, finding 7: a body is exactly one JSON object; trailing data
+/// A body is exactly one JSON object; trailing data
 /// after it is refused, not ignored.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn trailing_data_after_a_body_is_refused() {

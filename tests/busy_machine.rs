@@ -1,4 +1,4 @@
-//! Issue 10, finding 5: recordings on a machine that something else keeps
+//! Recordings on a machine that something else keeps
 //! busy. The real binary, recorded sessions, and CPU hogs in this process
 //! (one more than the cores): with the writers at `SCHED_IDLE` the hogs starve them,
 //! so the recordings thin out; every state skipped is told in the file,

@@ -1,4 +1,4 @@
-//! Issue 14: `formation-server` nodes as a cluster on NATS. Every test
+//! `formation-server` nodes as a cluster on NATS. Every test
 //! starts Debian's `nats-server` with JetStream and three nodes, as
 //! separate processes on loopback, and talks to them as a user would.
 

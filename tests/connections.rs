@@ -1,4 +1,4 @@
-//! Issue 10, finding 2: idle connections and slowloris clients cannot lock
+//! Idle connections and slowloris clients cannot lock
 //! everyone out. Attackers connect from 127.0.0.2 (a loopback address of
 //! their own), the normal client from 127.0.0.1.
 
@@ -133,7 +133,7 @@ async fn a_normal_client_is_served_through_a_flood_of_idle_and_slow_connections(
     srv.stop().await;
 }
 
-/// Issue 10, finding 2, from many addresses: idle connections from twenty
+/// Idle connections from twenty
 /// addresses fill every place, and still a normal client is served (the
 /// oldest idle connection makes room), while a WebSocket viewer, which is
 /// in use, keeps its connection.
@@ -187,7 +187,7 @@ fn cpu_seconds(pid: u32) -> f64 {
     (fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap()) / ticks
 }
 
-/// Issue 10, finding 2: out of file descriptors, the accept loop backs off
+/// Out of file descriptors, the accept loop backs off
 /// instead of spinning on the error, and serves again once descriptors
 /// are given back. The real binary, with a limit of 64 descriptors it
 /// cannot raise.

@@ -876,7 +876,7 @@ async fn a_recording_that_fails_midway_stops_alone_and_says_why() {
     assert_eq!(srv.get(&format!("/v1/sessions/{other}")).await["status"], "running");
 }
 
-/// Issue 10, finding 5 (first part): when a recording has to skip states,
+/// When a recording has to skip states,
 /// the file says which, so that a gap is never silent.
 #[test]
 fn skipped_states_are_told_in_the_file() {
@@ -1092,7 +1092,7 @@ fn filling_a_thinned_recording_restores_every_state() {
     assert_eq!(py["chunks_without_message_indexes"], 0);
 }
 
-/// Issue 13: recordings compressed with lz4 (about half the writers' CPU)
+/// Recordings compressed with lz4 (about half the writers' CPU)
 /// or not at all read back whole in both independent readers.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn lz4_and_uncompressed_recordings_read_back_in_both_readers() {

@@ -1,4 +1,4 @@
-//! Who may do what (issue 10, finding 1), over real sockets: tokens and
+//! Who may do what, over real sockets: tokens and
 //! their roles on HTTP, on our WebSocket and on Foxglove's, and a server
 //! that will not listen beyond loopback with no tokens.
 
@@ -154,7 +154,7 @@ async fn no_tokens_means_loopback_only_unless_told_otherwise() {
     assert!(formation_server::start(listener, secured()).await.is_ok());
 }
 
-/// Issue 10, finding 1 (origins and hosts): a foreign page cannot drive a
+/// A foreign page cannot drive a
 /// session over a WebSocket or a command, and a re-pointed name (DNS
 /// rebinding) is refused; clients that send no Origin are not affected.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -213,7 +213,7 @@ async fn foreign_pages_and_foreign_host_names_are_refused() {
     srv.stop().await;
 }
 
-/// Issue 10, findings 6 and 7: a second server on the same recordings
+/// A second server on the same recordings
 /// folder refuses to start (and so leaves the first one's live recordings
 /// alone), and links in the folder are not served or listed.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -301,7 +301,7 @@ async fn close_code(tcp: &mut tokio::net::TcpStream) -> Option<u16> {
     }
 }
 
-/// Issue 10, finding 7: protocol violations close with RFC 6455's codes.
+/// Protocol violations close with RFC 6455's codes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn protocol_violations_close_with_their_codes() {
     use tokio::io::AsyncWriteExt;
@@ -323,7 +323,7 @@ async fn protocol_violations_close_with_their_codes() {
     srv.stop().await;
 }
 
-/// Issue 10, finding 7: a client that reads nothing does not hold the
+/// A client that reads nothing does not hold the
 /// shutdown for its stall timeout.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stalled_client_does_not_hold_the_shutdown() {
@@ -346,7 +346,7 @@ async fn a_stalled_client_does_not_hold_the_shutdown() {
     assert!(took < Duration::from_secs(10), "shutdown took {took:?}");
 }
 
-/// Issue 10, finding 4: a budget over all sessions, and a rate of session
+/// A budget over all sessions, and a rate of session
 /// creation per client.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sessions_share_a_budget_and_creation_is_rate_limited() {

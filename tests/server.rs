@@ -612,7 +612,7 @@ fn decode_binary_frame(b: &[u8]) -> Value {
     })
 }
 
-/// Issue 13: a client that asks for binary frames gets each state as one
+/// A client that asks for binary frames gets each state as one
 /// binary message carrying the JSON frame's numbers bit for bit; everything
 /// else stays JSON, and an unknown encoding is refused at the handshake.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -676,7 +676,7 @@ async fn binary_frames_carry_the_json_frames_numbers() {
     }
 }
 
-/// Issue 15: the vehicles' push is a parameter wherever a gain is (the
+/// The vehicles' push is a parameter wherever a gain is (the
 /// spec, PATCH, the WebSocket's update), checked and refused whole like
 /// one, and it does what it says: through the server, the crossing preset
 /// has no contact with it and has some without.

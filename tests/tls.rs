@@ -1,4 +1,4 @@
-//! TLS (issue 10): HTTPS and WSS with a certificate this test makes, over
+//! TLS: HTTPS and WSS with a certificate this test makes, over
 //! real sockets, checked by a client that trusts only that certificate.
 
 mod common;

@@ -125,7 +125,7 @@ pub const FORCES: &[Field] = &[
     f("torque", Ty::F64, ""),
     f("obstacles_sensed", Ty::U32, ""),
     f("reserved", Ty::U32, "0"),
-    f("vehicles.x", Ty::F64, "the other vehicles' push (issue 15; added at the end)"),
+    f("vehicles.x", Ty::F64, "the other vehicles' push (added at the end)"),
     f("vehicles.y", Ty::F64, ""),
 ];
 

@@ -365,7 +365,7 @@ withBrowser(async (browser) => {
     report.k_vl_error = await until(() => page.$eval("[data-setting=k_vl] .error", (e) => e.textContent));
     report.k_vl_kept = (await describe(id)).gains.k_vl;
     step("The vehicles' push");
-    // Issue 15's switch and range are controls like any gain.
+    // The push's switch and range are controls like any gain.
     await page.$eval("[data-setting=vehicle_repulsion] input[type=checkbox]", (e) => {
       e.checked = true;
       e.dispatchEvent(new Event("change", { bubbles: true }));

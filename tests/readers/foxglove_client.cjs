@@ -243,7 +243,7 @@ async function live() {
   await until("the settings event", () =>
     a.messages.some((m) => m.topic === "/events" && m.data.kind === "settings" && m.data.source === "foxglove" && JSON.parse(m.data.detail).patch.gains.k_vl === 0.05),
   );
-  // Issue 15's push: its switch and range set from Foxglove.
+  // The vehicles' push: its switch and range set from Foxglove.
   for (const n of ["/gains/vehicle_repulsion", "/gains/k_vv", "/gains/vehicle_range", "/gains/vehicle_rotation"]) assert.ok(names.includes(n), n);
   assert.equal(all.parameters.find((p) => p.name === "/gains/vehicle_repulsion").value, false);
   a.client.setParameters([{ name: "/gains/vehicle_repulsion", value: true }, { name: "/gains/vehicle_range", value: 1.5 }], "set-push");

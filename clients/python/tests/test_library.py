@@ -204,7 +204,7 @@ def test_a_token_is_sent_and_a_missing_one_refused() -> None:
 
 
 def test_the_vehicles_push_swept_on_and_off(client: Client) -> None:
-    """Issue 15 as a researcher would try it: the crossing preset with the
+    """The vehicles' push as a researcher would try it: the crossing preset with the
     vehicles' push on and off, side by side; only the run without it has
     contacts, and both settle."""
     r = sweep(client, "apart-crossing", vary={"vehicle_repulsion": [True, False]})

@@ -1,4 +1,4 @@
-//! Issue 15's target, measured so that a busy machine cannot fake it: what
+//! The push's cost target, measured so that a busy machine cannot fake it: what
 //! a step costs with the vehicles pushing each other apart, as a multiple
 //! of the same world's step without (target: at most 1.5). The two worlds
 //! are stepped in alternating batches, each batch timed, and the figure is

@@ -157,7 +157,7 @@ impl ContactTracker {
 
 /// Every two bodies closer than a reach, kept across steps as each
 /// vehicle's row of the others in ascending order (a Verlet list in rows):
-/// the inter-vehicle push (issue 15) sums a vehicle's row on its own, so
+/// the inter-vehicle push sums a vehicle's row on its own, so
 /// its sum has one order whatever the hash and whichever thread runs it,
 /// and with the push on the contacts read the same rows rather than a
 /// tracker of their own.

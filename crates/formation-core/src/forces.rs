@@ -18,7 +18,7 @@ pub struct ForceBreakdown {
     /// with it (`gains.vehicle_rotation`), the rotation of `obstacles +
     /// vehicles`.
     pub obstacles_rotated: Vec2,
-    /// `F_V`, the other vehicles' push (issue 15; zero when it is off).
+    /// `F_V`, the other vehicles' push (zero when it is off).
     /// The control is `clip(leader + neighbours + obstacles_rotated +
     /// vehicles + damping)`, without `vehicles` when it is turned with the
     /// obstacle force, as it is then inside `obstacles_rotated`.
@@ -89,7 +89,7 @@ pub fn obstacle_repulsion(k_ob: f64, h: Vec2, c: Vec2, inside: bool, fallback: V
     k_ob * d / n2
 }
 
-/// Issue 15's extension: the push on a vehicle whose handle point is `h`
+/// Beyond the paper: the push on a vehicle whose handle point is `h`
 /// from the body of another vehicle, a disc of radius `r` around its axle
 /// centre `c`, by the obstacle law: `k_vv d / |d|²` with `d` from the
 /// nearest point of that disc to `h`; nothing when that point is farther

@@ -576,7 +576,7 @@ impl World {
         m.faulted = self.faulted;
     }
 
-    /// The other vehicles' push at each handle point (issue 15's extension,
+    /// The other vehicles' push at each handle point (beyond the paper,
     /// docs/model.md), and the bodies touching, in one pass: each vehicle's
     /// row of the vehicles near enough to push it, from [`NeighbourList`]
     /// (so linear in the vehicles), each by [`vehicle_repulsion`], summed

@@ -1,6 +1,6 @@
 //! The stepper's trajectories against the ones recorded from the scalar
-//! stepper the core had before its structure-of-arrays and SIMD rewrite
-//! (issue 13): every vehicle of six scenarios, 1,000 steps each, within
+//! stepper the core had before its structure-of-arrays and SIMD rewrite:
+//! every vehicle of six scenarios, 1,000 steps each, within
 //! 1e-12. And the stepper is deterministic: the same world stepped twice,
 //! or a large one split across threads, gives the same bits.
 //!

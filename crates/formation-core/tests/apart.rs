@@ -1,4 +1,4 @@
-//! Issue 15, beyond the paper: with the vehicles pushing each other apart
+//! Beyond the paper: with the vehicles pushing each other apart
 //! (`gains.vehicle_repulsion`), no contact of any kind in the presets made
 //! for it, the formation still settling; without it, nothing changes.
 

@@ -19,7 +19,7 @@ NO_WAYPOINT = 0xFFFFFFFF
 _HEADER = struct.Struct("<4sIIIII QQdQ 5d II 4d 5Q")
 _VEHICLE = struct.Struct("<9dII")
 _FORCES = struct.Struct("<14dII")
-# Added at the end of a forces record (issue 15): the other vehicles' push.
+# Added at the end of a forces record: the other vehicles' push.
 _FORCES_VEHICLES = struct.Struct("<2d")
 
 
