@@ -1138,4 +1138,74 @@ mod tests {
             assert!(e.to_string().contains(&format!("got {n}")), "{e}");
         }
     }
+
+    /// The `[default: ...]` a flag's help ends with, brackets inside it
+    /// (`http://[::1]:*`) and all.
+    fn documented_default(help: &str) -> Option<String> {
+        let rest = &help[help.find("[default: ")? + "[default: ".len()..];
+        let mut depth = 1;
+        for (i, c) in rest.char_indices() {
+            depth += match c {
+                '[' => 1,
+                ']' => -1,
+                _ => 0,
+            };
+            if depth == 0 {
+                return Some(rest[..i].to_string());
+            }
+        }
+        None
+    }
+
+    /// Walks clap's own list of the flags: each has its environment
+    /// variable, and each `[default: V]` that names a value is the
+    /// default, as the code has it (the flag given V is the flag not
+    /// given). Defaults in words name no value to give, and are listed.
+    #[test]
+    fn every_documented_default_is_the_default() {
+        use clap::CommandFactory;
+        const IN_WORDS: &[(&str, &str)] = &[
+            ("step-threads", "the cores"),
+            ("recordings-max-age-seconds", "never"),
+            ("allowed-hosts", "none"),
+            ("nats-url", "no cluster"),
+            ("node-name", "the host name"),
+            ("auto-tokens-file", "none, such a server refuses to start; the container image sets /var/lib/formation/tokens"),
+        ];
+        let parse = |args: &[&str]| {
+            let mut all = vec!["formation-server"];
+            all.extend_from_slice(args);
+            ServeArgs::try_parse_from(&all).unwrap_or_else(|e| panic!("{args:?}: {e}")).into_config()
+        };
+        let alone = parse(&[]).unwrap();
+        let clustered = parse(&["--nats-url", "nats://127.0.0.1:4222"]).unwrap();
+        let (mut checked, mut in_words) = (0, 0);
+        for arg in ServeArgs::command().get_arguments() {
+            let Some(long) = arg.get_long().filter(|l| !["help", "version"].contains(l)) else { continue };
+            let env = format!("FORMATION_{}", long.replace('-', "_").to_uppercase());
+            assert_eq!(arg.get_env().and_then(|e| e.to_str()), Some(env.as_str()), "--{long}");
+            let help = arg.get_help().map(|h| h.to_string()).unwrap_or_default();
+            let Some(default) = documented_default(&help) else { continue };
+            if IN_WORDS.contains(&(long, default.as_str())) {
+                in_words += 1;
+                continue;
+            }
+            // "4096, also the most allowed": the value, then words.
+            let value = match default.split_once(", also ") {
+                Some((v, _)) => v.to_string(),
+                None => default.clone(),
+            };
+            let flag = format!("--{long}");
+            let (got, base) = if long.starts_with("nats-") {
+                (parse(&["--nats-url", "nats://127.0.0.1:4222", &flag, &value]), &clustered)
+            } else {
+                (parse(&[&flag, &value]), &alone)
+            };
+            let got = got.unwrap_or_else(|e| panic!("--{long} {value:?} (its documented default) is refused: {e}"));
+            assert_eq!(&got, base, "--{long}: the help says [default: {default}], which is not the default");
+            checked += 1;
+        }
+        assert_eq!(in_words, IN_WORDS.len(), "a default in words is no longer in the help; update IN_WORDS");
+        assert!(checked >= 30, "only {checked} documented defaults were checked");
+    }
 }
