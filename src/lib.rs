@@ -22,6 +22,7 @@ pub mod cluster;
 pub mod config;
 pub mod headless;
 pub mod http;
+pub mod os;
 pub mod probe;
 pub mod registry;
 pub mod session;
@@ -31,7 +32,7 @@ pub mod tokens_file;
 pub mod wire;
 
 pub use config::{Config, Limits};
-pub use registry::raise_fd_limit;
+pub use os::raise_fd_limit;
 
 use std::future::Future;
 use std::net::SocketAddr;

@@ -534,31 +534,3 @@ fn check_spec_limits(limits: &Limits, spec: &SessionSpec) -> Result<(), SessionE
     }
     Ok(())
 }
-
-/// Raises the soft limit on open files to the hard limit, so that a server
-/// with thousands of sockets does not run out. Returns the limit in force.
-pub fn raise_fd_limit() -> u64 {
-    #[cfg(unix)]
-    {
-        let mut lim = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
-        // SAFETY: getrlimit and setrlimit only read and write the struct we pass.
-        unsafe {
-            if libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) == 0 {
-                if lim.rlim_cur < lim.rlim_max {
-                    let raised = libc::rlimit { rlim_cur: lim.rlim_max, rlim_max: lim.rlim_max };
-                    if libc::setrlimit(libc::RLIMIT_NOFILE, &raised) == 0 {
-                        #[allow(clippy::unnecessary_cast)] // rlim_t is not u64 everywhere
-                        return raised.rlim_cur as u64;
-                    }
-                }
-                #[allow(clippy::unnecessary_cast)]
-                return lim.rlim_cur as u64;
-            }
-        }
-        0
-    }
-    #[cfg(not(unix))]
-    {
-        0
-    }
-}

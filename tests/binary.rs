@@ -101,10 +101,7 @@ async fn starts_with_the_demo_and_stops_on_sigterm() {
     let (stream, _) = tokio_tungstenite::connect_async(format!("ws://{addr}/v1/sessions/1/ws")).await.unwrap();
     let mut client = common::Ws { stream };
     assert!(client.next_of("state", Duration::from_secs(5)).await.is_some());
-    // SAFETY: signalling our own child.
-    unsafe {
-        libc::kill(child.id() as i32, libc::SIGTERM);
-    }
+    formation_server::os::terminate(child.id()).unwrap();
     let t = Instant::now();
     assert_eq!(client.close_code(Duration::from_secs(10)).await, Some(1001));
     let status = loop {
@@ -156,10 +153,7 @@ fn the_binary_prunes_a_recordings_folder_that_starts_over_budget() {
         }
         std::thread::sleep(Duration::from_millis(50));
     };
-    // SAFETY: signalling our own child.
-    unsafe {
-        libc::kill(child.id() as i32, libc::SIGTERM);
-    }
+    formation_server::os::terminate(child.id()).unwrap();
     assert!(child.wait().unwrap().success());
     assert_eq!(left, names[3..].to_vec(), "the newest two are kept, the oldest three deleted");
     assert!(mine.exists(), "a file that is not one of ours is never touched");
@@ -184,10 +178,7 @@ fn printed(child: &mut std::process::Child) -> (String, Vec<String>) {
 }
 
 fn sigterm_and_wait(child: &mut std::process::Child) -> std::process::ExitStatus {
-    // SAFETY: signalling our own child.
-    unsafe {
-        libc::kill(child.id() as i32, libc::SIGTERM);
-    }
+    formation_server::os::terminate(child.id()).unwrap();
     child.wait().unwrap()
 }
 

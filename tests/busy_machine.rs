@@ -88,8 +88,7 @@ async fn statuses(http: &reqwest::Client, base: &str, ids: &[u64]) -> Vec<Value>
 /// SIGTERM; how long the server took to exit, and whether it exited 0.
 fn terminate(mut s: Spawned) -> (Duration, bool) {
     let t = Instant::now();
-    // SAFETY: kill(2) with our own child's pid.
-    unsafe { libc::kill(s.process.id() as libc::pid_t, libc::SIGTERM) };
+    formation_server::os::terminate(s.process.id()).unwrap();
     let deadline = t + Duration::from_secs(30);
     loop {
         if let Some(status) = s.process.try_wait().unwrap() {

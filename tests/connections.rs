@@ -182,8 +182,7 @@ async fn a_flood_from_many_addresses_cannot_fill_every_place() {
 fn cpu_seconds(pid: u32) -> f64 {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
     let fields: Vec<&str> = stat.rsplit_once(')').unwrap().1.split_whitespace().collect();
-    // SAFETY: sysconf has no preconditions.
-    let ticks = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    let ticks = formation_server::os::clock_ticks_per_second();
     (fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap()) / ticks
 }
 
@@ -193,22 +192,14 @@ fn cpu_seconds(pid: u32) -> f64 {
 /// cannot raise.
 #[test]
 fn out_of_descriptors_the_server_backs_off_and_recovers() {
-    use std::os::unix::process::CommandExt;
     let dir = temp_dir("descriptors");
-    let args =
-        [std::ffi::OsStr::new("--header-read-timeout"), "2".as_ref(), "--recordings-dir".as_ref(), dir.as_os_str()];
-    let srv = spawn_server_with(args, |c| {
-        // SAFETY: only setrlimit, which is async-signal-safe, between fork and exec.
-        unsafe {
-            c.pre_exec(|| {
-                let limit = libc::rlimit { rlim_cur: 64, rlim_max: 64 };
-                if libc::setrlimit(libc::RLIMIT_NOFILE, &limit) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
-    });
+    // The shell lowers the limit, soft and hard, then becomes the server.
+    let mut command = std::process::Command::new("sh");
+    command
+        .args(["-c", "ulimit -n 64 && exec \"$0\" \"$@\"", env!("CARGO_BIN_EXE_formation-server")])
+        .args(["--listen", "127.0.0.1:0", "--no-demo", "true", "--header-read-timeout", "2", "--recordings-dir"])
+        .arg(&dir);
+    let srv = spawn_command(command);
     let addr: SocketAddr = srv.base.trim_start_matches("http://").parse().unwrap();
     let pid = srv.process.id();
     let rt = tokio::runtime::Runtime::new().unwrap();

@@ -125,7 +125,7 @@ fn rank(room: &str) -> u32 {
         "registry" => 4,
         "cluster" => 5,
         "http" => 6,
-        "headless" | "probe" => 0,
+        "headless" | "probe" | "os" => 0,
         "tokens_file" => 4,
         "lib" => 7,
         other => panic!("a room the layering does not know: {other}; give it its place in tests/layering.rs"),

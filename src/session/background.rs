@@ -28,7 +28,7 @@ fn pool() -> Option<&'static Sender<Job>> {
         for i in 0..threads {
             let rx = rx.clone();
             let spawned = std::thread::Builder::new().name(format!("bulk-step-{i}")).spawn(move || {
-                nice_this_thread(NICE);
+                crate::os::nice_this_thread(NICE);
                 loop {
                     // The lock is held only while waiting for a job.
                     let job = match rx.lock() {
@@ -74,18 +74,4 @@ pub(super) async fn run<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'stati
         Ok(Err(panic)) => std::panic::resume_unwind(panic),
         Err(_) => panic!("a bulk-stepping thread dropped its work"),
     }
-}
-
-/// Lowers the calling thread's priority to nice `n` (on Linux a thread's
-/// nice value is its own; elsewhere this does nothing).
-pub fn nice_this_thread(n: i32) {
-    #[cfg(target_os = "linux")]
-    // SAFETY: setpriority with the calling thread's own id acts on that
-    // thread only.
-    unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::setpriority(libc::PRIO_PROCESS, tid, n);
-    }
-    #[cfg(not(target_os = "linux"))]
-    let _ = n;
 }

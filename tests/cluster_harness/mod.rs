@@ -186,9 +186,7 @@ impl Node {
     /// returns whether it exited successfully.
     pub fn terminate(&mut self, within: Duration) -> bool {
         let Some(mut c) = self.child.take() else { return false };
-        unsafe {
-            libc::kill(c.id() as i32, libc::SIGTERM);
-        }
+        let _ = formation_server::os::terminate(c.id());
         let deadline = Instant::now() + within;
         loop {
             if let Some(status) = c.try_wait().unwrap() {

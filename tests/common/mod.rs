@@ -252,7 +252,9 @@ where
     spawn_command(command)
 }
 
-fn spawn_command(mut command: std::process::Command) -> Spawned {
+/// Starts `command`, a server that prints where it listens, and reads
+/// that from its first line.
+pub fn spawn_command(mut command: std::process::Command) -> Spawned {
     use std::io::BufRead;
     command.env("RUST_LOG", "warn").stdout(std::process::Stdio::piped());
     let mut process = command.spawn().expect("the server binary starts");

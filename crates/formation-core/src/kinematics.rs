@@ -15,6 +15,9 @@
 //! them again in scalar code; in the scenarios we run, that is almost none.
 //!
 //! [`rk4_step`]: super::vehicle::rk4_step
+// The core's one module with unsafe code: the AVX2 step, entered only
+// on a CPU that has AVX2.
+#![allow(unsafe_code)]
 
 use std::f64::consts::{FRAC_2_PI, PI, TAU};
 use std::ops::{Add, Div, Mul, Neg, Sub};

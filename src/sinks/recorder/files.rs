@@ -54,7 +54,6 @@ pub enum LockError {
 /// it. Creates the folder if need be.
 pub fn lock_folder(dir: &Path) -> Result<FolderLock, LockError> {
     use std::io::Write;
-    use std::os::fd::AsRawFd;
     std::fs::create_dir_all(dir).map_err(|e| LockError::Unusable(format!("creating {}: {e}", dir.display())))?;
     let path = dir.join(".lock");
     let mut file = std::fs::OpenOptions::new()
@@ -64,8 +63,12 @@ pub fn lock_folder(dir: &Path) -> Result<FolderLock, LockError> {
         .truncate(false)
         .open(&path)
         .map_err(|e| LockError::Unusable(format!("opening {}: {e}", path.display())))?;
-    // SAFETY: flock on a descriptor this function owns.
-    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+    // An exclusive advisory lock (flock on Linux), released when the file
+    // is closed: by this server's exit, however it ends.
+    if let Err(e) = file.try_lock() {
+        if let std::fs::TryLockError::Error(e) = e {
+            return Err(LockError::Unusable(format!("locking {}: {e}", path.display())));
+        }
         let mut holder = String::new();
         let _ = file.read_to_string(&mut holder);
         let holder = holder.trim();

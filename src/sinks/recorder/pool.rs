@@ -293,20 +293,10 @@ impl Drop for Recorder {
 /// Linux a thread's policy and nice value are its own, so this lowers only
 /// the writer thread.
 fn lower_priority(priority: WriterPriority) {
-    #[cfg(target_os = "linux")]
-    // SAFETY: sched_setscheduler with pid 0, and setpriority with the
-    // thread's own id, act on the calling thread only.
-    unsafe {
-        match priority {
-            WriterPriority::Idle => {
-                let param = libc::sched_param { sched_priority: 0 };
-                libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
-            }
-            WriterPriority::Low => crate::session::background::nice_this_thread(10),
-        }
+    match priority {
+        WriterPriority::Idle => crate::os::idle_this_thread(),
+        WriterPriority::Low => crate::os::nice_this_thread(10),
     }
-    #[cfg(not(target_os = "linux"))]
-    let _ = priority;
 }
 
 /// One recording as a worker holds it.

@@ -258,8 +258,7 @@ fn proc_usage(pid: &str) -> Option<(f64, u64)> {
     let after = stat.rsplit_once(')')?.1;
     let f: Vec<&str> = after.split_whitespace().collect();
     let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
-    // SAFETY: sysconf has no preconditions.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    let hz = formation_server::os::clock_ticks_per_second();
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
     let rss_kb: u64 =
         status.lines().find_map(|l| l.strip_prefix("VmRSS:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
@@ -788,10 +787,7 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
     }
     let started_any = !children.is_empty();
     for c in children.iter_mut() {
-        // SAFETY: kill with a pid we own.
-        unsafe {
-            libc::kill(c.id() as i32, libc::SIGTERM);
-        }
+        let _ = formation_server::os::terminate(c.id());
     }
     let t = Instant::now();
     for c in children.iter_mut() {
@@ -843,10 +839,10 @@ fn main() -> std::process::ExitCode {
         }
     };
     let nice = args.nice;
-    formation_server::session::background::nice_this_thread(nice);
+    formation_server::os::nice_this_thread(nice);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(args.threads.max(1))
-        .on_thread_start(move || formation_server::session::background::nice_this_thread(nice))
+        .on_thread_start(move || formation_server::os::nice_this_thread(nice))
         .enable_all()
         .build()
         .expect("runtime");
