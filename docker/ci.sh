@@ -6,6 +6,7 @@
 #   bash docker/ci.sh bases    # podman and the base images only
 #   bash docker/ci.sh build    # the same, then docker/Dockerfile as it is
 #   bash docker/ci.sh check    # runs the image and checks it; exits 1 on any FAIL
+#   bash docker/ci.sh compose  # docker/compose.yaml with podman-compose: one server, the cluster
 #
 # The base images (debian:bookworm-slim, and the rust: image the
 # Dockerfile names) are pulled when a registry answers, and otherwise made
@@ -311,9 +312,67 @@ check() {
     [ "$FAILED" = 0 ]
 }
 
+# ---------------------------------------------------------------- compose
+# docker/compose.yaml as its comments say, with podman-compose (Docker
+# Compose v2 is the target; podman-compose 1.0.3 is what Debian has): the
+# single server, then the cluster profile's NATS and three nodes. A copy
+# of the file publishes the ports on loopback only, at 18490 and up.
+compose() {
+    podman image exists "$IMAGE" || die "no image $IMAGE: run 'bash docker/ci.sh build' first"
+    command -v podman-compose >/dev/null || die "podman-compose is not installed"
+    exec 3>&2 2>>"$STATE/podman.log"
+    SAY_FD=3
+    # The cluster's NATS: a stand-in from Debian's nats-server when no
+    # registry has nats:2.10-alpine.
+    local nats
+    nats=$(awk '$1 == "image:" && $2 ~ /^nats:/ {print $2; exit}' docker/compose.yaml)
+    if ! have "$nats" && ! pull "$nats"; then
+        printf 'FROM %s\nRUN apt-get update && apt-get install -y --no-install-recommends nats-server && rm -rf /var/lib/apt/lists/*\nENTRYPOINT ["nats-server"]\n' "$BASE" >"$STATE/nats.Containerfile"
+        podman build -q --pull=never -t "localhost/$nats" -f "$STATE/nats.Containerfile" "$STATE" >/dev/null || die "making $nats failed"
+        podman tag "localhost/$nats" "docker.io/library/$nats"
+    fi
+    local file="$STATE/compose.yaml" project=fcompose
+    sed -e "s|context: \.\.|context: $PWD|" -e 's|"8080:8080"|"127.0.0.1:18490:8080"|' \
+        -e 's|"808\([1-3]\):8080"|"127.0.0.1:1849\1:8080"|' docker/compose.yaml >"$file"
+    local pc=(podman-compose -p "$project" -f "$file")
+    "${pc[@]}" down -v >/dev/null 2>&1 || true
+    trap '"${pc[@]}" down -v >/dev/null 2>&1 || true' EXIT
+    local token
+
+    "${pc[@]}" up -d formation >>"$STATE/compose.log" 2>&1
+    expect "compose: 'up formation' serves /healthz" wait_up "http://127.0.0.1:18490/healthz"
+    token=$(podman logs "${project}_formation_1" 2>/dev/null | awk '$1 == "admin" && $2 == "token" {print $3; exit}')
+    expect "compose: the first start's token is in the logs, and lets in" \
+        [ "$(status "http://127.0.0.1:18490/v1/sessions")/$(status -H "Authorization: Bearer $token" "http://127.0.0.1:18490/v1/sessions")" = 401/200 ]
+    "${pc[@]}" down -v >>"$STATE/compose.log" 2>&1
+
+    "${pc[@]}" up -d nats node-a node-b node-c >>"$STATE/compose.log" 2>&1
+    local n up=1
+    for n in 1 2 3; do wait_up "http://127.0.0.1:1849$n/healthz" || up=; done
+    expect "compose cluster: nats and three nodes serve /healthz" [ -n "$up" ]
+    token=$(podman logs "${project}_node-a_1" 2>/dev/null | awk '$1 == "admin" && $2 == "token" {print $3; exit}')
+    lists() { # every node lets node-a's token in and lists the demo, run by node-a
+        local n
+        for n in 1 2 3; do
+            curl -fsS -H "Authorization: Bearer $token" "http://127.0.0.1:1849$n/v1/sessions" | grep -q '"node":"node-a"' || return 1
+        done
+    }
+    local seen=
+    for _ in $(seq 1 20); do lists && { seen=1; break; }; sleep 0.5; done
+    expect "compose cluster: node-a's token lets in on every node, and every node lists its demo" [ -n "$seen" ]
+    "${pc[@]}" down -v >>"$STATE/compose.log" 2>&1
+    trap - EXIT
+
+    echo
+    echo "compose checks of docker/compose.yaml (podman-compose; its output in $STATE/compose.log):"
+    printf '  %s\n' "${RESULTS[@]}"
+    [ "$FAILED" = 0 ]
+}
+
 case "${1:-}" in
     bases) bases ;;
     build) build ;;
     check) check ;;
-    *) echo "usage: bash docker/ci.sh build|check" >&2; exit 2 ;;
+    compose) compose ;;
+    *) echo "usage: bash docker/ci.sh bases|build|check|compose" >&2; exit 2 ;;
 esac
