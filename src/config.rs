@@ -1170,7 +1170,10 @@ mod tests {
             ("allowed-hosts", "none"),
             ("nats-url", "no cluster"),
             ("node-name", "the host name"),
-            ("auto-tokens-file", "none, such a server refuses to start; the container image sets /var/lib/formation/tokens"),
+            (
+                "auto-tokens-file",
+                "none, such a server refuses to start; the container image sets /var/lib/formation/tokens",
+            ),
         ];
         let parse = |args: &[&str]| {
             let mut all = vec!["formation-server"];
