@@ -361,6 +361,7 @@ compose() {
     for _ in $(seq 1 20); do lists && { seen=1; break; }; sleep 0.5; done
     expect "compose cluster: node-a's token lets in on every node, and every node lists its demo" [ -n "$seen" ]
     "${pc[@]}" down -v >>"$STATE/compose.log" 2>&1
+    podman network rm -f "${project}_default" >/dev/null 2>&1 || true
     trap - EXIT
 
     echo
