@@ -70,11 +70,10 @@ pub async fn start(listener: TcpListener, mut config: Config) -> std::io::Result
     if let (true, Some(path)) = (config.auth.wanted_on(addr), config.auto_tokens_file.clone()) {
         let loaded = tokens_file::load_or_make(&path)
             .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("--auto-tokens-file: {e}")))?;
-        let insecure_no_auth = config.auth.insecure_no_auth;
+        // `wanted_on` held, so insecure_no_auth is off, as Auth::new leaves it.
         config.auth = config::Auth::new(loaded.tokens).map_err(|e| {
             std::io::Error::new(std::io::ErrorKind::InvalidData, format!("--auto-tokens-file: {}: {e}", path.display()))
         })?;
-        config.auth.insecure_no_auth = insecure_no_auth;
         tracing::info!(file = %path.display(), made = loaded.made.is_some(), "API tokens from the auto tokens file");
         auto_tokens = Some(AutoTokens { file: path, made: loaded.made });
     }

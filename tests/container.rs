@@ -138,13 +138,14 @@ fn the_build_context_sends_what_is_copied_and_no_secrets() {
     let ignore = read(".dockerignore");
     let lines: Vec<&str> = ignore.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).collect();
     assert_eq!(lines.first(), Some(&"*"), ".dockerignore should start by excluding everything");
+    let copied = copied();
     let let_in: BTreeSet<String> =
         lines.iter().filter_map(|l| l.strip_prefix('!')).map(|l| l.trim_end_matches('/').to_string()).collect();
-    for c in copied() {
-        assert!(let_in.contains(&c), "docker/Dockerfile copies {c}, which .dockerignore does not let in");
+    for c in &copied {
+        assert!(let_in.contains(c), "docker/Dockerfile copies {c}, which .dockerignore does not let in");
     }
     for c in &let_in {
-        assert!(copied().contains(c), ".dockerignore lets in {c}, which docker/Dockerfile does not copy");
+        assert!(copied.contains(c), ".dockerignore lets in {c}, which docker/Dockerfile does not copy");
     }
     for secret in ["docker/tokens", "**/target"] {
         assert!(lines.contains(&secret), ".dockerignore does not name {secret}");
