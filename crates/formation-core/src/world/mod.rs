@@ -1,0 +1,332 @@
+//! The world: vehicles, formation, obstacles and leader, advanced one step at
+//! a time. Commands between steps change the leader, the obstacles or the
+//! gains; each is validated first and either applies whole or not at all.
+
+mod sensing;
+mod spec;
+mod step;
+mod views;
+
+use std::sync::Arc;
+
+use rustc_hash::FxHashSet;
+
+use crate::contacts::{ContactTracker, NeighbourList};
+use crate::formation::Formation;
+use crate::geometry::Vec2;
+use crate::kinematics::{sin_cos, ForceArrays, Kinematics};
+use crate::leader::{LeaderError, LeaderMode, LeaderState, VirtualLeader};
+use crate::metrics::{Metrics, SimEvent};
+use crate::obstacles::{ObstacleError, ObstacleId, ObstacleSet, ObstacleShape};
+use crate::params::{Gains, LeaderParameters, ParameterError, SimParameters, MAX_MAGNITUDE};
+use crate::vehicle::VehicleState;
+
+pub use spec::{SpecError, VehicleStatus, WorldSpec};
+use step::PARALLEL_SHARE;
+pub use step::{Job, Parallel};
+pub use views::{Forces, PointIter, Points, VehicleIter, Vehicles};
+
+/// One simulated formation.
+///
+/// Its fields fall in three groups: the **state**, which with the
+/// parameters decides every later step (and is what a copy of a world
+/// must carry); what is **derived** from the state after each step, for
+/// the next step and for readers; and **scratch**, which means nothing
+/// between steps and is kept only so that a step allocates nothing.
+pub struct World {
+    // ----- State -----
+    params: SimParameters,
+    formation: Formation,
+    obstacles: ObstacleSet,
+    leader: VirtualLeader,
+    tick: u64,
+    time: f64,
+    /// Tick and time at the last change of `dt`; time is counted from them
+    /// as a product, not a running sum, so that it does not drift.
+    epoch: (u64, f64),
+    /// Every vehicle's kinematic state.
+    now: Kinematics,
+    status: Vec<VehicleStatus>,
+    /// How many vehicles are not `Ok`.
+    faulted: usize,
+    /// The contacts under way, whose start was an event already.
+    vv_active: FxHashSet<(u32, u32)>,
+    vo_active: FxHashSet<(u32, ObstacleId)>,
+    metrics: Metrics,
+    /// What runs a large world's shares of a step at once, if anything.
+    parallel: Option<Arc<dyn Parallel>>,
+
+    // ----- Derived from the state -----
+    /// Each vehicle's leader offset as the vectorised step reads it, and
+    /// whether it has one; 1 for each vehicle whose status is `Ok`.
+    lead_dx: Vec<f64>,
+    lead_dy: Vec<f64>,
+    lead_on: Vec<u8>,
+    ok: Vec<u8>,
+    /// Raw obstacle force at the current handle point and the number sensed.
+    ob_x: Vec<f64>,
+    ob_y: Vec<f64>,
+    ob_sensed: Vec<u32>,
+    /// Whether the obstacle arrays hold the nothing of an empty scene.
+    sensed_nothing: bool,
+    /// Clearance of each body disc, `INFINITY` when nothing is in range.
+    clearance: Vec<f64>,
+    error: Vec<f64>,
+    forces: ForceArrays,
+    /// The obstacles changed since they were last sensed.
+    obstacles_dirty: bool,
+    /// The push's gains changed since it was last computed.
+    push_dirty: bool,
+    /// With `gains.vehicle_repulsion`: the other vehicles' push at each
+    /// handle point, and the vehicles near enough to push each (which then
+    /// give the contacts too, in place of `contact_tracker`).
+    vv_x: Vec<f64>,
+    vv_y: Vec<f64>,
+    neighbours: NeighbourList,
+    /// The body centres, as the push's pass reads them.
+    centres: Vec<Vec2>,
+    /// The events of the last step.
+    events: Vec<SimEvent>,
+
+    // ----- Scratch -----
+    /// The next state, swapped in after each step, and the vehicles the
+    /// vectorised step handed back.
+    next: Kinematics,
+    handed_back: Vec<u8>,
+    contact_tracker: ContactTracker,
+    /// The pairs the push's pass found touching, and the contacts of the
+    /// new state before they are compared with the active ones.
+    vv_touching: Vec<(u32, u32)>,
+    vv_next: FxHashSet<(u32, u32)>,
+    vo_next: FxHashSet<(u32, ObstacleId)>,
+}
+
+impl World {
+    pub fn new(spec: WorldSpec) -> Result<Self, SpecError> {
+        let WorldSpec { params, vehicles, formation, obstacles: obstacle_list, leader_position, leader_mode } = spec;
+        params.validate()?;
+        let formation = Formation::new(formation)?;
+        if vehicles.len() != formation.len() {
+            return Err(SpecError::VehicleCount { vehicles: vehicles.len(), formation: formation.len() });
+        }
+        for (index, v) in vehicles.iter().enumerate() {
+            for (field, value) in [("x", v.x), ("y", v.y), ("theta", v.theta), ("speed", v.speed), ("omega", v.omega)] {
+                if !value.is_finite() || value.abs() > MAX_MAGNITUDE {
+                    return Err(SpecError::Vehicle {
+                        index,
+                        field,
+                        message: format!("must be finite and at most {MAX_MAGNITUDE:e} in size, got {value}"),
+                    });
+                }
+            }
+        }
+        let mut obstacles = ObstacleSet::new(Self::reach(&params));
+        for (index, (id, shape)) in obstacle_list.into_iter().enumerate() {
+            obstacles.insert(id, shape).map_err(|error| SpecError::Obstacle { index, error })?;
+        }
+        if !(leader_position.x.is_finite() && leader_position.y.is_finite()) || leader_position.amax() > MAX_MAGNITUDE {
+            return Err(SpecError::Leader(LeaderError { field: "position".into(), message: "must be finite".into() }));
+        }
+        let mut leader = VirtualLeader::new(leader_position, params.leader);
+        leader.set_mode(leader_mode, 0.0).map_err(SpecError::Leader)?;
+
+        let n = vehicles.len();
+        let mut world = World {
+            params,
+            formation,
+            obstacles,
+            leader,
+            tick: 0,
+            time: 0.0,
+            epoch: (0, 0.0),
+            now: Kinematics::zeros(n),
+            status: vec![VehicleStatus::Ok; n],
+            faulted: 0,
+            ob_x: vec![0.0; n],
+            ob_y: vec![0.0; n],
+            ob_sensed: vec![0; n],
+            lead_dx: Vec::with_capacity(n),
+            lead_dy: Vec::with_capacity(n),
+            lead_on: Vec::with_capacity(n),
+            ok: vec![1; n],
+            sensed_nothing: false,
+            clearance: vec![f64::INFINITY; n],
+            error: vec![0.0; n],
+            forces: ForceArrays::zeros(n),
+            obstacles_dirty: false,
+            push_dirty: false,
+            handed_back: vec![0; n],
+            next: Kinematics::zeros(n),
+            parallel: None,
+            contact_tracker: ContactTracker::default(),
+            centres: Vec::with_capacity(n),
+            vv_x: vec![0.0; n],
+            vv_y: vec![0.0; n],
+            neighbours: NeighbourList::default(),
+            vv_touching: Vec::new(),
+            vv_active: FxHashSet::default(),
+            vv_next: FxHashSet::default(),
+            vo_active: FxHashSet::default(),
+            vo_next: FxHashSet::default(),
+            events: Vec::new(),
+            metrics: Metrics::default(),
+        };
+        let l = world.params.vehicle.handle_distance;
+        for d in &world.formation.leader_offset {
+            let d = d.unwrap_or_else(Vec2::zeros);
+            world.lead_dx.push(d.x);
+            world.lead_dy.push(d.y);
+        }
+        world.lead_on.extend(world.formation.leader_offset.iter().map(|d| d.is_some() as u8));
+        for (i, v) in vehicles.iter().enumerate() {
+            let v = VehicleState { theta: super::geometry::wrap_angle(v.theta), ..*v };
+            let (s, c) = sin_cos(v.theta);
+            world.now.set(i, v, c, s, l);
+        }
+        // Contacts present at the start become events of tick 0.
+        world.derive();
+        Ok(world)
+    }
+
+    /// How far the obstacle index must see from a handle point: the sensing
+    /// range for forces, and the axle's clearance within that range too.
+    fn reach(params: &SimParameters) -> f64 {
+        params.gains.sensing_range.max(params.vehicle.body_radius) + params.vehicle.handle_distance
+    }
+
+    // ----- Reading the world -----
+
+    pub fn params(&self) -> &SimParameters {
+        &self.params
+    }
+    pub fn formation(&self) -> &Formation {
+        &self.formation
+    }
+    pub fn obstacles(&self) -> &ObstacleSet {
+        &self.obstacles
+    }
+    pub fn leader(&self) -> LeaderState {
+        self.leader.state()
+    }
+    pub fn leader_position(&self) -> Vec2 {
+        self.leader.position()
+    }
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+    pub fn time(&self) -> f64 {
+        self.time
+    }
+    pub fn len(&self) -> usize {
+        self.now.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.now.len() == 0
+    }
+    /// Every vehicle's state.
+    pub fn vehicles(&self) -> Vehicles<'_> {
+        Vehicles { k: &self.now }
+    }
+    /// Every handle point `h`.
+    pub fn handle_points(&self) -> Points<'_> {
+        Points { x: &self.now.hx, y: &self.now.hy }
+    }
+    /// Every handle point's velocity `ḣ`.
+    pub fn handle_velocities(&self) -> Points<'_> {
+        Points { x: &self.now.hvx, y: &self.now.hvy }
+    }
+    pub fn status(&self) -> &[VehicleStatus] {
+        &self.status
+    }
+    /// Each vehicle's formation error (distance of its handle point from
+    /// where the formation puts it).
+    pub fn formation_errors(&self) -> &[f64] {
+        &self.error
+    }
+    /// Each vehicle's clearance, when an obstacle is within range.
+    pub fn clearance(&self, i: usize) -> Option<f64> {
+        self.clearance.get(i).copied().filter(|c| c.is_finite())
+    }
+    /// Where the formation currently puts each handle point.
+    pub fn target(&self, i: usize) -> Vec2 {
+        self.leader.position() + self.formation.shape()[i]
+    }
+    /// The forces of the last step (all zero before the first).
+    pub fn forces(&self) -> Forces<'_> {
+        Forces { f: &self.forces }
+    }
+    pub fn metrics(&self) -> &Metrics {
+        &self.metrics
+    }
+    /// The events of the last step (or of construction, before the first).
+    pub fn events(&self) -> &[SimEvent] {
+        &self.events
+    }
+
+    // ----- Commands -----
+
+    pub fn set_leader_mode(&mut self, mode: LeaderMode) -> Result<(), LeaderError> {
+        self.leader.set_mode(mode, self.time)
+    }
+
+    pub fn set_leader_limits(&mut self, limits: LeaderParameters) -> Result<(), ParameterError> {
+        limits.validate()?;
+        self.leader.set_limits(limits).map_err(|e| ParameterError::new(format!("leader.{}", e.field), e.message))?;
+        self.params.leader = limits;
+        Ok(())
+    }
+
+    pub fn set_gains(&mut self, gains: Gains) -> Result<(), ParameterError> {
+        gains.validate()?;
+        self.params.gains = gains;
+        self.obstacles.set_reach(Self::reach(&self.params));
+        self.obstacles_dirty = true;
+        self.push_dirty = true;
+        Ok(())
+    }
+
+    /// Changes the integration step from the next step on.
+    pub fn set_dt(&mut self, dt: f64) -> Result<(), ParameterError> {
+        SimParameters { dt, ..self.params }.validate()?;
+        self.params.dt = dt;
+        self.epoch = (self.tick, self.time);
+        Ok(())
+    }
+
+    pub fn add_obstacle(&mut self, id: ObstacleId, shape: ObstacleShape) -> Result<(), ObstacleError> {
+        self.obstacles.insert(id, shape)?;
+        self.obstacles_dirty = true;
+        Ok(())
+    }
+
+    pub fn replace_obstacle(&mut self, id: ObstacleId, shape: ObstacleShape) -> Result<(), ObstacleError> {
+        self.obstacles.replace(id, shape)?;
+        self.obstacles_dirty = true;
+        Ok(())
+    }
+
+    pub fn translate_obstacle(&mut self, id: ObstacleId, delta: Vec2) -> Result<(), ObstacleError> {
+        self.obstacles.translate(id, delta)?;
+        self.obstacles_dirty = true;
+        Ok(())
+    }
+
+    pub fn remove_obstacle(&mut self, id: ObstacleId) -> Result<ObstacleShape, ObstacleError> {
+        let shape = self.obstacles.remove(id)?;
+        self.obstacles_dirty = true;
+        Ok(shape)
+    }
+
+    /// Lets `runner` run a large world's step in shares at once (none to
+    /// step on the caller's thread alone). Worlds of fewer than 16,384
+    /// vehicles are stepped whole whatever it says. The results are the
+    /// same bits for any runner and any number of shares.
+    pub fn set_parallel(&mut self, runner: Option<Arc<dyn Parallel>>) {
+        self.parallel = runner;
+    }
+
+    /// How many shares a step of `n` vehicles is cut into.
+    fn shares(&self) -> usize {
+        self.parallel.as_ref().map_or(1, |p| p.threads()).min(self.len() / PARALLEL_SHARE).max(1)
+    }
+}
