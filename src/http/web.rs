@@ -29,6 +29,11 @@ pub const ASSETS: &[Asset] = &[
     asset!("app.js", "text/javascript; charset=utf-8"),
     asset!("dom.js", "text/javascript; charset=utf-8"),
     asset!("view.js", "text/javascript; charset=utf-8"),
+    asset!("view-camera.js", "text/javascript; charset=utf-8"),
+    asset!("view-drawing.js", "text/javascript; charset=utf-8"),
+    asset!("view-input.js", "text/javascript; charset=utf-8"),
+    asset!("view-plots.js", "text/javascript; charset=utf-8"),
+    asset!("view-settings.js", "text/javascript; charset=utf-8"),
     asset!("stream-worker.js", "text/javascript; charset=utf-8"),
 ];
 
