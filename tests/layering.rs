@@ -176,6 +176,63 @@ fn the_service_rooms_use_only_the_rooms_below_them() {
     assert!(!edges.contains_key("headless"), "headless uses {:?}", edges.get("headless"));
 }
 
+/// The layer of each file of `src/session/`: a file uses only the files
+/// of the layers below it. The actor and the wheel are one layer: the
+/// wheel ticks actors, and an actor parks itself on the wheel.
+fn session_layer(file: &str) -> u32 {
+    match file {
+        "command" | "decimation" | "sink" | "background" | "shares" => 0,
+        "shared" => 1,
+        "actor" | "wheel" => 2,
+        "handle" | "advance" => 3,
+        "mod" => 4,
+        other => {
+            panic!("a file of session/ the layering does not know: {other}; give it its layer in tests/layering.rs")
+        }
+    }
+}
+
+#[test]
+fn the_files_of_a_session_use_only_the_layers_below_them() {
+    let dir = root().join("src/session");
+    let mut files = Vec::new();
+    rust_files(&dir, &mut files);
+    let names: BTreeSet<String> =
+        files.iter().map(|f| f.file_stem().unwrap().to_string_lossy().into_owned()).filter(|n| n != "mod").collect();
+    let mut edges = 0;
+    for f in &files {
+        let from = f.file_stem().unwrap().to_string_lossy().into_owned();
+        let text = code(f);
+        // `super::file::Item` and `super::{file::Item, Item}`.
+        let mut used = BTreeSet::new();
+        for (i, _) in text.match_indices("super::") {
+            let rest = &text[i + "super::".len()..];
+            let list = match rest.strip_prefix('{') {
+                Some(inner) => inner[..inner.find('}').unwrap_or(inner.len())].to_string(),
+                None => rest.chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect(),
+            };
+            for item in list.split(',') {
+                let first = item.trim().split("::").next().unwrap_or("").to_string();
+                if names.contains(&first) {
+                    used.insert(first);
+                }
+            }
+        }
+        if from == "mod" {
+            continue;
+        }
+        for to in used {
+            edges += 1;
+            assert!(
+                session_layer(&to) < session_layer(&from)
+                    || matches!((from.as_str(), to.as_str()), ("actor", "wheel") | ("wheel", "actor")),
+                "session/{from}.rs uses session/{to}.rs, which is not below it"
+            );
+        }
+    }
+    assert!(edges >= 5, "too few uses were read ({edges}): is the parsing still right?");
+}
+
 #[test]
 fn the_routes_and_the_websocket_do_not_use_each_other() {
     let http = root().join("src/http");

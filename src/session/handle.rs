@@ -14,6 +14,7 @@ use formation_core::{LeaderMode, ObstacleId, ObstacleShape, Vec2, World};
 
 use super::actor::Actor;
 use super::command::{Command, Reply, Request};
+use super::shared::Shared;
 use super::wheel::Wheels;
 use super::{AdvanceOrder, Applied, Described, Failure, Pacing, SessionError, SessionLimits, Sink, Source, Update};
 use crate::telemetry::Telemetry;
@@ -25,100 +26,59 @@ const COMMAND_QUEUE: usize = 256;
 /// A cheap handle to a running (or ended) session.
 #[derive(Clone)]
 pub struct SessionHandle {
-    inner: Arc<Inner>,
-}
-
-pub(super) struct Inner {
-    pub id: u64,
-    name: Mutex<Option<String>>,
-    pub preset: Option<String>,
-    pub created_at_ms: u64,
-    /// The complete spec the session was created from.
-    pub spec: SessionSpec,
-    pub vehicles: usize,
-    commands: mpsc::Sender<Request>,
-    /// The latest tick and sim time (f64 bits), updated every tick.
-    tick: AtomicU64,
-    sim_time_bits: AtomicU64,
-    /// Obstacles now, updated before each command is answered.
-    obstacles: AtomicUsize,
-    cancel: CancellationToken,
-    /// Set once the token fires; the session checks it between steps, so
-    /// that a tick costs no lock on the token.
-    stopping: AtomicBool,
-    /// Why the task failed, once it has.
-    failure: Mutex<Option<String>>,
-}
-
-impl Inner {
-    pub(super) fn set_clock(&self, tick: u64, sim_time: f64) {
-        self.tick.store(tick, Ordering::Release);
-        self.sim_time_bits.store(sim_time.to_bits(), Ordering::Release);
-    }
-
-    pub(super) fn set_obstacles(&self, n: usize) {
-        self.obstacles.store(n, Ordering::Release);
-    }
-
-    pub(super) fn stopping(&self) -> bool {
-        self.stopping.load(Ordering::Acquire)
-    }
-
-    pub(super) fn set_name(&self, name: String) {
-        *self.name.lock().expect("the name lock is never poisoned") = Some(name);
-    }
+    shared: Arc<Shared>,
 }
 
 impl SessionHandle {
     pub fn id(&self) -> u64 {
-        self.inner.id
+        self.shared.id
     }
 
     pub fn name(&self) -> Option<String> {
-        self.inner.name.lock().expect("the name lock is never poisoned").clone()
+        self.shared.name.lock().expect("the name lock is never poisoned").clone()
     }
 
     pub fn preset(&self) -> Option<&str> {
-        self.inner.preset.as_deref()
+        self.shared.preset.as_deref()
     }
 
     /// Wall-clock creation time, milliseconds since the Unix epoch.
     pub fn created_at_ms(&self) -> u64 {
-        self.inner.created_at_ms
+        self.shared.created_at_ms
     }
 
     pub fn spec(&self) -> &SessionSpec {
-        &self.inner.spec
+        &self.shared.spec
     }
 
     pub fn vehicles(&self) -> usize {
-        self.inner.vehicles
+        self.shared.vehicles
     }
 
     /// The latest tick and its sim time.
     /// How many obstacles the session has, as of its last answered command.
     pub fn obstacle_count(&self) -> usize {
-        self.inner.obstacles.load(Ordering::Acquire)
+        self.shared.obstacles.load(Ordering::Acquire)
     }
 
     pub fn clock(&self) -> (u64, f64) {
-        (self.inner.tick.load(Ordering::Acquire), f64::from_bits(self.inner.sim_time_bits.load(Ordering::Acquire)))
+        (self.shared.tick.load(Ordering::Acquire), f64::from_bits(self.shared.sim_time_bits.load(Ordering::Acquire)))
     }
 
     /// Ends the session; its sinks are finished.
     pub fn stop(&self) {
-        self.inner.cancel.cancel();
+        self.shared.cancel.cancel();
     }
 
     /// Resolves once the session's task has ended (after [`stop`](Self::stop),
     /// or a failure): its clock then holds its last tick.
     pub async fn stopped(&self) {
-        self.inner.commands.closed().await;
+        self.shared.commands.closed().await;
     }
 
     /// Why the session's task failed, if it did.
     pub fn failure(&self) -> Option<String> {
-        self.inner.failure.lock().expect("the failure lock is never poisoned").clone()
+        self.shared.failure.lock().expect("the failure lock is never poisoned").clone()
     }
 
     async fn ask<T>(&self, source: Source, command: impl FnOnce(Reply<T>) -> Command) -> Result<T, SessionError> {
@@ -128,7 +88,7 @@ impl SessionHandle {
                 self.failure().map_or_else(|| "the session has ended".into(), |e| format!("the session failed: {e}")),
             )
         };
-        match self.inner.commands.try_send(Request { command: command(reply), source }) {
+        match self.shared.commands.try_send(Request { command: command(reply), source }) {
             Ok(()) => {}
             Err(mpsc::error::TrySendError::Full(_)) => return Err(SessionError::Busy),
             Err(mpsc::error::TrySendError::Closed(_)) => return Err(gone()),
@@ -202,9 +162,9 @@ impl SessionHandle {
 
     /// Makes the session's task panic (fault injection); returns once it has.
     pub async fn fault(&self) {
-        if self.inner.commands.try_send(Request { command: Command::Fault, source: Source::Http }).is_ok() {
+        if self.shared.commands.try_send(Request { command: Command::Fault, source: Source::Http }).is_ok() {
             // Wait for the task to be gone, so the caller sees the failure.
-            self.inner.commands.closed().await;
+            self.shared.commands.closed().await;
         }
     }
 }
@@ -244,7 +204,7 @@ pub fn spawn(
 ) -> SessionHandle {
     let NewSession { id, name, preset, spec, world, pacing, limits, late_threshold, command_seq } = new;
     let (tx, rx) = mpsc::channel(COMMAND_QUEUE);
-    let inner = Arc::new(Inner {
+    let inner = Arc::new(Shared {
         id,
         name: Mutex::new(name),
         preset,
@@ -301,5 +261,5 @@ pub fn spawn(
             hook(&failure);
         }
     });
-    SessionHandle { inner }
+    SessionHandle { shared: inner }
 }

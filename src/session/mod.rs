@@ -6,8 +6,10 @@
 //! their own error bodies.
 //!
 //! - `command`: what a session can be asked, with core types.
+//! - `shared`: what the handles and the actor share (identity, clock, stop).
 //! - `handle`: [`SessionHandle`], typed methods over the command channel.
-//! - `actor`: the task: pacing on absolute deadlines, commands, advance.
+//! - `actor`: the task: pacing on absolute deadlines, commands.
+//! - `advance`: a paused session stepped on by a number of steps or to a time.
 //! - `sink`: the [`Sink`] trait and what a sink is offered.
 //! - `decimation`: the one rule for which ticks a consumer at a rate gets.
 //! - `background`: the threads unthrottled sessions and advances step on.
@@ -15,10 +17,12 @@
 //! - `shares`: the runner that steps one large world on several cores.
 
 mod actor;
+mod advance;
 pub mod background;
 mod command;
 mod decimation;
 mod handle;
+mod shared;
 mod shares;
 mod sink;
 mod wheel;
