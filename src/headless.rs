@@ -119,29 +119,52 @@ pub fn write_metrics_csv(t: &Trajectory, out: &mut impl Write) -> io::Result<()>
 const COLOURS: &[&str] =
     &["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f"];
 
+/// Where the plot is on the page: the world's lower-left corner `lo`
+/// at the margin, `s` pixels a unit, y up.
+struct Frame {
+    lo: Vec2,
+    hi: Vec2,
+    w: f64,
+    h: f64,
+    margin: f64,
+    s: f64,
+}
+
+impl Frame {
+    /// The frame that shows every sampled handle point and the leader,
+    /// with a margin of 8 % (at least 5 units).
+    fn fitting(t: &Trajectory) -> Frame {
+        let mut min = Vec2::new(f64::INFINITY, f64::INFINITY);
+        let mut max = -min;
+        let mut grow = |p: Vec2| {
+            min = min.inf(&p);
+            max = max.sup(&p);
+        };
+        for s in &t.samples {
+            grow(s.leader);
+            s.handles.iter().for_each(|h| grow(*h));
+        }
+        let (lo, hi) = (min, max);
+        let pad = ((hi - lo).amax() * 0.08).max(5.0);
+        let (lo, hi) = (lo - Vec2::new(pad, pad), hi + Vec2::new(pad, pad));
+        let (w, h) = (900.0, 900.0 * ((hi.y - lo.y) / (hi.x - lo.x)).clamp(0.4, 1.6));
+        let margin = 50.0;
+        let sx = (w - 2.0 * margin) / (hi.x - lo.x);
+        let sy = (h - 2.0 * margin) / (hi.y - lo.y);
+        Frame { lo, hi, w, h, margin, s: sx.min(sy) }
+    }
+
+    /// A world point on the page.
+    fn px(&self, p: Vec2) -> (f64, f64) {
+        (self.margin + (p.x - self.lo.x) * self.s, self.h - self.margin - (p.y - self.lo.y) * self.s)
+    }
+}
+
 /// Draws the obstacles, the leader's path, every vehicle's trajectory, the
 /// starts (filled) and the final formation with its links, as SVG.
 pub fn svg(t: &Trajectory, world: &World, title: &str) -> String {
-    let mut min = Vec2::new(f64::INFINITY, f64::INFINITY);
-    let mut max = -min;
-    let mut grow = |p: Vec2| {
-        min = min.inf(&p);
-        max = max.sup(&p);
-    };
-    for s in &t.samples {
-        grow(s.leader);
-        s.handles.iter().for_each(|h| grow(*h));
-    }
-    let (lo, hi) = (min, max);
-    let pad = ((hi - lo).amax() * 0.08).max(5.0);
-    let (lo, hi) = (lo - Vec2::new(pad, pad), hi + Vec2::new(pad, pad));
-    let (w, h) = (900.0, 900.0 * ((hi.y - lo.y) / (hi.x - lo.x)).clamp(0.4, 1.6));
-    let margin = 50.0;
-    let sx = (w - 2.0 * margin) / (hi.x - lo.x);
-    let sy = (h - 2.0 * margin) / (hi.y - lo.y);
-    let s = sx.min(sy);
-    let px = |p: Vec2| (margin + (p.x - lo.x) * s, h - margin - (p.y - lo.y) * s);
-
+    let f = Frame::fitting(t);
+    let (w, h, margin) = (f.w, f.h, f.margin);
     let mut o = String::new();
     let _ = writeln!(
         o,
@@ -154,121 +177,13 @@ pub fn svg(t: &Trajectory, world: &World, title: &str) -> String {
         w - 2.0 * margin,
         h - 2.0 * margin
     );
-    // Axes with ticks at round numbers.
-    let step = nice_step((hi - lo).amax() / 8.0);
-    let _ = writeln!(o, r##"<g stroke="#ddd" stroke-width="1">"##);
-    let mut x = (lo.x / step).ceil() * step;
-    while x <= hi.x {
-        let (a, _) = px(Vec2::new(x, lo.y));
-        let _ = writeln!(o, r#"<line x1="{a:.1}" y1="{margin}" x2="{a:.1}" y2="{:.1}"/>"#, h - margin);
-        let _ = writeln!(
-            o,
-            r##"<text x="{a:.1}" y="{:.1}" text-anchor="middle" stroke="none" fill="#555">{x}</text>"##,
-            h - margin + 16.0
-        );
-        x += step;
-    }
-    let mut y = (lo.y / step).ceil() * step;
-    while y <= hi.y {
-        let (_, b) = px(Vec2::new(lo.x, y));
-        let _ = writeln!(o, r#"<line x1="{margin}" y1="{b:.1}" x2="{:.1}" y2="{b:.1}"/>"#, w - margin);
-        let _ = writeln!(
-            o,
-            r##"<text x="{:.1}" y="{:.1}" text-anchor="end" stroke="none" fill="#555">{y}</text>"##,
-            margin - 6.0,
-            b + 4.0
-        );
-        y += step;
-    }
-    let _ = writeln!(o, "</g>");
+    axes(&mut o, &f);
     let _ = writeln!(o, r#"<g clip-path="url(#plot)">"#);
     for (_, shape) in world.obstacles().iter() {
-        let _ = writeln!(o, "{}", obstacle_svg(shape, &px, s));
+        let _ = writeln!(o, "{}", obstacle_svg(shape, &|p| f.px(p), f.s));
     }
-    // The leader's path as sampled, and its waypoints.
-    let path: Vec<String> = t
-        .samples
-        .iter()
-        .map(|p| {
-            let (a, b) = px(p.leader);
-            format!("{a:.1},{b:.1}")
-        })
-        .collect();
-    let _ = writeln!(
-        o,
-        r##"<polyline points="{}" fill="none" stroke="#0050ff" stroke-width="1.5" stroke-dasharray="6 3"/>"##,
-        path.join(" ")
-    );
-    if let LeaderMode::Path { waypoints, .. } = &world.leader().mode {
-        for wp in waypoints {
-            let (a, b) = px(*wp);
-            let _ =
-                writeln!(o, r##"<rect x="{:.1}" y="{:.1}" width="6" height="6" fill="#0050ff"/>"##, a - 3.0, b - 3.0);
-        }
-    }
-    let n = t.samples.first().map_or(0, |s| s.handles.len());
-    let stride = (n / 200).max(1);
-    for i in (0..n).step_by(stride) {
-        let c = COLOURS[i % COLOURS.len()];
-        let pts: Vec<String> = t
-            .samples
-            .iter()
-            .map(|p| {
-                let (a, b) = px(p.handles[i]);
-                format!("{a:.1},{b:.1}")
-            })
-            .collect();
-        let _ = writeln!(o, r#"<polyline points="{}" fill="none" stroke="{c}" stroke-width="1.2"/>"#, pts.join(" "));
-    }
-    if let (Some(first), Some(last)) = (t.samples.first(), t.samples.last()) {
-        let f = world.formation();
-        for i in (0..n).step_by(stride) {
-            for j in f.spec().vehicles[i].neighbours.iter().map(|l| l.index) {
-                let (a, b) = px(last.handles[i]);
-                let (c, d) = px(last.handles[j]);
-                let _ = writeln!(
-                    o,
-                    r##"<line x1="{a:.1}" y1="{b:.1}" x2="{c:.1}" y2="{d:.1}" stroke="#888" stroke-width="0.8"/>"##
-                );
-            }
-        }
-        let r = (world.params().vehicle.body_radius * s).max(2.5);
-        for i in (0..n).step_by(stride) {
-            let c = COLOURS[i % COLOURS.len()];
-            let (a, b) = px(first.handles[i]);
-            let _ = writeln!(o, r#"<circle cx="{a:.1}" cy="{b:.1}" r="{r:.1}" fill="{c}"/>"#);
-            let v = last.vehicles[i];
-            let (a, b) = px(v.position());
-            let (hx, hy) = px(last.handles[i]);
-            let _ = writeln!(
-                o,
-                r#"<circle cx="{a:.1}" cy="{b:.1}" r="{r:.1}" fill="white" stroke="{c}" stroke-width="1.5"/>"#
-            );
-            let _ = writeln!(
-                o,
-                r#"<line x1="{a:.1}" y1="{b:.1}" x2="{hx:.1}" y2="{hy:.1}" stroke="{c}" stroke-width="1.5"/>"#
-            );
-            if n <= 30 {
-                let _ = writeln!(
-                    o,
-                    r##"<text x="{:.1}" y="{:.1}" fill="#222">{}</text>"##,
-                    a + r + 2.0,
-                    b - r - 2.0,
-                    i + 1
-                );
-            }
-        }
-        let (a, b) = px(last.leader);
-        let _ = writeln!(
-            o,
-            r##"<path d="M{a:.1},{:.1} L{:.1},{:.1} L{:.1},{:.1} Z" fill="#0050ff"/>"##,
-            b - 7.0,
-            a - 6.0,
-            b + 5.0,
-            a + 6.0,
-            b + 5.0
-        );
-    }
+    leader_path(&mut o, &f, t, world);
+    formation(&mut o, &f, t, world);
     let _ = writeln!(o, "</g>");
     let _ = writeln!(
         o,
@@ -293,6 +208,122 @@ pub fn svg(t: &Trajectory, world: &World, title: &str) -> String {
     );
     let _ = writeln!(o, "</svg>");
     o
+}
+
+/// A grid with ticks at round numbers.
+fn axes(o: &mut String, f: &Frame) {
+    let (lo, hi, w, h, margin) = (f.lo, f.hi, f.w, f.h, f.margin);
+    let step = nice_step((hi - lo).amax() / 8.0);
+    let _ = writeln!(o, r##"<g stroke="#ddd" stroke-width="1">"##);
+    let mut x = (lo.x / step).ceil() * step;
+    while x <= hi.x {
+        let (a, _) = f.px(Vec2::new(x, lo.y));
+        let _ = writeln!(o, r#"<line x1="{a:.1}" y1="{margin}" x2="{a:.1}" y2="{:.1}"/>"#, h - margin);
+        let _ = writeln!(
+            o,
+            r##"<text x="{a:.1}" y="{:.1}" text-anchor="middle" stroke="none" fill="#555">{x}</text>"##,
+            h - margin + 16.0
+        );
+        x += step;
+    }
+    let mut y = (lo.y / step).ceil() * step;
+    while y <= hi.y {
+        let (_, b) = f.px(Vec2::new(lo.x, y));
+        let _ = writeln!(o, r#"<line x1="{margin}" y1="{b:.1}" x2="{:.1}" y2="{b:.1}"/>"#, w - margin);
+        let _ = writeln!(
+            o,
+            r##"<text x="{:.1}" y="{:.1}" text-anchor="end" stroke="none" fill="#555">{y}</text>"##,
+            margin - 6.0,
+            b + 4.0
+        );
+        y += step;
+    }
+    let _ = writeln!(o, "</g>");
+}
+
+/// The leader's path as sampled, and its waypoints.
+fn leader_path(o: &mut String, f: &Frame, t: &Trajectory, world: &World) {
+    let path: Vec<String> = t
+        .samples
+        .iter()
+        .map(|p| {
+            let (a, b) = f.px(p.leader);
+            format!("{a:.1},{b:.1}")
+        })
+        .collect();
+    let _ = writeln!(
+        o,
+        r##"<polyline points="{}" fill="none" stroke="#0050ff" stroke-width="1.5" stroke-dasharray="6 3"/>"##,
+        path.join(" ")
+    );
+    if let LeaderMode::Path { waypoints, .. } = &world.leader().mode {
+        for wp in waypoints {
+            let (a, b) = f.px(*wp);
+            let _ =
+                writeln!(o, r##"<rect x="{:.1}" y="{:.1}" width="6" height="6" fill="#0050ff"/>"##, a - 3.0, b - 3.0);
+        }
+    }
+}
+
+/// Every vehicle's trajectory (every n/200-th of a large formation), the
+/// starts, and the final formation with its links, headings and the leader.
+fn formation(o: &mut String, f: &Frame, t: &Trajectory, world: &World) {
+    let px = |p: Vec2| f.px(p);
+    let n = t.samples.first().map_or(0, |s| s.handles.len());
+    let stride = (n / 200).max(1);
+    for i in (0..n).step_by(stride) {
+        let c = COLOURS[i % COLOURS.len()];
+        let pts: Vec<String> = t
+            .samples
+            .iter()
+            .map(|p| {
+                let (a, b) = px(p.handles[i]);
+                format!("{a:.1},{b:.1}")
+            })
+            .collect();
+        let _ = writeln!(o, r#"<polyline points="{}" fill="none" stroke="{c}" stroke-width="1.2"/>"#, pts.join(" "));
+    }
+    let (Some(first), Some(last)) = (t.samples.first(), t.samples.last()) else {
+        return;
+    };
+    let formation = world.formation();
+    for i in (0..n).step_by(stride) {
+        for j in formation.spec().vehicles[i].neighbours.iter().map(|l| l.index) {
+            let (a, b) = px(last.handles[i]);
+            let (c, d) = px(last.handles[j]);
+            let _ = writeln!(
+                o,
+                r##"<line x1="{a:.1}" y1="{b:.1}" x2="{c:.1}" y2="{d:.1}" stroke="#888" stroke-width="0.8"/>"##
+            );
+        }
+    }
+    let r = (world.params().vehicle.body_radius * f.s).max(2.5);
+    for i in (0..n).step_by(stride) {
+        let c = COLOURS[i % COLOURS.len()];
+        let (a, b) = px(first.handles[i]);
+        let _ = writeln!(o, r#"<circle cx="{a:.1}" cy="{b:.1}" r="{r:.1}" fill="{c}"/>"#);
+        let v = last.vehicles[i];
+        let (a, b) = px(v.position());
+        let (hx, hy) = px(last.handles[i]);
+        let _ =
+            writeln!(o, r#"<circle cx="{a:.1}" cy="{b:.1}" r="{r:.1}" fill="white" stroke="{c}" stroke-width="1.5"/>"#);
+        let _ =
+            writeln!(o, r#"<line x1="{a:.1}" y1="{b:.1}" x2="{hx:.1}" y2="{hy:.1}" stroke="{c}" stroke-width="1.5"/>"#);
+        if n <= 30 {
+            let _ =
+                writeln!(o, r##"<text x="{:.1}" y="{:.1}" fill="#222">{}</text>"##, a + r + 2.0, b - r - 2.0, i + 1);
+        }
+    }
+    let (a, b) = px(last.leader);
+    let _ = writeln!(
+        o,
+        r##"<path d="M{a:.1},{:.1} L{:.1},{:.1} L{:.1},{:.1} Z" fill="#0050ff"/>"##,
+        b - 7.0,
+        a - 6.0,
+        b + 5.0,
+        a + 6.0,
+        b + 5.0
+    );
 }
 
 fn obstacle_svg(shape: &ObstacleShape, px: &impl Fn(Vec2) -> (f64, f64), scale: f64) -> String {
