@@ -7,6 +7,7 @@
 //! (a `watch`), so a slow client skips frames instead of queueing them, and
 //! a client that accepts nothing for the stall timeout is closed.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
@@ -19,6 +20,7 @@ use futures_util::stream::SplitStream;
 use futures_util::StreamExt;
 use serde::Deserialize;
 use tokio::sync::{broadcast, mpsc};
+use tokio_util::sync::CancellationToken;
 
 use formation_core::ObstacleId;
 
@@ -33,7 +35,11 @@ use super::App;
 use crate::config::Role;
 use crate::registry::Entry;
 use crate::session::{Applied, Decimation, SessionError, Source, Update};
-use crate::wire::{Ack, ClientMessage, Description, FrameEncoding, RequestId, ServerMessage, SessionStatus, WsError};
+use crate::sinks::hub::{HubEvent, Snapshot, Viewer};
+use crate::telemetry::Telemetry;
+use crate::wire::{
+    Ack, ClientMessage, Description, EventWire, FrameEncoding, RequestId, ServerMessage, SessionStatus, WsError,
+};
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -126,18 +132,33 @@ async fn describe(entry: &Entry, stream: Stream) -> Result<(Utf8Bytes, u64), Ses
     Ok((encode(&msg), seq))
 }
 
+/// Why the connection ends: the close code and reason.
+type Close = (u16, &'static str);
+
+/// One connection's writer and what it keeps between messages.
+struct Connection {
+    session: Entry,
+    writer: Writer,
+    telemetry: Arc<Telemetry>,
+    viewer: Viewer,
+    dec: Decimator,
+    with_forces: bool,
+    encoding: FrameEncoding,
+    /// Events up to this sequence number are in the description sent.
+    event_floor: u64,
+    shutting_down: CancellationToken,
+}
+
 async fn client(socket: WebSocket, state: App, session: Entry, stream_as: Stream, role: Role) {
     let Stream { rate, forces, encoding } = stream_as;
     let (sink, stream) = socket.split();
     let cfg = state.config().clone();
     let mut writer = Writer::new(sink, cfg.ws_stall_timeout, state.shutdown_token().clone());
-    let telemetry = state.telemetry().clone();
     let mut events = session.hub.events();
     let mut states = session.hub.states();
-    let mut viewer = session.hub.viewer(rate, forces);
-    let mut with_forces = forces;
+    let viewer = session.hub.viewer(rate, forces);
 
-    let (mut event_floor, first) = match describe(&session, stream_as).await {
+    let (event_floor, first) = match describe(&session, stream_as).await {
         Ok((text, seq)) => (seq, text),
         Err(e) => {
             let _ = writer.send(Message::Text(error_message(None, e.into()))).await;
@@ -154,89 +175,45 @@ async fn client(socket: WebSocket, state: App, session: Entry, stream_as: Stream
     let reader = tokio::spawn(read(stream, state.clone(), session.clone(), control_tx, liveness.clone(), role));
     let mut ping = tokio::time::interval(cfg.ws_ping_interval);
     ping.tick().await;
-    let mut dec = Decimator::new(rate);
     let shutdown = state.shutdown_token().clone();
     let going_away = shutdown.clone().cancelled_owned();
     tokio::pin!(going_away);
+    let mut c = Connection {
+        session,
+        writer,
+        telemetry: state.telemetry().clone(),
+        viewer,
+        dec: Decimator::new(rate),
+        with_forces: forces,
+        encoding,
+        event_floor,
+        shutting_down: shutdown,
+    };
 
-    let (code, reason): (u16, &'static str) = loop {
-        tokio::select! {
+    let (code, reason): Close = loop {
+        let ended = tokio::select! {
             biased;
-            _ = &mut going_away => break (CLOSE_GOING_AWAY, "server shutting down"),
-            c = control.recv() => match c {
-                Some(Control::Send(text)) => {
-                    if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
+            _ = &mut going_away => Some((CLOSE_GOING_AWAY, "server shutting down")),
+            m = control.recv() => c.control(m).await,
+            e = events.recv() => c.event(e).await,
+            changed = states.changed() => match changed {
+                Err(_) => Some((CLOSE_NORMAL, "session ended")),
+                Ok(()) => {
+                    let snap = states.borrow_and_update().clone();
+                    c.state(&snap, &mut events).await
                 }
-                Some(Control::Ack(text, tick)) => {
-                    dec.force_from = Some(dec.force_from.map_or(tick, |t| t.min(tick)));
-                    if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
-                }
-                Some(Control::Subscribe { frame_rate_hz, forces, ack }) => {
-                    if let Some(r) = frame_rate_hz {
-                        dec.frame_rate_hz = r;
-                        viewer.set_rate(r);
-                    }
-                    if let Some(f) = forces { with_forces = f; viewer.set_forces(f); }
-                    if let Err(why) = writer.send(Message::Text(ack)).await { break stalled(&telemetry, why); }
-                }
-                Some(Control::Close(code, reason)) => break (code, reason),
-                None => break (CLOSE_NORMAL, ""),
             },
-            e = events.recv() => match e {
-                Ok(crate::sinks::hub::HubEvent { seq, text, event }) => {
-                    if seq <= event_floor { continue; }
-                    // A session moving on to another node has not ended.
-                    if matches!(event.event, crate::wire::EventWire::SessionEnded { .. }) && session.hub.is_moving() { continue; }
-                    if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
-                }
-                Err(broadcast::error::RecvError::Lagged(n)) => {
-                    // Too far behind the events: start again from a fresh description.
-                    telemetry.events_dropped.add(n);
-                    match describe(&session, Stream { rate: dec.frame_rate_hz, forces: with_forces, encoding }).await {
-                        Ok((text, seq)) => {
-                            event_floor = seq;
-                            if let Err(why) = writer.send(Message::Text(text)).await { break stalled(&telemetry, why); }
-                        }
-                        Err(_) => break (CLOSE_NORMAL, "session ended"),
-                    }
-                }
-                Err(broadcast::error::RecvError::Closed) => break (CLOSE_NORMAL, "session ended"),
-            },
-            changed = states.changed() => {
-                if changed.is_err() { break (CLOSE_NORMAL, "session ended"); }
-                let snap = states.borrow_and_update().clone();
-                match snap.status {
-                    SessionStatus::Ended if session.hub.is_moving() => break (CLOSE_MOVED, MOVED_REASON),
-                    SessionStatus::Failed | SessionStatus::Ended => {
-                        // Pass on the last events (the end, the failure), then close.
-                        while let Ok(crate::sinks::hub::HubEvent { seq, text, .. }) = events.try_recv() {
-                            if seq > event_floor && writer.send(Message::Text(text)).await.is_err() { break; }
-                        }
-                        if shutdown.is_cancelled() { break (CLOSE_GOING_AWAY, "server shutting down"); }
-                        break if snap.status == SessionStatus::Failed { (CLOSE_ERROR, "session failed") } else { (CLOSE_NORMAL, "session ended") };
-                    }
-                    _ => {}
-                }
-                let p = snap.pacing;
-                let tick_rate = p.paced().then_some(p.tick_rate_hz());
-                let (send, dropped) = dec.due(snap.frame.tick, snap.frame.command_seq, tick_rate, Instant::now());
-                telemetry.frames_dropped.add(dropped);
-                if send {
-                    let msg = match encoding {
-                        FrameEncoding::Json => Message::Text(snap.encoded(with_forces)),
-                        FrameEncoding::Binary => Message::Binary(snap.encoded_binary(with_forces)),
-                    };
-                    if let Err(why) = writer.send(msg).await { break stalled(&telemetry, why); }
-                    telemetry.frames_sent.inc();
-                }
-            }
             _ = ping.tick() => {
                 if liveness.unresponsive(cfg.ws_ping_interval) {
-                    telemetry.ws_closed_unresponsive.inc();
-                    break (CLOSE_POLICY, "no answer to pings");
+                    c.telemetry.ws_closed_unresponsive.inc();
+                    Some((CLOSE_POLICY, "no answer to pings"))
+                } else {
+                    c.send(Message::Ping(Default::default())).await
                 }
-                if let Err(why) = writer.send(Message::Ping(Default::default())).await { break stalled(&telemetry, why); }
             }
+        };
+        if let Some(close) = ended {
+            break close;
         }
     };
     reader.abort();
@@ -244,20 +221,119 @@ async fn client(socket: WebSocket, state: App, session: Entry, stream_as: Stream
         // The frames published while the writer was stuck were due too.
         let snap = states.borrow().clone();
         let p = snap.pacing;
-        if let (Some(last), false) = (dec.last_tick, p.paused || p.unthrottled) {
+        if let (Some(last), false) = (c.dec.last_tick, p.paused || p.unthrottled) {
             if let (true, missed) =
-                Decimation::new(p.tick_rate_hz(), dec.frame_rate_hz).due_since(last, snap.frame.tick)
+                Decimation::new(p.tick_rate_hz(), c.dec.frame_rate_hz).due_since(last, snap.frame.tick)
             {
                 if snap.frame.tick > last {
-                    telemetry.frames_dropped.add(missed + 1);
+                    c.telemetry.frames_dropped.add(missed + 1);
                 }
             }
         }
     }
     if reason != "stalled" && reason != "gone" {
-        writer.close(code, reason).await;
+        c.writer.close(code, reason).await;
     }
-    tracing::debug!(session = session.session.id(), code, reason, "websocket closed");
+    tracing::debug!(session = c.session.session.id(), code, reason, "websocket closed");
+}
+
+impl Connection {
+    /// Sends one message; `Some` when the connection must end.
+    async fn send(&mut self, m: Message) -> Option<Close> {
+        self.writer.send(m).await.err().map(|why| stalled(&self.telemetry, why))
+    }
+
+    /// What the reader handed over (`None`: the reader has ended).
+    async fn control(&mut self, c: Option<Control>) -> Option<Close> {
+        match c {
+            Some(Control::Send(text)) => self.send(Message::Text(text)).await,
+            Some(Control::Ack(text, tick)) => {
+                self.dec.force_from = Some(self.dec.force_from.map_or(tick, |t| t.min(tick)));
+                self.send(Message::Text(text)).await
+            }
+            Some(Control::Subscribe { frame_rate_hz, forces, ack }) => {
+                if let Some(r) = frame_rate_hz {
+                    self.dec.frame_rate_hz = r;
+                    self.viewer.set_rate(r);
+                }
+                if let Some(f) = forces {
+                    self.with_forces = f;
+                    self.viewer.set_forces(f);
+                }
+                self.send(Message::Text(ack)).await
+            }
+            Some(Control::Close(code, reason)) => Some((code, reason)),
+            None => Some((CLOSE_NORMAL, "")),
+        }
+    }
+
+    /// One of the session's events, passed on as the hub encoded it.
+    async fn event(&mut self, e: Result<HubEvent, broadcast::error::RecvError>) -> Option<Close> {
+        match e {
+            Ok(HubEvent { seq, text, event }) => {
+                if seq <= self.event_floor {
+                    return None;
+                }
+                // A session moving on to another node has not ended.
+                if matches!(event.event, EventWire::SessionEnded { .. }) && self.session.hub.is_moving() {
+                    return None;
+                }
+                self.send(Message::Text(text)).await
+            }
+            Err(broadcast::error::RecvError::Lagged(n)) => {
+                // Too far behind the events: start again from a fresh description.
+                self.telemetry.events_dropped.add(n);
+                let stream = Stream { rate: self.dec.frame_rate_hz, forces: self.with_forces, encoding: self.encoding };
+                match describe(&self.session, stream).await {
+                    Ok((text, seq)) => {
+                        self.event_floor = seq;
+                        self.send(Message::Text(text)).await
+                    }
+                    Err(_) => Some((CLOSE_NORMAL, "session ended")),
+                }
+            }
+            Err(broadcast::error::RecvError::Closed) => Some((CLOSE_NORMAL, "session ended")),
+        }
+    }
+
+    /// A new state of the session: sent when the client is due one, or
+    /// the end of the connection (after the last events) if the session
+    /// ended, failed or moved.
+    async fn state(&mut self, snap: &Snapshot, events: &mut broadcast::Receiver<HubEvent>) -> Option<Close> {
+        match snap.status {
+            SessionStatus::Ended if self.session.hub.is_moving() => return Some((CLOSE_MOVED, MOVED_REASON)),
+            SessionStatus::Failed | SessionStatus::Ended => {
+                // Pass on the last events (the end, the failure), then close.
+                while let Ok(HubEvent { seq, text, .. }) = events.try_recv() {
+                    if seq > self.event_floor && self.writer.send(Message::Text(text)).await.is_err() {
+                        break;
+                    }
+                }
+                if self.shutting_down.is_cancelled() {
+                    return Some((CLOSE_GOING_AWAY, "server shutting down"));
+                }
+                let failed = snap.status == SessionStatus::Failed;
+                return Some(if failed { (CLOSE_ERROR, "session failed") } else { (CLOSE_NORMAL, "session ended") });
+            }
+            _ => {}
+        }
+        let p = snap.pacing;
+        let tick_rate = p.paced().then_some(p.tick_rate_hz());
+        let (send, dropped) = self.dec.due(snap.frame.tick, snap.frame.command_seq, tick_rate, Instant::now());
+        self.telemetry.frames_dropped.add(dropped);
+        if !send {
+            return None;
+        }
+        let msg = match self.encoding {
+            FrameEncoding::Json => Message::Text(snap.encoded(self.with_forces)),
+            FrameEncoding::Binary => Message::Binary(snap.encoded_binary(self.with_forces)),
+        };
+        let ended = self.send(msg).await;
+        if ended.is_none() {
+            self.telemetry.frames_sent.inc();
+        }
+        ended
+    }
 }
 
 async fn read(
