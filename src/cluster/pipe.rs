@@ -277,43 +277,11 @@ impl Pipes {
     async fn run(self, name: String, far: String, pump: DuplexStream, mut rx: mpsc::UnboundedReceiver<Frame>) {
         let client = self.inner.client.clone();
         let stats = self.inner.stats.clone();
-        let (mut rd, mut wr) = tokio::io::split(pump);
+        let (mut rd, wr) = tokio::io::split(pump);
         // The writer passes the far end's bytes on and gives credit back.
         let granted = Arc::new(AtomicU64::new(0));
-        let (to_writer, mut writer_rx) = mpsc::unbounded_channel::<Option<Bytes>>();
-        let writer = {
-            let (client, far, granted) = (client.clone(), far.clone(), granted.clone());
-            tokio::spawn(async move {
-                let mut owed = 0u64;
-                while let Some(item) = writer_rx.recv().await {
-                    match item {
-                        Some(data) => {
-                            if wr.write_all(&data).await.is_err() {
-                                return false;
-                            }
-                            let cost = data.len() as u64 + FRAME_COST;
-                            granted.fetch_add(cost, Ordering::AcqRel);
-                            owed += cost;
-                            // A quarter of the window at a time: the far end
-                            // still has three quarters to send on meanwhile,
-                            // and a stream of small frames costs one credit
-                            // message per 256 KiB rather than one per frame.
-                            if owed >= WINDOW / 4 {
-                                if client.publish(far.clone(), Frame::Credit(owed).encode()).await.is_err() {
-                                    return false;
-                                }
-                                owed = 0;
-                            }
-                        }
-                        None => {
-                            let _ = wr.shutdown().await;
-                            return true;
-                        }
-                    }
-                }
-                true
-            })
-        };
+        let (to_writer, writer_rx) = mpsc::unbounded_channel::<Option<Bytes>>();
+        let writer = tokio::spawn(pass_on(wr, writer_rx, client.clone(), far.clone(), granted.clone()));
         let mut credit = WINDOW;
         let (mut seq_out, mut seq_in, mut received) = (0u64, 0u64, 0u64);
         let (mut local_done, mut far_done) = (false, false);
@@ -407,6 +375,46 @@ impl Pipes {
         }
         self.table().remove(&name);
     }
+}
+
+/// A pipe's writer: the far end's bytes (`Some`) into the local end until
+/// its end (`None`), counting what it took into `granted` and giving that
+/// back to the far end as credit. Returns whether the local end took all.
+async fn pass_on(
+    mut wr: tokio::io::WriteHalf<DuplexStream>,
+    mut rx: mpsc::UnboundedReceiver<Option<Bytes>>,
+    client: async_nats::Client,
+    far: String,
+    granted: Arc<AtomicU64>,
+) -> bool {
+    let mut owed = 0u64;
+    while let Some(item) = rx.recv().await {
+        match item {
+            Some(data) => {
+                if wr.write_all(&data).await.is_err() {
+                    return false;
+                }
+                let cost = data.len() as u64 + FRAME_COST;
+                granted.fetch_add(cost, Ordering::AcqRel);
+                owed += cost;
+                // A quarter of the window at a time: the far end
+                // still has three quarters to send on meanwhile,
+                // and a stream of small frames costs one credit
+                // message per 256 KiB rather than one per frame.
+                if owed >= WINDOW / 4 {
+                    if client.publish(far.clone(), Frame::Credit(owed).encode()).await.is_err() {
+                        return false;
+                    }
+                    owed = 0;
+                }
+            }
+            None => {
+                let _ = wr.shutdown().await;
+                return true;
+            }
+        }
+    }
+    true
 }
 
 #[cfg(test)]

@@ -161,6 +161,37 @@ pub fn listen(addr: SocketAddr) -> std::io::Result<TcpListener> {
     socket.listen(LISTEN_BACKLOG)
 }
 
+/// The next connection, or `None` once `token` is cancelled. A failed
+/// accept (out of descriptors, most often) waits for some to be given
+/// back, `backoff` doubling up to a second, rather than spin on the error.
+async fn accept(
+    listener: &TcpListener,
+    backoff: &mut Duration,
+    token: &CancellationToken,
+    telemetry: &Telemetry,
+) -> Option<(tokio::net::TcpStream, SocketAddr)> {
+    loop {
+        tokio::select! {
+            r = listener.accept() => match r {
+                Ok(c) => {
+                    *backoff = Duration::from_millis(5);
+                    return Some(c);
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, backoff_ms = backoff.as_millis() as u64, "accept failed");
+                    telemetry.accept_errors.inc();
+                    tokio::select! {
+                        _ = tokio::time::sleep(*backoff) => {}
+                        _ = token.cancelled() => return None,
+                    }
+                    *backoff = (*backoff * 2).min(Duration::from_secs(1));
+                }
+            },
+            _ = token.cancelled() => return None,
+        }
+    }
+}
+
 /// Serves `app` on `listener` until `token` is cancelled; then stops
 /// accepting and returns once every plain connection has finished its
 /// request (the caller bounds how long that may take). With `tls`, every
@@ -180,26 +211,8 @@ pub async fn serve(
     builder.http1().timer(TokioTimer::new()).header_read_timeout(limits.header_read_timeout);
     let mut backoff = Duration::from_millis(5);
     loop {
-        let (tcp, peer): (tokio::net::TcpStream, SocketAddr) = tokio::select! {
-            r = listener.accept() => match r {
-                Ok(c) => {
-                    backoff = Duration::from_millis(5);
-                    c
-                }
-                Err(e) => {
-                    // Out of descriptors, most often: wait for some to be
-                    // given back rather than spin on the error.
-                    tracing::warn!(error = %e, backoff_ms = backoff.as_millis() as u64, "accept failed");
-                    telemetry.accept_errors.inc();
-                    tokio::select! {
-                        _ = tokio::time::sleep(backoff) => {}
-                        _ = token.cancelled() => break,
-                    }
-                    backoff = (backoff * 2).min(Duration::from_secs(1));
-                    continue;
-                }
-            },
-            _ = token.cancelled() => break,
+        let Some((tcp, peer)) = accept(&listener, &mut backoff, &token, &telemetry).await else {
+            break;
         };
         let place = match counts.take(peer.ip(), &limits) {
             Ok((place, evicted)) => {

@@ -82,39 +82,7 @@ fn check(v: &mut Value, s: &Value, defs: &Map<String, Value>, path: &str) -> Res
     }
     for key in ["anyOf", "oneOf"] {
         if let Some(branches) = s.get(key).and_then(Value::as_array) {
-            // A tagged union: the branch the tag names (one with a wrong
-            // or missing tag is serde's to refuse, with the tags it knows).
-            let tags: Vec<Option<bool>> = branches.iter().map(|b| tag_matches(v, b, defs)).collect();
-            if tags.iter().any(Option::is_some) {
-                if let Some(i) = tags.iter().position(|t| *t == Some(true)) {
-                    check(v, &branches[i], defs, path)?;
-                }
-                continue;
-            }
-            // Otherwise the first branch the value fits is the one applied;
-            // when it fits none, the mismatch found deepest is the one told.
-            let mut best: Option<Mismatch> = None;
-            let mut fitted = false;
-            for b in branches {
-                let mut trial = v.clone();
-                match check(&mut trial, b, defs, path) {
-                    Ok(()) => {
-                        *v = trial;
-                        fitted = true;
-                        break;
-                    }
-                    Err(m) => {
-                        if best.as_ref().is_none_or(|b| m.path.len() > b.path.len()) {
-                            best = Some(m);
-                        }
-                    }
-                }
-            }
-            if !fitted {
-                if let Some(m) = best {
-                    return Err(m);
-                }
-            }
+            check_union(v, branches, defs, path)?;
         }
     }
     if let Some(all) = s.get("allOf").and_then(Value::as_array) {
@@ -122,6 +90,72 @@ fn check(v: &mut Value, s: &Value, defs: &Map<String, Value>, path: &str) -> Res
             check(v, b, defs, path)?;
         }
     }
+    check_type(v, s, path)?;
+    match v {
+        Value::Object(o) => {
+            let properties = s.get("properties").and_then(Value::as_object);
+            let additional = s.get("additionalProperties").filter(|a| a.is_object());
+            for (k, child) in o.iter_mut() {
+                if let Some(cs) = properties.and_then(|p| p.get(k)).or(additional) {
+                    check(child, cs, defs, &join(path, k))?;
+                }
+            }
+        }
+        Value::Array(a) => {
+            let prefix = s.get("prefixItems").and_then(Value::as_array);
+            let items = s.get("items").filter(|i| i.is_object());
+            for (i, child) in a.iter_mut().enumerate() {
+                if let Some(cs) = prefix.and_then(|p| p.get(i)).or(items) {
+                    check(child, cs, defs, &format!("{path}[{i}]"))?;
+                }
+            }
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+/// A value against the branches of an `anyOf` or `oneOf`.
+fn check_union(v: &mut Value, branches: &[Value], defs: &Map<String, Value>, path: &str) -> Result<(), Mismatch> {
+    // A tagged union: the branch the tag names (one with a wrong
+    // or missing tag is serde's to refuse, with the tags it knows).
+    let tags: Vec<Option<bool>> = branches.iter().map(|b| tag_matches(v, b, defs)).collect();
+    if tags.iter().any(Option::is_some) {
+        if let Some(i) = tags.iter().position(|t| *t == Some(true)) {
+            check(v, &branches[i], defs, path)?;
+        }
+        return Ok(());
+    }
+    // Otherwise the first branch the value fits is the one applied;
+    // when it fits none, the mismatch found deepest is the one told.
+    let mut best: Option<Mismatch> = None;
+    let mut fitted = false;
+    for b in branches {
+        let mut trial = v.clone();
+        match check(&mut trial, b, defs, path) {
+            Ok(()) => {
+                *v = trial;
+                fitted = true;
+                break;
+            }
+            Err(m) => {
+                if best.as_ref().is_none_or(|b| m.path.len() > b.path.len()) {
+                    best = Some(m);
+                }
+            }
+        }
+    }
+    if !fitted {
+        if let Some(m) = best {
+            return Err(m);
+        }
+    }
+    Ok(())
+}
+
+/// A value against the schema's `type`, an integral float taken as an
+/// integer where only integers fit.
+fn check_type(v: &mut Value, s: &Map<String, Value>, path: &str) -> Result<(), Mismatch> {
     let types: Vec<&str> = match s.get("type") {
         Some(Value::String(t)) => vec![t.as_str()],
         Some(Value::Array(ts)) => ts.iter().filter_map(Value::as_str).collect(),
@@ -166,27 +200,6 @@ fn check(v: &mut Value, s: &Value, defs: &Map<String, Value>, path: &str) -> Res
             let at = if path.is_empty() { "the body" } else { path };
             return Err(Mismatch { path: path.to_string(), message: format!("{at}: must be {wanted}, not {got}") });
         }
-    }
-    match v {
-        Value::Object(o) => {
-            let properties = s.get("properties").and_then(Value::as_object);
-            let additional = s.get("additionalProperties").filter(|a| a.is_object());
-            for (k, child) in o.iter_mut() {
-                if let Some(cs) = properties.and_then(|p| p.get(k)).or(additional) {
-                    check(child, cs, defs, &join(path, k))?;
-                }
-            }
-        }
-        Value::Array(a) => {
-            let prefix = s.get("prefixItems").and_then(Value::as_array);
-            let items = s.get("items").filter(|i| i.is_object());
-            for (i, child) in a.iter_mut().enumerate() {
-                if let Some(cs) = prefix.and_then(|p| p.get(i)).or(items) {
-                    check(child, cs, defs, &format!("{path}[{i}]"))?;
-                }
-            }
-        }
-        _ => {}
     }
     Ok(())
 }

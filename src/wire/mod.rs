@@ -9,6 +9,7 @@ pub mod binary;
 pub mod conform;
 mod events;
 mod http;
+mod params;
 mod recording;
 mod requests;
 mod spec;
@@ -22,6 +23,7 @@ use formation_core::Vec2;
 
 pub use events::*;
 pub use http::*;
+pub use params::*;
 pub use recording::*;
 pub use requests::*;
 pub use spec::*;

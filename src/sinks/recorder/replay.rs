@@ -35,6 +35,45 @@ pub struct Gap {
     pub events: u64,
 }
 
+impl Gap {
+    /// Whether the writer skipped the state of `tick`, a tick of this gap
+    /// of a session at `rate` (states at `state_rate` a second; files from
+    /// before the writer said its rate have their states evenly spaced
+    /// over the gap's ticks).
+    fn skipped(&self, tick: u64, rate: f64, state_rate: Option<f64>) -> bool {
+        match state_rate {
+            Some(r) => Decimation::new(rate, r).takes(tick),
+            None if self.states <= 1 => tick == self.from_tick,
+            None => {
+                (self.to_tick - self.from_tick).is_multiple_of(self.states - 1)
+                    && (tick - self.from_tick)
+                        .is_multiple_of(((self.to_tick - self.from_tick) / (self.states - 1)).max(1))
+            }
+        }
+    }
+
+    /// Whether a fill found the states and events the gap tells of.
+    fn check(&self, found: u64, found_events: u64) -> Result<(), ReplayError> {
+        if found != self.states {
+            return Err(ReplayError::GapMismatch {
+                from_tick: self.from_tick,
+                to_tick: self.to_tick,
+                told: self.states,
+                found,
+            });
+        }
+        if found_events != self.events {
+            return Err(ReplayError::GapEventMismatch {
+                from_tick: self.from_tick,
+                to_tick: self.to_tick,
+                told: self.events,
+                found: found_events,
+            });
+        }
+        Ok(())
+    }
+}
+
 /// What a recording holds for a replay.
 #[derive(Debug, Clone)]
 pub struct Recording {
@@ -285,17 +324,7 @@ impl Recording {
                     })?;
                 }
             }
-            let skipped = g.is_some_and(|g| {
-                !self.states.contains_key(&tick)
-                    && match state_rate {
-                        Some(r) => Decimation::new(rate, r).takes(tick),
-                        None if g.states <= 1 => tick == g.from_tick,
-                        None => {
-                            (g.to_tick - g.from_tick) % (g.states - 1) == 0
-                                && (tick - g.from_tick) % ((g.to_tick - g.from_tick) / (g.states - 1)).max(1) == 0
-                        }
-                    }
-            });
+            let skipped = g.is_some_and(|g| !self.states.contains_key(&tick) && g.skipped(tick, rate, state_rate));
             let due = skipped || self.states.contains_key(&tick);
             if !due {
                 return Ok(());
@@ -316,22 +345,7 @@ impl Recording {
             return Err(ReplayError::Mismatch(t));
         }
         for ((g, found), found_events) in self.gaps.iter().zip(found).zip(found_events) {
-            if found != g.states {
-                return Err(ReplayError::GapMismatch {
-                    from_tick: g.from_tick,
-                    to_tick: g.to_tick,
-                    told: g.states,
-                    found,
-                });
-            }
-            if found_events != g.events {
-                return Err(ReplayError::GapEventMismatch {
-                    from_tick: g.from_tick,
-                    to_tick: g.to_tick,
-                    told: g.events,
-                    found: found_events,
-                });
-            }
+            g.check(found, found_events)?;
         }
         let (bytes, copied) = merge(original, &self.metadata, self.gaps.len(), &added)?;
         let filled = Filled {
