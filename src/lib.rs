@@ -88,10 +88,12 @@ pub async fn start(listener: TcpListener, mut config: Config) -> std::io::Result
         None => None,
     };
     let registry = Registry::new(config);
-    registry.lock_recordings().map_err(|e| std::io::Error::new(std::io::ErrorKind::AddrInUse, e))?;
-    // Before any session starts: files a crash left unfinished.
-    registry.recover_recordings().await;
-    registry.spawn_pruner();
+    if let Some(folder) = registry.recordings_folder() {
+        folder.lock().map_err(|e| std::io::Error::new(std::io::ErrorKind::AddrInUse, e))?;
+        // Before any session starts: files a crash left unfinished.
+        folder.recover().await;
+        folder.spawn_pruner(registry.tracker(), registry.shutdown_token().clone());
+    }
     let cluster = match registry.config().cluster.clone() {
         Some(c) => Some(
             cluster::Cluster::join(&c, registry.clone())

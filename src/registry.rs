@@ -1,7 +1,7 @@
 //! The sessions of one server: creating them from a spec (checked against
 //! the limits, then by the core), attaching their sinks, finding and ending
-//! them; and the recordings folder's upkeep (crash recovery at start, the
-//! retention budget every minute). This is where sinks are attached: a new
+//! them; it holds the recordings folder's upkeep for the server
+//! ([`RecordingsFolder`]). This is where sinks are attached: a new
 //! consumer of states is one more line in [`Registry::create_session`].
 
 use std::collections::BTreeMap;
@@ -18,7 +18,7 @@ use formation_core::{presets, World};
 use crate::config::{check_name, Config, Limits};
 use crate::session::{self, NewSession, Pacing, Published, SessionError, SessionHandle, Sink};
 use crate::sinks::hub::Hub;
-use crate::sinks::recorder::{files, RecorderPool, StartInfo};
+use crate::sinks::recorder::{RecorderPool, RecordingsFolder, StartInfo};
 use crate::telemetry::{RecorderStats, SessionCounts, Telemetry};
 use crate::wire::{self, RecordingStatus, SessionSpec, SessionStatus, StateFrame, TimingWire};
 
@@ -128,8 +128,8 @@ struct Shared {
     started: Instant,
     /// The recording writers, when the server records.
     recorders: Option<RecorderPool>,
-    /// This server's hold on the recordings folder.
-    folder_lock: Mutex<Option<files::FolderLock>>,
+    /// The recordings folder's upkeep, when the server records.
+    folder: Option<Arc<RecordingsFolder>>,
     /// The tasks that tick the paced sessions.
     wheels: session::Wheels,
     /// Runs a large world's step in shares (`step_threads` > 1).
@@ -154,8 +154,11 @@ impl Registry {
                 shutdown: CancellationToken::new(),
                 tracker: TaskTracker::new(),
                 started: Instant::now(),
+                folder: config
+                    .recorder
+                    .as_ref()
+                    .map(|rc| Arc::new(RecordingsFolder::new(rc.dir.clone(), recorders.clone()))),
                 recorders,
-                folder_lock: Mutex::new(None),
                 wheels: session::Wheels::default(),
                 shares: session::StepShares::new(config.step_threads)
                     .map(|s| Arc::new(s) as Arc<dyn formation_core::Parallel>),
@@ -212,6 +215,11 @@ impl Registry {
     /// The recordings folder, when the server records.
     pub fn recordings_dir(&self) -> Option<PathBuf> {
         self.inner.config.recorder.as_ref().map(|r| r.dir.clone())
+    }
+
+    /// The recordings folder's upkeep, when the server records.
+    pub fn recordings_folder(&self) -> Option<&Arc<RecordingsFolder>> {
+        self.inner.folder.as_ref()
     }
 
     pub fn recorder_stats(&self) -> Option<&RecorderStats> {
@@ -423,80 +431,6 @@ impl Registry {
     /// times real time.
     pub fn create_demo(&self) -> Result<Entry, RegistryError> {
         self.create_session(demo_spec())
-    }
-
-    /// Takes the recordings folder for this server (before recovery, which
-    /// would otherwise take another server's live recordings for a crash's
-    /// leftovers); an error names the server that has it.
-    pub fn lock_recordings(&self) -> Result<(), String> {
-        let Some(dir) = self.recordings_dir() else { return Ok(()) };
-        match files::lock_folder(&dir) {
-            Ok(lock) => *self.inner.folder_lock.lock().expect("the folder lock is never poisoned") = Some(lock),
-            Err(files::LockError::Held(why)) => return Err(why),
-            // Nothing to share, and each recording will fail saying why.
-            Err(files::LockError::Unusable(why)) => tracing::error!(error = %why, "the recordings folder is unusable"),
-        }
-        Ok(())
-    }
-
-    /// Rewrites the files a crash left unfinished; called before serving.
-    pub async fn recover_recordings(&self) {
-        let Some(dir) = self.recordings_dir() else { return };
-        let results = tokio::task::spawn_blocking(move || files::recover(&dir)).await.unwrap_or_default();
-        for r in results {
-            match r {
-                Ok(r) => {
-                    tracing::warn!(from = %r.from, to = %r.to, messages = r.messages, "recovered an unfinished recording")
-                }
-                Err(e) => tracing::error!(error = %e, "could not recover an unfinished recording"),
-            }
-        }
-    }
-
-    /// Keeps the recordings folder within its budget (one pass).
-    pub async fn prune_recordings(&self) {
-        let (Some(pool), Some(dir)) = (self.inner.recorders.clone(), self.recordings_dir()) else { return };
-        let retention = pool.config().retention;
-        let outcome = tokio::task::spawn_blocking(move || files::prune(&dir, retention, SystemTime::now())).await;
-        let outcome = match outcome {
-            Ok(Ok(o)) => o,
-            Ok(Err(e)) => return tracing::error!(error = %e, "could not prune the recordings folder"),
-            Err(e) => return tracing::error!(error = %e, "pruning the recordings folder panicked"),
-        };
-        let stats = pool.stats();
-        for p in &outcome.deleted {
-            tracing::info!(name = %p.name, bytes = p.size, reason = p.reason, "deleted a recording to keep the folder within its budget");
-            stats.pruned_bytes.add(p.size);
-            stats.pruned.inc();
-        }
-        stats.folder_bytes.set(outcome.total_bytes);
-        if outcome.total_bytes > retention.max_total_bytes {
-            tracing::warn!(
-                bytes = outcome.total_bytes,
-                budget = retention.max_total_bytes,
-                being_written = outcome.active_bytes,
-                "the recordings folder is over its budget with recordings still being written"
-            );
-        }
-    }
-
-    /// Runs [`Self::prune_recordings`] at once and then every
-    /// `prune_interval` until shutdown.
-    pub fn spawn_pruner(&self) {
-        let Some(pool) = &self.inner.recorders else { return };
-        let period = pool.config().prune_interval;
-        let registry = self.clone();
-        let token = self.shutdown_token().clone();
-        self.tracker().spawn(async move {
-            let mut every = tokio::time::interval(period);
-            every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-            loop {
-                tokio::select! {
-                    _ = every.tick() => registry.prune_recordings().await,
-                    _ = token.cancelled() => break,
-                }
-            }
-        });
     }
 }
 

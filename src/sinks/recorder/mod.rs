@@ -16,10 +16,12 @@
 pub mod files;
 mod pool;
 pub mod replay;
+mod upkeep;
 pub(crate) mod writer;
 
 pub use crate::channels::StartInfo;
 pub use pool::{Recorder, RecorderPool, MAX_STATES_IN_FLIGHT, MAX_WORKER_STATES};
+pub use upkeep::RecordingsFolder;
 pub use writer::{file_name, part_name, write_recording, LocalRecordings, PARTIAL};
 
 use std::path::PathBuf;
