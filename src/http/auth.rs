@@ -18,6 +18,7 @@ use axum::response::{IntoResponse, Response};
 use super::error::ApiError;
 use super::App;
 use crate::config::Role;
+use crate::wire::ErrorCode;
 
 /// The query parameter that carries a token.
 pub const QUERY_TOKEN: &str = "access_token";
@@ -93,7 +94,7 @@ fn percent_decode(s: &str) -> String {
 }
 
 fn unauthorized(message: &str) -> Response {
-    let mut r = ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", None, message).into_response();
+    let mut r = ApiError::new(StatusCode::UNAUTHORIZED, ErrorCode::Unauthorized, None, message).into_response();
     r.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
     r
 }
@@ -128,7 +129,7 @@ pub async fn authorize(State(state): State<App>, mut req: Request, next: Next) -
             Some(r) if r < need => {
                 return ApiError::new(
                     StatusCode::FORBIDDEN,
-                    "forbidden",
+                    ErrorCode::Forbidden,
                     None,
                     format!("this needs the {need} role; the token's role is {r}"),
                 )

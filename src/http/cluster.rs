@@ -27,6 +27,7 @@ use hyper_util::rt::TokioIo;
 use super::error::ApiError;
 use super::App;
 use crate::cluster::{Cluster, Forwarded};
+use crate::wire::ErrorCode;
 
 /// How long a node's part of a merged list may take.
 const LIST_TIMEOUT: Duration = Duration::from_secs(3);
@@ -50,7 +51,7 @@ pub(super) async fn route(State(app): State<App>, req: Request, next: Next) -> R
             }
             if cluster.is_moving(id) {
                 let mut r = ApiError::unavailable(
-                    "session_moving",
+                    ErrorCode::SessionMoving,
                     format!("session {id} is being restored on this node; retry in a moment"),
                 )
                 .into_response();
@@ -83,8 +84,11 @@ fn peer(req: &Request) -> SocketAddr {
 /// A session created on the node placement picks.
 async fn create(cluster: &Cluster, req: Request, next: Next) -> Response {
     let Some(placement) = cluster.place() else {
-        return ApiError::unavailable("too_many_sessions", "no node of the cluster has room for another session")
-            .into_response();
+        return ApiError::unavailable(
+            ErrorCode::TooManySessions,
+            "no node of the cluster has room for another session",
+        )
+        .into_response();
     };
     if placement.node == cluster.node() {
         return next.run(req).await;
@@ -110,7 +114,7 @@ pub async fn forward(cluster: &Cluster, node: &str, mut req: Request) -> Respons
     let failed = |why: String| {
         cluster.stats().forward_failures.inc();
         let mut r = ApiError::unavailable(
-            "node_unavailable",
+            ErrorCode::NodeUnavailable,
             format!("node {node} runs this, and it did not answer ({why}); retry shortly"),
         )
         .into_response();

@@ -10,21 +10,13 @@ use serde::Serialize;
 
 use crate::registry::RegistryError;
 use crate::session::SessionError;
+use crate::wire::ErrorCode;
 
 /// The body of every error response.
 #[derive(Debug, Clone, PartialEq, Serialize, JsonSchema)]
 pub struct ErrorBody {
-    /// Stable, machine-readable: `invalid_json`, `invalid_field`,
-    /// `limit_exceeded`, `not_found`, `session_not_found`,
-    /// `obstacle_not_found`, `preset_not_found`, `obstacle_exists`,
-    /// `session_not_running`, `not_paused`, `rate_limited`,
-    /// `payload_too_large`, `too_many_sessions`, `too_many_clients`,
-    /// `session_busy`, `shutting_down`, `method_not_allowed`,
-    /// `unsupported_media_type`, `fault_injection_disabled`,
-    /// `websocket_required`, `subprotocol_required`, `over_budget`,
-    /// `unauthorized`, `forbidden`, `forbidden_origin`, `forbidden_host`,
-    /// `cluster_unavailable`, `node_unavailable`, `session_moving`, `internal`.
-    pub code: &'static str,
+    /// Stable, machine-readable: what went wrong, for a program to act on.
+    pub code: ErrorCode,
     /// The dotted path of the field at fault (`obstacles[2].radius`), or
     /// null when no one field is.
     pub field: Option<String>,
@@ -39,42 +31,47 @@ pub struct ApiError {
 }
 
 impl ApiError {
-    pub fn new(status: StatusCode, code: &'static str, field: Option<String>, message: impl Into<String>) -> Self {
+    pub fn new(status: StatusCode, code: ErrorCode, field: Option<String>, message: impl Into<String>) -> Self {
         Self { status, body: ErrorBody { code, field, message: message.into() } }
     }
 
     /// A value that breaks a rule, named by its field.
     pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
-        Self::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_field", Some(field.into()), message)
+        Self::new(StatusCode::UNPROCESSABLE_ENTITY, ErrorCode::InvalidField, Some(field.into()), message)
     }
 
     /// A size limit of the server's configuration.
     pub fn limit(field: impl Into<String>, message: impl Into<String>) -> Self {
-        Self::new(StatusCode::UNPROCESSABLE_ENTITY, "limit_exceeded", Some(field.into()), message)
+        Self::new(StatusCode::UNPROCESSABLE_ENTITY, ErrorCode::LimitExceeded, Some(field.into()), message)
     }
 
     pub fn session_not_found(id: u64) -> Self {
-        Self::new(StatusCode::NOT_FOUND, "session_not_found", Some("id".into()), format!("no session with id {id}"))
+        Self::new(
+            StatusCode::NOT_FOUND,
+            ErrorCode::SessionNotFound,
+            Some("id".into()),
+            format!("no session with id {id}"),
+        )
     }
 
     pub fn not_found(message: impl Into<String>) -> Self {
-        Self::new(StatusCode::NOT_FOUND, "not_found", None, message)
+        Self::new(StatusCode::NOT_FOUND, ErrorCode::NotFound, None, message)
     }
 
-    pub fn conflict(code: &'static str, field: Option<String>, message: impl Into<String>) -> Self {
+    pub fn conflict(code: ErrorCode, field: Option<String>, message: impl Into<String>) -> Self {
         Self::new(StatusCode::CONFLICT, code, field, message)
     }
 
-    pub fn unavailable(code: &'static str, message: impl Into<String>) -> Self {
+    pub fn unavailable(code: ErrorCode, message: impl Into<String>) -> Self {
         Self::new(StatusCode::SERVICE_UNAVAILABLE, code, None, message)
     }
 
     pub fn rate_limited() -> Self {
-        Self::new(StatusCode::TOO_MANY_REQUESTS, "rate_limited", None, "too many commands; slow down and retry")
+        Self::new(StatusCode::TOO_MANY_REQUESTS, ErrorCode::RateLimited, None, "too many commands; slow down and retry")
     }
 
     pub fn internal(message: impl Into<String>) -> Self {
-        Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", None, message)
+        Self::new(StatusCode::INTERNAL_SERVER_ERROR, ErrorCode::Internal, None, message)
     }
 
     /// The message, prefixed with the field, for logs.
@@ -88,10 +85,10 @@ impl ApiError {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        if self.status.is_server_error() && self.body.code == "internal" {
-            tracing::error!(code = self.body.code, message = %self.body.message, "request failed");
+        if self.status.is_server_error() && self.body.code == ErrorCode::Internal {
+            tracing::error!(code = self.body.code.as_str(), message = %self.body.message, "request failed");
         } else {
-            tracing::info!(status = self.status.as_u16(), code = self.body.code, field = ?self.body.field, message = %self.body.message, "request rejected");
+            tracing::info!(status = self.status.as_u16(), code = self.body.code.as_str(), field = ?self.body.field, message = %self.body.message, "request rejected");
         }
         let mut r = (self.status, axum::Json(self.body)).into_response();
         // Both limits (session creation, commands) refill within a second.
@@ -108,13 +105,15 @@ impl From<SessionError> for ApiError {
         match e {
             SessionError::Invalid { field, message } => ApiError::invalid(field, message),
             SessionError::Limit { field, message } => ApiError::limit(field, message),
-            SessionError::ObstacleExists { field, .. } => ApiError::conflict("obstacle_exists", Some(field), message),
-            SessionError::ObstacleNotFound(_) => {
-                ApiError::new(StatusCode::NOT_FOUND, "obstacle_not_found", Some("obstacle_id".into()), message)
+            SessionError::ObstacleExists { field, .. } => {
+                ApiError::conflict(ErrorCode::ObstacleExists, Some(field), message)
             }
-            SessionError::NotPaused => ApiError::conflict("not_paused", None, message),
-            SessionError::NotRunning(_) => ApiError::conflict("session_not_running", None, message),
-            SessionError::Busy => ApiError::unavailable("session_busy", message),
+            SessionError::ObstacleNotFound(_) => {
+                ApiError::new(StatusCode::NOT_FOUND, ErrorCode::ObstacleNotFound, Some("obstacle_id".into()), message)
+            }
+            SessionError::NotPaused => ApiError::conflict(ErrorCode::NotPaused, None, message),
+            SessionError::NotRunning(_) => ApiError::conflict(ErrorCode::SessionNotRunning, None, message),
+            SessionError::Busy => ApiError::unavailable(ErrorCode::SessionBusy, message),
         }
     }
 }
@@ -125,11 +124,11 @@ impl From<RegistryError> for ApiError {
         match e {
             RegistryError::Session(e) => e.into(),
             RegistryError::NotFound(id) => ApiError::session_not_found(id),
-            RegistryError::Full(_) => ApiError::unavailable("too_many_sessions", message),
-            RegistryError::ShuttingDown => ApiError::unavailable("shutting_down", message),
-            RegistryError::Cluster(_) => ApiError::unavailable("cluster_unavailable", message),
+            RegistryError::Full(_) => ApiError::unavailable(ErrorCode::TooManySessions, message),
+            RegistryError::ShuttingDown => ApiError::unavailable(ErrorCode::ShuttingDown, message),
+            RegistryError::Cluster(_) => ApiError::unavailable(ErrorCode::ClusterUnavailable, message),
             RegistryError::OverBudget { what, message } => {
-                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "over_budget", Some(what.to_string()), message)
+                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, ErrorCode::OverBudget, Some(what.to_string()), message)
             }
         }
     }
@@ -155,13 +154,13 @@ impl From<JsonRejection> for ApiError {
         match &r {
             JsonRejection::MissingJsonContentType(_) => ApiError::new(
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_media_type",
+                ErrorCode::UnsupportedMediaType,
                 None,
                 "send the body as JSON with Content-Type: application/json",
             ),
             _ if r.status() == StatusCode::PAYLOAD_TOO_LARGE => ApiError::new(
                 StatusCode::PAYLOAD_TOO_LARGE,
-                "payload_too_large",
+                ErrorCode::PayloadTooLarge,
                 None,
                 "the request body is larger than the server's limit (max_body_bytes)",
             ),
@@ -172,9 +171,9 @@ impl From<JsonRejection> for ApiError {
                 Some(e) => {
                     let path = e.path().to_string();
                     let field = (!path.is_empty() && path != ".").then_some(path);
-                    ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", field, e.inner().to_string())
+                    ApiError::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidJson, field, e.inner().to_string())
                 }
-                None => ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, r.body_text()),
+                None => ApiError::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidJson, None, r.body_text()),
             },
         }
     }
@@ -203,18 +202,23 @@ impl<T: serde::de::DeserializeOwned + JsonSchema + 'static, S: Send + Sync> From
         if let Some(kind) = kind {
             return Err(ApiError::new(
                 StatusCode::BAD_REQUEST,
-                "invalid_json",
+                ErrorCode::InvalidJson,
                 None,
                 format!("the body must be one JSON object, not {kind}"),
             ));
         }
         crate::wire::conform::conform::<T>(&mut value).map_err(|m| {
-            ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", (!m.path.is_empty()).then_some(m.path), m.message)
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                ErrorCode::InvalidJson,
+                (!m.path.is_empty()).then_some(m.path),
+                m.message,
+            )
         })?;
         serde_path_to_error::deserialize(value).map(ApiJson).map_err(|e| {
             let path = e.path().to_string();
             let field = (!path.is_empty() && path != ".").then_some(path);
-            ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", field, e.into_inner().to_string())
+            ApiError::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidJson, field, e.into_inner().to_string())
         })
     }
 }
@@ -245,7 +249,7 @@ fn path_error(e: PathRejection) -> ApiError {
     };
     ApiError::new(
         StatusCode::BAD_REQUEST,
-        "invalid_field",
+        ErrorCode::InvalidField,
         Some(field),
         format!("bad path parameter: {}", e.body_text()),
     )
@@ -263,5 +267,5 @@ impl From<QueryRejection> for ApiError {
 }
 
 fn query_error(e: QueryRejection) -> ApiError {
-    ApiError::new(StatusCode::BAD_REQUEST, "invalid_field", Some("query".into()), e.body_text())
+    ApiError::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidField, Some("query".into()), e.body_text())
 }

@@ -24,6 +24,7 @@ use axum::response::{IntoResponse, Response};
 use super::cors::origin_allowed;
 use super::error::ApiError;
 use super::App;
+use crate::wire::ErrorCode;
 
 /// The host part of a `Host` header (`name`, `name:port`, `[v6]:port`),
 /// lower-cased.
@@ -71,7 +72,7 @@ pub async fn guard(State(state): State<App>, req: Request, next: Next) -> Respon
         if !host_allowed(&cfg.allowed_hosts, state.local_addr(), host) {
             return ApiError::new(
                 StatusCode::FORBIDDEN,
-                "forbidden_host",
+                ErrorCode::ForbiddenHost,
                 Some("Host".into()),
                 format!("this server does not answer to {host:?}; its names are set with --allowed-hosts"),
             )
@@ -87,7 +88,7 @@ pub async fn guard(State(state): State<App>, req: Request, next: Next) -> Respon
         if (upgrade || changes) && !allowed {
             return ApiError::new(
                 StatusCode::FORBIDDEN,
-                "forbidden_origin",
+                ErrorCode::ForbiddenOrigin,
                 Some("Origin".into()),
                 format!("pages from {origin:?} may not use this server; the allowed origins are set with --origins"),
             )

@@ -42,7 +42,7 @@ use tower_http::trace::TraceLayer;
 use formation_core::presets;
 
 use crate::registry::Registry;
-use crate::wire::{Health, PresetDetail, PresetSummary};
+use crate::wire::{ErrorCode, Health, PresetDetail, PresetSummary};
 use error::{ApiPath, ApiQuery};
 use ratelimit::RateLimiter;
 use recordings::{delete_recording, download_recording, list_recordings};
@@ -186,7 +186,7 @@ async fn not_found(req: Request) -> ApiError {
 async fn method_not_allowed(req: Request) -> ApiError {
     ApiError::new(
         StatusCode::METHOD_NOT_ALLOWED,
-        "method_not_allowed",
+        ErrorCode::MethodNotAllowed,
         None,
         format!("{} is not allowed on {}; see /openapi.json", req.method(), req.uri().path()),
     )
@@ -285,7 +285,7 @@ async fn get_preset(
     let info = presets::info(&name).ok_or_else(|| {
         ApiError::new(
             StatusCode::NOT_FOUND,
-            "preset_not_found",
+            ErrorCode::PresetNotFound,
             Some("name".into()),
             format!("no preset named {name:?}"),
         )

@@ -18,6 +18,7 @@ use axum::Json;
 use super::error::{ApiError, ApiPath};
 use super::App;
 use crate::sinks::recorder::{files, PARTIAL};
+use crate::wire::ErrorCode;
 use crate::wire::RecordingInfo;
 
 /// A snapshot is reused while it was read in the last this long.
@@ -142,7 +143,7 @@ fn find(state: &App, name: &str) -> Result<(PathBuf, Source), ApiError> {
 fn not_found(name: &str) -> ApiError {
     ApiError::new(
         StatusCode::NOT_FOUND,
-        "recording_not_found",
+        ErrorCode::RecordingNotFound,
         Some("name".into()),
         format!("no recording named {name:?}"),
     )
@@ -153,7 +154,7 @@ fn recording_path(state: &App, name: &str) -> Result<std::path::PathBuf, ApiErro
     if !files::valid_name(name) {
         return Err(ApiError::new(
             StatusCode::BAD_REQUEST,
-            "invalid_field",
+            ErrorCode::InvalidField,
             Some("name".into()),
             "not a recording name: letters, digits, '-', '_' and '.', ending in .mcap or .mcap.partial",
         ));
@@ -185,7 +186,7 @@ fn parse_range(header: Option<&axum::http::HeaderValue>, len: u64) -> Result<Opt
     let unsatisfiable = || {
         ApiError::new(
             StatusCode::RANGE_NOT_SATISFIABLE,
-            "range_not_satisfiable",
+            ErrorCode::RangeNotSatisfiable,
             Some("range".into()),
             format!("{h:?} is outside the {len} bytes of the file"),
         )
@@ -265,7 +266,7 @@ pub(super) async fn delete_recording(
     let (_, source) = find(&state, &name)?;
     let Source::File(path) = source else {
         return Err(ApiError::conflict(
-            "recording_in_progress",
+            ErrorCode::RecordingInProgress,
             Some("name".into()),
             "the recording is still being written; delete its session first",
         ));

@@ -15,8 +15,8 @@ use super::error::{ApiError, ApiJson, ApiPath, ApiQuery};
 use super::App;
 use crate::session::{Applied, Source};
 use crate::wire::{
-    AdvanceRequest, AdvanceResult, CommandResult, LeaderModeWire, LeaderOut, MoveObstacle, ObstacleWire, SessionInfo,
-    SessionPatch, SessionSpec, SessionStatus, StateFrame,
+    AdvanceRequest, AdvanceResult, CommandResult, ErrorCode, LeaderModeWire, LeaderOut, MoveObstacle, ObstacleWire,
+    SessionInfo, SessionPatch, SessionSpec, SessionStatus, StateFrame,
 };
 
 pub(super) async fn create_session(
@@ -28,7 +28,7 @@ pub(super) async fn create_session(
         app.telemetry().rate_limited.inc();
         return Err(ApiError::new(
             StatusCode::TOO_MANY_REQUESTS,
-            "rate_limited",
+            ErrorCode::RateLimited,
             None,
             format!(
                 "at most {} new sessions a second from one address; try again shortly",
@@ -160,7 +160,7 @@ pub(super) async fn get_obstacle(
     list.into_iter().find(|o| o.id() == Some(oid)).map(Json).ok_or_else(|| {
         ApiError::new(
             StatusCode::NOT_FOUND,
-            "obstacle_not_found",
+            ErrorCode::ObstacleNotFound,
             Some("obstacle_id".into()),
             format!("no obstacle with id {oid}"),
         )
@@ -209,7 +209,7 @@ pub(super) async fn fault(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> 
     if !app.config().fault_injection {
         return Err(ApiError::new(
             StatusCode::FORBIDDEN,
-            "fault_injection_disabled",
+            ErrorCode::FaultInjectionDisabled,
             None,
             "fault injection is off; start the server with --fault-injection true",
         ));

@@ -14,6 +14,7 @@ use super::error::ApiError;
 use super::App;
 use crate::registry::Entry;
 use crate::session::Decimation;
+use crate::wire::ErrorCode;
 use tokio_util::sync::CancellationToken;
 
 /// Close codes (RFC 6455).
@@ -43,7 +44,12 @@ impl ClientSlot {
     pub fn take(app: &App, entry: &Entry) -> Result<Self, ApiError> {
         let max = app.limits().max_clients_per_session;
         entry.hub.clients.fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < max).then_some(n + 1)).map_err(
-            |_| ApiError::unavailable("too_many_clients", format!("the session has the most clients allowed ({max})")),
+            |_| {
+                ApiError::unavailable(
+                    ErrorCode::TooManyClients,
+                    format!("the session has the most clients allowed ({max})"),
+                )
+            },
         )?;
         app.telemetry().ws_clients.inc();
         app.telemetry().ws_connections.inc();
@@ -225,7 +231,7 @@ where
 {
     use crate::wire::SessionStatus;
     if matches!(session.hub.snapshot().status, SessionStatus::Failed | SessionStatus::Ended) {
-        return Err(ApiError::conflict("session_not_running", None, "the session is no longer running"));
+        return Err(ApiError::conflict(ErrorCode::SessionNotRunning, None, "the session is no longer running"));
     }
     let slot = ClientSlot::take(state, session)?;
     let guard = state.tracker().token();

@@ -38,7 +38,8 @@ use crate::session::{Applied, Decimation, SessionError, Source, Update};
 use crate::sinks::hub::{HubEvent, Snapshot, Viewer};
 use crate::telemetry::Telemetry;
 use crate::wire::{
-    Ack, ClientMessage, Description, EventWire, FrameEncoding, RequestId, ServerMessage, SessionStatus, WsError,
+    Ack, ClientMessage, Description, ErrorCode, EventWire, FrameEncoding, RequestId, ServerMessage, SessionStatus,
+    WsError,
 };
 
 #[derive(Deserialize)]
@@ -65,7 +66,7 @@ pub async fn upgrade(
     let ws = ws.map_err(|e| {
         ApiError::new(
             StatusCode::UPGRADE_REQUIRED,
-            "websocket_required",
+            ErrorCode::WebsocketRequired,
             None,
             format!("this route is a WebSocket: {e}"),
         )
@@ -350,8 +351,12 @@ async fn read(
         let text = match msg {
             Ok(Message::Text(t)) => t,
             Ok(Message::Binary(_)) => {
-                let e =
-                    ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, "send commands as JSON text messages");
+                let e = ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    ErrorCode::InvalidJson,
+                    None,
+                    "send commands as JSON text messages",
+                );
                 if control.send(Control::Send(error_message(None, e))).await.is_err() {
                     return;
                 }
@@ -394,7 +399,7 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
     let mut value: serde_json::Value = match serde_json::from_str(text) {
         Ok(v) => v,
         Err(e) => {
-            let e = ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", None, format!("not JSON: {e}"));
+            let e = ApiError::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidJson, None, format!("not JSON: {e}"));
             return Control::Send(error_message(None, e));
         }
     };
@@ -406,8 +411,12 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
         }
     }
     if let Err(m) = crate::wire::conform::conform::<ClientMessage>(&mut value) {
-        let e =
-            ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", (!m.path.is_empty()).then_some(m.path), m.message);
+        let e = ApiError::new(
+            StatusCode::BAD_REQUEST,
+            ErrorCode::InvalidJson,
+            (!m.path.is_empty()).then_some(m.path),
+            m.message,
+        );
         return Control::Send(error_message(request_id, e));
     }
     let msg: ClientMessage = match serde_path_to_error::deserialize(value) {
@@ -415,7 +424,7 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
         Err(e) => {
             let path = e.path().to_string();
             let field = (!path.is_empty() && path != ".").then_some(path);
-            let e = ApiError::new(StatusCode::BAD_REQUEST, "invalid_json", field, e.into_inner().to_string());
+            let e = ApiError::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidJson, field, e.into_inner().to_string());
             return Control::Send(error_message(request_id, e));
         }
     };
@@ -433,7 +442,7 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
         _ if role < Role::Operator => {
             let e = ApiError::new(
                 StatusCode::FORBIDDEN,
-                "forbidden",
+                ErrorCode::Forbidden,
                 None,
                 format!("commands need the operator role; this connection's is {role}"),
             );

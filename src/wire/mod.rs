@@ -7,6 +7,7 @@
 
 pub mod binary;
 pub mod conform;
+mod error_code;
 mod events;
 mod http;
 mod params;
@@ -21,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use formation_core::Vec2;
 
+pub use error_code::ErrorCode;
 pub use events::*;
 pub use http::*;
 pub use params::*;

@@ -81,7 +81,7 @@ pub struct Ack {
 #[derive(Debug, Clone, Serialize, JsonSchema)]
 pub struct WsError {
     pub request_id: Option<RequestId>,
-    pub code: &'static str,
+    pub code: ErrorCode,
     pub field: Option<String>,
     pub message: String,
 }

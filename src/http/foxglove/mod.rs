@@ -39,6 +39,7 @@ use super::stream::accept;
 use super::App;
 use crate::channels::Channel;
 use crate::config::Role;
+use crate::wire::ErrorCode;
 use protocol::ServerOp;
 use writer::connection;
 
@@ -72,7 +73,7 @@ pub async fn upgrade(
     let ws = ws.map_err(|e| {
         ApiError::new(
             StatusCode::UPGRADE_REQUIRED,
-            "websocket_required",
+            ErrorCode::WebsocketRequired,
             None,
             format!("this route is a Foxglove WebSocket: {e}"),
         )
@@ -81,7 +82,7 @@ pub async fn upgrade(
     if ws.selected_protocol().is_none() {
         return Err(ApiError::new(
             StatusCode::BAD_REQUEST,
-            "subprotocol_required",
+            ErrorCode::SubprotocolRequired,
             Some("Sec-WebSocket-Protocol".into()),
             "this route speaks the Foxglove WebSocket protocol: offer the subprotocol foxglove.websocket.v1 (or foxglove.sdk.v1)",
         ));
