@@ -13,7 +13,9 @@ use super::params::MAX_MAGNITUDE;
 /// Vehicle `i` wants `h_index - h_i` to equal `offset` (`d_ij0`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NeighbourLink {
+    /// The neighbour `j`, by its index in the formation.
     pub index: usize,
+    /// The desired `h_j - h_i` (`d_ij0`).
     pub offset: Vec2,
 }
 
@@ -30,6 +32,7 @@ pub struct VehicleLinks {
 /// A formation as given: links and offsets for every vehicle.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct FormationSpec {
+    /// Each vehicle's links, in vehicle order.
     pub vehicles: Vec<VehicleLinks>,
     /// Accept offsets that do not describe one consistent shape. The
     /// least-squares shape is then used as the reference for errors.
@@ -39,20 +42,41 @@ pub struct FormationSpec {
 /// A formation that failed validation.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum FormationError {
+    /// No vehicles.
     #[error("formation.vehicles: a formation needs at least one vehicle")]
     Empty,
+    /// A value breaks a rule.
     #[error("{field}: {message}")]
-    Invalid { field: String, message: String },
+    Invalid {
+        /// The dotted path of the field at fault.
+        field: String,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// Vehicles with no chain of links to the leader.
     #[error(
         "formation: {count} vehicle(s) have no chain of links to the leader (first: {first:?}); \
          give them a leader offset or a neighbour that has one"
     )]
-    Disconnected { count: usize, first: Vec<usize> },
+    Disconnected {
+        /// How many.
+        count: usize,
+        /// The first of them, by index (at most a few).
+        first: Vec<usize>,
+    },
+    /// Offsets that do not describe one shape.
     #[error(
         "formation: the offsets do not describe one shape (least-squares residual rms {residual_rms:.3e}, \
          max {residual_max:.3e} at {worst}); fix the offsets or set allow_inconsistent"
     )]
-    Inconsistent { residual_rms: f64, residual_max: f64, worst: String },
+    Inconsistent {
+        /// The least-squares residual, root mean square.
+        residual_rms: f64,
+        /// The largest residual.
+        residual_max: f64,
+        /// Where the largest is.
+        worst: String,
+    },
 }
 
 fn invalid(field: String, message: impl Into<String>) -> FormationError {
@@ -75,6 +99,15 @@ pub struct Formation {
 }
 
 impl Formation {
+    /// Checks a formation and derives its shape: the leader offsets and the
+    /// neighbour links flattened for the step, and each vehicle's place
+    /// relative to the leader.
+    ///
+    /// # Errors
+    ///
+    /// [`FormationError`] for no vehicles, a bad index or offset, a vehicle
+    /// with no chain of links to the leader, or offsets that do not describe
+    /// one shape (unless `allow_inconsistent`).
     pub fn new(spec: FormationSpec) -> Result<Self, FormationError> {
         let n = spec.vehicles.len();
         if n == 0 {
@@ -132,14 +165,17 @@ impl Formation {
         Ok(f)
     }
 
+    /// The formation as it was given.
     pub fn spec(&self) -> &FormationSpec {
         &self.spec
     }
 
+    /// How many vehicles it has.
     pub fn len(&self) -> usize {
         self.leader_offset.len()
     }
 
+    /// Whether it has no vehicles (a checked formation never has).
     pub fn is_empty(&self) -> bool {
         self.leader_offset.is_empty()
     }
@@ -159,6 +195,7 @@ impl Formation {
         self.residual_max
     }
 
+    /// The indices into `neighbour` and `neighbour_offset` of vehicle `i`'s links.
     #[inline]
     pub fn links(&self, i: usize) -> std::ops::Range<usize> {
         self.start[i] as usize..self.start[i + 1] as usize

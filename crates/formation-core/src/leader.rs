@@ -16,19 +16,39 @@ pub enum LeaderMode {
     /// Brake to a stop and stay there.
     Hold,
     /// Travel to `target` and stay there. `speed` defaults to the maximum.
-    GoTo { target: Vec2, speed: Option<f64> },
+    GoTo {
+        /// Where to go.
+        target: Vec2,
+        /// At what speed, units/s (the largest allowed when `None`).
+        speed: Option<f64>,
+    },
     /// Visit `waypoints` in order at `speed`; with `looping`, go back to the
     /// first after the last, for ever. Otherwise stop at the last.
-    Path { waypoints: Vec<Vec2>, speed: f64, looping: bool },
+    Path {
+        /// The points to visit, in order.
+        waypoints: Vec<Vec2>,
+        /// At what speed, units/s.
+        speed: f64,
+        /// Go round again after the last.
+        looping: bool,
+    },
     /// Teleoperation: move at `velocity` until the dead-man timeout passes
     /// without a fresh command, then brake to a stop.
-    Velocity { velocity: Vec2 },
+    Velocity {
+        /// The velocity, units/s.
+        velocity: Vec2,
+    },
     /// Drive like a vehicle: `linear` in the leader's own frame (`x`
     /// forward along its heading, `y` to its left) while the heading turns
     /// at `angular` (rad/s, counter-clockwise). Held until changed: the
     /// edge that streams it owns the dead-man (see the server's Foxglove
     /// teleop), since only it knows how often its client publishes.
-    Twist { linear: Vec2, angular: f64 },
+    Twist {
+        /// The velocity in the leader's frame, units/s.
+        linear: Vec2,
+        /// The turn rate, rad/s, counter-clockwise.
+        angular: f64,
+    },
 }
 
 impl LeaderMode {
@@ -48,7 +68,9 @@ impl LeaderMode {
 #[derive(Debug, Clone, PartialEq, Error)]
 #[error("{field}: {message}")]
 pub struct LeaderError {
+    /// The dotted path of the field at fault, e.g. `mode.speed`.
     pub field: String,
+    /// What is wrong with it.
     pub message: String,
 }
 
@@ -146,7 +168,10 @@ fn wrap_angle(a: f64) -> f64 {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum LeaderEvent {
     /// A go-to target or the end of a one-way path was reached.
-    Arrived { at: Vec2 },
+    Arrived {
+        /// Where it stopped.
+        at: Vec2,
+    },
     /// A teleop command went stale; the leader is braking.
     TeleopTimedOut,
 }
@@ -154,11 +179,14 @@ pub enum LeaderEvent {
 /// A snapshot of the leader for the edges.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LeaderState {
+    /// Where the leader is, `q_VL`.
     pub position: Vec2,
+    /// Its velocity, units/s.
     pub velocity: Vec2,
     /// Where the leader faces, rad from +x: turned by twist commands, and
     /// along its velocity whenever it moves in the other modes.
     pub heading: f64,
+    /// What it is doing.
     pub mode: LeaderMode,
     /// The waypoint being headed for, in path mode.
     pub waypoint: Option<usize>,
@@ -182,6 +210,7 @@ pub struct VirtualLeader {
 }
 
 impl VirtualLeader {
+    /// A leader at rest at `position`, holding, within `limits`.
     pub fn new(position: Vec2, limits: LeaderParameters) -> Self {
         Self {
             position,
@@ -196,22 +225,27 @@ impl VirtualLeader {
         }
     }
 
+    /// Where the leader is, `q_VL`.
     pub fn position(&self) -> Vec2 {
         self.position
     }
 
+    /// Its velocity, units/s.
     pub fn velocity(&self) -> Vec2 {
         self.velocity
     }
 
+    /// What it is doing.
     pub fn mode(&self) -> &LeaderMode {
         &self.mode
     }
 
+    /// The bounds on its motion.
     pub fn limits(&self) -> &LeaderParameters {
         &self.limits
     }
 
+    /// A snapshot for the edges.
     pub fn state(&self) -> LeaderState {
         LeaderState {
             position: self.position,

@@ -1,3 +1,4 @@
+#![deny(missing_docs)]
 //! The simulation core: the paper's formation model, pure and deterministic.
 //!
 //! Nothing in this module performs I/O, reads a clock, logs, starts threads

@@ -7,15 +7,30 @@ use super::obstacles::ObstacleId;
 /// Who touched whom.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum ContactKind {
-    VehicleObstacle { vehicle: usize, obstacle: ObstacleId },
-    VehicleVehicle { a: usize, b: usize },
+    /// A vehicle touched an obstacle.
+    VehicleObstacle {
+        /// The vehicle, by index.
+        vehicle: usize,
+        /// The obstacle.
+        obstacle: ObstacleId,
+    },
+    /// Two vehicles touched.
+    VehicleVehicle {
+        /// One vehicle, by index (the lower).
+        a: usize,
+        /// The other.
+        b: usize,
+    },
 }
 
 /// A contact that began in a step: the body discs started touching.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ContactEvent {
+    /// The tick at which it began.
     pub tick: u64,
+    /// The sim time at which it began, seconds.
     pub time: f64,
+    /// Who touched whom.
     pub kind: ContactKind,
 }
 
@@ -29,6 +44,7 @@ pub enum FaultReason {
 }
 
 impl FaultReason {
+    /// The reason as the wire spells it (`non_finite`, `runaway`).
     pub fn name(&self) -> &'static str {
         match self {
             FaultReason::NonFinite => "non_finite",
@@ -40,10 +56,35 @@ impl FaultReason {
 /// Something that happened in a step.
 #[derive(Debug, Clone, PartialEq)]
 pub enum SimEvent {
+    /// Two bodies, or a body and an obstacle, started touching.
     Contact(ContactEvent),
-    VehicleFaulted { tick: u64, time: f64, vehicle: usize, reason: FaultReason },
-    LeaderArrived { tick: u64, time: f64, at: Vec2 },
-    TeleopTimedOut { tick: u64, time: f64 },
+    /// A vehicle was flagged and held.
+    VehicleFaulted {
+        /// The tick of the step.
+        tick: u64,
+        /// Its sim time, seconds.
+        time: f64,
+        /// The vehicle, by index.
+        vehicle: usize,
+        /// Why.
+        reason: FaultReason,
+    },
+    /// The leader reached a go-to target or the end of a one-way path.
+    LeaderArrived {
+        /// The tick of the step.
+        tick: u64,
+        /// Its sim time, seconds.
+        time: f64,
+        /// Where it stopped.
+        at: Vec2,
+    },
+    /// A teleop command went stale; the leader is braking.
+    TeleopTimedOut {
+        /// The tick of the step.
+        tick: u64,
+        /// Its sim time, seconds.
+        time: f64,
+    },
 }
 
 /// Metrics of the world's current state.
@@ -66,7 +107,9 @@ pub struct Metrics {
     pub min_clearance_run: Option<f64>,
     /// Contact events so far, of both kinds.
     pub contacts: u64,
+    /// Contacts between a vehicle and an obstacle so far.
     pub vehicle_obstacle_contacts: u64,
+    /// Contacts between two vehicles so far.
     pub vehicle_vehicle_contacts: u64,
     /// Pairs in contact right now.
     pub active_contacts: usize,

@@ -10,10 +10,12 @@ use thiserror::Error;
 pub struct ParameterError {
     /// Dotted path of the offending field, e.g. `gains.k_vl`.
     pub field: String,
+    /// What is wrong with it.
     pub message: String,
 }
 
 impl ParameterError {
+    /// An error of `field` (a dotted path) saying `message`.
     pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
         Self { field: field.into(), message: message.into() }
     }
@@ -109,6 +111,11 @@ impl Default for Gains {
 }
 
 impl Gains {
+    /// Checks every gain.
+    ///
+    /// # Errors
+    ///
+    /// [`ParameterError`] naming the first gain out of range.
     pub fn validate(&self) -> Result<(), ParameterError> {
         check_non_negative("gains.k_vl", self.k_vl)?;
         check_non_negative("gains.k_iv", self.k_iv)?;
@@ -132,16 +139,27 @@ impl Gains {
 /// the current value.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct GainsChange {
+    /// The new `k_VL`, if it changes.
     pub k_vl: Option<f64>,
+    /// The new `k_IV`, if it changes.
     pub k_iv: Option<f64>,
+    /// The new `k_OB`, if it changes.
     pub k_ob: Option<f64>,
+    /// The new `k_f`, if it changes.
     pub k_f: Option<f64>,
+    /// The new clip of the control, if it changes.
     pub clip: Option<f64>,
+    /// The new sensing range, if it changes.
     pub sensing_range: Option<f64>,
+    /// Whether the obstacle force is turned towards the leader, if it changes.
     pub rotation: Option<bool>,
+    /// Whether vehicles push each other apart, if it changes.
     pub vehicle_repulsion: Option<bool>,
+    /// The new `k_VV`, if it changes.
     pub k_vv: Option<f64>,
+    /// The new range of the push, if it changes.
     pub vehicle_range: Option<f64>,
+    /// Whether the push is turned with the obstacle force, if it changes.
     pub vehicle_rotation: Option<bool>,
 }
 
@@ -184,6 +202,11 @@ impl Default for VehicleParameters {
 }
 
 impl VehicleParameters {
+    /// Checks the vehicles' parameters.
+    ///
+    /// # Errors
+    ///
+    /// [`ParameterError`] naming the first one out of range.
     pub fn validate(&self) -> Result<(), ParameterError> {
         check_positive("vehicle.handle_distance", self.handle_distance)?;
         if self.handle_distance < 1e-6 {
@@ -217,6 +240,11 @@ impl Default for LeaderParameters {
 }
 
 impl LeaderParameters {
+    /// Checks the leader's bounds.
+    ///
+    /// # Errors
+    ///
+    /// [`ParameterError`] naming the first one out of range.
     pub fn validate(&self) -> Result<(), ParameterError> {
         check_positive("leader_limits.max_speed", self.max_speed)?;
         check_positive("leader_limits.max_accel", self.max_accel)?;
@@ -229,9 +257,13 @@ impl LeaderParameters {
 /// A change to some of the leader's bounds: `None` keeps the current value.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct LeaderParametersChange {
+    /// The new largest speed, if it changes.
     pub max_speed: Option<f64>,
+    /// The new largest acceleration, if it changes.
     pub max_accel: Option<f64>,
+    /// The new dead-man timeout, if it changes.
     pub teleop_timeout: Option<f64>,
+    /// The new largest turn rate, if it changes.
     pub max_turn_rate: Option<f64>,
 }
 
@@ -252,8 +284,11 @@ impl LeaderParametersChange {
 pub struct SimParameters {
     /// Integration step, seconds. Default 0.1.
     pub dt: f64,
+    /// The gains of the potentials.
     pub gains: Gains,
+    /// The vehicles' geometry and inertia.
     pub vehicle: VehicleParameters,
+    /// The bounds on the leader's motion.
     pub leader: LeaderParameters,
     /// A vehicle whose speed exceeds this is flagged as runaway and held,
     /// units/s. Default 1,000.
@@ -277,6 +312,11 @@ impl Default for SimParameters {
 }
 
 impl SimParameters {
+    /// Checks every parameter.
+    ///
+    /// # Errors
+    ///
+    /// [`ParameterError`] naming the first one out of range.
     pub fn validate(&self) -> Result<(), ParameterError> {
         check_positive("dt", self.dt)?;
         if self.dt > 10.0 {

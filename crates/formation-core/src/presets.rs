@@ -13,12 +13,15 @@ use super::world::WorldSpec;
 /// A preset's name, what it shows, and how long to run it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PresetInfo {
+    /// Its name, as `POST /v1/sessions` takes it (`paper-fig8b-triangle`).
     pub name: &'static str,
+    /// What it shows, in a sentence.
     pub description: &'static str,
     /// Simulated seconds after which the paper's claim can be checked.
     pub duration: f64,
 }
 
+/// Every preset, in the order they are listed.
 pub const PRESETS: &[PresetInfo] = &[
     PresetInfo {
         name: "paper-fig6-diamond",

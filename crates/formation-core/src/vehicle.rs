@@ -10,6 +10,7 @@ use super::kinematics::{sin_cos, small_turn};
 pub struct VehicleState {
     /// Axle centre, units.
     pub x: f64,
+    /// The axle centre's `y`, units.
     pub y: f64,
     /// Heading, radians, kept in `(-π, π]`.
     pub theta: f64,
@@ -48,6 +49,7 @@ impl VehicleState {
         handle_velocity(self.speed, self.omega, c, s, l)
     }
 
+    /// Whether every number of the state is finite.
     pub fn is_finite(&self) -> bool {
         self.x.is_finite()
             && self.y.is_finite()

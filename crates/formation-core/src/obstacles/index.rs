@@ -56,14 +56,18 @@ impl ObstacleSet {
         }
     }
 
+    /// How many obstacles there are.
     pub fn len(&self) -> usize {
         self.by_id.len()
     }
 
+    /// Whether there are none.
     pub fn is_empty(&self) -> bool {
         self.by_id.is_empty()
     }
 
+    /// How far from a point a query finds obstacles (the sensing range
+    /// and the body's clearance, beyond the handle distance).
     pub fn reach(&self) -> f64 {
         self.reach
     }
@@ -73,6 +77,7 @@ impl ObstacleSet {
         self.by_id.iter().map(|(id, &slot)| (*id, &self.entry(slot).shape))
     }
 
+    /// The shape of obstacle `id`, if there is one.
     pub fn get(&self, id: ObstacleId) -> Option<&ObstacleShape> {
         self.by_id.get(&id).map(|&slot| &self.entry(slot).shape)
     }
@@ -102,6 +107,13 @@ impl ObstacleSet {
         Compiled::new(shape).map(|_| ())
     }
 
+    /// Adds obstacle `id`.
+    ///
+    /// # Errors
+    ///
+    /// [`ObstacleError::Invalid`] for a shape that is not valid or an id
+    /// above [`MAX_OBSTACLE_ID`](super::MAX_OBSTACLE_ID),
+    /// [`ObstacleError::DuplicateId`] when `id` is taken; nothing changes.
     pub fn insert(&mut self, id: ObstacleId, shape: ObstacleShape) -> Result<(), ObstacleError> {
         if id.0 > MAX_OBSTACLE_ID {
             return Err(invalid("id", format!("must be at most {MAX_OBSTACLE_ID}, got {}", id.0)));
@@ -141,6 +153,11 @@ impl ObstacleSet {
         self.replace(id, translated(shape, delta))
     }
 
+    /// Removes obstacle `id` and returns its shape.
+    ///
+    /// # Errors
+    ///
+    /// [`ObstacleError::UnknownId`] when there is no such obstacle.
     pub fn remove(&mut self, id: ObstacleId) -> Result<ObstacleShape, ObstacleError> {
         let slot = self.by_id.remove(&id).ok_or(ObstacleError::UnknownId(id))?;
         self.unregister(slot);

@@ -28,14 +28,32 @@ impl std::fmt::Display for ObstacleId {
 #[derive(Debug, Clone, PartialEq)]
 pub enum ObstacleShape {
     /// A disc.
-    Circle { center: Vec2, radius: f64 },
+    Circle {
+        /// Its centre.
+        center: Vec2,
+        /// Its radius, units.
+        radius: f64,
+    },
     /// A rectangle centred at `center`, with half side lengths
     /// `half_extents`, turned by `angle` radians counter-clockwise.
-    Rectangle { center: Vec2, half_extents: Vec2, angle: f64 },
+    Rectangle {
+        /// Its centre.
+        center: Vec2,
+        /// Half its width and height, units.
+        half_extents: Vec2,
+        /// Its turn, rad, counter-clockwise.
+        angle: f64,
+    },
     /// A closed, simple polygon, convex or not, in either winding.
-    Polygon { vertices: Vec<Vec2> },
+    Polygon {
+        /// Its corners, in order (at most `MAX_VERTICES`).
+        vertices: Vec<Vec2>,
+    },
     /// An open polyline: a wall of zero thickness.
-    Polyline { vertices: Vec<Vec2> },
+    Polyline {
+        /// Its points, in order (at most `MAX_VERTICES`).
+        vertices: Vec<Vec2>,
+    },
 }
 
 /// Most vertices one polygon or polyline may have. Validation of a polygon
@@ -49,10 +67,18 @@ pub const MAX_OBSTACLE_ID: u64 = (1 << 53) - 1;
 /// A rejected obstacle command. Nothing has changed when one is returned.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum ObstacleError {
+    /// A shape with a value that breaks a rule.
     #[error("{field}: {message}")]
-    Invalid { field: String, message: String },
+    Invalid {
+        /// The dotted path of the field at fault.
+        field: String,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// An obstacle with this id is there already.
     #[error("obstacle {0} already exists")]
     DuplicateId(ObstacleId),
+    /// No obstacle has this id.
     #[error("no obstacle with id {0}")]
     UnknownId(ObstacleId),
 }

@@ -102,6 +102,14 @@ pub struct World {
 }
 
 impl World {
+    /// Builds a world at tick 0 from `spec`, with the contacts present at
+    /// the start as the events of tick 0.
+    ///
+    /// # Errors
+    ///
+    /// [`SpecError`], naming the field at fault, for parameters out of
+    /// range, a formation that does not check, initial states that are not
+    /// finite or do not match the formation, a bad obstacle or leader.
     pub fn new(spec: WorldSpec) -> Result<Self, SpecError> {
         let WorldSpec { params, vehicles, formation, obstacles: obstacle_list, leader_position, leader_mode } = spec;
         params.validate()?;
@@ -196,30 +204,39 @@ impl World {
 
     // ----- Reading the world -----
 
+    /// The parameters now.
     pub fn params(&self) -> &SimParameters {
         &self.params
     }
+    /// The formation.
     pub fn formation(&self) -> &Formation {
         &self.formation
     }
+    /// The obstacles now.
     pub fn obstacles(&self) -> &ObstacleSet {
         &self.obstacles
     }
+    /// A snapshot of the virtual leader.
     pub fn leader(&self) -> LeaderState {
         self.leader.state()
     }
+    /// Where the virtual leader is, `q_VL`.
     pub fn leader_position(&self) -> Vec2 {
         self.leader.position()
     }
+    /// Steps taken so far.
     pub fn tick(&self) -> u64 {
         self.tick
     }
+    /// Simulated time, seconds.
     pub fn time(&self) -> f64 {
         self.time
     }
+    /// How many vehicles there are.
     pub fn len(&self) -> usize {
         self.now.len()
     }
+    /// Whether there are none (a built world never is).
     pub fn is_empty(&self) -> bool {
         self.now.len() == 0
     }
@@ -235,6 +252,7 @@ impl World {
     pub fn handle_velocities(&self) -> Points<'_> {
         Points { x: &self.now.hvx, y: &self.now.hvy }
     }
+    /// Each vehicle's status: integrating, or faulted and held.
     pub fn status(&self) -> &[VehicleStatus] {
         &self.status
     }
@@ -255,6 +273,7 @@ impl World {
     pub fn forces(&self) -> Forces<'_> {
         Forces { f: &self.forces }
     }
+    /// The metrics of the current state.
     pub fn metrics(&self) -> &Metrics {
         &self.metrics
     }
@@ -265,10 +284,23 @@ impl World {
 
     // ----- Commands -----
 
+    /// Gives the leader a new mode from the next step on.
+    ///
+    /// # Errors
+    ///
+    /// [`LeaderError`] for a mode with a value out of range (a speed that
+    /// is not positive, a path with no waypoints, a point not finite); the
+    /// leader is unchanged.
     pub fn set_leader_mode(&mut self, mode: LeaderMode) -> Result<(), LeaderError> {
         self.leader.set_mode(mode, self.time)
     }
 
+    /// Changes the bounds on the leader's motion.
+    ///
+    /// # Errors
+    ///
+    /// [`ParameterError`] for a bound out of range, or one the leader's
+    /// current mode breaks; nothing changes.
     pub fn set_leader_limits(&mut self, limits: LeaderParameters) -> Result<(), ParameterError> {
         limits.validate()?;
         self.leader.set_limits(limits).map_err(|e| ParameterError::new(format!("leader.{}", e.field), e.message))?;
@@ -276,6 +308,12 @@ impl World {
         Ok(())
     }
 
+    /// Changes the gains from the next step on (the obstacles and the push
+    /// are sensed again with them).
+    ///
+    /// # Errors
+    ///
+    /// [`ParameterError`] for a gain out of range; nothing changes.
     pub fn set_gains(&mut self, gains: Gains) -> Result<(), ParameterError> {
         gains.validate()?;
         self.params.gains = gains;
@@ -293,24 +331,45 @@ impl World {
         Ok(())
     }
 
+    /// Adds an obstacle, sensed from the next step on.
+    ///
+    /// # Errors
+    ///
+    /// [`ObstacleError`] for a bad shape or an id in use; nothing changes.
     pub fn add_obstacle(&mut self, id: ObstacleId, shape: ObstacleShape) -> Result<(), ObstacleError> {
         self.obstacles.insert(id, shape)?;
         self.obstacles_dirty = true;
         Ok(())
     }
 
+    /// Gives obstacle `id` a new shape.
+    ///
+    /// # Errors
+    ///
+    /// [`ObstacleError`] for a bad shape or an unknown id; nothing changes.
     pub fn replace_obstacle(&mut self, id: ObstacleId, shape: ObstacleShape) -> Result<(), ObstacleError> {
         self.obstacles.replace(id, shape)?;
         self.obstacles_dirty = true;
         Ok(())
     }
 
+    /// Moves obstacle `id` by `delta`.
+    ///
+    /// # Errors
+    ///
+    /// [`ObstacleError`] for an unknown id, or a move that takes it out of
+    /// range; nothing changes.
     pub fn translate_obstacle(&mut self, id: ObstacleId, delta: Vec2) -> Result<(), ObstacleError> {
         self.obstacles.translate(id, delta)?;
         self.obstacles_dirty = true;
         Ok(())
     }
 
+    /// Removes obstacle `id` and returns its shape.
+    ///
+    /// # Errors
+    ///
+    /// [`ObstacleError::UnknownId`] when there is no such obstacle.
     pub fn remove_obstacle(&mut self, id: ObstacleId) -> Result<ObstacleShape, ObstacleError> {
         let shape = self.obstacles.remove(id)?;
         self.obstacles_dirty = true;

@@ -13,28 +13,56 @@ use crate::vehicle::VehicleState;
 /// Everything needed to build a world.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WorldSpec {
+    /// The parameters.
     pub params: SimParameters,
     /// Initial states, one per formation vehicle.
     pub vehicles: Vec<VehicleState>,
+    /// The formation: each vehicle's leader offset and neighbour links.
     pub formation: FormationSpec,
+    /// The obstacles at the start, by id.
     pub obstacles: Vec<(ObstacleId, ObstacleShape)>,
+    /// Where the virtual leader starts.
     pub leader_position: Vec2,
+    /// What the leader does from the start.
     pub leader_mode: LeaderMode,
 }
 
 /// A spec that cannot be built, with the field at fault.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum SpecError {
+    /// A parameter out of range.
     #[error(transparent)]
     Parameters(#[from] ParameterError),
+    /// A formation that does not check.
     #[error(transparent)]
     Formation(#[from] FormationError),
+    /// As many initial states as vehicles in the formation are needed.
     #[error("vehicles: {vehicles} initial states for a formation of {formation} vehicles")]
-    VehicleCount { vehicles: usize, formation: usize },
+    VehicleCount {
+        /// The initial states given.
+        vehicles: usize,
+        /// The vehicles of the formation.
+        formation: usize,
+    },
+    /// An initial state with a value out of range.
     #[error("vehicles[{index}].{field}: {message}")]
-    Vehicle { index: usize, field: &'static str, message: String },
+    Vehicle {
+        /// The vehicle.
+        index: usize,
+        /// Its field at fault (`x`, `theta`, ...).
+        field: &'static str,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// A bad obstacle.
     #[error("obstacles[{index}].{error}")]
-    Obstacle { index: usize, error: ObstacleError },
+    Obstacle {
+        /// Its place in the list.
+        index: usize,
+        /// What is wrong with it.
+        error: ObstacleError,
+    },
+    /// A bad leader position or mode.
     #[error("leader.{0}")]
     Leader(LeaderError),
 }
@@ -60,6 +88,7 @@ impl SpecError {
 /// Whether a vehicle is integrating normally.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum VehicleStatus {
+    /// Integrating normally.
     Ok,
     /// Flagged and held at its last good state, at rest.
     Faulted(FaultReason),

@@ -249,6 +249,8 @@ pub type Job<'a> = Box<dyn FnOnce() + Send + 'a>;
 pub trait Parallel: Send + Sync {
     /// How many jobs it runs at once, at most.
     fn threads(&self) -> usize;
+    /// Runs every job, at most [`threads`](Parallel::threads) at once, and
+    /// returns when all have finished.
     fn run(&self, jobs: Vec<Job<'_>>);
 }
 

@@ -12,9 +12,11 @@ pub struct Forces<'a> {
 }
 
 impl<'a> Forces<'a> {
+    /// How many vehicles.
     pub fn len(&self) -> usize {
         self.f.force.len()
     }
+    /// Whether there are none.
     pub fn is_empty(&self) -> bool {
         self.f.force.is_empty()
     }
@@ -34,10 +36,12 @@ impl<'a> Forces<'a> {
             obstacles_sensed: f.sensed[i],
         }
     }
+    /// Each vehicle's forces, in vehicle order.
     pub fn iter(&self) -> impl ExactSizeIterator<Item = ForceBreakdown> + 'a {
         let me = *self;
         (0..me.len()).map(move |i| me.get(i))
     }
+    /// Each vehicle's forces, collected.
     pub fn to_vec(&self) -> Vec<ForceBreakdown> {
         self.iter().collect()
     }
@@ -50,9 +54,11 @@ pub struct Vehicles<'a> {
 }
 
 impl<'a> Vehicles<'a> {
+    /// How many vehicles.
     pub fn len(&self) -> usize {
         self.k.len()
     }
+    /// Whether there are none.
     pub fn is_empty(&self) -> bool {
         self.k.len() == 0
     }
@@ -60,9 +66,11 @@ impl<'a> Vehicles<'a> {
     pub fn get(&self, i: usize) -> VehicleState {
         self.k.state(i)
     }
+    /// Each vehicle's state, in vehicle order.
     pub fn iter(&self) -> VehicleIter<'a> {
         VehicleIter { k: self.k, next: 0 }
     }
+    /// Each vehicle's state, collected.
     pub fn to_vec(&self) -> Vec<VehicleState> {
         self.iter().collect()
     }
@@ -106,9 +114,11 @@ pub struct Points<'a> {
 }
 
 impl<'a> Points<'a> {
+    /// How many points.
     pub fn len(&self) -> usize {
         self.x.len()
     }
+    /// Whether there are none.
     pub fn is_empty(&self) -> bool {
         self.x.is_empty()
     }
@@ -116,9 +126,11 @@ impl<'a> Points<'a> {
     pub fn get(&self, i: usize) -> Vec2 {
         Vec2::new(self.x[i], self.y[i])
     }
+    /// Each point, in vehicle order.
     pub fn iter(&self) -> PointIter<'a> {
         self.x.iter().zip(self.y.iter()).map(|(x, y)| Vec2::new(*x, *y))
     }
+    /// Each point, collected.
     pub fn to_vec(&self) -> Vec<Vec2> {
         self.iter().collect()
     }
