@@ -75,14 +75,12 @@ async fn finished_recording(srv: &TestServer) -> String {
     let info = srv.get(&format!("/v1/sessions/{id}")).await;
     let file = info["recording"]["file"].as_str().unwrap().to_string();
     srv.call("DELETE", &format!("/v1/sessions/{id}"), None).await;
-    for _ in 0..200 {
+    common::eventually(&format!("{file} finished"), Duration::from_secs(4), || async {
         let list = srv.get("/v1/recordings").await;
-        if list.as_array().unwrap().iter().any(|r| r["name"] == file.as_str() && r["state"] == "finished") {
-            return file;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    panic!("{file} was not finished");
+        list.as_array().unwrap().iter().any(|r| r["name"] == file.as_str() && r["state"] == "finished").then_some(())
+    })
+    .await;
+    file
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

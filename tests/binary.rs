@@ -104,13 +104,10 @@ async fn starts_with_the_demo_and_stops_on_sigterm() {
     formation_server::os::terminate(child.id()).unwrap();
     let t = Instant::now();
     assert_eq!(client.close_code(Duration::from_secs(10)).await, Some(1001));
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        assert!(t.elapsed() < Duration::from_secs(10), "still running 10 s after SIGTERM");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let status = common::eventually_blocking("the server exits after SIGTERM", Duration::from_secs(10), || {
+        child.try_wait().unwrap()
+    });
+    assert!(t.elapsed() < Duration::from_secs(10));
     assert!(status.success(), "{status:?}");
     let down = Command::new(BIN).args(["healthcheck", "--url", &addr]).status().unwrap();
     assert!(!down.success());
@@ -145,14 +142,10 @@ fn the_binary_prunes_a_recordings_folder_that_starts_over_budget() {
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
-    let t = Instant::now();
-    let left = loop {
+    let left = common::eventually_blocking("the oldest three are deleted", Duration::from_secs(20), || {
         let left: Vec<String> = names.iter().filter(|n| dir.join(n).exists()).cloned().collect();
-        if left.len() <= 2 || t.elapsed() > Duration::from_secs(20) {
-            break left;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
+        (left.len() <= 2).then_some(left)
+    });
     formation_server::os::terminate(child.id()).unwrap();
     assert!(child.wait().unwrap().success());
     assert_eq!(left, names[3..].to_vec(), "the newest two are kept, the oldest three deleted");

@@ -89,14 +89,10 @@ async fn statuses(http: &reqwest::Client, base: &str, ids: &[u64]) -> Vec<Value>
 fn terminate(mut s: Spawned) -> (Duration, bool) {
     let t = Instant::now();
     formation_server::os::terminate(s.process.id()).unwrap();
-    let deadline = t + Duration::from_secs(30);
-    loop {
-        if let Some(status) = s.process.try_wait().unwrap() {
-            return (t.elapsed(), status.success());
-        }
-        assert!(Instant::now() < deadline, "the server had not exited 30 s after SIGTERM");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let status = common::eventually_blocking("the server exits after SIGTERM", Duration::from_secs(30), || {
+        s.process.try_wait().unwrap()
+    });
+    (t.elapsed(), status.success())
 }
 
 fn mcap_files(dir: &Path) -> Vec<PathBuf> {

@@ -3,6 +3,7 @@
 //! separate processes on loopback, and talks to them as a user would.
 
 mod cluster_harness;
+mod common;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
@@ -12,6 +13,7 @@ use serde_json::{json, Value};
 use tokio_tungstenite::tungstenite::Message;
 
 use cluster_harness::{metric, Cluster, Node};
+use common::eventually;
 
 const SEC: Duration = Duration::from_secs(1);
 
@@ -204,23 +206,11 @@ async fn every_route_works_through_a_node_that_does_not_run_the_session() {
     // and in a range.
     let (s, _) = c.call(edge, "DELETE", &path(""), None).await;
     assert_eq!(s, 204);
-    let recording = {
-        let deadline = std::time::Instant::now() + 15 * SEC;
-        loop {
-            let list = c.get(edge, "/v1/recordings").await;
-            let found = list
-                .as_array()
-                .unwrap()
-                .iter()
-                .find(|r| r["session"].as_u64() == Some(id) && r["state"] == "finished")
-                .cloned();
-            if let Some(r) = found {
-                break r;
-            }
-            assert!(std::time::Instant::now() < deadline, "the recording did not finish: {list}");
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-    };
+    let recording = eventually("the recording finishes", 15 * SEC, || async {
+        let list = c.get(edge, "/v1/recordings").await;
+        list.as_array().unwrap().iter().find(|r| r["session"].as_u64() == Some(id) && r["state"] == "finished").cloned()
+    })
+    .await;
     assert_eq!(recording["node"], owner.name.as_str());
     let name = recording["name"].as_str().unwrap();
     let on_disk = std::fs::read(owner.recordings.join(name)).unwrap();
@@ -279,16 +269,12 @@ async fn bad_and_foreign_messages_on_the_cluster_subjects_are_rejected_and_count
     nats.publish("formation.node.a.recording", "x.mcap".into()).await.unwrap();
     nats.flush().await.unwrap();
 
-    let deadline = std::time::Instant::now() + 10 * SEC;
-    loop {
+    eventually("every foreign message is counted", 10 * SEC, || async {
         let after = c.http.get(a.url("/metrics")).send().await.unwrap().text().await.unwrap();
         let grew = |r: &str| rejected(&after, r) - rejected(&before, r);
-        if grew("malformed") >= 4.0 && grew("unknown_pipe") >= 1.0 && grew("foreign") >= 4.0 {
-            break;
-        }
-        assert!(std::time::Instant::now() < deadline, "not all counted: {after}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+        (grew("malformed") >= 4.0 && grew("unknown_pipe") >= 1.0 && grew("foreign") >= 4.0).then_some(())
+    })
+    .await;
     // None of it is taken for a node, and the cluster works on.
     let info = c.get(a, "/v1/cluster").await;
     let names: BTreeSet<&str> = info["nodes"].as_array().unwrap().iter().map(|n| n["node"].as_str().unwrap()).collect();
@@ -397,18 +383,18 @@ async fn pause_and_read(c: &Cluster, node: &Node, id: u64) -> Value {
 /// as `via` sees it; returns how long that took.
 async fn wait_moved(c: &Cluster, via: &Node, ids: &[u64], gone: &str, within: Duration) -> Duration {
     let t = std::time::Instant::now();
-    loop {
-        let mut all = true;
+    let what = format!("the sessions of {gone} run again elsewhere");
+    eventually(&what, within, || async {
         for id in ids {
             let (s, v) = c.call(via, "GET", &format!("/v1/sessions/{id}"), None).await;
-            all &= s == 200 && v["node"] != gone && v["status"] != "ended";
+            if !(s == 200 && v["node"] != gone && v["status"] != "ended") {
+                return None;
+            }
         }
-        if all {
-            return t.elapsed();
-        }
-        assert!(t.elapsed() < within, "the sessions of {gone} did not run again elsewhere within {within:?}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+        Some(())
+    })
+    .await;
+    t.elapsed()
 }
 
 type Viewer = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
@@ -479,11 +465,10 @@ async fn sessions_of_a_killed_node_run_again_elsewhere_within_5_s_bit_identical_
     let failed = victims.pop().unwrap();
     let (s, v) = c.call(a, "POST", &format!("/v1/sessions/{failed}/fault"), None).await;
     assert_eq!(s, 202, "{v}");
-    let deadline = std::time::Instant::now() + 5 * SEC;
-    while c.get(a, &format!("/v1/sessions/{failed}")).await["status"] != "failed" {
-        assert!(std::time::Instant::now() < deadline, "the fault did not fail the session");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    eventually("the fault fails the session", 5 * SEC, || async {
+        (c.get(a, &format!("/v1/sessions/{failed}")).await["status"] == "failed").then_some(())
+    })
+    .await;
     // Commands to each, through a node that does not run it.
     let (mut schedules, paused_at, mut ws) = steer_pause_and_watch(&c, a, &victims, "").await;
     let (paused_id, watched) = (victims[0], victims[1]);

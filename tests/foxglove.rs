@@ -122,15 +122,11 @@ async fn foxglove_clients_share_the_limits_of_our_websocket() {
     let code = fox.close_code(Duration::from_secs(5)).await;
     assert_eq!(code, Some(1009));
     // Its place is given back.
-    let mut again = server.foxglove(&format!("/v1/sessions/{id}/foxglove")).await;
-    for _ in 0..50 {
-        if again.is_ok() {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        again = server.foxglove(&format!("/v1/sessions/{id}/foxglove")).await;
-    }
-    let mut again = again.expect("the place of the closed client is free again");
+    let mut again =
+        common::eventually("the place of the closed client is free again", Duration::from_secs(3), || async {
+            server.foxglove(&format!("/v1/sessions/{id}/foxglove")).await.ok()
+        })
+        .await;
     assert!(again.stream.next().await.is_some());
     server.stop().await;
 }

@@ -370,10 +370,12 @@ async fn a_recording_that_cannot_be_written_fails_alone() {
     let id = srv.create(json!({ "preset": "paper-fig6-diamond", "rate_hz": 50 })).await;
     let info = recording_failed(&srv, id).await;
     assert!(info["recording"]["error"].as_str().unwrap().contains("creating"), "{info}");
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let later = srv.get(&format!("/v1/sessions/{id}")).await;
+    let later = common::eventually("the session ticks on", Duration::from_secs(5), || async {
+        let later = srv.get(&format!("/v1/sessions/{id}")).await;
+        (later["tick"].as_u64().unwrap() > info["tick"].as_u64().unwrap()).then_some(later)
+    })
+    .await;
     assert_eq!(later["status"], "running");
-    assert!(later["tick"].as_u64().unwrap() > info["tick"].as_u64().unwrap());
     // And in the metrics.
     assert_eq!(metric(&srv, "formation_recordings_failed_total").await, 1);
 }
@@ -381,32 +383,22 @@ async fn a_recording_that_cannot_be_written_fails_alone() {
 /// Waits (up to 10 s) until the session's recording has failed; returns the
 /// session's status.
 async fn recording_failed(srv: &TestServer, id: u64) -> Value {
-    let mut info = Value::Null;
-    for _ in 0..200 {
-        info = srv.get(&format!("/v1/sessions/{id}")).await;
-        if info["recording"]["state"] == "failed" {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    assert_eq!(info["recording"]["state"], "failed", "{info}");
-    info
+    common::eventually("the recording failed", Duration::from_secs(10), || async {
+        let info = srv.get(&format!("/v1/sessions/{id}")).await;
+        (info["recording"]["state"] == "failed").then_some(info)
+    })
+    .await
 }
 
 /// Ends a session and waits until its recording is listed as finished.
 async fn finish(srv: &TestServer, id: u64) -> Value {
     let file = srv.get(&format!("/v1/sessions/{id}")).await["recording"]["file"].as_str().unwrap().to_string();
     assert_eq!(srv.call("DELETE", &format!("/v1/sessions/{id}"), None).await.0, 204);
-    for _ in 0..250 {
+    common::eventually(&format!("{file} finished"), Duration::from_secs(5), || async {
         let list = srv.get("/v1/recordings").await;
-        if let Some(r) =
-            list.as_array().unwrap().iter().find(|r| r["name"] == file.as_str() && r["state"] == "finished")
-        {
-            return r.clone();
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    panic!("{file} was not finished");
+        list.as_array().unwrap().iter().find(|r| r["name"] == file.as_str() && r["state"] == "finished").cloned()
+    })
+    .await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -780,26 +772,17 @@ async fn metric(srv: &TestServer, name: &str) -> u64 {
 /// Waits until a counter in `/metrics` reaches `want`, for up to 10 s (the
 /// pruner counts a deletion just after it makes it).
 async fn metric_reaches(srv: &TestServer, name: &str, want: u64) {
-    let mut got = 0;
-    for _ in 0..200 {
-        got = metric(srv, name).await;
-        if got >= want {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let got = common::eventually(&format!("{name} reaches {want}"), Duration::from_secs(10), || async {
+        let got = metric(srv, name).await;
+        (got >= want).then_some(got)
+    })
+    .await;
     assert_eq!(got, want, "{name}");
 }
 
 /// Waits until `done` holds, for up to 10 s.
 async fn eventually(what: &str, mut done: impl FnMut() -> bool) {
-    for _ in 0..200 {
-        if done() {
-            return;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("{what}");
+    common::eventually(what, Duration::from_secs(10), || std::future::ready(done().then_some(()))).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -869,10 +852,12 @@ async fn a_recording_that_fails_midway_stops_alone_and_says_why() {
     assert!(info["recording"]["error"].as_str().unwrap().contains("No such file"), "{info}");
     metric_reaches(&srv, "formation_recordings_failed_total", 1).await;
     // The session, and the other one, run on.
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let later = srv.get(&format!("/v1/sessions/{id}")).await;
+    let later = common::eventually("the session ticks on", Duration::from_secs(5), || async {
+        let later = srv.get(&format!("/v1/sessions/{id}")).await;
+        (later["tick"].as_u64().unwrap() > info["tick"].as_u64().unwrap()).then_some(later)
+    })
+    .await;
     assert_eq!(later["status"], "running");
-    assert!(later["tick"].as_u64().unwrap() > info["tick"].as_u64().unwrap());
     assert_eq!(srv.get(&format!("/v1/sessions/{other}")).await["status"], "running");
 }
 

@@ -224,13 +224,10 @@ async fn one_server_per_recordings_folder_and_no_links_followed() {
     let id = first.create(diamond(10.0)).await;
     let info = first.get(&format!("/v1/sessions/{id}")).await;
     let live = format!("{}.partial", info["recording"]["file"].as_str().unwrap());
-    for _ in 0..100 {
-        if dir.join(&live).is_file() {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    assert!(dir.join(&live).is_file(), "the first server records");
+    common::eventually("the first server records", Duration::from_secs(5), || {
+        std::future::ready(dir.join(&live).is_file().then_some(()))
+    })
+    .await;
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let err = formation_server::start(listener, cfg).await.err().expect("a second server on the folder is refused");
     assert!(err.to_string().contains("is using the recordings folder"), "{err}");

@@ -141,8 +141,10 @@ async fn many_clients_watch_and_command_one_session() {
     assert_eq!(srv.get(&format!("/v1/sessions/{id}")).await["tick"].as_u64().unwrap(), t0);
     b.send(json!({ "type": "resume", "request_id": 2 })).await;
     assert_eq!(b.reply_to(&json!(2), 5 * SEC).await["type"], "ack");
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    assert!(srv.get(&format!("/v1/sessions/{id}")).await["tick"].as_u64().unwrap() > t0);
+    common::eventually("the resumed session ticks on", 5 * SEC, || async {
+        (srv.get(&format!("/v1/sessions/{id}")).await["tick"].as_u64().unwrap() > t0).then_some(())
+    })
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -280,11 +282,13 @@ async fn a_failing_session_ends_alone() {
     // The others run on.
     let ta = srv.get(&format!("/v1/sessions/{a}")).await["tick"].as_u64().unwrap();
     let tc = srv.get(&format!("/v1/sessions/{c}")).await["tick"].as_u64().unwrap();
-    tokio::time::sleep(Duration::from_millis(500)).await;
     for (id, t) in [(a, ta), (c, tc)] {
-        let info = srv.get(&format!("/v1/sessions/{id}")).await;
+        let info = common::eventually("the other sessions tick on", 5 * SEC, || async {
+            let info = srv.get(&format!("/v1/sessions/{id}")).await;
+            (info["tick"].as_u64().unwrap() >= t + 15).then_some(info)
+        })
+        .await;
         assert_eq!(info["status"], "running");
-        assert!(info["tick"].as_u64().unwrap() >= t + 15, "{info}");
     }
     let metrics = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
     assert!(metrics.contains("formation_sessions_failed_total 1"), "{metrics}");
@@ -335,16 +339,11 @@ async fn a_client_that_never_reads_slows_nothing_and_is_closed() {
     let grown = rss1 as i64 - rss0 as i64;
     assert!(grown < 32 << 20, "memory grew by {} MB while a client did not read", grown >> 20);
     // After the stall timeout the server gives up on the client.
-    let mut closed = false;
-    for _ in 0..100 {
+    common::eventually("the stalled client is closed", Duration::from_secs(10), || async {
         let m = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
-        if m.contains("formation_ws_closed_stalled_total 1") {
-            closed = true;
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    assert!(closed, "the stalled client was not closed");
+        m.contains("formation_ws_closed_stalled_total 1").then_some(())
+    })
+    .await;
     let m = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
     let dropped: u64 =
         m.lines().find_map(|l| l.strip_prefix("formation_frames_dropped_total ")).unwrap().parse().unwrap();
