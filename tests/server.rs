@@ -14,7 +14,7 @@ const SEC: Duration = Duration::from_secs(1);
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_hundred_sessions_run_at_once() {
-    // Recording is tested on its own (tests/recording.rs); here it would only
+    // Recording is tested on its own (tests/recording*.rs); here it would only
     // add a hundred writer threads to the memory the slow-client test watches.
     let srv = TestServer::start(Config { recorder: None, ..test_config() }).await;
     let mut ids = Vec::new();
