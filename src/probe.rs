@@ -25,6 +25,35 @@ pub struct Target {
     pub tls: bool,
 }
 
+/// Why the probe got no 200 from `/healthz`; each names the URL.
+#[derive(Debug, thiserror::Error)]
+pub enum ProbeError {
+    /// A URL with a scheme other than `http` or `https`.
+    #[error("{url}: the scheme is {scheme:?}; give http:// or https://")]
+    Scheme { url: String, scheme: String },
+    /// A URL without a port.
+    #[error("{0}: give the port, as in 127.0.0.1:8080")]
+    NoPort(String),
+    /// The server listens on port 0, which names no port to ask.
+    #[error("the server listens on {0}, a port chosen at start; give --url")]
+    EphemeralPort(SocketAddr),
+    /// No connection, or it broke.
+    #[error("{url}: {source}")]
+    Io { url: String, source: std::io::Error },
+    /// The name has no address.
+    #[error("{0}: the name has no address")]
+    NoAddress(String),
+    /// The TLS handshake could not start.
+    #[error("{url}: {source}")]
+    Tls { url: String, source: rustls::Error },
+    /// An HTTP answer other than 200.
+    #[error("{url} answered {status:?}")]
+    Status { url: String, status: String },
+    /// An answer that is not HTTP.
+    #[error("{url} answered {got:?}, which is not HTTP{hint}")]
+    NotHttp { url: String, got: String, hint: &'static str },
+}
+
 impl Target {
     /// `host:port`, `http://host:port` or `https://host:port` (a path after
     /// the authority is ignored).
@@ -32,16 +61,16 @@ impl Target {
     /// # Errors
     ///
     /// Another scheme, or no port.
-    pub fn parse(url: &str) -> Result<Target, String> {
+    pub fn parse(url: &str) -> Result<Target, ProbeError> {
         let (tls, rest) = match url.split_once("://") {
             Some(("http", rest)) => (false, rest),
             Some(("https", rest)) => (true, rest),
-            Some((scheme, _)) => return Err(format!("{url}: the scheme is {scheme:?}; give http:// or https://")),
+            Some((scheme, _)) => return Err(ProbeError::Scheme { url: url.into(), scheme: scheme.into() }),
             None => (false, url),
         };
         let authority = rest.split('/').next().unwrap_or("");
         if authority.rsplit_once(':').is_none_or(|(_, port)| port.is_empty() || port.contains(']')) {
-            return Err(format!("{url}: give the port, as in 127.0.0.1:8080"));
+            return Err(ProbeError::NoPort(url.into()));
         }
         Ok(Target { authority: authority.to_string(), tls })
     }
@@ -52,9 +81,9 @@ impl Target {
     /// # Errors
     ///
     /// It listens on port 0, which names no port to ask.
-    pub fn listening_on(listen: SocketAddr, tls: bool) -> Result<Target, String> {
+    pub fn listening_on(listen: SocketAddr, tls: bool) -> Result<Target, ProbeError> {
         if listen.port() == 0 {
-            return Err(format!("the server listens on {listen}, a port chosen at start; give --url"));
+            return Err(ProbeError::EphemeralPort(listen));
         }
         Ok(Target { authority: reachable(listen).to_string(), tls })
     }
@@ -81,35 +110,33 @@ pub fn reachable(listen: SocketAddr) -> SocketAddr {
 ///
 /// No connection, a failed handshake, or another answer; the message
 /// names the URL.
-pub fn healthz(target: &Target, timeout: Duration) -> Result<(), String> {
+pub fn healthz(target: &Target, timeout: Duration) -> Result<(), ProbeError> {
     let url = target.url();
-    let addr = target
-        .authority
-        .to_socket_addrs()
-        .map_err(|e| format!("{url}: {e}"))?
-        .next()
-        .ok_or_else(|| format!("{url}: the name has no address"))?;
-    let tcp = TcpStream::connect_timeout(&addr, timeout).map_err(|e| format!("{url}: {e}"))?;
-    tcp.set_read_timeout(Some(timeout)).map_err(|e| format!("{url}: {e}"))?;
-    tcp.set_write_timeout(Some(timeout)).map_err(|e| format!("{url}: {e}"))?;
+    let io = |source: std::io::Error| ProbeError::Io { url: url.clone(), source };
+    let addr =
+        target.authority.to_socket_addrs().map_err(io)?.next().ok_or_else(|| ProbeError::NoAddress(url.clone()))?;
+    let tcp = TcpStream::connect_timeout(&addr, timeout).map_err(io)?;
+    tcp.set_read_timeout(Some(timeout)).map_err(io)?;
+    tcp.set_write_timeout(Some(timeout)).map_err(io)?;
     let request = format!("GET /healthz HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n\r\n", target.authority);
     let reply = if target.tls {
-        let config = tls_config().map_err(|e| format!("{url}: {e}"))?;
+        let tls = |source: rustls::Error| ProbeError::Tls { url: url.clone(), source };
+        let config = tls_config().map_err(tls)?;
         let name = ServerName::from(addr.ip());
-        let conn = rustls::ClientConnection::new(config, name).map_err(|e| format!("{url}: {e}"))?;
+        let conn = rustls::ClientConnection::new(config, name).map_err(tls)?;
         exchange(rustls::StreamOwned::new(conn, tcp), &request)
     } else {
         exchange(tcp, &request)
     }
-    .map_err(|e| format!("{url}: {e}"))?;
+    .map_err(io)?;
     let status = reply.lines().next().unwrap_or("");
     if status.split_whitespace().nth(1) == Some("200") {
         Ok(())
     } else if status.starts_with("HTTP/") {
-        Err(format!("{url} answered {status:?}"))
+        Err(ProbeError::Status { url, status: status.to_string() })
     } else {
         let hint = if target.tls { "" } else { " (is it serving TLS? then give https://)" };
-        Err(format!("{url} answered {:?}, which is not HTTP{hint}", status.chars().take(40).collect::<String>()))
+        Err(ProbeError::NotHttp { url, got: status.chars().take(40).collect(), hint })
     }
 }
 
@@ -191,16 +218,16 @@ mod tests {
     #[test]
     fn urls_and_listen_addresses_become_targets() {
         let t = |a: &str, tls| Target { authority: a.to_string(), tls };
-        assert_eq!(Target::parse("127.0.0.1:8080"), Ok(t("127.0.0.1:8080", false)));
-        assert_eq!(Target::parse("http://localhost:9/"), Ok(t("localhost:9", false)));
-        assert_eq!(Target::parse("https://[::1]:8443/healthz"), Ok(t("[::1]:8443", true)));
-        assert!(Target::parse("ftp://h:1").unwrap_err().contains("ftp"));
-        assert!(Target::parse("http://localhost").unwrap_err().contains("port"));
-        assert!(Target::parse("[::1]").unwrap_err().contains("port"));
+        assert_eq!(Target::parse("127.0.0.1:8080").unwrap(), t("127.0.0.1:8080", false));
+        assert_eq!(Target::parse("http://localhost:9/").unwrap(), t("localhost:9", false));
+        assert_eq!(Target::parse("https://[::1]:8443/healthz").unwrap(), t("[::1]:8443", true));
+        assert!(Target::parse("ftp://h:1").unwrap_err().to_string().contains("ftp"));
+        assert!(Target::parse("http://localhost").unwrap_err().to_string().contains("port"));
+        assert!(Target::parse("[::1]").unwrap_err().to_string().contains("port"));
         let on = |a: &str, tls| Target::listening_on(a.parse().unwrap(), tls);
-        assert_eq!(on("0.0.0.0:8080", false), Ok(t("127.0.0.1:8080", false)));
-        assert_eq!(on("[::]:8443", true), Ok(t("[::1]:8443", true)));
-        assert_eq!(on("10.1.2.3:80", false), Ok(t("10.1.2.3:80", false)));
-        assert!(on("0.0.0.0:0", false).unwrap_err().contains("--url"));
+        assert_eq!(on("0.0.0.0:8080", false).unwrap(), t("127.0.0.1:8080", false));
+        assert_eq!(on("[::]:8443", true).unwrap(), t("[::1]:8443", true));
+        assert_eq!(on("10.1.2.3:80", false).unwrap(), t("10.1.2.3:80", false));
+        assert!(on("0.0.0.0:0", false).unwrap_err().to_string().contains("--url"));
     }
 }

@@ -28,21 +28,24 @@ pub struct Loaded {
 ///
 /// The file cannot be read or written, has a line that is not `ROLE
 /// TOKEN`, or has no token at all; the message names the file.
-pub fn load_or_make(path: &Path) -> Result<Loaded, String> {
-    let shown = path.display();
+pub fn load_or_make(path: &Path) -> Result<Loaded, TokensFileError> {
+    let io = |at: &Path| {
+        let at = at.display().to_string();
+        move |source| TokensFileError::Io { path: at, source }
+    };
     match std::fs::read_to_string(path) {
         Ok(text) => return read(&text, path).map(|tokens| Loaded { tokens, made: None }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-        Err(e) => return Err(format!("{shown}: {e}")),
+        Err(e) => return Err(io(path)(e)),
     }
-    let token = new_token().map_err(|e| format!("making a token for {shown}: {e}"))?;
+    let token = new_token().map_err(|e| TokensFileError::Random(path.display().to_string(), e.to_string()))?;
     let text = format!(
         "# API tokens, one `ROLE TOKEN` a line (roles: viewer, operator, admin).\n\
          # formation-server made this file on its first start; edit it and restart to change them.\n\
          admin {token}\n"
     );
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
     }
     // Written whole beside it, then linked into place: `hard_link` fails
     // when the name exists, so a server that loses the race reads the
@@ -64,17 +67,34 @@ pub fn load_or_make(path: &Path) -> Result<Loaded, String> {
     match linked {
         Ok(()) => Ok(Loaded { tokens: vec![(Role::Admin, token.clone())], made: Some(token) }),
         Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-            let text = std::fs::read_to_string(path).map_err(|e| format!("{shown}: {e}"))?;
+            let text = std::fs::read_to_string(path).map_err(io(path))?;
             read(&text, path).map(|tokens| Loaded { tokens, made: None })
         }
-        Err(e) => Err(format!("{shown}: {e}")),
+        Err(e) => Err(io(path)(e)),
     }
 }
 
-fn read(text: &str, path: &Path) -> Result<Vec<(Role, String)>, String> {
-    let tokens = crate::config::Auth::parse_lines(text, &path.display().to_string())?;
+/// Why the tokens file could not be read or made; each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum TokensFileError {
+    /// It, or its folder, could not be read or written.
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    /// No random bytes for a token.
+    #[error("making a token for {0}: {1}")]
+    Random(String, String),
+    /// A line that is not `ROLE TOKEN`.
+    #[error("{0}")]
+    Line(String),
+    /// No token in it.
+    #[error("{0} has no tokens; add a `ROLE TOKEN` line or delete it to have one made")]
+    Empty(String),
+}
+
+fn read(text: &str, path: &Path) -> Result<Vec<(Role, String)>, TokensFileError> {
+    let tokens = crate::config::Auth::parse_lines(text, &path.display().to_string()).map_err(TokensFileError::Line)?;
     if tokens.is_empty() {
-        return Err(format!("{} has no tokens; add a `ROLE TOKEN` line or delete it to have one made", path.display()));
+        return Err(TokensFileError::Empty(path.display().to_string()));
     }
     Ok(tokens)
 }
@@ -148,10 +168,10 @@ mod tests {
         std::fs::create_dir_all(&d).unwrap();
         let path = d.join("tokens");
         std::fs::write(&path, "# nothing here\n").unwrap();
-        let e = load_or_make(&path).unwrap_err();
+        let e = load_or_make(&path).unwrap_err().to_string();
         assert!(e.contains("tokens") && e.contains("has no tokens"), "{e}");
         std::fs::write(&path, "root 0123456789abcdef\n").unwrap();
-        let e = load_or_make(&path).unwrap_err();
+        let e = load_or_make(&path).unwrap_err().to_string();
         assert!(e.contains(":1:") && e.contains("no role"), "{e}");
         let _ = std::fs::remove_dir_all(&d);
     }

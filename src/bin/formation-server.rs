@@ -140,15 +140,15 @@ fn healthcheck(url: Option<&str>, timeout: f64) -> Result<(), String> {
         return Err(format!("--timeout: must be between 0 and 600 seconds, got {timeout}"));
     }
     let target = match url {
-        Some(url) => Target::parse(url)?,
+        Some(url) => Target::parse(url).map_err(|e| e.to_string())?,
         None => {
             // The settings the server itself reads, from the same environment.
             let settings = ServeArgs::try_parse_from(["formation-server"]).map_err(|e| e.to_string())?;
             let config = settings.into_config().map_err(|e| format!("the server's settings: {e}"))?;
-            Target::listening_on(config.listen, config.tls.is_some())?
+            Target::listening_on(config.listen, config.tls.is_some()).map_err(|e| e.to_string())?
         }
     };
-    healthz(&target, Duration::from_secs_f64(timeout))
+    healthz(&target, Duration::from_secs_f64(timeout)).map_err(|e| e.to_string())
 }
 
 fn write_api(dir: &std::path::Path) -> Result<(), String> {

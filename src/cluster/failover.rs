@@ -7,6 +7,7 @@ use futures_util::StreamExt;
 use serde_json::Value;
 
 use super::placement::rendezvous;
+use super::restore::RestoreError;
 use super::{journal, nats, restore, Adopt, Cluster, ClusterError, Rejected, SessionRecord, TicksRecord};
 use super::{CLAIM_FALLBACK, HANDOVER_PARALLEL};
 use crate::registry::Entry;
@@ -82,12 +83,12 @@ impl Cluster {
     /// Rebuilds session `id` from its log and starts it here: at `tick`
     /// when the node that ran it said where it stopped, else at the last
     /// tick that node logged. Returns the tick it starts from.
-    pub(super) async fn restore(&self, id: u64, from: &str, tick: Option<u64>) -> Result<u64, String> {
+    pub(super) async fn restore(&self, id: u64, from: &str, tick: Option<u64>) -> Result<u64, RestoreError> {
         let logged = restore::read(&self.inner.log, id).await?;
         if logged.ended() {
             let _ = self.inner.log.purge().filter(journal::subject(id)).await;
             let _ = self.inner.log.delete_message(id).await;
-            return Err("it had ended".into());
+            return Err(RestoreError::Ended);
         }
         let target = match tick {
             Some(t) => t,
@@ -108,13 +109,10 @@ impl Cluster {
         let full = logged.spec.clone();
         let rebuilt = tokio::task::spawn_blocking(move || restore::rebuild(&logged, target))
             .await
-            .map_err(|e| e.to_string())??;
+            .map_err(|e| RestoreError::Replay(e.to_string()))??;
         let prepared =
             crate::registry::Prepared::restored(rebuilt.world, full, rebuilt.pacing, rebuilt.name, rebuilt.command_seq);
-        self.inner
-            .registry
-            .start_with(prepared, id, vec![self.inner.journal.sink(id, next_seq)])
-            .map_err(|e| e.to_string())?;
+        self.inner.registry.start_with(prepared, id, vec![self.inner.journal.sink(id, next_seq)])?;
         self.inner.stats.restored.inc();
         Ok(target)
     }
@@ -136,7 +134,7 @@ impl Cluster {
                     let answer = this.adopt(&adopt).await;
                     let body = match answer {
                         Ok(()) => serde_json::json!({ "ok": true }),
-                        Err(e) => serde_json::json!({ "ok": false, "error": e }),
+                        Err(e) => serde_json::json!({ "ok": false, "error": e.to_string() }),
                     };
                     let _ = this.inner.client.publish(reply, serde_json::to_vec(&body).expect("JSON").into()).await;
                 });
@@ -148,24 +146,30 @@ impl Cluster {
     /// Takes a session another node stopped at `adopt.tick`: only while
     /// the directory still names that node, and only if this one is not
     /// leaving too.
-    pub(super) async fn adopt(&self, adopt: &Adopt) -> Result<(), String> {
+    pub(super) async fn adopt(&self, adopt: &Adopt) -> Result<(), RestoreError> {
         if self.inner.draining.load(std::sync::atomic::Ordering::Acquire) {
-            return Err(format!("node {} is leaving too", self.inner.node));
+            return Err(RestoreError::Leaving(self.inner.node.clone()));
         }
         let id = adopt.session;
-        let entry =
-            self.inner.sessions_kv.entry(id.to_string()).await.map_err(|e| e.to_string())?.ok_or("no such session")?;
-        let owner = serde_json::from_slice::<SessionRecord>(&entry.value).map_err(|e| e.to_string())?;
+        let entry = self
+            .inner
+            .sessions_kv
+            .entry(id.to_string())
+            .await
+            .map_err(|e| RestoreError::Log(e.to_string()))?
+            .ok_or(RestoreError::NoSuchSession)?;
+        let owner =
+            serde_json::from_slice::<SessionRecord>(&entry.value).map_err(|e| RestoreError::Log(e.to_string()))?;
         if owner.node != adopt.from {
             self.inner.stats.reject(Rejected::Foreign);
-            return Err(format!("session {id} runs on {}, not {}", owner.node, adopt.from));
+            return Err(RestoreError::NotTheirs { id, owner: owner.node, asker: adopt.from.clone() });
         }
         if !self.inner.moving.lock().expect("never poisoned").insert(id) {
-            return Err("already being restored".into());
+            return Err(RestoreError::AlreadyMoving);
         }
         let out = async {
             if !self.claim(id, entry.revision).await {
-                return Err("another node took it first".to_string());
+                return Err(RestoreError::TakenFirst);
             }
             self.restore(id, &adopt.from, Some(adopt.tick)).await.map(|_| ())
         }

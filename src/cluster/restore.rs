@@ -15,6 +15,42 @@ use super::SPEC_SUBJECT;
 use crate::session::Pacing;
 use crate::wire::{SessionPatch, SessionSpec};
 
+/// Why a session could not be rebuilt from its log, or taken by a node.
+#[derive(Debug, thiserror::Error)]
+pub enum RestoreError {
+    /// The log could not be read (NATS, or a message that is not ours).
+    #[error("{0}")]
+    Log(String),
+    /// The log says the session ended: there is nothing to restore.
+    #[error("it had ended")]
+    Ended,
+    /// The spec or a command would not run again.
+    #[error("{0}")]
+    Replay(String),
+    /// The node would not start it (its limits, or shutting down).
+    #[error("{0}")]
+    Start(#[from] crate::registry::RegistryError),
+    /// A node asked to take a session is leaving too.
+    #[error("node {0} is leaving too")]
+    Leaving(String),
+    /// The session directory has no such session.
+    #[error("no such session")]
+    NoSuchSession,
+    /// The directory names another node than the one that asks.
+    #[error("session {id} runs on {owner}, not {asker}")]
+    NotTheirs { id: u64, owner: String, asker: String },
+    /// It is being restored here already.
+    #[error("already being restored")]
+    AlreadyMoving,
+    /// Another node claimed it first.
+    #[error("another node took it first")]
+    TakenFirst,
+}
+
+fn log(message: String) -> RestoreError {
+    RestoreError::Log(message)
+}
+
 /// A session's log as JetStream holds it.
 #[derive(Debug, Clone)]
 pub struct Logged {
@@ -42,13 +78,13 @@ impl Logged {
 }
 
 /// Reads session `id`'s spec and log.
-pub async fn read(stream: &jetstream::stream::Stream, id: u64) -> Result<Logged, String> {
-    let spec_msg = stream.direct_get(id).await.map_err(|e| format!("the spec of session {id}: {e}"))?;
+pub async fn read(stream: &jetstream::stream::Stream, id: u64) -> Result<Logged, RestoreError> {
+    let spec_msg = stream.direct_get(id).await.map_err(|e| log(format!("the spec of session {id}: {e}")))?;
     if spec_msg.subject.as_str() != SPEC_SUBJECT {
-        return Err(format!("message {id} of the log is not a session's spec"));
+        return Err(log(format!("message {id} of the log is not a session's spec")));
     }
     let spec: SessionSpec =
-        serde_json::from_slice(&spec_msg.payload).map_err(|e| format!("the spec of session {id}: {e}"))?;
+        serde_json::from_slice(&spec_msg.payload).map_err(|e| log(format!("the spec of session {id}: {e}")))?;
     let subject = subject(id);
     let last = match stream.direct_get_last_for_subject(&subject).await {
         Ok(m) => m.sequence,
@@ -61,19 +97,19 @@ pub async fn read(stream: &jetstream::stream::Stream, id: u64) -> Result<Logged,
             ..Default::default()
         })
         .await
-        .map_err(|e| format!("reading the log of session {id}: {e}"))?;
-    let mut messages = consumer.messages().await.map_err(|e| format!("reading the log of session {id}: {e}"))?;
+        .map_err(|e| log(format!("reading the log of session {id}: {e}")))?;
+    let mut messages = consumer.messages().await.map_err(|e| log(format!("reading the log of session {id}: {e}")))?;
     let mut entries = Vec::new();
     while let Some(m) = tokio::time::timeout(std::time::Duration::from_secs(10), messages.next())
         .await
-        .map_err(|_| format!("the log of session {id} stopped coming"))?
+        .map_err(|_| log(format!("the log of session {id} stopped coming")))?
     {
-        let m = m.map_err(|e| format!("reading the log of session {id}: {e}"))?;
-        let seq_in_stream = m.info().map_err(|e| e.to_string())?.stream_sequence;
+        let m = m.map_err(|e| log(format!("reading the log of session {id}: {e}")))?;
+        let seq_in_stream = m.info().map_err(|e| log(e.to_string()))?.stream_sequence;
         let v: Value =
-            serde_json::from_slice(&m.payload).map_err(|e| format!("an entry of session {id}'s log: {e}"))?;
+            serde_json::from_slice(&m.payload).map_err(|e| log(format!("an entry of session {id}'s log: {e}")))?;
         let (Some(seq), Some(tick)) = (v["seq"].as_u64(), v["tick"].as_u64()) else {
-            return Err(format!("an entry of session {id}'s log without its seq or tick"));
+            return Err(log(format!("an entry of session {id}'s log without its seq or tick")));
         };
         entries.push((seq, tick, v["event"].clone()));
         if seq_in_stream >= last {
@@ -93,16 +129,18 @@ pub struct Rebuilt {
 
 /// Runs the log up to tick `target` (CPU work; call it off the runtime),
 /// with the replay recordings are checked with.
-pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, String> {
+pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, RestoreError> {
     use crate::sinks::recorder::replay;
-    let (mut world, mut rate) = replay::start(&logged.spec).map_err(|e| e.to_string())?;
+    let (mut world, mut rate) = replay::start(&logged.spec).map_err(|e| RestoreError::Replay(e.to_string()))?;
     // Every entry is at most one tick past the target (see `reached`).
     let mut commands = logged.entries.iter().map(|(_, tick, e)| (*tick, e)).peekable();
-    replay::step_through(&mut world, &mut rate, &mut commands, target, |_, _, _| Ok(())).map_err(|e| e.to_string())?;
+    replay::step_through(&mut world, &mut rate, &mut commands, target, |_, _, _| Ok(()))
+        .map_err(|e| RestoreError::Replay(e.to_string()))?;
     // Commands taken while it stood at the target (paused, or just before
     // the last mark).
     for (tick, e) in commands.take_while(|(t, _)| *t <= target + 1) {
-        replay::apply(&mut world, &mut rate, e).map_err(|m| format!("the command at tick {tick}: {m}"))?;
+        replay::apply(&mut world, &mut rate, e)
+            .map_err(|m| RestoreError::Replay(format!("the command at tick {tick}: {m}")))?;
     }
     // What the session was, beside its world: its pacing and name from its
     // settings, and how many commands it took (an update logs its
@@ -122,8 +160,8 @@ pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, String> {
             command_seq += 1;
         }
         if kind == "settings" {
-            let patch: SessionPatch =
-                serde_json::from_value(e["patch"].clone()).map_err(|m| format!("the settings at tick {tick}: {m}"))?;
+            let patch: SessionPatch = serde_json::from_value(e["patch"].clone())
+                .map_err(|m| RestoreError::Replay(format!("the settings at tick {tick}: {m}")))?;
             pacing.real_time_factor = patch.real_time_factor.unwrap_or(pacing.real_time_factor);
             pacing.unthrottled = patch.unthrottled.unwrap_or(pacing.unthrottled);
             pacing.paused = patch.paused.unwrap_or(pacing.paused);

@@ -119,29 +119,51 @@ impl Drop for Place {
     }
 }
 
+/// Why the server's TLS could not be set up; each names the file or flag.
+#[derive(Debug, thiserror::Error)]
+pub enum TlsError {
+    /// The certificate chain could not be read.
+    #[error("--tls-cert {path}: {source}")]
+    Cert { path: String, source: rustls_pki_types::pem::Error },
+    /// The file holds no certificate.
+    #[error("--tls-cert {0}: no certificate in it")]
+    NoCert(String),
+    /// The key could not be read.
+    #[error("--tls-key {path}: {source}")]
+    Key { path: String, source: rustls_pki_types::pem::Error },
+    /// rustls refused the protocol versions, or the pair.
+    #[error("{what}: {source}")]
+    Rustls { what: &'static str, source: rustls::Error },
+}
+
 /// The TLS side of the server, from its PEM files: the chain, and the
 /// key (PKCS#8, PKCS#1 or SEC1).
-pub fn tls_config(files: &TlsFiles) -> Result<Arc<rustls::ServerConfig>, String> {
+///
+/// # Errors
+///
+/// A file that cannot be read or holds nothing usable, or a key that is
+/// not the certificate's.
+pub fn tls_config(files: &TlsFiles) -> Result<Arc<rustls::ServerConfig>, TlsError> {
     use rustls_pki_types::pem::PemObject;
     use rustls_pki_types::{CertificateDer, PrivateKeyDer};
     let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(&files.cert)
         .and_then(|it| it.collect::<Result<_, _>>())
-        .map_err(|e| format!("--tls-cert {}: {e}", files.cert.display()))?;
+        .map_err(|source| TlsError::Cert { path: files.cert.display().to_string(), source })?;
     if certs.is_empty() {
-        return Err(format!("--tls-cert {}: no certificate in it", files.cert.display()));
+        return Err(TlsError::NoCert(files.cert.display().to_string()));
     }
-    let key =
-        PrivateKeyDer::from_pem_file(&files.key).map_err(|e| format!("--tls-key {}: {e}", files.key.display()))?;
+    let key = PrivateKeyDer::from_pem_file(&files.key)
+        .map_err(|source| TlsError::Key { path: files.key.display().to_string(), source })?;
     // ring, so that the build needs no cmake (aws-lc-rs would); rustls
     // marks it deprecated for its lack of post-quantum key exchange.
     #[allow(deprecated)]
     let provider = Arc::new(rustls::crypto::ring::default_provider());
     let mut config = rustls::ServerConfig::builder_with_provider(provider)
         .with_safe_default_protocol_versions()
-        .map_err(|e| format!("TLS: {e}"))?
+        .map_err(|source| TlsError::Rustls { what: "TLS", source })?
         .with_no_client_auth()
         .with_single_cert(certs, key)
-        .map_err(|e| format!("--tls-cert and --tls-key: {e}"))?;
+        .map_err(|source| TlsError::Rustls { what: "--tls-cert and --tls-key", source })?;
     config.alpn_protocols = vec![b"http/1.1".to_vec()];
     Ok(Arc::new(config))
 }
