@@ -9,7 +9,7 @@ const MAX_FILE_LINES: usize = 600;
 const MAX_FUNCTION_LINES: usize = 100;
 
 /// Functions allowed past the limit, with why in ARCHITECTURE.md.
-const EXCEPTIONS: &[(&str, &str)] = &[("src/cluster/pipe.rs", "run")];
+const EXCEPTIONS: &[(&str, &str)] = &[];
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

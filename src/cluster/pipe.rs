@@ -281,7 +281,7 @@ impl Pipes {
         // The writer passes the far end's bytes on and gives credit back.
         let granted = Arc::new(AtomicU64::new(0));
         let (to_writer, writer_rx) = mpsc::unbounded_channel::<Option<Bytes>>();
-        let writer = tokio::spawn(pass_on(wr, writer_rx, client.clone(), far.clone(), granted.clone()));
+        let mut writer = tokio::spawn(pass_on(wr, writer_rx, client.clone(), far.clone(), granted.clone()));
         let mut credit = WINDOW;
         let (mut seq_out, mut seq_in, mut received) = (0u64, 0u64, 0u64);
         let (mut local_done, mut far_done) = (false, false);
@@ -291,7 +291,6 @@ impl Pipes {
         let mut ticker = tokio::time::interval(PING_EVERY / 2);
         ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut reset = false;
-        let mut writer = writer;
         let mut writer_done = false;
         loop {
             if local_done && far_done && writer_done {
