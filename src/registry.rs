@@ -365,7 +365,7 @@ impl Registry {
             obstacles: world.obstacles().len(),
             timing: TimingWire::default(),
         };
-        let hub = Hub::new(first);
+        let hub = Hub::new(first, self.inner.telemetry.clone());
         let mut sinks: Vec<Box<dyn Sink>> = vec![hub.sink()];
         let mut recording = None;
         let start_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);

@@ -123,6 +123,10 @@ pub struct Telemetry {
     pub ws_closed_unresponsive: Counter,
     pub frames_sent: Counter,
     pub frames_dropped: Counter,
+    /// States encoded as our WebSocket's JSON and binary frames: once per
+    /// state and encoding, however many viewers send it.
+    pub frames_encoded_json: Counter,
+    pub frames_encoded_binary: Counter,
     pub events_dropped: Counter,
     pub commands_http: Counter,
     pub commands_ws: Counter,
@@ -153,6 +157,8 @@ impl Default for Telemetry {
             ws_closed_unresponsive: Counter::default(),
             frames_sent: Counter::default(),
             frames_dropped: Counter::default(),
+            frames_encoded_json: Counter::default(),
+            frames_encoded_binary: Counter::default(),
             events_dropped: Counter::default(),
             commands_http: Counter::default(),
             commands_ws: Counter::default(),
@@ -207,7 +213,7 @@ impl Telemetry {
         ] {
             let _ = writeln!(out, "formation_sessions{{status=\"{status}\"}} {n}");
         }
-        let counters: [(&str, &str, &Counter); 22] = [
+        let counters: [(&str, &str, &Counter); 24] = [
             ("formation_sessions_created_total", "Sessions created.", &self.sessions_created),
             ("formation_sessions_ended_total", "Sessions that ended (deleted, finished or at shutdown).", &self.sessions_ended),
             ("formation_sessions_failed_total", "Sessions whose task failed.", &self.sessions_failed),
@@ -219,6 +225,8 @@ impl Telemetry {
             ("formation_ws_closed_unresponsive_total", "WebSocket clients closed for not answering pings.", &self.ws_closed_unresponsive),
             ("formation_frames_sent_total", "State frames sent to WebSocket clients.", &self.frames_sent),
             ("formation_frames_dropped_total", "State frames a client was due but never got, because it was behind.", &self.frames_dropped),
+            ("formation_frames_encoded_json_total", "States encoded as JSON state frames (once per state, with or without forces, for every viewer that sends it).", &self.frames_encoded_json),
+            ("formation_frames_encoded_binary_total", "States encoded as binary state frames (once per state, with or without forces, for every viewer that sends it).", &self.frames_encoded_binary),
             ("formation_events_dropped_total", "Events a lagging client missed (it was sent a fresh description instead).", &self.events_dropped),
             ("formation_commands_http_total", "Commands received over HTTP.", &self.commands_http),
             ("formation_commands_ws_total", "Commands received over WebSocket.", &self.commands_ws),

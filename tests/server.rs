@@ -764,3 +764,67 @@ async fn the_vehicles_push_is_a_parameter_everywhere_and_keeps_bodies_apart() {
     let g = gains(on).await;
     assert_eq!((g["vehicle_repulsion"].as_bool(), g["vehicle_range"].as_f64()), (Some(false), Some(2.0)), "{g}");
 }
+
+/// A state is encoded once per encoding, however many viewers send it:
+/// fifty JSON viewers and ten binary ones of one session share the bytes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_state_is_encoded_once_for_fifty_viewers() {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::Message;
+    let srv = TestServer::start(Config { recorder: None, ..test_config() }).await;
+    let id = srv.create(diamond(50.0)).await;
+    let metric = |text: &str, name: &str| -> u64 {
+        text.lines().find_map(|l| l.strip_prefix(&format!("{name} "))).unwrap().parse().unwrap()
+    };
+    let before = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
+    let mut viewers = Vec::new();
+    for k in 0..60 {
+        let encoding = if k < 50 { "json" } else { "binary" };
+        let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws?frame_rate_hz=25&encoding={encoding}")).await;
+        ws.next_of("description", 5 * SEC).await.unwrap();
+        viewers.push(tokio::spawn(async move {
+            // The ticks of the JSON states it got, and how many binary ones.
+            let (mut ticks, mut binary) = (Vec::new(), 0u64);
+            let until = tokio::time::Instant::now() + 2 * SEC;
+            while let Ok(Some(Ok(m))) = tokio::time::timeout_at(until, ws.stream.next()).await {
+                match m {
+                    Message::Text(t) => {
+                        let v: Value = serde_json::from_str(&t).unwrap();
+                        if v["type"] == "state" {
+                            ticks.push(v["tick"].as_u64().unwrap());
+                        }
+                    }
+                    Message::Binary(_) => binary += 1,
+                    _ => {}
+                }
+            }
+            (ticks, binary)
+        }));
+    }
+    let mut json_frames = 0;
+    let mut binary_frames = 0;
+    let mut distinct = std::collections::BTreeSet::new();
+    for v in viewers {
+        let (ticks, binary) = v.await.unwrap();
+        json_frames += ticks.len() as u64;
+        distinct.extend(ticks);
+        binary_frames += binary;
+    }
+    let after = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
+    let encoded = |name: &str| metric(&after, name) - metric(&before, name);
+    let (json, binary) =
+        (encoded("formation_frames_encoded_json_total"), encoded("formation_frames_encoded_binary_total"));
+    assert!(json_frames >= 50 * 20, "each JSON viewer gets its 25 a second: {json_frames} in all");
+    assert!(binary_frames >= 10 * 20, "each binary viewer too: {binary_frames}");
+    // One encoding for each state some viewer took (a writer still sending
+    // when the window closed may have encoded one more).
+    assert!(
+        json >= distinct.len() as u64 && json <= distinct.len() as u64 + 5,
+        "{json} JSON encodings for {} states",
+        distinct.len()
+    );
+    assert!(
+        binary * 8 <= binary_frames && binary > 0,
+        "{binary} binary encodings for {binary_frames} frames to 10 viewers"
+    );
+}

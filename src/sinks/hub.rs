@@ -15,6 +15,7 @@ use serde::Serialize;
 use tokio::sync::{broadcast, watch};
 
 use crate::session::{Decimation, Failure, FailureHook, Moment, Offer, Pacing, Published, Sink, Want};
+use crate::telemetry::Telemetry;
 use crate::wire::{
     binary, EventMessage, EventWire, ForcesOut, LeaderOut, MetricsWire, SessionStatus, StateFrame, TimingWire,
     VehicleOut,
@@ -42,6 +43,8 @@ pub struct Snapshot {
     encoded: Arc<[OnceLock<Utf8Bytes>; 2]>,
     /// The same as binary frames (`wire::binary`).
     encoded_binary: Arc<[OnceLock<Bytes>; 2]>,
+    /// Where the encodings are counted.
+    telemetry: Arc<Telemetry>,
 }
 
 /// A `state` message, with forces only when asked and captured.
@@ -62,7 +65,7 @@ struct StateView<'a> {
 }
 
 impl Snapshot {
-    fn of(p: &Published) -> Self {
+    fn of(p: &Published, telemetry: &Arc<Telemetry>) -> Self {
         Snapshot {
             status: p.status,
             pacing: p.pacing,
@@ -72,6 +75,7 @@ impl Snapshot {
             error: None,
             encoded: Arc::default(),
             encoded_binary: Arc::default(),
+            telemetry: telemetry.clone(),
         }
     }
 
@@ -80,7 +84,10 @@ impl Snapshot {
     pub fn encoded_binary(&self, with_forces: bool) -> Bytes {
         let with_forces = with_forces && self.frame.forces.is_some();
         self.encoded_binary[with_forces as usize]
-            .get_or_init(|| binary::encode_state(&self.frame, with_forces).into())
+            .get_or_init(|| {
+                self.telemetry.frames_encoded_binary.inc();
+                binary::encode_state(&self.frame, with_forces).into()
+            })
             .clone()
     }
 
@@ -90,6 +97,7 @@ impl Snapshot {
         let forces = if with_forces { f.forces.as_deref() } else { None };
         let slot = &self.encoded[forces.is_some() as usize];
         slot.get_or_init(|| {
+            self.telemetry.frames_encoded_json.inc();
             let view = StateView {
                 kind: "state",
                 session: f.session,
@@ -139,12 +147,13 @@ pub struct Hub {
     /// The session is ending here to go on on another node of the cluster:
     /// its viewers are told to reconnect, not that it ended.
     moving: std::sync::atomic::AtomicBool,
+    telemetry: Arc<Telemetry>,
 }
 
 impl Hub {
     /// A hub whose first state is `first`.
-    pub fn new(first: Published) -> Arc<Self> {
-        let (state, _) = watch::channel(Arc::new(Snapshot::of(&first)));
+    pub fn new(first: Published, telemetry: Arc<Telemetry>) -> Arc<Self> {
+        let (state, _) = watch::channel(Arc::new(Snapshot::of(&first, &telemetry)));
         let (events, _) = broadcast::channel(EVENT_RING);
         Arc::new(Hub {
             state,
@@ -155,6 +164,7 @@ impl Hub {
             viewers_version: AtomicU64::new(0),
             next_viewer: AtomicU64::new(1),
             moving: std::sync::atomic::AtomicBool::new(false),
+            telemetry,
         })
     }
 
@@ -337,7 +347,7 @@ impl Sink for HubSink {
         if self.moment == Moment::Step {
             self.last_seq = state.frame.command_seq;
         }
-        self.hub.state.send_replace(Arc::new(Snapshot::of(state)));
+        self.hub.state.send_replace(Arc::new(Snapshot::of(state, &self.hub.telemetry)));
     }
 
     fn wants_events(&self) -> bool {
