@@ -230,10 +230,19 @@ check() {
     podman stop -t 15 fc-plain >/dev/null
     podman start fc-plain >/dev/null
     wait_up "$URL/healthz" || true
+    # podman's log collector may show the second start's lines a moment
+    # after it serves, so this looks again for up to 10 s.
     kept() {
-        [ "$(status -H "Authorization: Bearer $token" "$URL/v1/sessions")" = 200 ] &&
-            [ "$(podman logs fc-plain 2>/dev/null | grep -c '^  admin token')" = 1 ] &&
-            podman logs fc-plain 2>/dev/null | grep -q '^  API tokens  *in /var/lib/formation/tokens'
+        for _ in $(seq 1 20); do
+            [ "$(status -H "Authorization: Bearer $token" "$URL/v1/sessions")" = 200 ] &&
+                [ "$(podman logs fc-plain 2>/dev/null | grep -c '^  admin token')" = 1 ] &&
+                podman logs fc-plain 2>/dev/null | grep -q '^  API tokens  *in /var/lib/formation/tokens' &&
+                return 0
+            sleep 0.5
+        done
+        echo "after the restart: $(status -H "Authorization: Bearer $token" "$URL/v1/sessions") with the token;" \
+            "the logs: $(podman logs fc-plain 2>&1 | tail -8 | tr '\n' '|')" >&2
+        return 1
     }
     expect "a restart keeps the token and does not print it again" kept
     expect "no colour codes in the logs" no_colour fc-plain
