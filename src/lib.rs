@@ -17,6 +17,7 @@
 // `!(x > 0.0)` is used on purpose: it rejects NaN along with the small values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod admission;
 pub mod channels;
 pub mod cluster;
 pub mod config;
@@ -88,6 +89,7 @@ pub async fn start(listener: TcpListener, mut config: Config) -> std::io::Result
         None => None,
     };
     let registry = Registry::new(config);
+    registry.spawn_admission_sampler();
     if let Some(folder) = registry.recordings_folder() {
         folder.lock().map_err(|e| std::io::Error::new(std::io::ErrorKind::AddrInUse, e))?;
         // Before any session starts: files a crash left unfinished.

@@ -1,7 +1,7 @@
 //! The operating system calls that std does not offer, and the only module
 //! of the service with `unsafe` code (the workspace's lints deny it
 //! everywhere else): a thread's own priority, a signal to a child, the
-//! clock's tick rate. Each call acts on what the caller names and nothing
+//! clock's tick rate, CPU clocks. Each call acts on what the caller names and nothing
 //! else; off Linux (or Unix) they do nothing.
 #![allow(unsafe_code)]
 
@@ -81,6 +81,41 @@ pub fn clock_ticks_per_second() -> f64 {
     100.0
 }
 
+/// CPU time the calling thread has used (`CLOCK_THREAD_CPUTIME_ID`); zero
+/// where it cannot be read.
+pub fn thread_cpu_time() -> std::time::Duration {
+    cpu_clock(CpuClock::Thread)
+}
+
+/// CPU time the whole process has used, all its threads together
+/// (`CLOCK_PROCESS_CPUTIME_ID`); zero where it cannot be read.
+pub fn process_cpu_time() -> std::time::Duration {
+    cpu_clock(CpuClock::Process)
+}
+
+enum CpuClock {
+    Thread,
+    Process,
+}
+
+fn cpu_clock(which: CpuClock) -> std::time::Duration {
+    #[cfg(unix)]
+    {
+        let id = match which {
+            CpuClock::Thread => libc::CLOCK_THREAD_CPUTIME_ID,
+            CpuClock::Process => libc::CLOCK_PROCESS_CPUTIME_ID,
+        };
+        let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        // SAFETY: clock_gettime writes only the timespec we pass it.
+        if unsafe { libc::clock_gettime(id, &mut t) } == 0 {
+            return std::time::Duration::new(t.tv_sec as u64, t.tv_nsec as u32);
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = which;
+    std::time::Duration::ZERO
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -96,5 +131,17 @@ mod tests {
         assert!(super::terminate(u32::MAX).is_err());
         assert!(super::terminate(0).is_err(), "0 would signal the whole group");
         assert!(super::clock_ticks_per_second() > 0.0);
+    }
+
+    #[test]
+    fn cpu_clocks_count_work_done() {
+        let (thread, process) = (super::thread_cpu_time(), super::process_cpu_time());
+        let mut x = 1u64;
+        let start = std::time::Instant::now();
+        while start.elapsed() < std::time::Duration::from_millis(30) {
+            x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+        }
+        assert!(super::thread_cpu_time() > thread, "the thread's clock moved ({x})");
+        assert!(super::process_cpu_time() > process, "the process's clock moved");
     }
 }

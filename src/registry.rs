@@ -15,6 +15,7 @@ use tokio_util::task::TaskTracker;
 
 use formation_core::{presets, World};
 
+use crate::admission::{Admission, Cost, Door, Reading, Refusal, Totals, SAMPLE_EVERY};
 use crate::config::{check_name, Config, Limits};
 use crate::session::{self, NewSession, Pacing, Published, SessionError, SessionHandle, Sink};
 use crate::sinks::hub::Hub;
@@ -39,6 +40,9 @@ pub enum RegistryError {
     /// Over the budget of all sessions together.
     #[error("{what}: {message}")]
     OverBudget { what: &'static str, message: String },
+    /// No headroom for it without slowing what runs.
+    #[error("{}", .0.message)]
+    OverCapacity(Refusal),
 }
 
 /// One session as the server holds it: the handle to its actor and the
@@ -134,6 +138,8 @@ struct Shared {
     wheels: session::Wheels,
     /// Runs a large world's step in shares (`step_threads` > 1).
     shares: Option<Arc<dyn formation_core::Parallel>>,
+    /// Who may come in.
+    admission: Admission,
 }
 
 impl Registry {
@@ -162,6 +168,10 @@ impl Registry {
                 wheels: session::Wheels::default(),
                 shares: session::StepShares::new(config.step_threads)
                     .map(|s| Arc::new(s) as Arc<dyn formation_core::Parallel>),
+                admission: Admission::new(
+                    config.admission.clone(),
+                    std::thread::available_parallelism().map_or(1, |n| n.get()),
+                ),
                 config,
             }),
         }
@@ -298,7 +308,91 @@ impl Registry {
         full.unthrottled = Some(pacing.unthrottled);
         full.paused = Some(pacing.paused);
         full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
+        self.admit(Door::Session, self.cost_of(&world, &pacing, full.record == Some(true)))?;
         Ok(Prepared { world, full, pacing, name, preset: spec.preset, rate_hz, real_time_factor, command_seq: 0 })
+    }
+
+    /// What a new session is expected to cost: its paced vehicle-steps a
+    /// second (none when unthrottled: bulk work takes what is left), and
+    /// the vehicle-states a second its recording writes. A paused session
+    /// costs nothing until it is resumed, and resuming is not refused.
+    fn cost_of(&self, world: &World, pacing: &Pacing, recorded: bool) -> Cost {
+        if pacing.paused {
+            return Cost::default();
+        }
+        let n = world.len() as f64;
+        let per_wall_second = pacing.real_time_factor;
+        let record_hz = match (&self.inner.config.recorder, recorded) {
+            (Some(r), true) => r.rate_hz.min(pacing.rate_hz),
+            _ => 0.0,
+        };
+        Cost {
+            vehicle_steps: if pacing.unthrottled { 0.0 } else { n * pacing.rate_hz * per_wall_second },
+            recorded_vehicle_states: n * record_hz * per_wall_second,
+        }
+    }
+
+    /// The writers and the share of their room for states taken now.
+    fn writers_now(&self) -> (usize, f64) {
+        self.inner.recorders.as_ref().map_or((0, 0.0), |p| (p.writers(), p.backlog()))
+    }
+
+    /// Lets a newcomer of `cost` in through `door`, or refuses it (and
+    /// counts the refusal).
+    pub fn admit(&self, door: Door, cost: Cost) -> Result<(), RegistryError> {
+        let (writers, backlog) = self.writers_now();
+        self.inner.admission.admit(door, cost, writers, backlog).map_err(RegistryError::OverCapacity)
+    }
+
+    /// Whether a newcomer would be let in now, and the last reading.
+    pub fn capacity(&self) -> (Result<(), Refusal>, Reading) {
+        let (writers, backlog) = self.writers_now();
+        (self.inner.admission.open(writers, backlog), self.inner.admission.reading())
+    }
+
+    /// Who may come in.
+    pub fn admission(&self) -> &Admission {
+        &self.inner.admission
+    }
+
+    /// The admission's reading, thresholds and refusals for `/metrics`.
+    pub fn render_admission(&self, out: &mut String) {
+        let (writers, backlog) = self.writers_now();
+        self.inner.admission.render(out, writers, backlog);
+    }
+
+    /// Measures the headroom every [`SAMPLE_EVERY`] until shutdown.
+    pub fn spawn_admission_sampler(&self) {
+        let me = self.clone();
+        let token = self.inner.shutdown.clone();
+        self.inner.tracker.spawn(async move {
+            let mut every = tokio::time::interval(SAMPLE_EVERY);
+            every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            loop {
+                tokio::select! {
+                    _ = token.cancelled() => break,
+                    _ = every.tick() => me.sample_admission(),
+                }
+            }
+        });
+    }
+
+    fn sample_admission(&self) {
+        let t = &self.inner.telemetry;
+        let pool = self.inner.recorders.as_ref();
+        let stat = |f: fn(&RecorderStats) -> u64| pool.map_or(0, |p| f(p.stats()));
+        let totals = Totals {
+            process_cpu: crate::os::process_cpu_time(),
+            bulk_cpu: session::background::cpu_time(),
+            paced_vehicle_steps: t.paced_vehicle_steps.get(),
+            lateness_buckets: t.tick_lateness.buckets(),
+            lateness_bounds: t.tick_lateness.bounds(),
+            writer_busy: Duration::from_nanos(stat(|s| s.writer_busy_nanos.get())),
+            writers: pool.map_or(0, RecorderPool::writers),
+            recorded_vehicle_states: stat(|s| s.vehicle_states.get()),
+            states_dropped: stat(|s| s.states_dropped.get()),
+        };
+        self.inner.admission.observe(Instant::now(), totals);
     }
 
     /// Whether a prepared session fits beside the sessions there are now

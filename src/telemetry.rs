@@ -80,6 +80,16 @@ impl Histogram {
         f64::from_bits(self.max_bits.load(Ordering::Relaxed))
     }
 
+    /// Each bucket's count now (not cumulative; the last is the overflow).
+    pub fn buckets(&self) -> Vec<u64> {
+        self.counts.iter().map(|c| c.load(Ordering::Relaxed)).collect()
+    }
+
+    /// The buckets' upper bounds, seconds.
+    pub fn bounds(&self) -> &'static [f64] {
+        self.bounds
+    }
+
     fn render(&self, out: &mut String, name: &str, help: &str) {
         let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} histogram");
         let mut cumulative = 0;
@@ -113,6 +123,8 @@ pub struct Telemetry {
     pub sessions_ended: Counter,
     pub sessions_failed: Counter,
     pub ticks: Counter,
+    /// Vehicles stepped by paced ticks (what admission divides CPU by).
+    pub paced_vehicle_steps: Counter,
     pub late_ticks: Counter,
     pub skipped_ticks: Counter,
     pub tick_lateness: Histogram,
@@ -147,6 +159,7 @@ impl Default for Telemetry {
             sessions_ended: Counter::default(),
             sessions_failed: Counter::default(),
             ticks: Counter::default(),
+            paced_vehicle_steps: Counter::default(),
             late_ticks: Counter::default(),
             skipped_ticks: Counter::default(),
             tick_lateness: Histogram::new(LATENESS_BOUNDS),
@@ -183,6 +196,10 @@ pub struct RecorderStats {
     pub states: Counter,
     /// States not recorded because a writer was behind.
     pub states_dropped: Counter,
+    /// Time the writers spent on their work, over all of them.
+    pub writer_busy_nanos: Counter,
+    /// Vehicles in the states written.
+    pub vehicle_states: Counter,
     /// Finished recordings deleted to keep the folder within its budget.
     pub pruned: Counter,
     pub pruned_bytes: Counter,

@@ -85,6 +85,18 @@ pub struct ServeArgs {
     /// Largest HTTP request body, bytes [default: 4194304].
     #[arg(help_heading = "Limits", long, env = "FORMATION_MAX_BODY_BYTES")]
     pub max_body_bytes: Option<usize>,
+    /// Admit every new session, recording and viewer, however busy the server is.
+    #[arg(help_heading = "Admission", long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_NO_ADMISSION")]
+    pub no_admission: Option<bool>,
+    /// Refuse newcomers (503 over_capacity) that would take the server's paced work above this share of its cores, percent [default: 80].
+    #[arg(help_heading = "Admission", long, env = "FORMATION_ADMISSION_CPU_PERCENT")]
+    pub admission_cpu_percent: Option<f64>,
+    /// Refuse newcomers while the 99th percentile of tick lateness over the last second is above this, milliseconds [default: 10].
+    #[arg(help_heading = "Admission", long, env = "FORMATION_ADMISSION_LATENESS_MS")]
+    pub admission_lateness_ms: Option<f64>,
+    /// Refuse new recordings that would keep the recording writers busy more than this share of the time, percent [default: 60].
+    #[arg(help_heading = "Admission", long, env = "FORMATION_ADMISSION_RECORDER_BUSY_PERCENT")]
+    pub admission_recorder_busy_percent: Option<f64>,
     /// Most WebSocket clients per session [default: 64].
     #[arg(help_heading = "WebSocket", long, env = "FORMATION_MAX_CLIENTS_PER_SESSION")]
     pub max_clients_per_session: Option<usize>,

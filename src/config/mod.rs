@@ -7,6 +7,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
+mod admission;
 mod args;
 mod auth;
 mod cluster;
@@ -72,6 +73,9 @@ pub struct Config {
     pub tls: Option<TlsFiles>,
     /// Run as a node of a cluster on NATS. Default none: one server alone.
     pub cluster: Option<ClusterConfig>,
+    /// When new sessions, recordings and viewers are refused for want of
+    /// headroom.
+    pub admission: crate::admission::AdmissionConfig,
 }
 
 /// The most threads `step_threads` may name.
@@ -102,6 +106,7 @@ impl Default for Config {
             },
             tls: None,
             cluster: None,
+            admission: crate::admission::AdmissionConfig::default(),
         }
     }
 }
@@ -235,6 +240,7 @@ impl ServeArgs {
             // Empty (FORMATION_AUTO_TOKENS_FILE="") turns the image's default off.
             auto_tokens_file: a.auto_tokens_file.clone().filter(|p| !p.as_os_str().is_empty()),
             recorder: recording::checked(a)?,
+            admission: admission::checked(a)?,
         })
     }
 }

@@ -28,11 +28,20 @@ pub struct ErrorBody {
 pub struct ApiError {
     pub status: StatusCode,
     pub body: ErrorBody,
+    /// Seconds for a `Retry-After` header, when the server knows them.
+    pub retry_after: Option<u64>,
 }
 
 impl ApiError {
     pub fn new(status: StatusCode, code: ErrorCode, field: Option<String>, message: impl Into<String>) -> Self {
-        Self { status, body: ErrorBody { code, field, message: message.into() } }
+        Self { status, body: ErrorBody { code, field, message: message.into() }, retry_after: None }
+    }
+
+    /// No headroom for a newcomer: 503, the reason, and when to try again.
+    pub fn over_capacity(r: crate::admission::Refusal) -> Self {
+        let mut e = Self::unavailable(ErrorCode::OverCapacity, r.message);
+        e.retry_after = Some(r.retry_after.as_secs().max(1));
+        e
     }
 
     /// A value that breaks a rule, named by its field.
@@ -92,8 +101,9 @@ impl IntoResponse for ApiError {
         }
         let mut r = (self.status, axum::Json(self.body)).into_response();
         // Both limits (session creation, commands) refill within a second.
-        if self.status == StatusCode::TOO_MANY_REQUESTS {
-            r.headers_mut().insert(axum::http::header::RETRY_AFTER, axum::http::HeaderValue::from_static("1"));
+        let retry_after = self.retry_after.or((self.status == StatusCode::TOO_MANY_REQUESTS).then_some(1));
+        if let Some(s) = retry_after {
+            r.headers_mut().insert(axum::http::header::RETRY_AFTER, axum::http::HeaderValue::from(s));
         }
         r
     }
@@ -130,6 +140,7 @@ impl From<RegistryError> for ApiError {
             RegistryError::OverBudget { what, message } => {
                 ApiError::new(StatusCode::SERVICE_UNAVAILABLE, ErrorCode::OverBudget, Some(what.to_string()), message)
             }
+            RegistryError::OverCapacity(r) => ApiError::over_capacity(r),
         }
     }
 }

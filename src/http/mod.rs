@@ -246,13 +246,38 @@ async fn healthz(State(state): State<App>) -> Response {
         sessions: state.list().len(),
         uptime_s: state.uptime().as_secs_f64(),
         version: env!("CARGO_PKG_VERSION"),
+        capacity: capacity(&state),
     };
     let status = if shutting_down { StatusCode::SERVICE_UNAVAILABLE } else { StatusCode::OK };
     (status, Json(body)).into_response()
 }
 
+fn capacity(state: &App) -> crate::wire::Capacity {
+    use crate::admission::Door;
+    let (open, r) = state.capacity();
+    let a = state.admission();
+    let c = a.config();
+    let refusal = open.err();
+    crate::wire::Capacity {
+        admitting: refusal.is_none(),
+        reason: refusal.as_ref().map(|r| r.reason.as_str()),
+        message: refusal.map(|r| r.message),
+        cpu_percent: r.cpu * 1e2,
+        cpu_limit_percent: c.cpu * 1e2,
+        tick_lateness_p99_ms: r.lateness_p99.as_secs_f64() * 1e3,
+        tick_lateness_limit_ms: c.lateness.as_secs_f64() * 1e3,
+        recorder_busy_percent: r.recorder_busy * 1e2,
+        recorder_busy_limit_percent: c.recorder_busy * 1e2,
+        recorded_states_dropped: r.states_dropped,
+        refused_sessions: a.refused(Door::Session),
+        refused_recordings: a.refused(Door::Recording),
+        refused_viewers: a.refused(Door::Viewer),
+    }
+}
+
 async fn metrics(State(state): State<App>) -> Response {
     let mut text = state.telemetry().render(state.session_counts(), state.recorder_stats());
+    state.render_admission(&mut text);
     if let Some(c) = &state.cluster {
         c.render_metrics(&mut text);
     }

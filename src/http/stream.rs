@@ -223,6 +223,7 @@ pub fn accept<F, Fut>(
     state: &App,
     session: &Entry,
     ws: axum::extract::ws::WebSocketUpgrade,
+    frame_rate_hz: f64,
     connection: F,
 ) -> Result<axum::response::Response, ApiError>
 where
@@ -233,6 +234,12 @@ where
     if matches!(session.hub.snapshot().status, SessionStatus::Failed | SessionStatus::Ended) {
         return Err(ApiError::conflict(ErrorCode::SessionNotRunning, None, "the session is no longer running"));
     }
+    // A viewer costs about what stepping its session at its frame rate does.
+    let cost = crate::admission::Cost {
+        vehicle_steps: session.session.vehicles() as f64 * frame_rate_hz,
+        recorded_vehicle_states: 0.0,
+    };
+    state.admit(crate::admission::Door::Viewer, cost)?;
     let slot = ClientSlot::take(state, session)?;
     let guard = state.tracker().token();
     let max = state.limits().max_ws_message_bytes;

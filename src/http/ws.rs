@@ -75,7 +75,9 @@ pub async fn upgrade(
     let forces = q.forces.unwrap_or(false);
     let encoding = q.encoding.unwrap_or_default();
     let (app, entry) = (state.clone(), session.clone());
-    accept(&state, &session, ws, move |socket| client(socket, app, entry, Stream { rate, forces, encoding }, role))
+    accept(&state, &session, ws, rate, move |socket| {
+        client(socket, app, entry, Stream { rate, forces, encoding }, role)
+    })
 }
 
 /// What the reader hands to the writer.

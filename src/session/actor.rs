@@ -175,6 +175,7 @@ impl Actor {
             self.telemetry.skipped_ticks.add(missed);
             self.deadline = now;
         }
+        self.telemetry.paced_vehicle_steps.add(self.world.len() as u64);
         self.step_once();
         self.deadline += period;
     }

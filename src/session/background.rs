@@ -7,8 +7,10 @@
 //! and takes it back when the slice is done.
 
 use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{channel, Sender};
 use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Duration;
 
 type Job = Box<dyn FnOnce() + Send>;
 
@@ -16,6 +18,16 @@ type Job = Box<dyn FnOnce() + Send>;
 const NICE: i32 = 10;
 
 static POOL: OnceLock<Option<Sender<Job>>> = OnceLock::new();
+
+/// CPU time the bulk threads have spent on their jobs, nanoseconds.
+static CPU_NANOS: AtomicU64 = AtomicU64::new(0);
+
+/// CPU time the bulk threads have spent on their jobs since the process
+/// started (admission leaves it out of the server's load: it takes only
+/// what the paced sessions leave).
+pub fn cpu_time() -> Duration {
+    Duration::from_nanos(CPU_NANOS.load(Ordering::Relaxed))
+}
 
 /// The threads, one per core, started on first use; `None` if none could
 /// be started (bulk work then runs on the caller's thread).
@@ -36,7 +48,12 @@ fn pool() -> Option<&'static Sender<Job>> {
                         Err(_) => return,
                     };
                     match job {
-                        Ok(job) => job(),
+                        Ok(job) => {
+                            let before = crate::os::thread_cpu_time();
+                            job();
+                            let spent = crate::os::thread_cpu_time().saturating_sub(before);
+                            CPU_NANOS.fetch_add(spent.as_nanos() as u64, Ordering::Relaxed);
+                        }
                         Err(_) => return,
                     }
                 }

@@ -53,6 +53,10 @@ pub enum ErrorCode {
     SessionBusy,
     /// The server's vehicle or obstacle budget is spent (503).
     OverBudget,
+    /// The server has no headroom for another session, recording or
+    /// viewer without slowing what it runs; the message says why, and
+    /// `Retry-After` when to try again (503).
+    OverCapacity,
     /// The server is shutting down (503).
     ShuttingDown,
     /// `POST /v1/sessions/{id}/fault` needs `--fault-injection` (403).
@@ -105,6 +109,7 @@ impl ErrorCode {
             TooManyClients => "too_many_clients",
             SessionBusy => "session_busy",
             OverBudget => "over_budget",
+            OverCapacity => "over_capacity",
             ShuttingDown => "shutting_down",
             FaultInjectionDisabled => "fault_injection_disabled",
             WebsocketRequired => "websocket_required",
@@ -141,7 +146,7 @@ mod tests {
             .iter()
             .map(|v| v.get("const").or(v.get("enum").and_then(|e| e.get(0))).unwrap_or(v).as_str().unwrap().to_string())
             .collect();
-        assert_eq!(spelt.len(), 33);
+        assert_eq!(spelt.len(), 34);
         for s in &spelt {
             let code: ErrorCode = serde_json::from_value(serde_json::Value::String(s.clone()))
                 .unwrap_or_else(|_| panic!("{s} does not read back"));

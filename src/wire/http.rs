@@ -31,6 +31,39 @@ pub struct Health {
     pub sessions: usize,
     pub uptime_s: f64,
     pub version: &'static str,
+    /// Whether new sessions, recordings and viewers are admitted now.
+    pub capacity: Capacity,
+}
+
+/// The server's headroom over the last second, and its door
+/// (`docs/reliability.md`).
+#[derive(Debug, Clone, Serialize, JsonSchema)]
+pub struct Capacity {
+    /// Whether a newcomer would be admitted now. When not, new sessions,
+    /// recordings and viewers get `503 over_capacity`.
+    pub admitting: bool,
+    /// Why not, when not: `cpu`, `tick_lateness` or `recorder`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<&'static str>,
+    /// The refusal's words, when not admitting.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+    /// Share of the cores the server's paced work took, percent.
+    pub cpu_percent: f64,
+    /// Where admission stops, percent.
+    pub cpu_limit_percent: f64,
+    /// 99th percentile of tick lateness, milliseconds.
+    pub tick_lateness_p99_ms: f64,
+    pub tick_lateness_limit_ms: f64,
+    /// Share of the time the recording writers were busy, percent.
+    pub recorder_busy_percent: f64,
+    pub recorder_busy_limit_percent: f64,
+    /// Recorded states dropped over the last second.
+    pub recorded_states_dropped: u64,
+    /// Refused since the server started, by what was refused.
+    pub refused_sessions: u64,
+    pub refused_recordings: u64,
+    pub refused_viewers: u64,
 }
 
 /// `GET /v1/auth`: what the caller may do.

@@ -67,6 +67,10 @@ pub fn test_config() -> Config {
     // Tests create sessions as fast as they can; the creation rate limit
     // has its own test.
     cfg.limits.session_creates_per_second = 1e6;
+    // Test servers are debug builds sharing the machine with other tests
+    // (and, in CI, the container build): the door would shut at random.
+    // Admission has tests of its own (`tests/admission.rs`).
+    cfg.admission.disabled = true;
     cfg
 }
 
@@ -271,7 +275,8 @@ where
     S: AsRef<std::ffi::OsStr>,
 {
     let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"));
-    command.args(["--listen", "127.0.0.1:0", "--no-demo", "true"]).args(args);
+    // Without admission, as `test_config` says why.
+    command.args(["--listen", "127.0.0.1:0", "--no-demo", "true", "--no-admission", "true"]).args(args);
     configure(&mut command);
     spawn_command(command)
 }

@@ -88,7 +88,7 @@ pub async fn upgrade(
         ));
     }
     let (app, entry) = (state.clone(), session.clone());
-    accept(&state, &session, ws, move |socket| connection(socket, app, entry, rate, role))
+    accept(&state, &session, ws, rate, move |socket| connection(socket, app, entry, rate, role))
 }
 
 /// What the reader hands to the writer.

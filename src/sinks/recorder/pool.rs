@@ -80,6 +80,18 @@ impl RecorderPool {
         &self.stats
     }
 
+    /// The writer threads.
+    pub fn writers(&self) -> usize {
+        self.workers.len()
+    }
+
+    /// The share of a writer's room for states that is taken now, for the
+    /// most loaded writer: 1 is where states start to be dropped.
+    pub fn backlog(&self) -> f64 {
+        let limit = (self.config.queue / 2).clamp(1, MAX_WORKER_STATES) as f64;
+        self.workers.iter().map(|(_, q)| q.states.load(Ordering::Relaxed) as f64 / limit).fold(0.0, f64::max)
+    }
+
     /// Starts recording a session. A file that cannot be created is a
     /// failed recording, not a failed session.
     pub fn start(&self, start: StartInfo) -> Recorder {
@@ -449,9 +461,11 @@ fn worker(cfg: RecorderConfig, rx: Receiver<Job>, queued: Arc<Load>, stats: Arc<
                     Job::Start(s) => s.start.session,
                     Job::Record(session, ..) | Job::Finish(session, _) => *session,
                 });
+                let started = Instant::now();
                 for job in batch.drain(..) {
                     carry_out(&cfg, job, &mut active, &queued, &stats);
                 }
+                stats.writer_busy_nanos.add(started.elapsed().as_nanos() as u64);
             }
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
@@ -491,7 +505,11 @@ fn carry_out(cfg: &RecorderConfig, job: Job, active: &mut HashMap<u64, Active>, 
         }
         Job::Record(session, r, gap) => {
             queued.records.fetch_sub(1, Ordering::AcqRel);
-            let state = matches!(r, Record::State(_));
+            let vehicles = match &r {
+                Record::State(s) => Some(s.vehicles.len() as u64),
+                Record::Event(_) => None,
+            };
+            let state = vehicles.is_some();
             if state {
                 queued.states.fetch_sub(1, Ordering::AcqRel);
             }
@@ -500,7 +518,10 @@ fn carry_out(cfg: &RecorderConfig, job: Job, active: &mut HashMap<u64, Active>, 
                     a.in_flight.fetch_sub(1, Ordering::AcqRel);
                 }
                 match a.write(cfg, r, gap) {
-                    Ok(()) if state => stats.states.inc(),
+                    Ok(()) if state => {
+                        stats.states.inc();
+                        stats.vehicle_states.add(vehicles.unwrap_or(0));
+                    }
                     Ok(()) => {}
                     Err(e) => {
                         let a = active.remove(&session).expect("present");

@@ -1,0 +1,491 @@
+//! Admission at the door: the server measures its headroom once a second
+//! (the CPU its paced work takes, the tick lateness, how busy the
+//! recording writers are and whether they dropped a state) and refuses a
+//! new session, recording or viewer whose expected cost would take it
+//! past a threshold, so that what already runs is never degraded to admit
+//! more. A newcomer's cost is estimated from what the work costs now (CPU
+//! per vehicle-step, writer time per recorded vehicle-state) and held as
+//! a reservation until the measurements include it, so that a burst of
+//! creations cannot overshoot between two samples.
+//!
+//! The CPU counted is the server's own, less the bulk threads' (unthrottled
+//! sessions and advances, which run at a lower priority and take only
+//! what is left): other programs on the machine show as lateness and as
+//! busy writers, not as CPU.
+
+use std::fmt::Write as _;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use crate::telemetry::Counter;
+
+/// How often the headroom is measured.
+pub const SAMPLE_EVERY: Duration = Duration::from_secs(1);
+/// How long an admission's reservation is held: until a whole sample
+/// window includes the newcomer.
+const RESERVATION: Duration = Duration::from_secs(2);
+/// What a refused client is told to wait.
+pub const RETRY_AFTER: Duration = Duration::from_secs(5);
+/// A window with fewer vehicle-steps (or recorded vehicle-states) than
+/// this keeps the previous cost estimate: too little work to divide by.
+const MIN_WORK: u64 = 1_000;
+/// Cost estimates before anything has been measured, on the high side of
+/// what a release build spends on two cores (a paced 12-vehicle session
+/// with a viewer and its recording: about 2 µs per vehicle-step; a writer:
+/// about 3.5 µs per recorded vehicle-state, `benches/record.rs`), so that
+/// a burst of creations into an idle server stops early rather than late;
+/// the first measured window replaces them.
+const FIRST_CPU_PER_VEHICLE_STEP: f64 = 2.5e-6;
+const FIRST_WRITER_PER_VEHICLE_STATE: f64 = 4.0e-6;
+
+/// The thresholds; see `docs/reliability.md`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdmissionConfig {
+    /// Refuse nothing. Default off.
+    pub disabled: bool,
+    /// Share of the cores the server's paced work (ticks, viewers, HTTP,
+    /// the writers) may take with a newcomer. Default 0.8.
+    pub cpu: f64,
+    /// Largest 99th percentile of tick lateness over the last second.
+    /// Default 10 ms.
+    pub lateness: Duration,
+    /// Share of their time the recording writers may be busy with a new
+    /// recording. Default 0.6.
+    pub recorder_busy: f64,
+}
+
+impl Default for AdmissionConfig {
+    fn default() -> Self {
+        Self { disabled: false, cpu: 0.8, lateness: Duration::from_millis(10), recorder_busy: 0.6 }
+    }
+}
+
+/// What asks to come in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Door {
+    Session,
+    Recording,
+    Viewer,
+}
+
+impl Door {
+    const ALL: [Door; 3] = [Door::Session, Door::Recording, Door::Viewer];
+
+    fn as_str(self) -> &'static str {
+        match self {
+            Door::Session => "session",
+            Door::Recording => "recording",
+            Door::Viewer => "viewer",
+        }
+    }
+}
+
+/// Why the door is shut.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reason {
+    Cpu,
+    Lateness,
+    Recorder,
+}
+
+impl Reason {
+    const ALL: [Reason; 3] = [Reason::Cpu, Reason::Lateness, Reason::Recorder];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Reason::Cpu => "cpu",
+            Reason::Lateness => "tick_lateness",
+            Reason::Recorder => "recorder",
+        }
+    }
+}
+
+/// A refusal: why, in words, and when to try again.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refusal {
+    pub reason: Reason,
+    pub message: String,
+    pub retry_after: Duration,
+}
+
+/// What a newcomer adds, per second of wall time.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Cost {
+    /// Paced vehicle-steps (a session: vehicles times tick rate; a viewer:
+    /// vehicles times frame rate, as if a frame cost a step).
+    pub vehicle_steps: f64,
+    /// Recorded vehicle-states (vehicles times the recording rate).
+    pub recorded_vehicle_states: f64,
+}
+
+/// The running totals the server keeps, read at one instant.
+#[derive(Debug, Clone, Default)]
+pub struct Totals {
+    pub process_cpu: Duration,
+    /// CPU of the bulk threads, which are not counted.
+    pub bulk_cpu: Duration,
+    pub paced_vehicle_steps: u64,
+    /// The tick lateness histogram's bucket counts.
+    pub lateness_buckets: Vec<u64>,
+    /// The histogram's upper bounds, seconds (the last bucket has none).
+    pub lateness_bounds: &'static [f64],
+    /// Time the writers spent writing, over all of them.
+    pub writer_busy: Duration,
+    pub writers: usize,
+    pub recorded_vehicle_states: u64,
+    pub states_dropped: u64,
+}
+
+/// The headroom over the last window.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reading {
+    /// Share of the cores taken by paced work.
+    pub cpu: f64,
+    pub lateness_p99: Duration,
+    /// Share of their time the writers were busy.
+    pub recorder_busy: f64,
+    /// Recorded states dropped in the window.
+    pub states_dropped: u64,
+    cpu_per_vehicle_step: f64,
+    writer_per_vehicle_state: f64,
+}
+
+impl Default for Reading {
+    fn default() -> Self {
+        Reading {
+            cpu: 0.0,
+            lateness_p99: Duration::ZERO,
+            recorder_busy: 0.0,
+            states_dropped: 0,
+            cpu_per_vehicle_step: FIRST_CPU_PER_VEHICLE_STEP,
+            writer_per_vehicle_state: FIRST_WRITER_PER_VEHICLE_STATE,
+        }
+    }
+}
+
+struct Inner {
+    last: Option<(Instant, Totals)>,
+    reading: Reading,
+    /// Admissions not yet in a whole window: when, and the share of the
+    /// cores and of the writers' time each is expected to take.
+    reserved: Vec<(Instant, f64, f64)>,
+}
+
+/// A server's door keeper.
+pub struct Admission {
+    config: AdmissionConfig,
+    cores: f64,
+    inner: Mutex<Inner>,
+    /// Refusals by door and reason.
+    refused: [[Counter; 3]; 3],
+}
+
+impl Admission {
+    /// A door keeper for a server that may use `cores` cores.
+    pub fn new(config: AdmissionConfig, cores: usize) -> Self {
+        Admission {
+            config,
+            cores: cores.max(1) as f64,
+            inner: Mutex::new(Inner { last: None, reading: Reading::default(), reserved: Vec::new() }),
+            refused: Default::default(),
+        }
+    }
+
+    pub fn config(&self) -> &AdmissionConfig {
+        &self.config
+    }
+
+    fn inner(&self) -> std::sync::MutexGuard<'_, Inner> {
+        self.inner.lock().expect("the admission state is never poisoned: nothing panics while holding it")
+    }
+
+    /// Takes a sample of the totals: the window since the last one becomes
+    /// the reading.
+    pub fn observe(&self, now: Instant, totals: Totals) {
+        let mut inner = self.inner();
+        if let Some((then, last)) = &inner.last {
+            let wall = now.duration_since(*then).as_secs_f64();
+            if wall > 0.0 {
+                inner.reading = self.read(&inner.reading, wall, last, &totals);
+            }
+        }
+        inner.last = Some((now, totals));
+        inner.reserved.retain(|r| now.duration_since(r.0) < RESERVATION);
+    }
+
+    fn read(&self, before: &Reading, wall: f64, a: &Totals, b: &Totals) -> Reading {
+        let process = b.process_cpu.saturating_sub(a.process_cpu).as_secs_f64();
+        let bulk = b.bulk_cpu.saturating_sub(a.bulk_cpu).as_secs_f64();
+        let paced = (process - bulk).max(0.0);
+        let steps = b.paced_vehicle_steps.saturating_sub(a.paced_vehicle_steps);
+        let busy = b.writer_busy.saturating_sub(a.writer_busy).as_secs_f64();
+        let states = b.recorded_vehicle_states.saturating_sub(a.recorded_vehicle_states);
+        Reading {
+            cpu: paced / (wall * self.cores),
+            lateness_p99: Duration::from_secs_f64(p99(&a.lateness_buckets, &b.lateness_buckets, b.lateness_bounds)),
+            recorder_busy: if b.writers > 0 { busy / (wall * b.writers as f64) } else { 0.0 },
+            states_dropped: b.states_dropped.saturating_sub(a.states_dropped),
+            cpu_per_vehicle_step: if steps >= MIN_WORK { paced / steps as f64 } else { before.cpu_per_vehicle_step },
+            writer_per_vehicle_state: if states >= MIN_WORK {
+                busy / states as f64
+            } else {
+                before.writer_per_vehicle_state
+            },
+        }
+    }
+
+    /// The last window's reading.
+    pub fn reading(&self) -> Reading {
+        self.inner().reading
+    }
+
+    /// Lets `cost` in through `door`, or says why not. `backlog` is the
+    /// share of the writers' state queue that is full now. Admitted, the
+    /// cost is reserved until the measurements include it.
+    pub fn admit(&self, door: Door, cost: Cost, writers: usize, backlog: f64) -> Result<(), Refusal> {
+        if self.config.disabled {
+            return Ok(());
+        }
+        let now = Instant::now();
+        let mut inner = self.inner();
+        inner.reserved.retain(|r| now.duration_since(r.0) < RESERVATION);
+        let r = inner.reading;
+        let cpu = cost.vehicle_steps * r.cpu_per_vehicle_step / self.cores;
+        let busy =
+            if writers > 0 { cost.recorded_vehicle_states * r.writer_per_vehicle_state / writers as f64 } else { 0.0 };
+        let (held_cpu, held_busy) = inner.reserved.iter().fold((0.0, 0.0), |(c, b), x| (c + x.1, b + x.2));
+        let verdict = self.verdict(&r, r.cpu + held_cpu + cpu, r.recorder_busy + held_busy + busy, backlog, busy > 0.0);
+        match verdict {
+            Ok(()) => {
+                inner.reserved.push((now, cpu, busy));
+                Ok(())
+            }
+            Err(refusal) => {
+                drop(inner);
+                let door = if refusal.reason == Reason::Recorder { Door::Recording } else { door };
+                self.refused[door as usize][refusal.reason as usize].inc();
+                Err(refusal)
+            }
+        }
+    }
+
+    fn verdict(&self, r: &Reading, cpu: f64, busy: f64, backlog: f64, records: bool) -> Result<(), Refusal> {
+        let c = &self.config;
+        let refuse = |reason, message: String| {
+            Err(Refusal { reason, message: format!("{message}; try again later"), retry_after: RETRY_AFTER })
+        };
+        if r.lateness_p99 > c.lateness {
+            return refuse(
+                Reason::Lateness,
+                format!(
+                    "the server's ticks are late (p99 {:.1} ms over the last second, the limit is {:.1} ms)",
+                    r.lateness_p99.as_secs_f64() * 1e3,
+                    c.lateness.as_secs_f64() * 1e3
+                ),
+            );
+        }
+        if cpu > c.cpu {
+            return refuse(
+                Reason::Cpu,
+                format!(
+                    "the server's work would take {:.0} % of its cores with this, above the {:.0} % it admits to",
+                    cpu * 1e2,
+                    c.cpu * 1e2
+                ),
+            );
+        }
+        if records && (r.states_dropped > 0 || backlog > 0.25 || busy > c.recorder_busy) {
+            return refuse(
+                Reason::Recorder,
+                format!(
+                    "the recording writers would be busy {:.0} % of the time with this recording (the limit is {:.0} %; {} states dropped in the last second); a session with \"record\": false may still fit",
+                    busy * 1e2,
+                    c.recorder_busy * 1e2,
+                    r.states_dropped
+                ),
+            );
+        }
+        Ok(())
+    }
+
+    /// Whether a newcomer of no cost would be let in now, and if not why.
+    pub fn open(&self, writers: usize, backlog: f64) -> Result<(), Refusal> {
+        if self.config.disabled {
+            return Ok(());
+        }
+        let inner = self.inner();
+        let r = inner.reading;
+        let (held_cpu, held_busy) = inner.reserved.iter().fold((0.0, 0.0), |(c, b), x| (c + x.1, b + x.2));
+        self.verdict(&r, r.cpu + held_cpu, r.recorder_busy + held_busy, backlog, writers > 0)
+    }
+
+    /// Refusals through `door`, of every reason.
+    pub fn refused(&self, door: Door) -> u64 {
+        self.refused[door as usize].iter().map(Counter::get).sum()
+    }
+
+    /// The reading, the thresholds and the refusals, as Prometheus text.
+    pub fn render(&self, out: &mut String, writers: usize, backlog: f64) {
+        let r = self.reading();
+        let open = self.open(writers, backlog).is_ok();
+        let gauges = [
+            (
+                "formation_admission_open",
+                "1 while new sessions, recordings and viewers are admitted",
+                open as u8 as f64,
+            ),
+            ("formation_admission_cpu_ratio", "share of the cores paced work took over the last second", r.cpu),
+            ("formation_admission_cpu_limit_ratio", "share of the cores admission stops at", self.config.cpu),
+            (
+                "formation_admission_tick_lateness_p99_seconds",
+                "99th percentile of tick lateness over the last second",
+                r.lateness_p99.as_secs_f64(),
+            ),
+            (
+                "formation_admission_recorder_busy_ratio",
+                "share of the last second the writers were busy",
+                r.recorder_busy,
+            ),
+        ];
+        for (name, help, value) in gauges {
+            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {value}");
+        }
+        let name = "formation_admission_refused_total";
+        let _ = writeln!(
+            out,
+            "# HELP {name} sessions, recordings and viewers refused with over_capacity\n# TYPE {name} counter"
+        );
+        for door in Door::ALL {
+            for reason in Reason::ALL {
+                let n = self.refused[door as usize][reason as usize].get();
+                let _ = writeln!(out, "{name}{{door=\"{}\",reason=\"{}\"}} {n}", door.as_str(), reason.as_str());
+            }
+        }
+    }
+}
+
+/// The 99th percentile of what a histogram counted between two readings
+/// of its buckets: the upper bound of the bucket it falls in (the largest
+/// bound for the overflow bucket); zero when nothing was counted.
+fn p99(before: &[u64], after: &[u64], bounds: &[f64]) -> f64 {
+    let counts: Vec<u64> =
+        after.iter().enumerate().map(|(i, &n)| n.saturating_sub(before.get(i).copied().unwrap_or(0))).collect();
+    let total: u64 = counts.iter().sum();
+    if total == 0 {
+        return 0.0;
+    }
+    let rank = (total as f64 * 0.99).ceil() as u64;
+    let mut seen = 0;
+    for (i, n) in counts.iter().enumerate() {
+        seen += n;
+        if seen >= rank {
+            return bounds.get(i).or(bounds.last()).copied().unwrap_or(0.0);
+        }
+    }
+    bounds.last().copied().unwrap_or(0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BOUNDS: &[f64] = &[0.001, 0.01, 0.1];
+
+    fn totals(cpu_ms: u64, steps: u64, late: [u64; 4], busy_ms: u64, states: u64, dropped: u64) -> Totals {
+        Totals {
+            process_cpu: Duration::from_millis(cpu_ms),
+            bulk_cpu: Duration::ZERO,
+            paced_vehicle_steps: steps,
+            lateness_buckets: late.to_vec(),
+            lateness_bounds: BOUNDS,
+            writer_busy: Duration::from_millis(busy_ms),
+            writers: 2,
+            recorded_vehicle_states: states,
+            states_dropped: dropped,
+        }
+    }
+
+    /// An admission that has seen one second with `cpu_ms` of CPU over
+    /// 2 cores for 100,000 vehicle-steps.
+    fn after_one_second(config: AdmissionConfig, cpu_ms: u64, late: [u64; 4], dropped: u64) -> Admission {
+        let a = Admission::new(config, 2);
+        let t = Instant::now();
+        a.observe(t, totals(0, 0, [0; 4], 0, 0, 0));
+        a.observe(t + Duration::from_secs(1), totals(cpu_ms, 100_000, late, 200, 50_000, dropped));
+        a
+    }
+
+    const SESSION: Cost = Cost { vehicle_steps: 600.0, recorded_vehicle_states: 0.0 };
+    const RECORDED: Cost = Cost { vehicle_steps: 600.0, recorded_vehicle_states: 120.0 };
+
+    #[test]
+    fn a_window_is_read_from_two_samples() {
+        let a = after_one_second(AdmissionConfig::default(), 1000, [90, 10, 0, 0], 0);
+        let r = a.reading();
+        assert!((r.cpu - 0.5).abs() < 1e-9, "{r:?}");
+        assert_eq!(r.lateness_p99, Duration::from_secs_f64(0.01));
+        assert!((r.recorder_busy - 0.1).abs() < 1e-9);
+        assert!((r.cpu_per_vehicle_step - 1e-5).abs() < 1e-12);
+        assert!((r.writer_per_vehicle_state - 4e-6).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_percentile_is_the_bucket_it_falls_in() {
+        assert_eq!(p99(&[0; 4], &[0; 4], BOUNDS), 0.0);
+        assert_eq!(p99(&[0; 4], &[100, 0, 0, 0], BOUNDS), 0.001);
+        assert_eq!(p99(&[50, 0, 0, 0], &[147, 0, 0, 3], BOUNDS), 0.1, "the overflow reads as the largest bound");
+        assert_eq!(p99(&[0; 4], &[98, 2, 0, 0], BOUNDS), 0.01);
+    }
+
+    #[test]
+    fn headroom_admits_and_a_full_server_refuses_with_the_reason() {
+        let a = after_one_second(AdmissionConfig::default(), 600, [100, 0, 0, 0], 0);
+        assert_eq!(a.admit(Door::Session, SESSION, 2, 0.0), Ok(()));
+        let busy = after_one_second(AdmissionConfig::default(), 1700, [100, 0, 0, 0], 0);
+        let no = busy.admit(Door::Session, SESSION, 2, 0.0).unwrap_err();
+        assert_eq!(no.reason, Reason::Cpu);
+        assert!(no.message.contains("86 %") && no.message.contains("80 %"), "{}", no.message);
+        assert_eq!(no.retry_after, RETRY_AFTER);
+        assert_eq!(busy.refused(Door::Session), 1);
+        let late = after_one_second(AdmissionConfig::default(), 100, [0, 0, 100, 0], 0);
+        assert_eq!(late.admit(Door::Viewer, SESSION, 2, 0.0).unwrap_err().reason, Reason::Lateness);
+        assert_eq!(late.refused(Door::Viewer), 1);
+    }
+
+    #[test]
+    fn the_recorder_refuses_recordings_only() {
+        let dropping = after_one_second(AdmissionConfig::default(), 100, [100, 0, 0, 0], 3);
+        assert_eq!(dropping.admit(Door::Session, SESSION, 2, 0.0), Ok(()), "an unrecorded session does not care");
+        let no = dropping.admit(Door::Session, RECORDED, 2, 0.0).unwrap_err();
+        assert_eq!(no.reason, Reason::Recorder);
+        assert!(no.message.contains("3 states dropped"), "{}", no.message);
+        assert_eq!(dropping.refused(Door::Recording), 1, "counted at the recording's door");
+        let queued = after_one_second(AdmissionConfig::default(), 100, [100, 0, 0, 0], 0);
+        assert_eq!(queued.admit(Door::Session, RECORDED, 2, 0.5).unwrap_err().reason, Reason::Recorder);
+        assert_eq!(queued.admit(Door::Session, RECORDED, 0, 0.0), Ok(()), "a server without writers records nothing");
+    }
+
+    #[test]
+    fn admissions_are_reserved_until_measured_so_a_burst_cannot_overshoot() {
+        // 50 % taken; each session 600 vehicle-steps/s at 10 µs each is
+        // 0.3 % of two cores: 30 % of headroom is 100 sessions.
+        let a = after_one_second(AdmissionConfig::default(), 1000, [100, 0, 0, 0], 0);
+        let admitted = (0..1000).take_while(|_| a.admit(Door::Session, SESSION, 2, 0.0).is_ok()).count();
+        // The hundredth lands on 80 % itself, give or take a rounding.
+        assert!((99..=100).contains(&admitted), "{admitted} admitted");
+        assert!(a.open(2, 0.0).is_ok(), "a newcomer of no cost still fits");
+        // Measured again with the newcomers in, the reservations go.
+        let t = Instant::now() + RESERVATION;
+        a.observe(t, totals(1000, 100_000, [100, 0, 0, 0], 200, 50_000, 0));
+        a.observe(t + Duration::from_secs(1), totals(2000, 200_000, [200, 0, 0, 0], 400, 100_000, 0));
+        assert_eq!(a.admit(Door::Session, SESSION, 2, 0.0), Ok(()));
+    }
+
+    #[test]
+    fn switched_off_it_admits_everything() {
+        let config = AdmissionConfig { disabled: true, ..Default::default() };
+        let a = after_one_second(config, 2000, [0, 0, 0, 100], 10);
+        assert_eq!(a.admit(Door::Session, RECORDED, 2, 1.0), Ok(()));
+        assert!(a.open(2, 1.0).is_ok());
+    }
+}
