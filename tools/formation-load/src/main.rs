@@ -28,7 +28,7 @@ use clap::Parser;
 use formation_server::wire::spec_to_wire;
 use serde_json::{json, Value};
 
-use report::{report, Window};
+use report::{report, Admitted, Window};
 use scrape::{proc_usage, recording_totals, RecordingTotals};
 use servers::{folder_bytes, recordings_dir, start_cluster, start_server, stop_all, Started};
 use viewers::{foxglove_viewer, viewer, Counts};
@@ -90,6 +90,10 @@ struct Args {
     /// of ticking, and of recording with `--record`, alone.
     #[arg(long)]
     no_viewers: bool,
+    /// Start the server with `--no-admission`: every session and viewer
+    /// let in however busy it is (what it does without the door).
+    #[arg(long)]
+    no_admission: bool,
     /// The viewers' protocol: `ours` (`/ws`, state frames) or `foxglove`
     /// (`/foxglove`, commands as goal poses published on
     /// `/move_base_simple/goal`).
@@ -179,13 +183,15 @@ async fn targets(http: &reqwest::Client, bases: Vec<String>) -> Result<Targets, 
 }
 
 /// Creates the sessions, 32 at a time, round the servers; each one's id
-/// and the node that runs it.
+/// and the node that runs it, and how many the servers refused at the
+/// door (`503 over_capacity`; any other failure ends the run).
 async fn create_sessions(
     http: &reqwest::Client,
     args: &Args,
     bases: &[String],
-) -> Result<Vec<(u64, Option<String>)>, String> {
+) -> Result<(Vec<(u64, Option<String>)>, usize), String> {
     let mut ids = Vec::with_capacity(args.sessions);
+    let mut refused = 0;
     for chunk in (0..args.sessions).collect::<Vec<_>>().chunks(32) {
         let futs = chunk.iter().map(|&i| {
             let http = http.clone();
@@ -195,20 +201,23 @@ async fn create_sessions(
                 let r = http.post(url).json(&spec).send().await.map_err(|e| e.to_string())?;
                 let status = r.status();
                 let v: Value = r.json().await.map_err(|e| e.to_string())?;
+                if status.as_u16() == 503 && v["code"] == "over_capacity" {
+                    return Ok(None);
+                }
                 if status.as_u16() != 201 {
                     return Err(format!("create: {status} {v}"));
                 }
-                Ok::<(u64, Option<String>), String>((
-                    v["id"].as_u64().unwrap_or(0),
-                    v["node"].as_str().map(str::to_string),
-                ))
+                Ok::<_, String>(Some((v["id"].as_u64().unwrap_or(0), v["node"].as_str().map(str::to_string))))
             }
         });
         for r in futures_util::future::join_all(futs).await {
-            ids.push(r?);
+            match r? {
+                Some(id) => ids.push(id),
+                None => refused += 1,
+            }
         }
     }
-    Ok(ids)
+    Ok((ids, refused))
 }
 
 /// One viewer per session, unless `--no-viewers`.
@@ -305,7 +314,10 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
         args.rate_hz
     );
     let t = Instant::now();
-    let ids = create_sessions(&http, &args, bases).await?;
+    let (ids, refused) = create_sessions(&http, &args, bases).await?;
+    if refused > 0 {
+        eprintln!("{refused} sessions refused over_capacity; {} created", ids.len());
+    }
     if args.no_viewers {
         eprintln!("created in {:.1} s; no viewers", t.elapsed().as_secs_f64());
     } else {
@@ -323,7 +335,8 @@ async fn run(args: Args, started: Started) -> Result<Value, String> {
     let mut window = measure(&http, &args, bases, (&server_pids, nats_pid.as_deref()), &counts).await?;
     stop.store(true, Ordering::Relaxed);
     window.recordings[1] = recording_totals(&http, &bases[0]).await?;
-    let mut report = report(&args, &window, &counts, bases, per_node);
+    let admitted = Admitted { sessions: ids.len(), sessions_refused: refused };
+    let mut report = report(&args, &window, &counts, bases, per_node, admitted);
     for t in tasks {
         let _ = tokio::time::timeout(Duration::from_secs(2), t).await;
     }

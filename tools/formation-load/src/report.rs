@@ -20,6 +20,12 @@ pub(crate) struct Window {
     pub(crate) tool: [Option<(f64, u64)>; 2],
 }
 
+/// How many sessions the servers took of those asked for.
+pub(crate) struct Admitted {
+    pub(crate) sessions: usize,
+    pub(crate) sessions_refused: usize,
+}
+
 /// The report of a run, as JSON.
 pub(crate) fn report(
     args: &Args,
@@ -27,6 +33,7 @@ pub(crate) fn report(
     counts: &Counts,
     bases: &[String],
     per_node: BTreeMap<String, usize>,
+    admitted: Admitted,
 ) -> Value {
     let [m0, m1] = &w.metrics;
     let [rec0, rec1] = &w.recordings;
@@ -42,8 +49,11 @@ pub(crate) fn report(
     let lateness_max = m1.iter().map(|t| counter(t, "formation_tick_lateness_max_seconds")).fold(0.0, f64::max);
     let frames = counts.frames.load(Ordering::Relaxed) as f64;
     let viewer_hz = if args.no_viewers { 0.0 } else { args.viewer_hz };
-    let expected_frames = args.sessions as f64 * viewer_hz * window;
-    let expected_ticks = args.sessions as f64 * args.rate_hz * window;
+    // What the sessions and viewers let in should have had.
+    let viewers_refused = counts.refused.load(Ordering::Relaxed);
+    let viewers = if args.no_viewers { 0 } else { admitted.sessions.saturating_sub(viewers_refused as usize) };
+    let expected_frames = viewers as f64 * viewer_hz * window;
+    let expected_ticks = admitted.sessions as f64 * args.rate_hz * window;
     let mut lat = counts.latencies_ms.lock().unwrap().clone();
     lat.sort_by(f64::total_cmp);
     let mut acks = counts.ack_latencies_ms.lock().unwrap().clone();
@@ -58,7 +68,7 @@ pub(crate) fn report(
     let p50 = quantile(&lat0, &lat1, 0.50) * 1e3;
     let p99 = quantile(&lat0, &lat1, 0.99) * 1e3;
     let cmd_p99 = percentile(&lat, 0.99);
-    json!({
+    let mut out = json!({
         "sessions": args.sessions,
         "vehicles": args.vehicles,
         "rate_hz": args.rate_hz,
@@ -101,5 +111,13 @@ pub(crate) fn report(
             "frames_delivered_99_percent": frames >= 0.99 * expected_frames,
             "command_to_state_p99_under_tick_plus_5ms": cmd_p99 < tick_ms + 5.0,
         },
-    })
+    });
+    out["admission"] = json!({
+        "on": !args.no_admission,
+        "sessions_running": admitted.sessions,
+        "sessions_refused": admitted.sessions_refused,
+        "viewers": viewers,
+        "viewers_refused": viewers_refused,
+    });
+    out
 }

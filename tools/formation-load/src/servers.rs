@@ -43,6 +43,7 @@ pub(crate) fn start_server(args: &Args, extra: &[String], node: Option<&str>) ->
         .args(["--max-connections", &(2 * args.sessions + 256).to_string()])
         .args(["--max-connections-per-address", &(2 * args.sessions + 256).to_string()])
         .args(["--session-creates-per-second", "1000000"])
+        .args(if args.no_admission { &["--no-admission", "true"][..] } else { &[] })
         .args(if args.record {
             vec![
                 "--recordings-dir".to_string(),

@@ -22,15 +22,29 @@ pub(crate) struct Counts {
     pub(crate) acks: AtomicU64,
     pub(crate) errors: AtomicU64,
     pub(crate) disconnects: AtomicU64,
+    /// Viewers the server refused at the door (`503 over_capacity`).
+    pub(crate) refused: AtomicU64,
     pub(crate) latencies_ms: Mutex<Vec<f64>>,
     /// From a command's send to its ack: the round trip alone.
     pub(crate) ack_latencies_ms: Mutex<Vec<f64>>,
 }
 
+impl Counts {
+    /// A viewer that could not connect: refused at the door, or cut off.
+    fn failed_to_connect(&self, e: &tokio_tungstenite::tungstenite::Error) {
+        match e {
+            tokio_tungstenite::tungstenite::Error::Http(r) if r.status().as_u16() == 503 => {
+                self.refused.fetch_add(1, Ordering::Relaxed)
+            }
+            _ => self.disconnects.fetch_add(1, Ordering::Relaxed),
+        };
+    }
+}
+
 pub(crate) async fn viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: Arc<AtomicBool>, seed: u64) {
-    let Ok((mut ws, _)) = tokio_tungstenite::connect_async_with_config(&ws_url, None, true).await else {
-        counts.disconnects.fetch_add(1, Ordering::Relaxed);
-        return;
+    let mut ws = match tokio_tungstenite::connect_async_with_config(&ws_url, None, true).await {
+        Ok((ws, _)) => ws,
+        Err(e) => return counts.failed_to_connect(&e),
     };
     let mut rng = SplitMix64::new(seed);
     // Spread the commands of all viewers evenly over the interval.
@@ -118,9 +132,9 @@ pub(crate) async fn foxglove_viewer(ws_url: String, args: Args, counts: Arc<Coun
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;
     let mut req = ws_url.into_client_request().expect("a WebSocket URL");
     req.headers_mut().insert("Sec-WebSocket-Protocol", "foxglove.websocket.v1".parse().expect("a header value"));
-    let Ok((mut ws, _)) = tokio_tungstenite::connect_async_with_config(req, None, true).await else {
-        counts.disconnects.fetch_add(1, Ordering::Relaxed);
-        return;
+    let mut ws = match tokio_tungstenite::connect_async_with_config(req, None, true).await {
+        Ok((ws, _)) => ws,
+        Err(e) => return counts.failed_to_connect(&e),
     };
     let mut rng = SplitMix64::new(seed);
     let first = Duration::from_secs_f64(rng.uniform(0.0, args.command_interval));
