@@ -240,7 +240,9 @@ async fn a_session_is_recorded_and_read_back() {
                 for axis in ["x", "y"] {
                     let want = state[axis].as_f64().unwrap();
                     let got = frame["translation"][axis].as_f64().unwrap();
-                    assert!((got - want).abs() <= 0.5e-4, "{axis}: drawn at {got}, is at {want}");
+                    // Drawn to a millimetre; between its exact states
+                    // /vehicles has the state to a tenth of that.
+                    assert!((got - want).abs() <= 0.5e-3 + 0.5e-4, "{axis}: drawn at {got}, is at {want}");
                 }
             }
             scenes_checked += 1;

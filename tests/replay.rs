@@ -76,6 +76,20 @@ async fn a_replay_reproduces_the_recorded_states_exactly() {
     assert_eq!(out.states_compared, rec.states.len());
     assert!(out.states_compared > 100, "{out:?}");
 
+    // Both kinds of recorded state are there, and both are checked: one
+    // written exactly is held to the last bit, a rounded one to its digits.
+    let exact: Vec<u64> = rec.states.iter().filter(|(_, s)| s.1).map(|(t, _)| *t).collect();
+    assert!(exact.len() >= 2 && exact.len() * 5 < rec.states.len(), "{} exact of {}", exact.len(), rec.states.len());
+    let spoil = |tick: u64, change: fn(f64) -> f64| {
+        let mut r = rec.clone();
+        let vehicles = &mut r.states.get_mut(&tick).unwrap().0;
+        vehicles[0]["x"] = json!(change(vehicles[0]["x"].as_f64().unwrap()));
+        r.replay().unwrap().first_mismatch
+    };
+    assert_eq!(spoil(exact[1], |x| f64::from_bits(x.to_bits() ^ 1)), Some(exact[1]), "the last bit");
+    let rounded = rec.states.iter().find(|(_, s)| !s.1).map(|(t, _)| *t).unwrap();
+    assert_eq!(spoil(rounded, |x| x + 1e-3), Some(rounded), "a millimetre");
+
     // The comparison can fail: without the gains change the states differ.
     let mut tampered = rec.clone();
     tampered.commands.retain(|c| !(c.event["kind"] == "settings" && c.event["patch"]["gains"].is_object()));

@@ -61,17 +61,25 @@ pub struct Pose {
     pub orientation: Quaternion,
 }
 
-/// Drawing needs no more than a tenth of a millimetre per unit, and short
-/// numbers make the scene a fraction of the size. (`/vehicles` is exact.)
+/// Decimals of a position drawn (`/scene`, `/tf`): a millimetre per unit,
+/// below a pixel at any zoom that shows a vehicle; short numbers make the
+/// scene a fraction of the size. (`/vehicles` has the state exactly.)
+pub const POSITION_DECIMALS: u32 = 3;
+/// Decimals of a drawn rotation's quaternion: 2e-5 rad.
+pub const ROTATION_DECIMALS: u32 = 4;
+
+/// `x` to [`POSITION_DECIMALS`].
 pub fn short(x: f64) -> f64 {
-    (x * 1e4).round() / 1e4
+    let scale = 10f64.powi(POSITION_DECIMALS as i32);
+    (x * scale).round() / scale
 }
 
 impl Pose {
     /// At `(x, y)` on the ground plane, turned by `yaw` about the vertical.
     pub fn planar(x: f64, y: f64, z: f64, yaw: f64) -> Self {
         let (s, c) = (yaw / 2.0).sin_cos();
-        let q = |v: f64| (v * 1e6).round() / 1e6;
+        let scale = 10f64.powi(ROTATION_DECIMALS as i32);
+        let q = |v: f64| (v * scale).round() / scale;
         Pose {
             position: Vector3 { x: short(x), y: short(y), z: short(z) },
             orientation: Quaternion { x: 0.0, y: 0.0, z: q(s), w: q(c) },

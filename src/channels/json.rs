@@ -8,7 +8,7 @@
 
 use serde::Serialize;
 
-use super::foxglove::{Pose, Time};
+use super::foxglove::{Pose, Time, POSITION_DECIMALS, ROTATION_DECIMALS};
 
 /// Appends `s` as it is: for keys and punctuation known to need no escaping.
 pub fn raw(out: &mut Vec<u8>, s: &str) {
@@ -34,37 +34,79 @@ pub fn exact(out: &mut Vec<u8>, x: f64) {
 /// `(x * 10^digits).round() / 10^digits` (so `12.0`, not `12`), without the
 /// float formatting. Not finite is written as 0.0; callers skip such
 /// values where it matters.
+// Inlined, so that with the callers' constant `digits` the divisions
+// by powers of ten are multiplications.
+#[inline(always)]
 pub fn fixed(out: &mut Vec<u8>, x: f64, digits: u32) {
+    let digits = digits.min(9);
     let scale = 10u64.pow(digits);
-    let scaled = (x * scale as f64).round();
+    let y = x * scale as f64;
     // Past 2^53 the rounding is meaningless anyway; the printed value is
     // then the float's own.
-    if !scaled.is_finite() || scaled.abs() >= 9.007_199_254_740_992e15 {
+    if !(y.abs() < 9.007_199_254_740_992e15) {
         return exact(out, if x.is_finite() { x } else { 0.0 });
     }
-    let n = scaled as i64;
+    // `y.round()` (half away from zero) without libm's call: below 2^53
+    // the truncation and what it left are exact.
+    let t = y as i64;
+    let left = y - t as f64;
+    let n = t + (left >= 0.5) as i64 - (left <= -0.5) as i64;
     if n < 0 {
         out.push(b'-');
     }
     let n = n.unsigned_abs();
-    uint(out, n / scale);
-    let mut frac = n % scale;
-    if frac == 0 {
-        return raw(out, ".0");
+    let (whole, mut f) = (n / scale, n % scale);
+    // The digits from the last: the fraction without its trailing zeros
+    // (at least one digit), the point, the whole part.
+    let mut buf = [0u8; 32];
+    let mut at = buf.len();
+    if f == 0 {
+        at -= 1;
+        buf[at] = b'0';
+    } else {
+        let mut width = digits;
+        while f % 10 == 0 {
+            f /= 10;
+            width -= 1;
+        }
+        for _ in 0..width {
+            at -= 1;
+            buf[at] = b'0' + (f % 10) as u8;
+            f /= 10;
+        }
     }
-    let mut width = digits;
-    while frac.is_multiple_of(10) {
-        frac /= 10;
-        width -= 1;
-    }
-    out.push(b'.');
-    let mut digits_buf = itoa::Buffer::new();
-    let s = digits_buf.format(frac);
-    for _ in s.len() as u32..width {
-        out.push(b'0');
-    }
-    out.extend_from_slice(s.as_bytes());
+    at -= 1;
+    buf[at] = b'.';
+    at = whole_digits(&mut buf, at, whole);
+    out.extend_from_slice(&buf[at..]);
 }
+
+/// Writes `n` in decimal ending before `at`, two digits at a time; where
+/// it starts.
+fn whole_digits(buf: &mut [u8; 32], mut at: usize, mut n: u64) -> usize {
+    while n >= 100 {
+        let pair = (n % 100) as usize * 2;
+        n /= 100;
+        at -= 2;
+        buf[at..at + 2].copy_from_slice(&PAIRS[pair..pair + 2]);
+    }
+    if n >= 10 {
+        let pair = n as usize * 2;
+        at -= 2;
+        buf[at..at + 2].copy_from_slice(&PAIRS[pair..pair + 2]);
+    } else {
+        at -= 1;
+        buf[at] = b'0' + n as u8;
+    }
+    at
+}
+
+/// "00" to "99".
+const PAIRS: &[u8; 200] = b"0001020304050607080910111213141516171819\
+2021222324252627282930313233343536373839\
+4041424344454647484950515253545556575859\
+6061626364656667686970717273747576777879\
+8081828384858687888990919293949596979899";
 
 /// `{"sec":…,"nsec":…}`
 pub fn time(out: &mut Vec<u8>, t: Time) {
@@ -76,12 +118,13 @@ pub fn time(out: &mut Vec<u8>, t: Time) {
 }
 
 /// A pose on the ground plane, as [`Pose::planar`] makes it: position to
-/// 1e-4, the quaternion to 1e-6. `z` is given already written.
+/// [`POSITION_DECIMALS`], the quaternion to [`ROTATION_DECIMALS`]. `z` is
+/// given already written.
 pub fn planar_pose(out: &mut Vec<u8>, x: f64, y: f64, z: &str, yaw: f64) {
     raw(out, "{\"position\":{\"x\":");
-    fixed(out, x, 4);
+    fixed(out, x, POSITION_DECIMALS);
     raw(out, ",\"y\":");
-    fixed(out, y, 4);
+    fixed(out, y, POSITION_DECIMALS);
     raw(out, ",\"z\":");
     raw(out, z);
     raw(out, "},\"orientation\":");
@@ -97,9 +140,9 @@ pub fn yaw_quaternion(out: &mut Vec<u8>, yaw: f64) {
     }
     let (s, c) = (yaw / 2.0).sin_cos();
     raw(out, "{\"x\":0.0,\"y\":0.0,\"z\":");
-    fixed(out, s, 6);
+    fixed(out, s, ROTATION_DECIMALS);
     raw(out, ",\"w\":");
-    fixed(out, c, 6);
+    fixed(out, c, ROTATION_DECIMALS);
     out.push(b'}');
 }
 

@@ -8,14 +8,17 @@
 //!
 //! - `schemas`: the topics, our own message types, the embedded schemas.
 //! - `foxglove`: the Foxglove message types we write.
-//! - `scene`, `json`: the hand-written per-state `/scene`, `/tf` and `/vehicles`.
+//! - `scene`, `json`: the hand-written per-state `/scene` and `/tf`.
+//! - `vehicles`: the hand-written `/vehicles` and `/metrics`, in the digits they need.
 
 pub mod foxglove;
 mod json;
 mod scene;
 pub mod schemas;
+mod vehicles;
 
 pub use schemas::{schemas, Channel, TOPICS};
+pub use vehicles::{states_json, DERIVED_DECIMALS, EXACT_EVERY_S, STATE_DECIMALS};
 
 use std::time::Duration;
 
@@ -23,7 +26,7 @@ use serde::Serialize;
 
 use crate::wire::{EventMessage, EventWire, LeaderModeWire, ObstacleWire, StateFrame};
 use foxglove::{Log, Pose, PoseInFrame, Time, FRAME};
-use schemas::{EventRecordMessage, MetricsMessage};
+use schemas::EventRecordMessage;
 
 /// What a stream of a session's channels starts from.
 #[derive(Debug, Clone)]
@@ -81,6 +84,8 @@ pub struct Encoder {
     obstacles: Vec<ObstacleWire>,
     /// The sim time at which the whole scene was last written.
     obstacles_sent: Option<f64>,
+    /// The sim time of the last `/vehicles` with the state exactly.
+    exact_sent: Option<f64>,
     /// Scene entities to delete with the next state (removed obstacles).
     deletions: Vec<String>,
     path_sent: Option<LeaderModeWire>,
@@ -116,6 +121,7 @@ impl Encoder {
             draw: Vec::new(),
             obstacles: start.obstacles.clone(),
             obstacles_sent: None,
+            exact_sent: None,
             deletions: Vec::new(),
             path_sent: None,
             scene_refresh,
@@ -137,6 +143,7 @@ impl Encoder {
     /// state: for a new viewer of `/scene`.
     pub fn redraw(&mut self) {
         self.obstacles_sent = None;
+        self.exact_sent = None;
         self.path_sent = None;
         self.drawn_status.clear();
     }
@@ -312,21 +319,26 @@ impl Encoder {
                 self.path_sent = Some(t.leader.mode.clone());
             }
         }
+        // The state exactly once a second of sim time (and first, and
+        // after going back in time), to a micrometre in between.
+        let is_exact = self.exact_sent.is_none_or(|at| t.sim_time - at >= EXACT_EVERY_S || t.sim_time < at);
+        if self.wanted[Channel::Vehicles as usize] && is_exact {
+            self.exact_sent = Some(t.sim_time);
+        }
         self.put_with(
             Channel::Vehicles,
             log_time,
-            |buf, _| scene::write_vehicles(buf, t.tick, t.sim_time, &t.vehicles, forces),
+            |buf, _| vehicles::write_vehicles(buf, t.tick, t.sim_time, &t.vehicles, forces, is_exact),
             &mut emit,
         )?;
         let pose = PoseInFrame { timestamp: stamp, frame_id: FRAME.into(), pose: Pose::planar(l.x, l.y, 0.0, yaw) };
         self.put(Channel::Leader, log_time, &pose, &mut emit)?;
-        if self.wanted[Channel::Metrics as usize] {
-            let metrics = MetricsMessage { tick: t.tick, sim_time: t.sim_time, metrics: t.metrics };
-            let mut metrics = serde_json::to_value(&metrics).expect("metrics serialise");
-            strip_nulls(&mut metrics);
-            self.put(Channel::Metrics, log_time, &metrics, &mut emit)?;
-        }
-        Ok(())
+        self.put_with(
+            Channel::Metrics,
+            log_time,
+            |buf, _| vehicles::write_metrics(buf, t.tick, t.sim_time, &t.metrics),
+            &mut emit,
+        )
     }
 }
 

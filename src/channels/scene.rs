@@ -8,8 +8,9 @@
 use super::foxglove::{
     self, ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive, Point3, Pose, SceneEntity,
     SceneEntityDeletion, SpherePrimitive, TextPrimitive, Time, Vector3, LINE_LIST, LINE_LOOP, LINE_STRIP,
+    POSITION_DECIMALS,
 };
-use super::json::{exact, fixed, planar_pose, raw, tail_after_pose, time, uint, yaw_quaternion};
+use super::json::{fixed, planar_pose, raw, tail_after_pose, time, yaw_quaternion};
 use crate::wire::{ForcesOut, LeaderModeWire, ObstacleWire, VehicleOut, V2};
 
 const BLUE: Color = Color { r: 0.2, g: 0.5, b: 0.95, a: 1.0 };
@@ -260,11 +261,11 @@ pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
 
 fn point(out: &mut Vec<u8>, p: V2, z: f64) {
     raw(out, "{\"x\":");
-    fixed(out, p.x, 4);
+    fixed(out, p.x, POSITION_DECIMALS);
     raw(out, ",\"y\":");
-    fixed(out, p.y, 4);
+    fixed(out, p.y, POSITION_DECIMALS);
     raw(out, ",\"z\":");
-    fixed(out, z, 4);
+    fixed(out, z, POSITION_DECIMALS);
     out.push(b'}');
 }
 
@@ -303,7 +304,7 @@ fn control_arrow(out: &mut Vec<u8>, first: &mut bool, at: V2, u: V2) {
     comma(out, first);
     primitive(out, at.x, at.y, Z_FORCE, u.y.atan2(u.x));
     raw(out, ",\"shaft_length\":");
-    fixed(out, 4.0 * len, 4);
+    fixed(out, 4.0 * len, POSITION_DECIMALS);
     raw(out, ",\"shaft_diameter\":0.08,\"head_length\":0.3,\"head_diameter\":0.25,\"color\":");
     serde_json::to_writer(&mut *out, &GREEN).expect("colours serialise");
     out.push(b'}');
@@ -376,8 +377,6 @@ pub fn path_entity(stamp: Time, mode: &LeaderModeWire) -> SceneEntity {
     e
 }
 
-/// `/vehicles`: the state exactly, as serde writes
-/// [`super::VehiclesMessage`].
 /// The name of vehicle `i`'s frame in `/tf`.
 pub fn vehicle_frame(i: usize) -> String {
     format!("vehicle-{i}")
@@ -394,9 +393,9 @@ pub fn write_tf(out: &mut Vec<u8>, d: &Drawing, stamp: Time, leader: V2, leader_
         // Frame names are ours: `leader` and `vehicle-N`, nothing to escape.
         raw(out, child);
         raw(out, "\",\"translation\":{\"x\":");
-        fixed(out, x, 4);
+        fixed(out, x, POSITION_DECIMALS);
         raw(out, ",\"y\":");
-        fixed(out, y, 4);
+        fixed(out, y, POSITION_DECIMALS);
         raw(out, ",\"z\":0.0},\"rotation\":");
         yaw_quaternion(out, yaw);
         out.push(b'}');
@@ -410,89 +409,16 @@ pub fn write_tf(out: &mut Vec<u8>, d: &Drawing, stamp: Time, leader: V2, leader_
     raw(out, "]}");
 }
 
-pub fn write_vehicles(out: &mut Vec<u8>, tick: u64, sim_time: f64, vehicles: &[VehicleOut], forces: &[ForcesOut]) {
-    raw(out, "{\"tick\":");
-    uint(out, tick);
-    raw(out, ",\"sim_time\":");
-    exact(out, sim_time);
-    raw(out, ",\"vehicles\":[");
-    let mut first = true;
-    for v in vehicles {
-        comma(out, &mut first);
-        raw(out, "{\"x\":");
-        exact(out, v.x);
-        raw(out, ",\"y\":");
-        exact(out, v.y);
-        raw(out, ",\"theta\":");
-        exact(out, v.theta);
-        raw(out, ",\"speed\":");
-        exact(out, v.speed);
-        raw(out, ",\"omega\":");
-        exact(out, v.omega);
-        raw(out, ",\"handle\":");
-        v2(out, v.handle);
-        raw(out, ",\"error\":");
-        exact(out, v.error);
-        // Left out when there is none: players read the field as a number.
-        if let Some(c) = v.clearance {
-            raw(out, ",\"clearance\":");
-            exact(out, c);
-        }
-        raw(out, ",\"status\":\"");
-        // Status names are fixed identifiers, nothing to escape.
-        raw(out, v.status);
-        raw(out, "\"}");
-    }
-    raw(out, "],\"forces\":[");
-    let mut first = true;
-    for f in forces {
-        comma(out, &mut first);
-        raw(out, "{\"leader\":");
-        v2(out, f.leader);
-        raw(out, ",\"neighbours\":");
-        v2(out, f.neighbours);
-        raw(out, ",\"obstacles\":");
-        v2(out, f.obstacles);
-        raw(out, ",\"obstacles_rotated\":");
-        v2(out, f.obstacles_rotated);
-        raw(out, ",\"vehicles\":");
-        v2(out, f.vehicles);
-        raw(out, ",\"damping\":");
-        v2(out, f.damping);
-        raw(out, ",\"control\":");
-        v2(out, f.control);
-        raw(out, ",\"force\":");
-        exact(out, f.force);
-        raw(out, ",\"torque\":");
-        exact(out, f.torque);
-        raw(out, ",\"obstacles_sensed\":");
-        uint(out, f.obstacles_sensed.into());
-        out.push(b'}');
-    }
-    raw(out, "]}");
-}
-
-fn v2(out: &mut Vec<u8>, p: V2) {
-    raw(out, "{\"x\":");
-    exact(out, p.x);
-    raw(out, ",\"y\":");
-    exact(out, p.y);
-    out.push(b'}');
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::channels::foxglove::SceneUpdate;
-    use crate::channels::schemas::VehiclesMessage;
     use crate::channels::StartInfo;
     use crate::wire::{LeaderOut, StateFrame};
     use formation_core::{presets, World};
 
     /// A recorded state's parts, owned, so that a test can spoil them.
     struct Parts {
-        tick: u64,
-        sim_time: f64,
         vehicles: Vec<VehicleOut>,
         forces: Vec<ForcesOut>,
         leader: LeaderOut,
@@ -500,7 +426,7 @@ mod tests {
 
     fn tick_record(w: &World) -> Parts {
         let f = StateFrame::capture(0, w, 0, false, true);
-        Parts { tick: f.tick, sim_time: f.sim_time, vehicles: f.vehicles, forces: f.forces.unwrap(), leader: f.leader }
+        Parts { vehicles: f.vehicles, forces: f.forces.unwrap(), leader: f.leader }
     }
 
     fn running_world() -> World {
@@ -644,43 +570,5 @@ mod tests {
             want.push(FrameTransform::planar(stamp, vehicle_frame(i), v.x, v.y, v.theta));
         }
         assert_eq!(ours, FrameTransforms { transforms: want });
-    }
-
-    #[test]
-    fn vehicles_are_written_exactly_as_serde_writes_them() {
-        let w = running_world();
-        let mut t = tick_record(&w);
-        for v in &mut t.vehicles {
-            v.clearance = Some(2.5);
-        }
-        t.vehicles[1].clearance = Some(1.0 / 3.0);
-        t.vehicles[2].speed = f64::NAN;
-        t.vehicles[3].status = "non_finite";
-        let mut out = Vec::new();
-        write_vehicles(&mut out, t.tick, t.sim_time, &t.vehicles, &t.forces);
-        let msg = VehiclesMessage {
-            tick: t.tick,
-            sim_time: t.sim_time,
-            vehicles: t.vehicles.clone(),
-            forces: t.forces.clone(),
-        };
-        assert_eq!(String::from_utf8(out).unwrap(), serde_json::to_string(&msg).unwrap(), "byte for byte");
-
-        // A vehicle with no obstacle in range has no clearance field at all.
-        t.vehicles[0].clearance = None;
-        t.vehicles[2].speed = 1.0;
-        let mut out = Vec::new();
-        write_vehicles(&mut out, t.tick, t.sim_time, &t.vehicles, &t.forces);
-        let ours: serde_json::Value = serde_json::from_slice(&out).unwrap();
-        assert!(ours["vehicles"][0].get("clearance").is_none(), "{}", ours["vehicles"][0]);
-        let mut theirs = serde_json::to_value(VehiclesMessage {
-            tick: t.tick,
-            sim_time: t.sim_time,
-            vehicles: t.vehicles,
-            forces: t.forces,
-        })
-        .unwrap();
-        crate::channels::strip_nulls(&mut theirs);
-        assert_eq!(ours, theirs);
     }
 }

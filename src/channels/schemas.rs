@@ -13,8 +13,48 @@ use crate::wire::{ForcesOut, MetricsWire, VehicleOut};
 pub struct VehiclesMessage {
     pub tick: u64,
     pub sim_time: f64,
-    pub vehicles: Vec<VehicleOut>,
+    /// The state (`x`, `y`, `theta`, `speed`, `omega`) exactly, as the
+    /// session had it (one state every two seconds of sim time); otherwise
+    /// to 1e-5. What follows from it (error, clearance, forces) is to 1e-4.
+    pub exact: bool,
+    pub vehicles: Vec<RecordedVehicle>,
     pub forces: Vec<ForcesOut>,
+}
+
+/// One vehicle of a recorded state: [`VehicleOut`] without the handle
+/// point, which follows from the state (`x + L cos θ`, `y + L sin θ`, with
+/// `L` the spec's `params.vehicle.handle_distance`) and is drawn in
+/// `/scene`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+pub struct RecordedVehicle {
+    /// Axle centre.
+    pub x: f64,
+    pub y: f64,
+    /// Heading, rad in (-π, π].
+    pub theta: f64,
+    pub speed: f64,
+    pub omega: f64,
+    /// Distance of the handle point from its place, units.
+    pub error: f64,
+    /// Body clearance to the nearest obstacle in range; left out when none.
+    pub clearance: Option<f64>,
+    /// `ok`, `non_finite` or `runaway`.
+    pub status: &'static str,
+}
+
+impl From<&VehicleOut> for RecordedVehicle {
+    fn from(v: &VehicleOut) -> Self {
+        RecordedVehicle {
+            x: v.x,
+            y: v.y,
+            theta: v.theta,
+            speed: v.speed,
+            omega: v.omega,
+            error: v.error,
+            clearance: v.clearance,
+            status: v.status,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, JsonSchema)]

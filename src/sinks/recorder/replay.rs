@@ -82,8 +82,10 @@ pub struct Recording {
     /// how the writer drew the scene).
     pub metadata: BTreeMap<String, String>,
     pub commands: Vec<LoggedCommand>,
-    /// The recorded vehicles by tick, as written.
-    pub states: BTreeMap<u64, Value>,
+    /// The recorded vehicles by tick, as written, and whether with the
+    /// state exactly (files from before states were rounded between exact
+    /// ones have it exactly in all).
+    pub states: BTreeMap<u64, (Value, bool)>,
     /// The gaps the file tells of, in order.
     pub gaps: Vec<Gap>,
     /// The recorded events a step reported, as JSON text, by tick.
@@ -136,6 +138,20 @@ pub enum ReplayError {
     GapEventMismatch { from_tick: u64, to_tick: u64, told: u64, found: u64 },
     #[error("the replayed state differs from the recording at tick {0}: the gaps cannot be filled")]
     Mismatch(u64),
+}
+
+/// What a recorded state is checked on: the state itself and the status;
+/// the rest follows from them (and was written with fewer digits).
+const STATE_FIELDS: [&str; 6] = ["x", "y", "theta", "speed", "omega", "status"];
+
+/// Whether `world` is the recorded state: bit for bit where it was written
+/// exactly, as the writer rounds it where not.
+fn same_state(recorded: &Value, world: &World, is_exact: bool) -> bool {
+    let replayed = crate::channels::states_json(&StateFrame::capture(0, world, 0, false, false).vehicles, is_exact);
+    let (Some(a), Some(b)) = (recorded.as_array(), replayed.as_array()) else {
+        return false;
+    };
+    a.len() == b.len() && a.iter().zip(b).all(|(a, b)| STATE_FIELDS.iter().all(|k| a.get(k) == b.get(k)))
 }
 
 fn json(what: &'static str) -> impl Fn(serde_json::Error) -> ReplayError {
@@ -215,7 +231,7 @@ impl Recording {
                 "/vehicles" => {
                     let v: Value = serde_json::from_slice(&m.data).map_err(json("a /vehicles message"))?;
                     let tick = v["tick"].as_u64().ok_or(ReplayError::Missing("a state without a tick"))?;
-                    states.insert(tick, v["vehicles"].clone());
+                    states.insert(tick, (v["vehicles"].clone(), v["exact"].as_bool().unwrap_or(true)));
                 }
                 _ => {}
             }
@@ -249,15 +265,9 @@ impl Recording {
         let mut outcome = Outcome { ticks: 0, states_compared: 0, first_mismatch: None };
         step_through(&mut world, &mut rate, &mut commands, until, |world, rate, obstacles_changed| {
             outcome.ticks += 1;
-            if let Some(recorded) = self.states.get(&world.tick()) {
+            if let Some((recorded, is_exact)) = self.states.get(&world.tick()) {
                 outcome.states_compared += 1;
-                let mut replayed = serde_json::to_value(StateFrame::capture(0, world, 0, false, false).vehicles)
-                    .expect("states serialise");
-                // Recorded without the fields that had no value.
-                crate::channels::strip_nulls(&mut replayed);
-                let mut recorded = recorded.clone();
-                crate::channels::strip_nulls(&mut recorded);
-                if replayed != recorded && outcome.first_mismatch.is_none() {
+                if !same_state(recorded, world, *is_exact) && outcome.first_mismatch.is_none() {
                     outcome.first_mismatch = Some(world.tick());
                 }
             }
