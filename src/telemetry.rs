@@ -137,6 +137,8 @@ pub struct Telemetry {
     pub frames_dropped: Counter,
     /// States encoded as our WebSocket's JSON and binary frames: once per
     /// state and encoding, however many viewers send it.
+    /// States the hubs published for viewers and readers.
+    pub hub_states: Counter,
     pub frames_encoded_json: Counter,
     pub frames_encoded_binary: Counter,
     pub events_dropped: Counter,
@@ -170,6 +172,7 @@ impl Default for Telemetry {
             ws_closed_unresponsive: Counter::default(),
             frames_sent: Counter::default(),
             frames_dropped: Counter::default(),
+            hub_states: Counter::default(),
             frames_encoded_json: Counter::default(),
             frames_encoded_binary: Counter::default(),
             events_dropped: Counter::default(),
@@ -230,7 +233,7 @@ impl Telemetry {
         ] {
             let _ = writeln!(out, "formation_sessions{{status=\"{status}\"}} {n}");
         }
-        let counters: [(&str, &str, &Counter); 24] = [
+        let counters: [(&str, &str, &Counter); 25] = [
             ("formation_sessions_created_total", "Sessions created.", &self.sessions_created),
             ("formation_sessions_ended_total", "Sessions that ended (deleted, finished or at shutdown).", &self.sessions_ended),
             ("formation_sessions_failed_total", "Sessions whose task failed.", &self.sessions_failed),
@@ -242,6 +245,7 @@ impl Telemetry {
             ("formation_ws_closed_unresponsive_total", "WebSocket clients closed for not answering pings.", &self.ws_closed_unresponsive),
             ("formation_frames_sent_total", "State frames sent to WebSocket clients.", &self.frames_sent),
             ("formation_frames_dropped_total", "State frames a client was due but never got, because it was behind.", &self.frames_dropped),
+            ("formation_hub_states_total", "States captured for the hubs: for viewers due one, after a command, and when a reader asks (none while nobody watches).", &self.hub_states),
             ("formation_frames_encoded_json_total", "States encoded as JSON state frames (once per state, with or without forces, for every viewer that sends it).", &self.frames_encoded_json),
             ("formation_frames_encoded_binary_total", "States encoded as binary state frames (once per state, with or without forces, for every viewer that sends it).", &self.frames_encoded_binary),
             ("formation_events_dropped_total", "Events a lagging client missed (it was sent a fresh description instead).", &self.events_dropped),

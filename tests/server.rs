@@ -828,3 +828,49 @@ async fn a_state_is_encoded_once_for_fifty_viewers() {
         "{binary} binary encodings for {binary_frames} frames to 10 viewers"
     );
 }
+
+/// Nobody watching, nothing is captured for the hub; a reader asking for
+/// the session gets the latest tick's metrics all the same (the session
+/// captures one for it), and a viewer gets its rate.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nobody_watching_costs_no_captures_and_readers_still_see_the_latest_tick() {
+    let srv = TestServer::start(Config { recorder: None, ..test_config() }).await;
+    let id = srv.create(diamond(50.0)).await;
+    let published = || async {
+        let text = reqwest::get(srv.url("/metrics")).await.unwrap().text().await.unwrap();
+        text.lines().find_map(|l| l.strip_prefix("formation_hub_states_total ")).unwrap().parse::<u64>().unwrap()
+    };
+    tokio::time::sleep(SEC / 2).await;
+    let before = published().await;
+    tokio::time::sleep(2 * SEC).await;
+    assert_eq!(published().await, before, "100 ticks and no viewer: no state captured");
+
+    // A reader: the state of the tick the session is at, captured for it.
+    for _ in 0..3 {
+        let s = srv.get(&format!("/v1/sessions/{id}")).await;
+        let state = srv.get(&format!("/v1/sessions/{id}/state")).await;
+        let (info_tick, tick) = (s["tick"].as_u64().unwrap(), state["tick"].as_u64().unwrap());
+        assert!(tick >= info_tick && tick - info_tick <= 10, "the info's clock {info_tick}, the state's {tick}");
+        let error = s["metrics"]["formation_error_max"].as_f64().unwrap();
+        let now = state["metrics"]["formation_error_max"].as_f64().unwrap();
+        assert!((error - now).abs() < 0.05, "the info's metrics are the latest: {error} against {now}");
+        tokio::time::sleep(SEC / 5).await;
+    }
+    let asked = published().await - before;
+    assert!((1..=6).contains(&asked), "{asked} states captured for three readers");
+
+    // A viewer at 25 Hz: its frames, and about as many captures.
+    let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws?frame_rate_hz=25")).await;
+    ws.next_of("description", 5 * SEC).await.unwrap();
+    let start = published().await;
+    let mut frames = 0;
+    let until = tokio::time::Instant::now() + 2 * SEC;
+    while tokio::time::Instant::now() < until {
+        if ws.next_of("state", SEC).await.is_some() {
+            frames += 1;
+        }
+    }
+    let captured = published().await - start;
+    assert!(frames >= 40, "{frames} frames in 2 s at 25 Hz");
+    assert!((40..=60).contains(&captured), "{captured} captures for {frames} frames");
+}

@@ -39,6 +39,14 @@ pub fn session_info(e: &Entry) -> SessionInfo {
     }
 }
 
+/// [`session_info`] with the latest tick's metrics and timing: when the
+/// hub's state is older (nobody watching publishes none), the session is
+/// asked for its next one.
+pub async fn fresh_session_info(e: &Entry) -> SessionInfo {
+    e.hub.fresh(e.session.clock().0).await;
+    session_info(e)
+}
+
 pub fn leader_mode(limits: &Limits, mode: &LeaderModeWire) -> Result<LeaderMode, SessionError> {
     limits.check_waypoints("leader.waypoints", mode.waypoint_count())?;
     Ok(mode.to_core())

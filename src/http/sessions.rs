@@ -45,14 +45,15 @@ pub(super) async fn create_session(
 }
 
 pub(super) async fn list_sessions(State(app): State<App>) -> Json<Vec<SessionInfo>> {
-    Json(app.list().iter().map(session_info).collect())
+    let entries = app.list();
+    Json(futures_util::future::join_all(entries.iter().map(convert::fresh_session_info)).await)
 }
 
 pub(super) async fn get_session(
     State(app): State<App>,
     ApiPath(id): ApiPath<u64>,
 ) -> Result<Json<SessionInfo>, ApiError> {
-    Ok(Json(session_info(&app.get(id)?)))
+    Ok(Json(convert::fresh_session_info(&app.get(id)?).await))
 }
 
 pub(super) async fn patch_session(

@@ -55,7 +55,7 @@ impl Pacing {
     /// Wall time between ticks. The edges check rates and factors against
     /// their limits; whatever it is given, this stays between a nanosecond
     /// and a day, so that a deadline a period ahead is always a time.
-    fn period(&self) -> Duration {
+    pub fn period(&self) -> Duration {
         const DAY: Duration = Duration::from_secs(86_400);
         Duration::try_from_secs_f64(1.0 / self.tick_rate_hz()).unwrap_or(DAY).clamp(Duration::from_nanos(1), DAY)
     }

@@ -2,8 +2,9 @@
 //! WebSocket viewers and the HTTP routes. The session publishes into a
 //! `watch` (one value) and a bounded `broadcast` ring; readers take the
 //! newest and never block it. A tick's state is published only when some
-//! viewer is due it by [`Decimation`], after a command, or at least ten
-//! times a second.
+//! viewer is due it by [`Decimation`], after a command, or when a reader
+//! asks for a fresh one ([`Hub::fresh`]): nobody watching costs no
+//! captures.
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
@@ -24,9 +25,13 @@ use crate::wire::{
 /// Events kept for clients that fall behind; one that falls further gets
 /// a fresh description instead.
 const EVENT_RING: usize = 512;
-/// States are published at least this often (per wall second) even with
-/// no viewer, so that HTTP readers see a recent one.
-const FLOOR_HZ: f64 = 10.0;
+/// The slices of an unthrottled session or an advance (every 2 ms) are
+/// published at twice the fastest viewer's rate, and at least this often
+/// while there is one.
+const SLICE_FLOOR_HZ: f64 = 10.0;
+/// How long a reader waits for the state it asked for: two ticks, and at
+/// most this.
+const FRESH_WAIT: Duration = Duration::from_millis(250);
 
 /// What the hub holds of a session now.
 #[derive(Debug, Clone)]
@@ -147,6 +152,8 @@ pub struct Hub {
     /// The session is ending here to go on on another node of the cluster:
     /// its viewers are told to reconnect, not that it ended.
     moving: std::sync::atomic::AtomicBool,
+    /// A reader asked for the next tick's state ([`Hub::fresh`]).
+    wanted: std::sync::atomic::AtomicBool,
     telemetry: Arc<Telemetry>,
 }
 
@@ -164,6 +171,7 @@ impl Hub {
             viewers_version: AtomicU64::new(0),
             next_viewer: AtomicU64::new(1),
             moving: std::sync::atomic::AtomicBool::new(false),
+            wanted: std::sync::atomic::AtomicBool::new(false),
             telemetry,
         })
     }
@@ -185,10 +193,8 @@ impl Hub {
             version: u64::MAX,
             tick_rate: 0.0,
             every: Vec::new(),
-            floor: 1,
-            slice_every: Duration::ZERO,
+            slice_every: None,
             last_slice: None,
-            last_published: 0,
             last_seq: 0,
             moment: Moment::Change,
         })
@@ -196,6 +202,23 @@ impl Hub {
 
     pub fn snapshot(&self) -> Arc<Snapshot> {
         self.state.borrow().clone()
+    }
+
+    /// The newest state, as of the session's tick `now` (its clock): when
+    /// what the hub holds is older and the session runs, it asks for the
+    /// next tick's state and waits for it (two ticks at most, and at most
+    /// [`FRESH_WAIT`]); then the newest there is.
+    pub async fn fresh(&self, now: u64) -> Arc<Snapshot> {
+        let snap = self.snapshot();
+        if snap.frame.tick >= now || snap.status != SessionStatus::Running {
+            return snap;
+        }
+        let mut states = self.state.subscribe();
+        states.mark_unchanged();
+        self.wanted.store(true, Ordering::Release);
+        let wait = (snap.pacing.period() * 2).min(FRESH_WAIT);
+        let _ = tokio::time::timeout(wait, states.changed()).await;
+        self.snapshot()
     }
 
     pub fn states(&self) -> watch::Receiver<Arc<Snapshot>> {
@@ -265,14 +288,11 @@ struct HubSink {
     tick_rate: f64,
     /// Each viewer's decimation, without repeats.
     every: Vec<Decimation>,
-    /// Ticks between states at the floor rate.
-    floor: u64,
     /// Wall time between two slices' states: half the fastest viewer's
-    /// period, at most half the floor's.
-    slice_every: Duration,
+    /// period, at most half the floor's; none without viewers.
+    slice_every: Option<Duration>,
     /// When the last slice's state was taken.
     last_slice: Option<Instant>,
-    last_published: u64,
     /// The command sequence of the last state published after a step.
     last_seq: u64,
     /// The moment of the last offer this sink took.
@@ -291,23 +311,21 @@ impl HubSink {
         self.every = viewers.iter().map(|&(_, r)| Decimation::new(tick_rate, r)).collect();
         self.every.sort_unstable_by_key(Decimation::every);
         self.every.dedup();
-        self.floor = Decimation::new(tick_rate, FLOOR_HZ).every();
-        let fastest = viewers.iter().map(|&(_, r)| r).fold(FLOOR_HZ, f64::max);
-        self.slice_every = Duration::from_secs_f64(0.5 / fastest);
+        let fastest = viewers.iter().map(|&(_, r)| r).fold(SLICE_FLOOR_HZ, f64::max);
+        self.slice_every = (!viewers.is_empty()).then(|| Duration::from_secs_f64(0.5 / fastest));
         self.last_slice = None;
         self.version = version;
         self.tick_rate = tick_rate;
     }
 
     /// Whether some viewer is due this step's state: every `k`-th tick for
-    /// each viewer's `k`, at least ten a second, and the first step after
-    /// a command whatever the rates.
+    /// each viewer's `k`, the first step after a command whatever the
+    /// rates, and the step after a reader asked.
     fn due(&mut self, offer: &Offer) -> bool {
         self.refresh(offer.pacing.tick_rate_hz());
         let t = offer.tick;
-        offer.command_seq != self.last_seq
-            || t.saturating_sub(self.last_published) >= self.floor
-            || self.every.iter().any(|d| d.takes(t))
+        let asked = self.hub.wanted.swap(false, Ordering::AcqRel);
+        asked || offer.command_seq != self.last_seq || self.every.iter().any(|d| d.takes(t))
     }
 
     /// Whether a slice's state is due: slices (an unthrottled session's, or
@@ -319,7 +337,12 @@ impl HubSink {
     fn slice_due(&mut self, offer: &Offer) -> bool {
         self.refresh(offer.pacing.tick_rate_hz());
         let now = Instant::now();
-        if self.last_slice.is_some_and(|t| now.duration_since(t) < self.slice_every) {
+        let asked = self.hub.wanted.swap(false, Ordering::AcqRel);
+        let due = match self.slice_every {
+            Some(every) => self.last_slice.is_none_or(|t| now.duration_since(t) >= every),
+            None => false,
+        };
+        if !(asked || due) {
             return false;
         }
         self.last_slice = Some(now);
@@ -341,12 +364,12 @@ impl Sink for HubSink {
     }
 
     fn state(&mut self, state: &Published) {
-        self.last_published = state.frame.tick;
         // A state published for a change leaves the next step due, so that
         // the tick a command's ack names is published whatever the rates.
         if self.moment == Moment::Step {
             self.last_seq = state.frame.command_seq;
         }
+        self.hub.telemetry.hub_states.inc();
         self.hub.state.send_replace(Arc::new(Snapshot::of(state, &self.hub.telemetry)));
     }
 
