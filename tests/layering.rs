@@ -117,7 +117,8 @@ fn room_of_file(rel: &Path) -> String {
 
 fn rank(room: &str) -> u32 {
     match room {
-        "wire" | "telemetry" | "admission" => 0,
+        "wire" | "telemetry" => 0,
+        "admission" => 1,
         "session" => 1,
         "channels" => 1,
         "sinks::hub" | "sinks::recorder" | "sinks" => 2,

@@ -10,13 +10,16 @@
 //! - `foxglove`: the Foxglove message types we write.
 //! - `scene`, `json`: the hand-written per-state `/scene` and `/tf`.
 //! - `vehicles`: the hand-written `/vehicles` and `/metrics`, in the digits they need.
+//! - `frame`: our WebSocket's `state` message, by hand with the same helpers.
 
 pub mod foxglove;
+mod frame;
 mod json;
 mod scene;
 pub mod schemas;
 mod vehicles;
 
+pub use frame::state_message;
 pub use schemas::{schemas, Channel, TOPICS};
 pub use vehicles::{states_json, DERIVED_DECIMALS, EXACT_EVERY_S, STATE_DECIMALS};
 

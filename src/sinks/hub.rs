@@ -17,10 +17,7 @@ use tokio::sync::{broadcast, watch};
 
 use crate::session::{Decimation, Failure, FailureHook, Moment, Offer, Pacing, Published, Sink, Want};
 use crate::telemetry::Telemetry;
-use crate::wire::{
-    binary, EventMessage, EventWire, ForcesOut, LeaderOut, MetricsWire, SessionStatus, StateFrame, TimingWire,
-    VehicleOut,
-};
+use crate::wire::{binary, EventMessage, EventWire, SessionStatus, StateFrame, TimingWire};
 
 /// Events kept for clients that fall behind; one that falls further gets
 /// a fresh description instead.
@@ -50,23 +47,6 @@ pub struct Snapshot {
     encoded_binary: Arc<[OnceLock<Bytes>; 2]>,
     /// Where the encodings are counted.
     telemetry: Arc<Telemetry>,
-}
-
-/// A `state` message, with forces only when asked and captured.
-#[derive(Serialize)]
-struct StateView<'a> {
-    #[serde(rename = "type")]
-    kind: &'static str,
-    session: u64,
-    tick: u64,
-    sim_time: f64,
-    command_seq: u64,
-    paused: bool,
-    vehicles: &'a [VehicleOut],
-    leader: &'a LeaderOut,
-    metrics: &'a MetricsWire,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    forces: Option<&'a [ForcesOut]>,
 }
 
 impl Snapshot {
@@ -99,29 +79,17 @@ impl Snapshot {
     /// The frame as a `state` message, with forces when asked and captured.
     pub fn encoded(&self, with_forces: bool) -> Utf8Bytes {
         let f = &self.frame;
-        let forces = if with_forces { f.forces.as_deref() } else { None };
-        let slot = &self.encoded[forces.is_some() as usize];
-        slot.get_or_init(|| {
-            self.telemetry.frames_encoded_json.inc();
-            let view = StateView {
-                kind: "state",
-                session: f.session,
-                tick: f.tick,
-                sim_time: f.sim_time,
-                command_seq: f.command_seq,
-                paused: f.paused,
-                vehicles: &f.vehicles,
-                leader: &f.leader,
-                metrics: &f.metrics,
-                forces,
-            };
-            // Sized for the frame up front: growing the buffer showed in profiles.
-            let per_vehicle = if forces.is_some() { 640 } else { 256 };
-            let mut buf = Vec::with_capacity(640 + per_vehicle * f.vehicles.len());
-            serde_json::to_writer(&mut buf, &view).expect("state frames serialise");
-            String::from_utf8(buf).expect("serde_json writes UTF-8").into()
-        })
-        .clone()
+        let with_forces = with_forces && f.forces.is_some();
+        self.encoded[with_forces as usize]
+            .get_or_init(|| {
+                self.telemetry.frames_encoded_json.inc();
+                // Sized for the frame up front: growing the buffer showed in profiles.
+                let per_vehicle = if with_forces { 640 } else { 256 };
+                let mut buf = Vec::with_capacity(640 + per_vehicle * f.vehicles.len());
+                crate::channels::state_message(&mut buf, f, with_forces);
+                String::from_utf8(buf).expect("the writer writes UTF-8").into()
+            })
+            .clone()
     }
 }
 

@@ -1,0 +1,177 @@
+//! Our WebSocket's `state` message, written by hand: the same bytes serde
+//! writes for it (a test holds them to that), without serde's per-field
+//! machinery and with a faster float formatter. Encoded once per state
+//! and encoding, it is still a quarter of the CPU a JSON viewer costs.
+
+use serde::Serialize;
+
+use super::json::{exact, raw, uint};
+use crate::wire::{ForcesOut, StateFrame, VehicleOut, V2};
+
+fn v2(out: &mut Vec<u8>, p: V2) {
+    raw(out, "{\"x\":");
+    exact(out, p.x);
+    raw(out, ",\"y\":");
+    exact(out, p.y);
+    out.push(b'}');
+}
+
+fn vehicle(out: &mut Vec<u8>, v: &VehicleOut) {
+    raw(out, "{\"x\":");
+    exact(out, v.x);
+    raw(out, ",\"y\":");
+    exact(out, v.y);
+    raw(out, ",\"theta\":");
+    exact(out, v.theta);
+    raw(out, ",\"speed\":");
+    exact(out, v.speed);
+    raw(out, ",\"omega\":");
+    exact(out, v.omega);
+    raw(out, ",\"handle\":");
+    v2(out, v.handle);
+    raw(out, ",\"error\":");
+    exact(out, v.error);
+    raw(out, ",\"clearance\":");
+    match v.clearance {
+        Some(c) => exact(out, c),
+        None => raw(out, "null"),
+    }
+    raw(out, ",\"status\":\"");
+    // Status names are fixed identifiers, nothing to escape.
+    raw(out, v.status);
+    raw(out, "\"}");
+}
+
+fn forces(out: &mut Vec<u8>, f: &ForcesOut) {
+    for (i, (key, p)) in [
+        ("leader", f.leader),
+        ("neighbours", f.neighbours),
+        ("obstacles", f.obstacles),
+        ("obstacles_rotated", f.obstacles_rotated),
+        ("vehicles", f.vehicles),
+        ("damping", f.damping),
+        ("control", f.control),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        out.push(if i == 0 { b'{' } else { b',' });
+        out.push(b'"');
+        raw(out, key);
+        raw(out, "\":");
+        v2(out, p);
+    }
+    raw(out, ",\"force\":");
+    exact(out, f.force);
+    raw(out, ",\"torque\":");
+    exact(out, f.torque);
+    raw(out, ",\"obstacles_sensed\":");
+    uint(out, f.obstacles_sensed.into());
+    out.push(b'}');
+}
+
+fn serde_into<T: Serialize>(out: &mut Vec<u8>, value: &T) {
+    serde_json::to_writer(&mut *out, value).expect("state parts serialise");
+}
+
+/// `{"type":"state",…}` for `f`, with its forces when `with_forces` and
+/// it has them.
+pub fn state_message(out: &mut Vec<u8>, f: &StateFrame, with_forces: bool) {
+    raw(out, "{\"type\":\"state\",\"session\":");
+    uint(out, f.session);
+    raw(out, ",\"tick\":");
+    uint(out, f.tick);
+    raw(out, ",\"sim_time\":");
+    exact(out, f.sim_time);
+    raw(out, ",\"command_seq\":");
+    uint(out, f.command_seq);
+    raw(out, if f.paused { ",\"paused\":true" } else { ",\"paused\":false" });
+    raw(out, ",\"vehicles\":[");
+    for (i, v) in f.vehicles.iter().enumerate() {
+        if i > 0 {
+            out.push(b',');
+        }
+        vehicle(out, v);
+    }
+    // The leader and the metrics are a few numbers and a mode of many
+    // shapes: serde's.
+    raw(out, "],\"leader\":");
+    serde_into(out, &f.leader);
+    raw(out, ",\"metrics\":");
+    serde_into(out, &f.metrics);
+    if let Some(all) = f.forces.as_deref().filter(|_| with_forces) {
+        raw(out, ",\"forces\":[");
+        for (i, x) in all.iter().enumerate() {
+            if i > 0 {
+                out.push(b',');
+            }
+            forces(out, x);
+        }
+        out.push(b']');
+    }
+    out.push(b'}');
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::{LeaderOut, MetricsWire};
+    use formation_core::{presets, World};
+
+    /// The message as serde writes it.
+    #[derive(Serialize)]
+    struct View<'a> {
+        #[serde(rename = "type")]
+        kind: &'static str,
+        session: u64,
+        tick: u64,
+        sim_time: f64,
+        command_seq: u64,
+        paused: bool,
+        vehicles: &'a [VehicleOut],
+        leader: &'a LeaderOut,
+        metrics: &'a MetricsWire,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        forces: Option<&'a [ForcesOut]>,
+    }
+
+    fn serde_of(f: &StateFrame, with_forces: bool) -> String {
+        serde_json::to_string(&View {
+            kind: "state",
+            session: f.session,
+            tick: f.tick,
+            sim_time: f.sim_time,
+            command_seq: f.command_seq,
+            paused: f.paused,
+            vehicles: &f.vehicles,
+            leader: &f.leader,
+            metrics: &f.metrics,
+            forces: f.forces.as_deref().filter(|_| with_forces),
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn the_state_message_is_what_serde_writes_byte_for_byte() {
+        let mut w = World::new(presets::fig10_passage_looping()).unwrap();
+        for _ in 0..400 {
+            w.step();
+        }
+        let mut f = StateFrame::capture(7, &w, 3, true, true);
+        f.vehicles[0].clearance = None;
+        f.vehicles[1].clearance = Some(1.0 / 3.0);
+        f.vehicles[2].speed = f64::NAN;
+        f.vehicles[3].status = "runaway";
+        f.forces.as_mut().unwrap()[4].torque = f64::INFINITY;
+        for with_forces in [false, true] {
+            let mut out = Vec::new();
+            state_message(&mut out, &f, with_forces);
+            assert_eq!(String::from_utf8(out).unwrap(), serde_of(&f, with_forces), "forces: {with_forces}");
+        }
+        f.forces = None;
+        f.paused = false;
+        let mut out = Vec::new();
+        state_message(&mut out, &f, true);
+        assert_eq!(String::from_utf8(out).unwrap(), serde_of(&f, true), "asked, none captured");
+    }
+}
