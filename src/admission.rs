@@ -21,9 +21,6 @@ use crate::telemetry::Counter;
 
 /// How often the headroom is measured.
 pub const SAMPLE_EVERY: Duration = Duration::from_secs(1);
-/// How long an admission's reservation is held: until a whole sample
-/// window includes the newcomer.
-const RESERVATION: Duration = Duration::from_secs(2);
 /// What a refused client is told to wait.
 pub const RETRY_AFTER: Duration = Duration::from_secs(5);
 /// A window with fewer vehicle-steps (or recorded vehicle-states) than
@@ -36,6 +33,8 @@ const MIN_WORK: u64 = 1_000;
 /// a burst of creations into an idle server stops early rather than late;
 /// the first measured window replaces them.
 const FIRST_CPU_PER_VEHICLE_STEP: f64 = 2.5e-6;
+/// Windows the CPU per vehicle-step is the least of.
+const COST_WINDOWS: usize = 3;
 const FIRST_WRITER_PER_VEHICLE_STATE: f64 = 4.0e-6;
 
 /// The thresholds; see `docs/reliability.md`.
@@ -146,7 +145,17 @@ pub struct Reading {
     pub recorder_busy: f64,
     /// Recorded states dropped in the window.
     pub states_dropped: u64,
+    /// Windows in a row, this one included, whose lateness was over the
+    /// limit: a burst of connections makes one late second, not two.
+    pub late_windows: u32,
+    /// CPU per paced vehicle-step: the least of the last [`COST_WINDOWS`]
+    /// windows' (the first estimate among them until there are so many),
+    /// so that a second spent creating a thousand sessions, with few
+    /// steps yet to divide its CPU by, does not price every newcomer after
+    /// it as if each step cost that.
     cpu_per_vehicle_step: f64,
+    /// The last windows' own CPU per vehicle-step, newest first.
+    step_costs: [f64; COST_WINDOWS],
     writer_per_vehicle_state: f64,
 }
 
@@ -157,7 +166,9 @@ impl Default for Reading {
             lateness_p99: Duration::ZERO,
             recorder_busy: 0.0,
             states_dropped: 0,
+            late_windows: 0,
             cpu_per_vehicle_step: FIRST_CPU_PER_VEHICLE_STEP,
+            step_costs: [FIRST_CPU_PER_VEHICLE_STEP; COST_WINDOWS],
             writer_per_vehicle_state: FIRST_WRITER_PER_VEHICLE_STATE,
         }
     }
@@ -166,9 +177,9 @@ impl Default for Reading {
 struct Inner {
     last: Option<(Instant, Totals)>,
     reading: Reading,
-    /// Admissions not yet in a whole window: when, and the share of the
-    /// cores and of the writers' time each is expected to take.
-    reserved: Vec<(Instant, f64, f64)>,
+    /// Admissions not yet in a whole window: when, and what each is
+    /// expected to cost (priced at the latest reading).
+    reserved: Vec<(Instant, Cost)>,
 }
 
 /// A server's door keeper.
@@ -204,13 +215,15 @@ impl Admission {
     pub fn observe(&self, now: Instant, totals: Totals) {
         let mut inner = self.inner();
         if let Some((then, last)) = &inner.last {
-            let wall = now.duration_since(*then).as_secs_f64();
+            let (then, wall) = (*then, now.duration_since(*then).as_secs_f64());
             if wall > 0.0 {
                 inner.reading = self.read(&inner.reading, wall, last, &totals);
+                // Admitted before this window began: all of it is in the
+                // reading now.
+                inner.reserved.retain(|r| r.0 >= then);
             }
         }
         inner.last = Some((now, totals));
-        inner.reserved.retain(|r| now.duration_since(r.0) < RESERVATION);
     }
 
     fn read(&self, before: &Reading, wall: f64, a: &Totals, b: &Totals) -> Reading {
@@ -220,12 +233,20 @@ impl Admission {
         let steps = b.paced_vehicle_steps.saturating_sub(a.paced_vehicle_steps);
         let busy = b.writer_busy.saturating_sub(a.writer_busy).as_secs_f64();
         let states = b.recorded_vehicle_states.saturating_sub(a.recorded_vehicle_states);
+        let lateness_p99 = Duration::from_secs_f64(p99(&a.lateness_buckets, &b.lateness_buckets, b.lateness_bounds));
+        let mut step_costs = before.step_costs;
+        if steps >= MIN_WORK {
+            step_costs.rotate_right(1);
+            step_costs[0] = paced / steps as f64;
+        }
         Reading {
             cpu: paced / (wall * self.cores),
-            lateness_p99: Duration::from_secs_f64(p99(&a.lateness_buckets, &b.lateness_buckets, b.lateness_bounds)),
+            lateness_p99,
+            late_windows: if lateness_p99 > self.config.lateness { before.late_windows + 1 } else { 0 },
             recorder_busy: if b.writers > 0 { busy / (wall * b.writers as f64) } else { 0.0 },
             states_dropped: b.states_dropped.saturating_sub(a.states_dropped),
-            cpu_per_vehicle_step: if steps >= MIN_WORK { paced / steps as f64 } else { before.cpu_per_vehicle_step },
+            cpu_per_vehicle_step: step_costs.iter().copied().fold(f64::INFINITY, f64::min),
+            step_costs,
             writer_per_vehicle_state: if states >= MIN_WORK {
                 busy / states as f64
             } else {
@@ -246,18 +267,14 @@ impl Admission {
         if self.config.disabled {
             return Ok(());
         }
-        let now = Instant::now();
         let mut inner = self.inner();
-        inner.reserved.retain(|r| now.duration_since(r.0) < RESERVATION);
         let r = inner.reading;
-        let cpu = cost.vehicle_steps * r.cpu_per_vehicle_step / self.cores;
-        let busy =
-            if writers > 0 { cost.recorded_vehicle_states * r.writer_per_vehicle_state / writers as f64 } else { 0.0 };
-        let (held_cpu, held_busy) = inner.reserved.iter().fold((0.0, 0.0), |(c, b), x| (c + x.1, b + x.2));
+        let (cpu, busy) = self.shares(&r, cost, writers);
+        let (held_cpu, held_busy) = self.held(&inner, writers);
         let verdict = self.verdict(&r, r.cpu + held_cpu + cpu, r.recorder_busy + held_busy + busy, backlog, busy > 0.0);
         match verdict {
             Ok(()) => {
-                inner.reserved.push((now, cpu, busy));
+                inner.reserved.push((Instant::now(), cost));
                 Ok(())
             }
             Err(refusal) => {
@@ -269,16 +286,33 @@ impl Admission {
         }
     }
 
+    /// The shares of the cores and of the writers' time `cost` takes, at
+    /// the costs `r` measured.
+    fn shares(&self, r: &Reading, cost: Cost, writers: usize) -> (f64, f64) {
+        let cpu = cost.vehicle_steps * r.cpu_per_vehicle_step / self.cores;
+        let busy =
+            if writers > 0 { cost.recorded_vehicle_states * r.writer_per_vehicle_state / writers as f64 } else { 0.0 };
+        (cpu, busy)
+    }
+
+    /// What the reservations hold, priced at the latest reading.
+    fn held(&self, inner: &Inner, writers: usize) -> (f64, f64) {
+        inner.reserved.iter().fold((0.0, 0.0), |(c, b), x| {
+            let (cpu, busy) = self.shares(&inner.reading, x.1, writers);
+            (c + cpu, b + busy)
+        })
+    }
+
     fn verdict(&self, r: &Reading, cpu: f64, busy: f64, backlog: f64, records: bool) -> Result<(), Refusal> {
         let c = &self.config;
         let refuse = |reason, message: String| {
             Err(Refusal { reason, message: format!("{message}; try again later"), retry_after: RETRY_AFTER })
         };
-        if r.lateness_p99 > c.lateness {
+        if r.late_windows >= 2 {
             return refuse(
                 Reason::Lateness,
                 format!(
-                    "the server's ticks are late (p99 {:.1} ms over the last second, the limit is {:.1} ms)",
+                    "the server's ticks are late (p99 {:.1} ms over each of the last two seconds, the limit is {:.1} ms)",
                     r.lateness_p99.as_secs_f64() * 1e3,
                     c.lateness.as_secs_f64() * 1e3
                 ),
@@ -315,7 +349,7 @@ impl Admission {
         }
         let inner = self.inner();
         let r = inner.reading;
-        let (held_cpu, held_busy) = inner.reserved.iter().fold((0.0, 0.0), |(c, b), x| (c + x.1, b + x.2));
+        let (held_cpu, held_busy) = self.held(&inner, writers);
         self.verdict(&r, r.cpu + held_cpu, r.recorder_busy + held_busy, backlog, writers > 0)
     }
 
@@ -405,18 +439,59 @@ mod tests {
         }
     }
 
-    /// An admission that has seen one second with `cpu_ms` of CPU over
-    /// 2 cores for 100,000 vehicle-steps.
+    /// An admission that has seen three seconds, each with `cpu_ms` of CPU
+    /// over 2 cores for 100,000 vehicle-steps, `late` ticks by lateness
+    /// bucket, and `dropped` recorded states dropped.
     fn after_one_second(config: AdmissionConfig, cpu_ms: u64, late: [u64; 4], dropped: u64) -> Admission {
         let a = Admission::new(config, 2);
         let t = Instant::now();
-        a.observe(t, totals(0, 0, [0; 4], 0, 0, 0));
-        a.observe(t + Duration::from_secs(1), totals(cpu_ms, 100_000, late, 200, 50_000, dropped));
+        for k in 0..4u64 {
+            let late = late.map(|n| n * k);
+            a.observe(
+                t + Duration::from_secs(k),
+                totals(cpu_ms * k, 100_000 * k, late, 200 * k, 50_000 * k, dropped * k),
+            );
+        }
         a
     }
 
     const SESSION: Cost = Cost { vehicle_steps: 600.0, recorded_vehicle_states: 0.0 };
     const RECORDED: Cost = Cost { vehicle_steps: 600.0, recorded_vehicle_states: 120.0 };
+
+    #[test]
+    fn a_second_of_creations_does_not_price_every_step_as_dear() {
+        let a = Admission::new(AdmissionConfig::default(), 2);
+        let t = Instant::now();
+        // A second of 1,000 creations and few steps: 1.2 s of CPU over
+        // 10,000 steps looks like 120 µs a step.
+        a.observe(t, totals(0, 0, [0; 4], 0, 0, 0));
+        a.observe(t + Duration::from_secs(1), totals(1200, 10_000, [100, 0, 0, 0], 0, 0, 0));
+        assert_eq!(a.reading().cpu_per_vehicle_step, FIRST_CPU_PER_VEHICLE_STEP, "the first estimate stands");
+        // Then the steps at their cost, 0.5 µs: the least of three.
+        a.observe(t + Duration::from_secs(2), totals(1500, 610_000, [200, 0, 0, 0], 0, 0, 0));
+        assert!((a.reading().cpu_per_vehicle_step - 0.5e-6).abs() < 1e-12);
+        a.observe(t + Duration::from_secs(3), totals(1900, 1_210_000, [300, 0, 0, 0], 0, 0, 0));
+        a.observe(t + Duration::from_secs(4), totals(2300, 1_810_000, [400, 0, 0, 0], 0, 0, 0));
+        a.observe(t + Duration::from_secs(5), totals(3500, 2_410_000, [500, 0, 0, 0], 0, 0, 0));
+        // A dear second (2 µs a step) among two cheaper ones (0.67 µs).
+        assert!((a.reading().cpu_per_vehicle_step - 0.4 / 600_000.0).abs() < 1e-12, "the least of the last three");
+    }
+
+    #[test]
+    fn one_late_second_does_not_shut_the_door_two_do() {
+        let a = Admission::new(AdmissionConfig::default(), 2);
+        let t = Instant::now();
+        let late = |k: u64, n: [u64; 4]| totals(100 * k, 100_000 * k, n, 0, 0, 0);
+        a.observe(t, late(0, [0; 4]));
+        a.observe(t + Duration::from_secs(1), late(1, [0, 0, 100, 0]));
+        assert_eq!(a.reading().late_windows, 1);
+        assert_eq!(a.admit(Door::Session, SESSION, 2, 0.0), Ok(()), "a burst of connections makes one late second");
+        a.observe(t + Duration::from_secs(2), late(2, [0, 0, 200, 0]));
+        assert_eq!(a.admit(Door::Session, SESSION, 2, 0.0).unwrap_err().reason, Reason::Lateness);
+        a.observe(t + Duration::from_secs(3), late(3, [100, 0, 200, 0]));
+        assert_eq!(a.reading().late_windows, 0);
+        assert_eq!(a.admit(Door::Session, SESSION, 2, 0.0), Ok(()), "on time again, open again");
+    }
 
     #[test]
     fn a_window_is_read_from_two_samples() {
@@ -475,9 +550,9 @@ mod tests {
         assert!((99..=100).contains(&admitted), "{admitted} admitted");
         assert!(a.open(2, 0.0).is_ok(), "a newcomer of no cost still fits");
         // Measured again with the newcomers in, the reservations go.
-        let t = Instant::now() + RESERVATION;
-        a.observe(t, totals(1000, 100_000, [100, 0, 0, 0], 200, 50_000, 0));
-        a.observe(t + Duration::from_secs(1), totals(2000, 200_000, [200, 0, 0, 0], 400, 100_000, 0));
+        let t = Instant::now() + Duration::from_secs(4);
+        a.observe(t, totals(4000, 400_000, [400, 0, 0, 0], 800, 200_000, 0));
+        a.observe(t + Duration::from_secs(1), totals(5000, 500_000, [500, 0, 0, 0], 1000, 250_000, 0));
         assert_eq!(a.admit(Door::Session, SESSION, 2, 0.0), Ok(()));
     }
 
