@@ -26,16 +26,17 @@ pub const RETRY_AFTER: Duration = Duration::from_secs(5);
 /// A window with fewer vehicle-steps (or recorded vehicle-states) than
 /// this keeps the previous cost estimate: too little work to divide by.
 const MIN_WORK: u64 = 1_000;
-/// Cost estimates before anything has been measured, on the high side of
-/// what a release build spends on two cores (a paced 12-vehicle session
-/// with a viewer and its recording: about 2 µs per vehicle-step; a writer:
-/// about 3.5 µs per recorded vehicle-state, `benches/record.rs`), so that
-/// a burst of creations into an idle server stops early rather than late;
-/// the first measured window replaces them.
-const FIRST_CPU_PER_VEHICLE_STEP: f64 = 2.5e-6;
+/// Cost estimates before anything has been measured: about what a paced
+/// 12-vehicle session with a viewer costs a release build per
+/// vehicle-step (1.0-1.5 µs on two cores), and what a writer spends on a
+/// recorded vehicle-state (2 µs, `benches/record.rs`). The step's is also
+/// a cap for the first [`COST_WINDOWS`] windows, so that a burst of
+/// creations into an idle server, whose second reads dear, does not shut
+/// the door on the viewers that follow it.
+const FIRST_CPU_PER_VEHICLE_STEP: f64 = 1.0e-6;
+const FIRST_WRITER_PER_VEHICLE_STATE: f64 = 3.0e-6;
 /// Windows the CPU per vehicle-step is the least of.
 const COST_WINDOWS: usize = 3;
-const FIRST_WRITER_PER_VEHICLE_STATE: f64 = 4.0e-6;
 
 /// The thresholds; see `docs/reliability.md`.
 #[derive(Debug, Clone, PartialEq)]
@@ -177,9 +178,10 @@ impl Default for Reading {
 struct Inner {
     last: Option<(Instant, Totals)>,
     reading: Reading,
-    /// Admissions not yet in a whole window: when, and what each is
-    /// expected to cost (priced at the latest reading).
-    reserved: Vec<(Instant, Cost)>,
+    /// Admissions not yet in a whole window: when, what each is expected
+    /// to cost (priced at the latest reading), and the share of that the
+    /// latest reading does not yet include.
+    reserved: Vec<(Instant, Cost, f64)>,
 }
 
 /// A server's door keeper.
@@ -219,8 +221,12 @@ impl Admission {
             if wall > 0.0 {
                 inner.reading = self.read(&inner.reading, wall, last, &totals);
                 // Admitted before this window began: all of it is in the
-                // reading now.
+                // reading now; admitted in it, the part of the window
+                // since.
                 inner.reserved.retain(|r| r.0 >= then);
+                for r in &mut inner.reserved {
+                    r.2 = r.0.duration_since(then).as_secs_f64() / wall;
+                }
             }
         }
         inner.last = Some((now, totals));
@@ -274,7 +280,7 @@ impl Admission {
         let verdict = self.verdict(&r, r.cpu + held_cpu + cpu, r.recorder_busy + held_busy + busy, backlog, busy > 0.0);
         match verdict {
             Ok(()) => {
-                inner.reserved.push((Instant::now(), cost));
+                inner.reserved.push((Instant::now(), cost, 1.0));
                 Ok(())
             }
             Err(refusal) => {
@@ -299,7 +305,7 @@ impl Admission {
     fn held(&self, inner: &Inner, writers: usize) -> (f64, f64) {
         inner.reserved.iter().fold((0.0, 0.0), |(c, b), x| {
             let (cpu, busy) = self.shares(&inner.reading, x.1, writers);
-            (c + cpu, b + busy)
+            (c + cpu * x.2, b + busy * x.2)
         })
     }
 

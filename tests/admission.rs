@@ -40,7 +40,8 @@ async fn a_server_past_its_headroom_refuses_and_drops_no_recorded_state() {
         (h["capacity"]["cpu_percent"].as_f64()? > 0.0).then_some(())
     })
     .await;
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    // Until the first estimate has left the last three windows' costs.
+    tokio::time::sleep(Duration::from_millis(4500)).await;
 
     // Then as many more as it takes, as fast as they come.
     let mut admitted = vec![first];
@@ -92,7 +93,7 @@ async fn a_server_past_its_headroom_refuses_and_drops_no_recorded_state() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_shut_door_refuses_sessions_and_viewers_and_says_why() {
     let mut cfg = test_config();
-    // One heavy session is let in on the first estimate (about 1.3 % of
+    // One heavy session is let in on the first estimate (about 0.5 % of
     // two cores), then measured at more than 3 % in a debug build.
     cfg.admission = AdmissionConfig { cpu: 0.03, ..AdmissionConfig::default() };
     let server = TestServer::start(cfg).await;
