@@ -139,8 +139,14 @@ pub struct Totals {
 /// The headroom over the last window.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reading {
-    /// Share of the cores taken by paced work.
+    /// Share of the cores taken by paced work: the lesser of the last two
+    /// windows' (a second of creations and handshakes is not a load that
+    /// stays; what a burst adds meanwhile is held by its reservations).
     pub cpu: f64,
+    /// This window's own share.
+    pub cpu_now: f64,
+    /// Windows read so far.
+    pub windows: u64,
     pub lateness_p99: Duration,
     /// Share of their time the writers were busy.
     pub recorder_busy: f64,
@@ -164,6 +170,8 @@ impl Default for Reading {
     fn default() -> Self {
         Reading {
             cpu: 0.0,
+            cpu_now: 0.0,
+            windows: 0,
             lateness_p99: Duration::ZERO,
             recorder_busy: 0.0,
             states_dropped: 0,
@@ -239,6 +247,7 @@ impl Admission {
         let steps = b.paced_vehicle_steps.saturating_sub(a.paced_vehicle_steps);
         let busy = b.writer_busy.saturating_sub(a.writer_busy).as_secs_f64();
         let states = b.recorded_vehicle_states.saturating_sub(a.recorded_vehicle_states);
+        let cpu_now = paced / (wall * self.cores);
         let lateness_p99 = Duration::from_secs_f64(p99(&a.lateness_buckets, &b.lateness_buckets, b.lateness_bounds));
         let mut step_costs = before.step_costs;
         if steps >= MIN_WORK {
@@ -246,7 +255,9 @@ impl Admission {
             step_costs[0] = paced / steps as f64;
         }
         Reading {
-            cpu: paced / (wall * self.cores),
+            cpu: if before.windows == 0 { cpu_now } else { cpu_now.min(before.cpu_now) },
+            cpu_now,
+            windows: before.windows + 1,
             lateness_p99,
             late_windows: if lateness_p99 > self.config.lateness { before.late_windows + 1 } else { 0 },
             recorder_busy: if b.writers > 0 { busy / (wall * b.writers as f64) } else { 0.0 },
@@ -481,6 +492,22 @@ mod tests {
         a.observe(t + Duration::from_secs(5), totals(3500, 2_410_000, [500, 0, 0, 0], 0, 0, 0));
         // A dear second (2 µs a step) among two cheaper ones (0.67 µs).
         assert!((a.reading().cpu_per_vehicle_step - 0.4 / 600_000.0).abs() < 1e-12, "the least of the last three");
+    }
+
+    #[test]
+    fn the_cpu_read_is_the_lesser_of_two_seconds() {
+        let a = Admission::new(AdmissionConfig::default(), 2);
+        let t = Instant::now();
+        let cpu = |ms: u64| totals(ms, 100_000, [0; 4], 0, 0, 0);
+        a.observe(t, cpu(0));
+        a.observe(t + Duration::from_secs(1), cpu(1000));
+        assert!((a.reading().cpu - 0.5).abs() < 1e-9, "the first window alone");
+        a.observe(t + Duration::from_secs(2), cpu(2900));
+        assert!((a.reading().cpu - 0.5).abs() < 1e-9, "a burst of 95 % is not yet a load");
+        assert_eq!(a.admit(Door::Session, SESSION, 2, 0.0), Ok(()));
+        a.observe(t + Duration::from_secs(3), cpu(4700));
+        assert!((a.reading().cpu - 0.9).abs() < 1e-9, "two seconds of it are");
+        assert_eq!(a.admit(Door::Session, SESSION, 2, 0.0).unwrap_err().reason, Reason::Cpu);
     }
 
     #[test]
