@@ -139,9 +139,7 @@ pub struct Totals {
 /// The headroom over the last window.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reading {
-    /// Share of the cores taken by paced work: the lesser of the last two
-    /// windows' (a second of creations and handshakes is not a load that
-    /// stays; what a burst adds meanwhile is held by its reservations).
+    /// Share of the cores taken by paced work.
     pub cpu: f64,
     /// This window's own share.
     pub cpu_now: f64,
@@ -255,7 +253,7 @@ impl Admission {
             step_costs[0] = paced / steps as f64;
         }
         Reading {
-            cpu: if before.windows == 0 { cpu_now } else { cpu_now.min(before.cpu_now) },
+            cpu: cpu_now,
             cpu_now,
             windows: before.windows + 1,
             lateness_p99,
@@ -288,7 +286,11 @@ impl Admission {
         let r = inner.reading;
         let (cpu, busy) = self.shares(&r, cost, writers);
         let (held_cpu, held_busy) = self.held(&inner, writers);
-        let verdict = self.verdict(&r, r.cpu + held_cpu + cpu, r.recorder_busy + held_busy + busy, backlog, busy > 0.0);
+        // While anything is recorded, every newcomer waits for the writers:
+        // a viewer's CPU is taken from them too (they run at a lower
+        // priority).
+        let records = busy > 0.0 || (writers > 0 && r.recorder_busy > 0.0);
+        let verdict = self.verdict(&r, r.cpu + held_cpu + cpu, r.recorder_busy + held_busy + busy, backlog, records);
         match verdict {
             Ok(()) => {
                 inner.reserved.push((Instant::now(), cost, 1.0));
@@ -349,7 +351,7 @@ impl Admission {
             return refuse(
                 Reason::Recorder,
                 format!(
-                    "the recording writers would be busy {:.0} % of the time with this recording (the limit is {:.0} %; {} states dropped in the last second); a session with \"record\": false may still fit",
+                    "the recording writers would be busy {:.0} % of the time (the limit is {:.0} %; {} states dropped in the last second); a session with \"record\": false may fit once they keep up",
                     busy * 1e2,
                     c.recorder_busy * 1e2,
                     r.states_dropped
@@ -495,19 +497,17 @@ mod tests {
     }
 
     #[test]
-    fn the_cpu_read_is_the_lesser_of_two_seconds() {
+    fn busy_writers_shut_the_door_on_viewers_too() {
+        // Writers busy 65 % of the time: a viewer would take their CPU.
         let a = Admission::new(AdmissionConfig::default(), 2);
         let t = Instant::now();
-        let cpu = |ms: u64| totals(ms, 100_000, [0; 4], 0, 0, 0);
-        a.observe(t, cpu(0));
-        a.observe(t + Duration::from_secs(1), cpu(1000));
-        assert!((a.reading().cpu - 0.5).abs() < 1e-9, "the first window alone");
-        a.observe(t + Duration::from_secs(2), cpu(2900));
-        assert!((a.reading().cpu - 0.5).abs() < 1e-9, "a burst of 95 % is not yet a load");
-        assert_eq!(a.admit(Door::Session, SESSION, 2, 0.0), Ok(()));
-        a.observe(t + Duration::from_secs(3), cpu(4700));
-        assert!((a.reading().cpu - 0.9).abs() < 1e-9, "two seconds of it are");
-        assert_eq!(a.admit(Door::Session, SESSION, 2, 0.0).unwrap_err().reason, Reason::Cpu);
+        for k in 0..4u64 {
+            a.observe(t + Duration::from_secs(k), totals(100 * k, 100_000 * k, [100 * k, 0, 0, 0], 1300 * k, 0, 0));
+        }
+        let no = a.admit(Door::Viewer, SESSION, 2, 0.0).unwrap_err();
+        assert_eq!(no.reason, Reason::Recorder);
+        assert_eq!(a.refused(Door::Recording), 1, "counted where the trouble is");
+        assert_eq!(a.admit(Door::Viewer, SESSION, 0, 0.0), Ok(()), "no writers, no such trouble");
     }
 
     #[test]
@@ -561,13 +561,14 @@ mod tests {
     }
 
     #[test]
-    fn the_recorder_refuses_recordings_only() {
+    fn a_recorder_that_drops_or_queues_shuts_the_door() {
         let dropping = after_one_second(AdmissionConfig::default(), 100, [100, 0, 0, 0], 3);
-        assert_eq!(dropping.admit(Door::Session, SESSION, 2, 0.0), Ok(()), "an unrecorded session does not care");
         let no = dropping.admit(Door::Session, RECORDED, 2, 0.0).unwrap_err();
         assert_eq!(no.reason, Reason::Recorder);
         assert!(no.message.contains("3 states dropped"), "{}", no.message);
         assert_eq!(dropping.refused(Door::Recording), 1, "counted at the recording's door");
+        let unrecorded = dropping.admit(Door::Session, SESSION, 2, 0.0).unwrap_err();
+        assert_eq!(unrecorded.reason, Reason::Recorder, "its CPU would be the writers' too");
         let queued = after_one_second(AdmissionConfig::default(), 100, [100, 0, 0, 0], 0);
         assert_eq!(queued.admit(Door::Session, RECORDED, 2, 0.5).unwrap_err().reason, Reason::Recorder);
         assert_eq!(queued.admit(Door::Session, RECORDED, 0, 0.0), Ok(()), "a server without writers records nothing");
