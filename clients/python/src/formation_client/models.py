@@ -196,11 +196,32 @@ class AdvanceResult:
 
 
 @dataclass(frozen=True)
+class Capacity:
+    """Whether the server admits newcomers now (``Capacity``): when not,
+    new sessions, recordings and viewers get ``503 over_capacity``."""
+
+    admitting: bool
+    cpu_percent: float
+    cpu_limit_percent: float
+    tick_lateness_p99_ms: float
+    tick_lateness_limit_ms: float
+    recorder_busy_percent: float
+    recorder_busy_limit_percent: float
+    recorded_states_dropped: int
+    refused_sessions: int
+    refused_recordings: int
+    refused_viewers: int
+    reason: Optional[str] = None
+    message: Optional[str] = None
+
+
+@dataclass(frozen=True)
 class Health:
     status: str
     sessions: int
     uptime_s: float
     version: str
+    capacity: Capacity
 
 
 @dataclass(frozen=True)
@@ -281,6 +302,7 @@ SCHEMAS = {
     AdvanceResult: "AdvanceResult",
     AdvanceSample: "AdvanceSample",
     Health: "Health",
+    Capacity: "Capacity",
     Ack: "Ack",
 }
 #: Fields of ours that the server does not send.
