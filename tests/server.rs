@@ -155,13 +155,21 @@ async fn sessions_keep_their_rates_and_advance_when_paused() {
     let batch = srv.create(json!({ "preset": "paper-fig6-diamond", "unthrottled": true })).await;
     let t = std::time::Instant::now();
     tokio::time::sleep(Duration::from_secs(2)).await;
-    let el = t.elapsed().as_secs_f64();
-    let slow_ticks = srv.get(&format!("/v1/sessions/{slow}")).await["tick"].as_f64().unwrap();
-    let fast_ticks = srv.get(&format!("/v1/sessions/{fast}")).await["tick"].as_f64().unwrap();
-    let batch_ticks = srv.get(&format!("/v1/sessions/{batch}")).await["tick"].as_f64().unwrap();
+    // A reader may wait a tick or two for the session's latest state: the
+    // time is taken when the answer is in.
+    let ticks_at = |id: u64| {
+        let srv = &srv;
+        async move {
+            let ticks = srv.get(&format!("/v1/sessions/{id}")).await["tick"].as_f64().unwrap();
+            (ticks, t.elapsed().as_secs_f64())
+        }
+    };
+    let (slow_ticks, el) = ticks_at(slow).await;
     // Absolute deadlines: the count matches the elapsed time to a tick or two.
     assert!((slow_ticks - 10.0 * el).abs() <= 2.0, "slow {slow_ticks} in {el}s");
+    let (fast_ticks, el) = ticks_at(fast).await;
     assert!((fast_ticks - 100.0 * el).abs() <= 5.0, "fast {fast_ticks} in {el}s");
+    let (batch_ticks, _) = ticks_at(batch).await;
     assert!(batch_ticks > 10.0 * fast_ticks, "unthrottled {batch_ticks} vs {fast_ticks}");
 
     // Advancing a paused session: by steps, then up to a time.
