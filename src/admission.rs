@@ -141,10 +141,6 @@ pub struct Totals {
 pub struct Reading {
     /// Share of the cores taken by paced work.
     pub cpu: f64,
-    /// This window's own share.
-    pub cpu_now: f64,
-    /// Windows read so far.
-    pub windows: u64,
     pub lateness_p99: Duration,
     /// Share of their time the writers were busy.
     pub recorder_busy: f64,
@@ -168,8 +164,6 @@ impl Default for Reading {
     fn default() -> Self {
         Reading {
             cpu: 0.0,
-            cpu_now: 0.0,
-            windows: 0,
             lateness_p99: Duration::ZERO,
             recorder_busy: 0.0,
             states_dropped: 0,
@@ -245,7 +239,6 @@ impl Admission {
         let steps = b.paced_vehicle_steps.saturating_sub(a.paced_vehicle_steps);
         let busy = b.writer_busy.saturating_sub(a.writer_busy).as_secs_f64();
         let states = b.recorded_vehicle_states.saturating_sub(a.recorded_vehicle_states);
-        let cpu_now = paced / (wall * self.cores);
         let lateness_p99 = Duration::from_secs_f64(p99(&a.lateness_buckets, &b.lateness_buckets, b.lateness_bounds));
         let mut step_costs = before.step_costs;
         if steps >= MIN_WORK {
@@ -253,9 +246,7 @@ impl Admission {
             step_costs[0] = paced / steps as f64;
         }
         Reading {
-            cpu: cpu_now,
-            cpu_now,
-            windows: before.windows + 1,
+            cpu: paced / (wall * self.cores),
             lateness_p99,
             late_windows: if lateness_p99 > self.config.lateness { before.late_windows + 1 } else { 0 },
             recorder_busy: if b.writers > 0 { busy / (wall * b.writers as f64) } else { 0.0 },

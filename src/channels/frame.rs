@@ -5,16 +5,8 @@
 
 use serde::Serialize;
 
-use super::json::{exact, raw, uint};
-use crate::wire::{ForcesOut, StateFrame, VehicleOut, V2};
-
-fn v2(out: &mut Vec<u8>, p: V2) {
-    raw(out, "{\"x\":");
-    exact(out, p.x);
-    raw(out, ",\"y\":");
-    exact(out, p.y);
-    out.push(b'}');
-}
+use super::json::{exact, forces_with, raw, uint, v2_with};
+use crate::wire::{StateFrame, VehicleOut};
 
 fn vehicle(out: &mut Vec<u8>, v: &VehicleOut) {
     raw(out, "{\"x\":");
@@ -28,7 +20,7 @@ fn vehicle(out: &mut Vec<u8>, v: &VehicleOut) {
     raw(out, ",\"omega\":");
     exact(out, v.omega);
     raw(out, ",\"handle\":");
-    v2(out, v.handle);
+    v2_with(out, v.handle, exact);
     raw(out, ",\"error\":");
     exact(out, v.error);
     raw(out, ",\"clearance\":");
@@ -40,34 +32,6 @@ fn vehicle(out: &mut Vec<u8>, v: &VehicleOut) {
     // Status names are fixed identifiers, nothing to escape.
     raw(out, v.status);
     raw(out, "\"}");
-}
-
-fn forces(out: &mut Vec<u8>, f: &ForcesOut) {
-    for (i, (key, p)) in [
-        ("leader", f.leader),
-        ("neighbours", f.neighbours),
-        ("obstacles", f.obstacles),
-        ("obstacles_rotated", f.obstacles_rotated),
-        ("vehicles", f.vehicles),
-        ("damping", f.damping),
-        ("control", f.control),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        out.push(if i == 0 { b'{' } else { b',' });
-        out.push(b'"');
-        raw(out, key);
-        raw(out, "\":");
-        v2(out, p);
-    }
-    raw(out, ",\"force\":");
-    exact(out, f.force);
-    raw(out, ",\"torque\":");
-    exact(out, f.torque);
-    raw(out, ",\"obstacles_sensed\":");
-    uint(out, f.obstacles_sensed.into());
-    out.push(b'}');
 }
 
 fn serde_into<T: Serialize>(out: &mut Vec<u8>, value: &T) {
@@ -105,7 +69,7 @@ pub fn state_message(out: &mut Vec<u8>, f: &StateFrame, with_forces: bool) {
             if i > 0 {
                 out.push(b',');
             }
-            forces(out, x);
+            forces_with(out, x, exact);
         }
         out.push(b']');
     }
@@ -115,7 +79,7 @@ pub fn state_message(out: &mut Vec<u8>, f: &StateFrame, with_forces: bool) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::wire::{LeaderOut, MetricsWire};
+    use crate::wire::{ForcesOut, LeaderOut, MetricsWire};
     use formation_core::{presets, World};
 
     /// The message as serde writes it.

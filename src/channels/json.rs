@@ -9,6 +9,7 @@
 use serde::Serialize;
 
 use super::foxglove::{Pose, Time, POSITION_DECIMALS, ROTATION_DECIMALS};
+use crate::wire::{ForcesOut, V2};
 
 /// Appends `s` as it is: for keys and punctuation known to need no escaping.
 pub fn raw(out: &mut Vec<u8>, s: &str) {
@@ -107,6 +108,45 @@ const PAIRS: &[u8; 200] = b"0001020304050607080910111213141516171819\
 4041424344454647484950515253545556575859\
 6061626364656667686970717273747576777879\
 8081828384858687888990919293949596979899";
+
+/// `{"x":…,"y":…}`, each written by `number`.
+pub fn v2_with(out: &mut Vec<u8>, p: V2, number: impl Fn(&mut Vec<u8>, f64)) {
+    raw(out, "{\"x\":");
+    number(out, p.x);
+    raw(out, ",\"y\":");
+    number(out, p.y);
+    out.push(b'}');
+}
+
+/// One vehicle's force breakdown, as serde writes [`ForcesOut`], each
+/// number written by `number` (exactly for our WebSocket, rounded for
+/// the recordings).
+pub fn forces_with(out: &mut Vec<u8>, f: &ForcesOut, number: impl Fn(&mut Vec<u8>, f64) + Copy) {
+    for (i, (key, p)) in [
+        ("leader", f.leader),
+        ("neighbours", f.neighbours),
+        ("obstacles", f.obstacles),
+        ("obstacles_rotated", f.obstacles_rotated),
+        ("vehicles", f.vehicles),
+        ("damping", f.damping),
+        ("control", f.control),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        raw(out, if i == 0 { "{\"" } else { ",\"" });
+        raw(out, key);
+        raw(out, "\":");
+        v2_with(out, p, number);
+    }
+    raw(out, ",\"force\":");
+    number(out, f.force);
+    raw(out, ",\"torque\":");
+    number(out, f.torque);
+    raw(out, ",\"obstacles_sensed\":");
+    uint(out, f.obstacles_sensed.into());
+    out.push(b'}');
+}
 
 /// `{"sec":…,"nsec":…}`
 pub fn time(out: &mut Vec<u8>, t: Time) {

@@ -12,8 +12,8 @@
 //!   to [`DERIVED_DECIMALS`], always; the handle point not at all (it is
 //!   `L` ahead of the axle, and drawn in `/scene`).
 
-use super::json::{exact, fixed, raw, uint};
-use crate::wire::{ForcesOut, MetricsWire, VehicleOut, V2};
+use super::json::{exact, fixed, forces_with, raw, uint};
+use crate::wire::{ForcesOut, MetricsWire, VehicleOut};
 
 /// Decimals of the state between exact ones: ten micrometres, ten
 /// microradians.
@@ -36,14 +36,6 @@ fn number(out: &mut Vec<u8>, x: f64, decimals: Option<u32>) {
 
 fn derived(out: &mut Vec<u8>, x: f64) {
     number(out, x, Some(DERIVED_DECIMALS));
-}
-
-fn v2(out: &mut Vec<u8>, p: V2) {
-    raw(out, "{\"x\":");
-    derived(out, p.x);
-    raw(out, ",\"y\":");
-    derived(out, p.y);
-    out.push(b'}');
 }
 
 fn comma(out: &mut Vec<u8>, first: &mut bool) {
@@ -72,27 +64,7 @@ pub fn write_vehicles(
     let mut first = true;
     for f in forces {
         comma(out, &mut first);
-        raw(out, "{\"leader\":");
-        v2(out, f.leader);
-        raw(out, ",\"neighbours\":");
-        v2(out, f.neighbours);
-        raw(out, ",\"obstacles\":");
-        v2(out, f.obstacles);
-        raw(out, ",\"obstacles_rotated\":");
-        v2(out, f.obstacles_rotated);
-        raw(out, ",\"vehicles\":");
-        v2(out, f.vehicles);
-        raw(out, ",\"damping\":");
-        v2(out, f.damping);
-        raw(out, ",\"control\":");
-        v2(out, f.control);
-        raw(out, ",\"force\":");
-        derived(out, f.force);
-        raw(out, ",\"torque\":");
-        derived(out, f.torque);
-        raw(out, ",\"obstacles_sensed\":");
-        uint(out, f.obstacles_sensed.into());
-        out.push(b'}');
+        forces_with(out, f, derived);
     }
     raw(out, "]}");
 }
@@ -174,7 +146,7 @@ pub fn write_metrics(out: &mut Vec<u8>, tick: u64, sim_time: f64, m: &MetricsWir
 mod tests {
     use super::*;
     use crate::channels::schemas::{MetricsMessage, RecordedVehicle, VehiclesMessage};
-    use crate::wire::StateFrame;
+    use crate::wire::{StateFrame, V2};
     use formation_core::{presets, World};
 
     fn running_world() -> World {
