@@ -456,7 +456,7 @@ impl Registry {
             status,
             pacing,
             frame: Arc::new(StateFrame::capture(id, &world, 0, pacing.paused, false)),
-            obstacles: world.obstacles().len(),
+            obstacles: crate::session::Obstacles::of(world.obstacles()),
             timing: TimingWire::default(),
         };
         let hub = Hub::new(first, self.inner.telemetry.clone());

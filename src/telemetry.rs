@@ -141,6 +141,8 @@ pub struct Telemetry {
     pub hub_states: Counter,
     pub frames_encoded_json: Counter,
     pub frames_encoded_binary: Counter,
+    pub foxglove_encoded: Counter,
+    pub foxglove_sent: Counter,
     pub events_dropped: Counter,
     pub commands_http: Counter,
     pub commands_ws: Counter,
@@ -175,6 +177,8 @@ impl Default for Telemetry {
             hub_states: Counter::default(),
             frames_encoded_json: Counter::default(),
             frames_encoded_binary: Counter::default(),
+            foxglove_encoded: Counter::default(),
+            foxglove_sent: Counter::default(),
             events_dropped: Counter::default(),
             commands_http: Counter::default(),
             commands_ws: Counter::default(),
@@ -233,7 +237,7 @@ impl Telemetry {
         ] {
             let _ = writeln!(out, "formation_sessions{{status=\"{status}\"}} {n}");
         }
-        let counters: [(&str, &str, &Counter); 25] = [
+        let counters: [(&str, &str, &Counter); 27] = [
             ("formation_sessions_created_total", "Sessions created.", &self.sessions_created),
             ("formation_sessions_ended_total", "Sessions that ended (deleted, finished or at shutdown).", &self.sessions_ended),
             ("formation_sessions_failed_total", "Sessions whose task failed.", &self.sessions_failed),
@@ -248,6 +252,8 @@ impl Telemetry {
             ("formation_hub_states_total", "States captured for the hubs: for viewers due one, after a command, and when a reader asks (none while nobody watches).", &self.hub_states),
             ("formation_frames_encoded_json_total", "States encoded as JSON state frames (once per state, with or without forces, for every viewer that sends it).", &self.frames_encoded_json),
             ("formation_frames_encoded_binary_total", "States encoded as binary state frames (once per state, with or without forces, for every viewer that sends it).", &self.frames_encoded_binary),
+            ("formation_foxglove_messages_encoded_total", "Channel messages encoded for live Foxglove connections (once per state and kind of message, shared by every connection that sends it).", &self.foxglove_encoded),
+            ("formation_foxglove_messages_sent_total", "Channel messages sent to live Foxglove connections.", &self.foxglove_sent),
             ("formation_events_dropped_total", "Events a lagging client missed (it was sent a fresh description instead).", &self.events_dropped),
             ("formation_commands_http_total", "Commands received over HTTP.", &self.commands_http),
             ("formation_commands_ws_total", "Commands received over WebSocket.", &self.commands_ws),

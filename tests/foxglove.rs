@@ -8,6 +8,7 @@ mod common;
 use std::path::Path;
 
 use common::*;
+use formation_server::Config;
 use serde_json::{json, Value};
 
 /// Runs the client script; its report.
@@ -128,5 +129,40 @@ async fn foxglove_clients_share_the_limits_of_our_websocket() {
         })
         .await;
     assert!(again.stream.next().await.is_some());
+    server.stop().await;
+}
+
+/// Each state's messages are encoded once for all the connections that
+/// send them: fifty Foxglove clients on every channel get fifty copies of
+/// about one encoding each, and the same bytes for the same state.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fifty_foxglove_clients_share_each_states_encoding() {
+    let mut server = TestServer::start(Config { recorder: None, ..test_config() }).await;
+    let id = server.create(json!({ "preset": "paper-fig6-diamond", "rate_hz": 20 })).await;
+    let obstacle = json!({ "type": "circle", "center": { "x": -30, "y": -30 }, "radius": 2 });
+    assert_eq!(server.call("POST", &format!("/v1/sessions/{id}/obstacles"), Some(obstacle)).await.0, 201);
+    let counter = |text: &str, name: &str| -> u64 {
+        text.lines().find_map(|l| l.strip_prefix(&format!("{name} "))).unwrap().parse().unwrap()
+    };
+    let metrics = || async { reqwest::get(server.url("/metrics")).await.unwrap().text().await.unwrap() };
+    let before = metrics().await;
+    let report = client(&server, id, "many").await;
+    // The connections have closed: nothing more is encoded for them.
+    let after = metrics().await;
+    let delta = |name: &str| counter(&after, name) - counter(&before, name);
+    let (encoded, sent) =
+        (delta("formation_foxglove_messages_encoded_total"), delta("formation_foxglove_messages_sent_total"));
+    let many = &report["many"];
+    let (received, distinct) = (many["received"].as_u64().unwrap(), many["distinct"].as_u64().unwrap());
+    assert!(many["states"].as_u64().unwrap() > 40, "{many}");
+    assert!(received > 50 * 200 && sent >= received, "{sent} sent, {received} received: {many}");
+    // Every encoding is a message some client got, but for those of the
+    // last states, sent while the clients were closing.
+    assert!(
+        encoded >= distinct && encoded <= distinct + 20,
+        "{encoded} encodings for {distinct} distinct messages: {many}"
+    );
+    assert!(encoded * 25 <= sent, "{encoded} encodings for {sent} messages sent to 50 clients");
+    eprintln!("{encoded} encodings, {sent} messages sent: {many}");
     server.stop().await;
 }

@@ -1,20 +1,21 @@
 //! A session as Foxglove's channels: the topics, their message types and
 //! embedded schemas, and [`Encoder`], which turns each state and event
-//! into the messages of every channel. One encoder per stream: the
-//! recorder keeps one per recording (written to MCAP), the live Foxglove
-//! WebSocket one per connection (sent as binary message data). Both see
-//! the same messages with the same log times, so a live view and its
+//! into the messages of every channel, for one recording (written to
+//! MCAP). The live Foxglove WebSocket encodes the same messages once per
+//! state for all its connections ([`live`]); a live view and its
 //! recording look alike.
 //!
 //! - `schemas`: the topics, our own message types, the embedded schemas.
 //! - `foxglove`: the Foxglove message types we write.
 //! - `scene`, `json`: the hand-written per-state `/scene` and `/tf`.
 //! - `vehicles`: the hand-written `/vehicles` and `/metrics`, in the digits they need.
+//! - `live`: each state's messages shared by the live Foxglove connections.
 //! - `frame`: our WebSocket's `state` message, by hand with the same helpers.
 
 pub mod foxglove;
 mod frame;
 mod json;
+pub mod live;
 mod scene;
 pub mod schemas;
 mod vehicles;
@@ -204,32 +205,8 @@ impl Encoder {
         if !self.wanted[Channel::Events as usize] && !self.wanted[Channel::Log as usize] {
             return Ok(());
         }
-        let event = serde_json::to_value(&e.event).expect("events serialise");
-        let level = match e.event {
-            EventWire::SessionFailed { .. } | EventWire::VehicleFaulted { .. } => foxglove::ERROR,
-            EventWire::Contact { .. } | EventWire::TeleopTimedOut | EventWire::StatesSkipped { .. } => {
-                foxglove::WARNING
-            }
-            _ => foxglove::INFO,
-        };
-        let kind = event.get("kind").and_then(|k| k.as_str()).unwrap_or_default().to_string();
-        let text = format!("tick {} ({}): {}", e.tick, e.source, event);
-        let msg = EventRecordMessage {
-            tick: e.tick,
-            sim_time: e.sim_time,
-            source: e.source.into(),
-            kind,
-            detail: event.to_string(),
-        };
-        self.put(Channel::Events, log_time, &msg, &mut emit)?;
-        let log = Log {
-            timestamp: Time::from_nanos(log_time),
-            level,
-            message: text,
-            name: format!("session {}", self.session),
-            file: String::new(),
-            line: 0,
-        };
+        let (events, log) = event_messages(self.session, log_time, e);
+        self.put(Channel::Events, log_time, &events, &mut emit)?;
         self.put(Channel::Log, log_time, &log, &mut emit)
     }
 
@@ -343,6 +320,34 @@ impl Encoder {
             &mut emit,
         )
     }
+}
+
+/// An event's `/events` and `/log` messages, stamped `log_time`.
+fn event_messages(session: u64, log_time: u64, e: &EventMessage) -> (EventRecordMessage, Log) {
+    let event = serde_json::to_value(&e.event).expect("events serialise");
+    let level = match e.event {
+        EventWire::SessionFailed { .. } | EventWire::VehicleFaulted { .. } => foxglove::ERROR,
+        EventWire::Contact { .. } | EventWire::TeleopTimedOut | EventWire::StatesSkipped { .. } => foxglove::WARNING,
+        _ => foxglove::INFO,
+    };
+    let kind = event.get("kind").and_then(|k| k.as_str()).unwrap_or_default().to_string();
+    let message = format!("tick {} ({}): {}", e.tick, e.source, event);
+    let record = EventRecordMessage {
+        tick: e.tick,
+        sim_time: e.sim_time,
+        source: e.source.into(),
+        kind,
+        detail: event.to_string(),
+    };
+    let log = Log {
+        timestamp: Time::from_nanos(log_time),
+        level,
+        message,
+        name: format!("session {session}"),
+        file: String::new(),
+        line: 0,
+    };
+    (record, log)
 }
 
 /// Leaves out the fields that have no value: players read a field's one

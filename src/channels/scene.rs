@@ -195,12 +195,7 @@ pub struct SceneState<'a> {
 
 pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
     raw(out, "{\"deletions\":[");
-    let mut first = true;
-    for id in s.deletions {
-        comma(out, &mut first);
-        let d = SceneEntityDeletion { timestamp: s.stamp, kind: DELETE_MATCHING_ID, id: id.clone() };
-        serde_json::to_writer(&mut *out, &d).expect("deletions serialise");
-    }
+    deletions(out, s.stamp, s.deletions);
     raw(out, "],\"entities\":[");
     let mut first = true;
     for o in s.obstacles.unwrap_or_default() {
@@ -257,6 +252,23 @@ pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
         });
     }
     raw(out, "]}");
+}
+
+/// A `/scene` that only deletes the entities `ids`.
+pub fn write_deletions(out: &mut Vec<u8>, stamp: Time, ids: &[String]) {
+    raw(out, "{\"deletions\":[");
+    deletions(out, stamp, ids);
+    raw(out, "],\"entities\":[]}");
+}
+
+/// The items of a `deletions` array.
+fn deletions(out: &mut Vec<u8>, stamp: Time, ids: &[String]) {
+    let mut first = true;
+    for id in ids {
+        comma(out, &mut first);
+        let d = SceneEntityDeletion { timestamp: stamp, kind: DELETE_MATCHING_ID, id: id.clone() };
+        serde_json::to_writer(&mut *out, &d).expect("deletions serialise");
+    }
 }
 
 fn point(out: &mut Vec<u8>, p: V2, z: f64) {

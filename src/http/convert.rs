@@ -28,7 +28,7 @@ pub fn session_info(e: &Entry) -> SessionInfo {
         tick,
         sim_time,
         vehicles: s.vehicles(),
-        obstacles: snap.obstacles,
+        obstacles: snap.obstacles.list.len(),
         clients: e.hub.clients.load(std::sync::atomic::Ordering::Relaxed),
         metrics: snap.frame.metrics,
         timing: snap.timing,

@@ -273,7 +273,7 @@ impl Connection {
     /// One of the session's events, passed on as the hub encoded it.
     async fn event(&mut self, e: Result<HubEvent, broadcast::error::RecvError>) -> Option<Close> {
         match e {
-            Ok(HubEvent { seq, text, event }) => {
+            Ok(HubEvent { seq, text, event, .. }) => {
                 if seq <= self.event_floor {
                     return None;
                 }

@@ -16,6 +16,7 @@ use formation_core::{ObstacleError, ObstacleId, World};
 use super::background;
 use super::command::{Command, Reply, Request};
 use super::shared::Shared;
+use super::sink::Obstacles;
 use super::wheel::{Leave, Slot};
 use super::{
     Applied, Described, Moment, Offer, Pacing, Published, SessionError, SessionLimits, Sink, Source, Update, Want,
@@ -55,6 +56,8 @@ pub(super) struct Actor {
     tracker: TaskTracker,
     /// Fault injection: fail in the next paced tick.
     fault_next_tick: bool,
+    /// The obstacles as last published, listed again only once they change.
+    obstacles: Obstacles,
 }
 
 impl Actor {
@@ -69,6 +72,7 @@ impl Actor {
         sinks: Vec<Box<dyn Sink>>,
         tracker: TaskTracker,
     ) -> Self {
+        let obstacles = Obstacles::of(world.obstacles());
         Actor {
             shared,
             world,
@@ -86,6 +90,7 @@ impl Actor {
             sinks,
             tracker,
             fault_next_tick: false,
+            obstacles,
         }
     }
 
@@ -222,6 +227,7 @@ impl Actor {
         if self.steps_timed > 0 {
             self.timing.step_time_mean_us = self.step_nanos as f64 / self.steps_timed as f64 / 1e3;
         }
+        self.obstacles = self.obstacles.refreshed(self.world.obstacles());
         let published = Published {
             status,
             pacing: self.pacing,
@@ -232,7 +238,7 @@ impl Actor {
                 self.pacing.paused,
                 forces,
             )),
-            obstacles: self.world.obstacles().len(),
+            obstacles: self.obstacles.clone(),
             timing: self.timing,
         };
         for (sink, want) in self.sinks.iter_mut().zip(&self.wants) {

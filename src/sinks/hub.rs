@@ -15,7 +15,8 @@ use axum::extract::ws::Utf8Bytes;
 use serde::Serialize;
 use tokio::sync::{broadcast, watch};
 
-use crate::session::{Decimation, Failure, FailureHook, Moment, Offer, Pacing, Published, Sink, Want};
+use crate::channels::live::{SharedEvent, SharedState};
+use crate::session::{Decimation, Failure, FailureHook, Moment, Obstacles, Offer, Pacing, Published, Sink, Want};
 use crate::telemetry::Telemetry;
 use crate::wire::{binary, EventMessage, EventWire, SessionStatus, StateFrame, TimingWire};
 
@@ -37,9 +38,11 @@ pub struct Snapshot {
     pub pacing: Pacing,
     /// The force breakdown is there only while some viewer wants it.
     pub frame: Arc<StateFrame>,
-    pub obstacles: usize,
+    pub obstacles: Obstacles,
     pub timing: TimingWire,
     pub error: Option<String>,
+    /// The frame on the Foxglove channels, shared by the live connections.
+    pub foxglove: Arc<SharedState>,
     /// The frame as a WebSocket text message, without and with forces,
     /// encoded by the first viewer that needs it and shared by the rest.
     encoded: Arc<[OnceLock<Utf8Bytes>; 2]>,
@@ -55,9 +58,10 @@ impl Snapshot {
             status: p.status,
             pacing: p.pacing,
             frame: p.frame.clone(),
-            obstacles: p.obstacles,
+            obstacles: p.obstacles.clone(),
             timing: p.timing,
             error: None,
+            foxglove: Arc::default(),
             encoded: Arc::default(),
             encoded_binary: Arc::default(),
             telemetry: telemetry.clone(),
@@ -101,6 +105,14 @@ pub struct HubEvent {
     pub seq: u64,
     pub text: Utf8Bytes,
     pub event: Arc<EventMessage>,
+    /// The event on the Foxglove channels, shared by the live connections.
+    pub foxglove: Arc<SharedEvent>,
+}
+
+impl HubEvent {
+    fn of(event: Arc<EventMessage>) -> Self {
+        HubEvent { seq: event.seq, text: encode_event(&event), event, foxglove: Arc::default() }
+    }
 }
 
 /// A session's hub, shared by its sink half (on the session's task), the
@@ -346,7 +358,7 @@ impl Sink for HubSink {
     }
 
     fn event(&mut self, event: &Arc<EventMessage>) {
-        let _ = self.hub.events.send(HubEvent { seq: event.seq, text: encode_event(event), event: event.clone() });
+        let _ = self.hub.events.send(HubEvent::of(event.clone()));
     }
 
     fn on_failure(&self) -> Option<FailureHook> {
@@ -357,6 +369,8 @@ impl Sink for HubSink {
                 failed.status = SessionStatus::Failed;
                 failed.error = Some(f.message.clone());
                 failed.encoded = Arc::default();
+                failed.encoded_binary = Arc::default();
+                failed.foxglove = Arc::default();
                 *s = Arc::new(failed);
             });
             let msg = EventMessage {
@@ -366,7 +380,7 @@ impl Sink for HubSink {
                 source: "sim",
                 event: EventWire::SessionFailed { message: f.message.clone() },
             };
-            let _ = hub.events.send(HubEvent { seq: msg.seq, text: encode_event(&msg), event: Arc::new(msg) });
+            let _ = hub.events.send(HubEvent::of(Arc::new(msg)));
         }))
     }
 }

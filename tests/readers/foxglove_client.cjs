@@ -5,6 +5,7 @@
 //
 //   node foxglove_client.cjs http://HOST:PORT SESSION live
 //   node foxglove_client.cjs http://HOST:PORT SESSION slow
+//   node foxglove_client.cjs http://HOST:PORT SESSION many
 //
 // Any failed check exits 1 with the reason on stderr.
 "use strict";
@@ -327,9 +328,55 @@ async function slow() {
   a.client.close();
 }
 
+async function many() {
+  // Fifty clients of one session, each on every channel. They all see the
+  // scene whole when they start and as the obstacles change, and the same
+  // bytes as each other for the same state (the server encodes each once).
+  const n = 50;
+  const clients = [];
+  for (let i = 0; i < n; i++) clients.push(await opened(connect()));
+  for (const c of clients) for (const ch of c.channels) c.subscribe(ch.topic);
+  const hasObstacle = (c, id) => c.messages.some((m) => m.topic === "/scene" && m.data.entities.some((e) => e.id === id));
+  const before = (await api("GET", `/v1/sessions/${session}/obstacles`)).body;
+  const first = (Array.isArray(before) ? before : before.obstacles)[0];
+  await until("every client's whole scene", () => clients.every((c) => hasObstacle(c, `obstacle-${first.id}`)), 10000);
+  await sleep(1500);
+  // An obstacle added: in every client's scene; then removed: deleted from
+  // every client's scene.
+  const added = (await api("POST", `/v1/sessions/${session}/obstacles`, { type: "circle", center: { x: 30, y: 30 }, radius: 1 })).body.obstacle;
+  await until("the added obstacle in every scene", () => clients.every((c) => hasObstacle(c, `obstacle-${added.id}`)), 10000);
+  assert.equal((await api("DELETE", `/v1/sessions/${session}/obstacles/${added.id}`)).status, 200);
+  const deleted = (c) => c.messages.some((m) => m.topic === "/scene" && m.data.deletions.some((d) => d.id === `obstacle-${added.id}`));
+  await until("the removed obstacle deleted from every scene", () => clients.every(deleted), 10000);
+  await sleep(500);
+  for (const c of clients) c.ws.close();
+  await sleep(300);
+  // The same state's message on a channel is the same for every client,
+  // but for /scene, which is steady or whole (and a client's deletions).
+  const payloads = new Map(); // topic + log time -> set of payloads
+  let received = 0;
+  for (const c of clients) {
+    for (const m of c.messages) {
+      received++;
+      const key = `${m.topic} ${m.timestamp}`;
+      if (!payloads.has(key)) payloads.set(key, new Set());
+      payloads.get(key).add(JSON.stringify(m.data));
+    }
+  }
+  let distinct = 0;
+  for (const [key, set] of payloads) {
+    distinct += set.size;
+    if (!key.startsWith("/scene") && !key.startsWith("/vehicles")) assert.equal(set.size, 1, `one ${key} for every client`);
+    if (key.startsWith("/vehicles")) assert.ok(set.size <= 2, `${key} exact or rounded`);
+  }
+  const states = new Set(clients.flatMap((c) => c.messages.filter((m) => m.topic === "/tf").map((m) => m.timestamp))).size;
+  report.many = { clients: n, received, distinct, states, perClient: Math.round(received / n) };
+}
+
 (async () => {
   if (scenario === "live") await live();
   else if (scenario === "slow") await slow();
+  else if (scenario === "many") await many();
   else throw new Error(`unknown scenario ${scenario}`);
   console.log(JSON.stringify(report, (_k, v) => (typeof v === "bigint" ? v.toString() : v)));
   process.exit(0);

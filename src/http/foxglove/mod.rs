@@ -4,9 +4,10 @@
 //!
 //! The server advertises the recording's channels with the recording's
 //! schemas, and sends each subscribed channel's messages for every state
-//! the client is due (the same [`Encoder`] as the recorder, one per
-//! connection), with `time` messages in the same clock: the session's
-//! start plus its sim time. Clients may publish (`geometry_msgs` JSON:
+//! the client is due, with `time` messages in the same clock: the
+//! session's start plus its sim time. Each state's messages are encoded
+//! once, by the first connection that sends them, and shared by the
+//! others ([`crate::channels::live`]). Clients may publish (`geometry_msgs` JSON:
 //! Teleop's twist, the 3D panel's goal pose and point; see [`publish`]) and
 //! get and set the session's settings as parameters (see [`params`]).
 //!

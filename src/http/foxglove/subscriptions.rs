@@ -7,7 +7,8 @@ use axum::extract::ws::Message;
 
 use super::protocol::{self, ERROR, WARNING};
 use super::{channel_id, status};
-use crate::channels::{Channel, Encoder, TOPICS};
+use crate::channels::live::Live;
+use crate::channels::{Channel, TOPICS};
 
 /// Which parameters a client follows.
 #[derive(Default)]
@@ -46,7 +47,7 @@ pub(super) struct Subscriptions {
 }
 
 impl Subscriptions {
-    pub(super) fn subscribe(&mut self, list: Vec<protocol::Subscription>, enc: &mut Encoder) -> Vec<Message> {
+    pub(super) fn subscribe(&mut self, list: Vec<protocol::Subscription>, enc: &mut Live) -> Vec<Message> {
         let mut problems = Vec::new();
         for s in list {
             let Some(c) = Channel::ALL.into_iter().find(|&c| channel_id(c) == s.channel_id) else {
@@ -76,7 +77,7 @@ impl Subscriptions {
         problems
     }
 
-    pub(super) fn unsubscribe(&mut self, ids: Vec<u32>, enc: &mut Encoder) -> Vec<Message> {
+    pub(super) fn unsubscribe(&mut self, ids: Vec<u32>, enc: &mut Live) -> Vec<Message> {
         let mut problems = Vec::new();
         for id in ids {
             match self.by_channel.iter_mut().find(|s| **s == Some(id)) {
@@ -88,7 +89,7 @@ impl Subscriptions {
         problems
     }
 
-    pub(super) fn apply(&self, enc: &mut Encoder) {
+    pub(super) fn apply(&self, enc: &mut Live) {
         for (w, s) in enc.wanted.iter_mut().zip(&self.by_channel) {
             *w = s.is_some();
         }

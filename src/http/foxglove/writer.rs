@@ -12,7 +12,7 @@ use super::protocol::{self, Parameter, ServerOp, ERROR, INFO, WARNING};
 use super::reader::read;
 use super::subscriptions::{ParameterSubscriptions, Subscriptions};
 use super::{params, status, Control, DROP_WARNING_EVERY, SCENE_REFRESH};
-use crate::channels::Encoder;
+use crate::channels::live::Live;
 use crate::config::Role;
 use crate::http::stream::{
     stalled, Decimator, Liveness, Writer, CLOSE_ERROR, CLOSE_GOING_AWAY, CLOSE_MOVED, CLOSE_NORMAL, CLOSE_POLICY,
@@ -33,12 +33,12 @@ struct Connection {
     entry: Entry,
     out: Writer,
     telemetry: std::sync::Arc<Telemetry>,
-    enc: Encoder,
+    enc: Live,
     subs: Subscriptions,
     params: ParameterSubscriptions,
     dec: Decimator,
     skips: Skips,
-    /// Events up to this sequence number are in the obstacles the encoder has.
+    /// Events up to this sequence number happened before the connection.
     event_floor: u64,
     batch: Vec<Message>,
     shutting_down: tokio_util::sync::CancellationToken,
@@ -60,8 +60,7 @@ pub(super) async fn connection(socket: WebSocket, state: App, entry: Entry, rate
             return;
         }
     };
-    let mut enc = Encoder::new(&entry.start, SCENE_REFRESH, false);
-    enc.set_obstacles(described.obstacles.clone());
+    let mut enc = Live::new(&entry.start, SCENE_REFRESH);
     let subs = Subscriptions::default();
     subs.apply(&mut enc);
     for m in [server_info(&entry), advertise()] {
@@ -172,19 +171,20 @@ impl Connection {
     /// the parameters it changed to a client that follows them.
     async fn event(&mut self, e: Result<HubEvent, broadcast::error::RecvError>) -> Option<Close> {
         match e {
-            Ok(HubEvent { seq, event, .. }) => {
+            Ok(HubEvent { seq, event, foxglove, .. }) => {
                 if seq <= self.event_floor {
                     return None;
                 }
                 let mut batch = std::mem::take(&mut self.batch);
                 batch.clear();
                 let by_channel = &self.subs.by_channel;
-                let _ = self.enc.event(&event, |c, t, data| {
+                let encoded = self.enc.event(&event, &foxglove, |c, t, data| {
                     if let Some(sub) = by_channel[c as usize] {
                         batch.push(protocol::message_data(sub, t, data));
                     }
-                    Ok::<(), ()>(())
                 });
+                self.telemetry.foxglove_encoded.add(encoded);
+                self.telemetry.foxglove_sent.add(batch.len() as u64);
                 let changed = match &event.event {
                     EventWire::Settings { patch } => params::of_patch(patch),
                     EventWire::Paused => vec![Parameter { name: "/paused".into(), value: Some(true.into()) }],
@@ -198,17 +198,11 @@ impl Connection {
                 self.send_all(batch).await
             }
             Err(broadcast::error::RecvError::Lagged(n)) => {
-                // Too far behind the events: take the obstacles afresh.
+                // Too far behind the events: the scene is drawn from the
+                // states' obstacles, so only `/events` and `/log` miss them.
                 self.telemetry.events_dropped.add(n);
-                match self.entry.session.describe().await {
-                    Ok(d) => {
-                        self.event_floor = d.event_seq;
-                        self.enc.set_obstacles(d.obstacles);
-                        let m = status(WARNING, format!("{n} events were skipped: this connection fell behind"));
-                        self.out.send(m).await.err().map(|why| stalled(&self.telemetry, why))
-                    }
-                    Err(_) => Some((CLOSE_NORMAL, "session ended")),
-                }
+                let m = status(WARNING, format!("{n} events were skipped: this connection fell behind"));
+                self.out.send(m).await.err().map(|why| stalled(&self.telemetry, why))
             }
             Err(broadcast::error::RecvError::Closed) => Some((CLOSE_NORMAL, "session ended")),
         }
@@ -248,12 +242,13 @@ impl Connection {
         batch.push(protocol::time(self.enc.log_time(snap.frame.sim_time)));
         if self.subs.any() {
             let by_channel = &self.subs.by_channel;
-            let _ = self.enc.state(&snap.frame, |c, t, data| {
+            let encoded = self.enc.state(&snap.frame, &snap.obstacles, &snap.foxglove, |c, t, data| {
                 if let Some(sub) = by_channel[c as usize] {
                     batch.push(protocol::message_data(sub, t, data));
                 }
-                Ok::<(), ()>(())
             });
+            self.telemetry.foxglove_encoded.add(encoded);
+            self.telemetry.foxglove_sent.add(batch.len() as u64 - 1);
         }
         if let Some(m) = self.skips.sent(dropped, now, self.dec.frame_rate_hz) {
             batch.push(m);

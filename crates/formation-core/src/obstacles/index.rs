@@ -38,6 +38,8 @@ pub struct ObstacleSet {
     large: Vec<u32>,
     cell_size: f64,
     reach: f64,
+    /// How many times an obstacle was added, changed or removed.
+    changes: u64,
 }
 
 impl ObstacleSet {
@@ -53,7 +55,15 @@ impl ObstacleSet {
             large: Vec::new(),
             cell_size: reach,
             reach,
+            changes: 0,
         }
+    }
+
+    /// How many times an obstacle was added, changed or removed since the
+    /// set was made: a reader that saw the same number saw the same
+    /// obstacles.
+    pub fn changes(&self) -> u64 {
+        self.changes
     }
 
     /// How many obstacles there are.
@@ -132,6 +142,7 @@ impl ObstacleSet {
         self.slots[slot as usize] = Some(Entry { id, shape, compiled, cells: Vec::new() });
         self.by_id.insert(id, slot);
         self.register(slot);
+        self.changes += 1;
         Ok(())
     }
 
@@ -144,6 +155,7 @@ impl ObstacleSet {
         entry.shape = shape;
         entry.compiled = compiled;
         self.register(slot);
+        self.changes += 1;
         Ok(())
     }
 
@@ -163,6 +175,7 @@ impl ObstacleSet {
         self.unregister(slot);
         let entry = self.slots[slot as usize].take().expect("slot of a live id");
         self.free.push(slot);
+        self.changes += 1;
         Ok(entry.shape)
     }
 
