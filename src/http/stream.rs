@@ -215,6 +215,9 @@ impl Liveness {
     }
 }
 
+/// A WebSocket connection's read buffer (tungstenite's default is 128 KiB).
+const READ_BUFFER: usize = 8 << 10;
+
 /// The common half of both WebSocket upgrades: refuses a session that no
 /// longer runs, takes one of its client places, bounds message and write
 /// buffer sizes, and runs `connection` on the socket, holding the place
@@ -245,7 +248,13 @@ where
     let max = state.limits().max_ws_message_bytes;
     // What waits to be written is bounded too: a client that sends pings
     // and reads nothing cannot make the server hold its pongs for ever.
-    let ws = ws.max_message_size(max).max_frame_size(max).max_write_buffer_size(MAX_WRITE_BUFFER.max(2 * max));
+    // Clients send small messages: a small read buffer, since tungstenite
+    // zeroes all of it before each read and keeps it for the connection.
+    let ws = ws
+        .max_message_size(max)
+        .max_frame_size(max)
+        .max_write_buffer_size(MAX_WRITE_BUFFER.max(2 * max))
+        .read_buffer_size(READ_BUFFER);
     Ok(ws.on_upgrade(move |socket| async move {
         let _guard = guard;
         let _slot = slot;

@@ -41,8 +41,16 @@ impl Counts {
     }
 }
 
+/// The socket's settings: reads into a 16 KiB buffer. Tungstenite zeroes
+/// its whole read buffer (128 KiB by default) before every read, which
+/// was nearly half of the tool's CPU with hundreds of viewers of 3.5 kB
+/// frames, taken from the server it measures on the same cores.
+fn small_reads() -> tokio_tungstenite::tungstenite::protocol::WebSocketConfig {
+    tokio_tungstenite::tungstenite::protocol::WebSocketConfig::default().read_buffer_size(16 << 10)
+}
+
 pub(crate) async fn viewer(ws_url: String, args: Args, counts: Arc<Counts>, stop: Arc<AtomicBool>, seed: u64) {
-    let mut ws = match tokio_tungstenite::connect_async_with_config(&ws_url, None, true).await {
+    let mut ws = match tokio_tungstenite::connect_async_with_config(&ws_url, Some(small_reads()), true).await {
         Ok((ws, _)) => ws,
         Err(e) => return counts.failed_to_connect(&e),
     };
@@ -132,7 +140,7 @@ pub(crate) async fn foxglove_viewer(ws_url: String, args: Args, counts: Arc<Coun
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;
     let mut req = ws_url.into_client_request().expect("a WebSocket URL");
     req.headers_mut().insert("Sec-WebSocket-Protocol", "foxglove.websocket.v1".parse().expect("a header value"));
-    let mut ws = match tokio_tungstenite::connect_async_with_config(req, None, true).await {
+    let mut ws = match tokio_tungstenite::connect_async_with_config(req, Some(small_reads()), true).await {
         Ok((ws, _)) => ws,
         Err(e) => return counts.failed_to_connect(&e),
     };
