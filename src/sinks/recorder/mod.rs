@@ -20,7 +20,7 @@ mod upkeep;
 pub(crate) mod writer;
 
 pub use crate::channels::StartInfo;
-pub use pool::{Recorder, RecorderPool, MAX_STATES_IN_FLIGHT, MAX_WORKER_STATES};
+pub use pool::{Recorder, RecorderPool, MAX_STATES_IN_FLIGHT, MAX_WORKER_STATES, MAX_WORKER_VEHICLE_STATES};
 pub use upkeep::RecordingsFolder;
 pub use writer::{file_name, part_name, write_recording, LocalRecordings, PARTIAL};
 
@@ -45,7 +45,8 @@ pub struct RecorderConfig {
     /// Default 5 s.
     pub scene_refresh: Duration,
     /// Records waiting for a writer thread (states are capped far lower, see
-    /// [`MAX_STATES_IN_FLIGHT`] and [`MAX_WORKER_STATES`]); a recording
+    /// [`MAX_STATES_IN_FLIGHT`], [`MAX_WORKER_STATES`] and
+    /// [`MAX_WORKER_VEHICLE_STATES`]); a recording
     /// that falls this far behind on commands stops with an error. Default
     /// 65,536 per writer thread: at most some 20 MB of commands, and
     /// minutes of a busy machine's worth of them.

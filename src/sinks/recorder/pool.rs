@@ -32,6 +32,8 @@ pub struct RecorderPool {
 struct Load {
     /// States.
     states: AtomicUsize,
+    /// Their vehicles, summed.
+    vehicle_states: AtomicUsize,
     /// Records of every kind.
     records: AtomicUsize,
 }
@@ -89,7 +91,14 @@ impl RecorderPool {
     /// most loaded writer: 1 is where states start to be dropped.
     pub fn backlog(&self) -> f64 {
         let limit = (self.config.queue / 2).clamp(1, MAX_WORKER_STATES) as f64;
-        self.workers.iter().map(|(_, q)| q.states.load(Ordering::Relaxed) as f64 / limit).fold(0.0, f64::max)
+        let vehicles = MAX_WORKER_VEHICLE_STATES as f64;
+        self.workers
+            .iter()
+            .map(|(_, q)| {
+                let states = q.states.load(Ordering::Relaxed) as f64 / limit;
+                states.max(q.vehicle_states.load(Ordering::Relaxed) as f64 / vehicles)
+            })
+            .fold(0.0, f64::max)
     }
 
     /// Starts recording a session. A file that cannot be created is a
@@ -157,8 +166,15 @@ pub struct Recorder {
 /// States that may wait for a recording's writer; see [`Recorder::send`].
 pub const MAX_STATES_IN_FLIGHT: usize = 32;
 
-/// States that may wait for one writer thread, over all its recordings.
-pub const MAX_WORKER_STATES: usize = 2048;
+/// States that may wait for one writer thread, over all its recordings…
+pub const MAX_WORKER_STATES: usize = 16_384;
+
+/// … and their vehicles, summed: some 20 MB of states, two seconds of a
+/// thousand 12-vehicle recordings at 10 Hz on two writers, so that a
+/// writer held back for a moment (sessions starting by the hundred at
+/// their priority) catches up instead of dropping. A state larger than
+/// this alone still waits when nothing else does.
+pub const MAX_WORKER_VEHICLE_STATES: usize = 1 << 17;
 
 impl Recorder {
     /// Hands a record over without waiting. States are dropped (and
@@ -186,8 +202,11 @@ impl Recorder {
             }
         }
         if let Record::State(frame) = &r {
+            let vehicles = frame.vehicles.len().max(1);
+            let waiting = self.worker.vehicle_states.load(Acquire);
             if self.states_in_flight.load(Acquire) >= MAX_STATES_IN_FLIGHT
                 || self.worker.states.load(Acquire) >= self.worker_limit
+                || (waiting > 0 && waiting + vehicles > MAX_WORKER_VEHICLE_STATES)
             {
                 self.status.lock().expect("status lock").dropped_states += 1;
                 self.stats.states_dropped.inc();
@@ -198,6 +217,7 @@ impl Recorder {
             }
             self.states_in_flight.fetch_add(1, AcqRel);
             self.worker.states.fetch_add(1, AcqRel);
+            self.worker.vehicle_states.fetch_add(vehicles, AcqRel);
             // The file says what it skipped before the state that follows.
             let gap = self.gap();
             self.queue(r, gap);
@@ -220,8 +240,14 @@ impl Recorder {
         // that is not counted yet.
         self.worker.records.fetch_add(1, Ordering::AcqRel);
         let sent = tx.try_send(Job::Record(self.session, r, gap));
-        if sent.is_err() {
+        if let Err(TrySendError::Full(job) | TrySendError::Disconnected(job)) = &sent {
+            // Not queued after all: not waiting either.
             self.worker.records.fetch_sub(1, Ordering::AcqRel);
+            if let Job::Record(_, Record::State(f), _) = job {
+                self.states_in_flight.fetch_sub(1, Ordering::AcqRel);
+                self.worker.states.fetch_sub(1, Ordering::AcqRel);
+                self.worker.vehicle_states.fetch_sub(f.vehicles.len().max(1), Ordering::AcqRel);
+            }
         }
         match sent {
             Ok(()) => {}
@@ -510,8 +536,9 @@ fn carry_out(cfg: &RecorderConfig, job: Job, active: &mut HashMap<u64, Active>, 
                 Record::Event(_) => None,
             };
             let state = vehicles.is_some();
-            if state {
+            if let Some(n) = vehicles {
                 queued.states.fetch_sub(1, Ordering::AcqRel);
+                queued.vehicle_states.fetch_sub((n as usize).max(1), Ordering::AcqRel);
             }
             if let Some(a) = active.get_mut(&session) {
                 if state {
