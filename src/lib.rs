@@ -21,6 +21,7 @@ pub mod admission;
 pub mod channels;
 pub mod cluster;
 pub mod config;
+pub mod experiments;
 pub mod headless;
 pub mod http;
 pub mod os;

@@ -109,6 +109,15 @@ impl Prepared {
     pub fn spec(&self) -> &SessionSpec {
         &self.full
     }
+
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The world alone, to step without a session (an experiment's run).
+    pub fn into_world(self) -> World {
+        self.world
+    }
 }
 
 /// A cheap handle to the server's shared state.
@@ -256,6 +265,16 @@ impl Registry {
         if self.inner.shutdown.is_cancelled() {
             return Err(RegistryError::ShuttingDown);
         }
+        let prepared = self.build(spec)?;
+        let recorded = prepared.full.record == Some(true);
+        self.admit(Door::Session, self.cost_of(&prepared.world, &prepared.pacing, recorded))?;
+        Ok(prepared)
+    }
+
+    /// A session's world and settings from its spec, checked against the
+    /// limits, neither started nor priced at the door: what a session and
+    /// an experiment's run are both made from.
+    pub fn build(&self, spec: SessionSpec) -> Result<Prepared, RegistryError> {
         let limits = &self.inner.config.limits;
         check_spec_limits(limits, &spec)?;
         let name = spec.name.as_deref().map(check_name).transpose()?;
@@ -308,7 +327,6 @@ impl Registry {
         full.unthrottled = Some(pacing.unthrottled);
         full.paused = Some(pacing.paused);
         full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
-        self.admit(Door::Session, self.cost_of(&world, &pacing, full.record == Some(true)))?;
         Ok(Prepared { world, full, pacing, name, preset: spec.preset, rate_hz, real_time_factor, command_seq: 0 })
     }
 
@@ -456,7 +474,7 @@ impl Registry {
             status,
             pacing,
             frame: Arc::new(StateFrame::capture(id, &world, 0, pacing.paused, false)),
-            obstacles: crate::session::Obstacles::of(world.obstacles()),
+            obstacles: crate::wire::Obstacles::of(world.obstacles()),
             timing: TimingWire::default(),
         };
         let hub = Hub::new(first, self.inner.telemetry.clone());

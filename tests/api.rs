@@ -69,6 +69,18 @@ fn concrete(path: &str, id: u64, recording: &str) -> String {
     path.replace("{id}", &id.to_string()).replace("{obstacle_id}", "1").replace("{name}", name)
 }
 
+/// Starts a small experiment and waits for it to be done; its id.
+async fn small_experiment(srv: &TestServer) -> u64 {
+    let req = json!({ "base": { "preset": "paper-fig6-diamond" }, "seeds": 2, "until": 1 });
+    let (status, info) = srv.call("POST", "/v1/experiments", Some(req)).await;
+    assert_eq!(status, 201, "{info}");
+    let id = info["id"].as_u64().unwrap();
+    common::eventually("the small experiment to be done", Duration::from_secs(20), || async {
+        (srv.get(&format!("/v1/experiments/{id}")).await["status"] == "done").then_some(id)
+    })
+    .await
+}
+
 /// Ends a session and waits for its recording to be finished; its name.
 async fn finished_recording(srv: &TestServer) -> String {
     let id = srv.create(json!({ "preset": "paper-fig6-diamond" })).await;
@@ -109,10 +121,20 @@ async fn every_documented_route_is_served_as_documented() {
             assert_eq!(s, 201);
             let recording =
                 if path.starts_with("/v1/recordings/") { finished_recording(&srv).await } else { String::new() };
-            let url = concrete(path, id, &recording);
+            let mut url = concrete(path, id, &recording);
+            if path.starts_with("/v1/experiments/{id}") {
+                // A small experiment of its own, done.
+                let id = small_experiment(&srv).await;
+                url = path.replace("{id}", &id.to_string()).replace("{run}", "0");
+            }
             let body = op["requestBody"]["content"]["application/json"]["example"].clone();
             let body = (!body.is_null()).then_some(body);
-            let ok: u16 = op["responses"].as_object().unwrap().keys().map(|k| k.parse::<u16>().unwrap()).min().unwrap();
+            let mut ok: u16 =
+                op["responses"].as_object().unwrap().keys().map(|k| k.parse::<u16>().unwrap()).min().unwrap();
+            if method == "DELETE" && path == "/v1/experiments/{id}" {
+                // Done: removed (202 is for one still running).
+                ok = 204;
+            }
             if ok == 101 && path.ends_with("/foxglove") {
                 // Foxglove's: a real handshake with its subprotocol.
                 let mut ws = srv.foxglove(&url).await.unwrap();

@@ -7,8 +7,8 @@
 //! - the service's rooms use only rooms below them, so there is no import
 //!   circle: `wire` and `telemetry` at the bottom, then `channels` (a state
 //!   as Foxglove's channels) and `session`, then the sinks (`hub`,
-//!   `recorder`, which do not know each other), `config`, `registry`, `cluster`,
-//!   `http`, and the entry point in `lib.rs`;
+//!   `recorder`, which do not know each other), `config`, `registry`,
+//!   `cluster` and `experiments`, `http`, and the entry point in `lib.rs`;
 //! - `channels` touches no file, socket or clock;
 //! - inside `http`, the routes and the two WebSockets do not use each other.
 
@@ -125,6 +125,7 @@ fn rank(room: &str) -> u32 {
         "config" => 3,
         "registry" => 4,
         "cluster" => 5,
+        "experiments" => 5,
         "http" => 6,
         "headless" | "probe" | "os" => 0,
         "tokens_file" => 4,

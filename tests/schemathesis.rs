@@ -20,6 +20,13 @@ async fn schemathesis_finds_nothing() {
     // Advances of a million steps would outlast the fuzzer's timeouts;
     // the document says the limit the server has.
     cfg.limits.max_advance_steps = 20_000;
+    // Likewise experiments: each one the fuzzer starts is over in a moment.
+    cfg.limits.max_experiment_vehicle_steps = 2_000_000;
+    cfg.limits.max_experiment_runs = 1_000;
+    // and as many at once as it starts: the 503 of a full server is
+    // tested in tests/experiments.rs.
+    cfg.limits.max_experiments_running = 100_000;
+    cfg.limits.max_experiments_kept = 100_000;
     let srv = TestServer::start(cfg).await;
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let config = root.join("tests/schemathesis.toml");
@@ -50,6 +57,6 @@ async fn schemathesis_finds_nothing() {
         .find_map(|l| l.trim().split_once(" generated, ").and_then(|(n, _)| n.trim().parse::<u64>().ok()))
         .unwrap_or(0);
     assert!(generated > 1_000, "schemathesis generated {generated} cases:\n{tail}");
-    assert!(text.contains("Tested: 25"), "not every HTTP operation was tested:\n{tail}");
+    assert!(text.contains("Tested: 32"), "not every HTTP operation was tested:\n{tail}");
     println!("{tail}");
 }

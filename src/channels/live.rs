@@ -30,8 +30,7 @@ use super::scene::{self, Drawing, SceneState};
 use super::schemas::{Channel, TOPICS};
 use super::vehicles::{self, EXACT_EVERY_S};
 use super::{event_messages, StartInfo};
-use crate::session::Obstacles;
-use crate::wire::{EventMessage, LeaderModeWire, StateFrame};
+use crate::wire::{EventMessage, LeaderModeWire, Obstacles, StateFrame};
 
 /// One state's channel messages for live viewers, each encoded by the
 /// first connection that sends it.

@@ -76,6 +76,18 @@ pub struct ServeArgs {
     /// Most steps per advance request [default: 1000000].
     #[arg(help_heading = "Limits", long, env = "FORMATION_MAX_ADVANCE_STEPS")]
     pub max_advance_steps: Option<u64>,
+    /// Most runs in one experiment [default: 100000].
+    #[arg(help_heading = "Experiments", long, env = "FORMATION_MAX_EXPERIMENT_RUNS")]
+    pub max_experiment_runs: Option<usize>,
+    /// Most vehicle-steps in one experiment, over all its runs [default: 20000000000].
+    #[arg(help_heading = "Experiments", long, env = "FORMATION_MAX_EXPERIMENT_VEHICLE_STEPS")]
+    pub max_experiment_vehicle_steps: Option<u64>,
+    /// Experiments running at once [default: 2].
+    #[arg(help_heading = "Experiments", long, env = "FORMATION_MAX_EXPERIMENTS_RUNNING")]
+    pub max_experiments_running: Option<usize>,
+    /// Experiments kept, running or done; the oldest done one goes first [default: 64].
+    #[arg(help_heading = "Experiments", long, env = "FORMATION_MAX_EXPERIMENTS_KEPT")]
+    pub max_experiments_kept: Option<usize>,
     /// Sessions one client address may create per second, in bursts of twice that [default: 5].
     #[arg(help_heading = "Limits", long, env = "FORMATION_SESSION_CREATES_PER_SECOND")]
     pub session_creates_per_second: Option<f64>,

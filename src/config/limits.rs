@@ -46,6 +46,15 @@ pub struct Limits {
     pub max_advance_steps: u64,
     /// Fastest state frame rate a WebSocket client may ask for, Hz. Default 1,000.
     pub max_frame_rate_hz: f64,
+    /// Runs in one experiment. Default 100,000.
+    pub max_experiment_runs: usize,
+    /// Vehicle-steps in one experiment, over all its runs. Default 2e10
+    /// (half an hour of two cores).
+    pub max_experiment_vehicle_steps: u64,
+    /// Experiments running at once. Default 2.
+    pub max_experiments_running: usize,
+    /// Experiments kept, running or done. Default 64.
+    pub max_experiments_kept: usize,
 }
 
 impl Default for Limits {
@@ -68,6 +77,10 @@ impl Default for Limits {
             max_clients_per_session: 64,
             max_advance_steps: 1_000_000,
             max_frame_rate_hz: 1_000.0,
+            max_experiment_runs: 100_000,
+            max_experiment_vehicle_steps: 20_000_000_000,
+            max_experiments_running: 2,
+            max_experiments_kept: 64,
         }
     }
 }
@@ -186,5 +199,21 @@ pub(super) fn checked(a: &ServeArgs, dl: &Limits) -> Result<Limits, ConfigError>
         max_clients_per_session: a.max_clients_per_session.unwrap_or(dl.max_clients_per_session),
         max_advance_steps: at_least_one("max_advance_steps", a.max_advance_steps.unwrap_or(dl.max_advance_steps))?,
         max_frame_rate_hz: positive("max_frame_rate_hz", a.max_frame_rate_hz.unwrap_or(dl.max_frame_rate_hz))?,
+        max_experiment_runs: at_least_one(
+            "max_experiment_runs",
+            a.max_experiment_runs.unwrap_or(dl.max_experiment_runs),
+        )?,
+        max_experiment_vehicle_steps: at_least_one(
+            "max_experiment_vehicle_steps",
+            a.max_experiment_vehicle_steps.unwrap_or(dl.max_experiment_vehicle_steps),
+        )?,
+        max_experiments_running: at_least_one(
+            "max_experiments_running",
+            a.max_experiments_running.unwrap_or(dl.max_experiments_running),
+        )?,
+        max_experiments_kept: at_least_one(
+            "max_experiments_kept",
+            a.max_experiments_kept.unwrap_or(dl.max_experiments_kept),
+        )?,
     })
 }

@@ -47,6 +47,14 @@ fn example_leader() -> Value {
 fn example_obstacle() -> Value {
     json!({ "type": "circle", "center": { "x": 20.0, "y": 5.0 }, "radius": 2.0 })
 }
+fn example_experiment() -> Value {
+    json!({
+        "base": { "preset": "paper-fig8b-triangle" },
+        "vary": { "params.gains.k_vl": { "from": 0.005, "to": 0.05, "count": 10 } },
+        "seeds": 20,
+        "until": 200
+    })
+}
 fn example_move() -> Value {
     json!({ "by": { "x": 1.0, "y": -0.5 } })
 }
@@ -171,6 +179,45 @@ pub const ROUTES: &[Route] = &[
         example: None,
         query: &[],
     },
+    Route {
+        method: "post",
+        path: "/v1/experiments",
+        summary: "Start an experiment: a base scenario over a grid of settings and seeds, every run stepped in batch. See docs/experiments.md",
+        ok: 201,
+        errors: &[422, 503],
+        example: Some(example_experiment),
+        query: &[],
+    },
+    Route { method: "get", path: "/v1/experiments", summary: "List the experiments: status, runs done, rate", ok: 200, errors: &[], example: None, query: &[] },
+    Route { method: "get", path: "/v1/experiments/{id}", summary: "An experiment: status, runs done of total, vehicle-steps per second, ETA", ok: 200, errors: &[404], example: None, query: &[] },
+    Route {
+        method: "delete",
+        path: "/v1/experiments/{id}",
+        summary: "Cancel a running experiment (202, kept with its rows so far) or remove one that ended (204)",
+        ok: 204,
+        errors: &[404],
+        example: None,
+        query: &[],
+    },
+    Route {
+        method: "get",
+        path: "/v1/experiments/{id}/results",
+        summary: "The runs done, a row each, and each metric's spread across every grid point's seeds",
+        ok: 200,
+        errors: &[404, 422],
+        example: None,
+        query: &[("format", "string", "`json` (default), or `csv`: the runs as text/csv, a row each")],
+    },
+    Route { method: "get", path: "/v1/experiments/{id}/runs/{run}", summary: "A run: its values, seed, complete spec and row", ok: 200, errors: &[404], example: None, query: &[] },
+    Route {
+        method: "post",
+        path: "/v1/experiments/{id}/runs/{run}/session",
+        summary: "Open a run as a session, paused at its start: advanced to the run's tick, its metrics are the run's",
+        ok: 201,
+        errors: &[404, 422, 503],
+        example: None,
+        query: &[],
+    },
     Route { method: "get", path: "/v1/recordings", summary: "List the MCAP recordings: name, session, size, time span, message count, state", ok: 200, errors: &[], example: None, query: &[] },
     Route {
         method: "get",
@@ -230,6 +277,8 @@ fn request_schema(g: &mut SchemaGenerator, method: &str, path: &str) -> Option<V
             schema::<ObstacleWire>(g)
         }
         ("post", "/v1/sessions/{id}/obstacles/{obstacle_id}/move") => schema::<MoveObstacle>(g),
+        ("post", "/v1/experiments") => schema::<crate::wire::ExperimentRequest>(g),
+        ("post", "/v1/experiments/{id}/runs/{run}/session") => schema::<crate::wire::RunSessionRequest>(g),
         _ => return None,
     })
 }
@@ -256,6 +305,11 @@ fn response_schema(g: &mut SchemaGenerator, method: &str, path: &str) -> Option<
         ("get", "/v1/presets/{name}") => schema::<PresetDetail>(g),
         ("get", "/v1/recordings") => schema::<Vec<crate::wire::RecordingInfo>>(g),
         ("get", "/v1/sessions") => schema::<Vec<SessionInfo>>(g),
+        ("get", "/v1/experiments") => schema::<Vec<crate::wire::ExperimentInfo>>(g),
+        ("post", "/v1/experiments") | ("get", "/v1/experiments/{id}") => schema::<crate::wire::ExperimentInfo>(g),
+        ("get", "/v1/experiments/{id}/results") => schema::<crate::wire::ExperimentResults>(g),
+        ("get", "/v1/experiments/{id}/runs/{run}") => schema::<crate::wire::RunDetail>(g),
+        ("post", "/v1/experiments/{id}/runs/{run}/session") => schema::<SessionInfo>(g),
         ("post", "/v1/sessions") | ("get" | "patch", "/v1/sessions/{id}") => schema::<SessionInfo>(g),
         ("post", "/v1/sessions/{id}/advance") => schema::<AdvanceResult>(g),
         ("get", "/v1/sessions/{id}/state") => schema::<StateFrame>(g),
@@ -305,6 +359,7 @@ fn path_parameter(name: &str) -> Value {
     match name {
         "id" => json!({ "type": "integer", "minimum": 0, "maximum": u64::MAX }),
         "obstacle_id" => json!({ "type": "integer", "minimum": 0, "maximum": MAX_OBSTACLE_ID }),
+        "run" => json!({ "type": "integer", "minimum": 0, "maximum": u64::MAX }),
         _ => json!({ "type": "string", "minLength": 1 }),
     }
 }
@@ -315,6 +370,7 @@ fn query_parameter(name: &str, ty: &str, l: &Limits) -> Value {
         "seed" => json!({ "type": "integer", "minimum": 0, "maximum": u64::MAX }),
         "frame_rate_hz" => json!({ "type": "number", "exclusiveMinimum": 0, "maximum": l.max_frame_rate_hz }),
         "encoding" => json!({ "type": "string", "enum": ["json", "binary"] }),
+        "format" => json!({ "type": "string", "enum": ["json", "csv"] }),
         _ => json!({ "type": ty }),
     }
 }
@@ -423,8 +479,13 @@ pub fn openapi_for(limits: &Limits) -> Value {
     let mut paths = Map::new();
     for r in ROUTES {
         let mut parameters = Vec::new();
-        for (name, desc) in [("id", "Session id"), ("obstacle_id", "Obstacle id"), ("name", "Preset or recording name")]
-        {
+        let id = if r.path.starts_with("/v1/experiments") { "Experiment id" } else { "Session id" };
+        for (name, desc) in [
+            ("id", id),
+            ("obstacle_id", "Obstacle id"),
+            ("run", "Run number, from 0"),
+            ("name", "Preset or recording name"),
+        ] {
             if r.path.contains(&format!("{{{name}}}")) {
                 let mut ty = path_parameter(name);
                 if name == "name" && r.path.starts_with("/v1/recordings") {
@@ -443,6 +504,9 @@ pub fn openapi_for(limits: &Limits) -> Value {
         let mut ok = json!({ "description": status_text(r.ok) });
         if let Some(s) = ok_body {
             ok["content"] = json!({ "application/json": { "schema": s } });
+            if r.path == "/v1/experiments/{id}/results" {
+                ok["content"]["text/csv"] = json!({ "schema": { "type": "string" } });
+            }
         } else if r.path == "/metrics" {
             ok["content"] = json!({ "text/plain": { "schema": { "type": "string" } } });
         } else if r.path == "/v1/recordings/{name}" && r.method == "get" {
@@ -450,6 +514,13 @@ pub fn openapi_for(limits: &Limits) -> Value {
             responses.insert(
                 "206".into(),
                 json!({ "description": "The requested byte range", "content": { "application/octet-stream": { "schema": { "type": "string" } } } }),
+            );
+        }
+        if r.method == "delete" && r.path == "/v1/experiments/{id}" {
+            let info = schema::<crate::wire::ExperimentInfo>(&mut g);
+            responses.insert(
+                "202".into(),
+                json!({ "description": "It was running: cancelled, and kept with its rows so far", "content": { "application/json": { "schema": info } } }),
             );
         }
         responses.insert(r.ok.to_string(), ok);
@@ -483,7 +554,9 @@ pub fn openapi_for(limits: &Limits) -> Value {
             if let Some(example) = r.example {
                 content["example"] = example();
             }
-            op["requestBody"] = json!({ "required": true, "content": { "application/json": content } });
+            // Opening a run as a session takes a body or none.
+            let required = !r.path.ends_with("/session");
+            op["requestBody"] = json!({ "required": required, "content": { "application/json": content } });
         }
         let entry = paths.entry(r.path.to_string()).or_insert_with(|| json!({}));
         entry[r.method] = op;

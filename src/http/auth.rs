@@ -36,6 +36,8 @@ pub fn required(method: &Method, path: &str) -> Option<Role> {
         Method::DELETE if session_itself || path.starts_with("/v1/recordings/") => Role::Admin,
         // It makes a session's task panic.
         Method::POST if path.ends_with("/fault") => Role::Admin,
+        // It creates a session, as `POST /v1/sessions` does.
+        Method::POST if path.starts_with("/v1/experiments/") && path.ends_with("/session") => Role::Admin,
         _ => Role::Operator,
     })
 }
@@ -162,6 +164,10 @@ mod tests {
         assert_eq!(required(&M::POST, "/v1/sessions"), Some(Role::Admin));
         assert_eq!(required(&M::DELETE, "/v1/sessions/3"), Some(Role::Admin));
         assert_eq!(required(&M::DELETE, "/v1/recordings/x.mcap"), Some(Role::Admin));
+        assert_eq!(required(&M::POST, "/v1/experiments"), Some(Role::Operator));
+        assert_eq!(required(&M::DELETE, "/v1/experiments/2"), Some(Role::Operator));
+        assert_eq!(required(&M::GET, "/v1/experiments/2/results"), Some(Role::Viewer));
+        assert_eq!(required(&M::POST, "/v1/experiments/2/runs/7/session"), Some(Role::Admin));
         assert_eq!(required(&M::POST, "/v1/sessions/3/fault"), Some(Role::Admin));
     }
 

@@ -3,7 +3,7 @@
 //! request passes: body limit, request counting, the per-client command
 //! rate limit, and JSON errors for unknown routes.
 //!
-//! - `sessions`, `recordings`: the routes. `ws`: our WebSocket protocol;
+//! - `sessions`, `recordings`, `experiments`: the routes. `ws`: our WebSocket protocol;
 //!   `foxglove`: the Foxglove WebSocket protocol; `stream`: what both share.
 //! - `convert`: wire to session commands and limit checks, for both.
 //! - `error`: [`ApiError`], the extractors whose rejections are errors.
@@ -16,6 +16,7 @@ pub mod connections;
 mod convert;
 mod cors;
 mod error;
+mod experiments;
 mod foxglove;
 mod guard;
 mod ratelimit;
@@ -44,6 +45,7 @@ use formation_core::presets;
 use crate::registry::Registry;
 use crate::wire::{ErrorCode, Health, PresetDetail, PresetSummary};
 use error::{ApiPath, ApiQuery};
+use experiments::*;
 use ratelimit::RateLimiter;
 use recordings::{delete_recording, download_recording, list_recordings};
 use sessions::*;
@@ -64,6 +66,8 @@ pub struct App {
     openapi: Arc<serde_json::Value>,
     /// This node's cluster, when it is in one.
     cluster: Option<crate::cluster::Cluster>,
+    /// The experiments this node runs.
+    experiments: crate::experiments::Experiments,
 }
 
 impl std::ops::Deref for App {
@@ -92,7 +96,16 @@ impl App {
 /// Every route of the service.
 pub fn router(registry: Registry, local_addr: SocketAddr, cluster: Option<crate::cluster::Cluster>) -> Router {
     let body_limit = registry.limits().max_body_bytes;
+    let experiments = crate::experiments::Experiments::default();
+    // At shutdown the experiments stop at their next check (a few hundred
+    // steps); their threads hold nothing that must be finished.
+    let (token, stopping) = (registry.shutdown_token().clone(), experiments.clone());
+    tokio::spawn(async move {
+        token.cancelled().await;
+        stopping.cancel_all();
+    });
     let state = App {
+        experiments,
         http_limits: Arc::new(RateLimiter::new(registry.limits().commands_per_second)),
         create_limits: Arc::new(RateLimiter::new(registry.limits().session_creates_per_second)),
         snapshots: Arc::new(recordings::Snapshots::new(registry.recordings_dir().as_deref())),
@@ -125,6 +138,11 @@ pub fn router(registry: Registry, local_addr: SocketAddr, cluster: Option<crate:
         .route("/v1/sessions/{id}/fault", post(fault))
         .route("/v1/sessions/{id}/ws", get(ws::upgrade))
         .route("/v1/sessions/{id}/foxglove", get(foxglove::upgrade))
+        .route("/v1/experiments", get(list_experiments).post(create_experiment))
+        .route("/v1/experiments/{id}", get(get_experiment).delete(delete_experiment))
+        .route("/v1/experiments/{id}/results", get(experiment_results))
+        .route("/v1/experiments/{id}/runs/{run}", get(get_run))
+        .route("/v1/experiments/{id}/runs/{run}/session", post(run_session))
         .merge(
             // Readable from the browser origins allowed (Foxglove's apps and
             // localhost by default), so that Studio opens a recording by URL.

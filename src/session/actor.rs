@@ -16,7 +16,6 @@ use formation_core::{ObstacleError, ObstacleId, World};
 use super::background;
 use super::command::{Command, Reply, Request};
 use super::shared::Shared;
-use super::sink::Obstacles;
 use super::wheel::{Leave, Slot};
 use super::{
     Applied, Described, Moment, Offer, Pacing, Published, SessionError, SessionLimits, Sink, Source, Update, Want,
@@ -57,7 +56,7 @@ pub(super) struct Actor {
     /// Fault injection: fail in the next paced tick.
     fault_next_tick: bool,
     /// The obstacles as last published, listed again only once they change.
-    obstacles: Obstacles,
+    obstacles: crate::wire::Obstacles,
 }
 
 impl Actor {
@@ -72,7 +71,7 @@ impl Actor {
         sinks: Vec<Box<dyn Sink>>,
         tracker: TaskTracker,
     ) -> Self {
-        let obstacles = Obstacles::of(world.obstacles());
+        let obstacles = crate::wire::Obstacles::of(world.obstacles());
         Actor {
             shared,
             world,

@@ -29,6 +29,12 @@ pub fn cpu_time() -> Duration {
     Duration::from_nanos(CPU_NANOS.load(Ordering::Relaxed))
 }
 
+/// Counts CPU time spent at the bulk threads' priority on threads of
+/// their own (an experiment's), so that admission leaves it out too.
+pub fn count_cpu(spent: Duration) {
+    CPU_NANOS.fetch_add(spent.as_nanos() as u64, Ordering::Relaxed);
+}
+
 /// The threads, one per core, started on first use; `None` if none could
 /// be started (bulk work then runs on the caller's thread).
 fn pool() -> Option<&'static Sender<Job>> {

@@ -31,7 +31,7 @@ pub use command::{Advance, AdvanceOrder, Applied, Described, Source, Update};
 pub use decimation::Decimation;
 pub use handle::{spawn, NewSession, SessionHandle};
 pub use shares::StepShares;
-pub use sink::{Failure, FailureHook, Moment, Obstacles, Offer, Published, Sink, Want};
+pub use sink::{Failure, FailureHook, Moment, Offer, Published, Sink, Want};
 pub use wheel::Wheels;
 
 use std::time::Duration;

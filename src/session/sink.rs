@@ -7,7 +7,7 @@
 use std::sync::Arc;
 
 use super::Pacing;
-use crate::wire::{EventMessage, ObstacleWire, SessionStatus, StateFrame, TimingWire};
+use crate::wire::{EventMessage, Obstacles, SessionStatus, StateFrame, TimingWire};
 
 /// When a state is offered.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -44,31 +44,6 @@ pub struct Published {
     pub frame: Arc<StateFrame>,
     pub obstacles: Obstacles,
     pub timing: TimingWire,
-}
-
-/// The world's obstacles as of a published state, shared until they
-/// change.
-#[derive(Debug, Clone)]
-pub struct Obstacles {
-    /// The obstacle set's count of changes ([`formation_core::ObstacleSet::changes`]):
-    /// the same number, the same obstacles.
-    pub changes: u64,
-    pub list: Arc<[ObstacleWire]>,
-}
-
-impl Obstacles {
-    pub fn of(set: &formation_core::ObstacleSet) -> Self {
-        Obstacles { changes: set.changes(), list: crate::wire::obstacle_list(set).into() }
-    }
-
-    /// These, or the set's own if it has changed since.
-    pub fn refreshed(&self, set: &formation_core::ObstacleSet) -> Self {
-        if set.changes() == self.changes {
-            self.clone()
-        } else {
-            Obstacles::of(set)
-        }
-    }
 }
 
 /// A session whose task panicked.

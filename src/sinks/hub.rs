@@ -16,9 +16,9 @@ use serde::Serialize;
 use tokio::sync::{broadcast, watch};
 
 use crate::channels::live::{SharedEvent, SharedState};
-use crate::session::{Decimation, Failure, FailureHook, Moment, Obstacles, Offer, Pacing, Published, Sink, Want};
+use crate::session::{Decimation, Failure, FailureHook, Moment, Offer, Pacing, Published, Sink, Want};
 use crate::telemetry::Telemetry;
-use crate::wire::{binary, EventMessage, EventWire, SessionStatus, StateFrame, TimingWire};
+use crate::wire::{binary, EventMessage, EventWire, Obstacles, SessionStatus, StateFrame, TimingWire};
 
 /// Events kept for clients that fall behind; one that falls further gets
 /// a fresh description instead.

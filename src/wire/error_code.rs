@@ -49,6 +49,8 @@ pub enum ErrorCode {
     TooManySessions,
     /// The session has the most WebSocket clients it takes (503).
     TooManyClients,
+    /// The server runs or keeps the most experiments it takes (503).
+    TooManyExperiments,
     /// The session has too many commands waiting; retry (503).
     SessionBusy,
     /// The server's vehicle or obstacle budget is spent (503).
@@ -107,6 +109,7 @@ impl ErrorCode {
             MethodNotAllowed => "method_not_allowed",
             TooManySessions => "too_many_sessions",
             TooManyClients => "too_many_clients",
+            TooManyExperiments => "too_many_experiments",
             SessionBusy => "session_busy",
             OverBudget => "over_budget",
             OverCapacity => "over_capacity",
@@ -146,7 +149,7 @@ mod tests {
             .iter()
             .map(|v| v.get("const").or(v.get("enum").and_then(|e| e.get(0))).unwrap_or(v).as_str().unwrap().to_string())
             .collect();
-        assert_eq!(spelt.len(), 34);
+        assert_eq!(spelt.len(), 35);
         for s in &spelt {
             let code: ErrorCode = serde_json::from_value(serde_json::Value::String(s.clone()))
                 .unwrap_or_else(|_| panic!("{s} does not read back"));

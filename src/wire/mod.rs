@@ -9,6 +9,7 @@ pub mod binary;
 pub mod conform;
 mod error_code;
 mod events;
+mod experiment;
 mod http;
 mod params;
 mod recording;
@@ -24,6 +25,7 @@ use formation_core::Vec2;
 
 pub use error_code::ErrorCode;
 pub use events::*;
+pub use experiment::*;
 pub use http::*;
 pub use params::*;
 pub use recording::*;

@@ -417,3 +417,28 @@ pub fn empty_spec() -> WorldSpec {
         leader_mode: LeaderMode::Hold,
     }
 }
+
+/// The world's obstacles as of a published state, shared until they
+/// change.
+#[derive(Debug, Clone)]
+pub struct Obstacles {
+    /// The obstacle set's count of changes ([`formation_core::ObstacleSet::changes`]):
+    /// the same number, the same obstacles.
+    pub changes: u64,
+    pub list: std::sync::Arc<[ObstacleWire]>,
+}
+
+impl Obstacles {
+    pub fn of(set: &formation_core::ObstacleSet) -> Self {
+        Obstacles { changes: set.changes(), list: obstacle_list(set).into() }
+    }
+
+    /// These, or the set's own if it has changed since.
+    pub fn refreshed(&self, set: &formation_core::ObstacleSet) -> Self {
+        if set.changes() == self.changes {
+            self.clone()
+        } else {
+            Obstacles::of(set)
+        }
+    }
+}

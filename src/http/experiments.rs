@@ -1,0 +1,126 @@
+//! `/v1/experiments`: start, list, read, cancel and remove experiments;
+//! their results as JSON or CSV; a run opened as a session.
+
+use axum::extract::State;
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+
+use super::convert::session_info;
+use super::error::{ApiError, ApiJson, ApiPath, ApiQuery};
+use super::App;
+use crate::experiments::{csv, groups, ExperimentError};
+use crate::wire::{
+    ErrorCode, ExperimentInfo, ExperimentRequest, ExperimentResults, RunDetail, RunSessionRequest, SessionSpec,
+};
+
+impl From<ExperimentError> for ApiError {
+    fn from(e: ExperimentError) -> Self {
+        let message = e.to_string();
+        match e {
+            ExperimentError::Invalid(e) => e.into(),
+            ExperimentError::NotFound(_) | ExperimentError::NoRun { .. } => ApiError::not_found(message),
+            ExperimentError::TooManyRunning(_) | ExperimentError::TooManyKept(_) => {
+                ApiError::unavailable(ErrorCode::TooManyExperiments, message)
+            }
+        }
+    }
+}
+
+pub(super) async fn create_experiment(
+    State(app): State<App>,
+    ApiJson(req): ApiJson<ExperimentRequest>,
+) -> Result<Response, ApiError> {
+    // Checking builds every grid point's world: off the runtime's threads.
+    let (registry, experiments) = ((*app).clone(), app.experiments.clone());
+    let exp = tokio::task::spawn_blocking(move || experiments.start(req, &registry, None))
+        .await
+        .map_err(|e| ApiError::internal(format!("starting the experiment failed: {e}")))??;
+    let location = format!("/v1/experiments/{}", exp.id);
+    Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(exp.info())).into_response())
+}
+
+pub(super) async fn list_experiments(State(app): State<App>) -> Json<Vec<ExperimentInfo>> {
+    Json(app.experiments.list().iter().map(|e| e.info()).collect())
+}
+
+pub(super) async fn get_experiment(
+    State(app): State<App>,
+    ApiPath(id): ApiPath<u64>,
+) -> Result<Json<ExperimentInfo>, ApiError> {
+    Ok(Json(app.experiments.get(id)?.info()))
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct ResultsQuery {
+    #[serde(default)]
+    format: Option<String>,
+}
+
+pub(super) async fn experiment_results(
+    State(app): State<App>,
+    ApiPath(id): ApiPath<u64>,
+    ApiQuery(q): ApiQuery<ResultsQuery>,
+) -> Result<Response, ApiError> {
+    let exp = app.experiments.get(id)?;
+    let rows = exp.rows();
+    match q.format.as_deref() {
+        None | Some("json") => {
+            let groups = groups(&rows);
+            Ok(Json(ExperimentResults { experiment: exp.info(), runs: rows, groups }).into_response())
+        }
+        Some("csv") => {
+            let body = csv(&exp.plan().keys, &rows);
+            let name = format!("attachment; filename=\"experiment-{id}.csv\"");
+            Ok((
+                [(header::CONTENT_TYPE, "text/csv; charset=utf-8".to_string()), (header::CONTENT_DISPOSITION, name)],
+                body,
+            )
+                .into_response())
+        }
+        Some(other) => Err(ApiError::invalid("format", format!("json or csv, got {other:?}"))),
+    }
+}
+
+pub(super) async fn delete_experiment(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<Response, ApiError> {
+    match app.experiments.delete(id)? {
+        // It was running: cancelled, and kept with the rows it has.
+        Some(cancelled) => Ok((StatusCode::ACCEPTED, Json(cancelled.info())).into_response()),
+        None => Ok(StatusCode::NO_CONTENT.into_response()),
+    }
+}
+
+pub(super) async fn get_run(
+    State(app): State<App>,
+    ApiPath((id, run)): ApiPath<(u64, u64)>,
+) -> Result<Json<RunDetail>, ApiError> {
+    Ok(Json(app.experiments.get(id)?.run_detail(run, &app)?))
+}
+
+/// Run `run` as an ordinary session, paused at its start: advanced to the
+/// run's tick, its metrics are the run's.
+pub(super) async fn run_session(
+    State(app): State<App>,
+    ApiPath((id, run)): ApiPath<(u64, u64)>,
+    body: axum::body::Bytes,
+) -> Result<Response, ApiError> {
+    // The body is optional.
+    let req: RunSessionRequest = if body.iter().all(u8::is_ascii_whitespace) {
+        RunSessionRequest::default()
+    } else {
+        serde_json::from_slice(&body).map_err(|e| {
+            ApiError::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidJson, None, format!("the body: {e}"))
+        })?
+    };
+    let detail = app.experiments.get(id)?.run_detail(run, &app)?;
+    let name = Some(format!("experiment {id}, run {run}"));
+    let spec = SessionSpec { paused: Some(true), record: Some(req.record.unwrap_or(false)), name, ..detail.spec };
+    let e = match &app.cluster {
+        Some(c) => c.create_session(spec).await?,
+        None => app.create_session(spec)?,
+    };
+    let location = format!("/v1/sessions/{}", e.session.id());
+    Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(session_info(&e))).into_response())
+}
