@@ -107,6 +107,8 @@ def test_every_http_body_and_answer_holds_to_its_route(client: Client, tmp_path)
     s.move_obstacle(c["id"], 1, 0), s.replace_obstacle(c["id"], {"type": "circle", "center": {"x": 0, "y": 0}, "radius": 2}), s.remove_obstacle(c["id"])
     s.resume(), s.pause(), client.recordings()
     s.delete()
+    e = client.experiment("paper-fig6-diamond", vary={"params.gains.k_vl": [0.01, 0.02]}, seeds=2, until=2)
+    e.session(1).delete(), client.experiments()
     methods = set()
     for method, path, body, status, answer in seen:
         route = _route(path)
@@ -120,5 +122,5 @@ def test_every_http_body_and_answer_holds_to_its_route(client: Client, tmp_path)
         if answer is not None and "application/json" in response.get("content", {}):
             errors = [e.message for e in at("paths", route, method.lower(), "responses", str(status), "content", "application/json", "schema").iter_errors(answer)]
             assert not errors, (method, route, status, errors)
-    assert len(methods) >= 15, methods
+    assert len(methods) >= 19, methods
 

@@ -219,3 +219,31 @@ def test_the_vehicles_push_swept_on_and_off(client: Client) -> None:
     g = s.gains()
     assert (g["vehicle_repulsion"], g["k_vv"]) == (False, 2.0)
     s.delete()
+
+
+def test_an_experiment_returns_its_table_and_a_run_reopens_as_a_session(client: Client, tmp_path) -> None:
+    """Two gains times three seeds as one experiment: a row per run in order,
+    numpy (or pandas) columns, the spread per grid point, a plot, the CSV,
+    and a run opened as a session ends where the run did."""
+    e = client.experiment("paper-fig8b-triangle", vary={"params.gains.k_vl": [0.01, 0.04]}, seeds=3, until=20)
+    assert e.info["status"] == "done" and len(e.rows) == 6
+    assert [(r["values"]["params.gains.k_vl"], r["seed"]) for r in e.rows] == [(0.01, 1), (0.01, 2), (0.01, 3), (0.04, 1), (0.04, 2), (0.04, 3)]
+    cols = e.columns()
+    assert cols["final_error_max"].shape == (6,) and list(cols["seed"]) == [1, 2, 3, 1, 2, 3]
+    table = e.table()
+    assert len(table["run"]) == 6
+    assert len(e.groups) == 2 and e.groups[0]["metrics"]["final_error_max"]["n"] == 3
+    mean = sum(r["final_error_max"] for r in e.rows[:3]) / 3
+    assert abs(e.groups[0]["metrics"]["final_error_max"]["mean"] - mean) < 1e-12
+    e.plot(tmp_path / "k_vl.png")
+    assert (tmp_path / "k_vl.png").stat().st_size > 10_000
+    assert e.csv().splitlines()[0].startswith("run,params.gains.k_vl,seed,ended,ticks,")
+    row = e.rows[4]
+    s = e.session(4)
+    r = s.advance(steps=row["ticks"])
+    assert r.metrics.formation_error_max == row["final_error_max"] and r.metrics.formation_error_rms == row["final_error_rms"]
+    s.delete()
+    assert any(x["id"] == e.id for x in client.experiments())
+    with pytest.raises(FormationError) as bad:
+        client.experiment("paper-fig8b-triangle", vary={"params.gains.k_nope": [1]})
+    assert bad.value.status == 422 and bad.value.field == "vary.params.gains.k_nope"

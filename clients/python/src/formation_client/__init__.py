@@ -17,11 +17,12 @@ from .arrays import StateArrays, Trajectory
 from .client import Client, Session
 from .errors import Disconnected, FormationError
 from .experiment import SweepResult, settle_time, sweep, trajectory
+from .experiments import Experiment
 from .models import Ack, AdvanceResult, Health, Leader, Metrics, PresetSummary, Recording, SessionInfo, State, Vehicle
 from .stream import AsyncStream, Stream
 
 __all__ = [
-    "Ack", "AdvanceResult", "AsyncStream", "Client", "Disconnected", "FormationError", "Health", "Leader", "Metrics",
+    "Ack", "AdvanceResult", "AsyncStream", "Client", "Disconnected", "Experiment", "FormationError", "Health", "Leader", "Metrics",
     "PresetSummary", "Recording", "Session", "SessionInfo", "State", "StateArrays", "Stream", "SweepResult", "Trajectory",
     "Vehicle", "settle_time", "sweep", "trajectory",
 ]

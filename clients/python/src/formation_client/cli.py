@@ -295,8 +295,8 @@ def cmd_sweep(c: Client, a: argparse.Namespace) -> None:
         vary[key] = _values(text)
     seeds = _values(a.seeds) if ("," in a.seeds or ":" in a.seeds) else list(range(1, int(a.seeds) + 1))
     seeds = [int(s) for s in seeds]
-    r = sweep(c, a.preset, vary, seeds=seeds, until=a.until, sample_every=a.sample_every, settle_below=a.settle_below,
-              parallel=a.parallel, spec=overrides(a.set or []) or None)
+    r = sweep(c, a.preset, vary, seeds=seeds, until=a.until, settle_below=a.settle_below, spec=overrides(a.set or []) or None,
+              progress=a.csv is not None and sys.stderr.isatty())
     r.to_csv(a.csv or sys.stdout)
     if a.plot:
         r.plot(a.plot)
@@ -356,15 +356,13 @@ def parser() -> argparse.ArgumentParser:
     sp.add_argument("name")
     sp.add_argument("-o", "--output", help="file or folder (default: its name, here)")
     sp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    sp = add("sweep", cmd_sweep, "run a preset over a grid of parameters and seeds, side by side; a table (CSV) and a plot")
+    sp = add("sweep", cmd_sweep, "run a preset over a grid of parameters and seeds as one experiment on the server; a table (CSV) and a plot")
     sp.add_argument("preset")
     sp.add_argument("--vary", action="append", metavar="KEY=VALUES", help="k_vl=0.005,0.01,0.02 or k_vl=0.005:0.05:10 (repeatable: a grid)")
     sp.add_argument("--seeds", default="1", help="how many seeds (1..N), or a list 3,7,9 (default %(default)s)")
     sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="a fixed override for every run")
     sp.add_argument("--until", type=float, help="sim seconds per run (default: the preset's duration)")
-    sp.add_argument("--sample-every", type=float, default=0.5, help="sim seconds between samples (default %(default)s)")
     sp.add_argument("--settle-below", type=float, default=0.1, help="the error under which a run counts as settled (default %(default)s)")
-    sp.add_argument("--parallel", type=int, help="runs at once (default: all)")
     sp.add_argument("--csv", help="write the table here (default: standard output)")
     sp.add_argument("--plot", help="write the plot here (needs matplotlib)")
     return p

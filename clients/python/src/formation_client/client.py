@@ -10,13 +10,16 @@ import random
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple, Union
+from typing import TYPE_CHECKING, Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 from urllib.parse import quote
 
 import httpx
 
 from .errors import FormationError
 from .models import AdvanceResult, Health, Leader, Metrics, PresetSummary, Recording, SessionInfo, State, build
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .experiments import Experiment
 
 DEFAULT_URL = "http://127.0.0.1:8080"
 Point = Union[Tuple[float, float], Sequence[float]]
@@ -146,6 +149,30 @@ class Client:
         self.request("DELETE", f"v1/sessions/{int(id)}")
 
     # -- recordings -------------------------------------------------------
+
+    def experiment(self, preset: Optional[str] = None, spec: Optional[Dict[str, Any]] = None,
+                   vary: Optional[Mapping[str, Any]] = None, seeds: Union[int, Sequence[int]] = 1, until: Optional[float] = None,
+                   settle_below: Optional[float] = None, settle_for: Optional[float] = None, stop_when_settled: bool = False,
+                   name: Optional[str] = None, progress: bool = False, timeout: Optional[float] = None) -> "Experiment":
+        """Runs ``preset`` (with ``spec``'s overrides) or the full ``spec``
+        for every combination of the ``vary`` values (by their path in the
+        complete spec, ``params.gains.k_vl``; a list, or ``{"from", "to",
+        "count"}``) and every seed (a count, or a list), each ``until`` sim
+        seconds (default the preset's duration), stepped in batch on the
+        server; waits for it (``progress`` draws a bar) and returns the
+        table (:class:`Experiment`: ``.rows``, ``.table()``, ``.plot()``,
+        ``.session(k)``). See docs/experiments.md."""
+        from .experiments import run_experiment
+
+        base: Dict[str, Any] = dict(spec or {})
+        if preset is not None:
+            base["preset"] = preset
+        return run_experiment(self, base, vary, seeds=seeds, until=until, settle_below=settle_below, settle_for=settle_for,
+                              stop_when_settled=stop_when_settled, name=name, progress=progress, timeout=timeout)
+
+    def experiments(self) -> List[Dict[str, Any]]:
+        """Every experiment the server keeps, as ``GET /v1/experiments/{id}`` shows it."""
+        return list(self.request("GET", "v1/experiments"))
 
     def recordings(self) -> List[Recording]:
         return [build(Recording, r) for r in self.request("GET", "v1/recordings")]

@@ -1,20 +1,16 @@
-"""Runs of paused sessions, fast: a session's whole trajectory as arrays,
-and parameter sweeps across many sessions advanced side by side."""
+"""Runs of paused sessions, fast: a session's whole trajectory as arrays;
+and parameter sweeps, as one experiment on the server."""
 
 from __future__ import annotations
 
 import copy
 import csv
-import itertools
-import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
 from .arrays import Trajectory
-from .models import Metrics
 
 if TYPE_CHECKING:  # pragma: no cover
     from .client import Client, Session
@@ -97,13 +93,14 @@ class SweepResult:
     """One row per run: the swept values, ``seed``, ``settle_time`` (sim
     s, None if never), ``final_error`` (max), ``final_error_rms``,
     ``min_clearance`` (smallest over the run, None if nothing came in
-    range), ``contacts``; and ``series``, each run's sampled times and
-    errors; ``wall_s``, how long it all took."""
+    range), ``contacts``; ``wall_s``, how long it all took; and
+    ``experiment``, the server's whole table (every metric, each run
+    reopenable as a session)."""
 
     keys: List[str]
     rows: List[Dict[str, Any]]
-    series: List[Dict[str, np.ndarray]] = field(repr=False)
     wall_s: float
+    experiment: Any = field(default=None, repr=False)
 
     COLUMNS = ["seed", "settle_time", "final_error", "final_error_rms", "min_clearance", "contacts"]
 
@@ -122,87 +119,50 @@ class SweepResult:
             w.writerow(["" if r[c] is None else r[c] for c in self.keys + self.COLUMNS])
 
     def plot(self, path: Any) -> None:
-        """The error curves of every run, coloured by the first swept value,
-        and the final error and settle time against it."""
+        """The final error and the settle time against the first swept
+        value: each run a dot, the mean over seeds a line."""
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
         key = self.keys[0] if self.keys else "seed"
-        values = sorted({r[key] for r in self.rows})
-        colour = {v: plt.cm.viridis(i / max(1, len(values) - 1)) for i, v in enumerate(values)}
+        xs = np.array([float(r[key]) for r in self.rows])
+        values = sorted(set(xs.tolist()))
         fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
-        for r, s in zip(self.rows, self.series):
-            a.plot(s["times"], s["errors"], color=colour[r[key]], lw=0.8, alpha=0.8)
-        a.set_xlabel("sim time (s)")
-        a.set_ylabel("formation error, max")
+        final = np.array([r["final_error"] for r in self.rows], dtype=float)
+        a.scatter(xs, final, s=14, alpha=0.6, label="each run")
+        a.plot(values, [final[xs == v].mean() for v in values], marker="o", label="mean over seeds")
+        a.set_xlabel(key)
+        a.set_ylabel("final error, max")
         a.set_yscale("log")
-        a.set_title(f"error over time, coloured by {key}")
-        xs = np.array([r[key] for r in self.rows], dtype=float)
-        b.scatter(xs, [r["final_error"] for r in self.rows], s=14, label="final error")
-        settle = [(x, r["settle_time"]) for x, r in zip(xs, self.rows) if r["settle_time"] is not None]
-        if settle:
-            c = b.twinx()
-            c.scatter(*zip(*settle), s=14, marker="x", color="tab:orange", label="settle time")
-            c.set_ylabel("settle time (s)", color="tab:orange")
+        a.legend(fontsize=8)
+        settle = np.array([np.nan if r["settle_time"] is None else r["settle_time"] for r in self.rows], dtype=float)
+        b.scatter(xs, settle, s=14, marker="x", color="tab:orange", label="each run that settled")
         b.set_xlabel(key)
-        b.set_ylabel("final error")
-        b.set_yscale("log")
-        b.set_title(f"{len(self.rows)} runs in {self.wall_s:.1f} s")
+        b.set_ylabel("settle time (s)")
+        b.legend(fontsize=8)
+        fig.suptitle(f"{len(self.rows)} runs in {self.wall_s:.1f} s")
         fig.tight_layout()
         fig.savefig(path, dpi=120)
         plt.close(fig)
 
 
 def sweep(client: "Client", preset: str, vary: Mapping[str, Sequence[Any]], seeds: Sequence[int] = (1,), until: Optional[float] = None,
-          sample_every: float = 0.5, settle_below: float = 0.1, parallel: Optional[int] = None, spec: Optional[Dict[str, Any]] = None) -> SweepResult:
-    """Runs ``preset`` (or ``spec``) for every combination of the ``vary``
-    values and every seed, each as a paused session advanced to ``until``
-    sim seconds (default the preset's duration) ``sample_every`` seconds at
-    a time, ``parallel`` runs at once (default: all of them, side by side on
-    the server; 1 runs them one after another). The sessions are deleted
-    afterwards."""
-    if sample_every <= 0:
-        raise ValueError("sample_every must be positive")
+          settle_below: float = 0.1, spec: Optional[Dict[str, Any]] = None, progress: bool = False) -> SweepResult:
+    """Runs ``preset`` (with ``spec``'s overrides) for every combination of
+    the ``vary`` values and every seed, ``until`` sim seconds each (default
+    the preset's duration), as one experiment stepped in batch on the
+    server (``Client.experiment``). A swept name is a gain (``k_vl``), a
+    leader limit (``max_speed``) or a dotted path (``params.vehicle.body_radius``).
+    ``settle_time`` is when the largest error went below ``settle_below``
+    to stay there to the end."""
     keys = list(vary)
-    combos = list(itertools.product(*(list(vary[k]) for k in keys)))
-    if until is None:
-        until = next((p.duration for p in client.presets() if p.name == preset), None)
-        if until is None:
-            raise ValueError(f"no preset {preset!r}; give until=")
-    runs = [(dict(zip(keys, c)), seed) for c in combos for seed in seeds]
-    started = time.monotonic()
-
-    def one(run: Any) -> Any:
-        values, seed = run
-        body: Dict[str, Any] = copy.deepcopy(spec) if spec else {}
-        for k, v in values.items():
-            _set(body, spec_path(k), v)
-        session = client.create(preset=preset if spec is None else None, spec=body, seed=seed, paused=True, record=False)
-        try:
-            # The whole run in one request: the server steps it and samples
-            # the metrics on the way (so runs side by side use its cores).
-            info = session.last_info
-            assert info is not None
-            m: Metrics = info.metrics
-            every = max(1, int(round(sample_every * info.rate_hz)))
-            r = session.advance(until=until, sample_every=every)
-            samples = r.samples or []
-            times = [info.sim_time] + [x.sim_time for x in samples]
-            errors = [m.formation_error_max] + [x.metrics.formation_error_max for x in samples]
-            rms = [m.formation_error_rms] + [x.metrics.formation_error_rms for x in samples]
-            m = r.metrics
-        finally:
-            try:
-                session.delete()
-            except Exception:
-                pass
-        row = {**values, "seed": seed, "settle_time": settle_time(times, errors, settle_below), "final_error": errors[-1],
-               "final_error_rms": rms[-1], "min_clearance": m.min_clearance_run, "contacts": m.contacts}
-        return row, {"times": np.array(times), "errors": np.array(errors)}
-
-    workers = len(runs) if parallel is None else max(1, int(parallel))
-    with ThreadPoolExecutor(max_workers=min(workers, 256)) as pool:
-        results = list(pool.map(one, runs))
-    return SweepResult(keys=keys, rows=[r for r, _ in results], series=[s for _, s in results], wall_s=time.monotonic() - started)
+    paths = {k: ".".join(spec_path(k)) for k in keys}
+    base: Dict[str, Any] = copy.deepcopy(spec) if spec else {}
+    e = client.experiment(preset=preset, spec=base, vary={paths[k]: list(vary[k]) for k in keys}, seeds=list(seeds),
+                          until=until, settle_below=settle_below, settle_for=0.0, progress=progress)
+    rows = [{**{k: r["values"][paths[k]] for k in keys}, "seed": r["seed"], "settle_time": r["settling_time"],
+             "final_error": r["final_error_max"], "final_error_rms": r["final_error_rms"], "min_clearance": r["min_clearance"],
+             "contacts": r["contacts"]} for r in e.rows]
+    return SweepResult(keys=keys, rows=rows, wall_s=e.wall_s, experiment=e)
