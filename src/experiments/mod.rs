@@ -15,7 +15,7 @@
 //! - `table`: the rows, the spread across seeds, CSV.
 
 mod plan;
-mod run;
+pub mod run;
 mod table;
 
 use std::collections::BTreeMap;

@@ -85,14 +85,10 @@ pub fn run(mut world: World, rules: Rules, cancel: &AtomicBool, counted: &Atomic
             counted.fetch_add(uncounted * world.len() as u64, Ordering::Relaxed);
             uncounted = 0;
         }
-        let forces = world.forces();
-        for i in 0..forces.len() {
-            let u = forces.get(i).control;
-            effort += (u.x * u.x + u.y * u.y) * dt;
-        }
-        for v in world.vehicles().iter() {
-            path += v.speed.abs() * dt;
-        }
+        // A faulted vehicle's numbers may not be finite: left out.
+        let (ux, uy) = world.forces().controls();
+        effort += ux.iter().zip(uy).map(|(x, y)| x * x + y * y).filter(|e| e.is_finite()).sum::<f64>() * dt;
+        path += world.vehicles().speeds().iter().map(|v| v.abs()).filter(|v| v.is_finite()).sum::<f64>() * dt;
         let m = world.metrics();
         peak_max = peak_max.max(m.formation_error_max);
         peak_rms = peak_rms.max(m.formation_error_rms);

@@ -36,6 +36,11 @@ impl<'a> Forces<'a> {
             obstacles_sensed: f.sensed[i],
         }
     }
+    /// Every vehicle's control `u`, as its `x` and `y` components: what a
+    /// loop over all of them reads without building each breakdown.
+    pub fn controls(&self) -> (&'a [f64], &'a [f64]) {
+        (&self.f.control_x, &self.f.control_y)
+    }
     /// Each vehicle's forces, in vehicle order.
     pub fn iter(&self) -> impl ExactSizeIterator<Item = ForceBreakdown> + 'a {
         let me = *self;
@@ -65,6 +70,10 @@ impl<'a> Vehicles<'a> {
     /// Vehicle `i`'s state; panics when there is no vehicle `i`.
     pub fn get(&self, i: usize) -> VehicleState {
         self.k.state(i)
+    }
+    /// Every vehicle's speed `p`, in vehicle order.
+    pub fn speeds(&self) -> &'a [f64] {
+        &self.k.speed
     }
     /// Each vehicle's state, in vehicle order.
     pub fn iter(&self) -> VehicleIter<'a> {
