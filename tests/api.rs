@@ -142,6 +142,17 @@ async fn every_documented_route_is_served_as_documented() {
                 assert_eq!(d["op"], "serverInfo");
                 continue;
             }
+            if ok == 101 && path.starts_with("/v1/experiments/") {
+                // The progress of a finished experiment: its last word.
+                let mut ws = srv.ws(&url).await;
+                let d = ws.next_json(Duration::from_secs(5)).await.unwrap();
+                assert_eq!(
+                    (d["type"].as_str(), d["experiment"]["status"].as_str()),
+                    (Some("done"), Some("done")),
+                    "{d}"
+                );
+                continue;
+            }
             if ok == 101 {
                 // Ours: a real handshake.
                 let mut ws = srv.ws(&url).await;

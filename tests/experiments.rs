@@ -284,3 +284,30 @@ async fn experiment_threads_run_below_the_paced_sessions() {
     srv.call("DELETE", &format!("/v1/experiments/{id}"), None).await;
     finished(&srv, id).await;
 }
+
+/// The progress stream: runs done never go back, the last word is `done`
+/// with every run, then a normal close.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn progress_comes_over_a_websocket_until_the_experiment_ends() {
+    let srv = TestServer::start(test_config()).await;
+    let req = json!({ "base": { "preset": "paper-fig10-passage" }, "seeds": 40, "until": 40 });
+    let (status, info) = srv.call("POST", "/v1/experiments", Some(req)).await;
+    assert_eq!(status, 201, "{info}");
+    let id = info["id"].as_u64().unwrap();
+    let mut ws = srv.ws(&format!("/v1/experiments/{id}/ws")).await;
+    let mut done_counts = Vec::new();
+    let last = loop {
+        let m = ws.next_json(Duration::from_secs(60)).await.expect("a progress message");
+        done_counts.push(m["experiment"]["runs_done"].as_u64().unwrap());
+        if m["type"] == "done" {
+            break m;
+        }
+        assert_eq!(m["type"], "progress", "{m}");
+    };
+    assert!(done_counts.windows(2).all(|w| w[0] <= w[1]), "{done_counts:?}");
+    assert_eq!(last["experiment"]["runs_done"], 40, "{last}");
+    assert_eq!(last["experiment"]["status"], "done");
+    assert_eq!(ws.close_code(Duration::from_secs(5)).await, Some(1000));
+    let missing = tokio_tungstenite::connect_async(srv.ws_url("/v1/experiments/999/ws")).await;
+    assert!(missing.is_err(), "no stream for an experiment that is not there");
+}

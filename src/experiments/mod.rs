@@ -157,13 +157,13 @@ impl Experiment {
                 settle: self.plan.settle,
                 stop_when_settled: self.plan.stop_when_settled,
             };
-            let out = run::run(world, rules, &self.cancel, &self.vehicle_steps);
+            let (ended, row) = run::run(world, rules, &self.cancel, &self.vehicle_steps);
             count_cpu();
-            if out.ended == run::Ended::Cancelled {
+            if ended == run::Ended::Cancelled {
                 break;
             }
             let (p, s) = self.plan.split(k);
-            let row = table::row(k as u64, self.plan.values_at(p), self.plan.seeds[s], &out);
+            let row = RunRow { run: k as u64, values: self.plan.values_at(p), seed: self.plan.seeds[s], ..row };
             self.rows.lock().expect("never poisoned")[k] = Some(row);
             self.done.fetch_add(1, Ordering::AcqRel);
         }

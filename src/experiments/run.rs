@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use formation_core::{VehicleStatus, World};
 
-use crate::wire::Settle;
+use crate::wire::{RunRow, Settle};
 
 /// Why a run ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -28,27 +28,6 @@ impl Ended {
     }
 }
 
-/// What a run did.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Outcome {
-    pub ended: Ended,
-    pub ticks: u64,
-    pub sim_time: f64,
-    pub final_error_max: f64,
-    pub final_error_rms: f64,
-    pub peak_error_max: f64,
-    pub peak_error_rms: f64,
-    pub settling_time: Option<f64>,
-    pub min_clearance: Option<f64>,
-    pub contacts: u64,
-    pub vehicle_obstacle_contacts: u64,
-    pub vehicle_vehicle_contacts: u64,
-    pub faults: u64,
-    pub control_effort: f64,
-    pub path_length: f64,
-    pub wall_ms: f64,
-}
-
 /// How a run is stepped.
 #[derive(Debug, Clone, Copy)]
 pub struct Rules {
@@ -62,8 +41,9 @@ pub struct Rules {
 const CHECK_EVERY: u64 = 256;
 
 /// Steps `world` by `rules`, counting its vehicle-steps into `counted` as
-/// it goes; stops early when `cancel` is set.
-pub fn run(mut world: World, rules: Rules, cancel: &AtomicBool, counted: &AtomicU64) -> Outcome {
+/// it goes; stops early when `cancel` is set. Why it ended, and its row
+/// but for the run's number, values and seed.
+pub fn run(mut world: World, rules: Rules, cancel: &AtomicBool, counted: &AtomicU64) -> (Ended, RunRow) {
     let started = Instant::now();
     let n = world.len().max(1) as f64;
     let dt = world.params().dt;
@@ -110,8 +90,8 @@ pub fn run(mut world: World, rules: Rules, cancel: &AtomicBool, counted: &Atomic
     let m = world.metrics();
     // Settled: below since some time, and for the settle time at least.
     let settling_time = below_since.filter(|&t| m.time - t >= rules.settle.for_s - 1e-9);
-    Outcome {
-        ended,
+    let row = RunRow {
+        ended: ended.name().to_string(),
         ticks: m.tick,
         sim_time: m.time,
         final_error_max: m.formation_error_max,
@@ -127,5 +107,7 @@ pub fn run(mut world: World, rules: Rules, cancel: &AtomicBool, counted: &Atomic
         control_effort: effort / n,
         path_length: path / n,
         wall_ms: started.elapsed().as_secs_f64() * 1e3,
-    }
+        ..RunRow::default()
+    };
+    (ended, row)
 }

@@ -6,33 +6,7 @@ use std::fmt::Write as _;
 
 use serde_json::Value;
 
-use super::run::Outcome;
 use crate::wire::{GroupRow, RunRow, Spread};
-
-/// Run `run`'s row.
-pub fn row(run: u64, values: BTreeMap<String, Value>, seed: u64, o: &Outcome) -> RunRow {
-    RunRow {
-        run,
-        values,
-        seed,
-        ended: o.ended.name().to_string(),
-        ticks: o.ticks,
-        sim_time: o.sim_time,
-        final_error_max: o.final_error_max,
-        final_error_rms: o.final_error_rms,
-        peak_error_max: o.peak_error_max,
-        peak_error_rms: o.peak_error_rms,
-        settling_time: o.settling_time,
-        min_clearance: o.min_clearance,
-        contacts: o.contacts,
-        vehicle_obstacle_contacts: o.vehicle_obstacle_contacts,
-        vehicle_vehicle_contacts: o.vehicle_vehicle_contacts,
-        faults: o.faults,
-        control_effort: o.control_effort,
-        path_length: o.path_length,
-        wall_ms: o.wall_ms,
-    }
-}
 
 /// The metrics of a row, by name, in the CSV's column order; `None` where
 /// the row has no value (never settled, no obstacle in range).
@@ -133,7 +107,7 @@ pub fn csv(keys: &[String], rows: &[RunRow]) -> String {
         field(&mut out, k);
     }
     out.push_str(",seed,ended,ticks");
-    for (name, _) in metrics(&dummy()) {
+    for (name, _) in metrics(&RunRow::default()) {
         out.push(',');
         out.push_str(name);
     }
@@ -160,31 +134,6 @@ pub fn csv(keys: &[String], rows: &[RunRow]) -> String {
     out
 }
 
-/// A row with no values, for the column names.
-fn dummy() -> RunRow {
-    RunRow {
-        run: 0,
-        values: BTreeMap::new(),
-        seed: 0,
-        ended: String::new(),
-        ticks: 0,
-        sim_time: 0.0,
-        final_error_max: 0.0,
-        final_error_rms: 0.0,
-        peak_error_max: 0.0,
-        peak_error_rms: 0.0,
-        settling_time: None,
-        min_clearance: None,
-        contacts: 0,
-        vehicle_obstacle_contacts: 0,
-        vehicle_vehicle_contacts: 0,
-        faults: 0,
-        control_effort: 0.0,
-        path_length: 0.0,
-        wall_ms: 0.0,
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -202,7 +151,7 @@ mod tests {
 
     #[test]
     fn csv_quotes_what_needs_it_and_leaves_missing_values_empty() {
-        let mut r = dummy();
+        let mut r = RunRow::default();
         r.values.insert("params.gains.k_vl".into(), serde_json::json!(0.25));
         r.final_error_max = 0.1;
         let text = csv(&["params.gains.k_vl".into()], &[r]);

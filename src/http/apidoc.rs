@@ -208,6 +208,16 @@ pub const ROUTES: &[Route] = &[
         example: None,
         query: &[("format", "string", "`json` (default), or `csv`: the runs as text/csv, a row each")],
     },
+    Route {
+        method: "get",
+        path: "/v1/experiments/{id}/ws",
+        summary: "WebSocket: the experiment's progress, {\"type\": \"progress\", \"experiment\": …} as runs are done (at most four a second), \
+                  then {\"type\": \"done\", …} and a normal close",
+        ok: 101,
+        errors: &[404, 426],
+        example: None,
+        query: &[],
+    },
     Route { method: "get", path: "/v1/experiments/{id}/runs/{run}", summary: "A run: its values, seed, complete spec and row", ok: 200, errors: &[404], example: None, query: &[] },
     Route {
         method: "post",

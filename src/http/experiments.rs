@@ -1,6 +1,11 @@
 //! `/v1/experiments`: start, list, read, cancel and remove experiments;
-//! their results as JSON or CSV; a run opened as a session.
+//! their results as JSON or CSV; their progress on a WebSocket; a run
+//! opened as a session.
 
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -10,9 +15,10 @@ use serde::Deserialize;
 use super::convert::session_info;
 use super::error::{ApiError, ApiJson, ApiPath, ApiQuery};
 use super::App;
-use crate::experiments::{csv, groups, ExperimentError};
+use crate::experiments::{csv, groups, Experiment, ExperimentError};
 use crate::wire::{
-    ErrorCode, ExperimentInfo, ExperimentRequest, ExperimentResults, RunDetail, RunSessionRequest, SessionSpec,
+    ErrorCode, ExperimentInfo, ExperimentRequest, ExperimentResults, ExperimentStatus, RunDetail, RunSessionRequest,
+    SessionSpec,
 };
 
 impl From<ExperimentError> for ApiError {
@@ -123,4 +129,60 @@ pub(super) async fn run_session(
     };
     let location = format!("/v1/sessions/{}", e.session.id());
     Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(session_info(&e))).into_response())
+}
+
+/// How often the progress stream looks at its experiment.
+const PROGRESS_EVERY: Duration = Duration::from_millis(250);
+/// A progress message not taken by the client within this is the end of it.
+const PROGRESS_STALL: Duration = Duration::from_secs(10);
+
+/// `GET /v1/experiments/{id}/ws`: the experiment's progress, a `progress`
+/// message (`{"type": "progress", "experiment": …}`, as `GET
+/// /v1/experiments/{id}` shows it) whenever runs are done, at most four a
+/// second, then a `done` one when it ends, and a normal close.
+pub(super) async fn experiment_ws(
+    State(app): State<App>,
+    ApiPath(id): ApiPath<u64>,
+    ws: WebSocketUpgrade,
+) -> Result<Response, ApiError> {
+    let exp = app.experiments.get(id)?;
+    let shutdown = app.shutdown_token().clone();
+    let guard = app.tracker().token();
+    let ws = ws.max_message_size(app.limits().max_ws_message_bytes).read_buffer_size(4 << 10);
+    Ok(ws.on_upgrade(move |socket| async move {
+        let _guard = guard;
+        progress(socket, exp, shutdown).await;
+    }))
+}
+
+async fn progress(mut socket: WebSocket, exp: Arc<Experiment>, shutdown: tokio_util::sync::CancellationToken) {
+    let mut every = tokio::time::interval(PROGRESS_EVERY);
+    let mut sent: Option<(u64, ExperimentStatus)> = None;
+    let (code, reason) = loop {
+        tokio::select! {
+            _ = every.tick() => {}
+            _ = shutdown.cancelled() => break (1001, "server shutting down"),
+            m = socket.recv() => match m {
+                // The client says nothing we act on; it may close.
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
+                Some(Ok(_)) => continue,
+            },
+        }
+        let info = exp.info();
+        let now = (info.runs_done, info.status);
+        let done = info.status != ExperimentStatus::Running;
+        if sent != Some(now) {
+            let kind = if done { "done" } else { "progress" };
+            let text = serde_json::json!({ "type": kind, "experiment": info }).to_string();
+            match tokio::time::timeout(PROGRESS_STALL, socket.send(Message::Text(text.into()))).await {
+                Ok(Ok(())) => sent = Some(now),
+                _ => return,
+            }
+        }
+        if done {
+            break (1000, "the experiment ended");
+        }
+    };
+    let frame = CloseFrame { code, reason: reason.into() };
+    let _ = tokio::time::timeout(PROGRESS_STALL, socket.send(Message::Close(Some(frame)))).await;
 }

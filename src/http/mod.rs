@@ -141,6 +141,7 @@ pub fn router(registry: Registry, local_addr: SocketAddr, cluster: Option<crate:
         .route("/v1/experiments", get(list_experiments).post(create_experiment))
         .route("/v1/experiments/{id}", get(get_experiment).delete(delete_experiment))
         .route("/v1/experiments/{id}/results", get(experiment_results))
+        .route("/v1/experiments/{id}/ws", get(experiment_ws))
         .route("/v1/experiments/{id}/runs/{run}", get(get_run))
         .route("/v1/experiments/{id}/runs/{run}/session", post(run_session))
         .merge(

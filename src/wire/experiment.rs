@@ -140,7 +140,7 @@ impl ExperimentLinks {
 }
 
 /// What one run did.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct RunRow {
     /// The run's number, from 0: `POST /v1/experiments/{id}/runs/{run}/session`
     /// opens it as a session.
