@@ -336,3 +336,37 @@ async fn the_dashboard_works_under_a_path_prefix_and_over_tls() {
         report["proxy_saw"]
     );
 }
+
+/// The experiments pages, as an admin uses them: an experiment started
+/// from the form and followed to its end, its plot drawn and its grid
+/// points listed, and a click on a point opening that setting's first run
+/// as a paused session of the same spec.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_runs_an_experiment_and_opens_a_run() {
+    let srv = TestServer::start(test_config()).await;
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/dashboard_experiments.cjs");
+    let mut cmd = tokio::process::Command::new("node");
+    cmd.arg(&script).arg(srv.url("/")).kill_on_drop(true);
+    let out = tokio::time::timeout(Duration::from_secs(120), cmd.output()).await.unwrap().expect("node runs");
+    assert!(out.status.success(), "the browser run failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    println!("{report}");
+    assert_eq!(report["page_errors"], serde_json::json!([]));
+    let id = report["experiment"].as_u64().unwrap();
+    let info = srv.get(&format!("/v1/experiments/{id}")).await;
+    assert_eq!((info["runs"].as_u64(), info["status"].as_str()), (Some(12), Some("done")), "{info}");
+    assert!(report["progress"].as_str().unwrap().starts_with("done: 12 of 12 runs"), "{report}");
+    // Three grid points, each over four seeds.
+    let groups = report["groups"].as_array().unwrap();
+    assert_eq!(groups.len(), 3, "{report}");
+    assert!(groups.iter().all(|g| g[1] == "4"), "{report}");
+    assert!(report["plot_inked"].as_u64().unwrap() > 500, "{report}");
+    assert_eq!(report["listed"][2], "done");
+    // The click: the middle setting's first run, as a paused session whose
+    // gain is that setting.
+    let k_vl = report["clicked"]["params.gains.k_vl"].as_f64().unwrap();
+    assert!((k_vl - 0.03).abs() < 1e-12, "{report}");
+    let session = srv.get(&format!("/v1/sessions/{}", report["session"])).await;
+    assert_eq!(session["status"], "paused", "{session}");
+    assert_eq!(session["name"], format!("experiment {id}, run 4"));
+}

@@ -66,6 +66,10 @@ export class Api {
   advance(id, steps) { return this.request("POST", `v1/sessions/${id}/advance`, { steps }); }
   setLeader(id, mode) { return this.request("PUT", `v1/sessions/${id}/leader`, mode); }
   recordings() { return this.request("GET", "v1/recordings"); }
+  experiments() { return this.request("GET", "v1/experiments"); }
+  createExperiment(body) { return this.request("POST", "v1/experiments", body); }
+  experimentResults(id) { return this.request("GET", `v1/experiments/${id}/results`); }
+  runSession(id, run) { return this.request("POST", `v1/experiments/${id}/runs/${run}/session`, { record: false }); }
 
   /** A live stream of session `id`; see {@link Stream}. */
   stream(id, handlers) {

@@ -1,8 +1,10 @@
-// The dashboard: the sessions page (`#/`) and a session's view
-// (`#/sessions/ID`), over the public API only (api.js).
+// The dashboard: the sessions page (`#/`), a session's view
+// (`#/sessions/ID`) and the experiments (`#/experiments`,
+// `#/experiments/ID`, experiments.js), over the public API only (api.js).
 
 import { Api, ApiError } from "./api.js";
 import { el } from "./dom.js";
+import { ExperimentsPage, ExperimentView } from "./experiments.js";
 import { SessionView } from "./view.js";
 
 const api = new Api(new URL("..", import.meta.url));
@@ -33,9 +35,16 @@ async function route() {
   if (role === null) return;
   document.body.dataset.role = role;
   const m = location.hash.match(/^#\/sessions\/(\d+)/);
+  const x = location.hash.match(/^#\/experiments(?:\/(\d+))?/);
   if (m) {
     where.textContent = `session ${m[1]}`;
     current = new SessionView(api, Number(m[1]), app, { onAuth: askToken, role });
+  } else if (x && x[1]) {
+    where.textContent = `experiment ${x[1]}`;
+    current = new ExperimentView(api, Number(x[1]), app, role, askToken);
+  } else if (x) {
+    where.textContent = "experiments";
+    current = new ExperimentsPage(api, app, role, askToken);
   } else {
     where.textContent = "sessions";
     current = new SessionsPage(app, role);
@@ -65,6 +74,7 @@ class SessionsPage {
     this.sessionsBody = el("tbody");
     this.recordingsBody = el("tbody");
     root.append(
+      el("p", {}, el("a", { href: "#/experiments", id: "experiments-link" }, "Experiments"), ": a scenario over a grid of settings and seeds, stepped in batch"),
       el("h2", {}, "Sessions"),
       el("table", {}, el("thead", {}, el("tr", {}, ["id", "name", "status", "vehicles", "rate Hz", "× real time", "tick", "error max", "clearance", "clients", ""].map((h) => el("th", {}, h)))), this.sessionsBody),
       this.error,

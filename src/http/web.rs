@@ -28,6 +28,7 @@ pub const ASSETS: &[Asset] = &[
     asset!("api.js", "text/javascript; charset=utf-8"),
     asset!("app.js", "text/javascript; charset=utf-8"),
     asset!("dom.js", "text/javascript; charset=utf-8"),
+    asset!("experiments.js", "text/javascript; charset=utf-8"),
     asset!("view.js", "text/javascript; charset=utf-8"),
     asset!("view-camera.js", "text/javascript; charset=utf-8"),
     asset!("view-drawing.js", "text/javascript; charset=utf-8"),
