@@ -9,6 +9,8 @@ import { ApiError } from "./api.js";
 import { el } from "./dom.js";
 
 const fmt = (x, digits = 3) => (x === null || x === undefined ? "–" : Number(x).toFixed(digits));
+/** A setting's value as people read it: numbers to six significant digits (a range's steps carry float noise). */
+const shown = (v) => (typeof v === "number" ? String(Number(v.toPrecision(6))) : String(v));
 const METRICS = ["final_error_max", "final_error_rms", "peak_error_max", "settling_time", "min_clearance", "contacts", "control_effort", "path_length"];
 
 export class ExperimentsPage {
@@ -154,7 +156,7 @@ export class ExperimentView {
     this.groupsHead.replaceChildren(el("tr", {}, [...x.vary, "runs", `${this.metric.value} mean`, "std", "min", "max"].map((h) => el("th", {}, h))));
     this.groupsBody.replaceChildren(...groups.map((g) => {
       const s = g.metrics[this.metric.value];
-      return el("tr", {}, ...x.vary.map((k) => el("td", { class: "num" }, g.values[k])), el("td", { class: "num" }, g.runs),
+      return el("tr", {}, ...x.vary.map((k) => el("td", { class: "num" }, shown(g.values[k]))), el("td", { class: "num" }, g.runs),
         el("td", { class: "num" }, fmt(s.mean, 4)), el("td", { class: "num" }, fmt(s.std, 4)), el("td", { class: "num" }, fmt(s.min, 4)), el("td", { class: "num" }, fmt(s.max, 4)));
     }));
   }
@@ -194,6 +196,8 @@ export class ExperimentView {
         this.hits.push({ x0: rx, y0: ry, x1: rx + cw, y1: ry + ch, values: g.values });
       }
       c.fillStyle = "#333";
+      xs.forEach((v, i) => c.fillText(shown(v), pad + i * cw + 2, H - pad + 14));
+      ys.forEach((v, j) => c.fillText(shown(v), 2, H - pad - j * ch - ch / 2));
       c.fillText(`${a} →`, W / 2 - 40, H - 12);
       c.fillText(`${b} ↑`, 4, pad - 16);
       c.fillText(`${metric}: ${fmt(lo, 4)} (blue) to ${fmt(hi, 4)} (red)`, pad, 16);
@@ -230,6 +234,10 @@ export class ExperimentView {
       this.hits.push({ x0: sx(p.x) - 8, y0: sy(p.mean) - 8, x1: sx(p.x) + 8, y1: sy(p.mean) + 8, values: p.g.values });
     }
     c.fillStyle = "#333";
+    c.fillText(shown(x0), pad - 8, H - pad + 16);
+    c.fillText(shown(x1), W - pad - 24, H - pad + 16);
+    c.fillText(shown(y1), 4, pad + 4);
+    c.fillText(shown(y0), 4, H - pad);
     c.fillText(`${key ?? "seed"} →`, W / 2 - 40, H - 12);
     c.fillText(`${metric}: ${fmt(y0, 4)} to ${fmt(y1, 4)}; mean over seeds, band from smallest to largest`, pad, 16);
   }
