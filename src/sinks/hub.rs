@@ -41,15 +41,22 @@ pub struct Snapshot {
     pub obstacles: Obstacles,
     pub timing: TimingWire,
     pub error: Option<String>,
-    /// The frame on the Foxglove channels, shared by the live connections.
-    pub foxglove: Arc<SharedState>,
-    /// The frame as a WebSocket text message, without and with forces,
-    /// encoded by the first viewer that needs it and shared by the rest.
-    encoded: Arc<[OnceLock<Utf8Bytes>; 2]>,
-    /// The same as binary frames (`wire::binary`).
-    encoded_binary: Arc<[OnceLock<Bytes>; 2]>,
+    /// The frame in every encoding, each made by the first viewer that
+    /// needs it and shared by the rest: one allocation per state.
+    encodings: Arc<Encodings>,
     /// Where the encodings are counted.
     telemetry: Arc<Telemetry>,
+}
+
+/// A state's encodings, empty until a viewer needs one.
+#[derive(Debug, Default)]
+struct Encodings {
+    /// As a WebSocket text message, without and with forces.
+    json: [OnceLock<Utf8Bytes>; 2],
+    /// As binary frames (`wire::binary`), without and with forces.
+    binary: [OnceLock<Bytes>; 2],
+    /// On the Foxglove channels, for the live connections.
+    foxglove: SharedState,
 }
 
 impl Snapshot {
@@ -61,9 +68,7 @@ impl Snapshot {
             obstacles: p.obstacles.clone(),
             timing: p.timing,
             error: None,
-            foxglove: Arc::default(),
-            encoded: Arc::default(),
-            encoded_binary: Arc::default(),
+            encodings: Arc::default(),
             telemetry: telemetry.clone(),
         }
     }
@@ -72,7 +77,7 @@ impl Snapshot {
     /// captured; encoded once, like [`Snapshot::encoded`].
     pub fn encoded_binary(&self, with_forces: bool) -> Bytes {
         let with_forces = with_forces && self.frame.forces.is_some();
-        self.encoded_binary[with_forces as usize]
+        self.encodings.binary[with_forces as usize]
             .get_or_init(|| {
                 self.telemetry.frames_encoded_binary.inc();
                 binary::encode_state(&self.frame, with_forces).into()
@@ -80,11 +85,16 @@ impl Snapshot {
             .clone()
     }
 
+    /// The frame on the Foxglove channels, shared by the live connections.
+    pub fn foxglove(&self) -> &SharedState {
+        &self.encodings.foxglove
+    }
+
     /// The frame as a `state` message, with forces when asked and captured.
     pub fn encoded(&self, with_forces: bool) -> Utf8Bytes {
         let f = &self.frame;
         let with_forces = with_forces && f.forces.is_some();
-        self.encoded[with_forces as usize]
+        self.encodings.json[with_forces as usize]
             .get_or_init(|| {
                 self.telemetry.frames_encoded_json.inc();
                 // Sized for the frame up front: growing the buffer showed in profiles.
@@ -368,9 +378,7 @@ impl Sink for HubSink {
                 let mut failed = (**s).clone();
                 failed.status = SessionStatus::Failed;
                 failed.error = Some(f.message.clone());
-                failed.encoded = Arc::default();
-                failed.encoded_binary = Arc::default();
-                failed.foxglove = Arc::default();
+                failed.encodings = Arc::default();
                 *s = Arc::new(failed);
             });
             let msg = EventMessage {

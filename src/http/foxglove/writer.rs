@@ -242,7 +242,7 @@ impl Connection {
         batch.push(protocol::time(self.enc.log_time(snap.frame.sim_time)));
         if self.subs.any() {
             let by_channel = &self.subs.by_channel;
-            let encoded = self.enc.state(&snap.frame, &snap.obstacles, &snap.foxglove, |c, t, data| {
+            let encoded = self.enc.state(&snap.frame, &snap.obstacles, snap.foxglove(), |c, t, data| {
                 if let Some(sub) = by_channel[c as usize] {
                     batch.push(protocol::message_data(sub, t, data));
                 }
