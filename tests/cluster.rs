@@ -775,3 +775,42 @@ async fn nodes_join_a_nats_over_tls_given_its_ca() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// A NATS with less JetStream storage than the log asks for: the node
+/// exits at start saying so and naming the setting, and a node given a
+/// log that fits joins.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_nats_with_little_storage_is_named_at_start_and_a_smaller_log_fits() {
+    let conf = cluster_harness::temp_dir("small-store").join("nats.conf");
+    std::fs::write(&conf, "jetstream { max_file_store: 268435456 }\n").unwrap();
+    let nats = cluster_harness::Nats::start_with(&["-c", conf.to_str().unwrap()]);
+    let url = nats.url();
+    let run = |extra: &[&str]| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_formation-server"));
+        c.args(["--listen", "127.0.0.1:0", "--node-name", "a", "--no-demo", "--no-record", "--nats-url", &url]);
+        c.args(["--nats-connect-timeout", "5"]).args(extra);
+        c
+    };
+    // The default, 1 GiB, does not fit in 256 MiB.
+    let out = tokio::task::spawn_blocking({
+        let mut c = run(&[]);
+        move || c.output().unwrap()
+    })
+    .await
+    .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("too little JetStream storage for the cluster's log of 1024 MiB"), "{err}");
+    assert!(err.contains("--nats-log-mib"), "{err}");
+    // 64 MiB does.
+    let a = Node::start("a", &url, &["--nats-log-mib", "64"]);
+    let http = reqwest::Client::new();
+    cluster_harness::wait_for_nodes(&http, &[&a], 1).await;
+    let r = http.post(a.url("/v1/sessions")).json(&small_paused()).send().await.unwrap();
+    assert_eq!(r.status(), 201);
+    // Out of range, and without --nats-url: refused before connecting.
+    let out = run(&["--nats-log-mib", "8"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("nats_log_mib") && err.contains("must be from 16"), "{err}");
+}

@@ -9,9 +9,7 @@ use std::time::{Duration, Instant, SystemTime};
 use async_nats::jetstream::{self, kv};
 
 use super::{journal, nats, now_ms, pipe, redacted, Cluster, ClusterError, ClusterStats, Forwarded, Inner, Pipes};
-use super::{
-    TicksRecord, LOG_MAX_BYTES, LOG_STREAM, NODES_BUCKET, NODE_TTL, SESSIONS_BUCKET, SPEC_SUBJECT, TICKS_BUCKET,
-};
+use super::{TicksRecord, LOG_STREAM, NODES_BUCKET, NODE_TTL, SESSIONS_BUCKET, SPEC_SUBJECT, TICKS_BUCKET};
 use crate::config::ClusterConfig;
 use crate::registry::Registry;
 
@@ -201,13 +199,21 @@ async fn connect(config: &ClusterConfig, stats: &Arc<ClusterStats>) -> Result<St
             // Bounded: past this, new entries are refused (their
             // sessions can then no longer be restored, and say so)
             // rather than old ones dropped, which would break replays.
-            max_bytes: LOG_MAX_BYTES,
+            max_bytes: i64::try_from(config.log_max_bytes).unwrap_or(i64::MAX),
             discard: jetstream::stream::DiscardPolicy::New,
             max_message_size: 1 << 20,
             ..Default::default()
         })
         .await
-        .map_err(|e| ClusterError::JetStream(e.to_string()))?;
+        .map_err(|e| {
+            let message = e.to_string();
+            // JetStream reserves a stream's max_bytes when it makes it.
+            if message.contains("10047") {
+                ClusterError::Storage { mib: config.log_max_bytes >> 20, message }
+            } else {
+                ClusterError::JetStream(message)
+            }
+        })?;
     Ok(State { client, js, nodes_kv, sessions_kv, ticks_kv, log, connected_since })
 }
 

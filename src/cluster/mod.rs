@@ -52,8 +52,6 @@ const SESSIONS_BUCKET: &str = "formation_sessions";
 const TICKS_BUCKET: &str = "formation_ticks";
 const LOG_STREAM: &str = "FORMATION_LOG";
 pub(crate) const SPEC_SUBJECT: &str = "formation.spec";
-/// The most bytes the log stream keeps.
-const LOG_MAX_BYTES: i64 = 8 << 30;
 /// A node that came (back) to NATS waits this long before it takes any
 /// node for lost, so that every live node's record has come again first
 /// (a record is rewritten every [`HEARTBEAT`] and lives [`NODE_TTL`]).
@@ -71,6 +69,11 @@ pub enum ClusterError {
     Connect { url: String, message: String },
     #[error("NATS has no JetStream, which the cluster keeps its state in (start nats-server with -js): {0}")]
     JetStream(String),
+    #[error(
+        "NATS has too little JetStream storage for the cluster's log of {mib} MiB: {message}; \
+         give nats-server more (jetstream max_file_store) or the nodes a smaller --nats-log-mib"
+    )]
+    Storage { mib: u64, message: String },
     #[error("another live node is named {0:?}; give each node its own --node-name")]
     NameTaken(String),
     #[error("NATS: {0}")]

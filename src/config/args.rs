@@ -213,4 +213,7 @@ pub struct ServeArgs {
     /// Seconds a node waits for NATS at start before it exits with an error [default: 30].
     #[arg(help_heading = "Cluster", long, env = "FORMATION_NATS_CONNECT_TIMEOUT")]
     pub nats_connect_timeout: Option<f64>,
+    /// MiB the cluster's log stream may hold in JetStream (each session's spec and commands); NATS must have this much storage free [default: 1024].
+    #[arg(help_heading = "Cluster", long, env = "FORMATION_NATS_LOG_MIB")]
+    pub nats_log_mib: Option<u64>,
 }

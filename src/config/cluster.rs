@@ -25,7 +25,16 @@ pub struct ClusterConfig {
     pub client_cert: Option<TlsFiles>,
     /// How long a node waits for NATS at start before it gives up. Default 30 s.
     pub connect_timeout: Duration,
+    /// The most bytes the log stream (each session's spec and commands)
+    /// keeps; JetStream reserves them when it makes the stream. Default
+    /// 1 GiB.
+    pub log_max_bytes: u64,
 }
+
+/// The log stream's size when `--nats-log-mib` is not given.
+pub const DEFAULT_LOG_MIB: u64 = 1024;
+/// The log stream's size may be at most this (1 TiB).
+pub const MAX_LOG_MIB: u64 = 1 << 20;
 
 /// The most characters a node name may have.
 pub const MAX_NODE_NAME: usize = 64;
@@ -73,6 +82,7 @@ pub(super) fn checked(a: &ServeArgs) -> Result<Option<ClusterConfig>, ConfigErro
                 (a.nats_cert.is_some(), "nats_cert"),
                 (a.nats_key.is_some(), "nats_key"),
                 (a.nats_connect_timeout.is_some(), "nats_connect_timeout"),
+                (a.nats_log_mib.is_some(), "nats_log_mib"),
             ] {
                 if set {
                     return Err(bad(name, "is a cluster setting; it needs --nats-url"));
@@ -96,6 +106,10 @@ pub(super) fn checked(a: &ServeArgs) -> Result<Option<ClusterConfig>, ConfigErro
             if connect_timeout.is_zero() {
                 return Err(bad("nats_connect_timeout", "must be above 0"));
             }
+            let log_mib = a.nats_log_mib.unwrap_or(DEFAULT_LOG_MIB);
+            if !(16..=MAX_LOG_MIB).contains(&log_mib) {
+                return Err(bad("nats_log_mib", format!("must be from 16 to {MAX_LOG_MIB} (MiB), not {log_mib}")));
+            }
             Some(ClusterConfig {
                 nats_url: url.trim().to_string(),
                 node,
@@ -103,6 +117,7 @@ pub(super) fn checked(a: &ServeArgs) -> Result<Option<ClusterConfig>, ConfigErro
                 ca: a.nats_ca.clone(),
                 client_cert,
                 connect_timeout,
+                log_max_bytes: log_mib << 20,
             })
         }
     })

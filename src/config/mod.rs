@@ -395,6 +395,12 @@ mod tests {
             .into_config()
             .unwrap_err();
         assert_eq!(e.setting, "nats_key");
+        let e = ServeArgs { nats_log_mib: Some(64), ..Default::default() }.into_config().unwrap_err();
+        assert_eq!(e.setting, "nats_log_mib");
+        let e = ServeArgs { nats_url: Some("nats://x".into()), nats_log_mib: Some(0), ..Default::default() }
+            .into_config()
+            .unwrap_err();
+        assert_eq!(e.setting, "nats_log_mib");
         // The default name is the host's, made a valid token.
         let c = ServeArgs { nats_url: Some("nats://x".into()), ..Default::default() }
             .into_config()
