@@ -814,3 +814,80 @@ async fn a_nats_with_little_storage_is_named_at_start_and_a_smaller_log_fits() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("nats_log_mib") && err.contains("must be from 16"), "{err}");
 }
+
+/// An experiment taken by one node and run by three, through the
+/// JetStream work queue: one of the others is killed (SIGKILL) while it
+/// runs batches; those go to the nodes left, and the table is the one a
+/// server alone computes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_experiment_spread_over_three_nodes_loses_no_run_when_one_is_killed() {
+    let nats = cluster_harness::Nats::start();
+    let url = nats.url();
+    let a = Node::start("a", &url, &[]);
+    let b = Node::start("b", &url, &[]);
+    let mut c = Node::start("c", &url, &[]);
+    let http = reqwest::Client::new();
+    cluster_harness::wait_for_nodes(&http, &[&a, &b, &c], 3).await;
+    let request = json!({
+        "base": { "preset": "paper-fig8b-triangle" },
+        "vary": { "params.gains.k_vl": { "from": 0.005, "to": 0.05, "count": 15 } },
+        "seeds": 100,
+        "until": 200
+    });
+    // A node may take a moment to make the queue after it joins.
+    let info: Value = eventually("an experiment taken", 10 * SEC, || async {
+        let r = http.post(a.url("/v1/experiments")).json(&request).send().await.unwrap();
+        (r.status() == 201).then_some(r)
+    })
+    .await
+    .json()
+    .await
+    .unwrap();
+    let id = info["id"].as_u64().unwrap();
+    assert_eq!(info["runs"], 1500, "{info}");
+    // Once c has reported a batch, and while runs are left, c dies.
+    let seen: Value = eventually("node c to run a batch", 60 * SEC, || async {
+        let v: Value = http.get(a.url(&format!("/v1/experiments/{id}"))).send().await.ok()?.json().await.ok()?;
+        let ran = v["nodes"].as_array().is_some_and(|n| n.iter().any(|n| n == "c"));
+        ran.then_some(v)
+    })
+    .await;
+    assert_eq!(seen["status"], "running", "the experiment ended before c could be killed: {seen}");
+    let c_metrics = http.get(c.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert!(metric(&c_metrics, "formation_experiment_batches_total{outcome=\"reported\"}").unwrap_or(0.0) >= 1.0);
+    c.kill();
+    // Read through b, which did not take it: its coordinator answers.
+    let done: Value = eventually("the experiment to finish", 120 * SEC, || async {
+        let v: Value = http.get(b.url(&format!("/v1/experiments/{id}"))).send().await.ok()?.json().await.ok()?;
+        (v["status"] != "running").then_some(v)
+    })
+    .await;
+    assert_eq!(done["status"], "done", "{done}");
+    assert_eq!(done["runs_done"], 1500, "{done}");
+    let listed: Vec<Value> = http.get(b.url("/v1/experiments")).send().await.unwrap().json().await.unwrap();
+    assert!(listed.iter().any(|e| e["id"] == id), "{listed:?}");
+    // c's unfinished batches were handed to a or b.
+    let mut redelivered = 0.0;
+    for n in [&a, &b] {
+        let m = http.get(n.url("/metrics")).send().await.unwrap().text().await.unwrap();
+        redelivered += metric(&m, "formation_experiment_batches_redelivered_total").unwrap_or(0.0);
+    }
+    assert!(redelivered >= 1.0, "no batch of c's went to another node");
+    let results: Value =
+        http.get(b.url(&format!("/v1/experiments/{id}/results"))).send().await.unwrap().json().await.unwrap();
+    let mut rows = results["runs"].as_array().unwrap().clone();
+    // The same experiment on a server alone.
+    let registry = formation_server::registry::Registry::new(common::test_config());
+    let alone = formation_server::experiments::Experiments::default();
+    let exp = alone.start(serde_json::from_value(request).unwrap(), &registry, Some(2)).unwrap();
+    let control = eventually("the control to finish", 300 * SEC, || async {
+        (exp.info().status != formation_server::wire::ExperimentStatus::Running).then(|| exp.rows())
+    })
+    .await;
+    let mut control: Vec<Value> = control.into_iter().map(|r| serde_json::to_value(r).unwrap()).collect();
+    for r in rows.iter_mut().chain(control.iter_mut()) {
+        r.as_object_mut().unwrap().remove("wall_ms");
+    }
+    assert_eq!(rows.len(), 1500);
+    assert!(rows == control, "the cluster's rows differ from a server alone's");
+}

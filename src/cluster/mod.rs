@@ -126,6 +126,11 @@ impl Cluster {
         &self.inner.node
     }
 
+    /// The NATS client, for what else runs on the cluster (experiments).
+    pub fn client(&self) -> &async_nats::Client {
+        &self.inner.client
+    }
+
     pub fn stats(&self) -> &ClusterStats {
         &self.inner.stats
     }

@@ -15,6 +15,7 @@
 //! - `table`: the rows, the spread across seeds, CSV.
 
 mod plan;
+mod queue;
 pub mod run;
 mod table;
 
@@ -24,13 +25,14 @@ use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 pub use plan::Plan;
+pub use queue::Queue;
 pub use table::{csv, groups};
 
 use crate::registry::{Registry, RegistryError};
 use crate::wire::{ExperimentInfo, ExperimentLinks, ExperimentRequest, ExperimentStatus, RunDetail, RunRow};
 
 /// How much lower than the sessions' threads the experiments' run.
-const NICE: i32 = 10;
+pub(crate) const NICE: i32 = 10;
 
 /// Why an experiment could not be started or found.
 #[derive(Debug, thiserror::Error)]
@@ -63,6 +65,36 @@ pub struct Experiment {
     /// When the last thread finished.
     finished: Mutex<Option<Instant>>,
     threads_left: AtomicUsize,
+    /// Set when the cluster runs its batches rather than threads here.
+    remote: Option<Remote>,
+}
+
+/// What the node that took an experiment keeps while the cluster runs it.
+pub(crate) struct Remote {
+    /// The request, for the nodes that run its batches.
+    pub request: bytes::Bytes,
+    /// Runs a batch has (the last may have fewer).
+    pub batch: usize,
+    /// Which batches have been reported.
+    reported: Mutex<Vec<bool>>,
+    /// The nodes that reported a batch.
+    nodes: Mutex<std::collections::BTreeSet<String>>,
+}
+
+impl Remote {
+    pub(crate) fn new(request: bytes::Bytes, batch: usize, batches: usize) -> Remote {
+        Remote { request, batch, reported: Mutex::new(vec![false; batches]), nodes: Mutex::default() }
+    }
+}
+
+/// What a batch's report did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Report {
+    Taken,
+    /// Reported before (a batch run twice, after a redelivery).
+    Again,
+    /// The experiment was cancelled, or is not this node's.
+    Gone,
 }
 
 impl Experiment {
@@ -101,6 +133,10 @@ impl Experiment {
             elapsed_s: elapsed,
             eta_s,
             threads: self.threads as u64,
+            nodes: self
+                .remote
+                .as_ref()
+                .map_or_else(Vec::new, |r| r.nodes.lock().expect("never poisoned").iter().cloned().collect()),
             links: ExperimentLinks::of(self.id),
         }
     }
@@ -122,8 +158,56 @@ impl Experiment {
         Ok(RunDetail { run, values: self.plan.values_at(p), seed: self.plan.seeds[s], spec, row })
     }
 
-    fn is_running(&self) -> bool {
+    pub(crate) fn is_running(&self) -> bool {
         self.finished.lock().expect("never poisoned").is_none()
+    }
+
+    pub(crate) fn remote(&self) -> Option<&Remote> {
+        self.remote.as_ref()
+    }
+
+    /// Batch `batch`'s rows, as a node of the cluster ran them (runs with
+    /// no row left out), and the vehicle-steps they took.
+    pub(crate) fn report(&self, batch: usize, rows: Vec<RunRow>, steps: u64, node: &str) -> Report {
+        let Some(remote) = &self.remote else { return Report::Gone };
+        if self.cancel.load(Ordering::Acquire) {
+            return Report::Gone;
+        }
+        let runs = self.plan.runs();
+        let (from, to) = (batch * remote.batch, ((batch + 1) * remote.batch).min(runs));
+        let mut reported = remote.reported.lock().expect("never poisoned");
+        match reported.get(batch) {
+            None => return Report::Gone,
+            Some(true) => return Report::Again,
+            Some(false) => {}
+        }
+        {
+            let mut mine = self.rows.lock().expect("never poisoned");
+            for row in rows {
+                let k = row.run as usize;
+                if (from..to).contains(&k) {
+                    mine[k] = Some(row);
+                }
+            }
+        }
+        reported[batch] = true;
+        remote.nodes.lock().expect("never poisoned").insert(node.to_string());
+        self.vehicle_steps.fetch_add(steps, Ordering::Relaxed);
+        let done = self.done.fetch_add(to - from, Ordering::AcqRel) + (to - from);
+        if done >= runs {
+            *self.finished.lock().expect("never poisoned") = Some(Instant::now());
+            tracing::info!(experiment = self.id, runs, "experiment finished on the cluster");
+        }
+        Report::Taken
+    }
+
+    /// Stops it: threads here stop at their next check; an experiment the
+    /// cluster runs ends now.
+    fn cancel(&self) {
+        self.cancel.store(true, Ordering::Release);
+        if self.remote.is_some() {
+            self.finished.lock().expect("never poisoned").get_or_insert_with(Instant::now);
+        }
     }
 
     /// One thread's share: runs taken from the counter until none is left
@@ -143,29 +227,16 @@ impl Experiment {
             if k >= self.plan.runs() || self.cancel.load(Ordering::Acquire) {
                 break;
             }
-            // Each value was checked when the experiment was made; a
-            // combination the model refuses is a run with no row.
-            let world = match self.plan.spec(k, registry).and_then(|spec| registry.build(spec)) {
-                Ok(p) => p.into_world(),
-                Err(e) => {
-                    tracing::error!(experiment = self.id, run = k, error = %e, "an experiment's run did not build");
-                    continue;
-                }
-            };
-            let rules = run::Rules {
-                steps: self.plan.steps(k),
-                settle: self.plan.settle,
-                stop_when_settled: self.plan.stop_when_settled,
-            };
-            let (ended, row) = run::run(world, rules, &self.cancel, &self.vehicle_steps);
+            let outcome = run_one(self.id, &self.plan, k, registry, &self.cancel, &self.vehicle_steps);
             count_cpu();
-            if ended == run::Ended::Cancelled {
-                break;
+            match outcome {
+                Outcome::Cancelled => break,
+                Outcome::Failed => continue,
+                Outcome::Row(row) => {
+                    self.rows.lock().expect("never poisoned")[k] = Some(row);
+                    self.done.fetch_add(1, Ordering::AcqRel);
+                }
             }
-            let (p, s) = self.plan.split(k);
-            let row = RunRow { run: k as u64, values: self.plan.values_at(p), seed: self.plan.seeds[s], ..row };
-            self.rows.lock().expect("never poisoned")[k] = Some(row);
-            self.done.fetch_add(1, Ordering::AcqRel);
         }
         count_cpu();
         if self.threads_left.fetch_sub(1, Ordering::AcqRel) == 1 {
@@ -175,16 +246,63 @@ impl Experiment {
     }
 }
 
+/// What became of one run.
+pub(crate) enum Outcome {
+    Row(RunRow),
+    /// Its world did not build: a run with no row.
+    Failed,
+    Cancelled,
+}
+
+/// Run `k` of `plan` (experiment `id`), its vehicle-steps counted into
+/// `counted` as it goes.
+pub(crate) fn run_one(
+    id: u64,
+    plan: &Plan,
+    k: usize,
+    registry: &Registry,
+    cancel: &AtomicBool,
+    counted: &AtomicU64,
+) -> Outcome {
+    // Each value was checked when the experiment was made; a combination
+    // the model refuses is a run with no row.
+    let world = match plan.spec(k, registry).and_then(|spec| registry.build(spec)) {
+        Ok(p) => p.into_world(),
+        Err(e) => {
+            tracing::error!(experiment = id, run = k, error = %e, "an experiment's run did not build");
+            return Outcome::Failed;
+        }
+    };
+    let rules = run::Rules { steps: plan.steps(k), settle: plan.settle, stop_when_settled: plan.stop_when_settled };
+    let (ended, row) = run::run(world, rules, cancel, counted);
+    if ended == run::Ended::Cancelled {
+        return Outcome::Cancelled;
+    }
+    let (p, s) = plan.split(k);
+    Outcome::Row(RunRow { run: k as u64, values: plan.values_at(p), seed: plan.seeds[s], ..row })
+}
+
 /// The experiments the server holds.
 #[derive(Clone, Default)]
 pub struct Experiments {
     inner: Arc<Mutex<BTreeMap<u64, Arc<Experiment>>>>,
     next_id: Arc<AtomicU64>,
+    /// On a cluster, once it is ready: where the runs go.
+    queue: Arc<std::sync::OnceLock<Queue>>,
 }
 
 impl Experiments {
     fn list_guard(&self) -> std::sync::MutexGuard<'_, BTreeMap<u64, Arc<Experiment>>> {
         self.inner.lock().expect("the experiment list is never poisoned")
+    }
+
+    /// On a cluster, the queue its experiments' runs go through.
+    pub fn queue(&self) -> Option<&Queue> {
+        self.queue.get()
+    }
+
+    pub fn set_queue(&self, queue: Queue) {
+        let _ = self.queue.set(queue);
     }
 
     /// Checks `req` and starts it on `threads` threads (one per core when
@@ -195,46 +313,12 @@ impl Experiments {
         registry: &Registry,
         threads: Option<usize>,
     ) -> Result<Arc<Experiment>, ExperimentError> {
-        let limits = registry.limits().clone();
         let plan = Plan::new(req, registry)?;
         let threads = threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
             .clamp(1, plan.runs().max(1));
-        let exp = {
-            let mut list = self.list_guard();
-            let running = list.values().filter(|e| e.is_running()).count();
-            if running >= limits.max_experiments_running {
-                return Err(ExperimentError::TooManyRunning(running));
-            }
-            if list.len() >= limits.max_experiments_kept {
-                let oldest_done = list.iter().find(|(_, e)| !e.is_running()).map(|(&id, _)| id);
-                match oldest_done {
-                    Some(id) => {
-                        list.remove(&id);
-                    }
-                    None => return Err(ExperimentError::TooManyKept(list.len())),
-                }
-            }
-            let id = self.next_id.fetch_add(1, Ordering::Relaxed) + 1;
-            let created_at_ms = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
-            let runs = plan.runs();
-            let exp = Arc::new(Experiment {
-                id,
-                plan,
-                created_at_ms,
-                started: Instant::now(),
-                threads,
-                next: AtomicUsize::new(0),
-                done: AtomicUsize::new(0),
-                vehicle_steps: AtomicU64::new(0),
-                cancel: AtomicBool::new(false),
-                rows: Mutex::new(vec![None; runs]),
-                finished: Mutex::new(None),
-                threads_left: AtomicUsize::new(threads),
-            });
-            list.insert(id, exp.clone());
-            exp
-        };
+        let id = self.next_id.fetch_add(1, Ordering::Relaxed) + 1;
+        let exp = self.admit(plan, id, threads, None, registry)?;
         for t in 0..threads {
             let (e, r) = (exp.clone(), registry.clone());
             let spawned =
@@ -252,6 +336,80 @@ impl Experiments {
         Ok(exp)
     }
 
+    /// Keeps an experiment the cluster is to run, under the cluster-wide
+    /// `id`; its batches are reported to it as the nodes run them.
+    pub(crate) fn start_remote(
+        &self,
+        plan: Plan,
+        id: u64,
+        remote: Remote,
+        threads: usize,
+        registry: &Registry,
+    ) -> Result<Arc<Experiment>, ExperimentError> {
+        self.admit(plan, id, threads, Some(remote), registry)
+    }
+
+    /// Within the limits, the experiment kept (the oldest finished one
+    /// forgotten to make room).
+    fn admit(
+        &self,
+        plan: Plan,
+        id: u64,
+        threads: usize,
+        remote: Option<Remote>,
+        registry: &Registry,
+    ) -> Result<Arc<Experiment>, ExperimentError> {
+        let limits = registry.limits();
+        let mut list = self.list_guard();
+        let running = list.values().filter(|e| e.is_running()).count();
+        if running >= limits.max_experiments_running {
+            return Err(ExperimentError::TooManyRunning(running));
+        }
+        if list.len() >= limits.max_experiments_kept {
+            let oldest_done = list.iter().find(|(_, e)| !e.is_running()).map(|(&id, _)| id);
+            match oldest_done {
+                Some(id) => {
+                    list.remove(&id);
+                }
+                None => return Err(ExperimentError::TooManyKept(list.len())),
+            }
+        }
+        let created_at_ms = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
+        let runs = plan.runs();
+        let exp = Arc::new(Experiment {
+            id,
+            plan,
+            created_at_ms,
+            started: Instant::now(),
+            threads,
+            next: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+            vehicle_steps: AtomicU64::new(0),
+            cancel: AtomicBool::new(false),
+            rows: Mutex::new(vec![None; runs]),
+            finished: Mutex::new(None),
+            threads_left: AtomicUsize::new(threads),
+            remote,
+        });
+        list.insert(id, exp.clone());
+        Ok(exp)
+    }
+
+    /// Would an experiment be admitted now? (Checked before the cluster
+    /// is asked for an id.)
+    pub(crate) fn has_room(&self, registry: &Registry) -> Result<(), ExperimentError> {
+        let limits = registry.limits();
+        let list = self.list_guard();
+        let running = list.values().filter(|e| e.is_running()).count();
+        if running >= limits.max_experiments_running {
+            return Err(ExperimentError::TooManyRunning(running));
+        }
+        if list.len() >= limits.max_experiments_kept && list.values().all(|e| e.is_running()) {
+            return Err(ExperimentError::TooManyKept(list.len()));
+        }
+        Ok(())
+    }
+
     pub fn get(&self, id: u64) -> Result<Arc<Experiment>, ExperimentError> {
         self.list_guard().get(&id).cloned().ok_or(ExperimentError::NotFound(id))
     }
@@ -266,7 +424,7 @@ impl Experiments {
         let mut list = self.list_guard();
         let e = list.get(&id).cloned().ok_or(ExperimentError::NotFound(id))?;
         if e.is_running() {
-            e.cancel.store(true, Ordering::Release);
+            e.cancel();
             return Ok(Some(e));
         }
         list.remove(&id);
@@ -276,7 +434,7 @@ impl Experiments {
     /// Cancels every running experiment (at shutdown).
     pub fn cancel_all(&self) {
         for e in self.list() {
-            e.cancel.store(true, Ordering::Release);
+            e.cancel();
         }
     }
 }

@@ -10,6 +10,10 @@
 //!   lists, merged; a node that does not answer in time is left out, and
 //!   the response says which in `Formation-Missing-Nodes`.
 //! - `/v1/recordings/{name}` goes to the node that has the file.
+//! - `GET /v1/experiments` is every live node's list, merged; a route
+//!   under `/v1/experiments/{id}` goes to the node that took it (its
+//!   coordinator), and `POST /v1/experiments` stays on this node, which
+//!   coordinates it while the cluster runs its batches.
 //!
 //! Everything else (health, metrics, presets, the dashboard) is this
 //! node's own.
@@ -60,6 +64,21 @@ pub(super) async fn route(State(app): State<App>, req: Request, next: Next) -> R
             }
             match cluster.owner(id).await {
                 Some(node) if node != cluster.node() => forward(&cluster, &node, req).await,
+                _ => next.run(req).await,
+            }
+        }
+        (Method::GET, ["v1", "experiments"]) => merge(&cluster, req, next).await,
+        (_, ["v1", "experiments", id, ..]) => {
+            let Ok(id) = id.parse::<u64>() else { return next.run(req).await };
+            if app.experiments.get(id).is_ok() {
+                return next.run(req).await;
+            }
+            let coordinator = match app.experiments.queue() {
+                Some(q) => q.coordinator(id).await,
+                None => None,
+            };
+            match coordinator {
+                Some(node) if node != cluster.node() && cluster.is_live(&node) => forward(&cluster, &node, req).await,
                 _ => next.run(req).await,
             }
         }
@@ -160,7 +179,7 @@ pub async fn forward(cluster: &Cluster, node: &str, mut req: Request) -> Respons
 /// in the order of `id` (sessions) or `name` (recordings).
 async fn merge(cluster: &Cluster, req: Request, next: Next) -> Response {
     let others: Vec<String> = cluster.nodes().into_iter().map(|r| r.node).filter(|n| n != cluster.node()).collect();
-    let sessions = req.uri().path() == "/v1/sessions";
+    let by_id = matches!(req.uri().path(), "/v1/sessions" | "/v1/experiments");
     let subs: Vec<Request> = others
         .iter()
         .map(|_| {
@@ -208,7 +227,7 @@ async fn merge(cluster: &Cluster, req: Request, next: Next) -> Response {
             None => missing.push(node),
         }
     }
-    if sessions {
+    if by_id {
         all.sort_by_key(|s| s["id"].as_u64().unwrap_or(u64::MAX));
     } else {
         all.sort_by(|a, b| a["name"].as_str().cmp(&b["name"].as_str()));

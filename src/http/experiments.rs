@@ -38,11 +38,24 @@ pub(super) async fn create_experiment(
     State(app): State<App>,
     ApiJson(req): ApiJson<ExperimentRequest>,
 ) -> Result<Response, ApiError> {
-    // Checking builds every grid point's world: off the runtime's threads.
-    let (registry, experiments) = ((*app).clone(), app.experiments.clone());
-    let exp = tokio::task::spawn_blocking(move || experiments.start(req, &registry, None))
-        .await
-        .map_err(|e| ApiError::internal(format!("starting the experiment failed: {e}")))??;
+    let exp = match (app.experiments.queue(), &app.cluster) {
+        (Some(queue), _) => queue.start_experiment(req).await?,
+        // A node whose queue is not made yet would give an id another
+        // node's experiment may have.
+        (None, Some(_)) => {
+            return Err(ApiError::unavailable(
+                ErrorCode::ClusterUnavailable,
+                "this node is still joining the cluster's experiment queue; retry in a moment",
+            ))
+        }
+        (None, None) => {
+            // Checking builds every grid point's world: off the runtime's threads.
+            let (registry, experiments) = ((*app).clone(), app.experiments.clone());
+            tokio::task::spawn_blocking(move || experiments.start(req, &registry, None))
+                .await
+                .map_err(|e| ApiError::internal(format!("starting the experiment failed: {e}")))??
+        }
+    };
     let location = format!("/v1/experiments/{}", exp.id);
     Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(exp.info())).into_response())
 }
@@ -93,7 +106,12 @@ pub(super) async fn experiment_results(
 pub(super) async fn delete_experiment(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<Response, ApiError> {
     match app.experiments.delete(id)? {
         // It was running: cancelled, and kept with the rows it has.
-        Some(cancelled) => Ok((StatusCode::ACCEPTED, Json(cancelled.info())).into_response()),
+        Some(cancelled) => {
+            if let (Some(queue), Some(_)) = (app.experiments.queue(), cancelled.remote()) {
+                queue.cancel(id).await;
+            }
+            Ok((StatusCode::ACCEPTED, Json(cancelled.info())).into_response())
+        }
         None => Ok(StatusCode::NO_CONTENT.into_response()),
     }
 }

@@ -104,6 +104,18 @@ pub fn router(registry: Registry, local_addr: SocketAddr, cluster: Option<crate:
         token.cancelled().await;
         stopping.cancel_all();
     });
+    if let Some(c) = &cluster {
+        let (client, node, experiments, registry) =
+            (c.client().clone(), c.node().to_string(), experiments.clone(), registry.clone());
+        let live = c.clone();
+        tokio::spawn(async move {
+            let is_live = Box::new(move |n: &str| live.is_live(n));
+            match crate::experiments::Queue::start(client, node, experiments.clone(), registry, is_live).await {
+                Ok(q) => experiments.set_queue(q),
+                Err(e) => tracing::error!(error = %e, "no experiments on this node: their queue could not be made"),
+            }
+        });
+    }
     let state = App {
         experiments,
         http_limits: Arc::new(RateLimiter::new(registry.limits().commands_per_second)),
@@ -299,6 +311,9 @@ async fn metrics(State(state): State<App>) -> Response {
     state.render_admission(&mut text);
     if let Some(c) = &state.cluster {
         c.render_metrics(&mut text);
+    }
+    if let Some(q) = state.experiments.queue() {
+        q.render_metrics(&mut text);
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
 }

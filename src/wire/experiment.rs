@@ -118,6 +118,9 @@ pub struct ExperimentInfo {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub eta_s: Option<f64>,
     pub threads: u64,
+    /// On a cluster, the nodes that have run its batches so far.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub nodes: Vec<String>,
     pub links: ExperimentLinks,
 }
 
