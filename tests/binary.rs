@@ -61,6 +61,7 @@ fn help_documents_every_setting() {
         "--nats-cert",
         "--nats-key",
         "--nats-connect-timeout",
+        "--nats-log-mib",
     ] {
         assert!(help.contains(setting), "--help lacks {setting}");
         let env = format!("FORMATION_{}", setting.trim_start_matches("--").replace('-', "_").to_uppercase());
