@@ -28,7 +28,7 @@ const ROW: i64 = 1 << 32;
 /// Reused buffers for finding overlapping body discs: the vehicles sorted
 /// by cell, swept row by row (every read in order, so large worlds stay in
 /// the cache's stride).
-#[derive(Default)]
+#[derive(Clone, Default)]
 pub struct ContactGrid {
     /// The vehicles in the last call's cell order: after they have moved a
     /// little, most are already in place for the next sort.
@@ -114,7 +114,7 @@ impl ContactGrid {
 pub const SKIN: f64 = 1.5;
 
 /// Exact overlapping pairs, step after step, with a reused candidate list.
-#[derive(Default)]
+#[derive(Clone, Default)]
 pub struct ContactTracker {
     grid: ContactGrid,
     reference: Vec<Vec2>,
@@ -161,7 +161,7 @@ impl ContactTracker {
 /// its sum has one order whatever the hash and whichever thread runs it,
 /// and with the push on the contacts read the same rows rather than a
 /// tracker of their own.
-#[derive(Default)]
+#[derive(Clone, Default)]
 pub struct NeighbourList {
     grid: ContactGrid,
     reference: Vec<Vec2>,

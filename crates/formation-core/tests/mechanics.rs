@@ -128,6 +128,65 @@ fn run_with_commands(seed: u64) -> Vec<VehicleState> {
     world.vehicles().to_vec()
 }
 
+/// The commands of a passage run with an obstacle and a moving leader:
+/// what tick `tick` takes before its step.
+fn command_at(world: &mut World, tick: u64) {
+    match tick {
+        500 => world
+            .add_obstacle(ObstacleId(99), ObstacleShape::Circle { center: Vec2::new(-10.0, 5.0), radius: 2.0 })
+            .unwrap(),
+        900 => world.translate_obstacle(ObstacleId(99), Vec2::new(0.0, 10.0)).unwrap(),
+        1200 => world.set_leader_mode(LeaderMode::Velocity { velocity: Vec2::new(0.2, 0.1) }).unwrap(),
+        1500 => world.set_leader_mode(LeaderMode::GoTo { target: Vec2::new(20.0, 0.0), speed: Some(0.3) }).unwrap(),
+        2000 => {
+            world.remove_obstacle(ObstacleId(99)).unwrap();
+        }
+        _ => {}
+    }
+}
+
+#[test]
+fn a_copy_of_a_world_steps_on_bit_for_bit_as_the_original() {
+    let bits = |w: &World| -> Vec<u64> {
+        let m = w.metrics();
+        w.vehicles()
+            .iter()
+            .flat_map(|s| [s.x, s.y, s.theta, s.speed, s.omega])
+            .chain([m.time, m.formation_error_max, m.formation_error_rms])
+            .map(f64::to_bits)
+            .collect()
+    };
+    let mut original = World::new(presets::spec("paper-fig10-passage", 3).unwrap()).unwrap();
+    // Copies made before the obstacle comes, while it is there, and while
+    // the leader moves.
+    let mut copies = Vec::new();
+    for tick in 0..3000u64 {
+        if [0, 700, 1300].contains(&tick) {
+            copies.push((tick, original.clone()));
+        }
+        command_at(&mut original, tick);
+        original.step();
+    }
+    for (start, mut copy) in copies {
+        assert_eq!(copy.tick(), start);
+        for tick in start..3000 {
+            command_at(&mut copy, tick);
+            copy.step();
+        }
+        assert_eq!(copy.tick(), original.tick());
+        assert_eq!(bits(&copy), bits(&original), "the copy made at tick {start}");
+    }
+    // And a copy given another command goes its own way.
+    let mut other = World::new(presets::spec("paper-fig10-passage", 3).unwrap()).unwrap();
+    for tick in 0..3000u64 {
+        if tick != 900 {
+            command_at(&mut other, tick);
+        }
+        other.step();
+    }
+    assert_ne!(bits(&other), bits(&original));
+}
+
 #[test]
 fn the_same_spec_and_commands_give_bit_identical_states() {
     let a = run_with_commands(1);

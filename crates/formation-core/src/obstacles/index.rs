@@ -16,6 +16,7 @@ type CellKey = (i32, i32);
 /// a list that every query checks, so one huge obstacle cannot flood the grid.
 const MAX_CELLS_PER_OBSTACLE: usize = 16_384;
 
+#[derive(Clone)]
 struct Entry {
     id: ObstacleId,
     shape: ObstacleShape,
@@ -30,6 +31,7 @@ struct Entry {
 /// it, so a query is one cell lookup. Moving one obstacle touches only its
 /// own cells. Lists keep insertion order, so queries visit obstacles in a
 /// deterministic order and force sums are bit-reproducible.
+#[derive(Clone)]
 pub struct ObstacleSet {
     slots: Vec<Option<Entry>>,
     free: Vec<u32>,

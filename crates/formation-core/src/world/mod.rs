@@ -33,6 +33,10 @@ pub use views::{Forces, PointIter, Points, VehicleIter, Vehicles};
 /// must carry); what is **derived** from the state after each step, for
 /// the next step and for readers; and **scratch**, which means nothing
 /// between steps and is kept only so that a step allocates nothing.
+///
+/// A clone is a copy of all three: it steps on bit for bit as the
+/// original does.
+#[derive(Clone)]
 pub struct World {
     // ----- State -----
     params: SimParameters,
