@@ -36,18 +36,6 @@ pub struct Plan {
     vehicles: u64,
     steps: u64,
     points: usize,
-    /// Each seed's complete spec, as JSON, once a run of it was made (up
-    /// to [`SEEDED_CACHE_BYTES`]): a run is then one world built, not two.
-    seeded: std::sync::Mutex<SeededCache>,
-}
-
-/// The most bytes of seeds' complete specs a plan keeps.
-const SEEDED_CACHE_BYTES: usize = 64 << 20;
-
-#[derive(Debug, Default)]
-struct SeededCache {
-    specs: std::collections::HashMap<usize, std::sync::Arc<Value>>,
-    bytes: usize,
 }
 
 fn invalid(field: impl Into<String>, message: impl Into<String>) -> RegistryError {
@@ -214,7 +202,6 @@ impl Plan {
             vehicles,
             steps: (until / dt).round().max(1.0) as u64,
             points: points as usize,
-            seeded: Default::default(),
         };
         let total = plan.vehicle_steps();
         if total > limits.max_experiment_vehicle_steps {
@@ -279,29 +266,12 @@ impl Plan {
     /// seed's complete spec with its grid point's values.
     pub fn spec(&self, k: usize, registry: &Registry) -> Result<SessionSpec, RegistryError> {
         let (p, s) = self.split(k);
-        let mut spec = Value::clone(&*self.seeded(s, registry)?);
+        let seeded = registry.build(SessionSpec { seed: Some(self.seeds[s]), ..self.base.clone() })?;
+        let mut spec = serde_json::to_value(seeded.spec()).expect("specs serialise");
         for (key, v) in self.values_at(p) {
             set(&mut spec, &key, v);
         }
         serde_json::from_value(spec).map_err(|e| invalid("vary", format!("run {k} does not fit its spec: {e}")))
-    }
-}
-
-impl Plan {
-    /// Seed `s`'s complete spec, as JSON.
-    fn seeded(&self, s: usize, registry: &Registry) -> Result<std::sync::Arc<Value>, RegistryError> {
-        if let Some(v) = self.seeded.lock().expect("never poisoned").specs.get(&s) {
-            return Ok(v.clone());
-        }
-        let seeded = registry.build(SessionSpec { seed: Some(self.seeds[s]), ..self.base.clone() })?;
-        let text = serde_json::to_string(seeded.spec()).expect("specs serialise");
-        let value = std::sync::Arc::new(serde_json::from_str::<Value>(&text).expect("a spec's JSON reads back"));
-        let mut cache = self.seeded.lock().expect("never poisoned");
-        if cache.bytes + text.len() <= SEEDED_CACHE_BYTES {
-            cache.bytes += text.len();
-            cache.specs.insert(s, value.clone());
-        }
-        Ok(value)
     }
 }
 
