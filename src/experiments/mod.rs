@@ -282,6 +282,23 @@ pub(crate) fn run_one(
     Outcome::Row(RunRow { run: k as u64, values: plan.values_at(p), seed: plan.seeds[s], ..row })
 }
 
+/// Whether the limits leave room for one more experiment in `list`, and
+/// the finished one to forget for it, if one must be.
+fn room(list: &BTreeMap<u64, Arc<Experiment>>, registry: &Registry) -> Result<Option<u64>, ExperimentError> {
+    let limits = registry.limits();
+    let running = list.values().filter(|e| e.is_running()).count();
+    if running >= limits.max_experiments_running {
+        return Err(ExperimentError::TooManyRunning(running));
+    }
+    if list.len() < limits.max_experiments_kept {
+        return Ok(None);
+    }
+    match list.iter().find(|(_, e)| !e.is_running()) {
+        Some((&id, _)) => Ok(Some(id)),
+        None => Err(ExperimentError::TooManyKept(list.len())),
+    }
+}
+
 /// The experiments the server holds.
 #[derive(Clone, Default)]
 pub struct Experiments {
@@ -336,22 +353,10 @@ impl Experiments {
         Ok(exp)
     }
 
-    /// Keeps an experiment the cluster is to run, under the cluster-wide
-    /// `id`; its batches are reported to it as the nodes run them.
-    pub(crate) fn start_remote(
-        &self,
-        plan: Plan,
-        id: u64,
-        remote: Remote,
-        threads: usize,
-        registry: &Registry,
-    ) -> Result<Arc<Experiment>, ExperimentError> {
-        self.admit(plan, id, threads, Some(remote), registry)
-    }
-
     /// Within the limits, the experiment kept (the oldest finished one
-    /// forgotten to make room).
-    fn admit(
+    /// forgotten to make room). With `remote`, the cluster runs it under
+    /// its cluster-wide `id`, and its batches are reported to it.
+    pub(crate) fn admit(
         &self,
         plan: Plan,
         id: u64,
@@ -359,20 +364,9 @@ impl Experiments {
         remote: Option<Remote>,
         registry: &Registry,
     ) -> Result<Arc<Experiment>, ExperimentError> {
-        let limits = registry.limits();
         let mut list = self.list_guard();
-        let running = list.values().filter(|e| e.is_running()).count();
-        if running >= limits.max_experiments_running {
-            return Err(ExperimentError::TooManyRunning(running));
-        }
-        if list.len() >= limits.max_experiments_kept {
-            let oldest_done = list.iter().find(|(_, e)| !e.is_running()).map(|(&id, _)| id);
-            match oldest_done {
-                Some(id) => {
-                    list.remove(&id);
-                }
-                None => return Err(ExperimentError::TooManyKept(list.len())),
-            }
+        if let Some(oldest_done) = room(&list, registry)? {
+            list.remove(&oldest_done);
         }
         let created_at_ms = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
         let runs = plan.runs();
@@ -398,16 +392,7 @@ impl Experiments {
     /// Would an experiment be admitted now? (Checked before the cluster
     /// is asked for an id.)
     pub(crate) fn has_room(&self, registry: &Registry) -> Result<(), ExperimentError> {
-        let limits = registry.limits();
-        let list = self.list_guard();
-        let running = list.values().filter(|e| e.is_running()).count();
-        if running >= limits.max_experiments_running {
-            return Err(ExperimentError::TooManyRunning(running));
-        }
-        if list.len() >= limits.max_experiments_kept && list.values().all(|e| e.is_running()) {
-            return Err(ExperimentError::TooManyKept(list.len()));
-        }
-        Ok(())
+        room(&self.list_guard(), registry).map(|_| ())
     }
 
     pub fn get(&self, id: u64) -> Result<Arc<Experiment>, ExperimentError> {

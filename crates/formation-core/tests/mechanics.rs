@@ -110,19 +110,7 @@ fn rk4_error_falls_at_fourth_order() {
 fn run_with_commands(seed: u64) -> Vec<VehicleState> {
     let mut world = World::new(presets::spec("paper-fig10-passage", seed).unwrap()).unwrap();
     for tick in 0..3000 {
-        match tick {
-            500 => world
-                .add_obstacle(ObstacleId(99), ObstacleShape::Circle { center: Vec2::new(-10.0, 5.0), radius: 2.0 })
-                .unwrap(),
-            900 => world.translate_obstacle(ObstacleId(99), Vec2::new(0.0, 10.0)).unwrap(),
-            1200 => world.set_leader_mode(LeaderMode::Velocity { velocity: Vec2::new(0.2, 0.1) }).unwrap(),
-            1203 => world.set_leader_mode(LeaderMode::Velocity { velocity: Vec2::new(0.2, 0.1) }).unwrap(),
-            1500 => world.set_leader_mode(LeaderMode::GoTo { target: Vec2::new(20.0, 0.0), speed: Some(0.3) }).unwrap(),
-            2000 => {
-                world.remove_obstacle(ObstacleId(99)).unwrap();
-            }
-            _ => {}
-        }
+        command_at(&mut world, tick);
         world.step();
     }
     world.vehicles().to_vec()
@@ -136,7 +124,8 @@ fn command_at(world: &mut World, tick: u64) {
             .add_obstacle(ObstacleId(99), ObstacleShape::Circle { center: Vec2::new(-10.0, 5.0), radius: 2.0 })
             .unwrap(),
         900 => world.translate_obstacle(ObstacleId(99), Vec2::new(0.0, 10.0)).unwrap(),
-        1200 => world.set_leader_mode(LeaderMode::Velocity { velocity: Vec2::new(0.2, 0.1) }).unwrap(),
+        // Given twice, as a client may.
+        1200 | 1203 => world.set_leader_mode(LeaderMode::Velocity { velocity: Vec2::new(0.2, 0.1) }).unwrap(),
         1500 => world.set_leader_mode(LeaderMode::GoTo { target: Vec2::new(20.0, 0.0), speed: Some(0.3) }).unwrap(),
         2000 => {
             world.remove_obstacle(ObstacleId(99)).unwrap();

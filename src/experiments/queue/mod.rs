@@ -283,7 +283,7 @@ impl Queue {
         let batch = batch_size(&plan);
         let batches = plan.runs().div_ceil(batch);
         let remote = Remote::new(request, batch, batches);
-        let exp = inner.experiments.start_remote(plan, id, remote, inner.threads, &inner.registry)?;
+        let exp = inner.experiments.admit(plan, id, inner.threads, Some(remote), &inner.registry)?;
         if let Err(e) = self.enqueue(id, batch, exp.plan().runs()).await {
             exp.cancel();
             self.purge(id).await;
