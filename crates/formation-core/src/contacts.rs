@@ -273,6 +273,33 @@ impl NeighbourList {
     }
 }
 
+// What each structure holds on the heap, for `World::heap_bytes`.
+impl ContactGrid {
+    pub(crate) fn heap_bytes(&self) -> usize {
+        crate::world::size::vec(&self.order)
+            + crate::world::size::vec(&self.entries)
+            + crate::world::size::vec(&self.runs)
+    }
+}
+
+impl ContactTracker {
+    pub(crate) fn heap_bytes(&self) -> usize {
+        self.grid.heap_bytes() + crate::world::size::vec(&self.reference) + crate::world::size::vec(&self.candidates)
+    }
+}
+
+impl NeighbourList {
+    pub(crate) fn heap_bytes(&self) -> usize {
+        self.grid.heap_bytes()
+            + crate::world::size::vec(&self.reference)
+            + crate::world::size::vec(&self.row_start)
+            + crate::world::size::vec(&self.others)
+            + crate::world::size::vec(&self.pairs)
+            + crate::world::size::vec(&self.cursor)
+            + crate::world::size::vec(&self.unsorted)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

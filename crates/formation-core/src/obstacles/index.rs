@@ -289,3 +289,19 @@ impl ObstacleSet {
         }
     }
 }
+
+impl ObstacleSet {
+    /// What the set holds on the heap, for `World::heap_bytes`.
+    pub(crate) fn heap_bytes(&self) -> usize {
+        use crate::world::size::{btree, hash_map, shape, vec};
+        let entries: usize = self.slots.iter().flatten().map(|e| shape(&e.shape) * 2 + vec(&e.cells)).sum();
+        let cells: usize = self.grid.values().map(vec).sum();
+        vec(&self.slots)
+            + entries
+            + vec(&self.free)
+            + btree(&self.by_id)
+            + hash_map(&self.grid)
+            + cells
+            + vec(&self.large)
+    }
+}

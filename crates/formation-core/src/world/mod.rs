@@ -3,6 +3,7 @@
 //! gains; each is validated first and either applies whole or not at all.
 
 mod sensing;
+pub(crate) mod size;
 mod spec;
 mod step;
 mod views;
