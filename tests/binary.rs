@@ -62,6 +62,8 @@ fn help_documents_every_setting() {
         "--nats-key",
         "--nats-connect-timeout",
         "--nats-log-mib",
+        "--history-mib",
+        "--history-total-mib",
     ] {
         assert!(help.contains(setting), "--help lacks {setting}");
         let env = format!("FORMATION_{}", setting.trim_start_matches("--").replace('-', "_").to_uppercase());

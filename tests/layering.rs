@@ -183,11 +183,12 @@ fn the_service_rooms_use_only_the_rooms_below_them() {
 /// wheel ticks actors, and an actor parks itself on the wheel.
 fn session_layer(file: &str) -> u32 {
     match file {
-        "command" | "decimation" | "sink" | "background" | "shares" => 0,
-        "shared" => 1,
-        "actor" | "wheel" => 2,
-        "handle" | "advance" => 3,
-        "mod" => 4,
+        "history" => 0,
+        "command" | "decimation" | "sink" | "background" | "shares" => 1,
+        "shared" => 2,
+        "actor" | "wheel" => 3,
+        "handle" | "advance" | "rewind" => 4,
+        "mod" => 5,
         other => {
             panic!("a file of session/ the layering does not know: {other}; give it its layer in tests/layering.rs")
         }

@@ -49,6 +49,8 @@ pub struct StartInfo {
     /// How far each handle point is ahead of its axle.
     pub handle_distance: f64,
     pub vehicles: usize,
+    /// The session and tick a fork started from.
+    pub origin: Option<crate::wire::ForkOrigin>,
 }
 
 impl StartInfo {
@@ -73,6 +75,7 @@ impl StartInfo {
             body_radius: world.params().vehicle.body_radius,
             handle_distance: world.params().vehicle.handle_distance,
             vehicles: world.len(),
+            origin: None,
         }
     }
 }
@@ -201,6 +204,11 @@ impl Encoder {
         mut emit: impl FnMut(Channel, u64, &[u8]) -> Result<(), E>,
     ) -> Result<(), E> {
         self.track_obstacles(&e.event);
+        if let EventWire::Seeked { .. } = e.event {
+            // Back in sim time, on in log time: a player's timeline stays in
+            // order, and what follows the seek follows it.
+            self.start_ns = self.last_log_time.saturating_sub((e.sim_time.max(0.0) * 1e9) as u64);
+        }
         let log_time = self.log_time(e.sim_time);
         if !self.wanted[Channel::Events as usize] && !self.wanted[Channel::Log as usize] {
             return Ok(());
@@ -221,6 +229,14 @@ impl Encoder {
             EventWire::ObstacleRemoved { id } => {
                 self.obstacles.retain(|o| o.id() != Some(*id));
                 self.deletions.push(scene::obstacle_entity_id(*id));
+            }
+            EventWire::Seeked { obstacles, .. } => {
+                for gone in self.obstacles.iter().filter_map(ObstacleWire::id) {
+                    if !obstacles.iter().any(|o| o.id() == Some(gone)) {
+                        self.deletions.push(scene::obstacle_entity_id(gone));
+                    }
+                }
+                self.obstacles.clone_from(obstacles);
             }
             _ => return,
         }

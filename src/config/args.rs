@@ -97,6 +97,12 @@ pub struct ServeArgs {
     /// Largest HTTP request body, bytes [default: 4194304].
     #[arg(help_heading = "Limits", long, env = "FORMATION_MAX_BODY_BYTES")]
     pub max_body_bytes: Option<usize>,
+    /// Memory one session's past (keyframes of its world, its commands) may hold, MiB; 0 keeps no past [default: 64].
+    #[arg(help_heading = "History", long, env = "FORMATION_HISTORY_MIB")]
+    pub history_mib: Option<f64>,
+    /// Memory the pasts of all sessions may hold together, MiB [default: 2048].
+    #[arg(help_heading = "History", long, env = "FORMATION_HISTORY_TOTAL_MIB")]
+    pub history_total_mib: Option<f64>,
     /// Admit every new session, recording and viewer, however busy the server is.
     #[arg(help_heading = "Admission", long, num_args = 0..=1, default_missing_value = "true", env = "FORMATION_NO_ADMISSION")]
     pub no_admission: Option<bool>,

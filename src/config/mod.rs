@@ -11,6 +11,7 @@ mod admission;
 mod args;
 mod auth;
 mod cluster;
+mod history;
 mod limits;
 mod network;
 mod recording;
@@ -18,6 +19,7 @@ mod recording;
 pub use args::ServeArgs;
 pub use auth::{Auth, Role, MIN_TOKEN_CHARS};
 pub use cluster::{check_node_name, ClusterConfig, MAX_NODE_NAME};
+pub use history::HistorySettings;
 pub use limits::{check_name, Limits, MIN_REAL_TIME_FACTOR};
 pub use network::{ConnectionLimits, TlsFiles, DEFAULT_ORIGINS};
 /// Everything the server needs to run.
@@ -76,6 +78,8 @@ pub struct Config {
     /// When new sessions, recordings and viewers are refused for want of
     /// headroom.
     pub admission: crate::admission::AdmissionConfig,
+    /// How much of its past each session keeps, and all of them together.
+    pub history: HistorySettings,
 }
 
 /// The most threads `step_threads` may name.
@@ -107,6 +111,7 @@ impl Default for Config {
             tls: None,
             cluster: None,
             admission: crate::admission::AdmissionConfig::default(),
+            history: HistorySettings::default(),
         }
     }
 }
@@ -241,6 +246,7 @@ impl ServeArgs {
             auto_tokens_file: a.auto_tokens_file.clone().filter(|p| !p.as_os_str().is_empty()),
             recorder: recording::checked(a)?,
             admission: admission::checked(a)?,
+            history: history::checked(a)?,
         })
     }
 }

@@ -162,6 +162,9 @@ mod tests {
         assert_eq!(required(&M::POST, "/v1/sessions/3/obstacles"), Some(Role::Operator));
         assert_eq!(required(&M::DELETE, "/v1/sessions/3/obstacles/1"), Some(Role::Operator));
         assert_eq!(required(&M::POST, "/v1/sessions"), Some(Role::Admin));
+        assert_eq!(required(&M::GET, "/v1/sessions/3/history"), Some(Role::Viewer));
+        assert_eq!(required(&M::POST, "/v1/sessions/3/seek"), Some(Role::Operator));
+        assert_eq!(required(&M::POST, "/v1/sessions/3/fork"), Some(Role::Operator));
         assert_eq!(required(&M::DELETE, "/v1/sessions/3"), Some(Role::Admin));
         assert_eq!(required(&M::DELETE, "/v1/recordings/x.mcap"), Some(Role::Admin));
         assert_eq!(required(&M::POST, "/v1/experiments"), Some(Role::Operator));

@@ -36,6 +36,7 @@ pub fn session_info(e: &Entry) -> SessionInfo {
         recording: e.recording.as_ref().map(|r| r.lock().expect("the recording status is never poisoned").clone()),
         links: crate::wire::SessionLinks::of(s.id()),
         node: e.node.as_deref().map(str::to_string),
+        fork: e.start.origin,
     }
 }
 

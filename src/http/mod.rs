@@ -19,6 +19,7 @@ mod error;
 mod experiments;
 mod foxglove;
 mod guard;
+mod history;
 mod ratelimit;
 mod recordings;
 mod sessions;
@@ -46,6 +47,7 @@ use crate::registry::Registry;
 use crate::wire::{ErrorCode, Health, PresetDetail, PresetSummary};
 use error::{ApiPath, ApiQuery};
 use experiments::*;
+use history::{fork, get_history, seek};
 use ratelimit::RateLimiter;
 use recordings::{delete_recording, download_recording, list_recordings};
 use sessions::*;
@@ -148,6 +150,9 @@ pub fn router(registry: Registry, local_addr: SocketAddr, cluster: Option<crate:
         )
         .route("/v1/sessions/{id}/obstacles/{obstacle_id}/move", post(move_obstacle))
         .route("/v1/sessions/{id}/fault", post(fault))
+        .route("/v1/sessions/{id}/history", get(get_history))
+        .route("/v1/sessions/{id}/seek", post(seek))
+        .route("/v1/sessions/{id}/fork", post(fork))
         .route("/v1/sessions/{id}/ws", get(ws::upgrade))
         .route("/v1/sessions/{id}/foxglove", get(foxglove::upgrade))
         .route("/v1/experiments", get(list_experiments).post(create_experiment))
@@ -309,6 +314,7 @@ fn capacity(state: &App) -> crate::wire::Capacity {
 async fn metrics(State(state): State<App>) -> Response {
     let mut text = state.telemetry().render(state.session_counts(), state.recorder_stats());
     state.render_admission(&mut text);
+    state.history_budget().render(&mut text);
     if let Some(c) = &state.cluster {
         c.render_metrics(&mut text);
     }

@@ -6,7 +6,6 @@ use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::Deserialize;
 
 use formation_core::ObstacleId;
 
@@ -16,7 +15,7 @@ use super::App;
 use crate::session::{Applied, Source};
 use crate::wire::{
     AdvanceRequest, AdvanceResult, CommandResult, ErrorCode, LeaderModeWire, LeaderOut, MoveObstacle, ObstacleWire,
-    SessionInfo, SessionPatch, SessionSpec, SessionStatus, StateFrame,
+    SessionInfo, SessionPatch, SessionSpec, SessionStatus, StateFrame, StateQueryWire,
 };
 
 pub(super) async fn create_session(
@@ -88,13 +87,6 @@ pub(super) async fn advance(
     Ok(Json(app.get(id)?.session.advance(advance, Source::Http).await?))
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub(super) struct StateQuery {
-    #[serde(default)]
-    forces: bool,
-}
-
 fn over(status: SessionStatus) -> bool {
     matches!(status, SessionStatus::Failed | SessionStatus::Ended)
 }
@@ -102,9 +94,12 @@ fn over(status: SessionStatus) -> bool {
 pub(super) async fn get_state(
     State(app): State<App>,
     ApiPath(id): ApiPath<u64>,
-    ApiQuery(q): ApiQuery<StateQuery>,
+    ApiQuery(q): ApiQuery<StateQueryWire>,
 ) -> Result<Response, ApiError> {
     let e = app.get(id)?;
+    if let Some(tick) = q.tick {
+        return Ok(Json(e.session.state_at(tick, q.forces).await?).into_response());
+    }
     let snap = e.hub.snapshot();
     if over(snap.status) {
         // The last state the hub holds; its forces are there only if some

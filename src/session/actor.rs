@@ -15,6 +15,7 @@ use formation_core::{ObstacleError, ObstacleId, World};
 
 use super::background;
 use super::command::{Command, Reply, Request};
+use super::history::{History, HistoryConfig};
 use super::shared::Shared;
 use super::wheel::{Leave, Slot};
 use super::{
@@ -46,7 +47,7 @@ pub(super) struct Actor {
     step_nanos: u128,
     steps_timed: u64,
     /// When the next tick is due.
-    deadline: Instant,
+    pub(super) deadline: Instant,
     sinks: Vec<Box<dyn Sink>>,
     /// What each sink said to the last offer (reused).
     wants: Vec<Option<Want>>,
@@ -57,6 +58,8 @@ pub(super) struct Actor {
     fault_next_tick: bool,
     /// The obstacles as last published, listed again only once they change.
     obstacles: crate::wire::Obstacles,
+    /// The session's past, unless it keeps none.
+    pub(super) history: Option<History>,
 }
 
 impl Actor {
@@ -70,8 +73,11 @@ impl Actor {
         telemetry: Arc<Telemetry>,
         sinks: Vec<Box<dyn Sink>>,
         tracker: TaskTracker,
+        history: Option<HistoryConfig>,
+        command_seq: u64,
     ) -> Self {
         let obstacles = crate::wire::Obstacles::of(world.obstacles());
+        let history = history.map(|h| History::new(h, &world, pacing, command_seq));
         Actor {
             shared,
             world,
@@ -79,7 +85,7 @@ impl Actor {
             limits,
             late_threshold,
             telemetry,
-            command_seq: 0,
+            command_seq,
             event_seq: 0,
             timing: TimingWire::default(),
             step_nanos: 0,
@@ -90,12 +96,8 @@ impl Actor {
             tracker,
             fault_next_tick: false,
             obstacles,
+            history,
         }
-    }
-
-    /// Counts on from `command_seq` commands (a session restored from its log).
-    pub(super) fn resume_count(&mut self, command_seq: u64) {
-        self.command_seq = command_seq;
     }
 
     pub(super) async fn run(mut self, mut rx: mpsc::Receiver<Request>, slot: Arc<Slot>) {
@@ -196,6 +198,9 @@ impl Actor {
         if !self.world.events().is_empty() {
             self.sim_events();
         }
+        if let Some(h) = &mut self.history {
+            h.after_step(&self.world, self.pacing, self.command_seq);
+        }
         self.offer(Moment::Step);
     }
 
@@ -259,13 +264,20 @@ impl Actor {
     }
 
     pub(super) fn emit(&mut self, source: Source, event: EventWire) {
+        self.emit_with(source, event, None);
+    }
+
+    /// [`Actor::emit`]; a command's event goes to the history too, with
+    /// the pacing it leaves where the event does not say.
+    pub(super) fn emit_with(&mut self, source: Source, event: EventWire, pacing: Option<Pacing>) {
         self.event_seq += 1;
-        if !self.sinks.iter().any(|s| s.wants_events()) {
+        let logged = source != Source::Sim && self.history.is_some();
+        if !logged && !self.sinks.iter().any(|s| s.wants_events()) {
             return;
         }
         // What happened in the last step took effect at its tick; commands
         // take effect at the next.
-        let tick = if event.is_from_step() { self.world.tick() } else { self.world.tick() + 1 };
+        let tick = if event.is_of_this_tick() { self.world.tick() } else { self.world.tick() + 1 };
         let msg = Arc::new(EventMessage {
             seq: self.event_seq,
             tick,
@@ -273,6 +285,9 @@ impl Actor {
             source: source.name(),
             event,
         });
+        if let Some(h) = self.history.as_mut().filter(|_| logged) {
+            h.command(self.command_seq, msg.clone(), pacing);
+        }
         for sink in self.sinks.iter_mut().filter(|s| s.wants_events()) {
             sink.event(&msg);
         }
@@ -296,12 +311,12 @@ impl Actor {
         );
     }
 
-    fn applied(&mut self) -> Applied {
+    pub(super) fn applied(&mut self) -> Applied {
         self.command_seq += 1;
         Applied { tick: self.world.tick() + 1, command_seq: self.command_seq }
     }
 
-    fn answer<T>(&self, reply: Reply<T>, out: Result<T, SessionError>, source: Source) {
+    pub(super) fn answer<T>(&self, reply: Reply<T>, out: Result<T, SessionError>, source: Source) {
         self.shared.set_obstacles(self.world.obstacles().len());
         if let Err(e) = &out {
             self.telemetry.command_errors.inc();
@@ -388,6 +403,17 @@ impl Actor {
                     event_seq: self.event_seq,
                 };
                 let _ = reply.send(Ok(Box::new(d)));
+            }
+            Command::Past(tick, reply) => {
+                let _ = reply.send(self.past(tick).map(Box::new));
+            }
+            Command::History(reply) => {
+                let _ = reply.send(Ok(Box::new(self.history_wire())));
+            }
+            Command::Seek(tick, reply) => {
+                let (me, out) = self.seek(tick, source).await;
+                self = me;
+                self.answer(reply, out, source);
             }
             // A paced session fails in its next tick, where a bug in
             // stepping would strike (on its wheel); any other at once.
@@ -495,7 +521,8 @@ impl Actor {
     }
 }
 
-fn obstacle_error(field: &str, e: ObstacleError) -> SessionError {
+/// A core refusal of an obstacle command, its field under `field`.
+pub fn obstacle_error(field: &str, e: ObstacleError) -> SessionError {
     match e {
         ObstacleError::Invalid { field: f, message } => SessionError::invalid(format!("{field}.{f}"), message),
         ObstacleError::DuplicateId(id) => SessionError::ObstacleExists { field: format!("{field}.id"), id: id.0 },

@@ -6,8 +6,11 @@ use tokio::sync::oneshot;
 
 use formation_core::{GainsChange, LeaderMode, LeaderParametersChange, ObstacleId, ObstacleShape, Vec2};
 
+use super::history::Past;
 use super::SessionError;
-use crate::wire::{AdvanceResult, GainsPatch, LeaderLimitsPatch, LeaderOut, ObstacleWire, StateFrame};
+use crate::wire::{
+    AdvanceResult, GainsPatch, HistoryWire, LeaderLimitsPatch, LeaderOut, ObstacleWire, SeekResult, StateFrame,
+};
 
 /// Where a command came from, for the event log.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -105,6 +108,11 @@ pub(super) enum Command {
     Obstacles(Reply<Vec<ObstacleWire>>),
     Leader(Reply<LeaderOut>),
     Describe(Reply<Box<Described>>),
+    /// The way to the state of a past tick (stepped off the session's task).
+    Past(u64, Reply<Box<Past>>),
+    History(Reply<Box<HistoryWire>>),
+    /// Go back to a past tick and on from there.
+    Seek(u64, Reply<SeekResult>),
     /// Panic inside the session task (fault injection, for tests).
     Fault,
     /// End the session (sent when its cancellation token fires).
@@ -116,7 +124,13 @@ impl Command {
     pub(super) fn mutates(&self) -> bool {
         !matches!(
             self,
-            Command::State(..) | Command::Obstacles(_) | Command::Leader(_) | Command::Describe(_) | Command::Stop
+            Command::State(..)
+                | Command::Obstacles(_)
+                | Command::Leader(_)
+                | Command::Describe(_)
+                | Command::Past(..)
+                | Command::History(_)
+                | Command::Stop
         )
     }
 }

@@ -13,12 +13,14 @@ use tokio_util::task::TaskTracker;
 use formation_core::{LeaderMode, ObstacleId, ObstacleShape, Vec2, World};
 
 use super::actor::Actor;
+use super::background;
 use super::command::{Command, Reply, Request};
+use super::history::{HistoryConfig, Reached};
 use super::shared::Shared;
 use super::wheel::Wheels;
 use super::{AdvanceOrder, Applied, Described, Failure, Pacing, SessionError, SessionLimits, Sink, Source, Update};
 use crate::telemetry::Telemetry;
-use crate::wire::{AdvanceResult, LeaderOut, ObstacleWire, SessionSpec, StateFrame};
+use crate::wire::{AdvanceResult, HistoryWire, LeaderOut, ObstacleWire, SeekResult, SessionSpec, StateFrame};
 
 /// Commands waiting for a session beyond this are refused as busy.
 const COMMAND_QUEUE: usize = 256;
@@ -160,6 +162,30 @@ impl SessionHandle {
         self.ask(Source::Ws, Command::Describe).await
     }
 
+    /// The session's world as it was at a past `tick` (within its
+    /// history's horizon), with its pacing and command count then; stepped
+    /// to on a bulk thread, so the session ticks on meanwhile.
+    pub async fn past(&self, tick: u64) -> Result<Reached, SessionError> {
+        let past = self.ask(Source::Http, |r| Command::Past(tick, r)).await?;
+        background::run(move || past.run()).await
+    }
+
+    /// The state of a past `tick`, bit for bit the one the session had.
+    pub async fn state_at(&self, tick: u64, forces: bool) -> Result<Box<StateFrame>, SessionError> {
+        let r = self.past(tick).await?;
+        Ok(Box::new(StateFrame::capture(self.shared.id, &r.world, r.command_seq, r.pacing.paused, forces)))
+    }
+
+    /// How far back the session's past reaches, and the commands in it.
+    pub async fn history(&self) -> Result<Box<HistoryWire>, SessionError> {
+        self.ask(Source::Http, Command::History).await
+    }
+
+    /// Takes the session back to `tick`, to go on from there.
+    pub async fn seek(&self, tick: u64, source: Source) -> Result<SeekResult, SessionError> {
+        self.ask(source, |r| Command::Seek(tick, r)).await
+    }
+
     /// Makes the session's task panic (fault injection); returns once it has.
     pub async fn fault(&self) {
         if self.shared.commands.try_send(Request { command: Command::Fault, source: Source::Http }).is_ok() {
@@ -188,6 +214,8 @@ pub struct NewSession {
     /// Commands the session took before (0 for a new one; a session
     /// restored from its log goes on counting).
     pub command_seq: u64,
+    /// How it keeps its past; `None` keeps none.
+    pub history: Option<HistoryConfig>,
 }
 
 /// Starts the session's task with its sinks, and a supervisor that marks
@@ -202,7 +230,7 @@ pub fn spawn(
     tracker: &TaskTracker,
     wheels: &Wheels,
 ) -> SessionHandle {
-    let NewSession { id, name, preset, spec, world, pacing, limits, late_threshold, command_seq } = new;
+    let NewSession { id, name, preset, spec, world, pacing, limits, late_threshold, command_seq, history } = new;
     let (tx, rx) = mpsc::channel(COMMAND_QUEUE);
     let inner = Arc::new(Shared {
         id,
@@ -235,9 +263,18 @@ pub fn spawn(
         });
     }
     let hooks: Vec<_> = sinks.iter().filter_map(|s| s.on_failure()).collect();
-    let mut actor =
-        Actor::new(inner.clone(), world, pacing, limits, late_threshold, telemetry.clone(), sinks, tracker.clone());
-    actor.resume_count(command_seq);
+    let actor = Actor::new(
+        inner.clone(),
+        world,
+        pacing,
+        limits,
+        late_threshold,
+        telemetry.clone(),
+        sinks,
+        tracker.clone(),
+        history,
+        command_seq,
+    );
     let task = tokio::spawn(actor.run(rx, wheels.place()));
     let supervised = inner.clone();
     tracker.spawn(async move {

@@ -15,6 +15,8 @@
 //! - `background`: the threads unthrottled sessions and advances step on.
 //! - `wheel`: the tasks that tick paced sessions, all those due in one wake-up.
 //! - `shares`: the runner that steps one large world on several cores.
+//! - `history`: keyframes and the command log, within budgets; a past state.
+//! - `rewind`: the actor's side of the past: a past state's way, a seek.
 
 mod actor;
 mod advance;
@@ -22,14 +24,18 @@ pub mod background;
 mod command;
 mod decimation;
 mod handle;
+pub mod history;
+mod rewind;
 mod shared;
 mod shares;
 mod sink;
 mod wheel;
 
+pub use actor::obstacle_error;
 pub use command::{Advance, AdvanceOrder, Applied, Described, Source, Update};
 pub use decimation::Decimation;
 pub use handle::{spawn, NewSession, SessionHandle};
+pub use history::{HistoryBudget, HistoryConfig, Reached};
 pub use shares::StepShares;
 pub use sink::{Failure, FailureHook, Moment, Offer, Published, Sink, Want};
 pub use wheel::Wheels;

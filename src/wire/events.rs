@@ -42,6 +42,8 @@ pub enum EventWire {
     },
     Paused,
     Resumed,
+    /// A paused session stepped `steps` times; its tick is the last one
+    /// it stepped to, whose state it is part of.
     Advanced {
         steps: u64,
     },
@@ -72,6 +74,16 @@ pub enum EventWire {
         to_tick: u64,
         states: u64,
         events: u64,
+    },
+    /// The session went back to `to_tick` (`POST .../seek`) from
+    /// `from_tick`, dropping the commands it had taken after it; the
+    /// states from `to_tick` on are of the new course, and `obstacles` are
+    /// the obstacles it has again.
+    Seeked {
+        from_tick: u64,
+        to_tick: u64,
+        commands_dropped: u64,
+        obstacles: Vec<ObstacleWire>,
     },
     SessionEnded {
         reason: String,
@@ -104,6 +116,13 @@ impl EventWire {
                 | EventWire::LeaderArrived { .. }
                 | EventWire::TeleopTimedOut
         )
+    }
+
+    /// Whether it belongs to the tick the session is at when it happens
+    /// (what a step reported, an advance's end) rather than the next one
+    /// (a command, which the next step is the first to show).
+    pub fn is_of_this_tick(&self) -> bool {
+        self.is_from_step() || matches!(self, EventWire::Advanced { .. })
     }
 
     pub fn contact(kind: &ContactKind) -> Self {

@@ -50,6 +50,10 @@ pub struct SessionInfo {
     /// alone. Every node serves every session, whichever runs it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub node: Option<String>,
+    /// The session and tick a fork started from; absent for a session
+    /// made from a spec.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fork: Option<ForkOrigin>,
 }
 
 /// A session's streams, as paths on this server (`ws://HOST` + path).

@@ -42,6 +42,8 @@ fn request_schema(g: &mut SchemaGenerator, method: &str, path: &str) -> Option<V
             schema::<ObstacleWire>(g)
         }
         ("post", "/v1/sessions/{id}/obstacles/{obstacle_id}/move") => schema::<MoveObstacle>(g),
+        ("post", "/v1/sessions/{id}/seek") => schema::<crate::wire::SeekRequest>(g),
+        ("post", "/v1/sessions/{id}/fork") => schema::<crate::wire::ForkRequest>(g),
         ("post", "/v1/experiments") => schema::<crate::wire::ExperimentRequest>(g),
         ("post", "/v1/experiments/{id}/runs/{run}/session") => schema::<crate::wire::RunSessionRequest>(g),
         _ => return None,
@@ -75,7 +77,11 @@ fn response_schema(g: &mut SchemaGenerator, method: &str, path: &str) -> Option<
         ("get", "/v1/experiments/{id}/results") => schema::<crate::wire::ExperimentResults>(g),
         ("get", "/v1/experiments/{id}/runs/{run}") => schema::<crate::wire::RunDetail>(g),
         ("post", "/v1/experiments/{id}/runs/{run}/session") => schema::<SessionInfo>(g),
-        ("post", "/v1/sessions") | ("get" | "patch", "/v1/sessions/{id}") => schema::<SessionInfo>(g),
+        ("post", "/v1/sessions") | ("get" | "patch", "/v1/sessions/{id}") | ("post", "/v1/sessions/{id}/fork") => {
+            schema::<SessionInfo>(g)
+        }
+        ("get", "/v1/sessions/{id}/history") => schema::<crate::wire::HistoryWire>(g),
+        ("post", "/v1/sessions/{id}/seek") => schema::<crate::wire::SeekResult>(g),
         ("post", "/v1/sessions/{id}/advance") => schema::<AdvanceResult>(g),
         ("get", "/v1/sessions/{id}/state") => schema::<StateFrame>(g),
         ("get", "/v1/sessions/{id}/leader") => schema::<LeaderOut>(g),

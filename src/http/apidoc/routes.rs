@@ -43,6 +43,12 @@ fn example_experiment() -> Value {
         "until": 200
     })
 }
+fn example_seek() -> Value {
+    json!({ "tick": 0 })
+}
+fn example_fork() -> Value {
+    json!({ "tick": 0, "name": "what if the links were stiffer", "gains": { "k_iv": 0.5 } })
+}
 fn example_move() -> Value {
     json!({ "by": { "x": 1.0, "y": -0.5 } })
 }
@@ -116,7 +122,37 @@ pub const ROUTES: &[Route] = &[
         ok: 200,
         errors: &[404, 409, 503],
         example: None,
-        query: &[("forces", "boolean", "Include each vehicle's force breakdown (default false)")],
+        query: &[
+            ("forces", "boolean", "Include each vehicle's force breakdown (default false)"),
+            ("tick", "integer", "A past tick within the session's history (`GET .../history`): its state bit for bit as the session had it; the latest when absent"),
+        ],
+    },
+    Route {
+        method: "get",
+        path: "/v1/sessions/{id}/history",
+        summary: "How far back the session's past reaches: first and last tick, keyframes, budget, and every command since with its tick",
+        ok: 200,
+        errors: &[404, 409, 503],
+        example: None,
+        query: &[],
+    },
+    Route {
+        method: "post",
+        path: "/v1/sessions/{id}/seek",
+        summary: "Take the session back to a past tick to go on from there; the commands after it are dropped (an event says so)",
+        ok: 200,
+        errors: &[404, 409, 422, 503],
+        example: Some(example_seek),
+        query: &[],
+    },
+    Route {
+        method: "post",
+        path: "/v1/sessions/{id}/fork",
+        summary: "A new session from the exact state at a past tick, with changes applied at that tick (as PATCH, PUT .../leader and the obstacle routes); without them it goes on bit for bit as the original did",
+        ok: 201,
+        errors: &[404, 409, 422, 503],
+        example: Some(example_fork),
+        query: &[],
     },
     Route { method: "get", path: "/v1/sessions/{id}/leader", summary: "The virtual leader now", ok: 200, errors: &[404], example: None, query: &[] },
     Route {

@@ -230,6 +230,11 @@ pub(super) fn open_part(cfg: &RecorderConfig, start: &StartInfo, part: u32) -> R
     if let Some(n) = &start.name {
         meta.insert("name".to_string(), n.clone());
     }
+    // A fork starts from its parent's state at a tick, not from its spec.
+    if let Some(o) = &start.origin {
+        meta.insert("forked_from_session".to_string(), o.parent.to_string());
+        meta.insert("forked_at_tick".to_string(), o.tick.to_string());
+    }
     // The metadata first: written after the schemas and channels, it would
     // close a chunk holding only those, a chunk without messages or message
     // indexes, which players refuse.

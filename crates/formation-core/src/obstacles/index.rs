@@ -68,6 +68,12 @@ impl ObstacleSet {
         self.changes
     }
 
+    /// Counts changes on from past `after`: the set stands in for one
+    /// that had counted that far, and readers tell sets apart by the count.
+    pub(crate) fn count_on_from(&mut self, after: u64) {
+        self.changes = self.changes.max(after) + 1;
+    }
+
     /// How many obstacles there are.
     pub fn len(&self) -> usize {
         self.by_id.len()

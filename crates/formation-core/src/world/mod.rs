@@ -381,6 +381,15 @@ impl World {
         Ok(shape)
     }
 
+    /// Makes the obstacles' count of changes go on from past `after`, for a
+    /// copy of an earlier state put back in the place of a later world
+    /// that had counted to `after`: a reader that tells obstacle sets apart
+    /// by their count then never takes the earlier set for a later one.
+    /// Nothing a step computes depends on the count.
+    pub fn renumber_obstacle_changes(&mut self, after: u64) {
+        self.obstacles.count_on_from(after);
+    }
+
     /// Lets `runner` run a large world's step in shares at once (none to
     /// step on the caller's thread alone). Worlds of fewer than 16,384
     /// vehicles are stepped whole whatever it says. The results are the

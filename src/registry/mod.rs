@@ -15,13 +15,15 @@ use tokio_util::task::TaskTracker;
 
 use formation_core::{presets, World};
 
-use crate::admission::{Admission, Cost, Door, Reading, Refusal, Totals, SAMPLE_EVERY};
+use crate::admission::{Admission, Door, Refusal};
 use crate::config::{check_name, Config, Limits};
 use crate::session::{self, NewSession, Pacing, Published, SessionError, SessionHandle, Sink};
 use crate::sinks::hub::Hub;
 use crate::sinks::recorder::{RecorderPool, RecordingsFolder, StartInfo};
 use crate::telemetry::{RecorderStats, SessionCounts, Telemetry};
 use crate::wire::{self, RecordingStatus, SessionSpec, SessionStatus, StateFrame, TimingWire};
+
+mod door;
 
 /// Why the registry refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -79,6 +81,8 @@ pub struct Prepared {
     rate_hz: f64,
     real_time_factor: f64,
     command_seq: u64,
+    /// Where a fork came from.
+    origin: Option<wire::ForkOrigin>,
 }
 
 impl Prepared {
@@ -102,7 +106,15 @@ impl Prepared {
             name,
             preset,
             command_seq,
+            origin: None,
         }
+    }
+
+    /// A fork of a session: `world` is the parent's at `origin.tick`, and
+    /// `full` the parent's spec with the fork's name and recording.
+    pub fn forked(world: World, full: SessionSpec, pacing: Pacing, origin: wire::ForkOrigin) -> Prepared {
+        let name = full.name.clone();
+        Prepared { origin: Some(origin), ..Prepared::restored(world, full, pacing, name, 0) }
     }
 
     /// The complete spec: what the session reports and a replay starts from.
@@ -149,6 +161,8 @@ struct Shared {
     shares: Option<Arc<dyn formation_core::Parallel>>,
     /// Who may come in.
     admission: Admission,
+    /// The memory all sessions' pasts share.
+    history: Arc<session::HistoryBudget>,
 }
 
 impl Registry {
@@ -181,9 +195,15 @@ impl Registry {
                     config.admission.clone(),
                     std::thread::available_parallelism().map_or(1, |n| n.get()),
                 ),
+                history: Arc::new(session::HistoryBudget::new(config.history.total_bytes)),
                 config,
             }),
         }
+    }
+
+    /// The memory all sessions' pasts share, and what they hold of it.
+    pub fn history_budget(&self) -> &Arc<session::HistoryBudget> {
+        &self.inner.history
     }
 
     pub fn config(&self) -> &Config {
@@ -253,8 +273,7 @@ impl Registry {
     /// session with its sinks. Nothing is created when it fails.
     pub fn create_session(&self, spec: SessionSpec) -> Result<Entry, RegistryError> {
         let prepared = self.prepare(spec)?;
-        let id = self.inner.next_id.fetch_add(1, Ordering::Relaxed);
-        self.start(prepared, id)
+        self.start(prepared, self.next_id())
     }
 
     /// The first half of [`Registry::create_session`]: the spec checked
@@ -327,90 +346,27 @@ impl Registry {
         full.unthrottled = Some(pacing.unthrottled);
         full.paused = Some(pacing.paused);
         full.record = Some(self.inner.recorders.is_some() && spec.record != Some(false));
-        Ok(Prepared { world, full, pacing, name, preset: spec.preset, rate_hz, real_time_factor, command_seq: 0 })
+        Ok(Prepared {
+            world,
+            full,
+            pacing,
+            name,
+            preset: spec.preset,
+            rate_hz,
+            real_time_factor,
+            command_seq: 0,
+            origin: None,
+        })
     }
 
-    /// What a new session is expected to cost: its paced vehicle-steps a
-    /// second (none when unthrottled: bulk work takes what is left), and
-    /// the vehicle-states a second its recording writes. A paused session
-    /// costs nothing until it is resumed, and resuming is not refused.
-    fn cost_of(&self, world: &World, pacing: &Pacing, recorded: bool) -> Cost {
-        if pacing.paused {
-            return Cost::default();
-        }
-        let n = world.len() as f64;
-        let per_wall_second = pacing.real_time_factor;
-        let record_hz = match (&self.inner.config.recorder, recorded) {
-            (Some(r), true) => r.rate_hz.min(pacing.rate_hz),
-            _ => 0.0,
-        };
-        Cost {
-            vehicle_steps: if pacing.unthrottled { 0.0 } else { n * pacing.rate_hz * per_wall_second },
-            recorded_vehicle_states: n * record_hz * per_wall_second,
-        }
+    /// Whether the server records sessions.
+    pub fn records(&self) -> bool {
+        self.inner.recorders.is_some()
     }
 
-    /// The writers and the share of their room for states taken now.
-    fn writers_now(&self) -> (usize, f64) {
-        self.inner.recorders.as_ref().map_or((0, 0.0), |p| (p.writers(), p.backlog()))
-    }
-
-    /// Lets a newcomer of `cost` in through `door`, or refuses it (and
-    /// counts the refusal).
-    pub fn admit(&self, door: Door, cost: Cost) -> Result<(), RegistryError> {
-        let (writers, backlog) = self.writers_now();
-        self.inner.admission.admit(door, cost, writers, backlog).map_err(RegistryError::OverCapacity)
-    }
-
-    /// Whether a newcomer would be let in now, and the last reading.
-    pub fn capacity(&self) -> (Result<(), Refusal>, Reading) {
-        let (writers, backlog) = self.writers_now();
-        (self.inner.admission.open(writers, backlog), self.inner.admission.reading())
-    }
-
-    /// Who may come in.
-    pub fn admission(&self) -> &Admission {
-        &self.inner.admission
-    }
-
-    /// The admission's reading, thresholds and refusals for `/metrics`.
-    pub fn render_admission(&self, out: &mut String) {
-        let (writers, backlog) = self.writers_now();
-        self.inner.admission.render(out, writers, backlog);
-    }
-
-    /// Measures the headroom every [`SAMPLE_EVERY`] until shutdown.
-    pub fn spawn_admission_sampler(&self) {
-        let me = self.clone();
-        let token = self.inner.shutdown.clone();
-        self.inner.tracker.spawn(async move {
-            let mut every = tokio::time::interval(SAMPLE_EVERY);
-            every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-            loop {
-                tokio::select! {
-                    _ = token.cancelled() => break,
-                    _ = every.tick() => me.sample_admission(),
-                }
-            }
-        });
-    }
-
-    fn sample_admission(&self) {
-        let t = &self.inner.telemetry;
-        let pool = self.inner.recorders.as_ref();
-        let stat = |f: fn(&RecorderStats) -> u64| pool.map_or(0, |p| f(p.stats()));
-        let totals = Totals {
-            process_cpu: crate::os::process_cpu_time(),
-            bulk_cpu: session::background::cpu_time(),
-            paced_vehicle_steps: t.paced_vehicle_steps.get(),
-            lateness_buckets: t.tick_lateness.buckets(),
-            lateness_bounds: t.tick_lateness.bounds(),
-            writer_busy: Duration::from_nanos(stat(|s| s.writer_busy_nanos.get())),
-            writers: pool.map_or(0, RecorderPool::writers),
-            recorded_vehicle_states: stat(|s| s.vehicle_states.get()),
-            states_dropped: stat(|s| s.states_dropped.get()),
-        };
-        self.inner.admission.observe(Instant::now(), totals);
+    /// A new session id of this server's.
+    pub fn next_id(&self) -> u64 {
+        self.inner.next_id.fetch_add(1, Ordering::Relaxed)
     }
 
     /// Whether a prepared session fits beside the sessions there are now
@@ -459,7 +415,8 @@ impl Registry {
     /// [`Registry::start`] with more sinks beside the hub and the recorder
     /// (a cluster's journal).
     pub fn start_with(&self, prepared: Prepared, id: u64, extra: Vec<Box<dyn Sink>>) -> Result<Entry, RegistryError> {
-        let Prepared { mut world, full, pacing, name, preset, rate_hz, real_time_factor, command_seq } = prepared;
+        let Prepared { mut world, full, pacing, name, preset, rate_hz, real_time_factor, command_seq, origin } =
+            prepared;
         world.set_parallel(self.inner.shares.clone());
         let limits = &self.inner.config.limits;
         let mut sessions = self.sessions();
@@ -482,7 +439,8 @@ impl Registry {
         let mut recording = None;
         let start_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
         let spec_json = serde_json::to_string(&full).expect("specs serialise");
-        let start = Arc::new(StartInfo::for_world(&world, id, name.clone(), spec_json, start_ns));
+        let start =
+            Arc::new(StartInfo { origin, ..StartInfo::for_world(&world, id, name.clone(), spec_json, start_ns) });
         if let (Some(pool), Some(true)) = (&self.inner.recorders, full.record) {
             let recorder = pool.start((*start).clone());
             recording = Some(recorder.status.clone());
@@ -501,6 +459,10 @@ impl Registry {
             limits: limits.session(),
             late_threshold: self.inner.config.late_tick_threshold,
             command_seq,
+            history: (self.inner.config.history.session_bytes > 0).then(|| session::HistoryConfig {
+                session_bytes: self.inner.config.history.session_bytes,
+                budget: self.inner.history.clone(),
+            }),
         };
         let handle = session::spawn(
             new,
