@@ -31,7 +31,7 @@ def formation(server: Server, *args: str, check: bool = True) -> subprocess.Comp
 
 def test_help_for_every_subcommand(server: Server) -> None:
     top = formation(server, "--help").stdout
-    subcommands = ["presets", "sessions", "create", "rm", "watch", "teleop", "plot", "recordings", "download", "sweep"]
+    subcommands = ["presets", "sessions", "create", "fork", "rm", "watch", "teleop", "plot", "recordings", "download", "sweep"]
     for name in subcommands:
         assert name in top
         out = formation(server, name, "--help").stdout
@@ -54,6 +54,18 @@ def test_presets_sessions_create_and_rm(server: Server, client: Client) -> None:
     assert {sid, int(quiet)}.isdisjoint({s.id for s in client.sessions()})
     # --url after the command, too.
     assert "paper-fig6-diamond" in subprocess.run([*COMMAND, "presets", "--url", server.url], capture_output=True, text=True, timeout=60).stdout
+
+
+def test_fork_a_session_at_a_past_tick(server: Server, client: Client) -> None:
+    s = client.create("paper-fig6-diamond", paused=True, record=False)
+    s.advance(steps=100)
+    out = formation(server, "fork", str(s.id), "50", "--gain", "k_vl=0.03", "--name", "stiffer", "--paused", "true").stdout
+    assert out.startswith("session ") and f"a fork of {s.id} at tick 50" in out
+    fid = int(out.split()[1].rstrip(":"))
+    f = client.session(fid)
+    assert (f.info().name, f.info().tick, f.gains()["k_vl"]) == ("stiffer", 50, 0.03)
+    r = formation(server, "fork", str(s.id), "500", check=False)
+    assert r.returncode != 0 and "tick" in r.stderr
 
 
 def test_bad_input_says_which_field(server: Server) -> None:

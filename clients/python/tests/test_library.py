@@ -247,3 +247,31 @@ def test_an_experiment_returns_its_table_and_a_run_reopens_as_a_session(client: 
     with pytest.raises(FormationError) as bad:
         client.experiment("paper-fig8b-triangle", vary={"params.gains.k_nope": [1]})
     assert bad.value.status == 422 and bad.value.field == "vary.params.gains.k_nope"
+
+
+def test_a_past_state_a_seek_a_fork_and_both_side_by_side(client: Client) -> None:
+    s = client.create("paper-fig10-passage", paused=True, rate_hz=50, record=False)
+    s.advance(steps=1000)
+    then = s.state()
+    s.move_obstacle(1, 0.0, 3.0)
+    s.advance(steps=1000)
+    # Bit for bit the state the session had at tick 1000.
+    assert s.state(tick=1000) == then
+    h = s.history()
+    assert (h.enabled, h.first_tick, h.last_tick) == (True, 0, 2000)
+    assert [c["event"]["kind"] for c in h.commands] == ["advanced", "obstacle_moved", "advanced"]
+    # A fork at 1000 without the move goes another way than the original.
+    f = s.fork(1000, name="no move", obstacles={"move": [{"id": 1, "by": {"x": 0.0, "y": -3.0}}]})
+    assert f.info().fork is not None and f.info().fork.parent == s.id
+    f.advance(steps=1000)
+    both = f.compare(s, every=250)
+    assert list(both.ticks) == [1000, 1250, 1500, 1750, 2000]
+    assert both.difference.shape == (5, 12)
+    assert both.difference[0].max() == 0.0
+    # Back to 1000: the move and the advance after it are dropped.
+    r = s.seek(1000)
+    assert (r.from_tick, r.to_tick, r.commands_dropped) == (2000, 1000, 2)
+    assert s.state().vehicles == then.vehicles
+    with pytest.raises(FormationError) as e:
+        s.state(tick=5000)
+    assert e.value.field == "tick"

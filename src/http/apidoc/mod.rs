@@ -138,7 +138,7 @@ fn path_parameter(name: &str) -> Value {
 /// The schema of a query parameter.
 fn query_parameter(name: &str, ty: &str, l: &Limits) -> Value {
     match name {
-        "seed" => json!({ "type": "integer", "minimum": 0, "maximum": u64::MAX }),
+        "seed" | "tick" => json!({ "type": "integer", "minimum": 0, "maximum": u64::MAX }),
         "frame_rate_hz" => json!({ "type": "number", "exclusiveMinimum": 0, "maximum": l.max_frame_rate_hz }),
         "encoding" => json!({ "type": "string", "enum": ["json", "binary"] }),
         "format" => json!({ "type": "string", "enum": ["json", "csv"] }),

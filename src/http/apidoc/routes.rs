@@ -120,7 +120,7 @@ pub const ROUTES: &[Route] = &[
         path: "/v1/sessions/{id}/state",
         summary: "The state of every vehicle, the leader and the metrics",
         ok: 200,
-        errors: &[404, 409, 503],
+        errors: &[404, 409, 422, 503],
         example: None,
         query: &[
             ("forces", "boolean", "Include each vehicle's force breakdown (default false)"),

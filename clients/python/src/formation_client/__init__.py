@@ -13,17 +13,18 @@ commands over its WebSocket, recordings, trajectories and parameter sweeps.
 See docs/python.md in the repository.
 """
 
-from .arrays import StateArrays, Trajectory
+from .arrays import Comparison, StateArrays, Trajectory
 from .client import Client, Session
 from .errors import Disconnected, FormationError
 from .experiment import SweepResult, settle_time, sweep, trajectory
 from .experiments import Experiment
-from .models import Ack, AdvanceResult, Health, Leader, Metrics, PresetSummary, Recording, SessionInfo, State, Vehicle
+from .models import Ack, AdvanceResult, ForkOrigin, Health, History, Leader, Metrics, PresetSummary, Recording, SeekResult, SessionInfo, State, Vehicle
 from .stream import AsyncStream, Stream
 
 __all__ = [
-    "Ack", "AdvanceResult", "AsyncStream", "Client", "Disconnected", "Experiment", "FormationError", "Health", "Leader", "Metrics",
-    "PresetSummary", "Recording", "Session", "SessionInfo", "State", "StateArrays", "Stream", "SweepResult", "Trajectory",
+    "Ack", "AdvanceResult", "AsyncStream", "Client", "Comparison", "Disconnected", "Experiment", "ForkOrigin", "FormationError",
+    "Health", "History", "Leader", "Metrics", "PresetSummary", "Recording", "SeekResult", "Session", "SessionInfo", "State",
+    "StateArrays", "Stream", "SweepResult", "Trajectory",
     "Vehicle", "settle_time", "sweep", "trajectory",
 ]
 __version__ = "0.1.0"

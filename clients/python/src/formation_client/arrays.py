@@ -101,3 +101,23 @@ class Trajectory:
 
     def __len__(self) -> int:
         return len(self.times)
+
+
+class Comparison:
+    """Two sessions' states at the same ticks (``Session.compare``): ``a``
+    and ``b`` are their :class:`Trajectory`, aligned row by row on
+    ``ticks``; ``difference`` is how far apart each vehicle is, ``(T, n)``."""
+
+    def __init__(self, ticks: Sequence[int], a: Sequence["State"], b: Sequence["State"]):
+        self.ticks = np.array(list(ticks), dtype=np.int64)
+        self.a = Trajectory.of(a)
+        self.b = Trajectory.of(b)
+
+    @property
+    def difference(self) -> np.ndarray:
+        if self.a.positions.shape != self.b.positions.shape:
+            raise ValueError("the two sessions have different numbers of vehicles")
+        return np.linalg.norm(self.a.positions - self.b.positions, axis=-1)
+
+    def __len__(self) -> int:
+        return len(self.ticks)

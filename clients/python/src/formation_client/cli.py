@@ -76,6 +76,28 @@ def cmd_create(c: Client, a: argparse.Namespace) -> None:
     print(info.id if a.quiet else f"session {info.id}: {info.status}, {info.vehicles} vehicles at {info.rate_hz:g} Hz × {info.real_time_factor:g}\n  ws       {ws}\n  foxglove {foxglove}")
 
 
+def cmd_fork(c: Client, a: argparse.Namespace) -> None:
+    changes: Dict[str, Any] = {}
+    if a.name:
+        changes["name"] = a.name
+    if a.paused is not None:
+        changes["paused"] = a.paused == "true"
+    gains: Dict[str, Any] = {}
+    for item in a.gain or []:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"formation: --gain takes key=value, got {item!r}")
+        gains[key] = _value(text)
+    if gains:
+        changes["gains"] = gains
+    if a.move:
+        changes["obstacles"] = {"move": [{"id": int(i), "by": {"x": float(dx), "y": float(dy)}} for i, dx, dy in a.move]}
+    f = Session(c, a.id).fork(a.tick, **changes)
+    info = f.last_info
+    assert info is not None
+    print(info.id if a.quiet else f"session {info.id}: a fork of {a.id} at tick {a.tick}, {info.status}")
+
+
 def cmd_rm(c: Client, a: argparse.Namespace) -> None:
     for id in a.ids:
         c.delete(id)
@@ -332,6 +354,14 @@ def parser() -> argparse.ArgumentParser:
     sp.add_argument("preset", nargs="?", help="a preset's name (see `formation presets`)")
     sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="an override: seed=3, rate_hz=20, paused=true, k_vl=0.02, params.vehicle.body_radius=0.3 (repeatable)")
     sp.add_argument("--spec", help="a JSON spec file (GET /v1/presets/NAME gives one to start from)")
+    sp.add_argument("-q", "--quiet", action="store_true", help="print only the new session's id")
+    sp = add("fork", cmd_fork, "a new session from a session's exact state at a past tick, with changes")
+    sp.add_argument("id", type=int)
+    sp.add_argument("tick", type=int, help="a tick within the session's history")
+    sp.add_argument("--name", help="the fork's name (default: fork of NAME at tick TICK)")
+    sp.add_argument("--gain", action="append", metavar="KEY=VALUE", help="a gain changed at the tick: k_vl=0.02 (repeatable)")
+    sp.add_argument("--move", action="append", nargs=3, metavar=("OBSTACLE", "DX", "DY"), help="move an obstacle at the tick (repeatable)")
+    sp.add_argument("--paused", choices=["true", "false"], help="paused or running (default: as the session is now)")
     sp.add_argument("-q", "--quiet", action="store_true", help="print only the new session's id")
     sp = add("rm", cmd_rm, "delete sessions")
     sp.add_argument("ids", nargs="+", type=int, metavar="ID")

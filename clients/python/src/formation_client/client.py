@@ -16,7 +16,7 @@ from urllib.parse import quote
 import httpx
 
 from .errors import FormationError
-from .models import AdvanceResult, Health, Leader, Metrics, PresetSummary, Recording, SessionInfo, State, build
+from .models import AdvanceResult, Health, History, Leader, Metrics, PresetSummary, Recording, SeekResult, SessionInfo, State, build
 
 if TYPE_CHECKING:  # pragma: no cover
     from .experiments import Experiment
@@ -263,8 +263,54 @@ class Session:
     def metrics(self) -> Metrics:
         return self.info().metrics
 
-    def state(self) -> State:
-        return build(State, self.client.request("GET", self._path("/state")))
+    def state(self, tick: Optional[int] = None, forces: bool = False) -> State:
+        """The state now, or of a past ``tick`` within the session's
+        history: bit for bit the state the session had then."""
+        params: Dict[str, Any] = {}
+        if tick is not None:
+            params["tick"] = int(tick)
+        if forces:
+            params["forces"] = "true"
+        return build(State, self.client.request("GET", self._path("/state"), params=params or None))
+
+    # -- the past ---------------------------------------------------------
+
+    def history(self) -> History:
+        """How far back the session's past reaches, its keyframes and the
+        commands it took since."""
+        return build(History, self.client.request("GET", self._path("/history")))
+
+    def seek(self, tick: int) -> SeekResult:
+        """Takes the session back to ``tick`` to go on from there; the
+        commands after it are dropped."""
+        return build(SeekResult, self.client.request("POST", self._path("/seek"), {"tick": int(tick)}))
+
+    def fork(self, tick: int, **changes: Any) -> "Session":
+        """A new session from the exact state at ``tick``, with ``changes``
+        applied at that tick: ``name``, ``paused``, ``rate_hz``,
+        ``real_time_factor``, ``gains={...}``, ``leader_limits={...}``,
+        ``leader={...}`` (a leader mode) and ``obstacles={"add": [...],
+        "replace": [...], "move": [{"id", "by"}], "remove": [ids]}``.
+        Without changes it goes on bit for bit as this one did."""
+        info = build(SessionInfo, self.client.request("POST", self._path("/fork"), {"tick": int(tick), **changes}))
+        s = Session(self.client, info.id)
+        s.last_info = info
+        return s
+
+    def compare(self, other: "Session", every: int = 1, ticks: Optional[Iterable[int]] = None):  # -> Comparison
+        """This session's and ``other``'s states at the same ticks (a fork
+        and its parent, say): every ``every`` ticks over the span both
+        histories hold, or at ``ticks``. See :class:`Comparison`."""
+        from .arrays import Comparison
+
+        if ticks is None:
+            a, b = self.history(), other.history()
+            first, last = max(a.first_tick, b.first_tick), min(a.last_tick, b.last_tick)
+            if first > last:
+                raise ValueError(f"the two histories share no tick ({a.first_tick}-{a.last_tick} and {b.first_tick}-{b.last_tick})")
+            ticks = range(first, last + 1, max(1, int(every)))
+        ticks = list(ticks)
+        return Comparison(ticks, [self.state(tick=t) for t in ticks], [other.state(tick=t) for t in ticks])
 
     def arrays(self):  # -> StateArrays
         """The state's vehicles as numpy arrays (positions, headings,

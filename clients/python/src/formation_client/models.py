@@ -65,6 +65,14 @@ class RecordingStatus:
 
 
 @dataclass(frozen=True)
+class ForkOrigin:
+    """The session and tick a fork started from (``ForkOrigin``)."""
+
+    parent: int
+    tick: int
+
+
+@dataclass(frozen=True)
 class SessionInfo:
     """A session's status, settings and metrics (``SessionInfo``)."""
 
@@ -88,6 +96,8 @@ class SessionInfo:
     recording: Optional[RecordingStatus] = None
     #: The node of the cluster that runs it; None on a server that runs alone.
     node: Optional[str] = None
+    #: Where a fork came from; None for a session made from a spec.
+    fork: Optional[ForkOrigin] = None
 
 
 @dataclass(frozen=True)
@@ -234,6 +244,45 @@ class Ack:
     result: Optional[Any] = None
 
 
+@dataclass(frozen=True)
+class Keyframe:
+    """A kept copy of a session's world (``KeyframeWire``)."""
+
+    tick: int
+    sim_time: float
+
+
+@dataclass(frozen=True)
+class History:
+    """How far back a session's past reaches (``HistoryWire``): any tick
+    from ``first_tick`` to ``last_tick`` can be had with
+    ``Session.state(tick=...)``. ``commands`` are the events the commands
+    made, each with the tick that first shows it."""
+
+    enabled: bool
+    first_tick: int
+    first_time: float
+    last_tick: int
+    last_time: float
+    keyframe_every: int
+    keyframes: List[Keyframe]
+    bytes: int
+    budget_bytes: int
+    keyframes_thinned: int
+    keyframes_dropped: int
+    commands: List[Dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class SeekResult:
+    """What a seek did (``SeekResult``)."""
+
+    from_tick: int
+    to_tick: int
+    commands_dropped: int
+    command_seq: int
+
+
 if typing.TYPE_CHECKING:  # pragma: no cover
     from .arrays import StateArrays
 
@@ -304,6 +353,10 @@ SCHEMAS = {
     Health: "Health",
     Capacity: "Capacity",
     Ack: "Ack",
+    ForkOrigin: "ForkOrigin",
+    Keyframe: "KeyframeWire",
+    History: "HistoryWire",
+    SeekResult: "SeekResult",
 }
 #: Fields of ours that the server does not send.
 CLIENT_ONLY = {State: {"skipped"}}
