@@ -101,6 +101,12 @@ async fn a_past_state_is_the_state_the_session_had_then_commands_and_all() {
         let past = state(&srv, id, &format!("?tick={tick}&forces=true")).await;
         assert_eq!(&past, s, "the state of tick {tick}");
     }
+    // With the obstacles of then: the first move had not happened at 250.
+    let then = state(&srv, id, "?tick=250&obstacles=true").await;
+    let later = state(&srv, id, "?tick=251&obstacles=true").await;
+    assert_eq!(then["obstacles"][0]["center"]["x"], 33.5, "{}", then["obstacles"]);
+    assert_eq!(later["obstacles"][0]["center"]["x"], 33.6, "{}", later["obstacles"]);
+    assert_eq!(state(&srv, id, "?obstacles=true").await["obstacles"].as_array().unwrap().len(), 11);
     // Between two states seen, a tick no one asked for then: one step on
     // from the state before it, as the session stepped.
     let mid = state(&srv, id, "?tick=1234").await;
@@ -267,10 +273,10 @@ async fn the_budget_moves_the_horizon_and_no_budget_keeps_no_past() {
     assert!(h["keyframes_dropped"].as_u64().unwrap() > 0, "{h}");
     let first = h["first_tick"].as_u64().unwrap();
     assert!(first > 0, "{h}");
-    // Keyframes stay at most four intervals apart.
+    // Keyframes stay at most three intervals apart.
     let ticks: Vec<u64> = h["keyframes"].as_array().unwrap().iter().map(|k| k["tick"].as_u64().unwrap()).collect();
     let every = h["keyframe_every"].as_u64().unwrap();
-    assert!(ticks.windows(2).all(|w| w[1] - w[0] <= 4 * every), "{ticks:?}");
+    assert!(ticks.windows(2).all(|w| w[1] - w[0] <= 3 * every), "{ticks:?}");
     assert_eq!(state(&srv, id, &format!("?tick={first}")).await["tick"], first);
     let (status, v) = srv.call("GET", &format!("/v1/sessions/{id}/state?tick={}", first - 1), None).await;
     assert_eq!(status, 422, "{v}");

@@ -370,3 +370,55 @@ async fn the_dashboard_runs_an_experiment_and_opens_a_run() {
     assert_eq!(session["status"], "paused", "{session}");
     assert_eq!(session["name"], format!("experiment {id}, run 4"));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboards_timeline_shows_the_past_forks_and_seeks() {
+    let srv = TestServer::start(test_config()).await;
+    let id = srv.create(serde_json::json!({ "preset": "paper-fig10-passage", "paused": true, "record": false })).await;
+    let (status, _) =
+        srv.call("POST", &format!("/v1/sessions/{id}/advance"), Some(serde_json::json!({ "steps": 300 }))).await;
+    assert_eq!(status, 200);
+    let by = serde_json::json!({ "by": { "x": 0.0, "y": 2.0 } });
+    assert_eq!(srv.call("POST", &format!("/v1/sessions/{id}/obstacles/1/move"), Some(by)).await.0, 200);
+    assert_eq!(
+        srv.call("POST", &format!("/v1/sessions/{id}/advance"), Some(serde_json::json!({ "steps": 300 }))).await.0,
+        200
+    );
+
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/dashboard_history.cjs");
+    let mut cmd = tokio::process::Command::new("node");
+    cmd.arg(&script).arg(srv.url("/")).arg(id.to_string()).arg("150").kill_on_drop(true);
+    let out = tokio::time::timeout(Duration::from_secs(120), cmd.output())
+        .await
+        .expect("within 2 minutes")
+        .expect("node runs");
+    assert!(out.status.success(), "the browser run failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: Value =
+        serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
+    println!("{report}");
+    assert_eq!(report["page_errors"], serde_json::json!([]));
+    // The timeline spans the history, the move marked on it.
+    assert_eq!(report["slider"], serde_json::json!({ "min": 0, "max": 600, "value": 600 }));
+    assert_eq!(report["marks"], serde_json::json!(["tick 301: obstacle moved"]));
+    // Tick 150 drawn as the server has it, with obstacle 1 where it was then.
+    let past = srv.get(&format!("/v1/sessions/{id}/state?tick=150&obstacles=true")).await;
+    let drawn = report["drawn"]["vehicles"].as_array().unwrap();
+    let vehicles = past["vehicles"].as_array().unwrap();
+    assert_eq!(drawn.len(), vehicles.len());
+    for (d, v) in drawn.iter().zip(vehicles) {
+        assert_eq!((d[0].as_f64(), d[1].as_f64()), (v["x"].as_f64(), v["y"].as_f64()));
+    }
+    assert_eq!(report["drawn"]["obstacles"], past["obstacles"]);
+    // The fork is a session that starts from tick 150 of this one, opened in a tab.
+    let fork = report["fork"].as_u64().expect("a fork was made");
+    let info = srv.get(&format!("/v1/sessions/{fork}")).await;
+    assert_eq!(info["fork"], serde_json::json!({ "parent": id, "tick": 150 }));
+    assert!(
+        report["fork_tab"].as_str().unwrap_or("").ends_with(&format!("#/sessions/{fork}")),
+        "{}",
+        report["fork_tab"]
+    );
+    // Resumed from there: the session is back at tick 150.
+    assert_eq!(srv.get(&format!("/v1/sessions/{id}/state")).await["tick"], 150);
+    assert_eq!(report["after_seek"], "live");
+}

@@ -63,6 +63,11 @@ export class Api {
   createSession(spec) { return this.request("POST", "v1/sessions", spec); }
   patchSession(id, patch) { return this.request("PATCH", `v1/sessions/${id}`, patch); }
   deleteSession(id) { return this.request("DELETE", `v1/sessions/${id}`); }
+  history(id) { return this.request("GET", `v1/sessions/${id}/history`); }
+  /** The state of a past tick, with its obstacles then. */
+  pastState(id, tick) { return this.request("GET", `v1/sessions/${id}/state?tick=${tick}&obstacles=true`); }
+  seek(id, tick) { return this.request("POST", `v1/sessions/${id}/seek`, { tick }); }
+  fork(id, body) { return this.request("POST", `v1/sessions/${id}/fork`, body); }
   advance(id, steps) { return this.request("POST", `v1/sessions/${id}/advance`, { steps }); }
   setLeader(id, mode) { return this.request("PUT", `v1/sessions/${id}/leader`, mode); }
   recordings() { return this.request("GET", "v1/recordings"); }

@@ -73,7 +73,11 @@ class SessionsPage {
     this.error = el("p", { class: "error" });
     this.sessionsBody = el("tbody");
     this.recordingsBody = el("tbody");
+    // The newest running session, live, so that the first page shows
+    // something moving; opened in full by its link.
+    this.previewBox = el("section", { class: "preview", id: "live-preview" });
     root.append(
+      this.previewBox,
       el("p", {}, el("a", { href: "#/experiments", id: "experiments-link" }, "Experiments"), ": a scenario over a grid of settings and seeds, stepped in batch"),
       el("h2", {}, "Sessions"),
       el("table", {}, el("thead", {}, el("tr", {}, ["id", "name", "status", "vehicles", "rate Hz", "× real time", "tick", "error max", "clearance", "clients", ""].map((h) => el("th", {}, h)))), this.sessionsBody),
@@ -89,6 +93,22 @@ class SessionsPage {
 
   close() {
     clearInterval(this.timer);
+    this.preview?.close();
+  }
+
+  /** Shows the newest running session live, if it is not shown already. */
+  showPreview(sessions) {
+    const running = sessions.filter((s) => s.status === "running");
+    if (!running.length || (this.preview && sessions.some((s) => s.id === this.previewId && s.status === "running"))) return;
+    const s = running.reduce((a, b) => (b.id > a.id ? b : a));
+    this.preview?.close();
+    this.previewId = s.id;
+    const holder = el("div");
+    this.previewBox.replaceChildren(
+      el("h2", {}, "Live: ", el("a", { href: `#/sessions/${s.id}` }, `session ${s.id}`), s.name ? ` · ${s.name}` : ""),
+      holder,
+    );
+    this.preview = new SessionView(api, s.id, holder, { onAuth: askToken, role: "viewer", compact: true });
   }
 
   createForm() {
@@ -143,6 +163,7 @@ class SessionsPage {
       const [sessions, recordings] = await Promise.all([api.sessions(), api.recordings()]);
       this.error.textContent = "";
       this.sessionsBody.replaceChildren(...sessions.map((s) => this.sessionRow(s)));
+      this.showPreview(sessions);
       this.recordingsBody.replaceChildren(...recordings.map((r) => this.recordingRow(r)));
     } catch (err) {
       if (err instanceof ApiError && err.status === 401) askToken(err.message);

@@ -3,9 +3,12 @@
 /** Steps of the error colour scale. */
 const COLOURS = 16;
 
-/** The colour of a vehicle by its formation error: green at 0, red from 5 units. */
+/** Shape error (units) at which a vehicle is drawn red. */
+const RED_AT = 2.5;
+
+/** The colour of a vehicle by its error: green at 0, red from RED_AT units. */
 function errorColour(e) {
-  const t = Math.max(0, Math.min(1, (e ?? 0) / 5));
+  const t = Math.max(0, Math.min(1, (e ?? 0) / RED_AT));
   const r = Math.round(80 + 175 * t), g = Math.round(210 - 140 * t), b = Math.round(120 - 60 * t);
   return `rgb(${r},${g},${b})`;
 }
@@ -18,6 +21,21 @@ const lerpAngle = (a, b, t) => {
   while (d < -Math.PI) d += 2 * Math.PI;
   return a + d * t;
 };
+
+/**
+ * Each vehicle's error with the formation's common offset taken out: how
+ * far it is from its place in the shape, wherever the shape is. A
+ * formation that trails its moving leader as a whole (the demo's steady
+ * lag) is whole, and green; one that is bent or broken is not. Without
+ * the places (before the description), null: the plain error then.
+ */
+function shapeErrors(vehicles, leader, places) {
+  if (!leader || !places || places.length !== vehicles.length || !vehicles.length) return null;
+  const ex = vehicles.map((v, i) => v.handle.x - (leader.position.x + places[i].x));
+  const ey = vehicles.map((v, i) => v.handle.y - (leader.position.y + places[i].y));
+  const mx = ex.reduce((a, b) => a + b, 0) / ex.length, my = ey.reduce((a, b) => a + b, 0) / ey.length;
+  return ex.map((x, i) => Math.hypot(x - mx, ey[i] - my));
+}
 
 /** Obstacle `o` moved by (dx, dy), for drawing it while it is dragged. */
 export function moved(o, dx, dy) {
@@ -58,21 +76,28 @@ export const drawing = {
     const g = c.getContext("2d");
     g.setTransform(dpr, 0, 0, dpr, 0, 0);
     g.clearRect(0, 0, r.width, r.height);
-    if (this.follow.checked && this.leader) {
-      this.view.cx = this.leader.position.x;
-      this.view.cy = this.leader.position.y;
+    // A past state from the timeline, drawn in place of the live one.
+    const past = this.past;
+    const leader = past ? past.leader : this.leader;
+    if (this.follow.checked && leader) {
+      this.view.cx = leader.position.x;
+      this.view.cy = leader.position.y;
     }
     this.pollGamepad();
     this.drawGrid(g, r);
-    for (const o of this.obstacles.values()) {
+    for (const o of (past ? this.pastObstacles : this.obstacles).values()) {
       const d = this.dragging?.id === o.id ? this.dragging : null;
       this.drawObstacle(g, d ? moved(o, d.dx, d.dy) : o, o.id === this.selected);
     }
     this.drawPreview(g);
     // The leader as this frame drew it (for tests: states arrive between frames).
-    this.drawnLeader = this.leader ? { ...this.leader.position } : null;
+    this.drawnLeader = leader ? { ...leader.position } : null;
+    const live = this.leader;
+    this.leader = leader;
     this.drawLeader(g);
-    const vehicles = this.vehiclesNow(now);
+    this.leader = live;
+    const vehicles = past ? past.vehicles : this.vehiclesNow(now);
+    this.shape = shapeErrors(vehicles, leader, this.places);
     this.drawLinks(g, vehicles);
     this.drawTrails(g);
     const radius = Math.max(2, this.bodyRadius * this.view.scale);
@@ -80,7 +105,7 @@ export const drawing = {
     this.drawVehicles(g, vehicles, radius);
     this.drawFlashes(g, vehicles, radius, now);
     if (this.hover !== null && vehicles[this.hover]) this.drawHover(g, vehicles[this.hover]);
-    this.drawn = { vehicles: vehicles.length, tick: this.cur?.tick ?? null, at: now, places: this.places.length };
+    this.drawn = { vehicles: vehicles.length, tick: (past ?? this.cur)?.tick ?? null, at: now, places: this.places.length, past: !!past };
     this.drawnVehicles = vehicles;
     // The two states it was drawn between.
     this.drawnFrom = [this.prev, this.cur];
@@ -133,18 +158,19 @@ export const drawing = {
   drawVehicles(g, vehicles, radius) {
     const bodies = Array.from({ length: COLOURS + 1 }, () => new Path2D());
     const headings = new Path2D();
-    for (const v of vehicles) {
+    vehicles.forEach((v, i) => {
       const [x, y] = this.toScreen(v.x, v.y);
-      const k = v.status === "ok" ? Math.min(COLOURS - 1, Math.floor((Math.max(0, v.error ?? 0) / 5) * COLOURS)) : COLOURS;
+      const e = this.shape ? this.shape[i] : v.error;
+      const k = v.status === "ok" ? Math.min(COLOURS - 1, Math.floor((Math.max(0, e ?? 0) / RED_AT) * COLOURS)) : COLOURS;
       bodies[k].moveTo(x + radius, y);
       bodies[k].arc(x, y, radius, 0, 2 * Math.PI);
       const [hx, hy] = this.toScreen(v.handle.x, v.handle.y);
       headings.moveTo(x, y);
       headings.lineTo(hx, hy);
       headings.rect(hx - 1.5, hy - 1.5, 3, 3);
-    }
+    });
     bodies.forEach((path, k) => {
-      g.fillStyle = k === COLOURS ? "#ff4040" : errorColour(((k + 0.5) / COLOURS) * 5);
+      g.fillStyle = k === COLOURS ? "#ff4040" : errorColour(((k + 0.5) / COLOURS) * RED_AT);
       g.fill(path);
     });
     g.strokeStyle = "#e8eef4";

@@ -10,6 +10,7 @@ import { drawing } from "./view-drawing.js";
 import { input, MAY_STEER } from "./view-input.js";
 import { plots } from "./view-plots.js";
 import { settings } from "./view-settings.js";
+import { timeline } from "./view-timeline.js";
 
 const TRAIL = 40;
 /** Vehicles beyond which trails are not drawn. */
@@ -18,7 +19,7 @@ const TRAILS_UP_TO = 300;
 const ERRORS_UP_TO = 2000;
 
 export class SessionView {
-  constructor(api, id, root, { onAuth, role = "admin" } = {}) {
+  constructor(api, id, root, { onAuth, role = "admin", compact = false } = {}) {
     this.api = api;
     this.id = id;
     this.onAuth = onAuth;
@@ -57,7 +58,7 @@ export class SessionView {
       el(
         "div",
         { class: "view" },
-        this.canvas,
+        el("div", { class: "stage" }, this.canvas, this.buildTimeline()),
         el(
           "div",
           { class: "side" },
@@ -90,6 +91,8 @@ export class SessionView {
         ),
       ),
     );
+    // A preview (the sessions page's): the scene alone.
+    if (compact) root.lastElementChild.classList.add("compact");
     this.bindInput();
     this.setTool("pointer");
     this.stream = api.stream(id, {
@@ -106,6 +109,7 @@ export class SessionView {
   close() {
     cancelAnimationFrame(this.frame);
     clearInterval(this.driving);
+    this.closeTimeline();
     window.removeEventListener("keydown", this.onKey);
     window.removeEventListener("keyup", this.onKey);
     window.removeEventListener("blur", this.onBlur);
@@ -186,6 +190,14 @@ export class SessionView {
         this.flashes.push({ vehicle: ev.vehicle, kind: ev.kind, until: performance.now() + 1200 });
         if (this.flashes.length > 200) this.flashes.shift();
         break;
+      case "seeked":
+        // The session went back: its obstacles are those of then, and
+        // what was drawn after it is of a course that no longer is.
+        this.obstacles = new Map(ev.obstacles.map((o) => [o.id, o]));
+        this.trails = [];
+        this.history = this.history.filter((h) => h[0] <= e.sim_time);
+        this.prev = null;
+        break;
       case "paused":
         this.paused = true;
         break;
@@ -221,4 +233,4 @@ export class SessionView {
   }
 }
 
-Object.assign(SessionView.prototype, camera, input, settings, drawing, plots);
+Object.assign(SessionView.prototype, camera, input, settings, drawing, plots, timeline);

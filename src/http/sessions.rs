@@ -98,7 +98,7 @@ pub(super) async fn get_state(
 ) -> Result<Response, ApiError> {
     let e = app.get(id)?;
     if let Some(tick) = q.tick {
-        return Ok(Json(e.session.state_at(tick, q.forces).await?).into_response());
+        return Ok(Json(e.session.state_at(tick, q.forces, q.obstacles).await?).into_response());
     }
     let snap = e.hub.snapshot();
     if over(snap.status) {
@@ -108,10 +108,16 @@ pub(super) async fn get_state(
         if !q.forces {
             frame.forces = None;
         }
+        if q.obstacles {
+            frame.obstacles = Some(snap.obstacles.list.to_vec());
+        }
         return Ok(Json(frame).into_response());
     }
     // Asked of the session, so that it is the state of the latest tick.
-    let frame: Box<StateFrame> = e.session.state(q.forces).await?;
+    let mut frame: Box<StateFrame> = e.session.state(q.forces).await?;
+    if q.obstacles {
+        frame.obstacles = Some(e.session.obstacles().await?);
+    }
     Ok(Json(frame).into_response())
 }
 

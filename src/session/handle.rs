@@ -170,10 +170,15 @@ impl SessionHandle {
         background::run(move || past.run()).await
     }
 
-    /// The state of a past `tick`, bit for bit the one the session had.
-    pub async fn state_at(&self, tick: u64, forces: bool) -> Result<Box<StateFrame>, SessionError> {
+    /// The state of a past `tick`, bit for bit the one the session had,
+    /// with its obstacles then when asked.
+    pub async fn state_at(&self, tick: u64, forces: bool, obstacles: bool) -> Result<Box<StateFrame>, SessionError> {
         let r = self.past(tick).await?;
-        Ok(Box::new(StateFrame::capture(self.shared.id, &r.world, r.command_seq, r.pacing.paused, forces)))
+        let mut frame = StateFrame::capture(self.shared.id, &r.world, r.command_seq, r.pacing.paused, forces);
+        if obstacles {
+            frame.obstacles = Some(crate::wire::obstacle_list(r.world.obstacles()));
+        }
+        Ok(Box::new(frame))
     }
 
     /// How far back the session's past reaches, and the commands in it.

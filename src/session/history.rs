@@ -27,7 +27,7 @@ const KEYFRAME_VEHICLE_STEPS: u64 = 250_000;
 /// And never more than this many ticks apart, however small the world.
 const MAX_KEYFRAME_EVERY: u64 = 2_000;
 /// Thinning keeps neighbouring keyframes at most this many intervals apart.
-pub const MAX_GAP: u64 = 4;
+pub const MAX_GAP: u64 = 3;
 
 /// Ticks between keyframes for a world of `vehicles`.
 pub fn keyframe_every(vehicles: usize) -> u64 {

@@ -55,6 +55,9 @@ pub struct StateQueryWire {
     /// absent.
     #[serde(default)]
     pub tick: Option<u64>,
+    /// The obstacles at that tick too.
+    #[serde(default)]
+    pub obstacles: bool,
 }
 
 /// `POST /v1/sessions/{id}/seek`: return to `tick` and go on from there.

@@ -230,6 +230,9 @@ pub struct StateFrame {
     /// The force breakdown per vehicle, when asked for.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub forces: Option<Vec<ForcesOut>>,
+    /// The obstacles at this tick, when asked for (`GET .../state?obstacles=true`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obstacles: Option<Vec<ObstacleWire>>,
 }
 
 fn status_name(s: VehicleStatus) -> &'static str {
@@ -271,6 +274,7 @@ impl StateFrame {
             leader: (&world.leader()).into(),
             metrics: world.metrics().into(),
             forces: forces.then(|| world.forces().iter().map(|f| ForcesOut::from(&f)).collect()),
+            obstacles: None,
         }
     }
 }

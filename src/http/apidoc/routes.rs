@@ -124,6 +124,7 @@ pub const ROUTES: &[Route] = &[
         example: None,
         query: &[
             ("forces", "boolean", "Include each vehicle's force breakdown (default false)"),
+            ("obstacles", "boolean", "Include the obstacles at that tick (default false)"),
             ("tick", "integer", "A past tick within the session's history (`GET .../history`): its state bit for bit as the session had it; the latest when absent"),
         ],
     },

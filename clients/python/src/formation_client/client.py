@@ -263,14 +263,17 @@ class Session:
     def metrics(self) -> Metrics:
         return self.info().metrics
 
-    def state(self, tick: Optional[int] = None, forces: bool = False) -> State:
+    def state(self, tick: Optional[int] = None, forces: bool = False, obstacles: bool = False) -> State:
         """The state now, or of a past ``tick`` within the session's
-        history: bit for bit the state the session had then."""
+        history: bit for bit the state the session had then; with the
+        force breakdown and the obstacles of then when asked."""
         params: Dict[str, Any] = {}
         if tick is not None:
             params["tick"] = int(tick)
         if forces:
             params["forces"] = "true"
+        if obstacles:
+            params["obstacles"] = "true"
         return build(State, self.client.request("GET", self._path("/state"), params=params or None))
 
     # -- the past ---------------------------------------------------------

@@ -143,6 +143,8 @@ class State:
     leader: Leader
     metrics: Metrics
     forces: Optional[List[Dict[str, Any]]] = None
+    #: The obstacles at this tick, when asked for (``obstacles=True``).
+    obstacles: Optional[List[Dict[str, Any]]] = None
     skipped: int = 0
 
     def arrays(self) -> "StateArrays":

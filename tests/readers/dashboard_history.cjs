@@ -1,0 +1,47 @@
+// A session's past in the dashboard, in headless Chromium: the timeline
+// spans the session's history with its commands marked; dragging it to a
+// tick draws that tick's state; "fork from here" opens the fork in a tab
+// of its own; "resume from here" takes the session back. Prints a JSON
+// report, which tests/web.rs checks against the API.
+// Usage: node dashboard_history.cjs BASE_URL SESSION_ID TICK
+"use strict";
+
+const { withBrowser } = require("./chromium.cjs");
+
+const base = process.argv[2].replace(/\/?$/, "/");
+const id = Number(process.argv[3]);
+const tick = Number(process.argv[4]);
+
+withBrowser(async (browser) => {
+  const report = { page_errors: [] };
+  const page = await browser.newPage();
+  page.on("pageerror", (e) => report.page_errors.push(String(e)));
+  await page.setViewport({ width: 1200, height: 900 });
+  await page.goto(`${base}#/sessions/${id}`, { waitUntil: "domcontentloaded" });
+  await page.waitForFunction(() => window.formationView?.timelineHistory && window.formationView.cur, { timeout: 15000 });
+  report.slider = await page.$eval("input.timeline", (s) => ({ min: Number(s.min), max: Number(s.max), value: Number(s.value) }));
+  report.marks = await page.$$eval(".marks .mark", (ms) => ms.map((m) => m.title));
+  // Dragged to the tick: that state is drawn, with the obstacles of then.
+  await page.$eval("input.timeline", (s, t) => { s.value = String(t); s.dispatchEvent(new Event("input")); }, tick);
+  await page.waitForFunction((t) => window.formationView.drawn?.tick === t && window.formationView.drawn.past, { timeout: 10000 }, tick);
+  report.drawn = await page.evaluate(() => {
+    const v = window.formationView;
+    return {
+      tick: v.drawn.tick,
+      vehicles: v.drawnVehicles.map((x) => [x.x, x.y]),
+      obstacles: [...v.pastObstacles.values()],
+      info: v.pastInfo.textContent,
+    };
+  });
+  // Fork from here: a new tab opens on the fork.
+  const opened = new Promise((resolve) => browser.once("targetcreated", (t) => resolve(t.url())));
+  await page.click("button.fork");
+  await page.waitForSelector("a.fork-opened", { timeout: 10000 });
+  report.fork = await page.evaluate(() => window.formationView.lastFork);
+  report.fork_tab = await Promise.race([opened, new Promise((r) => setTimeout(() => r(null), 5000))]);
+  // Resume from here: the session goes back to the tick.
+  await page.click("button.seek");
+  await page.waitForFunction(() => !window.formationView.past, { timeout: 10000 });
+  report.after_seek = await page.evaluate(() => window.formationView.pastInfo.textContent);
+  return report;
+});
