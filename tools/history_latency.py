@@ -61,10 +61,11 @@ def main() -> None:
     ticks = [rng.randint(h.first_tick, h.last_tick) for _ in range(a.samples)]
     times = []
     for tick in ticks:
+        # The request and its JSON, not the client's models of it.
         t = time.perf_counter()
-        st = s.state(tick=tick)
+        st = c.request("GET", f"v1/sessions/{s.id}/state", params={"tick": tick})
         times.append((time.perf_counter() - t) * 1e3)
-        assert st.tick == tick
+        assert st["tick"] == tick
     times.sort()
     print(f"state?tick over {len(times)} ticks: median {statistics.median(times):.1f} ms, p95 {times[int(0.95 * len(times)) - 1]:.1f} ms, max {times[-1]:.1f} ms")
     s.delete()

@@ -63,6 +63,7 @@ export class Api {
   createSession(spec) { return this.request("POST", "v1/sessions", spec); }
   patchSession(id, patch) { return this.request("PATCH", `v1/sessions/${id}`, patch); }
   deleteSession(id) { return this.request("DELETE", `v1/sessions/${id}`); }
+  state(id) { return this.request("GET", `v1/sessions/${id}/state`); }
   history(id) { return this.request("GET", `v1/sessions/${id}/history`); }
   /** The state of a past tick, with its obstacles then. */
   pastState(id, tick) { return this.request("GET", `v1/sessions/${id}/state?tick=${tick}&obstacles=true`); }

@@ -92,12 +92,15 @@ class SessionsPage {
   }
 
   close() {
+    this.closed = true;
     clearInterval(this.timer);
     this.preview?.close();
   }
 
   /** Shows the newest running session live, if it is not shown already. */
   showPreview(sessions) {
+    // A refresh that lands after the page was left shows nothing.
+    if (this.closed) return;
     const running = sessions.filter((s) => s.status === "running");
     if (!running.length || (this.preview && sessions.some((s) => s.id === this.previewId && s.status === "running"))) return;
     const s = running.reduce((a, b) => (b.id > a.id ? b : a));

@@ -16,30 +16,12 @@ function segmentDistance(x, y, a, b) {
   return Math.hypot(x - (a.x + t * dx), y - (a.y + t * dy));
 }
 
-/** An obstacle's bounding box: [x0, x1, y0, y1]. */
-function bounds(o) {
-  if (o.vertices) {
-    const xs = o.vertices.map((v) => v.x), ys = o.vertices.map((v) => v.y);
-    return [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
-  }
-  const r = o.radius ?? Math.hypot(o.half_extents?.x ?? 0, o.half_extents?.y ?? 0);
-  return [o.center.x - r, o.center.x + r, o.center.y - r, o.center.y + r];
-}
-
 export const camera = {
   /** Frames the vehicles and the leader. */
   fit(s) {
     const xs = s.vehicles.map((v) => v.x).concat([s.leader.position.x]);
     const ys = s.vehicles.map((v) => v.y).concat([s.leader.position.y]);
-    let [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
-    // The obstacles near the formation too (within NEAR of it), so that
-    // what it is about to meet is in view from the start.
-    const NEAR = 30;
-    for (const o of this.obstacles.values()) {
-      const b = bounds(o);
-      if (b[0] > x1 + NEAR || b[1] < x0 - NEAR || b[2] > y1 + NEAR || b[3] < y0 - NEAR) continue;
-      [x0, x1, y0, y1] = [Math.min(x0, b[0]), Math.max(x1, b[1]), Math.min(y0, b[2]), Math.max(y1, b[3])];
-    }
+    const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
     const r = this.canvas.getBoundingClientRect();
     this.view.cx = (x0 + x1) / 2;
     this.view.cy = (y0 + y1) / 2;

@@ -51,13 +51,12 @@ export const timeline = {
     if (atEnd) this.slider.value = String(h.last_tick);
     const width = Math.max(1, h.last_tick - h.first_tick);
     this.marks.replaceChildren(
-      ...h.commands.filter((c) => c.event.kind !== "advanced").map((c) =>
-        el("span", {
-          class: `mark mark-${c.event.kind}`,
-          title: `tick ${c.tick}: ${c.event.kind.replaceAll("_", " ")}`,
-          style: `left: ${(100 * (Math.min(c.tick, h.last_tick) - h.first_tick)) / width}%`,
-        }),
-      ),
+      ...h.commands.filter((c) => c.event.kind !== "advanced").map((c) => {
+        const m = el("span", { class: `mark mark-${c.event.kind}`, title: `tick ${c.tick}: ${c.event.kind.replaceAll("_", " ")}` });
+        // Through the style object: the page's CSP refuses style attributes.
+        m.style.left = `${(100 * (Math.min(c.tick, h.last_tick) - h.first_tick)) / width}%`;
+        return m;
+      }),
     );
     this.timelineHistory = h;
   },
@@ -114,7 +113,7 @@ export const timeline = {
       const href = `#/sessions/${f.id}`;
       this.forkLink.replaceChildren(el("a", { href, target: "_blank", class: "fork-opened" }, `fork ${f.id}`));
       this.lastFork = f.id;
-      window.open(href, "_blank");
+      window.open(href, "_blank", "noopener");
     } catch (err) {
       this.message.textContent = err.field ? `${err.field}: ${err.message}` : err.message;
     }

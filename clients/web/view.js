@@ -102,8 +102,9 @@ export class SessionView {
       onStatus: (s, detail) => this.connection(s, detail),
     });
     this.frame = requestAnimationFrame((t) => this.draw(t));
-    // What the tests read: the last drawn scene, in world and screen terms.
-    window.formationView = this;
+    // What the tests read: the last drawn scene, in world and screen terms
+    // (a full view's, not a preview's).
+    if (!compact) window.formationView = this;
   }
 
   close() {
@@ -138,6 +139,8 @@ export class SessionView {
     this.leader = d.leader;
     this.buildSettings(d);
     this.updateButtons();
+    // A paused session sends no state until it changes: read the one it has.
+    if (!this.cur) this.api.state(this.id).then((st) => { if (!this.cur) this.state(st); }).catch(() => {});
   }
 
   state(s) {

@@ -1,7 +1,7 @@
 // A session's past in the dashboard, in headless Chromium: the timeline
 // spans the session's history with its commands marked; dragging it to a
-// tick draws that tick's state; "fork from here" opens the fork in a tab
-// of its own; "resume from here" takes the session back. Prints a JSON
+// tick draws that tick's state; "resume from here" takes the session
+// back; "fork from here" opens the fork in a tab of its own. Prints a JSON
 // report, which tests/web.rs checks against the API.
 // Usage: node dashboard_history.cjs BASE_URL SESSION_ID TICK
 "use strict";
@@ -33,15 +33,18 @@ withBrowser(async (browser) => {
       info: v.pastInfo.textContent,
     };
   });
-  // Fork from here: a new tab opens on the fork.
-  const opened = new Promise((resolve) => browser.once("targetcreated", (t) => resolve(t.url())));
-  await page.click("button.fork");
-  await page.waitForSelector("a.fork-opened", { timeout: 10000 });
-  report.fork = await page.evaluate(() => window.formationView.lastFork);
-  report.fork_tab = await Promise.race([opened, new Promise((r) => setTimeout(() => r(null), 5000))]);
   // Resume from here: the session goes back to the tick.
   await page.click("button.seek");
   await page.waitForFunction(() => !window.formationView.past, { timeout: 10000 });
   report.after_seek = await page.evaluate(() => window.formationView.pastInfo.textContent);
+  // Then fork from half that tick: a new tab opens on the fork (the last
+  // thing done here: the page that opened it is not driven further).
+  await page.waitForFunction((t) => Number(document.querySelector("input.timeline").max) === t, { timeout: 10000 }, tick);
+  await page.$eval("input.timeline", (s, t) => { s.value = String(t); s.dispatchEvent(new Event("input")); }, tick / 2);
+  await page.waitForFunction((t) => window.formationView.drawn?.tick === t && window.formationView.drawn.past, { timeout: 10000 }, tick / 2);
+  const opened = new Promise((resolve) => browser.once("targetcreated", (t) => resolve(t.url())));
+  await page.click("button.fork");
+  report.fork_tab = await Promise.race([opened, new Promise((r) => setTimeout(() => r(null), 10000))]);
+  report.fork = await page.evaluate(() => window.formationView.lastFork).catch(() => null);
   return report;
 });
