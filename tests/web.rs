@@ -420,5 +420,15 @@ async fn the_dashboards_timeline_shows_the_past_forks_and_seeks() {
     let fork = sessions.as_array().unwrap().iter().find(|s| s["id"] != id).expect("a fork was made").clone();
     assert_eq!(fork["fork"], serde_json::json!({ "parent": id, "tick": 75 }));
     let tab = report["fork_tab"].as_str().unwrap_or("");
-    assert!(tab.ends_with(&format!("#/sessions/{}", fork["id"])), "{}", report["fork_tab"]);
+    assert!(tab.ends_with(&format!("#/sessions/{}/compare/{id}", fork["id"])), "{}", report["fork_tab"]);
+    // There, the original's vehicles as ghosts over the fork's, where the server has them.
+    let ghosts = &report["ghosts"];
+    assert_eq!(ghosts["session"], id, "{ghosts}");
+    assert_eq!(ghosts["own"], 12, "{ghosts}");
+    let original = srv.get(&format!("/v1/sessions/{id}/state?tick={}", ghosts["tick"])).await;
+    let drawn = ghosts["vehicles"].as_array().unwrap();
+    assert_eq!(drawn.len(), 12);
+    for (d, v) in drawn.iter().zip(original["vehicles"].as_array().unwrap()) {
+        assert_eq!((d[0].as_f64(), d[1].as_f64()), (v["x"].as_f64(), v["y"].as_f64()));
+    }
 }

@@ -1,5 +1,6 @@
 // The dashboard: the sessions page (`#/`), a session's view
-// (`#/sessions/ID`) and the experiments (`#/experiments`,
+// (`#/sessions/ID`, or `#/sessions/ID/compare/OTHER` with another's
+// vehicles as ghosts) and the experiments (`#/experiments`,
 // `#/experiments/ID`, experiments.js), over the public API only (api.js).
 
 import { Api, ApiError } from "./api.js";
@@ -34,11 +35,11 @@ async function route() {
   const role = await whoAmI();
   if (role === null) return;
   document.body.dataset.role = role;
-  const m = location.hash.match(/^#\/sessions\/(\d+)/);
+  const m = location.hash.match(/^#\/sessions\/(\d+)(?:\/compare\/(\d+))?/);
   const x = location.hash.match(/^#\/experiments(?:\/(\d+))?/);
   if (m) {
     where.textContent = `session ${m[1]}`;
-    current = new SessionView(api, Number(m[1]), app, { onAuth: askToken, role });
+    current = new SessionView(api, Number(m[1]), app, { onAuth: askToken, role, compareWith: m[2] ? Number(m[2]) : null });
   } else if (x && x[1]) {
     where.textContent = `experiment ${x[1]}`;
     current = new ExperimentView(api, Number(x[1]), app, role, askToken);

@@ -103,6 +103,7 @@ export const drawing = {
     const radius = Math.max(2, this.bodyRadius * this.view.scale);
     this.drawPlaces(g, vehicles, radius);
     this.drawVehicles(g, vehicles, radius);
+    this.drawGhosts(g, radius);
     this.drawFlashes(g, vehicles, radius, now);
     if (this.hover !== null && vehicles[this.hover]) this.drawHover(g, vehicles[this.hover]);
     this.drawn = { vehicles: vehicles.length, tick: (past ?? this.cur)?.tick ?? null, at: now, places: this.places.length, past: !!past };

@@ -33,6 +33,7 @@ export const plots = {
       h.forEach((p, i) => (i ? g.lineTo(sx(p[0]), sy(p[k])) : g.moveTo(sx(p[0]), sy(p[k]))));
       g.stroke();
     }
+    this.plotOther(g, sx, sy, top);
     // The hovered vehicle's own error, over what is kept of it.
     const k = this.hover;
     const mine = k === null ? [] : h.map((p) => [p[0], p[5] instanceof Float32Array ? p[5][k] : p[5]?.vehicle === k ? p[5].error : null]).filter((p) => p[1] !== null && p[1] !== undefined);

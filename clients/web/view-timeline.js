@@ -110,7 +110,8 @@ export const timeline = {
     this.message.textContent = "";
     try {
       const f = await this.api.fork(this.id, { tick: this.past.tick });
-      const href = `#/sessions/${f.id}`;
+      // Opened against this session, its vehicles as ghosts over the fork's.
+      const href = `#/sessions/${f.id}/compare/${this.id}`;
       this.forkLink.replaceChildren(el("a", { href, target: "_blank", class: "fork-opened" }, `fork ${f.id}`));
       this.lastFork = f.id;
       window.open(href, "_blank", "noopener");

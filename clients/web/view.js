@@ -6,6 +6,7 @@
 
 import { el } from "./dom.js";
 import { camera } from "./view-camera.js";
+import { compare } from "./view-compare.js";
 import { drawing } from "./view-drawing.js";
 import { input, MAY_STEER } from "./view-input.js";
 import { plots } from "./view-plots.js";
@@ -19,7 +20,7 @@ const TRAILS_UP_TO = 300;
 const ERRORS_UP_TO = 2000;
 
 export class SessionView {
-  constructor(api, id, root, { onAuth, role = "admin", compact = false } = {}) {
+  constructor(api, id, root, { onAuth, role = "admin", compact = false, compareWith = null } = {}) {
     this.api = api;
     this.id = id;
     this.onAuth = onAuth;
@@ -62,7 +63,7 @@ export class SessionView {
         el(
           "div",
           { class: "side" },
-          el("section", {}, el("h3", {}, `Session ${id}`), this.info),
+          el("section", {}, el("h3", {}, `Session ${id}`, compareWith !== null ? el("span", { class: "c-other" }, ` against ${compareWith} (dashed)`) : null), this.info),
           el(
             "section",
             { class: "steer", hidden: !MAY_STEER.has(role) },
@@ -101,6 +102,7 @@ export class SessionView {
       onEvent: (e) => this.event(e),
       onStatus: (s, detail) => this.connection(s, detail),
     });
+    if (compareWith !== null) this.startCompare(compareWith);
     this.frame = requestAnimationFrame((t) => this.draw(t));
     // What the tests read: the last drawn scene, in world and screen terms
     // (a full view's, not a preview's).
@@ -111,6 +113,7 @@ export class SessionView {
     cancelAnimationFrame(this.frame);
     clearInterval(this.driving);
     this.closeTimeline();
+    this.closeCompare();
     window.removeEventListener("keydown", this.onKey);
     window.removeEventListener("keyup", this.onKey);
     window.removeEventListener("blur", this.onBlur);
@@ -236,4 +239,4 @@ export class SessionView {
   }
 }
 
-Object.assign(SessionView.prototype, camera, input, settings, drawing, plots, timeline);
+Object.assign(SessionView.prototype, camera, input, settings, drawing, plots, timeline, compare);

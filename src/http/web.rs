@@ -34,6 +34,7 @@ pub const ASSETS: &[Asset] = &[
     asset!("view-drawing.js", "text/javascript; charset=utf-8"),
     asset!("view-input.js", "text/javascript; charset=utf-8"),
     asset!("view-timeline.js", "text/javascript; charset=utf-8"),
+    asset!("view-compare.js", "text/javascript; charset=utf-8"),
     asset!("view-plots.js", "text/javascript; charset=utf-8"),
     asset!("view-settings.js", "text/javascript; charset=utf-8"),
     asset!("stream-worker.js", "text/javascript; charset=utf-8"),

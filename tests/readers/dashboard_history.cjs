@@ -42,9 +42,15 @@ withBrowser(async (browser) => {
   await page.waitForFunction((t) => Number(document.querySelector("input.timeline").max) === t, { timeout: 10000 }, tick);
   await page.$eval("input.timeline", (s, t) => { s.value = String(t); s.dispatchEvent(new Event("input")); }, tick / 2);
   await page.waitForFunction((t) => window.formationView.drawn?.tick === t && window.formationView.drawn.past, { timeout: 10000 }, tick / 2);
-  const opened = new Promise((resolve) => browser.once("targetcreated", (t) => resolve(t.url())));
+  const opened = new Promise((resolve) => browser.once("targetcreated", resolve));
   await page.click("button.fork");
-  report.fork_tab = await Promise.race([opened, new Promise((r) => setTimeout(() => r(null), 10000))]);
-  report.fork = await page.evaluate(() => window.formationView.lastFork).catch(() => null);
+  const target = await Promise.race([opened, new Promise((r) => setTimeout(() => r(null), 10000))]);
+  report.fork_tab = target ? target.url() : null;
+  // The fork's tab draws the original's vehicles as ghosts over its own.
+  const tab = target ? await target.page() : null;
+  if (tab) {
+    await tab.waitForFunction(() => window.formationView?.ghostsDrawn && window.formationView.drawn?.vehicles > 0, { timeout: 15000 });
+    report.ghosts = await tab.evaluate(() => ({ ...window.formationView.ghostsDrawn, own: window.formationView.drawn.vehicles }));
+  }
   return report;
 });
