@@ -7,6 +7,7 @@ mod common;
 
 use std::time::Duration;
 
+use common::recordings::{finish, python_summary};
 use common::{test_config, TestServer};
 use formation_server::Config;
 use serde_json::{json, Value};
@@ -293,4 +294,41 @@ async fn the_budget_moves_the_horizon_and_no_budget_keeps_no_past() {
     let (status, v) = srv.call("GET", &format!("/v1/sessions/{id}/state?tick=5"), None).await;
     assert_eq!(status, 422, "{v}");
     assert!(v["message"].as_str().unwrap().contains("keeps no history"), "{v}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_seek_is_marked_in_the_recording_which_stays_in_order() {
+    let cfg = test_config();
+    let dir = cfg.recorder.as_ref().unwrap().dir.clone();
+    let srv = TestServer::start(cfg).await;
+    // Running (an advance would outrun the recording's writer).
+    let id = srv.create(json!({ "preset": "paper-fig6-diamond", "real_time_factor": 5, "record": true })).await;
+    let at = |t: u64| {
+        let srv = &srv;
+        async move {
+            common::eventually(&format!("tick {t}"), 20 * SEC, || async {
+                (srv.get(&format!("/v1/sessions/{id}")).await["tick"].as_u64() >= Some(t)).then_some(())
+            })
+            .await
+        }
+    };
+    at(100).await;
+    let (status, v) = srv.call("POST", &format!("/v1/sessions/{id}/seek"), Some(json!({ "tick": 40 }))).await;
+    assert_eq!(status, 200, "{v}");
+    at(90).await;
+    let listed = finish(&srv, id).await;
+    let file = dir.join(listed["name"].as_str().unwrap());
+    // Read back by PyPI's mcap: the seek is an event, log times never go
+    // back, and the states after it are of ticks 41 on again.
+    let s = python_summary(&file);
+    assert_eq!(s["in_order"], true, "{s}");
+    assert_eq!(s["bad_json"], 0, "{s}");
+    let kinds: Vec<&str> = s["event_kinds"].as_array().unwrap().iter().filter_map(Value::as_str).collect();
+    assert_eq!(kinds.iter().filter(|k| **k == "seeked").count(), 1, "{kinds:?}");
+    let ticks: Vec<u64> = s["vehicle_ticks"].as_array().unwrap().iter().filter_map(Value::as_u64).collect();
+    let back =
+        ticks.windows(2).position(|w| w[1] < w[0]).unwrap_or_else(|| panic!("the states go back once: {ticks:?}"));
+    assert!(ticks[back] >= 100 && ticks[back + 1] <= 50, "{ticks:?}");
+    assert!(ticks[back + 1..].windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
+    assert!(*ticks.last().unwrap() >= 90, "{ticks:?}");
 }

@@ -15,6 +15,8 @@ def main(path):
     last_time = 0
     in_order = True
     last_vehicles = None
+    event_kinds = []
+    vehicle_ticks = []
     bad_json = 0
     with open(path, "rb") as f:
         reader = make_reader(f)
@@ -41,6 +43,9 @@ def main(path):
                 continue
             if channel.topic == "/vehicles":
                 last_vehicles = decoded
+                vehicle_ticks.append(decoded.get("tick"))
+            if channel.topic == "/events":
+                event_kinds.append(decoded.get("kind"))
         f.seek(0)
         reader = make_reader(f)
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
@@ -66,6 +71,8 @@ def main(path):
                 "first_chunk_start_ns": first_time,
                 "start_ns": stats.message_start_time if stats else None,
                 "last_vehicles": last_vehicles,
+                "event_kinds": event_kinds,
+                "vehicle_ticks": vehicle_ticks,
             }
         )
     )
