@@ -69,6 +69,22 @@ async fn every_route_needs_a_token_of_its_role() {
     let (s, v, _) = call(&srv, "PUT", &format!("/v1/sessions/{id}/leader"), Some(VIEWER), Some(hold.clone())).await;
     assert_eq!((s, v["code"].as_str()), (403, Some("forbidden")), "{v}");
     assert!(v["message"].as_str().unwrap().contains("operator"), "{v}");
+    // The past: a viewer reads it; seeking and forking are an operator's.
+    assert_eq!(call(&srv, "GET", &format!("/v1/sessions/{id}/history"), Some(VIEWER), None).await.0, 200);
+    assert_eq!(call(&srv, "GET", &format!("/v1/sessions/{id}/state?tick=0"), Some(VIEWER), None).await.0, 200);
+    for route in ["seek", "fork"] {
+        let path = format!("/v1/sessions/{id}/{route}");
+        let (s, v, _) = call(&srv, "POST", &path, Some(VIEWER), Some(json!({ "tick": 0 }))).await;
+        assert_eq!((s, v["code"].as_str()), (403, Some("forbidden")), "{route}: {v}");
+    }
+    let (s, v, _) =
+        call(&srv, "POST", &format!("/v1/sessions/{id}/fork"), Some(OPERATOR), Some(json!({ "tick": 0 }))).await;
+    assert_eq!(s, 201, "{v}");
+    let fork = v["id"].as_u64().unwrap();
+    assert_eq!(call(&srv, "DELETE", &format!("/v1/sessions/{fork}"), Some(ADMIN), None).await.0, 204);
+    let (s, v, _) =
+        call(&srv, "POST", &format!("/v1/sessions/{id}/seek"), Some(OPERATOR), Some(json!({ "tick": 0 }))).await;
+    assert_eq!(s, 200, "{v}");
     // An operator commands, but does not delete.
     assert_eq!(call(&srv, "PUT", &format!("/v1/sessions/{id}/leader"), Some(OPERATOR), Some(hold)).await.0, 200);
     assert_eq!(
