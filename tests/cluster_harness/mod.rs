@@ -137,6 +137,9 @@ impl Node {
         let mut child = Command::new(env!("CARGO_BIN_EXE_formation-server"))
             .args(["--listen", "127.0.0.1:0", "--nats-url", nats, "--node-name", name, "--no-demo"])
             .args(["--session-creates-per-second", "100000", "--commands-per-second", "100000", "--step-threads", "1"])
+            // Debug nodes beside the CI's container build would be refused at
+            // random (late ticks); the door has tests of its own.
+            .args(["--no-admission", "true"])
             .arg("--recordings-dir")
             .arg(&recordings)
             .args(extra)
