@@ -853,8 +853,13 @@ async fn an_experiment_spread_over_three_nodes_loses_no_run_when_one_is_killed()
     })
     .await;
     assert_eq!(seen["status"], "running", "the experiment ended before c could be killed: {seen}");
-    let c_metrics = http.get(c.url("/metrics")).send().await.unwrap().text().await.unwrap();
-    assert!(metric(&c_metrics, "formation_experiment_batches_total{outcome=\"reported\"}").unwrap_or(0.0) >= 1.0);
+    // The coordinator lists c as soon as it takes c's rows; c counts the
+    // batch when the answer is back, a moment later.
+    eventually("node c to count its reported batch", 10 * SEC, || async {
+        let m = http.get(c.url("/metrics")).send().await.ok()?.text().await.ok()?;
+        (metric(&m, "formation_experiment_batches_total{outcome=\"reported\"}")? >= 1.0).then_some(())
+    })
+    .await;
     c.kill();
     // Read through b, which did not take it: its coordinator answers.
     let done: Value = eventually("the experiment to finish", 120 * SEC, || async {
