@@ -896,3 +896,79 @@ async fn an_experiment_spread_over_three_nodes_loses_no_run_when_one_is_killed()
     assert_eq!(rows.len(), 1500);
     assert!(rows == control, "the cluster's rows differ from a server alone's");
 }
+
+/// A session's state and obstacles, through the first node.
+async fn state_and_obstacles(c: &Cluster, id: u64) -> (Value, Value) {
+    let state = c.get(&c.nodes[0], &format!("/v1/sessions/{id}/state")).await;
+    (state, c.get(&c.nodes[0], &format!("/v1/sessions/{id}/obstacles")).await)
+}
+
+/// Seek and fork through a node that does not run the session; then that
+/// node is killed, and both sessions come back elsewhere as they were: the
+/// seek carried out on the parent's log, the fork rebuilt from its own
+/// copy of its parent's commands.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn seek_and_fork_work_through_any_node_and_both_survive_the_loss_of_theirs() {
+    let mut c = Cluster::start(3, &[]).await;
+    let all = sessions_on(&c, "b", 1, &running(20.0)).await;
+    let parent = all.iter().find(|(_, n)| n == "b").unwrap().0;
+    let a = &c.nodes[0];
+    let base = format!("/v1/sessions/{parent}");
+    command(&c, a, "PUT", &format!("{base}/leader"), json!({ "mode": "go_to", "target": { "x": 25, "y": 5 } })).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let circle = json!({ "type": "circle", "center": { "x": 12, "y": 6 }, "radius": 1.5 });
+    let added = command(&c, a, "POST", &format!("{base}/obstacles"), circle).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    pause_and_read(&c, a, parent).await;
+    // Back to before the obstacle, through a.
+    let back = added - 1;
+    let then = c.get(a, &format!("{base}/state?tick={back}")).await;
+    let (s, v) = c.call(a, "POST", &format!("{base}/seek"), Some(json!({ "tick": back }))).await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["to_tick"], back, "{v}");
+    assert_eq!(v["commands_dropped"], 2, "the obstacle and the pause went: {v}");
+    let now = c.get(a, &format!("{base}/state")).await;
+    assert_eq!((&now["tick"], &now["vehicles"]), (&then["tick"], &then["vehicles"]));
+    assert_eq!(c.get(a, &format!("{base}/obstacles")).await.as_array().map(Vec::len), Some(0));
+    // On from there, with a command the seek did not drop.
+    command(&c, a, "PUT", &format!("{base}/leader"), json!({ "mode": "go_to", "target": { "x": 0, "y": 20 } })).await;
+    let (s, v) = c.call(a, "POST", &format!("{base}/advance"), Some(json!({ "steps": 60 }))).await;
+    assert_eq!(s, 200, "{v}");
+    // A fork at a tick after the seek, with changes, through a.
+    let at = back + 30;
+    let body = json!({
+        "tick": at, "paused": true, "gains": { "k_f": 1.3 },
+        "obstacles": { "add": [{ "type": "circle", "center": { "x": 3, "y": 12 }, "radius": 1 }] }
+    });
+    let (s, fork) = c.call(a, "POST", &format!("{base}/fork"), Some(body)).await;
+    assert_eq!(s, 201, "{fork}");
+    let fid = fork["id"].as_u64().unwrap();
+    assert_eq!(fork["node"], "b", "a fork runs beside its parent: {fork}");
+    assert_eq!(fork["fork"], json!({ "parent": parent, "tick": at }));
+    let (s, v) = c.call(a, "POST", &format!("/v1/sessions/{fid}/advance"), Some(json!({ "steps": 40 }))).await;
+    assert_eq!(s, 200, "{v}");
+    let (parent_before, fork_before) = (state_and_obstacles(&c, parent).await, state_and_obstacles(&c, fid).await);
+    assert_eq!(fork_before.0["tick"], at + 40);
+    assert_eq!(fork_before.1.as_array().map(Vec::len), Some(1), "{}", fork_before.1);
+    // Their marks in, b goes.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    c.node_mut("b").kill();
+    let a = &c.nodes[0];
+    wait_moved(&c, a, &[parent, fid], "b", 10 * SEC).await;
+    for (id, before) in [(parent, &parent_before), (fid, &fork_before)] {
+        let after = state_and_obstacles(&c, id).await;
+        assert_eq!(after.0, before.0, "session {id}'s state after its restore");
+        assert_eq!(after.1, before.1, "session {id}'s obstacles after its restore");
+    }
+    let info = c.get(a, &format!("/v1/sessions/{fid}")).await;
+    assert_eq!(info["fork"], json!({ "parent": parent, "tick": at }), "{info}");
+    assert_eq!(info["status"], "paused", "{info}");
+    // The restored sessions' past starts at their restore; forks and seeks
+    // go on there.
+    let h = c.get(a, &format!("/v1/sessions/{fid}/history")).await;
+    assert_eq!(h["first_tick"], at + 40, "{h}");
+    let (s, v) =
+        c.call(&c.nodes[2], "POST", &format!("/v1/sessions/{fid}/fork"), Some(json!({ "tick": at + 40 }))).await;
+    assert_eq!(s, 201, "{v}");
+    assert_ne!(v["node"], "b", "{v}");
+}

@@ -4,8 +4,9 @@
 use bytes::Bytes;
 use futures_util::StreamExt;
 
-use super::{nats, Cluster, ClusterError, Rejected, SessionRecord, ASK_TIMEOUT, SPEC_SUBJECT};
-use crate::registry::{Entry, RegistryError};
+use super::restore::{self, ForkStart, FORK_HEADER};
+use super::{journal, nats, Cluster, ClusterError, Rejected, SessionRecord, ASK_TIMEOUT, SPEC_SUBJECT};
+use crate::registry::{Entry, Prepared, RegistryError};
 use crate::wire::SessionSpec;
 
 impl Cluster {
@@ -24,15 +25,68 @@ impl Cluster {
     /// checked, then logged (its sequence number in the log stream is the
     /// id), the session started, and its directory entry written.
     pub async fn create_session(&self, spec: SessionSpec) -> Result<Entry, RegistryError> {
-        // A node that is leaving takes none (a placement made just before
-        // it said so): the client retries, and lands on another.
+        self.taking_sessions()?;
+        let prepared = self.inner.registry.prepare(spec)?;
+        // Before an id is taken from the log for it.
+        self.inner.registry.check_room(&prepared)?;
+        let id = self.log_spec(&prepared, async_nats::HeaderMap::new()).await?;
+        self.start_logged(prepared, id, 1).await
+    }
+
+    /// Starts a fork of session `parent` here under a cluster-wide id.
+    /// Its log begins with a copy of the parent's commands up to `tick`
+    /// (those its seeks left), so that it is rebuilt without the parent,
+    /// which may be gone by then.
+    pub async fn create_fork(&self, prepared: Prepared, parent: u64, tick: u64) -> Result<Entry, RegistryError> {
+        self.taking_sessions()?;
+        self.inner.registry.check_room(&prepared)?;
+        let unavailable =
+            |e: &dyn std::fmt::Display| RegistryError::Cluster(format!("the fork could not be made: {e}"));
+        if !self.inner.journal.flush(parent).await {
+            return Err(unavailable(&format!(
+                "session {parent}'s log is not all in the cluster, so the fork could not be rebuilt on another node"
+            )));
+        }
+        let logged = restore::read(&self.inner.log, parent).await.map_err(|e| unavailable(&e))?;
+        let copied: Vec<(u64, &serde_json::Value)> =
+            logged.effective().commands.into_iter().filter(|(t, _)| *t <= tick).collect();
+        let start =
+            ForkStart { parent, tick, prefix: copied.len(), obstacle_changes: prepared.world().obstacles().changes() };
+        let mut headers = async_nats::HeaderMap::new();
+        headers.insert(FORK_HEADER, serde_json::to_string(&start).expect("JSON").as_str());
+        let id = self.log_spec(&prepared, headers).await?;
+        let subject = journal::subject(id);
+        let mut acks = Vec::with_capacity(copied.len());
+        for (i, (tick, event)) in copied.iter().enumerate() {
+            let seq = i as u64 + 1;
+            let body = serde_json::to_vec(&serde_json::json!({ "seq": seq, "tick": tick, "event": event }))
+                .expect("entries serialise");
+            let mut headers = async_nats::HeaderMap::new();
+            headers.insert("Nats-Msg-Id", format!("{id}.{seq}").as_str());
+            match self.inner.js.publish_with_headers(subject.clone(), headers, body.into()).await {
+                Ok(ack) => acks.push(ack),
+                Err(e) => return Err(self.unlog(id, unavailable(&e)).await),
+            }
+        }
+        for r in futures_util::future::join_all(acks.into_iter().map(|a| async move { a.await })).await {
+            if let Err(e) = r {
+                return Err(self.unlog(id, unavailable(&e)).await);
+            }
+        }
+        self.start_logged(prepared, id, copied.len() as u64 + 1).await
+    }
+
+    /// A node that is leaving takes none (a placement made just before it
+    /// said so): the client retries, and lands on another.
+    fn taking_sessions(&self) -> Result<(), RegistryError> {
         if self.inner.draining.load(std::sync::atomic::Ordering::Acquire) {
             return Err(RegistryError::ShuttingDown);
         }
-        let registry = &self.inner.registry;
-        let prepared = registry.prepare(spec)?;
-        // Before an id is taken from the log for it.
-        registry.check_room(&prepared)?;
+        Ok(())
+    }
+
+    /// Logs a session's complete spec: its sequence number is the id.
+    async fn log_spec(&self, prepared: &Prepared, headers: async_nats::HeaderMap) -> Result<u64, RegistryError> {
         let text = serde_json::to_vec(prepared.spec()).expect("specs serialise");
         let max = self.inner.client.server_info().max_payload;
         if text.len() > max {
@@ -44,26 +98,43 @@ impl Cluster {
         }
         let unavailable =
             |e: &dyn std::fmt::Display| RegistryError::Cluster(format!("the cluster could not take the session: {e}"));
-        let ack = self.inner.js.publish(SPEC_SUBJECT, text.into()).await.map_err(|e| unavailable(&e))?;
-        let id = ack.await.map_err(|e| unavailable(&e))?.sequence;
-        let entry = match registry.start_with(prepared, id, vec![self.inner.journal.sink(id, 1)]) {
+        let ack = self
+            .inner
+            .js
+            .publish_with_headers(SPEC_SUBJECT, headers, text.into())
+            .await
+            .map_err(|e| unavailable(&e))?;
+        Ok(ack.await.map_err(|e| unavailable(&e))?.sequence)
+    }
+
+    /// Takes back what was logged of session `id`, which did not start.
+    async fn unlog(&self, id: u64, e: RegistryError) -> RegistryError {
+        let _ = self.inner.log.purge().filter(journal::subject(id)).await;
+        let _ = self.inner.log.delete_message(id).await;
+        e
+    }
+
+    /// Starts logged session `id` here, its next entry `next_seq`, and
+    /// writes its directory entry.
+    async fn start_logged(&self, prepared: Prepared, id: u64, next_seq: u64) -> Result<Entry, RegistryError> {
+        let registry = &self.inner.registry;
+        let entry = match registry.start_with(prepared, id, vec![self.inner.journal.sink(id, next_seq)]) {
             Ok(e) => e,
-            Err(e) => {
-                let _ = self.inner.log.delete_message(id).await;
-                return Err(e);
-            }
+            Err(e) => return Err(self.unlog(id, e).await),
         };
         let record = serde_json::to_vec(&SessionRecord { node: self.inner.node.clone() }).expect("records serialise");
-        let revision = self.inner.sessions_kv.put(id.to_string(), record.into()).await;
-        if let Err(e) = &revision {
-            let _ = registry.delete_session(id);
-            let _ = self.inner.log.delete_message(id).await;
-            return Err(unavailable(e));
+        match self.inner.sessions_kv.put(id.to_string(), record.into()).await {
+            Ok(rev) => {
+                self.view().owners.insert(id, (self.inner.node.clone(), rev));
+                Ok(entry)
+            }
+            Err(e) => {
+                let _ = registry.delete_session(id);
+                Err(self
+                    .unlog(id, RegistryError::Cluster(format!("the cluster could not take the session: {e}")))
+                    .await)
+            }
         }
-        if let Ok(rev) = revision {
-            self.view().owners.insert(id, (self.inner.node.clone(), rev));
-        }
-        Ok(entry)
     }
 
     /// The demo session, on this node, if the cluster has no session yet:

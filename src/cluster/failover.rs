@@ -111,7 +111,8 @@ impl Cluster {
             .await
             .map_err(|e| RestoreError::Replay(e.to_string()))??;
         let prepared =
-            crate::registry::Prepared::restored(rebuilt.world, full, rebuilt.pacing, rebuilt.name, rebuilt.command_seq);
+            crate::registry::Prepared::restored(rebuilt.world, full, rebuilt.pacing, rebuilt.name, rebuilt.command_seq)
+                .with_origin(rebuilt.origin);
         self.inner.registry.start_with(prepared, id, vec![self.inner.journal.sink(id, next_seq)])?;
         self.inner.stats.restored.inc();
         Ok(target)

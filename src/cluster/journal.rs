@@ -41,7 +41,7 @@ const IN_FLIGHT: usize = 256;
 
 /// The kinds of event that are commands: what a restore applies, and
 /// what tells it the session's pacing and how far it went.
-pub const COMMAND_KINDS: [&str; 9] = [
+pub const COMMAND_KINDS: [&str; 10] = [
     "obstacle_added",
     "obstacle_replaced",
     "obstacle_moved",
@@ -51,7 +51,10 @@ pub const COMMAND_KINDS: [&str; 9] = [
     "paused",
     "resumed",
     "advanced",
+    SEEK_KIND,
 ];
+/// A seek: a restore carries it out on the commands before it.
+pub const SEEK_KIND: &str = "seeked";
 /// The kinds that end a session for good; one logged means it is not
 /// restored. Only a failure is logged so (a deletion purges the log).
 pub const END_KINDS: [&str; 1] = ["session_failed"];
@@ -206,6 +209,8 @@ impl Sink for JournalSink {
         let due = match self.last_mark {
             None => true,
             Some((_, tick)) if tick == offer.tick => false,
+            // Back (a seek): where it is now is the mark.
+            Some((_, tick)) if offer.tick < tick => true,
             // A paced step counts its ticks (a quarter second's worth at
             // its tick rate), so that no clock is read on a tick's path.
             Some((_, tick)) if offer.moment == Moment::Step && offer.pacing.paced() => {

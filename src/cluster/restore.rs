@@ -10,7 +10,7 @@ use serde_json::Value;
 
 use formation_core::World;
 
-use super::journal::{subject, COMMAND_KINDS, END_KINDS};
+use super::journal::{subject, COMMAND_KINDS, END_KINDS, SEEK_KIND};
 use super::SPEC_SUBJECT;
 use crate::session::Pacing;
 use crate::wire::{SessionPatch, SessionSpec};
@@ -51,12 +51,42 @@ fn log(message: String) -> RestoreError {
     RestoreError::Log(message)
 }
 
+/// The header of a fork's spec in the log: where the fork started.
+pub const FORK_HEADER: &str = "Formation-Fork";
+
+/// How a fork began, as the header of its spec says. Its log starts with
+/// a copy of the parent's commands up to the tick, so that it is rebuilt
+/// without the parent (which may be gone by then).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ForkStart {
+    pub parent: u64,
+    pub tick: u64,
+    /// How many of the fork's first entries are the parent's.
+    pub prefix: usize,
+    /// The world's count of obstacle changes when the fork began.
+    pub obstacle_changes: u64,
+}
+
 /// A session's log as JetStream holds it.
 #[derive(Debug, Clone)]
 pub struct Logged {
     pub spec: SessionSpec,
     /// `(seq, tick, event)`, in order.
     pub entries: Vec<(u64, u64, Value)>,
+    /// Set when the session is a fork.
+    pub fork: Option<ForkStart>,
+}
+
+/// A log with its seeks carried out: the commands the session's present
+/// comes from, in order, and what the seeks did.
+pub struct Effective<'a> {
+    /// `(tick, event)`, ticks ascending.
+    pub commands: Vec<(u64, &'a Value)>,
+    /// The tick the last seek went back to.
+    pub last_seek: Option<u64>,
+    pub seeks: u64,
+    /// Obstacle commands a seek undid.
+    pub undone_obstacle_changes: u64,
 }
 
 impl Logged {
@@ -71,9 +101,37 @@ impl Logged {
     }
 
     /// The least tick the session reached, as its commands show: a
-    /// command logged at tick `t` was taken when it was at `t - 1`.
+    /// command logged at tick `t` was taken when it was at `t - 1`, an
+    /// advance is logged at the tick it ended on, and a seek went back to
+    /// its tick.
     pub fn reached(&self) -> u64 {
-        self.entries.iter().map(|(_, t, _)| t.saturating_sub(1)).max().unwrap_or(0)
+        let e = self.effective();
+        let at = |(t, event): &(u64, &Value)| if event["kind"] == "advanced" { *t } else { t.saturating_sub(1) };
+        let commands = e.commands.iter().map(at).max().unwrap_or(0);
+        commands.max(e.last_seek.unwrap_or(0))
+    }
+
+    /// The commands a seek (`seeked`, logged like a command) left: each
+    /// seek to `T` undoes those that took effect after `T`, as the
+    /// session's own history did.
+    pub fn effective(&self) -> Effective<'_> {
+        let mut e = Effective { commands: Vec::new(), last_seek: None, seeks: 0, undone_obstacle_changes: 0 };
+        for (_, tick, event) in &self.entries {
+            if event["kind"] != SEEK_KIND {
+                e.commands.push((*tick, event));
+                continue;
+            }
+            let to = event["to_tick"].as_u64().unwrap_or(0);
+            while e.commands.last().is_some_and(|(t, _)| *t > to) {
+                let (_, undone) = e.commands.pop().expect("just seen");
+                if undone["kind"].as_str().is_some_and(|k| k.starts_with("obstacle_")) {
+                    e.undone_obstacle_changes += 1;
+                }
+            }
+            e.last_seek = Some(to);
+            e.seeks += 1;
+        }
+        e
     }
 }
 
@@ -85,11 +143,18 @@ pub async fn read(stream: &jetstream::stream::Stream, id: u64) -> Result<Logged,
     }
     let spec: SessionSpec =
         serde_json::from_slice(&spec_msg.payload).map_err(|e| log(format!("the spec of session {id}: {e}")))?;
+    let fork = match spec_msg.headers.get(FORK_HEADER) {
+        Some(v) => Some(
+            serde_json::from_str::<ForkStart>(v.as_ref())
+                .map_err(|e| log(format!("the fork header of session {id}: {e}")))?,
+        ),
+        None => None,
+    };
     let subject = subject(id);
     let last = match stream.direct_get_last_for_subject(&subject).await {
         Ok(m) => m.sequence,
         // No commands.
-        Err(_) => return Ok(Logged { spec, entries: Vec::new() }),
+        Err(_) => return Ok(Logged { spec, entries: Vec::new(), fork }),
     };
     let consumer = stream
         .create_consumer(jetstream::consumer::pull::OrderedConfig {
@@ -116,7 +181,7 @@ pub async fn read(stream: &jetstream::stream::Stream, id: u64) -> Result<Logged,
             break;
         }
     }
-    Ok(Logged { spec, entries })
+    Ok(Logged { spec, entries, fork })
 }
 
 /// What a rebuilt session starts from.
@@ -125,6 +190,7 @@ pub struct Rebuilt {
     pub pacing: Pacing,
     pub name: Option<String>,
     pub command_seq: u64,
+    pub origin: Option<crate::wire::ForkOrigin>,
 }
 
 /// Runs the log up to tick `target` (CPU work; call it off the runtime),
@@ -132,8 +198,10 @@ pub struct Rebuilt {
 pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, RestoreError> {
     use crate::sinks::recorder::replay;
     let (mut world, mut rate) = replay::start(&logged.spec).map_err(|e| RestoreError::Replay(e.to_string()))?;
+    let first_changes = world.obstacles().changes();
+    let effective = logged.effective();
     // Every entry is at most one tick past the target (see `reached`).
-    let mut commands = logged.entries.iter().map(|(_, tick, e)| (*tick, e)).peekable();
+    let mut commands = effective.commands.iter().copied().peekable();
     replay::step_through(&mut world, &mut rate, &mut commands, target, |_, _, _| Ok(()))
         .map_err(|e| RestoreError::Replay(e.to_string()))?;
     // Commands taken while it stood at the target (paused, or just before
@@ -142,19 +210,49 @@ pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, RestoreError> {
         replay::apply(&mut world, &mut rate, e)
             .map_err(|m| RestoreError::Replay(format!("the command at tick {tick}: {m}")))?;
     }
-    // What the session was, beside its world: its pacing and name from its
-    // settings, and how many commands it took (an update logs its
-    // settings, then paused or resumed: one command).
+    let counted = obstacle_changes(logged, &effective, first_changes, world.obstacles().changes());
+    if counted > world.obstacles().changes() {
+        world.renumber_obstacle_changes(counted - 1);
+    }
+    let (pacing, name, command_seq) = standing(logged, rate)?;
+    let origin = logged.fork.map(|f| crate::wire::ForkOrigin { parent: f.parent, tick: f.tick });
+    Ok(Rebuilt { world, pacing, name, command_seq, origin })
+}
+
+/// The count of obstacle changes the session's world had: what the
+/// commands left made, and one for each undone command and each seek (a
+/// seek counts on from the later world's count), from the count a fork
+/// began with. Nothing a step computes depends on it; readers tell
+/// obstacle sets apart by it.
+fn obstacle_changes(logged: &Logged, e: &Effective, first: u64, replayed: u64) -> u64 {
+    let mut counted = replayed + e.undone_obstacle_changes + e.seeks;
+    if let Some(f) = logged.fork {
+        let copied = logged.entries[..f.prefix.min(logged.entries.len())]
+            .iter()
+            .filter(|(_, _, e)| e["kind"].as_str().is_some_and(|k| k.starts_with("obstacle_")))
+            .count() as u64;
+        counted = (counted + f.obstacle_changes).saturating_sub(first + copied);
+    }
+    counted
+}
+
+/// What the session was, beside its world: its pacing and name from its
+/// settings, and how many commands it took (an update logs its settings,
+/// then paused or resumed: one command). A seek leaves the pacing as it
+/// was; a fork's copy of its parent's commands counts for none of these.
+fn standing(logged: &Logged, rate: f64) -> Result<(Pacing, Option<String>, u64), RestoreError> {
     let spec = &logged.spec;
     let mut pacing = Pacing {
         rate_hz: rate,
         real_time_factor: spec.real_time_factor.unwrap_or(1.0),
         unthrottled: spec.unthrottled.unwrap_or(false),
-        paused: spec.paused.unwrap_or(false),
+        // A fork starts paused until its changes are in.
+        paused: logged.fork.is_some() || spec.paused.unwrap_or(false),
     };
     let mut name = spec.name.clone();
     let mut command_seq = 0;
-    for (_, tick, e) in &logged.entries {
+    let own = logged.fork.map_or(0, |f| f.prefix);
+    for (_, tick, e) in logged.entries.iter().skip(own) {
         let kind = e["kind"].as_str().unwrap_or("");
         if COMMAND_KINDS.contains(&kind) && !matches!(kind, "paused" | "resumed") {
             command_seq += 1;
@@ -170,5 +268,5 @@ pub fn rebuild(logged: &Logged, target: u64) -> Result<Rebuilt, RestoreError> {
             }
         }
     }
-    Ok(Rebuilt { world, pacing, name, command_seq })
+    Ok((pacing, name, command_seq))
 }

@@ -14,17 +14,7 @@ use super::error::{ApiError, ApiJson, ApiPath};
 use super::App;
 use crate::registry::{Entry, Prepared};
 use crate::session::{Pacing, SessionError, Source, Update};
-use crate::wire::{ErrorCode, ForkOrigin, ForkRequest, HistoryWire, SeekRequest, SeekResult, SessionPatch};
-
-fn not_on_a_cluster(app: &App) -> Result<(), ApiError> {
-    if app.cluster.is_some() {
-        return Err(ApiError::unavailable(
-            ErrorCode::ClusterUnavailable,
-            "seek and fork are not offered on a cluster yet: a cluster's log rebuilds a session from its spec and commands, which know no seek or fork",
-        ));
-    }
-    Ok(())
-}
+use crate::wire::{ForkOrigin, ForkRequest, HistoryWire, SeekRequest, SeekResult, SessionPatch};
 
 pub(super) async fn get_history(
     State(app): State<App>,
@@ -38,7 +28,6 @@ pub(super) async fn seek(
     ApiPath(id): ApiPath<u64>,
     ApiJson(req): ApiJson<SeekRequest>,
 ) -> Result<Json<SeekResult>, ApiError> {
-    not_on_a_cluster(&app)?;
     Ok(Json(app.get(id)?.session.seek(req.tick, Source::Http).await?))
 }
 
@@ -180,7 +169,6 @@ pub(super) async fn fork(
     ApiPath(id): ApiPath<u64>,
     ApiJson(req): ApiJson<ForkRequest>,
 ) -> Result<Response, ApiError> {
-    not_on_a_cluster(&app)?;
     let parent = app.get(id)?;
     let changes = changes(&app, &req)?;
     if let Some(n) = &req.obstacles {
@@ -203,7 +191,11 @@ pub(super) async fn fork(
     // Paused until its changes are in, so that they take effect at the tick.
     let prepared = Prepared::forked(reached.world, full, Pacing { paused: true, ..pacing }, origin);
     app.admit_fork(&prepared, &pacing)?;
-    let fork = app.start(prepared, app.next_id())?;
+    // On a cluster it runs here, beside its parent, under a cluster-wide id.
+    let fork = match &app.cluster {
+        Some(c) => c.create_fork(prepared, id, req.tick).await?,
+        None => app.start(prepared, app.next_id())?,
+    };
     let started = async {
         apply(&fork, changes).await?;
         if !pacing.paused {
@@ -214,7 +206,11 @@ pub(super) async fn fork(
     if let Err(e) = started.await {
         // Tried on a copy first, so only a change of the server's own (a
         // full queue) gets here; nothing of the fork stays.
-        let _ = app.delete_session(fork.session.id());
+        let gone = fork.session.id();
+        let _ = app.delete_session(gone);
+        if let Some(c) = &app.cluster {
+            c.forget_session(gone).await;
+        }
         return Err(e.into());
     }
     let location = format!("/v1/sessions/{}", fork.session.id());

@@ -117,6 +117,11 @@ impl Prepared {
         Prepared { origin: Some(origin), ..Prepared::restored(world, full, pacing, name, 0) }
     }
 
+    /// The same, a fork of `origin` (`None`: not a fork).
+    pub fn with_origin(self, origin: Option<wire::ForkOrigin>) -> Prepared {
+        Prepared { origin, ..self }
+    }
+
     /// The complete spec: what the session reports and a replay starts from.
     pub fn spec(&self) -> &SessionSpec {
         &self.full
