@@ -58,9 +58,7 @@ impl Actor {
         let counted = self.world.obstacles().changes();
         self.world = reached.world;
         self.world.renumber_obstacle_changes(counted);
-        if reached.pacing.rate_hz != self.pacing.rate_hz {
-            self.pacing.rate_hz = reached.pacing.rate_hz;
-        }
+        self.pacing.rate_hz = reached.pacing.rate_hz;
         self.deadline = Instant::now() + self.pacing.period();
         self.shared.set_clock(self.world.tick(), self.world.time());
         self.shared.set_obstacles(self.world.obstacles().len());
