@@ -42,6 +42,7 @@ fn world(n: usize) -> World {
         obstacles,
         leader_position: Vec2::zeros(),
         leader_mode: LeaderMode::Path { waypoints: square.to_vec(), speed: 1.0, looping: true },
+        failures: Vec::new(),
     })
     .unwrap()
 }

@@ -59,6 +59,18 @@ pub enum EventWire {
         vehicle: usize,
         reason: &'static str,
     },
+    /// A vehicle failed (`stop`, `drift`, `silent`) as its spec's `faults`
+    /// schedule said, or recovered (`failure` null).
+    FailureScheduled {
+        vehicle: usize,
+        failure: Option<&'static str>,
+    },
+    /// A vehicle was made to fail, or to recover (`failure` null), by a
+    /// command (`POST .../vehicles/{index}/failure`).
+    FailureCommanded {
+        vehicle: usize,
+        failure: Option<&'static str>,
+    },
     LeaderArrived {
         at: V2,
     },
@@ -101,6 +113,9 @@ impl EventWire {
             SimEvent::VehicleFaulted { vehicle, reason, .. } => {
                 EventWire::VehicleFaulted { vehicle: *vehicle, reason: reason.name() }
             }
+            SimEvent::VehicleFailure { vehicle, failure, .. } => {
+                EventWire::FailureScheduled { vehicle: *vehicle, failure: failure.map(|f| f.name()) }
+            }
             SimEvent::LeaderArrived { at, .. } => EventWire::LeaderArrived { at: (*at).into() },
             SimEvent::TeleopTimedOut { .. } => EventWire::TeleopTimedOut,
         }
@@ -113,6 +128,7 @@ impl EventWire {
             self,
             EventWire::Contact { .. }
                 | EventWire::VehicleFaulted { .. }
+                | EventWire::FailureScheduled { .. }
                 | EventWire::LeaderArrived { .. }
                 | EventWire::TeleopTimedOut
         )

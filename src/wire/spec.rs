@@ -415,6 +415,7 @@ pub fn empty_spec() -> WorldSpec {
         obstacles: Vec::new(),
         leader_position: Vec2::zeros(),
         leader_mode: LeaderMode::Hold,
+        failures: Vec::new(),
     }
 }
 

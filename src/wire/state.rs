@@ -7,7 +7,7 @@ use serde::Serialize;
 use super::*;
 use formation_core::leader::LeaderState;
 use formation_core::metrics::FaultReason;
-use formation_core::{ForceBreakdown, Metrics, VehicleStatus, World};
+use formation_core::{Failure, ForceBreakdown, Metrics, VehicleStatus, World};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
@@ -240,6 +240,9 @@ fn status_name(s: VehicleStatus) -> &'static str {
         VehicleStatus::Ok => "ok",
         VehicleStatus::Faulted(FaultReason::NonFinite) => "non_finite",
         VehicleStatus::Faulted(FaultReason::Runaway) => "runaway",
+        VehicleStatus::Failing(Failure::Stop) => "stopped",
+        VehicleStatus::Failing(Failure::Drift) => "drifting",
+        VehicleStatus::Failing(Failure::Silent) => "silent",
     }
 }
 

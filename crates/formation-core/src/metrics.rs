@@ -69,6 +69,17 @@ pub enum SimEvent {
         /// Why.
         reason: FaultReason,
     },
+    /// A vehicle failed on its schedule (`failure`), or recovered (`None`).
+    VehicleFailure {
+        /// The tick of the step.
+        tick: u64,
+        /// Its sim time, seconds.
+        time: f64,
+        /// The vehicle, by index.
+        vehicle: usize,
+        /// What it does now; `None`: it recovered.
+        failure: Option<crate::imperfect::Failure>,
+    },
     /// The leader reached a go-to target or the end of a one-way path.
     LeaderArrived {
         /// The tick of the step.
@@ -115,4 +126,9 @@ pub struct Metrics {
     pub active_contacts: usize,
     /// Vehicles flagged and held.
     pub faulted: usize,
+    /// Vehicles failing now (stopped, drifting or silent), by command or
+    /// schedule.
+    pub failing: usize,
+    /// Failures begun so far.
+    pub failures: u64,
 }

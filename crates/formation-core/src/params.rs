@@ -4,6 +4,8 @@
 
 use thiserror::Error;
 
+use crate::imperfect::{ActuationParameters, CommParameters, SensingParameters};
+
 /// A parameter that failed validation, named by its field.
 #[derive(Debug, Clone, PartialEq, Error)]
 #[error("{field}: {message}")]
@@ -296,6 +298,15 @@ pub struct SimParameters {
     /// A vehicle farther than this from the origin is flagged as runaway and
     /// held, units. Default 1e8.
     pub runaway_distance: f64,
+    /// Beyond the paper: links that lose and delay. `None`: perfect links.
+    pub comm: Option<CommParameters>,
+    /// Beyond the paper: sensors that err. `None`: exact sensing.
+    pub sensing: Option<SensingParameters>,
+    /// Beyond the paper: wheels that saturate and lag. `None`: the unicycle
+    /// does what the dynamics ask.
+    pub actuation: Option<ActuationParameters>,
+    /// The seed of every random draw of the models above. Default 1.
+    pub seed: u64,
 }
 
 impl Default for SimParameters {
@@ -307,6 +318,10 @@ impl Default for SimParameters {
             leader: LeaderParameters::default(),
             runaway_speed: 1_000.0,
             runaway_distance: 1.0e8,
+            comm: None,
+            sensing: None,
+            actuation: None,
+            seed: 1,
         }
     }
 }
@@ -327,6 +342,15 @@ impl SimParameters {
         self.leader.validate()?;
         check_positive("runaway_speed", self.runaway_speed)?;
         check_positive("runaway_distance", self.runaway_distance)?;
+        if let Some(c) = &self.comm {
+            c.validate()?;
+        }
+        if let Some(s) = &self.sensing {
+            s.validate()?;
+        }
+        if let Some(a) = &self.actuation {
+            a.validate()?;
+        }
         Ok(())
     }
 }

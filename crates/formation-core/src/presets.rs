@@ -167,6 +167,7 @@ fn fig8b_triangle_apart(rng: &mut SplitMix64) -> WorldSpec {
         obstacles: vec![],
         leader_position: Vec2::new(20.0, 20.0),
         leader_mode: LeaderMode::Hold,
+        failures: Vec::new(),
     }
 }
 
@@ -187,7 +188,15 @@ fn crossing() -> WorldSpec {
             VehicleState::at_rest_with_handle(start, if side > 0.0 { std::f64::consts::PI } else { 0.0 }, l)
         })
         .collect();
-    WorldSpec { vehicles, formation, params, obstacles: vec![], leader_position: leader, leader_mode: LeaderMode::Hold }
+    WorldSpec {
+        vehicles,
+        formation,
+        params,
+        obstacles: vec![],
+        leader_position: leader,
+        leader_mode: LeaderMode::Hold,
+        failures: Vec::new(),
+    }
 }
 
 /// Vehicles at rest exactly at their formation places.
@@ -206,6 +215,7 @@ fn fig6_diamond(rng: &mut SplitMix64) -> WorldSpec {
         obstacles: vec![],
         leader_position: leader,
         leader_mode: LeaderMode::Hold,
+        failures: Vec::new(),
     }
 }
 
@@ -227,6 +237,7 @@ fn fig8a_line(rng: &mut SplitMix64) -> WorldSpec {
         obstacles: vec![],
         leader_position: Vec2::new(54.0, 19.0),
         leader_mode: LeaderMode::Hold,
+        failures: Vec::new(),
     }
 }
 
@@ -239,6 +250,7 @@ fn fig8b_triangle(rng: &mut SplitMix64) -> WorldSpec {
         obstacles: vec![],
         leader_position: Vec2::new(20.0, 20.0),
         leader_mode: LeaderMode::Hold,
+        failures: Vec::new(),
     }
 }
 
@@ -271,6 +283,7 @@ fn fig9_corner(rotation: bool) -> WorldSpec {
             speed: 0.2,
             looping: false,
         },
+        failures: Vec::new(),
     }
 }
 
@@ -329,6 +342,7 @@ fn fig10_passage(looping: bool) -> WorldSpec {
         obstacles,
         leader_position: start,
         leader_mode: LeaderMode::Path { waypoints, speed: 0.25, looping },
+        failures: Vec::new(),
     }
 }
 
@@ -384,6 +398,7 @@ pub fn scattered_circle(n: usize, obstacles: usize, seed: u64) -> WorldSpec {
         obstacles: scene,
         leader_position: Vec2::zeros(),
         leader_mode: LeaderMode::Velocity { velocity: Vec2::new(0.0, 0.0) },
+        failures: Vec::new(),
     }
 }
 
@@ -411,5 +426,6 @@ pub fn load_circle(n: usize, rate_hz: f64, seed: u64) -> WorldSpec {
         obstacles,
         leader_position: Vec2::zeros(),
         leader_mode: LeaderMode::Path { waypoints: square.to_vec(), speed: 1.0, looping: true },
+        failures: Vec::new(),
     }
 }

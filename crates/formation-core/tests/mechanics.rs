@@ -24,6 +24,7 @@ fn world_in_place(formation: FormationSpec, leader: Vec2, params: SimParameters)
         obstacles: vec![],
         leader_position: leader,
         leader_mode: LeaderMode::Hold,
+        failures: Vec::new(),
     }
 }
 
@@ -282,6 +283,7 @@ fn vehicle_contacts_at_100k_vehicles_find_exactly_the_planted_pairs() {
         obstacles: vec![],
         leader_position: Vec2::zeros(),
         leader_mode: LeaderMode::Hold,
+        failures: Vec::new(),
     };
     let world = World::new(spec).unwrap();
     let mut pairs: Vec<(usize, usize)> = world

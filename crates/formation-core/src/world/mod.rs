@@ -2,6 +2,7 @@
 //! a time. Commands between steps change the leader, the obstacles or the
 //! gains; each is validated first and either applies whole or not at all.
 
+mod imperfect;
 mod sensing;
 pub(crate) mod size;
 mod spec;
@@ -22,6 +23,7 @@ use crate::obstacles::{ObstacleError, ObstacleId, ObstacleSet, ObstacleShape};
 use crate::params::{Gains, LeaderParameters, ParameterError, SimParameters, MAX_MAGNITUDE};
 use crate::vehicle::VehicleState;
 
+pub use imperfect::{LinkTotals, LinkView};
 pub use spec::{SpecError, VehicleStatus, WorldSpec};
 use step::PARALLEL_SHARE;
 pub use step::{Job, Parallel};
@@ -58,6 +60,12 @@ pub struct World {
     vv_active: FxHashSet<(u32, u32)>,
     vo_active: FxHashSet<(u32, ObstacleId)>,
     metrics: Metrics,
+    /// Beyond the paper: the links, while they are modelled (a model of
+    /// them is on, or a vehicle is silent), and the vehicles' failures.
+    links: Option<Box<crate::imperfect::links::Links>>,
+    failures: imperfect::Failures,
+    /// How many vehicles are failing.
+    failing: usize,
     /// What runs a large world's shares of a step at once, if anything.
     parallel: Option<Arc<dyn Parallel>>,
 
@@ -116,12 +124,14 @@ impl World {
     /// range, a formation that does not check, initial states that are not
     /// finite or do not match the formation, a bad obstacle or leader.
     pub fn new(spec: WorldSpec) -> Result<Self, SpecError> {
-        let WorldSpec { params, vehicles, formation, obstacles: obstacle_list, leader_position, leader_mode } = spec;
+        let WorldSpec { params, vehicles, formation, obstacles: obstacle_list, leader_position, leader_mode, failures } =
+            spec;
         params.validate()?;
         let formation = Formation::new(formation)?;
         if vehicles.len() != formation.len() {
             return Err(SpecError::VehicleCount { vehicles: vehicles.len(), formation: formation.len() });
         }
+        imperfect::check_schedule(&failures, vehicles.len())?;
         for (index, v) in vehicles.iter().enumerate() {
             for (field, value) in [("x", v.x), ("y", v.y), ("theta", v.theta), ("speed", v.speed), ("omega", v.omega)] {
                 if !value.is_finite() || value.abs() > MAX_MAGNITUDE {
@@ -183,6 +193,9 @@ impl World {
             vo_next: FxHashSet::default(),
             events: Vec::new(),
             metrics: Metrics::default(),
+            links: None,
+            failures: imperfect::Failures::new(n, &failures),
+            failing: 0,
         };
         let l = world.params.vehicle.handle_distance;
         for d in &world.formation.leader_offset {
@@ -196,6 +209,7 @@ impl World {
             let (s, c) = sin_cos(v.theta);
             world.now.set(i, v, c, s, l);
         }
+        world.renew_links();
         // Contacts present at the start become events of tick 0.
         world.derive();
         Ok(world)

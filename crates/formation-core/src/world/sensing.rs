@@ -97,6 +97,12 @@ impl World {
             rs: self.params.gains.sensing_range,
             l: self.params.vehicle.handle_distance,
             r: self.params.vehicle.body_radius,
+            noise: self.params.sensing.filter(|s| s.obstacle_sigma > 0.0 || s.miss > 0.0).map(|s| Noise {
+                seed: self.params.seed,
+                tick: self.tick,
+                sigma: s.obstacle_sigma,
+                miss: s.miss,
+            }),
         };
         let shares = self.shares();
         let share = n.div_ceil(shares).next_multiple_of(8).max(1);
@@ -137,6 +143,36 @@ struct SenseContext<'a> {
     rs: f64,
     l: f64,
     r: f64,
+    /// Beyond the paper: sensors that err (the force only: clearances
+    /// and contacts are the bodies' true ones).
+    noise: Option<Noise>,
+}
+
+/// A sensor's error: the sensed point's noise, and the chance of missing
+/// an obstacle for a step; drawn for each vehicle, obstacle and tick.
+#[derive(Clone, Copy)]
+struct Noise {
+    seed: u64,
+    tick: u64,
+    sigma: f64,
+    miss: f64,
+}
+
+impl Noise {
+    /// Where vehicle `i` senses the point `cp` of obstacle `id`, if it
+    /// does.
+    fn sensed(&self, i: usize, id: ObstacleId, cp: Vec2) -> Option<Vec2> {
+        use crate::imperfect::draws::{normal_pair, unit, Purpose};
+        let who = id.0.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ i as u64;
+        if self.miss > 0.0 && unit(self.seed, Purpose::Miss, who, self.tick) < self.miss {
+            return None;
+        }
+        if self.sigma == 0.0 {
+            return Some(cp);
+        }
+        let (a, b) = normal_pair(self.seed, Purpose::ObstacleNoise, who, self.tick);
+        Some(cp + Vec2::new(a, b) * self.sigma)
+    }
 }
 
 /// What it writes for a run of vehicles.
@@ -172,8 +208,14 @@ impl SenseContext<'_> {
                 let ((cp, inside), (cq, q_inside)) = c.closest_both(h, q);
                 let dh = (h - cp).norm();
                 if inside || dh <= rs {
-                    force += obstacle_repulsion(self.k_ob, h, cp, inside, h - c.centroid);
-                    sensed += 1;
+                    let cp = match &self.noise {
+                        None => Some(cp),
+                        Some(n) => n.sensed(i, id, cp),
+                    };
+                    if let Some(cp) = cp {
+                        force += obstacle_repulsion(self.k_ob, h, cp, inside, h - c.centroid);
+                        sensed += 1;
+                    }
                 }
                 let dq = if q_inside { 0.0 } else { (q - cq).norm() };
                 if dq <= seen {

@@ -135,6 +135,15 @@ impl World {
             + vec(&self.events)
             + self.contact_tracker.heap_bytes()
             + self.neighbours.heap_bytes();
-        per_vehicle + contacts + self.formation.heap_bytes() + self.obstacles.heap_bytes() + leader(&self.leader)
+        let imperfect = self.links.as_ref().map_or(0, |l| size_of::<crate::imperfect::links::Links>() + l.heap_bytes())
+            + vec(&self.failures.now)
+            + vec(&self.failures.silent)
+            + vec(&self.failures.schedule);
+        per_vehicle
+            + contacts
+            + imperfect
+            + self.formation.heap_bytes()
+            + self.obstacles.heap_bytes()
+            + leader(&self.leader)
     }
 }

@@ -25,6 +25,8 @@ pub struct WorldSpec {
     pub leader_position: Vec2,
     /// What the leader does from the start.
     pub leader_mode: LeaderMode,
+    /// Vehicles that fail, and recover, at set times.
+    pub failures: Vec<crate::imperfect::ScheduledFailure>,
 }
 
 /// A spec that cannot be built, with the field at fault.
@@ -92,4 +94,6 @@ pub enum VehicleStatus {
     Ok,
     /// Flagged and held at its last good state, at rest.
     Faulted(FaultReason),
+    /// Failing, by command or schedule; it may recover.
+    Failing(crate::imperfect::Failure),
 }

@@ -16,6 +16,16 @@ impl World {
     /// Advances the world by one step of `dt`.
     pub fn step(&mut self) {
         self.events.clear();
+        let dt = self.params.dt;
+        let next_tick = self.tick + 1;
+        let next_time = self.epoch.1 + (next_tick - self.epoch.0) as f64 * dt;
+        if self.failures.due < self.failures.schedule.len() {
+            self.fail_as_scheduled(next_tick, next_time);
+        }
+        if let Some(links) = &mut self.links {
+            let leader = self.leader.position();
+            links.exchange(self.tick, self.time, dt, &self.now, leader, &self.formation, &self.failures.silent);
+        }
         if self.obstacles_dirty {
             self.sense_obstacles();
         }
@@ -26,14 +36,16 @@ impl World {
             // Only the push was wanted here; the contacts are `derive`'s.
             self.vv_next.clear();
         }
-        let dt = self.params.dt;
-        let next_tick = self.tick + 1;
-        let next_time = self.epoch.1 + (next_tick - self.epoch.0) as f64 * dt;
 
         let any = self.integrate();
-        // What the vectorised step handed back, and the faulted vehicles.
-        if any || self.faulted > 0 {
+        // What the vectorised step handed back, and the faulted and
+        // failing vehicles.
+        if any || self.faulted > 0 || self.failing > 0 {
             self.step_handed_back(next_tick, next_time);
+        }
+        if let Some(a) = &self.params.actuation {
+            let l = self.params.vehicle.handle_distance;
+            crate::imperfect::wheels::apply(a, dt, l, &self.now, &mut self.next, &self.ok);
         }
         std::mem::swap(&mut self.now, &mut self.next);
 
@@ -79,13 +91,18 @@ impl World {
     /// when the world is large. Returns whether any vehicle was handed back.
     fn integrate(&mut self) -> bool {
         let n = self.len();
+        let (lead_dx, lead_dy) = match &self.links {
+            Some(l) => (&l.lead_dx, &l.lead_dy),
+            None => (&self.lead_dx, &self.lead_dy),
+        };
         let ctx = StepContext {
             constants: self.step_constants(),
             formation: &self.formation,
             now: &self.now,
+            heard: self.links.as_ref().map(|l| l.heard()),
             inputs: Inputs {
-                lead_dx: &self.lead_dx,
-                lead_dy: &self.lead_dy,
+                lead_dx,
+                lead_dy,
                 lead_on: &self.lead_on,
                 ok: &self.ok,
                 ob_x: &self.ob_x,
@@ -135,8 +152,13 @@ impl World {
                 self.forces.sensed[i] = 0;
                 continue;
             }
-            if self.handed_back[i] == 0 {
+            // A drifting vehicle's controller asks for nothing.
+            let drifting = self.failing > 0 && self.failures.now[i] == Some(crate::imperfect::Failure::Drift);
+            if self.handed_back[i] == 0 && !drifting {
                 continue;
+            }
+            if drifting {
+                (self.forces.control_x[i], self.forces.control_y[i]) = (0.0, 0.0);
             }
             let x = self.now.state(i);
             let (c, s) = (self.now.cos[i], self.now.sin[i]);
@@ -237,6 +259,7 @@ impl World {
         m.contacts = m.vehicle_obstacle_contacts + m.vehicle_vehicle_contacts;
         m.active_contacts = self.vo_active.len() + self.vv_active.len();
         m.faulted = self.faulted;
+        m.failing = self.failing;
     }
 }
 
@@ -262,6 +285,9 @@ struct StepContext<'a> {
     constants: StepConstants,
     formation: &'a Formation,
     now: &'a Kinematics,
+    /// With links modelled: the neighbours' handle points as each link
+    /// last received them, in link order.
+    heard: Option<(&'a [f64], &'a [f64])>,
     inputs: Inputs<'a>,
 }
 
@@ -294,11 +320,22 @@ impl StepContext<'_> {
             let (hx, hy) = (now.hx[i], now.hy[i]);
             // `Σ (h_j - h_i - d_ij)` in `Vec2`'s order of operations.
             let (mut x, mut y) = (0.0, 0.0);
-            for link in f.links(i) {
-                let j = f.neighbour[link] as usize;
-                let d = f.neighbour_offset[link];
-                x += now.hx[j] - hx - d.x;
-                y += now.hy[j] - hy - d.y;
+            match self.heard {
+                None => {
+                    for link in f.links(i) {
+                        let j = f.neighbour[link] as usize;
+                        let d = f.neighbour_offset[link];
+                        x += now.hx[j] - hx - d.x;
+                        y += now.hy[j] - hy - d.y;
+                    }
+                }
+                Some((heard_x, heard_y)) => {
+                    for link in f.links(i) {
+                        let d = f.neighbour_offset[link];
+                        x += heard_x[link] - hx - d.x;
+                        y += heard_y[link] - hy - d.y;
+                    }
+                }
             }
             (*sx, *sy) = (x, y);
         }
