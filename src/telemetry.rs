@@ -154,6 +154,11 @@ pub struct Telemetry {
     pub connections_refused: Counter,
     pub connections_evicted: Counter,
     pub accept_errors: Counter,
+    /// Beyond the paper: failures begun (stop, drift, silent), and the
+    /// messages the modelled links carried.
+    pub failures: [Counter; 3],
+    pub link_messages_sent: Counter,
+    pub link_messages_delivered: Counter,
 }
 
 impl Default for Telemetry {
@@ -190,6 +195,9 @@ impl Default for Telemetry {
             connections_refused: Counter::default(),
             connections_evicted: Counter::default(),
             accept_errors: Counter::default(),
+            failures: Default::default(),
+            link_messages_sent: Counter::default(),
+            link_messages_delivered: Counter::default(),
         }
     }
 }
@@ -225,6 +233,33 @@ pub struct SessionCounts {
 
 impl Telemetry {
     /// The Prometheus text exposition (format 0.0.4).
+    /// The models beyond the paper: failures by kind, the links' messages.
+    fn render_imperfect(&self, out: &mut String) {
+        let _ = writeln!(
+            out,
+            "# HELP formation_vehicle_failures_total Vehicle failures begun, by command or schedule, by kind.\n\
+             # TYPE formation_vehicle_failures_total counter"
+        );
+        for (f, c) in formation_core::Failure::ALL.iter().zip(&self.failures) {
+            let _ = writeln!(out, "formation_vehicle_failures_total{{kind=\"{}\"}} {}", f.name(), c.get());
+        }
+        render_counters(
+            out,
+            &[
+                (
+                    "formation_link_messages_sent_total",
+                    "Messages broadcast on modelled links (params.comm) that were not down.",
+                    &self.link_messages_sent,
+                ),
+                (
+                    "formation_link_messages_delivered_total",
+                    "Messages that arrived over modelled links; with the sent, the delivery ratio.",
+                    &self.link_messages_delivered,
+                ),
+            ],
+        );
+    }
+
     pub fn render(&self, sessions: SessionCounts, recordings: Option<&RecorderStats>) -> String {
         let mut out = String::with_capacity(8 << 10);
         let _ =
@@ -267,6 +302,7 @@ impl Telemetry {
             ("formation_accept_errors_total", "Failed accepts (out of descriptors, mostly), each followed by a back-off.", &self.accept_errors),
         ];
         render_counters(&mut out, &counters);
+        self.render_imperfect(&mut out);
         gauge(&mut out, "formation_ws_clients", "WebSocket clients connected.", self.ws_clients.get());
         self.tick_lateness.render(
             &mut out,

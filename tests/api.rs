@@ -66,7 +66,10 @@ fn check(v: &jsonschema::Validator, instance: &Value, what: &str) {
 
 fn concrete(path: &str, id: u64, recording: &str) -> String {
     let name = if path.starts_with("/v1/recordings/") { recording } else { "paper-fig6-diamond" };
-    path.replace("{id}", &id.to_string()).replace("{obstacle_id}", "1").replace("{name}", name)
+    path.replace("{id}", &id.to_string())
+        .replace("{obstacle_id}", "1")
+        .replace("{vehicle}", "0")
+        .replace("{name}", name)
 }
 
 /// Starts a small experiment and waits for it to be done; its id.

@@ -27,7 +27,14 @@ async fn a_replay_reproduces_the_recorded_states_exactly() {
         ..Config::default()
     };
     let srv = TestServer::start(cfg).await;
-    let id = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 10, "real_time_factor": 40 })).await;
+    // With the models beyond the paper too: their draws must come out the same.
+    let id = srv
+        .create(json!({
+            "preset": "paper-fig10-passage", "rate_hz": 10, "real_time_factor": 40, "seed": 4,
+            "params": { "sensing": { "obstacle_sigma": 0.05, "neighbour_sigma": 0.02, "miss": 0.05 } },
+            "faults": [{ "vehicle": 2, "kind": "silent", "at": 1.0, "until": 3.0 }]
+        }))
+        .await;
     let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
     ws.next_of("description", Duration::from_secs(5)).await.unwrap();
     let pause = || tokio::time::sleep(Duration::from_millis(150));
@@ -42,6 +49,12 @@ async fn a_replay_reproduces_the_recorded_states_exactly() {
         json!({ "type": "remove_obstacle", "request_id": 8, "id": 100 }),
         json!({ "type": "pause", "request_id": 9 }),
         json!({ "type": "resume", "request_id": 10 }),
+        json!({ "type": "update", "request_id": 11, "patch": {
+            "comm": { "loss": { "model": "bernoulli", "p": 0.2 }, "delay_steps": { "min": 1, "max": 3 }, "broadcast_hz": 5 },
+            "actuation": { "max_wheel_speed": 0.8, "lag": 0.2 } } }),
+        json!({ "type": "set_failure", "request_id": 12, "vehicle": 1, "failure": "drift" }),
+        json!({ "type": "set_failure", "request_id": 13, "vehicle": 1, "failure": null }),
+        json!({ "type": "update", "request_id": 14, "patch": { "comm": null } }),
     ];
     for (i, c) in commands.iter().enumerate() {
         let mut c = c.clone();
@@ -90,7 +103,11 @@ async fn a_replay_reproduces_the_recorded_states_exactly() {
     let rounded = rec.states.iter().find(|(_, s)| !s.1).map(|(t, _)| *t).unwrap();
     assert_eq!(spoil(rounded, |x| x + 1e-3), Some(rounded), "a millimetre");
 
-    // The comparison can fail: without the gains change the states differ.
+    // The comparison can fail: without the gains change the states differ,
+    // and without the drift too.
+    let mut tampered = rec.clone();
+    tampered.commands.retain(|c| c.event["kind"] != "failure_commanded");
+    assert!(tampered.replay().unwrap().first_mismatch.is_some(), "the failure changed nothing");
     let mut tampered = rec.clone();
     tampered.commands.retain(|c| !(c.event["kind"] == "settings" && c.event["patch"]["gains"].is_object()));
     let bad = tampered.replay().unwrap();

@@ -587,8 +587,9 @@ fn decode_binary_frame(b: &[u8]) -> Value {
     let num = |o: usize| serde_json::Number::from_f64(f64_at(o)).map_or(Value::Null, Value::Number);
     assert_eq!(&b[0..4], b"FST1");
     let (header, n, vb, fb) = (u32_at(4) as usize, u32_at(8) as usize, u32_at(12) as usize, u32_at(16) as usize);
-    assert_eq!(b.len(), header + n * vb + n * fb, "the frame is exactly its records");
-    let statuses = ["ok", "non_finite", "runaway"];
+    let (links, lb) = (u32_at(208) as usize, u32_at(212) as usize);
+    assert_eq!(b.len(), header + n * vb + n * fb + links * lb, "the frame is exactly its records");
+    let statuses = ["ok", "non_finite", "runaway", "stopped", "drifting", "silent"];
     let vehicles: Vec<Value> = (0..n)
         .map(|i| {
             let o = header + i * vb;
@@ -607,16 +608,30 @@ fn decode_binary_frame(b: &[u8]) -> Value {
         })
         .collect();
     let waypoint = u32_at(100);
-    json!({
+    let mut frame = json!({
         "session": u64_at(24), "tick": u64_at(32), "sim_time": num(40), "command_seq": u64_at(48), "paused": u32_at(20) & 1 == 1,
         "leader": { "position": v2(56), "velocity": v2(72), "heading": num(88), "mode": u32_at(96),
                     "waypoint": if waypoint == u32::MAX { Value::Null } else { json!(waypoint) }, "arrived": u32_at(20) & 2 == 2 },
         "metrics": { "formation_error_max": num(104), "formation_error_rms": num(112), "min_clearance": num(120), "min_clearance_run": num(128),
                      "contacts": u64_at(136), "vehicle_obstacle_contacts": u64_at(144), "vehicle_vehicle_contacts": u64_at(152),
-                     "active_contacts": u64_at(160), "faulted": u64_at(168) },
+                     "active_contacts": u64_at(160), "faulted": u64_at(168), "failing": u64_at(176), "failures": u64_at(184),
+                     "link_delivery_ratio": num(192), "link_mean_age": num(200) },
         "vehicles": vehicles,
         "forces": if fb > 0 { Value::Array(forces) } else { Value::Null },
-    })
+    });
+    if links > 0 {
+        let at = header + n * vb + n * fb;
+        frame["links"] = (0..links)
+            .map(|k| {
+                let o = at + k * lb;
+                let from = u32_at(o + 4);
+                let state = ["up", "lost", "down"][u32_at(o + 12) as usize];
+                json!({ "to": u32_at(o), "from": if from == u32::MAX { Value::Null } else { json!(from) },
+                        "age": u32_at(o + 8), "state": state })
+            })
+            .collect();
+    }
+    frame
 }
 
 /// A client that asks for binary frames gets each state as one
@@ -630,6 +645,9 @@ async fn binary_frames_carry_the_json_frames_numbers() {
     let mut spec = diamond(20.0);
     spec["obstacles"] = json!([{ "type": "circle", "center": { "x": 0, "y": 12 }, "radius": 2 }]);
     spec["leader"] = json!({ "mode": { "mode": "path", "waypoints": [{ "x": 0, "y": 20 }, { "x": 20, "y": 20 }], "speed": 0.5, "looping": true } });
+    // Links modelled, so that frames carry them.
+    spec["params"] =
+        json!({ "comm": { "loss": { "model": "bernoulli", "p": 0.3 }, "delay_steps": { "min": 0, "max": 3 } } });
     let id = srv.create(spec).await;
     let mut text = srv.ws(&format!("/v1/sessions/{id}/ws?forces=true&frame_rate_hz=20")).await;
     let mut bin = srv.ws(&format!("/v1/sessions/{id}/ws?forces=true&frame_rate_hz=20&encoding=binary")).await;
@@ -658,6 +676,7 @@ async fn binary_frames_carry_the_json_frames_numbers() {
                 );
                 want["leader"]["mode"] = got["leader"]["mode"].clone();
                 want.as_object_mut().unwrap().remove("type");
+                assert!(got["links"].as_array().is_some_and(|l| !l.is_empty()), "no links in {got}");
                 assert_eq!(got, want, "binary and JSON frames of tick {}", got["tick"]);
                 compared += 1;
             }

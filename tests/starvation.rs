@@ -22,6 +22,7 @@ fn big(n: usize) -> Value {
         obstacles: Vec::new(),
         leader_position: Vec2::zeros(),
         leader_mode: LeaderMode::Hold,
+        failures: Vec::new(),
     };
     let mut wire = serde_json::to_value(formation_server::wire::spec_to_wire(&spec)).unwrap();
     wire["unthrottled"] = json!(true);

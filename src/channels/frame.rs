@@ -73,6 +73,11 @@ pub fn state_message(out: &mut Vec<u8>, f: &StateFrame, with_forces: bool) {
         }
         out.push(b']');
     }
+    // Only while links are modelled: serde's.
+    if let Some(links) = &f.links {
+        raw(out, ",\"links\":");
+        serde_into(out, links);
+    }
     out.push(b'}');
 }
 
@@ -97,6 +102,8 @@ mod tests {
         metrics: &'a MetricsWire,
         #[serde(skip_serializing_if = "Option::is_none")]
         forces: Option<&'a [ForcesOut]>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        links: Option<&'a [crate::wire::LinkOut]>,
     }
 
     fn serde_of(f: &StateFrame, with_forces: bool) -> String {
@@ -111,6 +118,7 @@ mod tests {
             leader: &f.leader,
             metrics: &f.metrics,
             forces: f.forces.as_deref().filter(|_| with_forces),
+            links: f.links.as_deref(),
         })
         .unwrap()
     }
@@ -137,5 +145,18 @@ mod tests {
         let mut out = Vec::new();
         state_message(&mut out, &f, true);
         assert_eq!(String::from_utf8(out).unwrap(), serde_of(&f, true), "asked, none captured");
+        // With links modelled, a vehicle silent.
+        let mut spec = presets::fig10_passage_looping();
+        spec.params.comm = Some(formation_core::CommParameters { delay_max: 2, ..Default::default() });
+        let mut w = World::new(spec).unwrap();
+        w.set_failure(1, Some(formation_core::Failure::Silent)).unwrap();
+        for _ in 0..30 {
+            w.step();
+        }
+        let f = StateFrame::capture(7, &w, 3, false, false);
+        assert!(f.links.as_ref().is_some_and(|l| !l.is_empty()));
+        let mut out = Vec::new();
+        state_message(&mut out, &f, false);
+        assert_eq!(String::from_utf8(out).unwrap(), serde_of(&f, false), "with links");
     }
 }

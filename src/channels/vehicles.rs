@@ -119,7 +119,12 @@ pub fn write_metrics(out: &mut Vec<u8>, tick: u64, sim_time: f64, m: &MetricsWir
     derived(out, m.formation_error_max);
     raw(out, ",\"formation_error_rms\":");
     derived(out, m.formation_error_rms);
-    for (key, value) in [("min_clearance", m.min_clearance), ("min_clearance_run", m.min_clearance_run)] {
+    for (key, value) in [
+        ("min_clearance", m.min_clearance),
+        ("min_clearance_run", m.min_clearance_run),
+        ("link_delivery_ratio", m.link_delivery_ratio),
+        ("link_mean_age", m.link_mean_age),
+    ] {
         if let Some(c) = value.filter(|c| c.is_finite()) {
             raw(out, ",\"");
             raw(out, key);
@@ -133,6 +138,8 @@ pub fn write_metrics(out: &mut Vec<u8>, tick: u64, sim_time: f64, m: &MetricsWir
         ("vehicle_vehicle_contacts", m.vehicle_vehicle_contacts),
         ("active_contacts", m.active_contacts as u64),
         ("faulted", m.faulted as u64),
+        ("failing", m.failing as u64),
+        ("failures", m.failures),
     ] {
         raw(out, ",\"");
         raw(out, key);
@@ -258,6 +265,8 @@ mod tests {
                 formation_error_rms: d(m.formation_error_rms),
                 min_clearance: m.min_clearance.map(d),
                 min_clearance_run: m.min_clearance_run.map(d),
+                link_delivery_ratio: m.link_delivery_ratio.map(d),
+                link_mean_age: m.link_mean_age.map(d),
                 ..m
             };
             let mut theirs =

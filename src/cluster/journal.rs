@@ -41,7 +41,7 @@ const IN_FLIGHT: usize = 256;
 
 /// The kinds of event that are commands: what a restore applies, and
 /// what tells it the session's pacing and how far it went.
-pub const COMMAND_KINDS: [&str; 10] = [
+pub const COMMAND_KINDS: [&str; 11] = [
     "obstacle_added",
     "obstacle_replaced",
     "obstacle_moved",
@@ -51,6 +51,7 @@ pub const COMMAND_KINDS: [&str; 10] = [
     "paused",
     "resumed",
     "advanced",
+    "failure_commanded",
     SEEK_KIND,
 ];
 /// A seek: a restore carries it out on the commands before it.

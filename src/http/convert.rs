@@ -85,7 +85,14 @@ pub fn update(limits: &Limits, p: SessionPatch) -> Result<Update, SessionError> 
         paused: p.paused,
         gains: p.gains.map(Into::into),
         leader_limits: p.leader_limits.map(Into::into),
+        comm: p.comm.map(|c| c.map(|c| c.to_core()).transpose()).transpose().map_err(invalid)?,
+        sensing: p.sensing.map(|c| c.map(|c| c.to_core()).transpose()).transpose().map_err(invalid)?,
+        actuation: p.actuation.map(|c| c.map(|c| c.to_core()).transpose()).transpose().map_err(invalid)?,
     })
+}
+
+fn invalid(e: formation_core::ParameterError) -> SessionError {
+    SessionError::invalid(e.field, e.message)
 }
 
 pub fn advance(r: AdvanceRequest) -> Result<AdvanceOrder, SessionError> {

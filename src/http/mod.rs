@@ -150,6 +150,7 @@ pub fn router(registry: Registry, local_addr: SocketAddr, cluster: Option<crate:
         )
         .route("/v1/sessions/{id}/obstacles/{obstacle_id}/move", post(move_obstacle))
         .route("/v1/sessions/{id}/fault", post(fault))
+        .route("/v1/sessions/{id}/vehicles/{vehicle}/failure", post(set_failure))
         .route("/v1/sessions/{id}/history", get(get_history))
         .route("/v1/sessions/{id}/seek", post(seek))
         .route("/v1/sessions/{id}/fork", post(fork))

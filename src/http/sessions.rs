@@ -207,6 +207,14 @@ pub(super) async fn remove_obstacle(
     Ok(applied(app.get(id)?.session.remove_obstacle(ObstacleId(oid), Source::Http).await?))
 }
 
+pub(super) async fn set_failure(
+    State(app): State<App>,
+    ApiPath((id, vehicle)): ApiPath<(u64, usize)>,
+    ApiJson(r): ApiJson<crate::wire::FailureRequest>,
+) -> Result<Json<CommandResult>, ApiError> {
+    Ok(applied(app.get(id)?.session.set_failure(vehicle, r.failure.map(Into::into), Source::Http).await?))
+}
+
 pub(super) async fn fault(State(app): State<App>, ApiPath(id): ApiPath<u64>) -> Result<StatusCode, ApiError> {
     if !app.config().fault_injection {
         return Err(ApiError::new(

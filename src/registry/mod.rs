@@ -326,8 +326,11 @@ impl Registry {
             unthrottled: spec.unthrottled.unwrap_or(false),
             paused: spec.paused.unwrap_or(false),
         };
+        wire::check_models(&spec).map_err(|e| SessionError::invalid(e.field, e.message))?;
         let mut world_spec = wire::spec_from_wire(&spec, base);
         world_spec.params.dt = 1.0 / rate_hz;
+        world_spec.params.seed = seed;
+        let random = wire::draws_at_random(&world_spec);
         let mut full = wire::spec_to_wire(&world_spec);
         let world = World::new(world_spec).map_err(|e| {
             let field = e.field();
@@ -344,7 +347,7 @@ impl Registry {
             .into());
         }
         full.preset = spec.preset.clone();
-        full.seed = spec.preset.as_ref().map(|_| seed);
+        full.seed = (spec.preset.is_some() || random).then_some(seed);
         full.name = name.clone();
         full.rate_hz = Some(rate_hz);
         full.real_time_factor = Some(real_time_factor);

@@ -46,6 +46,8 @@ pub(super) struct Actor {
     timing: TimingWire,
     step_nanos: u128,
     steps_timed: u64,
+    /// The links' messages sent and delivered that the telemetry has.
+    links_counted: (u64, u64),
     /// When the next tick is due.
     pub(super) deadline: Instant,
     sinks: Vec<Box<dyn Sink>>,
@@ -90,6 +92,7 @@ impl Actor {
             timing: TimingWire::default(),
             step_nanos: 0,
             steps_timed: 0,
+            links_counted: (0, 0),
             deadline: Instant::now(),
             wants: vec![None; sinks.len()],
             sinks,
@@ -198,6 +201,12 @@ impl Actor {
         if !self.world.events().is_empty() {
             self.sim_events();
         }
+        if let Some(t) = self.world.link_totals() {
+            let (sent, delivered) = self.links_counted;
+            self.telemetry.link_messages_sent.add(t.sent.saturating_sub(sent));
+            self.telemetry.link_messages_delivered.add(t.delivered.saturating_sub(delivered));
+            self.links_counted = (t.sent, t.delivered);
+        }
         if let Some(h) = &mut self.history {
             h.after_step(&self.world, self.pacing, self.command_seq);
         }
@@ -252,7 +261,42 @@ impl Actor {
         }
     }
 
+    fn set_leader(&mut self, mode: formation_core::LeaderMode, source: Source) -> Result<Applied, SessionError> {
+        let wire = LeaderModeWire::from_core(&mode);
+        self.world
+            .set_leader_mode(mode)
+            .map_err(|e| SessionError::invalid(format!("leader.{}", e.field), e.message))?;
+        let a = self.applied();
+        self.emit(source, EventWire::LeaderMode { mode: wire });
+        Ok(a)
+    }
+
+    fn set_failure(
+        &mut self,
+        vehicle: usize,
+        failure: Option<formation_core::Failure>,
+        source: Source,
+    ) -> Result<Applied, SessionError> {
+        self.world.set_failure(vehicle, failure).map_err(|e| SessionError::invalid(e.field, e.message))?;
+        self.count_failure(failure);
+        let a = self.applied();
+        self.emit(source, EventWire::FailureCommanded { vehicle, failure: failure.map(|f| f.name()) });
+        Ok(a)
+    }
+
+    /// Counts a failure begun.
+    fn count_failure(&self, f: Option<formation_core::Failure>) {
+        if let Some(k) = f.and_then(|f| formation_core::Failure::ALL.iter().position(|x| *x == f)) {
+            self.telemetry.failures[k].inc();
+        }
+    }
+
     fn sim_events(&mut self) {
+        for e in self.world.events() {
+            if let formation_core::SimEvent::VehicleFailure { failure, .. } = e {
+                self.count_failure(*failure);
+            }
+        }
         if !self.sinks.iter().any(|s| s.wants_events()) {
             self.event_seq += self.world.events().len() as u64;
             return;
@@ -271,6 +315,7 @@ impl Actor {
     /// the pacing it leaves where the event does not say.
     pub(super) fn emit_with(&mut self, source: Source, event: EventWire, pacing: Option<Pacing>) {
         self.event_seq += 1;
+
         let logged = source != Source::Sim && self.history.is_some();
         if !logged && !self.sinks.iter().any(|s| s.wants_events()) {
             return;
@@ -337,16 +382,7 @@ impl Actor {
         }
         match command {
             Command::SetLeader(mode, reply) => {
-                let wire = LeaderModeWire::from_core(&mode);
-                let out = self
-                    .world
-                    .set_leader_mode(mode)
-                    .map_err(|e| SessionError::invalid(format!("leader.{}", e.field), e.message))
-                    .map(|()| {
-                        let a = self.applied();
-                        self.emit(source, EventWire::LeaderMode { mode: wire });
-                        a
-                    });
+                let out = self.set_leader(mode, source);
                 self.answer(reply, out, source);
             }
             Command::AddObstacle(id, shape, reply) => {
@@ -371,6 +407,10 @@ impl Actor {
                     self.emit(source, EventWire::ObstacleRemoved { id: id.0 });
                     a
                 });
+                self.answer(reply, out, source);
+            }
+            Command::Failure(vehicle, failure, reply) => {
+                let out = self.set_failure(vehicle, failure, source);
                 self.answer(reply, out, source);
             }
             Command::Update(update, reply) => {
@@ -401,6 +441,7 @@ impl Actor {
                     leader: (&self.world.leader()).into(),
                     places: self.world.formation().shape().iter().map(|&p| p.into()).collect(),
                     event_seq: self.event_seq,
+                    models: crate::wire::ModelsWire::of(&self.world),
                 };
                 let _ = reply.send(Ok(Box::new(d)));
             }
@@ -489,6 +530,16 @@ impl Actor {
         if let Some(l) = limits {
             self.world.set_leader_limits(l).expect("validated");
         }
+        // Checked when the update was made.
+        if let Some(c) = u.comm {
+            self.world.set_comm(c).expect("validated");
+        }
+        if let Some(s) = u.sensing {
+            self.world.set_sensing(s).expect("validated");
+        }
+        if let Some(a) = u.actuation {
+            self.world.set_actuation(a).expect("validated");
+        }
         if pacing.rate_hz != self.pacing.rate_hz {
             self.world.set_dt(1.0 / pacing.rate_hz).expect("validated");
         }
@@ -509,6 +560,9 @@ impl Actor {
             paused: u.paused,
             gains: u.gains.map(GainsPatch::from),
             leader_limits: u.leader_limits.map(LeaderLimitsPatch::from),
+            comm: u.comm.map(|c| c.as_ref().map(crate::wire::CommWire::from_core)),
+            sensing: u.sensing.map(|c| c.as_ref().map(crate::wire::SensingWire::from_core)),
+            actuation: u.actuation.map(|c| c.as_ref().map(crate::wire::ActuationWire::from_core)),
         };
         self.emit(source, EventWire::Settings { patch: Box::new(patch) });
         match (was_paused, self.pacing.paused) {

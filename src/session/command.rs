@@ -54,6 +54,10 @@ pub struct Update {
     pub paused: Option<bool>,
     pub gains: Option<GainsChange>,
     pub leader_limits: Option<LeaderParametersChange>,
+    /// Beyond the paper, each a whole model: `Some(None)` turns it off.
+    pub comm: Option<Option<formation_core::CommParameters>>,
+    pub sensing: Option<Option<formation_core::SensingParameters>>,
+    pub actuation: Option<Option<formation_core::ActuationParameters>>,
 }
 
 impl Update {
@@ -90,6 +94,8 @@ pub struct Described {
     pub places: Vec<crate::wire::V2>,
     /// The last event this description includes.
     pub event_seq: u64,
+    /// The models beyond the paper now.
+    pub models: crate::wire::ModelsWire,
 }
 
 pub(super) type Reply<T> = oneshot::Sender<Result<T, SessionError>>;
@@ -101,6 +107,8 @@ pub(super) enum Command {
     ReplaceObstacle(ObstacleId, ObstacleShape, Reply<(Applied, ObstacleWire)>),
     MoveObstacle(ObstacleId, Vec2, Reply<(Applied, ObstacleWire)>),
     RemoveObstacle(ObstacleId, Reply<Applied>),
+    /// Vehicle `.0` fails (`Some`) or recovers (`None`).
+    Failure(usize, Option<formation_core::Failure>, Reply<Applied>),
     Update(Box<Update>, Reply<Applied>),
     Advance(AdvanceOrder, Reply<AdvanceResult>),
     /// The state now, with forces when asked.

@@ -102,6 +102,16 @@ impl SessionHandle {
         self.ask(source, |r| Command::SetLeader(mode, r)).await
     }
 
+    /// Makes vehicle `vehicle` fail from the next step on, or recover.
+    pub async fn set_failure(
+        &self,
+        vehicle: usize,
+        failure: Option<formation_core::Failure>,
+        source: Source,
+    ) -> Result<Applied, SessionError> {
+        self.ask(source, |r| Command::Failure(vehicle, failure, r)).await
+    }
+
     /// Adds an obstacle (with the next free id when `id` is `None`) and
     /// answers with it as the session now holds it.
     pub async fn add_obstacle(

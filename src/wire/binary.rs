@@ -89,6 +89,12 @@ pub const HEADER: &[Field] = &[
     f("metrics.vehicle_vehicle_contacts", Ty::U64, ""),
     f("metrics.active_contacts", Ty::U64, ""),
     f("metrics.faulted", Ty::U64, ""),
+    f("metrics.failing", Ty::U64, ""),
+    f("metrics.failures", Ty::U64, ""),
+    f("metrics.link_delivery_ratio", Ty::F64, "NaN while links are not modelled"),
+    f("metrics.link_mean_age", Ty::F64, "steps; NaN while links are not modelled"),
+    f("link_count", Ty::U32, "links in the frame; 0 while links are not modelled"),
+    f("link_bytes", Ty::U32, "size of one link record"),
 ];
 
 /// One vehicle, `n` of them from `header_bytes` on, `vehicle_bytes` apart.
@@ -102,7 +108,7 @@ pub const VEHICLE: &[Field] = &[
     f("handle.y", Ty::F64, ""),
     f("error", Ty::F64, "distance of the handle point from its place"),
     f("clearance", Ty::F64, "NaN for none in range"),
-    f("status", Ty::U32, "0 `ok`, 1 `non_finite`, 2 `runaway`"),
+    f("status", Ty::U32, "0 `ok`, 1 `non_finite`, 2 `runaway`, 3 `stopped`, 4 `drifting`, 5 `silent`"),
     f("reserved", Ty::U32, "0"),
 ];
 
@@ -129,6 +135,18 @@ pub const FORCES: &[Field] = &[
     f("vehicles.y", Ty::F64, ""),
 ];
 
+/// One link, `link_count` of them after the forces (after the vehicles
+/// when the frame has none), `link_bytes` apart.
+pub const LINK: &[Field] = &[
+    f("to", Ty::U32, "the vehicle that receives on it"),
+    f("from", Ty::U32, "the vehicle that sends on it; `0xFFFFFFFF` for the virtual leader"),
+    f("age", Ty::U32, "steps old what `to` acted on was"),
+    f("state", Ty::U32, "0 `up`, 1 `lost`, 2 `down`"),
+];
+
+/// Where the leader is written as a link's sender.
+pub const LEADER: u32 = u32::MAX;
+
 /// The size of a record of `fields`.
 pub const fn record_bytes(fields: &[Field]) -> usize {
     let mut n = 0;
@@ -143,6 +161,7 @@ pub const fn record_bytes(fields: &[Field]) -> usize {
 pub const HEADER_BYTES: usize = record_bytes(HEADER);
 pub const VEHICLE_BYTES: usize = record_bytes(VEHICLE);
 pub const FORCES_BYTES: usize = record_bytes(FORCES);
+pub const LINK_BYTES: usize = record_bytes(LINK);
 
 /// Where a missing waypoint is written.
 pub const NO_WAYPOINT: u32 = u32::MAX;
@@ -157,10 +176,17 @@ fn mode_code(m: &LeaderModeWire) -> u32 {
     }
 }
 
+/// The vehicles' statuses, by code.
+pub const STATUSES: [&str; 6] = ["ok", "non_finite", "runaway", "stopped", "drifting", "silent"];
+
 fn status_code(s: &str) -> u32 {
+    STATUSES.iter().position(|x| *x == s).unwrap_or(0) as u32
+}
+
+fn link_code(s: &str) -> u32 {
     match s {
-        "ok" => 0,
-        "non_finite" => 1,
+        "up" => 0,
+        "lost" => 1,
         _ => 2,
     }
 }
@@ -187,7 +213,7 @@ impl Out<'_> {
 pub fn encoded_len(frame: &StateFrame, with_forces: bool) -> usize {
     let n = frame.vehicles.len();
     let forces = if with_forces { frame.forces.as_ref().map_or(0, |f| f.len()) } else { 0 };
-    HEADER_BYTES + n * VEHICLE_BYTES + forces * FORCES_BYTES
+    HEADER_BYTES + n * VEHICLE_BYTES + forces * FORCES_BYTES + frame.links.as_ref().map_or(0, Vec::len) * LINK_BYTES
 }
 
 /// `frame` as a binary state frame, with its forces when `with_forces`
@@ -223,14 +249,27 @@ pub fn encode_state(frame: &StateFrame, with_forces: bool) -> Vec<u8> {
         m.vehicle_vehicle_contacts,
         m.active_contacts as u64,
         m.faulted as u64,
+        m.failing as u64,
+        m.failures,
     ] {
         o.u64(v);
     }
+    o.opt(m.link_delivery_ratio);
+    o.opt(m.link_mean_age);
+    let links = frame.links.as_deref().unwrap_or_default();
+    o.u32(links.len() as u32);
+    o.u32(LINK_BYTES as u32);
     for v in &frame.vehicles {
         vehicle(&mut o, v);
     }
     for f in forces.unwrap_or_default() {
         force(&mut o, f);
+    }
+    for l in links {
+        o.u32(l.to as u32);
+        o.u32(l.from.map_or(LEADER, |f| f as u32));
+        o.u32(u32::try_from(l.age).unwrap_or(u32::MAX));
+        o.u32(link_code(l.state));
     }
     debug_assert_eq!(buf.len(), encoded_len(frame, with_forces));
     buf
@@ -289,6 +328,7 @@ pub fn layout_markdown() -> String {
     table(&mut s, "Header", ", at offset 0", HEADER);
     table(&mut s, "Vehicle", ", `vehicle_count` of them from `header_bytes` on", VEHICLE);
     table(&mut s, "Forces", ", `vehicle_count` of them after the vehicles, when `forces_bytes` is not 0", FORCES);
+    table(&mut s, "Link", ", `link_count` of them after the forces (or the vehicles)", LINK);
     s
 }
 
@@ -366,8 +406,9 @@ mod tests {
                     checked += 1;
                 }
             }
-            // Everything but the magic, the sizes, the flags, the mode and the waypoint.
-            assert_eq!(checked, HEADER.len() - 8, "header fields checked against JSON");
+            // Everything but the magic, the sizes, the flags, the mode, the
+            // waypoint and the links' count and size.
+            assert_eq!(checked, HEADER.len() - 10, "header fields checked against JSON");
             assert_eq!(header["flags"], fr.paused as u32 | (fr.leader.arrived as u32) << 1);
             let mode = json["leader"]["mode"]["mode"].as_str().unwrap();
             assert_eq!(
@@ -384,7 +425,7 @@ mod tests {
                 flatten("", v, &mut want);
                 for (k, w) in &want {
                     if k == "status" {
-                        assert_eq!(got[k], ["ok", "non_finite", "runaway"].iter().position(|s| s == w).unwrap());
+                        assert_eq!(got[k], STATUSES.iter().position(|s| s == w).unwrap());
                     } else {
                         assert_eq!(&got[k], w, "vehicle {i} {k}");
                     }
@@ -404,6 +445,37 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn links_follow_the_vehicles_with_the_leader_as_its_code() {
+        let mut spec = formation_core::presets::spec("paper-fig8b-triangle", 1).unwrap();
+        spec.params.comm = Some(formation_core::CommParameters {
+            loss: Some(formation_core::LossModel::Bernoulli { p: 0.5 }),
+            delay_max: 3,
+            ..Default::default()
+        });
+        let mut world = formation_core::World::new(spec).unwrap();
+        for _ in 0..40 {
+            world.step();
+        }
+        let fr = StateFrame::capture(1, &world, 0, false, false);
+        let links = fr.links.as_ref().unwrap();
+        let buf = encode_state(&fr, false);
+        assert_eq!(buf.len(), encoded_len(&fr, false));
+        let header = read(&buf, 0, HEADER);
+        assert_eq!(header["link_count"], links.len());
+        assert_eq!(header["link_bytes"], LINK_BYTES);
+        assert_eq!(header["metrics.link_delivery_ratio"], json!(fr.metrics.link_delivery_ratio.unwrap()));
+        let at = HEADER_BYTES + fr.vehicles.len() * VEHICLE_BYTES;
+        for (k, l) in links.iter().enumerate() {
+            let got = read(&buf, at + k * LINK_BYTES, LINK);
+            assert_eq!(got["to"], l.to);
+            assert_eq!(got["from"], l.from.map_or(LEADER, |f| f as u32));
+            assert_eq!(got["age"], l.age);
+            assert_eq!(got["state"], ["up", "lost", "down"].iter().position(|s| *s == l.state).unwrap());
+        }
+        assert!(links.iter().any(|l| l.from.is_none()) && links.iter().any(|l| l.state == "lost"));
     }
 
     #[test]
@@ -434,5 +506,6 @@ mod tests {
         assert_eq!(HEADER_BYTES % 8, 0);
         assert_eq!(VEHICLE_BYTES % 8, 0);
         assert_eq!(FORCES_BYTES % 8, 0);
+        assert_eq!(LINK_BYTES % 8, 0);
     }
 }

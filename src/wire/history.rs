@@ -170,22 +170,51 @@ pub fn apply_command(world: &mut World, rate: &mut f64, event: &EventWire) -> Re
         }
         EventWire::ObstacleRemoved { id } => world.remove_obstacle(ObstacleId(*id)).map(|_| ()).map_err(|e| text(&e)),
         EventWire::LeaderMode { mode } => world.set_leader_mode(mode.to_core()).map_err(|e| text(&e)),
-        EventWire::Settings { patch } => {
-            if let Some(g) = &patch.gains {
-                world.set_gains(g.apply(world.params().gains)).map_err(|e| text(&e))?;
-            }
-            if let Some(l) = &patch.leader_limits {
-                world.set_leader_limits(l.apply(world.params().leader)).map_err(|e| text(&e))?;
-            }
-            match patch.rate_hz {
-                Some(r) if r != *rate => {
-                    world.set_dt(1.0 / r).map_err(|e| text(&e))?;
-                    *rate = r;
-                }
-                _ => {}
-            }
-            Ok(())
-        }
+        EventWire::Settings { patch } => apply_settings(world, rate, patch),
+        EventWire::FailureCommanded { vehicle, failure } => apply_failure(world, *vehicle, *failure),
         _ => Ok(()),
     }
+}
+
+/// A logged `settings` command applied again, in the order the session
+/// applies its parts.
+pub fn apply_settings(world: &mut World, rate: &mut f64, patch: &SessionPatch) -> Result<(), String> {
+    let text = |e: formation_core::ParameterError| e.to_string();
+    if let Some(g) = &patch.gains {
+        world.set_gains(g.apply(world.params().gains)).map_err(text)?;
+    }
+    if let Some(l) = &patch.leader_limits {
+        world.set_leader_limits(l.apply(world.params().leader)).map_err(text)?;
+    }
+    if let Some(c) = &patch.comm {
+        world.set_comm(c.as_ref().map(CommWire::to_core).transpose().map_err(text)?).map_err(text)?;
+    }
+    if let Some(c) = &patch.sensing {
+        world.set_sensing(c.as_ref().map(SensingWire::to_core).transpose().map_err(text)?).map_err(text)?;
+    }
+    if let Some(c) = &patch.actuation {
+        world.set_actuation(c.as_ref().map(ActuationWire::to_core).transpose().map_err(text)?).map_err(text)?;
+    }
+    match patch.rate_hz {
+        Some(r) if r != *rate => {
+            world.set_dt(1.0 / r).map_err(text)?;
+            *rate = r;
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+/// A logged `failure_commanded` applied again.
+pub fn apply_failure(world: &mut World, vehicle: usize, failure: Option<&str>) -> Result<(), String> {
+    let failure = match failure {
+        None => None,
+        Some(name) => Some(
+            *formation_core::Failure::ALL
+                .iter()
+                .find(|f| f.name() == name)
+                .ok_or_else(|| format!("no failure named {name:?}"))?,
+        ),
+    };
+    world.set_failure(vehicle, failure).map_err(|e| e.to_string())
 }

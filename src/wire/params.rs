@@ -4,6 +4,7 @@
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use super::{ActuationWire, CommWire, SensingWire};
 use formation_core::{Gains, GainsChange, LeaderParameters, LeaderParametersChange, VehicleParameters};
 
 /// Model parameters; every field is optional and defaults to the preset's
@@ -24,6 +25,15 @@ pub struct ParamsPatch {
     /// A vehicle farther than this from the origin is flagged and held, units. Default 1e8.
     #[serde(default)]
     pub runaway_distance: Option<f64>,
+    /// Beyond the paper: links that lose and delay (docs/model.md). Default off.
+    #[serde(default)]
+    pub comm: Option<CommWire>,
+    /// Beyond the paper: sensors that err. Default off.
+    #[serde(default)]
+    pub sensing: Option<SensingWire>,
+    /// Beyond the paper: wheels that saturate and lag. Default off.
+    #[serde(default)]
+    pub actuation: Option<ActuationWire>,
 }
 
 /// The potential-field gains (model.md). Omitted fields keep their value.

@@ -27,6 +27,19 @@ pub struct SessionPatch {
     pub gains: Option<GainsPatch>,
     #[serde(default)]
     pub leader_limits: Option<LeaderLimitsPatch>,
+    /// Beyond the paper (docs/model.md): a new link model, or `null` for
+    /// perfect links. The links start afresh, each holding the true value.
+    #[serde(default, with = "::serde_with::rust::double_option")]
+    #[schemars(with = "Option<CommWire>")]
+    pub comm: Option<Option<CommWire>>,
+    /// A new sensor model, or `null` for exact sensing.
+    #[serde(default, with = "::serde_with::rust::double_option")]
+    #[schemars(with = "Option<SensingWire>")]
+    pub sensing: Option<Option<SensingWire>>,
+    /// A new drive, or `null` for the unicycle as the dynamics ask.
+    #[serde(default, with = "::serde_with::rust::double_option")]
+    #[schemars(with = "Option<ActuationWire>")]
+    pub actuation: Option<Option<ActuationWire>>,
 }
 
 /// Step a paused session: exactly one of `steps` or `until` (simulated

@@ -22,7 +22,8 @@ pub struct SessionSpec {
     /// Start from this preset (see `GET /v1/presets`).
     #[serde(default)]
     pub preset: Option<String>,
-    /// Seed for the preset's random parts. Default 1.
+    /// Seed for the preset's random parts and for every draw of the models
+    /// beyond the paper (`params.comm`, `params.sensing`). Default 1.
     #[serde(default)]
     pub seed: Option<u64>,
     /// A label for people; at most 200 characters.
@@ -56,6 +57,9 @@ pub struct SessionSpec {
     pub obstacles: Option<Vec<ObstacleWire>>,
     #[serde(default)]
     pub leader: Option<LeaderInit>,
+    /// Beyond the paper: vehicles that fail, and recover, at set times.
+    #[serde(default)]
+    pub faults: Option<Vec<FaultWire>>,
 }
 
 /// A vehicle's initial state: axle centre, heading (rad), speed (units/s)
@@ -312,6 +316,9 @@ pub fn spec_to_wire(spec: &WorldSpec) -> SessionSpec {
             leader_limits: Some(LeaderLimitsPatch::full(&p.leader)),
             runaway_speed: Some(p.runaway_speed),
             runaway_distance: Some(p.runaway_distance),
+            comm: p.comm.as_ref().map(CommWire::from_core),
+            sensing: p.sensing.as_ref().map(SensingWire::from_core),
+            actuation: p.actuation.as_ref().map(ActuationWire::from_core),
         }),
         vehicles: Some(
             spec.vehicles
@@ -340,7 +347,31 @@ pub fn spec_to_wire(spec: &WorldSpec) -> SessionSpec {
             position: spec.leader_position.into(),
             mode: LeaderModeWire::from_core(&spec.leader_mode),
         }),
+        faults: (!spec.failures.is_empty()).then(|| spec.failures.iter().map(FaultWire::from_core).collect()),
     }
+}
+
+/// Whether a world uses any model beyond the paper that draws at random:
+/// its complete spec then names the seed.
+pub fn draws_at_random(spec: &WorldSpec) -> bool {
+    let p = &spec.params;
+    p.comm.is_some() || p.sensing.is_some()
+}
+
+/// Checks the models beyond the paper a spec gives, naming the field.
+pub fn check_models(spec: &SessionSpec) -> Result<(), formation_core::ParameterError> {
+    if let Some(p) = &spec.params {
+        if let Some(c) = &p.comm {
+            c.to_core()?;
+        }
+        if let Some(s) = &p.sensing {
+            s.to_core()?;
+        }
+        if let Some(a) = &p.actuation {
+            a.to_core()?;
+        }
+    }
+    Ok(())
 }
 
 /// Applies the wire's model fields over a base spec (a preset's, or the
@@ -359,6 +390,22 @@ pub fn spec_from_wire(wire: &SessionSpec, mut base: WorldSpec) -> WorldSpec {
         }
         bp.runaway_speed = p.runaway_speed.unwrap_or(bp.runaway_speed);
         bp.runaway_distance = p.runaway_distance.unwrap_or(bp.runaway_distance);
+        // Checked by `check_models` before a spec gets here.
+        if let Some(Ok(c)) = p.comm.map(|c| c.to_core()) {
+            bp.comm = Some(c);
+        }
+        if let Some(Ok(s)) = p.sensing.map(|s| s.to_core()) {
+            bp.sensing = Some(s);
+        }
+        if let Some(Ok(a)) = p.actuation.map(|a| a.to_core()) {
+            bp.actuation = Some(a);
+        }
+    }
+    if let Some(seed) = wire.seed {
+        base.params.seed = seed;
+    }
+    if let Some(f) = &wire.faults {
+        base.failures = f.iter().map(FaultWire::to_core).collect();
     }
     if let Some(vs) = &wire.vehicles {
         base.vehicles = vs

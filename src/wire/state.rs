@@ -5,6 +5,7 @@ use schemars::JsonSchema;
 use serde::Serialize;
 
 use super::*;
+use formation_core::imperfect::LinkState;
 use formation_core::leader::LeaderState;
 use formation_core::metrics::FaultReason;
 use formation_core::{Failure, ForceBreakdown, Metrics, VehicleStatus, World};
@@ -93,11 +94,37 @@ pub struct MetricsWire {
     pub active_contacts: usize,
     /// Vehicles flagged and held.
     pub faulted: usize,
+    /// Vehicles failing now (stopped, drifting or silent).
+    pub failing: usize,
+    /// Failures begun so far.
+    pub failures: u64,
+    /// With links modelled (`params.comm`, a silent vehicle): the share
+    /// of the messages sent that arrived, so far; null otherwise.
+    pub link_delivery_ratio: Option<f64>,
+    /// With links modelled: the mean age of what the vehicles acted on,
+    /// steps, over the run so far; null otherwise.
+    pub link_mean_age: Option<f64>,
+}
+
+impl MetricsWire {
+    /// With the links' totals of `world`.
+    pub fn of(world: &World) -> Self {
+        let mut m = MetricsWire::from(world.metrics());
+        if let Some(t) = world.link_totals() {
+            m.link_delivery_ratio = Some(if t.sent == 0 { 1.0 } else { t.delivered as f64 / t.sent as f64 });
+            m.link_mean_age = Some(t.mean_age);
+        }
+        m
+    }
 }
 
 impl From<&Metrics> for MetricsWire {
     fn from(m: &Metrics) -> Self {
         MetricsWire {
+            failing: m.failing,
+            failures: m.failures,
+            link_delivery_ratio: None,
+            link_mean_age: None,
             formation_error_max: m.formation_error_max,
             formation_error_rms: m.formation_error_rms,
             min_clearance: m.min_clearance,
@@ -233,6 +260,33 @@ pub struct StateFrame {
     /// The obstacles at this tick, when asked for (`GET .../state?obstacles=true`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub obstacles: Option<Vec<ObstacleWire>>,
+    /// While links are modelled (`params.comm`, neighbour noise, a silent
+    /// vehicle): every link, each vehicle's from its neighbours in the
+    /// formation's order, then each leader link.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub links: Option<Vec<LinkOut>>,
+}
+
+/// A link as the last step used it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, JsonSchema)]
+pub struct LinkOut {
+    /// The vehicle that receives on it.
+    pub to: usize,
+    /// The vehicle that sends on it; null: the virtual leader.
+    pub from: Option<usize>,
+    /// How many steps old what `to` acted on was.
+    pub age: u64,
+    /// `up`; `lost` (its last broadcast was lost); `down` (out of range,
+    /// or an end is silent).
+    pub state: &'static str,
+}
+
+pub fn link_state_name(s: LinkState) -> &'static str {
+    match s {
+        LinkState::Up => "up",
+        LinkState::Lost => "lost",
+        LinkState::Down => "down",
+    }
 }
 
 fn status_name(s: VehicleStatus) -> &'static str {
@@ -275,9 +329,14 @@ impl StateFrame {
             paused,
             vehicles,
             leader: (&world.leader()).into(),
-            metrics: world.metrics().into(),
+            metrics: MetricsWire::of(world),
             forces: forces.then(|| world.forces().iter().map(|f| ForcesOut::from(&f)).collect()),
             obstacles: None,
+            links: world.links().map(|links| {
+                links
+                    .map(|l| LinkOut { to: l.receiver, from: l.sender, age: l.age, state: link_state_name(l.state) })
+                    .collect()
+            }),
         }
     }
 }

@@ -30,6 +30,8 @@ pub struct Description {
     /// the leader, in world axes (the formation's offsets are fixed in the
     /// world frame): vehicle `i`'s place is `leader.position + places[i]`.
     pub places: Vec<V2>,
+    /// The models beyond the paper now (docs/model.md); each null while off.
+    pub models: ModelsWire,
     /// The last event this description includes; later events have larger `seq`.
     pub event_seq: u64,
     /// This client's frame rate, Hz, and whether frames carry forces.
@@ -126,11 +128,19 @@ pub enum ClientMessage {
         #[serde(default)]
         request_id: Option<RequestId>,
     },
+    /// Vehicle `vehicle` fails from the next step on, or recovers (`null`),
+    /// as `POST .../vehicles/{vehicle}/failure`.
+    SetFailure {
+        #[serde(default)]
+        request_id: Option<RequestId>,
+        vehicle: usize,
+        failure: Option<FailureWire>,
+    },
     /// The same changes as `PATCH /v1/sessions/{id}`.
     Update {
         #[serde(default)]
         request_id: Option<RequestId>,
-        patch: SessionPatch,
+        patch: Box<SessionPatch>,
     },
     /// Change this client's frame rate or whether frames carry forces.
     Subscribe {
@@ -154,6 +164,7 @@ impl ClientMessage {
             | ClientMessage::Pause { request_id }
             | ClientMessage::Resume { request_id }
             | ClientMessage::Update { request_id, .. }
+            | ClientMessage::SetFailure { request_id, .. }
             | ClientMessage::Subscribe { request_id, .. } => request_id.clone(),
         }
     }

@@ -221,6 +221,41 @@ def test_the_vehicles_push_swept_on_and_off(client: Client) -> None:
     s.delete()
 
 
+def test_imperfect_links_wheels_and_failures(client: Client) -> None:
+    """Beyond the paper: lossy, late links and saturating wheels on a
+    running session, a vehicle made to fail and recover; refusals name the field."""
+    s = client.create("paper-fig8b-triangle", paused=True, record=False, seed=3,
+                      params={"sensing": {"neighbour_sigma": 0.02}})
+    s.set_models(comm={"loss": {"model": "bernoulli", "p": 0.3}, "delay_steps": 5},
+                 actuation={"max_wheel_speed": 0.6, "lag": 0.2})
+    tick = s.fail(2, "silent")
+    s.advance(steps=40)
+    state = s.state()
+    assert state.tick == tick + 39
+    assert state.vehicles[2].status == "silent" and state.metrics.failing == 1
+    assert all(link["state"] == "down" for link in state.links if link["from"] == 2)
+    assert 0.5 < state.metrics.link_delivery_ratio < 0.9, state.metrics
+    assert state.metrics.link_mean_age > 5
+    for v in state.vehicles:
+        assert max(abs(v.speed - v.omega * 0.25), abs(v.speed + v.omega * 0.25)) <= 0.6 + 1e-9
+    s.fail(2, None)
+    s.set_models(comm=None)
+    s.advance(steps=1)
+    after = s.state()
+    # Neighbour noise keeps the links modelled, each up again.
+    assert after.vehicles[2].status == "ok" and after.metrics.failures == 1
+    assert all(link["state"] == "up" for link in after.links)
+    with pytest.raises(FormationError) as e:
+        s.set_models(comm={"loss": {"model": "bernoulli", "p": 1.5}})
+    assert e.value.field == "comm.loss.p"
+    with pytest.raises(FormationError) as e:
+        s.set_models(actuation={"max_wheel_speed": 0})
+    assert e.value.field == "actuation.max_wheel_speed"
+    with pytest.raises(TypeError):
+        s.set_models(wheels={})
+    s.delete()
+
+
 def test_an_experiment_returns_its_table_and_a_run_reopens_as_a_session(client: Client, tmp_path) -> None:
     """Two gains times three seeds as one experiment: a row per run in order,
     numpy (or pandas) columns, the spread per grid point, a plot, the CSV,

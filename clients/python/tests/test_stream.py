@@ -186,7 +186,9 @@ def test_a_session_gone_after_a_restart_is_given_up_on() -> None:
 
 
 def test_binary_frames_give_the_same_states_as_json(client: Client) -> None:
-    s = client.create("paper-fig6-diamond", rate_hz=20, record=False)
+    # Links modelled, so that frames carry them too.
+    s = client.create("paper-fig6-diamond", rate_hz=20, record=False,
+                      params={"comm": {"loss": {"model": "bernoulli", "p": 0.3}, "delay_steps": {"min": 0, "max": 3}}})
     s.set_leader({"mode": "path", "waypoints": [{"x": 0, "y": 20}, {"x": 20, "y": 20}], "speed": 0.5, "looping": True})
     with s.stream(rate_hz=20, forces=True) as text, s.stream(rate_hz=20, forces=True, encoding="binary") as binary:
         assert binary.description["encoding"] == "binary" and text.description["encoding"] == "json"
@@ -199,8 +201,9 @@ def test_binary_frames_give_the_same_states_as_json(client: Client) -> None:
             for tick in sorted(set(texts) & set(binaries)):
                 got, want = binaries.pop(tick), texts.pop(tick)
                 assert got.leader.mode["mode"] == "path" and got.leader.mode["waypoints"], got.leader.mode
-                assert (got.vehicles, got.leader, got.metrics, got.forces, got.command_seq, got.sim_time) == (
-                    want.vehicles, want.leader, want.metrics, want.forces, want.command_seq, want.sim_time)
+                assert got.links and any(link["from"] is None for link in got.links), got.links
+                assert (got.vehicles, got.leader, got.metrics, got.forces, got.links, got.command_seq, got.sim_time) == (
+                    want.vehicles, want.leader, want.metrics, want.forces, want.links, want.command_seq, want.sim_time)
                 compared += 1
         assert compared == 5
         # A command on a binary stream is acked as on any other.

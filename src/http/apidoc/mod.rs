@@ -43,6 +43,7 @@ fn request_schema(g: &mut SchemaGenerator, method: &str, path: &str) -> Option<V
         }
         ("post", "/v1/sessions/{id}/obstacles/{obstacle_id}/move") => schema::<MoveObstacle>(g),
         ("post", "/v1/sessions/{id}/seek") => schema::<crate::wire::SeekRequest>(g),
+        ("post", "/v1/sessions/{id}/vehicles/{vehicle}/failure") => schema::<crate::wire::FailureRequest>(g),
         ("post", "/v1/sessions/{id}/fork") => schema::<crate::wire::ForkRequest>(g),
         ("post", "/v1/experiments") => schema::<crate::wire::ExperimentRequest>(g),
         ("post", "/v1/experiments/{id}/runs/{run}/session") => schema::<crate::wire::RunSessionRequest>(g),
@@ -90,9 +91,9 @@ fn response_schema(g: &mut SchemaGenerator, method: &str, path: &str) -> Option<
         ("post", "/v1/sessions/{id}/obstacles")
         | ("put", "/v1/sessions/{id}/obstacles/{obstacle_id}")
         | ("post", "/v1/sessions/{id}/obstacles/{obstacle_id}/move") => applied_with_obstacle(g),
-        ("put", "/v1/sessions/{id}/leader") | ("delete", "/v1/sessions/{id}/obstacles/{obstacle_id}") => {
-            schema::<CommandResult>(g)
-        }
+        ("put", "/v1/sessions/{id}/leader")
+        | ("delete", "/v1/sessions/{id}/obstacles/{obstacle_id}")
+        | ("post", "/v1/sessions/{id}/vehicles/{vehicle}/failure") => schema::<CommandResult>(g),
         _ => return None,
     })
 }

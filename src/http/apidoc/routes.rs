@@ -49,6 +49,9 @@ fn example_seek() -> Value {
 fn example_fork() -> Value {
     json!({ "tick": 0, "name": "what if the links were stiffer", "gains": { "k_iv": 0.5 } })
 }
+fn example_failure() -> Value {
+    json!({ "failure": "silent" })
+}
 fn example_move() -> Value {
     json!({ "by": { "x": 1.0, "y": -0.5 } })
 }
@@ -153,6 +156,15 @@ pub const ROUTES: &[Route] = &[
         ok: 201,
         errors: &[404, 409, 422, 503],
         example: Some(example_fork),
+        query: &[],
+    },
+    Route {
+        method: "post",
+        path: "/v1/sessions/{id}/vehicles/{vehicle}/failure",
+        summary: "Make a vehicle fail from the next step on (stop, drift, silent), or recover it (null); docs/model.md",
+        ok: 200,
+        errors: &[404, 409, 422],
+        example: Some(example_failure),
         query: &[],
     },
     Route { method: "get", path: "/v1/sessions/{id}/leader", summary: "The virtual leader now", ok: 200, errors: &[404], example: None, query: &[] },

@@ -43,6 +43,9 @@ pub fn current(d: &Described, pacing: Pacing) -> Vec<Parameter> {
         paused: Some(pacing.paused),
         gains: Some(d.gains),
         leader_limits: Some(d.leader_limits),
+        comm: None,
+        sensing: None,
+        actuation: None,
     };
     let mut out = of_patch(&patch);
     out.sort_by_key(|p| NAMES.iter().position(|n| *n == p.name));
@@ -126,6 +129,7 @@ mod tests {
             leader: (&formation_core::VirtualLeader::new(Default::default(), Default::default()).state()).into(),
             places: Vec::new(),
             event_seq: 0,
+            models: Default::default(),
         };
         let pacing = Pacing { rate_hz: 10.0, real_time_factor: 2.0, unthrottled: false, paused: true };
         let all = current(&d, pacing);

@@ -13,9 +13,7 @@ use serde_json::Value;
 
 use crate::channels::{Channel, Encoder, StartInfo};
 use crate::session::Decimation;
-use crate::wire::{
-    self, EventMessage, EventWire, GainsPatch, LeaderLimitsPatch, LeaderModeWire, ObstacleWire, SessionSpec, StateFrame,
-};
+use crate::wire::{self, EventMessage, EventWire, LeaderModeWire, ObstacleWire, SessionSpec, StateFrame};
 use formation_core::{ObstacleId, World};
 
 /// A command from the log, at the tick whose state first reflects it.
@@ -531,21 +529,12 @@ pub fn apply(world: &mut World, rate: &mut f64, e: &Value) -> Result<(), String>
             world.set_leader_mode(mode.to_core()).map_err(err)?;
         }
         "settings" => {
-            let p = &e["patch"];
-            if let Some(g) = p.get("gains").filter(|g| !g.is_null()) {
-                let g: GainsPatch = serde_json::from_value(g.clone()).map_err(err)?;
-                world.set_gains(g.apply(world.params().gains)).map_err(err)?;
-            }
-            if let Some(l) = p.get("leader_limits").filter(|l| !l.is_null()) {
-                let l: LeaderLimitsPatch = serde_json::from_value(l.clone()).map_err(err)?;
-                world.set_leader_limits(l.apply(world.params().leader)).map_err(err)?;
-            }
-            if let Some(r) = p.get("rate_hz").and_then(Value::as_f64) {
-                if r != *rate {
-                    world.set_dt(1.0 / r).map_err(err)?;
-                    *rate = r;
-                }
-            }
+            let patch: crate::wire::SessionPatch = serde_json::from_value(e["patch"].clone()).map_err(err)?;
+            crate::wire::apply_settings(world, rate, &patch)?;
+        }
+        "failure_commanded" => {
+            let vehicle = e["vehicle"].as_u64().ok_or("failure_commanded without a vehicle")? as usize;
+            crate::wire::apply_failure(world, vehicle, e["failure"].as_str())?;
         }
         // Pause, resume and advance change when steps happen, not what they do.
         _ => {}

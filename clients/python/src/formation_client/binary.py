@@ -13,7 +13,9 @@ from typing import Any, Dict, List, Optional, Tuple
 
 MAGIC = b"FST1"
 MODES = ("hold", "go_to", "path", "velocity", "twist")
-STATUSES = ("ok", "non_finite", "runaway")
+STATUSES = ("ok", "non_finite", "runaway", "stopped", "drifting", "silent")
+LINK_STATES = ("up", "lost", "down")
+LEADER = 0xFFFFFFFF
 NO_WAYPOINT = 0xFFFFFFFF
 
 _HEADER = struct.Struct("<4sIIIII QQdQ 5d II 4d 5Q")
@@ -21,6 +23,9 @@ _VEHICLE = struct.Struct("<9dII")
 _FORCES = struct.Struct("<14dII")
 # Added at the end of a forces record: the other vehicles' push.
 _FORCES_VEHICLES = struct.Struct("<2d")
+# Added at the end of the header: failures, the links' metrics, the links.
+_HEADER_MORE = struct.Struct("<QQddII")
+_LINK = struct.Struct("<IIII")
 
 
 class LeaderModes:
@@ -58,7 +63,7 @@ def decode_state(buf: bytes, modes: LeaderModes) -> Dict[str, Any]:
     for i in range(n):
         x, y, theta, speed, omega, hx, hy, error, clearance, status, _ = _VEHICLE.unpack_from(buf, header + i * vbytes)
         vehicles.append({"x": x, "y": y, "theta": theta, "speed": speed, "omega": omega, "handle": {"x": hx, "y": hy},
-                         "error": error, "clearance": _num(clearance), "status": STATUSES[min(status, 2)]})
+                         "error": error, "clearance": _num(clearance), "status": STATUSES[status] if status < len(STATUSES) else "ok"})
     kind = MODES[code] if code < len(MODES) else "hold"
     m: Dict[str, Any] = {
         "type": "state", "session": session, "tick": tick, "sim_time": sim_time, "command_seq": command_seq,
@@ -69,6 +74,20 @@ def decode_state(buf: bytes, modes: LeaderModes) -> Dict[str, Any]:
                     "min_clearance_run": _num(cmin_run), "contacts": contacts, "vehicle_obstacle_contacts": vo,
                     "vehicle_vehicle_contacts": vv, "active_contacts": active, "faulted": faulted},
     }
+    links, lbytes = 0, 0
+    if header >= _HEADER.size + _HEADER_MORE.size:
+        failing, failures, ratio, age, links, lbytes = _HEADER_MORE.unpack_from(buf, _HEADER.size)
+        m["metrics"].update({"failing": failing, "failures": failures, "link_delivery_ratio": _num(ratio),
+                             "link_mean_age": _num(age)})
+    if links:
+        at = header + n * (vbytes + fbytes)
+        if lbytes < _LINK.size or len(buf) < at + links * lbytes:
+            raise ValueError("a binary state frame shorter than its links")
+        m["links"] = []
+        for k in range(links):
+            to, frm, age, state = _LINK.unpack_from(buf, at + k * lbytes)
+            m["links"].append({"to": to, "from": None if frm == LEADER else frm, "age": age,
+                               "state": LINK_STATES[min(state, 2)]})
     if fbytes:
         at = header + n * vbytes
         forces = []

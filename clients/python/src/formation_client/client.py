@@ -324,9 +324,26 @@ class Session:
 
     def update(self, **patch: Any) -> SessionInfo:
         """Changes ``rate_hz``, ``real_time_factor``, ``gains``,
-        ``leader_limits``, ``name`` or ``paused``, all at once or none."""
+        ``leader_limits``, ``name``, ``paused``, or the models ``comm``,
+        ``sensing``, ``actuation`` (None turns one off), all at once or none."""
         self.last_info = build(SessionInfo, self.client.request("PATCH", self._path(), patch))
         return self.last_info
+
+    def set_models(self, **models: Any) -> SessionInfo:
+        """Sets the models beyond the paper (docs/model.md), each a whole
+        model or None for off: ``comm`` (links), ``sensing``,
+        ``actuation``. ``s.set_models(comm={"loss": {"model": "bernoulli",
+        "p": 0.3}, "delay_steps": 5})``."""
+        unknown = set(models) - {"comm", "sensing", "actuation"}
+        if unknown:
+            raise TypeError(f"no model named {', '.join(sorted(unknown))}; the models are comm, sensing, actuation")
+        return self.update(**models)
+
+    def fail(self, vehicle: int, failure: Optional[str]) -> int:
+        """Makes ``vehicle`` fail from the next tick on (``"stop"``,
+        ``"drift"``, ``"silent"``), or recover (None); returns that tick."""
+        body = {"failure": failure}
+        return self.client.request("POST", self._path(f"/vehicles/{vehicle}/failure"), body)["tick"]
 
     def set_gains(self, **gains: Any) -> SessionInfo:
         """Changes gains (``k_vl``, ``k_iv``, ``k_ob``, ``k_f``, ``clip``,

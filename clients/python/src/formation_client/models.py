@@ -33,8 +33,15 @@ class Metrics:
     vehicle_vehicle_contacts: int
     active_contacts: int
     faulted: int
+    #: Vehicles failing now (stopped, drifting, silent), and failures begun.
+    failing: int
+    failures: int
     min_clearance: Optional[float] = None
     min_clearance_run: Optional[float] = None
+    #: While links are modelled: the share of messages that arrived, and the
+    #: mean age (steps) of what the vehicles acted on; None otherwise.
+    link_delivery_ratio: Optional[float] = None
+    link_mean_age: Optional[float] = None
 
 
 @dataclass(frozen=True)
@@ -145,6 +152,9 @@ class State:
     forces: Optional[List[Dict[str, Any]]] = None
     #: The obstacles at this tick, when asked for (``obstacles=True``).
     obstacles: Optional[List[Dict[str, Any]]] = None
+    #: While links are modelled: each link's ``to``, ``from`` (None: the
+    #: leader), ``age`` (steps) and ``state`` (``up``, ``lost``, ``down``).
+    links: Optional[List[Dict[str, Any]]] = None
     skipped: int = 0
 
     def arrays(self) -> "StateArrays":
