@@ -57,6 +57,6 @@ async fn schemathesis_finds_nothing() {
         .find_map(|l| l.trim().split_once(" generated, ").and_then(|(n, _)| n.trim().parse::<u64>().ok()))
         .unwrap_or(0);
     assert!(generated > 1_000, "schemathesis generated {generated} cases:\n{tail}");
-    assert!(text.contains("Tested: 35"), "not every HTTP operation was tested:\n{tail}");
+    assert!(text.contains("Tested: 36"), "not every HTTP operation was tested:\n{tail}");
     println!("{tail}");
 }

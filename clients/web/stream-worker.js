@@ -23,7 +23,8 @@ let url = null;
  * can arrive after the event of a command (the event is sent first). */
 let leaderModes = [];
 const MODES = ["hold", "go_to", "path", "velocity", "twist"];
-const STATUSES = ["ok", "non_finite", "runaway"];
+const STATUSES = ["ok", "non_finite", "runaway", "stopped", "drifting", "silent"];
+const LINK_STATES = ["up", "lost", "down"];
 let closed = false;
 let retry = 250;
 
@@ -117,9 +118,29 @@ function receiveBinary(buf) {
       vehicle_vehicle_contacts: u64(152),
       active_contacts: u64(160),
       faulted: u64(168),
+      failing: header >= 216 ? u64(176) : 0,
+      failures: header >= 216 ? u64(184) : 0,
+      link_delivery_ratio: header >= 216 ? orNull(f(192)) : null,
+      link_mean_age: header >= 216 ? orNull(f(200)) : null,
     },
     vehicles: null,
   };
+  // The links, after the vehicles and forces, while they are modelled.
+  const links = header >= 216 ? dv.getUint32(208, true) : 0;
+  if (links > 0) {
+    const lstride = dv.getUint32(212, true);
+    let o = header + n * (stride + dv.getUint32(16, true));
+    state.links = [];
+    for (let k = 0; k < links; k++, o += lstride) {
+      const from = dv.getUint32(o + 4, true);
+      state.links.push({
+        to: dv.getUint32(o, true),
+        from: from === 0xffffffff ? null : from,
+        age: dv.getUint32(o + 8, true),
+        state: LINK_STATES[dv.getUint32(o + 12, true)] ?? "down",
+      });
+    }
+  }
   const packed = new Float64Array(n * FIELDS);
   let statuses = null;
   for (let i = 0, k = 0, o = header; i < n; i++, k += FIELDS, o += stride) {

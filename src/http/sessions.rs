@@ -207,9 +207,16 @@ pub(super) async fn remove_obstacle(
     Ok(applied(app.get(id)?.session.remove_obstacle(ObstacleId(oid), Source::Http).await?))
 }
 
+/// A vehicle's path, by name, so that a bad one is named.
+#[derive(serde::Deserialize)]
+pub(super) struct VehiclePath {
+    id: u64,
+    vehicle: usize,
+}
+
 pub(super) async fn set_failure(
     State(app): State<App>,
-    ApiPath((id, vehicle)): ApiPath<(u64, usize)>,
+    ApiPath(VehiclePath { id, vehicle }): ApiPath<VehiclePath>,
     ApiJson(r): ApiJson<crate::wire::FailureRequest>,
 ) -> Result<Json<CommandResult>, ApiError> {
     Ok(applied(app.get(id)?.session.set_failure(vehicle, r.failure.map(Into::into), Source::Http).await?))

@@ -132,6 +132,7 @@ fn path_parameter(name: &str) -> Value {
         "id" => json!({ "type": "integer", "minimum": 0, "maximum": u64::MAX }),
         "obstacle_id" => json!({ "type": "integer", "minimum": 0, "maximum": MAX_OBSTACLE_ID }),
         "run" => json!({ "type": "integer", "minimum": 0, "maximum": u64::MAX }),
+        "vehicle" => json!({ "type": "integer", "minimum": 0, "maximum": u32::MAX }),
         _ => json!({ "type": "string", "minLength": 1 }),
     }
 }
@@ -255,6 +256,7 @@ pub fn openapi_for(limits: &Limits) -> Value {
         for (name, desc) in [
             ("id", id),
             ("obstacle_id", "Obstacle id"),
+            ("vehicle", "Vehicle index, from 0"),
             ("run", "Run number, from 0"),
             ("name", "Preset or recording name"),
         ] {
