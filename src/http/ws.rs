@@ -482,7 +482,9 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
             ClientMessage::RemoveObstacle { id, .. } => (s.remove_obstacle(ObstacleId(id), Source::Ws).await?, None),
             ClientMessage::Pause { .. } => (s.update(Update::pause(true), Source::Ws).await?, None),
             ClientMessage::Resume { .. } => (s.update(Update::pause(false), Source::Ws).await?, None),
-            ClientMessage::Update { patch, .. } => (s.update(convert::update(limits, *patch)?, Source::Ws).await?, None),
+            ClientMessage::Update { patch, .. } => {
+                (s.update(convert::update(limits, *patch)?, Source::Ws).await?, None)
+            }
             ClientMessage::SetFailure { vehicle, failure, .. } => {
                 (s.set_failure(vehicle, failure.map(Into::into), Source::Ws).await?, None)
             }

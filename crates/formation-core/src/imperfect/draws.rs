@@ -7,12 +7,10 @@
 #[derive(Debug, Clone, Copy)]
 #[repr(u64)]
 pub(crate) enum Purpose {
-    Loss = 1,
-    Delay = 2,
-    Burst = 3,
-    NeighbourNoise = 4,
-    ObstacleNoise = 5,
-    Miss = 6,
+    /// A message: its burst state, loss, delay and noise, from one key.
+    Message = 1,
+    /// A sensed obstacle: whether it is missed, and its point's noise.
+    Obstacle = 2,
 }
 
 fn mix(mut z: u64) -> u64 {
@@ -23,18 +21,42 @@ fn mix(mut z: u64) -> u64 {
 }
 
 /// 64 random bits for `(seed, purpose, who, tick)`.
+#[cfg(test)]
 pub(crate) fn bits(seed: u64, purpose: Purpose, who: u64, tick: u64) -> u64 {
-    mix(mix(mix(seed ^ (purpose as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)) ^ who) ^ tick)
+    Key::new(seed, purpose).at(who, tick)
 }
 
-/// A uniform number in `[0, 1)`.
-pub(crate) fn unit(seed: u64, purpose: Purpose, who: u64, tick: u64) -> f64 {
-    (bits(seed, purpose, who, tick) >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+/// A seed and a purpose, mixed once: what the draws of a step share.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Key(u64);
+
+impl Key {
+    pub fn new(seed: u64, purpose: Purpose) -> Key {
+        Key(mix(seed ^ (purpose as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)))
+    }
+
+    /// 64 random bits for `(who, tick)`.
+    #[inline]
+    pub fn at(self, who: u64, tick: u64) -> u64 {
+        mix(mix(self.0 ^ who) ^ tick)
+    }
 }
 
-/// Two independent standard normal numbers (Box-Muller).
-pub(crate) fn normal_pair(seed: u64, purpose: Purpose, who: u64, tick: u64) -> (f64, f64) {
-    let b = bits(seed, purpose, who, tick);
+/// Another 64 bits from `bits`, independent of it and of the `n`th for
+/// another `n`: the second and later draws of one key.
+#[inline]
+pub(crate) fn next(bits: u64, n: u64) -> u64 {
+    mix(bits ^ n.wrapping_mul(0xA076_1D64_78BD_642F))
+}
+
+/// `bits` as a uniform number in `[0, 1)`.
+#[inline]
+pub(crate) fn unit_of(bits: u64) -> f64 {
+    (bits >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+}
+
+/// Two independent standard normal numbers from `bits` (Box-Muller).
+pub(crate) fn normal_pair_of(b: u64) -> (f64, f64) {
     let u1 = ((b >> 11) as f64 + 1.0) * (1.0 / ((1u64 << 53) as f64 + 1.0));
     let u2 = (mix(b) >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
     let r = (-2.0 * u1.ln()).sqrt();
@@ -42,13 +64,32 @@ pub(crate) fn normal_pair(seed: u64, purpose: Purpose, who: u64, tick: u64) -> (
     (r * c, r * s)
 }
 
-/// A whole number drawn uniformly from `lo..=hi`.
-pub(crate) fn between(seed: u64, purpose: Purpose, who: u64, tick: u64, lo: u32, hi: u32) -> u32 {
+/// A whole number from `bits`, uniform in `lo..=hi`.
+#[inline]
+pub(crate) fn between_of(bits: u64, lo: u32, hi: u32) -> u32 {
     if lo >= hi {
         return lo;
     }
     let span = u64::from(hi - lo) + 1;
-    lo + (bits(seed, purpose, who, tick) % span) as u32
+    lo + (bits % span) as u32
+}
+
+/// A uniform number in `[0, 1)`.
+#[cfg(test)]
+pub(crate) fn unit(seed: u64, purpose: Purpose, who: u64, tick: u64) -> f64 {
+    unit_of(bits(seed, purpose, who, tick))
+}
+
+/// Two independent standard normal numbers.
+#[cfg(test)]
+pub(crate) fn normal_pair(seed: u64, purpose: Purpose, who: u64, tick: u64) -> (f64, f64) {
+    normal_pair_of(bits(seed, purpose, who, tick))
+}
+
+/// A whole number drawn uniformly from `lo..=hi`.
+#[cfg(test)]
+pub(crate) fn between(seed: u64, purpose: Purpose, who: u64, tick: u64, lo: u32, hi: u32) -> u32 {
+    between_of(bits(seed, purpose, who, tick), lo, hi)
 }
 
 #[cfg(test)]
@@ -58,11 +99,11 @@ mod tests {
     #[test]
     fn draws_are_uniform_and_normal_enough() {
         let n = 200_000u64;
-        let mean = (0..n).map(|t| unit(7, Purpose::Loss, 3, t)).sum::<f64>() / n as f64;
+        let mean = (0..n).map(|t| unit(7, Purpose::Message, 3, t)).sum::<f64>() / n as f64;
         assert!((mean - 0.5).abs() < 0.005, "{mean}");
         let (mut s, mut s2) = (0.0, 0.0);
         for t in 0..n {
-            let (a, b) = normal_pair(7, Purpose::NeighbourNoise, 3, t);
+            let (a, b) = normal_pair(7, Purpose::Obstacle, 3, t);
             s += a + b;
             s2 += a * a + b * b;
         }
@@ -71,18 +112,19 @@ mod tests {
         assert!(m.abs() < 0.01 && (var - 1.0).abs() < 0.02, "{m} {var}");
         let mut counts = [0u32; 4];
         for t in 0..n {
-            counts[(between(1, Purpose::Delay, 9, t, 2, 5) - 2) as usize] += 1;
+            counts[(between(1, Purpose::Message, 9, t, 2, 5) - 2) as usize] += 1;
         }
         assert!(counts.iter().all(|&c| (c as f64 - n as f64 / 4.0).abs() < n as f64 * 0.01), "{counts:?}");
     }
 
     #[test]
     fn a_different_key_part_gives_a_different_draw() {
-        let base = bits(1, Purpose::Loss, 2, 3);
-        assert_ne!(base, bits(2, Purpose::Loss, 2, 3));
-        assert_ne!(base, bits(1, Purpose::Delay, 2, 3));
-        assert_ne!(base, bits(1, Purpose::Loss, 3, 3));
-        assert_ne!(base, bits(1, Purpose::Loss, 2, 4));
-        assert_eq!(base, bits(1, Purpose::Loss, 2, 3));
+        let base = bits(1, Purpose::Message, 2, 3);
+        assert_ne!(base, bits(2, Purpose::Message, 2, 3));
+        assert_ne!(base, bits(1, Purpose::Obstacle, 2, 3));
+        assert_ne!(base, bits(1, Purpose::Message, 3, 3));
+        assert_ne!(base, bits(1, Purpose::Message, 2, 4));
+        assert_eq!(base, bits(1, Purpose::Message, 2, 3));
+        assert_ne!(next(base, 1), next(base, 2));
     }
 }

@@ -40,7 +40,7 @@ pub enum LinkState {
 pub(crate) struct Links {
     comm: CommParameters,
     neighbour_sigma: f64,
-    seed: u64,
+    key: draws::Key,
     /// Formation links: their receiver and sender.
     receiver: Vec<u32>,
     sender: Vec<u32>,
@@ -96,7 +96,7 @@ impl Links {
         held_y.resize(total, leader.y);
         Links {
             neighbour_sigma: sensing.map_or(0.0, |s| s.neighbour_sigma),
-            seed,
+            key: draws::Key::new(seed, Purpose::Message),
             receiver,
             sender,
             follows: formation.leader_offset.iter().map(Option::is_some).collect(),
@@ -207,15 +207,17 @@ impl Links {
         }
     }
 
-    /// One message on link `k`: lost, or on its way with its delay.
+    /// One message on link `k`: lost, or on its way with its delay. Its
+    /// draws come from one key: the burst state from its bits, the loss,
+    /// the delay and the noise each from the next.
     fn send(&mut self, k: usize, tick: u64, value: Vec2, noised: bool) {
         self.sent_total += 1;
-        let (seed, who) = (self.seed, k as u64);
+        let bits = self.key.at(k as u64, tick);
         let p = match self.comm.loss {
             None => 0.0,
             Some(LossModel::Bernoulli { p }) => p,
             Some(LossModel::GilbertElliott { p_gb, p_bg, loss_good, loss_bad }) => {
-                let u = draws::unit(seed, Purpose::Burst, who, tick);
+                let u = draws::unit_of(bits);
                 self.bad[k] = if self.bad[k] { u >= p_bg } else { u < p_gb };
                 if self.bad[k] {
                     loss_bad
@@ -224,15 +226,16 @@ impl Links {
                 }
             }
         };
-        if p > 0.0 && draws::unit(seed, Purpose::Loss, who, tick) < p {
+        if p > 0.0 && draws::unit_of(draws::next(bits, 1)) < p {
             self.state[k] = LinkState::Lost;
             return;
         }
         self.state[k] = LinkState::Up;
-        let delay = draws::between(seed, Purpose::Delay, who, tick, self.comm.delay_min, self.comm.delay_max);
+        let (lo, hi) = (self.comm.delay_min, self.comm.delay_max);
+        let delay = if lo == hi { lo } else { draws::between_of(draws::next(bits, 2), lo, hi) };
         let mut v = value;
         if noised && self.neighbour_sigma > 0.0 {
-            let (a, b) = draws::normal_pair(seed, Purpose::NeighbourNoise, who, tick);
+            let (a, b) = draws::normal_pair_of(draws::next(bits, 3));
             v += Vec2::new(a, b) * self.neighbour_sigma;
         }
         let slot = ((tick + u64::from(delay)) % self.wheel.len() as u64) as usize;

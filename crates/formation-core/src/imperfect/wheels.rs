@@ -16,7 +16,7 @@
 
 use super::ActuationParameters;
 use crate::geometry::wrap_angle;
-use crate::kinematics::{sin_cos, Kinematics};
+use crate::kinematics::{sin_cos, small_turn, Kinematics};
 use crate::vehicle::VehicleState;
 
 /// The wheel speeds (left, right) of a body moving at `v`, turning at `omega`.
@@ -27,12 +27,24 @@ pub fn wheel_speeds(v: f64, omega: f64, wheel_base: f64) -> (f64, f64) {
 
 /// What the wheels make of the commanded `(v, omega)`, from the wheel
 /// speeds of `(v0, omega0)`.
-pub fn actuate(a: &ActuationParameters, dt: f64, (v0, omega0): (f64, f64), (v, omega): (f64, f64)) -> (f64, f64) {
+pub fn actuate(a: &ActuationParameters, dt: f64, from: (f64, f64), asked: (f64, f64)) -> (f64, f64) {
+    actuate_with(a, lag_share(a, dt), from, asked)
+}
+
+/// The share of the way to its command a wheel covers in a step.
+fn lag_share(a: &ActuationParameters, dt: f64) -> f64 {
+    if a.lag > 0.0 {
+        -(-dt / a.lag).exp_m1()
+    } else {
+        1.0
+    }
+}
+
+fn actuate_with(a: &ActuationParameters, k: f64, (v0, omega0): (f64, f64), (v, omega): (f64, f64)) -> (f64, f64) {
     let b = a.wheel_base;
     let (lc, rc) = wheel_speeds(v, omega, b);
     let (mut l, mut r) = if a.lag > 0.0 {
         let (l0, r0) = wheel_speeds(v0, omega0, b);
-        let k = -(-dt / a.lag).exp_m1();
         (l0 + (lc - l0) * k, r0 + (rc - r0) * k)
     } else {
         (lc, rc)
@@ -53,31 +65,38 @@ pub fn actuate(a: &ActuationParameters, dt: f64, (v0, omega0): (f64, f64), (v, o
 /// Puts the wheels between `now` and `next` for every vehicle `moving`
 /// says integrates.
 pub(crate) fn apply(a: &ActuationParameters, dt: f64, l: f64, now: &Kinematics, next: &mut Kinematics, moving: &[u8]) {
+    let k = lag_share(a, dt);
     for (i, &m) in moving.iter().enumerate() {
         if m == 0 {
             continue;
         }
         let asked = (next.speed[i], next.omega[i]);
-        let (v, omega) = actuate(a, dt, (now.speed[i], now.omega[i]), asked);
+        let (v, omega) = actuate_with(a, k, (now.speed[i], now.omega[i]), asked);
         if (v, omega) == asked {
             continue;
         }
-        let x = now.state(i);
-        let (vm, wm) = (0.5 * (x.speed + v), 0.5 * (x.omega + omega));
+        let (x, y, theta0) = (now.x[i], now.y[i], now.theta[i]);
+        let (c0, s0) = (now.cos[i], now.sin[i]);
+        let (vm, wm) = (0.5 * (now.speed[i] + v), 0.5 * (now.omega[i] + omega));
         let turn = wm * dt;
-        let theta = x.theta + turn;
-        // The exact arc; nearly straight, its limit.
-        let (dx, dy) = if turn.abs() > 1e-9 {
-            let r = vm / wm;
-            let ((s0, c0), (s1, c1)) = (x.theta.sin_cos(), theta.sin_cos());
-            (r * (s1 - s0), r * (c0 - c1))
+        // The arc's chord: `vm dt sin(h) / h` along the heading turned by
+        // half the turn, `h`; by the series while the turn is small.
+        let h = 0.5 * turn;
+        let (small, sh, ch) = small_turn::<f64>(c0, s0, h);
+        let (small_full, s1, c1) = small_turn::<f64>(c0, s0, turn);
+        let (dx, dy, s1, c1) = if small && small_full {
+            let h2 = h * h;
+            let sinc = 1.0 - h2 * (1.0 / 6.0) * (1.0 - h2 * (1.0 / 20.0) * (1.0 - h2 * (1.0 / 42.0)));
+            let chord = vm * dt * sinc;
+            (chord * ch, chord * sh, s1, c1)
         } else {
-            let (s, c) = (x.theta + 0.5 * turn).sin_cos();
-            (vm * dt * c, vm * dt * s)
+            let (sh, ch) = (theta0 + h).sin_cos();
+            let chord = vm * dt * h.sin() / h;
+            let (s1, c1) = sin_cos(wrap_angle(theta0 + turn));
+            (chord * ch, chord * sh, s1, c1)
         };
-        let theta = wrap_angle(theta);
-        let (s, c) = sin_cos(theta);
-        next.set(i, VehicleState { x: x.x + dx, y: x.y + dy, theta, speed: v, omega }, c, s, l);
+        let theta = wrap_angle(theta0 + turn);
+        next.set(i, VehicleState { x: x + dx, y: y + dy, theta, speed: v, omega }, c1, s1, l);
     }
 }
 

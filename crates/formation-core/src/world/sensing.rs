@@ -3,6 +3,7 @@
 
 use crate::forces::{obstacle_repulsion, vehicle_repulsion};
 use crate::geometry::Vec2;
+use crate::imperfect::draws::{next, normal_pair_of, unit_of, Key, Purpose};
 use crate::kinematics::Kinematics;
 use crate::obstacles::{ObstacleId, ObstacleSet};
 
@@ -98,7 +99,7 @@ impl World {
             l: self.params.vehicle.handle_distance,
             r: self.params.vehicle.body_radius,
             noise: self.params.sensing.filter(|s| s.obstacle_sigma > 0.0 || s.miss > 0.0).map(|s| Noise {
-                seed: self.params.seed,
+                key: Key::new(self.params.seed, Purpose::Obstacle),
                 tick: self.tick,
                 sigma: s.obstacle_sigma,
                 miss: s.miss,
@@ -152,7 +153,7 @@ struct SenseContext<'a> {
 /// an obstacle for a step; drawn for each vehicle, obstacle and tick.
 #[derive(Clone, Copy)]
 struct Noise {
-    seed: u64,
+    key: Key,
     tick: u64,
     sigma: f64,
     miss: f64,
@@ -162,15 +163,14 @@ impl Noise {
     /// Where vehicle `i` senses the point `cp` of obstacle `id`, if it
     /// does.
     fn sensed(&self, i: usize, id: ObstacleId, cp: Vec2) -> Option<Vec2> {
-        use crate::imperfect::draws::{normal_pair, unit, Purpose};
-        let who = id.0.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ i as u64;
-        if self.miss > 0.0 && unit(self.seed, Purpose::Miss, who, self.tick) < self.miss {
+        let bits = self.key.at(id.0.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ i as u64, self.tick);
+        if self.miss > 0.0 && unit_of(bits) < self.miss {
             return None;
         }
         if self.sigma == 0.0 {
             return Some(cp);
         }
-        let (a, b) = normal_pair(self.seed, Purpose::ObstacleNoise, who, self.tick);
+        let (a, b) = normal_pair_of(next(bits, 1));
         Some(cp + Vec2::new(a, b) * self.sigma)
     }
 }
