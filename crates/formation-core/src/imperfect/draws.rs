@@ -60,7 +60,8 @@ pub(crate) fn normal_pair_of(b: u64) -> (f64, f64) {
     let u1 = ((b >> 11) as f64 + 1.0) * (1.0 / ((1u64 << 53) as f64 + 1.0));
     let u2 = (mix(b) >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
     let r = (-2.0 * u1.ln()).sqrt();
-    let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+    // The angle in [-π, π), for the step's own sine and cosine.
+    let (s, c) = crate::kinematics::sin_cos(std::f64::consts::TAU * u2 - std::f64::consts::PI);
     (r * c, r * s)
 }
 
@@ -70,8 +71,9 @@ pub(crate) fn between_of(bits: u64, lo: u32, hi: u32) -> u32 {
     if lo >= hi {
         return lo;
     }
+    // The high half times the span, its high half: no division (Lemire).
     let span = u64::from(hi - lo) + 1;
-    lo + (bits % span) as u32
+    lo + (((bits >> 32) * span) >> 32) as u32
 }
 
 /// A uniform number in `[0, 1)`.

@@ -59,6 +59,8 @@ pub(crate) struct Links {
     next_broadcast: f64,
     /// The tick of the last exchange: the step from it used what is held.
     exchanged: u64,
+    /// Its slot in the wheel.
+    slot: usize,
     /// Messages sent and delivered, since the start.
     pub sent_total: u64,
     pub delivered_total: u64,
@@ -108,6 +110,7 @@ impl Links {
             wheel: vec![Vec::new(); comm.delay_max as usize + 1],
             next_broadcast: 0.0,
             exchanged: 0,
+            slot: 0,
             sent_total: 0,
             delivered_total: 0,
             age_sum: 0,
@@ -151,13 +154,15 @@ impl Links {
         formation: &Formation,
         silent: &[bool],
     ) {
+        // The wheel's slot of this tick: one division a step, not one a message.
+        self.slot = (tick % self.wheel.len() as u64) as usize;
         if time + 1e-9 * dt >= self.next_broadcast {
             let period = self.comm.broadcast_hz.map_or(dt, |hz| (1.0 / hz).max(dt));
             self.next_broadcast = (self.next_broadcast + period).max(time + period - 1e-9 * dt);
             self.broadcast(tick, now, leader, silent);
         }
         self.exchanged = tick;
-        let slot = (tick % self.wheel.len() as u64) as usize;
+        let slot = self.slot;
         let mut arrived = std::mem::take(&mut self.wheel[slot]);
         for m in arrived.drain(..) {
             let k = m.link as usize;
@@ -238,7 +243,10 @@ impl Links {
             let (a, b) = draws::normal_pair_of(draws::next(bits, 3));
             v += Vec2::new(a, b) * self.neighbour_sigma;
         }
-        let slot = ((tick + u64::from(delay)) % self.wheel.len() as u64) as usize;
+        let mut slot = self.slot + delay as usize;
+        if slot >= self.wheel.len() {
+            slot -= self.wheel.len();
+        }
         self.wheel[slot].push(Message { link: k as u32, sent: tick, x: v.x, y: v.y });
     }
 
