@@ -11,7 +11,8 @@
 //! leader moving at 1 unit/s.
 //!
 //! `cargo bench --bench models_cost` prints one line per size;
-//! `cargo bench --bench models_cost -- 10000` only the sizes named.
+//! `cargo bench --bench models_cost -- 10000` only the sizes named;
+//! `MODELS=comm` (or `sensing`, `actuation`, or a list) turns on only those.
 
 use std::time::Instant;
 
@@ -68,7 +69,7 @@ fn main() {
             continue;
         }
         let steps = (2_000_000 / n).clamp(2, 20_000);
-        let batches = if quick { 2 } else { 30 };
+        let (steps, batches) = if quick { (steps.min(20), 2) } else { (steps, 30) };
         let (mut off, mut on) = (world(n, false), world(n, true));
         let (mut t_off, mut t_on, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..batches {
