@@ -397,20 +397,21 @@ fn peek_request_id(text: &str) -> Option<RequestId> {
     serde_json::from_value(v.get("request_id")?.clone()).ok()
 }
 
-/// Parses and carries out one client message.
-async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Control {
+/// One client message parsed, with its request id (as far as it could
+/// be read when it is refused).
+fn parse(text: &str) -> Result<(Option<RequestId>, ClientMessage), Control> {
     let mut value: serde_json::Value = match serde_json::from_str(text) {
         Ok(v) => v,
         Err(e) => {
             let e = ApiError::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidJson, None, format!("not JSON: {e}"));
-            return Control::Send(error_message(None, e));
+            return Err(Control::Send(error_message(None, e)));
         }
     };
     let request_id = value.get("request_id").and_then(|v| serde_json::from_value::<RequestId>(v.clone()).ok());
     if let Some(RequestId::Text(t)) = &request_id {
         if t.len() > 256 {
             let e = ApiError::invalid("request_id", "at most 256 bytes");
-            return Control::Send(error_message(None, e));
+            return Err(Control::Send(error_message(None, e)));
         }
     }
     if let Err(m) = crate::wire::conform::conform::<ClientMessage>(&mut value) {
@@ -420,16 +421,24 @@ async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Contro
             (!m.path.is_empty()).then_some(m.path),
             m.message,
         );
-        return Control::Send(error_message(request_id, e));
+        return Err(Control::Send(error_message(request_id, e)));
     }
-    let msg: ClientMessage = match serde_path_to_error::deserialize(value) {
-        Ok(m) => m,
+    match serde_path_to_error::deserialize(value) {
+        Ok(m) => Ok((request_id, m)),
         Err(e) => {
             let path = e.path().to_string();
             let field = (!path.is_empty() && path != ".").then_some(path);
             let e = ApiError::new(StatusCode::BAD_REQUEST, ErrorCode::InvalidJson, field, e.into_inner().to_string());
-            return Control::Send(error_message(request_id, e));
+            Err(Control::Send(error_message(request_id, e)))
         }
+    }
+}
+
+/// Parses and carries out one client message.
+async fn command(state: &App, session: &Entry, text: &str, role: Role) -> Control {
+    let (request_id, msg) = match parse(text) {
+        Ok(parsed) => parsed,
+        Err(refused) => return refused,
     };
     let command = match msg {
         ClientMessage::Subscribe { frame_rate_hz, forces, .. } => {
