@@ -60,6 +60,26 @@ async fn foxglove_clients_see_the_session_drive_its_leader_and_set_its_gains() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn foxglove_clients_set_the_models_see_the_links_and_fail_a_vehicle() {
+    let mut server = TestServer::start(test_config()).await;
+    let id = server.create(json!({ "preset": "paper-fig8b-triangle", "rate_hz": 20 })).await;
+    let report = client(&server, id, "models").await;
+    println!("{report}");
+    let m = &report["models"];
+    assert_eq!(m["parameters"].as_u64(), Some(38), "{m}");
+    assert!(m["dashedPoints"].as_u64().unwrap() >= 2, "{m}");
+    assert!(m["refused"].as_str().unwrap().contains("/comm/loss/p"), "{m}");
+    // What the client did is in the session's log, as our API sees it.
+    let history = server.get(&format!("/v1/sessions/{id}/history")).await;
+    let kinds: Vec<&str> =
+        history["commands"].as_array().unwrap().iter().filter_map(|c| c["event"]["kind"].as_str()).collect();
+    assert_eq!(kinds.iter().filter(|k| **k == "failure_commanded").count(), 2, "{kinds:?}");
+    let d = server.get(&format!("/v1/sessions/{id}")).await;
+    assert_eq!(d["status"], "running");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_foxglove_client_that_stops_reading_gets_the_newest_state_and_a_warning() {
     let mut server = TestServer::start(test_config()).await;
     // Big states, so that a client that stops reading fills the socket's

@@ -181,6 +181,8 @@ impl Live {
                     leader: whole,
                     obstacles: whole.then_some(&obstacles.list[..]),
                     path: whole.then_some(&t.leader.mode),
+                    links: t.links.as_deref(),
+                    leader_at: t.leader.position,
                 };
                 scene::write_scene(b, d, &state);
             });

@@ -17,6 +17,7 @@ mod frame;
 mod json;
 pub mod live;
 mod scene;
+mod scene_links;
 pub mod schemas;
 mod vehicles;
 
@@ -301,6 +302,8 @@ impl Encoder {
                         leader: obstacles_due,
                         obstacles: obstacles_due.then_some(&me.obstacles[..]),
                         path: path_changed.then_some(&t.leader.mode),
+                        links: t.links.as_deref(),
+                        leader_at: t.leader.position,
                     };
                     scene::write_scene(buf, &me.drawing, &state);
                 },

@@ -11,7 +11,7 @@ use super::foxglove::{
     POSITION_DECIMALS,
 };
 use super::json::{fixed, planar_pose, raw, tail_after_pose, time, yaw_quaternion};
-use crate::wire::{ForcesOut, LeaderModeWire, ObstacleWire, VehicleOut, V2};
+use crate::wire::{ForcesOut, LeaderModeWire, LinkOut, ObstacleWire, VehicleOut, V2};
 
 const BLUE: Color = Color { r: 0.2, g: 0.5, b: 0.95, a: 1.0 };
 const RED: Color = Color { r: 0.9, g: 0.2, b: 0.2, a: 1.0 };
@@ -165,7 +165,7 @@ fn primitive(out: &mut Vec<u8>, x: f64, y: f64, z: &str, yaw: f64) {
     planar_pose(out, x, y, z, yaw);
 }
 
-fn comma(out: &mut Vec<u8>, first: &mut bool) {
+pub(super) fn comma(out: &mut Vec<u8>, first: &mut bool) {
     if !std::mem::take(first) {
         out.push(b',');
     }
@@ -191,6 +191,10 @@ pub struct SceneState<'a> {
     pub obstacles: Option<&'a [ObstacleWire]>,
     /// The leader's mode, if it changed.
     pub path: Option<&'a LeaderModeWire>,
+    /// While links are modelled, their states ([`super::scene_links`]).
+    pub links: Option<&'a [LinkOut]>,
+    /// Where the leader is (its modelled links start there).
+    pub leader_at: V2,
 }
 
 pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
@@ -234,11 +238,12 @@ pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
             }
         });
     }
-    if d.has_links {
+    if d.has_links || s.links.is_some() {
         comma(out, &mut first);
         entity_head(out, s.stamp, "links");
-        entity_arrays(out, |out, name| {
-            if name == "lines" {
+        entity_arrays(out, |out, name| match (name, s.links) {
+            ("lines", Some(links)) => super::scene_links::write(out, links, s.vehicles, s.leader_at, Z_LINK),
+            ("lines", None) => {
                 raw(out, &d.links_head);
                 out.push(b'[');
                 let mut first = true;
@@ -249,6 +254,7 @@ pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
                 out.push(b']');
                 raw(out, &d.links_tail);
             }
+            _ => {}
         });
     }
     raw(out, "]}");
@@ -271,7 +277,7 @@ fn deletions(out: &mut Vec<u8>, stamp: Time, ids: &[String]) {
     }
 }
 
-fn point(out: &mut Vec<u8>, p: V2, z: f64) {
+pub(super) fn point(out: &mut Vec<u8>, p: V2, z: f64) {
     raw(out, "{\"x\":");
     fixed(out, p.x, POSITION_DECIMALS);
     raw(out, ",\"y\":");
@@ -473,6 +479,8 @@ mod tests {
             leader: true,
             obstacles: Some(&start.obstacles),
             path: Some(&t.leader.mode),
+            links: None,
+            leader_at: t.leader.position,
         };
         write_scene(&mut out, &d, &state);
         // Every field of the format, and no other.
@@ -550,6 +558,8 @@ mod tests {
             leader: false,
             obstacles: None,
             path: None,
+            links: None,
+            leader_at: V2 { x: 0.0, y: 0.0 },
         };
         write_scene(&mut out, &d, &state);
         let scene: SceneUpdate = serde_json::from_slice(&out).unwrap();

@@ -305,6 +305,95 @@ async function live() {
   b.client.close();
 }
 
+/** The models beyond the paper as parameters, the links in /scene, and a
+ * vehicle failed and recovered from a client channel. */
+async function models() {
+  const a = await opened(connect());
+  a.subscribe("/scene");
+  a.subscribe("/events");
+  a.client.getParameters([], "get-all");
+  const all = await until("parameterValues for get-all", () => a.params.find((p) => p.id === "get-all"));
+  const value = (ps, n) => ps.parameters.find((p) => p.name === n)?.value;
+  for (const n of ["/comm/on", "/comm/loss/model", "/comm/loss/p", "/comm/delay_steps/max", "/sensing/miss", "/actuation/max_wheel_speed"]) {
+    assert.ok(all.parameters.some((p) => p.name === n), n);
+  }
+  assert.equal(value(all, "/comm/on"), false);
+  assert.equal(value(all, "/comm/loss/model"), "none");
+  assert.equal(value(all, "/actuation/wheel_base"), 0.5);
+
+  // A field of a model that is off turns it on; its other fields stay.
+  a.client.setParameters([{ name: "/comm/loss/p", value: 0.3 }, { name: "/comm/delay_steps/min", value: 2 }], "set-comm");
+  const set = await until("parameterValues for set-comm", () => a.params.find((p) => p.id === "set-comm"));
+  assert.deepEqual(Object.fromEntries(set.parameters.map((p) => [p.name, p.value])), { "/comm/loss/p": 0.3, "/comm/delay_steps/min": 2 });
+  const event = await until("the models' settings event", () =>
+    a.messages.find((m) => m.topic === "/events" && m.data.kind === "settings" && m.data.source === "foxglove" && JSON.parse(m.data.detail).patch.comm),
+  );
+  const comm = JSON.parse(event.data.detail).patch.comm;
+  assert.deepEqual(comm.loss, { model: "bernoulli", p: 0.3 });
+  assert.deepEqual(comm.delay_steps, 2);
+  a.client.setParameters([{ name: "/actuation/max_wheel_speed", value: 0.8 }], "set-wheels");
+  await until("parameterValues for set-wheels", () => a.params.find((p) => p.id === "set-wheels"));
+  a.client.getParameters([], "get-again");
+  const again = await until("parameterValues for get-again", () => a.params.find((p) => p.id === "get-again"));
+  assert.equal(value(again, "/comm/loss/p"), 0.3, "the loss stays when the wheels are set");
+  assert.equal(value(again, "/comm/delay_steps/max"), 2, "the delay's max followed its min");
+  assert.equal(value(again, "/actuation/on"), true);
+
+  // The links in /scene: solid while up, dashed while lost.
+  const since = Date.now();
+  const scene = await until("a /scene with a lost link dashed", () =>
+    a.messages.find((m) => {
+      const links = m.topic === "/scene" && m.at > since && m.data.entities.find((e) => e.id === "links");
+      return links && links.lines.length === 2 && links.lines[1].points.length > 0 && m;
+    }),
+  );
+  const [solid, dashed] = scene.data.entities.find((e) => e.id === "links").lines;
+  assert.equal(solid.indices.length, 0, "the solid links are written point by point");
+  assert.equal(solid.points.length % 2, 0);
+  assert.equal(dashed.points.length % 2, 0);
+
+  // A bad value: a status error naming the parameter, nothing changed.
+  const n0 = a.statuses.length;
+  a.client.setParameters([{ name: "/comm/loss/p", value: 1.5 }], "set-bad");
+  await until("parameterValues for set-bad", () => a.params.find((p) => p.id === "set-bad"));
+  const bad = a.statusSince(n0, 2);
+  assert.equal(bad.length, 1, JSON.stringify(a.statusSince(n0)));
+  assert.match(bad[0].message, /\/comm\/loss\/p/);
+
+  // A vehicle failed from a client channel, seen through our API.
+  const failure = a.client.advertise({ topic: "/failure", encoding: "json", schemaName: "formation.VehicleFailure" });
+  await sleep(100);
+  publish(a, failure, { vehicle: 1, failure: "silent" });
+  const silent = await until("vehicle 1 silent", async () => {
+    const s = (await api("GET", `/v1/sessions/${session}/state`)).body;
+    return s.vehicles[1].status === "silent" && s;
+  });
+  assert.ok(silent.links.filter((l) => l.to === 1 || l.from === 1).every((l) => l.state === "down"), "a silent vehicle's links are down");
+  const n1 = a.statuses.length;
+  publish(a, failure, { vehicle: 99, failure: "stop" });
+  publish(a, failure, { vehicle: 1, failure: "explode" });
+  await until("two status errors", () => a.statusSince(n1, 2).length >= 2);
+  const errors = a.statusSince(n1, 2).map((s) => s.message);
+  assert.match(errors[0], /vehicle/);
+  assert.match(errors[1], /failure/);
+  publish(a, failure, { vehicle: 1, failure: null });
+  await until("vehicle 1 recovered", async () => (await api("GET", `/v1/sessions/${session}/state`)).body.vehicles[1].status === "ok");
+
+  // Off again: the links go back to the formation's one line.
+  a.client.setParameters([{ name: "/comm/on", value: false }], "set-off");
+  await until("parameterValues for set-off", () => a.params.find((p) => p.id === "set-off"));
+  const off = Date.now();
+  const plain = await until("a /scene with the plain links", () =>
+    a.messages.find((m) => {
+      const links = m.topic === "/scene" && m.at > off && m.data.entities.find((e) => e.id === "links");
+      return links && links.lines.length === 1 && m;
+    }),
+  );
+  assert.ok(plain.data.entities.find((e) => e.id === "links").lines[0].indices.length > 0);
+  report.models = { parameters: all.parameters.length, dashedPoints: dashed.points.length, refused: bad[0].message, failureErrors: errors };
+  a.client.close();
+}
+
 async function slow() {
   // A client that stops reading for a while: afterwards it gets the newest
   // states, not a backlog, and a status warning that it skipped some.
@@ -377,6 +466,7 @@ async function many() {
   if (scenario === "live") await live();
   else if (scenario === "slow") await slow();
   else if (scenario === "many") await many();
+  else if (scenario === "models") await models();
   else throw new Error(`unknown scenario ${scenario}`);
   console.log(JSON.stringify(report, (_k, v) => (typeof v === "bigint" ? v.toString() : v)));
   process.exit(0);

@@ -9,7 +9,8 @@
 //! once, by the first connection that sends them, and shared by the
 //! others ([`crate::channels::live`]). Clients may publish (`geometry_msgs` JSON:
 //! Teleop's twist, the 3D panel's goal pose and point; see [`publish`]) and
-//! get and set the session's settings as parameters (see [`params`]).
+//! get and set the session's settings and models as parameters (see
+//! [`params`]), and fail or recover a vehicle (`formation.VehicleFailure`).
 //!
 //! As on our own WebSocket, a reader task takes the client's messages and
 //! the writer takes only the newest state, so a slow client skips states
@@ -18,6 +19,7 @@
 //! error and change nothing.
 
 mod handshake;
+mod models;
 mod params;
 mod protocol;
 mod publish;

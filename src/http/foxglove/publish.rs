@@ -8,6 +8,9 @@
 //!   goes there.
 //! - `geometry_msgs/PointStamped` (the 3D panel's point): a small circular
 //!   obstacle is added there.
+//! - `formation.VehicleFailure` (ours, for the Publish panel):
+//!   `{"vehicle": 3, "failure": "silent"}` makes vehicle 3 fail from the
+//!   next step on (`stop`, `drift`, `silent`); `"failure": null` recovers it.
 //!
 //! The Teleop panel sends while a button is held and nothing on release,
 //! so the dead-man is ours, in wall time: no twist for twice the interval
@@ -32,6 +35,18 @@ pub const FIRST_INTERVAL: Duration = Duration::from_secs(1);
 /// The radius of an obstacle added by a clicked point, units.
 pub const CLICKED_OBSTACLE_RADIUS: f64 = 1.0;
 
+/// The schema name of a client channel whose messages fail vehicles.
+pub const FAILURE_SCHEMA: &str = "formation.VehicleFailure";
+
+/// A message on a `formation.VehicleFailure` channel.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VehicleFailure {
+    pub vehicle: usize,
+    /// The failure, or null to recover.
+    pub failure: Option<crate::wire::FailureWire>,
+}
+
 /// What we do with a client channel's messages, by its schema name (ROS 1
 /// or ROS 2 spelling).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,6 +54,7 @@ pub enum Kind {
     Twist,
     Goal,
     Point,
+    Failure,
     /// Advertised, but not something we act on (`/initialpose`, …).
     Unused,
 }
@@ -49,6 +65,7 @@ impl Kind {
             "geometry_msgs/Twist" => Kind::Twist,
             "geometry_msgs/PoseStamped" => Kind::Goal,
             "geometry_msgs/PointStamped" => Kind::Point,
+            FAILURE_SCHEMA => Kind::Failure,
             _ => Kind::Unused,
         }
     }

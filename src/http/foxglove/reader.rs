@@ -240,6 +240,7 @@ impl Reader {
             Kind::Twist => self.twist(payload).await,
             Kind::Goal => self.goal(payload).await,
             Kind::Point => self.point(payload).await,
+            Kind::Failure => self.failure(payload).await,
             Kind::Unused => Ok(()),
         };
         match out {
@@ -312,6 +313,15 @@ impl Reader {
         Ok(())
     }
 
+    async fn failure(&mut self, payload: &[u8]) -> Result<(), String> {
+        let f: publish::VehicleFailure = parse(payload)?;
+        let failure = f.failure.map(Into::into);
+        let applied =
+            self.entry.session.set_failure(f.vehicle, failure, Source::Foxglove).await.map_err(|e| e.to_string())?;
+        self.applied(applied.tick).await;
+        Ok(())
+    }
+
     async fn applied(&self, tick: u64) {
         let _ = self.control.send(Control::Applied(tick)).await;
     }
@@ -328,7 +338,9 @@ impl Reader {
             if role < Role::Operator {
                 return Err(format!("setting parameters needs the operator role; this connection's is {role}"));
             }
-            let patch = params::to_patch(&parameters).map_err(|r| format!("{}: {}", r.parameter, r.message))?;
+            // The models are set field by field, onto the ones it has now.
+            let now = self.entry.session.describe().await.map_err(|e| e.to_string())?.models;
+            let patch = params::to_patch(&parameters, &now).map_err(|r| format!("{}: {}", r.parameter, r.message))?;
             let update: Update =
                 convert::update(self.state.limits(), patch).map_err(|e| as_parameter(e.to_string()))?;
             let applied =
