@@ -432,3 +432,38 @@ async fn the_dashboards_timeline_shows_the_past_forks_and_seeks() {
         assert_eq!((d[0].as_f64(), d[1].as_f64()), (v["x"].as_f64(), v["y"].as_f64()));
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_switches_the_models_draws_the_links_and_fails_a_vehicle() {
+    let srv = TestServer::start(test_config()).await;
+    let id = srv.create(serde_json::json!({ "preset": "paper-fig8b-triangle", "rate_hz": 20, "record": false })).await;
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/readers/dashboard_models.cjs");
+    let mut cmd = tokio::process::Command::new("node");
+    cmd.arg(&script).arg(srv.url("/")).arg(id.to_string()).kill_on_drop(true);
+    let out = tokio::time::timeout(Duration::from_secs(120), cmd.output())
+        .await
+        .expect("within 2 minutes")
+        .expect("node runs");
+    assert!(out.status.success(), "the browser run failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: Value =
+        serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
+    println!("{report}");
+    assert_eq!(report["page_errors"], serde_json::json!([]));
+    assert_eq!(report["before"]["links_switch"], false);
+    assert_eq!(report["before"]["loss_disabled"], true);
+    assert!(report["before"]["drawn_links"].is_null(), "without the model the plain links: {report}");
+    assert!(report["drawn_lost"]["lost"].as_u64().unwrap() > 0, "{report}");
+    assert_eq!(report["loss_shown"], serde_json::json!({ "value": 0.6, "disabled": false, "text": "0.6" }));
+    assert_eq!(report["silent"]["status"], "silent");
+    assert!(report["refused"].as_str().unwrap().starts_with("vehicle"), "{report}");
+    assert_eq!(
+        report["after_off"],
+        serde_json::json!({ "links_switch": false, "loss_disabled": true, "lost": 0, "down": true })
+    );
+    // What the page did is the session's, as the API sees it.
+    let mut ws = srv.ws(&format!("/v1/sessions/{id}/ws")).await;
+    let d = ws.next_of("description", Duration::from_secs(5)).await.unwrap();
+    assert!(d["models"]["comm"].is_null(), "{d}");
+    assert!(d["models"]["actuation"]["max_wheel_speed"].as_f64().unwrap() > 0.0, "{d}");
+    assert_eq!(d["models"]["failing"], serde_json::json!([{ "vehicle": 1, "failure": "silent" }]));
+}

@@ -6,6 +6,9 @@ const COLOURS = 16;
 /** Shape error (units) at which a vehicle is drawn red. */
 const RED_AT = 2.5;
 
+/** A failing vehicle's colour, by its status. */
+const FAILING = [["stopped", "#8d96a0"], ["drifting", "#c58cff"], ["silent", "#4a6b8a"]];
+
 /** The colour of a vehicle by its error: green at 0, red from RED_AT units. */
 function errorColour(e) {
   const t = Math.max(0, Math.min(1, (e ?? 0) / RED_AT));
@@ -98,7 +101,7 @@ export const drawing = {
     this.leader = live;
     const vehicles = past ? past.vehicles : this.vehiclesNow(now);
     this.shape = shapeErrors(vehicles, leader, this.places);
-    this.drawLinks(g, vehicles);
+    this.drawLinks(g, vehicles, (past ?? this.cur)?.links, leader);
     this.drawTrails(g);
     const radius = Math.max(2, this.bodyRadius * this.view.scale);
     this.drawPlaces(g, vehicles, radius);
@@ -114,18 +117,35 @@ export const drawing = {
     this.drawPlot2();
   },
 
-  /** The neighbour links, between handle points. */
-  drawLinks(g, vehicles) {
-    g.strokeStyle = "rgba(120,150,180,0.35)";
-    g.lineWidth = 1;
-    g.beginPath();
-    for (const [a, b] of this.links) {
-      const va = vehicles[a], vb = vehicles[b];
-      if (!va || !vb) continue;
-      g.moveTo(...this.toScreen(va.handle.x, va.handle.y));
-      g.lineTo(...this.toScreen(vb.handle.x, vb.handle.y));
+  /** The neighbour links, between handle points. While links are
+   * modelled, from the state: an `up` one solid, a `lost` one (its holder
+   * acts on an older value than was sent: stale) dashed, a `down` one not
+   * drawn; the leader's links only while lost, dashed from the leader. */
+  drawLinks(g, vehicles, links, leader) {
+    const solid = new Path2D(), dashed = new Path2D();
+    const add = (path, a, b) => {
+      path.moveTo(...this.toScreen(a.x, a.y));
+      path.lineTo(...this.toScreen(b.x, b.y));
+    };
+    if (!links) {
+      for (const [a, b] of this.links) if (vehicles[a] && vehicles[b]) add(solid, vehicles[a].handle, vehicles[b].handle);
+    } else {
+      for (const l of links) {
+        const to = vehicles[l.to];
+        if (!to || l.state === "down") continue;
+        if (l.from === null) {
+          if (l.state === "lost" && leader) add(dashed, leader.position, to.handle);
+        } else if (vehicles[l.from]) add(l.state === "lost" ? dashed : solid, vehicles[l.from].handle, to.handle);
+      }
     }
-    g.stroke();
+    g.lineWidth = 1;
+    g.strokeStyle = "rgba(120,150,180,0.35)";
+    g.stroke(solid);
+    g.strokeStyle = "rgba(255,160,60,0.7)";
+    g.setLineDash([4, 4]);
+    g.stroke(dashed);
+    g.setLineDash([]);
+    this.drawnLinks = links ? { up: links.filter((l) => l.state === "up").length, lost: links.filter((l) => l.state === "lost").length, down: links.filter((l) => l.state === "down").length } : null;
   },
 
   /** Trails, one path for all (left out past TRAILS_UP_TO vehicles). */
@@ -157,12 +177,14 @@ export const drawing = {
   /** The bodies, one path per colour (the error in COLOURS steps), and
    * the headings to the handle points, one path for all. */
   drawVehicles(g, vehicles, radius) {
-    const bodies = Array.from({ length: COLOURS + 1 }, () => new Path2D());
+    // The error colours, then red (faulted), then the failures'.
+    const bodies = Array.from({ length: COLOURS + 1 + FAILING.length }, () => new Path2D());
     const headings = new Path2D();
     vehicles.forEach((v, i) => {
       const [x, y] = this.toScreen(v.x, v.y);
       const e = this.shape ? this.shape[i] : v.error;
-      const k = v.status === "ok" ? Math.min(COLOURS - 1, Math.floor((Math.max(0, e ?? 0) / RED_AT) * COLOURS)) : COLOURS;
+      const failing = FAILING.findIndex(([status]) => status === v.status);
+      const k = v.status === "ok" ? Math.min(COLOURS - 1, Math.floor((Math.max(0, e ?? 0) / RED_AT) * COLOURS)) : failing >= 0 ? COLOURS + 1 + failing : COLOURS;
       bodies[k].moveTo(x + radius, y);
       bodies[k].arc(x, y, radius, 0, 2 * Math.PI);
       const [hx, hy] = this.toScreen(v.handle.x, v.handle.y);
@@ -171,7 +193,7 @@ export const drawing = {
       headings.rect(hx - 1.5, hy - 1.5, 3, 3);
     });
     bodies.forEach((path, k) => {
-      g.fillStyle = k === COLOURS ? "#ff4040" : errorColour(((k + 0.5) / COLOURS) * RED_AT);
+      g.fillStyle = k > COLOURS ? FAILING[k - COLOURS - 1][1] : k === COLOURS ? "#ff4040" : errorColour(((k + 0.5) / COLOURS) * RED_AT);
       g.fill(path);
     });
     g.strokeStyle = "#e8eef4";
@@ -225,7 +247,11 @@ export const drawing = {
       g.stroke();
       g.setLineDash([]);
     }
-    const text = `vehicle ${this.hover} · error ${v.error.toFixed(3)} · clearance ${v.clearance === undefined || v.clearance === null ? "–" : v.clearance.toFixed(2)}`;
+    // While links are modelled: what it hears, from whom (L: the leader), how old.
+    const heard = ((this.past ?? this.cur)?.links ?? []).filter((l) => l.to === this.hover);
+    const links = heard.length ? ` · heard ${heard.map((l) => `${l.from ?? "L"}: ${l.state === "down" ? "down" : `${l.age} steps${l.state === "lost" ? " (lost)" : ""}`}`).join(", ")}` : "";
+    const status = v.status && v.status !== "ok" ? ` · ${v.status}` : "";
+    const text = `vehicle ${this.hover}${status} · error ${v.error.toFixed(3)} · clearance ${v.clearance === undefined || v.clearance === null ? "–" : v.clearance.toFixed(2)}${links}`;
     g.font = "12px system-ui";
     const w = g.measureText(text).width + 10;
     g.fillStyle = "rgba(16,20,24,0.9)";

@@ -47,10 +47,12 @@ export const settings = {
       this.controls[key].number = input;
     }
     this.settings.replaceChildren(...rows);
+    this.buildModels(d);
   },
 
   /** Settings changed by anyone: the controls follow. */
   settingsChanged(patch) {
+    this.modelsChanged(patch);
     for (const [key, value] of Object.entries(patch.gains ?? {})) {
       const c = this.controls?.[key];
       if (!c || value === null) continue;

@@ -1,7 +1,7 @@
 // A session's view: the formation drawn on a canvas at the display's
 // frame rate, interpolating between the states streamed over our
 // WebSocket, with the leader, its path and target, the obstacles, the
-// neighbour links and short trails; pan, zoom and follow; a click sends
+// neighbour links (and their states while modelled) and short trails; pan, zoom and follow; a click sends
 // the leader there; pause, resume and step; the formation error plotted.
 
 import { el } from "./dom.js";
@@ -9,6 +9,7 @@ import { camera } from "./view-camera.js";
 import { compare } from "./view-compare.js";
 import { drawing } from "./view-drawing.js";
 import { input, MAY_STEER } from "./view-input.js";
+import { models } from "./view-models.js";
 import { plots } from "./view-plots.js";
 import { settings } from "./view-settings.js";
 import { timeline } from "./view-timeline.js";
@@ -239,4 +240,4 @@ export class SessionView {
   }
 }
 
-Object.assign(SessionView.prototype, camera, input, settings, drawing, plots, timeline, compare);
+Object.assign(SessionView.prototype, camera, input, settings, models, drawing, plots, timeline, compare);

@@ -37,6 +37,7 @@ pub const ASSETS: &[Asset] = &[
     asset!("view-compare.js", "text/javascript; charset=utf-8"),
     asset!("view-plots.js", "text/javascript; charset=utf-8"),
     asset!("view-settings.js", "text/javascript; charset=utf-8"),
+    asset!("view-models.js", "text/javascript; charset=utf-8"),
     asset!("stream-worker.js", "text/javascript; charset=utf-8"),
 ];
 
