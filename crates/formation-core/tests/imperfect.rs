@@ -242,6 +242,23 @@ fn a_broadcast_rate_below_the_step_rate_ages_the_values_between_broadcasts() {
 }
 
 #[test]
+fn links_turned_on_while_running_start_fresh_and_their_mean_age_counts_from_then() {
+    let mut world = run(World::new(spec("paper-fig8b-triangle")).unwrap(), 50);
+    let delay = CommParameters { delay_min: 3, delay_max: 3, ..CommParameters::default() };
+    world.set_comm(Some(delay)).unwrap();
+    let mut ages = Vec::new();
+    for _ in 0..5 {
+        world.step();
+        ages.push(world.links().unwrap().map(|l| l.age).max().unwrap());
+    }
+    // Fresh at tick 50, then each value three steps old once the first
+    // messages are in.
+    assert_eq!(ages, [0, 1, 2, 3, 3]);
+    let t = world.link_totals().unwrap();
+    assert!((t.mean_age - 9.0 / 5.0).abs() < 1e-12, "the mean of 0, 1, 2, 3, 3: {}", t.mean_age);
+}
+
+#[test]
 fn refusals_name_the_field() {
     let refused = |change: &dyn Fn(&mut WorldSpec)| -> String {
         let mut s = spec("paper-fig8b-triangle");

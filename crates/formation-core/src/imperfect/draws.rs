@@ -1,5 +1,6 @@
 //! Random draws as pure functions of what they are for: `(seed, purpose,
-//! who, tick)` hashed by SplitMix64's mixer. Two draws with any key part
+//! who, tick)` hashed by SplitMix64's mixer (once per key and purpose, once
+//! per draw). Two draws with any key part
 //! different are independent for every practical purpose, and a draw is
 //! the same whoever makes it, whenever.
 
@@ -35,10 +36,11 @@ impl Key {
         Key(mix(seed ^ (purpose as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93)))
     }
 
-    /// 64 random bits for `(who, tick)`.
+    /// 64 random bits for `(who, tick)`: one mix of the key with both,
+    /// each spread by its own odd multiplier first.
     #[inline]
     pub fn at(self, who: u64, tick: u64) -> u64 {
-        mix(mix(self.0 ^ who) ^ tick)
+        mix(self.0 ^ who.wrapping_mul(0x9E6C_63D0_676A_9A99) ^ tick.wrapping_mul(0xD1B5_4A32_D192_ED03))
     }
 }
 
@@ -55,14 +57,18 @@ pub(crate) fn unit_of(bits: u64) -> f64 {
     (bits >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
-/// Two independent standard normal numbers from `bits` (Box-Muller).
+/// The low and the high 32 bits of `bits` as two uniform numbers in
+/// `[0, 1)`: two draws from one hash, where 2⁻³² is fine enough.
+#[inline]
+pub(crate) fn halves_of(bits: u64) -> (f64, f64) {
+    const SCALE: f64 = 1.0 / (1u64 << 32) as f64;
+    ((bits as u32) as f64 * SCALE, (bits >> 32) as f64 * SCALE)
+}
+
+/// Two independent standard normal numbers from `bits` (the ziggurat).
+#[inline]
 pub(crate) fn normal_pair_of(b: u64) -> (f64, f64) {
-    let u1 = ((b >> 11) as f64 + 1.0) * (1.0 / ((1u64 << 53) as f64 + 1.0));
-    let u2 = (mix(b) >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
-    let r = (-2.0 * u1.ln()).sqrt();
-    // The angle in [-π, π), for the step's own sine and cosine.
-    let (s, c) = crate::kinematics::sin_cos(std::f64::consts::TAU * u2 - std::f64::consts::PI);
-    (r * c, r * s)
+    (super::ziggurat::normal_of(b), super::ziggurat::normal_of(next(b, 0x1000)))
 }
 
 /// A whole number from `bits`, uniform in `lo..=hi`.

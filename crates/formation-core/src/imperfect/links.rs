@@ -68,6 +68,10 @@ pub(crate) struct Links {
     /// of values summed, for the mean age.
     pub age_sum: u64,
     pub age_count: u64,
+    /// The links counted in the ages (the formation's, and the leader's to
+    /// the vehicles that follow it), and the sum of their `sent` ticks.
+    counted: u64,
+    sent_sum: u64,
     /// The leader offset each vehicle's step reads: `d + q_VL - held`, so
     /// that the step's `q_VL - h - d` is `held - h - d`.
     pub lead_dx: Vec<f64>,
@@ -75,8 +79,11 @@ pub(crate) struct Links {
 }
 
 impl Links {
-    /// Links that start holding the true positions of `now` and `leader`.
+    /// Links that start at `tick` holding the true positions of `now` and
+    /// `leader` (as sent at `tick`: age 0).
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
+        tick: u64,
         comm: Option<CommParameters>,
         sensing: Option<SensingParameters>,
         seed: u64,
@@ -96,20 +103,24 @@ impl Links {
         let mut held_y: Vec<f64> = sender.iter().map(|&j| now.hy[j as usize]).collect();
         held_x.resize(total, leader.x);
         held_y.resize(total, leader.y);
+        let follows: Vec<bool> = formation.leader_offset.iter().map(Option::is_some).collect();
+        let counted = (sender.len() + follows.iter().filter(|f| **f).count()) as u64;
         Links {
+            counted,
+            sent_sum: counted * tick,
             neighbour_sigma: sensing.map_or(0.0, |s| s.neighbour_sigma),
             key: draws::Key::new(seed, Purpose::Message),
             receiver,
             sender,
-            follows: formation.leader_offset.iter().map(Option::is_some).collect(),
+            follows,
             held_x,
             held_y,
-            sent: vec![0; total],
+            sent: vec![tick; total],
             state: vec![LinkState::Up; total],
             bad: vec![false; total],
             wheel: vec![Vec::new(); comm.delay_max as usize + 1],
             next_broadcast: 0.0,
-            exchanged: 0,
+            exchanged: tick,
             slot: 0,
             sent_total: 0,
             delivered_total: 0,
@@ -168,6 +179,8 @@ impl Links {
             let k = m.link as usize;
             // Delays may reorder messages: the newest sent is kept.
             if m.sent >= self.sent[k] {
+                // Every link a message comes on is counted in the ages.
+                self.sent_sum += m.sent - self.sent[k];
                 (self.held_x[k], self.held_y[k], self.sent[k]) = (m.x, m.y, m.sent);
             }
             self.delivered_total += 1;
@@ -179,12 +192,9 @@ impl Links {
             self.lead_dx[i] = d.x + leader.x - self.held_x[l + i];
             self.lead_dy[i] = d.y + leader.y - self.held_y[l + i];
         }
-        for (k, s) in self.sent.iter().enumerate() {
-            if k < l || self.follows[k - l] {
-                self.age_sum += tick.saturating_sub(*s);
-                self.age_count += 1;
-            }
-        }
+        // Σ (tick - sent) over the counted links, with Σ sent kept as it changes.
+        self.age_sum += self.counted * tick - self.sent_sum;
+        self.age_count += self.counted;
     }
 
     fn broadcast(&mut self, tick: u64, now: &Kinematics, leader: Vec2, silent: &[bool]) {
@@ -213,17 +223,18 @@ impl Links {
     }
 
     /// One message on link `k`: lost, or on its way with its delay. Its
-    /// draws come from one key: the burst state from its bits, the loss,
-    /// the delay and the noise each from the next.
+    /// draws come from one hash: the loss from its low half, the burst
+    /// state from its high half, the delay and the noise each from a hash
+    /// of it, drawn only when they are modelled.
     fn send(&mut self, k: usize, tick: u64, value: Vec2, noised: bool) {
         self.sent_total += 1;
         let bits = self.key.at(k as u64, tick);
+        let (u_loss, u_burst) = draws::halves_of(bits);
         let p = match self.comm.loss {
             None => 0.0,
             Some(LossModel::Bernoulli { p }) => p,
             Some(LossModel::GilbertElliott { p_gb, p_bg, loss_good, loss_bad }) => {
-                let u = draws::unit_of(bits);
-                self.bad[k] = if self.bad[k] { u >= p_bg } else { u < p_gb };
+                self.bad[k] = if self.bad[k] { u_burst >= p_bg } else { u_burst < p_gb };
                 if self.bad[k] {
                     loss_bad
                 } else {
@@ -231,7 +242,7 @@ impl Links {
                 }
             }
         };
-        if p > 0.0 && draws::unit_of(draws::next(bits, 1)) < p {
+        if u_loss < p {
             self.state[k] = LinkState::Lost;
             return;
         }

@@ -13,6 +13,7 @@
 pub(crate) mod draws;
 pub(crate) mod links;
 pub(crate) mod wheels;
+mod ziggurat;
 
 pub use links::LinkState;
 pub use wheels::{actuate, wheel_speeds};

@@ -16,7 +16,7 @@
 
 use super::ActuationParameters;
 use crate::geometry::wrap_angle;
-use crate::kinematics::{sin_cos, small_turn, Kinematics};
+use crate::kinematics::{sin_cos, Kinematics};
 use crate::vehicle::VehicleState;
 
 /// The wheel speeds (left, right) of a body moving at `v`, turning at `omega`.
@@ -79,24 +79,36 @@ pub(crate) fn apply(a: &ActuationParameters, dt: f64, l: f64, now: &Kinematics, 
         let (c0, s0) = (now.cos[i], now.sin[i]);
         let (vm, wm) = (0.5 * (now.speed[i] + v), 0.5 * (now.omega[i] + omega));
         let turn = wm * dt;
-        // The arc's chord: `vm dt sin(h) / h` along the heading turned by
-        // half the turn, `h`; by the series while the turn is small.
-        let h = 0.5 * turn;
-        let (small, sh, ch) = small_turn::<f64>(c0, s0, h);
-        let (small_full, s1, c1) = small_turn::<f64>(c0, s0, turn);
-        let (dx, dy, s1, c1) = if small && small_full {
-            let h2 = h * h;
-            let sinc = 1.0 - h2 * (1.0 / 6.0) * (1.0 - h2 * (1.0 / 20.0) * (1.0 - h2 * (1.0 / 42.0)));
-            let chord = vm * dt * sinc;
-            (chord * ch, chord * sh, s1, c1)
-        } else {
-            let (sh, ch) = (theta0 + h).sin_cos();
-            let chord = vm * dt * h.sin() / h;
-            let (s1, c1) = sin_cos(wrap_angle(theta0 + turn));
-            (chord * ch, chord * sh, s1, c1)
-        };
+        let (dx, dy, s1, c1) = arc(theta0, c0, s0, vm * dt, turn);
         let theta = wrap_angle(theta0 + turn);
         next.set(i, VehicleState { x: x + dx, y: y + dy, theta, speed: v, omega }, c1, s1, l);
+    }
+}
+
+/// The move along an arc of length `length` that turns by `turn`, from
+/// heading `theta0` (`c0`, `s0` its cosine and sine): `(dx, dy)` and the
+/// sine and cosine of the heading after. The chord is `length sin(h) / h`
+/// along the heading turned by half the turn, `h`. While the turn is
+/// small, the sine and cosine of `h` come from their series (to `h⁹` and
+/// `h⁸`: below 1e-17 for `|h| < 1/16`), and the whole turn's from the
+/// double angle.
+fn arc(theta0: f64, c0: f64, s0: f64, length: f64, turn: f64) -> (f64, f64, f64, f64) {
+    let h = 0.5 * turn;
+    if h.abs() < 0.0625 {
+        let h2 = h * h;
+        let sinc =
+            1.0 - h2 * (1.0 / 6.0) * (1.0 - h2 * (1.0 / 20.0) * (1.0 - h2 * (1.0 / 42.0) * (1.0 - h2 * (1.0 / 72.0))));
+        let cd = 1.0 - h2 * 0.5 * (1.0 - h2 * (1.0 / 12.0) * (1.0 - h2 * (1.0 / 30.0) * (1.0 - h2 * (1.0 / 56.0))));
+        let sd = h * sinc;
+        let (sh, ch) = (s0 * cd + c0 * sd, c0 * cd - s0 * sd);
+        let (c2, s2) = (cd * cd - sd * sd, 2.0 * sd * cd);
+        let chord = length * sinc;
+        (chord * ch, chord * sh, s0 * c2 + c0 * s2, c0 * c2 - s0 * s2)
+    } else {
+        let (sh, ch) = (theta0 + h).sin_cos();
+        let chord = length * h.sin() / h;
+        let (s1, c1) = sin_cos(wrap_angle(theta0 + turn));
+        (chord * ch, chord * sh, s1, c1)
     }
 }
 
@@ -113,6 +125,22 @@ mod tests {
         assert!((l.abs().max(r.abs()) - 1.0).abs() < 1e-12, "{l} {r}");
         // Within the limit: as asked.
         assert_eq!(actuate(&a, 0.1, (0.0, 0.0), (0.5, 0.2)), (0.5, 0.2));
+    }
+
+    #[test]
+    fn a_small_turn_by_its_series_is_the_arc() {
+        for (theta0, turn) in [(0.3, 0.01), (-2.9, -0.124), (3.1, 0.1249), (1.0, 1e-9), (-0.7, 0.0)] {
+            let (s0, c0) = f64::sin_cos(theta0);
+            let (dx, dy, s1, c1) = arc(theta0, c0, s0, 2.0, turn);
+            // The chord by libm.
+            let h: f64 = 0.5 * turn;
+            let chord = if h == 0.0 { 2.0 } else { 2.0 * h.sin() / h };
+            let (sh, ch) = (theta0 + h).sin_cos();
+            let (s, c) = (theta0 + turn).sin_cos();
+            for (got, want) in [(dx, chord * ch), (dy, chord * sh), (s1, s), (c1, c)] {
+                assert!((got - want).abs() < 4e-16 * want.abs().max(1.0), "{theta0} {turn}: {got} against {want}");
+            }
+        }
     }
 
     #[test]

@@ -101,7 +101,15 @@ impl World {
     pub(super) fn renew_links(&mut self) {
         self.links = self.needs_links().then(|| {
             let p = &self.params;
-            Box::new(Links::new(p.comm, p.sensing, p.seed, &self.formation, &self.now, self.leader.position()))
+            Box::new(Links::new(
+                self.tick,
+                p.comm,
+                p.sensing,
+                p.seed,
+                &self.formation,
+                &self.now,
+                self.leader.position(),
+            ))
         });
     }
 
