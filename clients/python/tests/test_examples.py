@@ -39,3 +39,13 @@ def test_teleop_and_record(server: Server, tmp_path: Path) -> None:
     data = (tmp_path / "drive.mcap").read_bytes()
     assert data[:8] == b"\x89MCAP0\r\n" and data[-8:] == b"\x89MCAP0\r\n", out
     assert out.count("side (") == 4
+
+
+def test_the_imperfect_sweeps_example(server: Server, tmp_path: Path) -> None:
+    out = run(server, "imperfect_sweeps.py", "--quick", "--seeds", "2", "--until", "30", "--presets", "paper-fig8b-triangle", cwd=tmp_path)
+    # Its three tables, each a row per value swept, and the prediction.
+    assert out.count("| final max error, median (p90) |") == 3, out
+    loss_rows = [line for line in out.splitlines() if line.startswith("| 0% ") or line.startswith("| 30% ") or line.startswith("| 60% ")]
+    assert len(loss_rows) == 3, out
+    assert all(" 2/2 " in r or " 0/2 " in r or " 1/2 " in r for r in loss_rows), loss_rows
+    assert "ρ = 0.99" in out and "predicted (ρ ≥ 1): none" in out, out
