@@ -16,11 +16,23 @@ use formation_core::{
 #[serde(tag = "model", rename_all = "snake_case", deny_unknown_fields)]
 pub enum LossWire {
     /// Each message lost with probability `p` (0 to 1), alone.
-    Bernoulli { p: f64 },
+    Bernoulli {
+        #[schemars(range(min = 0.0, max = 1.0))]
+        p: f64,
+    },
     /// Bursts: each link is good or bad, and turns bad with `p_gb` and good
     /// with `p_bg` at each message; it loses with `loss_good` or
     /// `loss_bad`. All from 0 to 1.
-    GilbertElliott { p_gb: f64, p_bg: f64, loss_good: f64, loss_bad: f64 },
+    GilbertElliott {
+        #[schemars(range(min = 0.0, max = 1.0))]
+        p_gb: f64,
+        #[schemars(range(min = 0.0, max = 1.0))]
+        p_bg: f64,
+        #[schemars(range(min = 0.0, max = 1.0))]
+        loss_good: f64,
+        #[schemars(range(min = 0.0, max = 1.0))]
+        loss_bad: f64,
+    },
 }
 
 /// A delay in whole steps: a number, or `{min, max}` drawn per message
@@ -28,8 +40,13 @@ pub enum LossWire {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(untagged)]
 pub enum DelayWire {
-    Fixed(f64),
-    Range { min: f64, max: f64 },
+    Fixed(#[schemars(range(min = 0, max = 100), extend("multipleOf" = 1))] f64),
+    Range {
+        #[schemars(range(min = 0, max = 100), extend("multipleOf" = 1))]
+        min: f64,
+        #[schemars(range(min = 0, max = 100), extend("multipleOf" = 1))]
+        max: f64,
+    },
 }
 
 /// Links between the vehicles, and from the leader: what each vehicle
@@ -47,10 +64,12 @@ pub struct CommWire {
     /// How often each vehicle and the leader broadcast, Hz. Default: every
     /// step (a rate at or above the step rate is every step).
     #[serde(default)]
+    #[schemars(extend("exclusiveMinimum" = 0))]
     pub broadcast_hz: Option<f64>,
     /// Beyond this distance between two handle points their link is down,
     /// units. Default: no limit. The leader's links have none.
     #[serde(default)]
+    #[schemars(extend("exclusiveMinimum" = 0))]
     pub range: Option<f64>,
 }
 
@@ -62,14 +81,17 @@ pub struct SensingWire {
     /// Gaussian noise on each sensed obstacle point, σ in units (0 to
     /// 1,000). Default 0.
     #[serde(default)]
+    #[schemars(range(min = 0, max = 1000))]
     pub obstacle_sigma: Option<f64>,
     /// Gaussian noise on each received neighbour position, σ in units (0
     /// to 1,000). Default 0.
     #[serde(default)]
+    #[schemars(range(min = 0, max = 1000))]
     pub neighbour_sigma: Option<f64>,
     /// The probability of missing an obstacle in range for a step (0 to
     /// 1). Default 0.
     #[serde(default)]
+    #[schemars(range(min = 0, max = 1))]
     pub miss: Option<f64>,
 }
 
@@ -80,13 +102,16 @@ pub struct SensingWire {
 pub struct ActuationWire {
     /// The distance between the wheels, units. Default 0.5.
     #[serde(default)]
+    #[schemars(extend("exclusiveMinimum" = 0))]
     pub wheel_base: Option<f64>,
     /// The fastest a wheel's rim moves, units/s (more than 0). Default: no
     /// limit.
     #[serde(default)]
+    #[schemars(extend("exclusiveMinimum" = 0))]
     pub max_wheel_speed: Option<f64>,
     /// The wheels' time constant, s (0 or more). Default 0: they follow at once.
     #[serde(default)]
+    #[schemars(range(min = 0))]
     pub lag: Option<f64>,
 }
 
