@@ -300,3 +300,33 @@ async fn lz4_and_uncompressed_recordings_read_back_in_both_readers() {
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn modelled_links_are_drawn_by_their_states_and_read_back_valid() {
+    let _serial = serial();
+    let dir = temp_dir("modelled-links");
+    let cfg = Config {
+        demo: false,
+        recorder: Some(RecorderConfig { dir: dir.clone(), rate_hz: 10.0, ..writers_that_keep_up() }),
+        ..Config::default()
+    };
+    let mut srv = TestServer::start(cfg).await;
+    let comm = json!({ "loss": { "model": "bernoulli", "p": 0.3 }, "delay_steps": 2 });
+    let spec =
+        json!({ "preset": "paper-fig8b-triangle", "rate_hz": 10, "real_time_factor": 20, "params": { "comm": comm } });
+    srv.create(spec).await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    srv.stop().await;
+    let files = recordings(&dir);
+    assert_eq!(files.len(), 1, "{files:?}");
+    let py = python_summary(&files[0]);
+    let js = node_summary(&files[0]);
+    // Every message valid against Foxglove's own schemas, read by both readers.
+    assert_eq!(js["invalid"], 0, "{}", js["first_invalid"]);
+    assert_eq!(py["bad_json"], 0);
+    // Every scene draws the links as two lines, and at 30 % loss some are dashed.
+    let lines = &py["link_lines"];
+    assert!(lines["2"].as_u64().unwrap() > 10 && lines.get("1").is_none(), "{lines}");
+    assert!(py["dashed_points"].as_u64().unwrap() >= 2, "{}", py["dashed_points"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,7 +1,9 @@
 """Reads an MCAP file with the PyPI `mcap` package (a reader no one here
 wrote) and prints a JSON summary: per topic the message count, schema name,
 schema and message encodings; whether log times are in order; the metadata;
-and the last /vehicles message, decoded."""
+the last /vehicles message, decoded; and how /scene drew the links (how
+many scenes had a links entity of one line, or of two: solid and dashed,
+and the most points the dashed one had)."""
 
 import json
 import sys
@@ -18,6 +20,8 @@ def main(path):
     event_kinds = []
     vehicle_ticks = []
     bad_json = 0
+    link_lines = {}
+    dashed_points = 0
     with open(path, "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages(log_time_order=False):
@@ -46,6 +50,13 @@ def main(path):
                 vehicle_ticks.append(decoded.get("tick"))
             if channel.topic == "/events":
                 event_kinds.append(decoded.get("kind"))
+            if channel.topic == "/scene":
+                for e in decoded.get("entities", []):
+                    if e.get("id") == "links":
+                        lines = e.get("lines", [])
+                        link_lines[str(len(lines))] = link_lines.get(str(len(lines)), 0) + 1
+                        if len(lines) == 2:
+                            dashed_points = max(dashed_points, len(lines[1]["points"]))
         f.seek(0)
         reader = make_reader(f)
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
@@ -73,6 +84,8 @@ def main(path):
                 "last_vehicles": last_vehicles,
                 "event_kinds": event_kinds,
                 "vehicle_ticks": vehicle_ticks,
+                "link_lines": link_lines,
+                "dashed_points": dashed_points,
             }
         )
     )
