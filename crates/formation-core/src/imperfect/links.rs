@@ -254,6 +254,13 @@ impl Links {
             let (a, b) = draws::normal_pair_of(draws::next(bits, 3));
             v += Vec2::new(a, b) * self.neighbour_sigma;
         }
+        if hi == 0 {
+            // No delay: held at once, as its slot would deliver it this tick.
+            self.sent_sum += tick - self.sent[k];
+            (self.held_x[k], self.held_y[k], self.sent[k]) = (v.x, v.y, tick);
+            self.delivered_total += 1;
+            return;
+        }
         let mut slot = self.slot + delay as usize;
         if slot >= self.wheel.len() {
             slot -= self.wheel.len();
