@@ -49,6 +49,8 @@ pub struct Drawing {
     /// The links' line around its points (the indices are in the tail).
     links_head: String,
     links_tail: String,
+    /// The links' lines while they are modelled.
+    link_lines: super::scene_links::Lines,
     forces: bool,
     /// One per vehicle: its frame's name in `/tf`.
     frames: Vec<String>,
@@ -121,6 +123,7 @@ impl Drawing {
             has_links: !links.is_empty(),
             links_head,
             links_tail: links_tail.to_string(),
+            link_lines: super::scene_links::Lines::new(),
             forces,
             frames: (0..vehicles).map(vehicle_frame).collect(),
         }
@@ -242,7 +245,9 @@ pub fn write_scene(out: &mut Vec<u8>, d: &Drawing, s: &SceneState) {
         comma(out, &mut first);
         entity_head(out, s.stamp, "links");
         entity_arrays(out, |out, name| match (name, s.links) {
-            ("lines", Some(links)) => super::scene_links::write(out, links, s.vehicles, s.leader_at, Z_LINK),
+            ("lines", Some(links)) => {
+                super::scene_links::write(out, &d.link_lines, links, s.vehicles, s.leader_at, Z_LINK)
+            }
             ("lines", None) => {
                 raw(out, &d.links_head);
                 out.push(b'[');

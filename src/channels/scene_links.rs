@@ -17,28 +17,20 @@ const DASH_PERIOD: f64 = 0.5;
 /// Most dashes on one link: longer links get longer dashes.
 const MAX_DASHES: usize = 16;
 
-/// The `lines` of the links entity: the solid line, then the dashed one.
-pub(super) fn write(out: &mut Vec<u8>, links: &[LinkOut], vehicles: &[VehicleOut], leader: V2, z: f64) {
-    let end = |from: Option<usize>| match from {
-        None => Some(leader),
-        Some(j) => vehicles.get(j).map(|v| v.handle),
-    };
-    let ends = |l: &LinkOut| Some((end(l.from)?, vehicles.get(l.to)?.handle));
-    line(out, UP, |out, first| {
-        for (a, b) in links.iter().filter(|l| l.state == "up" && l.from.is_some()).filter_map(ends) {
-            segment(out, first, a, b, z);
-        }
-    });
-    out.push(b',');
-    line(out, LOST, |out, first| {
-        for (a, b) in links.iter().filter(|l| l.state == "lost").filter_map(ends) {
-            dashes(out, first, a, b, z);
-        }
-    });
+/// The two lines' JSON around their points, cut once per drawing.
+pub(super) struct Lines {
+    solid: (String, String),
+    dashed: (String, String),
 }
 
-/// A `LINE_LIST` of `color` whose points `fill` writes, in pairs.
-fn line(out: &mut Vec<u8>, color: Color, fill: impl FnOnce(&mut Vec<u8>, &mut bool)) {
+impl Lines {
+    pub fn new() -> Lines {
+        Lines { solid: around_points(UP), dashed: around_points(LOST) }
+    }
+}
+
+/// A `LINE_LIST` of `color`, as JSON before and after its points.
+fn around_points(color: Color) -> (String, String) {
     let empty = LinePrimitive {
         kind: LINE_LIST,
         pose: Pose::planar(0.0, 0.0, 0.0, 0.0),
@@ -51,11 +43,34 @@ fn line(out: &mut Vec<u8>, color: Color, fill: impl FnOnce(&mut Vec<u8>, &mut bo
     };
     let json = serde_json::to_string(&empty).expect("lines serialise");
     let (head, tail) = json.split_once("\"points\":[]").expect("an empty points array");
+    (format!("{head}\"points\":["), format!("]{tail}"))
+}
+
+/// The `lines` of the links entity: the solid line, then the dashed one.
+pub(super) fn write(out: &mut Vec<u8>, lines: &Lines, links: &[LinkOut], vehicles: &[VehicleOut], leader: V2, z: f64) {
+    let end = |from: Option<usize>| match from {
+        None => Some(leader),
+        Some(j) => vehicles.get(j).map(|v| v.handle),
+    };
+    let ends = |l: &LinkOut| Some((end(l.from)?, vehicles.get(l.to)?.handle));
+    line(out, &lines.solid, |out, first| {
+        for (a, b) in links.iter().filter(|l| l.state == "up" && l.from.is_some()).filter_map(ends) {
+            segment(out, first, a, b, z);
+        }
+    });
+    out.push(b',');
+    line(out, &lines.dashed, |out, first| {
+        for (a, b) in links.iter().filter(|l| l.state == "lost").filter_map(ends) {
+            dashes(out, first, a, b, z);
+        }
+    });
+}
+
+/// A line whose points `fill` writes, in pairs.
+fn line(out: &mut Vec<u8>, (head, tail): &(String, String), fill: impl FnOnce(&mut Vec<u8>, &mut bool)) {
     raw(out, head);
-    raw(out, "\"points\":[");
     let mut first = true;
     fill(out, &mut first);
-    out.push(b']');
     raw(out, tail);
 }
 
@@ -101,7 +116,7 @@ mod tests {
         }
         let links = [link(1, Some(0), "up"), link(2, Some(1), "lost"), link(0, Some(2), "down"), link(0, None, "lost")];
         let mut out = b"[".to_vec();
-        write(&mut out, &links, &vehicles, V2 { x: 0.0, y: 4.0 }, 0.05);
+        write(&mut out, &Lines::new(), &links, &vehicles, V2 { x: 0.0, y: 4.0 }, 0.05);
         out.push(b']');
         let lines: Vec<LinePrimitive> = serde_json::from_slice(&out).unwrap();
         assert_eq!(lines.len(), 2);
