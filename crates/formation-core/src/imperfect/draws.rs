@@ -8,10 +8,12 @@
 #[derive(Debug, Clone, Copy)]
 #[repr(u64)]
 pub(crate) enum Purpose {
-    /// A message: its burst state, loss, delay and noise, from one key.
+    /// A message: its loss, burst state and delay.
     Message = 1,
     /// A sensed obstacle: whether it is missed, and its point's noise.
     Obstacle = 2,
+    /// A message's noise.
+    Noise = 3,
 }
 
 fn mix(mut z: u64) -> u64 {
@@ -57,29 +59,28 @@ pub(crate) fn unit_of(bits: u64) -> f64 {
     (bits >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
-/// The low and the high 32 bits of `bits` as two uniform numbers in
-/// `[0, 1)`: two draws from one hash, where 2⁻³² is fine enough.
-#[inline]
-pub(crate) fn halves_of(bits: u64) -> (f64, f64) {
-    const SCALE: f64 = 1.0 / (1u64 << 32) as f64;
-    ((bits as u32) as f64 * SCALE, (bits >> 32) as f64 * SCALE)
+/// The low 24 bits of `bits` as a uniform number in `[0, 1)`: one of the
+/// draws one hash gives, where 2⁻²⁴ is fine enough.
+#[inline(always)]
+pub(crate) fn unit24_of(bits: u64) -> f64 {
+    (bits & 0xFF_FFFF) as f64 * (1.0 / (1u64 << 24) as f64)
 }
 
-/// Two independent standard normal numbers from `bits` (the ziggurat).
-#[inline]
+/// Two independent standard normal numbers from `bits` (the ziggurat),
+/// one from each half.
+#[inline(always)]
 pub(crate) fn normal_pair_of(b: u64) -> (f64, f64) {
-    (super::ziggurat::normal_of(b), super::ziggurat::normal_of(next(b, 0x1000)))
+    use super::ziggurat::normal_of_half;
+    (normal_of_half(b as u32, b, 0x1000), normal_of_half((b >> 32) as u32, b, 0x1001))
 }
 
-/// A whole number from `bits`, uniform in `lo..=hi`.
-#[inline]
-pub(crate) fn between_of(bits: u64, lo: u32, hi: u32) -> u32 {
-    if lo >= hi {
-        return lo;
-    }
-    // The high half times the span, its high half: no division (Lemire).
+/// A whole number from the top 16 bits of `bits`, uniform in `lo..=hi`
+/// (`hi - lo` at most a few hundred): the 16 bits times the span, its
+/// high half, with no division (Lemire).
+#[inline(always)]
+pub(crate) fn top16_between(bits: u64, lo: u32, hi: u32) -> u32 {
     let span = u64::from(hi - lo) + 1;
-    lo + (((bits >> 32) * span) >> 32) as u32
+    lo + (((bits >> 48) * span) >> 16) as u32
 }
 
 /// A uniform number in `[0, 1)`.
@@ -97,7 +98,7 @@ pub(crate) fn normal_pair(seed: u64, purpose: Purpose, who: u64, tick: u64) -> (
 /// A whole number drawn uniformly from `lo..=hi`.
 #[cfg(test)]
 pub(crate) fn between(seed: u64, purpose: Purpose, who: u64, tick: u64, lo: u32, hi: u32) -> u32 {
-    between_of(bits(seed, purpose, who, tick), lo, hi)
+    top16_between(bits(seed, purpose, who, tick), lo, hi)
 }
 
 #[cfg(test)]

@@ -15,15 +15,6 @@ use crate::formation::Formation;
 use crate::geometry::Vec2;
 use crate::kinematics::Kinematics;
 
-/// One message on its way.
-#[derive(Debug, Clone, Copy)]
-struct Message {
-    link: u32,
-    sent: u64,
-    x: f64,
-    y: f64,
-}
-
 /// What a link is doing, as the edges show it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LinkState {
@@ -35,32 +26,109 @@ pub enum LinkState {
     Down,
 }
 
+/// What a link's receiver holds: the value, and the tick it was sent at.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Held {
+    pub x: f64,
+    pub y: f64,
+    pub sent: u64,
+}
+
+/// What this broadcast puts on a link, and whether it goes.
+#[derive(Debug, Clone, Copy, Default)]
+struct Out {
+    x: f64,
+    y: f64,
+    go: Go,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[repr(u8)]
+enum Go {
+    /// It is sent.
+    #[default]
+    Sent,
+    /// The link is down: nothing is sent.
+    Down,
+    /// There is no such link (a vehicle that does not follow the leader).
+    None,
+}
+
+/// A message on its way: its value, its delay (so the tick it was sent
+/// at, from the tick it arrives at), and how many messages arrive in the
+/// entry (0: it is empty).
+#[derive(Debug, Clone, Copy, Default)]
+struct Flying {
+    x: f64,
+    y: f64,
+    delay: u8,
+    count: u8,
+}
+
+/// Every loss model as Gilbert-Elliott's four numbers: Bernoulli is never
+/// bad and loses `p` while good; no model loses nothing.
+#[derive(Debug, Clone, Copy)]
+struct Loss {
+    p_gb: f64,
+    p_bg: f64,
+    good: f64,
+    bad: f64,
+}
+
+impl Loss {
+    fn of(model: Option<LossModel>) -> Loss {
+        match model {
+            None => Loss { p_gb: 0.0, p_bg: 0.0, good: 0.0, bad: 0.0 },
+            Some(LossModel::Bernoulli { p }) => Loss { p_gb: 0.0, p_bg: 0.0, good: p, bad: p },
+            Some(LossModel::GilbertElliott { p_gb, p_bg, loss_good, loss_bad }) => {
+                Loss { p_gb, p_bg, good: loss_good, bad: loss_bad }
+            }
+        }
+    }
+}
+
 /// Every link's hold and the messages on their way.
+///
+/// Each link sends at most one message a step, and a message arrives
+/// within `delay_max + 1` steps, so the messages on their way fit in
+/// `delay_max + 1` rows of one entry a link: row `t % rows` holds what
+/// arrives at tick `t`. Of two messages that arrive on a link at the same
+/// tick the receiver keeps the newer, so the newer takes the entry and the
+/// entry counts both. A broadcast is three passes over the links in order
+/// (what goes, its noise, where it goes), none with a branch on a draw:
+/// the draws of neighbouring links are in flight together, and a lost
+/// message is stored too, where nothing reads it.
 #[derive(Debug, Clone)]
 pub(crate) struct Links {
     comm: CommParameters,
+    loss: Loss,
     neighbour_sigma: f64,
-    key: draws::Key,
+    /// The keys of each message's loss, burst and delay, and of its noise.
+    loss_key: draws::Key,
+    noise_key: draws::Key,
     /// Formation links: their receiver and sender.
     receiver: Vec<u32>,
     sender: Vec<u32>,
     /// Whether each vehicle has a link from the leader.
     follows: Vec<bool>,
-    /// What each link's receiver holds, and the tick it was sent at.
-    held_x: Vec<f64>,
-    held_y: Vec<f64>,
-    sent: Vec<u64>,
+    /// This broadcast's messages.
+    out: Vec<Out>,
+    /// What each link's receiver holds, and one more entry that takes what
+    /// a lost message would have set.
+    held: Vec<Held>,
     state: Vec<LinkState>,
     /// Gilbert-Elliott: whether each link is in its bad state.
     bad: Vec<bool>,
-    /// Slot `t % len` holds the messages that arrive at tick `t`.
-    wheel: Vec<Vec<Message>>,
+    /// The messages on their way, row by row, and one more entry for lost
+    /// messages (none at all without a delay).
+    flying: Vec<Flying>,
+    rows: usize,
     /// The sim time of the next broadcast.
     next_broadcast: f64,
     /// The tick of the last exchange: the step from it used what is held.
     exchanged: u64,
-    /// Its slot in the wheel.
-    slot: usize,
+    /// Its row.
+    row: usize,
     /// Messages sent and delivered, since the start.
     pub sent_total: u64,
     pub delivered_total: u64,
@@ -99,29 +167,32 @@ impl Links {
         }
         let sender = formation.neighbour.clone();
         let total = sender.len() + n;
-        let mut held_x: Vec<f64> = sender.iter().map(|&j| now.hx[j as usize]).collect();
-        let mut held_y: Vec<f64> = sender.iter().map(|&j| now.hy[j as usize]).collect();
-        held_x.resize(total, leader.x);
-        held_y.resize(total, leader.y);
+        let mut held: Vec<Held> =
+            sender.iter().map(|&j| Held { x: now.hx[j as usize], y: now.hy[j as usize], sent: tick }).collect();
+        held.resize(total + 1, Held { x: leader.x, y: leader.y, sent: tick });
         let follows: Vec<bool> = formation.leader_offset.iter().map(Option::is_some).collect();
         let counted = (sender.len() + follows.iter().filter(|f| **f).count()) as u64;
+        let rows = comm.delay_max as usize + 1;
+        let flying = if comm.delay_max == 0 { 0 } else { rows * total + 1 };
         Links {
             counted,
             sent_sum: counted * tick,
+            loss: Loss::of(comm.loss),
             neighbour_sigma: sensing.map_or(0.0, |s| s.neighbour_sigma),
-            key: draws::Key::new(seed, Purpose::Message),
+            loss_key: draws::Key::new(seed, Purpose::Message),
+            noise_key: draws::Key::new(seed, Purpose::Noise),
             receiver,
             sender,
             follows,
-            held_x,
-            held_y,
-            sent: vec![tick; total],
+            out: vec![Out::default(); total],
+            held,
             state: vec![LinkState::Up; total],
             bad: vec![false; total],
-            wheel: vec![Vec::new(); comm.delay_max as usize + 1],
+            flying: vec![Flying::default(); flying],
+            rows,
             next_broadcast: 0.0,
             exchanged: tick,
-            slot: 0,
+            row: 0,
             sent_total: 0,
             delivered_total: 0,
             age_sum: 0,
@@ -137,10 +208,9 @@ impl Links {
         self.sender.len()
     }
 
-    /// The held positions of the formation links, in link order.
-    pub fn heard(&self) -> (&[f64], &[f64]) {
-        let l = self.formation_links();
-        (&self.held_x[..l], &self.held_y[..l])
+    /// What the formation links hold, in link order.
+    pub fn heard(&self) -> &[Held] {
+        &self.held[..self.formation_links()]
     }
 
     /// Each link's age (how many steps old what it held was when the last
@@ -148,8 +218,7 @@ impl Links {
     /// vehicle's leader link.
     pub fn ages(&self) -> impl Iterator<Item = (u64, LinkState, Vec2)> + '_ {
         let tick = self.exchanged;
-        let held = self.held_x.iter().zip(&self.held_y).map(|(x, y)| Vec2::new(*x, *y));
-        self.sent.iter().zip(&self.state).zip(held).map(move |((s, st), h)| (tick.saturating_sub(*s), *st, h))
+        self.held.iter().zip(&self.state).map(move |(h, st)| (tick.saturating_sub(h.sent), *st, Vec2::new(h.x, h.y)))
     }
 
     /// Broadcasts when one is due, then delivers what arrives at `tick`,
@@ -165,117 +234,220 @@ impl Links {
         formation: &Formation,
         silent: &[bool],
     ) {
-        // The wheel's slot of this tick: one division a step, not one a message.
-        self.slot = (tick % self.wheel.len() as u64) as usize;
+        // The row of this tick: one division a step, not one a message.
+        self.row = (tick % self.rows as u64) as usize;
         if time + 1e-9 * dt >= self.next_broadcast {
             let period = self.comm.broadcast_hz.map_or(dt, |hz| (1.0 / hz).max(dt));
             self.next_broadcast = (self.next_broadcast + period).max(time + period - 1e-9 * dt);
-            self.broadcast(tick, now, leader, silent);
+            self.address(now, leader, silent);
+            if self.neighbour_sigma > 0.0 {
+                let l = self.formation_links();
+                noise(self.noise_key, tick, self.neighbour_sigma, &mut self.out[..l]);
+            }
+            self.send(tick);
         }
         self.exchanged = tick;
-        let slot = self.slot;
-        let mut arrived = std::mem::take(&mut self.wheel[slot]);
-        for m in arrived.drain(..) {
-            let k = m.link as usize;
-            // Delays may reorder messages: the newest sent is kept.
-            if m.sent >= self.sent[k] {
-                // Every link a message comes on is counted in the ages.
-                self.sent_sum += m.sent - self.sent[k];
-                (self.held_x[k], self.held_y[k], self.sent[k]) = (m.x, m.y, m.sent);
-            }
-            self.delivered_total += 1;
+        if !self.flying.is_empty() {
+            self.deliver(tick);
         }
-        self.wheel[slot] = arrived;
         let l = self.formation_links();
         for (i, d) in formation.leader_offset.iter().enumerate() {
             let d = d.unwrap_or_else(Vec2::zeros);
-            self.lead_dx[i] = d.x + leader.x - self.held_x[l + i];
-            self.lead_dy[i] = d.y + leader.y - self.held_y[l + i];
+            self.lead_dx[i] = d.x + leader.x - self.held[l + i].x;
+            self.lead_dy[i] = d.y + leader.y - self.held[l + i].y;
         }
         // Σ (tick - sent) over the counted links, with Σ sent kept as it changes.
         self.age_sum += self.counted * tick - self.sent_sum;
         self.age_count += self.counted;
     }
 
-    fn broadcast(&mut self, tick: u64, now: &Kinematics, leader: Vec2, silent: &[bool]) {
-        let range2 = self.comm.range.map(|r| r * r);
-        for k in 0..self.formation_links() {
-            let (i, j) = (self.receiver[k] as usize, self.sender[k] as usize);
-            let (hj, hi) = (Vec2::new(now.hx[j], now.hy[j]), Vec2::new(now.hx[i], now.hy[i]));
-            let out_of_range = range2.is_some_and(|r2| (hj - hi).norm_squared() > r2);
-            if silent[i] || silent[j] || out_of_range {
-                self.state[k] = LinkState::Down;
-                continue;
-            }
-            self.send(k, tick, hj, true);
-        }
+    /// What each link would carry now, and whether it goes: a sender's
+    /// handle point unless the link is out of range or an end is silent;
+    /// the leader's position to each vehicle that follows it and is not
+    /// silent.
+    fn address(&mut self, now: &Kinematics, leader: Vec2, silent: &[bool]) {
+        let range2 = self.comm.range.map_or(f64::INFINITY, |r| r * r);
         let l = self.formation_links();
-        for (i, &quiet) in silent.iter().enumerate() {
-            if !self.follows[i] {
-                continue;
-            }
-            if quiet {
-                self.state[l + i] = LinkState::Down;
-                continue;
-            }
-            self.send(l + i, tick, leader, false);
+        let (formation, lead) = self.out.split_at_mut(l);
+        for ((o, &i), &j) in formation.iter_mut().zip(&self.receiver).zip(&self.sender) {
+            let (i, j) = (i as usize, j as usize);
+            let (hj, hi) = (Vec2::new(now.hx[j], now.hy[j]), Vec2::new(now.hx[i], now.hy[i]));
+            let down = silent[i] | silent[j] | ((hj - hi).norm_squared() > range2);
+            *o = Out { x: hj.x, y: hj.y, go: if down { Go::Down } else { Go::Sent } };
+        }
+        for ((o, &quiet), &follows) in lead.iter_mut().zip(silent).zip(&self.follows) {
+            let go = if !follows {
+                Go::None
+            } else if quiet {
+                Go::Down
+            } else {
+                Go::Sent
+            };
+            *o = Out { x: leader.x, y: leader.y, go };
         }
     }
 
-    /// One message on link `k`: lost, or on its way with its delay. Its
-    /// draws come from one hash: the loss from its low half, the burst
-    /// state from its high half, the delay and the noise each from a hash
-    /// of it, drawn only when they are modelled.
-    fn send(&mut self, k: usize, tick: u64, value: Vec2, noised: bool) {
-        self.sent_total += 1;
-        let bits = self.key.at(k as u64, tick);
-        let (u_loss, u_burst) = draws::halves_of(bits);
-        let p = match self.comm.loss {
-            None => 0.0,
-            Some(LossModel::Bernoulli { p }) => p,
-            Some(LossModel::GilbertElliott { p_gb, p_bg, loss_good, loss_bad }) => {
-                self.bad[k] = if self.bad[k] { u_burst >= p_bg } else { u_burst < p_gb };
-                if self.bad[k] {
-                    loss_bad
-                } else {
-                    loss_good
-                }
-            }
-        };
-        if u_loss < p {
-            self.state[k] = LinkState::Lost;
-            return;
-        }
-        self.state[k] = LinkState::Up;
+    /// Each message of this broadcast lost, or on its way with its delay:
+    /// its loss from the low 24 bits of one hash, its burst state from the
+    /// next 24 and its delay from the top 16.
+    fn send(&mut self, tick: u64) {
+        let total = self.out.len();
+        let Loss { p_gb, p_bg, good, bad: bad_loss } = self.loss;
         let (lo, hi) = (self.comm.delay_min, self.comm.delay_max);
-        let delay = if lo == hi { lo } else { draws::between_of(draws::next(bits, 2), lo, hi) };
-        let mut v = value;
-        if noised && self.neighbour_sigma > 0.0 {
-            let (a, b) = draws::normal_pair_of(draws::next(bits, 3));
-            v += Vec2::new(a, b) * self.neighbour_sigma;
+        let delayed = !self.flying.is_empty();
+        let (mut sent, mut delivered, mut newer) = (0u64, 0u64, 0u64);
+        let links = self.out.iter().zip(self.state.iter_mut()).zip(self.bad.iter_mut()).enumerate();
+        for (k, ((o, state), bad)) in links {
+            if o.go != Go::Sent {
+                if o.go == Go::Down {
+                    *state = LinkState::Down;
+                }
+                continue;
+            }
+            sent += 1;
+            let bits = self.loss_key.at(k as u64, tick);
+            let (u_loss, u_burst) = (draws::unit24_of(bits), draws::unit24_of(bits >> 24));
+            *bad = if *bad { u_burst >= p_bg } else { u_burst < p_gb };
+            let arrives = u_loss >= if *bad { bad_loss } else { good };
+            *state = if arrives { LinkState::Up } else { LinkState::Lost };
+            if !delayed {
+                // No delay: held at once, as its row would deliver it this tick.
+                newer += (tick - self.held[k].sent) * u64::from(arrives);
+                delivered += u64::from(arrives);
+                self.held[if arrives { k } else { total }] = Held { x: o.x, y: o.y, sent: tick };
+                continue;
+            }
+            let delay = draws::top16_between(bits, lo, hi);
+            let mut row = self.row + delay as usize;
+            if row >= self.rows {
+                row -= self.rows;
+            }
+            // An entry that is not empty holds an older message arriving at
+            // the same tick: the newer replaces it.
+            let e = if arrives { row * total + k } else { self.rows * total };
+            let count = self.flying[e].count.wrapping_add(1);
+            self.flying[e] = Flying { x: o.x, y: o.y, delay: delay as u8, count };
         }
-        if hi == 0 {
-            // No delay: held at once, as its slot would deliver it this tick.
-            self.sent_sum += tick - self.sent[k];
-            (self.held_x[k], self.held_y[k], self.sent[k]) = (v.x, v.y, tick);
-            self.delivered_total += 1;
-            return;
+        self.sent_total += sent;
+        self.delivered_total += delivered;
+        self.sent_sum += newer;
+    }
+
+    /// What arrives at `tick`: this tick's row, each entry kept by its
+    /// link when it is newer than what the link holds (delays may reorder
+    /// messages), and emptied.
+    fn deliver(&mut self, tick: u64) {
+        let total = self.out.len();
+        let row = &mut self.flying[self.row * total..(self.row + 1) * total];
+        let (mut delivered, mut newer) = (0u64, 0u64);
+        for (f, h) in row.iter_mut().zip(&mut self.held[..total]) {
+            let at = tick.wrapping_sub(u64::from(f.delay));
+            // All ones when the entry is kept: a select by masks, as a
+            // branch on it would be mispredicted half the time.
+            let keep = u64::from(f.count > 0 && at >= h.sent).wrapping_neg();
+            // Every link a message comes on is counted in the ages.
+            newer += at.wrapping_sub(h.sent) & keep;
+            *h = Held { x: pick(keep, f.x, h.x), y: pick(keep, f.y, h.y), sent: (at & keep) | (h.sent & !keep) };
+            delivered += u64::from(f.count);
+            f.count = 0;
         }
-        let mut slot = self.slot + delay as usize;
-        if slot >= self.wheel.len() {
-            slot -= self.wheel.len();
-        }
-        self.wheel[slot].push(Message { link: k as u32, sent: tick, x: v.x, y: v.y });
+        self.delivered_total += delivered;
+        self.sent_sum += newer;
     }
 
     /// The bytes it holds on the heap.
     pub fn heap_bytes(&self) -> usize {
-        let per_link = 2 * 8 + 8 + 1 + 1;
-        self.held_x.capacity() * per_link
+        use std::mem::size_of;
+        self.out.capacity() * size_of::<Out>()
+            + self.held.capacity() * size_of::<Held>()
+            + self.state.capacity()
+            + self.bad.capacity()
             + (self.receiver.capacity() + self.sender.capacity()) * 4
             + self.follows.capacity()
             + (self.lead_dx.capacity() + self.lead_dy.capacity()) * 8
-            + self.wheel.iter().map(|w| w.capacity() * std::mem::size_of::<Message>()).sum::<usize>()
-            + self.wheel.capacity() * std::mem::size_of::<Vec<Message>>()
+            + self.flying.capacity() * size_of::<Flying>()
+    }
+}
+
+/// Each formation message's noise, from the two halves of one hash.
+fn noise(key: draws::Key, tick: u64, sigma: f64, out: &mut [Out]) {
+    for (k, o) in out.iter_mut().enumerate() {
+        let (a, b) = draws::normal_pair_of(key.at(k as u64, tick));
+        o.x += a * sigma;
+        o.y += b * sigma;
+    }
+}
+
+/// `a` where `mask` is all ones, `b` where it is zero.
+#[inline(always)]
+fn pick(mask: u64, a: f64, b: f64) -> f64 {
+    f64::from_bits((a.to_bits() & mask) | (b.to_bits() & !mask))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::formation::FormationSpec;
+    use crate::vehicle::VehicleState;
+
+    /// The links against the plainest model of them: every message that
+    /// is not lost kept in a list with its arrival tick, and each link
+    /// holding the newest sent of those arrived. Lost or not, delayed by
+    /// how much, and with which value come from the links' own draws
+    /// (their state says which were lost), so what is checked is the
+    /// bookkeeping: rows, entries shared by two messages, reordering.
+    #[test]
+    fn links_hold_the_newest_message_arrived_as_a_list_of_every_message_would() {
+        let formation = Formation::new(FormationSpec::circle(5, 3.0, 1, 0.0)).unwrap();
+        let n = formation.len();
+        let mut now = Kinematics::zeros(n);
+        let comm = CommParameters {
+            loss: Some(LossModel::GilbertElliott { p_gb: 0.2, p_bg: 0.3, loss_good: 0.1, loss_bad: 0.8 }),
+            delay_min: 1,
+            delay_max: 4,
+            ..CommParameters::default()
+        };
+        let mut links = Links::new(0, Some(comm), None, 9, &formation, &now, Vec2::zeros());
+        let total = links.state.len();
+        // (arrives at, link, sent at, value)
+        let mut list: Vec<(u64, usize, u64, Vec2)> = Vec::new();
+        let mut want: Vec<(u64, Vec2)> = links.held[..total].iter().map(|h| (h.sent, Vec2::new(h.x, h.y))).collect();
+        let silent = vec![false; n];
+        let (mut sent, mut delivered, mut stale, mut shared) = (0, 0, 0, 0);
+        for tick in 0..400u64 {
+            for i in 0..n {
+                let x = tick as f64 + i as f64 / 10.0;
+                now.set(i, VehicleState { x, y: -x, theta: 0.0, speed: 0.0, omega: 0.0 }, 1.0, 0.0, 0.0);
+            }
+            let leader = Vec2::new(tick as f64, 1.0);
+            links.exchange(tick, tick as f64, 1.0, &now, leader, &formation, &silent);
+            for (k, state) in links.state.iter().enumerate() {
+                sent += 1;
+                if *state == LinkState::Up {
+                    let bits = links.loss_key.at(k as u64, tick);
+                    let delay = draws::top16_between(bits, 1, 4);
+                    let value = links.out[k];
+                    list.push((tick + u64::from(delay), k, tick, Vec2::new(value.x, value.y)));
+                }
+            }
+            let arriving: Vec<_> = list.iter().filter(|m| m.0 == tick).copied().collect();
+            for &(_, k, from, value) in &arriving {
+                delivered += 1;
+                shared += usize::from(arriving.iter().filter(|m| m.1 == k).count() > 1);
+                if from >= want[k].0 {
+                    want[k] = (from, value);
+                } else {
+                    stale += 1;
+                }
+            }
+            list.retain(|m| m.0 > tick);
+            let got: Vec<(u64, Vec2)> = links.held[..total].iter().map(|h| (h.sent, Vec2::new(h.x, h.y))).collect();
+            assert_eq!(got, want, "at tick {tick}");
+            assert_eq!((links.sent_total, links.delivered_total), (sent, delivered), "at tick {tick}");
+        }
+        let lost = links.sent_total - links.delivered_total - list.len() as u64;
+        assert!(lost > 100 && delivered > 1000, "{lost} lost and {delivered} delivered: the test saw too little");
+        assert!(stale > 50, "only {stale} messages arrived after a newer one: too few reorderings");
+        assert!(shared > 50, "only {shared} messages shared an entry with another");
     }
 }

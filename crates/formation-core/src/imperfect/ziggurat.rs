@@ -1,7 +1,9 @@
 //! Standard normal draws by the ziggurat method (Marsaglia and Tsang,
-//! 2000) with 128 layers: one 64-bit draw gives a layer, a sign and a
-//! uniform; 98.8 % of draws are a multiply and a compare, the rest fall to
-//! the wedge (an exponential) or the tail (two logarithms) and draw again.
+//! 2000) with 128 layers: 32 random bits give a layer, a sign and a 24-bit
+//! uniform, so one 64-bit hash gives two draws; 98.8 % of draws are a
+//! multiply and a compare, inlined, the rest fall (out of line) to the
+//! wedge (an exponential) or the tail (two logarithms) and draw again from
+//! 64-bit hashes.
 //! The tables are written out (made once, by the layers' recurrence below,
 //! with R = 3.442619855899 and the layer area V = 9.91256303526217e-3), so
 //! every build draws the same numbers.
@@ -280,9 +282,39 @@ const F: [f64; 129] = [
     1.0,
 ];
 
+/// A standard normal number from the 32 bits `half`: its fast path, and
+/// when that refuses, [`refused`] with more bits derived from `bits` (the
+/// hash `half` came from) and `salt` (which half it was).
+#[inline(always)]
+pub(crate) fn normal_of_half(half: u32, bits: u64, salt: u64) -> f64 {
+    let i = (half & 127) as usize;
+    let u = (half >> 8) as f64 * (1.0 / (1u32 << 24) as f64);
+    let x = u * X[i];
+    let sign = if half & 128 == 0 { 1.0 } else { -1.0 };
+    if x < X[i + 1] {
+        return sign * x;
+    }
+    refused(i, x, sign, next(bits, salt))
+}
+
+/// A fast-path draw `x` from layer `i` refused: the tail or the wedge
+/// decides with `more`, and a draw refused there too starts again.
+#[cold]
+#[inline(never)]
+fn refused(i: usize, x: f64, sign: f64, more: u64) -> f64 {
+    if i == 0 {
+        return sign * tail(more);
+    }
+    let v = (more >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
+    if F[i + 1] + v * (F[i] - F[i + 1]) < (-0.5 * x * x).exp() {
+        return sign * x;
+    }
+    normal_of(next(more, 0x3000))
+}
+
 /// A standard normal number from `bits`, and from more bits derived from
 /// it when a draw is refused.
-pub(crate) fn normal_of(mut bits: u64) -> f64 {
+fn normal_of(mut bits: u64) -> f64 {
     let mut n = 0;
     loop {
         let i = (bits & 127) as usize;
@@ -348,7 +380,14 @@ mod tests {
         let (mut s, mut s2, mut s4) = (0.0, 0.0, 0.0);
         let mut beyond = [0u64; 4];
         for t in 0..n {
-            let z = normal_of(key.at(5, t));
+            // Both halves of a hash, as draws use them, and the 64-bit draw
+            // a refused one starts again with.
+            let b = key.at(5, t);
+            let z = match t % 3 {
+                0 => normal_of_half(b as u32, b, 1),
+                1 => normal_of_half((b >> 32) as u32, b, 2),
+                _ => normal_of(b),
+            };
             s += z;
             s2 += z * z;
             s4 += z * z * z * z;

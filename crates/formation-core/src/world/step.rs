@@ -4,6 +4,7 @@
 
 use crate::formation::Formation;
 use crate::geometry::Vec2;
+use crate::imperfect::links::Held;
 use crate::kinematics::{self, sin_cos, ForcesMut, Inputs, Kinematics, LanesMut, StepConstants};
 use crate::leader::LeaderEvent;
 use crate::metrics::{ContactEvent, ContactKind, FaultReason, SimEvent};
@@ -287,7 +288,7 @@ struct StepContext<'a> {
     now: &'a Kinematics,
     /// With links modelled: the neighbours' handle points as each link
     /// last received them, in link order.
-    heard: Option<(&'a [f64], &'a [f64])>,
+    heard: Option<&'a [Held]>,
     inputs: Inputs<'a>,
 }
 
@@ -329,11 +330,11 @@ impl StepContext<'_> {
                         y += now.hy[j] - hy - d.y;
                     }
                 }
-                Some((heard_x, heard_y)) => {
+                Some(heard) => {
                     for link in f.links(i) {
                         let d = f.neighbour_offset[link];
-                        x += heard_x[link] - hx - d.x;
-                        y += heard_y[link] - hy - d.y;
+                        x += heard[link].x - hx - d.x;
+                        y += heard[link].y - hy - d.y;
                     }
                 }
             }
