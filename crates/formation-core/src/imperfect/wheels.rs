@@ -14,9 +14,11 @@
 //! When the wheels do what was asked (no lag, no limit reached) the step's
 //! own integration stands, to the bit.
 
+use std::f64::consts::{FRAC_PI_4, PI, TAU};
+
 use super::ActuationParameters;
 use crate::geometry::wrap_angle;
-use crate::kinematics::{sin_cos, Kinematics};
+use crate::kinematics::{on_widest, sin_cos, Kernel, Kinematics, Lane, Lanes, LanesMut, F4};
 use crate::vehicle::VehicleState;
 
 /// The wheel speeds (left, right) of a body moving at `v`, turning at `omega`.
@@ -62,54 +64,202 @@ fn actuate_with(a: &ActuationParameters, k: f64, (v0, omega0): (f64, f64), (v, o
     (0.5 * (l + r), (r - l) / b)
 }
 
+/// What every vehicle's wheels share in a step.
+struct Drive {
+    wheel_base: f64,
+    /// `max_wheel_speed`, or infinity.
+    max: f64,
+    lagged: bool,
+    /// The share of the way to its command a wheel covers.
+    share: f64,
+    dt: f64,
+    l: f64,
+}
+
 /// Puts the wheels between `now` and `next` for every vehicle `moving`
-/// says integrates.
-pub(crate) fn apply(a: &ActuationParameters, dt: f64, l: f64, now: &Kinematics, next: &mut Kinematics, moving: &[u8]) {
-    let k = lag_share(a, dt);
-    for (i, &m) in moving.iter().enumerate() {
-        if m == 0 {
-            continue;
-        }
+/// says integrates: four vehicles at a time with no branch (AVX2 when the
+/// CPU has it), as the step itself is. A vehicle that turns a quarter
+/// turn or more in the step, or whose heading would leave `(-2π, 2π)`, is
+/// marked in `again` (a scratch array of one byte a vehicle) and put
+/// alone through libm's sine and cosine.
+pub(crate) fn apply(
+    a: &ActuationParameters,
+    dt: f64,
+    l: f64,
+    now: &Kinematics,
+    next: &mut Kinematics,
+    moving: &[u8],
+    again: &mut [u8],
+) {
+    let drive = Drive {
+        wheel_base: a.wheel_base,
+        max: a.max_wheel_speed.unwrap_or(f64::INFINITY),
+        lagged: a.lag > 0.0,
+        share: lag_share(a, dt),
+        dt,
+        l,
+    };
+    let n = moving.len();
+    let any = on_widest(Pass { d: &drive, now: now.slice(0..n), next: next.slice_mut(0..n), moving, again });
+    if !any {
+        return;
+    }
+    for (i, _) in again.iter().enumerate().filter(|(_, m)| **m != 0) {
         let asked = (next.speed[i], next.omega[i]);
-        let (v, omega) = actuate_with(a, k, (now.speed[i], now.omega[i]), asked);
-        if (v, omega) == asked {
-            continue;
-        }
+        let (v, omega) = actuate_with(a, drive.share, (now.speed[i], now.omega[i]), asked);
         let (x, y, theta0) = (now.x[i], now.y[i], now.theta[i]);
-        let (c0, s0) = (now.cos[i], now.sin[i]);
         let (vm, wm) = (0.5 * (now.speed[i] + v), 0.5 * (now.omega[i] + omega));
-        let turn = wm * dt;
-        let (dx, dy, s1, c1) = arc(theta0, c0, s0, vm * dt, turn);
+        let (turn, h) = (wm * dt, 0.5 * wm * dt);
+        let (sh, ch) = (theta0 + h).sin_cos();
+        let chord = if h == 0.0 { vm * dt } else { vm * dt * h.sin() / h };
         let theta = wrap_angle(theta0 + turn);
-        next.set(i, VehicleState { x: x + dx, y: y + dy, theta, speed: v, omega }, c1, s1, l);
+        let (s1, c1) = theta.sin_cos();
+        next.set(i, VehicleState { x: x + chord * ch, y: y + chord * sh, theta, speed: v, omega }, c1, s1, l);
     }
 }
 
-/// The move along an arc of length `length` that turns by `turn`, from
-/// heading `theta0` (`c0`, `s0` its cosine and sine): `(dx, dy)` and the
-/// sine and cosine of the heading after. The chord is `length sin(h) / h`
-/// along the heading turned by half the turn, `h`. While the turn is
-/// small, the sine and cosine of `h` come from their series (to `h⁹` and
-/// `h⁸`: below 1e-17 for `|h| < 1/16`), and the whole turn's from the
-/// double angle.
-fn arc(theta0: f64, c0: f64, s0: f64, length: f64, turn: f64) -> (f64, f64, f64, f64) {
-    let h = 0.5 * turn;
-    if h.abs() < 0.0625 {
-        let h2 = h * h;
-        let sinc =
-            1.0 - h2 * (1.0 / 6.0) * (1.0 - h2 * (1.0 / 20.0) * (1.0 - h2 * (1.0 / 42.0) * (1.0 - h2 * (1.0 / 72.0))));
-        let cd = 1.0 - h2 * 0.5 * (1.0 - h2 * (1.0 / 12.0) * (1.0 - h2 * (1.0 / 30.0) * (1.0 - h2 * (1.0 / 56.0))));
-        let sd = h * sinc;
-        let (sh, ch) = (s0 * cd + c0 * sd, c0 * cd - s0 * sd);
-        let (c2, s2) = (cd * cd - sd * sd, 2.0 * sd * cd);
-        let chord = length * sinc;
-        (chord * ch, chord * sh, s0 * c2 + c0 * s2, c0 * c2 - s0 * s2)
-    } else {
-        let (sh, ch) = (theta0 + h).sin_cos();
-        let chord = length * h.sin() / h;
-        let (s1, c1) = sin_cos(wrap_angle(theta0 + turn));
-        (chord * ch, chord * sh, s1, c1)
+/// The lanes' pass over every vehicle.
+struct Pass<'a> {
+    d: &'a Drive,
+    now: Lanes<'a>,
+    next: LanesMut<'a>,
+    moving: &'a [u8],
+    again: &'a mut [u8],
+}
+
+impl Kernel for Pass<'_> {
+    type Out = bool;
+    #[inline(always)]
+    fn run(self) -> bool {
+        // The lag known when compiled, so that no branch splits the lanes' code.
+        if self.d.lagged {
+            self.every::<true>()
+        } else {
+            self.every::<false>()
+        }
     }
+}
+
+impl Pass<'_> {
+    #[inline(always)]
+    fn every<const LAGGED: bool>(mut self) -> bool {
+        let n = self.moving.len();
+        let four = n - n % 4;
+        let mut any = false;
+        for i in (0..four).step_by(4) {
+            any |= wheels_at::<F4, LAGGED>(self.d, &self.now, &mut self.next, self.moving, self.again, i);
+        }
+        for i in four..n {
+            any |= wheels_at::<f64, LAGGED>(self.d, &self.now, &mut self.next, self.moving, self.again, i);
+        }
+        any
+    }
+}
+
+/// The wheels of the vehicle (or four) at `i`, as [`actuate`] and the
+/// arc say; returns whether any is left for libm.
+#[inline(always)]
+fn wheels_at<T: Lane, const LAGGED: bool>(
+    d: &Drive,
+    now: &Lanes,
+    next: &mut LanesMut,
+    moving: &[u8],
+    again: &mut [u8],
+    i: usize,
+) -> bool {
+    let ld = |v: &[f64]| T::load(v, i);
+    let (v0, w0, av, aw) = (ld(now.speed), ld(now.omega), ld(next.speed), ld(next.omega));
+    let b = d.wheel_base;
+    // 1-3: the wheel speeds, lagged and limited; the command itself when
+    // nothing changes it.
+    let half = aw * 0.5 * b;
+    let (mut l, mut r) = (av - half, av + half);
+    if LAGGED {
+        let half0 = w0 * 0.5 * b;
+        let (l0, r0) = (v0 - half0, v0 + half0);
+        (l, r) = (l0 + (l - l0) * d.share, r0 + (r - r0) * d.share);
+    }
+    let fastest = T::select(l.abs().gt(r.abs()), l.abs(), r.abs());
+    let max = T::splat(d.max);
+    let limited = fastest.gt(max);
+    let s = max / fastest;
+    let (l, r) = (T::select(limited, l * s, l), T::select(limited, r * s, r));
+    let (mut v, mut omega) = ((l + r) * 0.5, (r - l) / b);
+    if !LAGGED {
+        (v, omega) = (T::select(limited, v, av), T::select(limited, omega, aw));
+    }
+    let changed = T::not(T::all([v.eq(av), omega.eq(aw)]));
+    // 4: the arc of the mean velocity.
+    let (vm, wm) = ((v0 + v) * 0.5, (w0 + omega) * 0.5);
+    let turn = wm * d.dt;
+    let (dx, dy, fits) = arc(ld(now.cos), ld(now.sin), vm * d.dt, turn);
+    let a = ld(now.theta) + turn;
+    let pi = T::splat(PI);
+    // `wrap_angle` for |a| < 2π, where it is one subtraction or addition.
+    let theta = T::select(a.gt(pi), a - TAU, T::select(a.gt(-pi), a, a + TAU));
+    let (s1, c1) = sin_cos(theta);
+    let fits = T::all([fits, a.abs().lt(T::splat(TAU))]);
+    let mine = T::all([T::load_mask(moving, i), changed]);
+    let write = T::all([mine, fits]);
+    let (x, y) = (ld(now.x) + dx, ld(now.y) + dy);
+    // Lanes that keep what the step gave are rare with a lag (and then
+    // all four are), the rule without: a select only when they mix, as
+    // selects of loaded values keep the compiler from the lanes' code.
+    if !T::every(write) {
+        if T::every(T::not(write)) {
+            return T::store_mask(T::all([mine, T::not(fits)]), again, i);
+        }
+        let pick = |new: T, v: &[f64]| T::select(write, new, T::load(v, i));
+        let (x, y, theta, c1, s1) =
+            (pick(x, next.x), pick(y, next.y), pick(theta, next.theta), pick(c1, next.cos), pick(s1, next.sin));
+        let (v, omega) = (T::select(write, v, av), T::select(write, omega, aw));
+        store(next, i, d.l, [x, y, theta, v, omega, c1, s1]);
+        return T::store_mask(T::all([mine, T::not(fits)]), again, i);
+    }
+    store(next, i, d.l, [x, y, theta, v, omega, c1, s1]);
+    T::store_mask(T::all([mine, T::not(fits)]), again, i)
+}
+
+/// Stores `[x, y, θ, v, ω, cos θ, sin θ]` at `i`, with the handle point
+/// and its velocity as `Kinematics::set` derives them.
+#[inline(always)]
+fn store<T: Lane>(next: &mut LanesMut, i: usize, l: f64, [x, y, theta, v, omega, c1, s1]: [T; 7]) {
+    let (hx, hy) = (x + c1 * l, y + s1 * l);
+    let (hvx, hvy) = (v * c1 - omega * l * s1, v * s1 + omega * l * c1);
+    x.store(next.x, i);
+    y.store(next.y, i);
+    theta.store(next.theta, i);
+    v.store(next.speed, i);
+    omega.store(next.omega, i);
+    c1.store(next.cos, i);
+    s1.store(next.sin, i);
+    hx.store(next.hx, i);
+    hy.store(next.hy, i);
+    hvx.store(next.hvx, i);
+    hvy.store(next.hvy, i);
+}
+
+/// The move along an arc of length `length` that turns by `turn`, from a
+/// heading of cosine `c0` and sine `s0`: `(dx, dy)`, and whether the turn
+/// is below a quarter turn, where this holds. The chord is
+/// `length sin(h) / h` along the heading turned by half the turn, `h`.
+/// While `|h| < 1/16` the sine and cosine of `h` come from their series
+/// (to `h⁹` and `h⁸`: below 1e-17), beyond from [`sin_cos`].
+#[inline(always)]
+fn arc<T: Lane>(c0: T, s0: T, length: T, turn: T) -> (T, T, T::Mask) {
+    let one = T::splat(1.0);
+    let h = turn * 0.5;
+    let h2 = h * h;
+    let sinc =
+        one - h2 * (1.0 / 6.0) * (one - h2 * (1.0 / 20.0) * (one - h2 * (1.0 / 42.0) * (one - h2 * (1.0 / 72.0))));
+    let cd = one - h2 * 0.5 * (one - h2 * (1.0 / 12.0) * (one - h2 * (1.0 / 30.0) * (one - h2 * (1.0 / 56.0))));
+    let (sin_h, cos_h) = sin_cos(h);
+    let small = h.abs().lt(T::splat(0.0625));
+    let (sd, cd) = (T::select(small, h * sinc, sin_h), T::select(small, cd, cos_h));
+    let sinc = T::select(small, sinc, sin_h / h);
+    let (sh, ch) = (s0 * cd + c0 * sd, c0 * cd - s0 * sd);
+    let chord = length * sinc;
+    (chord * ch, chord * sh, h.abs().lt(T::splat(FRAC_PI_4)))
 }
 
 #[cfg(test)]
@@ -128,19 +278,60 @@ mod tests {
     }
 
     #[test]
-    fn a_small_turn_by_its_series_is_the_arc() {
-        for (theta0, turn) in [(0.3, 0.01), (-2.9, -0.124), (3.1, 0.1249), (1.0, 1e-9), (-0.7, 0.0)] {
+    fn the_arc_by_its_series_and_by_sin_cos_is_libms() {
+        let turns = [(0.3, 0.01), (-2.9, -0.124), (3.1, 0.1249), (1.0, 1e-9), (-0.7, 0.0), (0.4, 0.13), (-1.2, -1.5)];
+        for (theta0, turn) in turns {
             let (s0, c0) = f64::sin_cos(theta0);
-            let (dx, dy, s1, c1) = arc(theta0, c0, s0, 2.0, turn);
+            let (dx, dy, fits) = arc(c0, s0, 2.0, turn);
+            assert!(fits);
             // The chord by libm.
             let h: f64 = 0.5 * turn;
             let chord = if h == 0.0 { 2.0 } else { 2.0 * h.sin() / h };
             let (sh, ch) = (theta0 + h).sin_cos();
-            let (s, c) = (theta0 + turn).sin_cos();
-            for (got, want) in [(dx, chord * ch), (dy, chord * sh), (s1, s), (c1, c)] {
-                assert!((got - want).abs() < 4e-16 * want.abs().max(1.0), "{theta0} {turn}: {got} against {want}");
+            for (got, want) in [(dx, chord * ch), (dy, chord * sh)] {
+                assert!((got - want).abs() < 1e-15 * want.abs().max(1.0), "{theta0} {turn}: {got} against {want}");
             }
         }
+        assert!(!arc(1.0, 0.0, 1.0, 1.6).2, "a quarter turn's half is beyond what the lanes take");
+    }
+
+    /// Five vehicles, the fifth a copy of the first: four go through the
+    /// lanes, the fifth alone, and both come out the same bits; a sixth
+    /// turns too far for the lanes and is put through libm.
+    #[test]
+    fn lanes_and_the_scalar_path_agree_to_the_bit_and_large_turns_go_to_libm() {
+        let a = ActuationParameters { wheel_base: 0.5, max_wheel_speed: Some(1.0), lag: 0.3 };
+        let (dt, l) = (0.1, 0.2);
+        let mut now = Kinematics::zeros(6);
+        let mut next = Kinematics::zeros(6);
+        let start =
+            [(0.3, 0.5, 0.2), (-2.0, 0.9, -1.0), (3.0, 0.1, 0.4), (1.0, -0.3, 0.05), (0.3, 0.5, 0.2), (0.0, 0.5, 30.0)];
+        for (i, &(theta, speed, omega)) in start.iter().enumerate() {
+            let (s, c) = f64::sin_cos(theta);
+            now.set(i, VehicleState { x: i as f64, y: 1.0, theta, speed, omega }, c, s, l);
+            next.set(i, VehicleState { x: i as f64, y: 1.0, theta, speed: 2.0 * speed, omega: -omega }, c, s, l);
+        }
+        next.x[4] = next.x[0];
+        now.x[4] = now.x[0];
+        let mut again = vec![0; 6];
+        let before = next.clone();
+        // Vehicle 2 is held: its lane keeps the step's values among lanes that change.
+        apply(&a, dt, l, &now, &mut next, &[1, 1, 0, 1, 1, 1], &mut again);
+        assert_eq!(again, [0, 0, 0, 0, 0, 1]);
+        let s = |k: &Kinematics, i: usize| {
+            [
+                k.x[i], k.y[i], k.theta[i], k.speed[i], k.omega[i], k.cos[i], k.sin[i], k.hx[i], k.hy[i], k.hvx[i],
+                k.hvy[i],
+            ]
+        };
+        assert_eq!(s(&next, 0).map(f64::to_bits), s(&next, 4).map(f64::to_bits));
+        assert_eq!(s(&next, 2).map(f64::to_bits), s(&before, 2).map(f64::to_bits));
+        assert_ne!(s(&next, 1), s(&before, 1));
+        // The large turn: the wheels' limit keeps it below 2 max / b = 4 rad/s.
+        let (v, w) = (next.speed[5], next.omega[5]);
+        let (lw, rw) = wheel_speeds(v, w, 0.5);
+        assert!(lw.abs().max(rw.abs()) <= 1.0 + 1e-12 && w.abs() > 3.0, "{v} {w}");
+        assert!((next.theta[5] - wrap_angle(0.5 * (30.0 + w) * dt)).abs() < 1e-15);
     }
 
     #[test]

@@ -29,6 +29,8 @@ pub(crate) trait Lane:
     fn all<const K: usize>(m: [Self::Mask; K]) -> Self::Mask;
     fn any<const K: usize>(m: [Self::Mask; K]) -> Self::Mask;
     fn not(m: Self::Mask) -> Self::Mask;
+    /// Whether every lane is set.
+    fn every(m: Self::Mask) -> bool;
     /// Lanes where `v[i]` is not 0.
     fn load_mask(v: &[u8], i: usize) -> Self::Mask;
     /// The value (or values) at `v[i]`.
@@ -91,6 +93,10 @@ impl Lane for f64 {
     #[inline(always)]
     fn not(m: bool) -> bool {
         !m
+    }
+    #[inline(always)]
+    fn every(m: bool) -> bool {
+        m
     }
     #[inline(always)]
     fn load(v: &[f64], i: usize) -> f64 {
@@ -196,6 +202,10 @@ impl Lane for F4 {
     #[inline(always)]
     fn not(m: M4) -> M4 {
         M4(std::array::from_fn(|k| !m.0[k]))
+    }
+    #[inline(always)]
+    fn every(m: M4) -> bool {
+        m.0 == [true; 4]
     }
     #[inline(always)]
     fn load(v: &[f64], i: usize) -> F4 {

@@ -21,8 +21,9 @@ mod step;
 mod storage;
 mod trig;
 
-pub(crate) use step::{integrate, Inputs, StepConstants};
-pub(crate) use storage::{ForceArrays, ForcesMut, Kinematics, LanesMut};
+pub(crate) use lanes::{Lane, F4};
+pub(crate) use step::{integrate, on_widest, Inputs, Kernel, StepConstants};
+pub(crate) use storage::{ForceArrays, ForcesMut, Kinematics, Lanes, LanesMut};
 pub(crate) use trig::{sin_cos, small_turn};
 
 #[cfg(test)]

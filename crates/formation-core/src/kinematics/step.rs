@@ -80,6 +80,34 @@ pub(crate) fn integrate(
     integrate_lanes(c, now, inputs, forces, next, handed_back)
 }
 
+/// A loop written with [`Lane`]s for [`on_widest`] to compile twice.
+pub(crate) trait Kernel {
+    type Out;
+    /// The loop; its implementations are `#[inline(always)]`, so that it
+    /// is compiled into the AVX2 caller as AVX2 code.
+    fn run(self) -> Self::Out;
+}
+
+/// Runs `kernel` compiled for AVX2 when the CPU has it (chosen at run
+/// time, as the step is), else as built. Without fused multiply-adds
+/// either gives the same bits.
+pub(crate) fn on_widest<K: Kernel>(kernel: K) -> K::Out {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { on_avx2(kernel) };
+        }
+    }
+    kernel.run()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn on_avx2<K: Kernel>(kernel: K) -> K::Out {
+    kernel.run()
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn integrate_avx2(

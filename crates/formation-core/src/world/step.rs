@@ -46,7 +46,9 @@ impl World {
         }
         if let Some(a) = &self.params.actuation {
             let l = self.params.vehicle.handle_distance;
-            crate::imperfect::wheels::apply(a, dt, l, &self.now, &mut self.next, &self.ok);
+            // What the vectorised step handed back is done with: its
+            // array is the wheels' scratch.
+            crate::imperfect::wheels::apply(a, dt, l, &self.now, &mut self.next, &self.ok, &mut self.handed_back);
         }
         std::mem::swap(&mut self.now, &mut self.next);
 
