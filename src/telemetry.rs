@@ -253,7 +253,7 @@ impl Telemetry {
                 ),
                 (
                     "formation_link_messages_delivered_total",
-                    "Messages that arrived over modelled links; with the sent, the delivery ratio.",
+                    "Messages over modelled links that were not lost (they arrive after their delay); with the sent, the delivery ratio.",
                     &self.link_messages_delivered,
                 ),
             ],

@@ -99,7 +99,8 @@ pub struct MetricsWire {
     /// Failures begun so far.
     pub failures: u64,
     /// With links modelled (`params.comm`, a silent vehicle): the share
-    /// of the messages sent that arrived, so far; null otherwise.
+    /// of the messages sent that were not lost (they arrive after their
+    /// delay), so far; null otherwise.
     pub link_delivery_ratio: Option<f64>,
     /// With links modelled: the mean age of what the vehicles acted on,
     /// steps, over the run so far; null otherwise.

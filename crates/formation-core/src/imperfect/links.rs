@@ -9,6 +9,8 @@
 //! is lost, delayed, or noised; a vehicle holds the newest value it
 //! received until a newer one arrives (zero-order hold).
 
+use std::hint::select_unpredictable;
+
 use super::draws::{self, Purpose};
 use super::{CommParameters, LossModel, SensingParameters};
 use crate::formation::Formation;
@@ -54,15 +56,15 @@ enum Go {
     None,
 }
 
-/// A message on its way: its value, its delay (so the tick it was sent
-/// at, from the tick it arrives at), and how many messages arrive in the
-/// entry (0: it is empty).
+/// A message on its way: its value and the tick it was sent at, plus one
+/// (0: the entry was never written). An entry is not emptied when its
+/// message arrives: met again a whole number of rows later, it is no
+/// newer than what its link holds, so it changes nothing.
 #[derive(Debug, Clone, Copy, Default)]
 struct Flying {
     x: f64,
     y: f64,
-    delay: u8,
-    count: u8,
+    sent_plus_one: u64,
 }
 
 /// Every loss model as Gilbert-Elliott's four numbers: Bernoulli is never
@@ -93,8 +95,7 @@ impl Loss {
 /// within `delay_max + 1` steps, so the messages on their way fit in
 /// `delay_max + 1` rows of one entry a link: row `t % rows` holds what
 /// arrives at tick `t`. Of two messages that arrive on a link at the same
-/// tick the receiver keeps the newer, so the newer takes the entry and the
-/// entry counts both. A broadcast is three passes over the links in order
+/// tick the receiver keeps the newer, so the newer takes the entry. A broadcast is three passes over the links in order
 /// (what goes, its noise, where it goes), none with a branch on a draw:
 /// the draws of neighbouring links are in flight together, and a lost
 /// message is stored too, where nothing reads it.
@@ -129,7 +130,8 @@ pub(crate) struct Links {
     exchanged: u64,
     /// Its row.
     row: usize,
-    /// Messages sent and delivered, since the start.
+    /// Messages sent, and of those the ones not lost (delivered, or on
+    /// their way), since the start.
     pub sent_total: u64,
     pub delivered_total: u64,
     /// The sum of the ages of the held values at each step, and the number
@@ -248,7 +250,7 @@ impl Links {
         }
         self.exchanged = tick;
         if !self.flying.is_empty() {
-            self.deliver(tick);
+            self.deliver();
         }
         let l = self.formation_links();
         for (i, d) in formation.leader_offset.iter().enumerate() {
@@ -307,14 +309,14 @@ impl Links {
             sent += 1;
             let bits = self.loss_key.at(k as u64, tick);
             let (u_loss, u_burst) = (draws::unit24_of(bits), draws::unit24_of(bits >> 24));
-            *bad = if *bad { u_burst >= p_bg } else { u_burst < p_gb };
-            let arrives = u_loss >= if *bad { bad_loss } else { good };
-            *state = if arrives { LinkState::Up } else { LinkState::Lost };
+            *bad = select_unpredictable(*bad, u_burst >= p_bg, u_burst < p_gb);
+            let arrives = u_loss >= select_unpredictable(*bad, bad_loss, good);
+            *state = select_unpredictable(arrives, LinkState::Up, LinkState::Lost);
             if !delayed {
                 // No delay: held at once, as its row would deliver it this tick.
                 newer += (tick - self.held[k].sent) * u64::from(arrives);
                 delivered += u64::from(arrives);
-                self.held[if arrives { k } else { total }] = Held { x: o.x, y: o.y, sent: tick };
+                self.held[select_unpredictable(arrives, k, total)] = Held { x: o.x, y: o.y, sent: tick };
                 continue;
             }
             let delay = draws::top16_between(bits, lo, hi);
@@ -322,11 +324,11 @@ impl Links {
             if row >= self.rows {
                 row -= self.rows;
             }
-            // An entry that is not empty holds an older message arriving at
-            // the same tick: the newer replaces it.
-            let e = if arrives { row * total + k } else { self.rows * total };
-            let count = self.flying[e].count.wrapping_add(1);
-            self.flying[e] = Flying { x: o.x, y: o.y, delay: delay as u8, count };
+            // An entry may hold an older message arriving at the same tick:
+            // the newer replaces it. One not lost counts as delivered now.
+            delivered += u64::from(arrives);
+            let e = select_unpredictable(arrives, row * total + k, self.rows * total);
+            self.flying[e] = Flying { x: o.x, y: o.y, sent_plus_one: tick + 1 };
         }
         self.sent_total += sent;
         self.delivered_total += delivered;
@@ -334,24 +336,21 @@ impl Links {
     }
 
     /// What arrives at `tick`: this tick's row, each entry kept by its
-    /// link when it is newer than what the link holds (delays may reorder
-    /// messages), and emptied.
-    fn deliver(&mut self, tick: u64) {
+    /// link when it is no older than what the link holds (delays may
+    /// reorder messages).
+    fn deliver(&mut self) {
         let total = self.out.len();
-        let row = &mut self.flying[self.row * total..(self.row + 1) * total];
-        let (mut delivered, mut newer) = (0u64, 0u64);
-        for (f, h) in row.iter_mut().zip(&mut self.held[..total]) {
-            let at = tick.wrapping_sub(u64::from(f.delay));
+        let row = &self.flying[self.row * total..(self.row + 1) * total];
+        let mut newer = 0u64;
+        for (f, h) in row.iter().zip(&mut self.held[..total]) {
             // All ones when the entry is kept: a select by masks, as a
             // branch on it would be mispredicted half the time.
-            let keep = u64::from(f.count > 0 && at >= h.sent).wrapping_neg();
+            let keep = u64::from(f.sent_plus_one > h.sent).wrapping_neg();
+            let sent = f.sent_plus_one.wrapping_sub(1);
             // Every link a message comes on is counted in the ages.
-            newer += at.wrapping_sub(h.sent) & keep;
-            *h = Held { x: pick(keep, f.x, h.x), y: pick(keep, f.y, h.y), sent: (at & keep) | (h.sent & !keep) };
-            delivered += u64::from(f.count);
-            f.count = 0;
+            newer += sent.wrapping_sub(h.sent) & keep;
+            *h = Held { x: pick(keep, f.x, h.x), y: pick(keep, f.y, h.y), sent: (sent & keep) | (h.sent & !keep) };
         }
-        self.delivered_total += delivered;
         self.sent_sum += newer;
     }
 
@@ -395,7 +394,8 @@ mod tests {
     /// holding the newest sent of those arrived. Lost or not, delayed by
     /// how much, and with which value come from the links' own draws
     /// (their state says which were lost), so what is checked is the
-    /// bookkeeping: rows, entries shared by two messages, reordering.
+    /// bookkeeping: rows, entries shared by two messages, reordering, and
+    /// the count of messages not lost.
     #[test]
     fn links_hold_the_newest_message_arrived_as_a_list_of_every_message_would() {
         let formation = Formation::new(FormationSpec::circle(5, 3.0, 1, 0.0)).unwrap();
@@ -413,7 +413,7 @@ mod tests {
         let mut list: Vec<(u64, usize, u64, Vec2)> = Vec::new();
         let mut want: Vec<(u64, Vec2)> = links.held[..total].iter().map(|h| (h.sent, Vec2::new(h.x, h.y))).collect();
         let silent = vec![false; n];
-        let (mut sent, mut delivered, mut stale, mut shared) = (0, 0, 0, 0);
+        let (mut sent, mut not_lost, mut delivered, mut stale, mut shared) = (0, 0, 0, 0, 0);
         for tick in 0..400u64 {
             for i in 0..n {
                 let x = tick as f64 + i as f64 / 10.0;
@@ -424,6 +424,7 @@ mod tests {
             for (k, state) in links.state.iter().enumerate() {
                 sent += 1;
                 if *state == LinkState::Up {
+                    not_lost += 1;
                     let bits = links.loss_key.at(k as u64, tick);
                     let delay = draws::top16_between(bits, 1, 4);
                     let value = links.out[k];
@@ -443,9 +444,9 @@ mod tests {
             list.retain(|m| m.0 > tick);
             let got: Vec<(u64, Vec2)> = links.held[..total].iter().map(|h| (h.sent, Vec2::new(h.x, h.y))).collect();
             assert_eq!(got, want, "at tick {tick}");
-            assert_eq!((links.sent_total, links.delivered_total), (sent, delivered), "at tick {tick}");
+            assert_eq!((links.sent_total, links.delivered_total), (sent, not_lost), "at tick {tick}");
         }
-        let lost = links.sent_total - links.delivered_total - list.len() as u64;
+        let lost = links.sent_total - links.delivered_total;
         assert!(lost > 100 && delivered > 1000, "{lost} lost and {delivered} delivered: the test saw too little");
         assert!(stale > 50, "only {stale} messages arrived after a newer one: too few reorderings");
         assert!(shared > 50, "only {shared} messages shared an entry with another");

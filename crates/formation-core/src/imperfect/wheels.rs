@@ -14,7 +14,7 @@
 //! When the wheels do what was asked (no lag, no limit reached) the step's
 //! own integration stands, to the bit.
 
-use std::f64::consts::{FRAC_PI_4, PI, TAU};
+use std::f64::consts::{PI, TAU};
 
 use super::ActuationParameters;
 use crate::geometry::wrap_angle;
@@ -78,8 +78,8 @@ struct Drive {
 
 /// Puts the wheels between `now` and `next` for every vehicle `moving`
 /// says integrates: four vehicles at a time with no branch (AVX2 when the
-/// CPU has it), as the step itself is. A vehicle that turns a quarter
-/// turn or more in the step, or whose heading would leave `(-2π, 2π)`, is
+/// CPU has it), as the step itself is. A vehicle that turns 1 rad or
+/// more in the step, or whose heading would leave `(-2π, 2π)`, is
 /// marked in `again` (a scratch array of one byte a vehicle) and put
 /// alone through libm's sine and cosine.
 pub(crate) fn apply(
@@ -240,26 +240,29 @@ fn store<T: Lane>(next: &mut LanesMut, i: usize, l: f64, [x, y, theta, v, omega,
 }
 
 /// The move along an arc of length `length` that turns by `turn`, from a
-/// heading of cosine `c0` and sine `s0`: `(dx, dy)`, and whether the turn
-/// is below a quarter turn, where this holds. The chord is
-/// `length sin(h) / h` along the heading turned by half the turn, `h`.
-/// While `|h| < 1/16` the sine and cosine of `h` come from their series
-/// (to `h⁹` and `h⁸`: below 1e-17), beyond from [`sin_cos`].
+/// heading of cosine `c0` and sine `s0`: `(dx, dy)`, and whether half the
+/// turn, `h`, is below 1/2 rad, where this holds. The chord is
+/// `length sin(h) / h` along the heading turned by `h`; `sin(h) / h` and
+/// `cos h` come from their series to `h¹⁶` (the next terms are below
+/// 1e-21 there).
 #[inline(always)]
 fn arc<T: Lane>(c0: T, s0: T, length: T, turn: T) -> (T, T, T::Mask) {
     let one = T::splat(1.0);
     let h = turn * 0.5;
     let h2 = h * h;
-    let sinc =
-        one - h2 * (1.0 / 6.0) * (one - h2 * (1.0 / 20.0) * (one - h2 * (1.0 / 42.0) * (one - h2 * (1.0 / 72.0))));
-    let cd = one - h2 * 0.5 * (one - h2 * (1.0 / 12.0) * (one - h2 * (1.0 / 30.0) * (one - h2 * (1.0 / 56.0))));
-    let (sin_h, cos_h) = sin_cos(h);
-    let small = h.abs().lt(T::splat(0.0625));
-    let (sd, cd) = (T::select(small, h * sinc, sin_h), T::select(small, cd, cos_h));
-    let sinc = T::select(small, sinc, sin_h / h);
+    // Horner from the highest term: 1 - h²/(2·3) (1 - h²/(4·5) (…)).
+    let mut sinc = one;
+    for q in [272.0, 210.0, 156.0, 110.0, 72.0, 42.0, 20.0, 6.0] {
+        sinc = one - h2 * (1.0 / q) * sinc;
+    }
+    let mut cd = one;
+    for q in [240.0, 182.0, 132.0, 90.0, 56.0, 30.0, 12.0, 2.0] {
+        cd = one - h2 * (1.0 / q) * cd;
+    }
+    let sd = h * sinc;
     let (sh, ch) = (s0 * cd + c0 * sd, c0 * cd - s0 * sd);
     let chord = length * sinc;
-    (chord * ch, chord * sh, h.abs().lt(T::splat(FRAC_PI_4)))
+    (chord * ch, chord * sh, h.abs().lt(T::splat(0.5)))
 }
 
 #[cfg(test)]
@@ -278,8 +281,8 @@ mod tests {
     }
 
     #[test]
-    fn the_arc_by_its_series_and_by_sin_cos_is_libms() {
-        let turns = [(0.3, 0.01), (-2.9, -0.124), (3.1, 0.1249), (1.0, 1e-9), (-0.7, 0.0), (0.4, 0.13), (-1.2, -1.5)];
+    fn the_arc_by_its_series_is_libms() {
+        let turns = [(0.3, 0.01), (-2.9, -0.124), (3.1, 0.1249), (1.0, 1e-9), (-0.7, 0.0), (0.4, 0.13), (-1.2, -0.99)];
         for (theta0, turn) in turns {
             let (s0, c0) = f64::sin_cos(theta0);
             let (dx, dy, fits) = arc(c0, s0, 2.0, turn);
@@ -292,7 +295,7 @@ mod tests {
                 assert!((got - want).abs() < 1e-15 * want.abs().max(1.0), "{theta0} {turn}: {got} against {want}");
             }
         }
-        assert!(!arc(1.0, 0.0, 1.0, 1.6).2, "a quarter turn's half is beyond what the lanes take");
+        assert!(!arc(1.0, 0.0, 1.0, 1.01).2, "a turn of more than 1 rad is beyond what the lanes take");
     }
 
     /// Five vehicles, the fifth a copy of the first: four go through the

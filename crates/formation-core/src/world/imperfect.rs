@@ -46,7 +46,8 @@ pub struct LinkView {
 pub struct LinkTotals {
     /// Messages broadcast on a link that was not down.
     pub sent: u64,
-    /// Messages that arrived.
+    /// Messages not lost: they arrive after their delay (the last few
+    /// may still be on their way).
     pub delivered: u64,
     /// The mean age of what the vehicles held, steps, over every step.
     pub mean_age: f64,
