@@ -38,8 +38,9 @@ class Metrics:
     failures: int
     min_clearance: Optional[float] = None
     min_clearance_run: Optional[float] = None
-    #: While links are modelled: the share of messages that arrived, and the
-    #: mean age (steps) of what the vehicles acted on; None otherwise.
+    #: While links are modelled: the share of messages not lost (they arrive
+    #: after their delay), and the mean age (steps) of what the vehicles
+    #: acted on; None otherwise.
     link_delivery_ratio: Optional[float] = None
     link_mean_age: Optional[float] = None
 
