@@ -59,13 +59,6 @@ pub(crate) fn unit_of(bits: u64) -> f64 {
     (bits >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
-/// The low 24 bits of `bits` as a uniform number in `[0, 1)`: one of the
-/// draws one hash gives, where 2⁻²⁴ is fine enough.
-#[inline(always)]
-pub(crate) fn unit24_of(bits: u64) -> f64 {
-    (bits & 0xFF_FFFF) as f64 * (1.0 / (1u64 << 24) as f64)
-}
-
 /// Two independent standard normal numbers from `bits` (the ziggurat),
 /// one from each half.
 #[inline(always)]

@@ -67,25 +67,29 @@ struct Flying {
     sent_plus_one: u64,
 }
 
-/// Every loss model as Gilbert-Elliott's four numbers: Bernoulli is never
-/// bad and loses `p` while good; no model loses nothing.
+/// Every loss model as Gilbert-Elliott's four probabilities, each as the
+/// 24-bit draw it takes to reach it: a uniform `u = d / 2²⁴` is below `p`
+/// exactly when the whole number `d` is below `⌈p 2²⁴⌉`, so the draws are
+/// compared as integers, with the same outcomes. Bernoulli is never bad
+/// and loses `p` while good; no model loses nothing.
 #[derive(Debug, Clone, Copy)]
 struct Loss {
-    p_gb: f64,
-    p_bg: f64,
-    good: f64,
-    bad: f64,
+    p_gb: u32,
+    p_bg: u32,
+    good: u32,
+    bad: u32,
 }
 
 impl Loss {
     fn of(model: Option<LossModel>) -> Loss {
-        match model {
-            None => Loss { p_gb: 0.0, p_bg: 0.0, good: 0.0, bad: 0.0 },
-            Some(LossModel::Bernoulli { p }) => Loss { p_gb: 0.0, p_bg: 0.0, good: p, bad: p },
-            Some(LossModel::GilbertElliott { p_gb, p_bg, loss_good, loss_bad }) => {
-                Loss { p_gb, p_bg, good: loss_good, bad: loss_bad }
-            }
-        }
+        let (p_gb, p_bg, good, bad) = match model {
+            None => (0.0, 0.0, 0.0, 0.0),
+            Some(LossModel::Bernoulli { p }) => (0.0, 0.0, p, p),
+            Some(LossModel::GilbertElliott { p_gb, p_bg, loss_good, loss_bad }) => (p_gb, p_bg, loss_good, loss_bad),
+        };
+        // Exact: a probability times a power of two, rounded up.
+        let t = |p: f64| (p * (1u32 << 24) as f64).ceil() as u32;
+        Loss { p_gb: t(p_gb), p_bg: t(p_bg), good: t(good), bad: t(bad) }
     }
 }
 
@@ -308,7 +312,7 @@ impl Links {
             }
             sent += 1;
             let bits = self.loss_key.at(k as u64, tick);
-            let (u_loss, u_burst) = (draws::unit24_of(bits), draws::unit24_of(bits >> 24));
+            let (u_loss, u_burst) = ((bits & 0xFF_FFFF) as u32, ((bits >> 24) & 0xFF_FFFF) as u32);
             *bad = select_unpredictable(*bad, u_burst >= p_bg, u_burst < p_gb);
             let arrives = u_loss >= select_unpredictable(*bad, bad_loss, good);
             *state = select_unpredictable(arrives, LinkState::Up, LinkState::Lost);
