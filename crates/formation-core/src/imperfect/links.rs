@@ -99,10 +99,11 @@ impl Loss {
 /// within `delay_max + 1` steps, so the messages on their way fit in
 /// `delay_max + 1` rows of one entry a link: row `t % rows` holds what
 /// arrives at tick `t`. Of two messages that arrive on a link at the same
-/// tick the receiver keeps the newer, so the newer takes the entry. A broadcast is three passes over the links in order
-/// (what goes, its noise, where it goes), none with a branch on a draw:
-/// the draws of neighbouring links are in flight together, and a lost
-/// message is stored too, where nothing reads it.
+/// tick the receiver keeps the newer, so the newer takes the entry. A
+/// broadcast is three passes over the links in order (what goes, its
+/// noise, where it goes), none with a branch on a draw: the draws of
+/// neighbouring links are in flight together, and a lost message is
+/// stored too, where nothing reads it.
 #[derive(Debug, Clone)]
 pub(crate) struct Links {
     comm: CommParameters,
