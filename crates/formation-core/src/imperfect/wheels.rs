@@ -30,38 +30,7 @@ pub fn wheel_speeds(v: f64, omega: f64, wheel_base: f64) -> (f64, f64) {
 /// What the wheels make of the commanded `(v, omega)`, from the wheel
 /// speeds of `(v0, omega0)`.
 pub fn actuate(a: &ActuationParameters, dt: f64, from: (f64, f64), asked: (f64, f64)) -> (f64, f64) {
-    actuate_with(a, lag_share(a, dt), from, asked)
-}
-
-/// The share of the way to its command a wheel covers in a step.
-fn lag_share(a: &ActuationParameters, dt: f64) -> f64 {
-    if a.lag > 0.0 {
-        -(-dt / a.lag).exp_m1()
-    } else {
-        1.0
-    }
-}
-
-fn actuate_with(a: &ActuationParameters, k: f64, (v0, omega0): (f64, f64), (v, omega): (f64, f64)) -> (f64, f64) {
-    let b = a.wheel_base;
-    let (lc, rc) = wheel_speeds(v, omega, b);
-    let (mut l, mut r) = if a.lag > 0.0 {
-        let (l0, r0) = wheel_speeds(v0, omega0, b);
-        (l0 + (lc - l0) * k, r0 + (rc - r0) * k)
-    } else {
-        (lc, rc)
-    };
-    let fastest = l.abs().max(r.abs());
-    match a.max_wheel_speed {
-        Some(max) if fastest > max => {
-            let s = max / fastest;
-            (l, r) = (l * s, r * s);
-        }
-        // As asked: the command itself, to the bit.
-        _ if a.lag == 0.0 => return (v, omega),
-        _ => {}
-    }
-    (0.5 * (l + r), (r - l) / b)
+    Drive::new(a, dt).command_one(from, asked)
 }
 
 /// What every vehicle's wheels share in a step.
@@ -70,10 +39,55 @@ struct Drive {
     /// `max_wheel_speed`, or infinity.
     max: f64,
     lagged: bool,
-    /// The share of the way to its command a wheel covers.
+    /// The share of the way to its command a wheel covers in a step:
+    /// `1 - e^(-dt/τ)`, or all of it with no lag.
     share: f64,
     dt: f64,
-    l: f64,
+}
+
+impl Drive {
+    fn new(a: &ActuationParameters, dt: f64) -> Drive {
+        Drive {
+            wheel_base: a.wheel_base,
+            max: a.max_wheel_speed.unwrap_or(f64::INFINITY),
+            lagged: a.lag > 0.0,
+            share: if a.lag > 0.0 { -(-dt / a.lag).exp_m1() } else { 1.0 },
+            dt,
+        }
+    }
+
+    /// Steps 1-3 for one vehicle.
+    fn command_one(&self, from: (f64, f64), asked: (f64, f64)) -> (f64, f64) {
+        let (v, omega, _) =
+            if self.lagged { self.command::<f64, true>(from, asked) } else { self.command::<f64, false>(from, asked) };
+        (v, omega)
+    }
+
+    /// Steps 1-3 for a vehicle (or four): the speed and turn rate the
+    /// wheels give from `(v0, ω0)` when `(v, ω)` is asked (the command
+    /// itself, to the bit, when nothing changes it), and whether they
+    /// changed it.
+    #[inline(always)]
+    fn command<T: Lane, const LAGGED: bool>(&self, (v0, w0): (T, T), (av, aw): (T, T)) -> (T, T, T::Mask) {
+        let b = self.wheel_base;
+        let half = aw * 0.5 * b;
+        let (mut l, mut r) = (av - half, av + half);
+        if LAGGED {
+            let half0 = w0 * 0.5 * b;
+            let (l0, r0) = (v0 - half0, v0 + half0);
+            (l, r) = (l0 + (l - l0) * self.share, r0 + (r - r0) * self.share);
+        }
+        let fastest = T::select(l.abs().gt(r.abs()), l.abs(), r.abs());
+        let max = T::splat(self.max);
+        let limited = fastest.gt(max);
+        let s = max / fastest;
+        let (l, r) = (T::select(limited, l * s, l), T::select(limited, r * s, r));
+        let (mut v, mut omega) = ((l + r) * 0.5, (r - l) / b);
+        if !LAGGED {
+            (v, omega) = (T::select(limited, v, av), T::select(limited, omega, aw));
+        }
+        (v, omega, T::not(T::all([v.eq(av), omega.eq(aw)])))
+    }
 }
 
 /// Puts the wheels between `now` and `next` for every vehicle `moving`
@@ -91,22 +105,15 @@ pub(crate) fn apply(
     moving: &[u8],
     again: &mut [u8],
 ) {
-    let drive = Drive {
-        wheel_base: a.wheel_base,
-        max: a.max_wheel_speed.unwrap_or(f64::INFINITY),
-        lagged: a.lag > 0.0,
-        share: lag_share(a, dt),
-        dt,
-        l,
-    };
+    let drive = Drive::new(a, dt);
     let n = moving.len();
-    let any = on_widest(Pass { d: &drive, now: now.slice(0..n), next: next.slice_mut(0..n), moving, again });
+    let any = on_widest(Pass { d: &drive, l, now: now.slice(0..n), next: next.slice_mut(0..n), moving, again });
     if !any {
         return;
     }
     for (i, _) in again.iter().enumerate().filter(|(_, m)| **m != 0) {
         let asked = (next.speed[i], next.omega[i]);
-        let (v, omega) = actuate_with(a, drive.share, (now.speed[i], now.omega[i]), asked);
+        let (v, omega) = drive.command_one((now.speed[i], now.omega[i]), asked);
         let (x, y, theta0) = (now.x[i], now.y[i], now.theta[i]);
         let (vm, wm) = (0.5 * (now.speed[i] + v), 0.5 * (now.omega[i] + omega));
         let (turn, h) = (wm * dt, 0.5 * wm * dt);
@@ -121,6 +128,8 @@ pub(crate) fn apply(
 /// The lanes' pass over every vehicle.
 struct Pass<'a> {
     d: &'a Drive,
+    /// The handle distance.
+    l: f64,
     now: Lanes<'a>,
     next: LanesMut<'a>,
     moving: &'a [u8],
@@ -147,10 +156,10 @@ impl Pass<'_> {
         let four = n - n % 4;
         let mut any = false;
         for i in (0..four).step_by(4) {
-            any |= wheels_at::<F4, LAGGED>(self.d, &self.now, &mut self.next, self.moving, self.again, i);
+            any |= wheels_at::<F4, LAGGED>(self.d, self.l, &self.now, &mut self.next, self.moving, self.again, i);
         }
         for i in four..n {
-            any |= wheels_at::<f64, LAGGED>(self.d, &self.now, &mut self.next, self.moving, self.again, i);
+            any |= wheels_at::<f64, LAGGED>(self.d, self.l, &self.now, &mut self.next, self.moving, self.again, i);
         }
         any
     }
@@ -161,6 +170,7 @@ impl Pass<'_> {
 #[inline(always)]
 fn wheels_at<T: Lane, const LAGGED: bool>(
     d: &Drive,
+    l: f64,
     now: &Lanes,
     next: &mut LanesMut,
     moving: &[u8],
@@ -169,26 +179,7 @@ fn wheels_at<T: Lane, const LAGGED: bool>(
 ) -> bool {
     let ld = |v: &[f64]| T::load(v, i);
     let (v0, w0, av, aw) = (ld(now.speed), ld(now.omega), ld(next.speed), ld(next.omega));
-    let b = d.wheel_base;
-    // 1-3: the wheel speeds, lagged and limited; the command itself when
-    // nothing changes it.
-    let half = aw * 0.5 * b;
-    let (mut l, mut r) = (av - half, av + half);
-    if LAGGED {
-        let half0 = w0 * 0.5 * b;
-        let (l0, r0) = (v0 - half0, v0 + half0);
-        (l, r) = (l0 + (l - l0) * d.share, r0 + (r - r0) * d.share);
-    }
-    let fastest = T::select(l.abs().gt(r.abs()), l.abs(), r.abs());
-    let max = T::splat(d.max);
-    let limited = fastest.gt(max);
-    let s = max / fastest;
-    let (l, r) = (T::select(limited, l * s, l), T::select(limited, r * s, r));
-    let (mut v, mut omega) = ((l + r) * 0.5, (r - l) / b);
-    if !LAGGED {
-        (v, omega) = (T::select(limited, v, av), T::select(limited, omega, aw));
-    }
-    let changed = T::not(T::all([v.eq(av), omega.eq(aw)]));
+    let (v, omega, changed) = d.command::<T, LAGGED>((v0, w0), (av, aw));
     // 4: the arc of the mean velocity.
     let (vm, wm) = ((v0 + v) * 0.5, (w0 + omega) * 0.5);
     let turn = wm * d.dt;
@@ -213,10 +204,10 @@ fn wheels_at<T: Lane, const LAGGED: bool>(
         let (x, y, theta, c1, s1) =
             (pick(x, next.x), pick(y, next.y), pick(theta, next.theta), pick(c1, next.cos), pick(s1, next.sin));
         let (v, omega) = (T::select(write, v, av), T::select(write, omega, aw));
-        store(next, i, d.l, [x, y, theta, v, omega, c1, s1]);
+        store(next, i, l, [x, y, theta, v, omega, c1, s1]);
         return T::store_mask(T::all([mine, T::not(fits)]), again, i);
     }
-    store(next, i, d.l, [x, y, theta, v, omega, c1, s1]);
+    store(next, i, l, [x, y, theta, v, omega, c1, s1]);
     T::store_mask(T::all([mine, T::not(fits)]), again, i)
 }
 

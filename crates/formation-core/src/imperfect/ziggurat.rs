@@ -302,14 +302,18 @@ pub(crate) fn normal_of_half(half: u32, bits: u64, salt: u64) -> f64 {
 #[cold]
 #[inline(never)]
 fn refused(i: usize, x: f64, sign: f64, more: u64) -> f64 {
+    tail_or_wedge(i, x, sign, more).unwrap_or_else(|| normal_of(next(more, 0x3000)))
+}
+
+/// The slow path of a draw `x` from layer `i`, with `more` bits: in the
+/// base layer the tail beyond `R`; above it the wedge between the layer's
+/// rectangle and the curve, which keeps `x` or refuses it (`None`).
+fn tail_or_wedge(i: usize, x: f64, sign: f64, more: u64) -> Option<f64> {
     if i == 0 {
-        return sign * tail(more);
+        return Some(sign * tail(more));
     }
     let v = (more >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
-    if F[i + 1] + v * (F[i] - F[i + 1]) < (-0.5 * x * x).exp() {
-        return sign * x;
-    }
-    normal_of(next(more, 0x3000))
+    (F[i + 1] + v * (F[i] - F[i + 1]) < (-0.5 * x * x).exp()).then_some(sign * x)
 }
 
 /// A standard normal number from `bits`, and from more bits derived from
@@ -326,14 +330,8 @@ fn normal_of(mut bits: u64) -> f64 {
         }
         n += 1;
         let more = next(bits, 0x2000 + n);
-        if i == 0 {
-            // The tail beyond R.
-            return sign * tail(more);
-        }
-        // The wedge between the layer's rectangle and the curve.
-        let v = (more >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
-        if F[i + 1] + v * (F[i] - F[i + 1]) < (-0.5 * x * x).exp() {
-            return sign * x;
+        if let Some(z) = tail_or_wedge(i, x, sign, more) {
+            return z;
         }
         bits = next(more, 0x3000 + n);
     }
