@@ -15,7 +15,7 @@ use super::draws::{self, Purpose};
 use super::{CommParameters, LossModel, SensingParameters};
 use crate::formation::Formation;
 use crate::geometry::Vec2;
-use crate::kinematics::Kinematics;
+use crate::kinematics::{on_widest, Kernel, Kinematics};
 
 /// What a link is doing, as the edges show it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -34,37 +34,6 @@ pub(crate) struct Held {
     pub x: f64,
     pub y: f64,
     pub sent: u64,
-}
-
-/// What this broadcast puts on a link, and whether it goes.
-#[derive(Debug, Clone, Copy, Default)]
-struct Out {
-    x: f64,
-    y: f64,
-    go: Go,
-}
-
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-#[repr(u8)]
-enum Go {
-    /// It is sent.
-    #[default]
-    Sent,
-    /// The link is down: nothing is sent.
-    Down,
-    /// There is no such link (a vehicle that does not follow the leader).
-    None,
-}
-
-/// A message on its way: its value and the tick it was sent at, plus one
-/// (0: the entry was never written). An entry is not emptied when its
-/// message arrives: met again a whole number of rows later, it is no
-/// newer than what its link holds, so it changes nothing.
-#[derive(Debug, Clone, Copy, Default)]
-struct Flying {
-    x: f64,
-    y: f64,
-    sent_plus_one: u64,
 }
 
 /// Every loss model as Gilbert-Elliott's four probabilities, each as the
@@ -93,17 +62,43 @@ impl Loss {
     }
 }
 
+/// A link's state as kept, one byte a link: [`LinkState`] by number.
+const UP: u8 = 0;
+const LOST: u8 = 1;
+const DOWN: u8 = 2;
+
+/// Whether a link sends at a broadcast, one byte a link.
+const SENDS: u8 = 0;
+/// The link is down: nothing is sent.
+const IS_DOWN: u8 = 1;
+/// There is no such link (a vehicle that does not follow the leader).
+const NO_LINK: u8 = 2;
+
+/// A formation message that arrived and was kept: its link and delay.
+#[derive(Debug, Clone, Copy, Default)]
+struct Kept {
+    link: u32,
+    delay: u32,
+}
+
 /// Every link's hold and the messages on their way.
 ///
-/// Each link sends at most one message a step, and a message arrives
-/// within `delay_max + 1` steps, so the messages on their way fit in
-/// `delay_max + 1` rows of one entry a link: row `t % rows` holds what
-/// arrives at tick `t`. Of two messages that arrive on a link at the same
-/// tick the receiver keeps the newer, so the newer takes the entry. A
-/// broadcast is three passes over the links in order (what goes, its
-/// noise, where it goes), none with a branch on a draw: the draws of
-/// neighbouring links are in flight together, and a lost message is
-/// stored too, where nothing reads it.
+/// A message carries its sender's handle point (the leader's position)
+/// at the tick it is sent, plus its noise, a pure function of its link
+/// and that tick: what is on its way is known from its delay alone. So
+/// the positions of the last `rows = delay_max + 1` broadcasts are kept,
+/// row `t % rows` for tick `t`, and, since each link sends at most one
+/// message a step and it arrives within `rows` steps, the messages on
+/// their way are `rows` rows of one byte a link: row `t % rows` holds the
+/// delays (plus one; 0: none) of what arrives at tick `t`, and is emptied
+/// as it is delivered. Of two messages that arrive on a link at the same
+/// tick the receiver keeps the newer, so the newer takes the entry.
+///
+/// A broadcast is three passes over the links in order (what goes; its
+/// loss, burst state and delay, in lanes; where it goes), delivery two
+/// (which arrival each link keeps; the kept ones' values and noise, so
+/// that only those are drawn), and none has a branch on a draw: a lost
+/// message is stored too, in an entry nothing reads.
 #[derive(Debug, Clone)]
 pub(crate) struct Links {
     comm: CommParameters,
@@ -117,17 +112,28 @@ pub(crate) struct Links {
     sender: Vec<u32>,
     /// Whether each vehicle has a link from the leader.
     follows: Vec<bool>,
-    /// This broadcast's messages.
-    out: Vec<Out>,
-    /// What each link's receiver holds, and one more entry that takes what
-    /// a lost message would have set.
+    /// Whether each link sends at this broadcast ([`SENDS`] and others).
+    go: Vec<u8>,
+    /// What each link's receiver holds.
     held: Vec<Held>,
-    state: Vec<LinkState>,
-    /// Gilbert-Elliott: whether each link is in its bad state.
-    bad: Vec<bool>,
-    /// The messages on their way, row by row, and one more entry for lost
-    /// messages (none at all without a delay).
-    flying: Vec<Flying>,
+    /// Each link's state ([`UP`] and others).
+    state: Vec<u8>,
+    /// Gilbert-Elliott: whether each link is in its bad state (all ones
+    /// when it is), and the same after this broadcast.
+    bad: Vec<u64>,
+    bad_next: Vec<u64>,
+    /// This broadcast's messages: the entry of `arriving` each takes, and
+    /// its delay.
+    entry: Vec<u32>,
+    delay: Vec<u8>,
+    /// The delays, plus one, of the messages on their way, row by row, and
+    /// one more entry for lost messages.
+    arriving: Vec<u8>,
+    /// Each vehicle's handle point, then the leader's position, at each of
+    /// the last `rows` broadcasts, row by row.
+    past: Vec<Vec2>,
+    /// The formation messages kept in this delivery (one spare entry).
+    kept: Vec<Kept>,
     rows: usize,
     /// The sim time of the next broadcast.
     next_broadcast: f64,
@@ -173,14 +179,13 @@ impl Links {
             receiver.extend(formation.links(i).map(|_| i as u32));
         }
         let sender = formation.neighbour.clone();
-        let total = sender.len() + n;
+        let (l, total) = (sender.len(), sender.len() + n);
         let mut held: Vec<Held> =
             sender.iter().map(|&j| Held { x: now.hx[j as usize], y: now.hy[j as usize], sent: tick }).collect();
-        held.resize(total + 1, Held { x: leader.x, y: leader.y, sent: tick });
+        held.resize(total, Held { x: leader.x, y: leader.y, sent: tick });
         let follows: Vec<bool> = formation.leader_offset.iter().map(Option::is_some).collect();
-        let counted = (sender.len() + follows.iter().filter(|f| **f).count()) as u64;
+        let counted = (l + follows.iter().filter(|f| **f).count()) as u64;
         let rows = comm.delay_max as usize + 1;
-        let flying = if comm.delay_max == 0 { 0 } else { rows * total + 1 };
         Links {
             counted,
             sent_sum: counted * tick,
@@ -191,11 +196,16 @@ impl Links {
             receiver,
             sender,
             follows,
-            out: vec![Out::default(); total],
+            go: vec![SENDS; total],
             held,
-            state: vec![LinkState::Up; total],
-            bad: vec![false; total],
-            flying: vec![Flying::default(); flying],
+            state: vec![UP; total],
+            bad: vec![0; total],
+            bad_next: vec![0; total],
+            entry: vec![0; total],
+            delay: vec![0; total],
+            arriving: vec![0; rows * total + 1],
+            past: vec![Vec2::zeros(); rows * (n + 1)],
+            kept: vec![Kept::default(); l + 1],
             rows,
             next_broadcast: 0.0,
             exchanged: tick,
@@ -225,7 +235,14 @@ impl Links {
     /// vehicle's leader link.
     pub fn ages(&self) -> impl Iterator<Item = (u64, LinkState, Vec2)> + '_ {
         let tick = self.exchanged;
-        self.held.iter().zip(&self.state).map(move |(h, st)| (tick.saturating_sub(h.sent), *st, Vec2::new(h.x, h.y)))
+        self.held.iter().zip(&self.state).map(move |(h, &st)| {
+            let state = match st {
+                UP => LinkState::Up,
+                LOST => LinkState::Lost,
+                _ => LinkState::Down,
+            };
+            (tick.saturating_sub(h.sent), state, Vec2::new(h.x, h.y))
+        })
     }
 
     /// Broadcasts when one is due, then delivers what arrives at `tick`,
@@ -246,17 +263,17 @@ impl Links {
         if time + 1e-9 * dt >= self.next_broadcast {
             let period = self.comm.broadcast_hz.map_or(dt, |hz| (1.0 / hz).max(dt));
             self.next_broadcast = (self.next_broadcast + period).max(time + period - 1e-9 * dt);
-            self.address(now, leader, silent);
-            if self.neighbour_sigma > 0.0 {
-                let l = self.formation_links();
-                noise(self.noise_key, tick, self.neighbour_sigma, &mut self.out[..l]);
+            let n = formation.len();
+            let past = &mut self.past[self.row * (n + 1)..(self.row + 1) * (n + 1)];
+            for ((p, &x), &y) in past.iter_mut().zip(&now.hx).zip(&now.hy) {
+                *p = Vec2::new(x, y);
             }
+            past[n] = leader;
+            self.address(now, silent);
             self.send(tick);
         }
         self.exchanged = tick;
-        if !self.flying.is_empty() {
-            self.deliver();
-        }
+        self.deliver(tick);
         let l = self.formation_links();
         for (i, d) in formation.leader_offset.iter().enumerate() {
             let d = d.unwrap_or_else(Vec2::zeros);
@@ -268,117 +285,189 @@ impl Links {
         self.age_count += self.counted;
     }
 
-    /// What each link would carry now, and whether it goes: a sender's
-    /// handle point unless the link is out of range or an end is silent;
-    /// the leader's position to each vehicle that follows it and is not
-    /// silent.
-    fn address(&mut self, now: &Kinematics, leader: Vec2, silent: &[bool]) {
+    /// Whether each link sends: a formation link unless it is out of range
+    /// or an end is silent; a leader link to each vehicle that follows the
+    /// leader and is not silent.
+    fn address(&mut self, now: &Kinematics, silent: &[bool]) {
         let range2 = self.comm.range.map_or(f64::INFINITY, |r| r * r);
         let l = self.formation_links();
-        let (formation, lead) = self.out.split_at_mut(l);
-        for ((o, &i), &j) in formation.iter_mut().zip(&self.receiver).zip(&self.sender) {
+        let (formation, lead) = self.go.split_at_mut(l);
+        for ((g, &i), &j) in formation.iter_mut().zip(&self.receiver).zip(&self.sender) {
             let (i, j) = (i as usize, j as usize);
             let (hj, hi) = (Vec2::new(now.hx[j], now.hy[j]), Vec2::new(now.hx[i], now.hy[i]));
             let down = silent[i] | silent[j] | ((hj - hi).norm_squared() > range2);
-            *o = Out { x: hj.x, y: hj.y, go: if down { Go::Down } else { Go::Sent } };
+            *g = if down { IS_DOWN } else { SENDS };
         }
-        for ((o, &quiet), &follows) in lead.iter_mut().zip(silent).zip(&self.follows) {
-            let go = if !follows {
-                Go::None
+        for ((g, &quiet), &follows) in lead.iter_mut().zip(silent).zip(&self.follows) {
+            *g = if !follows {
+                NO_LINK
             } else if quiet {
-                Go::Down
+                IS_DOWN
             } else {
-                Go::Sent
+                SENDS
             };
-            *o = Out { x: leader.x, y: leader.y, go };
         }
     }
 
-    /// Each message of this broadcast lost, or on its way with its delay:
-    /// its loss from the low 24 bits of one hash, its burst state from the
-    /// next 24 and its delay from the top 16.
+    /// Each message of this broadcast lost, or on its way with its delay
+    /// (see [`Decide`]), then put in its entry.
     fn send(&mut self, tick: u64) {
-        let total = self.out.len();
-        let Loss { p_gb, p_bg, good, bad: bad_loss } = self.loss;
-        let (lo, hi) = (self.comm.delay_min, self.comm.delay_max);
-        let delayed = !self.flying.is_empty();
-        let (mut sent, mut delivered, mut newer) = (0u64, 0u64, 0u64);
-        let links = self.out.iter().zip(self.state.iter_mut()).zip(self.bad.iter_mut()).enumerate();
-        for (k, ((o, state), bad)) in links {
-            if o.go != Go::Sent {
-                if o.go == Go::Down {
-                    *state = LinkState::Down;
-                }
-                continue;
-            }
-            sent += 1;
-            let bits = self.loss_key.at(k as u64, tick);
-            let (u_loss, u_burst) = ((bits & 0xFF_FFFF) as u32, ((bits >> 24) & 0xFF_FFFF) as u32);
-            *bad = select_unpredictable(*bad, u_burst >= p_bg, u_burst < p_gb);
-            let arrives = u_loss >= select_unpredictable(*bad, bad_loss, good);
-            *state = select_unpredictable(arrives, LinkState::Up, LinkState::Lost);
-            if !delayed {
-                // No delay: held at once, as its row would deliver it this tick.
-                newer += (tick - self.held[k].sent) * u64::from(arrives);
-                delivered += u64::from(arrives);
-                self.held[select_unpredictable(arrives, k, total)] = Held { x: o.x, y: o.y, sent: tick };
-                continue;
-            }
-            let delay = draws::top16_between(bits, lo, hi);
-            let mut row = self.row + delay as usize;
-            if row >= self.rows {
-                row -= self.rows;
-            }
-            // An entry may hold an older message arriving at the same tick:
-            // the newer replaces it. One not lost counts as delivered now.
-            delivered += u64::from(arrives);
-            let e = select_unpredictable(arrives, row * total + k, self.rows * total);
-            self.flying[e] = Flying { x: o.x, y: o.y, sent_plus_one: tick + 1 };
+        let total = self.go.len();
+        let (sent, delivered) = on_widest(Decide {
+            key: self.loss_key,
+            tick,
+            loss: self.loss,
+            lo: self.comm.delay_min,
+            hi: self.comm.delay_max,
+            row: self.row as u64,
+            rows: self.rows as u64,
+            total: total as u64,
+            go: &self.go,
+            bad: &self.bad,
+            bad_next: &mut self.bad_next,
+            entry: &mut self.entry,
+            delay: &mut self.delay,
+            state: &mut self.state,
+        });
+        std::mem::swap(&mut self.bad, &mut self.bad_next);
+        for (&e, &d) in self.entry.iter().zip(&self.delay) {
+            self.arriving[e as usize] = d + 1;
         }
         self.sent_total += sent;
         self.delivered_total += delivered;
-        self.sent_sum += newer;
     }
 
-    /// What arrives at `tick`: this tick's row, each entry kept by its
+    /// What arrives at `tick`: this tick's row, each message kept by its
     /// link when it is no older than what the link holds (delays may
-    /// reorder messages).
-    fn deliver(&mut self) {
-        let total = self.out.len();
-        let row = &self.flying[self.row * total..(self.row + 1) * total];
-        let mut newer = 0u64;
-        for (f, h) in row.iter().zip(&mut self.held[..total]) {
-            // All ones when the entry is kept: a select by masks, as a
-            // branch on it would be mispredicted half the time.
-            let keep = u64::from(f.sent_plus_one > h.sent).wrapping_neg();
-            let sent = f.sent_plus_one.wrapping_sub(1);
-            // Every link a message comes on is counted in the ages.
+    /// reorder messages), its value the position it was sent from (plus
+    /// its noise), read from the row of the tick it was sent at.
+    fn deliver(&mut self, tick: u64) {
+        let (total, l) = (self.go.len(), self.formation_links());
+        let stride = total - l + 1;
+        let (row, rows) = (self.row, self.rows);
+        // The row of `past` of a message `delay` steps old.
+        let sent_row = |delay: usize| select_unpredictable(row >= delay, row.wrapping_sub(delay), row + rows - delay);
+        let arriving = &mut self.arriving[row * total..(row + 1) * total];
+        let (formation, lead) = self.held.split_at_mut(l);
+        // Formation links: which keep their arrival, listed with no branch.
+        let (mut count, mut newer) = (0, 0u64);
+        for (k, (&e, h)) in arriving.iter().zip(formation.iter_mut()).enumerate() {
+            let (keep, delay) = keeps(tick, e, h.sent);
+            let sent = tick - delay as u64;
             newer += sent.wrapping_sub(h.sent) & keep;
-            *h = Held { x: pick(keep, f.x, h.x), y: pick(keep, f.y, h.y), sent: (sent & keep) | (h.sent & !keep) };
+            h.sent = (sent & keep) | (h.sent & !keep);
+            self.kept[count] = Kept { link: k as u32, delay: delay as u32 };
+            count += (keep & 1) as usize;
         }
+        let (key, sigma) = (self.noise_key, self.neighbour_sigma);
+        for &Kept { link, delay } in &self.kept[..count] {
+            let k = link as usize;
+            let from = self.past[sent_row(delay as usize) * stride + self.sender[k] as usize];
+            let h = &mut formation[k];
+            (h.x, h.y) = (from.x, from.y);
+            if sigma > 0.0 {
+                let (a, b) = draws::normal_pair_of(key.at(k as u64, h.sent));
+                (h.x, h.y) = (from.x + a * sigma, from.y + b * sigma);
+            }
+        }
+        // Leader links: the leader's position, with no noise.
+        for (&e, h) in arriving[l..].iter().zip(lead) {
+            let (keep, delay) = keeps(tick, e, h.sent);
+            let sent = tick - delay as u64;
+            let from = self.past[sent_row(delay) * stride + stride - 1];
+            newer += sent.wrapping_sub(h.sent) & keep;
+            *h =
+                Held { x: pick(keep, from.x, h.x), y: pick(keep, from.y, h.y), sent: (sent & keep) | (h.sent & !keep) };
+        }
+        arriving.fill(0);
         self.sent_sum += newer;
     }
 
     /// The bytes it holds on the heap.
     pub fn heap_bytes(&self) -> usize {
         use std::mem::size_of;
-        self.out.capacity() * size_of::<Out>()
+        self.go.capacity()
             + self.held.capacity() * size_of::<Held>()
             + self.state.capacity()
-            + self.bad.capacity()
+            + (self.bad.capacity() + self.bad_next.capacity()) * 8
+            + self.entry.capacity() * 4
+            + self.delay.capacity()
             + (self.receiver.capacity() + self.sender.capacity()) * 4
             + self.follows.capacity()
             + (self.lead_dx.capacity() + self.lead_dy.capacity()) * 8
-            + self.flying.capacity() * size_of::<Flying>()
+            + self.arriving.capacity()
+            + self.past.capacity() * size_of::<Vec2>()
+            + self.kept.capacity() * size_of::<Kept>()
     }
 }
 
-/// Each formation message's noise, from the two halves of one hash.
-fn noise(key: draws::Key, tick: u64, sigma: f64, out: &mut [Out]) {
-    for (k, o) in out.iter_mut().enumerate() {
-        let (a, b) = draws::normal_pair_of(key.at(k as u64, tick));
-        o.x += a * sigma;
-        o.y += b * sigma;
+/// Whether a link that holds a value sent at `held` keeps the arrival in
+/// its entry `e` at `tick` (all ones when it does), and the arrival's
+/// delay (0 for an empty entry, which is never kept).
+#[inline(always)]
+fn keeps(tick: u64, e: u8, held: u64) -> (u64, usize) {
+    let delay = usize::from(e.max(1) - 1);
+    // All ones when kept: a select by masks, as a branch on it would be
+    // mispredicted half the time.
+    (u64::from((e != 0) & (tick - delay as u64 >= held)).wrapping_neg(), delay)
+}
+
+/// This broadcast's loss, burst state and delay of each message, in lanes
+/// (as many links at a time as the CPU takes): from one hash a message,
+/// its loss from the low 24 bits, its burst state from the next 24 and
+/// its delay from the top 16. A message that is not sent keeps its link's
+/// burst state and goes, as a lost one does, to the entry nothing reads.
+struct Decide<'a> {
+    key: draws::Key,
+    tick: u64,
+    loss: Loss,
+    lo: u32,
+    hi: u32,
+    row: u64,
+    rows: u64,
+    total: u64,
+    go: &'a [u8],
+    bad: &'a [u64],
+    bad_next: &'a mut [u64],
+    entry: &'a mut [u32],
+    delay: &'a mut [u8],
+    state: &'a mut [u8],
+}
+
+impl Kernel for Decide<'_> {
+    /// How many were sent, and of those how many not lost.
+    type Out = (u64, u64);
+
+    #[inline(always)]
+    fn run(self) -> (u64, u64) {
+        let Loss { p_gb, p_bg, good, bad: bad_loss } = self.loss;
+        let (p_gb, p_bg, good, bad_loss) = (u64::from(p_gb), u64::from(p_bg), u64::from(good), u64::from(bad_loss));
+        let nowhere = self.rows * self.total;
+        let (mut sent, mut delivered) = (0u64, 0u64);
+        let mask = |b: bool| u64::from(b).wrapping_neg();
+        let links = self.go.iter().zip(self.bad).zip(self.bad_next.iter_mut());
+        let links = links.zip(self.entry.iter_mut()).zip(self.delay.iter_mut()).zip(self.state.iter_mut());
+        for (k, (((((&go, &bad), bad_next), entry), delay), state)) in links.enumerate() {
+            let bits = self.key.at(k as u64, self.tick);
+            let (u_loss, u_burst) = (bits & 0xFF_FFFF, (bits >> 24) & 0xFF_FFFF);
+            let goes = mask(go == SENDS);
+            let burst = (bad & mask(u_burst >= p_bg)) | (!bad & mask(u_burst < p_gb));
+            // Into another array: a select stored in place becomes a slow
+            // masked store.
+            *bad_next = (burst & goes) | (bad & !goes);
+            let arrives = mask(u_loss >= ((bad_loss & burst) | (good & !burst))) & goes;
+            let d = u64::from(draws::top16_between(bits, self.lo, self.hi));
+            let mut r = self.row + d;
+            r -= self.rows & mask(r >= self.rows);
+            *entry = (((r * self.total + k as u64) & arrives) | (nowhere & !arrives)) as u32;
+            *delay = d as u8;
+            // Up, lost, or down; a link that does not exist keeps its state.
+            let new = (u64::from(LOST) & !arrives & goes) | (u64::from(DOWN) & mask(go == IS_DOWN));
+            *state = ((new & mask(go != NO_LINK)) | (u64::from(*state) & mask(go == NO_LINK))) as u8;
+            sent += goes & 1;
+            delivered += arrives & 1;
+        }
+        (sent, delivered)
     }
 }
 
@@ -428,12 +517,14 @@ mod tests {
             links.exchange(tick, tick as f64, 1.0, &now, leader, &formation, &silent);
             for (k, state) in links.state.iter().enumerate() {
                 sent += 1;
-                if *state == LinkState::Up {
+                if *state == UP {
                     not_lost += 1;
                     let bits = links.loss_key.at(k as u64, tick);
                     let delay = draws::top16_between(bits, 1, 4);
-                    let value = links.out[k];
-                    list.push((tick + u64::from(delay), k, tick, Vec2::new(value.x, value.y)));
+                    // What the link carries: its sender's handle point, or the leader's position.
+                    let value =
+                        links.sender.get(k).map_or(leader, |&j| Vec2::new(now.hx[j as usize], now.hy[j as usize]));
+                    list.push((tick + u64::from(delay), k, tick, value));
                 }
             }
             let arriving: Vec<_> = list.iter().filter(|m| m.0 == tick).copied().collect();
