@@ -124,7 +124,7 @@ pub(crate) struct Links {
     bad_next: Vec<u64>,
     /// This broadcast's messages: the entry of `arriving` each takes, and
     /// its delay.
-    entry: Vec<u32>,
+    entry: Vec<u64>,
     delay: Vec<u8>,
     /// The delays, plus one, of the messages on their way, row by row, and
     /// one more entry for lost messages.
@@ -321,7 +321,7 @@ impl Links {
             hi: self.comm.delay_max,
             row: self.row as u64,
             rows: self.rows as u64,
-            total: total as u64,
+            total: total as u32,
             go: &self.go,
             bad: &self.bad,
             bad_next: &mut self.bad_next,
@@ -390,7 +390,7 @@ impl Links {
             + self.held.capacity() * size_of::<Held>()
             + self.state.capacity()
             + (self.bad.capacity() + self.bad_next.capacity()) * 8
-            + self.entry.capacity() * 4
+            + self.entry.capacity() * 8
             + self.delay.capacity()
             + (self.receiver.capacity() + self.sender.capacity()) * 4
             + self.follows.capacity()
@@ -425,11 +425,11 @@ struct Decide<'a> {
     hi: u32,
     row: u64,
     rows: u64,
-    total: u64,
+    total: u32,
     go: &'a [u8],
     bad: &'a [u64],
     bad_next: &'a mut [u64],
-    entry: &'a mut [u32],
+    entry: &'a mut [u64],
     delay: &'a mut [u8],
     state: &'a mut [u8],
 }
@@ -442,7 +442,7 @@ impl Kernel for Decide<'_> {
     fn run(self) -> (u64, u64) {
         let Loss { p_gb, p_bg, good, bad: bad_loss } = self.loss;
         let (p_gb, p_bg, good, bad_loss) = (u64::from(p_gb), u64::from(p_bg), u64::from(good), u64::from(bad_loss));
-        let nowhere = self.rows * self.total;
+        let nowhere = self.rows * u64::from(self.total);
         let (mut sent, mut delivered) = (0u64, 0u64);
         let mask = |b: bool| u64::from(b).wrapping_neg();
         let links = self.go.iter().zip(self.bad).zip(self.bad_next.iter_mut());
@@ -459,11 +459,12 @@ impl Kernel for Decide<'_> {
             let d = u64::from(draws::top16_between(bits, self.lo, self.hi));
             let mut r = self.row + d;
             r -= self.rows & mask(r >= self.rows);
-            *entry = (((r * self.total + k as u64) & arrives) | (nowhere & !arrives)) as u32;
+            // r < rows and total < 2³²: one 32-bit product, exact.
+            let e = u64::from(r as u32) * u64::from(self.total) + k as u64;
+            *entry = (e & arrives) | (nowhere & !arrives);
             *delay = d as u8;
-            // Up, lost, or down; a link that does not exist keeps its state.
-            let new = (u64::from(LOST) & !arrives & goes) | (u64::from(DOWN) & mask(go == IS_DOWN));
-            *state = ((new & mask(go != NO_LINK)) | (u64::from(*state) & mask(go == NO_LINK))) as u8;
+            // Up, lost, or down; a link that does not exist stays up.
+            *state = ((u64::from(LOST) & !arrives & goes) | (u64::from(DOWN) & mask(go == IS_DOWN))) as u8;
             sent += goes & 1;
             delivered += arrives & 1;
         }
