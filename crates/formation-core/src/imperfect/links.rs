@@ -12,7 +12,7 @@
 use std::hint::select_unpredictable;
 
 use super::draws::{self, Purpose};
-use super::{CommParameters, LossModel, SensingParameters};
+use super::{CommParameters, LossModel, SensingParameters, MAX_DELAY_STEPS};
 use crate::formation::Formation;
 use crate::geometry::Vec2;
 use crate::kinematics::{on_widest, Kernel, Kinematics};
@@ -273,13 +273,7 @@ impl Links {
             self.send(tick);
         }
         self.exchanged = tick;
-        self.deliver(tick);
-        let l = self.formation_links();
-        for (i, d) in formation.leader_offset.iter().enumerate() {
-            let d = d.unwrap_or_else(Vec2::zeros);
-            self.lead_dx[i] = d.x + leader.x - self.held[l + i].x;
-            self.lead_dy[i] = d.y + leader.y - self.held[l + i].y;
-        }
+        self.deliver(tick, leader, formation);
         // Σ (tick - sent) over the counted links, with Σ sent kept as it changes.
         self.age_sum += self.counted * tick - self.sent_sum;
         self.age_count += self.counted;
@@ -292,6 +286,14 @@ impl Links {
         let range2 = self.comm.range.map_or(f64::INFINITY, |r| r * r);
         let l = self.formation_links();
         let (formation, lead) = self.go.split_at_mut(l);
+        if !silent.contains(&true) {
+            let (receiver, sender) = (&self.receiver[..], &self.sender[..]);
+            on_widest(InRange { hx: &now.hx, hy: &now.hy, receiver, sender, range2, go: formation });
+            for (g, &follows) in lead.iter_mut().zip(&self.follows) {
+                *g = if follows { SENDS } else { NO_LINK };
+            }
+            return;
+        }
         for ((g, &i), &j) in formation.iter_mut().zip(&self.receiver).zip(&self.sender) {
             let (i, j) = (i as usize, j as usize);
             let (hj, hi) = (Vec2::new(now.hx[j], now.hy[j]), Vec2::new(now.hx[i], now.hy[i]));
@@ -341,17 +343,17 @@ impl Links {
     /// link when it is no older than what the link holds (delays may
     /// reorder messages), its value the position it was sent from (plus
     /// its noise), read from the row of the tick it was sent at.
-    fn deliver(&mut self, tick: u64) {
+    fn deliver(&mut self, tick: u64, leader: Vec2, formation: &Formation) {
         let (total, l) = (self.go.len(), self.formation_links());
         let stride = total - l + 1;
         let (row, rows) = (self.row, self.rows);
         // The row of `past` of a message `delay` steps old.
         let sent_row = |delay: usize| select_unpredictable(row >= delay, row.wrapping_sub(delay), row + rows - delay);
         let arriving = &mut self.arriving[row * total..(row + 1) * total];
-        let (formation, lead) = self.held.split_at_mut(l);
+        let (links, lead) = self.held.split_at_mut(l);
         // Formation links: which keep their arrival, listed with no branch.
         let (mut count, mut newer) = (0, 0u64);
-        for (k, (&e, h)) in arriving.iter().zip(formation.iter_mut()).enumerate() {
+        for (k, (&e, h)) in arriving.iter().zip(links.iter_mut()).enumerate() {
             let (keep, delay) = keeps(tick, e, h.sent);
             let sent = tick - delay as u64;
             newer += sent.wrapping_sub(h.sent) & keep;
@@ -363,21 +365,29 @@ impl Links {
         for &Kept { link, delay } in &self.kept[..count] {
             let k = link as usize;
             let from = self.past[sent_row(delay as usize) * stride + self.sender[k] as usize];
-            let h = &mut formation[k];
+            let h = &mut links[k];
             (h.x, h.y) = (from.x, from.y);
             if sigma > 0.0 {
                 let (a, b) = draws::normal_pair_of(key.at(k as u64, h.sent));
                 (h.x, h.y) = (from.x + a * sigma, from.y + b * sigma);
             }
         }
-        // Leader links: the leader's position, with no noise.
-        for (&e, h) in arriving[l..].iter().zip(lead) {
+        // Leader links: the leader's position, with no noise, and the
+        // offsets each vehicle's step reads.
+        let mut lead_at = [Vec2::zeros(); MAX_DELAY_STEPS as usize + 1];
+        for (d, at) in lead_at[..rows].iter_mut().enumerate() {
+            *at = self.past[sent_row(d) * stride + stride - 1];
+        }
+        let lead_links = arriving[l..].iter().zip(lead).zip(&formation.leader_offset);
+        for (((&e, h), d), (dx, dy)) in lead_links.zip(self.lead_dx.iter_mut().zip(self.lead_dy.iter_mut())) {
             let (keep, delay) = keeps(tick, e, h.sent);
             let sent = tick - delay as u64;
-            let from = self.past[sent_row(delay) * stride + stride - 1];
+            let from = lead_at[delay];
             newer += sent.wrapping_sub(h.sent) & keep;
             *h =
                 Held { x: pick(keep, from.x, h.x), y: pick(keep, from.y, h.y), sent: (sent & keep) | (h.sent & !keep) };
+            let d = d.unwrap_or_else(Vec2::zeros);
+            (*dx, *dy) = (d.x + leader.x - h.x, d.y + leader.y - h.y);
         }
         arriving.fill(0);
         self.sent_sum += newer;
@@ -469,6 +479,28 @@ impl Kernel for Decide<'_> {
             delivered += arrives & 1;
         }
         (sent, delivered)
+    }
+}
+
+/// Whether each formation link is within range, when no vehicle is silent.
+struct InRange<'a> {
+    hx: &'a [f64],
+    hy: &'a [f64],
+    receiver: &'a [u32],
+    sender: &'a [u32],
+    range2: f64,
+    go: &'a mut [u8],
+}
+
+impl Kernel for InRange<'_> {
+    type Out = ();
+    #[inline(always)]
+    fn run(self) {
+        for ((g, &i), &j) in self.go.iter_mut().zip(self.receiver).zip(self.sender) {
+            let (i, j) = (i as usize, j as usize);
+            let (dx, dy) = (self.hx[j] - self.hx[i], self.hy[j] - self.hy[i]);
+            *g = if dx * dx + dy * dy > self.range2 { IS_DOWN } else { SENDS };
+        }
     }
 }
 
