@@ -190,7 +190,9 @@ fn wheels_at<T: Lane, const LAGGED: bool>(
     let theta = T::select(a.gt(pi), a - TAU, T::select(a.gt(-pi), a, a + TAU));
     let (s1, c1) = sin_cos(theta);
     let fits = T::all([fits, a.abs().lt(T::splat(TAU))]);
-    let mine = T::all([T::load_mask(moving, i), changed]);
+    // With a lag the step left the vehicle to the wheels: their arc stands
+    // even where they happen to give just what was asked.
+    let mine = if LAGGED { T::load_mask(moving, i) } else { T::all([T::load_mask(moving, i), changed]) };
     let write = T::all([mine, fits]);
     let (x, y) = (ld(now.x) + dx, ld(now.y) + dy);
     // Lanes that keep what the step gave are rare with a lag (and then

@@ -87,6 +87,7 @@ mod tests {
             runaway_distance: 1e8,
             vehicles: false,
             vehicles_turned: false,
+            whole: true,
         };
         let mut r = |a: f64, b: f64| rng.uniform(a, b);
         let mut lanes = |k: usize| (0..n).map(|_| r(-1.0, 1.0) * k as f64).collect::<Vec<f64>>();
@@ -128,7 +129,7 @@ mod tests {
             let mut back = vec![0u8; n];
             let (f, _) = forces.lanes_mut();
             if portable {
-                integrate_lanes(&c, now.slice(0..n), inputs(), f, next.slice_mut(0..n), &mut back);
+                integrate_lanes::<true>(&c, now.slice(0..n), inputs(), f, next.slice_mut(0..n), &mut back);
             } else {
                 integrate(&c, now.slice(0..n), inputs(), f, next.slice_mut(0..n), &mut back);
             }

@@ -36,6 +36,10 @@ pub(crate) struct StepConstants {
     /// with `vehicles_turned`, else after it.
     pub vehicles: bool,
     pub vehicles_turned: bool,
+    /// Whether the step stores each vehicle's whole state; without, only
+    /// its speed and turn rate (what it asks for), for the wheels to move
+    /// it (`imperfect::wheels`, with a lag).
+    pub whole: bool,
 }
 
 /// What a step reads of each vehicle besides its state.
@@ -74,10 +78,20 @@ pub(crate) fn integrate(
     {
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2, checked just above.
-            return unsafe { integrate_avx2(c, now, inputs, forces, next, handed_back) };
+            return unsafe {
+                if c.whole {
+                    integrate_avx2::<true>(c, now, inputs, forces, next, handed_back)
+                } else {
+                    integrate_avx2::<false>(c, now, inputs, forces, next, handed_back)
+                }
+            };
         }
     }
-    integrate_lanes(c, now, inputs, forces, next, handed_back)
+    if c.whole {
+        integrate_lanes::<true>(c, now, inputs, forces, next, handed_back)
+    } else {
+        integrate_lanes::<false>(c, now, inputs, forces, next, handed_back)
+    }
 }
 
 /// A loop written with [`Lane`]s for [`on_widest`] to compile twice.
@@ -110,7 +124,7 @@ unsafe fn on_avx2<K: Kernel>(kernel: K) -> K::Out {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn integrate_avx2(
+unsafe fn integrate_avx2<const WHOLE: bool>(
     c: &StepConstants,
     now: Lanes,
     inputs: Inputs,
@@ -118,13 +132,13 @@ unsafe fn integrate_avx2(
     next: LanesMut,
     handed_back: &mut [u8],
 ) -> bool {
-    integrate_lanes(c, now, inputs, forces, next, handed_back)
+    integrate_lanes::<WHOLE>(c, now, inputs, forces, next, handed_back)
 }
 
 /// The loop itself, inlined into each target's function so that each gets
 /// its own code: four vehicles at a time as [`F4`], the rest one by one.
 #[inline(always)]
-pub(super) fn integrate_lanes(
+pub(super) fn integrate_lanes<const WHOLE: bool>(
     c: &StepConstants,
     now: Lanes,
     inputs: Inputs,
@@ -136,17 +150,17 @@ pub(super) fn integrate_lanes(
     let four = n - n % 4;
     let mut any = false;
     for i in (0..four).step_by(4) {
-        any |= step_at::<F4>(c, &now, &inputs, &mut forces, &mut next, handed_back, i);
+        any |= step_at::<F4, WHOLE>(c, &now, &inputs, &mut forces, &mut next, handed_back, i);
     }
     for i in four..n {
-        any |= step_at::<f64>(c, &now, &inputs, &mut forces, &mut next, handed_back, i);
+        any |= step_at::<f64, WHOLE>(c, &now, &inputs, &mut forces, &mut next, handed_back, i);
     }
     any
 }
 
 /// Steps the vehicle (or four) at `i`; returns whether any was handed back.
 #[inline(always)]
-fn step_at<T: Lane>(
+fn step_at<T: Lane, const WHOLE: bool>(
     c: &StepConstants,
     now: &Lanes,
     inputs: &Inputs,
@@ -186,11 +200,14 @@ fn step_at<T: Lane>(
     u.force.store(f.force, i);
     u.torque.store(f.torque, i);
     let s = lane_step(ld(now.x), ld(now.y), ld(now.theta), speed, omega, cos, sin, u.control[0], u.control[1], c);
+    s.speed.store(next.speed, i);
+    s.omega.store(next.omega, i);
+    if !WHOLE {
+        return T::store_mask(s.again, handed_back, i);
+    }
     s.x.store(next.x, i);
     s.y.store(next.y, i);
     s.theta.store(next.theta, i);
-    s.speed.store(next.speed, i);
-    s.omega.store(next.omega, i);
     s.cos.store(next.cos, i);
     s.sin.store(next.sin, i);
     s.hx.store(next.hx, i);

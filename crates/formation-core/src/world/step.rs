@@ -87,6 +87,8 @@ impl World {
             runaway_distance: self.params.runaway_distance,
             vehicles: g.vehicle_repulsion,
             vehicles_turned: g.vehicle_rotation,
+            // Lagging wheels move every vehicle the step integrates themselves.
+            whole: !self.params.actuation.is_some_and(|a| a.lag > 0.0),
         }
     }
 
