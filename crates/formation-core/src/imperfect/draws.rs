@@ -69,11 +69,11 @@ pub(crate) fn normal_pair_of(b: u64) -> (f64, f64) {
 
 /// A whole number from the top 16 bits of `bits`, uniform in `lo..=hi`
 /// (`hi - lo` at most a few hundred): the 16 bits times the span, its
-/// high half, with no division (Lemire).
+/// high half, with no division (Lemire). In 64 bits throughout, so that
+/// lanes of it need no narrowing.
 #[inline(always)]
-pub(crate) fn top16_between(bits: u64, lo: u32, hi: u32) -> u32 {
-    let span = u64::from(hi - lo) + 1;
-    lo + (((bits >> 48) * span) >> 16) as u32
+pub(crate) fn top16_between(bits: u64, lo: u64, hi: u64) -> u64 {
+    lo + (((bits >> 48) * (hi - lo + 1)) >> 16)
 }
 
 /// A uniform number in `[0, 1)`.
@@ -90,7 +90,7 @@ pub(crate) fn normal_pair(seed: u64, purpose: Purpose, who: u64, tick: u64) -> (
 
 /// A whole number drawn uniformly from `lo..=hi`.
 #[cfg(test)]
-pub(crate) fn between(seed: u64, purpose: Purpose, who: u64, tick: u64, lo: u32, hi: u32) -> u32 {
+pub(crate) fn between(seed: u64, purpose: Purpose, who: u64, tick: u64, lo: u64, hi: u64) -> u64 {
     top16_between(bits(seed, purpose, who, tick), lo, hi)
 }
 

@@ -453,6 +453,7 @@ impl Kernel for Decide<'_> {
         let Loss { p_gb, p_bg, good, bad: bad_loss } = self.loss;
         let (p_gb, p_bg, good, bad_loss) = (u64::from(p_gb), u64::from(p_bg), u64::from(good), u64::from(bad_loss));
         let nowhere = self.rows * u64::from(self.total);
+        let (lo, hi) = (u64::from(self.lo), u64::from(self.hi));
         let (mut sent, mut delivered) = (0u64, 0u64);
         let mask = |b: bool| u64::from(b).wrapping_neg();
         let links = self.go.iter().zip(self.bad).zip(self.bad_next.iter_mut());
@@ -466,7 +467,7 @@ impl Kernel for Decide<'_> {
             // masked store.
             *bad_next = (burst & goes) | (bad & !goes);
             let arrives = mask(u_loss >= ((bad_loss & burst) | (good & !burst))) & goes;
-            let d = u64::from(draws::top16_between(bits, self.lo, self.hi));
+            let d = draws::top16_between(bits, lo, hi);
             let mut r = self.row + d;
             r -= self.rows & mask(r >= self.rows);
             // r < rows and total < 2³²: one 32-bit product, exact.
@@ -557,7 +558,7 @@ mod tests {
                     // What the link carries: its sender's handle point, or the leader's position.
                     let value =
                         links.sender.get(k).map_or(leader, |&j| Vec2::new(now.hx[j as usize], now.hy[j as usize]));
-                    list.push((tick + u64::from(delay), k, tick, value));
+                    list.push((tick + delay, k, tick, value));
                 }
             }
             let arriving: Vec<_> = list.iter().filter(|m| m.0 == tick).copied().collect();
