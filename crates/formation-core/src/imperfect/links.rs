@@ -125,7 +125,7 @@ pub(crate) struct Links {
     /// This broadcast's messages: the entry of `arriving` each takes, and
     /// its delay.
     entry: Vec<u64>,
-    delay: Vec<u8>,
+    delay: Vec<u64>,
     /// The delays, plus one, of the messages on their way, row by row, and
     /// one more entry for lost messages.
     arriving: Vec<u8>,
@@ -333,7 +333,8 @@ impl Links {
         });
         std::mem::swap(&mut self.bad, &mut self.bad_next);
         for (&e, &d) in self.entry.iter().zip(&self.delay) {
-            self.arriving[e as usize] = d + 1;
+            // At most MAX_DELAY_STEPS: fits a byte.
+            self.arriving[e as usize] = d as u8 + 1;
         }
         self.sent_total += sent;
         self.delivered_total += delivered;
@@ -401,7 +402,7 @@ impl Links {
             + self.state.capacity()
             + (self.bad.capacity() + self.bad_next.capacity()) * 8
             + self.entry.capacity() * 8
-            + self.delay.capacity()
+            + self.delay.capacity() * 8
             + (self.receiver.capacity() + self.sender.capacity()) * 4
             + self.follows.capacity()
             + (self.lead_dx.capacity() + self.lead_dy.capacity()) * 8
@@ -440,7 +441,7 @@ struct Decide<'a> {
     bad: &'a [u64],
     bad_next: &'a mut [u64],
     entry: &'a mut [u64],
-    delay: &'a mut [u8],
+    delay: &'a mut [u64],
     state: &'a mut [u8],
 }
 
@@ -473,7 +474,7 @@ impl Kernel for Decide<'_> {
             // r < rows and total < 2³²: one 32-bit product, exact.
             let e = u64::from(r as u32) * u64::from(self.total) + k as u64;
             *entry = (e & arrives) | (nowhere & !arrives);
-            *delay = d as u8;
+            *delay = d;
             // Up, lost, or down; a link that does not exist stays up.
             *state = ((u64::from(LOST) & !arrives & goes) | (u64::from(DOWN) & mask(go == IS_DOWN))) as u8;
             sent += goes & 1;
