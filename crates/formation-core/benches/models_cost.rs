@@ -14,7 +14,7 @@
 //! `cargo bench --bench models_cost -- 10000` only the sizes named;
 //! `MODELS=comm` (or `sensing`, `actuation`, or a list) turns on only those.
 
-use std::time::Instant;
+mod common;
 
 use formation_core::presets::scattered_circle;
 use formation_core::{ActuationParameters, CommParameters, LeaderMode, LossModel, SensingParameters, Vec2, World};
@@ -45,41 +45,15 @@ fn world(n: usize, models: bool) -> World {
     world
 }
 
-fn batch(world: &mut World, steps: usize) -> f64 {
-    let start = Instant::now();
-    for _ in 0..steps {
-        world.step();
-    }
-    start.elapsed().as_secs_f64() / steps as f64
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 fn main() {
-    // `cargo test --benches` runs benches with `--bench` absent: one quick
-    // pass then, to show they run.
-    let quick = !std::env::args().any(|a| a == "--bench");
-    let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
+    let (quick, only) = (common::quick(), common::only());
     println!("{:>7} {:>12} {:>12} {:>7}", "N", "off", "on", "ratio");
     for n in [12usize, 100, 1_000, 10_000] {
         if !only.iter().all(|w| n.to_string() == *w) {
             continue;
         }
-        let steps = (2_000_000 / n).clamp(2, 20_000);
-        let (steps, batches) = if quick { (steps.min(20), 2) } else { (steps, 30) };
         let (mut off, mut on) = (world(n, false), world(n, true));
-        let (mut t_off, mut t_on, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
-        for _ in 0..batches {
-            let a = batch(&mut off, steps);
-            let b = batch(&mut on, steps);
-            t_off.push(a);
-            t_on.push(b);
-            ratios.push(b / a);
-        }
-        let fmt = |s: f64| if s < 1e-3 { format!("{:.2} µs", s * 1e6) } else { format!("{:.2} ms", s * 1e3) };
-        println!("{n:>7} {:>12} {:>12} {:>6.2}x", fmt(median(t_off)), fmt(median(t_on)), median(ratios));
+        let (t_off, t_on, ratio) = common::alternate(&mut off, &mut on, n, quick);
+        println!("{n:>7} {:>12} {:>12} {ratio:>6.2}x", common::time(t_off), common::time(t_on));
     }
 }

@@ -20,7 +20,7 @@
 //! `cargo bench --bench push_cost -- crowded` only the scenes whose line
 //! holds a given word (`crowded`, `100000`).
 
-use std::time::Instant;
+mod common;
 
 use formation_core::presets::scattered_circle;
 use formation_core::{Formation, LeaderMode, Vec2, VehicleState, World};
@@ -43,24 +43,8 @@ fn world(n: usize, push: bool, range: f64, speed: f64) -> World {
     world
 }
 
-fn batch(world: &mut World, steps: usize) -> f64 {
-    let start = Instant::now();
-    for _ in 0..steps {
-        world.step();
-    }
-    start.elapsed().as_secs_f64() / steps as f64
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 fn main() {
-    // `cargo test --benches` runs benches with `--bench` absent: one quick
-    // pass then, to show they run.
-    let quick = !std::env::args().any(|a| a == "--bench");
-    let only: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();
+    let (quick, only) = (common::quick(), common::only());
     println!("{:<8} {:>7} {:>12} {:>12} {:>7}", "scene", "N", "off", "on", "ratio");
     for (scene, range, speed) in [("holding", 1.5, 0.0), ("moving", 1.5, 1.0), ("crowded", 3.0, 0.0)] {
         for n in [12usize, 1_000, 100_000] {
@@ -68,20 +52,9 @@ fn main() {
             if !only.iter().all(|w| name.contains(w.as_str())) {
                 continue;
             }
-            // About 20 ms a batch, 30 batches a side (fewer when quick).
-            let steps = (2_000_000 / n).clamp(2, 20_000);
-            let batches = if quick { 2 } else { 30 };
             let (mut off, mut on) = (world(n, false, range, speed), world(n, true, range, speed));
-            let (mut t_off, mut t_on, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
-            for _ in 0..batches {
-                let a = batch(&mut off, steps);
-                let b = batch(&mut on, steps);
-                t_off.push(a);
-                t_on.push(b);
-                ratios.push(b / a);
-            }
-            let fmt = |s: f64| if s < 1e-3 { format!("{:.2} µs", s * 1e6) } else { format!("{:.2} ms", s * 1e3) };
-            println!("{scene:<8} {n:>7} {:>12} {:>12} {:>6.2}x", fmt(median(t_off)), fmt(median(t_on)), median(ratios));
+            let (t_off, t_on, ratio) = common::alternate(&mut off, &mut on, n, quick);
+            println!("{scene:<8} {n:>7} {:>12} {:>12} {ratio:>6.2}x", common::time(t_off), common::time(t_on));
         }
     }
 }
