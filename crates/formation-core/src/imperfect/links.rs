@@ -286,19 +286,15 @@ impl Links {
         let range2 = self.comm.range.map_or(f64::INFINITY, |r| r * r);
         let l = self.formation_links();
         let (formation, lead) = self.go.split_at_mut(l);
-        if !silent.contains(&true) {
-            let (receiver, sender) = (&self.receiver[..], &self.sender[..]);
-            on_widest(InRange { hx: &now.hx, hy: &now.hy, receiver, sender, range2, go: formation });
-            for (g, &follows) in lead.iter_mut().zip(&self.follows) {
-                *g = if follows { SENDS } else { NO_LINK };
+        let (receiver, sender) = (&self.receiver[..], &self.sender[..]);
+        on_widest(InRange { hx: &now.hx, hy: &now.hy, receiver, sender, range2, go: formation });
+        // The silent, rare, after the range, so that its lanes need no byte lookups.
+        if silent.contains(&true) {
+            for ((g, &i), &j) in formation.iter_mut().zip(receiver).zip(sender) {
+                if silent[i as usize] | silent[j as usize] {
+                    *g = IS_DOWN;
+                }
             }
-            return;
-        }
-        for ((g, &i), &j) in formation.iter_mut().zip(&self.receiver).zip(&self.sender) {
-            let (i, j) = (i as usize, j as usize);
-            let (hj, hi) = (Vec2::new(now.hx[j], now.hy[j]), Vec2::new(now.hx[i], now.hy[i]));
-            let down = silent[i] | silent[j] | ((hj - hi).norm_squared() > range2);
-            *g = if down { IS_DOWN } else { SENDS };
         }
         for ((g, &quiet), &follows) in lead.iter_mut().zip(silent).zip(&self.follows) {
             *g = if !follows {
@@ -355,8 +351,7 @@ impl Links {
         // Formation links: which keep their arrival, listed with no branch.
         let (mut count, mut newer) = (0, 0u64);
         for (k, (&e, h)) in arriving.iter().zip(links.iter_mut()).enumerate() {
-            let (keep, delay) = keeps(tick, e, h.sent);
-            let sent = tick - delay as u64;
+            let (keep, delay, sent) = keeps(tick, e, h.sent);
             newer += sent.wrapping_sub(h.sent) & keep;
             h.sent = (sent & keep) | (h.sent & !keep);
             self.kept[count] = Kept { link: k as u32, delay: delay as u32 };
@@ -381,8 +376,7 @@ impl Links {
         }
         let lead_links = arriving[l..].iter().zip(lead).zip(&formation.leader_offset);
         for (((&e, h), d), (dx, dy)) in lead_links.zip(self.lead_dx.iter_mut().zip(self.lead_dy.iter_mut())) {
-            let (keep, delay) = keeps(tick, e, h.sent);
-            let sent = tick - delay as u64;
+            let (keep, delay, sent) = keeps(tick, e, h.sent);
             let from = lead_at[delay];
             newer += sent.wrapping_sub(h.sent) & keep;
             *h =
@@ -413,14 +407,15 @@ impl Links {
 }
 
 /// Whether a link that holds a value sent at `held` keeps the arrival in
-/// its entry `e` at `tick` (all ones when it does), and the arrival's
-/// delay (0 for an empty entry, which is never kept).
+/// its entry `e` at `tick` (all ones when it does), the arrival's delay
+/// (0 for an empty entry, which is never kept) and the tick it was sent.
 #[inline(always)]
-fn keeps(tick: u64, e: u8, held: u64) -> (u64, usize) {
+fn keeps(tick: u64, e: u8, held: u64) -> (u64, usize, u64) {
     let delay = usize::from(e.max(1) - 1);
+    let sent = tick - delay as u64;
     // All ones when kept: a select by masks, as a branch on it would be
     // mispredicted half the time.
-    (u64::from((e != 0) & (tick - delay as u64 >= held)).wrapping_neg(), delay)
+    (u64::from((e != 0) & (sent >= held)).wrapping_neg(), delay, sent)
 }
 
 /// This broadcast's loss, burst state and delay of each message, in lanes
@@ -484,7 +479,7 @@ impl Kernel for Decide<'_> {
     }
 }
 
-/// Whether each formation link is within range, when no vehicle is silent.
+/// Whether each formation link is within range.
 struct InRange<'a> {
     hx: &'a [f64],
     hy: &'a [f64],
