@@ -12,7 +12,7 @@
 use std::hint::select_unpredictable;
 
 use super::draws::{self, Purpose};
-use super::{CommParameters, LossModel, SensingParameters, MAX_DELAY_STEPS};
+use super::{CommParameters, LossModel, SensingParameters};
 use crate::formation::Formation;
 use crate::geometry::Vec2;
 use crate::kinematics::{on_widest, Kernel, Kinematics};
@@ -134,6 +134,8 @@ pub(crate) struct Links {
     past: Vec<Vec2>,
     /// The formation messages kept in this delivery (one spare entry).
     kept: Vec<Kept>,
+    /// The leader's position as sent 0, 1, … `rows - 1` steps ago.
+    lead_at: Vec<Vec2>,
     rows: usize,
     /// The sim time of the next broadcast.
     next_broadcast: f64,
@@ -206,6 +208,7 @@ impl Links {
             arriving: vec![0; rows * total + 1],
             past: vec![Vec2::zeros(); rows * (n + 1)],
             kept: vec![Kept::default(); l + 1],
+            lead_at: vec![Vec2::zeros(); rows],
             rows,
             next_broadcast: 0.0,
             exchanged: tick,
@@ -370,10 +373,10 @@ impl Links {
         }
         // Leader links: the leader's position, with no noise, and the
         // offsets each vehicle's step reads.
-        let mut lead_at = [Vec2::zeros(); MAX_DELAY_STEPS as usize + 1];
-        for (d, at) in lead_at[..rows].iter_mut().enumerate() {
+        for (d, at) in self.lead_at.iter_mut().enumerate() {
             *at = self.past[sent_row(d) * stride + stride - 1];
         }
+        let lead_at = &self.lead_at[..];
         let lead_links = arriving[l..].iter().zip(lead).zip(&formation.leader_offset);
         for (((&e, h), d), (dx, dy)) in lead_links.zip(self.lead_dx.iter_mut().zip(self.lead_dy.iter_mut())) {
             let (keep, delay, sent) = keeps(tick, e, h.sent);
@@ -403,6 +406,7 @@ impl Links {
             + self.arriving.capacity()
             + self.past.capacity() * size_of::<Vec2>()
             + self.kept.capacity() * size_of::<Kept>()
+            + self.lead_at.capacity() * size_of::<Vec2>()
     }
 }
 

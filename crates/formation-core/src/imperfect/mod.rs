@@ -243,3 +243,55 @@ fn check_sigma(field: &str, s: f64) -> Result<(), ParameterError> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kinematics::{at_most, widest, Width};
+    use crate::presets::scattered_circle;
+    use crate::{LeaderMode, Vec2, World};
+
+    /// Every model on, with failures, stepped with the lanes as wide as
+    /// this CPU goes and capped at each narrower width: the same bits on
+    /// each, as on a machine that has only that width.
+    #[test]
+    fn every_width_of_the_lanes_gives_the_same_bits() {
+        let mut spec = scattered_circle(37, 6, 3);
+        spec.leader_mode = LeaderMode::Velocity { velocity: Vec2::new(0.7, 0.1) };
+        spec.params.comm = Some(CommParameters {
+            loss: Some(LossModel::GilbertElliott { p_gb: 0.05, p_bg: 0.3, loss_good: 0.05, loss_bad: 0.7 }),
+            delay_min: 0,
+            delay_max: 5,
+            broadcast_hz: None,
+            range: Some(12.0),
+        });
+        spec.params.sensing = Some(SensingParameters { obstacle_sigma: 0.05, neighbour_sigma: 0.05, miss: 0.1 });
+        spec.params.actuation = Some(ActuationParameters { wheel_base: 0.5, max_wheel_speed: Some(0.8), lag: 0.2 });
+        let run = |width: Width| {
+            at_most(width, || {
+                let mut world = World::new(spec.clone()).unwrap();
+                let mut bits = Vec::new();
+                for t in 0..600 {
+                    if t == 100 {
+                        world.set_failure(2, Some(Failure::Drift)).unwrap();
+                        world.set_failure(5, Some(Failure::Silent)).unwrap();
+                    }
+                    world.step();
+                    let states = world.vehicles().iter().flat_map(|v| [v.x, v.y, v.theta, v.speed, v.omega]);
+                    bits.extend(states.map(f64::to_bits));
+                }
+                let totals = world.link_totals().unwrap();
+                (bits, totals.sent, totals.delivered, totals.mean_age.to_bits())
+            })
+        };
+        let widest = widest();
+        let want = run(widest);
+        let mut compared = 0;
+        for width in [Width::Plain, Width::Avx2, Width::Avx512].into_iter().filter(|w| *w < widest) {
+            assert!(run(width) == want, "{width:?} gave other bits than {widest:?}");
+            compared += 1;
+        }
+        // Every x86-64 CPU has a narrower width than its widest but the oldest.
+        assert!(compared > 0 || widest == Width::Plain, "nothing to compare {widest:?} with");
+    }
+}

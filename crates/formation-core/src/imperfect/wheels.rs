@@ -30,7 +30,26 @@ pub fn wheel_speeds(v: f64, omega: f64, wheel_base: f64) -> (f64, f64) {
 /// What the wheels make of the commanded `(v, omega)`, from the wheel
 /// speeds of `(v0, omega0)`.
 pub fn actuate(a: &ActuationParameters, dt: f64, from: (f64, f64), asked: (f64, f64)) -> (f64, f64) {
-    Drive::new(a, dt).command_one(from, asked)
+    Drive::new(a, dt, &mut LagShare::default()).command_one(from, asked)
+}
+
+/// The share of the way to its command a lagging wheel covers in a step,
+/// `1 - e^(-dt/τ)`, kept from step to step (libm's `exp_m1` costs as much
+/// as a dozen vehicles' wheels): worked out again when `dt` or `τ` change.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct LagShare {
+    dt: f64,
+    lag: f64,
+    share: f64,
+}
+
+impl LagShare {
+    fn of(&mut self, dt: f64, lag: f64) -> f64 {
+        if (dt.to_bits(), lag.to_bits()) != (self.dt.to_bits(), self.lag.to_bits()) {
+            *self = LagShare { dt, lag, share: -(-dt / lag).exp_m1() };
+        }
+        self.share
+    }
 }
 
 /// What every vehicle's wheels share in a step.
@@ -46,12 +65,12 @@ struct Drive {
 }
 
 impl Drive {
-    fn new(a: &ActuationParameters, dt: f64) -> Drive {
+    fn new(a: &ActuationParameters, dt: f64, share: &mut LagShare) -> Drive {
         Drive {
             wheel_base: a.wheel_base,
             max: a.max_wheel_speed.unwrap_or(f64::INFINITY),
             lagged: a.lag > 0.0,
-            share: if a.lag > 0.0 { -(-dt / a.lag).exp_m1() } else { 1.0 },
+            share: if a.lag > 0.0 { share.of(dt, a.lag) } else { 1.0 },
             dt,
         }
     }
@@ -96,16 +115,18 @@ impl Drive {
 /// more in the step, or whose heading would leave `(-2π, 2π)`, is
 /// marked in `again` (a scratch array of one byte a vehicle) and put
 /// alone through libm's sine and cosine.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn apply(
     a: &ActuationParameters,
     dt: f64,
     l: f64,
+    share: &mut LagShare,
     now: &Kinematics,
     next: &mut Kinematics,
     moving: &[u8],
     again: &mut [u8],
 ) {
-    let drive = Drive::new(a, dt);
+    let drive = Drive::new(a, dt, share);
     let n = moving.len();
     let any = on_widest(Pass { d: &drive, l, now: now.slice(0..n), next: next.slice_mut(0..n), moving, again });
     if !any {
@@ -312,7 +333,7 @@ mod tests {
         let mut again = vec![0; 6];
         let before = next.clone();
         // Vehicle 2 is held: its lane keeps the step's values among lanes that change.
-        apply(&a, dt, l, &now, &mut next, &[1, 1, 0, 1, 1, 1], &mut again);
+        apply(&a, dt, l, &mut LagShare::default(), &now, &mut next, &[1, 1, 0, 1, 1, 1], &mut again);
         assert_eq!(again, [0, 0, 0, 0, 0, 1]);
         let s = |k: &Kinematics, i: usize| {
             [

@@ -23,6 +23,8 @@ mod trig;
 
 pub(crate) use lanes::{Lane, F4};
 pub(crate) use step::{integrate, on_widest, Inputs, Kernel, StepConstants};
+#[cfg(test)]
+pub(crate) use step::{tests::at_most, widest, Width};
 pub(crate) use storage::{ForceArrays, ForcesMut, Kinematics, Lanes, LanesMut};
 pub(crate) use trig::{sin_cos, small_turn};
 

@@ -74,10 +74,12 @@ pub(crate) fn integrate(
     next: LanesMut,
     handed_back: &mut [u8],
 ) -> bool {
+    // The step stays with AVX2 where the CPU has more: compiled for
+    // AVX-512 it was slower (docs/performance.md).
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
+        if widest() >= Width::Avx2 {
+            // SAFETY: the CPU has AVX2, as `widest` found.
             return unsafe {
                 if c.whole {
                     integrate_avx2::<true>(c, now, inputs, forces, next, handed_back)
@@ -94,25 +96,63 @@ pub(crate) fn integrate(
     }
 }
 
-/// A loop written with [`Lane`]s for [`on_widest`] to compile twice.
+/// The widest vector instructions the CPU offers the lanes, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub(crate) enum Width {
+    /// What the build targets (SSE2 on x86-64).
+    Plain,
+    Avx2,
+    /// AVX-512 with its 64-bit products (DQ) and 256-bit forms (VL).
+    Avx512,
+}
+
+/// What this CPU has (at most the tests' cap, in a test).
+pub(crate) fn widest() -> Width {
+    #[cfg(target_arch = "x86_64")]
+    let found = if std::is_x86_feature_detected!("avx512f")
+        && std::is_x86_feature_detected!("avx512dq")
+        && std::is_x86_feature_detected!("avx512vl")
+        && std::is_x86_feature_detected!("avx512bw")
+    {
+        Width::Avx512
+    } else if std::is_x86_feature_detected!("avx2") {
+        Width::Avx2
+    } else {
+        Width::Plain
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let found = Width::Plain;
+    #[cfg(test)]
+    let found = found.min(tests::CAP.get());
+    found
+}
+
+/// A loop written with [`Lane`]s for [`on_widest`] to compile once a width.
 pub(crate) trait Kernel {
     type Out;
     /// The loop; its implementations are `#[inline(always)]`, so that it
-    /// is compiled into the AVX2 caller as AVX2 code.
+    /// is compiled into each width's caller as that width's code.
     fn run(self) -> Self::Out;
 }
 
-/// Runs `kernel` compiled for AVX2 when the CPU has it (chosen at run
-/// time, as the step is), else as built. Without fused multiply-adds
-/// either gives the same bits.
+/// Runs `kernel` compiled for the widest instructions the CPU has (chosen
+/// at run time, as the step is): AVX-512, AVX2, or as built. Without fused
+/// multiply-adds every width gives the same bits.
 pub(crate) fn on_widest<K: Kernel>(kernel: K) -> K::Out {
     #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
-            return unsafe { on_avx2(kernel) };
-        }
+    match widest() {
+        // SAFETY: the CPU has AVX-512 F, DQ, VL and BW, as `widest` found.
+        Width::Avx512 => return unsafe { on_avx512(kernel) },
+        // SAFETY: the CPU has AVX2, as `widest` found.
+        Width::Avx2 => return unsafe { on_avx2(kernel) },
+        Width::Plain => {}
     }
+    kernel.run()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq,avx512vl,avx512bw")]
+unsafe fn on_avx512<K: Kernel>(kernel: K) -> K::Out {
     kernel.run()
 }
 
@@ -394,5 +434,25 @@ fn lane_step<T: Lane>(x: T, y: T, th: T, p: T, w: T, c0: T, s0: T, ux: T, uy: T,
         hvx: speed * cos - omega * l * sin,
         hvy: speed * sin + omega * l * cos,
         again: T::not(fine),
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use std::cell::Cell;
+
+    use super::Width;
+
+    thread_local! {
+        /// The widest the lanes may go on this thread.
+        pub(super) static CAP: Cell<Width> = const { Cell::new(Width::Avx512) };
+    }
+
+    /// `f` run with the lanes at most `width` wide on this thread.
+    pub(crate) fn at_most<R>(width: Width, f: impl FnOnce() -> R) -> R {
+        let before = CAP.replace(width);
+        let out = f();
+        CAP.set(before);
+        out
     }
 }

@@ -85,6 +85,7 @@ impl Kinematics {
     }
 
     /// Each array's elements `range`, for one thread's share of a step.
+    #[inline]
     pub fn slice(&self, range: std::ops::Range<usize>) -> Lanes<'_> {
         fn r<'v>(v: &'v [f64], range: &std::ops::Range<usize>) -> &'v [f64] {
             &v[range.clone()]
@@ -107,6 +108,7 @@ impl Kinematics {
     }
 
     /// The same, to write.
+    #[inline]
     pub fn slice_mut(&mut self, range: std::ops::Range<usize>) -> LanesMut<'_> {
         let Kinematics { x, y, theta, speed, omega, cos, sin, hx, hy, hvx, hvy } = self;
         let r = range;

@@ -106,6 +106,8 @@ pub struct World {
     /// vectorised step handed back.
     next: Kinematics,
     handed_back: Vec<u8>,
+    /// The wheels' lag as a share of the way a step, kept between steps.
+    lag_share: crate::imperfect::wheels::LagShare,
     contact_tracker: ContactTracker,
     /// The pairs the push's pass found touching, and the contacts of the
     /// new state before they are compared with the active ones.
@@ -179,6 +181,7 @@ impl World {
             obstacles_dirty: false,
             push_dirty: false,
             handed_back: vec![0; n],
+            lag_share: Default::default(),
             next: Kinematics::zeros(n),
             parallel: None,
             contact_tracker: ContactTracker::default(),

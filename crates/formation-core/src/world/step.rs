@@ -48,7 +48,8 @@ impl World {
             let l = self.params.vehicle.handle_distance;
             // What the vectorised step handed back is done with: its
             // array is the wheels' scratch.
-            crate::imperfect::wheels::apply(a, dt, l, &self.now, &mut self.next, &self.ok, &mut self.handed_back);
+            let share = &mut self.lag_share;
+            crate::imperfect::wheels::apply(a, dt, l, share, &self.now, &mut self.next, &self.ok, &mut self.handed_back);
         }
         std::mem::swap(&mut self.now, &mut self.next);
 
