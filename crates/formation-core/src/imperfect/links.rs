@@ -74,6 +74,12 @@ const IS_DOWN: u8 = 1;
 /// There is no such link (a vehicle that does not follow the leader).
 const NO_LINK: u8 = 2;
 
+/// The lanes' pass over the messages ([`Decide`]) goes over a multiple of
+/// this many links, so that its vector loop (16 links an iteration with
+/// AVX-512) takes them all: LLVM compiles the scalar rest with branches
+/// on the draws, which a small world's links spent most of their time in.
+const PAD: usize = 16;
+
 /// A formation message that arrived and was kept: its link and delay.
 #[derive(Debug, Clone, Copy, Default)]
 struct Kept {
@@ -113,6 +119,8 @@ pub(crate) struct Links {
     /// Whether each vehicle has a link from the leader.
     follows: Vec<bool>,
     /// Whether each link sends at this broadcast ([`SENDS`] and others).
+    /// This and the arrays of [`Decide`] are padded to a multiple of
+    /// [`PAD`] with links that do not exist.
     go: Vec<u8>,
     /// What each link's receiver holds.
     held: Vec<Held>,
@@ -188,6 +196,9 @@ impl Links {
         let follows: Vec<bool> = formation.leader_offset.iter().map(Option::is_some).collect();
         let counted = (l + follows.iter().filter(|f| **f).count()) as u64;
         let rows = comm.delay_max as usize + 1;
+        let padded = total.next_multiple_of(PAD);
+        let mut go = vec![SENDS; padded];
+        go[total..].fill(NO_LINK);
         Links {
             counted,
             sent_sum: counted * tick,
@@ -198,13 +209,13 @@ impl Links {
             receiver,
             sender,
             follows,
-            go: vec![SENDS; total],
+            go,
             held,
-            state: vec![UP; total],
-            bad: vec![0; total],
-            bad_next: vec![0; total],
-            entry: vec![0; total],
-            delay: vec![0; total],
+            state: vec![UP; padded],
+            bad: vec![0; padded],
+            bad_next: vec![0; padded],
+            entry: vec![0; padded],
+            delay: vec![0; padded],
             arriving: vec![0; rows * total + 1],
             past: vec![Vec2::zeros(); rows * (n + 1)],
             kept: vec![Kept::default(); l + 1],
@@ -313,7 +324,7 @@ impl Links {
     /// Each message of this broadcast lost, or on its way with its delay
     /// (see [`Decide`]), then put in its entry.
     fn send(&mut self, tick: u64) {
-        let total = self.go.len();
+        let total = self.held.len();
         let (sent, delivered) = on_widest(Decide {
             key: self.loss_key,
             tick,
@@ -344,7 +355,7 @@ impl Links {
     /// reorder messages), its value the position it was sent from (plus
     /// its noise), read from the row of the tick it was sent at.
     fn deliver(&mut self, tick: u64, leader: Vec2, formation: &Formation) {
-        let (total, l) = (self.go.len(), self.formation_links());
+        let (total, l) = (self.held.len(), self.formation_links());
         let stride = total - l + 1;
         let (row, rows) = (self.row, self.rows);
         // The row of `past` of a message `delay` steps old.
