@@ -547,7 +547,7 @@ mod tests {
             ..CommParameters::default()
         };
         let mut links = Links::new(0, Some(comm), None, 9, &formation, &now, Vec2::zeros());
-        let total = links.state.len();
+        let total = links.held.len();
         // (arrives at, link, sent at, value)
         let mut list: Vec<(u64, usize, u64, Vec2)> = Vec::new();
         let mut want: Vec<(u64, Vec2)> = links.held[..total].iter().map(|h| (h.sent, Vec2::new(h.x, h.y))).collect();
@@ -560,7 +560,7 @@ mod tests {
             }
             let leader = Vec2::new(tick as f64, 1.0);
             links.exchange(tick, tick as f64, 1.0, &now, leader, &formation, &silent);
-            for (k, state) in links.state.iter().enumerate() {
+            for (k, state) in links.state[..total].iter().enumerate() {
                 sent += 1;
                 if *state == UP {
                     not_lost += 1;
