@@ -342,7 +342,8 @@ impl Links {
             state: &mut self.state,
         });
         std::mem::swap(&mut self.bad, &mut self.bad_next);
-        for (&e, &d) in self.entry.iter().zip(&self.delay) {
+        // The real links' messages: the padding's go nowhere anyway.
+        for (&e, &d) in self.entry[..total].iter().zip(&self.delay) {
             // At most MAX_DELAY_STEPS: fits a byte.
             self.arriving[e as usize] = d as u8 + 1;
         }
