@@ -116,8 +116,9 @@ pub(crate) struct Links {
     /// Formation links: their receiver and sender.
     receiver: Vec<u32>,
     sender: Vec<u32>,
-    /// Whether each vehicle has a link from the leader.
-    follows: Vec<bool>,
+    /// Each vehicle's link from the leader as it goes when the vehicle is
+    /// not silent: [`SENDS`], or [`NO_LINK`] for one that does not follow.
+    lead_go: Vec<u8>,
     /// Whether each link sends at this broadcast ([`SENDS`] and others).
     /// This and the arrays of [`Decide`] are padded to a multiple of
     /// [`PAD`] with links that do not exist.
@@ -193,8 +194,8 @@ impl Links {
         let mut held: Vec<Held> =
             sender.iter().map(|&j| Held { x: now.hx[j as usize], y: now.hy[j as usize], sent: tick }).collect();
         held.resize(total, Held { x: leader.x, y: leader.y, sent: tick });
-        let follows: Vec<bool> = formation.leader_offset.iter().map(Option::is_some).collect();
-        let counted = (l + follows.iter().filter(|f| **f).count()) as u64;
+        let lead_go: Vec<u8> = formation.leader_offset.iter().map(|d| if d.is_some() { SENDS } else { NO_LINK }).collect();
+        let counted = (l + lead_go.iter().filter(|g| **g == SENDS).count()) as u64;
         let rows = comm.delay_max as usize + 1;
         let padded = total.next_multiple_of(PAD);
         let mut go = vec![SENDS; padded];
@@ -208,7 +209,7 @@ impl Links {
             noise_key: draws::Key::new(seed, Purpose::Noise),
             receiver,
             sender,
-            follows,
+            lead_go,
             go,
             held,
             state: vec![UP; padded],
@@ -223,7 +224,7 @@ impl Links {
             rows,
             next_broadcast: 0.0,
             exchanged: tick,
-            row: 0,
+            row: (tick % rows as u64) as usize,
             sent_total: 0,
             delivered_total: 0,
             age_sum: 0,
@@ -270,10 +271,16 @@ impl Links {
         now: &Kinematics,
         leader: Vec2,
         formation: &Formation,
-        silent: &[bool],
+        silent: Option<&[bool]>,
     ) {
-        // The row of this tick: one division a step, not one a message.
-        self.row = (tick % self.rows as u64) as usize;
+        // The row of this tick: the next after the last exchange's, or one
+        // division (after a jump in ticks).
+        self.row = if tick == self.exchanged + 1 {
+            let next = self.row + 1;
+            select_unpredictable(next == self.rows, 0, next)
+        } else {
+            (tick % self.rows as u64) as usize
+        };
         if time + 1e-9 * dt >= self.next_broadcast {
             let period = self.comm.broadcast_hz.map_or(dt, |hz| (1.0 / hz).max(dt));
             self.next_broadcast = (self.next_broadcast + period).max(time + period - 1e-9 * dt);
@@ -295,29 +302,27 @@ impl Links {
 
     /// Whether each link sends: a formation link unless it is out of range
     /// or an end is silent; a leader link to each vehicle that follows the
-    /// leader and is not silent.
-    fn address(&mut self, now: &Kinematics, silent: &[bool]) {
+    /// leader and is not silent. `silent`: each vehicle's radio, when any
+    /// is off.
+    fn address(&mut self, now: &Kinematics, silent: Option<&[bool]>) {
         let range2 = self.comm.range.map_or(f64::INFINITY, |r| r * r);
-        let l = self.formation_links();
+        let (l, n) = (self.formation_links(), self.lead_go.len());
         let (formation, lead) = self.go.split_at_mut(l);
+        let lead = &mut lead[..n];
         let (receiver, sender) = (&self.receiver[..], &self.sender[..]);
         on_widest(InRange { hx: &now.hx, hy: &now.hy, receiver, sender, range2, go: formation });
+        let Some(silent) = silent else {
+            lead.copy_from_slice(&self.lead_go);
+            return;
+        };
         // The silent, rare, after the range, so that its lanes need no byte lookups.
-        if silent.contains(&true) {
-            for ((g, &i), &j) in formation.iter_mut().zip(receiver).zip(sender) {
-                if silent[i as usize] | silent[j as usize] {
-                    *g = IS_DOWN;
-                }
+        for ((g, &i), &j) in formation.iter_mut().zip(receiver).zip(sender) {
+            if silent[i as usize] | silent[j as usize] {
+                *g = IS_DOWN;
             }
         }
-        for ((g, &quiet), &follows) in lead.iter_mut().zip(silent).zip(&self.follows) {
-            *g = if !follows {
-                NO_LINK
-            } else if quiet {
-                IS_DOWN
-            } else {
-                SENDS
-            };
+        for ((g, &quiet), &go) in lead.iter_mut().zip(silent).zip(&self.lead_go) {
+            *g = if quiet && go == SENDS { IS_DOWN } else { go };
         }
     }
 
@@ -365,8 +370,9 @@ impl Links {
         let (links, lead) = self.held.split_at_mut(l);
         // Formation links: which keep their arrival, listed with no branch.
         let (mut count, mut newer) = (0, 0u64);
-        for (k, (&e, h)) in arriving.iter().zip(links.iter_mut()).enumerate() {
-            let (keep, delay, sent) = keeps(tick, e, h.sent);
+        // Each entry read is emptied for the row's next use.
+        for (k, (e, h)) in arriving.iter_mut().zip(links.iter_mut()).enumerate() {
+            let (keep, delay, sent) = keeps(tick, std::mem::take(e), h.sent);
             newer += sent.wrapping_sub(h.sent) & keep;
             h.sent = (sent & keep) | (h.sent & !keep);
             self.kept[count] = Kept { link: k as u32, delay: delay as u32 };
@@ -389,9 +395,9 @@ impl Links {
             *at = self.past[sent_row(d) * stride + stride - 1];
         }
         let lead_at = &self.lead_at[..];
-        let lead_links = arriving[l..].iter().zip(lead).zip(&formation.leader_offset);
-        for (((&e, h), d), (dx, dy)) in lead_links.zip(self.lead_dx.iter_mut().zip(self.lead_dy.iter_mut())) {
-            let (keep, delay, sent) = keeps(tick, e, h.sent);
+        let lead_links = arriving[l..].iter_mut().zip(lead).zip(&formation.leader_offset);
+        for (((e, h), d), (dx, dy)) in lead_links.zip(self.lead_dx.iter_mut().zip(self.lead_dy.iter_mut())) {
+            let (keep, delay, sent) = keeps(tick, std::mem::take(e), h.sent);
             let from = lead_at[delay];
             newer += sent.wrapping_sub(h.sent) & keep;
             *h =
@@ -399,7 +405,6 @@ impl Links {
             let d = d.unwrap_or_else(Vec2::zeros);
             (*dx, *dy) = (d.x + leader.x - h.x, d.y + leader.y - h.y);
         }
-        arriving.fill(0);
         self.sent_sum += newer;
     }
 
@@ -413,7 +418,7 @@ impl Links {
             + self.entry.capacity() * 8
             + self.delay.capacity() * 8
             + (self.receiver.capacity() + self.sender.capacity()) * 4
-            + self.follows.capacity()
+            + self.lead_go.capacity()
             + (self.lead_dx.capacity() + self.lead_dy.capacity()) * 8
             + self.arriving.capacity()
             + self.past.capacity() * size_of::<Vec2>()
@@ -552,7 +557,6 @@ mod tests {
         // (arrives at, link, sent at, value)
         let mut list: Vec<(u64, usize, u64, Vec2)> = Vec::new();
         let mut want: Vec<(u64, Vec2)> = links.held[..total].iter().map(|h| (h.sent, Vec2::new(h.x, h.y))).collect();
-        let silent = vec![false; n];
         let (mut sent, mut not_lost, mut delivered, mut stale, mut shared) = (0, 0, 0, 0, 0);
         for tick in 0..400u64 {
             for i in 0..n {
@@ -560,7 +564,7 @@ mod tests {
                 now.set(i, VehicleState { x, y: -x, theta: 0.0, speed: 0.0, omega: 0.0 }, 1.0, 0.0, 0.0);
             }
             let leader = Vec2::new(tick as f64, 1.0);
-            links.exchange(tick, tick as f64, 1.0, &now, leader, &formation, &silent);
+            links.exchange(tick, tick as f64, 1.0, &now, leader, &formation, None);
             for (k, state) in links.state[..total].iter().enumerate() {
                 sent += 1;
                 if *state == UP {

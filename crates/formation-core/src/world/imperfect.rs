@@ -16,8 +16,9 @@ use crate::vehicle::VehicleState;
 pub(super) struct Failures {
     /// Each vehicle's, if any.
     pub now: Vec<Option<Failure>>,
-    /// Whether each vehicle's radio is off.
+    /// Whether each vehicle's radio is off, and how many are.
     pub silent: Vec<bool>,
+    pub silent_count: usize,
     /// The schedule: `(sim time, vehicle, failure or recovery)`, by time,
     /// and the first entry not yet due.
     pub schedule: Vec<(f64, usize, Option<Failure>)>,
@@ -84,7 +85,7 @@ impl Failures {
         }
         // By time, and in the spec's order at the same time.
         schedule.sort_by(|a, b| a.0.total_cmp(&b.0));
-        Failures { now: vec![None; n], silent: vec![false; n], schedule, due: 0 }
+        Failures { now: vec![None; n], silent: vec![false; n], silent_count: 0, schedule, due: 0 }
     }
 }
 
@@ -94,7 +95,7 @@ impl World {
     fn needs_links(&self) -> bool {
         self.params.comm.is_some()
             || self.params.sensing.is_some_and(|s| s.neighbour_sigma > 0.0)
-            || self.failures.silent.contains(&true)
+            || self.failures.silent_count > 0
     }
 
     /// Starts the links afresh (each holding the true value now), or ends
@@ -213,6 +214,7 @@ impl World {
         let silent = failure == Some(Failure::Silent);
         if self.failures.silent[i] != silent {
             self.failures.silent[i] = silent;
+            self.failures.silent_count = self.failures.silent_count + usize::from(silent) - usize::from(!silent);
             if self.links.is_none() || !self.needs_links() {
                 self.renew_links();
             }

@@ -25,7 +25,8 @@ impl World {
         }
         if let Some(links) = &mut self.links {
             let leader = self.leader.position();
-            links.exchange(self.tick, self.time, dt, &self.now, leader, &self.formation, &self.failures.silent);
+            let silent = (self.failures.silent_count > 0).then_some(&self.failures.silent[..]);
+            links.exchange(self.tick, self.time, dt, &self.now, leader, &self.formation, silent);
         }
         if self.obstacles_dirty {
             self.sense_obstacles();
