@@ -107,7 +107,7 @@ pub(crate) enum Width {
 }
 
 /// What this CPU has (at most the tests' cap, in a test).
-#[inline]
+#[inline(always)]
 pub(crate) fn widest() -> Width {
     #[cfg(target_arch = "x86_64")]
     let found = if std::is_x86_feature_detected!("avx512f")
