@@ -194,7 +194,8 @@ impl Links {
         let mut held: Vec<Held> =
             sender.iter().map(|&j| Held { x: now.hx[j as usize], y: now.hy[j as usize], sent: tick }).collect();
         held.resize(total, Held { x: leader.x, y: leader.y, sent: tick });
-        let lead_go: Vec<u8> = formation.leader_offset.iter().map(|d| if d.is_some() { SENDS } else { NO_LINK }).collect();
+        let lead_go: Vec<u8> =
+            formation.leader_offset.iter().map(|d| if d.is_some() { SENDS } else { NO_LINK }).collect();
         let counted = (l + lead_go.iter().filter(|g| **g == SENDS).count()) as u64;
         let rows = comm.delay_max as usize + 1;
         let padded = total.next_multiple_of(PAD);

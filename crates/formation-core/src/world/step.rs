@@ -5,6 +5,7 @@
 use crate::formation::Formation;
 use crate::geometry::Vec2;
 use crate::imperfect::links::Held;
+use crate::imperfect::wheels;
 use crate::kinematics::{self, sin_cos, ForcesMut, Inputs, Kinematics, LanesMut, StepConstants};
 use crate::leader::LeaderEvent;
 use crate::metrics::{ContactEvent, ContactKind, FaultReason, SimEvent};
@@ -49,8 +50,8 @@ impl World {
             let l = self.params.vehicle.handle_distance;
             // What the vectorised step handed back is done with: its
             // array is the wheels' scratch.
-            let share = &mut self.lag_share;
-            crate::imperfect::wheels::apply(a, dt, l, share, &self.now, &mut self.next, &self.ok, &mut self.handed_back);
+            let (share, scratch) = (&mut self.lag_share, &mut self.handed_back);
+            wheels::apply(a, dt, l, share, &self.now, &mut self.next, &self.ok, scratch);
         }
         std::mem::swap(&mut self.now, &mut self.next);
 
