@@ -114,7 +114,10 @@ impl Drive {
 /// CPU has it), as the step itself is. A vehicle that turns 1 rad or
 /// more in the step, or whose heading would leave `(-2π, 2π)`, is
 /// marked in `again` (a scratch array of one byte a vehicle) and put
-/// alone through libm's sine and cosine.
+/// alone through the same sine and cosine with the angles wrapped first
+/// (the step's own, not libm's, whose results may differ from one CPU to
+/// another, so that the new heading's cosine and sine are `sin_cos` of
+/// it on every path, as the step's are).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn apply(
     a: &ActuationParameters,
@@ -138,10 +141,10 @@ pub(crate) fn apply(
         let (x, y, theta0) = (now.x[i], now.y[i], now.theta[i]);
         let (vm, wm) = (0.5 * (now.speed[i] + v), 0.5 * (now.omega[i] + omega));
         let (turn, h) = (wm * dt, 0.5 * wm * dt);
-        let (sh, ch) = (theta0 + h).sin_cos();
-        let chord = if h == 0.0 { vm * dt } else { vm * dt * h.sin() / h };
+        let (sh, ch) = sin_cos(wrap_angle(theta0 + h));
+        let chord = if h == 0.0 { vm * dt } else { vm * dt * sin_cos(wrap_angle(h)).0 / h };
         let theta = wrap_angle(theta0 + turn);
-        let (s1, c1) = theta.sin_cos();
+        let (s1, c1) = sin_cos(theta);
         next.set(i, VehicleState { x: x + chord * ch, y: y + chord * sh, theta, speed: v, omega }, c1, s1, l);
     }
 }
@@ -187,7 +190,7 @@ impl Pass<'_> {
 }
 
 /// The wheels of the vehicle (or four) at `i`, as [`actuate`] and the
-/// arc say; returns whether any is left for libm.
+/// arc say; returns whether any is left to the scalar path.
 #[inline(always)]
 fn wheels_at<T: Lane, const LAGGED: bool>(
     d: &Drive,
@@ -314,9 +317,10 @@ mod tests {
 
     /// Five vehicles, the fifth a copy of the first: four go through the
     /// lanes, the fifth alone, and both come out the same bits; a sixth
-    /// turns too far for the lanes and is put through libm.
+    /// turns too far for the lanes and is put through the scalar path,
+    /// its heading's cosine and sine `sin_cos` of it, as everywhere.
     #[test]
-    fn lanes_and_the_scalar_path_agree_to_the_bit_and_large_turns_go_to_libm() {
+    fn lanes_and_the_scalar_path_agree_to_the_bit_and_large_turns_go_alone() {
         let a = ActuationParameters { wheel_base: 0.5, max_wheel_speed: Some(1.0), lag: 0.3 };
         let (dt, l) = (0.1, 0.2);
         let mut now = Kinematics::zeros(6);
@@ -349,6 +353,30 @@ mod tests {
         let (lw, rw) = wheel_speeds(v, w, 0.5);
         assert!(lw.abs().max(rw.abs()) <= 1.0 + 1e-12 && w.abs() > 3.0, "{v} {w}");
         assert!((next.theta[5] - wrap_angle(0.5 * (30.0 + w) * dt)).abs() < 1e-15);
+    }
+
+    /// Vehicles spinning too fast for the lanes, at many headings: each new
+    /// heading's cosine and sine are `sin_cos` of it to the bit, as the
+    /// step's and a world's start's are (libm's differ from it by an ulp
+    /// at some angles).
+    #[test]
+    fn the_scalar_path_keeps_each_heading_s_cosine_and_sine_as_sin_cos_gives_them() {
+        let a = ActuationParameters { wheel_base: 0.5, max_wheel_speed: None, lag: 0.3 };
+        let (dt, l, n) = (0.1, 0.2, 400);
+        let (mut now, mut next) = (Kinematics::zeros(n), Kinematics::zeros(n));
+        for i in 0..n {
+            let theta = -3.1 + 6.2 * i as f64 / n as f64;
+            let (s, c) = sin_cos(theta);
+            now.set(i, VehicleState { x: 0.0, y: 0.0, theta, speed: 0.5, omega: 25.0 + i as f64 * 0.01 }, c, s, l);
+            next.set(i, VehicleState { x: 0.0, y: 0.0, theta, speed: 0.5, omega: 26.0 }, c, s, l);
+        }
+        let mut again = vec![0; n];
+        apply(&a, dt, l, &mut LagShare::default(), &now, &mut next, &vec![1; n], &mut again);
+        assert!(again.iter().all(|&m| m == 1), "every vehicle went to the scalar path");
+        for i in 0..n {
+            let (s, c) = sin_cos(next.theta[i]);
+            assert_eq!([next.sin[i], next.cos[i]].map(f64::to_bits), [s, c].map(f64::to_bits), "vehicle {i}");
+        }
     }
 
     #[test]
