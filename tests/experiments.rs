@@ -223,7 +223,7 @@ async fn a_running_experiment_is_cancelled_then_removed_and_the_count_of_them_is
     let mut cfg = test_config();
     cfg.limits.max_experiments_running = 1;
     let srv = TestServer::start(cfg).await;
-    let long = json!({ "base": { "preset": "paper-fig10-passage" }, "seeds": 400, "until": 300 });
+    let long = long_experiment();
     let (status, info) = srv.call("POST", "/v1/experiments", Some(long.clone())).await;
     assert_eq!(status, 201, "{info}");
     let id = info["id"].as_u64().unwrap();
@@ -233,12 +233,22 @@ async fn a_running_experiment_is_cancelled_then_removed_and_the_count_of_them_is
     assert_eq!(status, 202, "{cancelled}");
     let info = finished(&srv, id).await;
     assert_eq!(info["status"], "cancelled", "{info}");
-    assert!(info["runs_done"].as_u64().unwrap() < 400);
+    assert!(info["runs_done"].as_u64().unwrap() < LONG_RUNS);
     let rows = srv.get(&format!("/v1/experiments/{id}/results")).await;
     assert_eq!(rows["runs"].as_array().unwrap().len() as u64, info["runs_done"].as_u64().unwrap());
     assert_eq!(srv.call("DELETE", &format!("/v1/experiments/{id}"), None).await.0, 204);
     assert_eq!(srv.call("GET", &format!("/v1/experiments/{id}"), None).await.0, 404);
     assert_eq!(srv.call("DELETE", &format!("/v1/experiments/{id}"), None).await.0, 404);
+}
+
+/// The runs of [`long_experiment`].
+const LONG_RUNS: u64 = 20_000;
+
+/// An experiment that runs for minutes on two cores of any machine we
+/// have seen (400 runs of it took 1.7 s on the fastest, a Zen 4), for
+/// the tests that look at one while it runs and cancel it.
+fn long_experiment() -> Value {
+    json!({ "base": { "preset": "paper-fig10-passage" }, "seeds": LONG_RUNS, "until": 300 })
 }
 
 /// The nice value of this process's threads whose name starts with `prefix`.
@@ -264,7 +274,7 @@ fn nice_of_threads(prefix: &str) -> Vec<i64> {
 async fn experiment_threads_run_below_the_paced_sessions() {
     let srv = TestServer::start(test_config()).await;
     let sid = srv.create(json!({ "preset": "paper-fig10-passage", "rate_hz": 50, "record": false })).await;
-    let long = json!({ "base": { "preset": "paper-fig10-passage" }, "seeds": 400, "until": 300 });
+    let long = long_experiment();
     let (status, info) = srv.call("POST", "/v1/experiments", Some(long)).await;
     assert_eq!(status, 201, "{info}");
     let id = info["id"].as_u64().unwrap();
