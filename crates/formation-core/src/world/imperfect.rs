@@ -214,7 +214,11 @@ impl World {
         let silent = failure == Some(Failure::Silent);
         if self.failures.silent[i] != silent {
             self.failures.silent[i] = silent;
-            self.failures.silent_count = self.failures.silent_count + usize::from(silent) - usize::from(!silent);
+            if silent {
+                self.failures.silent_count += 1;
+            } else {
+                self.failures.silent_count -= 1;
+            }
             if self.links.is_none() || !self.needs_links() {
                 self.renew_links();
             }
