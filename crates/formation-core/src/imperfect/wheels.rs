@@ -130,8 +130,7 @@ pub(crate) fn apply(
     again: &mut [u8],
 ) {
     let drive = Drive::new(a, dt, share);
-    let n = moving.len();
-    let any = on_widest(Pass { d: &drive, l, now: now.slice(0..n), next: next.slice_mut(0..n), moving, again });
+    let any = on_widest(Pass { d: &drive, l, now, next: &mut *next, moving, again });
     if !any {
         return;
     }
@@ -149,13 +148,15 @@ pub(crate) fn apply(
     }
 }
 
-/// The lanes' pass over every vehicle.
+/// The lanes' pass over every vehicle. It holds the states whole and
+/// takes their slices inside, so that what is passed into each width's
+/// code is small enough not to be copied with a `memcpy`.
 struct Pass<'a> {
     d: &'a Drive,
     /// The handle distance.
     l: f64,
-    now: Lanes<'a>,
-    next: LanesMut<'a>,
+    now: &'a Kinematics,
+    next: &'a mut Kinematics,
     moving: &'a [u8],
     again: &'a mut [u8],
 }
@@ -175,15 +176,16 @@ impl Kernel for Pass<'_> {
 
 impl Pass<'_> {
     #[inline(always)]
-    fn every<const LAGGED: bool>(mut self) -> bool {
+    fn every<const LAGGED: bool>(self) -> bool {
         let n = self.moving.len();
+        let (now, mut next) = (self.now.slice(0..n), self.next.slice_mut(0..n));
         let four = n - n % 4;
         let mut any = false;
         for i in (0..four).step_by(4) {
-            any |= wheels_at::<F4, LAGGED>(self.d, self.l, &self.now, &mut self.next, self.moving, self.again, i);
+            any |= wheels_at::<F4, LAGGED>(self.d, self.l, &now, &mut next, self.moving, self.again, i);
         }
         for i in four..n {
-            any |= wheels_at::<f64, LAGGED>(self.d, self.l, &self.now, &mut self.next, self.moving, self.again, i);
+            any |= wheels_at::<f64, LAGGED>(self.d, self.l, &now, &mut next, self.moving, self.again, i);
         }
         any
     }
