@@ -85,7 +85,7 @@ impl Kinematics {
     }
 
     /// Each array's elements `range`, for one thread's share of a step.
-    #[inline]
+    #[inline(always)]
     pub fn slice(&self, range: std::ops::Range<usize>) -> Lanes<'_> {
         fn r<'v>(v: &'v [f64], range: &std::ops::Range<usize>) -> &'v [f64] {
             &v[range.clone()]
@@ -108,7 +108,7 @@ impl Kinematics {
     }
 
     /// The same, to write.
-    #[inline]
+    #[inline(always)]
     pub fn slice_mut(&mut self, range: std::ops::Range<usize>) -> LanesMut<'_> {
         let Kinematics { x, y, theta, speed, omega, cos, sin, hx, hy, hvx, hvy } = self;
         let r = range;
