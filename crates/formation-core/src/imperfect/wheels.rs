@@ -181,14 +181,49 @@ impl Pass<'_> {
         let (now, mut next) = (self.now.slice(0..n), self.next.slice_mut(0..n));
         let four = n - n % 4;
         let mut any = false;
-        for i in (0..four).step_by(4) {
-            any |= wheels_at::<F4, LAGGED>(self.d, self.l, &now, &mut next, self.moving, self.again, i);
+        // Each group's turn a group ahead of its arc, so that two
+        // independent chains of operations are in flight at once.
+        if four > 0 {
+            let (d, l) = (self.d, self.l);
+            let mut turn = turn_at::<F4, LAGGED>(d, &now, &next, 0);
+            for i in (4..four).step_by(4) {
+                let ahead = turn_at::<F4, LAGGED>(d, &now, &next, i);
+                any |= arc_at::<F4, LAGGED>(d, l, &now, &mut next, self.moving, self.again, i - 4, turn);
+                turn = ahead;
+            }
+            any |= arc_at::<F4, LAGGED>(d, l, &now, &mut next, self.moving, self.again, four - 4, turn);
         }
         for i in four..n {
             any |= wheels_at::<f64, LAGGED>(self.d, self.l, &now, &mut next, self.moving, self.again, i);
         }
         any
     }
+}
+
+/// The first half of the wheels of a vehicle (or four): the command, and
+/// the turn of the mean velocity.
+#[derive(Clone, Copy)]
+struct Turn<T: Lane> {
+    v: T,
+    omega: T,
+    /// What the step asked.
+    av: T,
+    aw: T,
+    /// The mean speed and the turn over the step.
+    vm: T,
+    turn: T,
+    changed: T::Mask,
+}
+
+/// The first half of the wheels of the vehicle (or four) at `i`.
+#[inline(always)]
+fn turn_at<T: Lane, const LAGGED: bool>(d: &Drive, now: &Lanes, next: &LanesMut, i: usize) -> Turn<T> {
+    let ld = |v: &[f64]| T::load(v, i);
+    let (v0, w0, av, aw) = (ld(now.speed), ld(now.omega), ld(next.speed), ld(next.omega));
+    let (v, omega, changed) = d.command::<T, LAGGED>((v0, w0), (av, aw));
+    // 4: the arc of the mean velocity.
+    let (vm, wm) = ((v0 + v) * 0.5, (w0 + omega) * 0.5);
+    Turn { v, omega, av, aw, vm, turn: wm * d.dt, changed }
 }
 
 /// The wheels of the vehicle (or four) at `i`, as [`actuate`] and the
@@ -203,12 +238,24 @@ fn wheels_at<T: Lane, const LAGGED: bool>(
     again: &mut [u8],
     i: usize,
 ) -> bool {
+    let turn = turn_at::<T, LAGGED>(d, now, next, i);
+    arc_at::<T, LAGGED>(d, l, now, next, moving, again, i, turn)
+}
+
+/// The second half: the arc, the new heading, and what is stored.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn arc_at<T: Lane, const LAGGED: bool>(
+    d: &Drive,
+    l: f64,
+    now: &Lanes,
+    next: &mut LanesMut,
+    moving: &[u8],
+    again: &mut [u8],
+    i: usize,
+    Turn { v, omega, av, aw, vm, turn, changed }: Turn<T>,
+) -> bool {
     let ld = |v: &[f64]| T::load(v, i);
-    let (v0, w0, av, aw) = (ld(now.speed), ld(now.omega), ld(next.speed), ld(next.omega));
-    let (v, omega, changed) = d.command::<T, LAGGED>((v0, w0), (av, aw));
-    // 4: the arc of the mean velocity.
-    let (vm, wm) = ((v0 + v) * 0.5, (w0 + omega) * 0.5);
-    let turn = wm * d.dt;
     let (dx, dy, fits) = arc(ld(now.cos), ld(now.sin), vm * d.dt, turn);
     let a = ld(now.theta) + turn;
     let pi = T::splat(PI);
