@@ -194,7 +194,8 @@ impl Pass<'_> {
             any |= arc_at::<F4, LAGGED>(d, l, &now, &mut next, self.moving, self.again, four - 4, turn);
         }
         for i in four..n {
-            any |= wheels_at::<f64, LAGGED>(self.d, self.l, &now, &mut next, self.moving, self.again, i);
+            let turn = turn_at::<f64, LAGGED>(self.d, &now, &next, i);
+            any |= arc_at::<f64, LAGGED>(self.d, self.l, &now, &mut next, self.moving, self.again, i, turn);
         }
         any
     }
@@ -226,23 +227,9 @@ fn turn_at<T: Lane, const LAGGED: bool>(d: &Drive, now: &Lanes, next: &LanesMut,
     Turn { v, omega, av, aw, vm, turn: wm * d.dt, changed }
 }
 
-/// The wheels of the vehicle (or four) at `i`, as [`actuate`] and the
-/// arc say; returns whether any is left to the scalar path.
-#[inline(always)]
-fn wheels_at<T: Lane, const LAGGED: bool>(
-    d: &Drive,
-    l: f64,
-    now: &Lanes,
-    next: &mut LanesMut,
-    moving: &[u8],
-    again: &mut [u8],
-    i: usize,
-) -> bool {
-    let turn = turn_at::<T, LAGGED>(d, now, next, i);
-    arc_at::<T, LAGGED>(d, l, now, next, moving, again, i, turn)
-}
-
-/// The second half: the arc, the new heading, and what is stored.
+/// The second half of the wheels of the vehicle (or four) at `i`, as
+/// [`actuate`] and the arc say: the arc, the new heading, and what is
+/// stored; returns whether any is left to the scalar path.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn arc_at<T: Lane, const LAGGED: bool>(
