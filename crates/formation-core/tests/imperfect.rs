@@ -192,6 +192,22 @@ fn a_silent_vehicles_neighbours_hold_its_last_position() {
 }
 
 #[test]
+fn a_vehicle_commanded_silent_has_its_links_down_before_the_next_step() {
+    let mut s = spec("paper-fig8b-triangle");
+    s.params.comm = Some(CommParameters { loss: Some(LossModel::Bernoulli { p: 0.3 }), ..CommParameters::default() });
+    let mut world = run(World::new(s).unwrap(), 50);
+    let ends = |w: &World| -> Vec<LinkState> {
+        w.links().unwrap().filter(|l| l.sender == Some(1) || l.receiver == 1).map(|l| l.state).collect()
+    };
+    assert!(ends(&world).contains(&LinkState::Up), "none of vehicle 1's links was up: the test sees nothing");
+    world.set_failure(1, Some(Failure::Silent)).unwrap();
+    let now = ends(&world);
+    assert!(!now.is_empty() && now.iter().all(|s| *s == LinkState::Down), "{now:?}");
+    // And the others are as the last broadcast left them.
+    assert!(world.links().unwrap().any(|l| l.state == LinkState::Up), "every link went down");
+}
+
+#[test]
 fn a_stopped_vehicle_stays_put_and_a_drifting_one_keeps_its_speed_and_turn() {
     let mut world = run(World::new(spec("paper-fig10-passage")).unwrap(), 300);
     world.set_failure(1, Some(Failure::Stop)).unwrap();

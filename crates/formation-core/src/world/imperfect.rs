@@ -245,7 +245,9 @@ impl World {
     }
 
     /// Every link, when links are modelled: each vehicle's from its
-    /// neighbours in formation order, then each leader link.
+    /// neighbours in formation order, then each leader link. A link with
+    /// a silent end is down from the moment it goes silent, before the
+    /// next broadcast finds it so.
     pub fn links(&self) -> Option<impl Iterator<Item = LinkView> + '_> {
         let links = self.links.as_ref()?;
         let f = &self.formation;
@@ -257,6 +259,8 @@ impl World {
         Some(formation.enumerate().map(|(k, (i, j))| (k, i, j)).chain(leader.map(move |(i, j)| (l + i, i, j))).map(
             move |(k, receiver, sender)| {
                 let (age, state, heard) = ages[k];
+                let quiet = |i: usize| self.failures.silent[i];
+                let state = if quiet(receiver) || sender.is_some_and(quiet) { LinkState::Down } else { state };
                 LinkView { receiver, sender, age, state, heard }
             },
         ))
