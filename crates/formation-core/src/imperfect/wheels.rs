@@ -179,12 +179,12 @@ impl Pass<'_> {
     fn every<const LAGGED: bool>(self) -> bool {
         let n = self.moving.len();
         let (now, mut next) = (self.now.slice(0..n), self.next.slice_mut(0..n));
+        let (d, l) = (self.d, self.l);
         let four = n - n % 4;
         let mut any = false;
         // Each group's turn a group ahead of its arc, so that two
         // independent chains of operations are in flight at once.
         if four > 0 {
-            let (d, l) = (self.d, self.l);
             let mut turn = turn_at::<F4, LAGGED>(d, &now, &next, 0);
             for i in (4..four).step_by(4) {
                 let ahead = turn_at::<F4, LAGGED>(d, &now, &next, i);
@@ -194,8 +194,8 @@ impl Pass<'_> {
             any |= arc_at::<F4, LAGGED>(d, l, &now, &mut next, self.moving, self.again, four - 4, turn);
         }
         for i in four..n {
-            let turn = turn_at::<f64, LAGGED>(self.d, &now, &next, i);
-            any |= arc_at::<f64, LAGGED>(self.d, self.l, &now, &mut next, self.moving, self.again, i, turn);
+            let turn = turn_at::<f64, LAGGED>(d, &now, &next, i);
+            any |= arc_at::<f64, LAGGED>(d, l, &now, &mut next, self.moving, self.again, i, turn);
         }
         any
     }
