@@ -146,6 +146,11 @@ pub(crate) struct Links {
     /// The leader's position as sent 0, 1, … `rows - 1` steps ago.
     lead_at: Vec<Vec2>,
     rows: usize,
+    /// Whether the links are perfect (no loss, delay, range or slower
+    /// broadcast): then, with no vehicle silent, every message arrives at
+    /// once and is kept, and [`Links::exchange_perfect`] gives the same
+    /// bits as the general passes with none of their machinery.
+    perfect: bool,
     /// The sim time of the next broadcast.
     next_broadcast: f64,
     /// The tick of the last exchange: the step from it used what is held.
@@ -223,6 +228,7 @@ impl Links {
             kept: vec![Kept::default(); l + 1],
             lead_at: vec![Vec2::zeros(); rows],
             rows,
+            perfect: comm.loss.is_none() && comm.delay_max == 0 && comm.broadcast_hz.is_none() && comm.range.is_none(),
             next_broadcast: 0.0,
             exchanged: tick,
             row: (tick % rows as u64) as usize,
@@ -274,6 +280,10 @@ impl Links {
         formation: &Formation,
         silent: Option<&[bool]>,
     ) {
+        if self.perfect && silent.is_none() {
+            self.exchange_perfect(tick, time, dt, now, leader, formation);
+            return;
+        }
         // The row of this tick: the next after the last exchange's, or one
         // division (after a jump in ticks).
         self.row = if tick == self.exchanged + 1 {
@@ -298,6 +308,56 @@ impl Links {
         self.deliver(tick, leader, formation);
         // Σ (tick - sent) over the counted links, with Σ sent kept as it changes.
         self.age_sum += self.counted * tick - self.sent_sum;
+        self.age_count += self.counted;
+    }
+
+    /// [`Links::exchange`] for perfect links with no vehicle silent: every
+    /// link's message sent now is what it holds (a formation link's with
+    /// its noise, drawn as delivery draws it), every leader link that
+    /// exists holds the leader, and the state the general passes read
+    /// (the broadcast clock, the link states, the counts and ages) moves
+    /// on as theirs would, so that either may take the next step.
+    fn exchange_perfect(
+        &mut self,
+        tick: u64,
+        time: f64,
+        dt: f64,
+        now: &Kinematics,
+        leader: Vec2,
+        formation: &Formation,
+    ) {
+        // One row: the row is always 0, and every step broadcasts.
+        debug_assert_eq!(self.rows, 1);
+        self.row = 0;
+        if time + 1e-9 * dt >= self.next_broadcast {
+            self.next_broadcast = (self.next_broadcast + dt).max(time + dt - 1e-9 * dt);
+        }
+        self.exchanged = tick;
+        let l = self.formation_links();
+        let (links, lead) = self.held.split_at_mut(l);
+        let (key, sigma) = (self.noise_key, self.neighbour_sigma);
+        for (k, (h, &j)) in links.iter_mut().zip(&self.sender).enumerate() {
+            let (x, y) = (now.hx[j as usize], now.hy[j as usize]);
+            *h = Held { x, y, sent: tick };
+            if sigma > 0.0 {
+                let (a, b) = draws::normal_pair_of(key.at(k as u64, tick));
+                (h.x, h.y) = (x + a * sigma, y + b * sigma);
+            }
+        }
+        let lead_links = lead.iter_mut().zip(&formation.leader_offset);
+        for ((h, d), (dx, dy)) in lead_links.zip(self.lead_dx.iter_mut().zip(self.lead_dy.iter_mut())) {
+            if d.is_some() {
+                *h = Held { x: leader.x, y: leader.y, sent: tick };
+            }
+            let d = d.unwrap_or_else(Vec2::zeros);
+            (*dx, *dy) = (d.x + leader.x - h.x, d.y + leader.y - h.y);
+        }
+        // Up, as the general passes leave every link here (one that was
+        // down while a vehicle was silent is up again).
+        self.state.fill(UP);
+        self.sent_total += self.counted;
+        self.delivered_total += self.counted;
+        self.sent_sum = self.counted * tick;
         self.age_count += self.counted;
     }
 
@@ -534,6 +594,51 @@ mod tests {
     use super::*;
     use crate::formation::FormationSpec;
     use crate::vehicle::VehicleState;
+
+    /// Perfect links with neighbour noise take their own path; it must
+    /// leave every bit the general passes would, so that either can take
+    /// the next step: through a spell with a vehicle silent (the general
+    /// passes), and with a vehicle that does not follow the leader.
+    #[test]
+    fn perfect_links_hold_what_the_general_passes_would() {
+        let mut spec = FormationSpec::circle(6, 3.0, 1, 0.0);
+        spec.vehicles[4].leader_offset = None;
+        let formation = Formation::new(spec).unwrap();
+        let n = formation.len();
+        let mut now = Kinematics::zeros(n);
+        let sensing = SensingParameters { obstacle_sigma: 0.0, neighbour_sigma: 0.3, miss: 0.0 };
+        let mut fast = Links::new(3, None, Some(sensing), 5, &formation, &now, Vec2::new(1.0, 2.0));
+        let mut general = fast.clone();
+        general.perfect = false;
+        assert!(fast.perfect);
+        let mut silent = vec![false; n];
+        let (mut noised, mut down) = (0, 0);
+        for tick in 3..300u64 {
+            for i in 0..n {
+                let x = (tick as f64 * 0.1 + i as f64).sin() * 4.0;
+                now.set(i, VehicleState { x, y: x * 0.5 - 1.0, theta: 0.0, speed: 0.0, omega: 0.0 }, 1.0, 0.0, 0.0);
+            }
+            silent[2] = (100..150).contains(&tick);
+            let quiet = silent.iter().any(|&q| q).then_some(&silent[..]);
+            let leader = Vec2::new(tick as f64 * 0.05, 2.0);
+            let time = tick as f64 * 0.1;
+            for links in [&mut fast, &mut general] {
+                links.exchange(tick, time, 0.1, &now, leader, &formation, quiet);
+            }
+            let bits = |l: &Links| {
+                let held: Vec<_> = l.held.iter().map(|h| (h.x.to_bits(), h.y.to_bits(), h.sent)).collect();
+                let lead: Vec<_> = l.lead_dx.iter().chain(&l.lead_dy).map(|v| v.to_bits()).collect();
+                let counts = (l.sent_total, l.delivered_total, l.age_sum, l.age_count, l.sent_sum);
+                (held, lead, l.state.clone(), counts, l.next_broadcast.to_bits(), l.row, l.exchanged)
+            };
+            assert_eq!(bits(&fast), bits(&general), "at tick {tick}");
+            let sender = fast.sender[0] as usize;
+            noised += usize::from(fast.held[0].x != now.hx[sender]);
+            down += fast.state.iter().filter(|&&s| s == DOWN).count();
+        }
+        assert!(noised > 250, "only {noised} steps had the noise on");
+        assert!(down > 0, "the silent spell took no link down");
+    }
 
     /// The links against the plainest model of them: every message that
     /// is not lost kept in a list with its arrival tick, and each link
