@@ -280,7 +280,8 @@ impl Links {
         formation: &Formation,
         silent: Option<&[bool]>,
     ) {
-        if self.perfect && silent.is_none() {
+        let due = time + 1e-9 * dt >= self.next_broadcast;
+        if self.perfect && silent.is_none() && due {
             self.exchange_perfect(tick, time, dt, now, leader, formation);
             return;
         }
@@ -292,7 +293,7 @@ impl Links {
         } else {
             (tick % self.rows as u64) as usize
         };
-        if time + 1e-9 * dt >= self.next_broadcast {
+        if due {
             let period = self.comm.broadcast_hz.map_or(dt, |hz| (1.0 / hz).max(dt));
             self.next_broadcast = (self.next_broadcast + period).max(time + period - 1e-9 * dt);
             let n = formation.len();
@@ -311,7 +312,8 @@ impl Links {
         self.age_count += self.counted;
     }
 
-    /// [`Links::exchange`] for perfect links with no vehicle silent: every
+    /// [`Links::exchange`] for perfect links at a broadcast (every step,
+    /// but for a world whose clock went back) with no vehicle silent: every
     /// link's message sent now is what it holds (a formation link's with
     /// its noise, drawn as delivery draws it), every leader link that
     /// exists holds the leader, and the state the general passes read
@@ -326,12 +328,10 @@ impl Links {
         leader: Vec2,
         formation: &Formation,
     ) {
-        // One row: the row is always 0, and every step broadcasts.
+        // One row, and a broadcast a step.
         debug_assert_eq!(self.rows, 1);
         self.row = 0;
-        if time + 1e-9 * dt >= self.next_broadcast {
-            self.next_broadcast = (self.next_broadcast + dt).max(time + dt - 1e-9 * dt);
-        }
+        self.next_broadcast = (self.next_broadcast + dt).max(time + dt - 1e-9 * dt);
         self.exchanged = tick;
         let l = self.formation_links();
         let (links, lead) = self.held.split_at_mut(l);
@@ -598,7 +598,8 @@ mod tests {
     /// Perfect links with neighbour noise take their own path; it must
     /// leave every bit the general passes would, so that either can take
     /// the next step: through a spell with a vehicle silent (the general
-    /// passes), and with a vehicle that does not follow the leader.
+    /// passes), a step with no broadcast due (after the step shortened),
+    /// and with a vehicle that does not follow the leader.
     #[test]
     fn perfect_links_hold_what_the_general_passes_would() {
         let mut spec = FormationSpec::circle(6, 3.0, 1, 0.0);
@@ -612,7 +613,7 @@ mod tests {
         general.perfect = false;
         assert!(fast.perfect);
         let mut silent = vec![false; n];
-        let (mut noised, mut down) = (0, 0);
+        let (mut noised, mut down, mut held_over) = (0, 0, 0);
         for tick in 3..300u64 {
             for i in 0..n {
                 let x = (tick as f64 * 0.1 + i as f64).sin() * 4.0;
@@ -621,9 +622,11 @@ mod tests {
             silent[2] = (100..150).contains(&tick);
             let quiet = silent.iter().any(|&q| q).then_some(&silent[..]);
             let leader = Vec2::new(tick as f64 * 0.05, 2.0);
-            let time = tick as f64 * 0.1;
+            // From tick 200 a shorter step: the first is before the broadcast due.
+            let (time, dt) =
+                if tick < 200 { (tick as f64 * 0.1, 0.1) } else { (19.9 + (tick - 199) as f64 * 0.03, 0.03) };
             for links in [&mut fast, &mut general] {
-                links.exchange(tick, time, 0.1, &now, leader, &formation, quiet);
+                links.exchange(tick, time, dt, &now, leader, &formation, quiet);
             }
             let bits = |l: &Links| {
                 let held: Vec<_> = l.held.iter().map(|h| (h.x.to_bits(), h.y.to_bits(), h.sent)).collect();
@@ -635,9 +638,11 @@ mod tests {
             let sender = fast.sender[0] as usize;
             noised += usize::from(fast.held[0].x != now.hx[sender]);
             down += fast.state.iter().filter(|&&s| s == DOWN).count();
+            held_over += usize::from(fast.held[0].sent != tick);
         }
         assert!(noised > 250, "only {noised} steps had the noise on");
         assert!(down > 0, "the silent spell took no link down");
+        assert!(held_over > 0, "no step went without a broadcast");
     }
 
     /// The links against the plainest model of them: every message that
