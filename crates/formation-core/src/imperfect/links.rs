@@ -146,11 +146,6 @@ pub(crate) struct Links {
     /// The leader's position as sent 0, 1, … `rows - 1` steps ago.
     lead_at: Vec<Vec2>,
     rows: usize,
-    /// Whether the links are perfect (no loss, delay, range or slower
-    /// broadcast): then, with no vehicle silent, every message arrives at
-    /// once and is kept, and [`Links::exchange_perfect`] gives the same
-    /// bits as the general passes with none of their machinery.
-    perfect: bool,
     /// The sim time of the next broadcast.
     next_broadcast: f64,
     /// The tick of the last exchange: the step from it used what is held.
@@ -228,7 +223,6 @@ impl Links {
             kept: vec![Kept::default(); l + 1],
             lead_at: vec![Vec2::zeros(); rows],
             rows,
-            perfect: comm.loss.is_none() && comm.delay_max == 0 && comm.broadcast_hz.is_none() && comm.range.is_none(),
             next_broadcast: 0.0,
             exchanged: tick,
             row: (tick % rows as u64) as usize,
@@ -240,6 +234,15 @@ impl Links {
             lead_dy: vec![0.0; n],
             comm,
         }
+    }
+
+    /// Whether the links are perfect (no loss, delay, range or slower
+    /// broadcast): then, with no vehicle silent, every message arrives at
+    /// once and is kept, and [`Links::exchange_perfect`] gives the same
+    /// bits as the general passes with none of their machinery.
+    fn perfect(&self) -> bool {
+        let c = &self.comm;
+        c.loss.is_none() && c.delay_max == 0 && c.broadcast_hz.is_none() && c.range.is_none()
     }
 
     /// The formation links' count.
@@ -281,7 +284,7 @@ impl Links {
         silent: Option<&[bool]>,
     ) {
         let due = time + 1e-9 * dt >= self.next_broadcast;
-        if self.perfect && silent.is_none() && due {
+        if due && silent.is_none() && self.perfect() {
             self.exchange_perfect(tick, time, dt, now, leader, formation);
             return;
         }
@@ -609,9 +612,10 @@ mod tests {
         let mut now = Kinematics::zeros(n);
         let sensing = SensingParameters { obstacle_sigma: 0.0, neighbour_sigma: 0.3, miss: 0.0 };
         let mut fast = Links::new(3, None, Some(sensing), 5, &formation, &now, Vec2::new(1.0, 2.0));
+        // A range no link is beyond: the general passes, to the same bits.
         let mut general = fast.clone();
-        general.perfect = false;
-        assert!(fast.perfect);
+        general.comm.range = Some(f64::INFINITY);
+        assert!(fast.perfect() && !general.perfect());
         let mut silent = vec![false; n];
         let (mut noised, mut down, mut held_over) = (0, 0, 0);
         for tick in 3..300u64 {
